@@ -1,0 +1,117 @@
+"""MCAP recording with the topics and schemas of docs/interfaces.md §4.
+
+JSON message encoding with ``jsonschema`` schemas; ``log_time = publish_time``
+is vehicle time in integer ns, and every message also carries ``t`` (s).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+from pathlib import Path
+from typing import Any
+
+__all__ = ["SCHEMAS", "TOPIC_SCHEMA", "McapRecorder"]
+
+_NUM = {"type": "number"}
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "mavtune.Attitude": {"t": _NUM, "roll": _NUM, "pitch": _NUM, "yaw": _NUM,
+                         "rollspeed": _NUM, "pitchspeed": _NUM, "yawspeed": _NUM},
+    "mavtune.AttitudeSetpoint": {"t": _NUM, "roll": _NUM, "pitch": _NUM, "yaw": _NUM},
+    "mavtune.AxisControl": {"t": _NUM, "desired": _NUM, "achieved": _NUM, "u": _NUM,
+                            "P": _NUM, "I": _NUM, "D": _NUM, "FF": _NUM, "d": _NUM},
+    "mavtune.ParamSet": {"t": _NUM, "name": {"type": "string"}, "value": _NUM, "previous": {"type": ["number", "null"]},
+                         "accepted": {"type": "boolean"}},
+    "mavtune.Disturbance": {"t": _NUM, "axis": {"type": "string"}, "volts": _NUM},
+    "mavtune.Event": {"t": _NUM, "source": {"type": "string"}, "text": {"type": "string"}},
+}
+TOPIC_SCHEMA = {
+    "/attitude": "mavtune.Attitude",
+    "/setpoint": "mavtune.AttitudeSetpoint",
+    "/pid/roll": "mavtune.AxisControl",
+    "/pid/pitch": "mavtune.AxisControl",
+    "/pid/yaw": "mavtune.AxisControl",
+    "/params": "mavtune.ParamSet",
+    "/disturbance": "mavtune.Disturbance",
+    "/events": "mavtune.Event",
+}
+
+
+class McapRecorder:
+    """Context manager writing one MCAP file; thread-safe ``write``.
+
+    Parameters
+    ----------
+    path : str or Path
+        Output file (parent directories are created).
+    profile : str, optional
+        MCAP profile string. Default ``""``.
+
+    Examples
+    --------
+    >>> with McapRecorder("logs/x.mcap") as rec:            # doctest: +SKIP
+    ...     rec.write("/events", 0.0, {"source": "assistant", "text": "start"})
+    """
+
+    def __init__(self, path: str | Path, *, profile: str = "") -> None:
+        self.path = Path(path)
+        self._profile = profile
+        self._lock = threading.Lock()
+        self._writer: Any = None
+        self._file: Any = None
+        self._channels: dict[str, int] = {}
+        self._sequence = 0
+        self.count = 0
+        self.last_t = 0.0
+
+    def __enter__(self) -> "McapRecorder":
+        from mcap.writer import Writer
+
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file)
+        self._writer.start(profile=self._profile, library="mavtune")
+        schema_ids = {}
+        for name, props in SCHEMAS.items():
+            schema = {"title": name, "type": "object", "properties": props, "required": ["t"]}
+            schema_ids[name] = self._writer.register_schema(name=name, encoding="jsonschema",
+                                                            data=json.dumps(schema).encode("utf-8"))
+        for topic, name in TOPIC_SCHEMA.items():
+            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
+                                                                  schema_id=schema_ids[name])
+        return self
+
+    def write(self, topic: str, t: float, fields: dict[str, Any]) -> None:
+        """Write one message on ``topic`` at vehicle time ``t`` (s); ``t`` is added to the fields."""
+        if topic not in self._channels:
+            raise ValueError(f"topic must be one of {', '.join(TOPIC_SCHEMA)}, got {topic!r}")
+        if not math.isfinite(t) or t < 0:
+            raise ValueError(f"t must be a finite vehicle time >= 0 s, got {t!r}")
+        data = json.dumps({"t": t, **fields}, allow_nan=False).encode("utf-8")
+        stamp = int(round(t * 1e9))
+        with self._lock:
+            if self._writer is None:
+                raise ValueError(f"recorder {self.path} is closed")
+            self._sequence += 1
+            self._writer.add_message(self._channels[topic], log_time=stamp, data=data, publish_time=stamp,
+                                     sequence=self._sequence)
+            self.count += 1
+            self.last_t = max(self.last_t, t)
+
+    def event(self, t: float, text: str, source: str = "assistant") -> None:
+        """An ``/events`` line."""
+        self.write("/events", t, {"source": source, "text": text})
+
+    def close(self) -> None:
+        """Finish the file (idempotent)."""
+        with self._lock:
+            if self._writer is not None:
+                self._writer.finish()
+                self._writer = None
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()

@@ -1,0 +1,296 @@
+"""Step tests over MAVLink: telemetry rates, set-point steps, disturbance steps, envelope watch.
+
+One test on a set of axes, in vehicle time (``ATTITUDE.time_boot_ms``)::
+
+    settle ─┬─ step r = ±A ─┬─ disturbance d = V ─┬─ d = 0, r = 0 ─┬─ end
+           t_step          t_dist                t_off            t_end
+
+Waits are in vehicle time with a monotonic wall deadline on each, so the
+simulator may run at any speed. The attitude is watched on every wait; leaving
+the envelope aborts the test (set-point back to level, disturbance off) with
+:class:`EnvelopeExceededError`.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from assistant.link import CommandRejectedError, Link, LinkError, LinkTimeoutError
+from assistant.telemetry import PID_AXIS, Telemetry
+
+__all__ = [
+    "MAV_CMD_USER_1",
+    "TestPlan",
+    "AxisRecord",
+    "EnvelopeExceededError",
+    "set_telemetry_rates",
+    "quaternion_from_euler",
+    "StepTester",
+]
+
+MAV_CMD_USER_1 = 31010  # the SITL's disturbance injection (docs/interfaces.md §3)
+_AXIS_NUMBER = {name: number for number, name in PID_AXIS.items()}
+_ATTITUDE_ONLY = 0b0100_0111  # SET_ATTITUDE_TARGET type_mask: ignore body rates and thrust
+
+
+class EnvelopeExceededError(RuntimeError):
+    """The attitude left the configured envelope during a test."""
+
+
+@dataclass(frozen=True)
+class TestPlan:
+    """Timing and amplitudes of one step test (vehicle time).
+
+    Parameters
+    ----------
+    amplitude : float, optional
+        Set-point step in rad. Default 0.0873 (5 deg, as in the paper's Section VI).
+    disturbance : float, optional
+        Disturbance step in V added to the axis input. Default -2 (0 = none).
+    settle, hold, disturb, back : float, optional
+        Durations in s: before the step (default 0.5), step held before the
+        disturbance (default 3.5), disturbance held (default 3.5), after both
+        are removed (default 1.0).
+    envelope : float, optional
+        Largest allowed |angle| in rad on the tested axes. Default 0.35 (20 deg).
+    """
+
+    amplitude: float = math.radians(5.0)
+    disturbance: float = -2.0
+    settle: float = 0.5
+    hold: float = 3.5
+    disturb: float = 3.5
+    back: float = 1.0
+    envelope: float = 0.35
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "disturbance", "settle", "hold", "disturb", "back", "envelope"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"{name} must be a finite number, got {value!r}")
+        for name in ("settle", "hold", "disturb", "back"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"{name} must be >= 0 s, got {getattr(self, name)}")
+        if self.hold <= 0:
+            raise ValueError(f"hold must be > 0 s, got {self.hold}")
+        if self.envelope <= 0:
+            raise ValueError(f"envelope must be > 0 rad, got {self.envelope}")
+        if not 0 < abs(self.amplitude) < self.envelope:
+            raise ValueError(f"amplitude must be non-zero and inside the envelope (|A| < {self.envelope:g} rad), "
+                             f"got {self.amplitude:g}")
+
+    @property
+    def duration(self) -> float:
+        """Total vehicle time of one test in s."""
+        return self.settle + self.hold + self.disturb + self.back
+
+
+@dataclass
+class AxisRecord:
+    """One axis's samples of one test and its phase times (vehicle s)."""
+
+    axis: str
+    t: np.ndarray
+    r: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    d: np.ndarray
+    t_step: float
+    t_dist: float | None
+    t_off: float
+    t_end: float
+    amplitude: float
+    volts: float
+    gains: dict[str, float] = field(default_factory=dict)
+
+    def to_step_data(self) -> Any:
+        """The samples as ``identification.StepData``."""
+        from identification import StepData
+
+        return StepData(t=self.t, u=self.u, y=self.y, r=self.r, d=self.d, axis=self.axis, source="mavtune steptest")
+
+
+def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
+    """Quaternion ``[w, x, y, z]`` of ZYX Euler angles in rad (MAVLink's convention)."""
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+
+
+def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5) -> None:
+    """Ask for ATTITUDE, PID_TUNING and ATTITUDE_TARGET at the same rate (MAV_CMD_SET_MESSAGE_INTERVAL)."""
+    if not 0 < rate_hz <= 1000:
+        raise ValueError(f"rate_hz must be in (0, 1000] Hz, got {rate_hz}")
+    m = link.mavlink
+    interval_us = 1e6 / rate_hz
+    for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+        link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us], timeout=timeout)
+
+
+class StepTester:
+    """Runs step tests through a link and a telemetry collector.
+
+    Parameters
+    ----------
+    link : Link
+        Open link with the vehicle heard.
+    telemetry : Telemetry
+        Collector listening on ``link``.
+    speed_floor : float, optional
+        Slowest simulator speed assumed for wall deadlines (vehicle s per wall s).
+        Default 0.5.
+    on_phase : callable or None, optional
+        ``on_phase(text)`` progress callback. Default ``None``.
+    """
+
+    def __init__(self, link: Link, telemetry: Telemetry, *, speed_floor: float = 0.5,
+                 on_phase: Callable[[str], None] | None = None) -> None:
+        if speed_floor <= 0:
+            raise ValueError(f"speed_floor must be > 0, got {speed_floor}")
+        self.link = link
+        self.telemetry = telemetry
+        self.speed_floor = float(speed_floor)
+        self.on_phase = on_phase or (lambda text: None)
+        self.disturbance_supported: bool | None = None
+        self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+
+    # --- commands -------------------------------------------------------------
+    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 0.5) -> None:
+        """Send a quaternion set-point and confirm it in PID_TUNING.desired (bounded retries)."""
+        self.setpoint.update(angles)
+        q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
+        enc = self.link.encoder
+        for _ in range(retries):
+            stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
+            self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
+                                                          _ATTITUDE_ONLY, q, 0.0, 0.0, 0.0, 0.0))
+            if self._confirm_setpoint(angles, timeout):
+                return
+        raise LinkTimeoutError(f"set-point {angles} not confirmed by PID_TUNING.desired after {retries} tries")
+
+    def _confirm_setpoint(self, angles: dict[str, float], timeout: float) -> bool:
+        want = {_AXIS_NUMBER[a]: v for a, v in angles.items()}
+        seen: set[int] = set()
+
+        def matches(msg: Any) -> bool:
+            return msg.axis in want and abs(msg.desired - want[msg.axis]) < 1e-4
+
+        with self.link.subscribe("PID_TUNING", matches) as sub:
+            while len(seen) < len(want):
+                try:
+                    seen.add(sub.get(timeout).axis)
+                except LinkTimeoutError:
+                    return False
+        return True
+
+    def inject_disturbance(self, axis: str, volts: float, *, timeout: float = 0.5) -> bool:
+        """Add ``volts`` to ``axis``'s input until replaced; ``False`` when the vehicle has no injection."""
+        if self.disturbance_supported is False:
+            return False
+        m = self.link.mavlink
+        self.telemetry.expect_disturbance(axis, volts)
+        result = self.link.command_long(MAV_CMD_USER_1, [_AXIS_NUMBER[axis], volts, 0.0], timeout=timeout,
+                                        accept_unsupported=True)
+        self.disturbance_supported = result != m.MAV_RESULT_UNSUPPORTED
+        if not self.disturbance_supported:
+            self.telemetry.expect_disturbance(axis, None)
+        return self.disturbance_supported
+
+    def make_safe(self, axes: Iterable[str]) -> list[str]:
+        """Level set-point and no disturbance; returns the problems met (the link may be gone)."""
+        problems = []
+        axes = list(axes)
+        try:
+            self.command_setpoint({a: 0.0 for a in axes}, retries=2, timeout=0.3)
+        except (LinkError, LinkTimeoutError) as exc:
+            problems.append(f"level set-point: {exc}")
+        if self.disturbance_supported:
+            for axis in axes:
+                try:
+                    self.inject_disturbance(axis, 0.0, timeout=0.3)
+                except (LinkError, LinkTimeoutError) as exc:
+                    problems.append(f"clear disturbance on {axis}: {exc}")
+        return problems
+
+    # --- waiting ----------------------------------------------------------------
+    def _wait(self, t_vehicle: float, axes: list[str], envelope: float) -> None:
+        """Wait for vehicle time ``t_vehicle`` watching the envelope at every ATTITUDE."""
+        wall = (t_vehicle - (self.telemetry.vehicle_time or 0.0)) / self.speed_floor + 2.0
+        chunk_end = self.telemetry.vehicle_time or 0.0
+        while chunk_end < t_vehicle:
+            chunk_end = min(t_vehicle, chunk_end + 0.05)
+            now = self.telemetry.wait_until(chunk_end, max(wall, 2.0))
+            chunk_end = max(chunk_end, now)
+            att = self.telemetry.attitude
+            for axis in axes:
+                angle = att.get(axis, 0.0)
+                if abs(angle) > envelope:
+                    raise EnvelopeExceededError(f"{axis} at {math.degrees(angle):.1f} deg left the envelope "
+                                                f"of ±{math.degrees(envelope):.1f} deg at t={now:.2f} s")
+
+    # --- the test ----------------------------------------------------------------
+    def run(self, axes: Iterable[str], plan: TestPlan, gains: dict[str, dict[str, float]] | None = None
+            ) -> dict[str, AxisRecord]:
+        """Run one test on ``axes`` at once and return each axis's record.
+
+        Raises
+        ------
+        EnvelopeExceededError
+            The attitude left ``plan.envelope`` (the vehicle is made safe first).
+        LinkLostError, LinkTimeoutError
+            The link failed.
+        """
+        axes = list(axes)
+        for axis in axes:
+            if axis not in _AXIS_NUMBER:
+                raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
+        t0 = self.telemetry.wait_first(5.0 / self.speed_floor)
+        try:
+            self.on_phase("settle")
+            self.command_setpoint({a: 0.0 for a in axes})
+            t_start = self.telemetry.vehicle_time or t0
+            self._wait(t_start + plan.settle, axes, plan.envelope)
+            self.on_phase("set-point step")
+            self.command_setpoint({a: plan.amplitude for a in axes})
+            t_step = self.telemetry.vehicle_time
+            self._wait(t_step + plan.hold, axes, plan.envelope)
+            t_dist = None
+            if plan.disturbance != 0.0 and plan.disturb > 0:
+                self.on_phase("disturbance step")
+                injected = [self.inject_disturbance(a, plan.disturbance) for a in axes]
+                if all(injected):
+                    t_dist = self.telemetry.disturbance_time
+                    self._wait(t_dist + plan.disturb, axes, plan.envelope)
+            self.on_phase("back to level")
+            if t_dist is not None:
+                for axis in axes:
+                    self.inject_disturbance(axis, 0.0)
+            self.command_setpoint({a: 0.0 for a in axes})
+            t_off = self.telemetry.vehicle_time
+            self._wait(t_off + plan.back, axes, plan.envelope)
+            t_end = self.telemetry.vehicle_time
+        except (EnvelopeExceededError, CommandRejectedError):
+            self.make_safe(axes)
+            raise
+        records = {}
+        for axis in axes:
+            w = self.telemetry.axes[axis].window(t_start, t_end)
+            # The vehicle applied each change at the first sample showing it (not when we saw the echo).
+            step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
+            off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)
+            records[axis] = AxisRecord(axis=axis, t=w["t"], r=w["r"], y=w["y"], u=w["u"], d=w["d"],
+                                       t_step=step_at, t_dist=t_dist, t_off=off_at, t_end=t_end,
+                                       amplitude=plan.amplitude, volts=plan.disturbance if t_dist is not None else 0.0,
+                                       gains=dict((gains or {}).get(axis, {})))
+        return records
+
+
+def _first_time(t: np.ndarray, mask: np.ndarray, default: float) -> float:
+    hits = np.flatnonzero(mask)
+    return float(t[hits[0]]) if hits.size else float(default)

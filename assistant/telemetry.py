@@ -1,0 +1,165 @@
+"""Telemetry collection in vehicle time: ATTITUDE, ATTITUDE_TARGET and PID_TUNING per axis.
+
+A :class:`Telemetry` is a link listener (it runs in the link's reader thread):
+it stamps each ``PID_TUNING`` with the ``time_boot_ms`` of the ``ATTITUDE``
+before it (docs/interfaces.md §3), keeps the samples per axis for the step
+tests, and forwards everything to an optional :class:`McapRecorder`.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+
+from assistant.link import Link, LinkTimeoutError
+from assistant.recorder import McapRecorder
+
+__all__ = ["Telemetry", "AxisSamples", "PID_AXIS"]
+
+PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
+_MAV_CMD_USER_1 = 31010  # disturbance injection (docs/interfaces.md §3)
+_FIELDS = ("t", "r", "y", "u", "d")
+
+
+class AxisSamples:
+    """Growing arrays of one axis: ``t`` (s), ``r``, ``y`` (rad), ``u``, ``d`` (V)."""
+
+    def __init__(self) -> None:
+        self._cols: dict[str, list[float]] = {k: [] for k in _FIELDS}
+
+    def append(self, t: float, r: float, y: float, u: float, d: float) -> None:
+        cols = self._cols
+        if cols["t"] and t <= cols["t"][-1]:
+            return  # a PID_TUNING without a fresh ATTITUDE before it (lost packet): keep the first
+        for key, value in zip(_FIELDS, (t, r, y, u, d)):
+            cols[key].append(value)
+
+    def __len__(self) -> int:
+        return len(self._cols["t"])
+
+    def window(self, t0: float, t1: float) -> dict[str, np.ndarray]:
+        """Samples with ``t0 <= t <= t1`` as arrays."""
+        t = np.asarray(self._cols["t"])
+        sel = (t >= t0) & (t <= t1)
+        return {k: np.asarray(v)[sel] for k, v in self._cols.items()}
+
+
+class Telemetry:
+    """Collects the vehicle's telemetry in vehicle time (see module doc).
+
+    Parameters
+    ----------
+    link : Link
+        Open link; the collector registers itself as a listener.
+    recorder : McapRecorder or None, optional
+        Where to write ``/attitude``, ``/setpoint``, ``/pid/<axis>``. Default ``None``.
+    """
+
+    def __init__(self, link: Link, recorder: McapRecorder | None = None) -> None:
+        self.link = link
+        self.recorder = recorder
+        self._lock = threading.Condition()
+        self._attitude_t: float | None = None
+        self.attitude: dict[str, float] = {}
+        self.axes = {name: AxisSamples() for name in PID_AXIS.values()}
+        self._disturbance = {name: 0.0 for name in PID_AXIS.values()}
+        self._pending: tuple[str, float] | None = None
+        self.disturbance_time: float | None = None
+        link.add_listener(self._on_message)
+
+    def close(self) -> None:
+        self.link.remove_listener(self._on_message)
+
+    # --- reader-thread side --------------------------------------------------
+    def _on_message(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "ATTITUDE":
+            t = msg.time_boot_ms / 1000.0
+            att = {"roll": msg.roll, "pitch": msg.pitch, "yaw": msg.yaw,
+                   "rollspeed": msg.rollspeed, "pitchspeed": msg.pitchspeed, "yawspeed": msg.yawspeed}
+            with self._lock:
+                self._attitude_t = t
+                self.attitude = att
+                self._lock.notify_all()
+            if self.recorder is not None:
+                self.recorder.write("/attitude", t, att)
+        elif kind == "PID_TUNING":
+            axis = PID_AXIS.get(msg.axis)
+            t = self._attitude_t
+            if axis is None or t is None:
+                return
+            u = msg.P + msg.I + msg.D + msg.FF
+            with self._lock:
+                d = self._disturbance[axis]
+                self.axes[axis].append(t, msg.desired, msg.achieved, u, d)
+            if self.recorder is not None:
+                self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
+                                                        "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
+        elif kind == "COMMAND_ACK" and msg.command == _MAV_CMD_USER_1 and msg.result == 0:
+            # The vehicle applies the disturbance before it acks: samples after the ack carry it.
+            with self._lock:
+                pending, self._pending = self._pending, None
+                if pending is None:
+                    return
+                self._disturbance[pending[0]] = pending[1]
+                t = self._attitude_t or 0.0
+                self.disturbance_time = t
+            if self.recorder is not None:
+                self.recorder.write("/disturbance", t, {"axis": pending[0], "volts": pending[1]})
+        elif kind == "ATTITUDE_TARGET" and self.recorder is not None:
+            roll, pitch, yaw = _quaternion_to_euler(msg.q)
+            self.recorder.write("/setpoint", msg.time_boot_ms / 1000.0, {"roll": roll, "pitch": pitch, "yaw": yaw})
+
+    # --- caller side -----------------------------------------------------------
+    @property
+    def vehicle_time(self) -> float | None:
+        """Latest ``ATTITUDE.time_boot_ms`` in s, or ``None`` before the first."""
+        return self._attitude_t
+
+    def expect_disturbance(self, axis: str, volts: float | None) -> None:
+        """Announce a disturbance command: ``volts`` count on ``axis`` from its accepted COMMAND_ACK on.
+
+        ``volts=None`` withdraws the announcement (the vehicle refused).
+        """
+        with self._lock:
+            self._pending = None if volts is None else (axis, float(volts))
+
+    def wait_until(self, t_vehicle: float, wall_timeout: float) -> float:
+        """Block until vehicle time reaches ``t_vehicle`` (s); returns it.
+
+        The wall deadline (monotonic) bounds the wait whatever the simulator speed.
+
+        Raises
+        ------
+        LinkTimeoutError
+            Vehicle time did not get there within ``wall_timeout`` s.
+        LinkLostError
+            The link was lost meanwhile.
+        """
+        deadline = time.monotonic() + wall_timeout
+        with self._lock:
+            while self._attitude_t is None or self._attitude_t < t_vehicle:
+                self.link.check()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    now = self._attitude_t
+                    raise LinkTimeoutError(f"vehicle time stuck at {now} s, wanted {t_vehicle:.3f} s "
+                                           f"within {wall_timeout:g} s wall (no ATTITUDE?)")
+                self._lock.wait(min(remaining, 0.05))
+            return self._attitude_t
+
+    def wait_first(self, wall_timeout: float) -> float:
+        """Wait for the first ATTITUDE; returns its vehicle time in s."""
+        return self.wait_until(-math.inf, wall_timeout)
+
+
+def _quaternion_to_euler(q: Any) -> tuple[float, float, float]:
+    w, x, y, z = (float(v) for v in q)
+    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
+    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    return roll, pitch, yaw
