@@ -1,0 +1,112 @@
+"""The on-board MCAP log (docs/interfaces.md section 4).
+
+JSON messages with ``jsonschema`` schemas Foxglove can plot; ``log_time`` =
+``publish_time`` = vehicle time in integer ns, and every message carries ``t``
+(vehicle time, s). Use as a context manager so the file is always finalised.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+
+def _schema(title: str, props: dict) -> bytes:
+    return json.dumps({"title": title, "type": "object", "properties": {k: {"type": v} for k, v in props.items()}}).encode()
+
+
+_NUM = "number"
+_TOPICS = {
+    "/attitude": ("mavtune.Attitude", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM, rollspeed=_NUM, pitchspeed=_NUM, yawspeed=_NUM)),
+    "/setpoint": ("mavtune.AttitudeSetpoint", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
+    "/pid/roll": ("mavtune.AxisControl", dict(t=_NUM, desired=_NUM, achieved=_NUM, u=_NUM, P=_NUM, I=_NUM, D=_NUM, FF=_NUM, d=_NUM)),
+    "/pid/pitch": ("mavtune.AxisControl", None),
+    "/pid/yaw": ("mavtune.AxisControl", None),
+    "/params": ("mavtune.ParamSet", dict(t=_NUM, name="string", value=[_NUM, "string"], previous=_NUM, accepted="boolean")),
+    "/disturbance": ("mavtune.Disturbance", dict(t=_NUM, axis="integer", volts=_NUM)),
+    "/events": ("mavtune.Event", dict(t=_NUM, source="string", text="string")),
+    "/truth": ("mavtune.Truth", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
+}
+_PID_TOPICS = ("/pid/roll", "/pid/pitch", "/pid/yaw")
+
+
+def _ns(t: float) -> int:
+    return int(round(t * 1e9))
+
+
+class McapLog:
+    """Context-managed MCAP writer of the SITL's state.
+
+    Parameters
+    ----------
+    path : str or Path
+        File to create (parent directories are made).
+    decimate : int
+        Log every ``decimate``-th control step of the 100 Hz streams. Default 1.
+    """
+
+    def __init__(self, path, decimate: int = 1):
+        if int(decimate) != decimate or decimate < 1:
+            raise ValueError(f"decimate must be an integer >= 1, got {decimate!r}")
+        self.path = Path(path)
+        self.decimate = int(decimate)
+        self._file = None
+        self._writer = None
+        self._channels = {}
+        self._seq = 0
+
+    def __enter__(self):
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = open(self.path, "wb")
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        self._writer.start(profile="", library="mavtune-sitl")
+        schemas = {}
+        for topic, (name, props) in _TOPICS.items():
+            if name not in schemas:
+                schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=_schema(name, props))
+            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schemas[name])
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def close(self) -> None:
+        if self._writer is not None:
+            self._writer.finish()
+            self._writer = None
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+    def _write(self, topic: str, t: float, record: dict) -> None:
+        ns = _ns(t)
+        self._seq += 1
+        self._writer.add_message(self._channels[topic], log_time=ns, data=json.dumps(record).encode(), publish_time=ns, sequence=self._seq)
+
+    def step(self, sample, setpoint, truth=None) -> None:
+        """Log one control step (a ``StepSample``), the set-point in force and optionally the true angles."""
+        if sample.step % self.decimate:
+            return
+        t = sample.t
+        self._write("/attitude", t, dict(t=t, roll=sample.roll, pitch=sample.pitch, yaw=sample.yaw, rollspeed=sample.rollspeed, pitchspeed=sample.pitchspeed, yawspeed=sample.yawspeed))
+        self._write("/setpoint", t, dict(t=t, roll=setpoint[0], pitch=setpoint[1], yaw=setpoint[2]))
+        for topic, a in zip(_PID_TOPICS, sample.axes):
+            self._write(topic, t, dict(t=t, desired=a.desired, achieved=a.achieved, u=a.u, P=a.P, I=a.I, D=a.D, FF=0.0, d=a.d))
+        if truth is not None:
+            self._write("/truth", t, dict(t=t, roll=truth[0], pitch=truth[1], yaw=truth[2]))
+
+    def param(self, t: float, name: str, value, previous: float, accepted: bool) -> None:
+        """Log a parameter set attempt (``value`` may be the text of a non-finite number)."""
+        self._write("/params", t, dict(t=t, name=name, value=value, previous=previous, accepted=bool(accepted)))
+
+    def disturbance(self, t: float, axis: int, volts: float) -> None:
+        """Log an injected disturbance step (axis 1 roll, 2 pitch, 3 yaw; V)."""
+        self._write("/disturbance", t, dict(t=t, axis=int(axis), volts=float(volts)))
+
+    def event(self, t: float, source: str, text: str) -> None:
+        """Log a free-text event."""
+        self._write("/events", t, dict(t=t, source=source, text=text))
+

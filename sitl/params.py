@@ -1,0 +1,84 @@
+"""The vehicle's parameter table: names, units, bounds, defaults (docs/interfaces.md section 3)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+AXES = ("RLL", "PIT", "YAW")
+
+# (suffix, unit, lower, upper); the order here is the parameter index order.
+_SPEC = (
+    ("KP", "V/rad", 0.0, 2000.0),
+    ("TI", "s", 0.01, 1000.0),
+    ("TD", "s", 0.0, 10.0),
+    ("BETA", "-", 0.0, 5.0),
+    ("GAMMA", "-", 0.0, 5.0),
+    ("N", "-", 0.001, 10.0),
+    ("ALPHA", "s", 0.0, 5.0),
+    ("TAU", "s", 0.0, 5.0),
+)
+
+# Deliberately mediocre but stable defaults: on 0.1/s^2 e^{-0.12 s} PM 40 deg,
+# GM 3.8, IAE_d = Ti/Kp = 0.133 rad*s/V against the paper's 0.015 (docs/sitl.md).
+DEFAULT_GAINS = {
+    "RLL": {"KP": 30.0, "TI": 4.0, "TD": 0.8, "BETA": 1.0, "GAMMA": 0.0, "N": 0.05, "ALPHA": 0.0, "TAU": 0.0},
+    "PIT": {"KP": 30.0, "TI": 4.0, "TD": 0.8, "BETA": 1.0, "GAMMA": 0.0, "N": 0.05, "ALPHA": 0.0, "TAU": 0.0},
+    # Yaw's b0 is half of roll's (0.05 rad/s^2/V): twice the Kp gives the same loop.
+    "YAW": {"KP": 60.0, "TI": 4.0, "TD": 0.8, "BETA": 1.0, "GAMMA": 0.0, "N": 0.05, "ALPHA": 0.0, "TAU": 0.0},
+}
+
+# MAVLink param_id is at most 16 characters.
+MAX_NAME_LEN = 16
+
+
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: ``name``, ``unit``, bounds ``lower`` .. ``upper`` (inclusive), ``default``."""
+
+    name: str
+    unit: str
+    lower: float
+    upper: float
+    default: float
+
+
+class ParamTable:
+    """Ordered parameter store with bounds checks.
+
+    ``set`` returns ``(accepted, stored_value)``: out-of-bounds or non-finite
+    values are refused and the stored value stays.
+    """
+
+    def __init__(self):
+        self.specs = [
+            ParamSpec(f"HOV_{ax}_{suffix}", unit, lo, hi, DEFAULT_GAINS[ax][suffix])
+            for ax in AXES
+            for suffix, unit, lo, hi in _SPEC
+        ]
+        self._index = {s.name: i for i, s in enumerate(self.specs)}
+        self.values = [s.default for s in self.specs]
+
+    def __len__(self) -> int:
+        return len(self.specs)
+
+    def index_of(self, name: str) -> int | None:
+        """Index of ``name`` or None when unknown."""
+        return self._index.get(name)
+
+    def get(self, name: str) -> float:
+        """Stored value of ``name``; KeyError when unknown."""
+        return self.values[self._index[name]]
+
+    def set(self, name: str, value: float) -> tuple[bool, float]:
+        """Try to store ``value`` (float) under ``name``; KeyError when unknown."""
+        i = self._index[name]
+        spec = self.specs[i]
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or not (spec.lower <= value <= spec.upper):
+            return False, self.values[i]
+        self.values[i] = float(value)
+        return True, self.values[i]
+
+    def axis_gains(self, ax: str) -> dict[str, float]:
+        """The eight gains of axis ``ax`` (``RLL``, ``PIT``, ``YAW``) by suffix."""
+        return {suffix: self.get(f"HOV_{ax}_{suffix}") for suffix, *_ in _SPEC}

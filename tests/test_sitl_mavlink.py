@@ -1,0 +1,111 @@
+"""The SITL as a real process, reached by a pymavlink client over UDP on loopback."""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+
+os.environ.setdefault("MAVLINK20", "1")
+
+import pytest  # noqa: E402
+from pymavlink import mavutil  # noqa: E402
+
+from sitl.process import SitlProcess  # noqa: E402
+
+mavlink = mavutil.mavlink
+PARAM_COUNT = 24  # 8 gains x 3 axes (docs/interfaces.md section 3)
+
+
+@pytest.fixture()
+def sim():
+    with SitlProcess(["--speed", "max", "--no-log", "--seed", "1"]) as s:
+        yield s
+
+
+def connect(port: int, timeout: float = 10.0):
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, source_component=190, dialect="ardupilotmega")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        hb = conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2)
+        if hb is not None and hb.get_srcComponent() == 1:
+            return conn
+    raise TimeoutError("no HEARTBEAT from the SITL")
+
+
+def wait(conn, type_, timeout=5.0, cond=lambda m: True):
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        m = conn.recv_match(type=type_, blocking=True, timeout=max(0.01, deadline - time.monotonic()))
+        if m is not None and cond(m):
+            return m
+    return None
+
+
+def command(conn, cmd, *params, timeout=5.0):
+    p = list(params) + [0.0] * (7 - len(params))
+    conn.mav.command_long_send(1, 1, cmd, 0, *p)
+    return wait(conn, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
+
+
+def set_param(conn, name, value, timeout=5.0):
+    conn.mav.param_set_send(1, 1, name.encode(), value, mavlink.MAV_PARAM_TYPE_REAL32)
+    return wait(conn, "PARAM_VALUE", timeout, lambda m: m.param_id == name)
+
+
+def test_heartbeat_identity(sim):
+    conn = connect(sim.port)
+    hb = wait(conn, "HEARTBEAT", cond=lambda m: m.get_srcComponent() == 1)
+    assert hb.get_srcSystem() == 1
+    assert hb.type == mavlink.MAV_TYPE_QUADROTOR
+    assert hb.autopilot == mavlink.MAV_AUTOPILOT_GENERIC
+    assert not hb.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # starts disarmed
+    assert conn.mavlink20()
+
+
+def test_param_list_read_set(sim):
+    conn = connect(sim.port)
+    conn.mav.param_request_list_send(1, 1)
+    seen = {}
+    deadline = time.monotonic() + 5
+    while len(seen) < PARAM_COUNT and time.monotonic() < deadline:
+        m = wait(conn, "PARAM_VALUE", 1.0)
+        if m is not None:
+            assert m.param_count == PARAM_COUNT
+            seen[m.param_index] = (m.param_id, m.param_value)
+    assert sorted(seen) == list(range(PARAM_COUNT))
+    names = {n for n, _ in seen.values()}
+    assert {"HOV_RLL_KP", "HOV_PIT_TI", "HOV_YAW_TAU"} <= names
+    # read by name and by index agree
+    conn.mav.param_request_read_send(1, 1, b"HOV_PIT_KP", -1)
+    by_name = wait(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "HOV_PIT_KP")
+    conn.mav.param_request_read_send(1, 1, b"", by_name.param_index)
+    by_index = wait(conn, "PARAM_VALUE", cond=lambda m: m.param_index == by_name.param_index)
+    assert by_index.param_id == "HOV_PIT_KP" and by_index.param_value == by_name.param_value
+    # set within bounds: echoed; out of bounds: refused, old value echoed
+    assert set_param(conn, "HOV_RLL_KP", 45.5).param_value == 45.5
+    assert set_param(conn, "HOV_RLL_KP", 2500.0).param_value == 45.5  # bound 0..2000
+    assert set_param(conn, "HOV_RLL_KP", float("nan")).param_value == 45.5
+
+
+def test_streams_arm_setpoint_and_disturbance(sim):
+    conn = connect(sim.port)
+    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+        ack = command(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 10000)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+    assert command(conn, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+    q = [math.cos(0.05), math.sin(0.05), 0.0, 0.0]  # roll 0.1 rad
+    conn.mav.set_attitude_target_send(0, 1, 1, 0b00000111, q, 0, 0, 0, 0.5)
+    target = wait(conn, "ATTITUDE_TARGET", cond=lambda m: abs(m.q[1] - q[1]) < 1e-6)
+    assert target is not None
+    t_start = target.time_boot_ms
+    # After 8 s of vehicle time the default gains hold roll near the set-point.
+    att = wait(conn, "ATTITUDE", 10.0, lambda m: m.time_boot_ms > t_start + 8000)
+    assert att is not None and abs(att.roll - 0.1) < 0.01  # 10 % of the step: settled
+    pid = wait(conn, "PID_TUNING", cond=lambda m: m.axis == 1)
+    assert abs(pid.desired - 0.1) < 1e-6
+    assert command(conn, 31010, 1, 2.0, 0.5).result == mavlink.MAV_RESULT_ACCEPTED
+    assert command(conn, 31010, 7, 2.0, 0.5).result == mavlink.MAV_RESULT_DENIED
+    assert command(conn, 31010, 1, float("inf"), 0.5).result == mavlink.MAV_RESULT_DENIED
+    assert command(conn, 12345, 1).result == mavlink.MAV_RESULT_UNSUPPORTED
