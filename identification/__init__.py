@@ -3,8 +3,11 @@
 Imports nothing else of the project (see DESIGN.md).
 """
 
+from identification.data import StepData
 from identification.errors import IdentificationError, LogReadError, ModelError, NotIdentifiableError
+from identification.fit import fit_axis, model_response
 from identification.models import IdentifiedAxis, PlantModel, Structure
+from identification.readers import read_log
 
 __all__ = [
     "IdentificationError",
@@ -14,4 +17,8 @@ __all__ = [
     "IdentifiedAxis",
     "PlantModel",
     "Structure",
+    "StepData",
+    "fit_axis",
+    "model_response",
+    "read_log",
 ]

@@ -1,0 +1,222 @@
+"""Readers: the only I/O of the package. Each returns ``{axis: StepData}``.
+
+Formats, recognised by content (the extension only breaks ties):
+CSV (header row; ``t,u,y`` by default, optional ``r`` and ``d``), MCAP as
+written by our SITL and assistant (``/pid/<axis>``, schema
+``mavtune.AxisControl``), MAVLink telemetry logs (``.tlog``) and ArduPilot
+DataFlash logs (``.bin``) through pymavlink. Unit conversion is the only
+arithmetic done here.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from pathlib import Path
+from typing import Iterable
+
+import numpy as np
+
+from identification.data import StepData
+from identification.errors import IdentificationError, LogReadError
+
+__all__ = ["AXES", "read_log", "read_csv", "read_mcap", "from_arrays"]
+
+AXES = ("roll", "pitch", "yaw")
+_MCAP_MAGIC = b"\x89MCAP"
+_DATAFLASH_MAGIC = b"\xa3\x95"
+
+
+def _wanted_axes(axis: str | None) -> tuple[str, ...]:
+    if axis is None or axis == "all":
+        return AXES
+    if axis not in AXES:
+        raise LogReadError(f"axis must be one of roll, pitch, yaw, all; got {axis!r}")
+    return (axis,)
+
+
+def from_arrays(t, u, y, r=None, d=None, axis: str = "roll", source: str = "") -> StepData:
+    """Step data from arrays (see :class:`StepData` for units); samples are sorted by time and
+    repeated time stamps keep their first sample."""
+    t = np.asarray(t, dtype=float)
+    order = np.argsort(t, kind="stable")
+    t_sorted = t[order]
+    _, first = np.unique(t_sorted, return_index=True)
+    pick = order[first]
+    take = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
+    try:
+        return StepData(t[pick], take(u), take(y), take(r), take(d), axis, source)
+    except IdentificationError as exc:
+        raise LogReadError(f"{source or 'data'}: {exc}") from None
+
+
+def sniff_format(path: Path) -> str:
+    """``csv``, ``mcap``, ``tlog`` or ``bin`` from the first bytes of the file."""
+    try:
+        with open(path, "rb") as fh:
+            head = fh.read(4096)
+    except OSError as exc:
+        raise LogReadError(f"{path}: cannot open ({exc.strerror or exc})") from None
+    if not head:
+        raise LogReadError(f"{path}: empty file")
+    if head.startswith(_MCAP_MAGIC):
+        return "mcap"
+    if head.startswith(_DATAFLASH_MAGIC):
+        return "bin"
+    if len(head) > 9 and head[8] in (0xFE, 0xFD):  # 8-byte µs time stamp, then a MAVLink 1/2 frame
+        return "tlog"
+    first_line = head.decode("utf-8", errors="replace").splitlines()[0] if head.strip() else ""
+    if "," in first_line and first_line.isprintable():  # a header row of names (U+FFFD marks binary)
+        if "\ufffd" not in first_line:
+            return "csv"
+    suffix = path.suffix.lower()
+    raise LogReadError(
+        f"{path}: not a recognised log format (expected CSV with a header row, MCAP, MAVLink .tlog or DataFlash .bin"
+        + (f"; the '{suffix}' extension does not match the content)" if suffix else ")")
+    )
+
+
+def read_log(
+    path: str | Path,
+    axis: str | None = None,
+    *,
+    time: str = "t",
+    input: str = "u",  # noqa: A002 - the CLI's --input
+    output: str = "y",
+    setpoint: str = "r",
+    disturbance: str = "d",
+) -> dict[str, StepData]:
+    """Read the step data of one or all axes from a log file.
+
+    Parameters
+    ----------
+    path : str or Path
+        A CSV, MCAP, MAVLink ``.tlog`` or DataFlash ``.bin`` file (format by content).
+    axis : {"roll", "pitch", "yaw", "all"} or None, optional
+        Axis to read. Default ``None``: every axis the log has. A CSV holds
+        one axis, returned under ``axis`` (``roll`` when ``None``/``all``).
+    time, input, output, setpoint, disturbance : str, optional
+        CSV column names. Defaults ``t``, ``u``, ``y``, ``r``, ``d`` (the last
+        two optional).
+
+    Returns
+    -------
+    dict of str to StepData
+
+    Raises
+    ------
+    LogReadError
+        Missing, empty, truncated or unrecognised file; missing columns,
+        topics or messages; non-numeric values.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise LogReadError(f"{path}: no such file")
+    kind = sniff_format(path)
+    if kind == "csv":
+        label = axis if axis in AXES else "roll"
+        return {label: read_csv(path, time=time, input=input, output=output, setpoint=setpoint, disturbance=disturbance, axis=label)}
+    if kind == "mcap":
+        return read_mcap(path, axis)
+    from identification import readers_mavlink  # pymavlink is heavy: only for MAVLink logs
+
+    if kind == "tlog":
+        return readers_mavlink.read_tlog(path, axis)
+    return readers_mavlink.read_dataflash(path, axis)
+
+
+def read_csv(
+    path: str | Path,
+    *,
+    time: str = "t",
+    input: str = "u",  # noqa: A002
+    output: str = "y",
+    setpoint: str = "r",
+    disturbance: str = "d",
+    axis: str = "roll",
+) -> StepData:
+    """One axis from a CSV file: header row, time in s, input in V, output in rad (DESIGN.md)."""
+    path = Path(path)
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            rows = list(csv.reader(fh))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise LogReadError(f"{path}: not a readable CSV file ({exc})") from None
+    rows = [row for row in rows if any(cell.strip() for cell in row)]
+    if not rows:
+        raise LogReadError(f"{path}: empty CSV file")
+    header = [h.strip() for h in rows[0]]
+    missing = [c for c in (time, input, output) if c not in header]
+    if missing:
+        raise LogReadError(f"{path}: missing column(s) {', '.join(missing)}; the header has {', '.join(header)} (choose with --time/--input/--output)")
+    if len(rows) < 3:
+        raise LogReadError(f"{path}: fewer than 2 data rows")
+    names = [time, input, output] + [c for c in (setpoint, disturbance) if c in header]
+    index = {c: header.index(c) for c in names}
+    cols: dict[str, list[float]] = {c: [] for c in names}
+    for line, row in enumerate(rows[1:], start=2):
+        for c in names:
+            try:
+                value = float(row[index[c]])
+            except IndexError:
+                raise LogReadError(f"{path}: line {line} has no '{c}' value") from None
+            except ValueError:
+                raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]]!r} is not a number") from None
+            if not math.isfinite(value):
+                raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]]!r} is not finite")
+            cols[c].append(value)
+    t = np.asarray(cols[time])
+    if np.any(np.diff(t) <= 0):
+        raise LogReadError(f"{path}: column '{time}' is not strictly increasing")
+    return from_arrays(
+        t, cols[input], cols[output], cols.get(setpoint), cols.get(disturbance), axis=axis, source=str(path)
+    )
+
+
+def _mcap_messages(path: Path, topics: Iterable[str]):
+    from mcap.reader import make_reader  # noqa: PLC0415 - keep the import local to the reader
+
+    try:
+        with open(path, "rb") as fh:
+            reader = make_reader(fh)
+            for schema, channel, message in reader.iter_messages(topics=list(topics)):
+                yield (schema.name if schema else ""), channel.topic, message.log_time, message.data
+    except LogReadError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - mcap raises many types for a damaged file; all mean "cannot read"
+        raise LogReadError(f"{path}: not a readable MCAP file ({type(exc).__name__}: {exc})") from None
+
+
+def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
+    """Axes from an MCAP log: ``/pid/<axis>`` messages (``mavtune.AxisControl``, JSON).
+
+    ``t`` (s) is the message's ``t`` field (``log_time`` in ns when absent),
+    ``y = achieved`` (rad), ``u`` (V), ``r = desired`` (rad), ``d`` (V).
+    """
+    path = Path(path)
+    wanted = _wanted_axes(axis)
+    topics = {f"/pid/{a}": a for a in wanted}
+    fields: dict[str, dict[str, list[float]]] = {a: {k: [] for k in ("t", "y", "u", "r", "d")} for a in wanted}
+    for schema, topic, log_time, raw in _mcap_messages(path, topics):
+        try:
+            msg = json.loads(raw)
+            row = fields[topics[topic]]
+            row["t"].append(float(msg.get("t", log_time * 1e-9)))
+            row["y"].append(float(msg["achieved"]))
+            row["u"].append(float(msg["u"]))
+            row["r"].append(float(msg.get("desired", math.nan)))
+            row["d"].append(float(msg.get("d", 0.0)))
+        except (ValueError, KeyError, TypeError) as exc:
+            raise LogReadError(f"{path}: bad {topic} message ({schema or 'no schema'}): {type(exc).__name__} {exc}") from None
+    out = {}
+    for a in wanted:
+        row = fields[a]
+        if len(row["t"]) < 2:
+            continue
+        r = np.asarray(row["r"])
+        d = np.asarray(row["d"])
+        out[a] = from_arrays(row["t"], row["u"], row["y"], None if np.isnan(r).any() else r, d if np.any(d) else None, a, str(path))
+    if not out:
+        raise LogReadError(f"{path}: no /pid/{'|'.join(wanted)} messages (schema mavtune.AxisControl) in this MCAP file")
+    return out

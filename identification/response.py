@@ -1,0 +1,92 @@
+"""Simulated responses of the candidate models to a logged, delayed input.
+
+The logged effort is held between samples (zero-order hold), so its first
+integral is piecewise linear and its second piecewise quadratic: both are
+evaluated *exactly* at any time, in particular at ``t - L`` for a delay that
+is not a multiple of the sample time. The rational structures are driven by
+the (piecewise-linear) first integral through ``s G(s)``, which a first-order
+hold discretisation propagates exactly on a uniform grid.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["HeldInput", "free_responses", "filter_first_integral"]
+
+
+class HeldInput:
+    """Exact integrals of a zero-order-held input ``u`` sampled at ``t``.
+
+    Before ``t[0]`` the input is taken as ``u[0]`` (its history is unknown;
+    fits absorb the difference in their free initial conditions).
+
+    Parameters
+    ----------
+    t : ndarray
+        Sample times (s), strictly increasing.
+    u : ndarray
+        Input held from ``t[k]`` to ``t[k+1]``.
+    """
+
+    def __init__(self, t: np.ndarray, u: np.ndarray) -> None:
+        self.t = t
+        self.u = u
+        h = np.diff(t)
+        self.c = np.concatenate([[0.0], np.cumsum(u[:-1] * h)])
+        self.dd = np.concatenate([[0.0], np.cumsum(self.c[:-1] * h + u[:-1] * h * h / 2.0)])
+
+    def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        j = np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 1)
+        return j, s - self.t[j]
+
+    def first(self, s: np.ndarray) -> np.ndarray:
+        """``∫ u`` from ``t[0]`` to each ``s`` (input units · s)."""
+        j, delta = self._locate(s)
+        return self.c[j] + self.u[j] * delta
+
+    def second(self, s: np.ndarray) -> np.ndarray:
+        """``∫∫ u`` from ``t[0]`` to each ``s`` (input units · s²)."""
+        j, delta = self._locate(s)
+        return self.dd[j] + self.c[j] * delta + self.u[j] * delta * delta / 2.0
+
+
+def _discrete_sg(den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    # s / den(s): driven by the first integral of u it gives 1/den(s) applied to u.
+    num = np.zeros(len(den))
+    num[-2] = 1.0
+    with warnings.catch_warnings():
+        # s/den(s) has a leading zero numerator coefficient by construction; scipy warns about it, harmlessly.
+        warnings.simplefilter("ignore", signal.BadCoefficients)
+        numd, dend, _ = signal.cont2discrete((num, den), dt, method="foh")
+    return np.ravel(numd), np.ravel(dend)
+
+
+def filter_first_integral(den: np.ndarray, dt: float, x: np.ndarray) -> np.ndarray:
+    """Response of ``1/den(s)`` to the input whose first integral is ``x``.
+
+    ``x`` is sampled uniformly at ``dt`` and linear between samples (exact for
+    a held input). The filter starts at rest at ``x[0]`` (shifting ``x`` by a
+    constant only changes the free response, which the fits estimate anyway).
+    """
+    numd, dend = _discrete_sg(np.asarray(den, dtype=float), dt)
+    return signal.lfilter(numd, dend, x - x[0])
+
+
+def free_responses(den: np.ndarray, dt: float, n: int) -> np.ndarray:
+    """A basis (``n x order``) of the free responses of ``1/den(s)`` on a uniform grid.
+
+    Solutions of the homogeneous recursion of the discretised denominator,
+    started by unit impulses at samples 0, 1, ... (independent by construction).
+    """
+    _, dend = _discrete_sg(np.asarray(den, dtype=float), dt)
+    order = len(dend) - 1
+    out = np.empty((n, order))
+    for k in range(order):
+        impulse = np.zeros(n)
+        impulse[min(k, n - 1)] = 1.0
+        out[:, k] = signal.lfilter([1.0], dend, impulse)
+    return out
