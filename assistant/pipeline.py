@@ -1,0 +1,129 @@
+"""The numerics a tune session calls: identification, design, assessment, prediction.
+
+Thin adapters from recorded step tests (:class:`assistant.steptest.AxisRecord`)
+to ``identification`` and ``tuning``; nothing is re-implemented here.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from assistant.evaluation import Measured, measure
+from assistant.session import Pipeline
+
+__all__ = ["DesignSettings", "DefaultPipeline", "measure_record"]
+
+
+@dataclass(frozen=True)
+class DesignSettings:
+    """How to identify and design.
+
+    Parameters
+    ----------
+    settling : float, optional
+        Set-point settling time (2 % band) in s. Default 3 (the paper's hover design).
+    delta : float, optional
+        H-infinity disturbance-rejection level of Theorem 1. Default 1.
+    T : float or "auto", optional
+        UDE filter constant in s, or ``"auto"`` for the LMI trade-off. Default ``"auto"``.
+    structure : str, optional
+        Identified model structure. Default ``"di"`` (the hover axes).
+    min_fit_r2 : float, optional
+        Smallest acceptable fit R². Default 0.8.
+    """
+
+    settling: float = 3.0
+    delta: float = 1.0
+    T: Any = "auto"
+    structure: str = "di"
+    min_fit_r2: float = 0.8
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.settling, (int, float)) and math.isfinite(self.settling) and self.settling > 0):
+            raise ValueError(f"settling must be a finite time > 0 s, got {self.settling!r}")
+        if not (isinstance(self.delta, (int, float)) and math.isfinite(self.delta) and self.delta > 0):
+            raise ValueError(f"delta must be finite and > 0, got {self.delta!r}")
+        if self.T != "auto" and not (isinstance(self.T, (int, float)) and math.isfinite(self.T) and self.T > 0):
+            raise ValueError(f"T must be 'auto' or a time > 0 s, got {self.T!r}")
+
+
+def measure_record(record: Any) -> Measured:
+    """Measured indices of one recorded test (see :func:`assistant.evaluation.measure`)."""
+    return measure(record.t, record.r, record.y, record.u, t_step=record.t_step, t_off=record.t_off,
+                   amplitude=record.amplitude, t_dist=record.t_dist, volts=record.volts)
+
+
+@dataclass
+class DefaultPipeline:
+    """Identification by ``identification.fit_axis``, design by ``tuning.design``.
+
+    Keeps the last identified axis and design per axis (``identified``,
+    ``designs``) and the predicted responses (``predictions``) for the report.
+    """
+
+    settings: DesignSettings = field(default_factory=DesignSettings)
+    identified: dict[str, Any] = field(default_factory=dict)
+    designs: dict[str, Any] = field(default_factory=dict)
+    predictions: dict[str, Any] = field(default_factory=dict)
+
+    def as_pipeline(self) -> Pipeline:
+        return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
+                        measure=measure_record)
+
+    def identify(self, record: Any) -> tuple[Any, dict[str, Any]]:
+        from identification import fit_axis
+
+        ident = fit_axis(record.to_step_data(), self.settings.structure)
+        if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.settings.min_fit_r2:
+            raise ValueError(f"fit R² {ident.fit_r2:.3f} below {self.settings.min_fit_r2:g} "
+                             f"({'; '.join(ident.warnings) or 'model does not explain the data'})")
+        self.identified[record.axis] = ident
+        return ident.model, ident.to_dict()
+
+    def design(self, model: Any) -> tuple[dict[str, float], dict[str, Any]]:
+        from tuning import ReferenceModel, design
+
+        ref = ReferenceModel.from_settling(self.settings.settling)
+        result = design(model, ref, T=self.settings.T, delta=self.settings.delta)
+        axis = self._axis_of(model)
+        if axis is not None:
+            self.designs[axis] = result
+        return result.pid.to_dict(), result.to_dict()
+
+    def _axis_of(self, model: Any) -> str | None:
+        for axis, ident in self.identified.items():
+            if ident.model is model:
+                return axis
+        return None
+
+    def assess(self, model: Any, pid: dict[str, float]) -> dict[str, Any]:
+        from tuning import PID2DOF
+        from tuning.margins import loop_margins
+
+        m = loop_margins(model, PID2DOF(**pid))
+        return {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s, "Ms": m.ms,
+                "noise_gain": m.noise_gain}
+
+    def simulate(self, model: Any, pid: dict[str, float], record: Any) -> Any:
+        """The closed-loop response the model predicts for ``record``'s test (time from the step)."""
+        from tuning import PID2DOF, simulate_closed_loop
+
+        dt = float(np.median(np.diff(record.t))) if record.t.size > 1 else 0.01
+        t_end = record.t_off - record.t_step + dt
+        kwargs: dict[str, Any] = {"t_end": t_end, "dt": dt, "r_step": record.amplitude}
+        if record.t_dist is not None:
+            kwargs.update(d_step=record.volts, d_time=record.t_dist - record.t_step)
+        else:
+            kwargs.update(d_step=0.0)
+        return simulate_closed_loop(model, PID2DOF(**pid), **kwargs)
+
+    def predict(self, model: Any, pid: dict[str, float], record: Any) -> Measured:
+        sim = self.simulate(model, pid, record)
+        self.predictions[record.axis] = sim
+        t_dist = None if record.t_dist is None else record.t_dist - record.t_step
+        return measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=record.t_off - record.t_step,
+                       amplitude=record.amplitude, t_dist=t_dist, volts=record.volts)

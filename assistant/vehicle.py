@@ -1,0 +1,165 @@
+"""The vehicle as the tune session sees it, over MAVLink (link, parameters, telemetry, step tests, log)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
+
+from assistant.link import Link, LinkError, LinkTimeoutError
+from assistant.params import GainSets, ParamClient, gain_param_names, params_to_gains
+from assistant.recorder import McapRecorder
+from assistant.steptest import StepTester, TestPlan, set_telemetry_rates
+from assistant.telemetry import Telemetry
+
+__all__ = ["MavlinkVehicle"]
+
+_ARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM
+
+
+class MavlinkVehicle:
+    """Implements :class:`assistant.session.VehicleLike` over a :class:`Link`.
+
+    Parameters
+    ----------
+    link : Link
+        Not yet opened link (``connect`` opens it).
+    backup_path : str or Path
+        Where the parameter backup JSON goes.
+    log_path : str or Path or None, optional
+        MCAP log of the session; ``None`` records nothing. Default ``None``.
+    rate_hz : float, optional
+        Telemetry rate asked for ATTITUDE, PID_TUNING, ATTITUDE_TARGET. Default 100.
+    connect_timeout : float, optional
+        Wall seconds to wait for the first heartbeat. Default 10.
+    speed_floor : float, optional
+        Slowest vehicle-time speed assumed for wall deadlines. Default 0.5.
+    arm : bool, optional
+        Arm the vehicle if it is disarmed (and disarm it at ``close``). Default True.
+    on_phase : callable or None, optional
+        Progress callback for test phases.
+    """
+
+    def __init__(self, link: Link, backup_path: str | Path, *, log_path: str | Path | None = None,
+                 rate_hz: float = 100.0, connect_timeout: float = 10.0, speed_floor: float = 0.5,
+                 arm: bool = True, on_phase: Callable[[str], None] | None = None) -> None:
+        self.link = link
+        self.backup_path = Path(backup_path)
+        self.log_path = Path(log_path) if log_path is not None else None
+        self.rate_hz = rate_hz
+        self.connect_timeout = connect_timeout
+        self.speed_floor = speed_floor
+        self.arm = arm
+        self.on_phase = on_phase
+        self.recorder: McapRecorder | None = None
+        self.telemetry: Telemetry | None = None
+        self.params: ParamClient | None = None
+        self.gains: GainSets | None = None
+        self.tester: StepTester | None = None
+        self._armed_by_us = False
+        self._axes: tuple[str, ...] = ()
+        self._current: dict[str, float] = {}  # last values the vehicle confirmed
+        self.close_problems: list[str] = []
+
+    # --- VehicleLike ---------------------------------------------------------------
+    def connect(self) -> None:
+        self.link.open()
+        self.link.wait_vehicle(self.connect_timeout)
+        if self.log_path is not None:
+            self.recorder = McapRecorder(self.log_path).__enter__()
+        self.telemetry = Telemetry(self.link, self.recorder)
+        self.params = ParamClient(self.link)
+        self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        set_telemetry_rates(self.link, self.rate_hz)
+        self.telemetry.wait_first(5.0 / self.speed_floor)
+        self.event("connected")
+
+    def event(self, text: str) -> None:
+        if self.recorder is not None and self.telemetry is not None:
+            self.recorder.event(self.telemetry.vehicle_time or 0.0, text)
+
+    def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        self._axes = tuple(axes)
+        self.gains = GainSets(self._require(self.params), self._axes, self.backup_path)
+        params = self.gains.snapshot()
+        self._current = dict(params)
+        self._log_params(params, previous=None)
+        self.event(f"backup of {len(params)} parameters to {self.backup_path}")
+        return {a: self.gains.get("original", a) for a in self._axes}
+
+    def push(self, gains: Mapping[str, Mapping[str, float]]) -> None:
+        sets = self._require(self.gains)
+        for axis, values in gains.items():
+            sets.store("_push", axis, values)
+        stored = sets.apply("_push", list(gains))
+        self._log_params(stored, previous=self._current)
+        self._current.update(stored)
+
+    def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        axes = list(axes)
+        params = self._require(self.params).get_many(gain_param_names(axes))
+        return {a: params_to_gains(a, params) for a in axes}
+
+    def test(self, axes: Iterable[str], plan: TestPlan | None) -> dict[str, Any]:
+        tester = self._require(self.tester)
+        if self.arm:
+            self._ensure_armed()
+        axes = list(axes)
+        gains = self.read_gains(axes)
+        self.event(f"step test on {','.join(axes)}")
+        return tester.run(axes, plan or TestPlan(), gains)
+
+    def restore(self) -> None:
+        sets = self._require(self.gains)
+        if self.tester is not None and not self.link.lost:
+            problems = self.tester.make_safe(self._axes)
+            for p in problems:
+                self.event(f"make safe: {p}")
+        stored = sets.restore()
+        self._log_params(stored, previous=self._current)
+        self._current.update(stored)
+        self.event("original gains restored")
+
+    def check(self) -> None:
+        self.link.check()
+
+    # --- extras ------------------------------------------------------------------------
+    def close(self) -> None:
+        """Level, disarm if we armed, stop recording, close the link (best effort, problems reported)."""
+        problems = []
+        if not self.link.lost and self.tester is not None:
+            problems += self.tester.make_safe(self._axes or ("roll", "pitch", "yaw"))
+            if self._armed_by_us:
+                try:
+                    self.link.command_long(_ARM, [0.0], timeout=0.5)
+                except (LinkError, LinkTimeoutError) as exc:
+                    problems.append(f"disarm: {exc}")
+        if self.telemetry is not None:
+            self.telemetry.close()
+        for p in problems:
+            self.event(f"close: {p}")
+        if self.recorder is not None:
+            self.recorder.close()
+        self.link.close()
+        self.close_problems = problems
+
+    def _ensure_armed(self) -> None:
+        hb = self.link.wait("HEARTBEAT", timeout=3.0 / self.speed_floor)
+        if hb.base_mode & self.link.mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
+            return
+        self.link.command_long(_ARM, [1.0], timeout=0.5)
+        self._armed_by_us = True
+        self.event("armed")
+
+    def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
+        if self.recorder is None:
+            return
+        t = (self.telemetry.vehicle_time if self.telemetry else None) or 0.0
+        for name, value in params.items():
+            prev = None if previous is None else previous.get(name)
+            self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})
+
+    @staticmethod
+    def _require(obj: Any) -> Any:
+        if obj is None:
+            raise LinkError("vehicle not connected (call connect first)")
+        return obj
