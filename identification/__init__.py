@@ -8,6 +8,7 @@ from identification.errors import IdentificationError, LogReadError, ModelError,
 from identification.fit import fit_axis, model_response
 from identification.models import IdentifiedAxis, PlantModel, Structure
 from identification.readers import read_log
+from identification.segment import find_steps
 
 __all__ = [
     "IdentificationError",
@@ -21,4 +22,5 @@ __all__ = [
     "fit_axis",
     "model_response",
     "read_log",
+    "find_steps",
 ]
