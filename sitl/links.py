@@ -16,8 +16,14 @@ MAX_DATAGRAMS_PER_POLL = 256
 TCP_CHUNK = 65536
 
 
-def parse_url(url: str) -> tuple[str, str, int]:
-    """``udpin:HOST:PORT`` -> ``("udpin", HOST, PORT)``; ValueError on bad input."""
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost")
+
+
+def parse_url(url: str, allow_remote: bool = False) -> tuple[str, str, int]:
+    """``udpin:HOST:PORT`` -> ``("udpin", HOST, PORT)``; ValueError on bad input.
+
+    Servers (``udpin``, ``tcpin``) bind to loopback only unless ``allow_remote``.
+    """
     parts = url.split(":")
     if len(parts) != 3 or parts[0] not in ("udpin", "udpout", "tcpin"):
         raise ValueError(f"--link must be udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT, got {url!r}")
@@ -32,6 +38,8 @@ def parse_url(url: str) -> tuple[str, str, int]:
         raise ValueError(f"--link udpout needs a real port, got 0 in {url!r}")
     if not host:
         raise ValueError(f"--link host is empty in {url!r}")
+    if kind != "udpout" and host not in LOOPBACK_HOSTS and not allow_remote:
+        raise ValueError(f"--link {url}: binding to a non-loopback address needs --allow-remote")
     return kind, host, port
 
 
@@ -91,7 +99,7 @@ class UdpOut:
 
     def __init__(self, host: str, port: int, make_parser):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind((host if host in ("127.0.0.1", "localhost") else "", 0))
+        self.sock.bind((host if host in LOOPBACK_HOSTS else "", 0))
         self.sock.setblocking(False)
         self.target = (host, port)
         self.peer = _Peer(make_parser(), self.target)
@@ -193,9 +201,9 @@ class TcpIn:
         self.sock.close()
 
 
-def open_link(url: str, make_parser):
+def open_link(url: str, make_parser, allow_remote: bool = False):
     """Open the link named by ``url`` (see :func:`parse_url`)."""
-    kind, host, port = parse_url(url)
+    kind, host, port = parse_url(url, allow_remote)
     cls = {"udpin": UdpIn, "udpout": UdpOut, "tcpin": TcpIn}[kind]
     try:
         return cls(host, port, make_parser)

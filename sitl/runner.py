@@ -70,6 +70,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing: file with the 32-byte key (raw, or 64 hex digits)")
     p.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--duration", type=_positive_float, help="run this many vehicle seconds, then exit")
+    p.add_argument("--allow-remote", action="store_true", help="allow udpin/tcpin to bind a non-loopback address (default: 127.0.0.1 only)")
     p.add_argument("--json", action="store_true", help="accepted for CLI uniformity: the ready line and the final summary are always JSON")
     return p
 
@@ -119,7 +120,7 @@ def run(args) -> int:
         log = McapLog(log_path)
     server = MavlinkServer(vehicle, sysid=args.sysid, signing_key=key, log=log)
     for url in args.link or ["udpout:127.0.0.1:14550"]:
-        server.add_link(open_link(url, server.make_parser))
+        server.add_link(open_link(url, server.make_parser, args.allow_remote))
     stop = Stop()
     signal.signal(signal.SIGINT, stop)
     signal.signal(signal.SIGTERM, stop)

@@ -123,7 +123,7 @@ class MavlinkServer:
             self.out.signing.link_id = 0
             self.out.signing.timestamp = signing_timestamp_now()
         self.parsers = []
-        self.counters = {"received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0}
+        self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0}
         self.intervals = {}  # message id -> period in control steps (0 = off)
         for msg_id in STREAMED:
             self._set_interval(msg_id, DEFAULT_INTERVAL_US.get(msg_id, -1))
@@ -164,6 +164,7 @@ class MavlinkServer:
     def feed(self, peer, data: bytes) -> None:
         """Bytes from one peer: parse and handle every complete message; never raises on bad input."""
         parser = peer.parser
+        self.counters["bytes"] += len(data)
         before = parser.signing.reject_count
         try:
             msgs = parser.parse_buffer(data) or []
