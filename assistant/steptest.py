@@ -59,6 +59,8 @@ class TestPlan:
         Largest allowed |angle| in rad on the tested axes. Default 0.35 (20 deg).
     """
 
+    __test__ = False  # not a pytest test class
+
     amplitude: float = math.radians(5.0)
     disturbance: float = -2.0
     settle: float = 0.5
@@ -280,7 +282,7 @@ class StepTester:
             raise
         records = {}
         for axis in axes:
-            w = self.telemetry.axes[axis].window(t_start, t_end)
+            w = self.telemetry.window(axis, t_start, t_end)
             # The vehicle applied each change at the first sample showing it (not when we saw the echo).
             step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
             off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)

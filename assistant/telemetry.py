@@ -64,6 +64,7 @@ class Telemetry:
         self.recorder = recorder
         self._lock = threading.Condition()
         self._attitude_t: float | None = None
+        self.first_time: float | None = None  # vehicle time of the first ATTITUDE, s
         self.attitude: dict[str, float] = {}
         self.axes = {name: AxisSamples() for name in PID_AXIS.values()}
         self._disturbance = {name: 0.0 for name in PID_AXIS.values()}
@@ -83,6 +84,8 @@ class Telemetry:
                    "rollspeed": msg.rollspeed, "pitchspeed": msg.pitchspeed, "yawspeed": msg.yawspeed}
             with self._lock:
                 self._attitude_t = t
+                if self.first_time is None:
+                    self.first_time = t
                 self.attitude = att
                 self._lock.notify_all()
             if self.recorder is not None:
@@ -119,6 +122,11 @@ class Telemetry:
     def vehicle_time(self) -> float | None:
         """Latest ``ATTITUDE.time_boot_ms`` in s, or ``None`` before the first."""
         return self._attitude_t
+
+    def window(self, axis: str, t0: float, t1: float) -> dict[str, np.ndarray]:
+        """One axis's samples with ``t0 <= t <= t1`` (a consistent copy: the reader keeps appending)."""
+        with self._lock:
+            return self.axes[axis].window(t0, t1)
 
     def expect_disturbance(self, axis: str, volts: float | None) -> None:
         """Announce a disturbance command: ``volts`` count on ``axis`` from its accepted COMMAND_ACK on.

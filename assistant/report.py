@@ -1,0 +1,245 @@
+"""HTML reports with matplotlib plots (PNG embedded as base64): tune sessions and offline analyses.
+
+Figures are built by ``figure_*`` functions (data in, ``Figure`` out) and only
+``write_*_report`` writes files; numerics come from ``identification`` and
+``tuning`` (python-control for the loop's frequency response).
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+__all__ = ["figure_steps", "figure_fit", "figure_tradeoff", "figure_bode", "write_tune_report", "write_analyze_report"]
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _png(fig: Any) -> str:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
+    _pyplot().close(fig)
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def figure_steps(axis: str, before: Any | None, after: Any | None, predicted: Any | None) -> Any:
+    """Angle and effort of the tests before/after and the predicted response (time from the step)."""
+    plt = _pyplot()
+    fig, (ax_y, ax_u) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    for rec, label, style in ((before, "before (measured)", "C0-"), (after, "after (measured)", "C1-")):
+        if rec is None:
+            continue
+        t = rec.t - rec.t_step
+        ax_y.plot(t, np.degrees(rec.y), style, lw=1, label=label)
+        ax_u.plot(t, rec.u, style, lw=0.8, label=label)
+    ref = after if after is not None else before
+    if ref is not None:
+        ax_y.plot(ref.t - ref.t_step, np.degrees(ref.r), "k:", lw=1, label="set-point")
+        if ref.t_dist is not None:
+            for ax in (ax_y, ax_u):
+                ax.axvline(ref.t_dist - ref.t_step, color="0.6", ls="--", lw=0.8)
+    if predicted is not None:
+        ax_y.plot(predicted.t, np.degrees(predicted.y), "C2--", lw=1.2, label="predicted (design on model)")
+        ax_u.plot(predicted.t, predicted.u, "C2--", lw=1.0, label="predicted")
+    ax_y.set_ylabel(f"{axis} (deg)")
+    ax_u.set_ylabel("effort u (V)")
+    ax_u.set_xlabel("time from the set-point step (s)")
+    ax_y.legend(fontsize=8)
+    ax_y.grid(alpha=0.3)
+    ax_u.grid(alpha=0.3)
+    return fig
+
+
+def figure_fit(axis: str, data: Any, ident: Any) -> Any:
+    """Measured angle vs the identified model's response to the same input."""
+    from identification import model_response
+
+    plt = _pyplot()
+    t_model, y_model = model_response(data, ident)
+    fig, ax = plt.subplots(figsize=(8, 3))
+    ax.plot(data.t, np.degrees(data.y), "C0-", lw=1, label="measured")
+    ax.plot(t_model, np.degrees(y_model), "C3--", lw=1, label=f"model {ident.model.describe()} (R²={ident.fit_r2:.3f})")
+    ax.set_xlabel("vehicle time (s)")
+    ax.set_ylabel(f"{axis} (deg)")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    return fig
+
+
+def _search_curve(design: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    search = getattr(design, "search", None)
+    if search is None:
+        return None
+    get = (lambda k: search.get(k)) if isinstance(search, Mapping) else (lambda k: getattr(search, k, None))
+    T, mu, iae = get("T"), get("mu_bar"), get("IAE_d")
+    if T is None or mu is None:
+        return None
+    T, mu = np.asarray(T, dtype=float), np.asarray(mu, dtype=float)
+    iae = np.asarray(iae, dtype=float) if iae is not None else np.full_like(T, np.nan)
+    return T, mu, iae
+
+
+def figure_tradeoff(axis: str, design: Any) -> Any | None:
+    """The T trade-off: robustness mu_bar and predicted IAE_d against T (``None`` without a search)."""
+    curve = _search_curve(design)
+    if curve is None:
+        return None
+    T, mu, iae = curve
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 3))
+    order = np.argsort(T)
+    ax.plot(T[order], mu[order], "C0o-", ms=3, label="μ̄ (LMI robustness)")
+    ax.set_xlabel("T (s)")
+    ax.set_ylabel("μ̄")
+    ax.axvline(design.T, color="C3", ls="--", lw=1, label=f"chosen T = {design.T:.3g} s")
+    if np.any(np.isfinite(iae)):
+        ax2 = ax.twinx()
+        ax2.plot(T[order], iae[order], "C1s-", ms=3, label="IAE_d")
+        ax2.set_ylabel("IAE_d (rad·s/V)")
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(alpha=0.3)
+    ax.set_title(f"{axis}: disturbance rejection vs robustness")
+    return fig
+
+
+def figure_bode(axis: str, model: Any, pid: Mapping[str, float], assessment: Mapping[str, Any] | None) -> Any:
+    """Bode plot of the loop ``PID_y F G e^{-Ls}`` with the margins of the assessment."""
+    import control
+
+    from tuning import PID2DOF
+
+    plt = _pyplot()
+    loop = control.series(control.tf(PID2DOF(**pid).feedback_ss()), control.tf(model.num, model.den))
+    w = np.logspace(-2, 3, 800)
+    resp = control.frequency_response(loop, w)
+    mag = np.abs(resp.complex).reshape(-1)
+    phase = np.unwrap(np.angle(resp.complex).reshape(-1)) - w * model.L  # the true delay, exactly
+    fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
+    ax_m.semilogx(w, 20 * np.log10(mag), "C0-")
+    ax_m.axhline(0, color="0.5", lw=0.8)
+    ax_p.semilogx(w, np.degrees(phase), "C0-")
+    ax_p.axhline(-180, color="0.5", lw=0.8)
+    ax_p.set_ylim(max(-540.0, float(np.degrees(phase).min())), 0.0)
+    if assessment:
+        pm, dm = assessment.get("PM_deg"), assessment.get("DM_s")
+        ax_m.set_title(f"{axis} loop: PM {_num(pm, '.1f')} deg, DM {_num(dm, '.3f')} s, "
+                       f"GM {_num(assessment.get('GM'), '.3g')}, Ms {_num(assessment.get('Ms'), '.2f')}")
+    ax_m.set_ylabel("|L| (dB)")
+    ax_p.set_ylabel("phase (deg)")
+    ax_p.set_xlabel("ω (rad/s)")
+    for ax in (ax_m, ax_p):
+        ax.grid(alpha=0.3, which="both")
+    return fig
+
+
+def _num(value: Any, spec: str = ".4g") -> str:
+    if value is None or (isinstance(value, float) and not math.isfinite(value)):
+        return "-"
+    return format(value, spec)
+
+
+_CSS = ("body{font-family:sans-serif;max-width:60em;margin:2em auto;color:#222}"
+        "table{border-collapse:collapse}td,th{border:1px solid #bbb;padding:.2em .5em;text-align:right}"
+        "th{background:#eee}img{max-width:100%}.kept{color:#070}.reverted,.skipped{color:#a00}")
+
+
+def _img(fig: Any | None, alt: str) -> str:
+    return "" if fig is None else f'<p><img alt="{html.escape(alt)}" src="data:image/png;base64,{_png(fig)}"></p>'
+
+
+def _table(rows: list[list[str]], header: list[str]) -> str:
+    head = "".join(f"<th>{html.escape(h)}</th>" for h in header)
+    body = "".join("<tr>" + "".join(f"<td>{c}</td>" for c in row) + "</tr>" for row in rows)
+    return f"<table><tr>{head}</tr>{body}</table>"
+
+
+def _page(title: str, parts: list[str]) -> str:
+    return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title>"
+            f"<style>{_CSS}</style></head><body><h1>{html.escape(title)}</h1>{''.join(parts)}</body></html>\n")
+
+
+_INDICES = ("IAE", "ITAE", "RMSE", "TV", "IAE_d", "overshoot_pct", "settling_s")
+
+
+def write_tune_report(path: str | Path, result: Any, pipeline: Any, summary: Mapping[str, Any]) -> Path:
+    """Write the HTML report of a tune session; returns the path."""
+    path = Path(path)
+    parts = [f"<p>Vehicle {html.escape(str(summary.get('connect')))}; state <b>{html.escape(result.state.value)}</b>"
+             + (f" ({html.escape(result.abort_reason or '')})" if result.abort_reason else "")
+             + f"; vehicle time {_num(summary.get('vehicle_s'), '.1f')} s, wall {_num(summary.get('wall_s'), '.1f')} s."
+             f" Log <code>{html.escape(str(summary.get('log')))}</code>, backup "
+             f"<code>{html.escape(str(summary.get('backup')))}</code>.</p>"]
+    rows = []
+    for axis, o in result.axes.items():
+        dec = o.decision.decision if o.decision else "-"
+        for label, m in (("before", o.before), ("predicted", o.predicted), ("after", o.after)):
+            if m is None:
+                continue
+            rows.append([axis, f"<span class='{dec}'>{html.escape(dec)}</span>", label]
+                        + [_num(getattr(m, k)) for k in _INDICES])
+    parts.append("<h2>Summary</h2>" + _table(rows, ["axis", "decision", "response", *_INDICES]))
+    for axis, o in result.axes.items():
+        parts.append(f"<h2>{axis}</h2>")
+        if o.decision:
+            parts.append(f"<p><b>{html.escape(o.decision.decision)}</b>: {html.escape(o.decision.reason)}</p>")
+        if o.design:
+            keys = ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "IAE_d", "mu_bar", "PM_deg", "DM_s")
+            parts.append(_table([[_num(o.original.get(k)) if k in o.original else "" for k in keys],
+                                 [_num(o.design.get(k)) for k in keys]], keys))
+            parts.append("<p>first row: original gains; second row: design.</p>")
+        if o.gate:
+            parts.append("<p>gate: " + html.escape("; ".join(o.gate)) + "</p>")
+        before, after = o.records.get("before"), o.records.get("after")
+        parts.append(_img(figure_steps(axis, before, after, pipeline.predictions.get(axis)), f"{axis} steps"))
+        ident = pipeline.identified.get(axis)
+        if ident is not None and before is not None:
+            parts.append(_img(figure_fit(axis, before.to_step_data(), ident), f"{axis} model fit"))
+        design = pipeline.designs.get(axis)
+        if design is not None:
+            parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
+        if o.plant is not None and o.pid is not None:
+            parts.append(_img(figure_bode(axis, o.plant, o.pid, o.assessment), f"{axis} loop Bode"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(_page("mavtune tune report", parts), encoding="utf-8")
+    return path
+
+
+def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping[str, Any], pipeline: Any) -> Path:
+    """Write the HTML report of ``mavtune analyze``; returns the path."""
+    path = Path(path)
+    parts = [f"<p>Log <code>{html.escape(str(out.get('log')))}</code>.</p>"]
+    for axis, entry in out["axes"].items():
+        parts.append(f"<h2>{axis}</h2>")
+        if entry.get("error"):
+            parts.append(f"<p>{html.escape(entry['error'])}</p>")
+        tests = entry.get("tests", [])
+        if tests:
+            parts.append(_table([[_num(s["t_step"], ".2f")] + [_num(s.get(k)) for k in _INDICES] for s in tests],
+                                ["t_step (s)", *_INDICES]))
+        ident = pipeline.identified.get(axis)
+        if ident is not None:
+            parts.append(_img(figure_fit(axis, data[axis], ident), f"{axis} model fit"))
+        design = pipeline.designs.get(axis)
+        if design is not None:
+            d = entry["design"]
+            keys = [k for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "IAE_d", "mu_bar") if k in d]
+            parts.append("<p>proposed gains:</p>" + _table([[_num(d[k]) for k in keys]], keys))
+            parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
+            parts.append(_img(figure_bode(axis, ident.model, design.pid.to_dict(), entry.get("assessment")),
+                              f"{axis} loop Bode"))
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(_page("mavtune analyze report", parts), encoding="utf-8")
+    return path
