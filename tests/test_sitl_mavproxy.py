@@ -1,0 +1,58 @@
+"""A real ground station: MAVProxy (headless, driven with pexpect) connects to the SITL,
+downloads the parameters (after the MAVFTP NAK), shows, sets and re-reads one.
+
+MAVProxy is installed without its GUI dependencies:
+``pip install --no-deps 'MAVProxy==1.8.75'`` (README test command).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+from pathlib import Path
+
+import pytest
+
+from sitl.process import SitlProcess
+
+pexpect = pytest.importorskip("pexpect")
+
+
+def _mavproxy() -> str | None:
+    here = Path(sys.executable).parent / "mavproxy.py"
+    return str(here) if here.exists() else shutil.which("mavproxy.py")
+
+
+MAVPROXY = _mavproxy()
+# The headless console modules: the default list would also load GUI-side ones.
+MODULES = "param,ftp,cmdlong,arm,signing"
+
+
+@pytest.mark.skipif(MAVPROXY is None, reason="mavproxy.py not installed (pip install --no-deps 'MAVProxy==1.8.75')")
+@pytest.mark.timeout(120)
+def test_mavproxy_lists_and_sets_a_parameter(tmp_path):
+    with SitlProcess(["--speed", "1", "--no-log"]) as sim:
+        env = dict(os.environ, PYTHONUNBUFFERED="1", HOME=str(tmp_path))
+        child = pexpect.spawn(
+            sys.executable,
+            [MAVPROXY, f"--master=udpout:127.0.0.1:{sim.port}", "--mav20", f"--default-modules={MODULES}", f"--state-basedir={tmp_path}"],
+            cwd=str(tmp_path),
+            env=env,
+            encoding="utf-8",
+            timeout=30,
+        )
+        try:
+            child.expect("Detected vehicle 1:1", timeout=30)
+            child.expect("Received 24 parameters", timeout=30)
+            child.sendline("param show HOV_RLL_KP")
+            child.expect(r"HOV_RLL_KP\s+30\.0", timeout=10)
+            child.sendline("param set HOV_RLL_KP 42")
+            child.sendline("param fetch HOV_RLL_KP")
+            child.expect(r"HOV_RLL_KP = 42\.0", timeout=10)
+            # out of bounds: MAVProxy sees the refusal in the echoed value
+            child.sendline("param set HOV_RLL_KP 5000")
+            child.expect(r"Failed to set HOV_RLL_KP to 5000 \(invalid returned value 42\.0\)", timeout=10)
+        finally:
+            child.terminate(force=True)
+        assert (tmp_path / "mav.parm").read_text().count("HOV_") == 24
