@@ -1,0 +1,240 @@
+"""``design()``: the paper's 2-DOF PID for a model and a reference model, with T given, from IAE_d or automatic."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from identification.models import PlantModel
+from tuning.errors import SpecError
+from tuning.evaluation import Evaluation, evaluate
+from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V, noise_limited_filters
+from tuning.lmi import Uncertainty
+from tuning.margins import DEFAULT_QUANTIZATION_DEG
+from tuning.pid import PID2DOF
+from tuning.reference import ReferenceModel
+from tuning.search import (DEFAULT_DM_MIN_FRACTION, DEFAULT_GM_MIN, DEFAULT_PM_MIN_DEG, Constraints, SearchResult,
+                           search_T)
+from tuning.simulate import Scenario
+from tuning.table1 import T_from_iae_d, iae_d_predicted, table1_gains
+
+__all__ = ["Design", "design", "tradeoff_curve"]
+
+
+@dataclass
+class Design:
+    """A design: gains, the T and reference model they came from, and their evaluation.
+
+    Attributes
+    ----------
+    pid : PID2DOF
+    T : float
+        UDE filter time constant, s.
+    ref : ReferenceModel
+    model : PlantModel
+    evaluation : Evaluation
+        Exactly what ``evaluate(model, pid, delta=...)`` reports for these gains.
+    iae_d_predicted : float
+        Eq. (25), ``|b0| T / a0m``.
+    search : SearchResult or None
+        The automatic choice of T (``T="auto"`` only).
+    notes : list of str
+    """
+
+    pid: PID2DOF
+    T: float
+    ref: ReferenceModel
+    model: PlantModel
+    evaluation: Evaluation
+    iae_d_predicted: float
+    search: SearchResult | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def margins(self):
+        return self.evaluation.margins
+
+    @property
+    def mu_bar(self) -> float | None:
+        return self.evaluation.mu_bar
+
+    @property
+    def delta(self) -> float:
+        return self.evaluation.delta
+
+    @property
+    def predicted(self) -> dict:
+        """Predicted indices: ``IAE_d`` of eq. (25) and the simulated ones."""
+        return {"IAE_d": self.iae_d_predicted, **self.evaluation.sim.to_dict()}
+
+    def to_dict(self) -> dict:
+        """DESIGN.md's design fields ``Kp Ti Td beta gamma N alpha tau T a0m a1m IAE_d GM PM_deg DM_s mu_bar delta`` + extras.
+
+        ``IAE_d`` is eq. (25)'s prediction; ``IAE_d_sim`` the simulated value; the other
+        fields are those of ``evaluate`` for the same gains.
+        """
+        ev = self.evaluation.to_dict()
+        out = {k: ev[k] for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau")}
+        out.update(T=self.T, a0m=self.ref.a0m, a1m=self.ref.a1m, IAE_d=self.iae_d_predicted)
+        for k, v in ev.items():
+            if k == "IAE_d":
+                out["IAE_d_sim"] = v
+            elif k not in out:
+                out[k] = v
+        out["binding"] = None if self.search is None else self.search.binding
+        out["search"] = None if self.search is None else self.search.to_dict()
+        out["reference"] = self.ref.to_dict()
+        out["notes"] = list(self.notes)
+        return out
+
+
+def _T_range(model: PlantModel, ref: ReferenceModel) -> tuple[float, float]:
+    ts = ref.settling_estimate_s
+    return ts / 1000.0, 4.0 * ts
+
+
+def design(
+    model: PlantModel,
+    ref: ReferenceModel,
+    *,
+    T: float | str | None = None,
+    iae_d: float | None = None,
+    delta: float = 1.0,
+    mu_min: float | None = None,
+    pm_min_deg: float = DEFAULT_PM_MIN_DEG,
+    dm_min_s: float | None = None,
+    gm_min: float = DEFAULT_GM_MIN,
+    N: float | None = None,
+    tau: float | None = None,
+    quantization_deg: float = DEFAULT_QUANTIZATION_DEG,
+    effort_noise_max_V: float = DEFAULT_EFFORT_NOISE_MAX_V,
+    T_range: tuple[float, float] | None = None,
+    max_iter: int = 10,
+    tradeoff_points: int = 5,
+    scenario: Scenario | None = None,
+    uncertainty: Uncertainty | None = None,
+) -> Design:
+    """The UDE-based 2-DOF PID of Table 1, T given, from a target IAE_d, or chosen automatically.
+
+    Parameters
+    ----------
+    model : PlantModel
+    ref : ReferenceModel
+        Rebuilt for the plant's order when it was made from a settling time.
+    T : float, "auto" or None, optional
+        UDE filter time constant in s; ``"auto"`` (or ``None`` with no ``iae_d``) searches
+        the smallest T meeting the constraints (Remark 5). Default ``None``.
+    iae_d : float or None, optional
+        Target IAE_d of eq. (25); gives ``T = iae_d a0m / |b0|``.
+    delta : float, optional
+        H-infinity level of Theorem 1. Default 1.
+    mu_min, pm_min_deg, dm_min_s, gm_min : optional
+        Constraints of the automatic choice (see :class:`tuning.search.Constraints`).
+        Defaults: none, 30 deg, half the model delay, 2 (what Ms <= 2 guarantees).
+    N, tau : float or None, optional
+        Derivative filter factor and F lag; ``None`` applies the noise rule of
+        :mod:`tuning.filters` (N = 0.1 unless the noise limit needs more).
+    quantization_deg : float, optional
+        Sensor step, deg. Default 0.04.
+    effort_noise_max_V : float, optional
+        Effort jump allowed per sensor step, V. Default 1.
+    T_range : (float, float) or None, optional
+        Search interval, s. Default ``(ts/1000, 4 ts)`` with ts the reference settling time.
+    max_iter : int, optional
+        Bisection steps of the search. Default 10.
+    tradeoff_points : int, optional
+        Points of the trade-off curve around the chosen T (auto only; 0 for none). Default 5.
+    scenario : Scenario or None, optional
+        Simulation scenario; default :func:`tuning.simulate.default_scenario`.
+    uncertainty : Uncertainty or None, optional
+
+    Returns
+    -------
+    Design
+
+    Raises
+    ------
+    SpecError
+        Invalid arguments.
+    NoFeasibleTError
+        ``T="auto"`` and no T meets the constraints.
+    """
+    if not isinstance(model, PlantModel):
+        raise SpecError(f"model must be a PlantModel, got {type(model).__name__}")
+    if not isinstance(ref, ReferenceModel):
+        raise SpecError(f"ref must be a ReferenceModel, got {type(ref).__name__}")
+    ref = ref.for_order(model.order)
+    q_rad = math.radians(quantization_deg)
+    notes: list[str] = []
+
+    def make_pid(T_val: float) -> PID2DOF:
+        pid, _ = noise_limited_filters(table1_gains(model, ref, T_val, N=0.1), quantization_rad=q_rad,
+                                       effort_noise_max_V=effort_noise_max_V, N=N, tau=tau)
+        return pid
+
+    search = None
+    if iae_d is not None:
+        if T is not None:
+            raise SpecError("give either T or iae_d, not both")
+        T_val = T_from_iae_d(model, ref, iae_d)
+    elif T is None or (isinstance(T, str) and T.lower() == "auto"):
+        constraints = Constraints(
+            pm_min_deg=pm_min_deg,
+            dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
+            gm_min=gm_min, mu_min=mu_min,
+            effort_noise_max_V=effort_noise_max_V,
+        )
+        search = search_T(model, make_pid, constraints, delta=delta, T_range=T_range or _T_range(model, ref),
+                          uncertainty=uncertainty, max_iter=max_iter, quantization_deg=quantization_deg)
+        T_val = search.T
+    elif isinstance(T, str):
+        try:
+            T_val = float(T)
+        except ValueError:
+            raise SpecError(f"T must be a number or 'auto', got {T!r}") from None
+    else:
+        T_val = T
+    base = table1_gains(model, ref, T_val, N=0.1)
+    pid, filter_notes = noise_limited_filters(base, quantization_rad=q_rad, effort_noise_max_V=effort_noise_max_V, N=N, tau=tau)
+    notes += filter_notes
+    ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg, uncertainty=uncertainty)
+    if search is not None and tradeoff_points > 0:
+        Ts = np.unique(np.concatenate([T_val * np.geomspace(0.5, 3.0, tradeoff_points), [T_val]]))
+        search.tradeoff = tradeoff_curve(model, ref, Ts, make_pid, delta=delta, constraints=search.constraints,
+                                         quantization_deg=quantization_deg, uncertainty=uncertainty)
+    return Design(pid=pid, T=float(T_val), ref=ref, model=model, evaluation=ev,
+                  iae_d_predicted=iae_d_predicted(model, ref, T_val), search=search, notes=notes + ev.warnings)
+
+
+def tradeoff_curve(
+    model: PlantModel,
+    ref: ReferenceModel,
+    Ts,
+    make_pid,
+    *,
+    delta: float = 1.0,
+    constraints: Constraints | None = None,
+    quantization_deg: float = DEFAULT_QUANTIZATION_DEG,
+    uncertainty: Uncertainty | None = None,
+) -> list[dict]:
+    """Rows ``T, IAE_d, mu_bar, PM_deg, DM_s, GM_lower, GM_upper, Ms, noise_gain, effort_noise_V, TV, stable, feasible``.
+
+    ``IAE_d`` is eq. (25); TV is from the default scenario's simulation.
+    """
+    rows = []
+    for T_val in Ts:
+        pid = make_pid(float(T_val))
+        ev = evaluate(model, pid, delta=delta, quantization_deg=quantization_deg, uncertainty=uncertainty)
+        m = ev.margins
+        fail = constraints.margin_failures(m) if constraints else []
+        if constraints and constraints.mu_min is not None and (ev.mu_bar is None or ev.mu_bar < constraints.mu_min):
+            fail.append("mu_bar")
+        rows.append({
+            "T": float(T_val), "IAE_d": iae_d_predicted(model, ref, float(T_val)), "mu_bar": ev.mu_bar,
+            "PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper, "Ms": m.ms,
+            "noise_gain": m.noise_gain, "effort_noise_V": m.effort_noise_V, "TV": ev.sim.TV,
+            "Kp": pid.Kp, "N": pid.N, "tau": pid.tau, "stable": m.stable, "feasible": not fail,
+        })
+    return rows

@@ -1,0 +1,210 @@
+"""Theorem 1 (robust exponential stability with H-infinity disturbance rejection) and Remark 4.
+
+The LMI (31) is solved with the sign of its (2,2) block corrected to
+``-eps delta^2 I``: that is what the proof's (36) -> (37) gives, and as printed
+(``+eps delta^2 I``) it is infeasible for every controller (see docs/tuning.md).
+
+    [ Ab'P + P Ab   P Bb           P Gb   Hb'   eps Cb' ]
+    [    *          -eps d^2 I     0      HB'   0       ]
+    [    *          *              -rho I 0     0       ]  < 0,  P > 0, eps > 0
+    [    *          *              *      -I    0       ]
+    [    *          *              *      *     -eps I  ]
+
+Remark 4: ``mu_bar = rho_min^{-1/2}``. The plant is realised as in the paper's
+examples: ``G(s)/(Ls + 1)`` in the companion form of eq. (2) (the delay replaced by
+a lag), uncertainty ``(Delta_A, Delta_B) = mu G Delta (H_A, H_B)`` with, by default,
+``G = [1 ... 1]^T``, ``H_A = [1 ... 1]``, ``H_B = 1``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from identification.models import PlantModel
+from tuning.errors import InfeasibleError, LmiSolveError, SpecError
+from tuning.pid import PID2DOF
+
+__all__ = ["LmiResult", "Uncertainty", "lmi_plant", "mu_bar"]
+
+# Strictness of the "< 0" and "> 0" (relative to the problem's scale).
+_STRICT = 1e-9
+
+
+@dataclass(frozen=True)
+class Uncertainty:
+    """Norm-bounded uncertainty structure of eq. (27); ``None`` fields take the paper's all-ones default.
+
+    Parameters
+    ----------
+    G : array_like (n, 1) or None
+    H_A : array_like (1, n) or None
+    H_B : float or None
+    """
+
+    G: tuple | None = None
+    H_A: tuple | None = None
+    H_B: float | None = None
+
+    def matrices(self, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        G = np.ones((n, 1)) if self.G is None else np.asarray(self.G, dtype=float).reshape(n, 1)
+        HA = np.ones((1, n)) if self.H_A is None else np.asarray(self.H_A, dtype=float).reshape(1, n)
+        HB = np.ones((1, 1)) if self.H_B is None else np.asarray(self.H_B, dtype=float).reshape(1, 1)
+        return G, HA, HB
+
+
+@dataclass(frozen=True)
+class LmiResult:
+    """Solution of Remark 4.
+
+    Attributes
+    ----------
+    mu_bar : float
+        Largest certified uncertainty size ``rho^{-1/2}``.
+    rho, eps : float
+        Optimal LMI scalars.
+    delta : float
+        H-infinity disturbance-rejection level used.
+    status, solver : str
+        cvxpy status and solver name.
+    max_eig : float
+        Largest eigenvalue of the LMI matrix at the solution (negative: verified).
+    """
+
+    mu_bar: float
+    rho: float
+    eps: float
+    delta: float
+    status: str
+    solver: str
+    max_eig: float
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def lmi_plant(model: PlantModel) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Companion-form (A, B, C) of ``G(s)/(Ls + 1)`` as in eq. (2) and the paper's examples.
+
+    For the hover model ``0.1/s^2`` with ``L = 0.12`` this is the paper's
+    ``A = [[0,1,0],[0,0,1],[0,0,-8.33]]``, ``B = [0,0,0.833]^T``, ``C = [1,0,0]``.
+    """
+    den = np.asarray(model.den, dtype=float)
+    if model.L > 0:
+        den = np.polymul(den, [model.L, 1.0])
+    lead = den[0]
+    den = den / lead
+    n = len(den) - 1
+    A = np.zeros((n, n))
+    A[:-1, 1:] = np.eye(n - 1)
+    A[-1, :] = -den[::-1][:-1]
+    B = np.zeros((n, 1))
+    B[-1, 0] = model.b0 / lead
+    C = np.zeros((1, n))
+    C[0, 0] = 1.0
+    if model.order == 2 and model.b1 != 0.0:
+        C[0, 1] = model.b1 / model.b0
+    return A, B, C
+
+
+def mu_bar(
+    model: PlantModel,
+    pid: PID2DOF,
+    delta: float = 1.0,
+    *,
+    uncertainty: Uncertainty | None = None,
+    solver: str = "CLARABEL",
+) -> LmiResult:
+    """Remark 4: the largest uncertainty size mu certified by Theorem 1 for ``pid`` on ``model``.
+
+    Parameters
+    ----------
+    model : PlantModel
+    pid : PID2DOF
+        Must be proper; its feedback part ``PID_y F`` is the controller (28).
+    delta : float, optional
+        Prescribed L2 gain from d to y, > 0. Default 1.
+    uncertainty : Uncertainty or None, optional
+        Structure of eq. (27). Default: the paper's all-ones matrices.
+    solver : str, optional
+        cvxpy SDP solver. Default ``"CLARABEL"``.
+
+    Returns
+    -------
+    LmiResult
+
+    Raises
+    ------
+    InfeasibleError
+        The closed loop of the LMI model is unstable, or no mu > 0 is certified at this delta.
+    LmiSolveError
+        The solver failed or its solution does not satisfy the LMI.
+    """
+    import cvxpy as cp
+    import scipy.linalg
+
+    try:
+        delta = float(delta)
+    except (TypeError, ValueError):
+        raise SpecError(f"delta must be a number, got {delta!r}") from None
+    if not math.isfinite(delta) or delta <= 0:
+        raise SpecError(f"delta must be > 0, got {delta!r}")
+    A, B, C = lmi_plant(model)
+    K = pid.feedback_ss()  # from y to -u: u = -(Cc xc + Dc y), eq. (28) with the sign of (12)
+    Ac, Bc, Cc, Dc = (np.asarray(M, dtype=float) for M in (K.A, K.B, K.C, K.D))
+    n, nc = A.shape[0], Ac.shape[0]
+    G, HA, HB = (uncertainty or Uncertainty()).matrices(n)
+    Ab = np.block([[A - B @ Dc @ C, -B @ Cc], [Bc @ C, Ac]])
+    Bb = np.vstack([B, np.zeros((nc, 1))])
+    Gb = np.vstack([G, np.zeros((nc, 1))])
+    Hb = np.hstack([HA - HB @ Dc @ C, -HB @ Cc])
+    Cb = np.hstack([C, np.zeros((1, nc))])
+    eig = np.linalg.eigvals(Ab)
+    if np.max(eig.real) >= 0:
+        raise InfeasibleError(
+            f"the closed loop of the LMI model (delay as a lag) is unstable (pole {eig[np.argmax(eig.real)]:.3g}): no mu"
+        )
+    # Scale the controller coordinates (the LMI is invariant under them) for conditioning.
+    _, (scale, _perm) = scipy.linalg.matrix_balance(Ab, permute=False, separate=True)
+    d = np.ones(n + nc)
+    d[n:] = scale[n:]
+    Ab = (Ab / d[:, None]) * d[None, :]
+    Hb = Hb * d[None, :]
+    # Rescale time by t0 (closed-loop speed ~ 1): A, B and G scale by t0, the
+    # uncertainty size mu and the L2 gain delta do not.
+    t0 = 1.0 / float(np.sqrt(np.min(np.abs(eig)) * np.max(np.abs(eig))))
+    Ab, Bb, Gb = Ab * t0, Bb * t0, Gb * t0
+
+    m = n + nc
+    P = cp.Variable((m, m), symmetric=True)
+    eps = cp.Variable()
+    rho = cp.Variable()
+    one = np.eye(1)
+    z = np.zeros((1, 1))
+    M = cp.bmat(
+        [
+            [Ab.T @ P + P @ Ab, P @ Bb, P @ Gb, Hb.T, eps * Cb.T],
+            [Bb.T @ P, -eps * delta**2 * one, z, HB.T, z],
+            [Gb.T @ P, z, -rho * one, z, z],
+            [Hb, HB, z, -one, z],
+            [eps * Cb, z, z, z, -eps * one],
+        ]
+    )
+    k = M.shape[0]
+    prob = cp.Problem(cp.Minimize(rho), [(M + M.T) / 2 << -_STRICT * np.eye(k), P >> _STRICT * np.eye(m), eps >= _STRICT])
+    try:
+        prob.solve(solver=solver)
+    except cp.error.SolverError as exc:
+        raise LmiSolveError(f"LMI solver {solver} failed: {exc}") from None
+    if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
+        raise InfeasibleError(f"Theorem 1 is infeasible for this controller at delta={delta:g}: no robustness certificate")
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or rho.value is None or not rho.value > 0:
+        raise LmiSolveError(f"LMI solver {solver} returned status {prob.status!r}")
+    Mv = np.asarray(M.value, dtype=float)
+    max_eig = float(np.max(np.linalg.eigvalsh((Mv + Mv.T) / 2)))
+    if max_eig > 1e-6 * max(1.0, float(np.max(np.abs(Mv)))):
+        raise LmiSolveError(f"LMI solution not verified (largest eigenvalue {max_eig:.3g} > 0, status {prob.status})")
+    r = float(rho.value)
+    return LmiResult(mu_bar=r**-0.5, rho=r, eps=float(eps.value), delta=delta, status=prob.status, solver=solver, max_eig=max_eig)

@@ -1,0 +1,214 @@
+"""Remark 5: the search in T, and the trade-off curve between disturbance rejection and robustness.
+
+Rule (docs/tuning.md): the SMALLEST T (best disturbance rejection, eq. (25)) such that
+the loop is stable with the true delay and ``PM >= pm_min``, ``DM >= dm_min``, lower
+and upper gain margins at least ``gm_min`` (``gm_lower <= 1/gm_min``,
+``gm_upper >= gm_min``), ``mu_bar >= mu_min`` (when given) and the effort noise within
+its limit. A coarse log-spaced scan finds the first feasible grid point, then a
+bisection on log T between it and the infeasible point below refines it; the LMI is
+solved only where the margins already pass.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from identification.models import PlantModel
+from tuning.errors import InfeasibleError, LmiSolveError, NoFeasibleTError, SpecError
+from tuning.lmi import Uncertainty, mu_bar
+from tuning.margins import Margins, loop_margins
+from tuning.pid import PID2DOF
+
+__all__ = ["Constraints", "SearchResult", "search_T", "DEFAULT_PM_MIN_DEG", "DEFAULT_GM_MIN", "DEFAULT_DM_MIN_FRACTION"]
+
+DEFAULT_PM_MIN_DEG = 30.0
+DEFAULT_GM_MIN = 2.0
+#: Default delay margin: this fraction of the model's delay (extra delay tolerated).
+DEFAULT_DM_MIN_FRACTION = 0.5
+
+
+@dataclass(frozen=True)
+class Constraints:
+    """Robustness constraints of the automatic choice of T (all with the true delay).
+
+    Parameters
+    ----------
+    pm_min_deg : float, optional
+        Minimum phase margin, deg. Default 30.
+    dm_min_s : float, optional
+        Minimum delay margin, s. Default 0 (``design`` passes half the model delay).
+    gm_min : float, optional
+        Minimum gain margin factor both ways (>= 1). Default 2 (6 dB).
+    mu_min : float or None, optional
+        Minimum mu_bar of Theorem 1; ``None`` does not constrain it. Default ``None``.
+    effort_noise_max_V : float or None, optional
+        Largest effort jump per sensor step, V; ``None`` does not constrain it.
+    """
+
+    pm_min_deg: float = DEFAULT_PM_MIN_DEG
+    dm_min_s: float = 0.0
+    gm_min: float = DEFAULT_GM_MIN
+    mu_min: float | None = None
+    effort_noise_max_V: float | None = None
+
+    def __post_init__(self) -> None:
+        for name in ("pm_min_deg", "dm_min_s", "gm_min"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise SpecError(f"{name} must be a finite number >= 0, got {v!r}")
+        if self.gm_min < 1.0:
+            raise SpecError(f"gm_min must be >= 1 (a factor), got {self.gm_min}")
+        if self.mu_min is not None and not (math.isfinite(self.mu_min) and self.mu_min > 0):
+            raise SpecError(f"mu_min must be > 0, got {self.mu_min!r}")
+
+    def margin_failures(self, m: Margins) -> list[str]:
+        """Names (with values) of the margin constraints ``m`` violates."""
+        out = []
+        if not m.stable:
+            return [f"stable (unstable: {m.rhp_closed_loop_poles} RHP poles)"]
+        if m.pm_deg < self.pm_min_deg:
+            out.append(f"PM ({m.pm_deg:.2f} < {self.pm_min_deg:g} deg)")
+        if m.dm_s < self.dm_min_s:
+            out.append(f"DM ({m.dm_s:.3g} < {self.dm_min_s:.3g} s)")
+        if m.gm_lower > 1.0 / self.gm_min:
+            out.append(f"GM_lower ({m.gm_lower:.4g} > 1/{self.gm_min:g})")
+        if m.gm_upper < self.gm_min:
+            out.append(f"GM_upper ({m.gm_upper:.4g} < {self.gm_min:g})")
+        if self.effort_noise_max_V is not None and m.effort_noise_V > self.effort_noise_max_V * (1 + 1e-9):
+            out.append(f"effort_noise ({m.effort_noise_V:.3g} > {self.effort_noise_max_V:g} V)")
+        return out
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+@dataclass
+class SearchResult:
+    """Outcome of the search in T.
+
+    Attributes
+    ----------
+    T : float
+        Chosen T, s.
+    binding : list of str
+        Constraints violated just below T (what stops a smaller T).
+    T_range : tuple of float
+        Searched interval, s.
+    history : list of dict
+        Every T tried: ``T, feasible, failed``.
+    lmi_solves : int
+    tradeoff : list of dict
+        Rows ``T, IAE_d, mu_bar, PM_deg, DM_s, GM_lower, GM_upper, Ms, noise_gain,
+        effort_noise_V, TV, stable, feasible`` (filled by ``design``).
+    constraints : Constraints
+    """
+
+    T: float
+    binding: list[str]
+    T_range: tuple[float, float]
+    history: list[dict]
+    lmi_solves: int
+    constraints: Constraints
+    tradeoff: list[dict] = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        return {
+            "T": self.T, "binding": self.binding, "T_range": list(self.T_range), "history": self.history,
+            "lmi_solves": self.lmi_solves, "constraints": self.constraints.to_dict(), "tradeoff": self.tradeoff,
+        }
+
+
+def search_T(
+    model: PlantModel,
+    make_pid: Callable[[float], PID2DOF],
+    constraints: Constraints,
+    *,
+    delta: float = 1.0,
+    T_range: tuple[float, float],
+    uncertainty: Uncertainty | None = None,
+    grid_points: int = 8,
+    max_iter: int = 10,
+    quantization_deg: float = 0.04,
+) -> SearchResult:
+    """Smallest T in ``T_range`` meeting ``constraints`` (see the module docstring).
+
+    Parameters
+    ----------
+    model : PlantModel
+    make_pid : callable
+        ``make_pid(T) -> PID2DOF``, the controller designed at T.
+    constraints : Constraints
+    delta : float, optional
+        H-infinity level for mu_bar. Default 1.
+    T_range : (float, float)
+        Search interval (s), ``0 < low < high``.
+    uncertainty : Uncertainty or None, optional
+    grid_points : int, optional
+        Coarse log-spaced scan points. Default 8.
+    max_iter : int, optional
+        Bisection steps on log T after the scan (each halves the bracket). Default 10.
+    quantization_deg : float, optional
+
+    Returns
+    -------
+    SearchResult
+
+    Raises
+    ------
+    NoFeasibleTError
+        If no scanned T meets the constraints (the message gives what fails at the largest T).
+    """
+    lo, hi = (float(v) for v in T_range)
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise SpecError(f"T_range must satisfy 0 < low < high, got {T_range!r}")
+    history: list[dict] = []
+    solves = 0
+
+    def failures(T: float) -> list[str]:
+        nonlocal solves
+        try:
+            pid = make_pid(T)
+        except SpecError as exc:
+            return [f"gains ({exc})"]
+        fail = constraints.margin_failures(loop_margins(model, pid, quantization_deg=quantization_deg))
+        if not fail and constraints.mu_min is not None:
+            solves += 1
+            try:
+                mu = mu_bar(model, pid, delta, uncertainty=uncertainty).mu_bar
+                if mu < constraints.mu_min:
+                    fail.append(f"mu_bar ({mu:.3g} < {constraints.mu_min:g})")
+            except (InfeasibleError, LmiSolveError) as exc:
+                fail.append(f"mu_bar (no certificate: {exc})")
+        history.append({"T": T, "feasible": not fail, "failed": fail})
+        return fail
+
+    grid = np.geomspace(lo, hi, grid_points)
+    first = None
+    below_fail: list[str] = []
+    for i, T in enumerate(grid):
+        f = failures(float(T))
+        if not f:
+            first = i
+            break
+        below_fail = f
+    if first is None:
+        raise NoFeasibleTError(
+            f"no T in [{lo:.3g}, {hi:.3g}] s meets the constraints; at T={hi:.3g} s: {'; '.join(below_fail)}"
+        )
+    if first == 0:
+        return SearchResult(T=float(grid[0]), binding=["T_range (the smallest T searched already meets all constraints)"],
+                            T_range=(lo, hi), history=history, lmi_solves=solves, constraints=constraints)
+    bad, good = float(grid[first - 1]), float(grid[first])
+    for _ in range(max_iter):
+        mid = math.sqrt(bad * good)
+        f = failures(mid)
+        if f:
+            bad, below_fail = mid, f
+        else:
+            good = mid
+    return SearchResult(T=good, binding=below_fail, T_range=(lo, hi),
+                        history=history, lmi_solves=solves, constraints=constraints)
