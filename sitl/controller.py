@@ -86,6 +86,7 @@ class AxisController:
         self.dt = dt
         self.u_max = u_max
         self.P = self.I = self.D = self.u = 0.0
+        self.terms = (0.0, 0.0, 0.0)
         self._yf = None  # filtered measurement of the last step (None: not started)
         self._y = 0.0
         self._ed = 0.0  # derivative input gamma r - y_f of the last step
@@ -140,11 +141,13 @@ class AxisController:
         self.P = g.Kp * (g.beta * r - yf)
         e = r - yf
         u_max = self.u_max
-        unsat = self.P + self.I + self.D
+        i_now = self.I
+        unsat = self.P + i_now + self.D
         u = u_max if unsat > u_max else (-u_max if unsat < -u_max else unsat)
         # The integral for the next step; frozen while saturated in the direction of the error.
         if not ((unsat >= u_max and e > 0) or (unsat <= -u_max and e < 0)):
             self.I += self._ki_dt * e
         self._y, self._yf, self._ed, self._r = y, yf, ed, r
         self.u = u
+        self.terms = (self.P, i_now, self.D)  # the P, I, D of this step: they sum to u unless saturated
         return u

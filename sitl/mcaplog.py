@@ -94,7 +94,7 @@ class McapLog:
         self._write("/attitude", t, dict(t=t, roll=sample.roll, pitch=sample.pitch, yaw=sample.yaw, rollspeed=sample.rollspeed, pitchspeed=sample.pitchspeed, yawspeed=sample.yawspeed))
         self._write("/setpoint", t, dict(t=t, roll=setpoint[0], pitch=setpoint[1], yaw=setpoint[2]))
         for topic, a in zip(_PID_TOPICS, sample.axes):
-            self._write(topic, t, dict(t=t, desired=a.desired, achieved=a.achieved, u=a.u, P=a.P, I=a.I, D=a.D, FF=0.0, d=a.d))
+            self._write(topic, t, dict(t=t, desired=a.desired, achieved=a.achieved, u=a.u, P=a.P, I=a.I, D=a.D, FF=a.FF, d=a.d))
         if truth is not None:
             self._write("/truth", t, dict(t=t, roll=truth[0], pitch=truth[1], yaw=truth[2]))
 

@@ -400,4 +400,4 @@ class MavlinkServer:
         n = iv[mavlink.MAVLINK_MSG_ID_PID_TUNING]
         if n and k % n == 0:
             for axis_id, a in enumerate(sample.axes, start=1):
-                self.send(self.out.pid_tuning_encode(axis_id, a.desired, a.achieved, 0.0, a.P, a.I, a.D))  # FF = 0
+                self.send(self.out.pid_tuning_encode(axis_id, a.desired, a.achieved, a.FF, a.P, a.I, a.D))

@@ -39,6 +39,7 @@ class AxisSample:
     P: float
     I: float
     D: float
+    FF: float  # 0 unless saturated: then u - (P + I + D), so that u = P + I + D + FF always
     d: float
 
 
@@ -163,9 +164,10 @@ class Vehicle:
             if self.armed:
                 u = ctrl.step(r, y[i])
                 efforts[i] = u + self.disturbance[i]
-                axes.append(AxisSample(r, y[i], u, ctrl.P, ctrl.I, ctrl.D, self.disturbance[i]))
+                p, i_term, d_term = ctrl.terms
+                axes.append(AxisSample(r, y[i], u, p, i_term, d_term, u - (p + i_term + d_term), self.disturbance[i]))
             else:
-                axes.append(AxisSample(r, y[i], 0.0, 0.0, 0.0, 0.0, 0.0))
+                axes.append(AxisSample(r, y[i], 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
         volts = mix(efforts[0], efforts[1], efforts[2], self.constants.v_max) if self.armed else (0.0, 0.0, 0.0, 0.0)
         self._pipeline.append(volts)
         self.physics.step(self._pipeline.popleft())

@@ -130,6 +130,19 @@ def test_bumpless_gain_change():
     assert abs(after - before) < 0.05
 
 
+def test_reported_terms_sum_to_the_effort_even_saturated():
+    v = Vehicle(seed=0)
+    v.arm(True)
+    v.set_setpoint(0.5, 0.0, 0.0)  # 0.5 rad x 30 V/rad: saturates at first
+    saturated = 0
+    for _ in range(300):
+        a = v.step().axes[0]
+        assert abs(a.u - (a.P + a.I + a.D + a.FF)) < 1e-12
+        saturated += abs(a.u) == 10.0
+        assert a.FF == 0.0 or abs(a.u) == 10.0
+    assert saturated > 10
+
+
 def test_anti_windup_holds_integral_at_saturation():
     c = AxisController(PIDGains(Kp=100.0, Ti=0.5))
     for _ in range(1000):

@@ -1,0 +1,74 @@
+"""The SITL's on-board MCAP log (docs/interfaces.md section 4), from the real process, and the shipped example."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+from mcap.reader import make_reader
+
+from sitl.process import SitlProcess
+from test_sitl_mavlink import command, connect, mavlink, set_param, wait
+
+ROOT = Path(__file__).resolve().parents[1]
+TOPICS = {"/attitude", "/setpoint", "/pid/roll", "/pid/pitch", "/pid/yaw", "/params", "/disturbance", "/events"}
+
+
+def read_log(path):
+    out = {}
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            assert schema.encoding == "jsonschema" and channel.message_encoding == "json"
+            assert json.loads(schema.data)["type"] == "object"
+            record = json.loads(message.data)
+            # log_time = publish_time = vehicle time in integer ns; t is the same in s
+            assert message.log_time == message.publish_time == round(record["t"] * 1e9)
+            out.setdefault(channel.topic, []).append(record)
+    return out
+
+
+@pytest.mark.timeout(60)
+def test_process_writes_the_on_board_log(tmp_path):
+    with SitlProcess(["--speed", "max", "--log-dir", str(tmp_path), "--seed", "4"]) as sim:
+        conn = connect(sim.port)
+        assert command(conn, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 1).result == mavlink.MAV_RESULT_ACCEPTED
+        assert set_param(conn, "HOV_RLL_KP", 35.0).param_value == 35.0
+        assert set_param(conn, "HOV_RLL_KP", -1.0).param_value == 35.0
+        assert command(conn, 31010, 2, -1.5, 0.5).result == mavlink.MAV_RESULT_ACCEPTED
+        assert command(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE, 100000).result == 0
+        t_now = wait(conn, "ATTITUDE").time_boot_ms  # vehicle time races at --speed max
+        assert wait(conn, "ATTITUDE", 10, lambda m: m.time_boot_ms > t_now + 1000) is not None
+        log_path = Path(sim.log)
+        assert sim.stop() == 0  # SIGTERM: clean exit, log finalised
+    assert log_path.parent == tmp_path and log_path.suffix == ".mcap"
+    log = read_log(log_path)
+    assert TOPICS <= set(log)
+    params = log["/params"]
+    assert [(p["name"], p["value"], p["previous"], p["accepted"]) for p in params] == [
+        ("HOV_RLL_KP", 35.0, 30.0, True),
+        ("HOV_RLL_KP", -1.0, 35.0, False),
+    ]
+    assert log["/disturbance"][0]["axis"] == 2 and log["/disturbance"][0]["volts"] == -1.5
+    pitch = log["/pid/pitch"]
+    d = [p["d"] for p in pitch]
+    assert -1.5 in d and d[-1] == 0.0  # held 0.5 s, then released
+    steps = [round(p["t"] * 100) for p in pitch]
+    assert steps == list(range(steps[0], steps[0] + len(steps)))  # every 0.01 s step logged
+    for p in pitch:  # u = P + I + D + FF, FF being the saturation clamp (0 in the linear range)
+        assert math.isclose(p["u"], p["P"] + p["I"] + p["D"] + p["FF"], abs_tol=1e-9)
+        assert abs(p["u"]) <= 10.0
+        assert p["FF"] == 0.0 or abs(p["u"]) == 10.0
+
+
+def test_example_log_has_a_setpoint_step_and_a_disturbance():
+    path = ROOT / "logs" / "example-hover.mcap"
+    assert path.stat().st_size < 1_000_000
+    log = read_log(path)
+    assert TOPICS - {"/params"} <= set(log)
+    roll_sp = [s["roll"] for s in log["/setpoint"]]
+    assert roll_sp[0] == 0.0 and math.isclose(roll_sp[-1], math.radians(5))
+    assert [d["volts"] for d in log["/disturbance"]] == [-2.0]
+    assert len(log["/attitude"]) >= 500  # several seconds at 100 Hz
