@@ -19,6 +19,7 @@ a lag), uncertainty ``(Delta_A, Delta_B) = mu G Delta (H_A, H_B)`` with, by defa
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -195,7 +196,10 @@ def mu_bar(
     k = M.shape[0]
     prob = cp.Problem(cp.Minimize(rho), [(M + M.T) / 2 << -_STRICT * np.eye(k), P >> _STRICT * np.eye(m), eps >= _STRICT])
     try:
-        prob.solve(solver=solver)
+        with warnings.catch_warnings():
+            # "Solution may be inaccurate": the solution is verified below instead.
+            warnings.simplefilter("ignore", UserWarning)
+            prob.solve(solver=solver)
     except cp.error.SolverError as exc:
         raise LmiSolveError(f"LMI solver {solver} failed: {exc}") from None
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):

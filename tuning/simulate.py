@@ -241,7 +241,7 @@ def indices(sim: SimResult) -> SimIndices:
     du = np.abs(np.diff(sim.u))
     r0 = sim.scenario.r_step
     y_sp = sim.y[sp]
-    overshoot = float(100.0 * (np.max(y_sp / r0) - 1.0)) if r0 != 0 else math.nan
+    overshoot = max(0.0, float(100.0 * (np.max(y_sp / r0) - 1.0))) if r0 != 0 else math.nan
     outside = np.nonzero(np.abs(e[sp]) > 0.02 * abs(r0))[0]
     settling = float(t[sp][outside[-1] + 1]) if len(outside) and outside[-1] + 1 < sp.sum() else (0.0 if not len(outside) else math.nan)
 

@@ -1,0 +1,251 @@
+"""``mavtune design`` and ``mavtune evaluate``: the paper's 2-DOF PID from a model, and any PID's figures."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+from assistant.cli_common import CliError, add_json_flag, emit_json, status, to_float_list
+
+__all__ = ["register"]
+
+_PID_FIELDS = ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau")
+
+
+def register(subparsers) -> None:
+    d = subparsers.add_parser("design", help="2-DOF PID gains from a model (UDE rules of the paper, LMI choice of T)",
+                              description="Design the paper's UDE-based 2-DOF PID for a plant model.")
+    _model_options(d)
+    g = d.add_argument_group("reference model (set-point response)")
+    g.add_argument("--settling", type=float, metavar="S", help="2%% settling time in s (ts = 4/(zeta wn))")
+    g.add_argument("--zeta", type=float, default=1.0, help="damping ratio of the reference model (default 1)")
+    g.add_argument("--a0m", type=float, help="reference model a0m (instead of --settling)")
+    g.add_argument("--a1m", type=float, help="reference model a1m (second-order plants)")
+    g = d.add_argument_group("disturbance rejection vs robustness (the filter T)")
+    g.add_argument("--T", dest="T", default=None, metavar="VALUE|auto",
+                   help="UDE filter time constant in s, or 'auto' (default auto unless --iae-d)")
+    g.add_argument("--iae-d", type=float, metavar="TARGET", help="target IAE_d of eq. (25); sets T")
+    g.add_argument("--mu-min", type=float, metavar="M", help="auto: minimum mu_bar of Theorem 1 (default: none)")
+    g.add_argument("--pm-min", type=float, default=30.0, metavar="DEG", help="auto: minimum phase margin (default 30)")
+    g.add_argument("--dm-min", type=float, metavar="S", help="auto: minimum delay margin in s (default half the delay)")
+    g.add_argument("--gm-min", type=float, default=2.0, metavar="K", help="auto: minimum gain margin factor both ways (default 2)")
+    g = d.add_argument_group("filters and noise")
+    g.add_argument("--N", dest="N", type=float, help="derivative filter factor of eq. (38) (default 0.1 or what the noise limit needs)")
+    g.add_argument("--tau", type=float, help="lag of F(s) in s (default by the noise rule, docs/tuning.md)")
+    g.add_argument("--noise-max", type=float, default=1.0, metavar="V", help="effort jump allowed per sensor step, V (default 1)")
+    d.add_argument("--compare", metavar="LIST", help="classic tunings side by side: zn,amigo,simc,imc")
+    d.add_argument("--plot", metavar="FILE.png", help="write step responses, Bode and (auto) trade-off plots")
+    add_json_flag(d)
+    d.set_defaults(func=_run_design)
+
+    e = subparsers.add_parser("evaluate", help="margins, mu_bar and simulated indices of given 2-DOF PID gains",
+                              description="Evaluate any 2-DOF PID on a model: the same figures design prints.")
+    _model_options(e)
+    e.add_argument("--pid", required=True, metavar="Kp=..,Ti=..,...",
+                   help="gains Kp,Ti,Td,beta,gamma,N[,alpha,tau] as name=value pairs separated by commas")
+    add_json_flag(e)
+    e.set_defaults(func=_run_evaluate)
+
+
+def _model_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("plant model G(s) e^(-Ls)")
+    g.add_argument("--num", nargs="+", metavar="C", help="numerator coefficients, highest power first")
+    g.add_argument("--den", nargs="+", metavar="C", help="denominator coefficients, highest power first (order 1 or 2)")
+    g.add_argument("--delay", default="0", metavar="L", help="input delay in s (default 0)")
+    g.add_argument("--model-file", metavar="FILE|-", help="identified-model JSON (an axis object or {'axes': {...}})")
+    g.add_argument("--axis", help="axis to take from a multi-axis model file")
+    p.add_argument("--delta", type=float, default=1.0, help="H-infinity level of Theorem 1 for mu_bar (default 1)")
+    p.add_argument("--quantization-deg", type=float, default=0.04, help="sensor step for the effort noise, deg (default 0.04)")
+
+
+def _load_model(args):
+    from identification.models import PlantModel
+
+    if args.model_file:
+        if args.num or args.den:
+            raise CliError("give either --model-file or --num/--den, not both")
+        try:
+            text = sys.stdin.read() if args.model_file == "-" else open(args.model_file, encoding="utf-8").read()
+        except OSError as exc:
+            raise CliError(f"--model-file: cannot read {args.model_file}: {exc.strerror}") from None
+        try:
+            data = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise CliError(f"--model-file: not JSON ({exc.msg} at line {exc.lineno})") from None
+        if isinstance(data, dict) and isinstance(data.get("axes"), dict):
+            axes = data["axes"]
+            if args.axis:
+                if args.axis not in axes:
+                    raise CliError(f"--axis {args.axis!r} not in the model file (has {', '.join(axes) or 'none'})")
+                data = axes[args.axis]
+            elif len(axes) == 1:
+                data = next(iter(axes.values()))
+            else:
+                raise CliError(f"the model file has several axes ({', '.join(axes)}): choose one with --axis")
+            if isinstance(data, dict) and isinstance(data.get("model"), dict):
+                data = data["model"]
+        return PlantModel.from_dict(data)
+    if not args.num or not args.den:
+        raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
+    delay = to_float_list("--delay", [args.delay])[0]
+    return PlantModel.from_tf(to_float_list("--num", args.num), to_float_list("--den", args.den), delay)
+
+
+def _reference(args, order: int):
+    from tuning import ReferenceModel
+
+    if args.a0m is not None:
+        if args.settling is not None:
+            raise CliError("give either --settling or --a0m/--a1m, not both")
+        if order == 2 and args.a1m is None:
+            raise CliError("a second-order plant needs --a1m with --a0m")
+        return ReferenceModel(args.a0m, args.a1m if order == 2 else None)
+    if args.settling is None:
+        raise CliError("give the set-point specification: --settling S [--zeta Z] or --a0m A [--a1m B]")
+    return ReferenceModel.from_settling(args.settling, args.zeta, order=order)
+
+
+def _parse_pid(text: str):
+    from tuning import PID2DOF
+
+    values = {}
+    for part in text.split(","):
+        if not part.strip():
+            continue
+        if "=" not in part:
+            raise CliError(f"--pid: {part.strip()!r} is not name=value")
+        name, val = (s.strip() for s in part.split("=", 1))
+        match = {f.lower(): f for f in _PID_FIELDS}.get(name.lower())
+        if match is None:
+            raise CliError(f"--pid: unknown gain {name!r} (known: {', '.join(_PID_FIELDS)})")
+        values[match] = to_float_list(f"--pid {match}", [val])[0]
+    for need in ("Kp", "Ti"):
+        if need not in values:
+            raise CliError(f"--pid: {need} is required")
+    return PID2DOF(**values)
+
+
+def _fmt(v, digits: int = 4) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if isinstance(v, float):
+        if math.isinf(v):
+            return "inf"
+        if math.isnan(v):
+            return "nan"
+        return f"{v:.{digits}g}"
+    return str(v)
+
+
+def _print_figures(d: dict, out) -> None:
+    out.write("gains   " + "  ".join(f"{k}={_fmt(d[k])}" for k in _PID_FIELDS) + "\n")
+    out.write(f"margins stable={_fmt(d['stable'])}  GM={_fmt(d['GM'])} (lower {_fmt(d['GM_lower'])}, upper {_fmt(d['GM_upper'])})"
+              f"  PM={_fmt(d['PM_deg'], 3)} deg  DM={_fmt(d['DM_s'], 3)} s  Ms={_fmt(d['Ms'], 3)}\n")
+    out.write(f"LMI     mu_bar={_fmt(d['mu_bar'])} at delta={_fmt(d['delta'])}"
+              + (f"  ({d['lmi_error']})" if d.get("lmi_error") else "") + "\n")
+    out.write(f"noise   hf gain={_fmt(d['hf_gain'])} V/rad  effort per {_fmt(d['quantization_deg'])} deg step={_fmt(d['effort_noise_V'], 3)} V"
+              f"  max|C S|={_fmt(d['noise_gain'])}\n")
+    iae_d = d.get("IAE_d_sim", d["IAE_d"])
+    out.write(f"sim     set-point IAE={_fmt(d['IAE'])} ITAE={_fmt(d['ITAE'])} RMSE={_fmt(d['RMSE'])} overshoot={_fmt(d['overshoot_pct'], 3)} %"
+              f"  settling={_fmt(d['settling_s'], 3)} s\n")
+    out.write(f"        disturbance IAE_d={_fmt(iae_d)} ITAE_d={_fmt(d['ITAE_d'])} RMSE_d={_fmt(d['RMSE_d'])}  TV={_fmt(d['TV'])}"
+              f"  (d step {_fmt(d['scenario']['d_step'])} at {_fmt(d['scenario']['d_time'], 3)} s)\n")
+    for w in d.get("warnings", []) + [n for n in d.get("notes", []) if n not in d.get("warnings", [])]:
+        out.write(f"note    {w}\n")
+
+
+def _table(rows: list[dict], cols: list[str], out) -> None:
+    widths = [max(len(c), *(len(_fmt(r.get(c))) for r in rows)) for c in cols]
+    out.write("  ".join(c.rjust(w) for c, w in zip(cols, widths)) + "\n")
+    for r in rows:
+        out.write("  ".join(_fmt(r.get(c)).rjust(w) for c, w in zip(cols, widths)) + "\n")
+
+
+def _run_design(args) -> int:
+    from tuning import design, evaluate
+
+    model = _load_model(args)
+    ref = _reference(args, model.order)
+    T = args.T
+    if T is not None and T.lower() != "auto":
+        T = to_float_list("--T", [T])[0]
+    if args.iae_d is not None and T is not None:
+        raise CliError("give either --T or --iae-d, not both")
+    status(f"designing for {model.describe()} ...")
+    des = design(model, ref, T=T, iae_d=args.iae_d, delta=args.delta, mu_min=args.mu_min, pm_min_deg=args.pm_min,
+                 dm_min_s=args.dm_min, gm_min=args.gm_min, N=args.N, tau=args.tau,
+                 quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max)
+    out = des.to_dict()
+    compare = []
+    if args.compare:
+        from tuning.classic import classic_tunings
+
+        names = [n.strip().lower() for n in args.compare.split(",") if n.strip()]
+        for c in classic_tunings(model, names):
+            row = c.to_dict()
+            if c.applicable:
+                ev = evaluate(model, c.pid, delta=args.delta, scenario=des.evaluation.scenario,
+                              quantization_deg=args.quantization_deg)
+                row["evaluation"] = ev.to_dict()
+            compare.append(row)
+        out["compare"] = compare
+    if args.plot:
+        from tuning.plots import save_design_plots
+
+        out["plot"] = save_design_plots(des, args.plot, compare=compare)
+        status(f"plots written to {out['plot']}")
+    if args.json:
+        emit_json(out)
+        return 0
+    w = sys.stdout
+    w.write(f"model   {model.describe()}   reference a0m={_fmt(ref.a0m)} a1m={_fmt(ref.a1m)}"
+            f" (settling ~{_fmt(ref.settling_estimate_s, 3)} s)\n")
+    w.write(f"T       {_fmt(des.T)} s   IAE_d predicted (eq. 25) {_fmt(des.iae_d_predicted)}")
+    if des.search is not None:
+        w.write(f"   auto: smallest T meeting {json.dumps(des.search.constraints.to_dict())}\n")
+        w.write(f"        binding just below: {'; '.join(des.search.binding)}\n")
+    else:
+        w.write("\n")
+    _print_figures(out, w)
+    if des.search is not None and des.search.tradeoff:
+        w.write("\ntrade-off (IAE_d eq. 25; margins with the true delay; TV simulated)\n")
+        _table(des.search.tradeoff, ["T", "IAE_d", "mu_bar", "PM_deg", "DM_s", "GM_lower", "GM_upper", "Ms",
+                                     "effort_noise_V", "TV", "feasible"], w)
+    if compare:
+        w.write("\nclassic tunings on the same model (same scenario)\n")
+        rows = [{"method": "proposed", **{k: out[k] for k in _PID_FIELDS}, "PM_deg": out["PM_deg"], "GM_lower": out["GM_lower"],
+                 "GM_upper": out["GM_upper"], "Ms": out["Ms"], "noise_gain": out["noise_gain"], "mu_bar": out["mu_bar"],
+                 "IAE_d": out["IAE_d_sim"], "TV": out["TV"], "stable": out["stable"]}]
+        for c in compare:
+            if c["applicable"]:
+                ev = c["evaluation"]
+                rows.append({"method": c["method"], **{k: ev[k] for k in _PID_FIELDS}, "PM_deg": ev["PM_deg"],
+                             "GM_lower": ev["GM_lower"], "GM_upper": ev["GM_upper"], "Ms": ev["Ms"],
+                             "noise_gain": ev["noise_gain"], "mu_bar": ev["mu_bar"], "IAE_d": ev["IAE_d"],
+                             "TV": ev["TV"], "stable": ev["stable"]})
+        _table(rows, ["method", "Kp", "Ti", "Td", "beta", "PM_deg", "GM_lower", "GM_upper", "Ms", "noise_gain",
+                      "mu_bar", "IAE_d", "TV", "stable"], w)
+        for c in compare:
+            if not c["applicable"]:
+                w.write(f"{c['method']}: not applicable: {c['reason']}\n")
+    return 0
+
+
+def _run_evaluate(args) -> int:
+    from tuning import evaluate
+
+    model = _load_model(args)
+    pid = _parse_pid(args.pid)
+    status(f"evaluating on {model.describe()} ...")
+    ev = evaluate(model, pid, delta=args.delta, quantization_deg=args.quantization_deg)
+    out = ev.to_dict()
+    if args.json:
+        emit_json(out)
+        return 0
+    sys.stdout.write(f"model   {model.describe()}\n")
+    _print_figures(out, sys.stdout)
+    return 0
