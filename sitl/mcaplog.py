@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 
 def _schema(title: str, props: dict) -> bytes:
@@ -60,7 +60,8 @@ class McapLog:
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self.path, "wb")
-        self._writer = Writer(self._file, compression=CompressionType.ZSTD)
+        # Chunk indexes only: per-message indexes cost a third of the time and 6x the size.
+        self._writer = Writer(self._file, compression=CompressionType.ZSTD, index_types=IndexType.CHUNK)
         self._writer.start(profile="", library="mavtune-sitl")
         schemas = {}
         for topic, (name, props) in _TOPICS.items():
@@ -86,17 +87,29 @@ class McapLog:
         self._seq += 1
         self._writer.add_message(self._channels[topic], log_time=ns, data=json.dumps(record).encode(), publish_time=ns, sequence=self._seq)
 
+    def _write_raw(self, topic: str, ns: int, data: str) -> None:
+        self._seq += 1
+        self._writer.add_message(self._channels[topic], log_time=ns, data=data.encode(), publish_time=ns, sequence=self._seq)
+
     def step(self, sample, setpoint, truth=None) -> None:
-        """Log one control step (a ``StepSample``), the set-point in force and optionally the true angles."""
+        """Log one control step (a ``StepSample``), the set-point in force and optionally the true angles.
+
+        The 100 Hz records are formatted directly (``repr`` of a finite float is
+        JSON): ``json.dumps`` would be half of the logging cost.
+        """
         if sample.step % self.decimate:
             return
         t = sample.t
-        self._write("/attitude", t, dict(t=t, roll=sample.roll, pitch=sample.pitch, yaw=sample.yaw, rollspeed=sample.rollspeed, pitchspeed=sample.pitchspeed, yawspeed=sample.yawspeed))
-        self._write("/setpoint", t, dict(t=t, roll=setpoint[0], pitch=setpoint[1], yaw=setpoint[2]))
+        ns = _ns(t)
+        w = self._write_raw
+        w("/attitude", ns, f'{{"t": {t!r}, "roll": {sample.roll!r}, "pitch": {sample.pitch!r}, "yaw": {sample.yaw!r}, '
+          f'"rollspeed": {sample.rollspeed!r}, "pitchspeed": {sample.pitchspeed!r}, "yawspeed": {sample.yawspeed!r}}}')
+        w("/setpoint", ns, f'{{"t": {t!r}, "roll": {setpoint[0]!r}, "pitch": {setpoint[1]!r}, "yaw": {setpoint[2]!r}}}')
         for topic, a in zip(_PID_TOPICS, sample.axes):
-            self._write(topic, t, dict(t=t, desired=a.desired, achieved=a.achieved, u=a.u, P=a.P, I=a.I, D=a.D, FF=a.FF, d=a.d))
+            w(topic, ns, f'{{"t": {t!r}, "desired": {a.desired!r}, "achieved": {a.achieved!r}, "u": {a.u!r}, "P": {a.P!r}, '
+              f'"I": {a.I!r}, "D": {a.D!r}, "FF": {a.FF!r}, "d": {a.d!r}}}')
         if truth is not None:
-            self._write("/truth", t, dict(t=t, roll=truth[0], pitch=truth[1], yaw=truth[2]))
+            w("/truth", ns, f'{{"t": {t!r}, "roll": {truth[0]!r}, "pitch": {truth[1]!r}, "yaw": {truth[2]!r}}}')
 
     def param(self, t: float, name: str, value, previous: float, accepted: bool) -> None:
         """Log a parameter set attempt (``value`` may be the text of a non-finite number)."""

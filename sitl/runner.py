@@ -131,13 +131,21 @@ def run(args) -> int:
         if log is not None:
             log.__enter__()
             log.event(0.0, "sitl", f"start seed={args.seed} sysid={args.sysid} links={ready['links']}")
+        wall0 = time.monotonic()
         steps = _loop(vehicle, server, log, args.speed, args.duration, stop)
+        wall = time.monotonic() - wall0
     finally:
         if log is not None:
             log.close()
         for link in server.links:
             link.close()
-    summary = {"event": "stopped", "vehicle_time_s": round(steps * DT, 6), **server.counters}
+    summary = {
+        "event": "stopped",
+        "vehicle_time_s": round(steps * DT, 6),
+        "wall_s": round(wall, 6),
+        "real_time_factor": round(steps * DT / wall, 3) if wall > 0 else None,
+        **server.counters,
+    }
     sys.stderr.write(json.dumps(summary) + "\n")
     return 0
 

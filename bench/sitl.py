@@ -1,0 +1,144 @@
+"""Benchmark of the Hover SITL: real-time factor at --speed max and the PARAM_SET round trip.
+
+``python bench/sitl.py [--repeat 3] [--out bench/results/sitl.json]``
+
+- real-time factor (vehicle s per wall s) headless with no log, with the MCAP
+  log, and with ATTITUDE + 3x PID_TUNING streamed at 100 Hz (vehicle time) to a
+  pymavlink client that drains them; medians over ``--repeat`` runs;
+- PARAM_SET -> PARAM_VALUE round trip over UDP on loopback, at --speed 1 and
+  --speed max: median and 90th percentile over 200 sets.
+
+The machine is shared (2 cores): read medians and ratios, not single runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+os.environ.setdefault("MAVLINK20", "1")
+# Run as a script, this file's directory comes first on sys.path and its name
+# would shadow the sitl package.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+
+from pymavlink import mavutil  # noqa: E402
+
+from sitl.process import SitlProcess  # noqa: E402
+
+mavlink = mavutil.mavlink
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _summary(sim) -> dict:
+    line = [x for x in sim.stderr_text.splitlines() if x.startswith('{"event": "stopped"')][-1]
+    return json.loads(line)
+
+
+def _connect(port, timeout=10.0):
+    conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=255, dialect="ardupilotmega")
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        conn.mav.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.2) is not None:
+            return conn
+    raise TimeoutError("no HEARTBEAT from the SITL")
+
+
+def rtf_headless(duration: float, log: bool) -> float:
+    """RTF of a run of ``duration`` vehicle s with nobody connected, as the SITL measures it."""
+    with tempfile.TemporaryDirectory() as tmp:
+        args = ["--speed", "max", "--duration", str(duration)] + (["--log-dir", tmp] if log else ["--no-log"])
+        with SitlProcess(args) as sim:
+            deadline = time.monotonic() + 120
+            while sim.proc.poll() is None and time.monotonic() < deadline:
+                time.sleep(0.05)
+            sim.stop()
+        return _summary(sim)["real_time_factor"]
+
+
+def rtf_streaming(wall_window: float = 2.0) -> dict:
+    """RTF while ATTITUDE and PID_TUNING stream at 100 Hz to a client, from the received time stamps."""
+    with SitlProcess(["--speed", "max", "--no-log"]) as sim:
+        conn = _connect(sim.port)
+        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING):
+            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 10000, 0, 0, 0, 0, 0)
+        first = None
+        last = None
+        received = 0
+        t_end = None
+        deadline = time.monotonic() + wall_window + 10
+        while time.monotonic() < deadline:
+            m = conn.recv_match(type="ATTITUDE", blocking=True, timeout=0.5)
+            if m is None:
+                continue
+            now = time.monotonic()
+            if first is None:
+                first = (now, m.time_boot_ms)
+                t_end = now + wall_window
+            last = (now, m.time_boot_ms)
+            received += 1
+            if now >= t_end:
+                break
+        sim.stop()
+    wall = last[0] - first[0]
+    vehicle = (last[1] - first[1]) / 1000.0
+    return {"rtf": vehicle / wall, "attitude_received_per_vehicle_s": received / vehicle if vehicle else 0.0}
+
+
+def param_round_trip(speed: str, n: int = 200) -> dict:
+    """PARAM_SET -> matching PARAM_VALUE latency in ms: median and 90th percentile."""
+    with SitlProcess(["--speed", speed, "--no-log"]) as sim:
+        conn = _connect(sim.port)
+        lat = []
+        for i in range(n):
+            value = 20.0 + (i % 50)
+            t0 = time.perf_counter()
+            conn.mav.param_set_send(1, 1, b"HOV_RLL_KP", value, mavlink.MAV_PARAM_TYPE_REAL32)
+            deadline = time.monotonic() + 2.0
+            while time.monotonic() < deadline:
+                m = conn.recv_match(type="PARAM_VALUE", blocking=True, timeout=0.5)
+                if m is not None and m.param_id == "HOV_RLL_KP" and m.param_value == value:
+                    lat.append((time.perf_counter() - t0) * 1000)
+                    break
+        sim.stop()
+    lat.sort()
+    return {"median_ms": statistics.median(lat), "p90_ms": lat[int(0.9 * (len(lat) - 1))], "answered": len(lat), "sent": n}
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--repeat", type=int, default=3)
+    p.add_argument("--duration", type=float, default=60.0, help="vehicle seconds per headless run (default 60)")
+    p.add_argument("--out", default=str(ROOT / "bench" / "results" / "sitl.json"))
+    args = p.parse_args(argv)
+    r = args.repeat
+    results = {
+        "rtf_headless_no_log": statistics.median(rtf_headless(args.duration, False) for _ in range(r)),
+        "rtf_headless_mcap_log": statistics.median(rtf_headless(args.duration, True) for _ in range(r)),
+    }
+    streams = [rtf_streaming() for _ in range(r)]
+    results["rtf_streaming_100hz"] = statistics.median(s["rtf"] for s in streams)
+    results["streaming_attitude_received_per_vehicle_s"] = statistics.median(s["attitude_received_per_vehicle_s"] for s in streams)
+    for speed in ("1", "max"):
+        rt = param_round_trip(speed)
+        results[f"param_set_rtt_speed_{speed}_median_ms"] = rt["median_ms"]
+        results[f"param_set_rtt_speed_{speed}_p90_ms"] = rt["p90_ms"]
+        results[f"param_set_answered_speed_{speed}"] = f"{rt['answered']}/{rt['sent']}"
+    results["repeat"] = r
+    width = max(len(k) for k in results)
+    for k, v in results.items():
+        print(f"{k:<{width}}  {v:.3f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+    Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
+    print(f"wrote {args.out}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
