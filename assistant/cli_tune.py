@@ -202,8 +202,11 @@ def _session_config(args: argparse.Namespace) -> Any:
     if not math.isfinite(args.disturbance) or abs(args.disturbance) > 10:
         raise CliError(f"--disturbance: must be within ±10 V, got {args.disturbance}")
     try:
+        # Hold each step about twice the settling time: 4/(zeta wn) underestimates the 2 % settling
+        # of a critically damped reference, and a step still moving would leak into IAE_d.
         plan = TestPlan(amplitude=math.radians(args.amplitude_deg), disturbance=args.disturbance,
-                        envelope=math.radians(args.envelope_deg))
+                        envelope=math.radians(args.envelope_deg), hold=2.0 * args.settling,
+                        disturb=1.5 * args.settling)
         settings = DesignSettings(settling=args.settling, delta=args.delta, T=_parse_T(args.T))
         config = SessionConfig(axes=axes, plan=plan, concurrent=not args.sequential, dry_run=args.dry_run,
                                force=args.force, limits=GateLimits(pm_min_deg=args.pm_min, dm_min_s=args.dm_min),
@@ -261,7 +264,8 @@ def _run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> i
     out = result.to_dict()
     out.update(command=args.command, connect=url, log=str(log_path), backup=str(backup_path),
                wall_s=time.monotonic() - wall0,
-               vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None, **extra)
+               vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
+               vehicle_test_s=vehicle.test_vehicle_s, **extra)
     if not args.no_report:
         try:
             from assistant.report import write_tune_report
@@ -314,8 +318,8 @@ def _fmt(value: Any, spec: str = ".4g") -> str:
 
 
 def _print_summary(out: dict[str, Any]) -> None:
-    lines = [f"mavtune {out['command']}: {out['state']}  (vehicle {_fmt(out.get('vehicle_s'), '.1f')} s, "
-             f"wall {_fmt(out.get('wall_s'), '.1f')} s)",
+    lines = [f"mavtune {out['command']}: {out['state']}  (vehicle time in tests {_fmt(out.get('vehicle_test_s'), '.1f')} s "
+             f"of {_fmt(out.get('vehicle_s'), '.1f')} s, wall {_fmt(out.get('wall_s'), '.1f')} s)",
              f"{'axis':6} {'decision':9} {'b0':>8} {'L':>6} {'T':>6} {'Kp':>8} {'Ti':>6} {'Td':>6} "
              f"{'IAE_d before':>12} {'after':>8} {'predicted':>9}"]
     for axis, o in out["axes"].items():

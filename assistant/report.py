@@ -80,16 +80,13 @@ def figure_fit(axis: str, data: Any, ident: Any) -> Any:
 
 
 def _search_curve(design: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
-    search = getattr(design, "search", None)
-    if search is None:
+    """(T, mu_bar, IAE_d) rows of the design's trade-off table, if it has one."""
+    rows = getattr(getattr(design, "search", None), "tradeoff", None)
+    if not rows:
         return None
-    get = (lambda k: search.get(k)) if isinstance(search, Mapping) else (lambda k: getattr(search, k, None))
-    T, mu, iae = get("T"), get("mu_bar"), get("IAE_d")
-    if T is None or mu is None:
-        return None
-    T, mu = np.asarray(T, dtype=float), np.asarray(mu, dtype=float)
-    iae = np.asarray(iae, dtype=float) if iae is not None else np.full_like(T, np.nan)
-    return T, mu, iae
+    def col(key: str) -> np.ndarray:
+        return np.array([np.nan if row.get(key) is None else float(row[key]) for row in rows])
+    return col("T"), col("mu_bar"), col("IAE_d")
 
 
 def figure_tradeoff(axis: str, design: Any) -> Any | None:

@@ -59,6 +59,7 @@ class MavlinkVehicle:
         self._axes: tuple[str, ...] = ()
         self._current: dict[str, float] = {}  # last values the vehicle confirmed
         self.close_problems: list[str] = []
+        self.test_vehicle_s = 0.0  # vehicle time spent in step tests
 
     # --- VehicleLike ---------------------------------------------------------------
     def connect(self) -> None:
@@ -106,7 +107,10 @@ class MavlinkVehicle:
         axes = list(axes)
         gains = self.read_gains(axes)
         self.event(f"step test on {','.join(axes)}")
-        return tester.run(axes, plan or TestPlan(), gains)
+        t0 = self._require(self.telemetry).vehicle_time or 0.0
+        records = tester.run(axes, plan or TestPlan(), gains)
+        self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
+        return records
 
     def restore(self) -> None:
         sets = self._require(self.gains)
