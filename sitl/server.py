@@ -123,7 +123,7 @@ class MavlinkServer:
             self.out.signing.link_id = 0
             self.out.signing.timestamp = signing_timestamp_now()
         self.parsers = []
-        self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0}
+        self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "ftp_naks": 0}
         self.intervals = {}  # message id -> period in control steps (0 = off)
         for msg_id in STREAMED:
             self._set_interval(msg_id, DEFAULT_INTERVAL_US.get(msg_id, -1))
@@ -354,6 +354,7 @@ class MavlinkServer:
             return  # never answer an answer
         reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_OPCODE_NAK, 1, opcode, 0, 0, 0) + bytes([error])
         reply = reply.ljust(251, b"\x00")
+        self.counters["ftp_naks"] += 1
         self.send(self.out.file_transfer_protocol_encode(0, msg.get_srcSystem(), msg.get_srcComponent(), list(reply)))
 
     # --- outgoing ------------------------------------------------------------

@@ -109,3 +109,29 @@ def test_streams_arm_setpoint_and_disturbance(sim):
     assert command(conn, 31010, 7, 2.0, 0.5).result == mavlink.MAV_RESULT_DENIED
     assert command(conn, 31010, 1, float("inf"), 0.5).result == mavlink.MAV_RESULT_DENIED
     assert command(conn, 12345, 1).result == mavlink.MAV_RESULT_UNSUPPORTED
+
+
+def test_mavtune_sitl_starts_in_under_two_seconds():
+    # `mavtune sitl` execs `python -m sitl`: time from launch to the ready line,
+    # and a HEARTBEAT on the port it names.
+    import subprocess
+    import sys
+
+    t0 = time.monotonic()
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "assistant.cli", "sitl", "--link", "udpin:127.0.0.1:0", "--no-log", "--speed", "1"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        line = proc.stdout.readline()  # bounded: the test timeout, and the process exits on error
+        elapsed = time.monotonic() - t0
+        import json
+
+        ready = json.loads(line)
+        assert ready["event"] == "ready"
+        assert elapsed < 2.0, elapsed
+        connect(int(ready["links"][0].rsplit(":", 1)[1]), timeout=3.0)
+    finally:
+        proc.terminate()
+        assert proc.wait(timeout=10) == 0  # SIGTERM is a clean stop

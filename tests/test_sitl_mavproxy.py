@@ -53,6 +53,10 @@ def test_mavproxy_lists_and_sets_a_parameter(tmp_path):
             # out of bounds: MAVProxy sees the refusal in the echoed value
             child.sendline("param set HOV_RLL_KP 5000")
             child.expect(r"Failed to set HOV_RLL_KP to 5000 \(invalid returned value 42\.0\)", timeout=10)
+            child.sendline("arm throttle")
+            child.expect("ARMED", timeout=10)
         finally:
             child.terminate(force=True)
+        assert sim.stop() == 0
+        assert '"ftp_naks": 0' not in sim.stderr_text  # MAVProxy tried MAVFTP first and got the NAK
         assert (tmp_path / "mav.parm").read_text().count("HOV_") == 24
