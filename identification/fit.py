@@ -19,7 +19,7 @@ from scipy import optimize, stats
 from identification.data import StepData
 from identification.errors import IdentificationError, NotIdentifiableError
 from identification.models import IdentifiedAxis, PlantModel, Structure
-from identification.response import HeldInput, filter_first_integral, free_responses
+from identification.response import HeldInput, discretize, filter_first_integral, free_responses
 from identification.uncertainty import effective_samples, hac_covariance
 
 __all__ = ["fit_axis", "model_response", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
@@ -38,6 +38,8 @@ class _Windows:
     keep: list[np.ndarray]  # cost mask (False = saturated sample)
     spans: list[tuple[float, float]]
     warnings: list[str] = field(default_factory=list)
+    n_saturated: int = 0
+    n_total: int = 0
 
 
 @dataclass
@@ -87,7 +89,9 @@ def _input(data: StepData, u_limit: float | None) -> tuple[np.ndarray, np.ndarra
     return (u if data.d is None else u + data.d), saturated
 
 
-def _select(data: StepData, spans, saturated, uniform_dt: float | None) -> _Windows:
+def _select(data: StepData, spans, saturated, uniform_dt: float | None, history: float = 0.0) -> _Windows:
+    """Samples of each window; ``history`` (s): the input before the log start is unknown, so the first
+    ``history`` s of the log (the largest delay) are left out of the cost."""
     win = _Windows([], [], [], [])
     for t0, t1 in spans:
         if uniform_dt is None:
@@ -103,9 +107,15 @@ def _select(data: StepData, spans, saturated, uniform_dt: float | None) -> _Wind
         if sat.mean() > 0.9:
             win.warnings.append(f"window {t0:g}:{t1:g} s dropped: the input is saturated in {100 * sat.mean():.0f} % of it")
             continue
+        keep = ~sat & (t >= data.t[0] + history)
+        if keep.sum() < 4:
+            win.warnings.append(f"window {t0:g}:{t1:g} s dropped: fewer than 4 samples after the log's first {history:g} s")
+            continue
         win.t.append(t)
         win.y.append(y)
-        win.keep.append(~sat)
+        win.keep.append(keep)
+        win.n_saturated += int(sat.sum())
+        win.n_total += int(sat.size)
         win.spans.append((t0, t1))
     if not win.t:
         reason = "; ".join(win.warnings) or "no samples"
@@ -146,13 +156,13 @@ class _Rational:
         return np.array([1.0, theta[1]]) if self.order == 1 else np.array([1.0, theta[2], theta[1]])
 
     def columns(self, theta: np.ndarray) -> np.ndarray:
-        den = self.den(theta)
+        sg = discretize(self.den(theta), self.dt)
         forced, blocks = [], []
         for t, keep, (t0, _) in zip(self.win.t, self.win.keep, self.win.spans):
             x = self.held.first(t - theta[0])
-            forced.append(filter_first_integral(den, self.dt, x)[keep])
-            free = free_responses(den, self.dt, t.size)
-            bias = filter_first_integral(den, self.dt, t - t0)
+            forced.append(filter_first_integral(sg, x)[keep])
+            free = free_responses(sg, t.size)
+            bias = filter_first_integral(sg, t - t0)
             blocks.append(np.column_stack([free, bias])[keep])
         return np.column_stack([np.concatenate(forced), _block_diag(blocks)])
 
@@ -203,24 +213,35 @@ def _solve_di(model: _DoubleIntegrator, bounds: tuple[float, float], dt: float) 
     return np.array([L])
 
 
-def _solve_rational(model: _Rational, bounds: tuple[float, float], L_start: float) -> np.ndarray:
+def _rational_starts(order: int, bounds: tuple[float, float], hints: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """Starting points: hints (e.g. from simpler fits), then a small grid of delays and denominators."""
+    lo, hi = bounds
+    delays = sorted({lo, lo + 0.2 * (hi - lo), lo + 0.5 * (hi - lo)})
+    dens = [(0.0,), (1.0,), (10.0,)] if order == 1 else [(0.0, 0.0), (1.0, 2.0), (10.0, 7.0)]
+    return [np.asarray(h, dtype=float) for h in hints] + [np.array([L, *a]) for L in delays for a in dens]
+
+
+def _solve_rational(model: _Rational, bounds: tuple[float, float], hints: Sequence[np.ndarray]) -> np.ndarray:
     def resid(theta: np.ndarray) -> np.ndarray:
         design = model.columns(theta)
         return model.y - design @ _linear_solve(design, model.y)
 
     lower = [bounds[0]] + [-np.inf] * model.order
     upper = [max(bounds[1], bounds[0] + 1e-9)] + [np.inf] * model.order
-    starts = [np.array([L_start] + [0.0] * model.order)]
-    if model.order == 1:
-        starts += [np.array([L_start, a]) for a in (1.0, 10.0)]
-    best = None
-    for x0 in starts:
+    starts = []
+    for x0 in _rational_starts(model.order, bounds, hints):
         x0[0] = float(np.clip(x0[0], lower[0], upper[0]))
+        with np.errstate(over="ignore", invalid="ignore"):
+            cost = float(np.sum(resid(x0) ** 2))
+        starts.append((cost if np.isfinite(cost) else np.inf, len(starts), x0))
+    best = None
+    for _, _, x0 in sorted(starts, key=lambda s: s[:2])[:3]:  # refine only the three most promising starts
         try:
-            res = optimize.least_squares(resid, x0, bounds=(lower, upper), x_scale=[0.05] + [1.0] * model.order, max_nfev=200)
+            with np.errstate(over="ignore", invalid="ignore"):
+                res = optimize.least_squares(resid, x0, bounds=(lower, upper), x_scale=[0.05] + [1.0] * model.order, max_nfev=60)
         except (ValueError, np.linalg.LinAlgError):
             continue  # a start whose discretisation fails (e.g. overflow) is just not a candidate
-        if best is None or res.cost < best.cost:
+        if np.isfinite(res.cost) and (best is None or res.cost < best.cost):
             best = res
     if best is None:
         raise NotIdentifiableError("the rational model fit failed from every start")
@@ -244,12 +265,12 @@ def _jacobian(model, sol: _Solution) -> np.ndarray:
     return np.column_stack(cols)
 
 
-def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, L_start=None):
+def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, hints=()):
     u_in, saturated = _input(data, u_limit)
     held = HeldInput(data.t, u_in)
     dt = data.dt
     uniform = None if structure == "di" else dt
-    win = _select(data, spans, saturated, uniform)
+    win = _select(data, spans, saturated, uniform, history=delay_bounds[1])
     n_kept = sum(int(k.sum()) for k in win.keep)
     if structure == "di":
         model = _DoubleIntegrator(held, win)
@@ -264,7 +285,7 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     if structure == "di":
         theta = _solve_di(model, delay_bounds, dt)
     else:
-        theta = _solve_rational(model, delay_bounds, delay_bounds[0] if L_start is None else L_start)
+        theta = _solve_rational(model, delay_bounds, hints)
     sol = _solution(model, theta)
     jac = _jacobian(model, sol)
     n_lin = sol.beta.size
@@ -289,7 +310,7 @@ def _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, de
     n_eff = effective_samples(sol.resid)
     log_like = n_eff * np.log(max(ssr / n, 1e-300))
     warnings = list(win.warnings)
-    sat_frac = float(np.mean(np.concatenate([k for k in win.keep]) == False))  # noqa: E712
+    sat_frac = win.n_saturated / max(1, win.n_total)
     if sat_frac > 0.5:
         warnings.append(f"saturated: the input is at its limit in {100 * sat_frac:.0f} % of the fitted samples")
     if abs(se_b0) > 0.3 * abs(b0):
@@ -429,14 +450,21 @@ def fit_axis(
 def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     fits = {"di": _fit_structure(data, "di", spans, **opts)}
     L0 = fits["di"].model.L
+    hints = {"foptd": [np.array([L0, 0.0])], "soptd": [np.array([L0, 0.0, 0.0])]}
     for kind in ("foptd", "soptd"):
         try:
-            fits[kind] = _fit_structure(data, kind, spans, L_start=L0, **opts)
+            fits[kind] = _fit_structure(data, kind, spans, hints=hints[kind], **opts)
         except NotIdentifiableError as exc:
             fits["di"].warnings.append(f"auto: {kind} not fitted ({exc})")
-    # One effective sample size for all candidates (the simplest model's residuals), else the criteria don't compare.
+            continue
+        if kind == "foptd":  # first order plus a fast pole at 1/L: a start for the second order
+            m = fits["foptd"].model
+            p = 1.0 / max(m.L, 0.05)
+            hints["soptd"].append(np.array([max(m.L - 1.0 / p, 0.0), m.a0 * p, m.a0 + p]))
+    # One effective sample size for all candidates, else the criteria don't compare: that of the best-fitting
+    # model's residuals (a wrong model's residuals are correlated by the misfit, not by the noise).
     n = fits["di"].n_samples
-    n_eff = fits["di"].extra["n_eff"]
+    n_eff = min(fits.values(), key=lambda f: f.extra["ssr"]).extra["n_eff"]
     criteria = {}
     for kind, f in fits.items():
         log_like = n_eff * np.log(max(f.extra["ssr"] / n, 1e-300))

@@ -15,7 +15,7 @@ import warnings
 import numpy as np
 from scipy import signal
 
-__all__ = ["HeldInput", "free_responses", "filter_first_integral"]
+__all__ = ["HeldInput", "discretize", "free_responses", "filter_first_integral"]
 
 
 class HeldInput:
@@ -54,8 +54,12 @@ class HeldInput:
         return self.dd[j] + self.c[j] * delta + self.u[j] * delta * delta / 2.0
 
 
-def _discrete_sg(den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    # s / den(s): driven by the first integral of u it gives 1/den(s) applied to u.
+def discretize(den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """First-order-hold discretisation ``(numd, dend)`` of ``s/den(s)`` at step ``dt`` (s).
+
+    Driven by the first integral of ``u`` it gives ``1/den(s)`` applied to ``u``.
+    """
+    den = np.asarray(den, dtype=float)
     num = np.zeros(len(den))
     num[-2] = 1.0
     with warnings.catch_warnings():
@@ -65,24 +69,24 @@ def _discrete_sg(den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     return np.ravel(numd), np.ravel(dend)
 
 
-def filter_first_integral(den: np.ndarray, dt: float, x: np.ndarray) -> np.ndarray:
-    """Response of ``1/den(s)`` to the input whose first integral is ``x``.
+def filter_first_integral(sg: tuple[np.ndarray, np.ndarray], x: np.ndarray) -> np.ndarray:
+    """Response of ``1/den(s)`` (``sg = discretize(den, dt)``) to the input whose first integral is ``x``.
 
     ``x`` is sampled uniformly at ``dt`` and linear between samples (exact for
     a held input). The filter starts at rest at ``x[0]`` (shifting ``x`` by a
     constant only changes the free response, which the fits estimate anyway).
     """
-    numd, dend = _discrete_sg(np.asarray(den, dtype=float), dt)
+    numd, dend = sg
     return signal.lfilter(numd, dend, x - x[0])
 
 
-def free_responses(den: np.ndarray, dt: float, n: int) -> np.ndarray:
+def free_responses(sg: tuple[np.ndarray, np.ndarray], n: int) -> np.ndarray:
     """A basis (``n x order``) of the free responses of ``1/den(s)`` on a uniform grid.
 
     Solutions of the homogeneous recursion of the discretised denominator,
     started by unit impulses at samples 0, 1, ... (independent by construction).
     """
-    _, dend = _discrete_sg(np.asarray(den, dtype=float), dt)
+    _, dend = sg
     order = len(dend) - 1
     out = np.empty((n, order))
     for k in range(order):
