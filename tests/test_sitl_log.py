@@ -72,3 +72,21 @@ def test_example_log_has_a_setpoint_step_and_a_disturbance():
     assert roll_sp[0] == 0.0 and math.isclose(roll_sp[-1], math.radians(5))
     assert [d["volts"] for d in log["/disturbance"]] == [-2.0]
     assert len(log["/attitude"]) >= 500  # several seconds at 100 Hz
+
+
+def _messages(path):
+    with open(path, "rb") as f:
+        return [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
+
+
+def test_recording_is_deterministic_for_a_seed_and_the_shipped_example_is_current(tmp_path):
+    from sitl.example import record
+
+    record(tmp_path / "a.mcap", seed=0)
+    record(tmp_path / "b.mcap", seed=0)
+    record(tmp_path / "c.mcap", seed=1)
+    a = _messages(tmp_path / "a.mcap")
+    assert a == _messages(tmp_path / "b.mcap")
+    assert a != _messages(tmp_path / "c.mcap")  # the seed drives the encoder noise
+    # The committed example is what the current simulator records (else: re-run python -m sitl.example).
+    assert a == _messages(ROOT / "logs" / "example-hover.mcap")
