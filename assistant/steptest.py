@@ -14,6 +14,7 @@ the envelope aborts the test (set-point back to level, disturbance off) with
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 
@@ -163,33 +164,42 @@ class StepTester:
         self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
 
     # --- commands -------------------------------------------------------------
-    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 0.5) -> None:
-        """Send a quaternion set-point and confirm it in PID_TUNING.desired (bounded retries)."""
+    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 0.5) -> float:
+        """Send a quaternion set-point and confirm it in PID_TUNING.desired (bounded retries).
+
+        Returns
+        -------
+        float
+            Vehicle time (s) of the first sample that showed the new set-point
+            on every axis of ``angles``.
+        """
         self.setpoint.update(angles)
         q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
         enc = self.link.encoder
-        for _ in range(retries):
-            stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
-            self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
-                                                          _ATTITUDE_ONLY, q, 0.0, 0.0, 0.0, 0.0))
-            if self._confirm_setpoint(angles, timeout):
-                return
-        raise LinkTimeoutError(f"set-point {angles} not confirmed by PID_TUNING.desired after {retries} tries")
-
-    def _confirm_setpoint(self, angles: dict[str, float], timeout: float) -> bool:
         want = {_AXIS_NUMBER[a]: v for a, v in angles.items()}
-        seen: set[int] = set()
+        stamps: dict[int, float] = {}
 
-        def matches(msg: Any) -> bool:
-            return msg.axis in want and abs(msg.desired - want[msg.axis]) < 1e-4
+        def matches(msg: Any) -> bool:  # runs in the reader thread, before the telemetry listener
+            if msg.axis in want and abs(msg.desired - want[msg.axis]) < 1e-4:
+                stamps.setdefault(msg.axis, self.telemetry.vehicle_time or 0.0)
+                return True
+            return False
 
         with self.link.subscribe("PID_TUNING", matches) as sub:
-            while len(seen) < len(want):
-                try:
-                    seen.add(sub.get(timeout).axis)
-                except LinkTimeoutError:
-                    return False
-        return True
+            for _ in range(retries):
+                stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
+                self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system,
+                                                              self.link.target_component, _ATTITUDE_ONLY, q,
+                                                              0.0, 0.0, 0.0, 0.0))
+                deadline = time.monotonic() + timeout
+                while len(stamps) < len(want) and time.monotonic() < deadline:
+                    try:
+                        sub.get(max(1e-3, deadline - time.monotonic()))
+                    except LinkTimeoutError:
+                        break
+                if len(stamps) == len(want):
+                    return max(stamps.values())
+        raise LinkTimeoutError(f"set-point {angles} not confirmed by PID_TUNING.desired after {retries} tries")
 
     def inject_disturbance(self, axis: str, volts: float, *, timeout: float = 0.5) -> bool:
         """Add ``volts`` to ``axis``'s input until replaced; ``False`` when the vehicle has no injection."""
@@ -255,26 +265,23 @@ class StepTester:
         t0 = self.telemetry.wait_first(5.0 / self.speed_floor)
         try:
             self.on_phase("settle")
-            self.command_setpoint({a: 0.0 for a in axes})
-            t_start = self.telemetry.vehicle_time or t0
+            t_start = min(t0, self.command_setpoint({a: 0.0 for a in axes}))
             self._wait(t_start + plan.settle, axes, plan.envelope)
             self.on_phase("set-point step")
-            self.command_setpoint({a: plan.amplitude for a in axes})
-            t_step = self.telemetry.vehicle_time
+            t_step = self.command_setpoint({a: plan.amplitude for a in axes})
             self._wait(t_step + plan.hold, axes, plan.envelope)
-            t_dist = None
+            t_dist: dict[str, float] | None = None
             if plan.disturbance != 0.0 and plan.disturb > 0:
                 self.on_phase("disturbance step")
                 injected = [self.inject_disturbance(a, plan.disturbance) for a in axes]
                 if all(injected):
-                    t_dist = self.telemetry.disturbance_time
-                    self._wait(t_dist + plan.disturb, axes, plan.envelope)
+                    t_dist = {a: self.telemetry.wait_disturbance_start(a, 2.0 / self.speed_floor) for a in axes}
+                    self._wait(min(t_dist.values()) + plan.disturb, axes, plan.envelope)
             self.on_phase("back to level")
+            t_off = self.command_setpoint({a: 0.0 for a in axes})  # ends both windows
             if t_dist is not None:
                 for axis in axes:
                     self.inject_disturbance(axis, 0.0)
-            self.command_setpoint({a: 0.0 for a in axes})
-            t_off = self.telemetry.vehicle_time
             self._wait(t_off + plan.back, axes, plan.envelope)
             t_end = self.telemetry.vehicle_time
         except (EnvelopeExceededError, CommandRejectedError):
@@ -287,7 +294,8 @@ class StepTester:
             step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
             off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)
             records[axis] = AxisRecord(axis=axis, t=w["t"], r=w["r"], y=w["y"], u=w["u"], d=w["d"],
-                                       t_step=step_at, t_dist=t_dist, t_off=off_at, t_end=t_end,
+                                       t_step=step_at, t_dist=None if t_dist is None else t_dist[axis],
+                                       t_off=off_at, t_end=t_end,
                                        amplitude=plan.amplitude, volts=plan.disturbance if t_dist is not None else 0.0,
                                        gains=dict((gains or {}).get(axis, {})))
         return records

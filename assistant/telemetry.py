@@ -69,7 +69,8 @@ class Telemetry:
         self.axes = {name: AxisSamples() for name in PID_AXIS.values()}
         self._disturbance = {name: 0.0 for name in PID_AXIS.values()}
         self._pending: tuple[str, float] | None = None
-        self.disturbance_time: float | None = None
+        self._unstamped: list[tuple[str, float]] = []  # acked disturbances waiting for the next ATTITUDE
+        self.disturbance_times: dict[str, float] = {}  # vehicle time each axis's last disturbance began, s
         link.add_listener(self._on_message)
 
     def close(self) -> None:
@@ -87,9 +88,14 @@ class Telemetry:
                 if self.first_time is None:
                     self.first_time = t
                 self.attitude = att
+                started, self._unstamped = self._unstamped, []
+                for axis, _ in started:
+                    self.disturbance_times[axis] = t
                 self._lock.notify_all()
             if self.recorder is not None:
                 self.recorder.write("/attitude", t, att)
+                for axis, volts in started:
+                    self.recorder.write("/disturbance", t, {"axis": axis, "volts": volts})
         elif kind == "PID_TUNING":
             axis = PID_AXIS.get(msg.axis)
             t = self._attitude_t
@@ -103,16 +109,13 @@ class Telemetry:
                 self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
                                                         "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
         elif kind == "COMMAND_ACK" and msg.command == _MAV_CMD_USER_1 and msg.result == 0:
-            # The vehicle applies the disturbance before it acks: samples after the ack carry it.
+            # The vehicle applies the disturbance from its next control step on: the samples after
+            # this ack carry it, and its start time is the next ATTITUDE's.
             with self._lock:
                 pending, self._pending = self._pending, None
-                if pending is None:
-                    return
-                self._disturbance[pending[0]] = pending[1]
-                t = self._attitude_t or 0.0
-                self.disturbance_time = t
-            if self.recorder is not None:
-                self.recorder.write("/disturbance", t, {"axis": pending[0], "volts": pending[1]})
+                if pending is not None:
+                    self._disturbance[pending[0]] = pending[1]
+                    self._unstamped.append(pending)
         elif kind == "ATTITUDE_TARGET" and self.recorder is not None:
             roll, pitch, yaw = _quaternion_to_euler(msg.q)
             self.recorder.write("/setpoint", msg.time_boot_ms / 1000.0, {"roll": roll, "pitch": pitch, "yaw": yaw})
@@ -135,6 +138,19 @@ class Telemetry:
         """
         with self._lock:
             self._pending = None if volts is None else (axis, float(volts))
+            self.disturbance_times.pop(axis, None)
+
+    def wait_disturbance_start(self, axis: str, wall_timeout: float) -> float:
+        """Vehicle time (s) the last accepted disturbance on ``axis`` began (waits for the next ATTITUDE)."""
+        deadline = time.monotonic() + wall_timeout
+        with self._lock:
+            while axis not in self.disturbance_times:
+                self.link.check()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise LinkTimeoutError(f"no ATTITUDE after the disturbance on {axis} within {wall_timeout:g} s")
+                self._lock.wait(min(remaining, 0.05))
+            return self.disturbance_times[axis]
 
     def wait_until(self, t_vehicle: float, wall_timeout: float) -> float:
         """Block until vehicle time reaches ``t_vehicle`` (s); returns it.

@@ -1,0 +1,188 @@
+"""The assistant's MAVLink layer against the real SITL process over UDP on loopback.
+
+No mocked MAVLink: every test starts ``python -m sitl`` on a free port
+(``udpin:127.0.0.1:0``) and talks to it with :class:`assistant.link.Link`.
+"""
+
+from __future__ import annotations
+
+import math
+import secrets
+import signal
+import time
+
+import numpy as np
+import pytest
+
+from assistant.link import Link, LinkLostError, LinkTimeoutError
+from assistant.params import (
+    AXES,
+    GainSets,
+    ParamClient,
+    ParamError,
+    ParamMismatchError,
+    PARAM_BOUNDS,
+    gain_param_names,
+    read_backup,
+)
+from assistant.recorder import McapRecorder
+from assistant.steptest import EnvelopeExceededError, StepTester, TestPlan, set_telemetry_rates
+from assistant.telemetry import Telemetry
+from sitl.process import SitlProcess
+
+pytestmark = pytest.mark.timeout(90)
+
+# SITL defaults (sitl/params.py): what a fresh vehicle must report.
+DEFAULT_RLL = {"KP": 30.0, "TI": 4.0, "TD": 0.8, "BETA": 1.0, "GAMMA": 0.0, "N": 0.05, "ALPHA": 0.0, "TAU": 0.0}
+
+
+@pytest.fixture
+def sim():
+    with SitlProcess(["--speed", "10", "--no-log"]) as s:
+        yield s
+
+
+@pytest.fixture
+def link(sim):
+    with Link(f"udpout:127.0.0.1:{sim.port}") as lk:
+        lk.wait_vehicle(5.0)
+        yield lk
+
+
+def test_link_finds_the_vehicle_and_filters_its_messages(link):
+    assert (link.target_system, link.target_component) == (1, 1)
+    hb = link.wait("HEARTBEAT", timeout=3.0)
+    assert hb.get_srcSystem() == 1 and hb.get_srcComponent() == 1
+    assert link.stats["from_vehicle"] > 0 and not link.lost
+
+
+def test_wait_times_out_on_a_message_never_sent(link):
+    t0 = time.monotonic()
+    with pytest.raises(LinkTimeoutError):
+        link.wait("GPS_RAW_INT", timeout=0.3)
+    assert 0.25 < time.monotonic() - t0 < 2.0  # bounded by its deadline (+ scheduling slack)
+
+
+def test_link_lost_when_the_vehicle_dies(sim):
+    with Link(f"udpout:127.0.0.1:{sim.port}", heartbeat_period=1.0, lost_after=2.0) as lk:
+        lk.wait_vehicle(5.0)
+        sim.proc.send_signal(signal.SIGKILL)
+        t0 = time.monotonic()
+        with pytest.raises(LinkLostError, match="no heartbeat"):
+            lk.wait("HEARTBEAT", lambda m: False, timeout=10.0)  # a waiter is woken by the loss
+        # lost after 2 heartbeat periods (2 s) without one; the SITL at speed 10 beats every 0.1 s wall
+        assert 1.5 < time.monotonic() - t0 < 4.0
+        assert lk.lost
+
+
+def test_no_vehicle_gives_a_timeout_not_a_hang():
+    with SitlProcess(["--speed", "10", "--no-log"]) as s:
+        port = s.port
+    with Link(f"udpout:127.0.0.1:{port}") as lk:  # the SITL is gone: nobody answers
+        with pytest.raises(LinkTimeoutError, match="no heartbeat"):
+            lk.wait_vehicle(1.0)
+
+
+def test_params_get_set_verified_and_refusal_names_the_parameter(link):
+    client = ParamClient(link)
+    assert client.get("HOV_RLL_KP") == 30.0
+    assert client.set("HOV_RLL_KP", 42.5) == 42.5
+    assert client.get("HOV_RLL_KP") == 42.5
+    with pytest.raises(ParamMismatchError, match="HOV_RLL_KP"):
+        client.set("HOV_RLL_KP", 2500.0)  # bound 2000: the vehicle keeps 42.5
+    assert client.get("HOV_RLL_KP") == 42.5
+    with pytest.raises(ParamError, match="finite"):
+        client.set("HOV_RLL_KP", math.nan)
+    with pytest.raises(TimeoutError, match="HOV_NOPE"):
+        ParamClient(link, timeout=0.2, retries=2).get("HOV_NOPE")
+
+
+def test_param_list_has_every_gain(link):
+    values = ParamClient(link).list(timeout=5.0)
+    assert set(gain_param_names(AXES)) <= set(values)
+    # float32 storage: relative 1e-7 (float32 epsilon 6e-8)
+    assert {k[len("HOV_RLL_"):]: v for k, v in values.items() if k.startswith("HOV_RLL_")} == pytest.approx(DEFAULT_RLL, rel=1e-7)
+
+
+def test_backup_restores_every_parameter(link, tmp_path):
+    client = ParamClient(link)
+    sets = GainSets(client, AXES, tmp_path / "backup.json")
+    original = sets.snapshot()
+    assert read_backup(tmp_path / "backup.json") == original  # written before any change
+    # change every parameter to another in-bounds value
+    changed = {}
+    for name, value in original.items():
+        lo, hi = PARAM_BOUNDS[name.rsplit("_", 1)[1]]
+        changed[name] = value * 0.5 + 0.01 if value * 0.5 + 0.01 <= hi and value > lo else min(hi, lo + 0.25)
+        assert changed[name] != value
+    client.set_many(changed)
+    assert client.get_many(original) == pytest.approx(changed, rel=1e-6)  # float32 storage
+    sets.restore()
+    assert client.get_many(original) == original  # exact: the backup holds the float32 values read
+
+
+def _setup_test(link, recorder=None):
+    tel = Telemetry(link, recorder)
+    set_telemetry_rates(link, 100.0)
+    tel.wait_first(5.0)
+    link.command_long(400, [1.0])  # arm
+    return tel, StepTester(link, tel)
+
+
+def test_step_test_records_vehicle_time_and_stamps_pid_tuning(link, tmp_path):
+    path = tmp_path / "test.mcap"
+    with McapRecorder(path) as rec:
+        tel, tester = _setup_test(link, rec)
+        plan = TestPlan(hold=1.0, disturb=1.0, back=0.5, settle=0.3)
+        records = tester.run(["roll", "pitch"], plan)
+        tel.close()
+    for axis in ("roll", "pitch"):
+        r = records[axis]
+        dt = np.diff(r.t)
+        # 100 Hz in vehicle time, each PID_TUNING on its ATTITUDE's 10 ms grid: dt = 0.01 s within 1 ms
+        assert np.median(dt) == pytest.approx(0.01, abs=1e-3)
+        assert np.all(dt > 0)
+        # durations in vehicle time: waits end on the first ATTITUDE past the target, so within 2 samples
+        assert r.t_dist - r.t_step == pytest.approx(plan.hold, abs=0.1)  # + the ACK round trip at speed 10
+        assert r.t_off - r.t_dist == pytest.approx(plan.disturb, abs=0.1)
+        assert np.all(r.d[r.t < r.t_dist] == 0.0) and np.all(r.d[(r.t >= r.t_dist) & (r.t < r.t_off)] == -2.0)
+        # the set-point in force is the commanded amplitude between step and off
+        inside = (r.t >= r.t_step) & (r.t < r.t_off)
+        assert np.allclose(r.r[inside], plan.amplitude, atol=1e-6)
+        # the angle moved towards the step (5 deg): at least half of it
+        assert r.y[inside].max() > 0.5 * plan.amplitude
+    # the recorded MCAP reads back through identification with the same samples
+    from identification import read_log
+
+    data = read_log(path)
+    assert {"roll", "pitch"} <= set(data)
+    roll = data["roll"]
+    sel = (roll.t >= records["roll"].t[0]) & (roll.t <= records["roll"].t[-1])
+    assert sel.sum() == records["roll"].t.size
+    assert np.allclose(roll.y[sel], records["roll"].y) and np.allclose(roll.u[sel], records["roll"].u)
+
+
+def test_envelope_exceeded_aborts_the_test_and_levels_the_vehicle(link):
+    tel, tester = _setup_test(link)
+    # 5 deg step in a 6 deg envelope with the soft default gains: the overshoot (> 20 %) leaves it
+    plan = TestPlan(amplitude=math.radians(5.0), envelope=math.radians(6.0), hold=4.0)
+    with pytest.raises(EnvelopeExceededError, match="envelope"):
+        tester.run(["roll"], plan)
+    assert tester.setpoint["roll"] == 0.0
+    pid = link.wait("PID_TUNING", lambda m: m.axis == 1, timeout=2.0)
+    assert pid.desired == 0.0  # the vehicle holds level again
+
+
+def test_signed_link_sets_parameters(tmp_path):
+    key = secrets.token_bytes(32)
+    (tmp_path / "k").write_text(key.hex())
+    with SitlProcess(["--speed", "10", "--no-log", "--signing-key", str(tmp_path / "k")]) as s:
+        with Link(f"udpout:127.0.0.1:{s.port}", signing_key=key) as lk:
+            lk.wait_vehicle(5.0)
+            assert ParamClient(lk).set("HOV_PIT_KP", 33.0) == 33.0
+            assert lk.stats["bad_signature"] == 0
+        with Link(f"udpout:127.0.0.1:{s.port}", signing_key=secrets.token_bytes(32)) as wrong:
+            # frames signed with another key are dropped: the vehicle is never heard
+            with pytest.raises(LinkTimeoutError):
+                wrong.wait_vehicle(1.0)
+            assert wrong.stats["bad_signature"] > 0
