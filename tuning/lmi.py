@@ -143,9 +143,6 @@ def mu_bar(
     LmiSolveError
         The solver failed or its solution does not satisfy the LMI.
     """
-    import cvxpy as cp
-    import scipy.linalg
-
     try:
         delta = float(delta)
     except (TypeError, ValueError):
@@ -167,18 +164,50 @@ def mu_bar(
         raise InfeasibleError(
             f"the closed loop of the LMI model (delay as a lag) is unstable (pole {eig[np.argmax(eig.real)]:.3g}): no mu"
         )
-    # Scale the controller coordinates (the LMI is invariant under them) for conditioning.
-    _, (scale, _perm) = scipy.linalg.matrix_balance(Ab, permute=False, separate=True)
-    d = np.ones(n + nc)
-    d[n:] = scale[n:]
-    Ab = (Ab / d[:, None]) * d[None, :]
-    Hb = Hb * d[None, :]
-    # Rescale time by t0 (closed-loop speed ~ 1): A, B and G scale by t0, the
-    # uncertainty size mu and the L2 gain delta do not.
     t0 = 1.0 / float(np.sqrt(np.min(np.abs(eig)) * np.max(np.abs(eig))))
+    failures = []
+    for scaling, strict in _ATTEMPTS:
+        try:
+            return _solve(Ab, Bb, Gb, Hb, Cb, HB, n, delta, t0, scaling, strict, solver)
+        except LmiSolveError as exc:
+            failures.append(f"{scaling}: {exc}")
+    raise LmiSolveError(f"LMI solver {solver} failed with every scaling ({'; '.join(failures)})")
+
+
+# Equivalent reformulations tried in turn (the SDP is badly scaled: P reaches 1e6-1e8).
+# "full": diagonal state similarity balancing the closed-loop matrices plus a balance of the
+# uncertainty channel (G c, H/c); "controller": only the controller states. Both leave the
+# problem unchanged mathematically; time is rescaled by t0 in all.
+_ATTEMPTS = (("full", _STRICT), ("controller", _STRICT), ("controller", 1e-7), ("none", 0.0))
+
+
+def _solve(Ab, Bb, Gb, Hb, Cb, HB, n, delta, t0, scaling, strict, solver) -> LmiResult:
+    import cvxpy as cp
+    import scipy.linalg
+
+    m = Ab.shape[0]
+    if scaling == "full":
+        big = np.zeros((m + 2, m + 2))
+        big[:m, :m], big[:m, m:m + 1], big[:m, m + 1:] = Ab, Bb, Gb
+        big[m:m + 1, :m], big[m + 1:, :m] = Cb, Hb
+        _, (scale, _perm) = scipy.linalg.matrix_balance(big, permute=False, separate=True)
+        d = scale[:m]
+    elif scaling == "controller":
+        _, (scale, _perm) = scipy.linalg.matrix_balance(Ab, permute=False, separate=True)
+        d = np.ones(m)
+        d[n:] = scale[n:]
+    else:
+        d = np.ones(m)
+    # x = D x_hat: A -> D^-1 A D, B, G -> D^-1 (.), C, H -> (.) D (mu and delta unchanged).
+    Ab = (Ab / d[:, None]) * d[None, :]
+    Bb, Gb = Bb / d[:, None], Gb / d[:, None]
+    Hb, Cb = Hb * d[None, :], Cb * d[None, :]
+    if scaling == "full":
+        c = math.sqrt(np.linalg.norm(Hb) / np.linalg.norm(Gb))  # G Delta H = (G c) Delta (H / c)
+        Gb, Hb, HB = Gb * c, Hb / c, HB / c
+    # Rescale time by t0 (closed-loop speed ~ 1): A, B and G scale by t0, mu and delta do not.
     Ab, Bb, Gb = Ab * t0, Bb * t0, Gb * t0
 
-    m = n + nc
     P = cp.Variable((m, m), symmetric=True)
     eps = cp.Variable()
     rho = cp.Variable()
@@ -194,21 +223,22 @@ def mu_bar(
         ]
     )
     k = M.shape[0]
-    prob = cp.Problem(cp.Minimize(rho), [(M + M.T) / 2 << -_STRICT * np.eye(k), P >> _STRICT * np.eye(m), eps >= _STRICT])
+    prob = cp.Problem(cp.Minimize(rho), [(M + M.T) / 2 << -strict * np.eye(k), P >> strict * np.eye(m), eps >= strict])
     try:
         with warnings.catch_warnings():
             # "Solution may be inaccurate": the solution is verified below instead.
             warnings.simplefilter("ignore", UserWarning)
             prob.solve(solver=solver)
     except cp.error.SolverError as exc:
-        raise LmiSolveError(f"LMI solver {solver} failed: {exc}") from None
+        raise LmiSolveError(f"solver failed: {str(exc).split('.')[0]}") from None
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(f"Theorem 1 is infeasible for this controller at delta={delta:g}: no robustness certificate")
     if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or rho.value is None or not rho.value > 0:
-        raise LmiSolveError(f"LMI solver {solver} returned status {prob.status!r}")
+        raise LmiSolveError(f"status {prob.status!r}")
     Mv = np.asarray(M.value, dtype=float)
     max_eig = float(np.max(np.linalg.eigvalsh((Mv + Mv.T) / 2)))
-    if max_eig > 1e-6 * max(1.0, float(np.max(np.abs(Mv)))):
-        raise LmiSolveError(f"LMI solution not verified (largest eigenvalue {max_eig:.3g} > 0, status {prob.status})")
+    p_min = float(np.min(np.linalg.eigvalsh(np.asarray(P.value))))
+    if max_eig > 1e-6 * max(1.0, float(np.max(np.abs(Mv)))) or p_min <= 0 or not float(eps.value) > 0:
+        raise LmiSolveError(f"solution not verified (largest LMI eigenvalue {max_eig:.3g}, min eig P {p_min:.3g}, status {prob.status})")
     r = float(rho.value)
-    return LmiResult(mu_bar=r**-0.5, rho=r, eps=float(eps.value), delta=delta, status=prob.status, solver=solver, max_eig=max_eig)
+    return LmiResult(mu_bar=r**-0.5, rho=r, eps=float(eps.value), delta=delta, status=prob.status, solver=f"{solver} ({scaling} scaling)", max_eig=max_eig)
