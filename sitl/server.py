@@ -58,6 +58,9 @@ def signing_timestamp_now() -> int:
     return int((time.time() - _SIGNING_EPOCH) * 100_000)
 
 
+_V2_HEADER = struct.Struct("<BBBBBBBHB")
+
+
 class _Capture:
     """File-like sink for the encoder: keeps the last frame written."""
 
@@ -158,6 +161,26 @@ class MavlinkServer:
         """Encode ``msg`` once and send the frame on every link."""
         self.out.send(msg)
         frame = self._sink.frame
+        for link in self.links:
+            link.send(frame)
+
+    def send_fast(self, cls, *ordered) -> None:
+        """Frame and send a ``cls`` message from its fields in wire order, without pymavlink's objects.
+
+        The same bytes ``send`` would produce for an unsigned MAVLink 2 frame
+        (tested); the 100 Hz streams use it because message objects cost about
+        25 us a frame. Signed links go through ``send``.
+        """
+        if self.signing_key is not None:
+            self.send(cls(*(ordered[cls.ordered_fieldnames.index(n)] for n in cls.fieldnames)))
+            return
+        payload = cls.unpacker.pack(*ordered).rstrip(b"\0") or b"\0"  # MAVLink 2 drops trailing zeros
+        out = self.out
+        frame = _V2_HEADER.pack(0xFD, len(payload), 0, 0, out.seq, out.srcSystem, out.srcComponent, cls.id & 0xFFFF, cls.id >> 16) + payload
+        crc = mavlink.x25crc(frame[1:])
+        crc.accumulate(bytes((cls.crc_extra,)))
+        frame += struct.pack("<H", crc.crc)
+        out.seq = (out.seq + 1) % 256
         for link in self.links:
             link.send(frame)
 
@@ -392,7 +415,7 @@ class MavlinkServer:
             self.send_sys_status()
         n = iv[mavlink.MAVLINK_MSG_ID_ATTITUDE]
         if n and k % n == 0:
-            self.send(self.out.attitude_encode(ms, sample.roll, sample.pitch, sample.yaw, sample.rollspeed, sample.pitchspeed, sample.yawspeed))
+            self.send_fast(mavlink.MAVLink_attitude_message, ms, sample.roll, sample.pitch, sample.yaw, sample.rollspeed, sample.pitchspeed, sample.yawspeed)
         n = iv[mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET]
         if n and k % n == 0:
             sp = self.vehicle.setpoint
@@ -401,4 +424,4 @@ class MavlinkServer:
         n = iv[mavlink.MAVLINK_MSG_ID_PID_TUNING]
         if n and k % n == 0:
             for axis_id, a in enumerate(sample.axes, start=1):
-                self.send(self.out.pid_tuning_encode(axis_id, a.desired, a.achieved, a.FF, a.P, a.I, a.D))
+                self.send_fast(mavlink.MAVLink_pid_tuning_message, a.desired, a.achieved, a.FF, a.P, a.I, a.D, axis_id, 0.0, 0.0)

@@ -1,0 +1,43 @@
+"""The SITL's MAVLink framing in process: the fast stream encoder gives pymavlink's bytes."""
+
+from __future__ import annotations
+
+import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+from sitl.server import MavlinkServer
+from sitl.vehicle import Vehicle
+
+
+class _Sink:
+    def __init__(self):
+        self.frames = []
+
+    def send(self, data):
+        self.frames.append(bytes(data))
+
+
+@pytest.mark.parametrize(
+    "cls, ordered",
+    [
+        (mavlink.MAVLink_attitude_message, (123456, 0.1, -0.2, 3.0, 0.01, 0.0, -0.5)),
+        (mavlink.MAVLink_attitude_message, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),  # all zeros: 1-byte payload
+        (mavlink.MAVLink_pid_tuning_message, (0.1, 0.09, 0.0, 1.5, -0.2, 0.3, 1, 0.0, 0.0)),
+        (mavlink.MAVLink_pid_tuning_message, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3, 0.0, 0.0)),
+    ],
+)
+def test_fast_frames_equal_pymavlink_frames(cls, ordered):
+    server = MavlinkServer(Vehicle(), sysid=7)
+    sink = _Sink()
+    server.add_link(sink)
+    server.out.seq = 200
+    server.send_fast(cls, *ordered)
+    assert server.out.seq == 201
+    server.out.seq = 200
+    fields = dict(zip(cls.ordered_fieldnames, ordered))
+    server.send(cls(*(fields[n] for n in cls.fieldnames)))
+    fast, reference = sink.frames
+    assert fast == reference
+    parser = mavlink.MAVLink(None)
+    msg = parser.parse_char(fast)
+    assert msg.get_type() == cls.msgname and msg.get_srcSystem() == 7
