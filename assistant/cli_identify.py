@@ -69,7 +69,7 @@ def _run(args) -> int:
     for name, axis_data in data.items():
         windows = [args.window] if args.window else find_steps(axis_data) or None
         windows_used[name] = "given" if args.window else ("found" if windows else "all data")
-        status(f"identify {name}: {len(axis_data)} samples, {len(windows) if windows else 'all'} window(s), structure {args.structure}")
+        status(f"identify {name}: {len(axis_data)} samples, {f'{len(windows)} window(s)' if windows else 'all data'}, structure {args.structure}")
         try:
             fits[name] = fit_axis(
                 axis_data, args.structure, windows, delay_bounds=(0.0, args.delay_max), u_limit=u_limit, strict=args.strict

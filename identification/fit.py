@@ -313,7 +313,7 @@ def _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, de
     sat_frac = win.n_saturated / max(1, win.n_total)
     if sat_frac > 0.5:
         warnings.append(f"saturated: the input is at its limit in {100 * sat_frac:.0f} % of the fitted samples")
-    if abs(se_b0) > 0.3 * abs(b0):
+    if abs(se_b0) > 0.1 * abs(b0):
         warnings.append(f"no excitation: b0 is poorly determined (standard error {100 * se_b0 / abs(b0):.0f} % of b0)")
     lo, hi = delay_bounds
     tol = max(dt / 20.0, 1e-4)
@@ -338,6 +338,9 @@ def _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, de
         "aic": float(log_like + 2 * k_params),
         "bic": float(log_like + k_params * np.log(max(n_eff, 2.0))),
         "saturated_fraction": sat_frac,
+        # L is the pure delay with the hold modelled exactly; a continuous-time design of a sampled
+        # controller sees about half a sample more (the hold's phase lag).
+        "hold_delay": dt / 2.0,
         "windows": [list(s) for s in win.spans],
     }
     if structure == "di":

@@ -1,0 +1,98 @@
+"""``mavtune identify`` as a real subprocess: one JSON object on stdout, one-line errors, plots, strict."""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from identification import PlantModel
+from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(*args, stdin=None):
+    proc = subprocess.run(
+        [sys.executable, "-m", "assistant.cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=120
+    )
+    return proc.returncode, proc.stdout, proc.stderr
+
+
+@pytest.fixture(scope="module")
+def rig_csv(tmp_path_factory):
+    data = simulate(RIG_B0, RIG_L, t_end=40.0, noise_std=math.radians(0.02), bias=0.2, pid=RIG_PID, seed=21)
+    path = tmp_path_factory.mktemp("cli") / "rig.csv"
+    rows = np.column_stack([data.t, data.u, data.y, data.r])
+    np.savetxt(path, rows, delimiter=",", header="t,u,y,r", comments="", fmt="%.17g")
+    return path
+
+
+def test_identify_json(rig_csv):
+    code, out, err = _run("identify", str(rig_csv), "--json")
+    assert code == 0, err
+    result = json.loads(out)  # exactly one JSON object on stdout
+    roll = result["axes"]["roll"]
+    for key in ("b0", "L", "b0_ci", "L_ci", "fit_r2", "structure", "warnings"):
+        assert key in roll
+    np.testing.assert_allclose(roll["b0"], RIG_B0, rtol=0.03)  # issue tolerance
+    np.testing.assert_allclose(roll["L"], RIG_L, atol=0.010)
+    assert roll["b0_ci"][0] < roll["b0"] < roll["b0_ci"][1]
+    model = PlantModel.from_dict(roll)
+    assert model.structure.value == "di" and model.b0 == roll["b0"]
+    assert "identify roll" in err  # progress on stderr
+
+
+def test_identify_pipes_into_design(rig_csv):
+    code, out, err = _run("identify", str(rig_csv), "--json")
+    assert code == 0, err
+    code, design_out, err = _run("design", "--model-file", "-", "--settling", "3", "--json", stdin=out)
+    assert code == 0, err
+    design = json.loads(design_out)
+    assert design["Kp"] > 0 and design["Ti"] > 0
+
+
+def test_identify_window_structure_and_plot(rig_csv, tmp_path):
+    png = tmp_path / "fit.png"
+    code, out, err = _run("identify", str(rig_csv), "--window", "0.5:20.5", "--structure", "auto", "--plot", str(png), "--json")
+    assert code == 0, err
+    roll = json.loads(out)["axes"]["roll"]
+    assert roll["window"] == [0.5, 20.5]
+    assert roll["extra"]["structure_choice"] == "di" and "BIC" in roll["extra"]["reason"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
+
+
+def test_strict_fails_on_a_warning(rig_csv):
+    # Delay search capped below the true 0.12 s: a warning, and with --strict a non-zero exit.
+    code, out, _ = _run("identify", str(rig_csv), "--delay-max", "0.08", "--json")
+    assert code == 0 and any("search bound" in w for w in json.loads(out)["axes"]["roll"]["warnings"])
+    code, out, err = _run("identify", str(rig_csv), "--delay-max", "0.08", "--strict", "--json")
+    assert code != 0 and out == ""
+    lines = err.strip().splitlines()  # progress lines, then the one-line error last
+    assert lines[-1].startswith("mavtune identify: error:") and "search bound" in lines[-1]
+    assert sum("error" in line for line in lines) == 1 and "Traceback" not in err
+
+
+@pytest.mark.parametrize(
+    "content, args, match",
+    [
+        (b"", (), "empty"),
+        (b"a,b\n1,2\n3,4\n", (), "missing column"),
+        (bytes(range(256)) * 8, (), "not a recognised log format"),
+        (b"\x89MCAP0\r\n" + b"\x01" * 50, (), "MCAP"),
+        (b"t,u,y\n0,1,0\n0.01,1,0\n", ("--window", "5:1"), "window"),
+        (b"t,u,y\n0,1,0\n0.01,1,0\n", ("--plot", "x.pdf"), "png"),
+    ],
+)
+def test_bad_input_is_one_line(tmp_path, content, args, match):
+    path = tmp_path / "bad.log"
+    path.write_bytes(content)
+    code, out, err = _run("identify", str(path), "--json", *args)
+    assert code != 0 and out == ""
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and match in lines[0] and "Traceback" not in err, err
