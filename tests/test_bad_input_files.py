@@ -13,6 +13,7 @@ harness cannot pass.
 
 from __future__ import annotations
 
+import concurrent.futures
 import io
 import json
 import math
@@ -82,8 +83,81 @@ def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None) -> CliRun:
                   time.monotonic() - start, rusage.ru_maxrss / 1024.0)
 
 
+# One child process runs many invocations of ``assistant.cli.main`` (imports paid
+# once): sys.stdout/sys.stderr are captured per invocation, an exception escaping
+# main() is printed as the traceback a user would see, and SIGALRM bounds each case.
+_BATCH_CHILD = r"""
+import io, json, signal, sys, time, traceback
+from assistant.cli import main
+cases, timeout = json.load(sys.stdin), float(sys.argv[1])
+real_out = sys.stdout
+def alarm(signum, frame):
+    raise TimeoutError("__batch_case_timeout__")
+signal.signal(signal.SIGALRM, alarm)
+results = []
+for argv in cases:
+    out, err = io.StringIO(), io.StringIO()
+    sys.stdout, sys.stderr = out, err
+    start, rc, hung = time.monotonic(), None, False
+    signal.setitimer(signal.ITIMER_REAL, timeout)
+    try:
+        rc = main(argv)
+    except SystemExit as exc:
+        rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except TimeoutError as exc:
+        if "__batch_case_timeout__" not in str(exc):
+            traceback.print_exc()
+            rc = 1
+        else:
+            hung = True
+    except BaseException:
+        traceback.print_exc()
+        rc = 1
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        sys.stdout, sys.stderr = real_out, sys.__stderr__
+    results.append({"rc": None if hung else int(rc or 0), "stdout": out.getvalue(), "stderr": err.getvalue(),
+                    "wall_s": time.monotonic() - start})
+real_out.write(json.dumps(results))
+"""
+
+
+def run_cli_batch(argvs, *, timeout=CLI_TIMEOUT_S, workers=2, cwd=None) -> list[CliRun]:
+    """Run many ``mavtune`` invocations in ``workers`` child processes; results in order.
+
+    ``maxrss_mb`` is NaN (a batch child's peak is not one case's): use :func:`run_cli`
+    for memory measurements and for anything that must start from a fresh process.
+    """
+    argvs = [list(map(str, a)) for a in argvs]
+    chunks = [list(range(i, len(argvs), workers)) for i in range(workers)]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+
+    def run_chunk(indices):
+        if not indices:
+            return []
+        proc = subprocess.run([sys.executable, "-c", _BATCH_CHILD, str(timeout)], input=json.dumps([argvs[i] for i in indices]),
+                              capture_output=True, text=True, cwd=cwd or ROOT, env=env,
+                              timeout=timeout * len(indices) + 60)
+        if proc.returncode != 0:
+            raise RuntimeError(f"batch child failed ({proc.returncode}): {proc.stderr[-2000:]}")
+        return json.loads(proc.stdout)
+
+    out: list = [None] * len(argvs)
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        for indices, results in zip(chunks, pool.map(run_chunk, chunks)):
+            for i, r in zip(indices, results):
+                out[i] = CliRun(argvs[i], r["rc"], r["stdout"], r["stderr"], r["wall_s"], float("nan"))
+    return out
+
+
 def one_line_error_problems(run: CliRun) -> list[str]:
-    """What is wrong with a run that should have failed cleanly (empty list: it did)."""
+    """What is wrong with a run that should have failed cleanly (empty list: it did).
+
+    Clean failure: non-zero exit (not a signal), nothing on stdout, no traceback,
+    and the error is exactly one stderr line, the last one, ``<prog>: error: ...``.
+    Progress lines before it are allowed (DESIGN.md: progress goes to stderr); an
+    ``internal error`` (an exception the code did not check for) is not clean.
+    """
     problems = []
     lines = [ln for ln in run.stderr.splitlines() if ln.strip()]
     if run.hung:
@@ -94,10 +168,11 @@ def one_line_error_problems(run: CliRun) -> list[str]:
         problems.append(f"killed by signal {-run.returncode}")
     if "Traceback" in run.stderr or "Traceback" in run.stdout:
         problems.append("traceback")
-    if len(lines) != 1:
-        problems.append(f"{len(lines)} stderr lines instead of 1")
-    elif "error" not in lines[0].lower():
-        problems.append(f"stderr line does not say error: {lines[0]!r}")
+    errors = [ln for ln in lines if ": error:" in ln or ": internal error:" in ln]
+    if len(errors) != 1:
+        problems.append(f"{len(errors)} error lines instead of 1")
+    elif lines[-1] != errors[0]:
+        problems.append("the error is not the last stderr line")
     if "internal error" in run.stderr:
         problems.append("an unexpected exception (internal error), not a checked one")
     if run.stdout.strip():
@@ -231,6 +306,7 @@ class BadFile:
     name: str
     path: Path
     what: str
+    reader_refuses: bool = True  # False: readable samples, refused later (by the fit)
 
 
 def build_corpus(directory: Path, *, huge_mb: int = 200) -> tuple[dict[str, Path], list[BadFile]]:
@@ -254,11 +330,11 @@ def build_corpus(directory: Path, *, huge_mb: int = 200) -> tuple[dict[str, Path
     }
     bad: list[BadFile] = []
 
-    def add(name, what, content: bytes | None = None, path: Path | None = None):
+    def add(name, what, content: bytes | None = None, path: Path | None = None, reader_refuses=True):
         p = path or d / name
         if content is not None:
             p.write_bytes(content)
-        bad.append(BadFile(name, p, what))
+        bad.append(BadFile(name, p, what, reader_refuses))
 
     csv_text = (d / "good.csv").read_text()
     lines = csv_text.splitlines()
@@ -281,10 +357,10 @@ def build_corpus(directory: Path, *, huge_mb: int = 200) -> tuple[dict[str, Path
     rng.shuffle(shuffled)
     add("unsorted.csv", "rows out of time order", ("\n".join([lines[0]] + shuffled) + "\n").encode())
     add("duplicate_time.csv", "a time stamp repeated", with_row(lines[mid]))
-    add("too_short.csv", "three samples", ("\n".join(lines[:4]) + "\n").encode())
+    add("too_short.csv", "three samples", ("\n".join(lines[:4]) + "\n").encode(), reader_refuses=False)
     add("binary.csv", "random bytes named .csv", rng.randbytes(4096))
     add("constant.csv", "no excitation: constant input and output",
-        ("t,u,y\n" + "".join(f"{k * DT:.2f},0,0\n" for k in range(3000))).encode())
+        ("t,u,y\n" + "".join(f"{k * DT:.2f},0,0\n" for k in range(3000))).encode(), reader_refuses=False)
     # Huge: a valid header then a 200 MB hole (NUL bytes, sparse on disk). A reader
     # must refuse it by size or stream it, never load it whole.
     huge = d / "huge_sparse.csv"
@@ -323,7 +399,7 @@ def build_corpus(directory: Path, *, huge_mb: int = 200) -> tuple[dict[str, Path
     add("empty.tlog", "empty tlog", b"")
     add("random.tlog", "random bytes named .tlog", rng.randbytes(1 << 20))
     add("no_attitude.tlog", "tlog of heartbeats only", path=write_tlog(d / "no_attitude.tlog", with_attitude=False))
-    add("truncated.tlog", "tlog cut to 300 bytes", tlog_bytes[:300])
+    add("truncated.tlog", "tlog cut to 300 bytes", tlog_bytes[:300], reader_refuses=False)
     add("random.bin", "random bytes named .bin (DataFlash)", rng.randbytes(1 << 16))
     add("unknown.xyz", "unknown extension and content", rng.randbytes(1024))
     add("missing.csv", "a file that does not exist", path=d / "does-not-exist.csv")
@@ -353,48 +429,117 @@ def _bad(corpus, name) -> BadFile:
     return next(b for b in corpus[1] if b.name == name)
 
 
+# A subset for `analyze`: it shares identify's reader (whose refusals are all
+# checked above and in-process), so one file per format and failure class.
+ANALYZE_NAMES = ["empty.csv", "nan_rows.csv", "unsorted.csv", "constant.csv", "huge_sparse.csv", "truncated_half.mcap",
+                 "other_schema.mcap", "json_not_object.mcap", "random.tlog", "random.bin", "missing.csv", "directory.mcap"]
+JSON_NOT_OBJECT_BUG = ("identification's MCAP reader calls .get on each decoded JSON message: a JSON list gives "
+                       "AttributeError (an internal error, exit 3) instead of LogReadError")
+HUGE_FILE_BUG = ("identification's CSV reader loads the whole file: `identify` on a 200 MB CSV peaks near 500 MB RSS "
+                 "(no size limit, no streaming) before refusing it")
+ANALYZE_NOTHING_BUG = ("`mavtune analyze` exits 0 when no axis can be identified (the failure is only a per-axis "
+                       "'error' field in the JSON)")
+_XFAIL = {"json_not_object.mcap": JSON_NOT_OBJECT_BUG}
+_XFAIL_ANALYZE = {**_XFAIL, "constant.csv": ANALYZE_NOTHING_BUG}
+
+
+def run_many(argvs, workers=2, cwd=None):
+    """Run several CLI invocations as fresh processes, two at a time (two cores); results in order."""
+    with concurrent.futures.ThreadPoolExecutor(max_workers=workers) as pool:
+        return list(pool.map(lambda a: run_cli(a, cwd=cwd), argvs))
+
+
+@pytest.fixture(scope="module")
+def cli_runs(corpus, tmp_path_factory):
+    """Every CLI run of this module, done once up front: {(command, name): CliRun}.
+
+    The good logs and the huge file run as fresh processes (exit codes and peak
+    RSS of their own); the rest of the corpus runs batched (see run_cli_batch).
+    """
+    good, bad = corpus
+    cwd = tmp_path_factory.mktemp("cli_cwd")  # reports and logs land here, not in the repo
+    paths = {**{f"good.{k}": p for k, p in good.items()}, **{b.name: b.path for b in bad}}
+    fresh = [("identify", f"good.{k}") for k in good] + [("identify", "huge_sparse.csv")]
+    batched = [("identify", b.name) for b in bad if b.name != "huge_sparse.csv"]
+    batched += [("analyze", name) for name in ANALYZE_NAMES]
+    fresh = [k for k in fresh if command_available(k[0])]
+    batched = [k for k in batched if command_available(k[0])]
+    runs = dict(zip(batched, run_cli_batch([[c, paths[n], "--json"] for c, n in batched], cwd=cwd)))
+    runs.update(zip(fresh, run_many([[c, paths[n], "--json"] for c, n in fresh], cwd=cwd)))
+    return runs
+
+
+def _cli_run(cli_runs, command, name):
+    require_command(command)
+    return cli_runs[(command, name)]
+
+
+def _params(names, xfails=_XFAIL):
+    return [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=xfails[n])) if n in xfails else n for n in names]
+
+
 # -- tests -----------------------------------------------------------------
 
 
 @pytest.mark.parametrize("kind", ["csv", "mcap", "tlog"])
-def test_positive_control_good_logs_are_read(corpus, kind):
+def test_positive_control_good_logs_are_read(cli_runs, kind):
     """The harness can tell success: the valid logs give exit 0 and one JSON object."""
-    require_command("identify")
-    run = run_cli(["identify", corpus[0][kind], "--json"])
+    run = _cli_run(cli_runs, "identify", f"good.{kind}")
     assert run.returncode == 0, run.stderr[-2000:]
     assert isinstance(json.loads(run.stdout), dict)
+    assert one_line_error_problems(run)  # and the checker calls it a failure to fail
 
 
-@pytest.mark.parametrize("name", BAD_NAMES)
-@pytest.mark.parametrize("command", ["identify", "analyze"])
-def test_bad_file_gives_one_line_error(corpus, command, name):
-    require_command(command)
-    bad = _bad(corpus, name)
-    run = run_cli([command, bad.path, "--json"])
-    assert not one_line_error_problems(run), (bad.what, one_line_error_problems(run), run.stderr[-1500:])
+@pytest.mark.parametrize("name", _params(BAD_NAMES))
+def test_identify_bad_file_gives_one_line_error(corpus, cli_runs, name):
+    run = _cli_run(cli_runs, "identify", name)
+    problems = one_line_error_problems(run)
+    assert not problems, (_bad(corpus, name).what, problems, run.stderr[-1500:])
 
 
-@pytest.mark.parametrize("name", BAD_NAMES)
+@pytest.mark.parametrize("name", _params(ANALYZE_NAMES, _XFAIL_ANALYZE))
+def test_analyze_bad_file_gives_one_line_error(corpus, cli_runs, name):
+    run = _cli_run(cli_runs, "analyze", name)
+    problems = one_line_error_problems(run)
+    assert not problems, (_bad(corpus, name).what, problems, run.stderr[-1500:])
+
+
+@pytest.mark.parametrize("name", _params(BAD_NAMES))
 def test_read_log_raises_a_value_error(corpus, name):
     identification = pytest.importorskip("identification")
     read_log = getattr(identification, "read_log", None)
     if read_log is None:
         pytest.skip("identification.read_log not landed yet")
     bad = _bad(corpus, name)
-    if name == "constant.csv":
-        pytest.skip("readable: constant data is refused by the fit, not the reader")
+    if name == "huge_sparse.csv":
+        pytest.skip("read through the CLI with its peak RSS measured (test_huge_file_is_read_in_bounded_memory)")
+    if not bad.reader_refuses:
+        data = read_log(bad.path)  # readable: refused later, by the fit (checked through the CLI above)
+        assert data
+        return
     with pytest.raises(ValueError):
         read_log(bad.path)
 
 
-def test_huge_file_is_read_in_bounded_memory(corpus):
+@pytest.mark.xfail(strict=True, reason=HUGE_FILE_BUG)
+def test_huge_file_is_read_in_bounded_memory(cli_runs):
     """Peak RSS of `identify` on the 200 MB file stays within 50 MB of its peak on a 30 s log.
 
     Loading the file whole would cost >= 200 MB (the bytes alone); 50 MB is the
     allowance for streaming buffers.
     """
-    require_command("identify")
-    baseline = run_cli(["identify", corpus[0]["csv"], "--json"])
-    huge = run_cli(["identify", _bad(corpus, "huge_sparse.csv").path, "--json"])
+    baseline = _cli_run(cli_runs, "identify", "good.csv")
+    huge = _cli_run(cli_runs, "identify", "huge_sparse.csv")
     assert not one_line_error_problems(huge), huge.stderr[-1500:]
     assert huge.maxrss_mb <= baseline.maxrss_mb + 50.0, (huge.maxrss_mb, baseline.maxrss_mb)
+
+
+def test_batch_runner_matches_fresh_processes(corpus, tmp_path):
+    """The batched runs above see what a user's fresh `mavtune` process does (exit code, stderr, stdout)."""
+    require_command("identify")
+    argvs = [["identify", _bad(corpus, n).path, "--json"] for n in ("nan_rows.csv", "truncated_half.mcap")]
+    argvs.append(["identify", corpus[0]["csv"], "--json"])
+    batched = run_cli_batch(argvs, cwd=tmp_path)
+    fresh = run_many(argvs, cwd=tmp_path)
+    for b, f in zip(batched, fresh):
+        assert (b.returncode, b.stderr, b.stdout) == (f.returncode, f.stderr, f.stdout)

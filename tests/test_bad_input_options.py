@@ -7,72 +7,100 @@ checks one case. A command that is not registered yet is skipped.
 
 from __future__ import annotations
 
-import concurrent.futures
 import json
 from pathlib import Path
 
 import pytest
 
 from faultproxy import free_udp_port
-from test_bad_input_files import command_available, hover_step_data, one_line_error_problems, run_cli, write_csv
+from test_bad_input_files import (command_available, hover_step_data, one_line_error_problems, run_cli, run_cli_batch,
+                                  run_many, write_csv)
 
 MODEL = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]  # paper Section VI hover axis
 PID = "Kp=113.7,Ti=1.84,Td=0.32,beta=0,gamma=0,N=0.1"  # paper Table 3, LQR synth.
 
 
 def _cases(tmp: Path):
-    """(id, command, args). ``{good_csv}`` etc. are filled in with files made in ``tmp``."""
+    """(id, command, args, expect): ``expect`` must appear (case-insensitive) in the error line, so
+    that a case fails for the reason it tests. ``{good_csv}`` is filled in with a valid log in ``tmp``."""
     key = tmp / "empty.key"
     key.write_bytes(b"")
-    dead_port = free_udp_port()  # nobody listens there: a tune must time out cleanly
+    bad_backup = tmp / "bad_backup.json"
+    bad_backup.write_text("{not json")
+    nan_backup = tmp / "nan_backup.json"
+    nan_backup.write_text('{"params": {"HOV_RLL_KP": NaN}}')
+    dead = f"udpout:127.0.0.1:{free_udp_port()}"  # nobody listens there: commands must time out cleanly
+    fast = ["--connect-timeout", "1"]
+    tune = ["--connect", dead, *fast]
     return [
         # design
-        ("design-num-not-number", "design", ["--num", "abc", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3"]),
-        ("design-num-nan", "design", ["--num", "nan", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3"]),
-        ("design-den-leading-zero", "design", ["--num", "0.1", "--den", "0", "0", "0", "--delay", "0.12", "--settling", "3"]),
-        ("design-improper", "design", ["--num", "1", "2", "3", "--den", "1", "0", "--delay", "0.12", "--settling", "3"]),
-        ("design-negative-delay", "design", [*MODEL[:-1], "-0.12", "--settling", "3"]),
-        ("design-zero-settling", "design", [*MODEL, "--settling", "0"]),
-        ("design-inf-settling", "design", [*MODEL, "--settling", "inf"]),
-        ("design-unknown-flag", "design", [*MODEL, "--settling", "3", "--frobnicate"]),
-        ("design-missing-den", "design", ["--num", "0.1", "--delay", "0.12", "--settling", "3"]),
+        ("design-num-not-number", "design", ["--num", "abc", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3"], "num"),
+        ("design-num-nan", "design", ["--num", "nan", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3"], "num"),
+        ("design-den-leading-zero", "design", ["--num", "0.1", "--den", "0", "0", "0", "--delay", "0.12", "--settling", "3"], "den"),
+        ("design-improper", "design", ["--num", "1", "2", "3", "--den", "1", "0", "--delay", "0.12", "--settling", "3"], "num"),
+        ("design-negative-delay", "design", [*MODEL[:-1], "-0.12", "--settling", "3"], "delay"),
+        ("design-zero-settling", "design", [*MODEL, "--settling", "0"], "settling"),
+        ("design-inf-settling", "design", [*MODEL, "--settling", "inf"], "settling"),
+        ("design-unknown-flag", "design", [*MODEL, "--settling", "3", "--frobnicate"], "frobnicate"),
+        ("design-missing-den", "design", ["--num", "0.1", "--delay", "0.12", "--settling", "3"], "den"),
         # evaluate
-        ("evaluate-pid-garbage", "evaluate", [*MODEL, "--pid", "garbage"]),
-        ("evaluate-pid-not-number", "evaluate", [*MODEL, "--pid", "Kp=abc,Ti=1.84"]),
-        ("evaluate-pid-unknown-field", "evaluate", [*MODEL, "--pid", PID + ",Kx=3"]),
-        ("evaluate-pid-negative-ti", "evaluate", [*MODEL, "--pid", "Kp=113.7,Ti=-1.84"]),
-        ("evaluate-pid-nan", "evaluate", [*MODEL, "--pid", "Kp=nan,Ti=1.84"]),
-        ("evaluate-num-empty", "evaluate", ["--num", "--den", "1", "0", "0", "--pid", PID]),
+        ("evaluate-pid-garbage", "evaluate", [*MODEL, "--pid", "garbage"], "pid"),
+        ("evaluate-pid-not-number", "evaluate", [*MODEL, "--pid", "Kp=abc,Ti=1.84"], "kp"),
+        ("evaluate-pid-unknown-field", "evaluate", [*MODEL, "--pid", PID + ",Kx=3"], "kx"),
+        ("evaluate-pid-negative-ti", "evaluate", [*MODEL, "--pid", "Kp=113.7,Ti=-1.84"], "ti"),
+        ("evaluate-pid-nan", "evaluate", [*MODEL, "--pid", "Kp=nan,Ti=1.84"], "kp"),
+        ("evaluate-num-empty", "evaluate", ["--num", "--den", "1", "0", "0", "--pid", PID], "num"),
         # identify (file-level corruption is in test_bad_input_files.py)
-        ("identify-no-such-column", "identify", ["{good_csv}", "--time", "seconds"]),
-        ("identify-same-column-twice", "identify", ["{good_csv}", "--input", "y", "--output", "y"]),
-        ("identify-no-file", "identify", []),
-        ("identify-bad-axis", "identify", ["{good_csv}", "--axis", "sideways"]),
+        ("identify-no-such-column", "identify", ["{good_csv}", "--time", "seconds"], "seconds"),
+        ("identify-same-column-twice", "identify", ["{good_csv}", "--input", "y", "--output", "y"], "y"),
+        ("identify-no-file", "identify", [], "log"),
+        ("identify-bad-axis", "identify", ["{good_csv}", "--axis", "sideways"], "sideways"),
         # analyze
-        ("analyze-no-such-file", "analyze", [str(tmp / "nope.mcap")]),
-        ("analyze-no-such-column", "analyze", ["{good_csv}", "--output", "nope"]),
+        ("analyze-no-such-file", "analyze", [str(tmp / "nope.mcap")], "nope.mcap"),
+        ("analyze-no-such-column", "analyze", ["{good_csv}", "--output", "nope"], "nope"),
         # tune
-        ("tune-bad-url", "tune", ["--connect", "carrier-pigeon:coop"]),
-        ("tune-bad-port", "tune", ["--connect", "udpout:127.0.0.1:notaport"]),
-        ("tune-port-out-of-range", "tune", ["--connect", "udpout:127.0.0.1:70000"]),
-        ("tune-nobody-there", "tune", ["--connect", f"udpout:127.0.0.1:{dead_port}"]),
-        ("tune-bad-axis", "tune", ["--connect", f"udpout:127.0.0.1:{dead_port}", "--axes", "sideways"]),
-        ("tune-missing-signing-key", "tune", ["--connect", f"udpout:127.0.0.1:{dead_port}", "--signing-key", str(tmp / "no.key")]),
-        ("tune-empty-signing-key", "tune", ["--connect", f"udpout:127.0.0.1:{dead_port}", "--signing-key", str(key)]),
+        ("tune-bad-url", "tune", ["--connect", "carrier-pigeon:coop"], "connect"),
+        ("tune-bad-port", "tune", ["--connect", "udpout:127.0.0.1:notaport"], "port"),
+        ("tune-port-out-of-range", "tune", ["--connect", "udpout:127.0.0.1:70000"], "port"),
+        ("tune-nobody-there", "tune", tune, "heartbeat"),
+        ("tune-bad-axis", "tune", [*tune, "--axes", "sideways"], "axes"),
+        ("tune-negative-settling", "tune", [*tune, "--settling", "-3"], "settling"),
+        ("tune-zero-delta", "tune", [*tune, "--delta", "0"], "delta"),
+        ("tune-bad-T", "tune", [*tune, "--T", "soon"], "T"),
+        ("tune-negative-T", "tune", [*tune, "--T", "-0.2"], "T"),
+        ("tune-nan-amplitude", "tune", [*tune, "--amplitude-deg", "nan"], "amplitude"),
+        ("tune-zero-envelope", "tune", [*tune, "--envelope-deg", "0"], "envelope"),
+        ("tune-zero-rate", "tune", [*tune, "--rate", "0"], "rate"),
+        ("tune-negative-timeout", "tune", [*tune, "--timeout", "-5"], "timeout"),
+        ("tune-zero-connect-timeout", "tune", ["--connect", dead, "--connect-timeout", "0"], "timeout"),
+        ("tune-nan-pm-min", "tune", [*tune, "--pm-min", "nan"], "pm"),
+        ("tune-missing-signing-key", "tune", [*tune, "--signing-key", str(tmp / "no.key")], "signing"),
+        ("tune-empty-signing-key", "tune", [*tune, "--signing-key", str(key)], "signing"),
         # params
-        ("params-nobody-there", "params", ["--connect", f"udpout:127.0.0.1:{dead_port}"]),
-        ("params-bad-url", "params", ["--connect", "nonsense"]),
+        ("params-nobody-there", "params", ["get", "HOV_RLL_KP", "--connect", dead, *fast], "heartbeat"),
+        ("params-bad-url", "params", ["get", "HOV_RLL_KP", "--connect", "nonsense", *fast], "connect"),
+        ("params-unknown-action", "params", ["frobnicate", "--connect", dead, *fast], "frobnicate"),
+        ("params-set-not-number", "params", ["set", "HOV_RLL_KP=abc", "--connect", dead, *fast], "abc"),
+        ("params-set-nan", "params", ["set", "HOV_RLL_KP=nan", "--connect", dead, *fast], "HOV_RLL_KP"),
+        ("params-set-no-value", "params", ["set", "HOV_RLL_KP", "--connect", dead, *fast], "HOV_RLL_KP"),
+        ("params-restore-missing-file", "params", ["restore", "--file", str(tmp / "none.json"), "--connect", dead, *fast], "none.json"),
+        ("params-restore-not-json", "params", ["restore", "--file", str(bad_backup), "--connect", dead, *fast], "bad_backup.json"),
+        ("params-restore-nan", "params", ["restore", "--file", str(nan_backup), "--connect", dead, *fast], "nan_backup.json"),
         # sitl (mavtune sitl execs python -m sitl)
-        ("sitl-bad-speed", "sitl", ["--speed", "fast", "--no-log", "--duration", "1"]),
-        ("sitl-negative-speed", "sitl", ["--speed", "-2", "--no-log", "--duration", "1"]),
-        ("sitl-bad-link", "sitl", ["--link", "carrier-pigeon:1:2", "--no-log", "--duration", "1"]),
-        ("sitl-non-loopback-bind", "sitl", ["--link", "udpin:203.0.113.7:0", "--no-log", "--duration", "1"]),
-        ("sitl-sysid-zero", "sitl", ["--sysid", "0", "--no-log", "--duration", "1"]),
-        ("sitl-sysid-too-big", "sitl", ["--sysid", "300", "--no-log", "--duration", "1"]),
-        ("sitl-negative-duration", "sitl", ["--duration", "-1", "--no-log"]),
-        ("sitl-missing-signing-key", "sitl", ["--signing-key", str(tmp / "no.key"), "--no-log", "--duration", "1"]),
-        ("sitl-empty-signing-key", "sitl", ["--signing-key", str(key), "--no-log", "--duration", "1"]),
+        ("sitl-bad-speed", "sitl", ["--speed", "fast", "--no-log", "--duration", "1"], "speed"),
+        ("sitl-negative-speed", "sitl", ["--speed", "-2", "--no-log", "--duration", "1"], "speed"),
+        ("sitl-bad-link", "sitl", ["--link", "carrier-pigeon:1:2", "--no-log", "--duration", "1"], "link"),
+        ("sitl-non-loopback-bind", "sitl", ["--link", "udpin:203.0.113.7:0", "--no-log", "--duration", "1"], "203.0.113.7"),
+        ("sitl-sysid-zero", "sitl", ["--sysid", "0", "--no-log", "--duration", "1"], "sysid"),
+        ("sitl-sysid-too-big", "sitl", ["--sysid", "300", "--no-log", "--duration", "1"], "sysid"),
+        ("sitl-negative-duration", "sitl", ["--duration", "-1", "--no-log"], "duration"),
+        ("sitl-missing-signing-key", "sitl", ["--signing-key", str(tmp / "no.key"), "--no-log", "--duration", "1"], "signing"),
+        ("sitl-empty-signing-key", "sitl", ["--signing-key", str(key), "--no-log", "--duration", "1"], "signing"),
     ]
+
+
+SAME_COLUMN_BUG = "`mavtune identify --input y --output y` fits the output against itself and exits 0"
+_XFAIL = {"identify-same-column-twice": SAME_COLUMN_BUG}
 
 
 def _sitl_available() -> bool:
@@ -85,21 +113,23 @@ def _available(command: str) -> bool:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Run every case of the commands that exist, two at a time; {id: CliRun or skip reason}."""
+    """Run every case of the commands that exist; {id: CliRun or skip reason}.
+
+    ``sitl`` cases run as fresh processes (``mavtune sitl`` replaces its process
+    with ``python -m sitl``); the others run batched (test_bad_input_files.run_cli_batch).
+    """
     tmp = tmp_path_factory.mktemp("bad_options")
     t, u, y, r = hover_step_data(30.0)
     good_csv = write_csv(tmp / "good.csv", t, u, y, r)
-    cases = _cases(tmp)
-    out = {}
-    todo = []
-    for case_id, command, args in cases:
+    out, fresh, batched = {}, [], []
+    for case_id, command, args, _expect in _cases(tmp):
         if not _available(command):
             out[case_id] = f"`mavtune {command}` is not registered yet"
             continue
-        todo.append((case_id, [command, *(a.format(good_csv=good_csv) for a in args), "--json"]))
-    with concurrent.futures.ThreadPoolExecutor(max_workers=2) as pool:
-        futures = {case_id: pool.submit(run_cli, argv) for case_id, argv in todo}
-        out.update({case_id: f.result() for case_id, f in futures.items()})
+        argv = [command, *(a.format(good_csv=good_csv) for a in args), "--json"]
+        (fresh if command == "sitl" else batched).append((case_id, argv))
+    out.update(zip([c for c, _ in batched], run_cli_batch([a for _, a in batched], cwd=tmp)))
+    out.update(zip([c for c, _ in fresh], run_many([a for _, a in fresh], cwd=tmp)))
     return out
 
 
@@ -107,16 +137,20 @@ def _ids():
     import tempfile
 
     with tempfile.TemporaryDirectory() as tmp:
-        return [c[0] for c in _cases(Path(tmp))]
+        return [(c[0], c[3]) for c in _cases(Path(tmp))]
 
 
-@pytest.mark.parametrize("case_id", _ids())
-def test_wrong_option_value_gives_one_line_error(runs, case_id):
+@pytest.mark.parametrize("case_id, expect", [
+    pytest.param(c, e, marks=pytest.mark.xfail(strict=True, reason=_XFAIL[c])) if c in _XFAIL else (c, e) for c, e in _ids()
+])
+def test_wrong_option_value_gives_one_line_error(runs, case_id, expect):
     run = runs[case_id]
     if isinstance(run, str):
         pytest.skip(run)
     problems = one_line_error_problems(run)
     assert not problems, (case_id, run.args, problems, run.stderr[-1500:])
+    last = run.stderr.strip().splitlines()[-1]
+    assert expect.lower() in last.lower(), f"{case_id}: the error does not name {expect!r}: {last!r}"
 
 
 def test_positive_control_design_with_good_options_succeeds():
