@@ -211,9 +211,10 @@ class MavlinkServer:
         handler = self._handlers.get(msg.get_type())
         if handler is None:
             return
-        target = getattr(msg, "target_system", 0)
-        if target not in (0, self.sysid):
+        if getattr(msg, "target_system", 0) not in (0, self.sysid):
             return
+        if getattr(msg, "target_component", 0) not in (0, mavlink.MAV_COMP_ID_AUTOPILOT1):
+            return  # addressed to another component of this system
         handler(msg)
 
     # --- parameters ---------------------------------------------------------

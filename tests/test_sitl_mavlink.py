@@ -135,3 +135,22 @@ def test_mavtune_sitl_starts_in_under_two_seconds():
     finally:
         proc.terminate()
         assert proc.wait(timeout=10) == 0  # SIGTERM is a clean stop
+
+
+@pytest.mark.parametrize("speed, duration", [("1", 0.5), ("5", 1.0)])
+def test_clock_paces_vehicle_time(speed, duration):
+    import json
+    import subprocess
+    import sys
+
+    run = subprocess.run(
+        [sys.executable, "-m", "sitl", "--link", "udpin:127.0.0.1:0", "--no-log", "--speed", speed, "--duration", str(duration)],
+        capture_output=True,
+        text=True,
+        timeout=30,
+    )
+    assert run.returncode == 0, run.stderr
+    summary = json.loads(run.stderr.strip().splitlines()[-1])
+    assert summary["vehicle_time_s"] == duration
+    # Paced by the monotonic clock: 5 % covers the scheduler on a busy machine.
+    assert summary["real_time_factor"] == pytest.approx(float(speed), rel=0.05)
