@@ -1,0 +1,91 @@
+"""`mavtune design` / `mavtune evaluate` as a user runs them (subprocess, real CLI)."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+HOVER = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]
+
+
+def run(*args, stdin=None):
+    return subprocess.run([sys.executable, "-m", "assistant.cli", *args], capture_output=True, text=True,
+                          timeout=120, input=stdin)
+
+
+def test_design_table3_row_T026_json():
+    # Done-when: within 2 % of Table 3's T = 0.26 row (Kp 117.8, Ti 1.77, Td 0.55, beta 0.15, alpha 0.12).
+    p = run("design", *HOVER, "--a0m", "1.733", "--a1m", "2.612", "--T", "0.26", "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    for k, printed in (("Kp", 117.8), ("Ti", 1.77), ("Td", 0.55), ("beta", 0.15), ("alpha", 0.12)):
+        assert d[k] == pytest.approx(printed, rel=0.02), k
+    for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "a0m", "a1m", "IAE_d", "GM", "PM_deg",
+              "DM_s", "mu_bar", "delta"):
+        assert k in d
+    assert d["IAE_d"] == pytest.approx(0.015, rel=1e-3)
+    assert d["tau"] > 0  # a proper F(s) is always designed
+
+
+def test_evaluate_prints_what_design_prints_for_its_gains():
+    p = run("design", *HOVER, "--settling", "3", "--T", "0.5", "--json")
+    d = json.loads(p.stdout)
+    gains = ",".join(f"{k}={d[k]!r}" for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau"))
+    e = json.loads(run("evaluate", *HOVER, "--pid", gains, "--json").stdout)
+    for k in ("GM", "GM_lower", "GM_upper", "PM_deg", "DM_s", "mu_bar", "Ms", "IAE", "ITAE", "RMSE", "TV"):
+        assert e[k] == pytest.approx(d[k], rel=1e-6), k
+    assert e["IAE_d"] == pytest.approx(d["IAE_d_sim"], rel=1e-6)
+
+
+def test_evaluate_lqr_human_table():
+    p = run("evaluate", *HOVER, "--pid", "Kp=113.7,Ti=1.84,Td=0.32,beta=0,gamma=0,N=0.1")
+    assert p.returncode == 0, p.stderr
+    assert "mu_bar=0.0063" in p.stdout and "PM=" in p.stdout
+
+
+def test_design_auto_shows_choice_and_tradeoff():
+    p = run("design", *HOVER, "--settling", "3", "--T", "auto", "--delta", "1")
+    assert p.returncode == 0, p.stderr
+    assert "binding just below" in p.stdout and "trade-off" in p.stdout
+
+
+def test_design_auto_json_meets_its_constraints():
+    d = json.loads(run("design", *HOVER, "--settling", "3", "--T", "auto", "--json").stdout)
+    assert d["stable"] and d["PM_deg"] >= 30 and d["GM_upper"] >= 2 and d["GM_lower"] <= 0.5 and d["DM_s"] >= 0.06
+    assert d["search"]["tradeoff"] and d["binding"]
+
+
+def test_model_file_axes_and_stdin(tmp_path):
+    f = tmp_path / "model.json"
+    f.write_text(json.dumps({"axes": {"roll": {"b0": 0.1, "L": 0.12}, "yaw": {"b0": 0.05, "L": 0.1, "a1": 0.2}}}))
+    p = run("design", "--model-file", str(f), "--axis", "roll", "--settling", "3", "--T", "0.26", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["model"]["structure"] == "di"
+    p = run("design", "--model-file", "-", "--settling", "3", "--T", "0.5", "--json", stdin=json.dumps({"b0": 0.1, "L": 0.12}))
+    assert p.returncode == 0, p.stderr
+
+
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["design", "--num", "0.1", "--den", "0", "0", "1", "--settling", "3"], "den"),  # wrong-order denominator
+        (["design", "--num", "0.1", "--den", "1", "0", "0", "1", "--settling", "3"], "order"),
+        (["design", *HOVER[:-1], "-0.12", "--settling", "3"], "delay"),
+        (["design", "--num", "0.1", "--den", "1", "x", "0", "--settling", "3"], "not a number"),
+        (["design", *HOVER, "--settling", "3", "--mu-min", "1"], "no T"),  # infeasible spec
+        (["design", *HOVER], "settling"),
+        (["design", *HOVER, "--settling", "3", "--T", "abc"], "--T"),
+        (["evaluate", *HOVER, "--pid", "Kp=1,Ti=0"], "Ti"),
+        (["evaluate", *HOVER, "--pid", "Kp=1,Foo=2,Ti=1"], "unknown gain"),
+        (["design", "--model-file", "/nonexistent.json", "--settling", "3"], "cannot read"),
+    ],
+)
+def test_bad_input_is_one_line(args, words):
+    p = run(*args)
+    assert p.returncode != 0
+    err = p.stderr.strip().splitlines()
+    assert err and "Traceback" not in p.stderr
+    assert words.lower() in err[-1].lower()
+    assert len([line for line in err if "error" in line]) == 1
+    assert p.stdout == ""
