@@ -126,7 +126,7 @@ class MavlinkServer:
             self.out.signing.link_id = 0
             self.out.signing.timestamp = signing_timestamp_now()
         self.parsers = []
-        self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "ftp_naks": 0}
+        self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "handler_errors": 0, "ftp_naks": 0}
         self.intervals = {}  # message id -> period in control steps (0 = off)
         for msg_id in STREAMED:
             self._set_interval(msg_id, DEFAULT_INTERVAL_US.get(msg_id, -1))
@@ -205,7 +205,12 @@ class MavlinkServer:
                 self.counters["bad_frames"] += 1
                 continue
             self.counters["received"] += 1
-            self.handle(msg)
+            try:
+                self.handle(msg)
+            except Exception as exc:  # noqa: BLE001 - last resort: a hostile message must not stop the vehicle
+                self.counters["handler_errors"] += 1
+                if self.counters["handler_errors"] <= 5:
+                    sys.stderr.write(f"sitl: error handling {msg.get_type()}: {type(exc).__name__}: {exc}\n")
 
     def handle(self, msg) -> None:
         handler = self._handlers.get(msg.get_type())

@@ -216,3 +216,63 @@ def test_signing_refuses_unsigned_and_replayed_state_changes(tmp_path):
         assert summary(s)["refused_unsigned"] >= 3
         for c in (plain, signed, wrong):
             c.close()
+
+
+def _random_value(rng, fmt):
+    """A hostile value for a struct field of format character ``fmt``."""
+    if fmt in "fd":
+        return rng.choice([float("nan"), float("inf"), -float("inf"), 0.0, -0.0, 1e38, -1e38, rng.uniform(-1e4, 1e4), 1.0, 2.0, 3.0])
+    bits = {"b": 8, "B": 8, "h": 16, "H": 16, "i": 32, "I": 32, "q": 64, "Q": 64}[fmt]
+    signed = fmt.islower()
+    lo, hi = (-(1 << (bits - 1)), (1 << (bits - 1)) - 1) if signed else (0, (1 << bits) - 1)
+    return rng.choice([lo, hi, 0, 1, rng.randint(lo, hi)])
+
+
+def test_structured_fuzz_of_handled_messages(sim):
+    """Valid frames with hostile field values (NaN, inf, extremes) for every message the SIM handles."""
+    import re
+
+    rng = random.Random(99)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    enc = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    classes = [
+        mavlink.MAVLink_param_set_message,
+        mavlink.MAVLink_param_request_read_message,
+        mavlink.MAVLink_command_long_message,
+        mavlink.MAVLink_command_int_message,
+        mavlink.MAVLink_set_attitude_target_message,
+        mavlink.MAVLink_request_data_stream_message,
+        mavlink.MAVLink_file_transfer_protocol_message,
+    ]
+    commands = [400, 410, 511, 512, 520, 31010, 0, 65535]
+    for i in range(3000):
+        cls = rng.choice(classes)
+        fmts = re.findall(r"(\d*)([a-zA-Z])", cls.unpacker.format.lstrip("<"))
+        ordered = []
+        for (count, fmt), name in zip(fmts, cls.ordered_fieldnames):
+            n = int(count) if count else 1
+            if fmt == "s" or fmt == "c":
+                ordered.append(bytes(rng.getrandbits(8) for _ in range(n)) if rng.random() < 0.5 else b"HOV_RLL_KP")
+            elif n > 1:
+                ordered.append([_random_value(rng, fmt) for _ in range(n)])
+            else:
+                ordered.append(_random_value(rng, fmt))
+        fields = dict(zip(cls.ordered_fieldnames, ordered))
+        fields["target_system"] = rng.choice([0, 1, 1, 1, 7])
+        if "target_component" in fields:
+            fields["target_component"] = rng.choice([0, 1, 1, 5])
+        if "command" in fields:
+            fields["command"] = rng.choice(commands)
+        msg = cls(*(fields[n] for n in cls.fieldnames))
+        frame = msg.pack(enc)
+        sock.sendto(frame, ("127.0.0.1", sim.port))
+        if i % 100 == 0:
+            time.sleep(0.002)
+    conn = connect(sim.port)
+    conn.mav.param_request_read_send(1, 1, b"HOV_RLL_TI", -1)
+    assert wait(conn, "PARAM_VALUE", cond=lambda m: m.param_id == "HOV_RLL_TI") is not None
+    assert sim.stop() == 0
+    counters = summary(sim)
+    assert counters["received"] > 1000  # most of the 3000 hostile messages were decoded and handled
+    assert counters["handler_errors"] == 0, sim.stderr_text[-2000:]
+    sock.close()
