@@ -129,9 +129,14 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
         except IdentificationError as exc:
             axes[axis] = {"error": f"not identified: {exc}", "tests": [asdict_measured(score_test(steps, x), x) for x in tests]}
             continue
-        pipeline.identified[axis] = ident
         entry: dict[str, Any] = {"model": ident.to_dict(), "windows": [list(w) for w in (windows or [])]}
         entry["tests"] = [asdict_measured(score_test(steps, x), x) for x in tests]
+        if not ident.fit_r2 >= settings.min_fit_r2:
+            entry["error"] = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
+                              + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
+            axes[axis] = entry
+            continue
+        pipeline.identified[axis] = ident
         note(f"{axis}: design")
         try:
             pid, design = pipeline.design(ident.model)

@@ -383,8 +383,11 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     data = read_log(args.log, axis, time=args.time, input=args.input, output=args.output)
-    out, pipeline = analyze_log(data, settings,
-                                progress=lambda text: status(f"mavtune analyze: {text}") if not args.json else None)
+    live = sys.stderr.isatty() and not args.json  # piped stderr stays one line on error
+    out, pipeline = analyze_log(data, settings, progress=(lambda text: status(f"mavtune analyze: {text}")) if live else None)
+    if all("error" in entry for entry in out["axes"].values()):
+        first = next(iter(out["axes"].items()), (None, {"error": "no axis in the log"}))
+        raise CliError(f"{first[0] or 'log'}: {first[1]['error']}" if first[0] else first[1]["error"])
     out = {"command": "analyze", "log": str(args.log), **out}
     if not args.no_report:
         try:

@@ -1,0 +1,211 @@
+"""End to end: ``mavtune tune`` / ``demo`` / ``analyze`` as processes against the SITL process over UDP.
+
+The SITL is started here as a user would in another terminal (``python -m
+sitl --link udpin:127.0.0.1:0 --speed 10``); the assistant is the installed
+CLI (``python -m assistant.cli``). Parameters are read back over MAVLink
+with the assistant's own link after each run.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import selectors
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from assistant.link import Link
+from assistant.params import AXES, ParamClient, gain_param_names, gains_to_params
+from sitl.process import SitlProcess
+
+pytestmark = pytest.mark.timeout(240)
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULTS = {  # sitl/params.py DEFAULT_GAINS, as PID2DOF fields
+    "roll": {"Kp": 30.0, "Ti": 4.0, "Td": 0.8, "beta": 1.0, "gamma": 0.0, "N": 0.05, "alpha": 0.0, "tau": 0.0},
+    "pitch": {"Kp": 30.0, "Ti": 4.0, "Td": 0.8, "beta": 1.0, "gamma": 0.0, "N": 0.05, "alpha": 0.0, "tau": 0.0},
+}
+
+
+def _cli(*args):
+    return [sys.executable, "-m", "assistant.cli", *map(str, args)]
+
+
+def _env():
+    return dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+
+
+def _read_gains(port):
+    with Link(f"udpout:127.0.0.1:{port}") as link:
+        link.wait_vehicle(5.0)
+        return ParamClient(link).get_many(gain_param_names(AXES))
+
+
+def _default_params(sim_port):
+    values = _read_gains(sim_port)
+    return values
+
+
+def _check_tune_json(out, log_dir):
+    assert out["state"] == "done", out.get("abort_reason")
+    kept = 0
+    for axis in AXES:
+        o = out["axes"][axis]
+        for key in ("model", "design", "before", "after", "decision"):
+            assert key in o, (axis, key)
+        assert o["model"]["fit_r2"] > 0.95, o["model"]
+        decision = o["decision"]["decision"]
+        assert decision in ("kept", "reverted"), o["decision"]
+        if decision == "kept":
+            kept += 1
+            before, after, predicted = o["before"]["IAE_d"], o["after"]["IAE_d"], o["predicted"]["IAE_d"]
+            assert after < before, (axis, before, after)
+            # issue 5 "done when": within 25 % of the design's prediction
+            assert abs(after - predicted) <= 0.25 * predicted, (axis, after, predicted)
+    assert kept >= 1
+    for key in ("log", "backup", "report"):
+        assert Path(out[key]).is_file(), key
+        assert Path(out[key]).parent == Path(log_dir)
+    # DESIGN.md budget: the tests of a full 3-axis tune incl. re-test fit in 30 s of vehicle time
+    assert out["vehicle_test_s"] <= 30.0, out["vehicle_test_s"]
+    return kept
+
+
+def test_tune_against_a_sitl_started_by_hand(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        before = _read_gains(sim.port)
+        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
+                                  "--log-dir", tmp_path), capture_output=True, text=True, timeout=200, env=_env(),
+                             cwd=ROOT)
+        assert run.returncode == 0, run.stderr[-3000:]
+        assert "Traceback" not in run.stderr
+        out = json.loads(run.stdout)  # exactly one JSON object on stdout
+        _check_tune_json(out, tmp_path)
+        after = _read_gains(sim.port)
+    # every axis holds what the session decided: the design when kept, the original when reverted
+    for axis in AXES:
+        o = out["axes"][axis]
+        want = o["design"] if o["decision"]["decision"] == "kept" else o["original"]
+        pushed = gains_to_params(axis, {k: want[k] for k in DEFAULTS["roll"]})
+        for name, value in pushed.items():
+            assert after[name] == pytest.approx(value, rel=1e-6), name  # float32 storage
+    assert before != after
+    # the backup holds the gains from before the tune
+    backup = json.loads(Path(out["backup"]).read_text())["params"]
+    assert backup == before
+
+
+def test_dry_run_changes_nothing(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        before = _read_gains(sim.port)
+        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--dry-run", "--json",
+                                  "--axes", "roll", "--no-report", "--log-dir", tmp_path),
+                             capture_output=True, text=True, timeout=200, env=_env(), cwd=ROOT)
+        assert run.returncode == 0, run.stderr[-3000:]
+        out = json.loads(run.stdout)
+        assert out["axes"]["roll"]["decision"]["decision"] == "dry-run"
+        assert out["axes"]["roll"]["design"]["Kp"] > 0
+        assert _read_gains(sim.port) == before
+
+
+def _start_tune(port, log_dir, *extra):
+    return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json", "--no-report",
+                                 "--log-dir", log_dir, *extra),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+
+
+def _wait_for_phase(proc, phase, timeout=120.0):
+    """Read the tune's stderr (raw fd, so communicate() later loses nothing) until a line names ``phase``."""
+    text = ""
+    deadline = time.monotonic() + timeout
+    fd = proc.stderr.fileno()
+    with selectors.DefaultSelector() as sel:
+        sel.register(fd, selectors.EVENT_READ)
+        while time.monotonic() < deadline and proc.poll() is None:
+            if not sel.select(0.05):
+                continue
+            chunk = os.read(fd, 65536)
+            if not chunk:
+                break
+            text += chunk.decode("utf-8", errors="replace")
+            if any(line.rstrip().endswith(f": {phase}") for line in text.splitlines()):
+                return text
+    raise AssertionError(f"phase {phase!r} not reached: {text[-800:]}")
+
+
+def test_sigint_during_retest_restores_the_original_gains(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        original = _read_gains(sim.port)
+        proc = _start_tune(sim.port, tmp_path)
+        try:
+            _wait_for_phase(proc, "re-test")  # the tuned gains are on the vehicle now
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        assert proc.returncode != 0
+        assert "Traceback" not in err
+        assert "original gains restored" in err, err[-2000:]
+        doc = json.loads(out)
+        assert doc["state"] == "aborted" and "interrupted" in doc["abort_reason"] and doc["restored"] is True
+        assert _read_gains(sim.port) == original  # read back over MAVLink: every gain as before
+
+
+def test_sitl_killed_mid_tune_gives_a_clean_error(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        proc = _start_tune(sim.port, tmp_path)
+        try:
+            # design takes seconds of wall time: killing the vehicle then makes the push meet a dead link
+            _wait_for_phase(proc, "design")
+            sim.proc.send_signal(signal.SIGKILL)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+    assert proc.returncode not in (0, None) and proc.returncode > 0
+    assert "Traceback" not in err
+    lines = [ln for ln in err.splitlines() if "error" in ln]
+    assert len(lines) == 1, err[-2000:]
+    assert "heartbeat" in lines[0] or "link" in lines[0], lines[0]
+    # the vehicle is gone, so nothing could be restored and the message says so
+    assert "NOT RESTORED" in lines[0] or "restored" in lines[0]
+    doc = json.loads(out)
+    assert doc["state"] == "aborted"
+
+
+def test_demo_tunes_the_three_axes(tmp_path):
+    run = subprocess.run(_cli("demo", "--json", "--log-dir", tmp_path), capture_output=True, text=True,
+                         timeout=200, env=_env(), cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout)
+    _check_tune_json(out, tmp_path)
+    assert out["simulator"]["links"][0].startswith("udpin:127.0.0.1:")
+    assert Path(out["simulator"]["log"]).is_file()  # the simulator's own log, closed cleanly
+
+
+def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
+    example = ROOT / "logs" / "example-hover.mcap"
+    if not example.is_file():
+        pytest.skip("logs/example-hover.mcap not generated yet (python -m sitl.example)")
+    run = subprocess.run(_cli("analyze", example, "--json", "--log-dir", tmp_path), capture_output=True, text=True,
+                         timeout=120, env=_env(), cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    out = json.loads(run.stdout)
+    assert Path(out["report"]).is_file()
+    # the example log steps roll and pitch only: those identify and get a design; yaw is reported unidentified
+    identified = [a for a, o in out["axes"].items() if "error" not in o]
+    assert {"roll", "pitch"} <= set(identified), out
+    assert "not identified" in out["axes"]["yaw"]["error"]
+    for axis in identified:
+        o = out["axes"][axis]
+        # the SITL's roll/pitch are calibrated to 0.1/s^2 e^{-0.12 s} (sitl tests): within 15 %
+        if axis in ("roll", "pitch"):
+            assert o["model"]["b0"] == pytest.approx(0.1, rel=0.15)
+        assert o["design"]["Kp"] > 0 and o["tests"], o
