@@ -1,0 +1,103 @@
+"""Identification benchmark: accuracy vs noise level and data length, and speed for 60 s of 100 Hz data.
+
+Synthetic closed loop of the rig 0.1/s^2 e^{-0.12 s} under the paper's LQR-synth PID (Table 3), 0.04 deg
+quantization plus white noise, an unknown 0.2 V bias, set-point steps of 5 deg every 10 s (the generator of
+tests/test_ident_closedloop.py). Prints a table and writes bench/results/identification.json.
+
+    python bench/identification.py [--seeds N] [--repeats N]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+# This file is named like the package: run as a script, its own folder must not shadow `identification`.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(ROOT / "tests"))  # the synthetic closed loop lives with the tests
+
+from identification import fit_axis  # noqa: E402
+from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate  # noqa: E402
+
+NOISE_DEG = (0.0, 0.02, 0.05, 0.1, 0.2)
+LENGTHS_S = (10.0, 20.0, 40.0, 60.0)
+
+
+def accuracy(seeds: int) -> list[dict]:
+    rows = []
+    for noise in NOISE_DEG:
+        for length in LENGTHS_S:
+            eb, el, cover_b0, cover_L = [], [], 0, 0
+            for seed in range(seeds):
+                data = simulate(RIG_B0, RIG_L, t_end=length, noise_std=math.radians(noise), bias=0.2, pid=RIG_PID, seed=seed)
+                fit = fit_axis(data)
+                eb.append(100.0 * (fit.model.b0 / RIG_B0 - 1.0))
+                el.append(1000.0 * (fit.model.L - RIG_L))
+                cover_b0 += fit.b0_ci[0] <= RIG_B0 <= fit.b0_ci[1]
+                cover_L += fit.L_ci[0] <= RIG_L <= fit.L_ci[1]
+            rows.append(
+                dict(
+                    noise_deg=noise,
+                    length_s=length,
+                    b0_err_pct_rms=float(np.sqrt(np.mean(np.square(eb)))),
+                    b0_err_pct_max=float(np.max(np.abs(eb))),
+                    L_err_ms_rms=float(np.sqrt(np.mean(np.square(el)))),
+                    L_err_ms_max=float(np.max(np.abs(el))),
+                    b0_ci_coverage=cover_b0 / seeds,
+                    L_ci_coverage=cover_L / seeds,
+                    seeds=seeds,
+                )
+            )
+    return rows
+
+
+def speed(repeats: int) -> dict:
+    data = simulate(RIG_B0, RIG_L, t_end=60.0, noise_std=math.radians(0.02), bias=0.2, pid=RIG_PID, seed=0)
+    out = {"samples": len(data)}
+    for structure in ("di", "auto"):
+        times = []
+        for _ in range(repeats if structure == "di" else max(1, repeats // 5)):
+            t0 = time.perf_counter()
+            fit_axis(data, structure)
+            times.append(time.perf_counter() - t0)
+        out[f"{structure}_median_s"] = statistics.median(times)
+        out[f"{structure}_repeats"] = len(times)
+    out["target_di_s"] = 0.2
+    out["di_meets_target"] = out["di_median_s"] < 0.2
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--seeds", type=int, default=8, help="runs per table cell (default 8)")
+    parser.add_argument("--repeats", type=int, default=15, help="timing repeats (default 15)")
+    args = parser.parse_args(argv)
+    rows = accuracy(args.seeds)
+    print(f"rig 0.1/s^2 e^(-0.12s), LQR-synth PID, 0.04 deg quantization + white noise, {args.seeds} seeds per cell")
+    print(f"{'noise deg':>9} {'len s':>6} {'b0 rms %':>9} {'b0 max %':>9} {'L rms ms':>9} {'L max ms':>9} {'cov b0':>7} {'cov L':>6}")
+    for r in rows:
+        print(
+            f"{r['noise_deg']:9.2f} {r['length_s']:6.0f} {r['b0_err_pct_rms']:9.3f} {r['b0_err_pct_max']:9.3f} "
+            f"{r['L_err_ms_rms']:9.2f} {r['L_err_ms_max']:9.2f} {r['b0_ci_coverage']:7.2f} {r['L_ci_coverage']:6.2f}"
+        )
+    sp = speed(args.repeats)
+    print(
+        f"speed, {sp['samples']} samples (60 s at 100 Hz): di median {1000 * sp['di_median_s']:.1f} ms "
+        f"(target < 200 ms: {'met' if sp['di_meets_target'] else 'MISSED'}), auto median {1000 * sp['auto_median_s']:.0f} ms"
+    )
+    out = ROOT / "bench" / "results" / "identification.json"
+    out.write_text(json.dumps({"accuracy": rows, "speed": sp}, indent=2) + "\n")
+    print(f"written {out.relative_to(ROOT)}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
