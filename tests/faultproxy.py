@@ -38,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 
-__all__ = ["FaultConfig", "FaultProxy", "free_udp_port"]
+__all__ = ["FaultConfig", "FaultProxy", "free_udp_port", "mavlink_msgid"]
 
 LOOPBACK = "127.0.0.1"
 _DIRECTIONS = ("up", "down")
@@ -160,6 +160,7 @@ class FaultProxy:
         self._counters = {d: dict.fromkeys(_COUNTER_NAMES, 0) for d in _DIRECTIONS}
         self._cut_until: float | None = None  # monotonic time; inf = for good
         self._cut_count = 0
+        self._trigger: dict | None = None  # see cut_when
         self._queue: list = []  # heap of (due, order, direction, payload)
         self._order = 0
         self._client_sock = self._bound_socket()
@@ -231,6 +232,23 @@ class FaultProxy:
             now = time.monotonic()
             self._cut_until = float("inf") if duration is None else now + duration
             self._cut_count += 1
+
+    def cut_when(self, predicate, *, after: int = 1, duration: float | None = None, direction: str = "up") -> threading.Event:
+        """Arm a cut that starts at the ``after``-th datagram of ``direction`` for which ``predicate(payload)`` is true.
+
+        That datagram is the first one dropped, so a test can cut a link in the
+        middle of a parameter push (see :func:`mavlink_msgid`). Returns an event
+        set when the cut starts. One trigger at a time; a new call replaces it.
+        """
+        if not (isinstance(after, int) and after >= 1):
+            raise ValueError(f"after must be an integer >= 1, got {after!r}")
+        if duration is not None and not (isinstance(duration, (int, float)) and 0 < duration < 3600):
+            raise ValueError(f"duration must be in (0, 3600) s or None, got {duration!r}")
+        (d,) = self._directions(direction)
+        event = threading.Event()
+        with self._lock:
+            self._trigger = {"predicate": predicate, "left": after, "duration": duration, "direction": d, "event": event}
+        return event
 
     def restore(self) -> None:
         """End a cut at once."""
@@ -340,6 +358,14 @@ class FaultProxy:
             u_loss, u_dup, u_reorder, u_corrupt = rng.random(), rng.random(), rng.random(), rng.random()
             jitters = (rng.uniform(-1.0, 1.0), rng.uniform(-1.0, 1.0))
             bit_seed = rng.getrandbits(64)
+            trigger = self._trigger
+            if trigger is not None and trigger["direction"] == direction and trigger["predicate"](payload):
+                trigger["left"] -= 1
+                if trigger["left"] == 0:
+                    self._trigger = None
+                    self._cut_until = float("inf") if trigger["duration"] is None else now + trigger["duration"]
+                    self._cut_count += 1
+                    trigger["event"].set()
             if self._is_cut(now):
                 counters["dropped_cut"] += 1
                 return
@@ -386,6 +412,15 @@ class FaultProxy:
                 continue
             with self._lock:
                 counters["forwarded"] += 1
+
+
+def mavlink_msgid(payload: bytes) -> int | None:
+    """Message id of the first MAVLink frame of a datagram (v2 or v1), or None if it does not start with one."""
+    if len(payload) >= 10 and payload[0] == 0xFD:
+        return payload[7] | (payload[8] << 8) | (payload[9] << 16)
+    if len(payload) >= 6 and payload[0] == 0xFE:
+        return payload[5]
+    return None
 
 
 def _flip_bits(payload: bytes, nbits: int, rng: random.Random) -> bytes:

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from faultproxy import LOOPBACK, FaultConfig, FaultProxy
+from faultproxy import LOOPBACK, FaultConfig, FaultProxy, mavlink_msgid
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -316,3 +316,33 @@ def test_bad_proxy_arguments_name_the_argument():
             proxy.cut(-1)
         with pytest.raises(ValueError, match="loss"):
             proxy.set(loss=2.0)
+
+
+def test_cut_when_starts_at_the_nth_matching_datagram(ends):
+    client, vehicle = ends
+    with FaultProxy(vehicle.getsockname(), seed=0, lifetime=30) as proxy:
+        started = proxy.cut_when(lambda p: p.startswith(b"SET"), after=3, duration=0.3)
+        collector = _Collector(vehicle)
+        for i in range(6):
+            client.sendto(b"SET%d" % i, (LOOPBACK, proxy.client_port))
+            client.sendto(b"other%d" % i, (LOOPBACK, proxy.client_port))
+            time.sleep(0.01)
+        assert started.wait(1.0)
+        got = [d for d, _ in collector.wait(quiet_s=0.2)]
+        time.sleep(0.35)
+        client.sendto(b"after", (LOOPBACK, proxy.client_port))
+        assert [d for d, _ in _receive(vehicle, expect=1)] == [b"after"]
+    # SET0, SET1 pass with their 'other's; from SET2 on everything is dropped for 0.3 s.
+    assert got == [b"SET0", b"other0", b"SET1", b"other1"]
+
+
+def test_mavlink_msgid_reads_v1_and_v2_headers():
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    mav = m.MAVLink(None, srcSystem=255, srcComponent=190)
+    frame = m.MAVLink_param_set_message(1, 1, b"HOV_RLL_KP", 1.0, 9).pack(mav)
+    assert mavlink_msgid(frame) == 23
+    frame = m.MAVLink_command_long_message(1, 1, 31010, 0, 1, 2, 3, 0, 0, 0, 0).pack(mav)
+    assert mavlink_msgid(frame) == 76
+    assert mavlink_msgid(bytes([0xFE, 0, 0, 1, 1, 0])) == 0
+    assert mavlink_msgid(b"junk") is None
