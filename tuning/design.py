@@ -221,12 +221,17 @@ def tradeoff_curve(
 ) -> list[dict]:
     """Rows ``T, IAE_d, mu_bar, PM_deg, DM_s, GM_lower, GM_upper, Ms, noise_gain, effort_noise_V, TV, stable, feasible``.
 
-    ``IAE_d`` is eq. (25); TV is from the default scenario's simulation.
+    ``IAE_d`` is eq. (25); TV is from the default scenario simulated at the 0.01 s on-board
+    period (what the 100 Hz controller would see, and 4x cheaper than the fine step).
     """
+    from tuning.simulate import default_scenario
+
     rows = []
     for T_val in Ts:
         pid = make_pid(float(T_val))
-        ev = evaluate(model, pid, delta=delta, quantization_deg=quantization_deg, uncertainty=uncertainty)
+        sc = default_scenario(model, pid)
+        sc = Scenario(t_end=sc.t_end, d_time=sc.d_time, r_step=sc.r_step, d_step=sc.d_step, dt_max=0.01)
+        ev = evaluate(model, pid, delta=delta, quantization_deg=quantization_deg, uncertainty=uncertainty, scenario=sc)
         m = ev.margins
         fail = constraints.margin_failures(m) if constraints else []
         if constraints and constraints.mu_min is not None and (ev.mu_bar is None or ev.mu_bar < constraints.mu_min):

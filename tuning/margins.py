@@ -145,13 +145,16 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
     else:
         pm_deg, wc, dm_s = math.inf, math.nan, math.inf
 
-    # Phase crossovers: Im L = 0 with Re L < 0. Where |L| < 1e-4 (a gain margin
-    # above 10^4) the delay makes crossovers dense and none of them matters.
-    gains = []
+    # Phase crossovers: Im L = 0 with Re L < 0. Only those that can set a margin are refined:
+    # every one with |L| >= 1 (candidates for gm_lower), the two largest |L| < 1 (gm_upper)
+    # and the lowest-frequency one (the paper's GM); the delay makes the rest dense and moot.
     im = Lj.imag
-    for i in np.nonzero(np.sign(im[:-1]) != np.sign(im[1:]))[0]:
-        if (Lj[i].real >= 0 and Lj[i + 1].real >= 0) or abs(Lj[i]) < 1e-4:
-            continue
+    brackets = [i for i in np.nonzero(np.sign(im[:-1]) != np.sign(im[1:]))[0]
+                if Lj[i].real < 0 or Lj[i + 1].real < 0]
+    small = sorted((i for i in brackets if abs(Lj[i]) < 1.0), key=lambda i: -abs(Lj[i]))[:2]
+    chosen = sorted(set([i for i in brackets if abs(Lj[i]) >= 1.0] + small + brackets[:1]))
+    gains = []
+    for i in chosen:
         w = brentq(lambda x: loop(x).imag, omega[i], omega[i + 1], xtol=1e-12, rtol=1e-10)
         val = loop(w)
         if val.real < 0:
