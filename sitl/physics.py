@@ -39,10 +39,10 @@ class HoverConstants:
     j_roll, j_pitch, j_yaw : float
         Principal inertias about the pivot, kg*m^2. Defaults 0.4, 0.4, 0.8.
     friction_roll, friction_pitch, friction_yaw : float
-        Viscous friction, N*m*s/rad. Defaults 0.004, 0.004, 0.016.
+        Viscous friction, N*m*s/rad. Defaults 0.0008, 0.0008, 0.004 (0.002/s, 0.002/s, 0.005/s).
     pendulum : float
         Gravity torque gain ``m g h``, N*m/rad; positive = centre of mass above
-        the pivot (destabilising). Default 0.004 (0.01 rad/s^2 per rad).
+        the pivot (destabilising). Default 0.0008 (0.002 rad/s^2 per rad).
     motor_tau : float
         First-order motor lag, s. Default 0.055.
     transport_steps : int
@@ -63,10 +63,10 @@ class HoverConstants:
     j_roll: float = 0.4
     j_pitch: float = 0.4
     j_yaw: float = 0.8
-    friction_roll: float = 0.004
-    friction_pitch: float = 0.004
-    friction_yaw: float = 0.016
-    pendulum: float = 0.004
+    friction_roll: float = 0.0008
+    friction_pitch: float = 0.0008
+    friction_yaw: float = 0.004
+    pendulum: float = 0.0008
     motor_tau: float = 0.055
     transport_steps: int = 5
     v_max: float = 10.0
@@ -161,7 +161,7 @@ class HoverPhysics:
     def step(self, volts: tuple[float, float, float, float]) -> None:
         """Advance one control period with motor commands ``(front, back, right, left)`` in V.
 
-        Semi-implicit Euler on the rates, then on the angles, per sub-step.
+        Per sub-step: Euler on the rates, the angles from the mid-step rates.
         """
         c = self.c
         s = self.state
@@ -186,13 +186,17 @@ class HoverPhysics:
             ty = arm_kf * (vf - vb) + mgh * sp - cy * q + ey
             tz = kt * (vf + vb - vr - vl) - cz * r + ez
             # Euler's equations: the gyroscopic cross terms couple the axes.
-            p += h * (tx - (jz - jy) * q * r) / jx
-            q += h * (ty - (jx - jz) * p * r) / jy
-            r += h * (tz - (jy - jx) * p * q) / jz
+            dp = h * (tx - (jz - jy) * q * r) / jx
+            dq = h * (ty - (jx - jz) * p * r) / jy
+            dr = h * (tz - (jy - jx) * p * q) / jz
+            # Angles from the mid-step rates: exact for a constant acceleration (plain
+            # semi-implicit Euler would lead the response by h/2).
+            pm, qm, rm = p + 0.5 * dp, q + 0.5 * dq, r + 0.5 * dr
+            p, q, r = p + dp, q + dq, r + dr
             tp = sp / cp
-            roll += h * (p + (q * sr + r * cr) * tp)
-            pitch += h * (q * cr - r * sr)
-            yaw += h * (q * sr + r * cr) / cp
+            roll += h * (pm + (qm * sr + rm * cr) * tp)
+            pitch += h * (qm * cr - rm * sr)
+            yaw += h * (qm * sr + rm * cr) / cp
             # Mechanical stops: inelastic, the rate into the stop is lost.
             if roll > stop or roll < -stop:
                 roll = stop if roll > 0 else -stop

@@ -74,7 +74,7 @@ def test_default_gains_step_matches_python_control_prediction():
     err = np.abs(y - y_pred)
     # Tolerance 0.004 rad = 4 % of the step: encoder quantization (+-0.00035 rad) and
     # noise, the 100 Hz discretisation of the controller, the pendulum and friction
-    # terms and the lag-vs-delay difference; measured 0.0013 rad (seed 2).
+    # terms and the lag-vs-delay difference; measured 0.0011 rad (seed 2).
     assert err.max() < 0.004, (err.max(), t[err.argmax()])
     # The overshoot is the model's (the default gains are mediocre: about 22 %).
     overshoot = (y.max() - STEP) / STEP

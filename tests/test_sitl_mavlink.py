@@ -43,10 +43,15 @@ def wait(conn, type_, timeout=5.0, cond=lambda m: True):
     return None
 
 
-def command(conn, cmd, *params, timeout=5.0):
+def command(conn, cmd, *params, timeout=6.0, tries=3):
+    """COMMAND_LONG with the retries a real client makes: UDP may drop the ACK in a telemetry flood."""
     p = list(params) + [0.0] * (7 - len(params))
-    conn.mav.command_long_send(1, 1, cmd, 0, *p)
-    return wait(conn, "COMMAND_ACK", timeout, lambda m: m.command == cmd)
+    for confirmation in range(tries):
+        conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
+        ack = wait(conn, "COMMAND_ACK", timeout / tries, lambda m: m.command == cmd)
+        if ack is not None:
+            return ack
+    return None
 
 
 def set_param(conn, name, value, timeout=5.0):

@@ -54,8 +54,8 @@ def test_open_loop_step_identifies_as_paper_model(axis, b0_expected):
     # The input samples u_k act through a zero-order hold: as a continuous signal
     # the step starts half a sample before t = 0.
     b0, lag = fit_double_integrator(t + 0.005, y, 0.5)
-    # Tolerances: friction (0.01/s) and the pendulum (0.01/s^2) bend the parabola by
-    # about 1 % over 1.2 s. The motor lag tau = 0.055 s counts fully as delay in the
+    # Tolerances: friction (0.002/s) and the pendulum (0.002/s^2) bend the parabola
+    # by well under 1 % over 1.2 s; encoder noise and quantization add about 1 %. The motor lag tau = 0.055 s counts fully as delay in the
     # frequency domain (crossover), but in a step fit its tau^2/2 offset makes the
     # delay read about 0.113 s: 0.01 s covers that.
     assert_allclose(b0, b0_expected, rtol=0.03)
