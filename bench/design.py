@@ -1,0 +1,73 @@
+"""Benchmark: one `design(..., T="auto")` per axis (LMI search in T), median of repeated runs.
+
+Axes: the hover rig's roll/pitch (0.1/s^2 e^-0.12s) and a yaw-like axis with another b0 and a
+small a1. Prints a table and writes bench/results/design.json. Target (DESIGN.md): < 1 s per axis.
+
+    python bench/design.py [--repeat 5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+import sys
+from pathlib import Path
+
+# bench/identification.py would shadow the package when this runs as a script.
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from identification.models import PlantModel  # noqa: E402
+from tuning import ReferenceModel, design  # noqa: E402
+
+AXES = {
+    "roll": PlantModel.double_integrator(0.1, 0.12),
+    "pitch": PlantModel.double_integrator(0.1, 0.12),
+    "yaw": PlantModel(b0=0.06, a0=0.0, a1=0.3, L=0.12),
+}
+
+
+def bench(repeat: int) -> dict:
+    ref = ReferenceModel.from_settling(3.0)
+    rows = {}
+    for axis, model in AXES.items():
+        design(model, ref, T="auto", delta=1.0)  # warm-up (imports, solver set-up)
+        for label, kwargs in (("with_tradeoff", {}), ("search_only", {"tradeoff_points": 0}),
+                              ("with_mu_min", {"mu_min": 0.0063, "tradeoff_points": 0})):
+            times = []
+            for _ in range(repeat):
+                t0 = time.perf_counter()
+                des = design(model, ref, T="auto", delta=1.0, **kwargs)
+                times.append(time.perf_counter() - t0)
+            rows.setdefault(axis, {})[label] = {
+                "median_s": statistics.median(times), "min_s": min(times), "max_s": max(times),
+                "T": des.T, "binding": des.search.binding, "lmi_solves": des.search.lmi_solves,
+                "margin_evaluations": len(des.search.history), "PM_deg": des.margins.pm_deg, "mu_bar": des.mu_bar,
+            }
+    return rows
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeat", type=int, default=5)
+    args = ap.parse_args()
+    rows = bench(args.repeat)
+    print(f"{'axis':6} {'variant':14} {'median s':>9} {'min s':>7} {'T s':>7} {'LMI':>4} {'evals':>5}  binding")
+    for axis, variants in rows.items():
+        for label, r in variants.items():
+            print(f"{axis:6} {label:14} {r['median_s']:9.3f} {r['min_s']:7.3f} {r['T']:7.4f} {r['lmi_solves']:4d} "
+                  f"{r['margin_evaluations']:5d}  {'; '.join(r['binding'])}")
+    out = {"benchmark": "design T=auto per axis", "repeat": args.repeat, "target_s": 1.0,
+           "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+           "axes": rows}
+    path = Path(__file__).resolve().parent / "results" / "design.json"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(json.dumps(out, indent=2))
+    print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
