@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import json
 import math
+from array import array
 from pathlib import Path
 from typing import Iterable
 
@@ -126,6 +127,20 @@ def read_log(
     return readers_mavlink.read_dataflash(path, axis)
 
 
+_MAX_LINE = 65536  # characters; a longer CSV line is not step data
+
+
+def _bounded_lines(fh, path: Path):
+    """Lines of a text file, refusing any longer than ``_MAX_LINE`` without reading it whole."""
+    for number in range(1, 1 << 62):  # bounded by the file: stops at its end
+        line = fh.readline(_MAX_LINE)
+        if not line:
+            return
+        if len(line) == _MAX_LINE and not line.endswith("\n"):
+            raise LogReadError(f"{path}: line {number} is longer than {_MAX_LINE} characters: not a CSV of samples")
+        yield line
+
+
 def read_csv(
     path: str | Path,
     *,
@@ -138,35 +153,44 @@ def read_csv(
 ) -> StepData:
     """One axis from a CSV file: header row, time in s, input in V, output in rad (DESIGN.md)."""
     path = Path(path)
+    named = {"time": time, "input": input, "output": output}
+    if len(set(named.values())) < 3:
+        raise LogReadError(f"{path}: the time, input and output columns must differ, got {named}")
     try:
         with open(path, newline="", encoding="utf-8") as fh:
-            rows = list(csv.reader(fh))
+            rows = csv.reader(_bounded_lines(fh, path))
+            header = next((row for row in rows if any(cell.strip() for cell in row)), None)
+            if header is None:
+                raise LogReadError(f"{path}: empty CSV file")
+            header = [h.strip() for h in header]
+            missing = [c for c in (time, input, output) if c not in header]
+            if missing:
+                raise LogReadError(
+                    f"{path}: missing column(s) {', '.join(missing)}; the header has {', '.join(header)} "
+                    "(choose with --time/--input/--output)"
+                )
+            names = [time, input, output] + [c for c in (setpoint, disturbance) if c in header]
+            index = {c: header.index(c) for c in names}
+            cols = {c: array("d") for c in names}  # 8 bytes a value: memory bounded by the data, not the text
+            for row in rows:
+                if not any(cell.strip() for cell in row):
+                    continue
+                line = rows.line_num
+                for c in names:
+                    try:
+                        value = float(row[index[c]])
+                    except IndexError:
+                        raise LogReadError(f"{path}: line {line} has no '{c}' value") from None
+                    except ValueError:
+                        raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]][:40]!r} is not a number") from None
+                    if not math.isfinite(value):
+                        raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]]!r} is not finite")
+                    cols[c].append(value)
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise LogReadError(f"{path}: not a readable CSV file ({exc})") from None
-    rows = [row for row in rows if any(cell.strip() for cell in row)]
-    if not rows:
-        raise LogReadError(f"{path}: empty CSV file")
-    header = [h.strip() for h in rows[0]]
-    missing = [c for c in (time, input, output) if c not in header]
-    if missing:
-        raise LogReadError(f"{path}: missing column(s) {', '.join(missing)}; the header has {', '.join(header)} (choose with --time/--input/--output)")
-    if len(rows) < 3:
+    if len(cols[time]) < 2:
         raise LogReadError(f"{path}: fewer than 2 data rows")
-    names = [time, input, output] + [c for c in (setpoint, disturbance) if c in header]
-    index = {c: header.index(c) for c in names}
-    cols: dict[str, list[float]] = {c: [] for c in names}
-    for line, row in enumerate(rows[1:], start=2):
-        for c in names:
-            try:
-                value = float(row[index[c]])
-            except IndexError:
-                raise LogReadError(f"{path}: line {line} has no '{c}' value") from None
-            except ValueError:
-                raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]]!r} is not a number") from None
-            if not math.isfinite(value):
-                raise LogReadError(f"{path}: line {line}, column '{c}': {row[index[c]]!r} is not finite")
-            cols[c].append(value)
-    t = np.asarray(cols[time])
+    t = np.frombuffer(cols[time], dtype=float)
     if np.any(np.diff(t) <= 0):
         raise LogReadError(f"{path}: column '{time}' is not strictly increasing")
     return from_arrays(
@@ -201,6 +225,8 @@ def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
     for schema, topic, log_time, raw in _mcap_messages(path, topics):
         try:
             msg = json.loads(raw)
+            if not isinstance(msg, dict):
+                raise TypeError(f"a JSON {type(msg).__name__}, not an object")
             row = fields[topics[topic]]
             row["t"].append(float(msg.get("t", log_time * 1e-9)))
             row["y"].append(float(msg["achieved"]))
