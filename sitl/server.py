@@ -174,7 +174,13 @@ class MavlinkServer:
         if self.signing_key is not None:
             self.send(cls(*(ordered[cls.ordered_fieldnames.index(n)] for n in cls.fieldnames)))
             return
-        payload = cls.unpacker.pack(*ordered).rstrip(b"\0") or b"\0"  # MAVLink 2 drops trailing zeros
+        flat = []
+        for value in ordered:  # array fields (e.g. a quaternion) are consecutive struct items
+            if isinstance(value, (list, tuple)):
+                flat.extend(value)
+            else:
+                flat.append(value)
+        payload = cls.unpacker.pack(*flat).rstrip(b"\0") or b"\0"  # MAVLink 2 drops trailing zeros
         out = self.out
         frame = _V2_HEADER.pack(0xFD, len(payload), 0, 0, out.seq, out.srcSystem, out.srcComponent, cls.id & 0xFFFF, cls.id >> 16) + payload
         crc = mavlink.x25crc(frame[1:])
@@ -356,10 +362,11 @@ class MavlinkServer:
             return
         try:
             roll, pitch, yaw = euler_from_quaternion(msg.q)
+            previous = list(self.vehicle.setpoint)
             self.vehicle.set_setpoint(roll, pitch, yaw)
         except ValueError:
             return  # a degenerate or non-finite quaternion is refused; the old set-point holds
-        if self.log is not None:
+        if self.log is not None and self.vehicle.setpoint != previous:  # a streamed, unchanged set-point is not news
             self.log.event(self.vehicle.time, "sitl", f"setpoint roll={roll:.4f} pitch={pitch:.4f} yaw={yaw:.4f}")
 
     def _on_request_data_stream(self, msg) -> None:
@@ -426,7 +433,7 @@ class MavlinkServer:
         if n and k % n == 0:
             sp = self.vehicle.setpoint
             mask = mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
-            self.send(self.out.attitude_target_encode(ms, mask, quaternion_from_euler(*sp), 0.0, 0.0, 0.0, 0.0))
+            self.send_fast(mavlink.MAVLink_attitude_target_message, ms, quaternion_from_euler(*sp), 0.0, 0.0, 0.0, 0.0, mask)
         n = iv[mavlink.MAVLINK_MSG_ID_PID_TUNING]
         if n and k % n == 0:
             for axis_id, a in enumerate(sample.axes, start=1):

@@ -24,6 +24,7 @@ class _Sink:
         (mavlink.MAVLink_attitude_message, (0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)),  # all zeros: 1-byte payload
         (mavlink.MAVLink_pid_tuning_message, (0.1, 0.09, 0.0, 1.5, -0.2, 0.3, 1, 0.0, 0.0)),
         (mavlink.MAVLink_pid_tuning_message, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 3, 0.0, 0.0)),
+        (mavlink.MAVLink_attitude_target_message, (4321, [0.99, 0.1, 0.0, -0.05], 0.0, 0.0, 0.0, 0.0, 128)),
     ],
 )
 def test_fast_frames_equal_pymavlink_frames(cls, ordered):
@@ -41,3 +42,16 @@ def test_fast_frames_equal_pymavlink_frames(cls, ordered):
     parser = mavlink.MAVLink(None)
     msg = parser.parse_char(fast)
     assert msg.get_type() == cls.msgname and msg.get_srcSystem() == 7
+
+
+def test_streams_are_signed_when_signing_is_on():
+    key = bytes(range(32))
+    server = MavlinkServer(Vehicle(), signing_key=key)
+    sink = _Sink()
+    server.add_link(sink)
+    server.send_fast(mavlink.MAVLink_attitude_target_message, 1, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0, 128)
+    receiver = mavlink.MAVLink(None)
+    receiver.signing.secret_key = key
+    msg = receiver.parse_char(sink.frames[0])
+    assert msg.get_type() == "ATTITUDE_TARGET" and msg.get_signed()
+    assert list(msg.q) == [1.0, 0.0, 0.0, 0.0]
