@@ -270,8 +270,8 @@ class MavlinkServer:
 
     # --- commands -------------------------------------------------------------
 
-    def _ack(self, msg, command: int, result: int) -> None:
-        self.send(self.out.command_ack_encode(command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+    def _ack(self, msg, command: int, result: int, result_param2: int = 0) -> None:
+        self.send(self.out.command_ack_encode(command, result, 0, result_param2, msg.get_srcSystem(), msg.get_srcComponent()))
 
     def _on_command(self, msg) -> None:
         command = msg.command
@@ -292,7 +292,10 @@ class MavlinkServer:
             self._ack(msg, command, mavlink.MAV_RESULT_UNSUPPORTED)
             return
         result, follow_up = handler(params)
-        self._ack(msg, command, result)
+        # The disturbance ACK names its axis in result_param2, so that ACKs of
+        # commands to several axes in flight can be told apart.
+        axis_tag = int(params[0]) if command == MAV_CMD_USER_1 and params[0] in (1.0, 2.0, 3.0) else 0
+        self._ack(msg, command, result, axis_tag)
         if follow_up is not None:
             follow_up()
 

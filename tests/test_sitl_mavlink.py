@@ -110,6 +110,8 @@ def test_streams_arm_setpoint_and_disturbance(sim):
     assert att is not None and abs(att.roll - 0.1) < 0.01  # 10 % of the step: settled
     pid = wait(conn, "PID_TUNING", cond=lambda m: m.axis == 1)
     assert abs(pid.desired - 0.1) < 1e-6
+    ack = command(conn, 31010, 2, 2.0, 0.5)
+    assert ack.result == mavlink.MAV_RESULT_ACCEPTED and ack.result_param2 == 2  # the axis, to match ACKs
     assert command(conn, 31010, 1, 2.0, 0.5).result == mavlink.MAV_RESULT_ACCEPTED
     assert command(conn, 31010, 7, 2.0, 0.5).result == mavlink.MAV_RESULT_DENIED
     assert command(conn, 31010, 1, float("inf"), 0.5).result == mavlink.MAV_RESULT_DENIED
