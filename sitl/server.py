@@ -17,7 +17,6 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink
 from sitl.params import MAX_NAME_LEN
 from sitl.vehicle import Vehicle
 
-MAV = mavlink
 MAV_CMD_USER_1 = 31010
 DEFAULT_INTERVAL_US = {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000, mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000}
 STREAMED = (

@@ -15,7 +15,7 @@ import pytest  # noqa: E402
 
 from sitl.params import DEFAULT_GAINS  # noqa: E402
 from sitl.process import SitlProcess  # noqa: E402
-from test_sitl_mavlink import command, connect, mavlink, wait  # noqa: E402
+from test_sitl_mavlink import command, connect, mavlink  # noqa: E402
 
 STEP = 0.1  # rad (5.7 deg, like the paper's 5 deg steps)
 T_END = 10.0  # s of vehicle time after the step
