@@ -95,3 +95,33 @@ def test_smallest_T_with_lqr_mu_is_near_the_papers():
     assert des.T == pytest.approx(0.26, rel=0.03)  # bisection resolution ~0.3 %, mu(T) slope
     assert des.mu_bar >= lqr * (1 - 1e-6)
     assert des.search.binding and des.search.binding[0].startswith("mu_bar")
+
+
+def _printed_lmi_feasible(model, pid, delta):
+    """LMI (31) exactly as printed, with +eps delta^2 I in the (2,2) block (feasibility only)."""
+    import cvxpy as cp
+    import numpy as np
+
+    A, B, C = lmi_plant(model)
+    K = pid.feedback_ss()
+    Ac, Bc, Cc, Dc = (np.asarray(M, dtype=float) for M in (K.A, K.B, K.C, K.D))
+    n, nc = A.shape[0], Ac.shape[0]
+    G, HA, HB = np.ones((n, 1)), np.ones((1, n)), np.ones((1, 1))
+    Ab = np.block([[A - B @ Dc @ C, -B @ Cc], [Bc @ C, Ac]])
+    Bb, Gb = np.vstack([B, np.zeros((nc, 1))]), np.vstack([G, np.zeros((nc, 1))])
+    Hb, Cb = np.hstack([HA - HB @ Dc @ C, -HB @ Cc]), np.hstack([C, np.zeros((1, nc))])
+    m = n + nc
+    P, eps, rho = cp.Variable((m, m), symmetric=True), cp.Variable(), cp.Variable()
+    one, z = np.eye(1), np.zeros((1, 1))
+    M = cp.bmat([[Ab.T @ P + P @ Ab, P @ Bb, P @ Gb, Hb.T, eps * Cb.T],
+                 [Bb.T @ P, +eps * delta**2 * one, z, HB.T, z],
+                 [Gb.T @ P, z, -rho * one, z, z], [Hb, HB, z, -one, z], [eps * Cb, z, z, z, -eps * one]])
+    prob = cp.Problem(cp.Minimize(0), [(M + M.T) / 2 << -1e-9 * np.eye(M.shape[0]), P >> 1e-9 * np.eye(m), eps >= 1e-9])
+    prob.solve(solver="CLARABEL")
+    return prob.status == cp.OPTIMAL
+
+
+@pytest.mark.xfail(strict=True, reason="paper misprint: LMI (31) printed with +eps*delta^2 I in the (2,2) block "
+                                       "is infeasible for every controller (a positive diagonal entry); the proof gives -")
+def test_lmi_as_printed_certifies_the_lqr_design():
+    assert _printed_lmi_feasible(HOVER, HOVER_LQR, 1.0)
