@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import select
 import signal
 import sys
@@ -116,7 +117,8 @@ def run(args) -> int:
         from sitl.mcaplog import McapLog
 
         stamp = time.strftime("%Y%m%d-%H%M%S", time.gmtime())
-        log_path = Path(args.log_dir) / f"sitl-{stamp}-seed{args.seed}.mcap"
+        # The pid keeps two simulators started in the same second apart.
+        log_path = Path(args.log_dir) / f"sitl-{stamp}-seed{args.seed}-{os.getpid()}.mcap"
         log = McapLog(log_path)
     server = MavlinkServer(vehicle, sysid=args.sysid, signing_key=key, log=log)
     for url in args.link or ["udpout:127.0.0.1:14550"]:

@@ -90,3 +90,26 @@ def test_recording_is_deterministic_for_a_seed_and_the_shipped_example_is_curren
     assert a != _messages(tmp_path / "c.mcap")  # the seed drives the encoder noise
     # The committed example is what the current simulator records (else: re-run python -m sitl.example).
     assert a == _messages(ROOT / "logs" / "example-hover.mcap")
+
+
+def test_process_runs_are_deterministic_for_a_seed(tmp_path):
+    """Two processes, same seed, no client: the same on-board trace (the encoder noise is seeded)."""
+    import subprocess
+    import sys
+
+    def run(seed, name):
+        out = tmp_path / name
+        proc = subprocess.run(
+            [sys.executable, "-m", "sitl", "--link", "udpin:127.0.0.1:0", "--speed", "max", "--duration", "3", "--seed", str(seed), "--log-dir", str(out)],
+            capture_output=True,
+            text=True,
+            timeout=60,
+        )
+        assert proc.returncode == 0, proc.stderr
+        (log,) = out.glob("*.mcap")
+        return [(topic, t, data) for topic, t, data in _messages(log) if topic == "/attitude"]
+
+    a, b, c = run(5, "a"), run(5, "b"), run(6, "c")
+    assert len(a) == 300
+    assert a == b
+    assert a != c
