@@ -30,6 +30,7 @@ _TOPICS = {
     "/truth": ("mavtune.Truth", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
 }
 _PID_TOPICS = ("/pid/roll", "/pid/pitch", "/pid/yaw")
+SETPOINT_EVERY = 10  # control steps between /setpoint records when it does not change
 
 
 def _ns(t: float) -> int:
@@ -56,6 +57,7 @@ class McapLog:
         self._writer = None
         self._channels = {}
         self._seq = 0
+        self._last_setpoint = None
 
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -94,6 +96,9 @@ class McapLog:
     def step(self, sample, setpoint, truth=None) -> None:
         """Log one control step (a ``StepSample``), the set-point in force and optionally the true angles.
 
+        ``/attitude``, ``/pid/*`` and ``/truth`` every step; ``/setpoint`` when it
+        changes and every ``SETPOINT_EVERY`` steps (``/pid/*.desired`` has it at 100 Hz).
+
         The 100 Hz records are formatted directly (``repr`` of a finite float is
         JSON): ``json.dumps`` would be half of the logging cost.
         """
@@ -104,7 +109,9 @@ class McapLog:
         w = self._write_raw
         w("/attitude", ns, f'{{"t": {t!r}, "roll": {sample.roll!r}, "pitch": {sample.pitch!r}, "yaw": {sample.yaw!r}, '
           f'"rollspeed": {sample.rollspeed!r}, "pitchspeed": {sample.pitchspeed!r}, "yawspeed": {sample.yawspeed!r}}}')
-        w("/setpoint", ns, f'{{"t": {t!r}, "roll": {setpoint[0]!r}, "pitch": {setpoint[1]!r}, "yaw": {setpoint[2]!r}}}')
+        if setpoint != self._last_setpoint or sample.step % SETPOINT_EVERY == 0:  # on change, else 10 Hz
+            self._last_setpoint = list(setpoint)
+            w("/setpoint", ns, f'{{"t": {t!r}, "roll": {setpoint[0]!r}, "pitch": {setpoint[1]!r}, "yaw": {setpoint[2]!r}}}')
         for topic, a in zip(_PID_TOPICS, sample.axes):
             w(topic, ns, f'{{"t": {t!r}, "desired": {a.desired!r}, "achieved": {a.achieved!r}, "u": {a.u!r}, "P": {a.P!r}, '
               f'"I": {a.I!r}, "D": {a.D!r}, "FF": {a.FF!r}, "d": {a.d!r}}}')

@@ -72,6 +72,9 @@ def test_example_log_has_a_setpoint_step_and_a_disturbance():
     assert roll_sp[0] == 0.0 and math.isclose(roll_sp[-1], math.radians(5))
     assert [d["volts"] for d in log["/disturbance"]] == [-2.0]
     assert len(log["/attitude"]) >= 500  # several seconds at 100 Hz
+    # /setpoint: at 10 Hz, and at the very step of each change
+    changes = [s["t"] for prev, s in zip(log["/setpoint"], log["/setpoint"][1:]) if (prev["roll"], prev["pitch"]) != (s["roll"], s["pitch"])]
+    assert changes == [1.0, 2.0]
 
 
 def _messages(path):
