@@ -23,7 +23,7 @@ import numpy as np
 from identification.models import PlantModel
 from tuning.pid import PID2DOF
 
-__all__ = ["Margins", "loop_margins", "DEFAULT_QUANTIZATION_DEG"]
+__all__ = ["Margins", "loop_margins", "loop_frequency_response", "DEFAULT_QUANTIZATION_DEG"]
 
 #: Encoder resolution of the paper's hover rig (Section VI), deg.
 DEFAULT_QUANTIZATION_DEG = 0.04
@@ -96,6 +96,28 @@ def _characteristic_band(Lr, model: PlantModel) -> tuple[float, float]:
     if not freqs:
         freqs = [1.0]
     return min(freqs), max(freqs)
+
+
+def loop_frequency_response(model: PlantModel, pid: PID2DOF, omega=None):
+    """``(omega, L(j omega))`` of the loop with the true delay; default grid spans the loop's band.
+
+    Parameters
+    ----------
+    model : PlantModel
+    pid : PID2DOF
+    omega : array_like or None, optional
+        Frequencies in rad/s. Default: 500 log-spaced points, two decades around the band.
+
+    Returns
+    -------
+    (ndarray, ndarray)
+    """
+    _, Lr = _loop_parts(model, pid)
+    if omega is None:
+        w_min, w_max = _characteristic_band(Lr, model)
+        omega = np.logspace(math.log10(w_min) - 2.0, math.log10(w_max) + 1.0, 500)
+    omega = np.asarray(omega, dtype=float)
+    return omega, np.asarray(Lr(1j * omega)).ravel() * np.exp(-1j * omega * model.L)
 
 
 def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = DEFAULT_QUANTIZATION_DEG) -> Margins:
