@@ -200,7 +200,7 @@ def _solve_di(model: _DoubleIntegrator, bounds: tuple[float, float], dt: float) 
         return float(y_perp @ y_perp) - float(x @ y_perp) ** 2 / xx
 
     lo, hi = bounds
-    step = min(dt / 2.0, max((hi - lo) / 400.0, 1e-4)) if hi > lo else 1.0
+    step = max(dt / 2.0, (hi - lo) / 200.0) if hi > lo else 1.0  # a bracket only: refined below
     grid = np.arange(lo, hi + step / 2.0, step) if hi > lo else np.array([lo])
     costs = np.array([ssr(L) for L in grid])
     k = int(np.argmin(costs))
@@ -265,17 +265,22 @@ def _jacobian(model, sol: _Solution) -> np.ndarray:
     return np.column_stack(cols)
 
 
+def _rational_dt(data: StepData) -> float:
+    # rational models run on a uniform grid, at most 200 Hz (enough for attitude dynamics; 400 Hz logs halve)
+    return max(data.dt, 0.005)
+
+
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, hints=()):
     u_in, saturated = _input(data, u_limit)
     held = HeldInput(data.t, u_in)
     dt = data.dt
-    uniform = None if structure == "di" else dt
+    uniform = None if structure == "di" else _rational_dt(data)
     win = _select(data, spans, saturated, uniform, history=delay_bounds[1])
     n_kept = sum(int(k.sum()) for k in win.keep)
     if structure == "di":
         model = _DoubleIntegrator(held, win)
     else:
-        model = _Rational(held, win, dt, 1 if structure == "foptd" else 2)
+        model = _Rational(held, win, uniform, 1 if structure == "foptd" else 2)
     n_params = model.n_theta + 1 + sum(model.order + 1 if structure != "di" else 3 for _ in win.t)
     if n_kept < max(_MIN_SAMPLES, n_params + 5):
         raise NotIdentifiableError(f"too short: {n_kept} usable samples for {n_params} parameters")
@@ -507,12 +512,12 @@ def model_response(data: StepData, ident: IdentifiedAxis, *, u_limit: float | No
     spans = ident.extra.get("windows") or [list(ident.window)]
     u_in, saturated = _input(data, u_limit)
     held = HeldInput(data.t, u_in)
-    win = _select(data, [tuple(s) for s in spans], np.zeros_like(saturated), None if kind == "di" else data.dt)
+    win = _select(data, [tuple(s) for s in spans], np.zeros_like(saturated), None if kind == "di" else _rational_dt(data))
     if kind == "di":
         model = _DoubleIntegrator(held, win)
         theta = np.array([m.L])
     else:
-        model = _Rational(held, win, data.dt, m.order)
+        model = _Rational(held, win, _rational_dt(data), m.order)
         theta = np.array([m.L, m.a0] + ([] if m.order == 1 else [float(m.a1)]))
     design = model.columns(theta)
     nuis = _linear_solve(design[:, 1:], model.y - m.b0 * design[:, 0])
