@@ -67,7 +67,8 @@ def sniff_format(path: Path) -> str:
         return "bin"
     if len(head) > 9 and head[8] in (0xFE, 0xFD):  # 8-byte µs time stamp, then a MAVLink 1/2 frame
         return "tlog"
-    first_line = head.decode("utf-8", errors="replace").splitlines()[0] if head.strip() else ""
+    text = head.decode("utf-8", errors="replace").lstrip("\ufeff")  # a byte-order mark is not part of the header
+    first_line = text.splitlines()[0] if text.strip() else ""
     if "," in first_line and first_line.isprintable():  # a header row of names (U+FFFD marks binary)
         if "\ufffd" not in first_line:
             return "csv"
@@ -112,6 +113,8 @@ def read_log(
         topics or messages; non-numeric values.
     """
     path = Path(path)
+    if path.is_dir():
+        raise LogReadError(f"{path}: is a directory, not a log file")
     if not path.is_file():
         raise LogReadError(f"{path}: no such file")
     kind = sniff_format(path)
@@ -157,7 +160,7 @@ def read_csv(
     if len(set(named.values())) < 3:
         raise LogReadError(f"{path}: the time, input and output columns must differ, got {named}")
     try:
-        with open(path, newline="", encoding="utf-8") as fh:
+        with open(path, newline="", encoding="utf-8-sig") as fh:
             rows = csv.reader(_bounded_lines(fh, path))
             header = next((row for row in rows if any(cell.strip() for cell in row)), None)
             if header is None:

@@ -224,3 +224,12 @@ def test_bad_dataflash(tmp_path):
     with pytest.raises(LogReadError) as info:
         read_log(path)
     assert "\n" not in str(info.value)
+
+
+def test_csv_with_byte_order_mark_and_directory(tmp_path, rig):
+    path = tmp_path / "excel.csv"
+    _write_csv(path, rig)
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())  # spreadsheet exports often start with a BOM
+    np.testing.assert_array_equal(read_log(path)["roll"].y, rig.y)
+    with pytest.raises(LogReadError, match="directory"):
+        read_log(tmp_path)
