@@ -197,7 +197,8 @@ def search_T(
         below_fail = f
     if first is None:
         raise NoFeasibleTError(
-            f"no T in [{lo:.3g}, {hi:.3g}] s meets the constraints; at T={hi:.3g} s: {'; '.join(below_fail)}"
+            f"no T in [{lo:.3g}, {hi:.3g}] s meets the constraints; at T={hi:.3g} s: {'; '.join(below_fail)} "
+            "(at large T the loop is set by the reference model: try a longer settling time or relax the constraints)"
         )
     if first == 0:
         return SearchResult(T=float(grid[0]), binding=["T_range (the smallest T searched already meets all constraints)"],
