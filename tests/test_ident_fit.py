@@ -207,3 +207,20 @@ def test_plot_writes_a_png(tmp_path):
     fit = fit_axis(data)
     out = plot_fits({"roll": data}, {"roll": fit}, tmp_path / "fit.png")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_unlogged_bias_step_is_absorbed_by_per_window_bias():
+    # A -3 V input disturbance from 30.5 s that the log does not record (d dropped). Windows from find_steps
+    # start at 30.5 s, and each window has its own bias: the fit stays within 3 % / 10 ms and finds the step
+    # in the biases; one window over everything cannot explain it (measured R^2 0.39, with warnings).
+    import dataclasses
+
+    full = simulate(RIG_B0, RIG_L, t_end=60.0, noise_std=NOISE, d_step=-3.0, d_time=30.5, pid=RIG_PID, seed=9)
+    data = dataclasses.replace(full, d=None)
+    windows = find_steps(data)
+    fit = fit_axis(data, window=windows)
+    np.testing.assert_allclose(fit.model.b0, RIG_B0, rtol=0.03)
+    np.testing.assert_allclose(fit.model.L, RIG_L, atol=0.010)
+    np.testing.assert_allclose(fit.extra["bias"], [0, 0, 0, -3, -3, -3], atol=0.1)  # V; bias se ~0.02 V
+    single = fit_axis(data)
+    assert single.fit_r2 < 0.9 and single.warnings
