@@ -1,0 +1,174 @@
+"""Tune sessions through the fault proxy: lossy, delayed and cut links never leave a silent mix of gains.
+
+``mavtune tune`` runs as a process against the SITL process, through
+:class:`faultproxy.FaultProxy`. Afterwards every ``HOV_*`` parameter is read
+back *directly* from the SITL (a separate UDP peer, not through the proxy)
+and checked against what the assistant says it did:
+
+* state ``done``: each axis holds either all of its designed gains (kept) or
+  all of its original ones (reverted/skipped), never some of each;
+* ``aborted`` with ``restored``: every parameter is back at its original value;
+* ``aborted`` without ``restored``: the error names every parameter that is
+  not at its original value;
+
+and the backup file restores every parameter with ``mavtune params restore``.
+"""
+
+from __future__ import annotations
+
+import json
+import struct
+from pathlib import Path
+
+import pytest
+
+from faultproxy import FaultProxy, mavlink_msgid
+from sitl.process import SitlProcess
+from test_bad_input_files import run_cli
+from test_reliability_fuzz import HOV_NAMES, RawGcs
+
+pytestmark = pytest.mark.timeout(300)
+PARAM_SET_ID = 23
+AXIS_PREFIX = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
+FIELD_SUFFIX = {"Kp": "KP", "Ti": "TI", "Td": "TD", "beta": "BETA", "gamma": "GAMMA", "N": "N", "alpha": "ALPHA", "tau": "TAU"}
+SPEED = "10"  # vehicle seconds per wall second: a roll tune takes ~6 s of wall time
+
+
+def f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", float(x)))[0]
+
+
+def read_vehicle(port: int) -> dict:
+    """Every HOV_* parameter straight from the SITL (not through the proxy)."""
+    with RawGcs(port) as gcs:
+        values = {name: gcs.read_param(name, timeout=0.5, tries=6) for name in HOV_NAMES}
+    assert None not in values.values(), values
+    return values
+
+
+def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0):
+    run = run_cli(["tune", "--connect", url, "--yes", "--json", "--no-report", "--log-dir", log_dir,
+                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir)
+    out = json.loads(run.stdout) if run.stdout.strip() else None
+    return run, out
+
+
+def mix_problems(out, stderr: str, original: dict, now: dict) -> list[str]:
+    """How the vehicle's gains contradict what the assistant reported (empty list: consistent)."""
+    changed = {n for n in HOV_NAMES if now[n] != original[n]}
+    if out is None:
+        named = {n for n in changed if n in stderr}
+        return [] if named == changed else [f"no JSON and the error does not name {sorted(changed - named)}"]
+    if out["state"] == "done":
+        problems = []
+        for axis, prefix in AXIS_PREFIX.items():
+            o = out["axes"].get(axis)
+            names = [f"HOV_{prefix}_{s}" for s in FIELD_SUFFIX.values()]
+            kept = o is not None and (o.get("decision") or {}).get("decision") == "kept"
+            if kept:
+                want = {f"HOV_{prefix}_{FIELD_SUFFIX[k]}": f32(v) for k, v in o["design"].items() if k in FIELD_SUFFIX}
+                bad = [n for n in names if n in want and now[n] != want[n]]
+                if bad:
+                    problems.append(f"{axis} kept but {bad} do not hold the design")
+            else:
+                bad = [n for n in names if n in changed]
+                if bad:
+                    problems.append(f"{axis} not kept but {bad} changed")
+        return problems
+    if out.get("restored"):
+        return [f"reported restored but {sorted(changed)} differ from the backup"] if changed else []
+    text = stderr + json.dumps(out)
+    missing = sorted(n for n in changed if n not in text)
+    return [f"not restored and the error does not name {missing}"] if missing else []
+
+
+def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
+    backups = [Path(out["backup"])] if out and out.get("backup") else sorted(log_dir.glob("backup-*.json"))
+    assert backups and backups[0].is_file(), "no backup file was written"
+    saved = json.loads(backups[0].read_text())["params"]
+    # The backup holds every parameter the session may change (the tuned axes' gains).
+    assert {n: f32(v) for n, v in saved.items()} == {n: original[n] for n in saved}, "the backup is not the originals"
+    run = run_cli(["params", "restore", "--file", backups[0], "--connect", f"udpout:127.0.0.1:{port}", "--json"],
+                  timeout=60, cwd=log_dir)
+    assert run.returncode == 0, run.stderr[-1500:]
+    assert read_vehicle(port) == original
+
+
+def _check_session(sim, run, out, original, log_dir):
+    assert not run.hung, "mavtune tune hung"
+    assert "Traceback" not in run.stderr, run.stderr[-2000:]
+    now = read_vehicle(sim.port)
+    problems = mix_problems(out, run.stderr, original, now)
+    assert not problems, (problems, run.stderr[-1500:])
+    restore_from_backup(sim.port, out, log_dir, original)
+    return now
+
+
+LOSSY_LINK_BUG = (
+    "assistant: fixed retry budgets (COMMAND_ACK 3 x 0.5 s, PARAM_VALUE 5 x 0.5 s) and 'link lost' after 3 missed "
+    "1 Hz heartbeats; at 20 % loss and 200 ms each way a round trip fails 36 % of the time, so a session of ~60 "
+    "exchanges usually dies (arming ack, a PARAM_VALUE, or 3 heartbeats in a row lost: P = 0.8 %/s). Not strict: "
+    "the outcome depends on timing"
+)
+
+
+@pytest.mark.xfail(strict=False, reason=LOSSY_LINK_BUG)
+def test_tune_completes_at_20pct_loss_and_200ms_delay(tmp_path):
+    # Real-time-ish vehicle: the 200 ms are wall time, so a fast simulator would see seconds of lag.
+    with SitlProcess(["--speed", "2", "--no-log"]) as sim:
+        original = read_vehicle(sim.port)
+        with FaultProxy(("127.0.0.1", sim.port), seed=20, loss=0.2, delay=0.2, jitter=0.02, lifetime=280) as proxy:
+            run, out = tune(proxy.client_url, tmp_path, "--axes", "roll", "--settling", "2")
+            counters = proxy.counters()
+        assert counters["up"]["dropped_loss"] > 0 and counters["down"]["dropped_loss"] > 0
+        _check_session(sim, run, out, original, tmp_path)
+    assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
+    decision = out["axes"]["roll"]["decision"]["decision"]
+    assert decision in ("kept", "reverted"), out["axes"]["roll"]["decision"]
+
+
+NOT_NAMED_BUG = (
+    "assistant: when the restore after a failed push fails too, the error says 'ORIGINAL GAINS NOT RESTORED' "
+    "but not which parameters hold new values (the push stops at the first timeout; set_many keeps no partial record)"
+)
+LINK_NEVER_RECOVERS_BUG = (
+    "assistant/link.py: once 3 heartbeat periods pass without a heartbeat the Link is lost for good, so a link "
+    "that comes back after 6 s is never used to restore the originals; the tune exits with a mix of gains"
+)
+CUTS = {"cut-1s": 1.0, "cut-6s": 6.0, "cut-for-good": None}
+
+
+@pytest.fixture(scope="module", params=list(CUTS))
+def cut_session(request, tmp_path_factory):
+    """One roll tune whose link is cut at the 4th PARAM_SET (mid-push), for 1 s, 6 s or for good."""
+    cut_s = CUTS[request.param]
+    log_dir = tmp_path_factory.mktemp(request.param)
+    with SitlProcess(["--speed", SPEED, "--no-log"]) as sim:
+        original = read_vehicle(sim.port)
+        with FaultProxy(("127.0.0.1", sim.port), seed=3, lifetime=280) as proxy:
+            # Backup only reads: the 4th PARAM_SET of the session is the 4th gain of the push.
+            started = proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=cut_s)
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=120)
+        yield {"id": request.param, "sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
+               "cut": started.is_set(), "now": read_vehicle(sim.port)}
+
+
+def test_cut_mid_push_leaves_no_silent_mix(cut_session, request):
+    s = cut_session
+    if s["id"] == "cut-6s":
+        request.applymarker(pytest.mark.xfail(strict=True, reason=LINK_NEVER_RECOVERS_BUG))
+    elif s["id"] == "cut-for-good":
+        request.applymarker(pytest.mark.xfail(strict=True, reason=NOT_NAMED_BUG))
+    run = s["run"]
+    assert s["cut"], "the session never pushed: the cut did not happen"
+    assert not run.hung and "Traceback" not in run.stderr, run.stderr[-2000:]
+    problems = mix_problems(s["out"], run.stderr, s["original"], s["now"])
+    assert not problems, (problems, run.stderr[-1500:])
+    if s["id"] == "cut-for-good":
+        assert run.returncode != 0
+
+
+def test_cut_mid_push_backup_restores_everything(cut_session):
+    s = cut_session
+    assert s["cut"]
+    restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
