@@ -86,6 +86,16 @@ def test_example1_proposed_above_h2pid():
     assert prop > h2
 
 
+def test_example1_ordering_with_a_slower_h2pid_filter():
+    # With the H-2PID's derivative filter slowed to N = 1 (0.48 s instead of 0.048 s, which
+    # makes the SDP solvable) the ordering holds: proposed 0.00085 > H-2PID 0.00035. Both are
+    # ~10x below the printed 0.0105 / 0.0037 (not reproduced, see docs/tuning.md).
+    ex1 = PlantModel.from_tf([3.6215], [330.46, 1.0], 11.7)
+    h2 = mu_bar(ex1, PID2DOF(Kp=3.067, Ti=37, Td=0.48, beta=0.16, gamma=0.11, N=1.0)).mu_bar
+    prop = mu_bar(ex1, table1_gains(ex1, ReferenceModel(0.02), 30.91)).mu_bar
+    assert prop > 2 * h2
+
+
 def test_smallest_T_with_lqr_mu_is_near_the_papers():
     # Remark 5 with only the mu_bar constraint at the LQR design's level: the paper picked 0.26.
     lqr = mu_bar(HOVER, HOVER_LQR).mu_bar
