@@ -1,0 +1,503 @@
+"""Tuning quality: the paper's design against ZN, AMIGO, SIMC and IMC, simulated on the TRUE process.
+
+    python bench/quality.py [--quick] [--no-plot] [--out bench/results/quality.json]
+
+Processes: the paper's Examples 1-3 and the hover rig (with the paper's own baselines) and a
+batch after Astrom & Hagglund's test processes for PID rules (FOPTD from delay- to
+lag-dominant, SOPTD, 1/(s+1)^n, four different lags, non-minimum phase, integrating,
+unstable). Higher-order processes are reduced by Skogestad's half rule (bench/_common.py);
+every rule and our design see only the reduced model. Every controller is then scored on
+the true process: margins with the exact delay (tuning.loop_margins: Ms, noise gain
+max|C_y S|, PM, DM, GM), a set-point step then a unit disturbance step simulated with a
+delay buffer (tuning.simulate_closed_loop on the true higher-order transfer function), and
+mu_bar of Theorem 1 on the reduced model (the LMI needs the paper's model form).
+
+Ours, per baseline, with the reference settling time set to the baseline's measured
+set-point settling time on the true process (the paper's protocol):
+  (a) T matched so that the simulated IAE_d on the true process equals the baseline's:
+      compare robustness (Ms, mu_bar, PM, DM) and the noise gain;
+  (b) T scaled (not the baseline's gain) to the smallest T whose Ms equals the baseline's:
+      compare IAE_d and set-point IAE.
+Also the automatic design (T="auto", the product's default constraints) at the median
+settling time of the baselines. Nothing is tuned to the batch: the rules and constraints
+are the package defaults. Where ours loses, the verdict column says so.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+from bench._common import RESULTS, TrueProcess, fmt, half_rule, print_table, write_json  # noqa: E402
+
+#: Relative difference below which two figures are a tie (simulation and matching accuracy).
+TIE = 0.01
+#: Matching tolerance of IAE_d (view a) and Ms (view b), relative.
+MATCH_TOL = 0.01
+
+
+def processes(quick: bool = False) -> list[tuple[TrueProcess, int, float, list]]:
+    """``(process, reduced order, delta, paper baselines [(label, PID2DOF)])``."""
+    from tuning import PID2DOF
+
+    paper = [
+        (TrueProcess("ex1 tank", "paper", 3.6215, (330.46,), 11.7, note="paper Example 1"), 1, 1.0,
+         [("H-2PID", PID2DOF(Kp=3.067, Ti=37.0, Td=0.48, beta=0.16, gamma=0.11, N=0.1))]),
+        (TrueProcess("ex2 1/(s+1)^4", "paper", 1.0, (1.0, 1.0, 1.0, 1.0), 0.0, note="paper Example 2"), 2, 1.0,
+         [("AMIGO-paper", PID2DOF(Kp=1.12, Ti=2.40, Td=0.71, beta=0.0, gamma=0.0, N=0.01))]),
+        (TrueProcess("ex3 unstable", "paper", 1.5, (0.5,), 0.3, unstable=(1.0,), note="paper Example 3"), 2, 3.0,
+         [("LQR", PID2DOF(Kp=1.22, Ti=7.20, Td=0.47, beta=1.0, gamma=1.0, N=0.01))]),
+        (TrueProcess("hover rig", "paper", 0.1, (), 0.12, integrators=2, note="paper Section VI"), 2, 1.0,
+         [("LQR", PID2DOF(Kp=113.7, Ti=1.84, Td=0.32, beta=0.0, gamma=0.0, N=0.1))]),
+    ]
+    batch = [(TrueProcess(f"foptd T={T:g}", fam, 1.0, (T,), 1.0), 1, 1.0, [])
+             for T, fam in ((0.1, "delay-dominant"), (0.3, "delay-dominant"), (1.0, "balanced"),
+                            (3.0, "lag-dominant"), (10.0, "lag-dominant"))]
+    batch += [(TrueProcess(f"soptd T={T:g}", fam, 1.0, (T, T), 1.0), 2, 1.0, [])
+              for T, fam in ((0.1, "delay-dominant"), (1.0, "balanced"), (10.0, "lag-dominant"))]
+    batch += [(TrueProcess(f"1/(s+1)^{n}", "higher-order", 1.0, (1.0,) * n), 2, 1.0, []) for n in (3, 8)]
+    batch += [(TrueProcess(f"4 lags a={a:g}", "higher-order", 1.0, (1.0, a, a * a, a ** 3)), 2, 1.0, []) for a in (0.2, 0.5)]
+    batch += [(TrueProcess(f"nmp a={a:g}", "non-minimum-phase", 1.0, (1.0, 1.0, 1.0), rhp_zeros=(a,)), 2, 1.0, [])
+              for a in (0.5, 2.0)]
+    batch += [(TrueProcess("e^-s/s", "integrating", 1.0, (), 1.0, integrators=1), 1, 1.0, []),
+              (TrueProcess("e^-s/(s(s+1))", "integrating", 1.0, (1.0,), 1.0, integrators=1), 2, 1.0, []),
+              (TrueProcess("e^-s/(s(10s+1))", "integrating", 1.0, (10.0,), 1.0, integrators=1), 2, 1.0, []),
+              (TrueProcess("e^-0.2s/(s-1)", "unstable", 1.0, (), 0.2, unstable=(1.0,)), 1, 3.0, [])]
+    if quick:
+        keep = {"hover rig", "ex2 1/(s+1)^4", "foptd T=1"}
+        return [p for p in paper + batch if p[0].name in keep]
+    return paper + batch
+
+
+# --- scoring on the true process --------------------------------------------------------------
+
+def _sim_step(L: float, t_end: float, pid) -> float:
+    tcs = [v for v in (pid.N * pid.Td if pid.Td > 0 else 0.0, pid.tau) if v > 0]
+    dt = t_end / 4000.0
+    if L > 0:
+        dt = min(dt, L / 20.0)
+    if tcs:
+        dt = min(dt, 2.0 * min(tcs))
+    return max(dt, t_end / 200_000.0)
+
+
+def simulate_true(proc: TrueProcess, pid, ts_hint: float) -> dict | None:
+    """Set-point then unit disturbance step on the true process; windows doubled until settled.
+
+    Returns the indices (``IAE``, ``IAE_d``, ``settling_s``, ``TV``, ``overshoot_pct``) or
+    ``None`` if the response diverges.
+    """
+    import numpy as np
+
+    from tuning import Scenario, indices, simulate_closed_loop
+
+    d_time = max(5.0 * pid.Ti, 10.0 * proc.L, 3.0 * ts_hint, 1.0)
+    for _ in range(5):
+        t_end = 2.0 * d_time
+        sc = Scenario(t_end=t_end, d_time=d_time, r_step=1.0, d_step=-1.0, dt_max=_sim_step(proc.L, t_end, pid))
+        sim = simulate_closed_loop(proc, pid, scenario=sc)
+        if not np.isfinite(sim.y).all():
+            return None
+        e = sim.r - sim.y
+        n = len(e)
+        k_d = int(np.searchsorted(sim.t, d_time))
+        tail_sp = np.abs(e[k_d - max(2, k_d // 20):k_d]).max()
+        tail_d = np.abs(e[n - max(2, (n - k_d) // 20):]).max()
+        peak_d = max(np.abs(e[k_d:]).max(), 1e-12)
+        if tail_sp < 0.01 and tail_d < 0.01 * peak_d:
+            break
+        d_time *= 2.0
+    else:
+        return None
+    ix = indices(sim)
+    return {"IAE": ix.IAE, "IAE_d": ix.IAE_d, "settling_s": ix.settling_s, "TV": ix.TV,
+            "overshoot_pct": ix.overshoot_pct, "t_end": t_end}
+
+
+def score(proc: TrueProcess, reduced, pid, delta: float, ts_hint: float, *, lmi: bool = True) -> dict:
+    """Margins on the true process, simulated indices on it, mu_bar on the reduced model."""
+    from tuning import InfeasibleError, LmiSolveError, loop_margins, mu_bar
+
+    pid = pid.realised(0.01)
+    m = loop_margins(proc, pid)
+    out = {"pid": pid.to_dict(), "stable": m.stable, "Ms": m.ms if m.stable else math.inf, "noise_gain": m.noise_gain,
+           "PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper, "mu_bar": None}
+    if not m.stable:
+        out.update(IAE=math.nan, IAE_d=math.nan, settling_s=math.nan)
+        return out
+    sim = simulate_true(proc, pid, ts_hint)
+    out.update(sim or {"IAE": math.nan, "IAE_d": math.nan, "settling_s": math.nan})
+    if lmi:
+        try:
+            out["mu_bar"] = mu_bar(reduced, pid, delta).mu_bar
+        except (InfeasibleError, LmiSolveError) as exc:
+            out["mu_bar_error"] = str(exc)
+    return out
+
+
+#: 2 % settling of the reference models in units of the DESIGN.md estimate's time scale:
+#: first order ln(50)/a0m, critically damped second order x/wn with (1 + x) e^-x = 0.02.
+_SETTLING_1 = math.log(50.0)
+_SETTLING_2 = 5.834
+
+
+def reference_for(measured_ts: float, reduced):
+    """The reference model whose true 2 % settling (plus the model delay) equals ``measured_ts``.
+
+    ``ReferenceModel.from_settling`` uses the estimate ``4/(zeta wn)`` (``4/a0m``), which for a
+    critically damped model is 1.46 times too short; matching a baseline's *measured* settling
+    time needs the exact figure, and the delay comes on top of ``G_m``.
+    """
+    from tuning import ReferenceModel
+
+    span = max(measured_ts - reduced.L, 0.5 * measured_ts)
+    exact = _SETTLING_1 if reduced.order == 1 else _SETTLING_2
+    return ReferenceModel.from_settling(span * 4.0 / exact, order=reduced.order)
+
+
+# --- our design --------------------------------------------------------------------------------
+
+def ours_pid(reduced, ref, T: float):
+    """Exactly what ``tuning.design(reduced, ref, T=T)`` picks (Table 1 gains and the noise rule)."""
+    from tuning.filters import noise_limited_filters
+    from tuning.margins import DEFAULT_QUANTIZATION_DEG
+    from tuning.table1 import table1_gains
+
+    pid, _ = noise_limited_filters(table1_gains(reduced, ref, T, N=0.1),
+                                   quantization_rad=math.radians(DEFAULT_QUANTIZATION_DEG))
+    return pid
+
+
+def _ms_of(proc, reduced, ref, T: float) -> float:
+    from tuning import SpecError, loop_margins
+
+    try:
+        pid = ours_pid(reduced, ref, T)
+    except SpecError:
+        return math.nan  # Table 1 gives no valid gains at this T
+    m = loop_margins(proc, pid.realised(0.01))
+    return m.ms if m.stable else math.inf
+
+
+def match_iae_d(proc, reduced, ref, target: float, delta: float, ts: float) -> dict:
+    """View (a): T such that the simulated IAE_d on the true process equals ``target``."""
+    from tuning import SpecError, T_from_iae_d
+
+    T = T_from_iae_d(reduced, ref, target)
+    best = None
+    history = []
+    for it in range(8):
+        try:
+            pid = ours_pid(reduced, ref, T)
+        except SpecError as exc:
+            return {"matched": False, "why": f"no Table 1 gains at T={T:.4g}: {exc}", "T": T, "history": history}
+        s = score(proc, reduced, pid, delta, ts, lmi=False)
+        history.append({"T": T, "stable": s["stable"], "IAE_d": s["IAE_d"], "Ms": s["Ms"]})
+        if not s["stable"] or not math.isfinite(s["IAE_d"]):
+            if best is not None:
+                break  # the target lies beyond the stability limit: keep the closest stable T
+            T *= 1.5  # eq. (25) overshot into instability on the true process: back off
+            continue
+        if best is not None and s["IAE_d"] > history[-2]["IAE_d"] * 0.999 and s["IAE_d"] > target:
+            break  # smaller T no longer lowers IAE_d (near the stability limit): the target is out of reach
+        best = (T, pid, s)
+        ratio = s["IAE_d"] / target
+        if abs(ratio - 1.0) < MATCH_TOL:
+            break
+        T *= min(4.0, max(0.25, 1.0 / ratio))  # IAE_d is about proportional to T (eq. 25)
+    if best is None:
+        return {"matched": False, "why": "unstable on the true process at every T tried", "T": T, "history": history}
+    T, pid, _ = best
+    s = score(proc, reduced, pid, delta, ts)
+    matched = abs(s["IAE_d"] / target - 1.0) < 3 * MATCH_TOL
+    s.update(T=T, matched=matched, iterations=it + 1, history=history)
+    if not matched:
+        s["why"] = f"closest stable IAE_d {s['IAE_d']:.4g} for target {target:.4g}"
+    return s
+
+
+def match_ms(proc, reduced, ref, target: float, delta: float, ts: float, T_guess: float) -> dict:
+    """View (b): the smallest T with Ms on the true process equal to ``target`` (T scaled, not the baseline)."""
+    import numpy as np
+    from scipy.optimize import brentq
+
+    grid = np.geomspace(T_guess / 50.0, T_guess * 50.0, 17)
+    ms = [_ms_of(proc, reduced, ref, float(T)) for T in grid]
+    ok = [i for i, v in enumerate(ms) if v <= target]
+    if not ok:
+        finite = [v for v in ms if math.isfinite(v)]
+        return {"matched": False, "why": f"Ms >= {min(finite):.3g} at every T (target {target:.3g})" if finite
+                else "no stable T", "T": None}
+    i = ok[0]
+    if i == 0:
+        T = float(grid[0])
+    else:
+        def f(logT):
+            v = _ms_of(proc, reduced, ref, math.exp(logT))
+            return (v if math.isfinite(v) else 1e6) - target
+
+        T = math.exp(brentq(f, math.log(grid[i - 1]), math.log(grid[i]), xtol=1e-6))
+    s = score(proc, reduced, ours_pid(reduced, ref, T), delta, ts)
+    s.update(T=T, matched=abs(s["Ms"] / target - 1.0) < 3 * MATCH_TOL)
+    return s
+
+
+# --- comparison --------------------------------------------------------------------------------
+
+def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> str:
+    if ours is None or base is None or not (math.isfinite(ours) and math.isfinite(base)):
+        if ours is not None and base is None:
+            return "win"  # ours has a certificate, the baseline none
+        if ours is None and base is not None:
+            return "loss"
+        return "n/a"
+    rel = (ours - base) / max(abs(base), 1e-300)
+    if abs(rel) <= TIE:
+        return "tie"
+    better = rel < 0 if lower_is_better else rel > 0
+    return "win" if better else "loss"
+
+
+def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list) -> dict:
+    from tuning import NoFeasibleTError, Scenario, SpecError, design
+    from tuning.classic import classic_tunings
+
+    reduced = half_rule(proc, order)
+    baselines = [(c.method.upper(), c.pid) for c in classic_tunings(reduced) if c.applicable]
+    not_applicable = {c.method.upper(): c.reason for c in classic_tunings(reduced) if not c.applicable}
+    baselines += paper_baselines
+    ts_guess = 20.0 * max(reduced.L, 0.05)
+    pairs = []
+    for label, pid in baselines:
+        base = score(proc, reduced, pid, delta, ts_guess)
+        row = {"rule": label, "base": base}
+        ts = base.get("settling_s", math.nan)
+        if not base["stable"] or not math.isfinite(base["IAE_d"]):
+            row["skip"] = "baseline unstable on the true process"
+        elif not (isinstance(ts, float) and math.isfinite(ts) and ts > 0):
+            row["skip"] = "baseline set-point response does not settle to 2 %"
+        else:
+            ref = reference_for(ts, reduced)
+            row["ts"] = ts
+            row["ref"] = ref.to_dict()
+            a = match_iae_d(proc, reduced, ref, base["IAE_d"], delta, ts)
+            b = match_ms(proc, reduced, ref, base["Ms"], delta, ts, a.get("T") or 1.0)
+            row.update(a=a, b=b)
+            # Ours unable to reach the baseline's IAE_d (a) or Ms (b) at all counts as a loss.
+            va = (lambda o, bb, low: _verdict(o, bb, low)) if a.get("matched") else (lambda *_: "loss")
+            vb = (lambda o, bb, low: _verdict(o, bb, low)) if b.get("matched") else (lambda *_: "loss")
+            row["verdict"] = {
+                "a_Ms": va(a.get("Ms"), base["Ms"], True),
+                "a_mu": va(a.get("mu_bar"), base["mu_bar"], False),
+                "a_PM": va(a.get("PM_deg"), base["PM_deg"], False),
+                "a_DM": va(a.get("DM_s"), base["DM_s"], False),
+                "a_noise": va(a.get("noise_gain"), base["noise_gain"], True),
+                "b_IAEd": vb(b.get("IAE_d"), base["IAE_d"], True),
+                "b_IAE": vb(b.get("IAE"), base["IAE"], True),
+                "b_noise": vb(b.get("noise_gain"), base["noise_gain"], True),
+            }
+            row["unreached"] = [v for v, o in (("a", a), ("b", b)) if not o.get("matched")]
+        pairs.append(row)
+    settled = [p["ts"] for p in pairs if "ts" in p]
+    ts_auto = statistics.median(settled) if settled else ts_guess
+    auto = {"ts": ts_auto, "ts_from": "median baseline settling" if settled else "20 L (no baseline applies)"}
+    # The search runs on the reduced model (all mavtune knows); when no T is feasible there at this
+    # settling time, a user would ask for a slower response: 2x and 4x are tried, and reported.
+    errors = []
+    for slow in (1.0, 2.0, 4.0):
+        ts_try = slow * ts_auto
+        ref = reference_for(ts_try, reduced)
+        try:
+            d = design(reduced, ref, T="auto", delta=delta, tradeoff_points=0,
+                       scenario=Scenario(t_end=4 * ts_try + 20 * reduced.L, d_time=2 * ts_try + 10 * reduced.L,
+                                         dt_max=_sim_step(reduced.L, 4 * ts_try, PIDLIKE)))
+        except (NoFeasibleTError, SpecError) as exc:
+            errors.append(f"ts={ts_try:.3g} s: {str(exc)[:90]}")
+            continue
+        auto.update(score(proc, reduced, d.pid, delta, ts_try), T=d.T, binding=d.search.binding, ts=ts_try,
+                    slowed=slow, ref=ref.to_dict())
+        break
+    else:
+        auto.update(error="no feasible T on the reduced model at 1x, 2x, 4x the settling time")
+    auto["errors"] = errors
+    curve = tradeoff(proc, reduced, auto["ts"], auto.get("T"))
+    return {"process": proc.describe(), "name": proc.name, "family": proc.family, "reduced": reduced.describe(),
+            "reduced_model": reduced.to_dict(), "delta": delta, "pairs": pairs, "auto": auto,
+            "not_applicable": not_applicable, "curve": curve}
+
+
+@dataclass(frozen=True)
+class _PidLike:  # step-size hint for the auto design's scenario (no controller time constants yet)
+    N: float = 0.1
+    Td: float = 0.0
+    tau: float = 0.0
+
+
+PIDLIKE = _PidLike()
+
+
+def tradeoff(proc, reduced, ts: float, T_auto: float | None, points: int = 7) -> list[dict]:
+    """Our IAE_d-Ms curve on the true process at the settling ``ts``, T over a decade each side of T_auto."""
+    import numpy as np
+
+    from tuning import SpecError
+
+    ref = reference_for(ts, reduced)
+    T0 = T_auto or ts / 10.0
+    rows = []
+    for T in np.geomspace(T0 / 4.0, T0 * 4.0, points):
+        try:
+            pid = ours_pid(reduced, ref, float(T))
+        except SpecError:
+            continue
+        s = score(proc, reduced, pid, 1.0, ts, lmi=False)
+        if s["stable"] and math.isfinite(s["IAE_d"]):
+            rows.append({"T": float(T), "Ms": s["Ms"], "IAE_d": s["IAE_d"], "noise_gain": s["noise_gain"]})
+    return rows
+
+
+# --- report --------------------------------------------------------------------------------------
+
+def summary(results: list[dict]) -> dict:
+    keys = ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise")
+    out = {}
+    for rule in sorted({p["rule"] for r in results for p in r["pairs"]} | {"ALL"}):
+        pairs = [p for r in results for p in r["pairs"] if "verdict" in p and (rule == "ALL" or p["rule"] == rule)]
+        row = {"rule": rule, "pairs": len(pairs)}
+        for k in keys:
+            vs = [p["verdict"][k] for p in pairs if p["verdict"][k] != "n/a"]
+            row[k] = {"win": vs.count("win"), "tie": vs.count("tie"), "loss": vs.count("loss"), "n": len(vs),
+                      "win_share": vs.count("win") / len(vs) if vs else None}
+        out[rule] = row
+    return out
+
+
+def print_report(results: list[dict], summ: dict) -> None:
+    rows = []
+    for r in results:
+        for p in r["pairs"]:
+            b, a, m = p["base"], p.get("a", {}), p.get("b", {})
+            v = p.get("verdict", {})
+            rows.append({
+                "process": r["name"], "rule": p["rule"], "Ms": b["Ms"], "mu": b["mu_bar"], "PM": b["PM_deg"], "DM": b["DM_s"],
+                "IAEd": b["IAE_d"], "IAE": b["IAE"], "ng": b["noise_gain"],
+                "aMs": a.get("Ms"), "amu": a.get("mu_bar"), "aPM": a.get("PM_deg"), "aDM": a.get("DM_s"), "ang": a.get("noise_gain"),
+                "bIAEd": m.get("IAE_d"), "bIAE": m.get("IAE"), "bng": m.get("noise_gain"),
+                "verdict": p.get("skip") or ("unreached:" + ",".join(p["unreached"]) + " " if p["unreached"] else "") + " ".join(f"{k}:{v[k][0].upper() if v[k] != 'n/a' else '-'}" for k in
+                                                    ("a_Ms", "a_mu", "a_PM", "a_DM", "b_IAEd", "b_IAE")),
+            })
+    print("Baseline on the true process | ours (a) at equal IAE_d | ours (b) at equal Ms  (ng = noise gain max|C_y S|)")
+    print_table(rows, [("process", "process", ""), ("rule", "rule", ""), ("Ms", "Ms", ".3g"), ("mu", "mu_bar", ".3g"),
+                       ("PM", "PM", ".3g"), ("DM", "DM", ".3g"), ("IAEd", "IAE_d", ".3g"), ("IAE", "IAE", ".3g"),
+                       ("ng", "ng", ".3g"), ("aMs", "|a Ms", ".3g"), ("amu", "a mu", ".3g"), ("aPM", "a PM", ".3g"),
+                       ("aDM", "a DM", ".3g"), ("ang", "a ng", ".3g"), ("bIAEd", "|b IAE_d", ".3g"),
+                       ("bIAE", "b IAE", ".3g"), ("bng", "b ng", ".3g"), ("verdict", "verdict W/T/L", "")])
+    print()
+    print("Automatic design (T='auto', default constraints PM>=30 deg, DM>=L/2, GM>=2 on the reduced model), "
+          "scored on the true process; ts slowed 2x/4x where nothing is feasible")
+    print_table([{"process": r["name"], "reduced": r["reduced"], "ts": r["auto"]["ts"], "T": r["auto"].get("T"),
+                  "Ms": r["auto"].get("Ms"), "mu": r["auto"].get("mu_bar"), "PM": r["auto"].get("PM_deg"),
+                  "IAEd": r["auto"].get("IAE_d"), "IAE": r["auto"].get("IAE"), "ng": r["auto"].get("noise_gain"),
+                  "note": r["auto"].get("error") or ", ".join(r["auto"].get("binding") or [])[:60]}
+                 for r in results],
+                [("process", "process", ""), ("reduced", "half-rule model", ""), ("ts", "ts", ".3g"), ("T", "T", ".3g"),
+                 ("Ms", "Ms", ".3g"), ("mu", "mu_bar", ".3g"), ("PM", "PM", ".3g"), ("IAEd", "IAE_d", ".3g"),
+                 ("IAE", "IAE", ".3g"), ("ng", "ng", ".3g"), ("note", "binding / error", "")])
+    print()
+    print("Share of comparisons where ours wins (win/tie/loss; ties within 1 %)")
+    srows = []
+    for rule, row in summ.items():
+        d = {"rule": rule, "pairs": row["pairs"]}
+        for k in ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise"):
+            c = row[k]
+            d[k] = f"{c['win']}/{c['tie']}/{c['loss']}" + (f" ({100 * c['win_share']:.0f}%)" if c["win_share"] is not None else "")
+        srows.append(d)
+    print_table(srows, [("rule", "rule", ""), ("pairs", "pairs", "d"), ("a_Ms", "(a) lower Ms", ""),
+                        ("a_mu", "(a) higher mu", ""), ("a_PM", "(a) higher PM", ""), ("a_DM", "(a) higher DM", ""),
+                        ("a_noise", "(a) lower noise", ""), ("b_IAEd", "(b) lower IAE_d", ""),
+                        ("b_IAE", "(b) lower IAE", ""), ("b_noise", "(b) lower noise", "")])
+
+
+def plot_plane(results: list[dict], path: Path) -> None:
+    """The IAE_d-Ms plane per process: our curve over T, the baselines, ours (a) and (b)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(results)
+    cols = min(5, n)
+    rows = math.ceil(n / cols)
+    fig, axes = plt.subplots(rows, cols, figsize=(3.2 * cols, 2.6 * rows), squeeze=False)
+    colors = {"ZN": "tab:red", "AMIGO": "tab:green", "SIMC": "tab:orange", "IMC": "tab:purple"}
+    for ax, r in zip(axes.flat, results):
+        if r["curve"]:
+            ax.plot([c["Ms"] for c in r["curve"]], [c["IAE_d"] for c in r["curve"]], "-", color="tab:blue", lw=1,
+                    label="ours over T")
+        if "Ms" in r["auto"] and math.isfinite(r["auto"].get("IAE_d", math.nan)):
+            ax.plot(r["auto"]["Ms"], r["auto"]["IAE_d"], "*", color="tab:blue", ms=9, label="ours auto")
+        for p in r["pairs"]:
+            c = colors.get(p["rule"], "black")
+            b = p["base"]
+            if b["stable"] and math.isfinite(b["IAE_d"]):
+                ax.plot(b["Ms"], b["IAE_d"], "o", color=c, label=p["rule"])
+            for view, mk in (("a", "^"), ("b", "s")):
+                o = p.get(view, {})
+                if o.get("matched"):
+                    ax.plot(o["Ms"], o["IAE_d"], mk, mfc="none", color=c)
+        ax.set_title(r["name"], fontsize=8)
+        ax.set_yscale("log")
+        ax.tick_params(labelsize=6)
+        ax.grid(alpha=0.3)
+    for ax in list(axes.flat)[n:]:
+        ax.axis("off")
+    handles, labels = [], []
+    for ax in axes.flat:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            if lab not in labels:
+                handles.append(h)
+                labels.append(lab)
+    fig.legend(handles, labels, loc="lower right", fontsize=7)
+    fig.supxlabel("Ms on the true process (^ ours at equal IAE_d, square ours at equal Ms, hollow)", fontsize=8)
+    fig.supylabel("IAE_d (unit disturbance step, simulated)", fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="three processes only (smoke test)")
+    parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
+    parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
+    args = parser.parse_args(argv)
+    t0 = time.perf_counter()
+    results = []
+    for proc, order, delta, paper_b in processes(args.quick):
+        t1 = time.perf_counter()
+        results.append(compare_process(proc, order, delta, paper_b))
+        print(f"  {proc.name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
+    summ = summary(results)
+    print_report(results, summ)
+    elapsed = time.perf_counter() - t0
+    out = write_json("quality", {"processes": results, "summary": summ, "elapsed_s": elapsed, "quick": args.quick,
+                                 "tie_tolerance": TIE, "match_tolerance": MATCH_TOL}, args.out)
+    print(f"written {out}  ({elapsed:.0f} s)")
+    if not args.no_plot:
+        png = (args.out.with_suffix(".png") if args.out else RESULTS / "quality.png")
+        plot_plane(results, png)
+        print(f"written {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
