@@ -3,8 +3,10 @@
 ``python bench/sitl.py [--repeat 3] [--out bench/results/sitl.json]``
 
 - real-time factor (vehicle s per wall s) headless with no log, with the MCAP
-  log, and with ATTITUDE + 3x PID_TUNING streamed at 100 Hz (vehicle time) to a
-  pymavlink client that drains them; medians over ``--repeat`` runs;
+  log, and with ATTITUDE + 3x PID_TUNING streamed at 100 Hz (vehicle time):
+  as the SITL measures it (the peer does not read) and as a pymavlink client
+  that drains the stream sees it (both processes share the 2 cores); medians
+  over ``--repeat`` runs;
 - PARAM_SET -> PARAM_VALUE round trip over UDP on loopback, at --speed 1 and
   --speed max: median and 90th percentile over 200 sets.
 
@@ -91,6 +93,23 @@ def rtf_streaming(wall_window: float = 2.0) -> dict:
     return {"rtf": vehicle / wall, "attitude_received_per_vehicle_s": received / vehicle if vehicle else 0.0}
 
 
+def rtf_streaming_sitl_side(duration: float = 300.0) -> float:
+    """The SITL's own RTF streaming ATTITUDE + PID_TUNING at 100 Hz to a peer that does not read.
+
+    The kernel drops what the peer does not read, so this is the simulator's
+    cost of encoding and sending, without a client competing for the CPU.
+    """
+    with SitlProcess(["--speed", "max", "--no-log", "--duration", str(duration)]) as sim:
+        conn = _connect(sim.port)
+        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING):
+            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 10000, 0, 0, 0, 0, 0)
+        deadline = time.monotonic() + 120
+        while sim.proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.05)
+        sim.stop()
+    return _summary(sim)["real_time_factor"]
+
+
 def param_round_trip(speed: str, n: int = 200) -> dict:
     """PARAM_SET -> matching PARAM_VALUE latency in ms: median and 90th percentile."""
     with SitlProcess(["--speed", speed, "--no-log"]) as sim:
@@ -122,8 +141,9 @@ def main(argv=None) -> int:
         "rtf_headless_no_log": statistics.median(rtf_headless(args.duration, False) for _ in range(r)),
         "rtf_headless_mcap_log": statistics.median(rtf_headless(args.duration, True) for _ in range(r)),
     }
+    results["rtf_streaming_100hz_sitl_side"] = statistics.median(rtf_streaming_sitl_side() for _ in range(r))
     streams = [rtf_streaming() for _ in range(r)]
-    results["rtf_streaming_100hz"] = statistics.median(s["rtf"] for s in streams)
+    results["rtf_streaming_100hz_draining_client"] = statistics.median(s["rtf"] for s in streams)
     results["streaming_attitude_received_per_vehicle_s"] = statistics.median(s["attitude_received_per_vehicle_s"] for s in streams)
     for speed in ("1", "max"):
         rt = param_round_trip(speed)

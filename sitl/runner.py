@@ -165,6 +165,7 @@ def _poll(server, timeout: float) -> None:
         for link in server.links:
             for peer, data in link.poll(ready):
                 server.feed(peer, data)
+        server.flush()  # replies go out before the next wait
         timeout = 0.0
         fds = [fd for link in server.links for fd in link.filenos()]
 
@@ -189,6 +190,7 @@ def _loop(vehicle, server, log, speed: float, duration, stop: Stop) -> int:
             truth = (s.roll, s.pitch, s.yaw)  # at the sample instant, before the step moves it
         sample = vehicle.step()
         server.stream(sample)
+        server.flush()
         if log is not None:
             log.step(sample, vehicle.setpoint, truth=truth)
         steps += 1

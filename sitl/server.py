@@ -58,6 +58,9 @@ def signing_timestamp_now() -> int:
 
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
+# Frames are batched into datagrams up to this size: below a 1500-byte Ethernet
+# MTU, so the batching is also safe off loopback.
+MAX_DATAGRAM = 1400
 
 
 class _Capture:
@@ -125,6 +128,8 @@ class MavlinkServer:
             self.out.signing.link_id = 0
             self.out.signing.timestamp = signing_timestamp_now()
         self.parsers = []
+        self._pending = []  # frames waiting for flush()
+        self._pending_len = 0
         self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "handler_errors": 0, "ftp_naks": 0}
         self.intervals = {}  # message id -> period in control steps (0 = off)
         for msg_id in STREAMED:
@@ -157,11 +162,25 @@ class MavlinkServer:
         self.links.append(link)
 
     def send(self, msg) -> None:
-        """Encode ``msg`` once and send the frame on every link."""
+        """Encode ``msg`` once and queue the frame for every link (see :meth:`flush`)."""
         self.out.send(msg)
-        frame = self._sink.frame
+        self._queue(self._sink.frame)
+
+    def _queue(self, frame: bytes) -> None:
+        if self._pending_len + len(frame) > MAX_DATAGRAM:
+            self.flush()
+        self._pending.append(frame)
+        self._pending_len += len(frame)
+
+    def flush(self) -> None:
+        """Send the queued frames, several per datagram (one syscall per link instead of one per frame)."""
+        if not self._pending:
+            return
+        data = b"".join(self._pending)
+        self._pending.clear()
+        self._pending_len = 0
         for link in self.links:
-            link.send(frame)
+            link.send(data)
 
     def send_fast(self, cls, *ordered) -> None:
         """Frame and send a ``cls`` message from its fields in wire order, without pymavlink's objects.
@@ -186,8 +205,7 @@ class MavlinkServer:
         crc.accumulate(bytes((cls.crc_extra,)))
         frame += struct.pack("<H", crc.crc)
         out.seq = (out.seq + 1) % 256
-        for link in self.links:
-            link.send(frame)
+        self._queue(frame)
 
     def feed(self, peer, data: bytes) -> None:
         """Bytes from one peer: parse and handle every complete message; never raises on bad input."""

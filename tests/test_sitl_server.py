@@ -37,7 +37,9 @@ def test_fast_frames_equal_pymavlink_frames(cls, ordered):
     server.out.seq = 200
     fields = dict(zip(cls.ordered_fieldnames, ordered))
     server.send(cls(*(fields[n] for n in cls.fieldnames)))
-    fast, reference = sink.frames
+    server.flush()
+    (batch,) = sink.frames  # both frames in one datagram
+    fast, reference = batch[: len(batch) // 2], batch[len(batch) // 2 :]
     assert fast == reference
     parser = mavlink.MAVLink(None)
     msg = parser.parse_char(fast)
@@ -50,8 +52,26 @@ def test_streams_are_signed_when_signing_is_on():
     sink = _Sink()
     server.add_link(sink)
     server.send_fast(mavlink.MAVLink_attitude_target_message, 1, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, 0.0, 128)
+    server.flush()
     receiver = mavlink.MAVLink(None)
     receiver.signing.secret_key = key
     msg = receiver.parse_char(sink.frames[0])
     assert msg.get_type() == "ATTITUDE_TARGET" and msg.get_signed()
     assert list(msg.q) == [1.0, 0.0, 0.0, 0.0]
+
+
+def test_batches_stay_below_the_datagram_limit():
+    from sitl.server import MAX_DATAGRAM
+
+    server = MavlinkServer(Vehicle())
+    sink = _Sink()
+    server.add_link(sink)
+    server._on_param_request_list(None)  # 24 PARAM_VALUE frames
+    for k in range(50):
+        server.send_fast(mavlink.MAVLink_attitude_message, k, 0.1, 0.2, 0.3, 0.0, 0.0, 0.0)
+    server.flush()
+    assert len(sink.frames) > 1 and all(len(d) <= MAX_DATAGRAM for d in sink.frames)
+    parser = mavlink.MAVLink(None)
+    msgs = [m for d in sink.frames for m in parser.parse_buffer(d) or []]
+    assert [m.get_type() for m in msgs] == ["PARAM_VALUE"] * 24 + ["ATTITUDE"] * 50
+    assert [m.get_seq() for m in msgs] == list(range(74))
