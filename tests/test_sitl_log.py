@@ -116,3 +116,20 @@ def test_process_runs_are_deterministic_for_a_seed(tmp_path):
     assert len(a) == 300
     assert a == b
     assert a != c
+
+
+@pytest.mark.parametrize("signame", ["SIGINT", "SIGTERM"])
+def test_signal_stops_cleanly_with_a_readable_log(tmp_path, signame):
+    import signal
+    import time
+
+    with SitlProcess(["--speed", "5", "--log-dir", str(tmp_path)]) as sim:
+        time.sleep(0.3)  # some control steps get logged
+        sim.proc.send_signal(getattr(signal, signame))
+        assert sim.proc.wait(timeout=10) == 0
+        log_path = Path(sim.log)
+        sim.stop()
+    with open(log_path, "rb") as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None and summary.statistics.message_count > 10  # finalised: footer and summary written
+    assert len(read_log(log_path)["/attitude"]) > 10
