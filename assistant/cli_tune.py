@@ -168,7 +168,8 @@ def _make_link(args: argparse.Namespace, url: str) -> Any:
         except (OSError, ValueError) as exc:
             raise CliError(f"--signing-key: {exc}") from None
     _positive("--connect-timeout", args.connect_timeout)
-    return Link(url, signing_key=key)
+    # 5 missed heartbeats (not 3): a loaded 2-core machine can starve the simulator for seconds
+    return Link(url, signing_key=key, lost_after=5.0)
 
 
 @contextmanager

@@ -52,9 +52,20 @@ class DesignSettings:
 
 
 def measure_record(record: Any) -> Measured:
-    """Measured indices of one recorded test (see :func:`assistant.evaluation.measure`)."""
-    return measure(record.t, record.r, record.y, record.u, t_step=record.t_step, t_off=record.t_off,
-                   amplitude=record.amplitude, t_dist=record.t_dist, volts=record.volts)
+    """Measured indices of one recorded test (see :func:`assistant.evaluation.measure`).
+
+    The set-point window is ``[t_step, t_dist)`` and the disturbance window
+    ``[t_dist, min(t_off, t_dist + disturb))``: cut to the planned duration, so a
+    test that command latency stretched scores over the same span as the others.
+    """
+    t_dist, t_end = _windows(record)
+    return measure(record.t, record.r, record.y, record.u, t_step=record.t_step, t_off=t_end,
+                   amplitude=record.amplitude, t_dist=t_dist, volts=record.volts)
+
+
+def _windows(record: Any) -> tuple[float | None, float]:
+    ends = getattr(record, "window_ends", None)
+    return ends if ends is not None else (record.t_dist, record.t_off)
 
 
 @dataclass
@@ -112,18 +123,20 @@ class DefaultPipeline:
         """The closed-loop response the model predicts for ``record``'s test (time from the step)."""
         from tuning import PID2DOF, simulate_closed_loop
 
+        t_dist, t_end = _windows(record)
         dt = float(np.median(np.diff(record.t))) if record.t.size > 1 else 0.01
-        t_end = record.t_off - record.t_step + dt
-        kwargs: dict[str, Any] = {"t_end": t_end, "dt": dt, "r_step": record.amplitude}
-        if record.t_dist is not None:
-            kwargs.update(d_step=record.volts, d_time=record.t_dist - record.t_step)
+        kwargs: dict[str, Any] = {"t_end": t_end - record.t_step + dt, "dt": dt, "r_step": record.amplitude}
+        if t_dist is not None:
+            kwargs.update(d_step=record.volts, d_time=t_dist - record.t_step)
         else:
             kwargs.update(d_step=0.0)
         return simulate_closed_loop(model, PID2DOF(**pid), **kwargs)
 
     def predict(self, model: Any, pid: dict[str, float], record: Any) -> Measured:
+        """Indices the design predicts for ``record``'s test, on the same windows as :func:`measure_record`."""
         sim = self.simulate(model, pid, record)
         self.predictions[record.axis] = sim
-        t_dist = None if record.t_dist is None else record.t_dist - record.t_step
-        return measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=record.t_off - record.t_step,
-                       amplitude=record.amplitude, t_dist=t_dist, volts=record.volts)
+        t_dist, t_end = _windows(record)
+        return measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=t_end - record.t_step,
+                       amplitude=record.amplitude, t_dist=None if t_dist is None else t_dist - record.t_step,
+                       volts=record.volts)

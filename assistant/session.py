@@ -445,8 +445,13 @@ class TuneSession:
 
         self._enter(Phase.EVALUATE, ready)
         for axis in ready:
-            out[axis].records["after"] = after[axis]
-            out[axis].after = self.pipeline.measure(after[axis])
+            o = out[axis]
+            o.records["after"] = after[axis]
+            o.after = self.pipeline.measure(after[axis])
+            try:  # the prediction for the test as it really ran (latency can stretch its phases)
+                o.predicted = self.pipeline.predict(o.plant, o.pid, after[axis])
+            except ValueError as exc:
+                o.gate.append(f"no prediction for the re-test: {exc}")
 
         self._enter(Phase.DECIDE, ready)
         revert = {}

@@ -109,6 +109,18 @@ class AxisRecord:
     amplitude: float
     volts: float
     gains: dict[str, float] = field(default_factory=dict)
+    hold: float | None = None  # planned durations (s): the measured windows are cut to them so that
+    disturb: float | None = None  # tests stretched by command latency compare with each other
+
+    @property
+    def window_ends(self) -> tuple[float | None, float]:
+        """(end of the set-point window = disturbance start, end of the disturbance window), cut to the plan."""
+        t_dist = self.t_dist
+        if t_dist is None:
+            end = self.t_off if self.hold is None else min(self.t_off, self.t_step + self.hold)
+            return None, end
+        end = self.t_off if self.disturb is None else min(self.t_off, t_dist + self.disturb)
+        return t_dist, end
 
     def to_step_data(self) -> Any:
         """The samples as ``identification.StepData``."""
@@ -164,7 +176,7 @@ class StepTester:
         self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
 
     # --- commands -------------------------------------------------------------
-    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 0.5) -> float:
+    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 1.0) -> float:
         """Send a quaternion set-point and confirm it in PID_TUNING.desired (bounded retries).
 
         Returns
@@ -297,6 +309,7 @@ class StepTester:
                                        t_step=step_at, t_dist=None if t_dist is None else t_dist[axis],
                                        t_off=off_at, t_end=t_end,
                                        amplitude=plan.amplitude, volts=plan.disturbance if t_dist is not None else 0.0,
+                                       hold=plan.hold, disturb=plan.disturb,
                                        gains=dict((gains or {}).get(axis, {})))
         return records
 
