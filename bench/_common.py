@@ -192,3 +192,89 @@ def write_json(name: str, data: dict, out: Path | None = None) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(_clean(data), indent=2) + "\n")
     return path
+
+
+def mavlink_frames(data: bytes) -> list[int]:
+    """Message ids of the MAVLink 1/2 frames packed in one datagram (walks the length fields, no CRC check)."""
+    ids, i, n = [], 0, len(data)
+    while i + 8 <= n:
+        magic, length = data[i], data[i + 1]
+        if magic == 0xFD and i + 12 <= n:
+            ids.append(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+            i += 12 + length + (13 if data[i + 2] & 0x01 else 0)
+        elif magic == 0xFE:
+            ids.append(data[i + 5])
+            i += 8 + length
+        else:
+            break  # not a frame start: count what was parsed
+    return ids
+
+
+class CountingRelay:
+    """A UDP relay on loopback that counts the MAVLink messages each way (``up`` client->vehicle, ``down`` back).
+
+    The client sends to ``client_port`` (``udpout:127.0.0.1:<client_port>``); the relay forwards to the
+    vehicle at ``vehicle`` (a SITL with ``--link udpin:127.0.0.1:0``) and back to the last client address.
+    The forwarding thread stops at :meth:`close` or after ``lifetime`` s (monotonic), whichever comes first.
+    """
+
+    def __init__(self, vehicle: tuple[str, int], *, lifetime: float = 600.0):
+        import socket
+        import threading
+
+        self.vehicle = vehicle
+        self._client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._client.bind(("127.0.0.1", 0))
+        self._up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._up.bind(("127.0.0.1", 0))
+        self.client_port = self._client.getsockname()[1]
+        self.counts = {"up": {"datagrams": 0, "messages": 0}, "down": {"datagrams": 0, "messages": 0}}
+        self.by_id = {"up": {}, "down": {}}
+        self._deadline = time.monotonic() + lifetime
+        self._stop = threading.Event()
+        self._client_addr = None
+        self._thread = threading.Thread(target=self._run, name="counting-relay", daemon=True)
+        self._thread.start()
+
+    def _count(self, direction: str, data: bytes) -> None:
+        ids = mavlink_frames(data)
+        c = self.counts[direction]
+        c["datagrams"] += 1
+        c["messages"] += len(ids)
+        table = self.by_id[direction]
+        for i in ids:
+            table[i] = table.get(i, 0) + 1
+
+    def _run(self) -> None:
+        import select
+
+        socks = [self._client, self._up]
+        while not self._stop.is_set() and time.monotonic() < self._deadline:
+            ready, _, _ = select.select(socks, [], [], 0.05)
+            for s in ready:
+                for _ in range(256):  # bounded burst per socket per turn
+                    try:
+                        data, addr = s.recvfrom(65535, 0x40)  # MSG_DONTWAIT
+                    except BlockingIOError:
+                        break
+                    if s is self._client:
+                        self._client_addr = addr
+                        self._count("up", data)
+                        self._up.sendto(data, self.vehicle)
+                    elif self._client_addr is not None:
+                        self._count("down", data)
+                        self._client.sendto(data, self._client_addr)
+
+    def close(self) -> dict:
+        """Stop the thread, close the sockets, return the counts."""
+        self._stop.set()
+        self._thread.join(5.0)
+        self._client.close()
+        self._up.close()
+        return self.counts
+
+    def __enter__(self) -> "CountingRelay":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
