@@ -433,14 +433,10 @@ def _bad(corpus, name) -> BadFile:
 # checked above and in-process), so one file per format and failure class.
 ANALYZE_NAMES = ["empty.csv", "nan_rows.csv", "unsorted.csv", "constant.csv", "huge_sparse.csv", "truncated_half.mcap",
                  "other_schema.mcap", "json_not_object.mcap", "random.tlog", "random.bin", "missing.csv", "directory.mcap"]
-JSON_NOT_OBJECT_BUG = ("identification's MCAP reader calls .get on each decoded JSON message: a JSON list gives "
-                       "AttributeError (an internal error, exit 3) instead of LogReadError")
-HUGE_FILE_BUG = ("identification's CSV reader loads the whole file: `identify` on a 200 MB CSV peaks near 500 MB RSS "
-                 "(no size limit, no streaming) before refusing it")
-ANALYZE_NOTHING_BUG = ("`mavtune analyze` exits 0 when no axis can be identified (the failure is only a per-axis "
-                       "'error' field in the JSON)")
-_XFAIL = {"json_not_object.mcap": JSON_NOT_OBJECT_BUG}
-_XFAIL_ANALYZE = {**_XFAIL, "constant.csv": ANALYZE_NOTHING_BUG}
+# Known bugs as strict xfails, {file name: reason}; empty when none are open. (Fixed since: a JSON-list MCAP
+# gave an internal error, a 200 MB CSV was read whole, `analyze` exited 0 when no axis was identified.)
+_XFAIL: dict = {}
+_XFAIL_ANALYZE: dict = {}
 
 
 def run_many(argvs, workers=2, cwd=None):
@@ -521,7 +517,6 @@ def test_read_log_raises_a_value_error(corpus, name):
         read_log(bad.path)
 
 
-@pytest.mark.xfail(strict=True, reason=HUGE_FILE_BUG)
 def test_huge_file_is_read_in_bounded_memory(cli_runs):
     """Peak RSS of `identify` on the 200 MB file stays within 50 MB of its peak on a 30 s log.
 

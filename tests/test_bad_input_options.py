@@ -99,8 +99,9 @@ def _cases(tmp: Path):
     ]
 
 
-SAME_COLUMN_BUG = "`mavtune identify --input y --output y` fits the output against itself and exits 0"
-_XFAIL = {"identify-same-column-twice": SAME_COLUMN_BUG}
+# Known bugs as strict xfails, {case id: reason}; empty when none are open (fixed since:
+# `identify --input y --output y` fitted the output against itself and exited 0).
+_XFAIL: dict = {}
 
 
 def _sitl_available() -> bool:
