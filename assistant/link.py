@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import hashlib
 import select
+import socket
 import threading
 import time
 from collections import deque
@@ -30,6 +31,7 @@ __all__ = [
 GCS_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
 _READ_CHUNK = 65536
 _POLL_S = 0.02
+_RCVBUF_BYTES = 4 << 20
 
 
 class LinkError(ConnectionError):
@@ -256,6 +258,10 @@ class Link:
             )
         except (OSError, ValueError) as exc:
             raise LinkError(f"cannot open {self.url}: {exc}") from exc
+        sock = getattr(self._transport, "port", None)
+        if isinstance(sock, socket.socket):
+            # bursts from a simulator catching up after a stall must not overflow the kernel buffer
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         self._tx = mavlink2.MAVLink(_TransportWriter(self._transport), srcSystem=self.source_system,
                                     srcComponent=self.source_component)
         self._rx = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)

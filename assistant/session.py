@@ -194,6 +194,9 @@ class SessionConfig:
     keep : KeepCriteria, optional
     timeout_s : float, optional
         Wall-clock budget of the whole session (clock seconds). Default 120.
+    max_gap_s : float, optional
+        Longest telemetry gap (vehicle s) a test may have to be identified or
+        evaluated. Default 0.1 (10 samples at 100 Hz).
     """
 
     axes: tuple[str, ...] = AXES
@@ -204,6 +207,7 @@ class SessionConfig:
     limits: GateLimits = GateLimits()
     keep: KeepCriteria = KeepCriteria()
     timeout_s: float = 120.0
+    max_gap_s: float = 0.1
 
     def __post_init__(self) -> None:
         if not self.axes:
@@ -381,6 +385,10 @@ class TuneSession:
 
         self._enter(Phase.IDENTIFY, group)
         for axis in self._active(group):
+            gap = getattr(records[axis], "max_gap", 0.0)
+            if gap > self.config.max_gap_s:
+                out[axis].skip(f"telemetry lost for {gap:.2f} s during the test (overloaded link or host?)")
+                continue
             try:
                 plant, info = self.pipeline.identify(records[axis])
             except ValueError as exc:
@@ -457,7 +465,12 @@ class TuneSession:
         revert = {}
         for axis in ready:
             o = out[axis]
-            o.decision = decide(o.before, o.after, o.predicted, self.config.keep)
+            gap = getattr(after[axis], "max_gap", 0.0)
+            if gap > self.config.max_gap_s:
+                o.decision = Decision("reverted", f"re-test lost telemetry for {gap:.2f} s: not measurable",
+                                      metric=self.config.keep.metric)
+            else:
+                o.decision = decide(o.before, o.after, o.predicted, self.config.keep)
             if not o.decision.kept:
                 revert[axis] = o.original
         if revert:

@@ -113,6 +113,11 @@ class AxisRecord:
     disturb: float | None = None  # tests stretched by command latency compare with each other
 
     @property
+    def max_gap(self) -> float:
+        """Longest interval between samples, s (telemetry lost when much above the sample period)."""
+        return float(np.max(np.diff(self.t))) if self.t.size > 1 else math.inf
+
+    @property
     def window_ends(self) -> tuple[float | None, float]:
         """(end of the set-point window = disturbance start, end of the disturbance window), cut to the plan."""
         t_dist = self.t_dist

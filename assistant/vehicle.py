@@ -60,6 +60,8 @@ class MavlinkVehicle:
         self._current: dict[str, float] = {}  # last values the vehicle confirmed
         self.close_problems: list[str] = []
         self.test_vehicle_s = 0.0  # vehicle time spent in step tests
+        self.max_gap_s = 10.0 / rate_hz  # a test missing more than 10 samples in a row is run again...
+        self.gap_retries = 1  # ...once
 
     # --- VehicleLike ---------------------------------------------------------------
     def connect(self) -> None:
@@ -107,9 +109,14 @@ class MavlinkVehicle:
         axes = list(axes)
         gains = self.read_gains(axes)
         self.event(f"step test on {','.join(axes)}")
-        t0 = self._require(self.telemetry).vehicle_time or 0.0
-        records = tester.run(axes, plan or TestPlan(), gains)
-        self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
+        for attempt in range(1 + self.gap_retries):
+            t0 = self._require(self.telemetry).vehicle_time or 0.0
+            records = tester.run(axes, plan or TestPlan(), gains)
+            self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
+            gap = max(r.max_gap for r in records.values())
+            if gap <= self.max_gap_s:
+                break
+            self.event(f"telemetry gap of {gap:.2f} s in the test (attempt {attempt + 1})")
         return records
 
     def restore(self) -> None:

@@ -331,3 +331,41 @@ def test_config_rejects_bad_axes():
 
 def test_gain_fields_cover_pid2dof():
     assert set(GAIN_FIELDS.values()) == set(TUNED)
+
+
+def test_telemetry_gap_in_the_first_test_skips_identification():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    real_test = vehicle.test
+
+    def gappy(axes, plan):
+        recs = real_test(axes, plan)
+        for r in recs.values():
+            r.max_gap = 0.5  # 50 samples lost at 100 Hz
+        return recs
+
+    vehicle.test = gappy
+    result = _session(vehicle, clock).run()
+    assert "push" not in vehicle.calls
+    assert all("telemetry lost" in result.axes[a].decision.reason for a in AXES)
+
+
+def test_telemetry_gap_in_the_retest_reverts():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    real_test = vehicle.test
+    count = []
+
+    def gappy_second(axes, plan):
+        recs = real_test(axes, plan)
+        count.append(1)
+        for r in recs.values():
+            r.max_gap = 0.5 if len(count) == 2 else 0.01
+        return recs
+
+    vehicle.test = gappy_second
+    result = _session(vehicle, clock).run()
+    for axis in AXES:
+        assert result.axes[axis].decision.decision == "reverted"
+        assert "lost telemetry" in result.axes[axis].decision.reason
+        assert vehicle.gains[axis] == ORIGINAL
