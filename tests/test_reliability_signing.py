@@ -136,3 +136,32 @@ def test_assistant_link_signs_with_the_same_key(signed_sitl):
             ParamClient(link, timeout=0.2, retries=2).set(NAME, 12.0)
     with RawGcs(sim.port) as gcs:
         assert gcs.read_param(NAME) == 47.5
+
+
+PEER_EVICTION_BUG = (
+    "sitl/links.py UdpIn keeps at most 16 peers and evicts the oldest even while it is active: 16 datagrams "
+    "from 16 other ports (no key needed) cut the active ground station off its telemetry (fix idea: evict only "
+    "peers silent for a few seconds, else ignore the newcomer)"
+)
+
+
+@pytest.mark.xfail(strict=True, reason=PEER_EVICTION_BUG)
+def test_a_flood_of_new_peers_does_not_evict_the_active_ground_station():
+    import socket
+    import time
+
+    with SitlProcess(["--speed", "1", "--no-log"]) as sim:
+        with RawGcs(sim.port) as gcs:
+            assert gcs.read_param(NAME) is not None  # the GCS is a peer, and the first one
+            others = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(16)]
+            try:
+                for s in others:
+                    s.bind(("127.0.0.1", 0))
+                    s.sendto(b"\x00", ("127.0.0.1", sim.port))  # one junk byte each: a new peer
+                time.sleep(0.3)
+                gcs.drain()
+                # The GCS spoke 0.3 s ago and is still listening: it must keep its 1 Hz heartbeat.
+                assert gcs.heartbeat(timeout=2.5) is not None, "the SITL stopped sending to the active GCS"
+            finally:
+                for s in others:
+                    s.close()
