@@ -62,3 +62,18 @@ def test_indices_partition():
 def test_bad_scenario(kwargs):
     with pytest.raises(SpecError):
         Scenario(**kwargs)
+
+
+def test_discretisation_equals_control_c2d():
+    # The numpy ZOH/Tustin of tuning.simulate against python-control (rel 1e-9 / abs 1e-12).
+    from tuning.simulate import _tustin, _zoh
+
+    plant = control.ss(control.tf([3.0], [1.0, 1.0, -2.0]))
+    ref = control.c2d(plant, 0.004, method="zoh")
+    Ad, Bd = _zoh(np.asarray(plant.A), np.asarray(plant.B), 0.004)
+    assert_allclose(Ad, ref.A, rtol=1e-9, atol=1e-12)
+    assert_allclose(Bd, ref.B, rtol=1e-9, atol=1e-12)
+    ctrl = PID2DOF(Kp=50.0, Ti=2.0, Td=0.7, beta=0.3, N=0.1, alpha=0.12, tau=0.05).state_space()
+    ref = control.c2d(ctrl, 0.004, method="tustin")
+    for mine, theirs in zip(_tustin(ctrl, 0.004), (ref.A, ref.B, ref.C, ref.D)):
+        assert_allclose(mine, theirs, rtol=1e-9, atol=1e-12)

@@ -208,22 +208,44 @@ def _solve(Ab, Bb, Gb, Hb, Cb, HB, n, delta, t0, scaling, strict, solver) -> Lmi
     # Rescale time by t0 (closed-loop speed ~ 1): A, B and G scale by t0, mu and delta do not.
     Ab, Bb, Gb = Ab * t0, Bb * t0, Gb * t0
 
-    P = cp.Variable((m, m), symmetric=True)
-    eps = cp.Variable()
-    rho = cp.Variable()
-    one = np.eye(1)
-    z = np.zeros((1, 1))
-    M = cp.bmat(
-        [
-            [Ab.T @ P + P @ Ab, P @ Bb, P @ Gb, Hb.T, eps * Cb.T],
-            [Bb.T @ P, -eps * delta**2 * one, z, HB.T, z],
-            [Gb.T @ P, z, -rho * one, z, z],
-            [Hb, HB, z, -one, z],
-            [eps * Cb, z, z, z, -eps * one],
-        ]
+    k = m + 4
+
+    def lmi(P: np.ndarray, eps: float, rho: float) -> np.ndarray:
+        """The matrix of LMI (31), sign corrected, for numeric P, eps, rho."""
+        M = np.zeros((k, k))
+        M[:m, :m] = Ab.T @ P + P @ Ab
+        M[:m, m:m + 1] = P @ Bb
+        M[:m, m + 1:m + 2] = P @ Gb
+        M[:m, m + 2:m + 3] = Hb.T
+        M[:m, m + 3:m + 4] = eps * Cb.T
+        M[m, m] = -eps * delta**2
+        M[m, m + 2] = HB[0, 0]
+        M[m + 1, m + 1] = -rho
+        M[m + 2, m + 2] = -1.0
+        M[m + 3, m + 3] = -eps
+        upper = np.triu(M, 1)
+        return np.diag(np.diag(M)) + upper + upper.T
+
+    # M is affine in x = (upper triangle of P, eps, rho): build it as M0 + sum_i x_i M_i so that
+    # cvxpy canonicalises one matrix product instead of a block expression (5x faster).
+    iu = np.triu_indices(m)
+    n_p = len(iu[0])
+
+    def unpack(x: np.ndarray) -> tuple[np.ndarray, float, float]:
+        P = np.zeros((m, m))
+        P[iu] = x[:n_p]
+        return P + np.triu(P, 1).T, float(x[n_p]), float(x[n_p + 1])
+
+    M0 = lmi(*unpack(np.zeros(n_p + 2)))
+    basis = np.stack([(lmi(*unpack(e)) - M0).ravel() for e in np.eye(n_p + 2)], axis=1)
+    p_basis = np.stack([unpack(e)[0].ravel() for e in np.eye(n_p + 2)], axis=1)
+    x = cp.Variable(n_p + 2)
+    M_expr = M0 + cp.reshape(basis @ x, (k, k), order="C")
+    P_expr = cp.reshape(p_basis @ x, (m, m), order="C")
+    prob = cp.Problem(
+        cp.Minimize(x[n_p + 1]),
+        [(M_expr + M_expr.T) / 2 << -strict * np.eye(k), (P_expr + P_expr.T) / 2 >> strict * np.eye(m), x[n_p] >= strict],
     )
-    k = M.shape[0]
-    prob = cp.Problem(cp.Minimize(rho), [(M + M.T) / 2 << -strict * np.eye(k), P >> strict * np.eye(m), eps >= strict])
     try:
         with warnings.catch_warnings():
             # "Solution may be inaccurate": the solution is verified below instead.
@@ -233,12 +255,14 @@ def _solve(Ab, Bb, Gb, Hb, Cb, HB, n, delta, t0, scaling, strict, solver) -> Lmi
         raise LmiSolveError(f"solver failed: {str(exc).split('.')[0]}") from None
     if prob.status in (cp.INFEASIBLE, cp.INFEASIBLE_INACCURATE):
         raise InfeasibleError(f"Theorem 1 is infeasible for this controller at delta={delta:g}: no robustness certificate")
-    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or rho.value is None or not rho.value > 0:
+    if prob.status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE) or x.value is None:
         raise LmiSolveError(f"status {prob.status!r}")
-    Mv = np.asarray(M.value, dtype=float)
-    max_eig = float(np.max(np.linalg.eigvalsh((Mv + Mv.T) / 2)))
-    p_min = float(np.min(np.linalg.eigvalsh(np.asarray(P.value))))
-    if max_eig > 1e-6 * max(1.0, float(np.max(np.abs(Mv)))) or p_min <= 0 or not float(eps.value) > 0:
+    P_val, eps_val, rho_val = unpack(np.asarray(x.value))
+    if not rho_val > 0:
+        raise LmiSolveError(f"status {prob.status!r} with rho = {rho_val:.3g}")
+    Mv = lmi(P_val, eps_val, rho_val)
+    max_eig = float(np.max(np.linalg.eigvalsh(Mv)))
+    p_min = float(np.min(np.linalg.eigvalsh(P_val)))
+    if max_eig > 1e-6 * max(1.0, float(np.max(np.abs(Mv)))) or p_min <= 0 or not eps_val > 0:
         raise LmiSolveError(f"solution not verified (largest LMI eigenvalue {max_eig:.3g}, min eig P {p_min:.3g}, status {prob.status})")
-    r = float(rho.value)
-    return LmiResult(mu_bar=r**-0.5, rho=r, eps=float(eps.value), delta=delta, status=prob.status, solver=f"{solver} ({scaling} scaling)", max_eig=max_eig)
+    return LmiResult(mu_bar=rho_val**-0.5, rho=rho_val, eps=eps_val, delta=delta, status=prob.status, solver=f"{solver} ({scaling} scaling)", max_eig=max_eig)

@@ -150,10 +150,10 @@ def simulate_closed_loop(
     n_steps = int(round(scenario.t_end / step)) + 1
     kd = int(round(model.L / step))
 
-    plant = control.c2d(control.ss(control.tf(model.num, model.den)), step, method="zoh")
-    ctrl = control.c2d(pid.state_space(), step, method="tustin")
-    Ap, Bp, Cp = (np.asarray(M, dtype=float) for M in (plant.A, plant.B, plant.C))
-    Ac, Bc, Cc, Dc = (np.asarray(M, dtype=float) for M in (ctrl.A, ctrl.B, ctrl.C, ctrl.D))
+    plant = control.ss(control.tf(model.num, model.den))
+    Ap, Bp = _zoh(np.asarray(plant.A, dtype=float), np.asarray(plant.B, dtype=float), step)
+    Cp = np.asarray(plant.C, dtype=float)
+    Ac, Bc, Cc, Dc = _tustin(pid.state_space(), step)
     npl, nc = Ap.shape[0], Ac.shape[0]
     nx = npl + kd + nc
     ip, iz, ic = slice(0, npl), slice(npl, npl + kd), slice(npl + kd, nx)
@@ -202,6 +202,41 @@ def simulate_closed_loop(
         y = X @ y_row
         u = X @ u_row + v @ u_in
     return SimResult(t=t, r=r, y=y, u=u, d=d, scenario=scenario)
+
+
+# Discretisation with numpy: on the shared 2-core machine scipy 1.17's batched
+# linalg.solve/expm cost ~20 ms per call under load (numpy's LAPACK call ~30 us), and a
+# simulation needs two of them. Results equal control.c2d's (tests/test_tuning_simulate.py).
+def _zoh(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Exact zero-order-hold discretisation via exp([[A, B], [0, 0]] dt)."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A * dt, B * dt
+    norm = np.max(np.sum(np.abs(M), axis=1)) if M.size else 0.0
+    if norm > 0.5:
+        import scipy.linalg
+
+        E = scipy.linalg.expm(M)
+    else:
+        # Taylor series: 20 terms are exact to rounding for ||M|| <= 0.5 (0.5^20/20! ~ 4e-25).
+        E = np.eye(n + m)
+        term = np.eye(n + m)
+        for j in range(1, 21):
+            term = term @ M / j
+            E = E + term
+    return E[:n, :n], E[:n, n:]
+
+
+def _tustin(sys, dt: float):
+    """Bilinear (Tustin) discretisation of a state space, as ``control.c2d(..., "tustin")``."""
+    A, B, C, D = (np.asarray(M, dtype=float) for M in (sys.A, sys.B, sys.C, sys.D))
+    n = A.shape[0]
+    inv = np.linalg.inv(np.eye(n) - A * dt / 2)
+    Ad = inv @ (np.eye(n) + A * dt / 2)
+    Bd = inv @ B * dt
+    Cd = C @ inv
+    Dd = D + C @ Bd / 2
+    return Ad, Bd, Cd, Dd
 
 
 @dataclass(frozen=True)
