@@ -1,0 +1,186 @@
+"""Speed: design with the T search per axis, identification of 60 s at 100 Hz, SITL real-time factor, PARAM round trip.
+
+    python bench/speed.py [--quick] [--repeat 5] [--out bench/results/speed.json]
+
+Medians of repeated runs (the machine is shared: read medians and ratios). Each figure has a
+baseline measured in the same process where one is meaningful, so the ratio carries over to
+another machine:
+
+- design ``T="auto"`` (search in T, trade-off curve off and on) per hover axis, against one
+  ``design`` at a fixed T (the same evaluation without the search) and the classic rules;
+- ``fit_axis`` on 60 s of 100 Hz closed-loop data (bench/identification.py's generator), against
+  a plain ``numpy.linalg.lstsq`` of the same number of samples and 4 regressors;
+- the SITL's own real-time factor at --speed max: headless, with the MCAP log, streaming the
+  100 Hz telemetry (bench/sitl.py);
+- PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl.py),
+  against a bare UDP echo round trip on loopback in this process.
+
+Targets (DESIGN.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import socket
+import statistics
+import sys
+import threading
+import time
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
+sys.path.insert(0, str(_HERE.parent))
+
+from bench._common import median_time, print_table, write_json  # noqa: E402
+
+AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/params.py: yaw b0 is half)
+
+
+def design_speed(repeat: int) -> list[dict]:
+    from identification import PlantModel
+    from tuning import ReferenceModel, design
+    from tuning.classic import classic_tunings
+
+    ref = ReferenceModel.from_settling(3.0)
+    rows = []
+    for axis, (b0, L) in AXES.items():
+        model = PlantModel.double_integrator(b0, L)
+        auto = design(model, ref, T="auto", tradeoff_points=0)
+        fixed = median_time(lambda: design(model, ref, T=auto.T), repeat)
+        search = median_time(lambda: design(model, ref, T="auto", tradeoff_points=0), repeat)
+        full = median_time(lambda: design(model, ref, T="auto"), repeat)
+        classic = median_time(lambda: classic_tunings(model), repeat)
+        rows.append({"axis": axis, "T": auto.T, "auto_s": search["median_s"], "auto_tradeoff_s": full["median_s"],
+                     "fixed_T_s": fixed["median_s"], "classic_s": classic["median_s"],
+                     "ratio_auto_to_fixed": search["median_s"] / fixed["median_s"],
+                     "margin_evaluations": len(auto.search.history), "lmi_solves": auto.search.lmi_solves,
+                     "meets_1s": full["median_s"] < 1.0, "repeats": repeat})
+    return rows
+
+
+def identification_speed(repeat: int) -> dict:
+    import numpy as np
+
+    from bench import identification as bench_ident  # the identification owner's generator
+    from identification import fit_axis
+
+    data = bench_ident.simulate(bench_ident.RIG_B0, bench_ident.RIG_L, t_end=60.0, noise_std=math.radians(0.02),
+                                bias=0.2, pid=bench_ident.RIG_PID, seed=0)
+    n = len(data.t)
+    fit = median_time(lambda: fit_axis(data, "di"), repeat)
+    X = np.column_stack([np.ones(n), data.t, data.u, data.y])
+    lstsq = median_time(lambda: np.linalg.lstsq(X, data.y, rcond=None), repeat)
+    return {"samples": n, "fit_di_s": fit["median_s"], "lstsq_s": lstsq["median_s"],
+            "ratio_fit_to_lstsq": fit["median_s"] / lstsq["median_s"], "meets_0.2s": fit["median_s"] < 0.2,
+            "repeats": repeat}
+
+
+def sitl_speed(repeat: int, duration: float) -> dict:
+    from bench import sitl as bench_sitl
+
+    out = {}
+    for label, fn in (("headless", lambda: bench_sitl.rtf_headless(duration, log=False)),
+                      ("with_log", lambda: bench_sitl.rtf_headless(duration, log=True)),
+                      # the streaming run must last long enough in wall time for the client to connect
+                      ("streaming_100Hz", lambda: bench_sitl.rtf_streaming_sitl_side(max(5 * duration, 60.0)))):
+        vals = [fn() for _ in range(repeat)]
+        out[label] = {"rtf_median": statistics.median(vals), "rtf_min": min(vals), "runs": vals}
+    out["duration_vehicle_s"] = duration
+    out["meets_100x"] = out["headless"]["rtf_median"] >= 100.0
+    return out
+
+
+def _udp_echo_ms(n: int) -> float:
+    """Median round trip of a 30-byte datagram to an echo thread on 127.0.0.1, ms."""
+    server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    server.bind(("127.0.0.1", 0))
+    server.settimeout(0.5)
+    stop = threading.Event()
+
+    def echo():
+        while not stop.is_set():
+            try:
+                data, addr = server.recvfrom(2048)
+            except socket.timeout:
+                continue
+            server.sendto(data, addr)
+
+    th = threading.Thread(target=echo, daemon=True)
+    th.start()
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.settimeout(1.0)
+    lat = []
+    try:
+        for _ in range(n):
+            t0 = time.perf_counter()
+            client.sendto(b"x" * 30, server.getsockname())
+            client.recvfrom(2048)
+            lat.append((time.perf_counter() - t0) * 1000.0)
+    finally:
+        stop.set()
+        th.join(2.0)
+        client.close()
+        server.close()
+    return statistics.median(lat)
+
+
+def param_speed(n: int) -> dict:
+    from bench import sitl as bench_sitl
+
+    echo = _udp_echo_ms(n)
+    out = {"udp_echo_median_ms": echo}
+    for speed in ("1", "max"):
+        r = bench_sitl.param_round_trip(speed, n)
+        r["ratio_to_udp_echo"] = r["median_ms"] / echo
+        out[f"speed_{speed}"] = r
+    return out
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="one repeat, short SITL runs (smoke test)")
+    parser.add_argument("--repeat", type=int, default=5, help="timing repeats (default 5; SITL runs: 3)")
+    parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/speed.json)")
+    args = parser.parse_args(argv)
+    if args.repeat < 1:
+        parser.error("--repeat must be >= 1")
+    rep = 1 if args.quick else args.repeat
+    print("  design ...", file=sys.stderr, flush=True)
+    des = design_speed(rep)
+    print("  identification ...", file=sys.stderr, flush=True)
+    ident = identification_speed(rep if args.quick else 3 * rep)
+    print("  sitl ...", file=sys.stderr, flush=True)
+    sitl = sitl_speed(1 if args.quick else 3, 10.0 if args.quick else 60.0)
+    print("  params ...", file=sys.stderr, flush=True)
+    params = param_speed(20 if args.quick else 200)
+
+    rows = [{"what": f"design T=auto, {d['axis']} (search only / with trade-off curve)",
+             "value": f"{1000 * d['auto_s']:.0f} / {1000 * d['auto_tradeoff_s']:.0f} ms",
+             "baseline": f"fixed T {1000 * d['fixed_T_s']:.0f} ms", "ratio": f"{d['ratio_auto_to_fixed']:.1f}x",
+             "target": "< 1 s " + ("met" if d["meets_1s"] else "MISSED")} for d in des]
+    rows.append({"what": f"identification di, {ident['samples']} samples (60 s at 100 Hz)",
+                 "value": f"{1000 * ident['fit_di_s']:.0f} ms", "baseline": f"lstsq {1000 * ident['lstsq_s']:.2f} ms",
+                 "ratio": f"{ident['ratio_fit_to_lstsq']:.0f}x",
+                 "target": "< 0.2 s " + ("met" if ident["meets_0.2s"] else "MISSED")})
+    for k in ("headless", "with_log", "streaming_100Hz"):
+        rows.append({"what": f"SITL real-time factor, {k}", "value": f"{sitl[k]['rtf_median']:.0f}x", "baseline": "-",
+                     "ratio": "-", "target": (">= 100x " + ("met" if sitl[k]["rtf_median"] >= 100 else "MISSED"))
+                     if k == "headless" else "-"})
+    for sp in ("1", "max"):
+        r = params[f"speed_{sp}"]
+        rows.append({"what": f"PARAM_SET round trip, --speed {sp} (median / p90)",
+                     "value": f"{r['median_ms']:.2f} / {r['p90_ms']:.2f} ms",
+                     "baseline": f"UDP echo {params['udp_echo_median_ms']:.3f} ms", "ratio": f"{r['ratio_to_udp_echo']:.0f}x",
+                     "target": f"{r['answered']}/{r['sent']} answered"})
+    print_table(rows, [("what", "what", ""), ("value", "median", ""), ("baseline", "baseline (same process)", ""),
+                       ("ratio", "ratio", ""), ("target", "target", "")])
+    out = write_json("speed", {"design": des, "identification": ident, "sitl": sitl, "params": params,
+                               "quick": args.quick}, args.out)
+    print(f"written {out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
