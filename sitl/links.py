@@ -10,8 +10,10 @@ from __future__ import annotations
 import errno
 import socket
 import sys
+import time
 
 MAX_PEERS = 16
+PEER_IDLE_S = 5.0  # s (wall, monotonic): a UDP peer silent this long may give up its slot
 MAX_DATAGRAMS_PER_POLL = 256
 TCP_CHUNK = 65536
 
@@ -47,10 +49,12 @@ class _Peer:
     def __init__(self, parser, address):
         self.parser = parser
         self.address = address
+        self.last_heard = time.monotonic()
 
 
 class UdpIn:
-    """UDP server: replies to every address it has heard from (up to MAX_PEERS, newest kept)."""
+    """UDP server: replies to every address it has heard from (up to MAX_PEERS; a newcomer
+    replaces only a peer silent for PEER_IDLE_S)."""
 
     def __init__(self, host: str, port: int, make_parser):
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -78,10 +82,19 @@ class UdpIn:
                 raise
             peer = self.peers.get(addr)
             if peer is None:
-                if len(self.peers) >= MAX_PEERS:
-                    self.peers.pop(next(iter(self.peers)))
+                if len(self.peers) >= MAX_PEERS and not self._evict_idle_peer():
+                    continue  # all slots busy with live peers: a flood of newcomers must not cut them off
                 peer = self.peers[addr] = _Peer(self.make_parser(), addr)
+            peer.last_heard = time.monotonic()
             yield peer, data
+
+    def _evict_idle_peer(self) -> bool:
+        """Drop the longest-silent peer if it has been silent for PEER_IDLE_S; True if one was dropped."""
+        addr, peer = min(self.peers.items(), key=lambda item: item[1].last_heard)
+        if time.monotonic() - peer.last_heard < PEER_IDLE_S:
+            return False
+        del self.peers[addr]
+        return True
 
     def send(self, data: bytes):
         for addr in list(self.peers):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass
 
 AXES = ("RLL", "PIT", "YAW")
@@ -43,6 +44,10 @@ class ParamSpec:
     default: float
 
 
+def _f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", x))[0]
+
+
 class ParamTable:
     """Ordered parameter store with bounds checks.
 
@@ -74,7 +79,9 @@ class ParamTable:
         """Try to store ``value`` (float) under ``name``; KeyError when unknown."""
         i = self._index[name]
         spec = self.specs[i]
-        if not isinstance(value, (int, float)) or not math.isfinite(value) or not (spec.lower <= value <= spec.upper):
+        # PARAM_SET carries float32: compare against the bounds as float32 too, or the
+        # documented bound itself (e.g. float32(0.01) < 0.01) could never be set.
+        if not isinstance(value, (int, float)) or not math.isfinite(value) or not (_f32(spec.lower) <= value <= _f32(spec.upper)):
             return False, self.values[i]
         self.values[i] = float(value)
         return True, self.values[i]

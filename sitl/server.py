@@ -7,6 +7,7 @@ steps, so rates are in vehicle time.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import struct
 import sys
@@ -58,6 +59,35 @@ def signing_timestamp_now() -> int:
 
 
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
+
+
+class _VerifyFirstParser(mavlink.MAVLink):
+    """A parser whose signature check verifies the signature before it trusts the timestamp.
+
+    pymavlink's ``check_signature`` records a frame's timestamp before checking
+    its signature, so one forged frame with a future timestamp would block the
+    real ground station; and each parser's table is its own, so a frame captured
+    on one UDP address could be replayed from another as a "new stream". Here the
+    table is shared by all peers (``stream_timestamps`` is one dict) and only
+    frames with a valid signature update it.
+    """
+
+    def check_signature(self, msgbuf, srcSystem, srcComponent) -> bool:
+        signing = self.signing
+        tlow, thigh = self.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        digest = hashlib.sha256(signing.secret_key + bytes(msgbuf[:-6])).digest()[:6]
+        if digest != bytes(msgbuf[-6:]):
+            return False
+        stream_key = (msgbuf[-13], srcSystem, srcComponent)
+        last = signing.stream_timestamps.get(stream_key)
+        if last is not None and timestamp <= last:
+            return False  # replay or reordering
+        if last is None and timestamp + 6_000_000 < signing.timestamp:
+            return False  # a new stream more than a minute old (the MAVLink 2 signing rule)
+        signing.stream_timestamps[stream_key] = timestamp
+        signing.timestamp = max(signing.timestamp, timestamp)
+        return True
 # Frames are batched into datagrams up to this size: below a 1500-byte Ethernet
 # MTU, so the batching is also safe off loopback.
 MAX_DATAGRAM = 1400
@@ -118,6 +148,7 @@ class MavlinkServer:
         self.vehicle = vehicle
         self.sysid = sysid
         self.signing_key = signing_key
+        self._stream_timestamps: dict[tuple[int, int, int], int] = {}
         self.log = log
         self.links = []
         self._sink = _Capture()
@@ -149,11 +180,12 @@ class MavlinkServer:
 
     def make_parser(self):
         """A fresh parser for one remote peer (robust: bad frames become bad_data, not exceptions)."""
-        parser = mavlink.MAVLink(None, srcSystem=self.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
+        parser = _VerifyFirstParser(None, srcSystem=self.sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         parser.robust_parsing = True
         if self.signing_key is not None:
             parser.signing.secret_key = self.signing_key
-            parser.signing.timestamp = signing_timestamp_now()
+            parser.signing.timestamp = max(signing_timestamp_now(), self.out.signing.timestamp)
+            parser.signing.stream_timestamps = self._stream_timestamps
             parser.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in READ_ONLY_MSG_IDS
         self.parsers.append(parser)
         return parser

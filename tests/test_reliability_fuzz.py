@@ -433,7 +433,7 @@ FLOAT32_BOUND_BUG = (
 
 @pytest.mark.parametrize("name, value", [
     ("HOV_RLL_KP", 2000.0), ("HOV_YAW_N", 0.001), ("HOV_RLL_TD", 0.0), ("HOV_PIT_TAU", 5.0),
-    pytest.param("HOV_PIT_TI", 0.01, marks=pytest.mark.xfail(strict=True, reason=FLOAT32_BOUND_BUG)),
+    pytest.param("HOV_PIT_TI", 0.01),
 ])
 def test_param_set_at_the_bounds_is_accepted(sitl_real_time, name, value):
     """Positive control: the bounds are inclusive (docs/interfaces.md section 3)."""

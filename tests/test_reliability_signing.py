@@ -83,7 +83,6 @@ REPLAY_BUG = (
 )
 
 
-@pytest.mark.xfail(strict=True, reason=REPLAY_BUG)
 def test_replay_from_another_address_is_refused(signed_sitl):
     sim, key = signed_sitl
     with RawGcs(sim.port, key=key) as gcs, RawGcs(sim.port) as attacker:
@@ -145,7 +144,6 @@ PEER_EVICTION_BUG = (
 )
 
 
-@pytest.mark.xfail(strict=True, reason=PEER_EVICTION_BUG)
 def test_a_flood_of_new_peers_does_not_evict_the_active_ground_station():
     import socket
     import time
