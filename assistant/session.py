@@ -99,7 +99,7 @@ class VehicleLike(Protocol):
 
     def connect(self) -> None: ...
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]: ...
-    def push(self, gains: Mapping[str, Mapping[str, float]]) -> None: ...
+    def push(self, gains: Mapping[str, Mapping[str, float]], label: str = "tuned") -> None: ...
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]: ...
     def test(self, axes: Iterable[str], plan: Any) -> dict[str, Any]: ...
     def restore(self) -> None: ...
@@ -438,7 +438,7 @@ class TuneSession:
 
         self._enter(Phase.PUSH, ready)
         self._pushed = True  # from here on an abort restores
-        self.vehicle.push({a: out[a].pid for a in ready})
+        self.vehicle.push({a: out[a].pid for a in ready}, label="tuned")
 
         self._enter(Phase.VERIFY, ready)
         stored = self.vehicle.read_gains(ready)
@@ -474,4 +474,4 @@ class TuneSession:
             if not o.decision.kept:
                 revert[axis] = o.original
         if revert:
-            self.vehicle.push(revert)
+            self.vehicle.push(revert, label="original")

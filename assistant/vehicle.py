@@ -89,11 +89,13 @@ class MavlinkVehicle:
         self.event(f"backup of {len(params)} parameters to {self.backup_path}")
         return {a: self.gains.get("original", a) for a in self._axes}
 
-    def push(self, gains: Mapping[str, Mapping[str, float]]) -> None:
+    def push(self, gains: Mapping[str, Mapping[str, float]], label: str = "tuned") -> None:
+        """Store ``gains`` as the named set ``label`` (``tuned``, ``original``...) and push it, verified."""
         sets = self._require(self.gains)
         for axis, values in gains.items():
-            sets.store("_push", axis, values)
-        stored = sets.apply("_push", list(gains))
+            sets.store(label, axis, values)
+        stored = sets.apply(label, list(gains))
+        self.event(f"pushed gain set {label!r} for {','.join(gains)}")
         self._log_params(stored, previous=self._current)
         self._current.update(stored)
 

@@ -62,6 +62,7 @@ class FakeVehicle:
         self.store_scale = store_scale
         self.restored = 0
         self.response_factor = 1.0
+        self.labels: list[str] = []
 
     def _maybe_fail(self, name: str) -> None:
         self.calls.append(name)
@@ -76,8 +77,9 @@ class FakeVehicle:
         self._maybe_fail("backup")
         return {a: dict(self.gains[a]) for a in axes}
 
-    def push(self, gains):
+    def push(self, gains, label="tuned"):
         self._maybe_fail("push")
+        self.labels.append(label)
         for axis, values in gains.items():
             self.gains[axis].update({k: v * (self.store_scale if k == "Kp" else 1.0) for k, v in values.items()})
 
@@ -154,6 +156,7 @@ def test_worse_after_test_reverts_to_original():
 
     pipe.measure = measure
     result = _session(vehicle, clock, pipe).run()
+    assert vehicle.labels == ["tuned", "original"]  # the named gain sets, one push each
     for axis in AXES:
         assert result.axes[axis].decision.decision == "reverted"
         assert "did not improve" in result.axes[axis].decision.reason

@@ -209,3 +209,40 @@ def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
         if axis in ("roll", "pitch"):
             assert o["model"]["b0"] == pytest.approx(0.1, rel=0.15)
         assert o["design"]["Kp"] > 0 and o["tests"], o
+
+
+def _run_json(*args, timeout=120):
+    run = subprocess.run(_cli(*args, "--json"), capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    return json.loads(run.stdout)
+
+
+def test_params_cli_backup_set_restore(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        url = f"udpout:127.0.0.1:{sim.port}"
+        backup = tmp_path / "b.json"
+        saved = _run_json("params", "backup", "--file", backup, "--connect", url)["params"]
+        assert len(saved) == 24 and Path(backup).is_file()
+        assert _run_json("params", "set", "HOV_RLL_KP=55", "HOV_YAW_TI=3", "--connect", url)["params"] == {
+            "HOV_RLL_KP": 55.0, "HOV_YAW_TI": 3.0}
+        refused = subprocess.run(_cli("params", "set", "HOV_RLL_KP=5000", "--connect", url), capture_output=True,
+                                 text=True, timeout=60, env=_env(), cwd=ROOT)
+        assert refused.returncode == 2 and "HOV_RLL_KP" in refused.stderr and not refused.stdout
+        _run_json("params", "restore", "--file", backup, "--connect", url)
+        assert _read_gains(sim.port) == saved
+
+
+def test_analyze_reads_the_log_of_a_dry_run(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        tune = _run_json("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--dry-run", "--axes", "roll,pitch",
+                         "--no-report", "--log-dir", tmp_path, timeout=200)
+    out = _run_json("analyze", tune["log"], "--no-report", "--log-dir", tmp_path)
+    for axis in ("roll", "pitch"):
+        online, offline = tune["axes"][axis]["model"], out["axes"][axis]["model"]
+        # the same samples (the session's own MCAP): b0 within 5 %, L within 0.02 s (different fit windows)
+        assert offline["b0"] == pytest.approx(online["b0"], rel=0.05)
+        assert offline["L"] == pytest.approx(online["L"], abs=0.02)
+        (test,) = [x for x in out["axes"][axis]["tests"] if x["t_dist"] is not None]
+        # the test found in the log scores like the session measured it: IAE_d within 5 %
+        # (the session cuts its window to the plan; the log's window runs to the set-point change)
+        assert test["IAE_d"] == pytest.approx(tune["axes"][axis]["before"]["IAE_d"], rel=0.05)
