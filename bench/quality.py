@@ -17,7 +17,9 @@ set-point settling time on the true process (the paper's protocol):
   (a) T matched so that the simulated IAE_d on the true process equals the baseline's:
       compare robustness (Ms, mu_bar, PM, DM) and the noise gain;
   (b) T scaled (not the baseline's gain) to the smallest T whose Ms equals the baseline's:
-      compare IAE_d and set-point IAE.
+      compare IAE_d and set-point IAE;
+  (c) as (b), with our filters (lead ratio alpha/tau, then N) limited so that the noise gain
+      max|C_y S| is at most the baseline's: DESIGN.md's honest comparison.
 Also the automatic design (T="auto", the product's default constraints) at the median
 settling time of the baselines. Nothing is tuned to the batch: the rules and constraints
 are the package defaults. Where ours loses, the verdict column says so.
@@ -166,22 +168,44 @@ def reference_for(measured_ts: float, reduced):
 
 # --- our design --------------------------------------------------------------------------------
 
-def ours_pid(reduced, ref, T: float):
-    """Exactly what ``tuning.design(reduced, ref, T=T)`` picks (Table 1 gains and the noise rule)."""
+def ours_pid(reduced, ref, T: float, hf_cap: float | None = None):
+    """What ``tuning.design(reduced, ref, T=T)`` picks (Table 1 gains and the noise rule).
+
+    With ``hf_cap`` (the controller's high-frequency gain limit, V/rad-like units) the filters are
+    set as ``design(..., N=, tau=)`` would take them from a user: the lead ratio ``alpha/tau`` is
+    lowered first (down to 1, no lead), then ``N`` raised, until ``|Kp| (1 + 1/N) alpha/tau <= hf_cap``.
+    """
+    from tuning import SpecError
     from tuning.filters import noise_limited_filters
     from tuning.margins import DEFAULT_QUANTIZATION_DEG
     from tuning.table1 import table1_gains
 
-    pid, _ = noise_limited_filters(table1_gains(reduced, ref, T, N=0.1),
-                                   quantization_rad=math.radians(DEFAULT_QUANTIZATION_DEG))
-    return pid
+    base = table1_gains(reduced, ref, T, N=0.1)
+    q = math.radians(DEFAULT_QUANTIZATION_DEG)
+    if hf_cap is None:
+        return noise_limited_filters(base, quantization_rad=q)[0]
+    kp = abs(base.Kp)
+    N = 0.1
+
+    def pid_hf(n: float) -> float:
+        return kp * ((1.0 + 1.0 / n) if base.Td > 0 else 1.0)
+
+    tau = base.tau
+    if base.alpha > 0:
+        tau = base.alpha / min(10.0, max(1.0, hf_cap / pid_hf(N)))
+    lead = base.alpha / tau if base.alpha > 0 else 1.0
+    if pid_hf(N) * lead > hf_cap * (1 + 1e-9):
+        if base.Td <= 0 or kp >= hf_cap:
+            raise SpecError(f"|Kp| = {kp:.4g} alone exceeds the high-frequency gain cap {hf_cap:.4g}")
+        N = 1.0 / (hf_cap / kp - 1.0)
+    return noise_limited_filters(base, quantization_rad=q, N=N, tau=tau)[0]
 
 
-def _ms_of(proc, reduced, ref, T: float) -> float:
+def _ms_of(proc, reduced, ref, T: float, hf_cap: float | None = None) -> float:
     from tuning import SpecError, loop_margins
 
     try:
-        pid = ours_pid(reduced, ref, T)
+        pid = ours_pid(reduced, ref, T, hf_cap)
     except SpecError:
         return math.nan  # Table 1 gives no valid gains at this T
     m = loop_margins(proc, pid.realised(0.01))
@@ -225,13 +249,17 @@ def match_iae_d(proc, reduced, ref, target: float, delta: float, ts: float) -> d
     return s
 
 
-def match_ms(proc, reduced, ref, target: float, delta: float, ts: float, T_guess: float) -> dict:
-    """View (b): the smallest T with Ms on the true process equal to ``target`` (T scaled, not the baseline)."""
+def match_ms(proc, reduced, ref, target: float, delta: float, ts: float, T_guess: float,
+             hf_cap: float | None = None) -> dict:
+    """View (b): the smallest T with Ms on the true process equal to ``target`` (T scaled, not the baseline).
+
+    View (c) passes ``hf_cap``: the same, with our filters limited to the baseline's noise gain.
+    """
     import numpy as np
     from scipy.optimize import brentq
 
     grid = np.geomspace(T_guess / 50.0, T_guess * 50.0, 17)
-    ms = [_ms_of(proc, reduced, ref, float(T)) for T in grid]
+    ms = [_ms_of(proc, reduced, ref, float(T), hf_cap) for T in grid]
     ok = [i for i, v in enumerate(ms) if v <= target]
     if not ok:
         finite = [v for v in ms if math.isfinite(v)]
@@ -242,13 +270,34 @@ def match_ms(proc, reduced, ref, target: float, delta: float, ts: float, T_guess
         T = float(grid[0])
     else:
         def f(logT):
-            v = _ms_of(proc, reduced, ref, math.exp(logT))
+            v = _ms_of(proc, reduced, ref, math.exp(logT), hf_cap)
             return (v if math.isfinite(v) else 1e6) - target
 
         T = math.exp(brentq(f, math.log(grid[i - 1]), math.log(grid[i]), xtol=1e-6))
-    s = score(proc, reduced, ours_pid(reduced, ref, T), delta, ts)
-    s.update(T=T, matched=abs(s["Ms"] / target - 1.0) < 3 * MATCH_TOL)
+    s = score(proc, reduced, ours_pid(reduced, ref, T, hf_cap), delta, ts)
+    s.update(T=T, matched=abs(s["Ms"] / target - 1.0) < 3 * MATCH_TOL, hf_cap=hf_cap)
     return s
+
+
+def match_ms_and_noise(proc, reduced, ref, base: dict, delta: float, ts: float, T_guess: float) -> dict:
+    """View (c): equal Ms and noise gain max|C_y S| at most the baseline's (filters capped, then T matched).
+
+    The cap is on the high-frequency gain; where |S| > 1 lifts max|C_y S| above it, the cap is
+    lowered by the excess and the match repeated (at most 3 times).
+    """
+    cap = base["noise_gain"]
+    out = {"matched": False, "why": "no try"}
+    for _ in range(3):
+        out = match_ms(proc, reduced, ref, base["Ms"], delta, ts, T_guess, hf_cap=cap)
+        if not out.get("matched"):
+            return out
+        excess = out["noise_gain"] / base["noise_gain"]
+        if excess <= 1.0 + 3 * MATCH_TOL:
+            return out
+        cap /= excess
+    out["matched"] = False
+    out["why"] = f"noise gain {out['noise_gain']:.4g} above the baseline's {base['noise_gain']:.4g}"
+    return out
 
 
 # --- comparison --------------------------------------------------------------------------------
@@ -291,10 +340,12 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
             row["ref"] = ref.to_dict()
             a = match_iae_d(proc, reduced, ref, base["IAE_d"], delta, ts)
             b = match_ms(proc, reduced, ref, base["Ms"], delta, ts, a.get("T") or 1.0)
-            row.update(a=a, b=b)
+            c = match_ms_and_noise(proc, reduced, ref, base, delta, ts, b.get("T") or a.get("T") or 1.0)
+            row.update(a=a, b=b, c=c)
             # Ours unable to reach the baseline's IAE_d (a) or Ms (b) at all counts as a loss.
             va = (lambda o, bb, low: _verdict(o, bb, low)) if a.get("matched") else (lambda *_: "loss")
             vb = (lambda o, bb, low: _verdict(o, bb, low)) if b.get("matched") else (lambda *_: "loss")
+            vc = (lambda o, bb, low: _verdict(o, bb, low)) if c.get("matched") else (lambda *_: "loss")
             row["verdict"] = {
                 "a_Ms": va(a.get("Ms"), base["Ms"], True),
                 "a_mu": va(a.get("mu_bar"), base["mu_bar"], False),
@@ -304,8 +355,10 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "b_IAEd": vb(b.get("IAE_d"), base["IAE_d"], True),
                 "b_IAE": vb(b.get("IAE"), base["IAE"], True),
                 "b_noise": vb(b.get("noise_gain"), base["noise_gain"], True),
+                "c_IAEd": vc(c.get("IAE_d"), base["IAE_d"], True),
+                "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
-            row["unreached"] = [v for v, o in (("a", a), ("b", b)) if not o.get("matched")]
+            row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
         pairs.append(row)
     settled = [p["ts"] for p in pairs if "ts" in p]
     ts_auto = statistics.median(settled) if settled else ts_guess
@@ -368,7 +421,7 @@ def tradeoff(proc, reduced, ts: float, T_auto: float | None, points: int = 7) ->
 # --- report --------------------------------------------------------------------------------------
 
 def summary(results: list[dict]) -> dict:
-    keys = ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise")
+    keys = ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise", "c_IAEd", "c_IAE")
     out = {}
     for rule in sorted({p["rule"] for r in results for p in r["pairs"]} | {"ALL"}):
         pairs = [p for r in results for p in r["pairs"] if "verdict" in p and (rule == "ALL" or p["rule"] == rule)]
@@ -385,22 +438,25 @@ def print_report(results: list[dict], summ: dict) -> None:
     rows = []
     for r in results:
         for p in r["pairs"]:
-            b, a, m = p["base"], p.get("a", {}), p.get("b", {})
+            b, a, m, c = p["base"], p.get("a", {}), p.get("b", {}), p.get("c", {})
             v = p.get("verdict", {})
             rows.append({
                 "process": r["name"], "rule": p["rule"], "Ms": b["Ms"], "mu": b["mu_bar"], "PM": b["PM_deg"], "DM": b["DM_s"],
                 "IAEd": b["IAE_d"], "IAE": b["IAE"], "ng": b["noise_gain"],
                 "aMs": a.get("Ms"), "amu": a.get("mu_bar"), "aPM": a.get("PM_deg"), "aDM": a.get("DM_s"), "ang": a.get("noise_gain"),
                 "bIAEd": m.get("IAE_d"), "bIAE": m.get("IAE"), "bng": m.get("noise_gain"),
+                "cIAEd": c.get("IAE_d") if c.get("matched") else None, "cIAE": c.get("IAE") if c.get("matched") else None,
                 "verdict": p.get("skip") or ("unreached:" + ",".join(p["unreached"]) + " " if p["unreached"] else "") + " ".join(f"{k}:{v[k][0].upper() if v[k] != 'n/a' else '-'}" for k in
-                                                    ("a_Ms", "a_mu", "a_PM", "a_DM", "b_IAEd", "b_IAE")),
+                                                    ("a_Ms", "a_mu", "a_PM", "a_DM", "b_IAEd", "b_IAE", "c_IAEd", "c_IAE")),
             })
-    print("Baseline on the true process | ours (a) at equal IAE_d | ours (b) at equal Ms  (ng = noise gain max|C_y S|)")
+    print("Baseline on the true process | ours (a) at equal IAE_d | ours (b) at equal Ms | ours (c) at equal Ms and "
+          "noise gain  (ng = noise gain max|C_y S|)")
     print_table(rows, [("process", "process", ""), ("rule", "rule", ""), ("Ms", "Ms", ".3g"), ("mu", "mu_bar", ".3g"),
                        ("PM", "PM", ".3g"), ("DM", "DM", ".3g"), ("IAEd", "IAE_d", ".3g"), ("IAE", "IAE", ".3g"),
                        ("ng", "ng", ".3g"), ("aMs", "|a Ms", ".3g"), ("amu", "a mu", ".3g"), ("aPM", "a PM", ".3g"),
                        ("aDM", "a DM", ".3g"), ("ang", "a ng", ".3g"), ("bIAEd", "|b IAE_d", ".3g"),
-                       ("bIAE", "b IAE", ".3g"), ("bng", "b ng", ".3g"), ("verdict", "verdict W/T/L", "")])
+                       ("bIAE", "b IAE", ".3g"), ("bng", "b ng", ".3g"), ("cIAEd", "|c IAE_d", ".3g"),
+                       ("cIAE", "c IAE", ".3g"), ("verdict", "verdict W/T/L", "")])
     print()
     print("Automatic design (T='auto', default constraints PM>=30 deg, DM>=L/2, GM>=2 on the reduced model), "
           "scored on the true process; ts slowed 2x/4x where nothing is feasible")
@@ -417,14 +473,15 @@ def print_report(results: list[dict], summ: dict) -> None:
     srows = []
     for rule, row in summ.items():
         d = {"rule": rule, "pairs": row["pairs"]}
-        for k in ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise"):
+        for k in ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise", "c_IAEd", "c_IAE"):
             c = row[k]
             d[k] = f"{c['win']}/{c['tie']}/{c['loss']}" + (f" ({100 * c['win_share']:.0f}%)" if c["win_share"] is not None else "")
         srows.append(d)
     print_table(srows, [("rule", "rule", ""), ("pairs", "pairs", "d"), ("a_Ms", "(a) lower Ms", ""),
                         ("a_mu", "(a) higher mu", ""), ("a_PM", "(a) higher PM", ""), ("a_DM", "(a) higher DM", ""),
                         ("a_noise", "(a) lower noise", ""), ("b_IAEd", "(b) lower IAE_d", ""),
-                        ("b_IAE", "(b) lower IAE", ""), ("b_noise", "(b) lower noise", "")])
+                        ("b_IAE", "(b) lower IAE", ""), ("b_noise", "(b) lower noise", ""),
+                        ("c_IAEd", "(c) lower IAE_d", ""), ("c_IAE", "(c) lower IAE", "")])
 
 
 def plot_plane(results: list[dict], path: Path) -> None:
@@ -450,7 +507,7 @@ def plot_plane(results: list[dict], path: Path) -> None:
             b = p["base"]
             if b["stable"] and math.isfinite(b["IAE_d"]):
                 ax.plot(b["Ms"], b["IAE_d"], "o", color=c, label=p["rule"])
-            for view, mk in (("a", "^"), ("b", "s")):
+            for view, mk in (("a", "^"), ("b", "s"), ("c", "D")):
                 o = p.get(view, {})
                 if o.get("matched"):
                     ax.plot(o["Ms"], o["IAE_d"], mk, mfc="none", color=c)
@@ -467,7 +524,8 @@ def plot_plane(results: list[dict], path: Path) -> None:
                 handles.append(h)
                 labels.append(lab)
     fig.legend(handles, labels, loc="lower right", fontsize=7)
-    fig.supxlabel("Ms on the true process (^ ours at equal IAE_d, square ours at equal Ms, hollow)", fontsize=8)
+    fig.supxlabel("Ms on the true process (hollow: ours at ^ equal IAE_d, square equal Ms, diamond equal Ms and noise gain)",
+                  fontsize=8)
     fig.supylabel("IAE_d (unit disturbance step, simulated)", fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)

@@ -1,0 +1,123 @@
+"""bench/quality.py and bench/_common.py: the half rule, the true-process scoring, and the script's quick run."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from bench._common import TrueProcess, half_rule, mavlink_frames  # noqa: E402
+from bench.quality import ours_pid, reference_for, simulate_true  # noqa: E402
+
+pytestmark = pytest.mark.timeout(240)
+
+
+def test_half_rule_reproduces_the_papers_example_2():
+    # Paper, Example 2: 1/(s+1)^4 -> 0.67/(s^2 + 1.67 s + 0.67) e^{-1.5 s} (two printed digits: 1 % tolerance)
+    m = half_rule(TrueProcess("ex2", "paper", 1.0, (1.0, 1.0, 1.0, 1.0)), 2)
+    assert_allclose([m.b0, m.a1, m.a0, m.L], [0.67, 1.67, 0.67, 1.5], rtol=0.01)
+
+
+@pytest.mark.parametrize("proc, order, want", [
+    # Skogestad (2003) sec. 3: FOPTD of e^{-s}/((s+1)(0.5s+1)(0.2s+1)): T = 1 + 0.25, theta = 1 + 0.25 + 0.2
+    (TrueProcess("a", "", 2.0, (1.0, 0.5, 0.2), 1.0), 1, {"T": 1.25, "L": 1.45, "K": 2.0}),
+    # inverse-response zero (1 - 0.5 s) goes into the delay in full
+    (TrueProcess("b", "", 1.0, (1.0, 1.0, 1.0), rhp_zeros=(0.5,)), 2, {"T1": 1.0, "T2": 1.5, "L": 1.0, "K": 1.0}),
+    # integrator kept exactly, the largest lag kept, half of the next one added to it
+    (TrueProcess("c", "", 1.0, (2.0, 0.4), 0.3, integrators=1), 2, {"T2": 2.2, "L": 0.5, "k": 1.0}),
+])
+def test_half_rule_cases(proc, order, want):
+    m = half_rule(proc, order)
+    assert_allclose(m.L, want["L"], rtol=1e-12)  # exact arithmetic of the rule
+    if order == 1:
+        assert_allclose([m.b0 / m.a0, 1.0 / m.a0], [want["K"], want["T"]], rtol=1e-12)
+    elif "k" in want:
+        assert m.a0 == 0.0
+        assert_allclose([1.0 / m.a1, m.b0 / m.a1], [want["T2"], want["k"]], rtol=1e-12)
+    else:
+        poles = np.sort(np.roots([1.0, m.a1, m.a0]).real)
+        assert_allclose(sorted(-1.0 / poles), sorted([want["T1"], want["T2"]]), rtol=1e-9)
+        assert_allclose(m.b0 / m.a0, want["K"], rtol=1e-12)
+
+
+def test_true_process_polynomials():
+    p = TrueProcess("x", "", 1.5, (0.5,), 0.3, unstable=(1.0,), rhp_zeros=(2.0,))
+    assert_allclose(p.num, [-3.0, 1.5])  # 1.5 (1 - 2 s)
+    assert_allclose(p.den, [0.5, -0.5, -1.0])  # (0.5 s + 1)(s - 1)
+
+
+def test_true_process_goes_through_tunings_margins_like_a_plant_model():
+    # The bench relies on tuning.loop_margins reading only num, den and L: a FOPTD given both ways must agree.
+    from identification import PlantModel
+    from tuning import PID2DOF, loop_margins
+
+    pid = PID2DOF(Kp=0.5, Ti=1.0)
+    a = loop_margins(TrueProcess("f", "", 1.0, (1.0,), 1.0), pid)
+    b = loop_margins(PlantModel.from_tf([1.0], [1.0, 1.0], 1.0), pid)
+    assert_allclose([a.ms, a.pm_deg, a.dm_s, a.noise_gain], [b.ms, b.pm_deg, b.dm_s, b.noise_gain], rtol=1e-9)
+
+
+def test_simulated_iae_d_of_a_damped_pi_is_ti_over_kp():
+    # First principles: after a unit input disturbance step the integral state must cancel it, so the
+    # integral of the error is Ti/Kp; for a response without sign change IAE_d equals it. 2 % tolerance
+    # for the fixed-step simulation.
+    from tuning import PID2DOF
+
+    pid = PID2DOF(Kp=0.3, Ti=1.0)
+    s = simulate_true(TrueProcess("f", "", 1.0, (1.0,), 1.0), pid, 10.0)
+    assert_allclose(s["IAE_d"], pid.Ti / pid.Kp, rtol=0.02)
+
+
+def test_ours_is_what_design_gives():
+    from identification import PlantModel
+    from tuning import design
+
+    model = PlantModel.from_tf([0.6667], [1.0, 1.6667, 0.6667], 1.5)
+    ref = reference_for(12.0, model)
+    assert ours_pid(model, ref, 0.6) == design(model, ref, T=0.6).pid
+
+
+def test_reference_for_matches_the_measured_settling():
+    # The reference model chosen for a measured 2 % settling time ts settles (plus the delay) in ts: 1 %.
+    import control
+
+    from identification import PlantModel
+
+    model = PlantModel.from_tf([1.0], [1.0, 2.0, 1.0], 0.5)
+    ref = reference_for(8.0, model)
+    t = np.linspace(0, 20, 200001)
+    _, y = control.step_response(ref.tf(), t)
+    settled = t[np.nonzero(np.abs(y - 1) > 0.02)[0][-1] + 1] + model.L
+    assert_allclose(settled, 8.0, rtol=0.01)
+
+
+def test_mavlink_frames_counts_packed_frames():
+    from pymavlink.dialects.v20 import ardupilotmega as mav
+
+    m = mav.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [m.heartbeat_encode(2, 0, 0, 0, 0).pack(m), m.attitude_encode(1, 0, 0, 0, 0, 0, 0).pack(m),
+              m.param_value_encode(b"HOV_RLL_KP", 30.0, 9, 24, 0).pack(m)]
+    assert mavlink_frames(b"".join(frames)) == [0, 30, 22]
+
+
+def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
+    out = tmp_path / "quality.json"
+    run = subprocess.run([sys.executable, str(ROOT / "bench" / "quality.py"), "--quick", "--out", str(out)],
+                         capture_output=True, text=True, timeout=200, cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-2000:]
+    assert "Traceback" not in run.stderr
+    for header in ("ours (a) at equal IAE_d", "Automatic design", "Share of comparisons where ours wins"):
+        assert header in run.stdout
+    data = json.loads(out.read_text())
+    names = {p["name"] for p in data["processes"]}
+    assert names == {"hover rig", "ex2 1/(s+1)^4", "foptd T=1"}
+    assert data["summary"]["ALL"]["pairs"] > 0
+    assert out.with_suffix(".png").stat().st_size > 10_000
