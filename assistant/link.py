@@ -233,6 +233,8 @@ class Link:
         self._target_event = threading.Event()
         self._last_heartbeat = 0.0
         self._lost_reason: str | None = None
+        self._silent = False  # lost only because heartbeats stopped: a heartbeat brings the link back
+        self.recoveries = 0
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._reader_error: BaseException | None = None
@@ -329,6 +331,19 @@ class Link:
             raise LinkLostError(f"{self.url}: {reason}")
         if self._reader_error is not None:
             raise LinkLostError(f"{self.url}: reader failed: {self._reader_error}")
+
+    def wait_alive(self, timeout: float) -> None:
+        """Wait until the link is not lost (heartbeats resumed after a cut); raises LinkLostError if not in time.
+
+        A closed link or a failed transport never comes back: those raise at once.
+        """
+        deadline = time.monotonic() + timeout
+        while self._lost_reason is not None:
+            if not self._silent or self._closing.is_set():
+                self.check()
+            if time.monotonic() >= deadline:
+                self.check()
+            time.sleep(0.05)
 
     def wait_vehicle(self, timeout: float = 10.0) -> tuple[int, int]:
         """Wait for the vehicle's first heartbeat; returns (system id, component id)."""
@@ -433,6 +448,13 @@ class Link:
         self.stats["from_vehicle"] += 1
         if msg_type == "HEARTBEAT":
             self._last_heartbeat = time.monotonic()
+            if self._silent:
+                with self._state_lock:
+                    if self._silent:  # the vehicle is back (a link cut that healed): usable again, e.g. to restore
+                        self._silent = False
+                        self._lost_reason = None
+                        self.recoveries += 1
+                self._wake_all()
         with self._subs_lock:
             subs = [s for s in self._subs if msg_type in s.types]
             listeners = list(self._listeners)
@@ -448,6 +470,7 @@ class Link:
         if silent > self.lost_after * self.heartbeat_period:
             with self._state_lock:
                 self._lost_reason = f"no heartbeat from the vehicle for {silent:.1f} s"
+                self._silent = True
             self._wake_all()
 
     # --- sending ----------------------------------------------------------
@@ -464,7 +487,7 @@ class Link:
             self._tx.send(self._tx.heartbeat_encode(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE))
 
     def command_long(self, command: int, params: Iterable[float] = (), *, timeout: float = 1.0,
-                     retries: int = 3, accept_unsupported: bool = False) -> int:
+                     retries: int = 5, accept_unsupported: bool = False) -> int:
         """Send a COMMAND_LONG and wait for its COMMAND_ACK, retrying (confirmation counts up).
 
         Returns

@@ -15,7 +15,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterable, Mapping
 
-from assistant.link import Link, LinkTimeoutError
+from assistant.link import Link, LinkLostError, LinkTimeoutError
 
 __all__ = [
     "AXES",
@@ -25,6 +25,7 @@ __all__ = [
     "ParamError",
     "ParamMismatchError",
     "ParamTimeoutError",
+    "RestoreError",
     "ParamClient",
     "GainSets",
     "gain_param_names",
@@ -63,6 +64,14 @@ class ParamMismatchError(ParamError):
 
 class ParamTimeoutError(TimeoutError):
     """The vehicle did not answer a parameter request in time."""
+
+
+class RestoreError(RuntimeError):
+    """Some parameters could not be put back; ``names`` lists those that may hold new values."""
+
+    def __init__(self, message: str, names: list[str]) -> None:
+        super().__init__(message)
+        self.names = names
 
 
 def _f32(value: float) -> float:
@@ -115,12 +124,18 @@ class ParamClient:
     link : Link
         An open link with a vehicle heard (``wait_vehicle`` done).
     timeout : float, optional
-        Wait for each reply, in s (wall, monotonic). Default 0.5.
+        Wait for each reply, in s (wall, monotonic). Default 1 (a lossy link
+        with 200 ms each way still answers in time).
     retries : int, optional
-        Attempts per get/set before giving up. Default 5.
+        Attempts per get/set before giving up. Default 6.
+
+    Attributes
+    ----------
+    touched : set of str
+        Every parameter a ``PARAM_SET`` was sent for (its value may have changed).
     """
 
-    def __init__(self, link: Link, *, timeout: float = 0.5, retries: int = 5) -> None:
+    def __init__(self, link: Link, *, timeout: float = 1.0, retries: int = 6) -> None:
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
         if retries < 1:
@@ -128,7 +143,8 @@ class ParamClient:
         self.link = link
         self.timeout = float(timeout)
         self.retries = int(retries)
-        self.history: list[dict[str, Any]] = []  # every verified set: name, value, previous
+        self.history: list[dict[str, Any]] = []  # every verified set: name, value
+        self.touched: set[str] = set()
 
     @staticmethod
     def _name_bytes(name: str) -> bytes:
@@ -172,6 +188,7 @@ class ParamClient:
         last_echo: float | None = None
         with self.link.subscribe("PARAM_VALUE", lambda m: m.param_id == name) as sub:
             for _ in range(self.retries):
+                self.touched.add(name)
                 self.link.send(enc.param_set_encode(self.link.target_system, self.link.target_component, raw, want, _REAL32))
                 try:
                     echo = float(sub.get(self.timeout).param_value)
@@ -313,6 +330,44 @@ class GainSets:
             raise ParamError(f"gain set {name!r}: " + "; ".join(problems))
         return self.client.set_many(values)
 
-    def restore(self) -> dict[str, float]:
-        """Push the ``original`` set of every axis (from the snapshot)."""
-        return self.apply("original", self.axes)
+    def restore(self, deadline_s: float = 20.0) -> dict[str, float]:
+        """Put back the ``original`` value of every parameter this client may have changed.
+
+        Rides out a link cut: a lost link or an unanswered set is retried until
+        ``deadline_s`` (wall s, monotonic) has passed.
+
+        Raises
+        ------
+        RestoreError
+            Naming every parameter that may still hold a new value.
+        """
+        if "original" not in self.sets:
+            raise ParamError("no backup yet: nothing to restore")
+        originals: dict[str, float] = {}
+        for axis in self.axes:
+            originals.update(gains_to_params(axis, self.get("original", axis)))
+        pending = {n: v for n, v in originals.items() if n in self.client.touched}
+        done: dict[str, float] = {}
+        last_error = ""
+        end = time.monotonic() + deadline_s
+        while pending and time.monotonic() < end:
+            name, value = next(iter(pending.items()))
+            try:
+                done[name] = self.client.set(name, value)
+                del pending[name]
+            except LinkLostError as exc:
+                last_error = str(exc)
+                try:
+                    self.client.link.wait_alive(min(1.0, max(0.0, end - time.monotonic())))
+                except LinkLostError:
+                    continue  # still cut: try again until the deadline
+            except ParamTimeoutError as exc:
+                last_error = str(exc)
+            except ParamMismatchError as exc:
+                last_error = str(exc)
+                break  # the vehicle refuses its own original value: retrying cannot help
+        if pending:
+            names = sorted(pending)
+            raise RestoreError(f"could not restore {', '.join(names)} (may hold new values; last error: {last_error})",
+                               names)
+        return done
