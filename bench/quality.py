@@ -434,6 +434,22 @@ def summary(results: list[dict]) -> dict:
     return out
 
 
+def by_family(results: list[dict]) -> list[dict]:
+    """Per process family: wins of ours over all baselines on (a) Ms, (a) mu_bar, (b) IAE_d, (c) IAE_d,
+    and the processes where ours beats every baseline on (a) Ms."""
+    rows = []
+    for fam in dict.fromkeys(r["family"] for r in results):
+        procs = [r for r in results if r["family"] == fam]
+        pairs = [p for r in procs for p in r["pairs"] if "verdict" in p]
+        row = {"family": fam, "processes": len(procs), "pairs": len(pairs)}
+        for k in ("a_Ms", "a_mu", "b_IAEd", "c_IAEd"):
+            vs = [p["verdict"][k] for p in pairs]
+            row[k] = f"{vs.count('win')}/{len(vs)}" if vs else "-"
+        row["all_a_Ms"] = f"{sum(1 for r in procs if r['pairs'] and all(p.get('verdict', {}).get('a_Ms') == 'win' for p in r['pairs']))}/{len(procs)}"
+        rows.append(row)
+    return rows
+
+
 def print_report(results: list[dict], summ: dict) -> None:
     rows = []
     for r in results:
@@ -468,6 +484,12 @@ def print_report(results: list[dict], summ: dict) -> None:
                 [("process", "process", ""), ("reduced", "half-rule model", ""), ("ts", "ts", ".3g"), ("T", "T", ".3g"),
                  ("Ms", "Ms", ".3g"), ("mu", "mu_bar", ".3g"), ("PM", "PM", ".3g"), ("IAEd", "IAE_d", ".3g"),
                  ("IAE", "IAE", ".3g"), ("ng", "ng", ".3g"), ("note", "binding / error", "")])
+    print()
+    print("By process family: comparisons won by ours, and processes where ours beats every baseline at equal IAE_d (Ms)")
+    print_table(by_family(results), [("family", "family", ""), ("processes", "processes", "d"), ("pairs", "pairs", "d"),
+                                     ("a_Ms", "(a) lower Ms", ""), ("a_mu", "(a) higher mu", ""),
+                                     ("b_IAEd", "(b) lower IAE_d", ""), ("c_IAEd", "(c) lower IAE_d", ""),
+                                     ("all_a_Ms", "beats all (a) Ms", "")])
     print()
     print("Share of comparisons where ours wins (win/tie/loss; ties within 1 %)")
     srows = []
@@ -547,7 +569,7 @@ def main(argv=None) -> int:
     summ = summary(results)
     print_report(results, summ)
     elapsed = time.perf_counter() - t0
-    out = write_json("quality", {"processes": results, "summary": summ, "elapsed_s": elapsed, "quick": args.quick,
+    out = write_json("quality", {"processes": results, "summary": summ, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
                                  "tie_tolerance": TIE, "match_tolerance": MATCH_TOL}, args.out)
     print(f"written {out}  ({elapsed:.0f} s)")
     if not args.no_plot:

@@ -186,3 +186,47 @@ def test_signed_link_sets_parameters(tmp_path):
             with pytest.raises(LinkTimeoutError):
                 wrong.wait_vehicle(1.0)
             assert wrong.stats["bad_signature"] > 0
+
+
+def test_link_comes_back_after_the_vehicle_pauses(sim):
+    with Link(f"udpout:127.0.0.1:{sim.port}", heartbeat_period=1.0, lost_after=1.5) as lk:
+        lk.wait_vehicle(5.0)
+        sim.proc.send_signal(signal.SIGSTOP)  # the vehicle freezes: no heartbeat
+        try:
+            with pytest.raises(LinkLostError):
+                lk.wait("HEARTBEAT", lambda m: False, timeout=10.0)
+        finally:
+            sim.proc.send_signal(signal.SIGCONT)
+        lk.wait_alive(5.0)  # heartbeats resume: usable again
+        assert lk.recoveries == 1 and not lk.lost
+        assert ParamClient(lk).get("HOV_RLL_KP") == 30.0
+
+
+def test_restore_rides_out_a_pause_and_names_what_it_cannot_restore(sim, tmp_path):
+    import threading
+
+    with Link(f"udpout:127.0.0.1:{sim.port}", heartbeat_period=1.0, lost_after=1.5) as lk:
+        lk.wait_vehicle(5.0)
+        client = ParamClient(lk, timeout=0.3, retries=2)
+        sets = GainSets(client, ["roll"], tmp_path / "b.json")
+        sets.snapshot()
+        client.set_many({"HOV_RLL_KP": 50.0, "HOV_RLL_TI": 2.0})
+        sim.proc.send_signal(signal.SIGSTOP)
+        resume = threading.Timer(2.5, sim.proc.send_signal, args=(signal.SIGCONT,))
+        resume.start()
+        try:
+            restored = sets.restore(deadline_s=15.0)  # the first sets time out / meet a lost link
+        finally:
+            resume.join()
+        assert restored == {"HOV_RLL_KP": 30.0, "HOV_RLL_TI": 4.0}  # only what was touched needs putting back
+        assert client.get_many(["HOV_RLL_KP", "HOV_RLL_TI"]) == {"HOV_RLL_KP": 30.0, "HOV_RLL_TI": 4.0}
+
+        client.set("HOV_RLL_TD", 0.5)
+        sim.proc.send_signal(signal.SIGKILL)  # gone for good
+        from assistant.params import RestoreError
+
+        t0 = time.monotonic()
+        with pytest.raises(RestoreError, match="HOV_RLL_TD") as info:
+            sets.restore(deadline_s=3.0)
+        assert info.value.names == ["HOV_RLL_KP", "HOV_RLL_TD", "HOV_RLL_TI"]  # everything ever set
+        assert time.monotonic() - t0 < 6.0  # bounded by the deadline (+ one attempt)
