@@ -51,7 +51,7 @@ def test_half_rule_cases(proc, order, want):
 def test_true_process_polynomials():
     p = TrueProcess("x", "", 1.5, (0.5,), 0.3, unstable=(1.0,), rhp_zeros=(2.0,))
     assert_allclose(p.num, [-3.0, 1.5])  # 1.5 (1 - 2 s)
-    assert_allclose(p.den, [0.5, -0.5, -1.0])  # (0.5 s + 1)(s - 1)
+    assert_allclose(p.den, [0.5, 0.5, -1.0])  # (0.5 s + 1)(s - 1) = 0.5 s^2 + 0.5 s - 1
 
 
 def test_true_process_goes_through_tunings_margins_like_a_plant_model():
