@@ -123,13 +123,18 @@ def figure_bode(axis: str, model: Any, pid: Mapping[str, float], assessment: Map
     w = np.logspace(-2, 3, 800)
     resp = control.frequency_response(loop, w)
     mag = np.abs(resp.complex).reshape(-1)
-    phase = np.unwrap(np.angle(resp.complex).reshape(-1)) - w * model.L  # the true delay, exactly
+    phase = np.degrees(np.unwrap(np.angle(resp.complex).reshape(-1)) - w * model.L)  # the true delay, exactly
+    phase -= 360.0 * math.ceil(phase[0] / 360.0)  # start in (-360, 0]: integrators read -180/-270, not +90
     fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     ax_m.semilogx(w, 20 * np.log10(mag), "C0-")
     ax_m.axhline(0, color="0.5", lw=0.8)
-    ax_p.semilogx(w, np.degrees(phase), "C0-")
+    ax_p.semilogx(w, phase, "C0-")
     ax_p.axhline(-180, color="0.5", lw=0.8)
-    ax_p.set_ylim(max(-540.0, float(np.degrees(phase).min())), 0.0)
+    cross = np.flatnonzero(np.diff(np.sign(mag - 1.0)))
+    for i in cross:  # gain crossovers: the phase margin is read there
+        for ax in (ax_m, ax_p):
+            ax.axvline(w[i], color="C3", ls=":", lw=0.8)
+    ax_p.set_ylim(max(-540.0, float(phase.min()) - 10.0), min(90.0, float(phase.max()) + 10.0))
     if assessment:
         pm, dm = assessment.get("PM_deg"), assessment.get("DM_s")
         ax_m.set_title(f"{axis} loop: PM {_num(pm, '.1f')} deg, DM {_num(dm, '.3f')} s, "
