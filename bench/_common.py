@@ -11,7 +11,7 @@ import math
 import statistics
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -48,6 +48,8 @@ class TrueProcess:
         Time constants ``tu`` of unstable ``(tu s - 1)`` factors, s.
     rhp_zeros : tuple of float
         Inverse-response times ``z`` of ``(1 - z s)`` numerator factors, s.
+    note : str
+        Where the process comes from (e.g. ``paper Example 1``).
     """
 
     name: str
@@ -59,7 +61,6 @@ class TrueProcess:
     unstable: tuple = ()
     rhp_zeros: tuple = ()
     note: str = ""
-    extra: dict = field(default_factory=dict, compare=False)
 
     @property
     def num(self) -> list[float]:

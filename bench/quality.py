@@ -39,7 +39,7 @@ _HERE = Path(__file__).resolve().parent
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
 sys.path.insert(0, str(_HERE.parent))
 
-from bench._common import RESULTS, TrueProcess, fmt, half_rule, print_table, write_json  # noqa: E402
+from bench._common import RESULTS, TrueProcess, half_rule, print_table, write_json  # noqa: E402
 
 #: Relative difference below which two figures are a tie (simulation and matching accuracy).
 TIE = 0.01
