@@ -62,3 +62,17 @@ def test_unstable_plant_none_apply():
 def test_unknown_method():
     with pytest.raises(SpecError, match="unknown classic method"):
         classic_tunings(HOVER, ["pid-o-matic"])
+
+
+def test_a_double_pole_is_not_called_oscillatory():
+    import numpy as np
+
+    # (0.1 s + 1)^2 has discriminant a1^2 - 4 a0 = 0 exactly; in floating point it comes out
+    # about -6e-14, which must not make the rules refuse a plain SOPTD process.
+    from identification import PlantModel
+    from tuning.classic import process_class
+
+    model = PlantModel.from_tf([1.0], np.polymul([0.1, 1.0], [0.1, 1.0]), 1.0)
+    kind, params = process_class(model)
+    assert kind == "soptd"
+    np.testing.assert_allclose([params["T1"], params["T2"]], [0.1, 0.1], rtol=1e-6)  # exact double pole

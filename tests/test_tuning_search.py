@@ -83,3 +83,16 @@ def test_design_T_and_iae_d_agree():
         design(HOVER, REF3, T=0.3, iae_d=0.01)
     with pytest.raises(SpecError):
         design(HOVER, REF3, T=-1.0)
+
+
+def test_tradeoff_curve_skips_T_without_valid_gains():
+    # Example 2's reduced model with a slow (10 s) reference: some T of the default curve
+    # have no valid Table 1 gains (Kp <= 0); the curve leaves them out instead of failing.
+    from identification import PlantModel
+    from tuning import ReferenceModel, design
+
+    model = PlantModel.from_tf([0.67], [1.0, 1.67, 0.67], 1.5)
+    d = design(model, ReferenceModel.from_settling(10.0), T="auto", delta=1.0)
+    rows = d.search.tradeoff
+    assert rows and all(r["Kp"] > 0 for r in rows)
+    assert any(abs(r["T"] - d.T) < 1e-12 for r in rows)  # the chosen T is on the curve

@@ -79,9 +79,10 @@ def process_class(model: PlantModel) -> tuple[str, dict]:
         return "integrating_lag", {"k": model.b0 / a1, "T2": 1.0 / a1, "L": L}
     if a0 > 0 and a1 > 0:
         disc = a1 * a1 - 4 * a0
-        if disc < 0:
+        if disc < -1e-9 * a1 * a1:  # relative tolerance: a double pole must not read as complex by rounding
             return "oscillatory", {}
-        p1, p2 = (a1 - math.sqrt(disc)) / 2, (a1 + math.sqrt(disc)) / 2
+        root = math.sqrt(max(disc, 0.0))
+        p1, p2 = (a1 - root) / 2, (a1 + root) / 2
         return "soptd", {"K": model.b0 / a0, "T1": 1.0 / p1, "T2": 1.0 / p2, "L": L}
     return "unstable", {}
 

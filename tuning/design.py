@@ -228,7 +228,10 @@ def tradeoff_curve(
 
     rows = []
     for T_val in Ts:
-        pid = make_pid(float(T_val))
+        try:
+            pid = make_pid(float(T_val))
+        except SpecError:
+            continue  # no valid Table 1 gains at this T (e.g. Kp <= 0): not a point of the curve
         sc = default_scenario(model, pid)
         sc = Scenario(t_end=sc.t_end, d_time=sc.d_time, r_step=sc.r_step, d_step=sc.d_step, dt_max=0.01)
         ev = evaluate(model, pid, delta=delta, quantization_deg=quantization_deg, uncertainty=uncertainty, scenario=sc)
