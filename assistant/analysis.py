@@ -136,20 +136,20 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
                               + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
             axes[axis] = entry
             continue
-        pipeline.identified[axis] = ident
+        model = pipeline.adopt(axis, ident)
         note(f"{axis}: design")
         try:
-            pid, design = pipeline.design(ident.model)
+            pid, design = pipeline.design(model)
         except ValueError as exc:
             entry["design_error"] = str(exc)
             axes[axis] = entry
             continue
         entry["design"] = design
-        entry["assessment"] = pipeline.assess(ident.model, pid)
+        entry["assessment"] = pipeline.assess(model, pid)
         if tests:
             rec = as_record(steps, tests[0])
             try:
-                entry["predicted"] = pipeline.predict(ident.model, pid, rec).to_dict()
+                entry["predicted"] = pipeline.predict(model, pid, rec).to_dict()
             except ValueError as exc:
                 entry["predicted_error"] = str(exc)
         axes[axis] = entry

@@ -80,6 +80,7 @@ class DefaultPipeline:
     identified: dict[str, Any] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
     predictions: dict[str, Any] = field(default_factory=dict)
+    _design_models: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
@@ -92,8 +93,19 @@ class DefaultPipeline:
         if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.settings.min_fit_r2:
             raise ValueError(f"fit R² {ident.fit_r2:.3f} below {self.settings.min_fit_r2:g} "
                              f"({'; '.join(ident.warnings) or 'model does not explain the data'})")
-        self.identified[record.axis] = ident
-        return ident.model, ident.to_dict()
+        return self.adopt(record.axis, ident), ident.to_dict()
+
+    def adopt(self, axis: str, ident: Any) -> Any:
+        """Keep ``ident`` for ``axis`` and return the model to design with.
+
+        The fitted ``L`` is the pure delay after the held input; a design for the
+        sampled on-board controller must also carry the hold's half sample
+        (``extra.hold_delay``, docs/interfaces.md).
+        """
+        self.identified[axis] = ident
+        model = ident.model.with_delay(ident.model.L + float(ident.extra.get("hold_delay", 0.0)))
+        self._design_models[axis] = model
+        return model
 
     def design(self, model: Any) -> tuple[dict[str, float], dict[str, Any]]:
         from tuning import ReferenceModel, design
@@ -106,8 +118,8 @@ class DefaultPipeline:
         return result.pid.to_dict(), result.to_dict()
 
     def _axis_of(self, model: Any) -> str | None:
-        for axis, ident in self.identified.items():
-            if ident.model is model:
+        for axis, design_model in self._design_models.items():
+            if design_model is model:
                 return axis
         return None
 

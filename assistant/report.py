@@ -240,7 +240,7 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
             keys = [k for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "IAE_d", "mu_bar") if k in d]
             parts.append("<p>proposed gains:</p>" + _table([[_num(d[k]) for k in keys]], keys))
             parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
-            parts.append(_img(figure_bode(axis, ident.model, design.pid.to_dict(), entry.get("assessment")),
+            parts.append(_img(figure_bode(axis, design.model, design.pid.to_dict(), entry.get("assessment")),
                               f"{axis} loop Bode"))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(_page("mavtune analyze report", parts), encoding="utf-8")
