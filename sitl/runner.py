@@ -28,27 +28,26 @@ class SitlArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"sitl: error: {message}\n")
 
 
+def _number_above_zero(text: str, message: str) -> float:
+    """``text`` as a finite float > 0; ``message`` is the error otherwise."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(message) from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(message)
+    return value
+
+
 def parse_speed(text: str) -> float:
     """``1``, ``K`` (> 0) or ``max`` -> speed factor (``math.inf`` for max)."""
     if text == "max":
         return math.inf
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"--speed must be a number > 0 or 'max', got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"--speed must be a number > 0 or 'max', got {text!r}")
-    return value
+    return _number_above_zero(text, f"--speed must be a number > 0 or 'max', got {text!r}")
 
 
 def _positive_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a number > 0, got {text!r}")
-    return value
+    return _number_above_zero(text, f"expected a number > 0, got {text!r}")
 
 
 def _sysid(text: str) -> int:
