@@ -7,7 +7,6 @@ ground stations do not corrupt each other's framing.
 
 from __future__ import annotations
 
-import errno
 import socket
 import sys
 import time
@@ -45,6 +44,23 @@ def parse_url(url: str, allow_remote: bool = False) -> tuple[str, str, int]:
     return kind, host, port
 
 
+def _datagrams(sock):
+    """Yield ``(data, addr)`` for the datagrams waiting on the non-blocking ``sock``.
+
+    At most MAX_DATAGRAMS_PER_POLL reads per call, so that a flood cannot starve the
+    control loop. A refused or reset read (ICMP port unreachable from a gone peer, or
+    nobody listening at a udpout target yet) is skipped.
+    """
+    for _ in range(MAX_DATAGRAMS_PER_POLL):
+        try:
+            datagram = sock.recvfrom(65536)
+        except BlockingIOError:
+            return
+        except (ConnectionRefusedError, ConnectionResetError):
+            continue
+        yield datagram
+
+
 class _Peer:
     def __init__(self, parser, address):
         self.parser = parser
@@ -71,15 +87,7 @@ class UdpIn:
         """Yield ``(peer, data)`` for the datagrams waiting (bounded per call)."""
         if self.sock.fileno() not in ready:
             return
-        for _ in range(MAX_DATAGRAMS_PER_POLL):
-            try:
-                data, addr = self.sock.recvfrom(65536)
-            except BlockingIOError:
-                return
-            except OSError as exc:  # e.g. ICMP port unreachable from a gone peer
-                if exc.errno in (errno.ECONNREFUSED, errno.ECONNRESET):
-                    continue
-                raise
+        for data, addr in _datagrams(self.sock):
             peer = self.peers.get(addr)
             if peer is None:
                 if len(self.peers) >= MAX_PEERS and not self._evict_idle_peer():
@@ -124,13 +132,7 @@ class UdpOut:
     def poll(self, ready):
         if self.sock.fileno() not in ready:
             return
-        for _ in range(MAX_DATAGRAMS_PER_POLL):
-            try:
-                data, _addr = self.sock.recvfrom(65536)
-            except BlockingIOError:
-                return
-            except (ConnectionRefusedError, ConnectionResetError):
-                continue  # nobody listening at the target yet
+        for data, _addr in _datagrams(self.sock):
             yield self.peer, data
 
     def send(self, data: bytes):
