@@ -12,6 +12,7 @@ from assistant.cli_common import CliError, add_json_flag, emit_json, status, to_
 __all__ = ["register"]
 
 _PID_FIELDS = ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau")
+_COMPARE_FIELDS = ("PM_deg", "GM_lower", "GM_upper", "Ms", "noise_gain", "mu_bar", "TV", "stable")  # + IAE_d
 
 
 def register(subparsers) -> None:
@@ -110,6 +111,7 @@ def _reference(args, order: int):
 def _parse_pid(text: str):
     from tuning import PID2DOF
 
+    by_lower_name = {f.lower(): f for f in _PID_FIELDS}
     values = {}
     for part in text.split(","):
         if not part.strip():
@@ -117,7 +119,7 @@ def _parse_pid(text: str):
         if "=" not in part:
             raise CliError(f"--pid: {part.strip()!r} is not name=value")
         name, val = (s.strip() for s in part.split("=", 1))
-        match = {f.lower(): f for f in _PID_FIELDS}.get(name.lower())
+        match = by_lower_name.get(name.lower())
         if match is None:
             raise CliError(f"--pid: unknown gain {name!r} (known: {', '.join(_PID_FIELDS)})")
         values[match] = to_float_list(f"--pid {match}", [val])[0]
@@ -156,6 +158,13 @@ def _print_figures(d: dict, out) -> None:
               f"  (d step {_fmt(d['scenario']['d_step'])} at {_fmt(d['scenario']['d_time'], 3)} s)\n")
     for w in d.get("warnings", []) + [n for n in d.get("notes", []) if n not in d.get("warnings", [])]:
         out.write(f"note    {w}\n")
+
+
+def _compare_row(method: str, figures: dict, iae_d: float) -> dict:
+    """One row of the side-by-side table from a design's or an evaluation's figures."""
+    row = {"method": method, **{k: figures[k] for k in _PID_FIELDS + _COMPARE_FIELDS}}
+    row["IAE_d"] = iae_d
+    return row
 
 
 def _table(rows: list[dict], cols: list[str], out) -> None:
@@ -217,16 +226,9 @@ def _run_design(args) -> int:
                                      "effort_noise_V", "TV", "feasible"], w)
     if compare:
         w.write("\nclassic tunings on the same model (same scenario)\n")
-        rows = [{"method": "proposed", **{k: out[k] for k in _PID_FIELDS}, "PM_deg": out["PM_deg"], "GM_lower": out["GM_lower"],
-                 "GM_upper": out["GM_upper"], "Ms": out["Ms"], "noise_gain": out["noise_gain"], "mu_bar": out["mu_bar"],
-                 "IAE_d": out["IAE_d_sim"], "TV": out["TV"], "stable": out["stable"]}]
-        for c in compare:
-            if c["applicable"]:
-                ev = c["evaluation"]
-                rows.append({"method": c["method"], **{k: ev[k] for k in _PID_FIELDS}, "PM_deg": ev["PM_deg"],
-                             "GM_lower": ev["GM_lower"], "GM_upper": ev["GM_upper"], "Ms": ev["Ms"],
-                             "noise_gain": ev["noise_gain"], "mu_bar": ev["mu_bar"], "IAE_d": ev["IAE_d"],
-                             "TV": ev["TV"], "stable": ev["stable"]})
+        # the design's simulated IAE_d is IAE_d_sim (its IAE_d is the eq. (25) prediction)
+        rows = [_compare_row("proposed", out, out["IAE_d_sim"])]
+        rows += [_compare_row(c["method"], c["evaluation"], c["evaluation"]["IAE_d"]) for c in compare if c["applicable"]]
         _table(rows, ["method", "Kp", "Ti", "Td", "beta", "PM_deg", "GM_lower", "GM_upper", "Ms", "noise_gain",
                       "mu_bar", "IAE_d", "TV", "stable"], w)
         for c in compare:
