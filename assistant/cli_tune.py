@@ -185,10 +185,20 @@ def _sigterm_as_interrupt() -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _design_settings(args: argparse.Namespace) -> Any:
+    """``--settling``, ``--delta``, ``--T`` (the options of :func:`_add_design_options`), checked."""
+    from assistant.pipeline import DesignSettings
+
+    try:
+        return DesignSettings(settling=_positive("--settling", args.settling), delta=_positive("--delta", args.delta),
+                              T=_parse_T(args.T))
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
 # --- tune ----------------------------------------------------------------------------
 def _session_config(args: argparse.Namespace) -> Any:
     from assistant.evaluation import KeepCriteria
-    from assistant.pipeline import DesignSettings
     from assistant.session import GateLimits, SessionConfig
     from assistant.steptest import TestPlan
 
@@ -208,7 +218,7 @@ def _session_config(args: argparse.Namespace) -> Any:
         plan = TestPlan(amplitude=math.radians(args.amplitude_deg), disturbance=args.disturbance,
                         envelope=math.radians(args.envelope_deg), hold=2.0 * args.settling,
                         disturb=1.5 * args.settling)
-        settings = DesignSettings(settling=args.settling, delta=args.delta, T=_parse_T(args.T))
+        settings = _design_settings(args)
         config = SessionConfig(axes=axes, plan=plan, concurrent=not args.sequential, dry_run=args.dry_run,
                                force=args.force, limits=GateLimits(pm_min_deg=args.pm_min, dm_min_s=args.dm_min),
                                keep=KeepCriteria(max_prediction_error=args.max_prediction_error), timeout_s=args.timeout)
@@ -376,13 +386,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     axis = args.axis
     if axis is not None and axis not in _AXES:
         raise CliError(f"--axis: {axis!r} is not one of roll, pitch, yaw")
-    from assistant.pipeline import DesignSettings
-
-    try:
-        settings = DesignSettings(settling=_positive("--settling", args.settling), delta=_positive("--delta", args.delta),
-                                  T=_parse_T(args.T))
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
+    settings = _design_settings(args)
     data = read_log(args.log, axis, time=args.time, input=args.input, output=args.output)
     live = sys.stderr.isatty() and not args.json  # piped stderr stays one line on error
     out, pipeline = analyze_log(data, settings, progress=(lambda text: status(f"mavtune analyze: {text}")) if live else None)
