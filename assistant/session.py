@@ -329,15 +329,13 @@ class TuneSession:
     def _abort_check(self, exc: BaseException) -> TuneAborted:
         """The one place an abort is handled: restore the original gains, say whether it worked."""
         reason = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else (str(exc) or type(exc).__name__)
-        restored = True
+        restored = True  # also when nothing was pushed: nothing was changed
         if self._backed_up and self._pushed:
             try:
                 self.vehicle.restore()
             except (OSError, ValueError, RuntimeError, TimeoutError) as restore_exc:
                 restored = False
                 reason += f"; restoring failed: {restore_exc}"
-        elif not self._backed_up:
-            restored = True  # nothing was changed
         self.result.state = Phase.ABORTED
         self.result.abort_reason = reason
         self.result.restored = restored
