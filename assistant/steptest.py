@@ -28,6 +28,7 @@ __all__ = [
     "TestPlan",
     "AxisRecord",
     "EnvelopeExceededError",
+    "set_idle_telemetry",
     "set_telemetry_rates",
     "quaternion_from_euler",
     "StepTester",
@@ -151,6 +152,21 @@ def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5) -> 
     interval_us = 1e6 / rate_hz
     for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
         link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us], timeout=timeout)
+
+
+IDLE_ATTITUDE_HZ = 10.0  # outside tests: enough for the envelope and the vehicle clock
+
+
+def set_idle_telemetry(link: Link, *, timeout: float = 0.5) -> None:
+    """Between tests: ATTITUDE at IDLE_ATTITUDE_HZ, PID_TUNING and ATTITUDE_TARGET off.
+
+    Parameter traffic (backup, push, verify) then does not compete with 100 Hz
+    streams, which a telemetry radio or a fast simulator would make it lose.
+    """
+    m = link.mavlink
+    link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [m.MAVLINK_MSG_ID_ATTITUDE, 1e6 / IDLE_ATTITUDE_HZ], timeout=timeout)
+    for msg_id in (m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+        link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, -1], timeout=timeout)  # -1: stop the stream
 
 
 class StepTester:

@@ -8,7 +8,7 @@ from typing import Any, Callable, Iterable, Mapping
 from assistant.link import Link, LinkError, LinkTimeoutError
 from assistant.params import GainSets, ParamClient, gain_param_names, params_to_gains
 from assistant.recorder import McapRecorder
-from assistant.steptest import StepTester, TestPlan, set_telemetry_rates
+from assistant.steptest import StepTester, TestPlan, set_idle_telemetry, set_telemetry_rates
 from assistant.telemetry import Telemetry
 
 __all__ = ["MavlinkVehicle"]
@@ -72,7 +72,7 @@ class MavlinkVehicle:
         self.telemetry = Telemetry(self.link, self.recorder)
         self.params = ParamClient(self.link)
         self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase)
-        set_telemetry_rates(self.link, self.rate_hz)
+        set_idle_telemetry(self.link)
         self.telemetry.wait_first(5.0 / self.speed_floor)
         self.event("connected")
 
@@ -111,14 +111,19 @@ class MavlinkVehicle:
         axes = list(axes)
         gains = self.read_gains(axes)
         self.event(f"step test on {','.join(axes)}")
-        for attempt in range(1 + self.gap_retries):
-            t0 = self._require(self.telemetry).vehicle_time or 0.0
-            records = tester.run(axes, plan or TestPlan(), gains)
-            self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
-            gap = max(r.max_gap for r in records.values())
-            if gap <= self.max_gap_s:
-                break
-            self.event(f"telemetry gap of {gap:.2f} s in the test (attempt {attempt + 1})")
+        set_telemetry_rates(self.link, self.rate_hz)
+        try:
+            for attempt in range(1 + self.gap_retries):
+                t0 = self._require(self.telemetry).vehicle_time or 0.0
+                records = tester.run(axes, plan or TestPlan(), gains)
+                self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
+                gap = max(r.max_gap for r in records.values())
+                if gap <= self.max_gap_s:
+                    break
+                self.event(f"telemetry gap of {gap:.2f} s in the test (attempt {attempt + 1})")
+        finally:
+            if not self.link.lost:
+                set_idle_telemetry(self.link)
         return records
 
     def restore(self) -> None:
