@@ -76,6 +76,10 @@ def _cases(tmp: Path):
         ("tune-nan-pm-min", "tune", [*tune, "--pm-min", "nan"], "pm"),
         ("tune-missing-signing-key", "tune", [*tune, "--signing-key", str(tmp / "no.key")], "signing"),
         ("tune-empty-signing-key", "tune", [*tune, "--signing-key", str(key)], "signing"),
+        # demo (checks its options before it starts the simulator)
+        ("demo-bad-speed", "demo", ["--speed", "fast"], "speed"),
+        ("demo-zero-settling", "demo", ["--settling", "0"], "settling"),
+        ("demo-bad-axes", "demo", ["--axes", "roll,roll"], "axes"),
         # params
         ("params-nobody-there", "params", ["get", "HOV_RLL_KP", "--connect", dead, *fast], "heartbeat"),
         ("params-bad-url", "params", ["get", "HOV_RLL_KP", "--connect", "nonsense", *fast], "connect"),

@@ -416,13 +416,12 @@ def test_fuzzed_socket_recovers():
         ("HOV_PIT_TAU", 3.4e38),
     ],
 )
-def test_param_set_refused_echoes_the_old_value(sitl_real_time, name, value):
-    with RawGcs(sitl_real_time.port) as gcs:
-        old = gcs.read_param(name)
-        assert old is not None
-        echo = gcs.set_param(name, value)
-        assert echo == old, f"{name}={value!r}: echoed {echo}, stored was {old}"
-        assert gcs.read_param(name) == old
+def test_param_set_refused_echoes_the_old_value(gcs, name, value):
+    old = gcs.read_param(name)
+    assert old is not None
+    echo = gcs.set_param(name, value)
+    assert echo == old, f"{name}={value!r}: echoed {echo}, stored was {old}"
+    assert gcs.read_param(name) == old
 
 
 FLOAT32_BOUND_BUG = (
@@ -435,19 +434,20 @@ FLOAT32_BOUND_BUG = (
     ("HOV_RLL_KP", 2000.0), ("HOV_YAW_N", 0.001), ("HOV_RLL_TD", 0.0), ("HOV_PIT_TAU", 5.0),
     pytest.param("HOV_PIT_TI", 0.01),
 ])
-def test_param_set_at_the_bounds_is_accepted(sitl_real_time, name, value):
+def test_param_set_at_the_bounds_is_accepted(gcs, name, value):
     """Positive control: the bounds are inclusive (docs/interfaces.md section 3)."""
-    with RawGcs(sitl_real_time.port) as gcs:
-        old = gcs.read_param(name)
-        try:
-            echo = gcs.set_param(name, value)
-            # float32 round trip of the bound: exact for these values within 1 ulp.
-            assert echo is not None and math.isclose(echo, value, rel_tol=1e-6, abs_tol=1e-9), echo
-        finally:
-            gcs.set_param(name, old)
+    old = gcs.read_param(name)
+    assert old is not None
+    try:
+        echo = gcs.set_param(name, value)
+        # float32 round trip of the bound: exact for these values within 1 ulp.
+        assert echo is not None and math.isclose(echo, value, rel_tol=1e-6, abs_tol=1e-9), echo
+    finally:
+        gcs.set_param(name, old)
 
 
 @pytest.fixture(scope="module")
-def sitl_real_time():
-    with SitlProcess(["--speed", "1", "--no-log"]) as sim:
-        yield sim
+def gcs():
+    """One SITL and one ground-station socket for the parameter tests (the SITL keeps 16 peers)."""
+    with SitlProcess(["--speed", "1", "--no-log"]) as sim, RawGcs(sim.port) as station:
+        yield station

@@ -94,53 +94,54 @@ def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
     assert read_vehicle(port) == original
 
 
-def _check_session(sim, run, out, original, log_dir):
-    assert not run.hung, "mavtune tune hung"
-    assert "Traceback" not in run.stderr, run.stderr[-2000:]
-    now = read_vehicle(sim.port)
-    problems = mix_problems(out, run.stderr, original, now)
-    assert not problems, (problems, run.stderr[-1500:])
-    restore_from_backup(sim.port, out, log_dir, original)
-    return now
-
-
-LOSSY_LINK_BUG = (
-    "assistant: fixed retry budgets (COMMAND_ACK 3 x 0.5 s, PARAM_VALUE 5 x 0.5 s) and 'link lost' after 3 missed "
-    "1 Hz heartbeats; at 20 % loss and 200 ms each way a round trip fails 36 % of the time, so a session of ~60 "
-    "exchanges usually dies (arming ack, a PARAM_VALUE, or 3 heartbeats in a row lost: P = 0.8 %/s). Not strict: "
-    "the outcome depends on timing"
+LOSSY_TELEMETRY_BUG = (
+    "at 20 % loss / 200 ms the session now completes, but the axis is often skipped instead of tuned: the step "
+    "test gives up on a 0.1 s telemetry gap, or the fit of the lossy record falls below R^2 0.8 (2 of 4 runs; "
+    "assistant/steptest.py, identification). Not strict: it depends on which datagrams are lost"
 )
 
 
-@pytest.mark.xfail(strict=False, reason=LOSSY_LINK_BUG)
-def test_tune_completes_at_20pct_loss_and_200ms_delay(tmp_path):
-    # Real-time-ish vehicle: the 200 ms are wall time, so a fast simulator would see seconds of lag.
+@pytest.fixture(scope="module")
+def lossy_session(tmp_path_factory):
+    """One roll tune at 20 % loss and 200 ms delay each way (+-20 ms jitter)."""
+    log_dir = tmp_path_factory.mktemp("lossy")
+    # Near real time: the 200 ms are wall time, so a fast simulator would see seconds of lag.
     with SitlProcess(["--speed", "2", "--no-log"]) as sim:
         original = read_vehicle(sim.port)
         with FaultProxy(("127.0.0.1", sim.port), seed=20, loss=0.2, delay=0.2, jitter=0.02, lifetime=280) as proxy:
-            run, out = tune(proxy.client_url, tmp_path, "--axes", "roll", "--settling", "2")
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", "--settling", "2")
             counters = proxy.counters()
-        assert counters["up"]["dropped_loss"] > 0 and counters["down"]["dropped_loss"] > 0
-        _check_session(sim, run, out, original, tmp_path)
+        yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
+               "now": read_vehicle(sim.port)}
+
+
+def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
+    s = lossy_session
+    c = s["counters"]
+    assert c["up"]["dropped_loss"] > 0 and c["down"]["dropped_loss"] > 0
+    assert not s["run"].hung and "Traceback" not in s["run"].stderr, s["run"].stderr[-2000:]
+    problems = mix_problems(s["out"], s["run"].stderr, s["original"], s["now"])
+    assert not problems, (problems, s["run"].stderr[-1500:])
+    restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
+
+
+@pytest.mark.xfail(strict=False, reason=LOSSY_TELEMETRY_BUG)
+def test_tune_completes_at_20pct_loss_and_200ms_delay(lossy_session):
+    run, out = lossy_session["run"], lossy_session["out"]
     assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
-    decision = out["axes"]["roll"]["decision"]["decision"]
-    assert decision in ("kept", "reverted"), out["axes"]["roll"]["decision"]
+    # Completed and pushed: the session's verify phase read every pushed gain back, and the
+    # direct read-back above (mix_problems) found the design's values on the vehicle.
+    decision = out["axes"]["roll"]["decision"]
+    assert decision["decision"] in ("kept", "reverted"), decision
 
 
-NOT_NAMED_BUG = (
-    "assistant: when the restore after a failed push fails too, the error says 'ORIGINAL GAINS NOT RESTORED' "
-    "but not which parameters hold new values (the push stops at the first timeout; set_many keeps no partial record)"
-)
-LINK_NEVER_RECOVERS_BUG = (
-    "assistant/link.py: once 3 heartbeat periods pass without a heartbeat the Link is lost for good, so a link "
-    "that comes back after 6 s is never used to restore the originals; the tune exits with a mix of gains"
-)
-CUTS = {"cut-1s": 1.0, "cut-6s": 6.0, "cut-for-good": None}
+# A 1 s cut (ridden out by the push's retries) runs in bench/reliability.py; CI time goes to the hard cases.
+CUTS = {"cut-6s": 6.0, "cut-for-good": None}
 
 
 @pytest.fixture(scope="module", params=list(CUTS))
 def cut_session(request, tmp_path_factory):
-    """One roll tune whose link is cut at the 4th PARAM_SET (mid-push), for 1 s, 6 s or for good."""
+    """One roll tune whose link is cut at the 4th PARAM_SET (mid-push), for 6 s or for good."""
     cut_s = CUTS[request.param]
     log_dir = tmp_path_factory.mktemp(request.param)
     with SitlProcess(["--speed", SPEED, "--no-log"]) as sim:
@@ -153,19 +154,20 @@ def cut_session(request, tmp_path_factory):
                "cut": started.is_set(), "now": read_vehicle(sim.port)}
 
 
-def test_cut_mid_push_leaves_no_silent_mix(cut_session, request):
+def test_cut_mid_push_leaves_no_silent_mix(cut_session):
     s = cut_session
-    if s["id"] == "cut-6s":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=LINK_NEVER_RECOVERS_BUG))
-    elif s["id"] == "cut-for-good":
-        request.applymarker(pytest.mark.xfail(strict=True, reason=NOT_NAMED_BUG))
     run = s["run"]
     assert s["cut"], "the session never pushed: the cut did not happen"
     assert not run.hung and "Traceback" not in run.stderr, run.stderr[-2000:]
     problems = mix_problems(s["out"], run.stderr, s["original"], s["now"])
     assert not problems, (problems, run.stderr[-1500:])
+    if s["id"] == "cut-6s":
+        # The link is back long before the session's restore deadline: everything must be restored.
+        assert s["out"]["state"] == "done" or s["out"]["restored"], s["out"]["abort_reason"]
     if s["id"] == "cut-for-good":
-        assert run.returncode != 0
+        assert run.returncode != 0 and not s["out"]["restored"]
+        changed = [n for n in HOV_NAMES if s["now"][n] != s["original"][n]]
+        assert changed, "a push cut at its 4th parameter left nothing changed: the cut missed the push"
 
 
 def test_cut_mid_push_backup_restores_everything(cut_session):
