@@ -360,8 +360,14 @@ def test_generator_is_seeded():
     assert da != [c.datagram() for _ in range(50)]
 
 
-def test_fuzz_leaves_the_sitl_answering_and_unchanged():
-    with SitlProcess(["--speed", "1", "--no-log", "--seed", "1"]) as sim:
+@pytest.mark.parametrize("signing", [False, True], ids=["unsigned", "signing-on"])
+def test_fuzz_leaves_the_sitl_answering_and_unchanged(signing, tmp_path):
+    """With signing on, the signature checks meet the junk too (the probe's reads are allowed unsigned)."""
+    extra = []
+    if signing:
+        (tmp_path / "key").write_text(bytes(range(32)).hex())
+        extra = ["--signing-key", str(tmp_path / "key")]
+    with SitlProcess(["--speed", "1", "--no-log", "--seed", "1", *extra]) as sim:
         with RawGcs(sim.port) as gcs:
             before = snapshot(gcs)
             assert None not in before.values(), before
@@ -380,6 +386,9 @@ def test_fuzz_leaves_the_sitl_answering_and_unchanged():
     assert hb is not None and not (hb.base_mode & 128), "no heartbeat, or the fuzz armed the vehicle"
     assert code == 0, sim.stderr_text[-1000:]
     assert summary["bad_frames"] > 0 and summary["received"] > 0, summary
+    if signing:
+        # Every hostile-valued frame is unsigned and state-changing: refused before its handler.
+        assert summary["refused_unsigned"] > 0, summary
 
 
 def test_fuzzed_socket_recovers():
