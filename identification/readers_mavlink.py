@@ -68,30 +68,30 @@ def read_tlog(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
     last_att = None
     try:
         log = mavutil.mavlogfile(str(path), robust_parsing=True)
-        while True:
-            msg = log.recv_match(type=["ATTITUDE", "PID_TUNING", "ATTITUDE_TARGET"])
-            if msg is None:
-                break
-            src = (msg.get_srcSystem(), msg.get_srcComponent())
-            kind = msg.get_type()
-            if kind == "ATTITUDE":
-                vehicle = vehicle or src
-                if src == vehicle:
-                    last_att = msg
-            elif src != vehicle:
-                continue
-            elif kind == "PID_TUNING" and last_att is not None and msg.axis in _PID_AXIS:
-                a = _PID_AXIS[msg.axis]
-                t[a].append(last_att.time_boot_ms * 1e-3)
-                y[a].append(getattr(last_att, a))
-                u[a].append(msg.P + msg.I + msg.D + msg.FF)
-            elif kind == "ATTITUDE_TARGET":
-                for a, angle in zip(AXES, _euler(msg.q)):
-                    r_t[a].append(msg.time_boot_ms * 1e-3)
-                    r[a].append(angle)
-        log.close()
-    except LogReadError:
-        raise
+        try:
+            while True:  # ends at the end of the file (recv_match -> None)
+                msg = log.recv_match(type=["ATTITUDE", "PID_TUNING", "ATTITUDE_TARGET"])
+                if msg is None:
+                    break
+                src = (msg.get_srcSystem(), msg.get_srcComponent())
+                kind = msg.get_type()
+                if kind == "ATTITUDE":
+                    vehicle = vehicle or src
+                    if src == vehicle:
+                        last_att = msg
+                elif src != vehicle:
+                    continue
+                elif kind == "PID_TUNING" and last_att is not None and msg.axis in _PID_AXIS:
+                    a = _PID_AXIS[msg.axis]
+                    t[a].append(last_att.time_boot_ms * 1e-3)
+                    y[a].append(getattr(last_att, a))
+                    u[a].append(msg.P + msg.I + msg.D + msg.FF)
+                elif kind == "ATTITUDE_TARGET":
+                    for a, angle in zip(AXES, _euler(msg.q)):
+                        r_t[a].append(msg.time_boot_ms * 1e-3)
+                        r[a].append(angle)
+        finally:
+            log.close()
     except Exception as exc:  # noqa: BLE001 - pymavlink raises many types for a damaged file
         raise LogReadError(f"{path}: not a readable MAVLink tlog ({type(exc).__name__}: {exc})") from None
     if vehicle is None:
@@ -111,15 +111,18 @@ def read_dataflash(path: str | Path, axis: str | None = None) -> dict[str, StepD
     rate: dict[int, object] = {}
     try:
         log = DFReader.DFReader_binary(str(path), zero_time_base=False)
-        while True:
-            msg = log.recv_match(type=["ANG", "ATT", "RATE"])
-            if msg is None:
-                break
-            kind = msg.get_type()
-            if kind == "RATE":
-                rate[msg.TimeUS] = msg
-            else:
-                att[kind][msg.TimeUS] = msg
+        try:
+            while True:  # ends at the end of the file (recv_match -> None)
+                msg = log.recv_match(type=["ANG", "ATT", "RATE"])
+                if msg is None:
+                    break
+                kind = msg.get_type()
+                if kind == "RATE":
+                    rate[msg.TimeUS] = msg
+                else:
+                    att[kind][msg.TimeUS] = msg
+        finally:
+            log.close()  # the file and its mmap
     except Exception as exc:  # noqa: BLE001 - DFReader raises many types for a damaged file
         raise LogReadError(f"{path}: not a readable DataFlash log ({type(exc).__name__}: {exc})") from None
     source = att["ANG"] if att["ANG"] else att["ATT"]
