@@ -87,7 +87,15 @@ def _load_model(args):
                 raise CliError(f"the model file has several axes ({', '.join(axes)}): choose one with --axis")
             if isinstance(data, dict) and isinstance(data.get("model"), dict):
                 data = data["model"]
-        return PlantModel.from_dict(data)
+        model = PlantModel.from_dict(data)
+        # An identified L excludes the sample hold; the sampled controller also sees
+        # its half sample (docs/interfaces.md), as `mavtune tune` designs it.
+        extra = data.get("extra") if isinstance(data, dict) else None
+        hold = extra.get("hold_delay") if isinstance(extra, dict) else None
+        if isinstance(hold, (int, float)) and 0 < hold < 1:
+            model = model.with_delay(model.L + float(hold))
+            status(f"delay: identified {model.L - hold:.4g} s + sample hold {hold:.4g} s")
+        return model
     if not args.num or not args.den:
         raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
     delay = to_float_list("--delay", [args.delay])[0]

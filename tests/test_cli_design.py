@@ -89,3 +89,17 @@ def test_bad_input_is_one_line(args, words):
     assert words.lower() in err[-1].lower()
     assert len([line for line in err if "error" in line]) == 1
     assert p.stdout == ""
+
+
+def test_model_file_delay_includes_the_sample_hold(tmp_path):
+    # An identified L excludes the zero-order hold; with extra.hold_delay the design uses
+    # L + hold, i.e. the same gains as a model given with the summed delay (exact equality).
+    ident = tmp_path / "ident.json"
+    ident.write_text(json.dumps({"axes": {"roll": {"b0": 0.1, "L": 0.115, "extra": {"hold_delay": 0.005}}}}))
+    with_hold = run("design", "--model-file", str(ident), "--axis", "roll", "--settling", "3", "--T", "0.5", "--json")
+    summed = run("design", "--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3", "--T", "0.5", "--json")
+    assert with_hold.returncode == 0 and summed.returncode == 0, with_hold.stderr + summed.stderr
+    a, b = json.loads(with_hold.stdout), json.loads(summed.stdout)
+    for key in ("Kp", "Ti", "Td", "alpha", "tau", "PM_deg", "DM_s"):
+        assert a[key] == pytest.approx(b[key], rel=1e-9), key
+    assert "sample hold" in with_hold.stderr
