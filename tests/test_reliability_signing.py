@@ -163,3 +163,16 @@ def test_a_flood_of_new_peers_does_not_evict_the_active_ground_station():
             finally:
                 for s in others:
                     s.close()
+
+
+def test_a_forged_future_timestamp_does_not_lock_out_the_ground_station(signed_sitl):
+    """A badly signed frame must not move the replay window (pymavlink itself records the timestamp first)."""
+    sim, key = signed_sitl
+    with RawGcs(sim.port, key=key) as gcs, RawGcs(sim.port) as attacker:
+        m = gcs.m
+        assert gcs.read_param(NAME) is not None
+        frame = bytearray(gcs.frame(m.MAVLink_param_set_message(1, 1, NAME.encode(), 99.0, m.MAV_PARAM_TYPE_REAL32)))
+        frame[-12:-6] = (2**48 - 1).to_bytes(6, "little")  # same stream (link 1, 255, 190), far future, signature now wrong
+        attacker.send_raw(bytes(frame))
+        assert gcs.read_param(NAME) != 99.0
+        assert gcs.set_param(NAME, 48.5) == 48.5, "the ground station's next signed set was refused"
