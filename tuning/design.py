@@ -167,12 +167,14 @@ def design(
         raise SpecError(f"ref must be a ReferenceModel, got {type(ref).__name__}")
     ref = ref.for_order(model.order)
     q_rad = math.radians(quantization_deg)
-    notes: list[str] = []
+
+    def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
+        """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""
+        return noise_limited_filters(table1_gains(model, ref, T_val, N=0.1), quantization_rad=q_rad,
+                                     effort_noise_max_V=effort_noise_max_V, N=N, tau=tau)
 
     def make_pid(T_val: float) -> PID2DOF:
-        pid, _ = noise_limited_filters(table1_gains(model, ref, T_val, N=0.1), quantization_rad=q_rad,
-                                       effort_noise_max_V=effort_noise_max_V, N=N, tau=tau)
-        return pid
+        return make_pid_and_notes(T_val)[0]
 
     search = None
     if iae_d is not None:
@@ -196,16 +198,14 @@ def design(
             raise SpecError(f"T must be a number or 'auto', got {T!r}") from None
     else:
         T_val = T
-    base = table1_gains(model, ref, T_val, N=0.1)
-    pid, filter_notes = noise_limited_filters(base, quantization_rad=q_rad, effort_noise_max_V=effort_noise_max_V, N=N, tau=tau)
-    notes += filter_notes
+    pid, filter_notes = make_pid_and_notes(T_val)
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg, uncertainty=uncertainty)
     if search is not None and tradeoff_points > 0:
         Ts = np.unique(np.concatenate([T_val * np.geomspace(0.5, 3.0, tradeoff_points), [T_val]]))
         search.tradeoff = tradeoff_curve(model, ref, Ts, make_pid, delta=delta, constraints=search.constraints,
                                          quantization_deg=quantization_deg, uncertainty=uncertainty)
     return Design(pid=pid, T=float(T_val), ref=ref, model=model, evaluation=ev,
-                  iae_d_predicted=iae_d_predicted(model, ref, T_val), search=search, notes=notes + ev.warnings)
+                  iae_d_predicted=iae_d_predicted(model, ref, T_val), search=search, notes=filter_notes + ev.warnings)
 
 
 def tradeoff_curve(
