@@ -88,6 +88,8 @@ class _VerifyFirstParser(mavlink.MAVLink):
         signing.stream_timestamps[stream_key] = timestamp
         signing.timestamp = max(signing.timestamp, timestamp)
         return True
+
+
 # Frames are batched into datagrams up to this size: below a 1500-byte Ethernet
 # MTU, so the batching is also safe off loopback.
 MAX_DATAGRAM = 1400
@@ -174,6 +176,20 @@ class MavlinkServer:
             "SET_ATTITUDE_TARGET": self._on_set_attitude_target,
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+        }
+        self._commands = {
+            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
+            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
+            MAV_CMD_USER_1: self._cmd_disturbance,
+            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
+            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
+        }
+        self._requestable = {  # MAV_CMD_REQUEST_MESSAGE: message id -> sender
+            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.send_autopilot_version,
+            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.send_home,
+            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.send_heartbeat,
+            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.send_sys_status,
         }
 
     # --- links and framing -------------------------------------------------
@@ -329,14 +345,7 @@ class MavlinkServer:
             params += [msg.param5, msg.param6, msg.param7]
         else:
             params += [msg.x, msg.y, msg.z]
-        handler = {
-            mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
-            mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
-            mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
-            MAV_CMD_USER_1: self._cmd_disturbance,
-            mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
-            mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
-        }.get(command)
+        handler = self._commands.get(command)
         if handler is None:
             self._ack(msg, command, mavlink.MAV_RESULT_UNSUPPORTED)
             return
@@ -369,14 +378,7 @@ class MavlinkServer:
     def _cmd_request_message(self, p):
         if not math.isfinite(p[0]):
             return mavlink.MAV_RESULT_DENIED, None
-        msg_id = int(p[0])
-        senders = {
-            mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self.send_autopilot_version,
-            mavlink.MAVLINK_MSG_ID_HOME_POSITION: self.send_home,
-            mavlink.MAVLINK_MSG_ID_HEARTBEAT: self.send_heartbeat,
-            mavlink.MAVLINK_MSG_ID_SYS_STATUS: self.send_sys_status,
-        }
-        sender = senders.get(msg_id)
+        sender = self._requestable.get(int(p[0]))
         if sender is None:
             return mavlink.MAV_RESULT_UNSUPPORTED, None
         return mavlink.MAV_RESULT_ACCEPTED, sender
@@ -437,9 +439,9 @@ class MavlinkServer:
         if len(payload) < 12:
             return
         seq, session, opcode = struct.unpack_from("<HBB", payload, 0)
-        error = FTP_ERR_FILE_NOT_FOUND if opcode in (3, 4, 6, 8) else (FTP_ERR_FAIL if opcode in (1, 2) else FTP_ERR_UNKNOWN_COMMAND)
         if opcode == FTP_OPCODE_NAK or opcode == 128:
             return  # never answer an answer
+        error = FTP_ERR_FILE_NOT_FOUND if opcode in (3, 4, 6, 8) else (FTP_ERR_FAIL if opcode in (1, 2) else FTP_ERR_UNKNOWN_COMMAND)
         reply = struct.pack("<HBBBBBBI", (seq + 1) & 0xFFFF, session, FTP_OPCODE_NAK, 1, opcode, 0, 0, 0) + bytes([error])
         reply = reply.ljust(251, b"\x00")
         self.counters["ftp_naks"] += 1
