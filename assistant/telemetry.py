@@ -17,6 +17,7 @@ import numpy as np
 
 from assistant.link import Link, LinkTimeoutError
 from assistant.recorder import McapRecorder
+from identification.readers_mavlink import euler_from_quaternion
 
 __all__ = ["Telemetry", "AxisSamples", "PID_AXIS"]
 
@@ -117,7 +118,7 @@ class Telemetry:
                     self._disturbance[pending[0]] = pending[1]
                     self._unstamped.append(pending)
         elif kind == "ATTITUDE_TARGET" and self.recorder is not None:
-            roll, pitch, yaw = _quaternion_to_euler(msg.q)
+            roll, pitch, yaw = euler_from_quaternion(msg.q)
             self.recorder.write("/setpoint", msg.time_boot_ms / 1000.0, {"roll": roll, "pitch": pitch, "yaw": yaw})
 
     # --- caller side -----------------------------------------------------------
@@ -180,10 +181,3 @@ class Telemetry:
         """Wait for the first ATTITUDE; returns its vehicle time in s."""
         return self.wait_until(-math.inf, wall_timeout)
 
-
-def _quaternion_to_euler(q: Any) -> tuple[float, float, float]:
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw

@@ -19,12 +19,13 @@ from identification.data import StepData
 from identification.errors import LogReadError
 from identification.readers import AXES, _wanted_axes, from_arrays
 
-__all__ = ["read_tlog", "read_dataflash"]
+__all__ = ["read_tlog", "read_dataflash", "euler_from_quaternion"]
 
 _PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
 
 
-def _euler(q) -> tuple[float, float, float]:
+def euler_from_quaternion(q) -> tuple[float, float, float]:
+    """Quaternion ``[w, x, y, z]`` (as in ``ATTITUDE_TARGET``) -> ZYX Euler angles ``(roll, pitch, yaw)`` in rad."""
     w, x, y, z = (float(v) for v in q)
     roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
     pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
@@ -87,7 +88,7 @@ def read_tlog(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
                     y[a].append(getattr(last_att, a))
                     u[a].append(msg.P + msg.I + msg.D + msg.FF)
                 elif kind == "ATTITUDE_TARGET":
-                    for a, angle in zip(AXES, _euler(msg.q)):
+                    for a, angle in zip(AXES, euler_from_quaternion(msg.q)):
                         r_t[a].append(msg.time_boot_ms * 1e-3)
                         r[a].append(angle)
         finally:
