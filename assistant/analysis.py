@@ -30,7 +30,7 @@ class LogTest:
     volts: float = 0.0
 
 
-def _events(t: np.ndarray, x: np.ndarray, threshold: float) -> list[int]:
+def _events(x: np.ndarray, threshold: float) -> list[int]:
     """Indices where ``x`` jumps by more than ``threshold`` between samples."""
     return [int(i) + 1 for i in np.flatnonzero(np.abs(np.diff(x)) > threshold)]
 
@@ -57,9 +57,9 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
     t, r = data.t, data.r
     d = data.d if data.d is not None else np.zeros_like(t)
     thr = threshold if threshold is not None else 0.2 * float(np.ptp(r))
-    r_events = _events(t, r, thr)
+    r_events = _events(r, thr)
     d_scale = float(np.ptp(d))
-    d_events = _events(t, d, 0.2 * d_scale) if d_scale > 0 else []
+    d_events = _events(d, 0.2 * d_scale) if d_scale > 0 else []
     tests = []
     for k, i in enumerate(r_events):
         end_i = r_events[k + 1] if k + 1 < len(r_events) else t.size - 1
@@ -124,13 +124,13 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
         note(f"{axis}: identify")
         tests = find_tests(steps)
         windows = find_steps(steps) or None
+        scored = [asdict_measured(score_test(steps, x), x) for x in tests]  # with or without a model
         try:
             ident = fit_axis(steps, settings.structure, windows)
         except IdentificationError as exc:
-            axes[axis] = {"error": f"not identified: {exc}", "tests": [asdict_measured(score_test(steps, x), x) for x in tests]}
+            axes[axis] = {"error": f"not identified: {exc}", "tests": scored}
             continue
-        entry: dict[str, Any] = {"model": ident.to_dict(), "windows": [list(w) for w in (windows or [])]}
-        entry["tests"] = [asdict_measured(score_test(steps, x), x) for x in tests]
+        entry: dict[str, Any] = {"model": ident.to_dict(), "windows": [list(w) for w in (windows or [])], "tests": scored}
         if not ident.fit_r2 >= settings.min_fit_r2:
             entry["error"] = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
                               + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
