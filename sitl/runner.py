@@ -152,8 +152,8 @@ def run(args) -> int:
 
 
 def _poll(server, timeout: float) -> None:
-    fds = [fd for link in server.links for fd in link.filenos()]
     for _ in range(MAX_POLL_ROUNDS):
+        fds = [fd for link in server.links for fd in link.filenos()]  # each round: TCP clients come and go
         try:
             ready, _, _ = select.select(fds, [], [], max(0.0, timeout))
         except InterruptedError:
@@ -166,7 +166,6 @@ def _poll(server, timeout: float) -> None:
                 server.feed(peer, data)
         server.flush()  # replies go out before the next wait
         timeout = 0.0
-        fds = [fd for link in server.links for fd in link.filenos()]
 
 
 def _loop(vehicle, server, log, speed: float, duration, stop: Stop) -> int:
