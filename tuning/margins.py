@@ -229,5 +229,6 @@ def _nyquist_rhp_count(Lr, L: float, w_min: float) -> int:
     theta = np.linspace(-math.pi / 2, math.pi / 2, 1001)
     s = np.concatenate([-1j * axis[::-1], eps * np.exp(1j * theta[1:-1]), 1j * axis])
     f = 1.0 + np.asarray(Lr(s)).ravel() * np.exp(-s * L)
-    winding = (np.unwrap(np.angle(f))[-1] - np.unwrap(np.angle(f))[0]) / (2 * math.pi)
+    phase = np.unwrap(np.angle(f))
+    winding = (phase[-1] - phase[0]) / (2 * math.pi)
     return int(round(P - winding))
