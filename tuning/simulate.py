@@ -177,7 +177,6 @@ def simulate_closed_loop(
             A[npl + j, npl + j - 1] = 1.0
     else:
         delayed_row, delayed_in = w_row, w_in
-    A[ip, :] = Ap @ np.zeros((npl, nx))
     A[ip, ip] = Ap
     A[ip, :] += Bp @ delayed_row[None, :]
     Bv[ip, :] += Bp @ delayed_in[None, :]
