@@ -24,7 +24,6 @@ from sitl.controller import AxisController, PIDGains
 from sitl.params import AXES, ParamTable
 from sitl.physics import HoverConstants, HoverPhysics, mix
 
-AXIS_NAMES = ("roll", "pitch", "yaw")
 _SUFFIX_TO_FIELD = {"KP": "Kp", "TI": "Ti", "TD": "Td", "BETA": "beta", "GAMMA": "gamma", "N": "N", "ALPHA": "alpha", "TAU": "tau"}
 DISTURBANCE_MAX_V = 20.0
 
