@@ -115,12 +115,14 @@ class AxisController:
     def set_gains(self, gains: PIDGains) -> None:
         """Switch to new gains without a step in the output (bumpless)."""
         old_pd = self.P + self.D
+        old = self.gains
         self._set_gains(gains)
         if self._yf is None:
             return
         g = gains
         self.P = g.Kp * (g.beta * self._r - self._yf)
-        self.D = self.D * (g.Kp * g.Td / max(self.gains.Kp * self.gains.Td, 1e-300)) if g.Td > 0 else 0.0
+        # D carries Kp Td times the filtered derivative: rescale it to the new Kp Td
+        self.D = self.D * (g.Kp * g.Td / max(old.Kp * old.Td, 1e-300)) if g.Td > 0 else 0.0
         new_i = self.I + old_pd - (self.P + self.D)
         self.I = max(-self.u_max, min(self.u_max, new_i))
 
