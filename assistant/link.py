@@ -305,19 +305,20 @@ class Link:
         self.close()
 
     # --- state ------------------------------------------------------------
+    def _heard_target(self) -> _Target:
+        if self._target is None:
+            raise LinkError("no vehicle heard yet (call wait_vehicle first)")
+        return self._target
+
     @property
     def target_system(self) -> int:
         """The vehicle's system id (after :meth:`wait_vehicle`)."""
-        if self._target is None:
-            raise LinkError("no vehicle heard yet (call wait_vehicle first)")
-        return self._target.system
+        return self._heard_target().system
 
     @property
     def target_component(self) -> int:
         """The vehicle's component id (after :meth:`wait_vehicle`)."""
-        if self._target is None:
-            raise LinkError("no vehicle heard yet (call wait_vehicle first)")
-        return self._target.component
+        return self._heard_target().component
 
     @property
     def lost(self) -> bool:
