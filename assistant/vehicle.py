@@ -96,8 +96,7 @@ class MavlinkVehicle:
             sets.store(label, axis, values)
         stored = sets.apply(label, list(gains))
         self.event(f"pushed gain set {label!r} for {','.join(gains)}")
-        self._log_params(stored, previous=self._current)
-        self._current.update(stored)
+        self._adopt_stored(stored)
 
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         axes = list(axes)
@@ -133,8 +132,7 @@ class MavlinkVehicle:
             for p in problems:
                 self.event(f"make safe: {p}")
         stored = sets.restore()
-        self._log_params(stored, previous=self._current)
-        self._current.update(stored)
+        self._adopt_stored(stored)
         self.event("original gains restored")
 
     def check(self) -> None:
@@ -167,6 +165,11 @@ class MavlinkVehicle:
         self.link.command_long(_ARM, [1.0], timeout=0.5)
         self._armed_by_us = True
         self.event("armed")
+
+    def _adopt_stored(self, stored: Mapping[str, float]) -> None:
+        """Log the values the vehicle confirmed against the previous ones, then remember them."""
+        self._log_params(stored, previous=self._current)
+        self._current.update(stored)
 
     def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
         if self.recorder is None:
