@@ -14,7 +14,7 @@ import sys
 import traceback
 from typing import Sequence
 
-from assistant.cli_common import OneLineParser
+from assistant.cli_common import OneLineParser, first_line
 
 # Subcommand modules in the order their commands appear in --help.
 _MODULES = ("assistant.cli_design", "assistant.cli_identify", "assistant.cli_tune")
@@ -63,8 +63,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         # Project errors subclass these builtins; the message is written for the user.
         if args.debug:
             traceback.print_exc()
-        msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        sys.stderr.write(f"mavtune {args.command}: error: {msg}\n")
+        sys.stderr.write(f"mavtune {args.command}: error: {first_line(exc)}\n")
         return 2
     except Exception as exc:  # noqa: BLE001 - last resort: one line, never a traceback unless asked
         if args.debug:

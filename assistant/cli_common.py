@@ -10,7 +10,7 @@ from dataclasses import asdict, is_dataclass
 from enum import Enum
 from typing import Any, NoReturn
 
-__all__ = ["CliError", "OneLineParser", "add_json_flag", "emit_json", "jsonable", "status", "to_float_list"]
+__all__ = ["CliError", "OneLineParser", "add_json_flag", "emit_json", "first_line", "jsonable", "status", "to_float_list"]
 
 
 class CliError(ValueError):
@@ -22,6 +22,12 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> NoReturn:  # noqa: D401 - argparse API
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+def first_line(exc: BaseException) -> str:
+    """The first line of ``exc``'s message (its type name when the message is empty): one-line errors."""
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else type(exc).__name__
 
 
 def add_json_flag(parser: argparse.ArgumentParser) -> None:

@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Iterator
 
-from assistant.cli_common import CliError, add_json_flag, emit_json, status
+from assistant.cli_common import CliError, add_json_flag, emit_json, first_line, status
 
 __all__ = ["register", "parse_connect_url", "parse_axes"]
 
@@ -299,8 +299,7 @@ def _as_cli_error(exc: BaseException | None) -> Exception:
         return CliError("interrupted before any change; nothing to restore")
     if exc is None:
         return CliError("tune failed")
-    text = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-    return CliError(text)
+    return CliError(first_line(exc))
 
 
 class _Progress:
