@@ -201,10 +201,11 @@ def _imc(cls: str, p: dict) -> ClassicTuning:
 def classic_tunings(model: PlantModel, methods=METHODS) -> list[ClassicTuning]:
     """The classic rules ``methods`` (subset of ``zn, amigo, simc, imc``) applied to ``model``."""
     cls, p = process_class(model)
+    rules = {"zn": lambda: _zn(cls, p, model), "amigo": lambda: _amigo(cls, p),
+             "simc": lambda: _simc(cls, p), "imc": lambda: _imc(cls, p)}
     out = []
     for m in methods:
         if m not in METHODS:
             raise SpecError(f"unknown classic method {m!r} (known: {', '.join(METHODS)})")
-        out.append({"zn": lambda: _zn(cls, p, model), "amigo": lambda: _amigo(cls, p),
-                    "simc": lambda: _simc(cls, p), "imc": lambda: _imc(cls, p)}[m]())
+        out.append(rules[m]())
     return out
