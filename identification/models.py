@@ -15,7 +15,7 @@ in rad and time in s, so ``b0`` is in rad/(V s^2) and ``L`` in s.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Mapping, Sequence
 
