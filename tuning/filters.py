@@ -10,7 +10,6 @@ if even ``alpha/tau = 1`` (no lead) exceeds the limit, raise N.
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 
 from tuning.pid import PID2DOF
