@@ -1,6 +1,8 @@
 """Exceptions of the tuning package (all subclass ``ValueError``, so the CLI prints one line)."""
 
-__all__ = ["TuningError", "SpecError", "InfeasibleError", "LmiSolveError", "NoFeasibleTError"]
+import math
+
+__all__ = ["TuningError", "SpecError", "InfeasibleError", "LmiSolveError", "NoFeasibleTError", "positive_number"]
 
 
 class TuningError(ValueError):
@@ -21,3 +23,17 @@ class LmiSolveError(TuningError):
 
 class NoFeasibleTError(TuningError):
     """No filter parameter T in the searched range meets the robustness constraints."""
+
+
+def positive_number(name: str, value, requirement: str | None = None) -> float:
+    """``value`` as a finite float > 0, else :class:`SpecError` naming ``name``.
+
+    ``requirement`` is the out-of-range message (default ``"<name> must be > 0"``).
+    """
+    try:
+        out = float(value)
+    except (TypeError, ValueError):
+        raise SpecError(f"{name} must be a number, got {value!r}") from None
+    if not math.isfinite(out) or out <= 0.0:
+        raise SpecError(f"{requirement or f'{name} must be > 0'}, got {out!r}")
+    return out

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from identification.models import PlantModel
-from tuning.errors import InfeasibleError, LmiSolveError, SpecError
+from tuning.errors import InfeasibleError, LmiSolveError, positive_number
 from tuning.pid import PID2DOF
 
 __all__ = ["LmiResult", "Uncertainty", "lmi_plant", "mu_bar"]
@@ -143,12 +143,7 @@ def mu_bar(
     LmiSolveError
         The solver failed or its solution does not satisfy the LMI.
     """
-    try:
-        delta = float(delta)
-    except (TypeError, ValueError):
-        raise SpecError(f"delta must be a number, got {delta!r}") from None
-    if not math.isfinite(delta) or delta <= 0:
-        raise SpecError(f"delta must be > 0, got {delta!r}")
+    delta = positive_number("delta", delta)
     A, B, C = lmi_plant(model)
     K = pid.feedback_ss()  # from y to -u: u = -(Cc xc + Dc y), eq. (28) with the sign of (12)
     Ac, Bc, Cc, Dc = (np.asarray(M, dtype=float) for M in (K.A, K.B, K.C, K.D))

@@ -2,10 +2,8 @@
 
 from __future__ import annotations
 
-import math
-
 from identification.models import PlantModel
-from tuning.errors import SpecError
+from tuning.errors import SpecError, positive_number
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
 
@@ -13,13 +11,7 @@ __all__ = ["table1_gains", "iae_d_predicted", "T_from_iae_d"]
 
 
 def _check_T(T: float) -> float:
-    try:
-        T = float(T)
-    except (TypeError, ValueError):
-        raise SpecError(f"T must be a number, got {T!r}") from None
-    if not math.isfinite(T) or T <= 0.0:
-        raise SpecError(f"T (UDE filter time constant) must be > 0 s, got {T!r}")
-    return T
+    return positive_number("T", T, "T (UDE filter time constant) must be > 0 s")
 
 
 def table1_gains(model: PlantModel, ref: ReferenceModel, T: float, *, N: float = 0.1, tau: float | None = None) -> PID2DOF:
@@ -78,10 +70,4 @@ def iae_d_predicted(model: PlantModel, ref: ReferenceModel, T: float) -> float:
 
 def T_from_iae_d(model: PlantModel, ref: ReferenceModel, iae_d: float) -> float:
     """Inverse of eq. (25): the T giving a target ``IAE_d``."""
-    try:
-        iae_d = float(iae_d)
-    except (TypeError, ValueError):
-        raise SpecError(f"iae_d must be a number, got {iae_d!r}") from None
-    if not math.isfinite(iae_d) or iae_d <= 0.0:
-        raise SpecError(f"iae_d must be > 0, got {iae_d!r}")
-    return iae_d * ref.a0m / abs(model.b0)
+    return positive_number("iae_d", iae_d) * ref.a0m / abs(model.b0)
