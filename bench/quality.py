@@ -302,6 +302,11 @@ def match_ms_and_noise(proc, reduced, ref, base: dict, delta: float, ts: float, 
 
 # --- comparison --------------------------------------------------------------------------------
 
+def _unreached(ours: float | None, base: float | None, lower_is_better: bool) -> str:
+    """The verdict where ours could not reach the baseline's target at all: a loss."""
+    return "loss"
+
+
 def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> str:
     if ours is None or base is None or not (math.isfinite(ours) and math.isfinite(base)):
         if ours is not None and base is None:
@@ -321,8 +326,9 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
     from tuning.classic import classic_tunings
 
     reduced = half_rule(proc, order)
-    baselines = [(c.method.upper(), c.pid) for c in classic_tunings(reduced) if c.applicable]
-    not_applicable = {c.method.upper(): c.reason for c in classic_tunings(reduced) if not c.applicable}
+    classics = classic_tunings(reduced)
+    baselines = [(c.method.upper(), c.pid) for c in classics if c.applicable]
+    not_applicable = {c.method.upper(): c.reason for c in classics if not c.applicable}
     baselines += paper_baselines
     ts_guess = 20.0 * max(reduced.L, 0.05)
     pairs = []
@@ -342,10 +348,8 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
             b = match_ms(proc, reduced, ref, base["Ms"], delta, ts, a.get("T") or 1.0)
             c = match_ms_and_noise(proc, reduced, ref, base, delta, ts, b.get("T") or a.get("T") or 1.0)
             row.update(a=a, b=b, c=c)
-            # Ours unable to reach the baseline's IAE_d (a) or Ms (b) at all counts as a loss.
-            va = (lambda o, bb, low: _verdict(o, bb, low)) if a.get("matched") else (lambda *_: "loss")
-            vb = (lambda o, bb, low: _verdict(o, bb, low)) if b.get("matched") else (lambda *_: "loss")
-            vc = (lambda o, bb, low: _verdict(o, bb, low)) if c.get("matched") else (lambda *_: "loss")
+            # Ours unable to reach the baseline's IAE_d (a), Ms (b) or Ms and noise gain (c) at all counts as a loss.
+            va, vb, vc = (_verdict if o.get("matched") else _unreached for o in (a, b, c))
             row["verdict"] = {
                 "a_Ms": va(a.get("Ms"), base["Ms"], True),
                 "a_mu": va(a.get("mu_bar"), base["mu_bar"], False),
