@@ -52,24 +52,33 @@ def _connect(port, timeout=10.0):
     raise TimeoutError("no HEARTBEAT from the SITL")
 
 
+def _ask_100hz_streams(conn) -> None:
+    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING):
+        conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 10000, 0, 0, 0, 0, 0)
+
+
+def _rtf_at_exit(sim, timeout: float = 120.0) -> float:
+    """Wait (at most ``timeout`` wall s) for the SITL to end its ``--duration``, stop it, return its RTF."""
+    deadline = time.monotonic() + timeout
+    while sim.proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    sim.stop()
+    return _summary(sim)["real_time_factor"]
+
+
 def rtf_headless(duration: float, log: bool) -> float:
     """RTF of a run of ``duration`` vehicle s with nobody connected, as the SITL measures it."""
     with tempfile.TemporaryDirectory() as tmp:
         args = ["--speed", "max", "--duration", str(duration)] + (["--log-dir", tmp] if log else ["--no-log"])
         with SitlProcess(args) as sim:
-            deadline = time.monotonic() + 120
-            while sim.proc.poll() is None and time.monotonic() < deadline:
-                time.sleep(0.05)
-            sim.stop()
-        return _summary(sim)["real_time_factor"]
+            return _rtf_at_exit(sim)
 
 
 def rtf_streaming(wall_window: float = 2.0) -> dict:
     """RTF while ATTITUDE and PID_TUNING stream at 100 Hz to a client, from the received time stamps."""
     with SitlProcess(["--speed", "max", "--no-log"]) as sim:
         conn = _connect(sim.port)
-        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING):
-            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 10000, 0, 0, 0, 0, 0)
+        _ask_100hz_streams(conn)
         first = None
         last = None
         received = 0
@@ -100,14 +109,8 @@ def rtf_streaming_sitl_side(duration: float = 300.0) -> float:
     cost of encoding and sending, without a client competing for the CPU.
     """
     with SitlProcess(["--speed", "max", "--no-log", "--duration", str(duration)]) as sim:
-        conn = _connect(sim.port)
-        for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING):
-            conn.mav.command_long_send(1, 1, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0, msg_id, 10000, 0, 0, 0, 0, 0)
-        deadline = time.monotonic() + 120
-        while sim.proc.poll() is None and time.monotonic() < deadline:
-            time.sleep(0.05)
-        sim.stop()
-    return _summary(sim)["real_time_factor"]
+        _ask_100hz_streams(_connect(sim.port))
+        return _rtf_at_exit(sim)
 
 
 def param_round_trip(speed: str, n: int = 200) -> dict:
