@@ -171,10 +171,11 @@ def decide(before: Measured, after: Measured, predicted: Measured | None,
     common = dict(metric=metric, before=b, after=a, predicted=p)
     if a is None or not math.isfinite(a):
         return Decision("reverted", f"{metric} after the change is not measurable", **common)
-    if b is not None and math.isfinite(b) and b > 0:
-        gain = (b - a) / b
-        if gain <= criteria.min_improvement:
-            return Decision("reverted", f"{metric} did not improve: {a:.4g} after vs {b:.4g} before", **common)
+    if b is None or not math.isfinite(b) or b <= 0:
+        return Decision("reverted", f"{metric} before the change is not measurable, so no improvement is shown",
+                        **common)
+    if (b - a) / b <= criteria.min_improvement:
+        return Decision("reverted", f"{metric} did not improve: {a:.4g} after vs {b:.4g} before", **common)
     if p is not None and math.isfinite(p) and p > 0:
         err = abs(a - p) / p
         if err > criteria.max_prediction_error:

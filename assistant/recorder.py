@@ -88,7 +88,10 @@ class McapRecorder:
             raise ValueError(f"topic must be one of {', '.join(TOPIC_SCHEMA)}, got {topic!r}")
         if not math.isfinite(t) or t < 0:
             raise ValueError(f"t must be a finite vehicle time >= 0 s, got {t!r}")
-        data = json.dumps({"t": t, **fields}, allow_nan=False).encode("utf-8")
+        # A vehicle may send NaN/inf (JSON has no such numbers): record them as null
+        # rather than fail in the link's reader thread and lose the session.
+        clean = {k: (None if isinstance(v, float) and not math.isfinite(v) else v) for k, v in fields.items()}
+        data = json.dumps({"t": t, **clean}, allow_nan=False).encode("utf-8")
         stamp = int(round(t * 1e9))
         with self._lock:
             if self._writer is None:

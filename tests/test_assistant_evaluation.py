@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -117,3 +118,16 @@ def test_find_tests_in_a_steptest_shaped_log():
     assert back.t_dist is None and back.amplitude == pytest.approx(-a) and back.r0 == pytest.approx(a)
     m = score_test(data, x)
     assert m.IAE == pytest.approx(0.0, abs=1e-12) and m.IAE_d == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.mark.parametrize("before_value", [None, 0.0, float("nan")])
+def test_no_measurable_before_means_revert(before_value):
+    # "Keep only if the measured result is better": without a usable before there is no
+    # evidence of improvement (and no division by zero in the message).
+    from assistant.evaluation import Measured, decide
+
+    fields = {f.name: 1.0 for f in dataclasses.fields(Measured)}
+    before = Measured(**{**fields, "IAE_d": before_value, "IAE": before_value})
+    after = Measured(**{**fields, "IAE_d": 0.03, "IAE": 1.0})
+    predicted = Measured(**{**fields, "IAE_d": 0.03, "IAE": 1.0})
+    assert decide(before, after, predicted).decision == "reverted"
