@@ -2,7 +2,7 @@
 
 Run::
 
-    python bench/reliability.py            # everything, ~5 min on 2 cores
+    python bench/reliability.py            # everything, ~20 min on 2 cores
     python bench/reliability.py --quick    # one session per fault, 10^6 fuzz bytes
 
 Prints a table per part and writes ``bench/results/reliability.json``.
@@ -12,7 +12,8 @@ Sessions: ``mavtune tune --axes roll`` as a process against the SITL process
 faster than real time) through ``tests/faultproxy.py``. Afterwards every
 ``HOV_*`` parameter is read directly from the SITL. Outcomes:
 
-* ``completed``: state ``done``, the gains are what the JSON says;
+* ``completed``: state ``done``, the gains are what the JSON says (``tuned``: and
+  the axis was pushed, verified and re-tested, not skipped);
 * ``restored``: aborted, and every parameter is back at its original value;
 * ``named``: aborted, not restored, the error names every changed parameter;
 * ``half_applied``: anything else (a silent mix): must be 0.
@@ -62,7 +63,7 @@ def one_session(name: str, faults: dict, cut_s, seed: int, work: Path) -> dict:
             started = None
             if name in CUTS:
                 started = proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=cut_s)
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", "--settling", "2", timeout=300)
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=300)
             counters = proxy.counters()
         now = read_vehicle(sim.port)
         problems = mix_problems(out, run.stderr, original, now)
@@ -77,11 +78,15 @@ def one_session(name: str, faults: dict, cut_s, seed: int, work: Path) -> dict:
             outcome = "restored"
         else:
             outcome = "named"
-        try:
-            restore_from_backup(sim.port, out, log_dir, original)
-            backup_ok = True
-        except AssertionError:
-            backup_ok = False
+        has_backup = bool(out and out.get("backup") and Path(out["backup"]).is_file()) or any(log_dir.glob("backup-*.json"))
+        if not has_backup and not changed:
+            backup_ok = None  # failed before the backup, nothing changed: nothing to restore
+        else:
+            try:
+                restore_from_backup(sim.port, out, log_dir, original)
+                backup_ok = True
+            except AssertionError:
+                backup_ok = False
     last = run.stderr.strip().splitlines()[-1] if run.stderr.strip() else ""
     return {"fault": name, "seed": seed, "outcome": outcome, "problems": problems, "changed_after": changed,
             "backup_restores": backup_ok, "exit": run.returncode, "wall_s": round(run.wall_s, 2),
@@ -196,21 +201,26 @@ def main(argv=None) -> int:
             rows = sessions(repeats, work)
             table: dict = {}
             for r in rows:
-                t = table.setdefault(r["fault"], {"run": 0, "completed": 0, "restored": 0, "named": 0,
+                t = table.setdefault(r["fault"], {"run": 0, "completed": 0, "tuned": 0, "restored": 0, "named": 0,
                                                   "half_applied": 0, "hung": 0, "harness_error": 0, "backup_restores": 0})
                 t["run"] += 1
+                # completed *and* the axis pushed, verified and re-tested (kept or reverted), not skipped
+                t["tuned"] += r["outcome"] == "completed" and (r.get("decision") or {}).get("decision") in ("kept", "reverted")
                 t[r["outcome"]] += 1
-                t["backup_restores"] += r["backup_restores"]
+                t["backup_restores"] += bool(r["backup_restores"])
+                t["backup_not_needed"] = t.get("backup_not_needed", 0) + (r["backup_restores"] is None)
             report["sessions"] = {"table": table, "runs": rows,
                                   "half_applied_total": sum(t["half_applied"] for t in table.values())}
     report["wall_s"] = round(time.monotonic() - t0, 1)
     print()
     if "sessions" in report:
-        print(f"{'fault':26s} {'run':>4s} {'completed':>9s} {'restored':>8s} {'named':>6s} {'half-applied':>12s} "
-              f"{'backup ok':>9s}")
+        print(f"{'fault':26s} {'run':>4s} {'completed':>9s} {'(tuned)':>7s} {'restored':>8s} {'named':>6s} "
+              f"{'half-applied':>12s} {'hung':>4s} {'backup ok':>9s}")
         for name, t in report["sessions"]["table"].items():
-            print(f"{name:26s} {t['run']:4d} {t['completed']:9d} {t['restored']:8d} {t['named']:6d} "
-                  f"{t['half_applied']:12d} {t['backup_restores']:9d}")
+            print(f"{name:26s} {t['run']:4d} {t['completed']:9d} {t['tuned']:7d} {t['restored']:8d} {t['named']:6d} "
+                  f"{t['half_applied']:12d} {t['hung']:4d} {t['backup_restores']:9d}"
+                  + (f"  ({t['backup_not_needed']} failed before the backup)" if t.get("backup_not_needed") else ""))
+        print(f"half-applied in total: {report['sessions']['half_applied_total']} (must be 0)")
     if "fuzz" in report:
         f = report["fuzz"]
         print(f"fuzz bytes sent: {f['bytes_total']:,}; crashes {f['crashes']}, not answering {f['not_answering']}, "

@@ -30,7 +30,7 @@ def _cases(tmp: Path):
     nan_backup = tmp / "nan_backup.json"
     nan_backup.write_text('{"params": {"HOV_RLL_KP": NaN}}')
     dead = f"udpout:127.0.0.1:{free_udp_port()}"  # nobody listens there: commands must time out cleanly
-    fast = ["--connect-timeout", "1"]
+    fast = ["--connect-timeout", "0.5"]
     tune = ["--connect", dead, *fast]
     return [
         # design

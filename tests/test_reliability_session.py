@@ -94,10 +94,11 @@ def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
     assert read_vehicle(port) == original
 
 
-LOSSY_TELEMETRY_BUG = (
-    "at 20 % loss / 200 ms the session now completes, but the axis is often skipped instead of tuned: the step "
-    "test gives up on a 0.1 s telemetry gap, or the fit of the lossy record falls below R^2 0.8 (2 of 4 runs; "
-    "assistant/steptest.py, identification). Not strict: it depends on which datagrams are lost"
+LOSSY_LINK_BUG = (
+    "at 20 % loss + 200 ms each way the roll tune completes in some runs (~70 s) and in others aborts cleanly "
+    "(originals restored) on 'no COMMAND_ACK for command 31010 after 5 tries of 0.5 s': the disturbance command's "
+    "0.5 s timeout is barely above the 0.44 s round trip, so each try fails ~40 %; bench/reliability.py counts "
+    "both. Not strict: it depends on which datagrams are lost"
 )
 
 
@@ -109,7 +110,7 @@ def lossy_session(tmp_path_factory):
     with SitlProcess(["--speed", "2", "--no-log"]) as sim:
         original = read_vehicle(sim.port)
         with FaultProxy(("127.0.0.1", sim.port), seed=20, loss=0.2, delay=0.2, jitter=0.02, lifetime=280) as proxy:
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", "--settling", "2")
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll")
             counters = proxy.counters()
         yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
                "now": read_vehicle(sim.port)}
@@ -125,7 +126,7 @@ def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
     restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
 
 
-@pytest.mark.xfail(strict=False, reason=LOSSY_TELEMETRY_BUG)
+@pytest.mark.xfail(strict=False, reason=LOSSY_LINK_BUG)
 def test_tune_completes_at_20pct_loss_and_200ms_delay(lossy_session):
     run, out = lossy_session["run"], lossy_session["out"]
     assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
