@@ -2,11 +2,11 @@
 
 The corpus is built from first principles at run time (a valid step log of the
 paper's hover axis, 0.1/s^2 e^(-0.12 s), then truncated, corrupted, emptied,
-mis-typed...). Each bad file is given to ``mavtune identify`` and ``mavtune
-analyze`` in a subprocess with a timeout, and to ``identification.read_log``
-directly (which must raise a ``ValueError`` subclass). Valid files are
-positive controls: the same harness must see them succeed, so a broken
-harness cannot pass.
+mis-typed...). Each bad file is given to ``mavtune identify`` (and one file per
+format and failure class to ``mavtune analyze``, which shares the reader) in a
+child process with a timeout, and to ``identification.read_log`` directly (which
+must raise a ``ValueError`` subclass). Valid files are positive controls: the
+same harness must see them succeed, so a broken harness cannot pass.
 
 ``build_corpus`` is also used by ``bench/reliability.py``.
 """
