@@ -46,6 +46,11 @@ def wait(conn, type_, timeout=5.0, cond=lambda m: True):
 def command(conn, cmd, *params, timeout=6.0, tries=3):
     """COMMAND_LONG with the retries a real client makes: UDP may drop the ACK in a telemetry flood."""
     p = list(params) + [0.0] * (7 - len(params))
+    # A retried earlier command may have left a second, late ACK queued: drop it, or it
+    # would be taken for this command's answer (bounded: at most 1000 queued messages).
+    for _ in range(1000):
+        if conn.recv_match(type="COMMAND_ACK", blocking=False) is None:
+            break
     for confirmation in range(tries):
         conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
         ack = wait(conn, "COMMAND_ACK", timeout / tries, lambda m: m.command == cmd)
