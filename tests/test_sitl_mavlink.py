@@ -46,17 +46,18 @@ def wait(conn, type_, timeout=5.0, cond=lambda m: True):
 def command(conn, cmd, *params, timeout=6.0, tries=3):
     """COMMAND_LONG with the retries a real client makes: UDP may drop the ACK in a telemetry flood."""
     p = list(params) + [0.0] * (7 - len(params))
-    # A retried earlier command may have left a second, late ACK queued: drop it, or it
-    # would be taken for this command's answer (bounded: at most 1000 queued messages).
-    for _ in range(1000):
-        if conn.recv_match(type="COMMAND_ACK", blocking=False) is None:
-            break
     for confirmation in range(tries):
         conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
-        ack = wait(conn, "COMMAND_ACK", timeout / tries, lambda m: m.command == cmd)
+        ack = wait(conn, "COMMAND_ACK", timeout / tries, lambda m: m.command == cmd and _answers(m, cmd, p))
         if ack is not None:
             return ack
     return None
+
+
+def _answers(ack, cmd, params) -> bool:
+    # A late ACK of an earlier, retried disturbance command must not pass for this one's:
+    # an accepted disturbance ACK echoes its axis in result_param2 (docs/interfaces.md).
+    return not (cmd == 31010 and ack.result == mavlink.MAV_RESULT_ACCEPTED and ack.result_param2 != int(params[0]))
 
 
 def set_param(conn, name, value, timeout=5.0):
