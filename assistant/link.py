@@ -32,6 +32,10 @@ GCS_COMPONENT = 190  # MAV_COMP_ID_MISSIONPLANNER: what ground stations use
 _READ_CHUNK = 65536
 _POLL_S = 0.02
 _RCVBUF_BYTES = 4 << 20
+# Each COMMAND_LONG retry waits 1.5x longer (up to 4x the first wait): a fixed wait barely
+# above a slow link's round trip fails again and again (0.5 s against 0.44 s at 200 ms each way).
+COMMAND_BACKOFF = 1.5
+COMMAND_WAIT_CAP = 4.0
 
 
 class LinkError(ConnectionError):
@@ -491,6 +495,14 @@ class Link:
                      retries: int = 5, accept_unsupported: bool = False) -> int:
         """Send a COMMAND_LONG and wait for its COMMAND_ACK, retrying (confirmation counts up).
 
+        Parameters
+        ----------
+        timeout : float, default 1.0
+            Wait for the first ACK, in s; each retry waits ``COMMAND_BACKOFF`` times
+            longer, at most ``COMMAND_WAIT_CAP * timeout``.
+        retries : int, default 5
+            Number of sends.
+
         Returns
         -------
         int
@@ -506,12 +518,13 @@ class Link:
         """
         p = [float(v) for v in params] + [0.0] * 7
         m = self.mavlink
+        waits = [min(timeout * COMMAND_BACKOFF ** k, COMMAND_WAIT_CAP * timeout) for k in range(max(1, retries))]
         with self.subscribe("COMMAND_ACK", lambda a: a.command == command) as sub:
-            for confirmation in range(max(1, retries)):
+            for confirmation, wait_s in enumerate(waits):
                 self.send(self._tx.command_long_encode(self.target_system, self.target_component, command,
                                                        confirmation, *p[:7]))
                 try:
-                    ack = sub.get(timeout)
+                    ack = sub.get(wait_s)
                 except LinkTimeoutError:
                     continue
                 if ack.result == m.MAV_RESULT_ACCEPTED:
@@ -520,7 +533,8 @@ class Link:
                     return ack.result
                 name = m.enums["MAV_RESULT"][ack.result].name if ack.result in m.enums["MAV_RESULT"] else ack.result
                 raise CommandRejectedError(f"command {command} refused by the vehicle: {name}")
-        raise LinkTimeoutError(f"no COMMAND_ACK for command {command} after {max(1, retries)} tries of {timeout:g} s")
+        raise LinkTimeoutError(f"no COMMAND_ACK for command {command} after {len(waits)} tries "
+                               f"({sum(waits):.3g} s, waits growing from {timeout:g} s)")
 
     @property
     def encoder(self) -> Any:
