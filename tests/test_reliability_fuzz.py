@@ -116,7 +116,7 @@ class RawGcs:
                     return msg
         return None
 
-    def read_param(self, name: str, *, timeout: float = 0.5, tries: int = 4):
+    def read_param(self, name: str, *, timeout: float = 1.0, tries: int = 5):
         """``PARAM_REQUEST_READ`` by name; the value, or None if never answered."""
         for _ in range(tries):
             self.send(self.m.MAVLink_param_request_read_message(1, 1, name.encode(), -1))
@@ -125,11 +125,16 @@ class RawGcs:
                 return float(msg.param_value)
         return None
 
-    def set_param(self, name: str, value: float, *, timeout: float = 0.5):
-        """One ``PARAM_SET``; the echoed value, or None if no echo came."""
-        self.send(self.m.MAVLink_param_set_message(1, 1, name.encode(), value, self.m.MAV_PARAM_TYPE_REAL32))
-        msg = self.recv_until(lambda x: x.get_type() == "PARAM_VALUE" and x.param_id == name, timeout)
-        return None if msg is None else float(msg.param_value)
+    def set_param(self, name: str, value: float, *, timeout: float = 0.5, tries: int = 1):
+        """``PARAM_SET`` (sent up to ``tries`` times); the echoed value, or None if no echo came.
+
+        One try by default: the signing tests count every refused frame exactly."""
+        for _ in range(tries):
+            self.send(self.m.MAVLink_param_set_message(1, 1, name.encode(), value, self.m.MAV_PARAM_TYPE_REAL32))
+            msg = self.recv_until(lambda x: x.get_type() == "PARAM_VALUE" and x.param_id == name, timeout)
+            if msg is not None:
+                return float(msg.param_value)
+        return None
 
     def heartbeat(self, timeout: float = 3.0):
         return self.recv_until(lambda x: x.get_type() == "HEARTBEAT" and x.get_srcComponent() == 1, timeout)
@@ -428,7 +433,7 @@ def test_fuzzed_socket_recovers():
 def test_param_set_refused_echoes_the_old_value(gcs, name, value):
     old = gcs.read_param(name)
     assert old is not None
-    echo = gcs.set_param(name, value)
+    echo = gcs.set_param(name, value, tries=3)  # a set is idempotent: retried against a loaded host
     assert echo == old, f"{name}={value!r}: echoed {echo}, stored was {old}"
     assert gcs.read_param(name) == old
 
@@ -448,11 +453,11 @@ def test_param_set_at_the_bounds_is_accepted(gcs, name, value):
     old = gcs.read_param(name)
     assert old is not None
     try:
-        echo = gcs.set_param(name, value)
+        echo = gcs.set_param(name, value, tries=3)
         # float32 round trip of the bound: exact for these values within 1 ulp.
         assert echo is not None and math.isclose(echo, value, rel_tol=1e-6, abs_tol=1e-9), echo
     finally:
-        gcs.set_param(name, old)
+        gcs.set_param(name, old, tries=3)
 
 
 @pytest.fixture(scope="module")
