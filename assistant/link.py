@@ -492,7 +492,8 @@ class Link:
             self._tx.send(self._tx.heartbeat_encode(m.MAV_TYPE_GCS, m.MAV_AUTOPILOT_INVALID, 0, 0, m.MAV_STATE_ACTIVE))
 
     def command_long(self, command: int, params: Iterable[float] = (), *, timeout: float = 1.0,
-                     retries: int = 5, accept_unsupported: bool = False) -> int:
+                     retries: int = 8, accept_unsupported: bool = False,
+                     answers: Callable[[Any], bool] | None = None) -> int:
         """Send a COMMAND_LONG and wait for its COMMAND_ACK, retrying (confirmation counts up).
 
         Parameters
@@ -500,8 +501,13 @@ class Link:
         timeout : float, default 1.0
             Wait for the first ACK, in s; each retry waits ``COMMAND_BACKOFF`` times
             longer, at most ``COMMAND_WAIT_CAP * timeout``.
-        retries : int, default 5
-            Number of sends.
+        retries : int, default 8
+            Number of sends: at 20 % loss each way a try fails 36 % of the time, and
+            5 tries still lost about one command in 170 (a tune sends ~20).
+        answers : callable, optional
+            Extra test an ACK must pass to count as this call's answer (COMMAND_ACK
+            names only the command, so a late ACK of an earlier retried call of the
+            same command would otherwise be taken for it).
 
         Returns
         -------
@@ -519,7 +525,7 @@ class Link:
         p = [float(v) for v in params] + [0.0] * 7
         m = self.mavlink
         waits = [min(timeout * COMMAND_BACKOFF ** k, COMMAND_WAIT_CAP * timeout) for k in range(max(1, retries))]
-        with self.subscribe("COMMAND_ACK", lambda a: a.command == command) as sub:
+        with self.subscribe("COMMAND_ACK", lambda a: a.command == command and (answers is None or answers(a))) as sub:
             for confirmation, wait_s in enumerate(waits):
                 self.send(self._tx.command_long_encode(self.target_system, self.target_component, command,
                                                        confirmation, *p[:7]))

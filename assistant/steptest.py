@@ -240,8 +240,12 @@ class StepTester:
             return False
         m = self.link.mavlink
         self.telemetry.expect_disturbance(axis, volts)
-        result = self.link.command_long(MAV_CMD_USER_1, [_AXIS_NUMBER[axis], volts, 0.0], timeout=timeout,
-                                        accept_unsupported=True)
+        number = _AXIS_NUMBER[axis]
+        accepted = m.MAV_RESULT_ACCEPTED
+        # An accepted injection ACK echoes its axis in result_param2 (docs/interfaces.md).
+        result = self.link.command_long(MAV_CMD_USER_1, [number, volts, 0.0], timeout=timeout,
+                                        accept_unsupported=True,
+                                        answers=lambda a: a.result != accepted or a.result_param2 == number)
         self.disturbance_supported = result != m.MAV_RESULT_UNSUPPORTED
         if not self.disturbance_supported:
             self.telemetry.expect_disturbance(axis, None)

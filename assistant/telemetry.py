@@ -113,10 +113,11 @@ class Telemetry:
             # The vehicle applies the disturbance from its next control step on: the samples after
             # this ack carry it, and its start time is the next ATTITUDE's.
             with self._lock:
+                if self._pending is None or PID_AXIS.get(msg.result_param2) != self._pending[0]:
+                    return  # a late ACK of another axis's command: not this one's start
                 pending, self._pending = self._pending, None
-                if pending is not None:
-                    self._disturbance[pending[0]] = pending[1]
-                    self._unstamped.append(pending)
+                self._disturbance[pending[0]] = pending[1]
+                self._unstamped.append(pending)
         elif kind == "ATTITUDE_TARGET" and self.recorder is not None:
             roll, pitch, yaw = euler_from_quaternion(msg.q)
             self.recorder.write("/setpoint", msg.time_boot_ms / 1000.0, {"roll": roll, "pitch": pitch, "yaw": yaw})

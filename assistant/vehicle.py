@@ -110,9 +110,11 @@ class MavlinkVehicle:
         axes = list(axes)
         gains = self.read_gains(axes)
         self.event(f"step test on {','.join(axes)}")
-        set_telemetry_rates(self.link, self.rate_hz)
         try:
             for attempt in range(1 + self.gap_retries):
+                # Asked again on a retry: the ACK a lossy link gave may have been a late one
+                # of an earlier request, and the stream it was for never started.
+                set_telemetry_rates(self.link, self.rate_hz)
                 t0 = self._require(self.telemetry).vehicle_time or 0.0
                 records = tester.run(axes, plan or TestPlan(), gains)
                 self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0

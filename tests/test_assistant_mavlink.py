@@ -121,6 +121,19 @@ def test_backup_restores_every_parameter(link, tmp_path):
     assert client.get_many(original) == original  # exact: the backup holds the float32 values read
 
 
+def test_command_ack_is_matched_by_what_it_answers(link):
+    """The SITL echoes the disturbance axis in result_param2 (docs/interfaces.md): an ACK
+    for roll must not pass for a pitch command's answer (the late-ACK case of a lossy link)."""
+    roll = 1
+    assert link.command_long(31010, [roll, 0.0, 0.0], timeout=0.3, retries=2,
+                             answers=lambda a: a.result_param2 == roll) == 0
+    t0 = time.monotonic()
+    with pytest.raises(LinkTimeoutError, match="31010 after 2 tries"):
+        link.command_long(31010, [roll, 0.0, 0.0], timeout=0.3, retries=2,
+                          answers=lambda a: a.result_param2 == 2)
+    assert time.monotonic() - t0 >= 0.3 + 0.45 - 0.05  # both waits ran (0.3 s, then 1.5 x 0.3 s)
+
+
 def _setup_test(link, recorder=None):
     tel = Telemetry(link, recorder)
     set_telemetry_rates(link, 100.0)
