@@ -144,14 +144,67 @@ def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
-def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5) -> None:
-    """Ask for ATTITUDE, PID_TUNING and ATTITUDE_TARGET at the same rate (MAV_CMD_SET_MESSAGE_INTERVAL)."""
+def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5, confirm_s: float = 2.0,
+                        rounds: int = 3) -> None:
+    """Ask for ATTITUDE, PID_TUNING and ATTITUDE_TARGET at ``rate_hz`` and confirm they flow.
+
+    An ACK of ``MAV_CMD_SET_MESSAGE_INTERVAL`` names only the command, so on a lossy
+    link a late ACK of an earlier request can pass for this one's: each stream is
+    confirmed by what arrives (PID_TUNING present; ATTITUDE and ATTITUDE_TARGET two
+    samples at most 1.5 intervals apart in vehicle time), and asked again if not.
+
+    Parameters
+    ----------
+    rate_hz : float
+        Stream rate in Hz, in (0, 1000].
+    timeout : float, default 0.5
+        First ACK wait of each request, s (see :meth:`Link.command_long`).
+    confirm_s : float, default 2.0
+        Wall time to see the streams after a round of requests, s.
+    rounds : int, default 3
+        Request rounds before giving up.
+
+    Raises
+    ------
+    LinkTimeoutError
+        A stream still missing after ``rounds`` rounds.
+    """
     if not 0 < rate_hz <= 1000:
         raise ValueError(f"rate_hz must be in (0, 1000] Hz, got {rate_hz}")
     m = link.mavlink
     interval_us = 1e6 / rate_hz
-    for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
-        link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us], timeout=timeout)
+    missing = {"ATTITUDE": m.MAVLINK_MSG_ID_ATTITUDE, "PID_TUNING": m.MAVLINK_MSG_ID_PID_TUNING,
+               "ATTITUDE_TARGET": m.MAVLINK_MSG_ID_ATTITUDE_TARGET}
+    for _ in range(max(1, rounds)):
+        for msg_id in missing.values():
+            link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us], timeout=timeout)
+        for name in _streams_flowing(link, set(missing), 1.5 * interval_us / 1000.0, confirm_s):
+            del missing[name]
+        if not missing:
+            return
+    raise LinkTimeoutError(f"telemetry {', '.join(missing)} not streaming at {rate_hz:g} Hz after {rounds} requests")
+
+
+def _streams_flowing(link: Link, names: set[str], max_spacing_ms: float, wall_s: float) -> set[str]:
+    """Which of ``names`` arrive within ``wall_s`` (timestamped ones at most ``max_spacing_ms`` apart)."""
+    seen: set[str] = set()
+    last_ms: dict[str, int] = {}
+    deadline = time.monotonic() + wall_s
+    with link.subscribe(names) as sub:
+        while seen != names and (remaining := deadline - time.monotonic()) > 0:
+            try:
+                msg = sub.get(remaining)
+            except LinkTimeoutError:
+                break
+            kind = msg.get_type()
+            if kind == "PID_TUNING":
+                seen.add(kind)
+                continue
+            t = msg.time_boot_ms
+            if kind in last_ms and 0 < t - last_ms[kind] <= max_spacing_ms:
+                seen.add(kind)
+            last_ms[kind] = t
+    return seen
 
 
 IDLE_ATTITUDE_HZ = 10.0  # outside tests: enough for the envelope and the vehicle clock
@@ -197,7 +250,7 @@ class StepTester:
         self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
 
     # --- commands -------------------------------------------------------------
-    def command_setpoint(self, angles: dict[str, float], *, retries: int = 3, timeout: float = 1.0) -> float:
+    def command_setpoint(self, angles: dict[str, float], *, retries: int = 5, timeout: float = 1.0) -> float:
         """Send a quaternion set-point and confirm it in PID_TUNING.desired (bounded retries).
 
         Returns

@@ -134,6 +134,19 @@ def test_command_ack_is_matched_by_what_it_answers(link):
     assert time.monotonic() - t0 >= 0.3 + 0.45 - 0.05  # both waits ran (0.3 s, then 1.5 x 0.3 s)
 
 
+def test_telemetry_rates_are_confirmed_by_what_arrives(link):
+    """An accepted SET_MESSAGE_INTERVAL is not taken on trust: the streams must flow.
+
+    The SITL streams at most once per 0.01 s control step (docs/sitl.md), so 100 Hz is
+    confirmed and 400 Hz (samples 10 ms apart against at most 1.5 x 2.5 ms) is not."""
+    set_telemetry_rates(link, 100.0)
+    with link.subscribe("ATTITUDE") as sub:  # one queue: no sample slips between the two reads
+        spacing_ms = [-sub.get(2.0).time_boot_ms + sub.get(2.0).time_boot_ms for _ in range(5)]
+    assert min(spacing_ms) == 10, spacing_ms  # lossless loopback: consecutive samples (10 ms, exact ms)
+    with pytest.raises(LinkTimeoutError, match="ATTITUDE, ATTITUDE_TARGET not streaming at 400 Hz after 2"):
+        set_telemetry_rates(link, 400.0, confirm_s=0.5, rounds=2)
+
+
 def _setup_test(link, recorder=None):
     tel = Telemetry(link, recorder)
     set_telemetry_rates(link, 100.0)
