@@ -4,10 +4,16 @@ A :class:`Telemetry` is a link listener (it runs in the link's reader thread):
 it stamps each ``PID_TUNING`` with the ``time_boot_ms`` of the ``ATTITUDE``
 before it (docs/interfaces.md §3), keeps the samples per axis for the step
 tests, and forwards everything to an optional :class:`McapRecorder`.
+
+A link may deliver datagrams out of order (the SITL sends each control step's
+ATTITUDE and PID_TUNINGs in one datagram): a late sample is inserted where its
+time puts it, and the injected disturbance of a sample is looked up by its time,
+so reordering costs nothing and loss costs only the lost samples.
 """
 
 from __future__ import annotations
 
+import bisect
 import math
 import threading
 import time
@@ -23,21 +29,28 @@ __all__ = ["Telemetry", "AxisSamples", "PID_AXIS"]
 
 PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
 _MAV_CMD_USER_1 = 31010  # disturbance injection (docs/interfaces.md §3)
-_FIELDS = ("t", "r", "y", "u", "d")
+_FIELDS = ("t", "r", "y", "u")
 
 
 class AxisSamples:
-    """Growing arrays of one axis: ``t`` (s), ``r``, ``y`` (rad), ``u``, ``d`` (V)."""
+    """Growing arrays of one axis: ``t`` (s), ``r``, ``y`` (rad), ``u`` (V)."""
 
     def __init__(self) -> None:
         self._cols: dict[str, list[float]] = {k: [] for k in _FIELDS}
 
-    def append(self, t: float, r: float, y: float, u: float, d: float) -> None:
+    def append(self, t: float, r: float, y: float, u: float) -> None:
+        """Add one sample in time order (a late one is inserted; a second one at the same ``t`` dropped)."""
         cols = self._cols
-        if cols["t"] and t <= cols["t"][-1]:
+        times = cols["t"]
+        if not times or t > times[-1]:
+            for key, value in zip(_FIELDS, (t, r, y, u)):
+                cols[key].append(value)
+            return
+        i = bisect.bisect_left(times, t)
+        if times[i] == t:
             return  # a PID_TUNING without a fresh ATTITUDE before it (lost packet): keep the first
-        for key, value in zip(_FIELDS, (t, r, y, u, d)):
-            cols[key].append(value)
+        for key, value in zip(_FIELDS, (t, r, y, u)):
+            cols[key].insert(i, value)
 
     def __len__(self) -> int:
         return len(self._cols["t"])
@@ -64,11 +77,14 @@ class Telemetry:
         self.link = link
         self.recorder = recorder
         self._lock = threading.Condition()
-        self._attitude_t: float | None = None
+        self._attitude_t: float | None = None  # latest vehicle time seen, s
+        self._stamp_t: float | None = None  # time of the last ATTITUDE received: stamps the PID_TUNINGs after it
         self.first_time: float | None = None  # vehicle time of the first ATTITUDE, s
         self.attitude: dict[str, float] = {}
         self.axes = {name: AxisSamples() for name in PID_AXIS.values()}
-        self._disturbance = {name: 0.0 for name in PID_AXIS.values()}
+        # per axis: vehicle times (s) the injected disturbance changed, and the volts from then on
+        self._d_times: dict[str, list[float]] = {name: [-math.inf] for name in PID_AXIS.values()}
+        self._d_volts: dict[str, list[float]] = {name: [0.0] for name in PID_AXIS.values()}
         self._pending: tuple[str, float] | None = None
         self._unstamped: list[tuple[str, float]] = []  # acked disturbances waiting for the next ATTITUDE
         self.disturbance_times: dict[str, float] = {}  # vehicle time each axis's last disturbance began, s
@@ -85,13 +101,19 @@ class Telemetry:
             att = {"roll": msg.roll, "pitch": msg.pitch, "yaw": msg.yaw,
                    "rollspeed": msg.rollspeed, "pitchspeed": msg.pitchspeed, "yawspeed": msg.yawspeed}
             with self._lock:
-                self._attitude_t = t
+                self._stamp_t = t
+                if self._attitude_t is None or t > self._attitude_t:
+                    self._attitude_t = t
+                    self.attitude = att
                 if self.first_time is None:
                     self.first_time = t
-                self.attitude = att
                 started, self._unstamped = self._unstamped, []
-                for axis, _ in started:
+                for axis, volts in started:
                     self.disturbance_times[axis] = t
+                    i = bisect.bisect_right(self._d_times[axis], t)
+                    del self._d_times[axis][i:], self._d_volts[axis][i:]  # a newer command replaces what follows
+                    self._d_times[axis].append(t)
+                    self._d_volts[axis].append(volts)
                 self._lock.notify_all()
             if self.recorder is not None:
                 self.recorder.write("/attitude", t, att)
@@ -99,24 +121,23 @@ class Telemetry:
                     self.recorder.write("/disturbance", t, {"axis": axis, "volts": volts})
         elif kind == "PID_TUNING":
             axis = PID_AXIS.get(msg.axis)
-            t = self._attitude_t
+            t = self._stamp_t
             if axis is None or t is None:
                 return
             u = msg.P + msg.I + msg.D + msg.FF
             with self._lock:
-                d = self._disturbance[axis]
-                self.axes[axis].append(t, msg.desired, msg.achieved, u, d)
+                d = self._d_volts[axis][bisect.bisect_right(self._d_times[axis], t) - 1]  # as known now
+                self.axes[axis].append(t, msg.desired, msg.achieved, u)
             if self.recorder is not None:
                 self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
                                                         "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
         elif kind == "COMMAND_ACK" and msg.command == _MAV_CMD_USER_1 and msg.result == 0:
-            # The vehicle applies the disturbance from its next control step on: the samples after
-            # this ack carry it, and its start time is the next ATTITUDE's.
+            # The vehicle applies the disturbance from its next control step on and sends the
+            # ACK in that step's datagram, before its ATTITUDE: the start time is that ATTITUDE's.
             with self._lock:
                 if self._pending is None or PID_AXIS.get(msg.result_param2) != self._pending[0]:
                     return  # a late ACK of another axis's command: not this one's start
                 pending, self._pending = self._pending, None
-                self._disturbance[pending[0]] = pending[1]
                 self._unstamped.append(pending)
         elif kind == "ATTITUDE_TARGET" and self.recorder is not None:
             roll, pitch, yaw = euler_from_quaternion(msg.q)
@@ -129,9 +150,17 @@ class Telemetry:
         return self._attitude_t
 
     def window(self, axis: str, t0: float, t1: float) -> dict[str, np.ndarray]:
-        """One axis's samples with ``t0 <= t <= t1`` (a consistent copy: the reader keeps appending)."""
+        """One axis's samples with ``t0 <= t <= t1`` (a consistent copy: the reader keeps appending).
+
+        ``d`` (V), the injected disturbance at each sample, is looked up here, not when the
+        sample came: a disturbance ACK that arrives late still applies to the samples after it.
+        """
         with self._lock:
-            return self.axes[axis].window(t0, t1)
+            w = self.axes[axis].window(t0, t1)
+            changes = np.asarray(self._d_times[axis])
+            volts = np.asarray(self._d_volts[axis])
+        w["d"] = volts[np.searchsorted(changes, w["t"], side="right") - 1]
+        return w
 
     def expect_disturbance(self, axis: str, volts: float | None) -> None:
         """Announce a disturbance command: ``volts`` count on ``axis`` from its accepted COMMAND_ACK on.

@@ -272,7 +272,7 @@ def _rational_dt(data: StepData) -> float:
 
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, hints=()):
     u_in, saturated = _input(data, u_limit)
-    held = HeldInput(data.t, u_in)
+    held = HeldInput.bridging_gaps(data.t, u_in, data.dt)
     dt = data.dt
     uniform = None if structure == "di" else _rational_dt(data)
     win = _select(data, spans, saturated, uniform, history=delay_bounds[1])
@@ -511,7 +511,7 @@ def model_response(data: StepData, ident: IdentifiedAxis, *, u_limit: float | No
     kind = "di" if m.structure is Structure.DI else ("foptd" if m.order == 1 else "soptd")
     spans = ident.extra.get("windows") or [list(ident.window)]
     u_in, saturated = _input(data, u_limit)
-    held = HeldInput(data.t, u_in)
+    held = HeldInput.bridging_gaps(data.t, u_in, data.dt)
     win = _select(data, [tuple(s) for s in spans], np.zeros_like(saturated), None if kind == "di" else _rational_dt(data))
     if kind == "di":
         model = _DoubleIntegrator(held, win)

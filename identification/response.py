@@ -39,6 +39,38 @@ class HeldInput:
         self.c = np.concatenate([[0.0], np.cumsum(u[:-1] * h)])
         self.dd = np.concatenate([[0.0], np.cumsum(self.c[:-1] * h + u[:-1] * h * h / 2.0)])
 
+    @classmethod
+    def bridging_gaps(cls, t: np.ndarray, u: np.ndarray, dt: float, *, gap: float = 1.5) -> "HeldInput":
+        """A held input whose missing samples are filled in.
+
+        Where two samples are more than ``gap * dt`` apart (lost telemetry), the input
+        is linearly interpolated at the missing ``dt`` steps instead of held through the
+        gap: holding delays every change by the gap, which biases the fitted delay
+        (about -10 ms at 20 % loss of 100 Hz data on the SITL).
+
+        Parameters
+        ----------
+        t, u : ndarray
+            Sample times (s, strictly increasing) and input values.
+        dt : float
+            Nominal sample interval, s (e.g. the median interval).
+        gap : float, default 1.5
+            Intervals longer than ``gap * dt`` count as gaps.
+        """
+        if t.size < 2 or not dt > 0:
+            return cls(t, u)
+        h = np.diff(t)
+        holes = np.flatnonzero(h > gap * dt)
+        if holes.size == 0:
+            return cls(t, u)
+        extra = np.concatenate([t[i] + dt * np.arange(1, int(np.ceil(h[i] / dt - 0.5))) for i in holes])
+        extra = extra[extra < t[-1]]
+        t_all = np.concatenate([t, extra])
+        order = np.argsort(t_all, kind="stable")
+        t_all = t_all[order]
+        u_all = np.concatenate([u, np.interp(extra, t, u)])[order]
+        return cls(t_all, u_all)
+
     def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         j = np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 1)
         return j, s - self.t[j]

@@ -162,6 +162,7 @@ class MavlinkServer:
             self.out.signing.timestamp = signing_timestamp_now()
         self.parsers = []
         self._pending = []  # frames waiting for flush()
+        self._with_next_step = []  # frames that go out with the next control step's telemetry
         self._pending_len = 0
         self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "handler_errors": 0, "ftp_naks": 0}
         self.intervals = {}  # message id -> period in control steps (0 = off)
@@ -335,8 +336,13 @@ class MavlinkServer:
 
     # --- commands -------------------------------------------------------------
 
-    def _ack(self, msg, command: int, result: int, result_param2: int = 0) -> None:
-        self.send(self.out.command_ack_encode(command, result, 0, result_param2, msg.get_srcSystem(), msg.get_srcComponent()))
+    def _ack(self, msg, command: int, result: int, result_param2: int = 0, *, with_next_step: bool = False) -> None:
+        ack = self.out.command_ack_encode(command, result, 0, result_param2, msg.get_srcSystem(), msg.get_srcComponent())
+        if not with_next_step:
+            self.send(ack)
+            return
+        self.out.send(ack)
+        self._with_next_step.append(self._sink.frame)
 
     def _on_command(self, msg) -> None:
         command = msg.command
@@ -353,7 +359,11 @@ class MavlinkServer:
         # The disturbance ACK names its axis in result_param2, so that ACKs of
         # commands to several axes in flight can be told apart.
         axis_tag = int(params[0]) if command == MAV_CMD_USER_1 and params[0] in (1.0, 2.0, 3.0) else 0
-        self._ack(msg, command, result, axis_tag)
+        # An accepted disturbance is acknowledged in the datagram of the first control step
+        # that carries it: a client stamps its start by the ATTITUDE after the ACK, and a
+        # link that reorders datagrams must not move that stamp.
+        self._ack(msg, command, result, axis_tag,
+                  with_next_step=command == MAV_CMD_USER_1 and result == mavlink.MAV_RESULT_ACCEPTED)
         if follow_up is not None:
             follow_up()
 
@@ -473,6 +483,10 @@ class MavlinkServer:
         """Send the telemetry due at this control step: ATTITUDE first, then the PID_TUNINGs."""
         k = sample.step
         iv = self.intervals
+        self.flush()  # what was queued before this step goes in its own datagram
+        for frame in self._with_next_step:
+            self._queue(frame)
+        self._with_next_step.clear()
         ms = int(round(sample.t * 1000)) & 0xFFFFFFFF
         n = iv[mavlink.MAVLINK_MSG_ID_HEARTBEAT]
         if n and k % n == 0:

@@ -224,3 +224,19 @@ def test_unlogged_bias_step_is_absorbed_by_per_window_bias():
     np.testing.assert_allclose(fit.extra["bias"], [0, 0, 0, -3, -3, -3], atol=0.1)  # V; bias se ~0.02 V
     single = fit_axis(data)
     assert single.fit_r2 < 0.9 and single.warnings
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_lost_samples_are_bridged_not_held(seed):
+    # 5 % of the samples lost (as over a lossy telemetry link), noise-free so only the gaps matter.
+    # Holding the input through a gap delays its changes: b0 off by up to 1.4 %, L by 1.4 ms
+    # (seed 1); interpolating the missing input steps keeps both at the lossless accuracy.
+    data = simulate(RIG_B0, RIG_L, t_end=30.0, noise_std=0.0, quant=0.0, bias=0.3, d_step=-5.0, d_time=21.0,
+                    pid=RIG_PID, seed=0)
+    keep = np.random.default_rng(seed).random(data.t.size) >= 0.05
+    keep[[0, -1]] = True
+    lossy = StepData(t=data.t[keep], u=data.u[keep], y=data.y[keep], r=data.r[keep], d=data.d[keep],
+                     axis="roll", source="synthetic, 5 % lost")
+    fit = fit_axis(lossy)
+    np.testing.assert_allclose(fit.model.b0, RIG_B0, rtol=0.005)  # lossless: < 0.03 %
+    np.testing.assert_allclose(fit.model.L, RIG_L, atol=0.001)  # s; lossless: < 0.1 ms

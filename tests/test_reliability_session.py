@@ -175,3 +175,24 @@ def test_cut_mid_push_backup_restores_everything(cut_session):
     s = cut_session
     assert s["cut"]
     restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
+
+
+def _identified_roll(faults: dict, log_dir: Path) -> dict:
+    with SitlProcess(["--speed", "2", "--no-log", "--seed", "100"]) as sim:
+        with FaultProxy(("127.0.0.1", sim.port), seed=100, lifetime=200, **faults) as proxy:
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", "--dry-run", timeout=180)
+    assert out is not None and out["axes"]["roll"].get("model"), run.stderr[-1500:]
+    return out["axes"]["roll"]["model"]
+
+
+def test_reordered_telemetry_identifies_as_a_clean_link(tmp_path):
+    """20 % of datagrams held 50 ms (overtaken by later ones): the identified roll model must
+    match a clean link's. Late samples are inserted in time order, the disturbance looked up by
+    time, and its ACK travels with its first step; before that, the same seeds gave L = 0.117-0.139 s
+    against 0.1127 s clean (identification's own scatter on this seed: < 0.5 ms)."""
+    (tmp_path / "clean").mkdir()
+    (tmp_path / "reorder").mkdir()
+    clean = _identified_roll({}, tmp_path / "clean")
+    reordered = _identified_roll({"reorder": 0.2, "reorder_delay": 0.05}, tmp_path / "reorder")
+    assert abs(reordered["L"] - clean["L"]) < 0.002, (clean, reordered)  # s
+    assert abs(reordered["b0"] / clean["b0"] - 1) < 0.01, (clean, reordered)

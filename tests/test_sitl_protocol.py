@@ -276,3 +276,29 @@ def test_structured_fuzz_of_handled_messages(sim):
     assert counters["received"] > 1000  # most of the 3000 hostile messages were decoded and handled
     assert counters["handler_errors"] == 0, sim.stderr_text[-2000:]
     sock.close()
+
+
+def test_disturbance_ack_travels_with_the_first_step_that_carries_it():
+    """The accepted MAV_CMD_USER_1 ACK shares a datagram with the next control step's ATTITUDE,
+    after the ACK (docs/interfaces.md): a link that reorders datagrams cannot move the start
+    time a client reads from 'the ATTITUDE after the ACK'."""
+    from test_reliability_fuzz import RawGcs
+
+    with SitlProcess(["--speed", "1", "--no-log"]) as s, RawGcs(s.port) as gcs:
+        m = gcs.m
+        gcs.send(m.MAVLink_command_long_message(1, 1, m.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                m.MAVLINK_MSG_ID_ATTITUDE, 10_000, 0, 0, 0, 0, 0))
+        assert gcs.recv_until(lambda x: x.get_type() == "ATTITUDE", 3.0) is not None
+        for volts in (-2.0, 0.0):
+            gcs.send(m.MAVLink_command_long_message(1, 1, 31010, 0, 2, volts, 0, 0, 0, 0, 0))
+            deadline = time.monotonic() + 3.0
+            kinds = None
+            while kinds is None and time.monotonic() < deadline:  # bounded: 3 s of datagrams
+                gcs.sock.settimeout(max(0.01, deadline - time.monotonic()))
+                data, _ = gcs.sock.recvfrom(65536)
+                msgs = [x for x in gcs.rx.parse_buffer(data) or [] if x.get_type() != "BAD_DATA"]
+                if any(x.get_type() == "COMMAND_ACK" and x.command == 31010 for x in msgs):
+                    kinds = [x.get_type() for x in msgs]
+            assert kinds is not None, "no ACK of the disturbance command"
+            ack = kinds.index("COMMAND_ACK")
+            assert "ATTITUDE" in kinds[ack + 1:], kinds
