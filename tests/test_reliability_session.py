@@ -95,10 +95,9 @@ def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
 
 
 LOSSY_LINK_BUG = (
-    "at 20 % loss + 200 ms each way the roll tune completes in most runs (~70 s); in the others it aborts cleanly "
-    "(originals restored), before the COMMAND_LONG backoff most often on 'no COMMAND_ACK for command 31010' "
-    "(a fixed 0.5 s wait against a 0.44 s round trip), and the fit of a 20 %-lossy record can fall below R^2 0.8. "
-    "bench/reliability.py counts both. Not strict: it depends on which datagrams are lost"
+    "at 20 % loss + 200 ms each way the roll tune completes (bench: 3 of 3), but lost telemetry samples bias "
+    "identification (docs/identification.md, Limits): on some seeds the record falls below R^2 0.8 or the design "
+    "finds no T, and the axis is skipped instead of pushed. Not strict: it depends on which datagrams are lost"
 )
 
 
