@@ -126,8 +126,9 @@ class Telemetry:
                 return
             u = msg.P + msg.I + msg.D + msg.FF
             with self._lock:
-                d = self._d_volts[axis][bisect.bisect_right(self._d_times[axis], t) - 1]  # as known now
                 self.axes[axis].append(t, msg.desired, msg.achieved, u)
+                if self.recorder is not None:  # the log holds d as known now; window() looks it up again
+                    d = self._d_volts[axis][bisect.bisect_right(self._d_times[axis], t) - 1]
             if self.recorder is not None:
                 self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
                                                         "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})

@@ -272,8 +272,8 @@ def _rational_dt(data: StepData) -> float:
 
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, hints=()):
     u_in, saturated = _input(data, u_limit)
-    held = HeldInput.bridging_gaps(data.t, u_in, data.dt)
-    dt = data.dt
+    dt = data.dt  # a median over the log: computed once
+    held = HeldInput.bridging_gaps(data.t, u_in, dt)
     uniform = None if structure == "di" else _rational_dt(data)
     win = _select(data, spans, saturated, uniform, history=delay_bounds[1])
     n_kept = sum(int(k.sum()) for k in win.keep)

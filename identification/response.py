@@ -63,8 +63,8 @@ class HeldInput:
         holes = np.flatnonzero(h > gap * dt)
         if holes.size == 0:
             return cls(t, u)
+        # at most h/dt - 0.5 steps into a gap of h: every filled sample lies before the next real one
         extra = np.concatenate([t[i] + dt * np.arange(1, int(np.ceil(h[i] / dt - 0.5))) for i in holes])
-        extra = extra[extra < t[-1]]
         t_all = np.concatenate([t, extra])
         order = np.argsort(t_all, kind="stable")
         t_all = t_all[order]

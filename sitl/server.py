@@ -212,8 +212,12 @@ class MavlinkServer:
 
     def send(self, msg) -> None:
         """Encode ``msg`` once and queue the frame for every link (see :meth:`flush`)."""
+        self._queue(self._frame(msg))
+
+    def _frame(self, msg) -> bytes:
+        """The wire bytes of ``msg`` (sequence number and signature from ``self.out``)."""
         self.out.send(msg)
-        self._queue(self._sink.frame)
+        return self._sink.frame
 
     def _queue(self, frame: bytes) -> None:
         if self._pending_len + len(frame) > MAX_DATAGRAM:
@@ -338,11 +342,10 @@ class MavlinkServer:
 
     def _ack(self, msg, command: int, result: int, result_param2: int = 0, *, with_next_step: bool = False) -> None:
         ack = self.out.command_ack_encode(command, result, 0, result_param2, msg.get_srcSystem(), msg.get_srcComponent())
-        if not with_next_step:
+        if with_next_step:
+            self._with_next_step.append(self._frame(ack))
+        else:
             self.send(ack)
-            return
-        self.out.send(ack)
-        self._with_next_step.append(self._sink.frame)
 
     def _on_command(self, msg) -> None:
         command = msg.command
@@ -483,10 +486,11 @@ class MavlinkServer:
         """Send the telemetry due at this control step: ATTITUDE first, then the PID_TUNINGs."""
         k = sample.step
         iv = self.intervals
-        self.flush()  # what was queued before this step goes in its own datagram
-        for frame in self._with_next_step:
-            self._queue(frame)
-        self._with_next_step.clear()
+        if self._with_next_step:
+            self.flush()  # an empty datagram ahead, so the held frames and this ATTITUDE share one
+            for frame in self._with_next_step:
+                self._queue(frame)
+            self._with_next_step.clear()
         ms = int(round(sample.t * 1000)) & 0xFFFFFFFF
         n = iv[mavlink.MAVLINK_MSG_ID_HEARTBEAT]
         if n and k % n == 0:
