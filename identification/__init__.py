@@ -4,7 +4,7 @@ Imports nothing else of the project (see DESIGN.md).
 """
 
 from identification.data import StepData
-from identification.errors import IdentificationError, LogReadError, ModelError, NotIdentifiableError
+from identification.exceptions import IdentificationError, LogReadError, ModelError, NotIdentifiableError
 from identification.fit import fit_axis, model_response
 from identification.models import IdentifiedAxis, PlantModel, Structure
 from identification.readers import read_log

@@ -1,15 +1,19 @@
-"""Step data: the sampled signals of one axis, as every reader returns them."""
+"""Step data: the sampled signals of one axis, as every reader returns them, and the helpers the readers share."""
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
-from identification.errors import IdentificationError
+from identification.exceptions import IdentificationError, LogReadError
 
-__all__ = ["StepData"]
+__all__ = ["AXES", "LOOPS", "StepData", "from_arrays", "wanted_axes"]
+
+AXES = ("roll", "pitch", "yaw")
+LOOPS = ("angle", "rate")  #: what ``y`` measures: the attitude angle (rad) or the body rate (rad/s)
 
 
 def _vector(name: str, value: Any, n: int | None) -> np.ndarray:
@@ -46,6 +50,20 @@ class StepData:
         Axis label. Default ``"roll"``.
     source : str, optional
         Where the data came from (file name). Default ``""``.
+    loop : {"angle", "rate"}, optional
+        What ``y`` measures: the attitude angle in rad (``u`` drives the angle
+        loop's plant, e.g. ``b0/s^2``) or the body rate in rad/s (``u`` is the
+        rate controller's output, plant ``b0/(s + a0)``). Default ``"angle"``.
+    units : str, optional
+        Units and log fields the reader used, for the report, e.g.
+        ``"u = RATE.ROut (normalized -1..1); y = RATE.R (deg/s -> rad/s)"``.
+        Default ``""``.
+    segments : tuple of (float, float), optional
+        Time spans (s) the data may be fitted in (the vehicle armed and in
+        the air, one flight mode); empty = all the data. Default ``()``.
+    excluded : tuple of (float, float, str), optional
+        Spans left out and why (``"before arming"``, ``"on the ground"``,
+        ``"mode change"``...). Default ``()``.
     """
 
     t: np.ndarray
@@ -55,6 +73,10 @@ class StepData:
     d: np.ndarray | None = None
     axis: str = "roll"
     source: str = ""
+    loop: str = "angle"
+    units: str = ""
+    segments: tuple = ()
+    excluded: tuple = ()
 
     def __post_init__(self) -> None:
         t = _vector("t", self.t, None)
@@ -70,6 +92,19 @@ class StepData:
             value = getattr(self, name)
             if value is not None:
                 object.__setattr__(self, name, _vector(name, value, n))
+        if self.loop not in LOOPS:
+            raise IdentificationError(f"loop must be one of {', '.join(LOOPS)}, got {self.loop!r}")
+        spans = []
+        for item in self.segments:
+            try:
+                t0, t1 = (float(v) for v in item)
+            except (TypeError, ValueError):
+                raise IdentificationError(f"segments must be (t0, t1) pairs in s, got {item!r}") from None
+            if not t1 > t0:
+                raise IdentificationError(f"segment end must be after its start, got {t0:g}:{t1:g}")
+            spans.append((t0, t1))
+        object.__setattr__(self, "segments", tuple(spans))
+        object.__setattr__(self, "excluded", tuple((float(a), float(b), str(why)) for a, b, why in self.excluded))
 
     @property
     def plant_input(self) -> np.ndarray:
@@ -90,4 +125,35 @@ class StepData:
         if np.count_nonzero(keep) < 2:
             raise IdentificationError(f"window {t0:g}:{t1:g} s holds fewer than 2 samples of the data ({self.t[0]:g}..{self.t[-1]:g} s)")
         pick = lambda a: None if a is None else a[keep]  # noqa: E731
-        return StepData(self.t[keep], self.u[keep], self.y[keep], pick(self.r), pick(self.d), self.axis, self.source)
+        segments = tuple((max(a, t0), min(b, t1)) for a, b in self.segments if min(b, t1) > max(a, t0))
+        return dataclasses.replace(self, t=self.t[keep], u=self.u[keep], y=self.y[keep], r=pick(self.r), d=pick(self.d),
+                                   segments=segments)
+
+    @property
+    def y_unit(self) -> str:
+        """``rad`` for the angle loop, ``rad/s`` for the rate loop."""
+        return "rad" if self.loop == "angle" else "rad/s"
+
+
+def wanted_axes(axis: str | None) -> tuple[str, ...]:
+    """The axes a reader should return for its ``axis`` argument (``None``/``"all"``: every axis)."""
+    if axis is None or axis == "all":
+        return AXES
+    if axis not in AXES:
+        raise LogReadError(f"axis must be one of roll, pitch, yaw, all; got {axis!r}")
+    return (axis,)
+
+
+def from_arrays(t, u, y, r=None, d=None, axis: str = "roll", source: str = "", **meta: Any) -> StepData:
+    """Step data from arrays (see :class:`StepData` for units and ``meta``: ``loop, units, segments,
+    excluded``); samples are sorted by time and repeated time stamps keep their first sample."""
+    t = np.asarray(t, dtype=float)
+    order = np.argsort(t, kind="stable")
+    t_sorted = t[order]
+    _, first = np.unique(t_sorted, return_index=True)
+    pick = order[first]
+    take = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
+    try:
+        return StepData(t[pick], take(u), take(y), take(r), take(d), axis, source, **meta)
+    except IdentificationError as exc:
+        raise LogReadError(f"{source or 'data'}: {exc}") from None

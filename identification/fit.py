@@ -1,66 +1,78 @@
-"""Output-error fitting of ``b0/s^2 e^{-Ls}`` (and FOPTD/SOPTD) from closed-loop step data.
+"""Fitting ``b0/s^2 e^{-Ls}``, ``b0/(s + a0) e^{-Ls}`` and ``b0/(s^2 + a1 s + a0) e^{-Ls}`` from closed-loop data.
 
-The model is simulated from the measured plant input ``u + d`` and compared
-with the measured angle; the noisy angle is never differentiated. For a fixed
-delay (and fixed denominator) the output is linear in ``b0``, the initial
-conditions and a constant input bias, so those come from linear least
-squares; the delay (and the denominator) are then refined by scipy's bounded
-optimisers. Each data window gets its own initial conditions and bias.
+Every structure is fitted in its *integral* form: integrating the model equation
+``y^(k) + ... + a0 y = b0 (u(t - L) + d(t))`` ``k`` times from each window's start gives
+
+    y = b0 I^k u(t - L) - a_{k-1} I y - ... + sum_i c_i tau^i / i! + sum_j s_j (t - t_j)_+^k / k!
+
+which for a fixed delay ``L`` and fixed disturbance times ``t_j`` is *linear* in ``b0``, the
+denominator, the initial conditions and constant input bias (``c_i``) and the sizes of the
+unrecorded input steps (``s_j = b0 Δ_j``). The input integrals are exact for the held input at any
+``L``; the output integrals are trapezoidal (no differentiation of a noisy signal). So the delay is one
+scalar minimisation of a concentrated sum of squares, and everything else is linear least squares.
+
+Unrecorded input changes (a gust, a payload shift) are found from the data: the step time that most
+reduces the residual (a matched filter against the projected residual), refined by a scalar search,
+then ``L`` again; the number of steps is chosen by BIC with the residuals' effective sample size.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Sequence
 
 import numpy as np
-from scipy import optimize, stats
+from scipy import integrate, optimize, stats
 
 from identification.data import StepData
-from identification.errors import IdentificationError, NotIdentifiableError
-from identification.models import IdentifiedAxis, PlantModel, Structure
+from identification.exceptions import IdentificationError, NotIdentifiableError
+from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
 from identification.uncertainty import effective_samples, hac_covariance
 
-__all__ = ["fit_axis", "model_response", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
+__all__ = ["fit_axis", "model_response", "default_structure", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
 
 DEFAULT_DELAY_BOUNDS = (0.0, 0.5)  #: s, search range of L
 DEFAULT_U_LIMIT = 10.0  #: V, actuator limit of the rig
 _MIN_SAMPLES = 20
+_ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2)}  # integration order k, number of denominator terms
+_STEP_EDGE = 0.3  # s: no disturbance step this close to a window's ends (it would be a bias or nothing)
+_STEP_PENALTY = 3.0  # BIC penalty per step in units of log(n_eff): its size, its time, and the search over times
 
 
 @dataclass
 class _Windows:
-    """Fit samples of every window: original-grid indices or a uniform resampled grid."""
+    """Fit samples of every window (original grid)."""
 
     t: list[np.ndarray]
     y: list[np.ndarray]
-    keep: list[np.ndarray]  # cost mask (False = saturated sample)
+    keep: list[np.ndarray]  # cost mask (False = saturated sample or before the known input history)
     spans: list[tuple[float, float]]
     warnings: list[str] = field(default_factory=list)
     n_saturated: int = 0
     n_total: int = 0
 
 
-@dataclass
-class _Solution:
-    theta: np.ndarray  # nonlinear parameters: L [, a0 [, a1]]
-    beta: np.ndarray  # linear: b0, then per window nuisance
-    design: np.ndarray  # columns at the kept samples
-    y: np.ndarray
-    resid: np.ndarray
-    n_nuisance: int
-
-
-def _parse_structure(structure: str | Structure) -> str:
+def _parse_structure(structure, data: StepData) -> str:
+    if structure is None:
+        return default_structure(data)
     value = structure.value if isinstance(structure, Structure) else str(structure).lower()
     if value not in ("di", "foptd", "soptd", "auto"):
-        raise IdentificationError(f"structure must be one of di, foptd, soptd, auto; got {structure!r}")
+        raise IdentificationError(f"structure must be one of di, foptd, soptd, auto (or None); got {structure!r}")
     return value
+
+
+def default_structure(data: StepData) -> str:
+    """The structure the data call for: ``foptd`` (rate loop, ``b0/(s + a0)``) where ``y`` is a body rate,
+    else ``di`` (the attitude angle of a hovering vehicle, ``b0/s^2``)."""
+    return "foptd" if data.loop == "rate" else "di"
 
 
 def _parse_windows(data: StepData, window) -> list[tuple[float, float]]:
     if window is None:
+        if data.segments:
+            return [(float(a), float(b)) for a, b in data.segments]
         return [(float(data.t[0]), float(data.t[-1]))]
     items = [window] if np.ndim(window) == 1 and len(window) == 2 and np.isscalar(window[0]) else list(window)
     out = []
@@ -89,18 +101,13 @@ def _input(data: StepData, u_limit: float | None) -> tuple[np.ndarray, np.ndarra
     return (u if data.d is None else u + data.d), saturated
 
 
-def _select(data: StepData, spans, saturated, uniform_dt: float | None, history: float = 0.0) -> _Windows:
+def _select(data: StepData, spans, saturated, history: float = 0.0) -> _Windows:
     """Samples of each window; ``history`` (s): the input before the log start is unknown, so the first
     ``history`` s of the log (the largest delay) are left out of the cost."""
     win = _Windows([], [], [], [])
     for t0, t1 in spans:
-        if uniform_dt is None:
-            idx = np.nonzero((data.t >= t0) & (data.t <= t1))[0]
-            t, y, sat = data.t[idx], data.y[idx], saturated[idx]
-        else:
-            t = t0 + uniform_dt * np.arange(int(np.floor((t1 - t0) / uniform_dt + 1e-9)) + 1)
-            y = np.interp(t, data.t, data.y)
-            sat = np.interp(t, data.t, saturated.astype(float)) > 0.0
+        idx = np.nonzero((data.t >= t0) & (data.t <= t1))[0]
+        t, y, sat = data.t[idx], data.y[idx], saturated[idx]
         if t.size < 4:
             win.warnings.append(f"window {t0:g}:{t1:g} s dropped: fewer than 4 samples")
             continue
@@ -116,55 +123,11 @@ def _select(data: StepData, spans, saturated, uniform_dt: float | None, history:
         win.keep.append(keep)
         win.n_saturated += int(sat.sum())
         win.n_total += int(sat.size)
-        win.spans.append((t0, t1))
+        win.spans.append((float(t[0]), float(t[-1])))
     if not win.t:
         reason = "; ".join(win.warnings) or "no samples"
         raise NotIdentifiableError(f"no usable data window ({reason}); the input is saturated throughout or the window is too short")
     return win
-
-
-class _DoubleIntegrator:
-    """Columns ``[∫∫u(t-L), 1, τ, τ²/2]`` (the last three per window)."""
-
-    n_theta = 1
-
-    def __init__(self, held: HeldInput, win: _Windows) -> None:
-        self.held = held
-        self.win = win
-        blocks = []
-        for t, keep, (t0, _) in zip(win.t, win.keep, win.spans):
-            tau = t[keep] - t0
-            blocks.append(np.column_stack([np.ones_like(tau), tau, tau * tau / 2.0]))
-        self.nuisance = _block_diag(blocks)
-        self.t_kept = np.concatenate([t[k] for t, k in zip(win.t, win.keep)])
-        self.y = np.concatenate([y[k] for y, k in zip(win.y, win.keep)])
-
-    def columns(self, theta: np.ndarray) -> np.ndarray:
-        forced = self.held.second(self.t_kept - theta[0])
-        return np.column_stack([forced, self.nuisance])
-
-
-class _Rational:
-    """``1/den(s)`` driven by the delayed input, free responses and a bias response per window."""
-
-    def __init__(self, held: HeldInput, win: _Windows, dt: float, order: int) -> None:
-        self.held, self.win, self.dt, self.order = held, win, dt, order
-        self.n_theta = 1 + order
-        self.y = np.concatenate([y[k] for y, k in zip(win.y, win.keep)])
-
-    def den(self, theta: np.ndarray) -> np.ndarray:
-        return np.array([1.0, theta[1]]) if self.order == 1 else np.array([1.0, theta[2], theta[1]])
-
-    def columns(self, theta: np.ndarray) -> np.ndarray:
-        sg = discretize(self.den(theta), self.dt)
-        forced, blocks = [], []
-        for t, keep, (t0, _) in zip(self.win.t, self.win.keep, self.win.spans):
-            x = self.held.first(t - theta[0])
-            forced.append(filter_first_integral(sg, x)[keep])
-            free = free_responses(sg, t.size)
-            bias = filter_first_integral(sg, t - t0)
-            blocks.append(np.column_stack([free, bias])[keep])
-        return np.column_stack([np.concatenate(forced), _block_diag(blocks)])
 
 
 def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
@@ -179,6 +142,17 @@ def _block_diag(blocks: Sequence[np.ndarray]) -> np.ndarray:
     return out
 
 
+def _orth(x: np.ndarray) -> np.ndarray:
+    """Orthonormal basis of the columns of ``x`` (column-scaled QR; rank-deficient columns dropped)."""
+    if x.shape[1] == 0:
+        return np.zeros((x.shape[0], 0))
+    scale = np.linalg.norm(x, axis=0)
+    scale[scale == 0.0] = 1.0
+    q, r = np.linalg.qr(x / scale)
+    good = np.abs(np.diag(r)) > 1e-10 * max(1.0, float(np.abs(np.diag(r)).max()))
+    return q[:, good]
+
+
 def _linear_solve(design: np.ndarray, y: np.ndarray) -> np.ndarray:
     scale = np.linalg.norm(design, axis=0)
     scale[scale == 0.0] = 1.0
@@ -186,146 +160,586 @@ def _linear_solve(design: np.ndarray, y: np.ndarray) -> np.ndarray:
     return coef / scale
 
 
-def _solve_di(model: _DoubleIntegrator, bounds: tuple[float, float], dt: float) -> np.ndarray:
-    """Delay by a grid over ``bounds`` then bounded scalar refinement; nuisance projected out once."""
-    q, _ = np.linalg.qr(model.nuisance)
+class _Integral:
+    """The integral form of one structure on the kept samples of every window.
+
+    Columns: ``[forced(L), -I^1 y ... (n_a, shared), nuisance tau^i/i! (k + 1 per window, the last is the
+    bias), steps (t - t_j)_+^k/k!]``.
+    """
+
+    def __init__(self, held: HeldInput, win: _Windows, kind: str) -> None:
+        self.held, self.win, self.kind = held, win, kind
+        self.k, self.n_a = _ORDER[kind]
+        self.t = np.concatenate([t[m] for t, m in zip(win.t, win.keep)])
+        self.y = np.concatenate([y[m] for y, m in zip(win.y, win.keep)])
+        self.window_of = np.concatenate([np.full(int(m.sum()), i) for i, m in enumerate(win.keep)])
+        self.t0 = np.array([t[0] for t in win.t])
+        blocks, yregs = [], []
+        for t, y, keep in zip(win.t, win.y, win.keep):
+            tau = t[keep] - t[0]
+            blocks.append(np.column_stack([tau**i / math.factorial(i) for i in range(self.k + 1)]))
+            ints, x = [], y
+            for _ in range(self.n_a):
+                x = integrate.cumulative_trapezoid(x, t, initial=0.0)
+                ints.append(x[keep])
+            yregs.append(np.column_stack(ints) if ints else np.zeros((int(keep.sum()), 0)))
+        self.yregs = -np.concatenate(yregs)  # coefficients a_{k-1}, ..., a0 (I^1 y pairs with the highest)
+        self.nuisance = _block_diag(blocks)
+        self.rows = [np.flatnonzero(self.window_of == i) for i in range(len(win.t))]
+        self._grids: dict = {}
+
+    @property
+    def n_lin_fixed(self) -> int:
+        return 1 + self.n_a + self.nuisance.shape[1]
+
+    def forced(self, L: float | np.ndarray) -> np.ndarray:
+        s = self.t[:, None] - np.atleast_1d(L)[None, :]
+        out = (self.held.second(s.ravel()) if self.k == 2 else self.held.first(s.ravel())).reshape(s.shape)
+        return out[:, 0] if np.ndim(L) == 0 else out
+
+    def delay_grid(self, bounds: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray]:
+        """The delays of the coarse search (step half a sample, at most 200) and their forced columns, cached."""
+        key = (bounds, dt)
+        if key not in self._grids:
+            lo, hi = bounds
+            step = max(dt / 2.0, (hi - lo) / 200.0)  # a bracket only: refined by the scalar search
+            grid = np.arange(lo, hi + step / 2.0, step)
+            self._grids[key] = (grid, self.forced(grid))
+        return self._grids[key]
+
+    def step_column(self, t_step: float, w: int) -> np.ndarray:
+        col = np.zeros(self.t.size)
+        r = self.rows[w]
+        dt = np.maximum(self.t[r] - t_step, 0.0)
+        col[r] = dt**self.k / math.factorial(self.k)
+        return col
+
+    def fixed(self, steps: Sequence[tuple[float, int]]) -> np.ndarray:
+        cols = [self.yregs, self.nuisance] + [self.step_column(ts, w)[:, None] for ts, w in steps]
+        return np.column_stack(cols)
+
+    def design(self, L: float, steps) -> np.ndarray:
+        return np.column_stack([self.forced(L), self.fixed(steps)])
+
+
+def _ssr_of_delays(model: _Integral, q: np.ndarray, y_perp: np.ndarray, Ls: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+    """Concentrated residual sum of squares at each delay (the other columns projected out by ``q``);
+    ``x``: the forced columns at ``Ls`` when already computed."""
+    yy = float(y_perp @ y_perp)
+    x = model.forced(Ls) if x is None else x
+    x = x - q @ (q.T @ x)
+    xx = np.einsum("ij,ij->j", x, x)
+    xy = x.T @ y_perp
+    return yy - np.where(xx > 1e-300, xy * xy / np.maximum(xx, 1e-300), 0.0)
+
+
+def _solve_delay(model: _Integral, steps, bounds: tuple[float, float], dt: float, near: float | None = None) -> tuple[float, float]:
+    """Delay by a grid over ``bounds`` (or only around ``near``) then bounded scalar refinement; returns ``(L, ssr)``."""
+    q = _orth(model.fixed(steps))
     y_perp = model.y - q @ (q.T @ model.y)
-
-    def ssr(L: float) -> float:
-        x = model.held.second(model.t_kept - L)
-        x = x - q @ (q.T @ x)
-        xx = float(x @ x)
-        if xx <= 1e-300:
-            return float(y_perp @ y_perp)
-        return float(y_perp @ y_perp) - float(x @ y_perp) ** 2 / xx
-
     lo, hi = bounds
-    step = max(dt / 2.0, (hi - lo) / 200.0) if hi > lo else 1.0  # a bracket only: refined below
-    grid = np.arange(lo, hi + step / 2.0, step) if hi > lo else np.array([lo])
-    costs = np.array([ssr(L) for L in grid])
+    if not hi > lo:
+        return float(lo), float(_ssr_of_delays(model, q, y_perp, np.array([lo]))[0])
+    grid, x = model.delay_grid(bounds, dt)
+    if near is not None:  # a local search: the grid points within 3 of `near`
+        i = int(np.clip(np.searchsorted(grid, near), 0, grid.size - 1))
+        sel = slice(max(i - 3, 0), min(i + 4, grid.size))
+        grid, x = grid[sel], x[:, sel]
+    costs = _ssr_of_delays(model, q, y_perp, grid, x)
     k = int(np.argmin(costs))
-    if hi > lo:
-        a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
-        res = optimize.minimize_scalar(ssr, bounds=(a, b), method="bounded", options={"xatol": 1e-6})
-        L = float(res.x) if res.fun <= costs[k] else float(grid[k])
-    else:
-        L = float(grid[0])
-    return np.array([L])
+    a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
+    res = optimize.minimize_scalar(lambda L: float(_ssr_of_delays(model, q, y_perp, np.array([L]))[0]),
+                                   bounds=(a, b), method="bounded", options={"xatol": 1e-6})
+    if res.fun <= costs[k]:
+        return float(res.x), float(res.fun)
+    return float(grid[k]), float(costs[k])
 
 
-def _rational_starts(order: int, bounds: tuple[float, float], hints: Sequence[np.ndarray]) -> list[np.ndarray]:
-    """Starting points: hints (e.g. from simpler fits), then a small grid of delays and denominators."""
-    lo, hi = bounds
-    delays = sorted({lo, lo + 0.2 * (hi - lo), lo + 0.5 * (hi - lo)})
-    dens = [(0.0,), (1.0,), (10.0,)] if order == 1 else [(0.0, 0.0), (1.0, 2.0), (10.0, 7.0)]
-    return [np.asarray(h, dtype=float) for h in hints] + [np.array([L, *a]) for L in delays for a in dens]
+def _step_scores(model: _Integral, q: np.ndarray, r: np.ndarray, w: int, taus: np.ndarray) -> np.ndarray:
+    """Residual reduction of one added step at each time of ``taus`` in window ``w`` (a matched filter).
+
+    ``r`` is orthogonal to the columns ``q``; the reduction is ``(c·r)^2 / |c - q qᵀc|^2`` for the step column
+    ``c = (t - tau)_+^k / k!``. Expanding ``(t - tau)^k`` in powers of ``t`` turns every inner product into
+    reverse cumulative sums, so all candidate times cost O(n p) together (times relative to the window start).
+    """
+    rows = model.rows[w]
+    k = model.k
+    t = model.t[rows] - model.t[rows][0]
+    tau = taus - model.t[rows][0]
+    rw, qw = r[rows], q[rows]
+    pos = np.searchsorted(t, tau, side="right")  # first sample after each candidate
+
+    def tail(x: np.ndarray) -> np.ndarray:  # sum over j >= pos of x[j], for every candidate
+        cs = np.concatenate([np.cumsum(x[::-1], axis=0)[::-1], np.zeros((1,) + x.shape[1:])])
+        return cs[pos]
+
+    powers = [t**m for m in range(2 * k + 1)]
+    fact = math.factorial(k)
+    num = np.zeros(tau.size)
+    proj = np.zeros((tau.size, qw.shape[1]))
+    for m in range(k + 1):
+        coef = math.comb(k, m) * (-tau) ** (k - m) / fact
+        num += coef * tail(powers[m] * rw)
+        proj += coef[:, None] * tail(powers[m][:, None] * qw)
+    cc = np.zeros(tau.size)
+    for m in range(2 * k + 1):
+        cc += math.comb(2 * k, m) * (-tau) ** (2 * k - m) * tail(powers[m]) / fact**2
+    den = cc - np.einsum("ij,ij->i", proj, proj)
+    ok = den > 1e-9 * np.maximum(cc, 1e-300)
+    return np.where(ok, num * num / np.where(ok, den, 1.0), 0.0)
 
 
-def _solve_rational(model: _Rational, bounds: tuple[float, float], hints: Sequence[np.ndarray]) -> np.ndarray:
-    def resid(theta: np.ndarray) -> np.ndarray:
-        design = model.columns(theta)
-        return model.y - design @ _linear_solve(design, model.y)
+def _joint_ssr(model: _Integral, q0: np.ndarray, y0: np.ndarray, L: float, t_step: float, w: int) -> float:
+    """Residual sum of squares with the forced response at ``L`` and one more step at ``t_step`` (window ``w``),
+    the other columns projected out by ``q0``."""
+    x = np.column_stack([model.forced(L), model.step_column(t_step, w)])
+    x = x - q0 @ (q0.T @ x)
+    g = x.T @ x
+    b = x.T @ y0
+    try:
+        coef = np.linalg.solve(g + 1e-14 * np.trace(g) * np.eye(2), b)
+    except np.linalg.LinAlgError:
+        return float(y0 @ y0)
+    return float(y0 @ y0 - b @ coef)
 
-    lower = [bounds[0]] + [-np.inf] * model.order
-    upper = [max(bounds[1], bounds[0] + 1e-9)] + [np.inf] * model.order
-    starts = []
-    for x0 in _rational_starts(model.order, bounds, hints):
-        x0[0] = float(np.clip(x0[0], lower[0], upper[0]))
-        with np.errstate(over="ignore", invalid="ignore"):
-            cost = float(np.sum(resid(x0) ** 2))
-        starts.append((cost if np.isfinite(cost) else np.inf, len(starts), x0))
+
+def _add_step(model: _Integral, L: float, steps, bounds, dt: float, regions=None):
+    """The disturbance step in ``regions`` that most reduces the residual at the delay ``L``.
+
+    A matched filter against the residual ranks the candidate times (every ``max(2 dt, 20 ms)``); the best
+    two are refined by a scalar search. Returns ``((t, window), L)`` or ``None``.
+    """
+    q0 = _orth(model.fixed(steps))
+    y0 = model.y - q0 @ (q0.T @ model.y)
+    x = model.forced(L)
+    x = x - q0 @ (q0.T @ x)
+    q = np.column_stack([q0, x / max(float(np.linalg.norm(x)), 1e-300)])
+    r = y0 - q[:, -1] * float(q[:, -1] @ y0)
+    g = max(2.0 * dt, 0.02)
+    peaks = []
+    if regions is None:
+        regions = [(t0 + _STEP_EDGE, t1 - _STEP_EDGE, w) for w, (t0, t1) in enumerate(model.win.spans)]
+    for lo, hi, w in regions:
+        if hi <= lo:
+            continue
+        taus = np.arange(lo, hi, g)
+        for ts, ww in steps:
+            if ww == w:
+                taus = taus[np.abs(taus - ts) > 2.0 * g]
+        if taus.size == 0:
+            continue
+        scores = _step_scores(model, q, r, w, taus)
+        for i in np.argsort(scores)[::-1][:6]:
+            if scores[i] > 0 and all(abs(taus[i] - p[1]) > 0.5 or p[2] != w for p in peaks):
+                peaks.append((float(scores[i]), float(taus[i]), w, lo, hi))
+    if not peaks:
+        return None
+    peaks = sorted(peaks, reverse=True)[:2]
+    peaks = [p for p in peaks if p[0] >= 0.5 * peaks[0][0]]
     best = None
-    for _, _, x0 in sorted(starts, key=lambda s: s[:2])[:3]:  # refine only the three most promising starts
-        try:
-            with np.errstate(over="ignore", invalid="ignore"):
-                res = optimize.least_squares(resid, x0, bounds=(lower, upper), x_scale=[0.05] + [1.0] * model.order, max_nfev=60)
-        except (ValueError, np.linalg.LinAlgError):
-            continue  # a start whose discretisation fails (e.g. overflow) is just not a candidate
-        if np.isfinite(res.cost) and (best is None or res.cost < best.cost):
-            best = res
-    if best is None:
-        raise NotIdentifiableError("the rational model fit failed from every start")
-    return np.asarray(best.x, dtype=float)
+    for _, tau, w, t_lo, t_hi in peaks:
+        res = optimize.minimize_scalar(lambda x, w=w: _joint_ssr(model, q0, y0, L, float(x), w),
+                                       bounds=(max(tau - 2 * g, t_lo), min(tau + 2 * g, t_hi)), method="bounded",
+                                       options={"xatol": 1e-4})
+        if best is None or res.fun < best[0]:
+            best = (float(res.fun), float(res.x), w)
+    return (best[1], best[2]), L
 
 
-def _solution(model, theta: np.ndarray) -> _Solution:
-    design = model.columns(theta)
-    beta = _linear_solve(design, model.y)
-    return _Solution(theta, beta, design, model.y, model.y - design @ beta, design.shape[1] - 1)
+def _polish_steps(model: _Integral, L: float, steps: list, dt: float) -> list:
+    """One pass of coordinate descent on the step times (each a scalar search with the others fixed)."""
+    steps = list(steps)
+    for j in range(len(steps)):
+        others = steps[:j] + steps[j + 1 :]
+        q = _orth(model.design(L, others))
+        r = model.y - q @ (q.T @ model.y)
+        tau, w = steps[j]
+        span = model.win.spans[w]
+        g = max(4.0 * dt, 0.1)
+        res = optimize.minimize_scalar(lambda x: -float(_step_scores(model, q, r, w, np.array([x]))[0]),
+                                       bounds=(max(tau - g, span[0] + _STEP_EDGE), min(tau + g, span[1] - _STEP_EDGE)),
+                                       method="bounded", options={"xatol": 1e-4})
+        steps[j] = (float(res.x), w)
+    return steps
 
 
-def _jacobian(model, sol: _Solution) -> np.ndarray:
-    cols = [sol.design]
-    for i in range(sol.theta.size):
-        h = 1e-5 if i == 0 else 1e-5 * max(1.0, abs(sol.theta[i]))
-        up, dn = sol.theta.copy(), sol.theta.copy()
-        up[i] += h
-        dn[i] -= h
-        cols.append(((model.columns(up) - model.columns(dn)) @ sol.beta / (2.0 * h))[:, None])
-    return np.column_stack(cols)
+def _max_steps(win: _Windows, disturbances) -> int:
+    if disturbances in (None, "auto"):
+        duration = sum(t1 - t0 for t0, t1 in win.spans)
+        return int(min(8, max(1, round(duration / 8.0))))
+    try:
+        n = int(disturbances)
+    except (TypeError, ValueError):
+        raise IdentificationError(f"disturbances must be 'auto' or a count >= 0, got {disturbances!r}") from None
+    if n < 0 or n != disturbances:
+        raise IdentificationError(f"disturbances must be 'auto' or a count >= 0, got {disturbances!r}")
+    return n
 
 
-def _rational_dt(data: StepData) -> float:
-    # rational models run on a uniform grid, at most 200 Hz (enough for attitude dynamics; 400 Hz logs halve)
-    return max(data.dt, 0.005)
+@dataclass
+class _Fit:
+    L: float
+    steps: list
+    ssr: float
+    path: list  # (n_steps, ssr) of the forward selection
+    criteria: list = field(default_factory=list)
+    capped: bool = False
 
 
-def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, hints=()):
+def _segmented(model: _Integral, bounds, dt: float, length: float = 4.0):
+    """Delay and the regions where unrecorded input steps may lie, from a fit in pieces.
+
+    Every window is cut into pieces of about ``length`` s, each with its own initial conditions and bias: an
+    unrecorded step then spoils only the piece it falls in. Pieces misfitted beyond the others (four times
+    the median mean square of the pieces kept) are left out and the delay fitted again (trimmed least
+    squares); the regions are those pieces and the borders across which the pieces' biases jump. Returns ``(L, [(t_lo, t_hi, window), ...])``.
+    """
+    win = model.win
+    cut = _Windows([], [], [], [])
+    owner = []
+    for w, (t, y, keep) in enumerate(zip(win.t, win.y, win.keep)):
+        t0, t1 = win.spans[w]
+        edges = np.linspace(t0, t1, max(1, int((t1 - t0) // length)) + 1)
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t >= a) & (t <= b)
+            if sel.sum() >= 8 and keep[sel].sum() >= 8:
+                cut.t.append(t[sel])
+                cut.y.append(y[sel])
+                cut.keep.append(keep[sel])
+                cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
+                owner.append(w)
+    if len(cut.t) < 3:
+        return _solve_delay(model, [], bounds, dt)[0], [(a + _STEP_EDGE, b - _STEP_EDGE, w) for w, (a, b) in enumerate(win.spans)]
+    good = np.ones(len(cut.t), dtype=bool)
+    for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
+        sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
+                       [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
+        L = _solve_delay(_Integral(model.held, sub, model.kind), [], bounds, dt)[0]
+        pieces = _Integral(model.held, cut, model.kind)
+        design = pieces.design(L, [])
+        beta = _linear_solve(design, pieces.y)
+        resid = pieces.y - design @ beta
+        ms = np.array([float(np.mean(resid[r] ** 2)) for r in pieces.rows])
+        # first the better half (a step spoils the shared b0, so every piece misfits), then all that fit as well
+        new_good = ms <= (np.median(ms) if good.all() else 4.0 * float(np.median(ms[good])))
+        if new_good.sum() < 2 or (new_good == good).all():
+            break
+        good = new_good
+    bias = beta[1 + pieces.n_a : 1 + pieces.n_a + pieces.nuisance.shape[1]].reshape(-1, pieces.k + 1)[:, -1]
+    regions = [(a, b, owner[i]) for i, (a, b) in enumerate(cut.spans) if not good[i]]
+    jumps = np.abs(np.diff(bias))
+    same = np.array([owner[i] == owner[i + 1] for i in range(len(owner) - 1)])
+    if jumps.size and same.any():
+        scale = 1.4826 * float(np.median(np.abs(jumps[same] - np.median(jumps[same])))) + 1e-12 * float(np.abs(bias).max() + 1e-300)
+        for i in np.flatnonzero(same & (jumps > 6.0 * scale + 0.05 * float(np.median(np.abs(bias)) + 0.0))):
+            edge = cut.spans[i][1]
+            regions.append((edge - 0.5 * length, edge + 0.5 * length, owner[i]))
+    out = []
+    for a, b, w in regions:  # inside the window, away from its ends
+        lo, hi = max(a - 0.5, win.spans[w][0] + _STEP_EDGE), min(b + 0.5, win.spans[w][1] - _STEP_EDGE)
+        if hi > lo:
+            out.append((lo, hi, w))
+    return L, out
+
+
+def _place_locally(model: _Integral, L: float, region, dt: float, fixed=()) -> tuple[float, float] | None:
+    """Best step time in ``region`` from the data around it alone (the region +- 2 s, its own initial
+    conditions and bias), so that steps elsewhere do not pull it; ``fixed``: step times already placed
+    there. Returns ``(time, SSR reduction)``."""
+    lo, hi, w = region
+    t, y, keep = model.win.t[w], model.win.y[w], model.win.keep[w]
+    sel = (t >= lo - 2.0) & (t <= hi + 2.0)
+    if sel.sum() < 16 or keep[sel].sum() < 16:
+        return None
+    sub = _Integral(model.held, _Windows([t[sel]], [y[sel]], [keep[sel]], [(float(t[sel][0]), float(t[sel][-1]))]), model.kind)
+    others = [(ts, 0) for ts in fixed]
+    q = _orth(sub.design(L, others))
+    r = sub.y - q @ (q.T @ sub.y)
+    g = max(2.0 * dt, 0.02)
+    taus = np.arange(lo, hi, g)
+    for ts in fixed:
+        taus = taus[np.abs(taus - ts) > 2.0 * g]
+    if taus.size == 0:
+        return None
+    scores = _step_scores(sub, q, r, 0, taus)
+    i = int(np.argmax(scores))
+    q0 = _orth(sub.fixed(others))
+    y0 = sub.y - q0 @ (q0.T @ sub.y)
+    res = optimize.minimize_scalar(lambda x: _joint_ssr(sub, q0, y0, L, float(x), 0),
+                                   bounds=(max(taus[i] - 2 * g, lo), min(taus[i] + 2 * g, hi)), method="bounded",
+                                   options={"xatol": 1e-4})
+    return float(res.x), float(scores[i])
+
+
+def _misfit_regions(model: _Integral, L: float, steps, length: float = 4.0) -> list:
+    """Pieces of about ``length`` s whose residual (of the full model) is four times the median mean square."""
+    design = model.design(L, steps)
+    resid = model.y - design @ _linear_solve(design, model.y)
+    pieces = []
+    for w, rows in enumerate(model.rows):
+        t = model.t[rows]
+        edges = np.linspace(t[0], t[-1], max(1, int((t[-1] - t[0]) // length)) + 1)
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t >= a) & (t <= b)
+            if sel.sum() >= 8:
+                pieces.append((float(np.mean(resid[rows][sel] ** 2)), a, b, w))
+    if len(pieces) < 3:
+        return []
+    med = float(np.median([p[0] for p in pieces]))
+    out = []
+    for ms, a, b, w in pieces:
+        lo, hi = max(a - 0.5, model.win.spans[w][0] + _STEP_EDGE), min(b + 0.5, model.win.spans[w][1] - _STEP_EDGE)
+        if ms > 4.0 * med and hi > lo:
+            out.append((lo, hi, w))
+    return out
+
+
+def _merge(regions):
+    out = []
+    for lo, hi, w in sorted(regions, key=lambda r: (r[2], r[0])):
+        if out and out[-1][2] == w and lo <= out[-1][1]:
+            out[-1] = (out[-1][0], max(out[-1][1], hi), w)
+        else:
+            out.append((lo, hi, w))
+    return out
+
+
+def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
+    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
+
+
+def _rescan(model: _Integral, L: float, steps: list, regions: list, dt: float) -> list:
+    """One pass of coordinate descent on the step times: each step in turn is taken out and placed again
+    anywhere in its region (matched filter, then a scalar search) with the others in the model."""
+    steps = list(steps)
+    g = max(2.0 * dt, 0.02)
+    for j in range(len(steps)):
+        others = steps[:j] + steps[j + 1 :]
+        lo, hi, w = regions[j]
+        q0 = _orth(model.fixed(others))
+        y0 = model.y - q0 @ (q0.T @ model.y)
+        x = model.forced(L)
+        x = x - q0 @ (q0.T @ x)
+        q = np.column_stack([q0, x / max(float(np.linalg.norm(x)), 1e-300)])
+        r = y0 - q[:, -1] * float(q[:, -1] @ y0)
+        taus = np.arange(lo, hi, g)
+        for ts, ww in others:
+            if ww == w:
+                taus = taus[np.abs(taus - ts) > 2.0 * g]
+        if taus.size == 0:
+            continue
+        scores = _step_scores(model, q, r, w, taus)
+        i = int(np.argmax(scores))
+        res = optimize.minimize_scalar(lambda v: _joint_ssr(model, q0, y0, L, float(v), w),
+                                       bounds=(max(taus[i] - 2 * g, lo), min(taus[i] + 2 * g, hi)), method="bounded",
+                                       options={"xatol": 1e-4})
+        steps[j] = (float(res.x), w)
+    return steps
+
+
+def _refine_jointly(model: _Integral, L: float, steps: list, regions: list, bounds) -> tuple[float, list]:
+    """Delay and step times together by Gauss-Newton on the residual with the linear parameters projected
+    out (variable projection, ``scipy.optimize.least_squares``): a later step and a longer delay trade off
+    along a valley that coordinate searches cross only slowly."""
+    windows = [w for _, w in steps]
+
+    def resid(theta: np.ndarray) -> np.ndarray:
+        x = model.design(float(theta[0]), [(float(ts), w) for ts, w in zip(theta[1:], windows)])
+        q = _orth(x)
+        return model.y - q @ (q.T @ model.y)
+
+    lo = [bounds[0]] + [r[0] for r in regions]
+    hi = [max(bounds[1], bounds[0] + 1e-9)] + [r[1] for r in regions]
+    x0 = np.clip(np.array([L] + [ts for ts, _ in steps]), lo, hi)
+    try:
+        res = optimize.least_squares(resid, x0, bounds=(lo, hi), x_scale=[0.01] + [0.05] * len(steps), max_nfev=40)
+    except (ValueError, np.linalg.LinAlgError):
+        return L, steps
+    if not 2.0 * res.cost < float(resid(x0) @ resid(x0)):
+        return L, steps
+    return float(res.x[0]), [(float(ts), w) for ts, w in zip(res.x[1:], windows)]
+
+
+def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
+    """Delay and the unrecorded input steps, their count by BIC.
+
+    Steps act together (one missing step spoils the fit of all the others), so they are not added one by
+    one: the fit in pieces (:func:`_segmented`) gives a delay and the regions that hold steps, each region
+    gets up to two steps placed from its own neighbourhood, every step is then placed again in its region
+    with all the others in the model (coordinate descent, with the delay between passes), and the least
+    significant steps are removed while the criterion improves (backward elimination).
+    """
+    L0, ssr0 = _solve_delay(model, [], bounds, dt)
+    if max_steps <= 0:
+        return _Fit(L0, [], ssr0, [(0, ssr0)])
+    L, regions = _segmented(model, bounds, dt)
+    steps: list = []
+    owned: list = []
+    n_placed = 0
+    ssr = float("inf")
+    for _ in range(3):  # regions from the pieces, then from the misfit the steps placed so far leave
+        found = []
+        for reg in _merge(regions):  # up to two steps a region (a gust and its end; two changes close together)
+            first = _place_locally(model, L, reg, dt)
+            if first is None:
+                continue
+            found.append((first[1], first[0], reg))
+            second = _place_locally(model, L, reg, dt, fixed=(first[0],))
+            if second is not None:
+                found.append((second[1], second[0], reg))
+        for _, ts, reg in sorted(found, key=lambda f: -f[0])[: max_steps - n_placed]:  # the strongest first
+            steps.append((ts, reg[2]))
+            owned.append(reg)
+            n_placed += 1
+        if not steps:
+            return _Fit(L0, [], ssr0, [(0, ssr0)])
+        for _ in range(4):
+            steps = _rescan(model, L, steps, owned, dt)
+            L, ssr_new = _solve_delay(model, steps, bounds, dt, near=L)
+            done = ssr_new >= ssr * (1.0 - 1e-6)
+            ssr = ssr_new
+            if done:
+                break
+        regions = [r for r in _misfit_regions(model, L, steps) if not any(r[2] == o[2] and r[0] < o[1] and o[0] < r[1] for o in owned)]
+        if not regions or n_placed >= max_steps:
+            break
+    design = model.design(L, steps)
+    n_eff = effective_samples(model.y - design @ _linear_solve(design, model.y))
+    path = [(len(steps), ssr)]
+    crit = _criterion(model, ssr, len(steps), n_eff)
+    while steps:  # backward elimination
+        trials = []
+        for j in range(len(steps)):
+            rest = steps[:j] + steps[j + 1 :]
+            q = _orth(model.design(L, rest))
+            r = model.y - q @ (q.T @ model.y)
+            trials.append((float(r @ r), j))
+        ssr_rm, j = min(trials, key=lambda x: x[0])
+        c_rm = _criterion(model, ssr_rm, len(steps) - 1, n_eff)
+        if c_rm >= crit:
+            break
+        steps, owned = steps[:j] + steps[j + 1 :], owned[:j] + owned[j + 1 :]
+        ssr, crit = ssr_rm, c_rm
+        path.append((len(steps), ssr))
+    c0 = _criterion(model, ssr0, 0, n_eff)
+    path.append((0, ssr0))
+    if not steps or c0 <= crit:
+        return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
+    steps = _rescan(model, L, steps, owned, dt)
+    L, steps = _refine_jointly(model, L, steps, owned, bounds)
+    L, ssr = _solve_delay(model, steps, bounds, dt)
+    out = _Fit(L, steps, ssr, path, criteria=[crit, c0])
+    out.capped = n_placed == max_steps and len(steps) == max_steps
+    return out
+
+
+def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto"):
     u_in, saturated = _input(data, u_limit)
     dt = data.dt  # a median over the log: computed once
     held = HeldInput.bridging_gaps(data.t, u_in, dt)
-    uniform = None if structure == "di" else _rational_dt(data)
-    win = _select(data, spans, saturated, uniform, history=delay_bounds[1])
-    n_kept = sum(int(k.sum()) for k in win.keep)
-    if structure == "di":
-        model = _DoubleIntegrator(held, win)
-    else:
-        model = _Rational(held, win, uniform, 1 if structure == "foptd" else 2)
-    n_params = model.n_theta + 1 + sum(model.order + 1 if structure != "di" else 3 for _ in win.t)
+    win = _select(data, spans, saturated, history=delay_bounds[1])
+    model = _Integral(held, win, structure)
+    n_kept = model.y.size
+    n_params = model.n_lin_fixed + 1
     if n_kept < max(_MIN_SAMPLES, n_params + 5):
         raise NotIdentifiableError(f"too short: {n_kept} usable samples for {n_params} parameters")
     u_fit = np.concatenate([np.interp(t, data.t, u_in) for t in win.t])
     if np.ptp(u_fit) <= 1e-12 * max(1.0, np.abs(u_fit).max()):
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
-    if structure == "di":
-        theta = _solve_di(model, delay_bounds, dt)
-    else:
-        theta = _solve_rational(model, delay_bounds, hints)
-    sol = _solution(model, theta)
-    jac = _jacobian(model, sol)
-    n_lin = sol.beta.size
-    rows = [0, n_lin] + list(range(n_lin + 1, n_lin + sol.theta.size))
-    cov, bandwidth = hac_covariance(jac, sol.resid, rows=rows)
+    sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
+    design = model.design(sol.L, sol.steps)
+    beta = _linear_solve(design, model.y)
+    resid = model.y - design @ beta
+    # Jacobian: the linear columns, then d/dL and d/dt_j of the model output.
+    h = 1e-5
+    d_L = beta[0] * (model.forced(sol.L + h) - model.forced(sol.L - h)) / (2.0 * h)
+    n_lin = beta.size
+    s0 = model.n_lin_fixed
+    d_steps = []
+    for j, (ts, w) in enumerate(sol.steps):
+        col = np.zeros(model.t.size)
+        r = model.rows[w]
+        dtj = np.maximum(model.t[r] - ts, 0.0)
+        col[r] = -beta[s0 + j] * dtj ** (model.k - 1) / math.factorial(model.k - 1)
+        d_steps.append(col)
+    jac = np.column_stack([design, d_L] + d_steps)
+    rows = [0] + list(range(1, 1 + model.n_a)) + [n_lin] + list(range(s0, n_lin)) + list(range(n_lin + 1, n_lin + 1 + len(sol.steps)))
+    cov, bandwidth = hac_covariance(jac, resid, rows=rows)
     se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, delay_bounds, dt, confidence)
+    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)
 
 
-def _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, delay_bounds, dt, confidence):
+def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
+    """Where an unmodelled input change would explain most of the misfit: `` (... near t = 33.70 s)``."""
+    found = _add_step(model, sol.L, sol.steps, bounds, dt)
+    if found is None:
+        return ""
+    return (f"; the misfit is best explained by an unmodelled input change near t = {found[0][0]:.2f} s"
+            + ("" if sol.steps else " (disturbance steps were not modelled: disturbances=0)"))
+
+
+def _check_gain(b0: float, se_b0: float, cause) -> None:
+    if not b0 > 0.0:
+        raise NotIdentifiableError(
+            f"implausible model: the fitted gain b0 = {b0:.4g} rad/s^2 per input unit is not positive (the output "
+            "moves against the effort): the data hold no response this model explains, or the input and output "
+            f"fields do not belong together (sign, axis or units){cause()}"
+        )
+    if se_b0 > 0.5 * b0:
+        raise NotIdentifiableError(
+            f"not identifiable: b0 = {b0:.4g} with a standard error of {100 * se_b0 / b0:.0f} % (the data do not "
+            f"determine the gain: too little excitation of the input for the output's disturbances){cause()}"
+        )
+
+
+def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit):
     z = float(stats.norm.ppf(0.5 + confidence / 2.0))
-    b0, L = float(sol.beta[0]), float(sol.theta[0])
-    se_b0, se_L = float(se[0]), float(se[1])
-    if b0 == 0.0:
-        raise NotIdentifiableError("no excitation: the fitted b0 is exactly zero")
-    ssr = float(sol.resid @ sol.resid)
-    centred = np.concatenate([y[k] - y[k].mean() for y, k in zip(win.y, win.keep)])
+    b0, L = float(beta[0]), float(sol.L)
+    n_a = model.n_a
+    se_b0, se_a, se_L = float(se[0]), [float(v) for v in se[1 : 1 + n_a]], float(se[1 + n_a])
+    n_bias = model.nuisance.shape[1]
+    se_steps = se[2 + n_a : 2 + n_a + len(sol.steps)]
+    se_times = se[2 + n_a + len(sol.steps) :]
+    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, delay_bounds, dt))
+    ssr = float(resid @ resid)
+    centred = np.concatenate([model.y[r] - model.y[r].mean() for r in model.rows])
     sst = float(centred @ centred)
     r2 = 1.0 - ssr / sst if sst > 0 else 0.0
-    n = sol.y.size
-    k_params = sol.beta.size + sol.theta.size + 1
-    n_eff = effective_samples(sol.resid)
+    n = model.y.size
+    k_params = beta.size + 1 + len(sol.steps)
+    n_eff = effective_samples(resid)
     log_like = n_eff * np.log(max(ssr / n, 1e-300))
+    u_unit = "V" if u_limit is not None else "input units"
     warnings = list(win.warnings)
     sat_frac = win.n_saturated / max(1, win.n_total)
     if sat_frac > 0.5:
         warnings.append(f"saturated: the input is at its limit in {100 * sat_frac:.0f} % of the fitted samples")
+    s0 = model.n_lin_fixed
+    steps = [
+        DisturbanceStep(t=float(ts), size=float(beta[s0 + j] / b0), size_se=float(se_steps[j] / abs(b0)), t_se=float(se_times[j]))
+        for j, (ts, _) in enumerate(sol.steps)
+    ]
     if abs(se_b0) > 0.1 * abs(b0):
-        warnings.append(f"no excitation: b0 is poorly determined (standard error {100 * se_b0 / abs(b0):.0f} % of b0)")
+        cause = "; the largest unrecorded input change is " + max(steps, key=lambda s: abs(s.size)).describe(u_unit) if steps else ""
+        warnings.append(f"poorly determined: b0 has a standard error of {100 * se_b0 / abs(b0):.0f} % of b0 (little "
+                        f"excitation for the disturbances in the data{cause})")
+    if sol.capped:
+        warnings.append(f"the input changes more often than the {len(steps)} unrecorded steps modelled (the most the "
+                        "log's length allows): the model may absorb disturbances; give shorter windows")
     lo, hi = delay_bounds
     tol = max(dt / 20.0, 1e-4)
     if hi > lo and L >= hi - tol:
         warnings.append(f"delay at the search bound: L = {L:.4g} s = upper bound; widen delay_bounds")
-    if hi > lo and lo > 0 and L <= lo + tol:
-        warnings.append(f"delay at the search bound: L = {L:.4g} s = lower bound; widen delay_bounds")
+    if hi > lo and L <= lo + tol:
+        if lo == 0:
+            warnings.append(f"delay at the search bound: L = {L:.4g} s = 0, the lower bound; a sampled loop has some "
+                            "delay, so the structure probably lacks a lag the data show")
+        else:
+            warnings.append(f"delay at the search bound: L = {L:.4g} s = lower bound; widen delay_bounds")
+    structured = n_eff < n / 50.0  # residual correlated over > 50 samples: misfit, not noise
+    if structured and r2 < 0.999:
+        warnings.append(f"structured residual: the misfit is correlated over about {n / max(n_eff, 1.0):.0f} samples "
+                        f"(residual {_fmt_rms(resid, data)}); the structure or the disturbance model misses part of the response")
     duration = sum(t1 - t0 for t0, t1 in win.spans)
     if duration < max(1.0, 20 * dt):
         warnings.append(f"too short: {duration:.3g} s of data")
@@ -347,63 +761,99 @@ def _report(data, structure, win, model, sol, se, bandwidth, saturated, u_in, de
         # controller sees about half a sample more (the hold's phase lag).
         "hold_delay": dt / 2.0,
         "windows": [list(s) for s in win.spans],
+        "disturbance_choice": {
+            "count": len(steps),
+            "criterion": "BIC",
+            "path": [{"steps": k, "ssr": s} for k, s in sol.path],
+            "bic": [float(c) for c in sol.criteria],
+        },
     }
+    nuis = beta[1 + n_a : 1 + n_a + n_bias].reshape(-1, model.k + 1)
+    extra["bias"] = [float(c / b0) for c in nuis[:, -1]]  # input units: c = b0 d0
+    a = [float(v) for v in beta[1 : 1 + n_a]]  # a_{k-1} first (the columns are -I^i y)
     if structure == "di":
-        nuis = sol.beta[1:].reshape(-1, 3)
-        extra["bias"] = [float(c / b0) for c in nuis[:, 2]]  # input units (V): c = b0 d0
         model_obj = PlantModel.double_integrator(b0, L)
+    elif structure == "foptd":
+        extra["a0_ci"] = [a[0] - z * se_a[0], a[0] + z * se_a[0]]
+        model_obj = PlantModel(b0=b0, a0=a[0], L=L)
     else:
-        order = model.order
-        nuis = sol.beta[1:].reshape(-1, order + 1)
-        extra["bias"] = [float(c / b0) for c in nuis[:, -1]]
-        a0 = float(sol.theta[1])
-        extra["a0_ci"] = [a0 - z * float(se[2]), a0 + z * float(se[2])]
-        if order == 1:
-            model_obj = PlantModel(b0=b0, a0=a0, L=L)
-        else:
-            a1 = float(sol.theta[2])
-            extra["a1_ci"] = [a1 - z * float(se[3]), a1 + z * float(se[3])]
-            model_obj = PlantModel(b0=b0, a0=a0, a1=a1, b1=0.0, L=L)
+        extra["a1_ci"] = [a[0] - z * se_a[0], a[0] + z * se_a[0]]
+        extra["a0_ci"] = [a[1] - z * se_a[1], a[1] + z * se_a[1]]
+        model_obj = PlantModel(b0=b0, a0=a[1], a1=a[0], b1=0.0, L=L)
     spans = win.spans
-    return IdentifiedAxis(
+    out = IdentifiedAxis(
         model=model_obj,
         b0_ci=(b0 - z * se_b0, b0 + z * se_b0),
         L_ci=(max(0.0, L - z * se_L), L + z * se_L),
         fit_r2=float(r2),
         axis=data.axis,
         window=(float(spans[0][0]), float(spans[-1][1])),
-        residual_std=float(np.std(sol.resid)),
+        residual_std=float(np.std(resid)),
         n_samples=int(n),
         warnings=warnings,
         extra=extra,
+        disturbances=steps,
+        loop=data.loop,
+        units=data.units,
     )
+    if structure != "di":
+        # the integral form's R^2 leans on the measured output's integrals: report the simulation's
+        extra["fit_r2_integral_form"] = float(r2)
+        out.fit_r2 = _simulation_r2(data, out, u_limit)
+        if out.fit_r2 < 0.5 and not any(w.startswith("poor fit") for w in warnings):
+            warnings.append(f"poor fit: R^2 = {out.fit_r2:.3f} (the model simulated from the input)")
+    return out
+
+
+def _fmt_rms(resid: np.ndarray, data: StepData) -> str:
+    rms = float(np.sqrt(np.mean(resid * resid)))
+    return f"rms {math.degrees(rms):.3g} deg" if data.loop == "angle" else f"rms {math.degrees(rms):.3g} deg/s"
+
+
+def _simulation_r2(data: StepData, ident: IdentifiedAxis, u_limit) -> float:
+    """R^2 of the model simulated from the input (at least -1: a diverging simulation is just a poor fit)."""
+    with np.errstate(all="ignore"):
+        t, y_model = model_response(data, ident, u_limit=u_limit)
+    if not np.all(np.isfinite(y_model)):
+        return -1.0
+    y = np.interp(t, data.t, data.y)
+    spans = ident.extra.get("windows") or [list(ident.window)]
+    sst = 0.0
+    for t0, t1 in spans:
+        sel = (t >= t0) & (t <= t1)
+        sst += float(np.sum((y[sel] - y[sel].mean()) ** 2))
+    with np.errstate(all="ignore"):
+        ssr = float(np.sum((y - y_model) ** 2))
+    return max(-1.0, 1.0 - ssr / sst) if sst > 0 and np.isfinite(ssr) else -1.0
 
 
 def fit_axis(
     data: StepData,
-    structure: str | Structure = "di",
+    structure: str | Structure | None = None,
     window=None,
     *,
     delay_bounds: tuple[float, float] = DEFAULT_DELAY_BOUNDS,
     u_limit: float | None = DEFAULT_U_LIMIT,
     confidence: float = 0.95,
     strict: bool = False,
+    disturbances: int | str = "auto",
 ) -> IdentifiedAxis:
-    """Fit a plant model to one axis's closed-loop data by output error.
+    """Fit a plant model to one axis's closed-loop data.
 
     Parameters
     ----------
     data : StepData
         The axis's samples; the plant input is ``data.u + data.d``.
-    structure : {"di", "foptd", "soptd", "auto"}, optional
+    structure : {"di", "foptd", "soptd", "auto"} or None, optional
         ``di`` is ``b0/s^2 e^{-Ls}``; ``foptd`` ``b0/(s + a0) e^{-Ls}``;
         ``soptd`` ``b0/(s^2 + a1 s + a0) e^{-Ls}`` (``b1 = 0``); ``auto`` fits
         all three and keeps the one with the lowest BIC (criteria and reason
-        in ``extra``). Default ``"di"``.
+        in ``extra``). Default ``None``: by what the data hold
+        (:func:`default_structure`: ``foptd`` for a rate loop, ``di`` for an angle).
     window : (float, float) or list of them or None, optional
         Time window(s) ``(t0, t1)`` in s to fit; each window has its own
-        initial angle, rate and input bias, ``b0`` and ``L`` are shared.
-        Default ``None``: all the data.
+        initial conditions and input bias, the model is shared.
+        Default ``None``: the data's ``segments`` (all the data if none).
     delay_bounds : (float, float), optional
         Search range of ``L`` in s. Default ``(0.0, 0.5)``.
     u_limit : float or None, optional
@@ -416,26 +866,31 @@ def fit_axis(
     strict : bool, optional
         Raise instead of warning when the data cannot identify the model.
         Default ``False``.
+    disturbances : int or "auto", optional
+        Most unrecorded input steps to look for (0: none, only a constant
+        bias per window). Default ``"auto"``: one per 8 s of data, 1 to 8;
+        the count used is chosen by BIC (``extra["disturbance_choice"]``).
 
     Returns
     -------
     IdentifiedAxis
         Model, intervals (Newey-West covariance, honest for correlated
-        residuals), ``fit_r2``, warnings; ``extra`` has the standard errors,
-        the per-window input bias (input units), AIC/BIC and, for ``auto``,
-        ``criteria`` and ``reason``.
+        residuals), ``fit_r2``, warnings, the unrecorded input steps found
+        (``disturbances``); ``extra`` has the standard errors, the per-window
+        input bias (input units), AIC/BIC and, for ``auto``, ``criteria`` and
+        ``reason``.
 
     Raises
     ------
     NotIdentifiableError
-        No usable samples, constant input, too few samples; and under
-        ``strict`` any warning.
+        No usable samples, constant input, too few samples, a gain that is not
+        positive or not determined; and under ``strict`` any warning.
     IdentificationError
         Bad arguments.
     """
     if not isinstance(data, StepData):
         raise IdentificationError(f"data must be a StepData, got {type(data).__name__}")
-    kind = _parse_structure(structure)
+    kind = _parse_structure(structure, data)
     try:
         lo, hi = (float(v) for v in delay_bounds)
     except (TypeError, ValueError):
@@ -444,8 +899,10 @@ def fit_axis(
         raise IdentificationError(f"delay_bounds must satisfy 0 <= low <= high, got {delay_bounds!r}")
     if not 0.0 < confidence < 1.0:
         raise IdentificationError(f"confidence must be in (0, 1), got {confidence!r}")
+    if disturbances != "auto":
+        _max_steps(_Windows([], [], [], [(0.0, 0.0)]), disturbances)  # checks the argument
     spans = _parse_windows(data, window)
-    opts = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence)
+    opts = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence, disturbances=disturbances)
     if kind != "auto":
         result = _fit_structure(data, kind, spans, **opts)
     else:
@@ -456,22 +913,17 @@ def fit_axis(
 
 
 def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
-    fits = {"di": _fit_structure(data, "di", spans, **opts)}
-    L0 = fits["di"].model.L
-    hints = {"foptd": [np.array([L0, 0.0])], "soptd": [np.array([L0, 0.0, 0.0])]}
-    for kind in ("foptd", "soptd"):
+    fits, failed = {}, {}
+    for kind in ("di", "foptd", "soptd"):
         try:
-            fits[kind] = _fit_structure(data, kind, spans, hints=hints[kind], **opts)
+            fits[kind] = _fit_structure(data, kind, spans, **opts)
         except NotIdentifiableError as exc:
-            fits["di"].warnings.append(f"auto: {kind} not fitted ({exc})")
-            continue
-        if kind == "foptd":  # first order plus a fast pole at 1/L: a start for the second order
-            m = fits["foptd"].model
-            p = 1.0 / max(m.L, 0.05)
-            hints["soptd"].append(np.array([max(m.L - 1.0 / p, 0.0), m.a0 * p, m.a0 + p]))
+            failed[kind] = str(exc)
+    if not fits:
+        raise NotIdentifiableError("; ".join(f"{k}: {m}" for k, m in failed.items()))
     # One effective sample size for all candidates, else the criteria don't compare: that of the best-fitting
     # model's residuals (a wrong model's residuals are correlated by the misfit, not by the noise).
-    n = fits["di"].n_samples
+    n = next(iter(fits.values())).n_samples
     n_eff = min(fits.values(), key=lambda f: f.extra["ssr"]).extra["n_eff"]
     criteria = {}
     for kind, f in fits.items():
@@ -490,17 +942,38 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     reason += f"; next {runner} {criteria[runner]['bic']:.1f}" if runner else ""
     reason += f"; n_eff = {n_eff:.0f} of {n} samples)"
     chosen = fits[best]
+    for kind, msg in failed.items():
+        chosen.warnings.append(f"auto: {kind} not fitted ({msg})")
     chosen.extra["criteria"] = criteria
     chosen.extra["reason"] = reason
     chosen.extra["structure_choice"] = best
     return chosen
 
 
+class _Simulation:
+    """Output-error simulation of a rational model on a uniform grid: forced, free and disturbance responses."""
+
+    def __init__(self, held: HeldInput, t: np.ndarray, den: np.ndarray, dt: float) -> None:
+        self.held, self.t, self.dt = held, t, dt
+        self.sg = discretize(den, dt)
+
+    def columns(self, L: float, steps: Sequence[float]) -> np.ndarray:
+        t = self.t
+        forced = filter_first_integral(self.sg, self.held.first(t - L))
+        free = free_responses(self.sg, t.size)
+        bias = filter_first_integral(self.sg, t - t[0])
+        cols = [forced[:, None], free, bias[:, None]]
+        for ts in steps:
+            cols.append(filter_first_integral(self.sg, np.maximum(t - ts, 0.0))[:, None])
+        return np.column_stack(cols)
+
+
 def model_response(data: StepData, ident: IdentifiedAxis, *, u_limit: float | None = DEFAULT_U_LIMIT) -> tuple[np.ndarray, np.ndarray]:
     """Simulate the identified model from the data's input over its fitted windows.
 
-    The model parameters are those of ``ident``; each window's initial
-    conditions and bias are re-estimated (linear least squares), as in the fit.
+    The model parameters and the disturbance-step times are those of ``ident``; each window's initial
+    conditions, bias and step sizes are re-estimated (linear least squares), as in the fit. The rational
+    structures are simulated (output error) on a uniform grid at the median sample time.
 
     Returns
     -------
@@ -508,18 +981,28 @@ def model_response(data: StepData, ident: IdentifiedAxis, *, u_limit: float | No
         Times (s) and simulated output; windows are concatenated.
     """
     m = ident.model
-    kind = "di" if m.structure is Structure.DI else ("foptd" if m.order == 1 else "soptd")
-    spans = ident.extra.get("windows") or [list(ident.window)]
-    u_in, saturated = _input(data, u_limit)
-    held = HeldInput.bridging_gaps(data.t, u_in, data.dt)
-    win = _select(data, [tuple(s) for s in spans], np.zeros_like(saturated), None if kind == "di" else _rational_dt(data))
-    if kind == "di":
-        model = _DoubleIntegrator(held, win)
-        theta = np.array([m.L])
-    else:
-        model = _Rational(held, win, _rational_dt(data), m.order)
-        theta = np.array([m.L, m.a0] + ([] if m.order == 1 else [float(m.a1)]))
-    design = model.columns(theta)
-    nuis = _linear_solve(design[:, 1:], model.y - m.b0 * design[:, 0])
-    y_model = m.b0 * design[:, 0] + design[:, 1:] @ nuis
-    return np.concatenate(win.t), y_model
+    spans = [tuple(s) for s in (ident.extra.get("windows") or [list(ident.window)])]
+    u_in, _ = _input(data, u_limit)
+    dt = data.dt
+    held = HeldInput.bridging_gaps(data.t, u_in, dt)
+    ts_all = [d.t for d in ident.disturbances]
+    out_t, out_y = [], []
+    for t0, t1 in spans:
+        steps = [ts for ts in ts_all if t0 < ts < t1]
+        if m.structure is Structure.DI:
+            t = data.t[(data.t >= t0) & (data.t <= t1)]
+            forced = held.second(t - m.L)
+            tau = t - t0
+            others = np.column_stack([np.ones_like(tau), tau, tau * tau / 2.0] + [np.maximum(t - ts, 0.0) ** 2 / 2.0 for ts in steps])
+        else:
+            t = t0 + dt * np.arange(int(np.floor((t1 - t0) / dt + 1e-9)) + 1)
+            cols = _Simulation(held, t, np.asarray(m.den, dtype=float), dt).columns(m.L, steps)
+            forced, others = cols[:, 0], cols[:, 1:]
+        if t.size < 2:
+            continue
+        y = np.interp(t, data.t, data.y)
+        with np.errstate(over="ignore", invalid="ignore"):
+            coef = _linear_solve(others, y - m.b0 * forced) if np.all(np.isfinite(others)) else np.zeros(others.shape[1])
+        out_t.append(t)
+        out_y.append(m.b0 * forced + others @ coef)
+    return np.concatenate(out_t), np.concatenate(out_y)

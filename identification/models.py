@@ -19,9 +19,9 @@ from dataclasses import dataclass, field
 from enum import Enum
 from typing import Any, Mapping, Sequence
 
-from identification.errors import ModelError
+from identification.exceptions import ModelError
 
-__all__ = ["Structure", "PlantModel", "IdentifiedAxis"]
+__all__ = ["Structure", "PlantModel", "IdentifiedAxis", "DisturbanceStep"]
 
 
 class Structure(str, Enum):
@@ -218,6 +218,35 @@ class PlantModel:
         return txt + (f" e^(-{self.L:.4g}s)" if self.L > 0 else "")
 
 
+@dataclass(frozen=True)
+class DisturbanceStep:
+    """An unrecorded, piecewise-constant change of the plant input found in the data.
+
+    Attributes
+    ----------
+    t : float
+        Time of the change, s (log time).
+    size : float
+        Change of the input, input units (V on the rig, normalized output on ArduPilot).
+    size_se : float
+        Standard error of ``size`` (Newey-West, like the model's intervals).
+    t_se : float
+        Standard error of ``t``, s.
+    """
+
+    t: float
+    size: float
+    size_se: float = 0.0
+    t_se: float = 0.0
+
+    def to_dict(self) -> dict[str, float]:
+        return {"t": self.t, "size": self.size, "size_se": self.size_se, "t_se": self.t_se}
+
+    def describe(self, unit: str = "") -> str:
+        """E.g. ``an unmodelled input change of -3.02 V at t = 30.51 s``."""
+        return f"an unrecorded input change of {self.size:+.3g}{' ' + unit if unit else ''} at t = {self.t:.2f} s"
+
+
 @dataclass
 class IdentifiedAxis:
     """One axis's fitted model with its evidence.
@@ -242,6 +271,13 @@ class IdentifiedAxis:
         Reasons the data may not identify the model (empty when it does).
     extra : dict
         Structure-specific details (other parameters' intervals, criterion values).
+    disturbances : list of DisturbanceStep
+        Unrecorded input changes found and estimated jointly with the model
+        (their count chosen by an information criterion, ``extra["disturbance_choice"]``).
+    loop : str
+        ``angle`` (``y`` in rad) or ``rate`` (``y`` in rad/s).
+    units : str
+        Units and log fields the data came from (the reader's ``StepData.units``).
     """
 
     model: PlantModel
@@ -254,6 +290,9 @@ class IdentifiedAxis:
     n_samples: int = 0
     warnings: list[str] = field(default_factory=list)
     extra: dict[str, Any] = field(default_factory=dict)
+    disturbances: list[DisturbanceStep] = field(default_factory=list)
+    loop: str = "angle"
+    units: str = ""
 
     def to_dict(self) -> dict[str, Any]:
         """The identified-axis JSON of DESIGN.md; ``PlantModel.from_dict`` reads it back."""
@@ -267,6 +306,9 @@ class IdentifiedAxis:
             residual_std=self.residual_std,
             n_samples=self.n_samples,
             warnings=list(self.warnings),
+            disturbances=[d.to_dict() for d in self.disturbances],
+            loop=self.loop,
+            units=self.units,
         )
         if self.extra:
             out["extra"] = self.extra

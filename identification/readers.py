@@ -19,37 +19,14 @@ from typing import Iterable
 
 import numpy as np
 
-from identification.data import StepData
-from identification.errors import IdentificationError, LogReadError
+from identification.data import AXES, StepData, from_arrays, wanted_axes
+from identification.exceptions import LogReadError
 
-__all__ = ["AXES", "read_log", "read_csv", "read_mcap", "from_arrays"]
+__all__ = ["read_log", "read_csv", "read_mcap", "sniff_format"]
 
-AXES = ("roll", "pitch", "yaw")
 _MCAP_MAGIC = b"\x89MCAP"
 _DATAFLASH_MAGIC = b"\xa3\x95"
-
-
-def _wanted_axes(axis: str | None) -> tuple[str, ...]:
-    if axis is None or axis == "all":
-        return AXES
-    if axis not in AXES:
-        raise LogReadError(f"axis must be one of roll, pitch, yaw, all; got {axis!r}")
-    return (axis,)
-
-
-def from_arrays(t, u, y, r=None, d=None, axis: str = "roll", source: str = "") -> StepData:
-    """Step data from arrays (see :class:`StepData` for units); samples are sorted by time and
-    repeated time stamps keep their first sample."""
-    t = np.asarray(t, dtype=float)
-    order = np.argsort(t, kind="stable")
-    t_sorted = t[order]
-    _, first = np.unique(t_sorted, return_index=True)
-    pick = order[first]
-    take = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
-    try:
-        return StepData(t[pick], take(u), take(y), take(r), take(d), axis, source)
-    except IdentificationError as exc:
-        raise LogReadError(f"{source or 'data'}: {exc}") from None
+_ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
 def sniff_format(path: Path) -> str:
@@ -222,7 +199,7 @@ def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
     ``y = achieved`` (rad), ``u`` (V), ``r = desired`` (rad), ``d`` (V).
     """
     path = Path(path)
-    wanted = _wanted_axes(axis)
+    wanted = wanted_axes(axis)
     topics = {f"/pid/{a}": a for a in wanted}
     fields: dict[str, dict[str, list[float]]] = {a: {k: [] for k in ("t", "y", "u", "r", "d")} for a in wanted}
     for schema, topic, log_time, raw in _mcap_messages(path, topics):

@@ -15,9 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
-from identification.data import StepData
-from identification.errors import LogReadError
-from identification.readers import AXES, _wanted_axes, from_arrays
+from identification.data import AXES, StepData, from_arrays, wanted_axes
+from identification.exceptions import LogReadError
 
 __all__ = ["read_tlog", "read_dataflash", "euler_from_quaternion"]
 
@@ -59,7 +58,7 @@ def read_tlog(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
     from pymavlink import mavutil
 
     path = Path(path)
-    wanted = _wanted_axes(axis)
+    wanted = wanted_axes(axis)
     t = {a: [] for a in AXES}
     y = {a: [] for a in AXES}
     u = {a: [] for a in AXES}
@@ -105,7 +104,7 @@ def read_dataflash(path: str | Path, axis: str | None = None) -> dict[str, StepD
     from pymavlink import DFReader
 
     path = Path(path)
-    wanted = _wanted_axes(axis)
+    wanted = wanted_axes(axis)
     angle_field = {"roll": "Roll", "pitch": "Pitch", "yaw": "Yaw"}
     out_field = {"roll": "ROut", "pitch": "POut", "yaw": "YOut"}
     att: dict[str, dict[int, object]] = {"ANG": {}, "ATT": {}}

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 
 from identification.data import StepData
-from identification.errors import IdentificationError
+from identification.exceptions import IdentificationError
 
-__all__ = ["find_steps"]
+__all__ = ["find_steps", "informative_windows"]
 
 
 def _setpoint_steps(t: np.ndarray, r: np.ndarray, threshold: float | None, settle: float) -> list[int]:
@@ -107,16 +107,54 @@ def find_steps(
         ends = [s - pre for s in starts[1:]] + [starts[-1] + last - pre] if starts else []
         bounds = [(s - pre, e) for s, e in zip(starts, ends)]
     else:
-        bounds = []
-        for b, e in _excited_regions(t, data.plant_input, settle):
-            t0, t1 = float(t[b]) - pre, float(t[e]) + pre
-            if bounds and t0 <= bounds[-1][1] + settle:  # overlapping or nearly touching: one test
-                bounds[-1] = (bounds[-1][0], max(bounds[-1][1], t1))
-            else:
-                bounds.append((t0, t1))
+        return informative_windows(data, settle=settle, min_length=min_length)
     out = []
     for t0, t1 in bounds:
         t0, t1 = max(t0, float(t[0])), min(t1, t0 + max_length, float(t[-1]))
         if t1 - t0 >= min_length:
             out.append((t0, t1))
+    if data.segments:  # keep to the usable spans (armed, in the air, one mode)
+        out = [w for w in (_clip_to_segments(w, data.segments) for w in out) if w and w[1] - w[0] >= min_length]
+    return out
+
+
+def _clip_to_segments(window: tuple[float, float], segments) -> tuple[float, float] | None:
+    t0, t1 = window
+    best = None
+    for a, b in segments:
+        lo, hi = max(t0, a), min(t1, b)
+        if hi > lo and (best is None or hi - lo > best[1] - best[0]):
+            best = (lo, hi)
+    return best
+
+
+def informative_windows(data: StepData, *, settle: float = 0.5, min_length: float = 1.0, u_limit: float | None = None) -> list[tuple[float, float]]:
+    """Windows to fit when the log has no set-point column: the usable spans of the data (its ``segments``,
+    or all of it), less stretches where the input sits at ``u_limit``, kept if the effort moves in them.
+
+    The quiet stretches between manoeuvres are kept: they are what pins down a bias and the
+    disturbances, and the fit models unrecorded input changes anywhere in a window.
+    """
+    t, u = data.t, data.plant_input
+    spans = list(data.segments) or [(float(t[0]), float(t[-1]))]
+    if u_limit is not None:
+        sat = np.abs(data.u) >= u_limit * (1.0 - 1e-9)
+        cut = []
+        for a, b in spans:
+            sel = np.flatnonzero((t >= a) & (t <= b))
+            edges = np.diff(np.concatenate([[0], sat[sel].astype(int), [0]]))
+            start = a
+            for i0, i1 in zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)):
+                if t[sel[i1 - 1]] - t[sel[i0]] > settle:  # a long saturation: the plant input is unknown there
+                    cut.append((start, float(t[sel[i0]])))
+                    start = float(t[sel[i1 - 1]])
+            cut.append((start, b))
+        spans = cut
+    excited = _excited_regions(t, u, settle)
+    out = []
+    for a, b in spans:
+        if b - a < min_length:
+            continue
+        if any(t[i0] < b and t[i1] > a for i0, i1 in excited) or not excited and np.ptp(u[(t >= a) & (t <= b)]) > 0:
+            out.append((float(a), float(b)))
     return out

@@ -157,7 +157,9 @@ def test_auto_picks_the_true_structure(num, den, L, expected):
     data = _open_loop(num, den, L, seed=7)
     fit = fit_axis(data, "auto", u_limit=None)
     assert fit.extra["structure_choice"] == expected, fit.extra["reason"]
-    assert "lowest BIC" in fit.extra["reason"] and set(fit.extra["criteria"]) == {"di", "foptd", "soptd"}
+    assert "lowest BIC" in fit.extra["reason"] and {"foptd", "soptd"} <= set(fit.extra["criteria"])
+    # a double integrator fitted to a stable first-order plant may come out with a negative gain: refused, not ranked
+    assert "di" in fit.extra["criteria"] or any("di not fitted" in w for w in fit.warnings)
     np.testing.assert_allclose(fit.model.b0, num[0], rtol=0.03)  # 0.1 % noise: a few tenths of a percent expected
     np.testing.assert_allclose(fit.model.a0, den[-1], rtol=0.03)
     np.testing.assert_allclose(fit.model.L, L, atol=0.010)
@@ -209,21 +211,35 @@ def test_plot_writes_a_png(tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
-def test_unlogged_bias_step_is_absorbed_by_per_window_bias():
-    # A -3 V input disturbance from 30.5 s that the log does not record (d dropped). Windows from find_steps
-    # start at 30.5 s, and each window has its own bias: the fit stays within 3 % / 10 ms and finds the step
-    # in the biases; one window over everything cannot explain it (measured R^2 0.39, with warnings).
+def test_unlogged_bias_step_is_found_and_estimated():
+    # A -3 V input disturbance from 30.5 s that the log does not record (d dropped). It reaches the angle after
+    # the plant's delay, so the model sees it at 30.5 + 0.12 s. One window over everything: the step is found
+    # (time within 10 ms, size within 0.05 V; standard errors ~0.4 ms / ~0.001 V) and the model stays within
+    # 3 % / 10 ms. Before the disturbance model the same fit gave R^2 0.39.
     import dataclasses
 
     full = simulate(RIG_B0, RIG_L, t_end=60.0, noise_std=NOISE, d_step=-3.0, d_time=30.5, pid=RIG_PID, seed=9)
     data = dataclasses.replace(full, d=None)
+    single = fit_axis(data)
+    np.testing.assert_allclose(single.model.b0, RIG_B0, rtol=0.03)
+    np.testing.assert_allclose(single.model.L, RIG_L, atol=0.010)
+    assert len(single.disturbances) == 1 and single.extra["disturbance_choice"]["count"] == 1
+    step = single.disturbances[0]
+    np.testing.assert_allclose(step.t, 30.5 + RIG_L, atol=0.010)  # s
+    np.testing.assert_allclose(step.size, -3.0, atol=0.05)  # V
+    assert single.fit_r2 > 0.999 and not single.warnings
+    # Disturbance modelling off: the same data give a negative gain, refused with the cause named.
+    with pytest.raises(NotIdentifiableError, match=r"not positive.*unmodelled input change near t = 30\.6"):
+        fit_axis(data, disturbances=0)
+    # Windows from find_steps: each window has its own bias, which absorbs the step where a window starts at it.
     windows = find_steps(data)
     fit = fit_axis(data, window=windows)
     np.testing.assert_allclose(fit.model.b0, RIG_B0, rtol=0.03)
     np.testing.assert_allclose(fit.model.L, RIG_L, atol=0.010)
-    np.testing.assert_allclose(fit.extra["bias"], [0, 0, 0, -3, -3, -3], atol=0.1)  # V; bias se ~0.02 V
-    single = fit_axis(data)
-    assert single.fit_r2 < 0.9 and single.warnings
+    total = np.array(fit.extra["bias"])
+    for d in fit.disturbances:  # a step found inside a window adds to that window's bias from its time on
+        total[[i for i, (t0, t1) in enumerate(fit.extra["windows"]) if t0 < d.t < t1]] += d.size
+    np.testing.assert_allclose(total, [0, 0, 0, -3, -3, -3], atol=0.1)  # V
 
 
 @pytest.mark.parametrize("seed", [1, 2, 3])
