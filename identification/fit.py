@@ -24,6 +24,7 @@ from typing import Sequence
 
 import numpy as np
 from scipy import integrate, optimize, stats
+from threadpoolctl import threadpool_limits
 
 from identification.data import StepData
 from identification.exceptions import IdentificationError, NotIdentifiableError
@@ -494,16 +495,6 @@ def _misfit_regions(model: _Integral, L: float, steps, length: float = 4.0) -> l
     return out
 
 
-def _merge(regions):
-    out = []
-    for lo, hi, w in sorted(regions, key=lambda r: (r[2], r[0])):
-        if out and out[-1][2] == w and lo <= out[-1][1]:
-            out[-1] = (out[-1][0], max(out[-1][1], hi), w)
-        else:
-            out.append((lo, hi, w))
-    return out
-
-
 def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
     return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
 
@@ -537,25 +528,34 @@ def _rescan(model: _Integral, L: float, steps: list, regions: list, dt: float) -
     return steps
 
 
-def _refine_jointly(model: _Integral, L: float, steps: list, regions: list, bounds) -> tuple[float, list]:
+def _refine_jointly(model: _Integral, L: float, steps: list, regions: list | None, bounds) -> tuple[float, list]:
     """Delay and step times together by Gauss-Newton on the residual with the linear parameters projected
     out (variable projection, ``scipy.optimize.least_squares``): a later step and a longer delay trade off
-    along a valley that coordinate searches cross only slowly."""
+    along a valley that coordinate searches cross only slowly. ``regions``: bounds of each step time
+    (default: 1 s either side, inside its window)."""
     windows = [w for _, w in steps]
+    if regions is None:
+        regions = [(max(ts - 1.0, model.win.spans[w][0] + _STEP_EDGE), min(ts + 1.0, model.win.spans[w][1] - _STEP_EDGE), w)
+                   for ts, w in steps]
+    q0 = _orth(np.column_stack([model.yregs, model.nuisance]))
+    y0 = model.y - q0 @ (q0.T @ model.y)
 
     def resid(theta: np.ndarray) -> np.ndarray:
-        x = model.design(float(theta[0]), [(float(ts), w) for ts, w in zip(theta[1:], windows)])
-        q = _orth(x)
-        return model.y - q @ (q.T @ model.y)
+        x = np.column_stack([model.forced(float(theta[0]))] + [model.step_column(float(ts), w) for ts, w in zip(theta[1:], windows)])
+        x = x - q0 @ (q0.T @ x)
+        g = x.T @ x
+        coef = np.linalg.lstsq(g + 1e-13 * np.trace(g) * np.eye(g.shape[0]), x.T @ y0, rcond=None)[0]
+        return y0 - x @ coef
 
     lo = [bounds[0]] + [r[0] for r in regions]
-    hi = [max(bounds[1], bounds[0] + 1e-9)] + [r[1] for r in regions]
+    hi = [max(bounds[1], bounds[0] + 1e-9)] + [max(r[1], r[0] + 1e-9) for r in regions]
     x0 = np.clip(np.array([L] + [ts for ts, _ in steps]), lo, hi)
     try:
         res = optimize.least_squares(resid, x0, bounds=(lo, hi), x_scale=[0.01] + [0.05] * len(steps), max_nfev=40)
     except (ValueError, np.linalg.LinAlgError):
         return L, steps
-    if not 2.0 * res.cost < float(resid(x0) @ resid(x0)):
+    r0 = resid(x0)
+    if not 2.0 * res.cost < float(r0 @ r0):
         return L, steps
     return float(res.x[0]), [(float(ts), w) for ts, w in zip(res.x[1:], windows)]
 
@@ -579,7 +579,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     ssr = float("inf")
     for _ in range(3):  # regions from the pieces, then from the misfit the steps placed so far leave
         found = []
-        for reg in _merge(regions):  # up to two steps a region (a gust and its end; two changes close together)
+        for reg in regions:  # up to two steps a region (a gust and its end; two changes close together)
             first = _place_locally(model, L, reg, dt)
             if first is None:
                 continue
@@ -647,6 +647,35 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     if np.ptp(u_fit) <= 1e-12 * max(1.0, np.abs(u_fit).max()):
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
     sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
+    u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
+    for _ in range(3):  # steps that are not significant, or a pair that cancels, are dropped and the rest refitted
+        beta, resid, se, bandwidth = _estimate(model, sol)
+        s0 = model.n_lin_fixed
+        n_a = model.n_a
+        sizes = beta[s0:] / beta[0] if beta[0] != 0 else np.zeros(len(sol.steps))
+        size_se = se[2 + n_a : 2 + n_a + len(sol.steps)] / max(abs(beta[0]), 1e-300)
+        times = np.array([ts for ts, _ in sol.steps])
+        # two steps within 0.3 s that largely cancel are one step (or none) fitted as a collinear pair
+        pair = np.zeros(times.size, dtype=bool)
+        for i in range(times.size):
+            for j in range(i + 1, times.size):
+                if abs(times[i] - times[j]) < 0.3 and abs(sizes[i] + sizes[j]) < 0.5 * max(abs(sizes[i]), abs(sizes[j])):
+                    pair[[i, j]] = True
+        weak = ((np.abs(sizes) < 3.0 * size_se) | (np.abs(sizes) < 0.01 * u_scale)) & ~pair
+        if not (weak.any() or pair.any()):
+            break
+        keep = [st for st, bad, p in zip(sol.steps, weak, pair) if not bad and not p]
+        if pair.any():
+            group = [st for st, p in zip(sol.steps, pair) if p]
+            keep.append((float(np.mean([ts for ts, _ in group])), group[0][1]))
+            L, keep = _refine_jointly(model, sol.L, sorted(keep), None, delay_bounds)
+        L, ssr = _solve_delay(model, keep, delay_bounds, dt)
+        sol = _Fit(L, keep, ssr, sol.path, sol.criteria, sol.capped and len(keep) == len(sol.steps))
+    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)
+
+
+def _estimate(model: _Integral, sol: _Fit):
+    """Linear parameters, residual and Newey-West standard errors of ``[b0, a..., L, step sizes, step times]``."""
     design = model.design(sol.L, sol.steps)
     beta = _linear_solve(design, model.y)
     resid = model.y - design @ beta
@@ -665,17 +694,18 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     jac = np.column_stack([design, d_L] + d_steps)
     rows = [0] + list(range(1, 1 + model.n_a)) + [n_lin] + list(range(s0, n_lin)) + list(range(n_lin + 1, n_lin + 1 + len(sol.steps)))
     cov, bandwidth = hac_covariance(jac, resid, rows=rows)
-    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)
+    return beta, resid, np.sqrt(np.maximum(np.diag(cov), 0.0)), bandwidth
 
 
 def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
-    """Where an unmodelled input change would explain most of the misfit: `` (... near t = 33.70 s)``."""
-    found = _add_step(model, sol.L, sol.steps, bounds, dt)
-    if found is None:
+    """Where unmodelled input changes would explain the misfit: ``; ... near t = 33.70 s``."""
+    if sol.steps:
         return ""
-    return (f"; the misfit is best explained by an unmodelled input change near t = {found[0][0]:.2f} s"
-            + ("" if sol.steps else " (disturbance steps were not modelled: disturbances=0)"))
+    trial = _solve(model, bounds, dt, 3)
+    if not trial.steps:
+        return ""
+    where = ", ".join(f"{ts:.2f}" for ts, _ in sorted(trial.steps))
+    return f"; the misfit is best explained by an unmodelled input change near t = {where} s (disturbances=0 models none)"
 
 
 def _check_gain(b0: float, se_b0: float, cause) -> None:
@@ -903,10 +933,12 @@ def fit_axis(
         _max_steps(_Windows([], [], [], [(0.0, 0.0)]), disturbances)  # checks the argument
     spans = _parse_windows(data, window)
     opts = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence, disturbances=disturbances)
-    if kind != "auto":
-        result = _fit_structure(data, kind, spans, **opts)
-    else:
-        result = _fit_auto(data, spans, opts)
+    # Tall, thin matrices (n x 10-30): BLAS threads only contend (measured 5 ms vs 90 ms a QR on a busy 2-core machine).
+    with threadpool_limits(1, user_api="blas"):
+        if kind != "auto":
+            result = _fit_structure(data, kind, spans, **opts)
+        else:
+            result = _fit_auto(data, spans, opts)
     if strict and result.warnings:
         raise NotIdentifiableError("; ".join(result.warnings))
     return result
