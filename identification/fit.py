@@ -367,7 +367,7 @@ def _polish_steps(model: _Integral, L: float, steps: list, dt: float) -> list:
 def _max_steps(win: _Windows, disturbances) -> int:
     if disturbances in (None, "auto"):
         duration = sum(t1 - t0 for t0, t1 in win.spans)
-        return int(min(8, max(1, round(duration / 8.0))))
+        return int(min(8, max(2, round(duration / 8.0))))
     try:
         n = int(disturbances)
     except (TypeError, ValueError):
@@ -701,7 +701,7 @@ def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
     """Where unmodelled input changes would explain the misfit: ``; ... near t = 33.70 s``."""
     if sol.steps:
         return ""
-    trial = _solve(model, bounds, dt, 3)
+    trial = _solve(model, bounds, dt, 1)  # the strongest one
     if not trial.steps:
         return ""
     where = ", ".join(f"{ts:.2f}" for ts, _ in sorted(trial.steps))
@@ -898,8 +898,8 @@ def fit_axis(
         Default ``False``.
     disturbances : int or "auto", optional
         Most unrecorded input steps to look for (0: none, only a constant
-        bias per window). Default ``"auto"``: one per 8 s of data, 1 to 8;
-        the count used is chosen by BIC (``extra["disturbance_choice"]``).
+        bias per window). Default ``"auto"``: one per 8 s of data, at most 8 and
+        at least 2); the count used is chosen by BIC (``extra["disturbance_choice"]``).
 
     Returns
     -------

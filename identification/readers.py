@@ -30,7 +30,7 @@ _ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
 def sniff_format(path: Path) -> str:
-    """``csv``, ``mcap``, ``tlog`` or ``bin`` from the first bytes of the file."""
+    """``csv``, ``mcap``, ``tlog``, ``bin`` or ``ulog`` from the first bytes of the file."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(4096)
@@ -42,6 +42,8 @@ def sniff_format(path: Path) -> str:
         return "mcap"
     if head.startswith(_DATAFLASH_MAGIC):
         return "bin"
+    if head.startswith(_ULOG_MAGIC):
+        return "ulog"
     if len(head) > 9 and head[8] in (0xFE, 0xFD):  # 8-byte µs time stamp, then a MAVLink 1/2 frame
         return "tlog"
     text = head.decode("utf-8", errors="replace").lstrip("\ufeff")  # a byte-order mark is not part of the header
@@ -51,7 +53,7 @@ def sniff_format(path: Path) -> str:
             return "csv"
     suffix = path.suffix.lower()
     raise LogReadError(
-        f"{path}: not a recognised log format (expected CSV with a header row, MCAP, MAVLink .tlog or DataFlash .bin"
+        f"{path}: not a recognised log format (expected CSV with a header row, MCAP, MAVLink .tlog, DataFlash .bin or PX4 .ulg"
         + (f"; the '{suffix}' extension does not match the content)" if suffix else ")")
     )
 
@@ -65,6 +67,7 @@ def read_log(
     output: str = "y",
     setpoint: str = "r",
     disturbance: str = "d",
+    loop: str = "auto",
 ) -> dict[str, StepData]:
     """Read the step data of one or all axes from a log file.
 
@@ -78,6 +81,11 @@ def read_log(
     time, input, output, setpoint, disturbance : str, optional
         CSV column names. Defaults ``t``, ``u``, ``y``, ``r``, ``d`` (the last
         two optional).
+    loop : {"auto", "rate", "angle"}, optional
+        Which loop of an on-board log to read: ``rate`` (rate-controller
+        output -> body rate, rad/s) or ``angle`` (-> attitude, rad).
+        Default ``"auto"``: the rate loop where the log has it (DataFlash
+        ``RATE``/``PIDx``, PX4 ULog), else the angle (CSV, MCAP, tlog).
 
     Returns
     -------
@@ -94,17 +102,25 @@ def read_log(
         raise LogReadError(f"{path}: is a directory, not a log file")
     if not path.is_file():
         raise LogReadError(f"{path}: no such file")
+    if loop not in ("auto", "rate", "angle"):
+        raise LogReadError(f"loop must be auto, rate or angle; got {loop!r}")
     kind = sniff_format(path)
+    if kind in ("csv", "mcap", "tlog") and loop == "rate":
+        raise LogReadError(f"{path}: a {kind} log holds the angle loop only (loop='rate' needs a DataFlash .bin or a PX4 .ulg)")
     if kind == "csv":
         label = axis if axis in AXES else "roll"
         return {label: read_csv(path, time=time, input=input, output=output, setpoint=setpoint, disturbance=disturbance, axis=label)}
     if kind == "mcap":
         return read_mcap(path, axis)
-    from identification import readers_mavlink  # pymavlink is heavy: only for MAVLink logs
+    if kind == "ulog":
+        from identification.readers_ulog import read_ulog  # pyulog: only for ULog files
+
+        return read_ulog(path, axis, loop=loop)
+    from identification.readers_mavlink import read_dataflash, read_tlog  # pymavlink is heavy: only for MAVLink logs
 
     if kind == "tlog":
-        return readers_mavlink.read_tlog(path, axis)
-    return readers_mavlink.read_dataflash(path, axis)
+        return read_tlog(path, axis)
+    return read_dataflash(path, axis, loop=loop)
 
 
 _MAX_LINE = 65536  # characters; a longer CSV line is not step data

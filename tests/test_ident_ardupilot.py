@@ -17,7 +17,7 @@ import pytest
 
 from identification import find_steps, fit_axis, read_log
 
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "ardupilot-sitl"
+DATA = Path(__file__).resolve().parents[1] / ".." / "shared" / "data" / "ardupilot-sitl"
 TLOG = DATA / "copter-steps.tlog"
 BIN = DATA / "copter-steps-trim.BIN"
 
@@ -26,7 +26,8 @@ pytestmark = pytest.mark.skipif(not (TLOG.is_file() and BIN.is_file()), reason=f
 
 @pytest.fixture(scope="module")
 def logs():
-    return {"tlog": read_log(TLOG), "bin": read_log(BIN)}
+    # the angle loop of both logs (the .BIN's default is its rate loop, tested below)
+    return {"tlog": read_log(TLOG), "bin": read_log(BIN, loop="angle")}
 
 
 @pytest.fixture(scope="module")
@@ -73,7 +74,7 @@ def fits(logs):
         for axis in ("roll", "pitch"):
             windows = find_steps(data[axis])
             for structure in ("di", "soptd"):
-                out[kind, axis, structure] = fit_axis(data[axis], structure, windows, u_limit=None)
+                out[kind, axis, structure] = fit_axis(data[axis], structure, windows, u_limit=None, disturbances=0)
     return out
 
 
@@ -82,7 +83,9 @@ def test_double_integrator_is_plausible_and_logs_agree(fits, axis):
     a, b = fits["tlog", axis, "di"], fits["bin", axis, "di"]
     for f in (a, b):
         assert 50.0 < f.model.b0 < 1000.0  # rad/s^2 per unit output: ATC_ACCEL_R_MAX 1100 deg/s^2 = 19 rad/s^2 at ~0.1 output
-        assert 0.0 <= f.model.L < 0.1 and f.fit_r2 > 0.95 and not f.warnings
+        assert 0.0 <= f.model.L < 0.1 and f.fit_r2 > 0.95
+    # this vehicle has rate damping the double integrator lacks: the engineer's checks say so
+    assert any("structured residual" in w or "search bound" in w for w in b.warnings), b.warnings
     assert abs(a.model.b0 / b.model.b0 - 1) < 0.10  # measured 7 %
     assert a.b0_ci[0] < b.b0_ci[1] and b.b0_ci[0] < a.b0_ci[1]  # intervals overlap
 
@@ -96,3 +99,30 @@ def test_second_order_explains_this_vehicle_better(fits, axis):
         assert 1.0 < f.model.a1 < 4.0 and 0.0 <= f.model.L < 0.05
     assert abs(a.model.b0 / b.model.b0 - 1) < 0.10  # measured 1-3 %
     np.testing.assert_allclose(a.model.a1, b.model.a1, rtol=0.25)  # measured 14-20 %
+
+
+@pytest.fixture(scope="module")
+def rate_loop():
+    return {name: read_log(DATA / name) for name in ("copter-steps.BIN", "copter-steps-trim.BIN")}
+
+
+def test_dataflash_rate_loop_fields_and_flight_segments(rate_loop):
+    full = rate_loop["copter-steps.BIN"]["roll"]
+    assert full.loop == "rate" and "RATE.ROut" in full.units and "RATE.R" in full.units
+    # in the air from EV NOT_LANDED (46.23 s) to LAND_COMPLETE_MAYBE (93.41 s), cut at the LAND mode (81.06 s)
+    np.testing.assert_allclose(np.array(full.segments).ravel(), [46.235, 81.063, 81.063, 93.410], atol=0.002)
+    assert full.excluded[0][2] == "on the ground or disarmed" and full.excluded[0][0] < 43.0
+
+
+@pytest.mark.parametrize("name", ["copter-steps.BIN", "copter-steps-trim.BIN"])
+@pytest.mark.parametrize("axis", ["roll", "pitch"])
+def test_rate_loop_model_per_axis(rate_loop, name, axis):
+    # RATE.ROut -> RATE.R: b0/(s + a0) e^{-Ls} with b0 ~ 311 rad/s^2 per unit output, a0 ~ 2 /s, L ~ 12 ms (400 Hz
+    # loop, 20 Hz gyro filter: about 8 ms of lag plus a loop period). The two files of one flight agree.
+    data = rate_loop[name][axis]
+    fit = fit_axis(data, None, find_steps(data) or None, u_limit=None)
+    assert fit.model.structure.value == "foptd"
+    np.testing.assert_allclose(fit.model.b0, 311.0, rtol=0.05)
+    np.testing.assert_allclose(fit.model.a0, 2.05, atol=0.3)
+    np.testing.assert_allclose(fit.model.L, 0.0115, atol=0.003)  # s
+    assert fit.b0_ci[0] < fit.model.b0 < fit.b0_ci[1] and fit.fit_r2 > 0.99
