@@ -8,14 +8,14 @@ paper's Section VI experiment uses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
 from assistant.evaluation import Measured, measure
 
-__all__ = ["LogTest", "find_tests", "score_test", "as_record", "analyze_log"]
+__all__ = ["LogTest", "AxisAnalysis", "find_tests", "score_test", "as_record", "analyze_axis", "analyze_axes", "analyze_log"]
 
 
 @dataclass(frozen=True)
@@ -58,13 +58,24 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
     d = data.d if data.d is not None else np.zeros_like(t)
     thr = threshold if threshold is not None else 0.2 * float(np.ptp(r))
     r_events = _events(r, thr)
+    if not r_events:  # a shaped set-point (ArduPilot's input shaping) moves over several samples: its steps
+        from identification.segment import setpoint_steps
+
+        r_events = [i for i in setpoint_steps(t, r, threshold, 0.5) if i > 0]
     d_scale = float(np.ptp(d))
     d_events = _events(d, 0.2 * d_scale) if d_scale > 0 else []
     tests = []
+    spacing = float(np.median(np.diff(t[r_events]))) if len(r_events) > 1 else None
     for k, i in enumerate(r_events):
         end_i = r_events[k + 1] if k + 1 < len(r_events) else t.size - 1
+        if k + 1 == len(r_events) and spacing is not None:  # the last test lasts as long as the others
+            end_i = min(end_i, int(np.searchsorted(t, t[i] + spacing)))
         t_step, t_off = float(t[i]), float(t[end_i])
-        r0, amp = float(r[i - 1]), float(r[i] - r[i - 1])
+        r0 = float(r[i - 1])
+        settled = r[i:end_i]
+        amp = float(r[i] - r[i - 1]) if abs(r[i] - r[i - 1]) > thr or settled.size == 0 else float(np.median(settled[settled.size // 2 :]) - r0)
+        if amp == 0.0:
+            continue
         t_dist, volts = None, 0.0
         inside = [j for j in d_events if i < j < end_i]
         if inside and abs(d[inside[0] - 1]) < 1e-9:
@@ -105,55 +116,138 @@ def as_record(data: Any, test: LogTest) -> _Record:
                    amplitude=test.amplitude, volts=test.volts)
 
 
-def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, Any], Any]:
-    """Identify, design, assess and score every axis of a log (``read_log``'s result).
+@dataclass
+class AxisAnalysis:
+    """What ``mavtune analyze`` found for one axis (typed; ``to_dict`` is the JSON of ``out["axes"][axis]``).
 
-    Returns the JSON-ready ``{"axes": {axis: {...}}}`` and the pipeline (its
-    fits, designs and predictions feed the report); an axis that cannot be
-    identified carries ``error`` instead of failing the whole log.
+    Attributes
+    ----------
+    axis, loop : str
+        The axis and what the fitted data measure: ``angle`` (rad) or ``rate`` (rad/s).
+    units : str
+        The log fields and units used (the reader's ``StepData.units``).
+    windows : list of (float, float)
+        Data windows fitted, s.
+    tests : list of dict
+        The responses found in the log, scored (``asdict_measured``).
+    identified : IdentifiedAxis or None
+        The model, ``None`` when the data cannot identify it (then ``error`` says why).
+    error : str or None
+        Why the axis has no usable model.
+    design, assessment, predicted : dict or None
+        Proposed gains (angle loop of the hover rig), their assessment and predicted test indices.
+    notes : list of str
+        What was not done and why (e.g. no gains proposed for a rate loop).
     """
+
+    axis: str
+    loop: str = "angle"
+    units: str = ""
+    windows: list = field(default_factory=list)
+    tests: list = field(default_factory=list)
+    identified: Any = None
+    error: str | None = None
+    design: dict | None = None
+    design_error: str | None = None
+    assessment: dict | None = None
+    predicted: dict | None = None
+    predicted_error: str | None = None
+    notes: list = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        out: dict[str, Any] = {"loop": self.loop, "units": self.units, "windows": [list(w) for w in self.windows],
+                               "tests": self.tests}
+        if self.identified is not None:
+            out["model"] = self.identified.to_dict()
+        for key in ("error", "design", "design_error", "assessment", "predicted", "predicted_error"):
+            value = getattr(self, key)
+            if value is not None:
+                out[key] = value
+        if self.notes:
+            out["notes"] = list(self.notes)
+        return out
+
+
+def _responses(steps: Any) -> Any:
+    """The data whose set-point responses are scored: the angle loop of the same log when ``steps`` is its rate
+    loop (a pilot judges the attitude response), else ``steps``."""
+    if steps.loop != "rate" or not steps.source:
+        return steps
+    from identification import IdentificationError, read_log
+
+    try:
+        return read_log(steps.source, steps.axis, loop="angle")[steps.axis]
+    except (IdentificationError, KeyError):
+        return steps
+
+
+def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any) -> AxisAnalysis:
+    """Identify one axis, and for the angle loop design, assess and predict; see :func:`analyze_log`."""
     from identification import IdentificationError, fit_axis
     from identification.segment import find_steps
 
+    result = AxisAnalysis(axis=axis, loop=steps.loop, units=steps.units)
+    responses = _responses(steps)
+    result.tests = [asdict_measured(score_test(responses, x), x) for x in find_tests(responses)]
+    windows = find_steps(steps) or None
+    result.windows = list(windows or [])
+    normalized = "normalized" in steps.units  # ArduPilot / PX4 outputs: -1..1, no 10 V actuator limit
+    structure = settings.structure if steps.loop == "angle" else None  # None: the rate loop's b0/(s + a0)
+    try:
+        ident = fit_axis(steps, structure, windows, u_limit=None if normalized else 10.0)
+    except IdentificationError as exc:
+        result.error = f"not identified: {exc}"
+        return result
+    result.identified = ident
+    if not ident.fit_r2 >= settings.min_fit_r2:
+        result.error = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
+                        + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
+        return result
+    model = pipeline.adopt(axis, ident)
+    if steps.loop == "rate":
+        result.notes.append("rate-loop model only: gains for this vehicle's rate controller are not proposed here")
+        return result
+    note(f"{axis}: design")
+    try:
+        pid, design = pipeline.design(model)
+    except ValueError as exc:
+        result.design_error = str(exc)
+        return result
+    result.design = design
+    result.assessment = pipeline.assess(model, pid)
+    tests = find_tests(responses)
+    if tests:
+        rec = as_record(responses, tests[0])
+        try:
+            result.predicted = pipeline.predict(model, pid, rec).to_dict()
+        except ValueError as exc:
+            result.predicted_error = str(exc)
+    return result
+
+
+def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, AxisAnalysis], Any]:
+    """Every axis of a log (``read_log``'s result) as :class:`AxisAnalysis`, and the pipeline that holds the
+    fits and designs (for the report)."""
     from assistant.pipeline import DefaultPipeline
 
     pipeline = DefaultPipeline(settings)
     note = progress or (lambda text: None)
-    axes: dict[str, Any] = {}
+    results: dict[str, AxisAnalysis] = {}
     for axis, steps in data.items():
         note(f"{axis}: identify")
-        tests = find_tests(steps)
-        windows = find_steps(steps) or None
-        scored = [asdict_measured(score_test(steps, x), x) for x in tests]  # with or without a model
-        try:
-            ident = fit_axis(steps, settings.structure, windows)
-        except IdentificationError as exc:
-            axes[axis] = {"error": f"not identified: {exc}", "tests": scored}
-            continue
-        entry: dict[str, Any] = {"model": ident.to_dict(), "windows": [list(w) for w in (windows or [])], "tests": scored}
-        if not ident.fit_r2 >= settings.min_fit_r2:
-            entry["error"] = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
-                              + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
-            axes[axis] = entry
-            continue
-        model = pipeline.adopt(axis, ident)
-        note(f"{axis}: design")
-        try:
-            pid, design = pipeline.design(model)
-        except ValueError as exc:
-            entry["design_error"] = str(exc)
-            axes[axis] = entry
-            continue
-        entry["design"] = design
-        entry["assessment"] = pipeline.assess(model, pid)
-        if tests:
-            rec = as_record(steps, tests[0])
-            try:
-                entry["predicted"] = pipeline.predict(model, pid, rec).to_dict()
-            except ValueError as exc:
-                entry["predicted_error"] = str(exc)
-        axes[axis] = entry
-    return {"axes": axes}, pipeline
+        results[axis] = analyze_axis(axis, steps, settings, pipeline, note)
+    return results, pipeline
+
+
+def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, Any], Any]:
+    """Identify, design, assess and score every axis of a log (``read_log``'s result).
+
+    Returns the JSON-ready ``{"axes": {axis: AxisAnalysis.to_dict()}}`` and the pipeline (its fits, designs
+    and predictions feed the report); an axis that cannot be identified carries ``error`` instead of failing
+    the whole log. :func:`analyze_axes` gives the typed results.
+    """
+    results, pipeline = analyze_axes(data, settings, progress=progress)
+    return {"axes": {axis: r.to_dict() for axis, r in results.items()}}, pipeline
 
 
 def asdict_measured(m: Measured, test: LogTest) -> dict[str, Any]:

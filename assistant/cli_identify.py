@@ -41,9 +41,14 @@ def register(subparsers) -> None:
         description="Fit each axis's model from logged closed-loop step data by output error (simulating the model "
         "from the measured input u + d). The JSON is accepted by `mavtune design --model-file`.",
     )
-    p.add_argument("log", help="CSV (header row), MCAP, MAVLink .tlog or ArduPilot DataFlash .bin file")
+    p.add_argument("log", help="CSV (header row), MCAP, MAVLink .tlog, ArduPilot DataFlash .bin or PX4 .ulg file")
     p.add_argument("--axis", choices=("roll", "pitch", "yaw", "all"), default="all", help="axis to fit (default all in the log)")
-    p.add_argument("--structure", choices=("di", "foptd", "soptd", "auto"), default="di", help="model structure (default di)")
+    p.add_argument("--structure", choices=("di", "foptd", "soptd", "auto"), default=None,
+                   help="model structure (default: by the data: foptd b0/(s+a0) for a rate loop, di b0/s^2 for an angle)")
+    p.add_argument("--loop", choices=("auto", "rate", "angle"), default="auto",
+                   help="loop of an on-board log to fit (default auto: the rate loop where the log has it)")
+    p.add_argument("--disturbances", default="auto", metavar="N|auto",
+                   help="most unrecorded input steps to look for (default auto: one per 8 s, count by BIC; 0: none)")
     p.add_argument("--window", type=_window, metavar="T0:T1", help="fit only this time window (s); default: the step tests found in the log")
     p.add_argument("--time", default="t", metavar="COL", help="CSV time column, s (default t)")
     p.add_argument("--input", default="u", metavar="COL", help="CSV input column, V (default u)")
@@ -63,17 +68,28 @@ def _run(args) -> int:
 
     if args.plot and not args.plot.lower().endswith(".png"):
         raise CliError(f"--plot: the file name must end in .png, got {args.plot!r}")
-    data = read_log(args.log, None if args.axis == "all" else args.axis, time=args.time, input=args.input, output=args.output)
-    u_limit = None if args.no_u_limit else args.u_limit
+    data = read_log(args.log, None if args.axis == "all" else args.axis, time=args.time, input=args.input, output=args.output,
+                    loop=args.loop)
+    disturbances = args.disturbances
+    if disturbances != "auto":
+        try:
+            disturbances = int(disturbances)
+        except ValueError:
+            raise CliError(f"--disturbances: {args.disturbances!r} is not a count or auto") from None
     fits, errors, windows_used = {}, {}, {}
     for name, axis_data in data.items():
         windows = [args.window] if args.window else find_steps(axis_data) or None
         windows_used[name] = "given" if args.window else ("found" if windows else "all data")
-        status(f"identify {name}: {len(axis_data)} samples, {f'{len(windows)} window(s)' if windows else 'all data'}, structure {args.structure}")
+        normalized = "normalized" in axis_data.units  # ArduPilot/PX4 outputs: -1..1, no 10 V limit
+        u_limit = None if args.no_u_limit or (normalized and args.u_limit == 10.0) else args.u_limit
+        status(f"identify {name}: {len(axis_data)} samples, {f'{len(windows)} window(s)' if windows else 'all data'}, "
+               f"{axis_data.loop} loop, structure {args.structure or 'by the data'}"
+               + (f"; fields: {axis_data.units}" if axis_data.units else ""))
+        for t0, t1, why in axis_data.excluded:
+            status(f"identify {name}: left out {t0:.2f}..{t1:.2f} s ({why})")
         try:
-            fits[name] = fit_axis(
-                axis_data, args.structure, windows, delay_bounds=(0.0, args.delay_max), u_limit=u_limit, strict=args.strict
-            )
+            fits[name] = fit_axis(axis_data, args.structure, windows, delay_bounds=(0.0, args.delay_max), u_limit=u_limit,
+                                  strict=args.strict, disturbances=disturbances)
         except NotIdentifiableError as exc:
             if args.strict:
                 raise
@@ -86,14 +102,14 @@ def _run(args) -> int:
     if args.plot:
         from identification.plot import plot_fits
 
-        plot_fits(data, fits, args.plot, u_limit=u_limit)
+        plot_fits(data, fits, args.plot, u_limit=None if args.no_u_limit else args.u_limit)
         status(f"identify: plot written to {args.plot}")
     axes = {}
     for name, f in fits.items():
         entry = f.to_dict()
         entry["windows_from"] = windows_used[name]
         axes[name] = entry
-    result = {"source": str(args.log), "structure": args.structure, "axes": axes}
+    result = {"source": str(args.log), "structure": args.structure or "by the data", "axes": axes}
     if errors:
         result["errors"] = errors
     if args.json:
@@ -102,7 +118,13 @@ def _run(args) -> int:
         for name, f in fits.items():
             lo, hi = f.b0_ci
             llo, lhi = f.L_ci
-            print(f"{name:5s} {f.model.describe():40s} b0 [{lo:.4g}, {hi:.4g}]  L [{llo:.4g}, {lhi:.4g}] s  R^2 {f.fit_r2:.4f}")
+            powers = f.model.order + (1 if f.loop == "rate" else 0)  # b0: output unit / s^order per input unit
+            print(f"{name:5s} {f.model.describe():40s} b0 [{lo:.4g}, {hi:.4g}] rad/s^{powers} per input unit  "
+                  f"L [{llo:.4g}, {lhi:.4g}] s  R^2 {f.fit_r2:.4f}")
+            if f.units:
+                print(f"      fields: {f.units}")
+            for d in f.disturbances:
+                print(f"      disturbance: {d.describe()} (+- {d.size_se:.2g}), modelled")
             for w in f.warnings:
                 print(f"      warning: {w}")
         for name, msg in errors.items():

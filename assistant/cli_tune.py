@@ -390,8 +390,9 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     live = sys.stderr.isatty() and not args.json  # piped stderr stays one line on error
     out, pipeline = analyze_log(data, settings, progress=(lambda text: status(f"mavtune analyze: {text}")) if live else None)
     if all("error" in entry for entry in out["axes"].values()):
-        first = next(iter(out["axes"].items()), (None, {"error": "no axis in the log"}))
-        raise CliError(f"{first[0] or 'log'}: {first[1]['error']}" if first[0] else first[1]["error"])
+        if not out["axes"]:
+            raise CliError("no axis in the log")
+        raise CliError("; ".join(f"{axis}: {entry['error']}" for axis, entry in out["axes"].items()))
     out = {"command": "analyze", "log": str(args.log), **out}
     if not args.no_report:
         try:
@@ -415,9 +416,13 @@ def _print_analyze(out: dict[str, Any]) -> None:
             lines.append(f"{axis}: {o['error']}")
             continue
         m, d = o["model"], o.get("design") or {}
-        lines.append(f"{axis}: model b0={m['b0']:.4g} L={m['L']:.3f} s (R²={m['fit_r2']:.3f}); proposed "
+        extra = "".join(f" {k}={m[k]:.4g}" for k in ("a0", "a1") if k in m)
+        lines.append(f"{axis}: {o.get('loop', 'angle')} loop, model {m.get('structure', 'di')} b0={m['b0']:.4g}{extra} "
+                     f"L={m['L']:.3f} s (R²={m['fit_r2']:.3f}); proposed "
                      + (", ".join(f"{k}={d[k]:.4g}" for k in ("Kp", "Ti", "Td", "beta", "N", "alpha", "tau", "T") if k in d)
-                        if d else f"no design ({o.get('design_error')})"))
+                        if d else (f"no design ({o['design_error']})" if o.get("design_error") else "nothing"))
+                     + "".join(f"\n   note: {n}" for n in o.get("notes", []) + m.get("warnings", []))
+                     + (f"\n   fields: {o['units']}" if o.get("units") else ""))
         for i, s in enumerate(o.get("tests", [])):
             lines.append(f"   test {i + 1} at {s['t_step']:.2f} s: IAE={s['IAE']:.4g} overshoot={s['overshoot_pct']:.1f}% "
                          f"settling={_fmt(s['settling_s'], '.2f')} s IAE_d={_fmt(s['IAE_d'])}")

@@ -705,7 +705,7 @@ def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
     if not trial.steps:
         return ""
     where = ", ".join(f"{ts:.2f}" for ts, _ in sorted(trial.steps))
-    return f"; the misfit is best explained by an unmodelled input change near t = {where} s (disturbances=0 models none)"
+    return f"; the misfit is best explained by an unmodelled input change near t = {where} s"
 
 
 def _check_gain(b0: float, se_b0: float, cause) -> None:
@@ -754,8 +754,8 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
         warnings.append(f"poorly determined: b0 has a standard error of {100 * se_b0 / abs(b0):.0f} % of b0 (little "
                         f"excitation for the disturbances in the data{cause})")
     if sol.capped:
-        warnings.append(f"the input changes more often than the {len(steps)} unrecorded steps modelled (the most the "
-                        "log's length allows): the model may absorb disturbances; give shorter windows")
+        warnings.append(f"the data call for more unrecorded input changes than the {len(steps)} modelled (at most one "
+                        "per 8 s of data, at least 2): the model may absorb disturbances; fit shorter windows")
     lo, hi = delay_bounds
     tol = max(dt / 20.0, 1e-4)
     if hi > lo and L >= hi - tol:
@@ -801,6 +801,12 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     nuis = beta[1 + n_a : 1 + n_a + n_bias].reshape(-1, model.k + 1)
     extra["bias"] = [float(c / b0) for c in nuis[:, -1]]  # input units: c = b0 d0
     a = [float(v) for v in beta[1 : 1 + n_a]]  # a_{k-1} first (the columns are -I^i y)
+    if data.loop == "rate" and structure == "foptd" and a[0] + z * se_a[0] < 0.0:
+        raise NotIdentifiableError(
+            f"implausible model: a0 = {a[0]:.3g} /s (95 % up to {a[0] + z * se_a[0]:.3g}) makes the rate loop unstable "
+            "on its own; a multirotor's body rate responds to its controller output as a lag or an integrator. "
+            "The data do not identify it (little excitation of the rate loop, or disturbances the model lacks)"
+        )
     if structure == "di":
         model_obj = PlantModel.double_integrator(b0, L)
     elif structure == "foptd":

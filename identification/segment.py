@@ -7,10 +7,10 @@ import numpy as np
 from identification.data import StepData
 from identification.exceptions import IdentificationError
 
-__all__ = ["find_steps", "informative_windows"]
+__all__ = ["find_steps", "informative_windows", "setpoint_steps"]
 
 
-def _setpoint_steps(t: np.ndarray, r: np.ndarray, threshold: float | None, settle: float) -> list[int]:
+def setpoint_steps(t: np.ndarray, r: np.ndarray, threshold: float | None, settle: float) -> list[int]:
     """Indices where ``r`` starts to leave its held level by more than ``threshold``."""
     span = float(np.ptp(r))
     if span <= 0.0:
@@ -101,7 +101,7 @@ def find_steps(
         raise IdentificationError(f"threshold must be > 0 rad, got {threshold!r}")
     t = data.t
     if data.r is not None and np.ptp(data.r) > 0:
-        starts = [float(t[i]) for i in _setpoint_steps(t, data.r, threshold, settle)]
+        starts = [float(t[i]) for i in setpoint_steps(t, data.r, threshold, settle)]
         # the last test lasts as long as the others (else it runs into whatever the log does next)
         last = float(np.median(np.diff(starts))) if len(starts) > 1 else max_length
         ends = [s - pre for s in starts[1:]] + [starts[-1] + last - pre] if starts else []
