@@ -218,14 +218,22 @@ def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "au
     except Exception as exc:  # noqa: BLE001 - DFReader raises many types for a damaged file
         raise LogReadError(f"{path}: not a readable DataFlash log ({type(exc).__name__}: {exc})") from None
     has_pid = all(pids[pid_name[a]] for a in wanted)
-    kind = "rate" if loop == "rate" or (loop == "auto" and (rate or has_pid)) else "angle"
-    if kind == "rate" and not (rate or has_pid):
+    if rate:  # a RATE record without the measured rates (R, P, Y) holds only the controller output
+        first = next(iter(rate.values()))
+        if not all(f in first.get_fieldnames() for f in ("R", "P", "Y", "RDes", "PDes", "YDes")):
+            rate_loop = False
+        else:
+            rate_loop = True
+    else:
+        rate_loop = False
+    kind = "rate" if loop == "rate" or (loop == "auto" and (rate_loop or has_pid)) else "angle"
+    if kind == "rate" and not (rate_loop or has_pid):
         raise LogReadError(f"{path}: no RATE or PIDR/PIDP/PIDY messages: this DataFlash log holds no rate loop")
     t = {a: [] for a in AXES}
     y = {a: [] for a in AXES}
     u = {a: [] for a in AXES}
     r = {a: [] for a in AXES}
-    if kind == "rate" and rate:
+    if kind == "rate" and rate_loop:
         stamps = sorted(rate)
         units = "u = RATE.ROut/POut/YOut (normalized -1..1); y = RATE.R/P/Y (deg/s -> rad/s); r = RATE.RDes/PDes/YDes (deg/s -> rad/s)"
         for stamp in stamps:
