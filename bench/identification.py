@@ -26,6 +26,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # the synthetic closed loop lives with 
 
 from identification import fit_axis  # noqa: E402
 from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate  # noqa: E402
+from test_ident_disturbance import closed_loop, identify, random_case  # noqa: E402
 
 NOISE_DEG = (0.0, 0.02, 0.05, 0.1, 0.2)
 LENGTHS_S = (10.0, 20.0, 40.0, 60.0)
@@ -75,11 +76,61 @@ def speed(repeats: int) -> dict:
     return out
 
 
+def disturbances(cases: int) -> dict:
+    """The truth table of tests/test_ident_disturbance.py: bias, set-point steps, 0-3 unrecorded load steps, no set-point
+    column; fraction within 3 % / 10 ms, coverage of the 95 % intervals, and the time of each fit."""
+    rows, times = [], []
+    for seed in range(cases):
+        case = random_case(seed)
+        t0 = time.perf_counter()
+        try:
+            _, fit = identify(case)
+        except ValueError as exc:  # the package's errors are ValueErrors: a refused case counts as a miss
+            rows.append(dict(seed=seed, loads=len(case["loads"]), ok=False, error=str(exc)[:120]))
+            continue
+        times.append(time.perf_counter() - t0)
+        rows.append(dict(seed=seed, loads=len(case["loads"]), steps_found=len(fit.disturbances),
+                         b0_err_pct=100.0 * (fit.model.b0 / case["b0"] - 1.0), L_err_ms=1000.0 * (fit.model.L - case["L"]),
+                         ok=abs(fit.model.b0 / case["b0"] - 1.0) < 0.03 and abs(fit.model.L - case["L"]) < 0.010,
+                         b0_covered=fit.b0_ci[0] <= case["b0"] <= fit.b0_ci[1], L_covered=fit.L_ci[0] <= case["L"] <= fit.L_ci[1]))
+    good = [r for r in rows if "error" not in r]
+    return {
+        "cases": cases,
+        "within_3pct_10ms": sum(r["ok"] for r in rows) / cases,
+        "b0_ci_coverage": sum(r["b0_covered"] for r in good) / cases,
+        "L_ci_coverage": sum(r["L_covered"] for r in good) / cases,
+        "fit_median_s": statistics.median(times) if times else None,
+        "rows": rows,
+    }
+
+
+def speed_with_disturbance(repeats: int) -> dict:
+    """60 s at 100 Hz with one unrecorded 2 V load step at 30 s: disturbance search on (default) and off."""
+    data = closed_loop(RIG_B0, RIG_L, bias=0.2, loads=[(30.0, -2.0)], setpoints=[(1.0 + 10 * k, (0.0875, 0.0, -0.0875, 0.0)[k % 4]) for k in range(6)],
+                       pid=dict(RIG_PID), seed=0)
+    out = {}
+    for label, kw in (("auto", {}), ("off", {"disturbances": 0})):
+        times = []
+        for _ in range(repeats):
+            t0 = time.perf_counter()
+            try:
+                fit_axis(data, **kw)
+            except ValueError:
+                pass  # with the search off the unrecorded step leaves no model: timed all the same
+            times.append(time.perf_counter() - t0)
+        out[f"{label}_median_s"] = statistics.median(times)
+    return out
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seeds", type=int, default=8, help="runs per table cell (default 8)")
     parser.add_argument("--repeats", type=int, default=15, help="timing repeats (default 15)")
+    parser.add_argument("--cases", type=int, default=24, help="truth-table cases with unrecorded disturbances (default 24)")
+    parser.add_argument("--quick", action="store_true", help="2 seeds, 3 repeats, 6 cases")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.seeds, args.repeats, args.cases = 2, 3, 6
     rows = accuracy(args.seeds)
     print(f"rig 0.1/s^2 e^(-0.12s), LQR-synth PID, 0.04 deg quantization + white noise, {args.seeds} seeds per cell")
     print(f"{'noise deg':>9} {'len s':>6} {'b0 rms %':>9} {'b0 max %':>9} {'L rms ms':>9} {'L max ms':>9} {'cov b0':>7} {'cov L':>6}")
@@ -88,13 +139,20 @@ def main(argv=None) -> int:
             f"{r['noise_deg']:9.2f} {r['length_s']:6.0f} {r['b0_err_pct_rms']:9.3f} {r['b0_err_pct_max']:9.3f} "
             f"{r['L_err_ms_rms']:9.2f} {r['L_err_ms_max']:9.2f} {r['b0_ci_coverage']:7.2f} {r['L_ci_coverage']:6.2f}"
         )
+    dist = disturbances(args.cases)
+    print(f"unrecorded disturbances (truth table, {dist['cases']} seeded cases, no set-point column): "
+          f"{100 * dist['within_3pct_10ms']:.0f} % within 3 %/10 ms; 95 % intervals cover b0 {100 * dist['b0_ci_coverage']:.0f} %, "
+          f"L {100 * dist['L_ci_coverage']:.0f} %; median fit {1000 * dist['fit_median_s']:.0f} ms")
+    sd = speed_with_disturbance(max(3, args.repeats // 3))
+    print(f"60 s at 100 Hz with an unrecorded load step: {1000 * sd['auto_median_s']:.0f} ms with the disturbance search, "
+          f"{1000 * sd['off_median_s']:.0f} ms without")
     sp = speed(args.repeats)
     print(
         f"speed, {sp['samples']} samples (60 s at 100 Hz): di median {1000 * sp['di_median_s']:.1f} ms "
         f"(target < 200 ms: {'met' if sp['di_meets_target'] else 'MISSED'}), auto median {1000 * sp['auto_median_s']:.0f} ms"
     )
     out = ROOT / "bench" / "results" / "identification.json"
-    out.write_text(json.dumps({"accuracy": rows, "speed": sp}, indent=2) + "\n")
+    out.write_text(json.dumps({"accuracy": rows, "speed": sp, "disturbances": dist, "speed_with_disturbance": sd}, indent=2) + "\n")
     print(f"written {out.relative_to(ROOT)}")
     return 0
 

@@ -188,15 +188,20 @@ class _Integral:
         self.nuisance = _block_diag(blocks)
         self.rows = [np.flatnonzero(self.window_of == i) for i in range(len(win.t))]
         self._grids: dict = {}
+        self._last_forced: tuple[float, np.ndarray] | None = None
 
     @property
     def n_lin_fixed(self) -> int:
         return 1 + self.n_a + self.nuisance.shape[1]
 
     def forced(self, L: float | np.ndarray) -> np.ndarray:
+        if np.ndim(L) == 0:  # the searches over step times ask for one delay many times: keep the last
+            if self._last_forced is None or self._last_forced[0] != float(L):
+                s = self.t - float(L)
+                self._last_forced = (float(L), self.held.second(s) if self.k == 2 else self.held.first(s))
+            return self._last_forced[1]
         s = self.t[:, None] - np.atleast_1d(L)[None, :]
-        out = (self.held.second(s.ravel()) if self.k == 2 else self.held.first(s.ravel())).reshape(s.shape)
-        return out[:, 0] if np.ndim(L) == 0 else out
+        return (self.held.second(s.ravel()) if self.k == 2 else self.held.first(s.ravel())).reshape(s.shape)
 
     def delay_grid(self, bounds: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The delays of the coarse search (step half a sample, at most 200) and their forced columns, cached."""
@@ -387,7 +392,7 @@ class _Fit:
     capped: bool = False
 
 
-def _segmented(model: _Integral, bounds, dt: float, length: float = 4.0):
+def _segmented(model: _Integral, bounds, dt: float, ssr_whole: float = float("inf"), L_whole: float = 0.0, length: float = 4.0):
     """Delay and the regions where unrecorded input steps may lie, from a fit in pieces.
 
     Every window is cut into pieces of about ``length`` s, each with its own initial conditions and bias: an
@@ -411,6 +416,12 @@ def _segmented(model: _Integral, bounds, dt: float, length: float = 4.0):
                 owner.append(w)
     if len(cut.t) < 3:
         return _solve_delay(model, [], bounds, dt)[0], [(a + _STEP_EDGE, b - _STEP_EDGE, w) for w, (a, b) in enumerate(win.spans)]
+    if np.isfinite(ssr_whole):  # a quick look first: the pieces at the whole fit's delay
+        pieces = _Integral(model.held, cut, model.kind)
+        design = pieces.design(L_whole, [])
+        resid = pieces.y - design @ _linear_solve(design, pieces.y)
+        if float(resid @ resid) * 2.0 >= ssr_whole:
+            return L_whole, []
     good = np.ones(len(cut.t), dtype=bool)
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
         sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
@@ -426,6 +437,8 @@ def _segmented(model: _Integral, bounds, dt: float, length: float = 4.0):
         if new_good.sum() < 2 or (new_good == good).all():
             break
         good = new_good
+    if float(resid @ resid) * 2.0 >= ssr_whole:  # free biases piece by piece explain no more than one bias: no steps
+        return L, []
     bias = beta[1 + pieces.n_a : 1 + pieces.n_a + pieces.nuisance.shape[1]].reshape(-1, pieces.k + 1)[:, -1]
     regions = [(a, b, owner[i]) for i, (a, b) in enumerate(cut.spans) if not good[i]]
     jumps = np.abs(np.diff(bias))
@@ -572,7 +585,9 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     L0, ssr0 = _solve_delay(model, [], bounds, dt)
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
-    L, regions = _segmented(model, bounds, dt)
+    L, regions = _segmented(model, bounds, dt, ssr0, L0)
+    if not regions:
+        return _Fit(L0, [], ssr0, [(0, ssr0)])
     steps: list = []
     owned: list = []
     n_placed = 0
