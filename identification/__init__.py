@@ -1,12 +1,12 @@
 """Identification: plant model types, step-data readers, segmentation and fitting.
 
-Imports nothing else of the project (see DESIGN.md).
+Imports nothing else of the project (docs/interfaces.md).
 """
 
 from identification.data import StepData
 from identification.exceptions import IdentificationError, LogReadError, ModelError, NotIdentifiableError
-from identification.fit import fit_axis, model_response
-from identification.models import IdentifiedAxis, PlantModel, Structure
+from identification.fit import default_structure, fit_axis, model_response
+from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.readers import read_log
 from identification.segment import find_steps
 
@@ -16,6 +16,8 @@ __all__ = [
     "ModelError",
     "NotIdentifiableError",
     "IdentifiedAxis",
+    "DisturbanceStep",
+    "default_structure",
     "PlantModel",
     "Structure",
     "StepData",

@@ -147,7 +147,7 @@ def read_csv(
     disturbance: str = "d",
     axis: str = "roll",
 ) -> StepData:
-    """One axis from a CSV file: header row, time in s, input in V, output in rad (DESIGN.md)."""
+    """One axis from a CSV file: header row, time in s, input in V, output in rad (docs/identification.md)."""
     path = Path(path)
     named = {"time": time, "input": input, "output": output}
     if len(set(named.values())) < 3:
@@ -189,8 +189,9 @@ def read_csv(
     t = np.frombuffer(cols[time], dtype=float)
     if np.any(np.diff(t) <= 0):
         raise LogReadError(f"{path}: column '{time}' is not strictly increasing")
+    units = f"u = column '{input}' (V); y = column '{output}' (rad)" + (f"; r = column '{setpoint}' (rad)" if setpoint in cols else "")
     return from_arrays(
-        t, cols[input], cols[output], cols.get(setpoint), cols.get(disturbance), axis=axis, source=str(path)
+        t, cols[input], cols[output], cols.get(setpoint), cols.get(disturbance), axis=axis, source=str(path), units=units
     )
 
 
@@ -238,7 +239,8 @@ def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
             continue
         r = np.asarray(row["r"])
         d = np.asarray(row["d"])
-        out[a] = from_arrays(row["t"], row["u"], row["y"], None if np.isnan(r).any() else r, d if np.any(d) else None, a, str(path))
+        out[a] = from_arrays(row["t"], row["u"], row["y"], None if np.isnan(r).any() else r, d if np.any(d) else None, a, str(path),
+                             units=f"u = /pid/{a}.u + d (V); y = /pid/{a}.achieved (rad); r = /pid/{a}.desired (rad)")
     if not out:
         raise LogReadError(f"{path}: no /pid/{'|'.join(wanted)} messages (schema mavtune.AxisControl) in this MCAP file")
     return out
