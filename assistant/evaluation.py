@@ -1,6 +1,7 @@
 """Measured performance of a step test, and the keep-or-revert decision.
 
-Indices of the paper's Section IV computed on recorded samples (trapezoidal
+Indices of the paper's Section IV computed on recorded samples by
+:func:`tuning.performance.window_indices` (the one implementation; trapezoidal
 integration on the sample times):
 
 - set-point window ``[t_step, t_dist)`` (or ``[t_step, t_off)`` without a
@@ -19,7 +20,8 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import numpy as np
-from scipy.integrate import trapezoid
+
+from tuning.performance import window_indices
 
 __all__ = ["Measured", "KeepCriteria", "Decision", "measure", "decide"]
 
@@ -87,11 +89,8 @@ def measure(t: Any, r: Any, y: Any, u: Any, *, t_step: float, t_off: float, ampl
     if np.count_nonzero(sel) < 3:
         raise ValueError(f"fewer than 3 samples in the set-point window [{t_step:.3f}, {sp_end:.3f}) s")
     ts, es, ys, us = t[sel], (r - y)[sel], y[sel], u[sel]
-    span = ts[-1] - ts[0]
-    iae = trapezoid(np.abs(es), ts) / a
-    itae = trapezoid((ts - t_step) * np.abs(es), ts) / a
-    rmse = math.sqrt(trapezoid(es**2, ts) / span) / a if span > 0 else float("nan")
-    tv = float(np.sum(np.abs(np.diff(us)))) / a
+    sp_ix = window_indices(ts, es, us, t0=t_step, scale=a)
+    iae, itae, rmse, tv = sp_ix.IAE, sp_ix.ITAE, sp_ix.RMSE, sp_ix.TV
     sign = math.copysign(1.0, amplitude)
     overshoot = max(0.0, float(np.max(sign * (ys - amplitude))) / a * 100.0)
     outside = np.flatnonzero(np.abs(ys - amplitude) > band * a)
@@ -106,7 +105,7 @@ def measure(t: Any, r: Any, y: Any, u: Any, *, t_step: float, t_off: float, ampl
         seld = _window(t, t_dist, t_off)
         if np.count_nonzero(seld) < 3:
             raise ValueError(f"fewer than 3 samples in the disturbance window [{t_dist:.3f}, {t_off:.3f}) s")
-        iae_d = trapezoid(np.abs((r - y)[seld]), t[seld]) / abs(volts)
+        iae_d = window_indices(t[seld], (r - y)[seld], u[seld], t0=t_dist, scale=volts).IAE
     return Measured(IAE=float(iae), ITAE=float(itae), RMSE=float(rmse), TV=tv,
                     IAE_d=None if iae_d is None else float(iae_d), overshoot_pct=overshoot, settling_s=settling)
 

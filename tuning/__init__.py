@@ -5,7 +5,7 @@ Numerics only; imports only the model types of ``identification``.
 
 from tuning.design import Design, design, tradeoff_curve
 from tuning.errors import InfeasibleError, LmiSolveError, NoFeasibleTError, SpecError, TuningError
-from tuning.evaluation import Evaluation, evaluate
+from tuning.assessment import Evaluation, evaluate
 from tuning.lmi import LmiResult, Uncertainty, mu_bar
 from tuning.margins import Margins, loop_margins
 from tuning.pid import PID2DOF

@@ -9,7 +9,7 @@ import numpy as np
 
 from identification.models import PlantModel
 from tuning.errors import SpecError
-from tuning.evaluation import Evaluation, evaluate
+from tuning.assessment import Evaluation, evaluate
 from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V, noise_limited_filters
 from tuning.lmi import Uncertainty
 from tuning.margins import DEFAULT_QUANTIZATION_DEG

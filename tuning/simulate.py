@@ -242,10 +242,12 @@ def _tustin(sys, dt: float):
 class SimIndices:
     """Time-domain indices of one simulation, set-point and disturbance parts apart.
 
-    Errors are ``e = r - y``. Set-point part: ``0 <= t < d_time``; disturbance part:
-    ``t >= d_time`` with ITAE weighted by ``t - d_time``. IAE_d is for the simulated
-    disturbance step (per unit when ``|d_step| = 1``, comparable with eq. (25)).
-    ``TV = sum |u[k+1] - u[k]|`` over the whole run. Non-finite (unstable) give nan.
+    Computed by :func:`tuning.performance.window_indices` (the one definition, docs/tuning.md):
+    errors ``e = r - y``, trapezoidal integration. Set-point part ``0 <= t < d_time``,
+    normalised by ``|r_step|``; disturbance part ``t >= d_time`` (ITAE weighted by
+    ``t - d_time``), normalised by ``|d_step|`` (so ``IAE_d`` is per unit disturbance,
+    comparable with eq. (25)). ``TV = TV_setpoint + TV_disturbance``. Non-finite
+    (unstable) give nan; ``u_peak`` is the largest ``|u|`` of the run.
     """
 
     IAE: float
@@ -266,17 +268,25 @@ class SimIndices:
 
 
 def indices(sim: SimResult) -> SimIndices:
-    """IAE, ITAE, RMSE, TV and the disturbance-part indices of ``sim`` (rectangle rule on the grid)."""
-    t, dt = sim.t, sim.dt
+    """IAE, ITAE, RMSE, TV and the disturbance-part indices of ``sim`` (:mod:`tuning.performance`)."""
+    from tuning.performance import window_indices
+
+    t = sim.t
+    sc = sim.scenario
     e = sim.r - sim.y
-    sp = t < sim.scenario.d_time
+    sp = t < sc.d_time
     dp = ~sp
-    td = t[dp] - sim.scenario.d_time
-    du = np.abs(np.diff(sim.u))
-    r0 = sim.scenario.r_step
+    r0 = sc.r_step
+    nan4 = (math.nan,) * 4
+    s_ix = window_indices(t[sp], e[sp], sim.u[sp], t0=0.0, scale=r0) if r0 != 0 and sp.sum() > 1 else None
+    d_ix = (window_indices(t[dp], e[dp], sim.u[dp], t0=sc.d_time, scale=sc.d_step)
+            if sc.d_step != 0 and dp.sum() > 1 else None)
+    iae, itae, rmse, tv_s = (s_ix.IAE, s_ix.ITAE, s_ix.RMSE, s_ix.TV) if s_ix else nan4
+    iae_d, itae_d, rmse_d, tv_d = (d_ix.IAE, d_ix.ITAE, d_ix.RMSE, d_ix.TV) if d_ix else nan4
     y_sp = sim.y[sp]
-    overshoot = max(0.0, float(100.0 * (np.max(y_sp / r0) - 1.0))) if r0 != 0 else math.nan
-    outside = np.nonzero(np.abs(e[sp]) > 0.02 * abs(r0))[0]
+    with np.errstate(invalid="ignore"):
+        overshoot = max(0.0, float(100.0 * (np.max(y_sp / r0) - 1.0))) if r0 != 0 else math.nan
+    outside = np.nonzero(~(np.abs(e[sp]) <= 0.02 * abs(r0)))[0]
     settling = float(t[sp][outside[-1] + 1]) if len(outside) and outside[-1] + 1 < sp.sum() else (0.0 if not len(outside) else math.nan)
 
     def fin(x: float) -> float:
@@ -284,16 +294,7 @@ def indices(sim: SimResult) -> SimIndices:
         return x if math.isfinite(x) else math.nan
 
     return SimIndices(
-        IAE=fin(np.sum(np.abs(e[sp])) * dt),
-        ITAE=fin(np.sum(t[sp] * np.abs(e[sp])) * dt),
-        RMSE=fin(np.sqrt(np.mean(e[sp] ** 2))),
-        TV=fin(np.sum(du)),
-        IAE_d=fin(np.sum(np.abs(e[dp])) * dt),
-        ITAE_d=fin(np.sum(td * np.abs(e[dp])) * dt),
-        RMSE_d=fin(np.sqrt(np.mean(e[dp] ** 2))),
-        TV_setpoint=fin(np.sum(du[sp[1:]])),
-        TV_disturbance=fin(np.sum(du[dp[1:]])),
-        overshoot_pct=fin(overshoot),
-        settling_s=fin(settling),
-        u_peak=fin(np.max(np.abs(sim.u))),
+        IAE=iae, ITAE=itae, RMSE=rmse, TV=fin(tv_s + tv_d) if s_ix and d_ix else fin(tv_s if s_ix else tv_d),
+        IAE_d=iae_d, ITAE_d=itae_d, RMSE_d=rmse_d, TV_setpoint=tv_s, TV_disturbance=tv_d,
+        overshoot_pct=fin(overshoot), settling_s=fin(settling), u_peak=fin(np.max(np.abs(sim.u))),
     )
