@@ -8,19 +8,26 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from identification.models import PlantModel
-from tuning.errors import SpecError
+from tuning.errors import SpecError, positive_number
 from tuning.assessment import Evaluation, evaluate
 from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V, noise_limited_filters
 from tuning.lmi import Uncertainty
 from tuning.margins import DEFAULT_QUANTIZATION_DEG
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
-from tuning.search import (DEFAULT_DM_MIN_FRACTION, DEFAULT_GM_MIN, DEFAULT_PM_MIN_DEG, Constraints, SearchResult,
-                           search_T)
+from tuning.search import (DEFAULT_DM_MIN_FRACTION, DEFAULT_GM_MIN, DEFAULT_MS_MAX, DEFAULT_PM_MIN_DEG, Constraints,
+                           SearchResult, search_T)
 from tuning.simulate import Scenario
 from tuning.table1 import T_from_iae_d, iae_d_predicted, table1_gains
 
-__all__ = ["Design", "design", "tradeoff_curve"]
+__all__ = ["Design", "design", "tradeoff_curve", "METHODS", "DEFAULT_METHOD"]
+
+#: Design methods: ``ude-opt`` (default, docs/tuning.md) and ``paper`` (Table 1 with the T rule of Remark 5).
+METHODS = ("ude-opt", "paper")
+DEFAULT_METHOD = "ude-opt"
+#: Largest reference settling time, in units of the plant's time scale (delay or fastest pole):
+#: beyond it the simulations would run for millions of the loop's time constants.
+SETTLING_RANGE = (1e-2, 1e3)
 
 
 @dataclass
@@ -39,8 +46,13 @@ class Design:
     iae_d_predicted : float
         Eq. (25), ``|b0| T / a0m``.
     search : SearchResult or None
-        The automatic choice of T (``T="auto"`` only).
+        The automatic choice of T (``method="paper"``, ``T="auto"`` only).
     notes : list of str
+    method : str
+        ``"paper"`` or ``"ude-opt"``.
+    optimization : dict or None
+        ``ude-opt`` only: structure used (``table1`` or ``free``), constraints met, relaxation,
+        binding constraints and corner, per-corner margins, set-point fit, solver figures.
     """
 
     pid: PID2DOF
@@ -51,6 +63,8 @@ class Design:
     iae_d_predicted: float
     search: SearchResult | None = None
     notes: list[str] = field(default_factory=list)
+    method: str = "paper"
+    optimization: dict | None = None
 
     @property
     def margins(self):
@@ -83,11 +97,41 @@ class Design:
                 out["IAE_d_sim"] = v
             elif k not in out:
                 out[k] = v
-        out["binding"] = None if self.search is None else self.search.binding
+        out["method"] = self.method
+        if self.optimization is not None:
+            out["binding"] = list(self.optimization["binding"])
+            out["structure"] = self.optimization["structure"]
+            out["feasible"] = self.optimization["feasible"]
+            out["relaxed"] = list(self.optimization["relaxed"])
+            out["optimization"] = self.optimization
+        else:
+            out["binding"] = None if self.search is None else self.search.binding
         out["search"] = None if self.search is None else self.search.to_dict()
         out["reference"] = self.ref.to_dict()
         out["notes"] = list(self.notes)
         return out
+
+
+def time_scale(model: PlantModel) -> float:
+    """The plant's own time scale, s: its delay, else its fastest pole, else ``1/sqrt|b0|``."""
+    if model.L > 0:
+        return model.L
+    poles = np.roots(model.den)
+    fast = [abs(p) for p in poles if abs(p) > 1e-12]
+    return 1.0 / max(fast) if fast else 1.0 / math.sqrt(abs(model.b0))
+
+
+def _check_time_scales(model: PlantModel, ref: ReferenceModel, T) -> None:
+    """Refuse settling times and T that would make the simulation or the search unbounded."""
+    scale = time_scale(model)
+    ts = ref.settling_estimate_s
+    lo, hi = SETTLING_RANGE[0] * scale, SETTLING_RANGE[1] * scale
+    if not lo <= ts <= hi:
+        raise SpecError(f"reference settling time {ts:.4g} s is outside [{lo:.3g}, {hi:.3g}] s "
+                        f"({SETTLING_RANGE[0]:g} to {SETTLING_RANGE[1]:g} times the plant's time scale {scale:.3g} s)")
+    if isinstance(T, (int, float)) and not isinstance(T, bool) and math.isfinite(T) and T > 0:
+        if T > 100.0 * ts:
+            raise SpecError(f"T = {T:g} s is outside (0, {100 * ts:.3g}] s (100 times the reference settling time)")
 
 
 def _T_range(model: PlantModel, ref: ReferenceModel) -> tuple[float, float]:
@@ -99,6 +143,7 @@ def design(
     model: PlantModel,
     ref: ReferenceModel,
     *,
+    method: str | None = None,
     T: float | str | None = None,
     iae_d: float | None = None,
     delta: float = 1.0,
@@ -115,14 +160,25 @@ def design(
     tradeoff_points: int = 5,
     scenario: Scenario | None = None,
     uncertainty: Uncertainty | None = None,
+    ms_max: float = DEFAULT_MS_MAX,
+    noise_max_V: float | None = DEFAULT_EFFORT_NOISE_MAX_V,
+    box=None,
+    r_step: float = 1.0,
+    u_max: float | None = None,
 ) -> Design:
-    """The UDE-based 2-DOF PID of Table 1, T given, from a target IAE_d, or chosen automatically.
+    """The UDE-based 2-DOF PID: optimized (``ude-opt``, default) or the paper's Table 1 with T given/auto.
 
     Parameters
     ----------
     model : PlantModel
     ref : ReferenceModel
-        Rebuilt for the plant's order when it was made from a settling time.
+        Rebuilt for the plant's order when it was made from a settling time. In ``ude-opt``
+        it sets the set-point part (beta, gamma fitted to it); in ``paper`` the feedback too.
+    method : {"ude-opt", "paper"} or None, optional
+        ``None``: ``"paper"`` when ``T`` is a number or ``iae_d`` is given (the paper's design at
+        that T), else ``"ude-opt"``. ``"ude-opt"`` minimizes the simulated IAE_d with the true
+        delay under ``ms_max``, ``noise_max_V``, PM, DM, both GMs (and ``mu_min``) over the free
+        parameters (:mod:`tuning.optimize`). Default ``None``.
     T : float, "auto" or None, optional
         UDE filter time constant in s; ``"auto"`` (or ``None`` with no ``iae_d``) searches
         the smallest T meeting the constraints (Remark 5). Default ``None``.
@@ -149,6 +205,17 @@ def design(
     scenario : Scenario or None, optional
         Simulation scenario; default :func:`tuning.simulate.default_scenario`.
     uncertainty : Uncertainty or None, optional
+    ms_max : float, optional
+        ``ude-opt``: largest Ms. Default 1.4.
+    noise_max_V : float or None, optional
+        ``ude-opt``: largest ``max|C_y S| * q``, V per sensor step (``None``: no cap). Default 1.
+    box : ((float, float), (float, float)) or None, optional
+        ``ude-opt``: ``((b0_lo, b0_hi), (L_lo, L_hi))``, e.g. the 95 % intervals of the identified
+        model; the constraints then hold at its four corners too (robust mode). Default ``None``.
+    r_step : float, optional
+        ``ude-opt``: the commanded set-point step (output units) whose peak effort is reported. Default 1.
+    u_max : float or None, optional
+        ``ude-opt``: bound on that peak effort (actuator limit, V). Default ``None`` (reported only).
 
     Returns
     -------
@@ -159,7 +226,7 @@ def design(
     SpecError
         Invalid arguments.
     NoFeasibleTError
-        ``T="auto"`` and no T meets the constraints.
+        ``method="paper"``, ``T="auto"`` and no T meets the constraints.
     """
     if not isinstance(model, PlantModel):
         raise SpecError(f"model must be a PlantModel, got {type(model).__name__}")
@@ -167,6 +234,21 @@ def design(
         raise SpecError(f"ref must be a ReferenceModel, got {type(ref).__name__}")
     ref = ref.for_order(model.order)
     q_rad = math.radians(quantization_deg)
+    _check_time_scales(model, ref, T)
+    auto = T is None or (isinstance(T, str) and T.lower() == "auto")
+    if method is None:
+        method = DEFAULT_METHOD if (auto and iae_d is None) else "paper"
+    if method not in METHODS:
+        raise SpecError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method == "ude-opt":
+        if not auto or iae_d is not None:
+            raise SpecError("T and iae_d fix the paper's design: give method='paper' (--method paper) or leave T auto")
+        from tuning.udeopt import design_ude_opt
+
+        return design_ude_opt(model, ref, delta=delta, mu_min=mu_min, pm_min_deg=pm_min_deg,
+                              dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
+                              gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
+                              box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty)
 
     def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
         """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""
@@ -198,6 +280,11 @@ def design(
             raise SpecError(f"T must be a number or 'auto', got {T!r}") from None
     else:
         T_val = T
+    if search is None:
+        T_val = positive_number("T", T_val, "T (UDE filter time constant) must be > 0 s")
+        if T_val > 100.0 * ref.settling_estimate_s:
+            raise SpecError(f"T = {T_val:g} s is outside (0, {100 * ref.settling_estimate_s:.3g}] s "
+                            "(100 times the reference settling time)")
     pid, filter_notes = make_pid_and_notes(T_val)
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg, uncertainty=uncertainty)
     if search is not None and tradeoff_points > 0:

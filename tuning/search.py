@@ -23,17 +23,20 @@ from tuning.lmi import Uncertainty, mu_bar
 from tuning.margins import Margins, loop_margins
 from tuning.pid import PID2DOF
 
-__all__ = ["Constraints", "SearchResult", "search_T", "DEFAULT_PM_MIN_DEG", "DEFAULT_GM_MIN", "DEFAULT_DM_MIN_FRACTION"]
+__all__ = ["Constraints", "SearchResult", "search_T", "DEFAULT_PM_MIN_DEG", "DEFAULT_GM_MIN", "DEFAULT_DM_MIN_FRACTION",
+           "DEFAULT_MS_MAX"]
 
 DEFAULT_PM_MIN_DEG = 30.0
 DEFAULT_GM_MIN = 2.0
+#: Default bound on the maximum sensitivity of the ``ude-opt`` design.
+DEFAULT_MS_MAX = 1.4
 #: Default delay margin: this fraction of the model's delay (extra delay tolerated).
 DEFAULT_DM_MIN_FRACTION = 0.5
 
 
 @dataclass(frozen=True)
 class Constraints:
-    """Robustness constraints of the automatic choice of T (all with the true delay).
+    """Robustness constraints of a design (all with the true delay): one type for the design and the push gate.
 
     Parameters
     ----------
@@ -46,7 +49,18 @@ class Constraints:
     mu_min : float or None, optional
         Minimum mu_bar of Theorem 1; ``None`` does not constrain it. Default ``None``.
     effort_noise_max_V : float or None, optional
-        Largest effort jump per sensor step, V; ``None`` does not constrain it.
+        Largest effort jump per sensor step ``hf_gain * q``, V (the paper mode's noise rule);
+        ``None`` does not constrain it.
+    ms_max : float or None, optional
+        Largest maximum sensitivity ``max|S|``; ``None`` does not constrain it (``ude-opt`` uses 1.4).
+    noise_max_V : float or None, optional
+        Largest noise gain ``max|C_y S|`` times the sensor step ``q``, V per step (the ``ude-opt``
+        bound); ``None`` does not constrain it.
+
+    Notes
+    -----
+    The gain margins are bounded both ways by one factor: ``GM_lower <= gm_lower_max = 1/gm_min``
+    and ``GM_upper >= gm_upper_min = gm_min``.
     """
 
     pm_min_deg: float = DEFAULT_PM_MIN_DEG
@@ -54,6 +68,18 @@ class Constraints:
     gm_min: float = DEFAULT_GM_MIN
     mu_min: float | None = None
     effort_noise_max_V: float | None = None
+    ms_max: float | None = None
+    noise_max_V: float | None = None
+
+    @property
+    def gm_lower_max(self) -> float:
+        """Largest allowed lower gain margin (a reduction factor), ``1/gm_min``."""
+        return 1.0 / self.gm_min
+
+    @property
+    def gm_upper_min(self) -> float:
+        """Smallest allowed upper gain margin (an increase factor), ``gm_min``."""
+        return self.gm_min
 
     def __post_init__(self) -> None:
         for name in ("pm_min_deg", "dm_min_s", "gm_min"):
@@ -64,26 +90,47 @@ class Constraints:
             raise SpecError(f"gm_min must be >= 1 (a factor), got {self.gm_min}")
         if self.mu_min is not None and not (math.isfinite(self.mu_min) and self.mu_min > 0):
             raise SpecError(f"mu_min must be > 0, got {self.mu_min!r}")
+        for name in ("ms_max", "noise_max_V", "effort_noise_max_V"):
+            v = getattr(self, name)
+            if v is not None and not (isinstance(v, (int, float)) and v > 0 and not math.isnan(v)):
+                raise SpecError(f"{name} must be > 0 (or None), got {v!r}")
+        if self.ms_max is not None and self.ms_max <= 1.0:
+            raise SpecError(f"ms_max must be > 1 (|S| >= 1 somewhere for any loop), got {self.ms_max}")
 
-    def margin_failures(self, m: Margins) -> list[str]:
-        """Names (with values) of the margin constraints ``m`` violates."""
+    def margin_failures(self, m: Margins, *, rtol: float = 1e-9) -> list[str]:
+        """Names (with values) of the margin constraints ``m`` violates (beyond ``rtol``)."""
         out = []
         if not m.stable:
-            return [f"stable (unstable: {m.rhp_closed_loop_poles} RHP poles)"]
-        if m.pm_deg < self.pm_min_deg:
-            out.append(f"PM ({m.pm_deg:.2f} < {self.pm_min_deg:g} deg)")
-        if m.dm_s < self.dm_min_s:
-            out.append(f"DM ({m.dm_s:.3g} < {self.dm_min_s:.3g} s)")
-        if m.gm_lower > 1.0 / self.gm_min:
-            out.append(f"GM_lower ({m.gm_lower:.4g} > 1/{self.gm_min:g})")
-        if m.gm_upper < self.gm_min:
-            out.append(f"GM_upper ({m.gm_upper:.4g} < {self.gm_min:g})")
-        if self.effort_noise_max_V is not None and m.effort_noise_V > self.effort_noise_max_V * (1 + 1e-9):
-            out.append(f"effort_noise ({m.effort_noise_V:.3g} > {self.effort_noise_max_V:g} V)")
+            return [f"closed loop unstable ({m.rhp_closed_loop_poles} closed-loop RHP poles)"]
+        if m.pm_deg < self.pm_min_deg * (1 - rtol):
+            out.append(f"PM ({_below(m.pm_deg, self.pm_min_deg)} < {self.pm_min_deg:g} deg)")
+        if m.dm_s < self.dm_min_s * (1 - rtol):
+            out.append(f"DM ({_below(m.dm_s, self.dm_min_s)} < {self.dm_min_s:.4g} s)")
+        if m.gm_lower > self.gm_lower_max * (1 + rtol):
+            out.append(f"GM_lower ({_below(m.gm_lower, self.gm_lower_max)} > 1/{self.gm_min:g})")
+        if m.gm_upper < self.gm_upper_min * (1 - rtol):
+            out.append(f"GM_upper ({_below(m.gm_upper, self.gm_upper_min)} < {self.gm_min:g})")
+        if self.effort_noise_max_V is not None and m.effort_noise_V > self.effort_noise_max_V * (1 + rtol):
+            out.append(f"effort_noise ({_below(m.effort_noise_V, self.effort_noise_max_V)} > {self.effort_noise_max_V:g} V)")
+        if self.ms_max is not None and m.ms > self.ms_max * (1 + rtol):
+            out.append(f"Ms ({_below(m.ms, self.ms_max)} > {self.ms_max:g})")
+        if self.noise_max_V is not None:
+            nv = m.noise_gain * math.radians(m.quantization_deg)
+            if nv > self.noise_max_V * (1 + rtol):
+                out.append(f"noise ({_below(nv, self.noise_max_V)} > {self.noise_max_V:g} V per sensor step)")
         return out
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def _below(value: float, limit: float) -> str:
+    """``value`` with enough digits to differ from ``limit`` (no "2 < 2" rounding artefacts)."""
+    for digits in range(3, 12):
+        text = f"{value:.{digits}g}"
+        if float(text) != float(f"{limit:.{digits}g}"):
+            return text
+    return repr(float(value))
 
 
 @dataclass
