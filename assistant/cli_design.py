@@ -16,9 +16,13 @@ _COMPARE_FIELDS = ("PM_deg", "GM_lower", "GM_upper", "Ms", "noise_gain", "mu_bar
 
 
 def register(subparsers) -> None:
-    d = subparsers.add_parser("design", help="2-DOF PID gains from a model (UDE rules of the paper, LMI choice of T)",
-                              description="Design the paper's UDE-based 2-DOF PID for a plant model.")
+    d = subparsers.add_parser("design", help="2-DOF PID gains from a model (the paper's UDE structure, optimized)",
+                              description="Design the paper's UDE-based 2-DOF PID for a plant model: by default its free "
+                                          "parameters minimize IAE_d with the true delay under Ms, noise and margin bounds "
+                                          "(--method ude-opt); --method paper reproduces the paper's Table 1 and T rule.")
     _model_options(d)
+    d.add_argument("--method", choices=("ude-opt", "paper"), default=None,
+                   help="ude-opt (default; --T/--iae-d imply paper) or paper (Table 1 with the T rule of Remark 5)")
     g = d.add_argument_group("reference model (set-point response)")
     g.add_argument("--settling", type=float, metavar="S", help="2%% settling time in s (ts = 4/(zeta wn))")
     g.add_argument("--zeta", type=float, default=1.0, help="damping ratio of the reference model (default 1)")
@@ -32,11 +36,22 @@ def register(subparsers) -> None:
     g.add_argument("--pm-min", type=float, default=30.0, metavar="DEG", help="auto: minimum phase margin (default 30)")
     g.add_argument("--dm-min", type=float, metavar="S", help="auto: minimum delay margin in s (default half the delay)")
     g.add_argument("--gm-min", type=float, default=2.0, metavar="K", help="auto: minimum gain margin factor both ways (default 2)")
+    g.add_argument("--ms-max", type=float, default=1.4, metavar="M",
+                   help="ude-opt: largest maximum sensitivity Ms, in (1, 2] (default 1.4)")
+    g.add_argument("--robust", action="store_true",
+                   help="ude-opt: the constraints hold at the 4 corners of the model file's 95%% (b0, L) box")
+    g.add_argument("--u-max", type=float, metavar="V",
+                   help="ude-opt: actuator limit for the peak effort of the commanded --step (default: reported only)")
+    g.add_argument("--step", type=float, default=1.0, metavar="R",
+                   help="ude-opt: commanded set-point step for the peak effort, output units (default 1)")
     g = d.add_argument_group("filters and noise")
     g.add_argument("--N", dest="N", type=float, help="derivative filter factor of eq. (38) (default 0.1 or what the noise limit needs)")
     g.add_argument("--tau", type=float, help="lag of F(s) in s (default by the noise rule, docs/tuning.md)")
-    g.add_argument("--noise-max", type=float, default=1.0, metavar="V", help="effort jump allowed per sensor step, V (default 1)")
-    d.add_argument("--compare", metavar="LIST", help="classic tunings side by side: zn,amigo,simc,imc")
+    g.add_argument("--noise-max", type=float, default=1.0, metavar="V",
+                   help="effort noise allowed per sensor step, V (default 1): max|C S| x step (ude-opt), "
+                        "high-frequency gain x step (paper)")
+    d.add_argument("--compare", metavar="LIST",
+                   help="classic tunings side by side: zn,amigo,simc,imc (ude-opt also shows the paper's design)")
     d.add_argument("--plot", metavar="FILE.png", help="write step responses, Bode and (auto) trade-off plots")
     add_json_flag(d)
     d.set_defaults(func=_run_design)
@@ -92,14 +107,40 @@ def _load_model(args):
         # its half sample (docs/interfaces.md), as `mavtune tune` designs it.
         extra = data.get("extra") if isinstance(data, dict) else None
         hold = extra.get("hold_delay") if isinstance(extra, dict) else None
+        shift = 0.0
         if isinstance(hold, (int, float)) and 0 < hold < 1:
-            model = model.with_delay(model.L + float(hold))
+            shift = float(hold)
+            model = model.with_delay(model.L + shift)
             status(f"delay: identified {model.L - hold:.4g} s + sample hold {hold:.4g} s")
+        args._box = _box_of(data, shift)
         return model
     if not args.num or not args.den:
         raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
     delay = to_float_list("--delay", [args.delay])[0]
     return PlantModel.from_tf(to_float_list("--num", args.num), to_float_list("--den", args.den), delay)
+
+
+def _box_of(data, shift: float):
+    """The 95 % (b0, L) box of an identified-model JSON (``b0_ci``, ``L_ci``), L shifted by the hold; None if absent."""
+    if not isinstance(data, dict):
+        return None
+    b, L = data.get("b0_ci"), data.get("L_ci")
+    try:
+        (b_lo, b_hi), (l_lo, l_hi) = (float(v) for v in b), (float(v) for v in L)
+    except (TypeError, ValueError):
+        return None
+    if not all(math.isfinite(v) for v in (b_lo, b_hi, l_lo, l_hi)):
+        return None
+    return (b_lo, b_hi), (max(l_lo, 0.0) + shift, l_hi + shift)
+
+
+def _check_range(name: str, value, lo: float, hi: float, *, lo_open: bool = False) -> None:
+    """Refuse an option outside its range up front, naming the range."""
+    if value is None:
+        return
+    bad = not math.isfinite(value) or value > hi or value < lo or (lo_open and value == lo)
+    if bad:
+        raise CliError(f"{name} must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {value:g}")
 
 
 def _reference(args, order: int):
@@ -151,21 +192,39 @@ def _fmt(v, digits: int = 4) -> str:
     return str(v)
 
 
+def _db(v) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "-"
+    if v <= 0:
+        return "-inf dB"
+    if math.isinf(v):
+        return "inf dB"
+    return f"{20 * math.log10(v):+.1f} dB"
+
+
 def _print_figures(d: dict, out) -> None:
     out.write("gains   " + "  ".join(f"{k}={_fmt(d[k])}" for k in _PID_FIELDS) + "\n")
-    out.write(f"margins stable={_fmt(d['stable'])}  GM={_fmt(d['GM'])} (lower {_fmt(d['GM_lower'])}, upper {_fmt(d['GM_upper'])})"
-              f"  PM={_fmt(d['PM_deg'], 3)} deg  DM={_fmt(d['DM_s'], 3)} s  Ms={_fmt(d['Ms'], 3)}\n")
+    if not d["stable"]:
+        # An unstable loop has no margins, Ms or responses worth printing.
+        out.write("margins UNSTABLE with the true delay: no margins, Ms or simulated indices (they would mean nothing)\n")
+    else:
+        out.write(f"margins stable  PM={_fmt(d['PM_deg'], 3)} deg  DM={_fmt(d['DM_s'], 3)} s  "
+                  f"GM lower={_fmt(d['GM_lower'], 3)} ({_db(d['GM_lower'])}) upper={_fmt(d['GM_upper'], 3)} "
+                  f"({_db(d['GM_upper'])})  Ms={_fmt(d['Ms'], 3)}  Mt={_fmt(d.get('Mt'), 3)}\n")
     out.write(f"LMI     mu_bar={_fmt(d['mu_bar'])} at delta={_fmt(d['delta'])}"
               + (f"  ({d['lmi_error']})" if d.get("lmi_error") else "") + "\n")
     out.write(f"noise   hf gain={_fmt(d['hf_gain'])} V/rad  effort per {_fmt(d['quantization_deg'])} deg step={_fmt(d['effort_noise_V'], 3)} V"
               f"  max|C S|={_fmt(d['noise_gain'])}\n")
-    iae_d = d.get("IAE_d_sim", d["IAE_d"])
-    out.write(f"sim     set-point IAE={_fmt(d['IAE'])} ITAE={_fmt(d['ITAE'])} RMSE={_fmt(d['RMSE'])} overshoot={_fmt(d['overshoot_pct'], 3)} %"
-              f"  settling={_fmt(d['settling_s'], 3)} s\n")
-    out.write(f"        disturbance IAE_d={_fmt(iae_d)} ITAE_d={_fmt(d['ITAE_d'])} RMSE_d={_fmt(d['RMSE_d'])}  TV={_fmt(d['TV'])}"
-              f"  (d step {_fmt(d['scenario']['d_step'])} at {_fmt(d['scenario']['d_time'], 3)} s)\n")
-    for w in d.get("warnings", []) + [n for n in d.get("notes", []) if n not in d.get("warnings", [])]:
-        out.write(f"note    {w}\n")
+    if d["stable"]:
+        iae_d = d.get("IAE_d_sim", d["IAE_d"])
+        out.write(f"sim     set-point IAE={_fmt(d['IAE'])} ITAE={_fmt(d['ITAE'])} RMSE={_fmt(d['RMSE'])} overshoot={_fmt(d['overshoot_pct'], 3)} %"
+                  f"  settling={_fmt(d['settling_s'], 3)} s  peak effort={_fmt(d['u_peak'], 3)}\n")
+        out.write(f"        disturbance IAE_d={_fmt(iae_d)} ITAE_d={_fmt(d['ITAE_d'])} RMSE_d={_fmt(d['RMSE_d'])}  TV={_fmt(d['TV'])}"
+                  f"  (d step {_fmt(d['scenario']['d_step'])} at {_fmt(d['scenario']['d_time'], 3)} s)\n")
+    out.write(f"warnings {'; '.join(d.get('warnings', [])) or 'none'}\n")
+    for n in d.get("notes", []):
+        if n not in d.get("warnings", []):
+            out.write(f"note    {n}\n")
 
 
 def _compare_row(method: str, figures: dict, iae_d: float) -> dict:
@@ -183,8 +242,17 @@ def _table(rows: list[dict], cols: list[str], out) -> None:
 
 
 def _run_design(args) -> int:
-    from tuning import design, evaluate
-
+    args._box = None
+    _check_range("--ms-max", args.ms_max, 1.0, 2.0, lo_open=True)
+    _check_range("--pm-min", args.pm_min, 0.0, 89.0)
+    _check_range("--gm-min", args.gm_min, 1.0, 100.0)
+    _check_range("--noise-max", args.noise_max, 0.0, 1e6, lo_open=True)
+    _check_range("--zeta", args.zeta, 0.0, 10.0, lo_open=True)
+    _check_range("--quantization-deg", args.quantization_deg, 0.0, 90.0, lo_open=True)
+    _check_range("--delta", args.delta, 0.0, 1e6, lo_open=True)
+    _check_range("--u-max", args.u_max, 0.0, 1e9, lo_open=True)
+    if args.step is not None and (not math.isfinite(args.step) or args.step == 0):
+        raise CliError(f"--step must be a finite non-zero set-point step, got {args.step:g}")
     model = _load_model(args)
     ref = _reference(args, model.order)
     T = args.T
@@ -192,16 +260,41 @@ def _run_design(args) -> int:
         T = to_float_list("--T", [T])[0]
     if args.iae_d is not None and T is not None:
         raise CliError("give either --T or --iae-d, not both")
-    status(f"designing for {model.describe()} ...")
-    des = design(model, ref, T=T, iae_d=args.iae_d, delta=args.delta, mu_min=args.mu_min, pm_min_deg=args.pm_min,
-                 dm_min_s=args.dm_min, gm_min=args.gm_min, N=args.N, tau=args.tau,
-                 quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max)
+    method = args.method
+    fixed = (T is not None and T != "auto") or args.iae_d is not None
+    if method is None:
+        method = "paper" if fixed else "ude-opt"
+    if method == "ude-opt" and fixed:
+        raise CliError("--T and --iae-d fix the paper's design: add --method paper (or leave T automatic)")
+    box = None
+    if args.robust:
+        if method != "ude-opt":
+            raise CliError("--robust needs --method ude-opt")
+        box = args._box
+        if box is None:
+            raise CliError("--robust needs a --model-file with 95 % intervals b0_ci and L_ci (from mavtune identify)")
+    from tuning import design, evaluate
+
+    status(f"designing for {model.describe()} ({method}) ...")
+    des = design(model, ref, method=method, T=T, iae_d=args.iae_d, delta=args.delta, mu_min=args.mu_min,
+                 pm_min_deg=args.pm_min, dm_min_s=args.dm_min, gm_min=args.gm_min, N=args.N, tau=args.tau,
+                 quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max, noise_max_V=args.noise_max,
+                 ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max)
     out = des.to_dict()
     compare = []
     if args.compare:
         from tuning.classic import classic_tunings
 
         names = [n.strip().lower() for n in args.compare.split(",") if n.strip()]
+        if des.method == "ude-opt":
+            try:
+                paper = design(model, ref, method="paper", delta=args.delta, pm_min_deg=args.pm_min, dm_min_s=args.dm_min,
+                               gm_min=args.gm_min, quantization_deg=args.quantization_deg,
+                               effort_noise_max_V=args.noise_max, tradeoff_points=0, scenario=des.evaluation.scenario)
+                compare.append({"method": "paper", "applicable": True, "reason": "Table 1 with the T rule of Remark 5",
+                                "pid": paper.pid.to_dict(), "evaluation": paper.evaluation.to_dict()})
+            except ValueError as exc:
+                compare.append({"method": "paper", "applicable": False, "reason": str(exc), "pid": None})
         for c in classic_tunings(model, names):
             row = c.to_dict()
             if c.applicable:
@@ -221,21 +314,38 @@ def _run_design(args) -> int:
     w = sys.stdout
     w.write(f"model   {model.describe()}   reference a0m={_fmt(ref.a0m)} a1m={_fmt(ref.a1m)}"
             f" (settling ~{_fmt(ref.settling_estimate_s, 3)} s)\n")
-    w.write(f"T       {_fmt(des.T)} s   IAE_d predicted (eq. 25) {_fmt(des.iae_d_predicted)}")
-    if des.search is not None:
-        w.write(f"   auto: smallest T meeting {json.dumps(des.search.constraints.to_dict())}\n")
-        w.write(f"        binding just below: {'; '.join(des.search.binding)}\n")
+    if des.method == "ude-opt":
+        o = des.optimization
+        met = o["met"]
+        w.write(f"method  ude-opt: IAE_d minimized with the true delay, {o['structure']} parameters"
+                f" ({'Table 1 row' if o['structure'] == 'table1' else 'feedback gains freed in the 2-DOF structure'})\n")
+        w.write(f"        subject to Ms <= {_fmt(met['ms_max'])}, noise <= {_fmt(met['noise_max_V'])} V per sensor step, "
+                f"PM >= {_fmt(met['pm_min_deg'])} deg, DM >= {_fmt(met['dm_min_s'], 3)} s, GM both ways >= {_fmt(met['gm_min'])}"
+                + (f", mu_bar >= {_fmt(met['mu_min'])}" if met.get("mu_min") else "")
+                + (f"; robust over b0 {o['box']['b0']}, L {o['box']['L']} (binding corner {o['binding_corner']})"
+                   if o["robust"] else "") + "\n")
+        w.write(f"        binding: {'; '.join(o['binding']) or 'none'}"
+                + (f"   RELAXED: {'; '.join(o['relaxed'])}" if o["relaxed"] else "")
+                + ("" if o["feasible"] else "   INFEASIBLE (see notes)") + "\n")
+        w.write(f"        UDE T equivalent {_fmt(des.T)} s; set-point weights fitted to the reference model "
+                f"(rms error {_fmt(o['setpoint_fit']['fit_rms'], 3)}); peak effort {_fmt(o['setpoint_fit']['u_peak'], 3)}"
+                f" for a {_fmt(o['r_step'])} step" + (f" (limit {_fmt(o['u_max'])})" if o["u_max"] else "") + "\n")
     else:
-        w.write("\n")
+        w.write(f"T       {_fmt(des.T)} s   IAE_d predicted (eq. 25) {_fmt(des.iae_d_predicted)}")
+        if des.search is not None:
+            w.write(f"   auto: smallest T meeting {json.dumps(des.search.constraints.to_dict())}\n")
+            w.write(f"        binding just below: {'; '.join(des.search.binding)}\n")
+        else:
+            w.write("\n")
     _print_figures(out, w)
     if des.search is not None and des.search.tradeoff:
         w.write("\ntrade-off (IAE_d eq. 25; margins with the true delay; TV simulated)\n")
         _table(des.search.tradeoff, ["T", "IAE_d", "mu_bar", "PM_deg", "DM_s", "GM_lower", "GM_upper", "Ms",
                                      "effort_noise_V", "TV", "feasible"], w)
     if compare:
-        w.write("\nclassic tunings on the same model (same scenario)\n")
-        # the design's simulated IAE_d is IAE_d_sim (its IAE_d is the eq. (25) prediction)
-        rows = [_compare_row("proposed", out, out["IAE_d_sim"])]
+        w.write("\nother tunings on the same model (same scenario)\n")
+        # the design's simulated IAE_d is IAE_d_sim (its IAE_d is the prediction)
+        rows = [_compare_row(des.method, out, out["IAE_d_sim"])]
         rows += [_compare_row(c["method"], c["evaluation"], c["evaluation"]["IAE_d"]) for c in compare if c["applicable"]]
         _table(rows, ["method", "Kp", "Ti", "Td", "beta", "PM_deg", "GM_lower", "GM_upper", "Ms", "noise_gain",
                       "mu_bar", "IAE_d", "TV", "stable"], w)

@@ -13,6 +13,9 @@ from tuning.simulate import Scenario, SimIndices, default_scenario, indices, sim
 
 __all__ = ["Evaluation", "evaluate", "DEFAULT_TAU_MIN"]
 
+#: Below this phase margin (deg) or above this Ms a design is flagged in ``warnings``.
+WARN_PM_DEG = 30.0
+WARN_MS = 2.0
 #: Lag given to an improper lead (alpha > 0, tau = 0): the on-board control period, as the SITL does.
 DEFAULT_TAU_MIN = 0.01
 
@@ -56,7 +59,8 @@ class Evaluation:
         out.update(
             IAE=s.IAE, ITAE=s.ITAE, RMSE=s.RMSE, TV=s.TV, IAE_d=s.IAE_d,
             GM=m.gm_paper, PM_deg=m.pm_deg, DM_s=m.dm_s, mu_bar=self.mu_bar, delta=self.delta,
-            GM_lower=m.gm_lower, GM_upper=m.gm_upper, Ms=m.ms, noise_gain=m.noise_gain,
+            GM_lower=m.gm_lower, GM_upper=m.gm_upper, GM_lower_dB=m.gm_lower_db, GM_upper_dB=m.gm_upper_db,
+            Ms=m.ms, Mt=m.mt, noise_gain=m.noise_gain,
             hf_gain=m.hf_gain, effort_noise_V=m.effort_noise_V, quantization_deg=m.quantization_deg,
             stable=m.stable, wc=m.wc,
             ITAE_d=s.ITAE_d, RMSE_d=s.RMSE_d, TV_setpoint=s.TV_setpoint, TV_disturbance=s.TV_disturbance,
@@ -111,7 +115,13 @@ def evaluate(
         lmi_error = str(exc)
         warnings.append(f"mu_bar not available: {exc}")
     if not margins.stable:
-        warnings.append(f"closed loop UNSTABLE with the true delay ({margins.rhp_closed_loop_poles} RHP poles)")
+        warnings.append(f"closed loop UNSTABLE with the true delay ({margins.rhp_closed_loop_poles} RHP poles): "
+                        "margins, Ms and the simulated indices are not meaningful")
+    else:
+        if margins.pm_deg < WARN_PM_DEG:
+            warnings.append(f"low phase margin {margins.pm_deg:.3g} deg (< {WARN_PM_DEG:g}) with the true delay")
+        if margins.ms > WARN_MS:
+            warnings.append(f"high maximum sensitivity Ms = {margins.ms:.3g} (> {WARN_MS:g}): poor robustness")
     scenario = scenario or default_scenario(model, pid)
     sim = indices(simulate_closed_loop(model, pid, scenario=scenario))
     return Evaluation(model=model, pid=pid, margins=margins, lmi=lmi, lmi_error=lmi_error, delta=float(delta),

@@ -61,6 +61,8 @@ class Margins:
         ``hf_gain`` times one quantization step of the sensor (V).
     quantization_deg : float
         The quantization step used, deg.
+    mt : float
+        Maximum complementary sensitivity ``max |L/(1 + L)|``.
     """
 
     stable: bool
@@ -76,6 +78,17 @@ class Margins:
     hf_gain: float
     effort_noise_V: float
     quantization_deg: float
+    mt: float = math.nan
+
+    @property
+    def gm_lower_db(self) -> float:
+        """Lower gain margin in dB (negative: a reduction; -inf when any reduction is tolerated)."""
+        return 20.0 * math.log10(self.gm_lower) if self.gm_lower > 0 else -math.inf
+
+    @property
+    def gm_upper_db(self) -> float:
+        """Upper gain margin in dB (inf when any increase is tolerated)."""
+        return 20.0 * math.log10(self.gm_upper) if math.isfinite(self.gm_upper) else math.inf
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -205,6 +218,7 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
         hf_gain=hf,
         effort_noise_V=hf * q_rad,
         quantization_deg=quantization_deg,
+        mt=float(np.max(np.abs(Lj * S))),
     )
 
 
