@@ -41,19 +41,73 @@ def test_evaluate_prints_what_design_prints_for_its_gains():
 def test_evaluate_lqr_human_table():
     p = run("evaluate", *HOVER, "--pid", "Kp=113.7,Ti=1.84,Td=0.32,beta=0,gamma=0,N=0.1")
     assert p.returncode == 0, p.stderr
-    assert "mu_bar=0.0063" in p.stdout and "PM=" in p.stdout
+    assert "mu_bar=0.0063" in p.stdout and "PM=" in p.stdout and "GM lower=" in p.stdout
 
 
 def test_design_auto_shows_choice_and_tradeoff():
-    p = run("design", *HOVER, "--settling", "3", "--T", "auto", "--delta", "1")
+    p = run("design", *HOVER, "--settling", "3", "--method", "paper", "--T", "auto", "--delta", "1")
     assert p.returncode == 0, p.stderr
     assert "binding just below" in p.stdout and "trade-off" in p.stdout
 
 
 def test_design_auto_json_meets_its_constraints():
-    d = json.loads(run("design", *HOVER, "--settling", "3", "--T", "auto", "--json").stdout)
+    d = json.loads(run("design", *HOVER, "--settling", "3", "--method", "paper", "--T", "auto", "--json").stdout)
     assert d["stable"] and d["PM_deg"] >= 30 and d["GM_upper"] >= 2 and d["GM_lower"] <= 0.5 and d["DM_s"] >= 0.06
     assert d["search"]["tradeoff"] and d["binding"]
+
+
+def test_design_default_is_ude_opt_and_meets_its_constraints():
+    # The default method: Ms <= 1.4 (0.1 % for the 5000-point grid), noise 1 V per 0.04 deg step, PM, DM, GMs.
+    p = run("design", *HOVER, "--settling", "3", "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    assert d["method"] == "ude-opt" and d["feasible"] and d["relaxed"] == []
+    assert d["Ms"] <= 1.4 * 1.001 and d["noise_gain"] * 0.04 * 3.141592653589793 / 180 <= 1.001
+    assert d["PM_deg"] >= 30 and d["DM_s"] >= 0.06 and d["GM_lower"] <= 0.5 and d["GM_upper"] >= 2
+    assert d["mu_bar"] is not None and d["mu_bar"] > 0  # the certificate is still computed
+    assert d["GM_lower_dB"] == pytest.approx(20 * __import__("math").log10(d["GM_lower"]), rel=1e-9)
+    assert d["optimization"]["structure"] in ("table1", "free") and "Mt" in d
+
+
+def test_design_robust_needs_intervals_and_uses_them(tmp_path):
+    f = tmp_path / "m.json"
+    f.write_text(json.dumps({"b0": 0.1, "L": 0.12, "b0_ci": [0.09, 0.11], "L_ci": [0.11, 0.13]}))
+    p = run("design", "--model-file", str(f), "--settling", "3", "--robust", "--json")
+    assert p.returncode == 0, p.stderr
+    d = json.loads(p.stdout)
+    o = d["optimization"]
+    assert o["robust"] and o["box"] == {"b0": [0.09, 0.11], "L": [0.11, 0.13]}
+    assert set(o["corners"]) == {"nominal", "b0_lo,L_lo", "b0_lo,L_hi", "b0_hi,L_lo", "b0_hi,L_hi"}
+    assert o["binding_corner"] in o["corners"]
+    assert max(c["Ms"] for c in o["corners"].values()) <= 1.4 * 1.001
+    f.write_text(json.dumps({"b0": 0.1, "L": 0.12}))
+    p = run("design", "--model-file", str(f), "--settling", "3", "--robust")
+    assert p.returncode != 0 and "b0_ci" in p.stderr
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--settling", "1e9"], "settling time"),
+    (["--settling", "1e4"], "settling time"),
+    (["--settling", "3", "--method", "paper", "--T", "1e6"], "T = 1e+06"),
+    (["--settling", "3", "--ms-max", "0.9"], "--ms-max"),
+    (["--settling", "3", "--ms-max", "nan"], "--ms-max"),
+    (["--settling", "3", "--method", "ude-opt", "--T", "0.3"], "--method paper"),
+])
+def test_unbounded_inputs_refused_up_front(args, words):
+    # Each of these once ran out of memory or for minutes; now one line naming the range, fast.
+    p = run("design", *HOVER, *args)
+    assert p.returncode != 0
+    assert words.lower() in p.stderr.strip().splitlines()[-1].lower(), p.stderr
+
+
+def test_unstable_paper_design_prints_no_margins_and_warns():
+    # The paper's T = 0.13 is unstable with the true delay (docs/tuning.md): no Ms, no PM, a warning.
+    p = run("design", *HOVER, "--a0m", "1.733", "--a1m", "2.612", "--T", "0.13")
+    assert p.returncode == 0, p.stderr
+    assert "UNSTABLE" in p.stdout and "Ms=" not in p.stdout and "PM=" not in p.stdout
+    p = run("design", *HOVER, "--a0m", "1.733", "--a1m", "2.612", "--T", "0.26")
+    assert "low phase margin" in p.stdout and "high maximum sensitivity" in p.stdout
+    assert "GM lower=" in p.stdout and "dB" in p.stdout
 
 
 def test_model_file_axes_and_stdin(tmp_path):
@@ -73,7 +127,7 @@ def test_model_file_axes_and_stdin(tmp_path):
         (["design", "--num", "0.1", "--den", "1", "0", "0", "1", "--settling", "3"], "order"),
         (["design", *HOVER[:-1], "-0.12", "--settling", "3"], "delay"),
         (["design", "--num", "0.1", "--den", "1", "x", "0", "--settling", "3"], "not a number"),
-        (["design", *HOVER, "--settling", "3", "--mu-min", "1"], "no T"),  # infeasible spec
+        (["design", *HOVER, "--settling", "3", "--method", "paper", "--mu-min", "1"], "no T"),  # infeasible spec
         (["design", *HOVER], "settling"),
         (["design", *HOVER, "--settling", "3", "--T", "abc"], "--T"),
         (["evaluate", *HOVER, "--pid", "Kp=1,Ti=0"], "Ti"),

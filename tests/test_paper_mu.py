@@ -99,7 +99,7 @@ def test_example1_ordering_with_a_slower_h2pid_filter():
 def test_smallest_T_with_lqr_mu_is_near_the_papers():
     # Remark 5 with only the mu_bar constraint at the LQR design's level: the paper picked 0.26.
     lqr = mu_bar(HOVER, HOVER_LQR).mu_bar
-    des = design(HOVER, HOVER_REF, T="auto", mu_min=lqr, pm_min_deg=0, gm_min=1, dm_min_s=0,
+    des = design(HOVER, HOVER_REF, method="paper", T="auto", mu_min=lqr, pm_min_deg=0, gm_min=1, dm_min_s=0,
                  effort_noise_max_V=1e9, tradeoff_points=0)  # no noise limit: lead ratio 10 as the paper
     assert des.pid.tau == pytest.approx(des.pid.alpha / 10)
     assert des.T == pytest.approx(0.26, rel=0.03)  # bisection resolution ~0.3 %, mu(T) slope

@@ -16,7 +16,7 @@ REF3 = ReferenceModel.from_settling(3.0)
 
 @pytest.mark.parametrize("model", [HOVER, PlantModel(b0=0.06, a0=0.0, a1=0.3, L=0.12), PlantModel.double_integrator(0.12, 0.1)])
 def test_auto_is_the_smallest_feasible_T(model):
-    des = design(model, REF3, T="auto", delta=1.0, tradeoff_points=0)
+    des = design(model, REF3, method="paper", T="auto", delta=1.0, tradeoff_points=0)
     c = des.search.constraints
     m = des.margins
     assert m.stable and m.pm_deg >= c.pm_min_deg and m.dm_s >= c.dm_min_s
@@ -29,26 +29,26 @@ def test_auto_is_the_smallest_feasible_T(model):
 
 
 def test_defaults_are_the_documented_ones():
-    c = design(HOVER, REF3, T="auto", tradeoff_points=0).search.constraints
+    c = design(HOVER, REF3, method="paper", T="auto", tradeoff_points=0).search.constraints
     assert (c.pm_min_deg, c.gm_min, c.mu_min, c.effort_noise_max_V) == (30.0, 2.0, None, 1.0)
     assert c.dm_min_s == pytest.approx(0.06)  # half the model delay
 
 
 def test_mu_constraint_binds_when_strict():
-    des = design(HOVER, REF3, T="auto", mu_min=0.015, tradeoff_points=0)
+    des = design(HOVER, REF3, method="paper", T="auto", mu_min=0.015, tradeoff_points=0)
     assert des.mu_bar >= 0.015 * (1 - 1e-6)
     assert des.search.binding[0].startswith("mu_bar")
 
 
 def test_infeasible_spec_raises():
     with pytest.raises(NoFeasibleTError, match="no T"):
-        design(HOVER, REF3, T="auto", mu_min=1.0, tradeoff_points=0)
+        design(HOVER, REF3, method="paper", T="auto", mu_min=1.0, tradeoff_points=0)
     with pytest.raises(SpecError):
         Constraints(gm_min=0.5)
 
 
 def test_tradeoff_curve_rows():
-    des = design(HOVER, REF3, T="auto", tradeoff_points=5)
+    des = design(HOVER, REF3, method="paper", T="auto", tradeoff_points=5)
     rows = des.search.tradeoff
     assert len(rows) >= 5 and any(r["T"] == pytest.approx(des.T) for r in rows)
     iae = [r["IAE_d"] for r in rows]
@@ -92,7 +92,7 @@ def test_tradeoff_curve_skips_T_without_valid_gains():
     from tuning import ReferenceModel, design
 
     model = PlantModel.from_tf([0.67], [1.0, 1.67, 0.67], 1.5)
-    d = design(model, ReferenceModel.from_settling(10.0), T="auto", delta=1.0)
+    d = design(model, ReferenceModel.from_settling(10.0), method="paper", T="auto", delta=1.0)
     rows = d.search.tradeoff
     assert rows and all(r["Kp"] > 0 for r in rows)
     assert any(abs(r["T"] - d.T) < 1e-12 for r in rows)  # the chosen T is on the curve
