@@ -45,6 +45,11 @@ from bench._common import RESULTS, TrueProcess, half_rule, print_table, write_js
 TIE = 0.01
 #: Matching tolerance of IAE_d (view a) and Ms (view b), relative.
 MATCH_TOL = 0.01
+#: ude-opt against a rule: a tie within 2 % of IAE_d is a tie (issue target), Ms and noise gain equal within 1 %.
+TIE_UDE = 0.02
+EQUAL_TOL = 0.01
+#: The issue's targets, printed with the figures of the run.
+TARGETS = {"win_share_vs_simc": 0.90, "win_share_vs_amigo": 0.90, "median_ratio_to_limit": 1.05, "infeasible": 0}
 
 
 def processes(quick: bool = False) -> list[tuple[TrueProcess, int, float, list]]:
@@ -300,6 +305,112 @@ def match_ms_and_noise(proc, reduced, ref, base: dict, delta: float, ts: float, 
     return out
 
 
+# --- ude-opt and the limit row ---------------------------------------------------------------------
+
+def _margin_floor(base: dict, reduced) -> dict:
+    """The product's PM/DM/GM defaults, lowered to the baseline's own where it has less (so it is feasible)."""
+    # 2 % inside the baseline's own margins, so that it is an interior feasible point.
+    gl = base["GM_lower"]
+    return {"pm_min_deg": min(30.0, 0.98 * base["PM_deg"]), "dm_min_s": min(reduced.L / 2.0, 0.98 * base["DM_s"]),
+            "gm_min": max(1.0, min(2.0, base["GM_upper"] / 1.02, (1.0 / (1.02 * gl)) if gl > 0 else 2.0))}
+
+
+def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float) -> dict:
+    """ude-opt designed on the reduced model with the baseline's Ms and noise gain as bounds, scored on the true process.
+
+    The bounds act on the reduced model; they are rescaled (at most 3 designs) until the TRUE process's
+    Ms and noise gain are at most the baseline's (1 % tolerance).
+    """
+    from tuning import SpecError, design
+
+    q = math.radians(0.04)
+    ref = reference_for(ts, reduced)
+    floor = _margin_floor(base, reduced)
+    ms_red, nz_red = base["Ms"], base["noise_gain"] * q
+    out = {"matched": False, "why": "no try"}
+    for it in range(3):
+        try:
+            d = design(reduced, ref, delta=delta, ms_max=max(ms_red, 1.02), noise_max_V=nz_red, relax=False, **floor)
+        except SpecError as exc:
+            return {"matched": False, "why": str(exc)[:120]}
+        s = score(proc, reduced, d.pid, delta, ts, lmi=False)
+        o = d.optimization
+        out = {**s, "feasible_reduced": o["feasible"], "relaxed": o["relaxed"], "structure": o["structure"],
+               "iterations": it + 1, "ms_bound": ms_red, "noise_bound_V": nz_red}
+        if not s["stable"]:
+            out.update(matched=False, why="unstable on the true process")
+            ms_red = 1.0 + (ms_red - 1.0) * 0.7
+            continue
+        ms_ok = s["Ms"] <= base["Ms"] * (1 + EQUAL_TOL)
+        nz_ok = s["noise_gain"] <= base["noise_gain"] * (1 + EQUAL_TOL)
+        out["matched"] = ms_ok and nz_ok and o["feasible"] and not o["relaxed"]
+        if out["matched"] or not (o["feasible"] and not o["relaxed"]):
+            if not out["matched"]:
+                out["why"] = "no design met the bounds on the reduced model: " + "; ".join(o["relaxed"] or ["infeasible"])
+            break
+        if not ms_ok:
+            ms_red = 1.0 + (ms_red - 1.0) * (base["Ms"] - 1.0) / (s["Ms"] - 1.0) * 0.995
+        if not nz_ok:
+            nz_red *= base["noise_gain"] / s["noise_gain"] * 0.995
+    if not out.get("matched") and "why" not in out:
+        out["why"] = f"true-process Ms {out.get('Ms', math.nan):.4g} / noise gain {out.get('noise_gain', math.nan):.4g} above the baseline's"
+    return out
+
+
+def limit_row(proc, reduced, ms_max: float, noise_gain: float, floor: dict, seeds: list, ts: float) -> dict:
+    """The best PID (same structure and filters as ours) optimized on the TRUE process under the same bounds.
+
+    The solver starts from every seed that is stable on the true process (the baseline, our designs);
+    the limit is the best point found that meets the bounds there.
+    """
+    from tuning import loop_margins
+    from tuning.optimize import optimize_feedback
+
+    q = math.radians(0.04)
+    good = [p.realised(0.01) for p in seeds if p is not None and loop_margins(proc, p.realised(0.01)).stable]
+    if not good:
+        return {"IAE_d": math.nan, "why": "no stabilizing seed"}
+    try:
+        res = optimize_feedback(proc, good, ms_max=max(ms_max, 1.02), noise_max_V=noise_gain * q, table1=False,
+                                lead=reduced.structure.table1_row == 4, relax=False, **floor)
+    except ValueError as exc:
+        return {"IAE_d": math.nan, "why": str(exc)[:120]}
+    s = score(proc, reduced, res.pid, 1.0, ts, lmi=False)
+    s.update(feasible=res.feasible and not res.relaxed, relaxed=res.relaxed)
+    return s
+
+
+def ude_default(proc, reduced, ts: float, delta: float) -> dict:
+    """The product's default design (ude-opt, Ms <= 1.4, 1 V per step) on the reduced model, scored on the true process,
+    and the limit row at the same bounds on the true process."""
+    from tuning import SpecError, design
+
+    ref = reference_for(ts, reduced)
+    try:
+        d = design(reduced, ref, delta=delta)
+    except SpecError as exc:
+        return {"error": str(exc)[:120], "feasible": False}
+    o = d.optimization
+    s = score(proc, reduced, d.pid, delta, ts, lmi=False)
+    s.update(feasible=o["feasible"], relaxed=o["relaxed"], structure=o["structure"],
+             table1_iae_d_sampled=o["table1_iae_d_sampled"], free_iae_d_sampled=o["free_iae_d_sampled"],
+             Ms_reduced=d.margins.ms, mu_bar_reduced=d.mu_bar)
+    floor = {"pm_min_deg": 30.0, "dm_min_s": reduced.L / 2.0, "gm_min": 2.0}
+    lim = limit_row(proc, reduced, 1.4, 1.0 / math.radians(0.04), floor, [d.pid], ts)
+    s["limit"] = lim
+    s["ratio_to_limit"] = s["IAE_d"] / lim["IAE_d"] if math.isfinite(lim.get("IAE_d", math.nan)) else math.nan
+    s["limit_Ms_true_ok"] = s["Ms"] <= 1.4 * (1 + EQUAL_TOL)
+    return s
+
+
+def _v2(ours: float, base: float) -> str:
+    """Win/tie/loss on IAE_d with the issue's 2 % tie."""
+    if not (math.isfinite(ours) and math.isfinite(base)):
+        return "loss" if math.isfinite(base) else "n/a"
+    rel = (ours - base) / base
+    return "tie" if abs(rel) <= TIE_UDE else ("win" if rel < 0 else "loss")
+
+
 # --- comparison --------------------------------------------------------------------------------
 
 def _unreached(ours: float | None, base: float | None, lower_is_better: bool) -> str:
@@ -363,6 +474,25 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
+            u = ude_opt_matched(proc, reduced, base, delta, ts)
+            floor = _margin_floor(base, reduced)
+            from tuning import design as _design
+
+            seeds = [pid]
+            if u.get("pid"):
+                from tuning import PID2DOF
+
+                seeds.append(PID2DOF(**u["pid"]))
+            lim = limit_row(proc, reduced, base["Ms"], base["noise_gain"], floor, seeds, ts)
+            # The limit is the best point found: never worse than a feasible seed on the true process.
+            for cand in (base, u if u.get("matched") else None):
+                if cand and math.isfinite(cand.get("IAE_d", math.nan)) and not (cand["IAE_d"] >= lim.get("IAE_d", math.inf)):
+                    lim = {**cand, "from_seed": True}
+            row.update(u=u, limit=lim)
+            row["verdict"]["u_IAEd"] = _v2(u["IAE_d"], base["IAE_d"]) if u.get("matched") else "loss"
+            li = lim.get("IAE_d", math.nan)
+            row["ratio"] = {"base": base["IAE_d"] / li if li else math.nan,
+                            "ude": u["IAE_d"] / li if u.get("matched") and li else math.nan}
         pairs.append(row)
     settled = [p["ts"] for p in pairs if "ts" in p]
     ts_auto = statistics.median(settled) if settled else ts_guess
@@ -374,7 +504,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
         ts_try = slow * ts_auto
         ref = reference_for(ts_try, reduced)
         try:
-            d = design(reduced, ref, T="auto", delta=delta, tradeoff_points=0,
+            d = design(reduced, ref, method="paper", T="auto", delta=delta, tradeoff_points=0,
                        scenario=Scenario(t_end=4 * ts_try + 20 * reduced.L, d_time=2 * ts_try + 10 * reduced.L,
                                          dt_max=_sim_step(reduced.L, 4 * ts_try, PIDLIKE)))
         except (NoFeasibleTError, SpecError) as exc:
@@ -386,9 +516,10 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
     else:
         auto.update(error="no feasible T on the reduced model at 1x, 2x, 4x the settling time")
     auto["errors"] = errors
+    ude = ude_default(proc, reduced, ts_auto, delta)
     curve = tradeoff(proc, reduced, auto["ts"], auto.get("T"))
     return {"process": proc.describe(), "name": proc.name, "family": proc.family, "reduced": reduced.describe(),
-            "reduced_model": reduced.to_dict(), "delta": delta, "pairs": pairs, "auto": auto,
+            "reduced_model": reduced.to_dict(), "delta": delta, "pairs": pairs, "auto": auto, "ude_default": ude,
             "not_applicable": not_applicable, "curve": curve}
 
 
@@ -425,7 +556,7 @@ def tradeoff(proc, reduced, ts: float, T_auto: float | None, points: int = 7) ->
 # --- report --------------------------------------------------------------------------------------
 
 def summary(results: list[dict]) -> dict:
-    keys = ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise", "c_IAEd", "c_IAE")
+    keys = ("a_Ms", "a_mu", "a_PM", "a_DM", "a_noise", "b_IAEd", "b_IAE", "b_noise", "c_IAEd", "c_IAE", "u_IAEd")
     out = {}
     for rule in sorted({p["rule"] for r in results for p in r["pairs"]} | {"ALL"}):
         pairs = [p for r in results for p in r["pairs"] if "verdict" in p and (rule == "ALL" or p["rule"] == rule)]
@@ -452,6 +583,90 @@ def by_family(results: list[dict]) -> list[dict]:
         row["all_a_Ms"] = f"{sum(1 for r in procs if r['pairs'] and all(p.get('verdict', {}).get('a_Ms') == 'win' for p in r['pairs']))}/{len(procs)}"
         rows.append(row)
     return rows
+
+
+def ude_report(results: list[dict]) -> dict:
+    """ude-opt against the rules at equal Ms and no higher noise gain, ratios to the limit row, the targets."""
+    out = {"by_rule": {}, "pairs": [], "default": []}
+    for r in results:
+        for p in r["pairs"]:
+            if "verdict" not in p:
+                continue
+            u, lim = p.get("u", {}), p.get("limit", {})
+            out["pairs"].append({"process": r["name"], "rule": p["rule"], "Ms": p["base"]["Ms"],
+                                 "ng": p["base"]["noise_gain"], "IAEd": p["base"]["IAE_d"],
+                                 "uMs": u.get("Ms") if u.get("matched") else None,
+                                 "ung": u.get("noise_gain") if u.get("matched") else None,
+                                 "uIAEd": u.get("IAE_d") if u.get("matched") else None,
+                                 "limIAEd": lim.get("IAE_d"), "rb": p["ratio"]["base"], "ru": p["ratio"]["ude"],
+                                 "verdict": p["verdict"]["u_IAEd"] + ("" if u.get("matched") else f" ({u.get('why', '')[:50]})")})
+    for rule in sorted({q["rule"] for q in out["pairs"]} | {"ALL"}):
+        rows = [q for q in out["pairs"] if rule == "ALL" or q["rule"] == rule]
+        vs = [q["verdict"].split()[0] for q in rows]
+        rb = [q["rb"] for q in rows if q["rb"] is not None and math.isfinite(q["rb"])]
+        ru = [q["ru"] for q in rows if q["ru"] is not None and math.isfinite(q["ru"])]
+        out["by_rule"][rule] = {"n": len(vs), "win": vs.count("win"), "tie": vs.count("tie"), "loss": vs.count("loss"),
+                                "win_share": vs.count("win") / len(vs) if vs else None,
+                                "rule_ratio_median": statistics.median(rb) if rb else None, "rule_ratio_worst": max(rb, default=None),
+                                "ude_ratio_median": statistics.median(ru) if ru else None, "ude_ratio_worst": max(ru, default=None)}
+    for r in results:
+        d = r.get("ude_default", {})
+        pa = r["auto"]
+        lim = d.get("limit", {}).get("IAE_d", math.nan)
+        out["default"].append({"process": r["name"], "Ms": d.get("Ms"), "ng": d.get("noise_gain"), "IAEd": d.get("IAE_d"),
+                               "limIAEd": lim, "ratio": d.get("ratio_to_limit"), "structure": d.get("structure"),
+                               "feasible": d.get("feasible"), "relaxed": "; ".join(d.get("relaxed") or []) or d.get("error", ""),
+                               "pMs": pa.get("Ms"), "pIAEd": pa.get("IAE_d"),
+                               "pratio": pa.get("IAE_d", math.nan) / lim if lim and math.isfinite(lim) else None})
+    ratios = [q["ratio"] for q in out["default"] if q["ratio"] is not None and math.isfinite(q["ratio"])]
+    infeasible = sum(1 for q in out["default"] if not q["feasible"])
+    relaxed = sum(1 for q in out["default"] if q["feasible"] and q["relaxed"])
+    hover = [q for q in out["pairs"] if q["process"] == "hover rig"]
+    simc, amigo = out["by_rule"].get("SIMC", {}), out["by_rule"].get("AMIGO", {})
+    out["targets"] = {
+        "win_share_vs_simc": {"value": simc.get("win_share"), "target": TARGETS["win_share_vs_simc"]},
+        "win_share_vs_amigo": {"value": amigo.get("win_share"), "target": TARGETS["win_share_vs_amigo"]},
+        "median_ratio_to_limit": {"value": statistics.median(ratios) if ratios else None,
+                                  "worst": max(ratios, default=None), "target": TARGETS["median_ratio_to_limit"]},
+        "hover_beats_simc_and_lqr": {"value": {q["rule"]: q["verdict"] for q in hover}, "target": "win vs SIMC and LQR"},
+        "infeasible": {"value": infeasible, "relaxed": relaxed, "of": len(out["default"]), "target": TARGETS["infeasible"]},
+    }
+    t = out["targets"]
+    t["win_share_vs_simc"]["met"] = (simc.get("win_share") or 0) >= TARGETS["win_share_vs_simc"]
+    t["win_share_vs_amigo"]["met"] = (amigo.get("win_share") or 0) >= TARGETS["win_share_vs_amigo"]
+    t["median_ratio_to_limit"]["met"] = bool(ratios) and statistics.median(ratios) <= TARGETS["median_ratio_to_limit"]
+    t["hover_beats_simc_and_lqr"]["met"] = all(q["verdict"].startswith("win") for q in hover if q["rule"] in ("SIMC", "LQR")) and bool(hover)
+    t["infeasible"]["met"] = infeasible == 0
+    return out
+
+
+def print_ude_report(rep: dict) -> None:
+    print()
+    print("ude-opt (default design mode) at equal Ms and no higher noise gain than each rule, on the TRUE process; "
+          "limit = best PID optimized on the true process under the same bounds; r = IAE_d / limit's")
+    print_table(rep["pairs"], [("process", "process", ""), ("rule", "rule", ""), ("Ms", "Ms", ".3g"), ("ng", "ng", ".3g"),
+                               ("IAEd", "rule IAE_d", ".4g"), ("uMs", "|ude Ms", ".3g"), ("ung", "ude ng", ".3g"),
+                               ("uIAEd", "ude IAE_d", ".4g"), ("limIAEd", "|limit IAE_d", ".4g"), ("rb", "r rule", ".3f"),
+                               ("ru", "r ude", ".3f"), ("verdict", "ude vs rule (2 % tie)", "")])
+    print()
+    print("ude-opt per rule: wins/ties/losses, IAE_d ratio to the limit (median / worst)")
+    print_table([{"rule": k, **v} for k, v in rep["by_rule"].items()],
+                [("rule", "rule", ""), ("n", "pairs", "d"), ("win", "win", "d"), ("tie", "tie", "d"), ("loss", "loss", "d"),
+                 ("win_share", "win share", ".0%"), ("rule_ratio_median", "rule r med", ".3f"),
+                 ("rule_ratio_worst", "rule r worst", ".3f"), ("ude_ratio_median", "ude r med", ".3f"),
+                 ("ude_ratio_worst", "ude r worst", ".3f")])
+    print()
+    print("Default designs (Ms <= 1.4, 1 V per 0.04 deg step, PM >= 30, DM >= L/2, GM 2) on the reduced model, scored "
+          "on the true process, against the limit at the same bounds; the paper's auto design for reference")
+    print_table(rep["default"], [("process", "process", ""), ("Ms", "Ms", ".3g"), ("IAEd", "ude IAE_d", ".4g"),
+                                 ("limIAEd", "limit IAE_d", ".4g"), ("ratio", "ude/limit", ".3f"), ("structure", "structure", ""),
+                                 ("pMs", "|paper Ms", ".3g"), ("pIAEd", "paper IAE_d", ".4g"), ("pratio", "paper/limit", ".3f"),
+                                 ("relaxed", "relaxed / error", "")])
+    print()
+    print("Targets (issue 15), this run:")
+    for k, v in rep["targets"].items():
+        print(f"  {k:28s} {'MET' if v['met'] else 'NOT MET':8s} value={v['value']}  target={v['target']}"
+              + (f"  worst={v['worst']:.3f}" if v.get("worst") else "") + (f"  relaxed={v['relaxed']}" if "relaxed" in v else ""))
 
 
 def print_report(results: list[dict], summ: dict) -> None:
@@ -572,8 +787,10 @@ def main(argv=None) -> int:
         print(f"  {proc.name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
     summ = summary(results)
     print_report(results, summ)
+    rep = ude_report(results)
+    print_ude_report(rep)
     elapsed = time.perf_counter() - t0
-    out = write_json("quality", {"processes": results, "summary": summ, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
+    out = write_json("quality", {"processes": results, "summary": summ, "ude": rep, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
                                  "tie_tolerance": TIE, "match_tolerance": MATCH_TOL}, args.out)
     print(f"written {out}  ({elapsed:.0f} s)")
     if not args.no_plot:

@@ -165,6 +165,7 @@ def design(
     box=None,
     r_step: float = 1.0,
     u_max: float | None = None,
+    relax: bool = True,
 ) -> Design:
     """The UDE-based 2-DOF PID: optimized (``ude-opt``, default) or the paper's Table 1 with T given/auto.
 
@@ -216,6 +217,9 @@ def design(
         ``ude-opt``: the commanded set-point step (output units) whose peak effort is reported. Default 1.
     u_max : float or None, optional
         ``ude-opt``: bound on that peak effort (actuator limit, V). Default ``None`` (reported only).
+    relax : bool, optional
+        ``ude-opt``: when nothing meets the bounds, relax the noise cap, then Ms up to 2 (stated in the
+        result); ``False`` returns the best try marked infeasible instead. Default True.
 
     Returns
     -------
@@ -248,7 +252,8 @@ def design(
         return design_ude_opt(model, ref, delta=delta, mu_min=mu_min, pm_min_deg=pm_min_deg,
                               dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
                               gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
-                              box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty)
+                              box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty,
+                              relax=relax)
 
     def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
         """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""

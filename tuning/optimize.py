@@ -136,6 +136,7 @@ class Limits:
     dm_min_s: float
     gm_min: float
     q_rad: float
+    gm_margin: float = 0.01  # distance the Nyquist curve keeps from the GM segment on the grid
 
 
 def _figures(p: PID2DOF, c: _Corner, lim: Limits, *, pointwise: bool = False):
@@ -178,7 +179,7 @@ def _figures(p: PID2DOF, c: _Corner, lim: Limits, *, pointwise: bool = False):
     if math.isfinite(lim.noise_max_V):
         parts.append(1.0 - aCS[band] * lim.q_rad / lim.noise_max_V)
         parts.append(np.array([1.0 - hf * lim.q_rad / lim.noise_max_V]))
-    parts.append(np.minimum(dist[band] - 0.01, 1.0))
+    parts.append(np.minimum(dist[band] - lim.gm_margin, 1.0))
     scal = [(pm - lim.pm_min_deg) / 90.0 if math.isfinite(pm) else 1.0]
     if lim.dm_min_s > 0:
         scal.append(min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0)
@@ -195,7 +196,7 @@ def _hf(p: PID2DOF) -> float:
 def _slack(fig: dict, lim: Limits) -> float:
     """Smallest relative slack of the summary figures (< 0: a bound exceeded)."""
     out = [1.0 - fig["Ms"] / lim.ms_max, (fig["PM_deg"] - lim.pm_min_deg) / 90.0 if math.isfinite(fig["PM_deg"]) else 1.0,
-           fig["gm_segment"] - 0.01]
+           fig["gm_segment"] - lim.gm_margin]
     if math.isfinite(lim.noise_max_V):
         out.append(1.0 - fig["noise_gain"] * lim.q_rad / lim.noise_max_V)
     if lim.dm_min_s > 0 and math.isfinite(fig["DM_s"]):
@@ -416,6 +417,10 @@ def optimize_feedback(
     quantization_deg: float = 0.04,
     box=None,
     free: bool = True,
+    table1: bool = True,
+    lead: bool | None = None,
+    relax: bool = True,
+    gm_margin: float = 0.01,
     max_iter: int = 30,
 ) -> OptimizeResult:
     """Minimize the IAE_d of ``model``'s loop with the true delay under the constraints (module doc).
@@ -438,7 +443,14 @@ def optimize_feedback(
     box : ((float, float), (float, float)) or None, optional
         ``((b0_lo, b0_hi), (L_lo, L_hi))``: the constraints hold at its four corners too.
     free : bool, optional
-        Also optimize the free feedback gains after the Table 1 row. Default True.
+        Optimize the free feedback gains. Default True.
+    table1 : bool, optional
+        Optimize the Table 1 row's parameters (needs a :class:`PlantModel`). Default True.
+    lead : bool or None, optional
+        Free gains with the lead F(s); ``None``: where the model's Table 1 row has one (row 4).
+    relax : bool, optional
+        Walk :data:`RELAXATION_ORDER` when nothing meets the bounds; ``False`` stops at the first
+        rung (the result is then marked infeasible). Default True.
     max_iter : int, optional
         SLSQP iterations per solve. Default 30.
 
@@ -520,12 +532,13 @@ def optimize_feedback(
     relaxed: list[str] = []
     best = None
     structure_iae = {"table1": math.inf, "free": math.inf}
-    for noise_factor, ms_relaxed in RELAXATION_ORDER:
+    for noise_factor, ms_relaxed in (RELAXATION_ORDER if relax else RELAXATION_ORDER[:1]):
         lim = Limits(ms_max=max(ms_max, ms_relaxed or ms_max), noise_max_V=base_noise * noise_factor,
-                     pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, q_rad=q_rad)
+                     pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, q_rad=q_rad, gm_margin=gm_margin)
         candidates = []
-        sign = math.copysign(1.0, model.b0)
-        lead = model.structure.table1_row == 4
+        sign = math.copysign(1.0, start.Kp)
+        if lead is None:
+            lead = model.structure.table1_row == 4
         if free:
             # Free gains first, from every seed: the best of them also seeds the Table 1 row.
             param2 = _free_param(model, scale, sign, abs(start.Kp), lead)
@@ -535,7 +548,7 @@ def optimize_feedback(
                     candidates.append(("free", param2, x, pid, obj))
                     structure_iae["free"] = min(structure_iae["free"], math.exp(obj))
         row_seeds = sorted((c for c in candidates), key=lambda c: c[4])[:1]
-        for seed in [c[3] for c in row_seeds] + ([] if row_seeds else [start]):
+        for seed in ([c[3] for c in row_seeds] + ([] if row_seeds else [start])) if table1 else []:
             t1 = _table1_x0(model, seed, scale)
             if t1 is None:
                 continue

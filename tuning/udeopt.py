@@ -102,6 +102,7 @@ def design_ude_opt(
     u_max: float | None,
     scenario,
     uncertainty,
+    relax: bool = True,
 ):
     """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there)."""
     from tuning.design import Design
@@ -118,11 +119,13 @@ def design_ude_opt(
         raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and SIMC)")
     notes: list[str] = []
     target_ms, target_noise = ms_max, noise_max_V
+    target_pm, target_dm, gm_margin = pm_min_deg, dm_min_s, 0.01
     corners = box_corners(model, box)
     tries = []
     for attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
-        res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=pm_min_deg,
-                                dm_min_s=dm_min_s, gm_min=gm_min, quantization_deg=quantization_deg, box=box)
+        res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
+                                dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
+                                relax=relax, gm_margin=gm_margin)
         # The independent check: python-control margins on the 5000-point grid, Nyquist stability.
         lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min,
                           ms_max=res.limits.ms_max, noise_max_V=None if math.isinf(res.limits.noise_max_V)
@@ -154,8 +157,16 @@ def design_ude_opt(
             worst_n = max(m.noise_gain * q_rad for m in checks.values())
             if worst_n > res.limits.noise_max_V:
                 target_noise = target_noise * res.limits.noise_max_V / worst_n * 0.999
-        if not (worst_ms > res.limits.ms_max or (target_noise is not None and worst_n > res.limits.noise_max_V)):
-            break  # a margin (PM, DM, GM) the grid missed: reported as infeasible below
+        # Margins the grid missed (interpolated crossovers, a phase crossing between grid points): a safety
+        # distance from the bound for the next solve.
+        worst_pm = min(m.pm_deg for m in checks.values())
+        if worst_pm < pm_min_deg:
+            target_pm = target_pm + (pm_min_deg - worst_pm) + 0.1
+        worst_dm = min(m.dm_s for m in checks.values())
+        if dm_min_s > 0 and worst_dm < dm_min_s:
+            target_dm = target_dm * dm_min_s / max(worst_dm, 1e-9 * dm_min_s) * 1.001
+        if any(m.gm_upper < gm_min * (1 - 5e-4) or m.gm_lower > (1 / gm_min) * (1 + 5e-4) for m in checks.values()):
+            gm_margin *= 4.0
     pid, sp = fit_setpoint(model, res.pid, ref, r_step=r_step, u_max=u_max)
     if u_max is not None and sp["u_peak"] > u_max * (1 + 1e-3):
         notes.append(f"peak effort {sp['u_peak']:.3g} for the {r_step:g} step exceeds u_max {u_max:g} even with "
