@@ -88,13 +88,15 @@ def processes(quick: bool = False) -> list[tuple[TrueProcess, int, float, list]]
 # --- scoring on the true process --------------------------------------------------------------
 
 def _sim_step(L: float, t_end: float, pid) -> float:
-    tcs = [v for v in (pid.N * pid.Td if pid.Td > 0 else 0.0, pid.tau) if v > 0]
     dt = t_end / 4000.0
     if L > 0:
         dt = min(dt, L / 20.0)
+    # Filter time constants far below the step hardly matter (Tustin keeps them stable); resolving them
+    # would make the delay line (L/dt states) and the run (t_end/dt steps) explode.
+    tcs = [v for v in (pid.N * pid.Td if pid.Td > 0 else 0.0, pid.tau) if v > 0.05 * dt]
     if tcs:
         dt = min(dt, 2.0 * min(tcs))
-    return max(dt, t_end / 200_000.0)
+    return max(dt, t_end / 50_000.0)
 
 
 def simulate_true(proc: TrueProcess, pid, ts_hint: float) -> dict | None:
@@ -315,11 +317,12 @@ def _margin_floor(base: dict, reduced) -> dict:
             "gm_min": max(1.0, min(2.0, base["GM_upper"] / 1.02, (1.0 / (1.02 * gl)) if gl > 0 else 2.0))}
 
 
-def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float) -> dict:
+def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid=None) -> dict:
     """ude-opt designed on the reduced model with the baseline's Ms and noise gain as bounds, scored on the true process.
 
     The bounds act on the reduced model; they are rescaled (at most 3 designs) until the TRUE process's
-    Ms and noise gain are at most the baseline's (1 % tolerance).
+    Ms and noise gain are at most the baseline's (1 % tolerance). The baseline's controller is one of the
+    solver's starting points (it is a feasible point of the bounds on the model it was designed on).
     """
     from tuning import SpecError, design
 
@@ -330,7 +333,8 @@ def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float) -> dict:
     out = {"matched": False, "why": "no try"}
     for it in range(3):
         try:
-            d = design(reduced, ref, delta=delta, ms_max=max(ms_red, 1.02), noise_max_V=nz_red, relax=False, **floor)
+            d = design(reduced, ref, delta=delta, ms_max=max(ms_red, 1.02), noise_max_V=nz_red, relax=False,
+                       seeds=[base_pid] if base_pid is not None else None, **floor)
         except SpecError as exc:
             return {"matched": False, "why": str(exc)[:120]}
         s = score(proc, reduced, d.pid, delta, ts, lmi=False)
@@ -474,7 +478,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_opt_matched(proc, reduced, base, delta, ts)
+            u = ude_opt_matched(proc, reduced, base, delta, ts, pid)
             floor = _margin_floor(base, reduced)
             from tuning import design as _design
 

@@ -6,8 +6,10 @@ Medians of repeated runs (the machine is shared: read medians and ratios). Each 
 baseline measured in the same process where one is meaningful, so the ratio carries over to
 another machine:
 
-- design ``T="auto"`` (search in T, trade-off curve off and on) per hover axis, against one
-  ``design`` at a fixed T (the same evaluation without the search) and the classic rules;
+- design ``ude-opt`` (the default) per hover axis, nominal and robust (a +-10 % (b0, L) box), the
+  paper's ``T="auto"`` search, against one ``design`` at a fixed T (the evaluation without a search);
+- ``mavtune design`` as the user runs it (fresh interpreter, imports included) against a bare
+  ``python -c pass``;
 - ``fit_axis`` on 60 s of 100 Hz closed-loop data (bench/identification.py's generator), against
   a plain ``numpy.linalg.lstsq`` of the same number of samples and 4 regressors;
 - the SITL's own real-time factor at --speed max: headless, with the MCAP log, streaming the
@@ -15,7 +17,7 @@ another machine:
 - PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl.py),
   against a bare UDP echo round trip on loopback in this process.
 
-Targets (DESIGN.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
+Targets: design < 1 s per axis with the robust check, `mavtune design` < 1.5 s wall, identification < 0.2 s, SITL >= 100x real time.
 """
 
 from __future__ import annotations
@@ -47,17 +49,39 @@ def design_speed(repeat: int) -> list[dict]:
     rows = []
     for axis, (b0, L) in AXES.items():
         model = PlantModel.double_integrator(b0, L)
-        auto = design(model, ref, T="auto", tradeoff_points=0)
-        fixed = median_time(lambda: design(model, ref, T=auto.T), repeat)
-        search = median_time(lambda: design(model, ref, T="auto", tradeoff_points=0), repeat)
-        full = median_time(lambda: design(model, ref, T="auto"), repeat)
+        box = ((0.9 * b0, 1.1 * b0), (0.9 * L, 1.1 * L))  # a +-10 % (b0, L) box: 4 corners + nominal
+        opt = design(model, ref)
+        paper = design(model, ref, method="paper", T="auto", tradeoff_points=0)
+        fixed = median_time(lambda: design(model, ref, T=paper.T), repeat)
+        ude = median_time(lambda: design(model, ref), repeat)
+        robust = median_time(lambda: design(model, ref, box=box), repeat)
+        search = median_time(lambda: design(model, ref, method="paper", T="auto", tradeoff_points=0), repeat)
         classic = median_time(lambda: classic_tunings(model), repeat)
-        rows.append({"axis": axis, "T": auto.T, "auto_s": search["median_s"], "auto_tradeoff_s": full["median_s"],
-                     "fixed_T_s": fixed["median_s"], "classic_s": classic["median_s"],
-                     "ratio_auto_to_fixed": search["median_s"] / fixed["median_s"],
-                     "margin_evaluations": len(auto.search.history), "lmi_solves": auto.search.lmi_solves,
-                     "meets_1s": full["median_s"] < 1.0, "repeats": repeat})
+        rows.append({"axis": axis, "T": paper.T, "ude_opt_s": ude["median_s"], "ude_opt_robust_s": robust["median_s"],
+                     "paper_auto_s": search["median_s"], "fixed_T_s": fixed["median_s"], "classic_s": classic["median_s"],
+                     "ratio_ude_to_fixed": ude["median_s"] / fixed["median_s"],
+                     "solver_evaluations": opt.optimization["evaluations"],
+                     "meets_1s": robust["median_s"] < 1.0, "repeats": repeat})
     return rows
+
+
+def cli_design_wall(repeat: int) -> dict:
+    """``mavtune design`` as the user runs it: a fresh interpreter, imports included (wall clock, s)."""
+    import subprocess
+
+    cmd = [sys.executable, "-m", "assistant.cli", "design", "--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12",
+           "--settling", "3", "--json"]
+    bare = [sys.executable, "-c", "pass"]
+
+    def run(c):
+        t0 = time.perf_counter()
+        subprocess.run(c, capture_output=True, check=True, timeout=120, cwd=_HERE.parent)
+        return time.perf_counter() - t0
+
+    walls = [run(cmd) for _ in range(repeat)]
+    bases = [run(bare) for _ in range(repeat)]
+    return {"wall_median_s": statistics.median(walls), "runs": walls, "python_startup_s": statistics.median(bases),
+            "meets_1.5s": statistics.median(walls) < 1.5, "repeats": repeat}
 
 
 def identification_speed(repeat: int) -> dict:
@@ -149,6 +173,7 @@ def main(argv=None) -> int:
     rep = 1 if args.quick else args.repeat
     print("  design ...", file=sys.stderr, flush=True)
     des = design_speed(rep)
+    cli = cli_design_wall(rep if args.quick else 3)
     print("  identification ...", file=sys.stderr, flush=True)
     ident = identification_speed(rep if args.quick else 3 * rep)
     print("  sitl ...", file=sys.stderr, flush=True)
@@ -156,10 +181,13 @@ def main(argv=None) -> int:
     print("  params ...", file=sys.stderr, flush=True)
     params = param_speed(20 if args.quick else 200)
 
-    rows = [{"what": f"design T=auto, {d['axis']} (search only / with trade-off curve)",
-             "value": f"{1000 * d['auto_s']:.0f} / {1000 * d['auto_tradeoff_s']:.0f} ms",
-             "baseline": f"fixed T {1000 * d['fixed_T_s']:.0f} ms", "ratio": f"{d['ratio_auto_to_fixed']:.1f}x",
-             "target": "< 1 s " + ("met" if d["meets_1s"] else "MISSED")} for d in des]
+    rows = [{"what": f"design ude-opt, {d['axis']} (nominal / robust 4 corners; paper T=auto)",
+             "value": f"{1000 * d['ude_opt_s']:.0f} / {1000 * d['ude_opt_robust_s']:.0f} ms; {1000 * d['paper_auto_s']:.0f} ms",
+             "baseline": f"fixed T {1000 * d['fixed_T_s']:.0f} ms", "ratio": f"{d['ratio_ude_to_fixed']:.1f}x",
+             "target": "< 1 s robust " + ("met" if d["meets_1s"] else "MISSED")} for d in des]
+    rows.append({"what": "`mavtune design` wall clock, hover axis, fresh process", "value": f"{cli['wall_median_s']:.2f} s",
+                 "baseline": f"python startup {cli['python_startup_s']:.2f} s", "ratio": "-",
+                 "target": "< 1.5 s " + ("met" if cli["meets_1.5s"] else "MISSED")})
     rows.append({"what": f"identification di, {ident['samples']} samples (60 s at 100 Hz)",
                  "value": f"{1000 * ident['fit_di_s']:.0f} ms", "baseline": f"lstsq {1000 * ident['lstsq_s']:.2f} ms",
                  "ratio": f"{ident['ratio_fit_to_lstsq']:.0f}x",
@@ -176,7 +204,7 @@ def main(argv=None) -> int:
                      "target": f"{r['answered']}/{r['sent']} answered"})
     print_table(rows, [("what", "what", ""), ("value", "median", ""), ("baseline", "baseline (same process)", ""),
                        ("ratio", "ratio", ""), ("target", "target", "")])
-    out = write_json("speed", {"design": des, "identification": ident, "sitl": sitl, "params": params,
+    out = write_json("speed", {"design": des, "cli_design": cli, "identification": ident, "sitl": sitl, "params": params,
                                "quick": args.quick}, args.out)
     print(f"written {out}")
     return 0

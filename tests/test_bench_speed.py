@@ -21,6 +21,8 @@ def test_quick_run(tmp_path):
     assert "SITL real-time factor, headless" in run.stdout
     data = json.loads(out.read_text())
     assert [d["axis"] for d in data["design"]] == ["roll/pitch", "yaw"]
+    assert all(d["ude_opt_robust_s"] > 0 and d["solver_evaluations"] > 0 for d in data["design"])
+    assert data["cli_design"]["wall_median_s"] > data["cli_design"]["python_startup_s"]
     assert data["identification"]["samples"] == 6001  # 60 s at 100 Hz, both ends
     for key in ("headless", "with_log", "streaming_100Hz"):
         assert data["sitl"][key]["rtf_median"] > 1.0

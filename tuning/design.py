@@ -166,6 +166,7 @@ def design(
     r_step: float = 1.0,
     u_max: float | None = None,
     relax: bool = True,
+    seeds=None,
 ) -> Design:
     """The UDE-based 2-DOF PID: optimized (``ude-opt``, default) or the paper's Table 1 with T given/auto.
 
@@ -220,6 +221,8 @@ def design(
     relax : bool, optional
         ``ude-opt``: when nothing meets the bounds, relax the noise cap, then Ms up to 2 (stated in the
         result); ``False`` returns the best try marked infeasible instead. Default True.
+    seeds : list of PID2DOF or None, optional
+        ``ude-opt``: extra stabilizing starting controllers for the solver (e.g. a rule's). Default none.
 
     Returns
     -------
@@ -253,7 +256,7 @@ def design(
                               dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
                               gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
                               box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty,
-                              relax=relax)
+                              relax=relax, seeds=seeds)
 
     def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
         """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""

@@ -21,6 +21,8 @@ from tuning.pid import PID2DOF
 __all__ = ["Scenario", "SimResult", "SimIndices", "default_scenario", "simulate_closed_loop", "indices"]
 
 _MAX_STEPS = 400_000
+#: Largest steps x states of one simulation (8 bytes each: 400 MB).
+_MAX_CELLS = 50_000_000
 
 
 @dataclass(frozen=True)
@@ -156,6 +158,9 @@ def simulate_closed_loop(
     Ac, Bc, Cc, Dc = _tustin(pid.state_space(), step)
     npl, nc = Ap.shape[0], Ac.shape[0]
     nx = npl + kd + nc
+    if n_steps * nx > _MAX_CELLS:
+        raise SpecError(f"simulation of {scenario.t_end:.4g} s at a {step:.3g} s step with a {kd}-sample delay line "
+                        f"needs {n_steps} x {nx} states (limit {_MAX_CELLS:.0e}): shorten t_end or coarsen the step")
     ip, iz, ic = slice(0, npl), slice(npl, npl + kd), slice(npl + kd, nx)
     # Output rows over the augmented state X = [plant, delay line, controller], inputs v = [r, d].
     y_row = np.zeros(nx)

@@ -103,6 +103,7 @@ def design_ude_opt(
     scenario,
     uncertainty,
     relax: bool = True,
+    seeds=None,
 ):
     """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there)."""
     from tuning.design import Design
@@ -114,7 +115,8 @@ def design_ude_opt(
     if u_max is not None and not (math.isfinite(u_max) and u_max > 0):
         raise SpecError(f"u_max must be a finite effort > 0, got {u_max!r}")
     q_rad = math.radians(quantization_deg)
-    seeds = _seeds(model, ref, q_rad, noise_max_V, ms_max)
+    extra = [p.realised(0.01) for p in (seeds or []) if loop_margins(model, p.realised(0.01)).stable]
+    seeds = _seeds(model, ref, q_rad, noise_max_V, ms_max) + extra
     if not seeds:
         raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and SIMC)")
     notes: list[str] = []
