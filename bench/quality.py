@@ -326,10 +326,22 @@ def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid
     """
     from tuning import SpecError, design
 
+    from tuning import loop_margins
+
     q = math.radians(0.04)
     ref = reference_for(ts, reduced)
     floor = _margin_floor(base, reduced)
     ms_red, nz_red = base["Ms"], base["noise_gain"] * q
+    if base_pid is not None:
+        # The bounds are on the true process; on the reduced model the rule's own figures differ. Start from
+        # the bounds scaled by that mismatch (so the rule is feasible there), and take the lower margins of both.
+        mr = loop_margins(reduced, base_pid.realised(0.01))
+        if mr.stable:
+            ms_red = 1.0 + (base["Ms"] - 1.0) * (mr.ms - 1.0) / max(base["Ms"] - 1.0, 1e-6)
+            nz_red = base["noise_gain"] * q * mr.noise_gain / base["noise_gain"]
+            fr = _margin_floor({"PM_deg": mr.pm_deg, "DM_s": mr.dm_s, "GM_lower": mr.gm_lower, "GM_upper": mr.gm_upper},
+                               reduced)
+            floor = {k: min(floor[k], fr[k]) for k in floor}
     out = {"matched": False, "why": "no try"}
     for it in range(3):
         try:

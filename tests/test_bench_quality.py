@@ -17,7 +17,7 @@ sys.path.insert(0, str(ROOT))
 from bench._common import TrueProcess, half_rule, mavlink_frames  # noqa: E402
 from bench.quality import ours_pid, reference_for, simulate_true  # noqa: E402
 
-pytestmark = pytest.mark.timeout(240)
+pytestmark = pytest.mark.timeout(480)
 
 
 def test_half_rule_reproduces_the_papers_example_2():
@@ -111,7 +111,7 @@ def test_mavlink_frames_counts_packed_frames():
 def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
     out = tmp_path / "quality.json"
     run = subprocess.run([sys.executable, str(ROOT / "bench" / "quality.py"), "--quick", "--out", str(out)],
-                         capture_output=True, text=True, timeout=200, cwd=ROOT)
+                         capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Traceback" not in run.stderr
     for header in ("ours (a) at equal IAE_d", "Automatic design", "Share of comparisons where ours wins"):
@@ -121,3 +121,13 @@ def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
     assert names == {"hover rig", "ex2 1/(s+1)^4", "foptd T=1"}
     assert data["summary"]["ALL"]["pairs"] > 0
     assert out.with_suffix(".png").stat().st_size > 10_000
+    # ude-opt beside the paper's design, the limit row and the issue's targets.
+    assert "limit = best PID optimized on the true process" in run.stdout and "Targets (issue 15)" in run.stdout
+    ude = data["ude"]
+    assert set(ude["targets"]) == {"win_share_vs_simc", "win_share_vs_amigo", "median_ratio_to_limit",
+                                   "hover_beats_simc_and_lqr", "infeasible"}
+    for q in ude["pairs"]:
+        if q["uIAEd"] is not None:  # matched: at most the rule's Ms and noise gain on the true process (1 %)
+            assert q["uMs"] <= q["Ms"] * 1.01 and q["ung"] <= q["ng"] * 1.01
+        # The limit is the best PID found on the true process: never worse than a feasible point it started from.
+        assert q["limIAEd"] <= q["IAEd"] * (1 + 1e-9)

@@ -73,11 +73,15 @@ class Scenario:
 def default_scenario(model: PlantModel, pid: PID2DOF, *, r_step: float = 1.0, d_step: float = -1.0) -> Scenario:
     """The default test: disturbance at ``5 Ti + 10 L`` (set-point response settled), run twice as long.
 
-    The step is kept at most 0.004 s (well below the 0.01 s on-board period) and at most 1/5000 of the run.
+    The step is kept at most 0.004 s (well below the 0.01 s on-board period) and at most 1/5000 of the run,
+    but not below L/400 (slow processes with long delays).
     """
     d_time = 5.0 * pid.Ti + 10.0 * model.L
     t_end = 2.0 * d_time
-    return Scenario(t_end=t_end, d_time=d_time, r_step=r_step, d_step=d_step, dt_max=min(0.004, t_end / 5000))
+    dt = min(0.004, t_end / 5000)
+    if model.L > 0:
+        dt = max(dt, model.L / 400.0)  # a long delay needs no finer step than L/400 (and no 3000-sample delay line)
+    return Scenario(t_end=t_end, d_time=d_time, r_step=r_step, d_step=d_step, dt_max=dt)
 
 
 @dataclass
