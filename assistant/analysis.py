@@ -126,7 +126,7 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
         windows = find_steps(steps) or None
         scored = [asdict_measured(score_test(steps, x), x) for x in tests]  # with or without a model
         try:
-            ident = fit_axis(steps, settings.structure, windows)
+            ident = fit_axis(steps, settings.structure or "di", windows)
         except IdentificationError as exc:
             axes[axis] = {"error": f"not identified: {exc}", "tests": scored}
             continue

@@ -7,15 +7,15 @@ object per direction, so nothing depends on pymavlink's process-wide dialect.
 
 from __future__ import annotations
 
-import hashlib
 import select
 import socket
 import threading
 import time
 from collections import deque
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Callable, Iterable
+
+from contract import read_signing_key, signing_timestamp
 
 __all__ = [
     "LinkError",
@@ -52,34 +52,6 @@ class LinkTimeoutError(TimeoutError):
 
 class CommandRejectedError(LinkError):
     """A COMMAND_LONG was answered by a COMMAND_ACK other than ACCEPTED."""
-
-
-def read_signing_key(path: str | Path) -> bytes:
-    """Read a MAVLink 2 signing key file.
-
-    Parameters
-    ----------
-    path : str or Path
-        A file holding either the 32 raw key bytes, 64 hex digits, or a
-        passphrase (hashed with SHA-256, as MAVProxy's ``signing setup`` does).
-
-    Returns
-    -------
-    bytes
-        The 32-byte secret key.
-    """
-    raw = Path(path).read_bytes()
-    if len(raw) == 32:
-        return raw
-    text = raw.decode("utf-8", errors="strict").strip()
-    if not text:
-        raise ValueError(f"signing key file {path} is empty")
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text)
-        except ValueError:
-            pass  # not hex: a 64-character passphrase
-    return hashlib.sha256(text.encode("utf-8")).digest()
 
 
 class _TransportWriter:
@@ -221,6 +193,7 @@ class Link:
         self._want_system = target_system
         self._want_component = int(target_component)
         self._signing_key = signing_key
+        self.vehicle_heartbeat: Any = None
         self.heartbeat_period = float(heartbeat_period)
         self.lost_after = float(lost_after)
 
@@ -280,8 +253,7 @@ class Link:
         return self
 
     def _setup_signing(self) -> None:
-        epoch_2015 = 1420070400
-        stamp = int((time.time() - epoch_2015) * 100_000)  # signing time base: 10 us since 2015
+        stamp = signing_timestamp()
         for mav in (self._tx, self._rx):
             mav.signing.secret_key = self._signing_key
             mav.signing.sign_outgoing = mav is self._tx
@@ -447,6 +419,7 @@ class Link:
             if self._want_system is not None and src[0] != self._want_system:
                 return
             self._target = _Target(*src)
+            self.vehicle_heartbeat = msg  # what the vehicle says it is (autopilot, type): picks its profile
             self._target_event.set()
         if src != (self._target.system, self._target.component):
             return

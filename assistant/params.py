@@ -2,7 +2,7 @@
 
 Every set is retried until the vehicle's echoed ``PARAM_VALUE`` matches the
 value asked for (float32 comparison), with bounded retries and monotonic
-deadlines; a mismatch is an error naming the parameter (DESIGN.md, safety).
+deadlines; a mismatch is an error naming the parameter (docs/safety.md).
 """
 
 from __future__ import annotations
@@ -16,41 +16,19 @@ from pathlib import Path
 from typing import Any, Iterable, Mapping
 
 from assistant.link import Link, LinkLostError, LinkTimeoutError
+from assistant.profiles import VehicleProfile
 
 __all__ = [
-    "AXES",
-    "AXIS_PREFIX",
-    "GAIN_FIELDS",
-    "PARAM_BOUNDS",
     "ParamError",
     "ParamMismatchError",
     "ParamTimeoutError",
     "RestoreError",
     "ParamClient",
     "GainSets",
-    "gain_param_names",
-    "gains_to_params",
-    "params_to_gains",
-    "check_gains",
     "write_backup",
     "read_backup",
 ]
 
-AXES = ("roll", "pitch", "yaw")
-AXIS_PREFIX = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
-# Parameter suffix -> PID2DOF field (docs/interfaces.md §2-3).
-GAIN_FIELDS = {"KP": "Kp", "TI": "Ti", "TD": "Td", "BETA": "beta", "GAMMA": "gamma", "N": "N", "ALPHA": "alpha", "TAU": "tau"}
-# Documented vehicle bounds per suffix (inclusive), docs/interfaces.md §3.
-PARAM_BOUNDS = {
-    "KP": (0.0, 2000.0),
-    "TI": (0.01, 1000.0),
-    "TD": (0.0, 10.0),
-    "BETA": (0.0, 5.0),
-    "GAMMA": (0.0, 5.0),
-    "N": (0.001, 10.0),
-    "ALPHA": (0.0, 5.0),
-    "TAU": (0.0, 5.0),
-}
 _REAL32 = 9  # MAV_PARAM_TYPE_REAL32
 
 
@@ -76,44 +54,6 @@ class RestoreError(RuntimeError):
 
 def _f32(value: float) -> float:
     return struct.unpack("<f", struct.pack("<f", float(value)))[0]
-
-
-def _check_axis(axis: str) -> str:
-    if axis not in AXIS_PREFIX:
-        raise ValueError(f"axis must be one of {', '.join(AXES)}, got {axis!r}")
-    return axis
-
-
-def gain_param_names(axes: Iterable[str] = AXES) -> list[str]:
-    """The ``HOV_<AX>_*`` names mavtune may change for ``axes``."""
-    return [f"HOV_{AXIS_PREFIX[_check_axis(a)]}_{suffix}" for a in axes for suffix in GAIN_FIELDS]
-
-
-def gains_to_params(axis: str, gains: Mapping[str, float]) -> dict[str, float]:
-    """Map PID2DOF fields (``Kp, Ti, ...``) of one axis to parameter names; missing fields are skipped."""
-    prefix = AXIS_PREFIX[_check_axis(axis)]
-    return {f"HOV_{prefix}_{suffix}": float(gains[field]) for suffix, field in GAIN_FIELDS.items() if field in gains}
-
-
-def params_to_gains(axis: str, params: Mapping[str, float]) -> dict[str, float]:
-    """Map one axis's ``HOV_<AX>_*`` values back to PID2DOF fields."""
-    prefix = AXIS_PREFIX[_check_axis(axis)]
-    return {field: float(params[f"HOV_{prefix}_{suffix}"]) for suffix, field in GAIN_FIELDS.items()
-            if f"HOV_{prefix}_{suffix}" in params}
-
-
-def check_gains(params: Mapping[str, float]) -> list[str]:
-    """Problems of a parameter set against the vehicle's bounds (empty list: all in bounds and finite)."""
-    problems = []
-    for name, value in params.items():
-        suffix = name.rsplit("_", 1)[-1]
-        if not isinstance(value, (int, float)) or not math.isfinite(value):
-            problems.append(f"{name}={value!r} is not finite")
-            continue
-        lo, hi = PARAM_BOUNDS.get(suffix, (-math.inf, math.inf))
-        if not lo <= value <= hi:
-            problems.append(f"{name}={value:.6g} is outside the vehicle bounds [{lo:g}, {hi:g}]")
-    return problems
 
 
 class ParamClient:
@@ -281,8 +221,8 @@ def read_backup(path: str | Path) -> dict[str, float]:
 class GainSets:
     """Named gain sets (``original``, ``test``, ``tuned``...) per axis, pushed with one call.
 
-    ``snapshot`` reads every ``HOV_<AX>_*`` of the axes and writes the JSON
-    backup *before* any change; ``apply("original")`` restores it.
+    ``snapshot`` reads every parameter the profile may change on the axes and
+    writes the JSON backup *before* any change; ``apply("original")`` restores it.
 
     Parameters
     ----------
@@ -292,24 +232,28 @@ class GainSets:
         Axes mavtune may touch.
     backup_path : str or Path
         Where the backup JSON goes.
+    profile : VehicleProfile
+        The vehicle's parameter names, bounds and gain mapping.
     """
 
-    def __init__(self, client: ParamClient, axes: Iterable[str], backup_path: str | Path) -> None:
+    def __init__(self, client: ParamClient, axes: Iterable[str], backup_path: str | Path, *,
+                 profile: VehicleProfile) -> None:
         self.client = client
-        self.axes = tuple(_check_axis(a) for a in axes)
+        self.profile = profile
+        self.axes = tuple(profile.check_axis(a) for a in axes)
         self.backup_path = Path(backup_path)
         self.sets: dict[str, dict[str, dict[str, float]]] = {}
 
     def snapshot(self) -> dict[str, float]:
         """Read and back up every parameter mavtune may touch; stores the ``original`` set."""
-        params = self.client.get_many(gain_param_names(self.axes))
+        params = self.client.get_many(self.profile.all_param_names(self.axes))
         write_backup(self.backup_path, params, source=self.client.link.url)
-        self.sets["original"] = {a: params_to_gains(a, params) for a in self.axes}
+        self.sets["original"] = {a: self.profile.params_to_gains(a, params) for a in self.axes}
         return params
 
     def store(self, name: str, axis: str, gains: Mapping[str, float]) -> None:
         """Remember ``gains`` (PID2DOF fields) as set ``name`` for ``axis``."""
-        self.sets.setdefault(name, {})[_check_axis(axis)] = {k: float(v) for k, v in gains.items() if k in GAIN_FIELDS.values()}
+        self.sets.setdefault(name, {})[self.profile.check_axis(axis)] = {k: float(v) for k, v in gains.items()}
 
     def get(self, name: str, axis: str) -> dict[str, float]:
         try:
@@ -324,8 +268,8 @@ class GainSets:
         chosen = tuple(axes) if axes is not None else tuple(self.sets.get(name, {}))
         values: dict[str, float] = {}
         for axis in chosen:
-            values.update(gains_to_params(axis, self.get(name, axis)))
-        problems = check_gains(values)
+            values.update(self.profile.gains_to_params(axis, self.get(name, axis)))
+        problems = self.profile.check_params(values)
         if problems:
             raise ParamError(f"gain set {name!r}: " + "; ".join(problems))
         return self.client.set_many(values)
@@ -345,7 +289,7 @@ class GainSets:
             raise ParamError("no backup yet: nothing to restore")
         originals: dict[str, float] = {}
         for axis in self.axes:
-            originals.update(gains_to_params(axis, self.get("original", axis)))
+            originals.update(self.profile.gains_to_params(axis, self.get("original", axis)))
         pending = {n: v for n, v in originals.items() if n in self.client.touched}
         done: dict[str, float] = {}
         last_error = ""

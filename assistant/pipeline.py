@@ -13,6 +13,7 @@ from typing import Any
 import numpy as np
 
 from assistant.evaluation import Measured, measure
+from assistant.profiles import HoverProfile, VehicleProfile
 from assistant.session import Pipeline
 
 __all__ = ["DesignSettings", "DefaultPipeline", "measure_record"]
@@ -30,8 +31,9 @@ class DesignSettings:
         H-infinity disturbance-rejection level of Theorem 1. Default 1.
     T : float or "auto", optional
         UDE filter constant in s, or ``"auto"`` for the LMI trade-off. Default ``"auto"``.
-    structure : str, optional
-        Identified model structure. Default ``"di"`` (the hover axes).
+    structure : str or None, optional
+        Identified model structure; ``None`` takes the vehicle profile's
+        (``"di"`` on the hover rig). Default ``None``.
     min_fit_r2 : float, optional
         Smallest acceptable fit R². Default 0.8.
     """
@@ -39,7 +41,7 @@ class DesignSettings:
     settling: float = 3.0
     delta: float = 1.0
     T: Any = "auto"
-    structure: str = "di"
+    structure: str | None = None
     min_fit_r2: float = 0.8
 
     def __post_init__(self) -> None:
@@ -74,9 +76,12 @@ class DefaultPipeline:
 
     Keeps the last identified axis and design per axis (``identified``,
     ``designs``) and the predicted responses (``predictions``) for the report.
+    ``profile`` maps designs onto the vehicle's gains and gives the controller the
+    firmware runs (the session binds the connected vehicle's profile).
     """
 
     settings: DesignSettings = field(default_factory=DesignSettings)
+    profile: VehicleProfile = field(default_factory=HoverProfile)
     identified: dict[str, Any] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
     predictions: dict[str, Any] = field(default_factory=dict)
@@ -84,12 +89,16 @@ class DefaultPipeline:
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
-                        measure=measure_record)
+                        measure=measure_record, use_profile=self.use_profile)
+
+    def use_profile(self, profile: VehicleProfile) -> None:
+        """Design for ``profile``'s vehicle from now on."""
+        self.profile = profile
 
     def identify(self, record: Any) -> tuple[Any, dict[str, Any]]:
         from identification import fit_axis
 
-        ident = fit_axis(record.to_step_data(), self.settings.structure)
+        ident = fit_axis(record.to_step_data(), self.settings.structure or self.profile.structure)
         if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.settings.min_fit_r2:
             raise ValueError(f"fit R² {ident.fit_r2:.3f} below {self.settings.min_fit_r2:g} "
                              f"({'; '.join(ident.warnings) or 'model does not explain the data'})")
@@ -115,7 +124,7 @@ class DefaultPipeline:
         axis = self._axis_of(model)
         if axis is not None:
             self.designs[axis] = result
-        return result.pid.to_dict(), result.to_dict()
+        return self.profile.gains_from_design(axis or self.profile.axes[0], result), result.to_dict()
 
     def _axis_of(self, model: Any) -> str | None:
         for axis, design_model in self._design_models.items():
@@ -124,16 +133,15 @@ class DefaultPipeline:
         return None
 
     def assess(self, model: Any, pid: dict[str, float]) -> dict[str, Any]:
-        from tuning import PID2DOF
         from tuning.margins import loop_margins
 
-        m = loop_margins(model, PID2DOF(**pid))
+        m = loop_margins(model, self.profile.controller(self._axis_of(model) or self.profile.axes[0], pid))
         return {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s, "Ms": m.ms,
                 "noise_gain": m.noise_gain}
 
     def simulate(self, model: Any, pid: dict[str, float], record: Any) -> Any:
         """The closed-loop response the model predicts for ``record``'s test (time from the step)."""
-        from tuning import PID2DOF, simulate_closed_loop
+        from tuning import simulate_closed_loop
 
         t_dist, t_end = _windows(record)
         dt = float(np.median(np.diff(record.t))) if record.t.size > 1 else 0.01
@@ -142,7 +150,7 @@ class DefaultPipeline:
             kwargs.update(d_step=record.volts, d_time=t_dist - record.t_step)
         else:
             kwargs.update(d_step=0.0)
-        return simulate_closed_loop(model, PID2DOF(**pid), **kwargs)
+        return simulate_closed_loop(model, self.profile.controller(record.axis, pid), **kwargs)
 
     def predict(self, model: Any, pid: dict[str, float], record: Any) -> Measured:
         """Indices the design predicts for ``record``'s test, on the same windows as :func:`measure_record`."""

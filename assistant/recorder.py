@@ -1,4 +1,4 @@
-"""MCAP recording with the topics and schemas of docs/interfaces.md §4.
+"""MCAP recording with the topics and schemas of contract.mcap_schemas (docs/interfaces.md §4).
 
 JSON message encoding with ``jsonschema`` schemas; ``log_time = publish_time``
 is vehicle time in integer ns, and every message also carries ``t`` (s).
@@ -12,31 +12,9 @@ import threading
 from pathlib import Path
 from typing import Any
 
-__all__ = ["SCHEMAS", "TOPIC_SCHEMA", "McapRecorder"]
+from contract import SCHEMA_OF_TOPIC, json_schema
 
-_NUM = {"type": "number"}
-SCHEMAS: dict[str, dict[str, Any]] = {
-    "mavtune.Attitude": {"t": _NUM, "roll": _NUM, "pitch": _NUM, "yaw": _NUM,
-                         "rollspeed": _NUM, "pitchspeed": _NUM, "yawspeed": _NUM},
-    "mavtune.AttitudeSetpoint": {"t": _NUM, "roll": _NUM, "pitch": _NUM, "yaw": _NUM},
-    "mavtune.AxisControl": {"t": _NUM, "desired": _NUM, "achieved": _NUM, "u": _NUM,
-                            "P": _NUM, "I": _NUM, "D": _NUM, "FF": _NUM, "d": _NUM},
-    "mavtune.ParamSet": {"t": _NUM, "name": {"type": "string"}, "value": _NUM, "previous": {"type": ["number", "null"]},
-                         "accepted": {"type": "boolean"}},
-    "mavtune.Disturbance": {"t": _NUM, "axis": {"type": "string"}, "volts": _NUM},
-    "mavtune.Event": {"t": _NUM, "source": {"type": "string"}, "text": {"type": "string"}},
-}
-TOPIC_SCHEMA = {
-    "/attitude": "mavtune.Attitude",
-    "/setpoint": "mavtune.AttitudeSetpoint",
-    "/pid/roll": "mavtune.AxisControl",
-    "/pid/pitch": "mavtune.AxisControl",
-    "/pid/yaw": "mavtune.AxisControl",
-    "/params": "mavtune.ParamSet",
-    "/disturbance": "mavtune.Disturbance",
-    "/events": "mavtune.Event",
-}
-
+__all__ = ["McapRecorder"]
 
 class McapRecorder:
     """Context manager writing one MCAP file; thread-safe ``write``.
@@ -72,12 +50,10 @@ class McapRecorder:
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file)
         self._writer.start(profile=self._profile, library="mavtune")
-        schema_ids = {}
-        for name, props in SCHEMAS.items():
-            schema = {"title": name, "type": "object", "properties": props, "required": ["t"]}
-            schema_ids[name] = self._writer.register_schema(name=name, encoding="jsonschema",
-                                                            data=json.dumps(schema).encode("utf-8"))
-        for topic, name in TOPIC_SCHEMA.items():
+        schema_ids: dict[str, int] = {}
+        for topic, name in SCHEMA_OF_TOPIC.items():
+            if name not in schema_ids:
+                schema_ids[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json_schema(name))
             self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
                                                                   schema_id=schema_ids[name])
         return self
@@ -85,7 +61,7 @@ class McapRecorder:
     def write(self, topic: str, t: float, fields: dict[str, Any]) -> None:
         """Write one message on ``topic`` at vehicle time ``t`` (s); ``t`` is added to the fields."""
         if topic not in self._channels:
-            raise ValueError(f"topic must be one of {', '.join(TOPIC_SCHEMA)}, got {topic!r}")
+            raise ValueError(f"topic must be one of {', '.join(SCHEMA_OF_TOPIC)}, got {topic!r}")
         if not math.isfinite(t) or t < 0:
             raise ValueError(f"t must be a finite vehicle time >= 0 s, got {t!r}")
         # A vehicle may send NaN/inf (JSON has no such numbers): record them as null

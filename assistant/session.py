@@ -11,7 +11,7 @@ are decoupled, so one test excites the three) or one axis at a time.
 Identification, design, gate and prediction are injected (:class:`Pipeline`)
 and so is the vehicle (:class:`VehicleLike`), which keeps the machine testable
 with a fake clock and a fake vehicle; the real ones are
-:mod:`assistant.pipeline` and :class:`assistant.vehicle.MavlinkVehicle`.
+:mod:`assistant.pipeline` and :class:`assistant.mavlink_vehicle.MavlinkVehicle`.
 
 The one abort check (:meth:`TuneSession._abort_check`) runs between phases
 and catches what phases raise: envelope exceeded, link lost, Ctrl-C, timeout.
@@ -27,7 +27,8 @@ from enum import Enum
 from typing import Any, Callable, Iterable, Mapping, Protocol
 
 from assistant.evaluation import Decision, KeepCriteria, Measured, decide
-from assistant.params import AXES, check_gains, gains_to_params
+from assistant.profiles import HoverProfile, VehicleProfile
+from contract import AXES
 
 __all__ = [
     "Phase",
@@ -95,7 +96,9 @@ class MonotonicClock:
 
 
 class VehicleLike(Protocol):
-    """What the session needs from a vehicle (see :class:`assistant.vehicle.MavlinkVehicle`)."""
+    """What the session needs from a vehicle (see :class:`assistant.mavlink_vehicle.MavlinkVehicle`)."""
+
+    profile: VehicleProfile  # known after connect()
 
     def connect(self) -> None: ...
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]: ...
@@ -115,14 +118,19 @@ class Pipeline:
     identify : callable
         ``identify(record) -> (model, info_dict)``; raises ``ValueError`` when the data do not identify.
     design : callable
-        ``design(model) -> (pid_dict, design_dict)``; ``design_dict`` carries
-        the DESIGN.md fields; raises ``ValueError`` when no design exists.
+        ``design(model) -> (gains_dict, design_dict)``: the vehicle's gains and the
+        design's JSON fields (docs/interfaces.md); raises ``ValueError`` when no design exists.
     assess : callable
         ``assess(model, pid_dict) -> dict`` with ``stable`` (bool, on the
         identified model with its true delay), ``GM``, ``PM_deg``, ``DM_s``.
     predict : callable
         ``predict(model, pid_dict, record) -> Measured`` the response the
         design predicts for the same test; may return ``None``.
+    measure : callable
+        ``measure(record) -> Measured`` the indices of a recorded test.
+    use_profile : callable or None
+        ``use_profile(profile)`` called once the vehicle is connected and its
+        profile known, so that designs map onto that vehicle. Default None.
     """
 
     identify: Callable[[Any], tuple[Any, dict[str, Any]]]
@@ -130,6 +138,7 @@ class Pipeline:
     assess: Callable[[Any, dict[str, float]], dict[str, Any]]
     predict: Callable[[Any, dict[str, float], Any], Measured | None]
     measure: Callable[[Any], Measured]
+    use_profile: Callable[[VehicleProfile], None] | None = None
 
 
 @dataclass(frozen=True)
@@ -153,14 +162,16 @@ class GateLimits:
     gm_min: float | None = None
 
 
-def gate(pid: Mapping[str, float], assessment: Mapping[str, Any], limits: GateLimits, axis: str) -> list[str]:
-    """Reasons to refuse pushing ``pid`` (empty list: it may be pushed)."""
-    problems = []
-    values = [pid.get(k) for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau")]
-    if any(v is None or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values):
-        problems.append(f"gains not finite: {dict(pid)}")
-        return problems
-    problems += check_gains(gains_to_params(axis, pid))
+def gate(pid: Mapping[str, float], assessment: Mapping[str, Any], limits: GateLimits, axis: str,
+         profile: VehicleProfile | None = None) -> list[str]:
+    """Reasons to refuse pushing gains ``pid`` of ``axis`` (empty list: they may be pushed).
+
+    ``profile`` (default the hover rig) checks the gains against the vehicle's bounds.
+    """
+    profile = profile or HoverProfile()
+    problems = profile.check_gains(axis, pid)
+    if any("not finite" in p for p in problems):
+        return [f"gains not finite: {dict(pid)}"]
     if not assessment.get("stable", False):
         problems.append("closed loop unstable on the identified model with its true delay")
         return problems
@@ -356,6 +367,8 @@ class TuneSession:
         try:
             self._enter(Phase.CONNECT, self.config.axes)
             self.vehicle.connect()
+            if self.pipeline.use_profile is not None:
+                self.pipeline.use_profile(self.vehicle.profile)
             self._enter(Phase.BACKUP, self.config.axes)
             originals = self.vehicle.backup(self.config.axes)
             self._backed_up = True
@@ -410,7 +423,7 @@ class TuneSession:
                 o.assessment = self.pipeline.assess(o.plant, o.pid)
             except ValueError as exc:
                 o.assessment = {"stable": False, "error": str(exc)}
-            o.gate = gate(o.pid, o.assessment, self.config.limits, axis)
+            o.gate = gate(o.pid, o.assessment, self.config.limits, axis, self.vehicle.profile)
             if o.gate and not self.config.force:
                 o.skip("gate refused: " + "; ".join(o.gate))
                 continue

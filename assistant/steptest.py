@@ -21,21 +21,18 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from assistant.link import CommandRejectedError, Link, LinkError, LinkTimeoutError
-from assistant.telemetry import PID_AXIS, Telemetry
+from assistant.telemetry import Telemetry
+from contract import AXIS_NUMBER, MAV_CMD_DISTURBANCE, quaternion_from_euler
 
 __all__ = [
-    "MAV_CMD_USER_1",
     "TestPlan",
     "AxisRecord",
     "EnvelopeExceededError",
     "set_idle_telemetry",
     "set_telemetry_rates",
-    "quaternion_from_euler",
     "StepTester",
 ]
 
-MAV_CMD_USER_1 = 31010  # the SITL's disturbance injection (docs/interfaces.md §3)
-_AXIS_NUMBER = {name: number for number, name in PID_AXIS.items()}
 _ATTITUDE_ONLY = 0b0100_0111  # SET_ATTITUDE_TARGET type_mask: ignore body rates and thrust
 
 
@@ -133,15 +130,6 @@ class AxisRecord:
         from identification import StepData
 
         return StepData(t=self.t, u=self.u, y=self.y, r=self.r, d=self.d, axis=self.axis, source="mavtune steptest")
-
-
-def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
-    """Quaternion ``[w, x, y, z]`` of ZYX Euler angles in rad (MAVLink's convention)."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
 def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5, confirm_s: float = 2.0,
@@ -262,7 +250,7 @@ class StepTester:
         self.setpoint.update(angles)
         q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
         enc = self.link.encoder
-        want = {_AXIS_NUMBER[a]: v for a, v in angles.items()}
+        want = {AXIS_NUMBER[a]: v for a, v in angles.items()}
         stamps: dict[int, float] = {}
 
         def matches(msg: Any) -> bool:  # runs in the reader thread, before the telemetry listener
@@ -293,10 +281,10 @@ class StepTester:
             return False
         m = self.link.mavlink
         self.telemetry.expect_disturbance(axis, volts)
-        number = _AXIS_NUMBER[axis]
+        number = AXIS_NUMBER[axis]
         accepted = m.MAV_RESULT_ACCEPTED
         # An accepted injection ACK echoes its axis in result_param2 (docs/interfaces.md).
-        result = self.link.command_long(MAV_CMD_USER_1, [number, volts, 0.0], timeout=timeout,
+        result = self.link.command_long(MAV_CMD_DISTURBANCE, [number, volts, 0.0], timeout=timeout,
                                         accept_unsupported=True,
                                         answers=lambda a: a.result != accepted or a.result_param2 == number)
         self.disturbance_supported = result != m.MAV_RESULT_UNSUPPORTED
@@ -350,7 +338,7 @@ class StepTester:
         """
         axes = list(axes)
         for axis in axes:
-            if axis not in _AXIS_NUMBER:
+            if axis not in AXIS_NUMBER:
                 raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
         t0 = self.telemetry.wait_first(5.0 / self.speed_floor)
         try:

@@ -23,12 +23,11 @@ import numpy as np
 
 from assistant.link import Link, LinkTimeoutError
 from assistant.recorder import McapRecorder
-from identification.readers_mavlink import euler_from_quaternion
+from contract import AXIS_NUMBER, MAV_CMD_DISTURBANCE, euler_from_quaternion
 
 __all__ = ["Telemetry", "AxisSamples", "PID_AXIS"]
 
-PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
-_MAV_CMD_USER_1 = 31010  # disturbance injection (docs/interfaces.md §3)
+PID_AXIS = {number: axis for axis, number in AXIS_NUMBER.items()}  # PID_TUNING.axis -> axis name
 _FIELDS = ("t", "r", "y", "u")
 
 
@@ -132,7 +131,7 @@ class Telemetry:
             if self.recorder is not None:
                 self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
                                                         "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
-        elif kind == "COMMAND_ACK" and msg.command == _MAV_CMD_USER_1 and msg.result == 0:
+        elif kind == "COMMAND_ACK" and msg.command == MAV_CMD_DISTURBANCE and msg.result == 0:
             # The vehicle applies the disturbance from its next control step on and sends the
             # ACK in that step's datagram, before its ATTITUDE: the start time is that ATTITUDE's.
             with self._lock:

@@ -35,7 +35,7 @@ sys.path.insert(0, str(_HERE.parent))
 
 from bench._common import median_time, print_table, write_json  # noqa: E402
 
-AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/params.py: yaw b0 is half)
+AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/param_table.py: yaw b0 is half)
 
 
 def design_speed(repeat: int) -> list[dict]:

@@ -5,7 +5,7 @@
 Each run starts ``python -m sitl --link udpin:127.0.0.1:0 --speed S --no-log`` as a process,
 puts a counting UDP relay on loopback between it and the assistant (MAVLink messages counted
 each way by walking the frames of every datagram), and runs ``mavtune tune --yes --json``
-(``python -m assistant.cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
+(``python -m cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
 re-test included). The fast runs use --speed 10 (``--fast``): at --speed max the assistant
 does not keep up with the telemetry flood (see README), and those runs are reported as they end.
 Reported per run: the assistant's vehicle seconds (first to last telemetry),
@@ -55,7 +55,7 @@ def one_tune(speed: str, axes: str = "roll,pitch,yaw", *, sequential: bool = Fal
     with tempfile.TemporaryDirectory() as tmp, SitlProcess(["--speed", speed, "--no-log", "--seed", str(seed)]) as sim:
         rel = CountingRelay(("127.0.0.1", sim.port), lifetime=timeout_s + 30) if relay else None
         port = rel.client_port if rel else sim.port
-        cmd = [sys.executable, "-m", "assistant.cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
+        cmd = [sys.executable, "-m", "cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
                "--no-report", "--log-dir", tmp, "--axes", axes, "--timeout", str(timeout_s)]
         if sequential:
             cmd.append("--sequential")

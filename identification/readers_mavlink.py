@@ -17,20 +17,12 @@ import numpy as np
 
 from identification.data import StepData
 from identification.errors import LogReadError
+from contract import euler_from_quaternion
 from identification.readers import AXES, _wanted_axes, from_arrays
 
 __all__ = ["read_tlog", "read_dataflash", "euler_from_quaternion"]
 
 _PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
-
-
-def euler_from_quaternion(q) -> tuple[float, float, float]:
-    """Quaternion ``[w, x, y, z]`` (as in ``ATTITUDE_TARGET``) -> ZYX Euler angles ``(roll, pitch, yaw)`` in rad."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 def _build(path: Path, wanted, t, y, u, r_t, r) -> dict[str, StepData]:

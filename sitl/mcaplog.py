@@ -1,4 +1,4 @@
-"""The on-board MCAP log (docs/interfaces.md section 4).
+"""The on-board MCAP log: topics and schemas of contract.mcap_schemas (docs/interfaces.md §4).
 
 JSON messages with ``jsonschema`` schemas Foxglove can plot; ``log_time`` =
 ``publish_time`` = vehicle time in integer ns, and every message carries ``t``
@@ -12,23 +12,9 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-
-def _schema(title: str, props: dict) -> bytes:
-    return json.dumps({"title": title, "type": "object", "properties": {k: {"type": v} for k, v in props.items()}}).encode()
+from contract import SCHEMA_OF_TOPIC, axis_from_number, json_schema
 
 
-_NUM = "number"
-_TOPICS = {
-    "/attitude": ("mavtune.Attitude", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM, rollspeed=_NUM, pitchspeed=_NUM, yawspeed=_NUM)),
-    "/setpoint": ("mavtune.AttitudeSetpoint", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
-    "/pid/roll": ("mavtune.AxisControl", dict(t=_NUM, desired=_NUM, achieved=_NUM, u=_NUM, P=_NUM, I=_NUM, D=_NUM, FF=_NUM, d=_NUM)),
-    "/pid/pitch": ("mavtune.AxisControl", None),
-    "/pid/yaw": ("mavtune.AxisControl", None),
-    "/params": ("mavtune.ParamSet", dict(t=_NUM, name="string", value=[_NUM, "string"], previous=_NUM, accepted="boolean")),
-    "/disturbance": ("mavtune.Disturbance", dict(t=_NUM, axis="integer", volts=_NUM)),
-    "/events": ("mavtune.Event", dict(t=_NUM, source="string", text="string")),
-    "/truth": ("mavtune.Truth", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
-}
 _PID_TOPICS = ("/pid/roll", "/pid/pitch", "/pid/yaw")
 SETPOINT_EVERY = 10  # control steps between /setpoint records when it does not change
 
@@ -66,9 +52,9 @@ class McapLog:
         self._writer = Writer(self._file, compression=CompressionType.ZSTD, index_types=IndexType.CHUNK)
         self._writer.start(profile="", library="mavtune-sitl")
         schemas = {}
-        for topic, (name, props) in _TOPICS.items():
+        for topic, name in SCHEMA_OF_TOPIC.items():
             if name not in schemas:
-                schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=_schema(name, props))
+                schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json_schema(name))
             self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schemas[name])
         return self
 
@@ -123,8 +109,8 @@ class McapLog:
         self._write("/params", t, dict(t=t, name=name, value=value, previous=previous, accepted=bool(accepted)))
 
     def disturbance(self, t: float, axis: int, volts: float) -> None:
-        """Log an injected disturbance step (axis 1 roll, 2 pitch, 3 yaw; V)."""
-        self._write("/disturbance", t, dict(t=t, axis=int(axis), volts=float(volts)))
+        """Log an injected disturbance step (axis number 1 roll, 2 pitch, 3 yaw; V); the log names the axis."""
+        self._write("/disturbance", t, dict(t=t, axis=axis_from_number(axis), volts=float(volts)))
 
     def event(self, t: float, source: str, text: str) -> None:
         """Log a free-text event."""

@@ -17,6 +17,8 @@ import sys
 import time
 from pathlib import Path
 
+from contract import read_signing_key
+
 DT = 0.01
 MAX_POLL_ROUNDS = 8  # bounded socket reads per control step
 
@@ -67,29 +69,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--log-dir", default="logs", help="directory of the on-board MCAP log (default logs/)")
     p.add_argument("--no-log", action="store_true", help="do not write the on-board log")
-    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing: file with the 32-byte key (raw, or 64 hex digits)")
+    p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing: key file (32 raw bytes, 64 hex digits, or a passphrase hashed with SHA-256)")
     p.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id (default 1)")
     p.add_argument("--duration", type=_positive_float, help="run this many vehicle seconds, then exit")
     p.add_argument("--allow-remote", action="store_true", help="allow udpin/tcpin to bind a non-loopback address (default: 127.0.0.1 only)")
     p.add_argument("--json", action="store_true", help="accepted for CLI uniformity: the ready line and the final summary are always JSON")
     return p
-
-
-def read_signing_key(path: str) -> bytes:
-    """32-byte key from ``path``: raw 32 bytes or 64 hex digits; ValueError otherwise."""
-    try:
-        data = Path(path).read_bytes()
-    except OSError as exc:
-        raise ValueError(f"cannot read --signing-key {path}: {exc.strerror}") from None
-    text = data.strip()
-    if len(text) == 64:
-        try:
-            return bytes.fromhex(text.decode("ascii"))
-        except (ValueError, UnicodeDecodeError):
-            pass  # not hex: fall through to the raw-bytes check
-    if len(data) == 32:
-        return data
-    raise ValueError(f"--signing-key {path}: expected 32 raw bytes or 64 hex digits, got {len(data)} bytes")
 
 
 class Stop:
@@ -108,7 +93,7 @@ def run(args) -> int:
     from sitl.server import MavlinkServer
     from sitl.vehicle import Vehicle
 
-    key = read_signing_key(args.signing_key) if args.signing_key else None
+    key = read_signing_key(args.signing_key) if args.signing_key else None  # contract.signing's format
     vehicle = Vehicle(seed=args.seed, dt=DT)
     log = None
     log_path = None

@@ -11,14 +11,13 @@ import hashlib
 import math
 import struct
 import sys
-import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-from sitl.params import MAX_NAME_LEN
+from contract import MAV_CMD_DISTURBANCE, euler_from_quaternion, quaternion_from_euler, signing_timestamp
+from sitl.param_table import MAX_NAME_LEN
 from sitl.vehicle import Vehicle
 
-MAV_CMD_USER_1 = 31010
 DEFAULT_INTERVAL_US = {mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1_000_000, mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1_000_000}
 STREAMED = (
     mavlink.MAVLINK_MSG_ID_HEARTBEAT,
@@ -49,15 +48,6 @@ FTP_ERR_FAIL = 1
 FTP_ERR_UNKNOWN_COMMAND = 8
 FTP_ERR_FILE_NOT_FOUND = 10
 SITL_VERSION = (0, 1, 0)
-# Signing timestamps count 10 us since 2015-01-01 (MAVLink 2 signing spec).
-_SIGNING_EPOCH = 1420070400
-
-
-def signing_timestamp_now() -> int:
-    """Current MAVLink signing timestamp (wall clock, as the spec requires)."""
-    return int((time.time() - _SIGNING_EPOCH) * 100_000)
-
-
 _V2_HEADER = struct.Struct("<BBBBBBBHB")
 
 
@@ -105,27 +95,6 @@ class _Capture:
         self.frame = bytes(data)
 
 
-def quaternion_from_euler(roll: float, pitch: float, yaw: float) -> list[float]:
-    """ZYX Euler angles (rad) -> quaternion ``[w, x, y, z]``."""
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy, cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
-
-
-def euler_from_quaternion(q) -> tuple[float, float, float]:
-    """Quaternion ``[w, x, y, z]`` (normalised here) -> ZYX Euler angles (rad); ValueError if degenerate."""
-    w, x, y, z = (float(v) for v in q)
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    if not math.isfinite(n) or n < 1e-6:
-        raise ValueError("quaternion is degenerate or non-finite")
-    w, x, y, z = w / n, x / n, y / n, z / n
-    roll = math.atan2(2 * (w * x + y * z), 1 - 2 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2 * (w * y - z * x))))
-    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
-    return roll, pitch, yaw
-
-
 class MavlinkServer:
     """Speaks the hover profile for ``vehicle`` over ``links``.
 
@@ -159,7 +128,7 @@ class MavlinkServer:
             self.out.signing.secret_key = signing_key
             self.out.signing.sign_outgoing = True
             self.out.signing.link_id = 0
-            self.out.signing.timestamp = signing_timestamp_now()
+            self.out.signing.timestamp = signing_timestamp()
         self.parsers = []
         self._pending = []  # frames waiting for flush()
         self._with_next_step = []  # frames that go out with the next control step's telemetry
@@ -182,7 +151,7 @@ class MavlinkServer:
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
             mavlink.MAV_CMD_COMPONENT_ARM_DISARM: self._cmd_arm,
-            MAV_CMD_USER_1: self._cmd_disturbance,
+            MAV_CMD_DISTURBANCE: self._cmd_disturbance,
             mavlink.MAV_CMD_GET_HOME_POSITION: self._cmd_home,
             mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: self._cmd_capabilities,
         }
@@ -201,7 +170,7 @@ class MavlinkServer:
         parser.robust_parsing = True
         if self.signing_key is not None:
             parser.signing.secret_key = self.signing_key
-            parser.signing.timestamp = max(signing_timestamp_now(), self.out.signing.timestamp)
+            parser.signing.timestamp = max(signing_timestamp(), self.out.signing.timestamp)
             parser.signing.stream_timestamps = self._stream_timestamps
             parser.signing.allow_unsigned_callback = lambda _mav, msg_id: msg_id in READ_ONLY_MSG_IDS
         self.parsers.append(parser)
@@ -361,12 +330,12 @@ class MavlinkServer:
         result, follow_up = handler(params)
         # The disturbance ACK names its axis in result_param2, so that ACKs of
         # commands to several axes in flight can be told apart.
-        axis_tag = int(params[0]) if command == MAV_CMD_USER_1 and params[0] in (1.0, 2.0, 3.0) else 0
+        axis_tag = int(params[0]) if command == MAV_CMD_DISTURBANCE and params[0] in (1.0, 2.0, 3.0) else 0
         # An accepted disturbance is acknowledged in the datagram of the first control step
         # that carries it: a client stamps its start by the ATTITUDE after the ACK, and a
         # link that reorders datagrams must not move that stamp.
         self._ack(msg, command, result, axis_tag,
-                  with_next_step=command == MAV_CMD_USER_1 and result == mavlink.MAV_RESULT_ACCEPTED)
+                  with_next_step=command == MAV_CMD_DISTURBANCE and result == mavlink.MAV_RESULT_ACCEPTED)
         if follow_up is not None:
             follow_up()
 

@@ -21,7 +21,7 @@ from collections import deque
 from dataclasses import dataclass
 
 from sitl.controller import AxisController, PIDGains
-from sitl.params import AXES, ParamTable
+from sitl.param_table import AXES, ParamTable
 from sitl.physics import HoverConstants, HoverPhysics, mix
 
 _SUFFIX_TO_FIELD = {"KP": "Kp", "TI": "Ti", "TD": "Td", "BETA": "beta", "GAMMA": "gamma", "N": "N", "ALPHA": "alpha", "TAU": "tau"}

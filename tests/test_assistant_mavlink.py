@@ -16,15 +16,14 @@ import pytest
 
 from assistant.link import Link, LinkLostError, LinkTimeoutError
 from assistant.params import (
-    AXES,
     GainSets,
     ParamClient,
     ParamError,
     ParamMismatchError,
-    PARAM_BOUNDS,
-    gain_param_names,
     read_backup,
 )
+from assistant.profiles import HoverProfile
+from contract import AXES, hover_param_names, hover_spec
 from assistant.recorder import McapRecorder
 from assistant.steptest import EnvelopeExceededError, StepTester, TestPlan, set_telemetry_rates
 from assistant.telemetry import Telemetry
@@ -32,7 +31,7 @@ from sitl.process import SitlProcess
 
 pytestmark = pytest.mark.timeout(90)
 
-# SITL defaults (sitl/params.py): what a fresh vehicle must report.
+# SITL defaults (sitl/param_table.py): what a fresh vehicle must report.
 DEFAULT_RLL = {"KP": 30.0, "TI": 4.0, "TD": 0.8, "BETA": 1.0, "GAMMA": 0.0, "N": 0.05, "ALPHA": 0.0, "TAU": 0.0}
 
 
@@ -99,20 +98,20 @@ def test_params_get_set_verified_and_refusal_names_the_parameter(link):
 
 def test_param_list_has_every_gain(link):
     values = ParamClient(link).list(timeout=5.0)
-    assert set(gain_param_names(AXES)) <= set(values)
+    assert set(hover_param_names(AXES)) <= set(values)
     # float32 storage: relative 1e-7 (float32 epsilon 6e-8)
     assert {k[len("HOV_RLL_"):]: v for k, v in values.items() if k.startswith("HOV_RLL_")} == pytest.approx(DEFAULT_RLL, rel=1e-7)
 
 
 def test_backup_restores_every_parameter(link, tmp_path):
     client = ParamClient(link)
-    sets = GainSets(client, AXES, tmp_path / "backup.json")
+    sets = GainSets(client, AXES, tmp_path / "backup.json", profile=HoverProfile())
     original = sets.snapshot()
     assert read_backup(tmp_path / "backup.json") == original  # written before any change
     # change every parameter to another in-bounds value
     changed = {}
     for name, value in original.items():
-        lo, hi = PARAM_BOUNDS[name.rsplit("_", 1)[1]]
+        lo, hi = hover_spec(name).lower, hover_spec(name).upper
         changed[name] = value * 0.5 + 0.01 if value * 0.5 + 0.01 <= hi and value > lo else min(hi, lo + 0.25)
         assert changed[name] != value
     client.set_many(changed)
@@ -234,7 +233,7 @@ def test_restore_rides_out_a_pause_and_names_what_it_cannot_restore(sim, tmp_pat
     with Link(f"udpout:127.0.0.1:{sim.port}", heartbeat_period=1.0, lost_after=1.5) as lk:
         lk.wait_vehicle(5.0)
         client = ParamClient(lk, timeout=0.3, retries=2)
-        sets = GainSets(client, ["roll"], tmp_path / "b.json")
+        sets = GainSets(client, ["roll"], tmp_path / "b.json", profile=HoverProfile())
         sets.snapshot()
         client.set_many({"HOV_RLL_KP": 50.0, "HOV_RLL_TI": 2.0})
         sim.proc.send_signal(signal.SIGSTOP)

@@ -1,7 +1,7 @@
 """The tune session's state machine with a fake clock and a fake vehicle at the session's interface.
 
 The fake vehicle is a parameter table plus canned test results: it stands in
-for :class:`assistant.vehicle.MavlinkVehicle` only (MAVLink itself is tested
+for :class:`assistant.mavlink_vehicle.MavlinkVehicle` only (MAVLink itself is tested
 against the real SITL process in test_assistant_mavlink.py / test_e2e_*.py).
 """
 
@@ -13,7 +13,8 @@ from dataclasses import dataclass
 import pytest
 
 from assistant.evaluation import KeepCriteria, Measured
-from assistant.params import GAIN_FIELDS
+from assistant.profiles import HoverProfile
+from contract import HOVER_GAINS
 from assistant.session import (
     GateLimits,
     Phase,
@@ -26,7 +27,7 @@ from assistant.session import (
 from assistant.link import LinkLostError
 
 AXES = ("roll", "pitch", "yaw")
-# SITL defaults (sitl/params.py) as the "original" gains; the tuned set is the paper's Table 3, T = 0.26.
+# SITL defaults (sitl/param_table.py) as the "original" gains; the tuned set is the paper's Table 3, T = 0.26.
 ORIGINAL = {"Kp": 30.0, "Ti": 4.0, "Td": 0.8, "beta": 1.0, "gamma": 0.0, "N": 0.05, "alpha": 0.0, "tau": 0.0}
 TUNED = {"Kp": 117.8, "Ti": 1.77, "Td": 0.55, "beta": 0.15, "gamma": 0.0, "N": 0.1, "alpha": 0.12, "tau": 0.01}
 
@@ -52,6 +53,8 @@ def _measured(iae_d: float) -> Measured:
 
 class FakeVehicle:
     """Parameter table + a response law: IAE_d = Ti/Kp of the gains in force (eq. (25))."""
+
+    profile = HoverProfile()
 
     def __init__(self, clock: FakeClock, *, test_duration: float = 8.0, fail_on=None, store_scale: float = 1.0):
         self.clock = clock
@@ -333,7 +336,7 @@ def test_config_rejects_bad_axes():
 
 
 def test_gain_fields_cover_pid2dof():
-    assert set(GAIN_FIELDS.values()) == set(TUNED)
+    assert {g.field for g in HOVER_GAINS} == set(TUNED)
 
 
 def test_telemetry_gap_in_the_first_test_skips_identification():

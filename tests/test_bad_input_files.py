@@ -50,8 +50,8 @@ class CliRun:
 
 
 def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None) -> CliRun:
-    """Run ``python -m assistant.cli *args`` and measure it (peak RSS via wait4, so per child)."""
-    cmd = [sys.executable, "-m", "assistant.cli", *map(str, args)]
+    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child)."""
+    cmd = [sys.executable, "-m", "cli", *map(str, args)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     start = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
@@ -83,12 +83,12 @@ def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None) -> CliRun:
                   time.monotonic() - start, rusage.ru_maxrss / 1024.0)
 
 
-# One child process runs many invocations of ``assistant.cli.main`` (imports paid
+# One child process runs many invocations of ``cli.main.main`` (imports paid
 # once): sys.stdout/sys.stderr are captured per invocation, an exception escaping
 # main() is printed as the traceback a user would see, and SIGALRM bounds each case.
 _BATCH_CHILD = r"""
 import io, json, signal, sys, time, traceback
-from assistant.cli import main
+from cli.main import main
 cases, timeout = json.load(sys.stdin), float(sys.argv[1])
 real_out = sys.stdout
 def alarm(signum, frame):
@@ -181,7 +181,7 @@ def one_line_error_problems(run: CliRun) -> list[str]:
 
 
 def command_available(name: str) -> bool:
-    from assistant.cli import build_parser
+    from cli.main import build_parser
 
     sub = next(a for a in build_parser()._actions if a.dest == "command")
     return name in sub.choices

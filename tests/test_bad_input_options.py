@@ -1,6 +1,6 @@
 """Wrong option values for every command: one-line error on stderr, non-zero exit, no traceback, no hang.
 
-All cases run as real subprocesses (``python -m assistant.cli ...``), two at a
+All cases run as real subprocesses (``python -m cli ...``), two at a
 time (the machine has two cores), with a timeout; each parametrized test then
 checks one case. A command that is not registered yet is skipped.
 """

@@ -10,7 +10,7 @@ HOVER = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]
 
 
 def run(*args, stdin=None):
-    return subprocess.run([sys.executable, "-m", "assistant.cli", *args], capture_output=True, text=True,
+    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True,
                           timeout=120, input=stdin)
 
 

@@ -2,7 +2,7 @@
 
 The SITL is started here as a user would in another terminal (``python -m
 sitl --link udpin:127.0.0.1:0 --speed 10``); the assistant is the installed
-CLI (``python -m assistant.cli``). Parameters are read back over MAVLink
+CLI (``python -m cli``). Parameters are read back over MAVLink
 with the assistant's own link after each run.
 """
 
@@ -20,19 +20,21 @@ from pathlib import Path
 import pytest
 
 from assistant.link import Link
-from assistant.params import AXES, ParamClient, gain_param_names, gains_to_params
+from assistant.params import ParamClient
+from assistant.profiles import HoverProfile
+from contract import AXES, hover_param_names
 from sitl.process import SitlProcess
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULTS = {  # sitl/params.py DEFAULT_GAINS, as PID2DOF fields
+DEFAULTS = {  # sitl/param_table.py DEFAULT_GAINS, as PID2DOF fields
     "roll": {"Kp": 30.0, "Ti": 4.0, "Td": 0.8, "beta": 1.0, "gamma": 0.0, "N": 0.05, "alpha": 0.0, "tau": 0.0},
     "pitch": {"Kp": 30.0, "Ti": 4.0, "Td": 0.8, "beta": 1.0, "gamma": 0.0, "N": 0.05, "alpha": 0.0, "tau": 0.0},
 }
 
 
 def _cli(*args):
-    return [sys.executable, "-m", "assistant.cli", *map(str, args)]
+    return [sys.executable, "-m", "cli", *map(str, args)]
 
 
 def _env():
@@ -42,7 +44,7 @@ def _env():
 def _read_gains(port):
     with Link(f"udpout:127.0.0.1:{port}") as link:
         link.wait_vehicle(5.0)
-        return ParamClient(link).get_many(gain_param_names(AXES))
+        return ParamClient(link).get_many(hover_param_names(AXES))
 
 
 def _default_params(sim_port):
@@ -94,7 +96,7 @@ def test_tune_against_a_sitl_started_by_hand(tmp_path):
     for axis in AXES:
         o = out["axes"][axis]
         want = o["design"] if o["decision"]["decision"] == "kept" else o["original"]
-        pushed = gains_to_params(axis, {k: want[k] for k in DEFAULTS["roll"]})
+        pushed = HoverProfile().gains_to_params(axis, {k: want[k] for k in DEFAULTS["roll"]})
         for name, value in pushed.items():
             assert after[name] == pytest.approx(value, rel=1e-6), name  # float32 storage
     assert before != after

@@ -19,7 +19,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 def _run(*args, stdin=None):
     proc = subprocess.run(
-        [sys.executable, "-m", "assistant.cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=120
     )
     return proc.returncode, proc.stdout, proc.stderr
 

@@ -25,14 +25,14 @@ from dataclasses import dataclass, field
 
 import pytest
 
+from contract import HOVER_GAINS, hover_param_names
+from contract import MAV_CMD_DISTURBANCE as MAV_CMD_USER_1
 from sitl.process import SitlProcess
 
 LOOPBACK = "127.0.0.1"
-HOV_NAMES = [f"HOV_{ax}_{s}" for ax in ("RLL", "PIT", "YAW") for s in ("KP", "TI", "TD", "BETA", "GAMMA", "N", "ALPHA", "TAU")]
-# docs/interfaces.md section 3 bounds, by suffix.
-BOUNDS = {"KP": (0.0, 2000.0), "TI": (0.01, 1000.0), "TD": (0.0, 10.0), "BETA": (0.0, 5.0), "GAMMA": (0.0, 5.0),
-          "N": (0.001, 10.0), "ALPHA": (0.0, 5.0), "TAU": (0.0, 5.0)}
-MAV_CMD_USER_1 = 31010
+HOV_NAMES = hover_param_names()
+# The bounds of the contract (contract/hover_params.py), by suffix.
+BOUNDS = {g.suffix: (g.lower, g.upper) for g in HOVER_GAINS}
 
 
 def _dialect():
@@ -439,7 +439,7 @@ def test_param_set_refused_echoes_the_old_value(gcs, name, value):
 
 
 FLOAT32_BOUND_BUG = (
-    "sitl/params.py compares the float32 value from PARAM_SET with the float64 bound: "
+    "sitl/param_table.py compares the float32 value from PARAM_SET with the float64 bound: "
     "float32(0.01) = 0.0099999998 < 0.01, so the documented lower bound of TI cannot be set"
 )
 

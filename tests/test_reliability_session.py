@@ -25,12 +25,13 @@ import pytest
 from faultproxy import FaultProxy, mavlink_msgid
 from sitl.process import SitlProcess
 from test_bad_input_files import run_cli
+from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
 from test_reliability_fuzz import HOV_NAMES, RawGcs
 
 pytestmark = pytest.mark.timeout(300)
 PARAM_SET_ID = 23
-AXIS_PREFIX = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
-FIELD_SUFFIX = {"Kp": "KP", "Ti": "TI", "Td": "TD", "beta": "BETA", "gamma": "GAMMA", "N": "N", "alpha": "ALPHA", "tau": "TAU"}
+AXIS_PREFIX = HOVER_AXIS_PREFIX
+FIELD_SUFFIX = {g.field: g.suffix for g in HOVER_GAINS}
 SPEED = "10"  # vehicle seconds per wall second: a roll tune takes ~6 s of wall time
 
 

@@ -13,7 +13,7 @@ import control as ct  # noqa: E402
 import numpy as np  # noqa: E402
 import pytest  # noqa: E402
 
-from sitl.params import DEFAULT_GAINS  # noqa: E402
+from sitl.param_table import DEFAULT_GAINS  # noqa: E402
 from sitl.process import SitlProcess  # noqa: E402
 from test_sitl_mavlink import command, connect, mavlink  # noqa: E402
 

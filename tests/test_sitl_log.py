@@ -51,7 +51,7 @@ def test_process_writes_the_on_board_log(tmp_path):
         ("HOV_RLL_KP", 35.0, 30.0, True),
         ("HOV_RLL_KP", -1.0, 35.0, False),
     ]
-    assert log["/disturbance"][0]["axis"] == 2 and log["/disturbance"][0]["volts"] == -1.5
+    assert log["/disturbance"][0]["axis"] == "pitch" and log["/disturbance"][0]["volts"] == -1.5
     pitch = log["/pid/pitch"]
     d = [p["d"] for p in pitch]
     assert -1.5 in d and d[-1] == 0.0  # held 0.5 s, then released

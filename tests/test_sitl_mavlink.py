@@ -132,7 +132,7 @@ def test_mavtune_sitl_starts_in_under_two_seconds():
 
     t0 = time.monotonic()
     proc = subprocess.Popen(
-        [sys.executable, "-m", "assistant.cli", "sitl", "--link", "udpin:127.0.0.1:0", "--no-log", "--speed", "1"],
+        [sys.executable, "-m", "cli", "sitl", "--link", "udpin:127.0.0.1:0", "--no-log", "--speed", "1"],
         stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
     )

@@ -13,7 +13,7 @@ from numpy.testing import assert_allclose
 from scipy.optimize import least_squares
 
 from sitl.controller import AxisController, PIDGains
-from sitl.params import DEFAULT_GAINS
+from sitl.param_table import DEFAULT_GAINS
 from sitl.physics import HoverConstants, HoverPhysics, mix
 from sitl.vehicle import Vehicle
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import math
 
-from assistant.cli_common import CliError, add_json_flag, emit_json, status
+from cli.common import CliError, add_json_flag, emit_json, status
 
 __all__ = ["register"]
 

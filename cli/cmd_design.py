@@ -7,7 +7,7 @@ import json
 import math
 import sys
 
-from assistant.cli_common import CliError, add_json_flag, emit_json, status, to_float_list
+from cli.common import CliError, add_json_flag, emit_json, status, to_float_list
 
 __all__ = ["register"]
 

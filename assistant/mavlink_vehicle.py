@@ -6,7 +6,8 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 from assistant.link import Link, LinkError, LinkTimeoutError
-from assistant.params import GainSets, ParamClient, gain_param_names, params_to_gains
+from assistant.params import GainSets, ParamClient
+from assistant.profiles import VehicleProfile, by_name, detect
 from assistant.recorder import McapRecorder
 from assistant.steptest import StepTester, TestPlan, set_idle_telemetry, set_telemetry_rates
 from assistant.telemetry import Telemetry
@@ -37,12 +38,18 @@ class MavlinkVehicle:
         Arm the vehicle if it is disarmed (and disarm it at ``close``). Default True.
     on_phase : callable or None, optional
         Progress callback for test phases.
+    vehicle : str or VehicleProfile, optional
+        ``"auto"`` picks the profile from the vehicle's heartbeat at ``connect``
+        (:func:`assistant.profiles.detect`); a name or a profile forces it. Default ``"auto"``.
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, log_path: str | Path | None = None,
                  rate_hz: float = 100.0, connect_timeout: float = 10.0, speed_floor: float = 0.5,
-                 arm: bool = True, on_phase: Callable[[str], None] | None = None) -> None:
+                 arm: bool = True, on_phase: Callable[[str], None] | None = None,
+                 vehicle: str | VehicleProfile = "auto") -> None:
         self.link = link
+        self._profile_choice = vehicle
+        self.profile: VehicleProfile | None = vehicle if isinstance(vehicle, VehicleProfile) else None
         self.backup_path = Path(backup_path)
         self.log_path = Path(log_path) if log_path is not None else None
         self.rate_hz = rate_hz
@@ -67,6 +74,10 @@ class MavlinkVehicle:
     def connect(self) -> None:
         self.link.open()
         self.link.wait_vehicle(self.connect_timeout)
+        if self.profile is None:
+            hb = self.link.vehicle_heartbeat
+            self.profile = (detect(hb.autopilot, hb.type) if self._profile_choice == "auto"
+                            else by_name(str(self._profile_choice)))
         if self.log_path is not None:
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.telemetry = Telemetry(self.link, self.recorder)
@@ -74,7 +85,7 @@ class MavlinkVehicle:
         self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase)
         set_idle_telemetry(self.link)
         self.telemetry.wait_first(5.0 / self.speed_floor)
-        self.event("connected")
+        self.event(f"connected: {self.profile.description}")
 
     def event(self, text: str) -> None:
         if self.recorder is not None and self.telemetry is not None:
@@ -82,7 +93,7 @@ class MavlinkVehicle:
 
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         self._axes = tuple(axes)
-        self.gains = GainSets(self._require(self.params), self._axes, self.backup_path)
+        self.gains = GainSets(self._require(self.params), self._axes, self.backup_path, profile=self._require(self.profile))
         params = self.gains.snapshot()
         self._current = dict(params)
         self._log_params(params, previous=None)
@@ -100,8 +111,9 @@ class MavlinkVehicle:
 
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         axes = list(axes)
-        params = self._require(self.params).get_many(gain_param_names(axes))
-        return {a: params_to_gains(a, params) for a in axes}
+        profile = self._require(self.profile)
+        params = self._require(self.params).get_many(profile.all_param_names(axes))
+        return {a: profile.params_to_gains(a, params) for a in axes}
 
     def test(self, axes: Iterable[str], plan: TestPlan | None) -> dict[str, Any]:
         tester = self._require(self.tester)

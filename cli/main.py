@@ -1,23 +1,23 @@
-"""The ``mavtune`` command: dispatches to the subcommand modules.
+"""The ``mavtune`` command: dispatches to one module per command.
 
-Each ``assistant/cli_*.py`` module has a ``register(subparsers)`` that adds its
-subcommands with ``set_defaults(func=...)``; ``func(args)`` returns the exit
-code. Heavy imports (cvxpy, pymavlink, matplotlib) stay inside the ``func``s so
-that ``mavtune --help`` is quick.
+Each ``cli/cmd_*.py`` module has a ``register(subparsers)`` that adds its
+command with ``set_defaults(func=...)``; ``func(args)`` returns the exit code.
+Heavy imports (cvxpy, pymavlink, matplotlib) stay inside the ``func``s so that
+``mavtune --help`` is quick. ``mavtune sitl`` execs the simulator as its own process.
 """
 
 from __future__ import annotations
 
-import importlib
 import os
 import sys
 import traceback
 from typing import Sequence
 
-from assistant.cli_common import OneLineParser, first_line
+from cli import cmd_analyze, cmd_demo, cmd_design, cmd_identify, cmd_params, cmd_tune
+from cli.common import OneLineParser, first_line
 
-# Subcommand modules in the order their commands appear in --help.
-_MODULES = ("assistant.cli_design", "assistant.cli_identify", "assistant.cli_tune")
+# Command modules in the order their commands appear in --help (a missing one is an ImportError).
+_COMMANDS = (cmd_design, cmd_identify, cmd_tune, cmd_demo, cmd_analyze, cmd_params)
 
 
 def build_parser() -> OneLineParser:
@@ -28,13 +28,7 @@ def build_parser() -> OneLineParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks of unexpected errors")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser)
     sub.add_parser("sitl", help="run the bundled Hover simulator (see `mavtune sitl --help`)", add_help=False)
-    for name in _MODULES:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue  # a subcommand module not written yet
+    for module in _COMMANDS:
         module.register(sub)
     return parser
 

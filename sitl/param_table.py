@@ -1,4 +1,4 @@
-"""The vehicle's parameter table: names, units, bounds, defaults (docs/interfaces.md section 3)."""
+"""The vehicle's parameter store: the contract's hover gains with this vehicle's defaults (docs/interfaces.md §3)."""
 
 from __future__ import annotations
 
@@ -6,19 +6,11 @@ import math
 import struct
 from dataclasses import dataclass
 
-AXES = ("RLL", "PIT", "YAW")
+from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
 
-# (suffix, unit, lower, upper); the order here is the parameter index order.
-_SPEC = (
-    ("KP", "V/rad", 0.0, 2000.0),
-    ("TI", "s", 0.01, 1000.0),
-    ("TD", "s", 0.0, 10.0),
-    ("BETA", "-", 0.0, 5.0),
-    ("GAMMA", "-", 0.0, 5.0),
-    ("N", "-", 0.001, 10.0),
-    ("ALPHA", "s", 0.0, 5.0),
-    ("TAU", "s", 0.0, 5.0),
-)
+# The parameter names, units and bounds are the contract's (contract.hover_params):
+# the simulator and the assistant check against the same table.
+AXES = tuple(HOVER_AXIS_PREFIX.values())  # RLL, PIT, YAW: the parameter-name prefixes
 
 # Deliberately mediocre but stable defaults: on 0.1/s^2 e^{-0.12 s} PM 40 deg,
 # GM 3.8, IAE_d = Ti/Kp = 0.133 rad*s/V against the paper's 0.015 (docs/sitl.md).
@@ -57,9 +49,9 @@ class ParamTable:
 
     def __init__(self):
         self.specs = [
-            ParamSpec(f"HOV_{ax}_{suffix}", unit, lo, hi, DEFAULT_GAINS[ax][suffix])
+            ParamSpec(f"HOV_{ax}_{g.suffix}", g.unit, g.lower, g.upper, DEFAULT_GAINS[ax][g.suffix])
             for ax in AXES
-            for suffix, unit, lo, hi in _SPEC
+            for g in HOVER_GAINS
         ]
         self._index = {s.name: i for i, s in enumerate(self.specs)}
         self.values = [s.default for s in self.specs]
@@ -88,4 +80,4 @@ class ParamTable:
 
     def axis_gains(self, ax: str) -> dict[str, float]:
         """The eight gains of axis ``ax`` (``RLL``, ``PIT``, ``YAW``) by suffix."""
-        return {suffix: self.get(f"HOV_{ax}_{suffix}") for suffix, *_ in _SPEC}
+        return {g.suffix: self.get(f"HOV_{ax}_{g.suffix}") for g in HOVER_GAINS}

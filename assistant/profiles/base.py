@@ -1,0 +1,132 @@
+"""The vehicle-profile interface: everything mavtune knows that is specific to one kind of vehicle.
+
+The tune session (:mod:`assistant.session`) is one state machine for every vehicle;
+what differs between the hover rig and an ArduCopter — parameter names, units and
+bounds, how a design maps onto the firmware's controller, the loop the firmware
+really runs, how an axis is excited and where the data comes from — lives behind
+:class:`VehicleProfile`. A profile is chosen from the vehicle's ``HEARTBEAT``
+(:func:`assistant.profiles.detect`) or by name (``--vehicle``).
+
+Gains
+-----
+A profile speaks of an axis's *gains* as a ``dict[str, float]`` in its own
+vocabulary (the hover rig: the ``tuning.PID2DOF`` fields ``Kp, Ti, ...``);
+:meth:`VehicleProfile.gains_to_params` turns them into parameter values and
+:meth:`VehicleProfile.controller` into the controller the firmware will run, on
+which the gate and the prediction are computed.
+"""
+
+from __future__ import annotations
+
+import math
+from abc import ABC, abstractmethod
+from typing import Any, Iterable, Mapping
+
+from contract import AXES, check_axis
+
+__all__ = ["ProfileError", "VehicleProfile"]
+
+
+class ProfileError(ValueError):
+    """A design cannot be expressed by the vehicle's controller, or a profile is unknown."""
+
+
+class VehicleProfile(ABC):
+    """What is vehicle-specific, behind one interface.
+
+    Attributes
+    ----------
+    name : str
+        Short name used by ``--vehicle`` (``hover``...).
+    description : str
+        One line for the user.
+    axes : tuple of str
+        Axes the profile can tune.
+    structure : str
+        Identification structure of the plant the design is made on
+        (``identification.fit_axis``: ``di``, ``foptd``...).
+    concurrent_tests : bool
+        True when one test may excite every axis at once (decoupled axes).
+    disturbance_injection : bool
+        True when the vehicle accepts the disturbance-injection command
+        (``contract.MAV_CMD_DISTURBANCE``): the test then measures load rejection.
+    """
+
+    name: str = ""
+    description: str = ""
+    axes: tuple[str, ...] = AXES
+    structure: str = "di"
+    concurrent_tests: bool = True
+    disturbance_injection: bool = False
+
+    # --- recognising the vehicle ---------------------------------------------------------
+    @classmethod
+    @abstractmethod
+    def matches(cls, autopilot: int, vehicle_type: int) -> bool:
+        """True if a ``HEARTBEAT`` with ``autopilot`` (MAV_AUTOPILOT) and ``vehicle_type`` (MAV_TYPE) is this vehicle."""
+
+    # --- parameters ----------------------------------------------------------------------
+    @abstractmethod
+    def param_names(self, axis: str) -> tuple[str, ...]:
+        """Every parameter mavtune may change for ``axis`` (all of them are backed up first)."""
+
+    @abstractmethod
+    def bounds(self, name: str) -> tuple[float, float]:
+        """Inclusive documented range of parameter ``name``; ``(-inf, inf)`` when it has none."""
+
+    @abstractmethod
+    def gains_to_params(self, axis: str, gains: Mapping[str, float]) -> dict[str, float]:
+        """Parameter values of ``axis`` for ``gains`` (missing gains are left out)."""
+
+    @abstractmethod
+    def params_to_gains(self, axis: str, params: Mapping[str, float]) -> dict[str, float]:
+        """The gains of ``axis`` that ``params`` hold (the inverse of :meth:`gains_to_params`)."""
+
+    # --- design --------------------------------------------------------------------------
+    @abstractmethod
+    def gains_from_design(self, axis: str, design: Any) -> dict[str, float]:
+        """Gains that realise ``design`` (a ``tuning.Design``) on this vehicle.
+
+        Raises
+        ------
+        ProfileError
+            The firmware's controller cannot express the design.
+        """
+
+    @abstractmethod
+    def controller(self, axis: str, gains: Mapping[str, float]) -> Any:
+        """The controller (a ``tuning.PID2DOF``) that the firmware runs with ``gains`` on ``axis``.
+
+        Margins, the gate and the predicted response are computed on it, so that
+        what is checked is the loop the vehicle will really fly.
+        """
+
+    # --- shared helpers ------------------------------------------------------------------
+    def all_param_names(self, axes: Iterable[str]) -> list[str]:
+        """:meth:`param_names` of every axis in ``axes``, in order."""
+        return [name for axis in axes for name in self.param_names(self.check_axis(axis))]
+
+    def check_axis(self, axis: str) -> str:
+        """``axis`` if this profile tunes it; ValueError naming the argument otherwise."""
+        check_axis(axis)
+        if axis not in self.axes:
+            raise ValueError(f"axis must be one of {', '.join(self.axes)} on a {self.name} vehicle, got {axis!r}")
+        return axis
+
+    def check_params(self, params: Mapping[str, float]) -> list[str]:
+        """Problems of ``params`` against the documented bounds (empty list: all finite and in bounds)."""
+        problems = []
+        for name, value in params.items():
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                problems.append(f"{name}={value!r} is not finite")
+                continue
+            lo, hi = self.bounds(name)
+            if not lo <= value <= hi:
+                problems.append(f"{name}={value:.6g} is outside the vehicle bounds [{lo:g}, {hi:g}]")
+        return problems
+
+    def check_gains(self, axis: str, gains: Mapping[str, float]) -> list[str]:
+        """Problems of ``gains`` for ``axis``: non-finite values, then the parameters' bounds."""
+        bad = [f"{k}={v!r} is not finite" for k, v in gains.items()
+               if not isinstance(v, (int, float)) or not math.isfinite(v)]
+        return bad or self.check_params(self.gains_to_params(axis, gains))

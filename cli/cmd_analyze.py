@@ -1,0 +1,78 @@
+"""``mavtune analyze``: identify, propose gains and score the responses of a log, with no vehicle."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from cli.common import CliError, add_json_flag, emit_json, status
+from cli.cmd_tune import fmt
+from cli.options import add_design_options, design_settings, utc_stamp
+from contract import AXES
+
+__all__ = ["register"]
+
+
+def register(subparsers: Any) -> None:
+    """Add ``analyze`` to the ``mavtune`` parser."""
+    p = subparsers.add_parser("analyze", help="identify, propose gains and score the responses of a log (no vehicle)",
+                              description="Offline: identify each axis of an MCAP (ours), CSV or tlog, propose gains, score the tests found.")
+    p.add_argument("log", metavar="LOG", help="log file (.mcap, .csv, .tlog, .bin)")
+    p.add_argument("--axis", default=None, help="one axis only (roll, pitch, yaw); default every axis in the log")
+    p.add_argument("--time", default="t", help="CSV time column (default t)")
+    p.add_argument("--input", default="u", help="CSV input column (default u)")
+    p.add_argument("--output", default="y", help="CSV output column (default y)")
+    add_design_options(p)
+    add_json_flag(p)
+    p.set_defaults(func=_cmd_analyze)
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from identification import read_log
+
+    from assistant.analysis import analyze_log
+
+    axis = args.axis
+    if axis is not None and axis not in AXES:
+        raise CliError(f"--axis: {axis!r} is not one of roll, pitch, yaw")
+    settings = design_settings(args)
+    data = read_log(args.log, axis, time=args.time, input=args.input, output=args.output)
+    live = sys.stderr.isatty() and not args.json  # piped stderr stays one line on error
+    out, pipeline = analyze_log(data, settings, progress=(lambda text: status(f"mavtune analyze: {text}")) if live else None)
+    if all("error" in entry for entry in out["axes"].values()):
+        first = next(iter(out["axes"].items()), (None, {"error": "no axis in the log"}))
+        raise CliError(f"{first[0] or 'log'}: {first[1]['error']}" if first[0] else first[1]["error"])
+    out = {"command": "analyze", "log": str(args.log), **out}
+    if not args.no_report:
+        try:
+            from assistant.report import write_analyze_report
+
+            path = Path(args.log_dir) / f"analyze-{Path(args.log).stem}-{utc_stamp()}.html"
+            out["report"] = str(write_analyze_report(path, data, out, pipeline))
+        except (OSError, ValueError, RuntimeError) as exc:
+            status(f"mavtune analyze: report not written: {exc}")
+    if args.json:
+        emit_json(out)
+    else:
+        _print_analyze(out)
+    return 0
+
+
+def _print_analyze(out: dict[str, Any]) -> None:
+    lines = [f"mavtune analyze {out['log']}"]
+    for axis, o in out["axes"].items():
+        if o.get("error"):
+            lines.append(f"{axis}: {o['error']}")
+            continue
+        m, d = o["model"], o.get("design") or {}
+        lines.append(f"{axis}: model b0={m['b0']:.4g} L={m['L']:.3f} s (R²={m['fit_r2']:.3f}); proposed "
+                     + (", ".join(f"{k}={d[k]:.4g}" for k in ("Kp", "Ti", "Td", "beta", "N", "alpha", "tau", "T") if k in d)
+                        if d else f"no design ({o.get('design_error')})"))
+        for i, s in enumerate(o.get("tests", [])):
+            lines.append(f"   test {i + 1} at {s['t_step']:.2f} s: IAE={s['IAE']:.4g} overshoot={s['overshoot_pct']:.1f}% "
+                         f"settling={fmt(s['settling_s'], '.2f')} s IAE_d={fmt(s['IAE_d'])}")
+    if out.get("report"):
+        lines.append(f"report: {out['report']}")
+    sys.stdout.write("\n".join(lines) + "\n")

@@ -1,0 +1,123 @@
+"""Options and argument checks the ``mavtune`` commands share (connection, axes, design settings)."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+import re
+from datetime import datetime, timezone
+from typing import Any
+
+from cli.common import CliError
+from contract import AXES
+
+__all__ = ["parse_connect_url", "parse_axes", "positive", "parse_T", "utc_stamp", "add_design_options",
+           "design_settings", "make_link", "add_vehicle_option"]
+
+_URL_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:]+):([^:]+)$")
+
+
+def parse_connect_url(url: str) -> str:
+    """Check a connection string before opening it; returns it stripped.
+
+    Accepts ``udpin:``, ``udpout:``, ``udp:``, ``tcp:``, ``tcpin:`` with a host
+    and a port, or a serial device path (``/dev/...``, optionally ``,BAUD``).
+    """
+    url = url.strip()
+    m = _URL_RE.match(url)
+    if m:
+        try:
+            port = int(m.group(3))
+        except ValueError:
+            raise CliError(f"--connect: port {m.group(3)!r} is not a number in {url!r}") from None
+        low = 0 if m.group(1) in ("udpin", "tcpin") else 1
+        if not low <= port <= 65535:
+            raise CliError(f"--connect: port {port} out of range {low}..65535 in {url!r}")
+        return url
+    device = url.split(",", 1)[0]
+    if device.startswith(("/dev/", "COM")) or os.path.exists(device):
+        if "," in url and not url.split(",", 1)[1].isdigit():
+            raise CliError(f"--connect: baud {url.split(',', 1)[1]!r} is not a number in {url!r}")
+        if not os.path.exists(device):
+            raise CliError(f"--connect: serial device {device} does not exist")
+        return url
+    raise CliError(f"--connect: {url!r} is not a connection string (udpin:HOST:PORT, udpout:HOST:PORT, "
+                   "tcp:HOST:PORT or a serial device)")
+
+
+def parse_axes(text: str) -> tuple[str, ...]:
+    """``roll,pitch`` -> ``("roll", "pitch")``, checked."""
+    axes = tuple(a.strip().lower() for a in text.split(",") if a.strip())
+    if not axes:
+        raise CliError("--axes: give at least one of roll, pitch, yaw")
+    for axis in axes:
+        if axis not in AXES:
+            raise CliError(f"--axes: {axis!r} is not one of roll, pitch, yaw")
+    if len(set(axes)) != len(axes):
+        raise CliError(f"--axes: repeated axis in {text!r}")
+    return axes
+
+
+def positive(name: str, value: float, *, allow_zero: bool = False) -> float:
+    if not math.isfinite(value) or value < 0 or (value == 0 and not allow_zero):
+        raise CliError(f"{name}: must be a finite number {'>=' if allow_zero else '>'} 0, got {value}")
+    return value
+
+
+def parse_T(text: str) -> Any:
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        raise CliError(f"--T: {text!r} is neither 'auto' nor a number") from None
+    return positive("--T", value)
+
+
+def utc_stamp() -> str:
+    return datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
+
+
+def add_design_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--settling", type=float, default=3.0, metavar="S", help="set-point settling time, s (default 3)")
+    p.add_argument("--delta", type=float, default=1.0, metavar="D", help="H-infinity disturbance rejection level (default 1)")
+    p.add_argument("--T", default="auto", metavar="auto|VALUE", help="UDE filter time constant, s, or auto (LMI trade-off; default)")
+    p.add_argument("--log-dir", default="logs", metavar="DIR", help="where the log, backup and report go (default logs/)")
+    p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
+
+
+def add_vehicle_option(p: argparse.ArgumentParser) -> None:
+    """``--vehicle auto|NAME``: the vehicle profile (default: detected from the heartbeat)."""
+    from assistant.profiles import PROFILES
+
+    p.add_argument("--vehicle", default="auto", choices=("auto", *PROFILES),
+                   help="vehicle profile: auto (from the heartbeat; default) or " + ", ".join(PROFILES))
+
+
+def design_settings(args: argparse.Namespace) -> Any:
+    """``--settling``, ``--delta``, ``--T`` (the options of :func:`add_design_options`), checked."""
+    from assistant.pipeline import DesignSettings
+
+    try:
+        return DesignSettings(settling=positive("--settling", args.settling), delta=positive("--delta", args.delta),
+                              T=parse_T(args.T))
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def make_link(args: argparse.Namespace, url: str) -> Any:
+    from assistant.link import Link
+    from contract import read_signing_key
+
+    key = None
+    if getattr(args, "signing_key", None):
+        try:
+            key = read_signing_key(args.signing_key)
+        except FileNotFoundError:
+            raise CliError(f"--signing-key: {args.signing_key} does not exist") from None
+        except (OSError, ValueError) as exc:
+            raise CliError(f"--signing-key: {exc}") from None
+    positive("--connect-timeout", args.connect_timeout)
+    # 5 missed heartbeats (not 3): a loaded 2-core machine can starve the simulator for seconds
+    return Link(url, signing_key=key, lost_after=5.0)
