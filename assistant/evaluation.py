@@ -7,7 +7,7 @@ integration on the sample times):
   disturbance): ``IAE = ∫|r - y| dt / |A|``, ``ITAE = ∫(t - t_step)|r - y| dt / |A|``,
   ``RMSE = sqrt(1/T ∫(r - y)^2 dt) / |A|`` and ``TV = Σ|Δu| / |A|`` (V/rad),
   all normalised by the step ``A`` (rad) so they compare with a unit-step
-  prediction; ``overshoot_pct`` and ``settling_s`` (2 % band, DESIGN.md);
+  prediction; ``overshoot_pct`` and ``settling_s`` (2 % band, docs/architecture.md);
 - disturbance window ``[t_dist, t_off)``: ``IAE_d = ∫|r - y| dt / |V|`` in
   rad·s/V, the disturbance part normalised by the step ``V`` (volts) as in eq. (25).
 """

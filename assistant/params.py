@@ -2,7 +2,7 @@
 
 Every set is retried until the vehicle's echoed ``PARAM_VALUE`` matches the
 value asked for (float32 comparison), with bounded retries and monotonic
-deadlines; a mismatch is an error naming the parameter (docs/safety.md).
+deadlines; a mismatch is an error naming the parameter (docs/architecture.md, safety rules).
 """
 
 from __future__ import annotations

@@ -1,7 +1,7 @@
 """Benchmark: one `design(..., T="auto")` per axis (LMI search in T), median of repeated runs.
 
 Axes: the hover rig's roll/pitch (0.1/s^2 e^-0.12s) and a yaw-like axis with another b0 and a
-small a1. Prints a table and writes bench/results/design.json. Target (DESIGN.md): < 1 s per axis.
+small a1. Prints a table and writes bench/results/design.json. Target (docs/architecture.md): < 1 s per axis.
 
     python bench/design.py [--repeat 5]
 """

@@ -19,7 +19,7 @@ set-point settling time on the true process (the paper's protocol):
   (b) T scaled (not the baseline's gain) to the smallest T whose Ms equals the baseline's:
       compare IAE_d and set-point IAE;
   (c) as (b), with our filters (lead ratio alpha/tau, then N) limited so that the noise gain
-      max|C_y S| is at most the baseline's: DESIGN.md's honest comparison.
+      max|C_y S| is at most the baseline's: the honest comparison of docs/architecture.md.
 Also the automatic design (T="auto", the product's default constraints) at the median
 settling time of the baselines. Nothing is tuned to the batch: the rules and constraints
 are the package defaults. Where ours loses, the verdict column says so.
@@ -146,7 +146,7 @@ def score(proc: TrueProcess, reduced, pid, delta: float, ts_hint: float, *, lmi:
     return out
 
 
-#: 2 % settling of the reference models in units of the DESIGN.md estimate's time scale:
+#: 2 % settling of the reference models in units of the docs/architecture.md estimate's time scale:
 #: first order ln(50)/a0m, critically damped second order x/wn with (1 + x) e^-x = 0.02.
 _SETTLING_1 = math.log(50.0)
 _SETTLING_2 = 5.834

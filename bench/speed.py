@@ -15,7 +15,7 @@ another machine:
 - PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl.py),
   against a bare UDP echo round trip on loopback in this process.
 
-Targets (DESIGN.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
+Targets (docs/architecture.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ vehicle seconds inside step tests, wall seconds, and the SITL's own vehicle time
 summary; per axis from single-axis tunes (``--axes roll`` ...). At --speed max (medians of
 ``--repeat`` runs) and at --speed 1 (one run; skipped with --quick).
 
-For scale (figures, not tests): DESIGN.md's target is <= 30 s of vehicle time with the
+For scale (figures, not tests): docs/architecture.md's target is <= 30 s of vehicle time with the
 verification re-test and < 10 s wall at max speed; PX4's autotune documents about 40 s;
 ArduCopter's AUTOTUNE needed about 430 s simulated for three axes (issue 6).
 """

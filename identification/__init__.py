@@ -1,6 +1,6 @@
 """Identification: plant model types, step-data readers, segmentation and fitting.
 
-Imports nothing else of the project (see DESIGN.md).
+Imports nothing else of the project but ``contract`` (see docs/architecture.md).
 """
 
 from identification.data import StepData

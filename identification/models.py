@@ -136,7 +136,7 @@ class PlantModel:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any]) -> "PlantModel":
-        """Build from the identified-axis JSON of DESIGN.md (``b0, L`` and optional ``a0, a1, b1``).
+        """Build from the identified-axis JSON (docs/architecture.md) (``b0, L`` and optional ``a0, a1, b1``).
 
         A ``structure`` field of ``first``/``foptd`` makes it first order;
         otherwise the presence of ``a1`` decides, and ``di`` (the default when
@@ -256,7 +256,7 @@ class IdentifiedAxis:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
-        """The identified-axis JSON of DESIGN.md; ``PlantModel.from_dict`` reads it back."""
+        """The identified-axis JSON (docs/architecture.md); ``PlantModel.from_dict`` reads it back."""
         out = self.model.to_dict()
         out.update(
             b0_ci=list(self.b0_ci),

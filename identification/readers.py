@@ -154,7 +154,7 @@ def read_csv(
     disturbance: str = "d",
     axis: str = "roll",
 ) -> StepData:
-    """One axis from a CSV file: header row, time in s, input in V, output in rad (DESIGN.md)."""
+    """One axis from a CSV file: header row, time in s, input in V, output in rad (docs/architecture.md)."""
     path = Path(path)
     named = {"time": time, "input": input, "output": output}
     if len(set(named.values())) < 3:

@@ -155,7 +155,7 @@ def one_line_error_problems(run: CliRun) -> list[str]:
 
     Clean failure: non-zero exit (not a signal), nothing on stdout, no traceback,
     and the error is exactly one stderr line, the last one, ``<prog>: error: ...``.
-    Progress lines before it are allowed (DESIGN.md: progress goes to stderr); an
+    Progress lines before it are allowed (docs/architecture.md: progress goes to stderr); an
     ``internal error`` (an exception the code did not check for) is not clean.
     """
     problems = []

@@ -72,7 +72,7 @@ def _check_tune_json(out, log_dir):
     for key in ("log", "backup", "report"):
         assert Path(out[key]).is_file(), key
         assert Path(out[key]).parent == Path(log_dir)
-    # DESIGN.md budget: the tests of a full 3-axis tune incl. re-test fit in 30 s of vehicle time
+    # docs/architecture.md budget: the tests of a full 3-axis tune incl. re-test fit in 30 s of vehicle time
     assert out["vehicle_test_s"] <= 30.0, out["vehicle_test_s"]
     return kept
 

@@ -50,7 +50,7 @@ class Evaluation:
         return None if self.lmi is None else self.lmi.mu_bar
 
     def to_dict(self) -> dict:
-        """The JSON contract of DESIGN.md for ``evaluate`` (plus extras)."""
+        """The JSON contract (docs/architecture.md) for ``evaluate`` (plus extras)."""
         m, s = self.margins, self.sim
         out = dict(self.pid.to_dict())
         out.update(

@@ -48,7 +48,7 @@ class ReferenceModel:
 
     @classmethod
     def from_settling(cls, ts: float, zeta: float = 1.0, order: int = 2) -> "ReferenceModel":
-        """Reference model from a 2 % settling time (DESIGN.md convention).
+        """Reference model from a 2 % settling time (docs/architecture.md, numerical conventions).
 
         Parameters
         ----------
