@@ -12,7 +12,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from contract import SCHEMA_OF_TOPIC, json_schema
+from contract import SCHEMA_OF_TOPIC, register_topics
 
 __all__ = ["McapRecorder"]
 
@@ -50,12 +50,7 @@ class McapRecorder:
         self._file = open(self.path, "wb")
         self._writer = Writer(self._file)
         self._writer.start(profile=self._profile, library="mavtune")
-        schema_ids: dict[str, int] = {}
-        for topic, name in SCHEMA_OF_TOPIC.items():
-            if name not in schema_ids:
-                schema_ids[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json_schema(name))
-            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json",
-                                                                  schema_id=schema_ids[name])
+        self._channels = register_topics(self._writer)
         return self
 
     def write(self, topic: str, t: float, fields: dict[str, Any]) -> None:

@@ -26,7 +26,7 @@ from contract.hover_params import (
     hover_param_names,
     hover_spec,
 )
-from contract.mcap_schemas import SCHEMA_OF_TOPIC, SCHEMAS, TOPICS, json_schema
+from contract.mcap_schemas import SCHEMA_OF_TOPIC, SCHEMAS, TOPICS, json_schema, register_topics
 from contract.signing import SIGNING_EPOCH_S, read_signing_key, signing_timestamp
 
 __all__ = [
@@ -49,5 +49,6 @@ __all__ = [
     "json_schema",
     "quaternion_from_euler",
     "read_signing_key",
+    "register_topics",
     "signing_timestamp",
 ]

@@ -9,7 +9,7 @@ side wrote the file.
 from __future__ import annotations
 
 import json
-from typing import Any
+from typing import Any, Protocol
 
 _NUM: dict[str, Any] = {"type": "number"}
 _NUM_OR_NULL: dict[str, Any] = {"type": ["number", "null"]}
@@ -52,3 +52,26 @@ def json_schema(name: str) -> bytes:
     except KeyError:
         raise ValueError(f"schema name must be one of {', '.join(SCHEMAS)}, got {name!r}") from None
     return json.dumps({"title": name, "type": "object", "properties": props, "required": ["t"]}).encode("utf-8")
+
+
+class _McapWriter(Protocol):
+    """The two methods of ``mcap.writer.Writer`` that :func:`register_topics` calls."""
+
+    def register_schema(self, name: str, encoding: str, data: bytes) -> int: ...
+
+    def register_channel(self, topic: str, message_encoding: str, schema_id: int) -> int: ...
+
+
+def register_topics(writer: _McapWriter) -> dict[str, int]:
+    """Register every schema and topic on a started MCAP ``writer``; returns topic -> channel id.
+
+    Both the simulator's log and the assistant's recorder call this, so a file from
+    either side has the same schemas under the same names.
+    """
+    schema_ids: dict[str, int] = {}
+    channels: dict[str, int] = {}
+    for topic, name in SCHEMA_OF_TOPIC.items():
+        if name not in schema_ids:
+            schema_ids[name] = writer.register_schema(name=name, encoding="jsonschema", data=json_schema(name))
+        channels[topic] = writer.register_channel(topic=topic, message_encoding="json", schema_id=schema_ids[name])
+    return channels

@@ -12,7 +12,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-from contract import SCHEMA_OF_TOPIC, axis_from_number, json_schema
+from contract import axis_from_number, register_topics
 
 
 _PID_TOPICS = ("/pid/roll", "/pid/pitch", "/pid/yaw")
@@ -51,11 +51,7 @@ class McapLog:
         # Chunk indexes only: per-message indexes cost a third of the time and 6x the size.
         self._writer = Writer(self._file, compression=CompressionType.ZSTD, index_types=IndexType.CHUNK)
         self._writer.start(profile="", library="mavtune-sitl")
-        schemas = {}
-        for topic, name in SCHEMA_OF_TOPIC.items():
-            if name not in schemas:
-                schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=json_schema(name))
-            self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schemas[name])
+        self._channels = register_topics(self._writer)
         return self
 
     def __exit__(self, *exc):
