@@ -18,7 +18,8 @@ __all__ = ["register"]
 def register(subparsers: Any) -> None:
     """Add ``analyze`` to the ``mavtune`` parser."""
     p = subparsers.add_parser("analyze", help="identify, propose gains and score the responses of a log (no vehicle)",
-                              description="Offline: identify each axis of an MCAP (ours), CSV or tlog, propose gains, score the tests found.")
+                              description="Offline: identify each axis of an MCAP (ours), CSV, tlog or DataFlash log, "
+                                      "propose gains, score the tests found.")
     p.add_argument("log", metavar="LOG", help="log file (.mcap, .csv, .tlog, .bin)")
     p.add_argument("--axis", default=None, help="one axis only (roll, pitch, yaw); default every axis in the log")
     p.add_argument("--time", default="t", help="CSV time column (default t)")

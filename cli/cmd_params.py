@@ -58,6 +58,7 @@ def _cmd_params(args: argparse.Namespace) -> int:
     with link:
         link.wait_vehicle(args.connect_timeout)
         client = ParamClient(link)
+        out: dict[str, Any]
         if args.action == "list":
             values = client.list()
             out = {"params": values}
