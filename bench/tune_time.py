@@ -5,7 +5,7 @@
 Each run starts ``python -m sitl --link udpin:127.0.0.1:0 --speed S --no-log`` as a process,
 puts a counting UDP relay on loopback between it and the assistant (MAVLink messages counted
 each way by walking the frames of every datagram), and runs ``mavtune tune --yes --json``
-(``python -m assistant.cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
+(``python -m cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
 re-test included). The fast runs use --speed 10 (``--fast``): at --speed max the assistant
 does not keep up with the telemetry flood (see README), and those runs are reported as they end.
 Reported per run: the assistant's vehicle seconds (first to last telemetry),
@@ -13,7 +13,7 @@ vehicle seconds inside step tests, wall seconds, and the SITL's own vehicle time
 summary; per axis from single-axis tunes (``--axes roll`` ...). At --speed max (medians of
 ``--repeat`` runs) and at --speed 1 (one run; skipped with --quick).
 
-For scale (figures, not tests): DESIGN.md's target is <= 30 s of vehicle time with the
+For scale (figures, not tests): docs/architecture.md's target is <= 30 s of vehicle time with the
 verification re-test and < 10 s wall at max speed; PX4's autotune documents about 40 s;
 ArduCopter's AUTOTUNE needed about 430 s simulated for three axes (issue 6).
 """
@@ -55,7 +55,7 @@ def one_tune(speed: str, axes: str = "roll,pitch,yaw", *, sequential: bool = Fal
     with tempfile.TemporaryDirectory() as tmp, SitlProcess(["--speed", speed, "--no-log", "--seed", str(seed)]) as sim:
         rel = CountingRelay(("127.0.0.1", sim.port), lifetime=timeout_s + 30) if relay else None
         port = rel.client_port if rel else sim.port
-        cmd = [sys.executable, "-m", "assistant.cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
+        cmd = [sys.executable, "-m", "cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
                "--no-report", "--log-dir", tmp, "--axes", axes, "--timeout", str(timeout_s)]
         if sequential:
             cmd.append("--sequential")
