@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
+from contract import euler_from_quaternion
 from identification.data import AXES, StepData, from_arrays, wanted_axes
 from identification.exceptions import LogReadError
 
@@ -23,15 +24,6 @@ __all__ = ["read_tlog", "read_dataflash", "euler_from_quaternion"]
 _PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
 _MAV_TYPE_GCS = 6
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
-
-
-def euler_from_quaternion(q) -> tuple[float, float, float]:
-    """Quaternion ``[w, x, y, z]`` (as in ``ATTITUDE_TARGET``) -> ZYX Euler angles ``(roll, pitch, yaw)`` in rad."""
-    w, x, y, z = (float(v) for v in q)
-    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
-    pitch = math.asin(max(-1.0, min(1.0, 2.0 * (w * y - z * x))))
-    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-    return roll, pitch, yaw
 
 
 def _build(path: Path, wanted, t, y, u, r_t, r, *, unwrap_yaw: bool = True, **meta) -> dict[str, StepData]:
