@@ -132,7 +132,6 @@ def test_no_import_cycle_inside_a_package(pkg):
     assert cycle is None, f"import cycle in {pkg}: {' -> '.join(cycle)}"
 
 
-@pytest.mark.xfail(strict=True, reason="tuning/evaluation.py and the two errors.py are renamed with the tuning and identification work in flight")
 def test_no_two_packages_share_a_module_name():
     seen: dict[str, list[str]] = {}
     for pkg in PACKAGES:

@@ -27,7 +27,7 @@ needs_bin = pytest.mark.skipif(not BIN.is_file(), reason=f"ArduCopter DataFlash 
 
 
 def _analyze(path, tmp_path):
-    return subprocess.run([sys.executable, "-m", "assistant.cli", "analyze", str(path), "--json", "--log-dir", str(tmp_path)],
+    return subprocess.run([sys.executable, "-m", "cli", "analyze", str(path), "--json", "--log-dir", str(tmp_path)],
                           cwd=ROOT, capture_output=True, text=True, timeout=300)
 
 
