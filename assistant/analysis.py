@@ -73,7 +73,8 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
         t_step, t_off = float(t[i]), float(t[end_i])
         r0 = float(r[i - 1])
         settled = r[i:end_i]
-        amp = float(r[i] - r[i - 1]) if abs(r[i] - r[i - 1]) > thr or settled.size == 0 else float(np.median(settled[settled.size // 2 :]) - r0)
+        jump = float(r[i] - r[i - 1])
+        amp = jump if abs(jump) > thr or settled.size == 0 else float(np.median(settled[settled.size // 2 :]) - r0)
         if amp == 0.0:
             continue
         t_dist, volts = None, 0.0
@@ -91,7 +92,6 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
 
 def score_test(data: Any, test: LogTest) -> Measured:
     """Measured indices of one test, levels taken relative to the set-point before the step."""
-    d = data.d if data.d is not None else np.zeros_like(data.t)
     return measure(data.t, data.r - test.r0, data.y - test.r0, data.u, t_step=test.t_step, t_off=test.t_off,
                    amplitude=test.amplitude, t_dist=test.t_dist, volts=test.volts if test.t_dist is not None else 0.0)
 

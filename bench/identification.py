@@ -106,8 +106,9 @@ def disturbances(cases: int) -> dict:
 
 def speed_with_disturbance(repeats: int) -> dict:
     """60 s at 100 Hz with one unrecorded 2 V load step at 30 s: disturbance search on (default) and off."""
-    data = closed_loop(RIG_B0, RIG_L, bias=0.2, loads=[(30.0, -2.0)], setpoints=[(1.0 + 10 * k, (0.0875, 0.0, -0.0875, 0.0)[k % 4]) for k in range(6)],
-                       pid=dict(RIG_PID), seed=0)
+    levels = (0.0875, 0.0, -0.0875, 0.0)  # rad: 5 deg steps every 10 s
+    data = closed_loop(RIG_B0, RIG_L, bias=0.2, loads=[(30.0, -2.0)], pid=dict(RIG_PID), seed=0,
+                       setpoints=[(1.0 + 10 * k, levels[k % 4]) for k in range(6)])
     out = {}
     for label, kw in (("auto", {}), ("off", {"disturbances": 0})):
         times = []

@@ -309,66 +309,6 @@ def _joint_ssr(model: _Integral, q0: np.ndarray, y0: np.ndarray, L: float, t_ste
     return float(y0 @ y0 - b @ coef)
 
 
-def _add_step(model: _Integral, L: float, steps, bounds, dt: float, regions=None):
-    """The disturbance step in ``regions`` that most reduces the residual at the delay ``L``.
-
-    A matched filter against the residual ranks the candidate times (every ``max(2 dt, 20 ms)``); the best
-    two are refined by a scalar search. Returns ``((t, window), L)`` or ``None``.
-    """
-    q0 = _orth(model.fixed(steps))
-    y0 = model.y - q0 @ (q0.T @ model.y)
-    x = model.forced(L)
-    x = x - q0 @ (q0.T @ x)
-    q = np.column_stack([q0, x / max(float(np.linalg.norm(x)), 1e-300)])
-    r = y0 - q[:, -1] * float(q[:, -1] @ y0)
-    g = max(2.0 * dt, 0.02)
-    peaks = []
-    if regions is None:
-        regions = [(t0 + _STEP_EDGE, t1 - _STEP_EDGE, w) for w, (t0, t1) in enumerate(model.win.spans)]
-    for lo, hi, w in regions:
-        if hi <= lo:
-            continue
-        taus = np.arange(lo, hi, g)
-        for ts, ww in steps:
-            if ww == w:
-                taus = taus[np.abs(taus - ts) > 2.0 * g]
-        if taus.size == 0:
-            continue
-        scores = _step_scores(model, q, r, w, taus)
-        for i in np.argsort(scores)[::-1][:6]:
-            if scores[i] > 0 and all(abs(taus[i] - p[1]) > 0.5 or p[2] != w for p in peaks):
-                peaks.append((float(scores[i]), float(taus[i]), w, lo, hi))
-    if not peaks:
-        return None
-    peaks = sorted(peaks, reverse=True)[:2]
-    peaks = [p for p in peaks if p[0] >= 0.5 * peaks[0][0]]
-    best = None
-    for _, tau, w, t_lo, t_hi in peaks:
-        res = optimize.minimize_scalar(lambda x, w=w: _joint_ssr(model, q0, y0, L, float(x), w),
-                                       bounds=(max(tau - 2 * g, t_lo), min(tau + 2 * g, t_hi)), method="bounded",
-                                       options={"xatol": 1e-4})
-        if best is None or res.fun < best[0]:
-            best = (float(res.fun), float(res.x), w)
-    return (best[1], best[2]), L
-
-
-def _polish_steps(model: _Integral, L: float, steps: list, dt: float) -> list:
-    """One pass of coordinate descent on the step times (each a scalar search with the others fixed)."""
-    steps = list(steps)
-    for j in range(len(steps)):
-        others = steps[:j] + steps[j + 1 :]
-        q = _orth(model.design(L, others))
-        r = model.y - q @ (q.T @ model.y)
-        tau, w = steps[j]
-        span = model.win.spans[w]
-        g = max(4.0 * dt, 0.1)
-        res = optimize.minimize_scalar(lambda x: -float(_step_scores(model, q, r, w, np.array([x]))[0]),
-                                       bounds=(max(tau - g, span[0] + _STEP_EDGE), min(tau + g, span[1] - _STEP_EDGE)),
-                                       method="bounded", options={"xatol": 1e-4})
-        steps[j] = (float(res.x), w)
-    return steps
-
-
 def _max_steps(win: _Windows, disturbances) -> int:
     if disturbances in (None, "auto"):
         duration = sum(t1 - t0 for t0, t1 in win.spans)
@@ -398,7 +338,8 @@ def _segmented(model: _Integral, bounds, dt: float, ssr_whole: float = float("in
     Every window is cut into pieces of about ``length`` s, each with its own initial conditions and bias: an
     unrecorded step then spoils only the piece it falls in. Pieces misfitted beyond the others (four times
     the median mean square of the pieces kept) are left out and the delay fitted again (trimmed least
-    squares); the regions are those pieces and the borders across which the pieces' biases jump. Returns ``(L, [(t_lo, t_hi, window), ...])``.
+    squares); the regions are those pieces and the borders across which the pieces' biases jump.
+    Returns ``(L, [(t_lo, t_hi, window), ...])``.
     """
     win = model.win
     cut = _Windows([], [], [], [])
@@ -534,7 +475,7 @@ def _rescan(model: _Integral, L: float, steps: list, regions: list, dt: float) -
             continue
         scores = _step_scores(model, q, r, w, taus)
         i = int(np.argmax(scores))
-        res = optimize.minimize_scalar(lambda v: _joint_ssr(model, q0, y0, L, float(v), w),
+        res = optimize.minimize_scalar(lambda v, q0=q0, y0=y0, w=w: _joint_ssr(model, q0, y0, L, float(v), w),
                                        bounds=(max(taus[i] - 2 * g, lo), min(taus[i] + 2 * g, hi)), method="bounded",
                                        options={"xatol": 1e-4})
         steps[j] = (float(res.x), w)

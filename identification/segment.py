@@ -128,7 +128,9 @@ def _clip_to_segments(window: tuple[float, float], segments) -> tuple[float, flo
     return best
 
 
-def informative_windows(data: StepData, *, settle: float = 0.5, min_length: float = 1.0, u_limit: float | None = None) -> list[tuple[float, float]]:
+def informative_windows(
+    data: StepData, *, settle: float = 0.5, min_length: float = 1.0, u_limit: float | None = None
+) -> list[tuple[float, float]]:
     """Windows to fit when the log has no set-point column: the usable spans of the data (its ``segments``,
     or all of it), less stretches where the input sits at ``u_limit``, kept if the effort moves in them.
 

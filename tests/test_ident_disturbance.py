@@ -29,7 +29,10 @@ def _zoh(a, b, h):
     return ad, bd
 
 
-def closed_loop(b0, L, *, t_end=60.0, dt=0.01, bias=0.0, loads=(), setpoints=(), noise_std=math.radians(0.02),
+NOISE = math.radians(0.02)  # rad, white measurement noise on top of the 0.04 deg quantization
+
+
+def closed_loop(b0, L, *, t_end=60.0, dt=0.01, bias=0.0, loads=(), setpoints=(), noise_std=NOISE,
                 quant=QUANT, seed=0, pid=None):
     """Closed-loop data of ``b0/s^2 e^{-Ls}``: ``loads`` ``[(t, volts), ...]`` and ``bias`` (V) act at the plant
     input before the delay and are not logged; ``setpoints`` ``[(t, rad), ...]`` (held) are not logged either.

@@ -50,7 +50,7 @@ def test_analyze_px4_flight_reports_models_or_reasons(tmp_path):
     assert "Traceback" not in run.stderr
     if run.returncode == 0:
         axes = json.loads(run.stdout)["axes"]
-        for axis, entry in axes.items():
+        for entry in axes.values():
             if "error" in entry:
                 assert entry["error"].startswith("not identified:")
             else:
