@@ -3,20 +3,20 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from identification.models import PlantModel
 from tuning.errors import SpecError, positive_number
-from tuning.assessment import Evaluation, evaluate
+from tuning.assessment import evaluate
 from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V, noise_limited_filters
 from tuning.lmi import Uncertainty
 from tuning.margins import DEFAULT_QUANTIZATION_DEG
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
+from tuning.design_result import Design
 from tuning.search import (DEFAULT_DM_MIN_FRACTION, DEFAULT_GM_MIN, DEFAULT_MS_MAX, DEFAULT_PM_MIN_DEG, Constraints,
-                           SearchResult, search_T)
+                           search_T)
 from tuning.simulate import Scenario
 from tuning.table1 import T_from_iae_d, iae_d_predicted, table1_gains
 
@@ -28,88 +28,6 @@ DEFAULT_METHOD = "ude-opt"
 #: Largest reference settling time, in units of the plant's time scale (delay or fastest pole):
 #: beyond it the simulations would run for millions of the loop's time constants.
 SETTLING_RANGE = (1e-2, 1e3)
-
-
-@dataclass
-class Design:
-    """A design: gains, the T and reference model they came from, and their evaluation.
-
-    Attributes
-    ----------
-    pid : PID2DOF
-    T : float
-        UDE filter time constant, s.
-    ref : ReferenceModel
-    model : PlantModel
-    evaluation : Evaluation
-        Exactly what ``evaluate(model, pid, delta=...)`` reports for these gains.
-    iae_d_predicted : float
-        Eq. (25), ``|b0| T / a0m``.
-    search : SearchResult or None
-        The automatic choice of T (``method="paper"``, ``T="auto"`` only).
-    notes : list of str
-    method : str
-        ``"paper"`` or ``"ude-opt"``.
-    optimization : dict or None
-        ``ude-opt`` only: structure used (``table1`` or ``free``), constraints met, relaxation,
-        binding constraints and corner, per-corner margins, set-point fit, solver figures.
-    """
-
-    pid: PID2DOF
-    T: float
-    ref: ReferenceModel
-    model: PlantModel
-    evaluation: Evaluation
-    iae_d_predicted: float
-    search: SearchResult | None = None
-    notes: list[str] = field(default_factory=list)
-    method: str = "paper"
-    optimization: dict | None = None
-
-    @property
-    def margins(self):
-        return self.evaluation.margins
-
-    @property
-    def mu_bar(self) -> float | None:
-        return self.evaluation.mu_bar
-
-    @property
-    def delta(self) -> float:
-        return self.evaluation.delta
-
-    @property
-    def predicted(self) -> dict:
-        """Predicted indices: ``IAE_d`` of eq. (25) and the simulated ones."""
-        return {"IAE_d": self.iae_d_predicted, **self.evaluation.sim.to_dict()}
-
-    def to_dict(self) -> dict:
-        """The design fields of the JSON contract (docs/architecture.md): ``Kp Ti Td beta gamma N alpha tau T a0m a1m IAE_d GM PM_deg DM_s mu_bar delta`` + extras.
-
-        ``IAE_d`` is eq. (25)'s prediction; ``IAE_d_sim`` the simulated value; the other
-        fields are those of ``evaluate`` for the same gains.
-        """
-        ev = self.evaluation.to_dict()
-        out = {k: ev[k] for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau")}
-        out.update(T=self.T, a0m=self.ref.a0m, a1m=self.ref.a1m, IAE_d=self.iae_d_predicted)
-        for k, v in ev.items():
-            if k == "IAE_d":
-                out["IAE_d_sim"] = v
-            elif k not in out:
-                out[k] = v
-        out["method"] = self.method
-        if self.optimization is not None:
-            out["binding"] = list(self.optimization["binding"])
-            out["structure"] = self.optimization["structure"]
-            out["feasible"] = self.optimization["feasible"]
-            out["relaxed"] = list(self.optimization["relaxed"])
-            out["optimization"] = self.optimization
-        else:
-            out["binding"] = None if self.search is None else self.search.binding
-        out["search"] = None if self.search is None else self.search.to_dict()
-        out["reference"] = self.ref.to_dict()
-        out["notes"] = list(self.notes)
-        return out
 
 
 def time_scale(model: PlantModel) -> float:

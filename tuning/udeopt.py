@@ -106,7 +106,7 @@ def design_ude_opt(
     seeds=None,
 ):
     """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there)."""
-    from tuning.design import Design
+    from tuning.design_result import Design
 
     base = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min, ms_max=ms_max,
                        noise_max_V=noise_max_V)
