@@ -18,7 +18,7 @@ PACKAGES = ("contract", "identification", "tuning", "assistant", "cli", "sitl")
 ALLOWED = {
     "contract": set(),
     "identification": {"contract"},
-    "tuning": {"identification.models", "identification.errors", "identification"},
+    "tuning": {"identification.models", "identification.exceptions", "identification"},
     "assistant": {"contract", "identification", "tuning"},
     "cli": {"contract", "identification", "tuning", "assistant"},
     "sitl": {"contract"},
@@ -48,7 +48,7 @@ def _allowed(pkg: str, name: str) -> bool:
         return True
     rules = ALLOWED[pkg]
     if pkg == "tuning":  # model types only
-        return name in rules or name.startswith(("identification.models", "identification.errors")) or name == "identification"
+        return name in rules or name.startswith(("identification.models", "identification.exceptions")) or name == "identification"
     return top in rules
 
 
