@@ -37,6 +37,51 @@ _RCVBUF_BYTES = 4 << 20
 COMMAND_BACKOFF = 1.5
 COMMAND_WAIT_CAP = 4.0
 
+# Replies are never dropped: a subscription of these types only has an unbounded queue
+# (what fills it is bounded by what was asked). Everything else is telemetry: bounded,
+# the oldest dropped first.
+REPLY_TYPES = frozenset({
+    "COMMAND_ACK", "PARAM_VALUE", "LOG_ENTRY", "LOG_DATA", "FILE_TRANSFER_PROTOCOL", "AUTOPILOT_VERSION",
+    "HOME_POSITION", "MISSION_ACK", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_REQUEST_INT", "STATUSTEXT",
+})
+TELEMETRY_MAXLEN = 10_000
+# A reader that finds more than this many bytes queued at once is behind: it sheds the
+# oldest telemetry frames of the backlog before parsing (replies and heartbeats are kept,
+# in order), so that a telemetry flood cannot delay a COMMAND_ACK by the time it takes
+# to decode seconds of stale ATTITUDE. 64 kB is ~60 datagrams, 0.6 s of a 100 Hz stream.
+BACKLOG_BYTES = 65_536
+BACKLOG_KEEP = 32  # newest telemetry frames kept of a shed backlog (vehicle clock, envelope)
+_MAX_BATCH = 512  # datagrams read per wake-up
+TELEMETRY_MSG_NAMES = (
+    "ATTITUDE", "ATTITUDE_TARGET", "ATTITUDE_QUATERNION", "PID_TUNING", "SYS_STATUS", "SYSTEM_TIME",
+    "LOCAL_POSITION_NED", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "RAW_IMU", "SCALED_IMU", "SCALED_IMU2",
+    "SCALED_IMU3", "HIGHRES_IMU", "SCALED_PRESSURE", "SCALED_PRESSURE2", "RC_CHANNELS", "RC_CHANNELS_RAW",
+    "SERVO_OUTPUT_RAW", "VFR_HUD", "NAV_CONTROLLER_OUTPUT", "POSITION_TARGET_LOCAL_NED",
+    "POSITION_TARGET_GLOBAL_INT", "BATTERY_STATUS", "VIBRATION", "ESC_TELEMETRY_1_TO_4", "EKF_STATUS_REPORT",
+    "AHRS", "AHRS2", "MEMINFO", "POWER_STATUS", "TERRAIN_REPORT", "WIND", "SIMSTATE", "RANGEFINDER",
+)
+
+
+def split_frames(data: bytes) -> list[tuple[int, bytes]] | None:
+    """The MAVLink 1/2 frames of one datagram as ``(msgid, frame)``; ``None`` if it is not whole frames."""
+    out = []
+    pos, n = 0, len(data)
+    while pos < n:
+        magic = data[pos]
+        if magic == 0xFD and pos + 10 <= n:
+            length = data[pos + 1] + 12 + (13 if data[pos + 2] & 0x01 else 0)
+            msgid = data[pos + 7] | data[pos + 8] << 8 | data[pos + 9] << 16
+        elif magic == 0xFE and pos + 6 <= n:
+            length = data[pos + 1] + 8
+            msgid = data[pos + 5]
+        else:
+            return None
+        if pos + length > n:
+            return None
+        out.append((msgid, data[pos:pos + length]))
+        pos += length
+    return out
+
 
 class LinkError(ConnectionError):
     """The connection could not be opened or failed."""
@@ -100,7 +145,8 @@ class Subscription:
     when the link is lost while waiting.
     """
 
-    def __init__(self, link: "Link", types: frozenset[str], predicate: Callable[[Any], bool] | None, maxlen: int):
+    def __init__(self, link: "Link", types: frozenset[str], predicate: Callable[[Any], bool] | None,
+                 maxlen: int | None):
         self._link = link
         self.types = types
         self._predicate = predicate
@@ -113,7 +159,8 @@ class Subscription:
             return
         with self._cond:
             if len(self._queue) == self._queue.maxlen:
-                self.dropped += 1
+                self.dropped += 1  # the deque drops the oldest
+                self._link.stats["telemetry_dropped"] += 1
             self._queue.append(msg)
             self._cond.notify_all()
 
@@ -242,7 +289,11 @@ class Link:
         self._closing = threading.Event()
         self._thread: threading.Thread | None = None
         self._reader_error: BaseException | None = None
-        self.stats = {"received": 0, "from_vehicle": 0, "bad_signature": 0, "sent": 0}
+        self.stats = {"received": 0, "from_vehicle": 0, "bad_signature": 0, "sent": 0,
+                      "telemetry_shed": 0, "telemetry_dropped": 0, "backlogs": 0}
+        self.shed_backlog = True  # False: parse every frame however far behind (for measuring)
+        self._telemetry_ids: frozenset[int] = frozenset()
+        self._datagrams = False  # a UDP transport: each read is whole frames
 
     # --- lifecycle --------------------------------------------------------
     def open(self) -> "Link":
@@ -272,6 +323,9 @@ class Link:
                                     srcComponent=self.source_component)
         self._rx = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
         self._rx.robust_parsing = True
+        self._telemetry_ids = frozenset(getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in TELEMETRY_MSG_NAMES
+                                        if hasattr(mavlink2, f"MAVLINK_MSG_ID_{name}"))
+        self._datagrams = isinstance(sock, socket.socket) and sock.type == socket.SOCK_DGRAM
         if self._signing_key is not None:
             self._setup_signing()
         self._last_heartbeat = time.monotonic()
@@ -363,10 +417,23 @@ class Link:
 
     # --- receiving --------------------------------------------------------
     def subscribe(self, types: str | Iterable[str], predicate: Callable[[Any], bool] | None = None,
-                  maxlen: int = 100_000) -> Subscription:
-        """Queue the vehicle's messages of ``types`` (names such as ``"PARAM_VALUE"``) from now on."""
+                  maxlen: int = TELEMETRY_MAXLEN, kind: str | None = None) -> Subscription:
+        """Queue the vehicle's messages of ``types`` (names such as ``"PARAM_VALUE"``) from now on.
+
+        Parameters
+        ----------
+        maxlen : int, optional
+            Bound of a telemetry queue; when full the oldest message goes. Default ``TELEMETRY_MAXLEN``.
+        kind : {"reply", "telemetry"} or None, optional
+            ``"reply"`` queues are never bounded nor dropped from; ``None`` (default) makes a
+            subscription of ``REPLY_TYPES`` only a reply queue, anything else telemetry.
+        """
         names = frozenset([types] if isinstance(types, str) else types)
-        sub = Subscription(self, names, predicate, maxlen)
+        if kind is None:
+            kind = "reply" if names <= REPLY_TYPES else "telemetry"
+        if kind not in ("reply", "telemetry"):
+            raise ValueError(f"kind must be 'reply' or 'telemetry', got {kind!r}")
+        sub = Subscription(self, names, predicate, None if kind == "reply" else maxlen)
         with self._subs_lock:
             self._subs.append(sub)
         return sub
@@ -407,9 +474,10 @@ class Link:
                     next_heartbeat = now + self.heartbeat_period
                 data = self._read()
                 if data:
-                    msgs = self._rx.parse_buffer(bytearray(data))
-                    for msg in msgs or ():
-                        self._dispatch(msg)
+                    for chunk in self._batch(data):
+                        msgs = self._rx.parse_buffer(bytearray(chunk))
+                        for msg in msgs or ():
+                            self._dispatch(msg)
                 self._supervise()
         except (OSError, ValueError) as exc:
             if not self._closing.is_set():
@@ -429,6 +497,40 @@ class Link:
         if not data and fd is None:
             time.sleep(_POLL_S)  # transports without a file descriptor: poll
         return data if isinstance(data, (bytes, bytearray)) else (data or "").encode("latin-1")
+
+    def _batch(self, first: bytes) -> list[bytes]:
+        """``first`` and every datagram already queued; a backlog loses its oldest telemetry frames."""
+        if not self._datagrams:
+            return [first]
+        batch, total = [first], len(first)
+        transport = self._transport
+        while len(batch) < _MAX_BATCH:
+            more = transport.recv(_READ_CHUNK)
+            if not more:
+                break
+            more = more if isinstance(more, (bytes, bytearray)) else more.encode("latin-1")
+            batch.append(more)
+            total += len(more)
+        if total <= BACKLOG_BYTES or not self.shed_backlog:
+            return batch
+        self.stats["backlogs"] += 1
+        frames: list[tuple[bool, bytes]] = []
+        for datagram in batch:
+            split = split_frames(datagram)
+            if split is None:
+                frames.append((False, datagram))  # not whole frames: parsed as it is
+                continue
+            frames.extend((msgid in self._telemetry_ids, frame) for msgid, frame in split)
+        telemetry = sum(1 for is_tel, _ in frames if is_tel)
+        shed = max(0, telemetry - BACKLOG_KEEP)
+        kept = []
+        for is_tel, frame in frames:
+            if is_tel and shed > 0:
+                shed -= 1
+                self.stats["telemetry_shed"] += 1
+                continue
+            kept.append(frame)
+        return [b"".join(kept)]
 
     def _dispatch(self, msg: Any) -> None:
         self.stats["received"] += 1

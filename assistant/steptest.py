@@ -16,12 +16,15 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
 
 import numpy as np
 
 from assistant.link import CommandRejectedError, Link, LinkError, LinkTimeoutError
+from assistant.log_download import LogClient, LogDownloadError, McapWindows
 from assistant.telemetry import PID_AXIS, Telemetry
+from identification.readers_mavlink import euler_from_quaternion
 
 __all__ = [
     "MAV_CMD_USER_1",
@@ -29,7 +32,9 @@ __all__ = [
     "AxisRecord",
     "EnvelopeExceededError",
     "set_idle_telemetry",
+    "set_stream_rates",
     "set_telemetry_rates",
+    "SUPERVISION_RATES",
     "quaternion_from_euler",
     "StepTester",
 ]
@@ -112,6 +117,8 @@ class AxisRecord:
     gains: dict[str, float] = field(default_factory=dict)
     hold: float | None = None  # planned durations (s): the measured windows are cut to them so that
     disturb: float | None = None  # tests stretched by command latency compare with each other
+    source: str = "telemetry"  # where t, r, y, u, d come from: "log" (the vehicle's own) or "telemetry"
+    log_file: str | None = None  # the downloaded window, when source is "log"
 
     @property
     def max_gap(self) -> float:
@@ -148,15 +155,33 @@ def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5, con
                         rounds: int = 3) -> None:
     """Ask for ATTITUDE, PID_TUNING and ATTITUDE_TARGET at ``rate_hz`` and confirm they flow.
 
+    What identification from telemetry needs (the fallback when the vehicle serves no
+    log); see :func:`set_stream_rates` for the parameters.
+    """
+    if not 0 < rate_hz <= 1000:
+        raise ValueError(f"rate_hz must be in (0, 1000] Hz, got {rate_hz}")
+    set_stream_rates(link, {"ATTITUDE": rate_hz, "PID_TUNING": rate_hz, "ATTITUDE_TARGET": rate_hz},
+                     timeout=timeout, confirm_s=confirm_s, rounds=rounds)
+
+
+# During a test whose data come from the vehicle's log: the envelope, the vehicle clock and
+# the set-point confirmation. About 1.3 kB/s of MAVLink 2 instead of ~25 kB/s at 100 Hz.
+SUPERVISION_RATES: dict[str, float | None] = {"ATTITUDE": 20.0, "ATTITUDE_TARGET": 10.0, "PID_TUNING": None}
+
+
+def set_stream_rates(link: Link, rates: Mapping[str, float | None], *, timeout: float = 0.5,
+                     confirm_s: float = 2.0, rounds: int = 3) -> None:
+    """Set each stream of ``rates`` (message name -> Hz, ``None`` = off) and confirm those on flow.
+
     An ACK of ``MAV_CMD_SET_MESSAGE_INTERVAL`` names only the command, so on a lossy
-    link a late ACK of an earlier request can pass for this one's: each stream is
-    confirmed by what arrives (PID_TUNING present; ATTITUDE and ATTITUDE_TARGET two
-    samples at most 1.5 intervals apart in vehicle time), and asked again if not.
+    link a late ACK of an earlier request can pass for this one's: each stream asked
+    for is confirmed by what arrives (PID_TUNING present; timestamped ones two samples
+    at most 1.5 intervals apart in vehicle time), and asked again if not.
 
     Parameters
     ----------
-    rate_hz : float
-        Stream rate in Hz, in (0, 1000].
+    rates : mapping of str to float or None
+        Rate in Hz, in (0, 1000], or ``None`` to stop the stream.
     timeout : float, default 0.5
         First ACK wait of each request, s (see :meth:`Link.command_long`).
     confirm_s : float, default 2.0
@@ -169,20 +194,24 @@ def set_telemetry_rates(link: Link, rate_hz: float, *, timeout: float = 0.5, con
     LinkTimeoutError
         A stream still missing after ``rounds`` rounds.
     """
-    if not 0 < rate_hz <= 1000:
-        raise ValueError(f"rate_hz must be in (0, 1000] Hz, got {rate_hz}")
     m = link.mavlink
-    interval_us = 1e6 / rate_hz
-    missing = {"ATTITUDE": m.MAVLINK_MSG_ID_ATTITUDE, "PID_TUNING": m.MAVLINK_MSG_ID_PID_TUNING,
-               "ATTITUDE_TARGET": m.MAVLINK_MSG_ID_ATTITUDE_TARGET}
+    ids = {name: getattr(m, f"MAVLINK_MSG_ID_{name}") for name in rates}
+    for name, hz in rates.items():
+        if hz is not None and not 0 < hz <= 1000:
+            raise ValueError(f"rates[{name!r}] must be in (0, 1000] Hz or None, got {hz}")
+    for name, hz in rates.items():
+        if hz is None:
+            link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [ids[name], -1], timeout=timeout)
+    missing = {name: hz for name, hz in rates.items() if hz is not None}
     for _ in range(max(1, rounds)):
-        for msg_id in missing.values():
-            link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, interval_us], timeout=timeout)
-        for name in _streams_flowing(link, set(missing), 1.5 * interval_us / 1000.0, confirm_s):
+        for name, hz in missing.items():
+            link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [ids[name], 1e6 / hz], timeout=timeout)
+        slowest = min(missing.values())
+        for name in _streams_flowing(link, set(missing), 1.5e3 / slowest, confirm_s):
             del missing[name]
         if not missing:
             return
-    raise LinkTimeoutError(f"telemetry {', '.join(missing)} not streaming at {rate_hz:g} Hz after {rounds} requests")
+    raise LinkTimeoutError(f"telemetry {', '.join(missing)} not streaming after {rounds} requests")
 
 
 def _streams_flowing(link: Link, names: set[str], max_spacing_ms: float, wall_s: float) -> set[str]:
@@ -236,10 +265,24 @@ class StepTester:
         Default 0.5.
     on_phase : callable or None, optional
         ``on_phase(text)`` progress callback. Default ``None``.
+    log_dir : str or Path or None, optional
+        Where the test windows downloaded from the vehicle's on-board log go. ``None``
+        (default): identify from telemetry only.
+    log_prefix : str, optional
+        File name prefix of the downloaded windows. Default ``"vehicle-log"``.
+
+    Notes
+    -----
+    Where the data of a test come from is chosen once, at the first :meth:`prepare`:
+    from the vehicle's own log (``LOG_REQUEST_*``, :class:`assistant.log_download.McapWindows`)
+    when it serves one being written, live telemetry then dropping to
+    ``SUPERVISION_RATES``; otherwise from 100 Hz telemetry. ``source`` says which and
+    ``source_reason`` why.
     """
 
     def __init__(self, link: Link, telemetry: Telemetry, *, speed_floor: float = 0.5,
-                 on_phase: Callable[[str], None] | None = None) -> None:
+                 on_phase: Callable[[str], None] | None = None, log_dir: str | Path | None = None,
+                 log_prefix: str = "vehicle-log") -> None:
         if speed_floor <= 0:
             raise ValueError(f"speed_floor must be > 0, got {speed_floor}")
         self.link = link
@@ -248,6 +291,30 @@ class StepTester:
         self.on_phase = on_phase or (lambda text: None)
         self.disturbance_supported: bool | None = None
         self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+        self.windows = McapWindows(LogClient(link), log_dir, log_prefix) if log_dir is not None else None
+        self.source: str | None = None  # "log" or "telemetry", chosen at the first prepare()
+        self.source_reason = ""
+
+    def prepare(self, rate_hz: float) -> str:
+        """Choose the data source (once) and set the streams a test needs; returns the source.
+
+        ``rate_hz`` is the telemetry rate of the fallback (ATTITUDE, PID_TUNING, ATTITUDE_TARGET).
+        """
+        if self.source is None:
+            if self.windows is None:
+                self.source, self.source_reason = "telemetry", "no log directory given"
+            elif self.windows.probe():
+                self.source = "log"
+                self.source_reason = "the vehicle serves its on-board log (LOG_REQUEST_DATA)"
+            else:
+                self.source = "telemetry"
+                self.source_reason = "the vehicle serves no on-board log being written: identifying from telemetry"
+            self.on_phase(f"data source: {self.source} ({self.source_reason})")
+        if self.source == "log":
+            set_stream_rates(self.link, SUPERVISION_RATES)
+        else:
+            set_telemetry_rates(self.link, rate_hz)
+        return self.source
 
     # --- commands -------------------------------------------------------------
     def command_setpoint(self, angles: dict[str, float], *, retries: int = 5, timeout: float = 1.0) -> float:
@@ -264,14 +331,23 @@ class StepTester:
         enc = self.link.encoder
         want = {_AXIS_NUMBER[a]: v for a, v in angles.items()}
         stamps: dict[int, float] = {}
+        full = [self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"]]
 
         def matches(msg: Any) -> bool:  # runs in the reader thread, before the telemetry listener
+            if msg.get_type() == "ATTITUDE_TARGET":  # the whole set-point in force, stamped
+                got = euler_from_quaternion(msg.q)
+                if all(abs(math.remainder(g - w, 2 * math.pi)) < 1e-4 for g, w in zip(got, full)):
+                    for axis in want:
+                        stamps.setdefault(axis, msg.time_boot_ms / 1000.0)
+                    return True
+                return False
             if msg.axis in want and abs(msg.desired - want[msg.axis]) < 1e-4:
                 stamps.setdefault(msg.axis, self.telemetry.vehicle_time or 0.0)
                 return True
             return False
 
-        with self.link.subscribe("PID_TUNING", matches) as sub:
+        confirm = "ATTITUDE_TARGET" if self.source == "log" else "PID_TUNING"
+        with self.link.subscribe(confirm, matches) as sub:
             for _ in range(retries):
                 stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
                 self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system,
@@ -285,7 +361,7 @@ class StepTester:
                         break
                 if len(stamps) == len(want):
                     return max(stamps.values())
-        raise LinkTimeoutError(f"set-point {angles} not confirmed by PID_TUNING.desired after {retries} tries")
+        raise LinkTimeoutError(f"set-point {angles} not confirmed by {confirm} after {retries} tries")
 
     def inject_disturbance(self, axis: str, volts: float, *, timeout: float = 0.5) -> bool:
         """Add ``volts`` to ``axis``'s input until replaced; ``False`` when the vehicle has no injection."""
@@ -353,6 +429,8 @@ class StepTester:
             if axis not in _AXIS_NUMBER:
                 raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
         t0 = self.telemetry.wait_first(5.0 / self.speed_floor)
+        from_log = self.source == "log" and self.windows is not None
+        log_start = self.windows.mark() if from_log else None  # every control step of the test lies after it
         try:
             self.on_phase("settle")
             t_start = min(t0, self.command_setpoint({a: 0.0 for a in axes}))
@@ -377,19 +455,58 @@ class StepTester:
         except (EnvelopeExceededError, CommandRejectedError):
             self.make_safe(axes)
             raise
+        if from_log:
+            windows = self._log_windows(axes, log_start, t_start, t_end)
+        else:
+            windows = {axis: self.telemetry.window(axis, t_start, t_end) for axis in axes}
         records = {}
         for axis in axes:
-            w = self.telemetry.window(axis, t_start, t_end)
+            w = windows[axis]
             # The vehicle applied each change at the first sample showing it (not when we saw the echo).
             step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
             off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)
+            dist_at = None if t_dist is None else t_dist[axis]
+            if from_log and t_dist is not None:  # the log has the disturbance of every step: no ACK timing
+                dist_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["d"] - plan.disturbance) < 1e-6),
+                                      t_dist[axis])
             records[axis] = AxisRecord(axis=axis, t=w["t"], r=w["r"], y=w["y"], u=w["u"], d=w["d"],
-                                       t_step=step_at, t_dist=None if t_dist is None else t_dist[axis],
+                                       t_step=step_at, t_dist=dist_at,
                                        t_off=off_at, t_end=t_end,
                                        amplitude=plan.amplitude, volts=plan.disturbance if t_dist is not None else 0.0,
                                        hold=plan.hold, disturb=plan.disturb,
-                                       gains=dict((gains or {}).get(axis, {})))
+                                       gains=dict((gains or {}).get(axis, {})),
+                                       source="log" if from_log else "telemetry",
+                                       log_file=w.get("file"))
         return records
+
+    def _log_windows(self, axes: list[str], log_start: int, t_start: float, t_end: float
+                     ) -> dict[str, dict[str, Any]]:
+        """Each axis's samples in ``[t_start, t_end]`` from the vehicle's log, downloaded now."""
+        from identification import read_log
+        from identification.errors import IdentificationError
+
+        self.on_phase("log download")
+        try:
+            path = self.windows.fetch(log_start, timeout=max(60.0, 20.0 / self.speed_floor))
+            data = read_log(path)
+        except (LogDownloadError, IdentificationError) as exc:
+            raise LinkTimeoutError(f"test window not read from the vehicle's log: {exc}") from exc
+        out = {}
+        recorder = self.telemetry.recorder
+        for axis in axes:
+            sd = data.get(axis)
+            if sd is None:
+                raise LinkTimeoutError(f"the vehicle's log {path} has no {axis} data")
+            sel = (sd.t >= t_start) & (sd.t <= t_end)
+            zeros = np.zeros(int(sel.sum()))
+            w = {"t": sd.t[sel], "r": sd.r[sel] if sd.r is not None else zeros, "y": sd.y[sel], "u": sd.u[sel],
+                 "d": sd.d[sel] if sd.d is not None else zeros, "file": str(path)}
+            out[axis] = w
+            if recorder is not None:  # the session log keeps the test data it was identified from
+                for t, r, y, u, d in zip(w["t"], w["r"], w["y"], w["u"], w["d"]):
+                    recorder.write(f"/pid/{axis}", float(t), {"desired": float(r), "achieved": float(y), "u": float(u),
+                                                              "d": float(d)})
+        return out
 
 
 def _first_time(t: np.ndarray, mask: np.ndarray, default: float) -> float:

@@ -8,7 +8,7 @@ from typing import Any, Callable, Iterable, Mapping
 from assistant.link import Link, LinkError, LinkTimeoutError
 from assistant.params import GainSets, ParamClient, gain_param_names, params_to_gains
 from assistant.recorder import McapRecorder
-from assistant.steptest import StepTester, TestPlan, set_idle_telemetry, set_telemetry_rates
+from assistant.steptest import StepTester, TestPlan, set_idle_telemetry
 from assistant.telemetry import Telemetry
 
 __all__ = ["MavlinkVehicle"]
@@ -71,7 +71,10 @@ class MavlinkVehicle:
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.telemetry = Telemetry(self.link, self.recorder)
         self.params = ParamClient(self.link)
-        self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        # The test windows of the vehicle's own log go beside the session's files.
+        stem = self.log_path.stem if self.log_path is not None else self.backup_path.stem
+        self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase,
+                                 log_dir=self.backup_path.parent, log_prefix=f"{stem}-vehicle")
         set_idle_telemetry(self.link)
         self.telemetry.wait_first(5.0 / self.speed_floor)
         self.event("connected")
@@ -114,7 +117,7 @@ class MavlinkVehicle:
             for attempt in range(1 + self.gap_retries):
                 # Asked again on a retry: the ACK a lossy link gave may have been a late one
                 # of an earlier request, and the stream it was for never started.
-                set_telemetry_rates(self.link, self.rate_hz)
+                tester.prepare(self.rate_hz)  # the vehicle's log if it serves one, else telemetry
                 t0 = self._require(self.telemetry).vehicle_time or 0.0
                 records = tester.run(axes, plan or TestPlan(), gains)
                 self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0

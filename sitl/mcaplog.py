@@ -3,11 +3,18 @@
 JSON messages with ``jsonschema`` schemas Foxglove can plot; ``log_time`` =
 ``publish_time`` = vehicle time in integer ns, and every message carries ``t``
 (vehicle time, s). Use as a context manager so the file is always finalised.
+
+The file can be read while it is written (the vehicle serves it over MAVLink,
+``sitl.log_service``): the first chunk holds only the schemas, channels and one
+event, and :meth:`McapLog.sync` closes the chunk in progress and flushes it, so
+that every byte before the size it returns is a complete MCAP record. A reader
+stitches ``[0, first chunk end)`` + whole chunks + a footer into a valid file.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
 from mcap.writer import CompressionType, IndexType, Writer
@@ -30,7 +37,7 @@ _TOPICS = {
     "/truth": ("mavtune.Truth", dict(t=_NUM, roll=_NUM, pitch=_NUM, yaw=_NUM)),
 }
 _PID_TOPICS = ("/pid/roll", "/pid/pitch", "/pid/yaw")
-SETPOINT_EVERY = 10  # control steps between /setpoint records when it does not change
+SLOW_EVERY = 10  # control steps between /attitude, /truth and unchanged /setpoint records (10 Hz)
 
 
 def _ns(t: float) -> int:
@@ -58,6 +65,8 @@ class McapLog:
         self._channels = {}
         self._seq = 0
         self._last_setpoint = None
+        self.time_utc = 0  # wall clock at the start, s since 1970 (LOG_ENTRY.time_utc)
+        self.size = 0  # bytes readable as complete records (updated by sync)
 
     def __enter__(self):
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -70,17 +79,40 @@ class McapLog:
             if name not in schemas:
                 schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=_schema(name, props))
             self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="json", schema_id=schemas[name])
+        self.time_utc = int(time.time())
+        self.event(0.0, "sitl", "log start")
+        self.sync()  # the first chunk: schemas and channels, so a reader of any later chunk range needs only this
         return self
 
     def __exit__(self, *exc):
         self.close()
         return False
 
+    def sync(self) -> int:
+        """Close the chunk in progress, flush the file; returns the bytes readable as whole records.
+
+        mcap's ``Writer`` has no public call for this: its chunk finalisation is name-mangled
+        (``_Writer__finalize_chunk``, mcap 1.x), checked when the log opens.
+        """
+        if self._writer is None:
+            return self.size
+        self._finalize_chunk()
+        self._file.flush()
+        self.size = self._file.tell()
+        return self.size
+
+    def _finalize_chunk(self) -> None:
+        finalize = getattr(self._writer, "_Writer__finalize_chunk", None)
+        if finalize is None:
+            raise RuntimeError("this mcap version has no Writer chunk finalisation: the log cannot be served while written")
+        finalize()
+
     def close(self) -> None:
         if self._writer is not None:
             self._writer.finish()
             self._writer = None
         if self._file is not None:
+            self.size = self._file.tell()
             self._file.close()
             self._file = None
 
@@ -96,27 +128,35 @@ class McapLog:
     def step(self, sample, setpoint, truth=None) -> None:
         """Log one control step (a ``StepSample``), the set-point in force and optionally the true angles.
 
-        ``/attitude``, ``/pid/*`` and ``/truth`` every step; ``/setpoint`` when it
-        changes and every ``SETPOINT_EVERY`` steps (``/pid/*.desired`` has it at 100 Hz).
+        ``/pid/*`` every step (what identification reads); ``/attitude`` and ``/truth``
+        every ``SLOW_EVERY`` steps (the angles are in ``/pid/*.achieved`` at the full
+        rate); ``/setpoint`` when it changes and every ``SLOW_EVERY`` steps.
 
-        The 100 Hz records are formatted directly (``repr`` of a finite float is
-        JSON): ``json.dumps`` would be half of the logging cost.
+        Numbers are written with 7 significant digits, the precision of the float32
+        an autopilot's log stores (the vehicle serves this log over a telemetry
+        radio: it is a third of the bytes of ``repr``). They are formatted directly
+        (a finite float's ``format`` is JSON): ``json.dumps`` would be half of the
+        logging cost.
         """
-        if sample.step % self.decimate:
+        k = sample.step
+        if k % self.decimate:
             return
         t = sample.t
         ns = _ns(t)
         w = self._write_raw
-        w("/attitude", ns, f'{{"t": {t!r}, "roll": {sample.roll!r}, "pitch": {sample.pitch!r}, "yaw": {sample.yaw!r}, '
-          f'"rollspeed": {sample.rollspeed!r}, "pitchspeed": {sample.pitchspeed!r}, "yawspeed": {sample.yawspeed!r}}}')
-        if setpoint != self._last_setpoint or sample.step % SETPOINT_EVERY == 0:  # on change, else 10 Hz
+        ts = repr(round(t, 6))
+        slow = k % SLOW_EVERY == 0
+        if slow:
+            w("/attitude", ns, f'{{"t": {ts}, "roll": {sample.roll:.7g}, "pitch": {sample.pitch:.7g}, "yaw": {sample.yaw:.7g}, '
+              f'"rollspeed": {sample.rollspeed:.7g}, "pitchspeed": {sample.pitchspeed:.7g}, "yawspeed": {sample.yawspeed:.7g}}}')
+        if setpoint != self._last_setpoint or slow:
             self._last_setpoint = list(setpoint)
-            w("/setpoint", ns, f'{{"t": {t!r}, "roll": {setpoint[0]!r}, "pitch": {setpoint[1]!r}, "yaw": {setpoint[2]!r}}}')
+            w("/setpoint", ns, f'{{"t": {ts}, "roll": {setpoint[0]:.7g}, "pitch": {setpoint[1]:.7g}, "yaw": {setpoint[2]:.7g}}}')
         for topic, a in zip(_PID_TOPICS, sample.axes):
-            w(topic, ns, f'{{"t": {t!r}, "desired": {a.desired!r}, "achieved": {a.achieved!r}, "u": {a.u!r}, "P": {a.P!r}, '
-              f'"I": {a.I!r}, "D": {a.D!r}, "FF": {a.FF!r}, "d": {a.d!r}}}')
-        if truth is not None:
-            w("/truth", ns, f'{{"t": {t!r}, "roll": {truth[0]!r}, "pitch": {truth[1]!r}, "yaw": {truth[2]!r}}}')
+            w(topic, ns, f'{{"t": {ts}, "desired": {a.desired:.7g}, "achieved": {a.achieved:.7g}, "u": {a.u:.7g}, "P": {a.P:.4g}, '
+              f'"I": {a.I:.4g}, "D": {a.D:.4g}, "FF": {a.FF:.4g}, "d": {a.d:.7g}}}')
+        if truth is not None and slow:
+            w("/truth", ns, f'{{"t": {ts}, "roll": {truth[0]:.7g}, "pitch": {truth[1]:.7g}, "yaw": {truth[2]:.7g}}}')
 
     def param(self, t: float, name: str, value, previous: float, accepted: bool) -> None:
         """Log a parameter set attempt (``value`` may be the text of a non-finite number)."""

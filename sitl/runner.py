@@ -136,6 +136,7 @@ def run(args) -> int:
         steps = _loop(vehicle, server, log, args.speed, args.duration, stop)
         wall = time.monotonic() - wall0
     finally:
+        server.log_service.close()
         if log is not None:
             log.close()
         for link in server.links:

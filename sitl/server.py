@@ -15,6 +15,8 @@ import time
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
+from sitl.log_service import READ_ONLY_MSG_IDS as LOG_READ_ONLY_MSG_IDS
+from sitl.log_service import LogService
 from sitl.params import MAX_NAME_LEN
 from sitl.vehicle import Vehicle
 
@@ -36,7 +38,7 @@ READ_ONLY_MSG_IDS = frozenset(
         mavlink.MAVLINK_MSG_ID_FILE_TRANSFER_PROTOCOL,
         mavlink.MAVLINK_MSG_ID_TIMESYNC,
     )
-)
+) | LOG_READ_ONLY_MSG_IDS
 CAPABILITIES = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -138,8 +140,9 @@ class MavlinkServer:
     signing_key : bytes or None
         32-byte MAVLink 2 signing key; when given, outgoing frames are signed and
         unsigned or badly/stale-signed state-changing messages are refused.
-    log : object or None
-        Logger with ``param(...)``, ``disturbance(...)``, ``event(...)`` methods.
+    log : McapLog or None
+        The on-board log (``param``, ``disturbance``, ``event``; served by
+        :class:`sitl.log_service.LogService` with ``sync``, ``size``, ``path``).
     """
 
     def __init__(self, vehicle: Vehicle, sysid: int = 1, signing_key: bytes | None = None, log=None):
@@ -178,6 +181,8 @@ class MavlinkServer:
             "REQUEST_DATA_STREAM": self._on_request_data_stream,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
         }
+        self.log_service = LogService(self, log)
+        self._handlers.update(self.log_service.handlers())
         self._commands = {
             mavlink.MAV_CMD_SET_MESSAGE_INTERVAL: self._cmd_set_message_interval,
             mavlink.MAV_CMD_REQUEST_MESSAGE: self._cmd_request_message,
@@ -510,3 +515,4 @@ class MavlinkServer:
         if n and k % n == 0:
             for axis_id, a in enumerate(sample.axes, start=1):
                 self.send_fast(mavlink.MAVLink_pid_tuning_message, a.desired, a.achieved, a.FF, a.P, a.I, a.D, axis_id, 0.0, 0.0)
+        self.log_service.pump()
