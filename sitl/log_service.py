@@ -49,7 +49,7 @@ class LogService:
         self.server = server
         self.log = log
         self.data_per_step = int(data_per_step)
-        self._queue: deque = deque()  # [ofs, end] ranges still to send
+        self._queue: deque = deque()  # [ofs, end, eof] ranges still to send
         self._reader = None
         server.counters.setdefault("log_entries", 0)
         server.counters.setdefault("log_data", 0)
@@ -84,7 +84,10 @@ class LogService:
         if len(self._queue) >= MAX_REQUESTS:
             self.server.counters["log_requests_dropped"] += 1
             return  # the client asks again for what it did not get
-        self._queue.append([msg.ofs, min(size, msg.ofs + msg.count)])
+        end = msg.ofs + msg.count
+        # A range past the end: after its last full block, an empty LOG_DATA says the log ends (MAVProxy waits for it).
+        eof = end > size and size % DATA_LEN == 0
+        self._queue.append([msg.ofs, min(size, end), eof])
 
     def on_request_end(self, msg) -> None:
         self._queue.clear()
@@ -97,12 +100,14 @@ class LogService:
         budget = self.data_per_step
         while self._queue and budget > 0:
             span = self._queue[0]
-            ofs, end = span
+            ofs, end, eof = span
             n = min(DATA_LEN, end - ofs)
             self._send_data(ofs, self._read(ofs, n), LOG_ID)
             span[0] = ofs + n
             if span[0] >= end:
                 self._queue.popleft()
+                if eof:
+                    self._send_data(end, b"", LOG_ID)
             budget -= 1
 
     def _read(self, ofs: int, n: int) -> bytes:

@@ -153,8 +153,8 @@ class McapLog:
             self._last_setpoint = list(setpoint)
             w("/setpoint", ns, f'{{"t": {ts}, "roll": {setpoint[0]:.7g}, "pitch": {setpoint[1]:.7g}, "yaw": {setpoint[2]:.7g}}}')
         for topic, a in zip(_PID_TOPICS, sample.axes):
-            w(topic, ns, f'{{"t": {ts}, "desired": {a.desired:.7g}, "achieved": {a.achieved:.7g}, "u": {a.u:.7g}, "P": {a.P:.4g}, '
-              f'"I": {a.I:.4g}, "D": {a.D:.4g}, "FF": {a.FF:.4g}, "d": {a.d:.7g}}}')
+            w(topic, ns, f'{{"t": {ts}, "desired": {a.desired:.7g}, "achieved": {a.achieved:.7g}, "u": {a.u:.7g}, "P": {a.P:.7g}, '
+              f'"I": {a.I:.7g}, "D": {a.D:.7g}, "FF": {a.FF:.7g}, "d": {a.d:.7g}}}')
         if truth is not None and slow:
             w("/truth", ns, f'{{"t": {ts}, "roll": {truth[0]:.7g}, "pitch": {truth[1]:.7g}, "yaw": {truth[2]:.7g}}}')
 

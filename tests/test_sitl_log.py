@@ -58,7 +58,8 @@ def test_process_writes_the_on_board_log(tmp_path):
     steps = [round(p["t"] * 100) for p in pitch]
     assert steps == list(range(steps[0], steps[0] + len(steps)))  # every 0.01 s step logged
     for p in pitch:  # u = P + I + D + FF, FF being the saturation clamp (0 in the linear range)
-        assert math.isclose(p["u"], p["P"] + p["I"] + p["D"] + p["FF"], abs_tol=1e-9)
+        # the log keeps 7 significant digits (float32): |u| <= 10 V, so the sum holds to 1e-6 V
+        assert math.isclose(p["u"], p["P"] + p["I"] + p["D"] + p["FF"], abs_tol=1e-6)
         assert abs(p["u"]) <= 10.0
         assert p["FF"] == 0.0 or abs(p["u"]) == 10.0
 
@@ -69,9 +70,10 @@ def test_example_log_has_a_setpoint_step_and_a_disturbance():
     log = read_log(path)
     assert TOPICS - {"/params"} <= set(log)
     roll_sp = [s["roll"] for s in log["/setpoint"]]
-    assert roll_sp[0] == 0.0 and math.isclose(roll_sp[-1], math.radians(5))
+    assert roll_sp[0] == 0.0 and math.isclose(roll_sp[-1], math.radians(5), rel_tol=1e-6)  # 7 digits logged
     assert [d["volts"] for d in log["/disturbance"]] == [-2.0]
-    assert len(log["/attitude"]) >= 500  # several seconds at 100 Hz
+    assert len(log["/pid/roll"]) >= 500  # several seconds at 100 Hz
+    assert len(log["/attitude"]) >= 50  # the same seconds at 10 Hz
     # /setpoint: at 10 Hz, and at the very step of each change
     changes = [s["t"] for prev, s in zip(log["/setpoint"], log["/setpoint"][1:]) if (prev["roll"], prev["pitch"]) != (s["roll"], s["pitch"])]
     assert changes == [1.0, 2.0]
@@ -110,10 +112,10 @@ def test_process_runs_are_deterministic_for_a_seed(tmp_path):
         )
         assert proc.returncode == 0, proc.stderr
         (log,) = out.glob("*.mcap")
-        return [(topic, t, data) for topic, t, data in _messages(log) if topic == "/attitude"]
+        return [(topic, t, data) for topic, t, data in _messages(log) if topic == "/pid/roll"]
 
     a, b, c = run(5, "a"), run(5, "b"), run(6, "c")
-    assert len(a) == 300
+    assert len(a) == 300  # every control step (/attitude is logged at 10 Hz)
     assert a == b
     assert a != c
 
