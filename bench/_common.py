@@ -229,7 +229,7 @@ class CountingRelay:
         self._up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._up.bind(("127.0.0.1", 0))
         self.client_port = self._client.getsockname()[1]
-        self.counts = {"up": {"datagrams": 0, "messages": 0}, "down": {"datagrams": 0, "messages": 0}}
+        self.counts = {"up": {"datagrams": 0, "messages": 0, "bytes": 0}, "down": {"datagrams": 0, "messages": 0, "bytes": 0}}
         self.by_id = {"up": {}, "down": {}}
         self._deadline = time.monotonic() + lifetime
         self._stop = threading.Event()
@@ -242,6 +242,7 @@ class CountingRelay:
         c = self.counts[direction]
         c["datagrams"] += 1
         c["messages"] += len(ids)
+        c["bytes"] += len(data)
         table = self.by_id[direction]
         for i in ids:
             table[i] = table.get(i, 0) + 1

@@ -94,25 +94,31 @@ def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
     assert read_vehicle(port) == original
 
 
-LOSSY_LINK_BUG = (
-    "at 20 % loss + 200 ms each way the roll tune completes (bench: 3 of 3), but lost telemetry samples bias "
-    "identification (docs/identification.md, Limits): on some seeds the record falls below R^2 0.8 or the design "
-    "finds no T, and the axis is skipped instead of pushed. Not strict: it depends on which datagrams are lost"
-)
+DESIGN_KEYS = ("Kp", "Ti", "Td", "T")
+
+
+def _roll_tune(tmp_path_factory, name: str, faults: dict):
+    """One roll tune of a logging SITL (seed 0), through the fault proxy with ``faults``."""
+    log_dir = tmp_path_factory.mktemp(name)
+    # Near real time: the 200 ms are wall time, so a fast simulator would see seconds of lag.
+    with SitlProcess(["--speed", "2", "--log-dir", str(log_dir / "sitl")]) as sim:
+        original = read_vehicle(sim.port)
+        with FaultProxy(("127.0.0.1", sim.port), seed=20, lifetime=280, **faults) as proxy:
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll")
+            counters = proxy.counters()
+        return {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
+                "now": read_vehicle(sim.port)}
 
 
 @pytest.fixture(scope="module")
 def lossy_session(tmp_path_factory):
     """One roll tune at 20 % loss and 200 ms delay each way (+-20 ms jitter)."""
-    log_dir = tmp_path_factory.mktemp("lossy")
-    # Near real time: the 200 ms are wall time, so a fast simulator would see seconds of lag.
-    with SitlProcess(["--speed", "2", "--no-log"]) as sim:
-        original = read_vehicle(sim.port)
-        with FaultProxy(("127.0.0.1", sim.port), seed=20, loss=0.2, delay=0.2, jitter=0.02, lifetime=280) as proxy:
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll")
-            counters = proxy.counters()
-        yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
-               "now": read_vehicle(sim.port)}
+    return _roll_tune(tmp_path_factory, "lossy", {"loss": 0.2, "delay": 0.2, "jitter": 0.02})
+
+
+@pytest.fixture(scope="module")
+def clean_session(tmp_path_factory):
+    return _roll_tune(tmp_path_factory, "clean", {})
 
 
 def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
@@ -125,14 +131,20 @@ def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
     restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
 
 
-@pytest.mark.xfail(strict=False, reason=LOSSY_LINK_BUG)
-def test_tune_completes_at_20pct_loss_and_200ms_delay(lossy_session):
+def test_tune_completes_at_20pct_loss_and_200ms_delay_with_the_clean_links_design(lossy_session, clean_session):
+    """The test data come from the vehicle's own log, downloaded whole whatever the loss: the
+    design matches the clean link's within 2 % (identification's own run-to-run scatter on the
+    same seed is under 1 %; before, lost telemetry samples biased the fit and skipped the axis)."""
     run, out = lossy_session["run"], lossy_session["out"]
     assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
-    # Completed and pushed: the session's verify phase read every pushed gain back, and the
-    # direct read-back above (mix_problems) found the design's values on the vehicle.
+    assert "data source: log" in run.stderr, run.stderr[-800:]
     decision = out["axes"]["roll"]["decision"]
     assert decision["decision"] in ("kept", "reverted"), decision
+    clean = clean_session["out"]
+    assert clean_session["run"].returncode == 0 and clean["state"] == "done", clean_session["run"].stderr[-800:]
+    lossy_design, clean_design = out["axes"]["roll"]["design"], clean["axes"]["roll"]["design"]
+    for key in DESIGN_KEYS:
+        assert abs(lossy_design[key] / clean_design[key] - 1) < 0.02, (key, lossy_design[key], clean_design[key])
 
 
 # A 1 s cut (ridden out by the push's retries) runs in bench/reliability.py; CI time goes to the hard cases.
