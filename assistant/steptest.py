@@ -294,6 +294,7 @@ class StepTester:
         self.windows = McapWindows(LogClient(link), log_dir, log_prefix) if log_dir is not None else None
         self.source: str | None = None  # "log" or "telemetry", chosen at the first prepare()
         self.source_reason = ""
+        self._latencies: list[float] = []  # vehicle s from sending a set-point change to its effect
 
     def prepare(self, rate_hz: float) -> str:
         """Choose the data source (once) and set the streams a test needs; returns the source.
@@ -326,6 +327,7 @@ class StepTester:
             Vehicle time (s) of the first sample that showed the new set-point
             on every axis of ``angles``.
         """
+        previous = [self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"]]
         self.setpoint.update(angles)
         q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
         enc = self.link.encoder
@@ -347,8 +349,10 @@ class StepTester:
             return False
 
         confirm = "ATTITUDE_TARGET" if self.source == "log" else "PID_TUNING"
+        changed = full != previous
+        sent_at = self.telemetry.vehicle_time
         with self.link.subscribe(confirm, matches) as sub:
-            for _ in range(retries):
+            for attempt in range(retries):
                 stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
                 self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system,
                                                               self.link.target_component, _ATTITUDE_ONLY, q,
@@ -360,11 +364,24 @@ class StepTester:
                     except LinkTimeoutError:
                         break
                 if len(stamps) == len(want):
+                    if changed and attempt == 0 and sent_at is not None:
+                        self._latencies.append(max(stamps.values()) - sent_at)
                     return max(stamps.values())
         raise LinkTimeoutError(f"set-point {angles} not confirmed by {confirm} after {retries} tries")
 
-    def inject_disturbance(self, axis: str, volts: float, *, timeout: float = 0.5) -> bool:
-        """Add ``volts`` to ``axis``'s input until replaced; ``False`` when the vehicle has no injection."""
+    @property
+    def lead(self) -> float:
+        """Vehicle seconds a command takes to act, as last seen (the smallest of the last 5 set-point changes).
+
+        What the telemetry shows lags the vehicle by the downlink, and a command reaches it
+        after the uplink: a phase ends when its command arrives, so the waits end this much
+        early and each phase lasts as planned on a slow link too (identification then sees
+        the same data composition whatever the latency).
+        """
+        return max(0.0, min(self._latencies[-5:])) if self._latencies else 0.0
+
+    def inject_disturbance(self, axis: str, volts: float, *, timeout: float = 0.5, duration: float = 0.0) -> bool:
+        """Add ``volts`` to ``axis``'s input for ``duration`` s of vehicle time (0: until replaced); ``False`` when the vehicle has no injection."""
         if self.disturbance_supported is False:
             return False
         m = self.link.mavlink
@@ -372,7 +389,7 @@ class StepTester:
         number = _AXIS_NUMBER[axis]
         accepted = m.MAV_RESULT_ACCEPTED
         # An accepted injection ACK echoes its axis in result_param2 (docs/interfaces.md).
-        result = self.link.command_long(MAV_CMD_USER_1, [number, volts, 0.0], timeout=timeout,
+        result = self.link.command_long(MAV_CMD_USER_1, [number, volts, duration], timeout=timeout,
                                         accept_unsupported=True,
                                         answers=lambda a: a.result != accepted or a.result_param2 == number)
         self.disturbance_supported = result != m.MAV_RESULT_UNSUPPORTED
@@ -437,14 +454,18 @@ class StepTester:
             self._wait(t_start + plan.settle, axes, plan.envelope)
             self.on_phase("set-point step")
             t_step = self.command_setpoint({a: plan.amplitude for a in axes})
-            self._wait(t_step + plan.hold, axes, plan.envelope)
+            self._wait(t_step + plan.hold - min(self.lead, plan.hold / 2), axes, plan.envelope)
             t_dist: dict[str, float] | None = None
             if plan.disturbance != 0.0 and plan.disturb > 0:
                 self.on_phase("disturbance step")
-                injected = [self.inject_disturbance(a, plan.disturbance) for a in axes]
+                # From the log, the vehicle itself ends the disturbance after plan.disturb (param3): the
+                # phase lasts as planned whatever the link's latency (telemetry looks d up from the ACKs).
+                duration = plan.disturb if from_log else 0.0
+                injected = [self.inject_disturbance(a, plan.disturbance, duration=duration) for a in axes]
                 if all(injected):
                     t_dist = {a: self.telemetry.wait_disturbance_start(a, 2.0 / self.speed_floor) for a in axes}
-                    self._wait(min(t_dist.values()) + plan.disturb, axes, plan.envelope)
+                    self._wait(min(t_dist.values()) + plan.disturb - min(self.lead, plan.disturb / 2), axes,
+                               plan.envelope)
             self.on_phase("back to level")
             t_off = self.command_setpoint({a: 0.0 for a in axes})  # ends both windows
             if t_dist is not None:
@@ -469,6 +490,10 @@ class StepTester:
             if from_log and t_dist is not None:  # the log has the disturbance of every step: no ACK timing
                 dist_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["d"] - plan.disturbance) < 1e-6),
                                       t_dist[axis])
+            if from_log:  # the planned settle and back around the step: the same data whatever the latency
+                keep = (w["t"] >= step_at - plan.settle - 1e-9) & (w["t"] <= off_at + plan.back + 1e-9)
+                w = {k: (v[keep] if isinstance(v, np.ndarray) else v) for k, v in w.items()}
+                t_end = min(t_end, float(w["t"][-1])) if w["t"].size else t_end
             records[axis] = AxisRecord(axis=axis, t=w["t"], r=w["r"], y=w["y"], u=w["u"], d=w["d"],
                                        t_step=step_at, t_dist=dist_at,
                                        t_off=off_at, t_end=t_end,

@@ -8,7 +8,12 @@
   that drains the stream sees it (both processes share the 2 cores); medians
   over ``--repeat`` runs;
 - PARAM_SET -> PARAM_VALUE round trip over UDP on loopback, at --speed 1 and
-  --speed max: median and 90th percentile over 200 sets.
+  --speed max: median and 90th percentile over 200 sets;
+- replies through a telemetry flood (``--flood-only`` runs just this): the
+  assistant's ``Link`` to a --speed max SITL streaming ATTITUDE, ATTITUDE_TARGET
+  and 3x PID_TUNING at 100 Hz vehicle time, with a listener costing 0.5 ms per
+  PID_TUNING (a reader on a loaded machine): PARAM_REQUEST_READ -> PARAM_VALUE
+  latency (median, p90, max, lost after 5 s) with the backlog shedding on and off.
 
 The machine is shared (2 cores): read medians and ratios, not single runs.
 """
@@ -133,14 +138,60 @@ def param_round_trip(speed: str, n: int = 200) -> dict:
     return {"median_ms": statistics.median(lat), "p90_ms": lat[int(0.9 * (len(lat) - 1))], "answered": len(lat), "sent": n}
 
 
+def reply_latency_under_flood(shed: bool, n: int = 30, listener_cost_s: float = 0.0005) -> dict:
+    """PARAM_VALUE latency (ms) through the assistant's Link while telemetry floods it (see module doc)."""
+    sys.path.insert(0, str(ROOT))
+    from assistant.link import Link  # noqa: PLC0415 - the bench measures the assistant's reader too
+
+    with SitlProcess(["--speed", "max", "--no-log"]) as sim:
+        link = Link(f"udpout:127.0.0.1:{sim.port}", lost_after=30).open()
+        try:
+            link.wait_vehicle(10.0)
+            link.shed_backlog = shed
+            link.add_listener(lambda msg: time.sleep(listener_cost_s) if msg.get_type() == "PID_TUNING" else None)
+            m = link.mavlink
+            for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+                link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 10_000], timeout=2.0)
+            time.sleep(2.0)  # let the backlog build
+            lat, lost = [], 0
+            for _ in range(n):
+                with link.subscribe("PARAM_VALUE", lambda v: v.param_id == "HOV_RLL_KP") as sub:
+                    t0 = time.perf_counter()
+                    link.send(link.encoder.param_request_read_encode(1, 1, b"HOV_RLL_KP", -1))
+                    try:
+                        sub.get(5.0)
+                        lat.append((time.perf_counter() - t0) * 1000)
+                    except TimeoutError:
+                        lost += 1
+            stats = dict(link.stats)
+        finally:
+            link.close()
+    lat.sort()
+    return {"shed": shed, "median_ms": statistics.median(lat) if lat else None,
+            "p90_ms": lat[int(0.9 * (len(lat) - 1))] if lat else None, "max_ms": lat[-1] if lat else None,
+            "answered": len(lat), "lost_after_5s": lost, "telemetry_shed": stats["telemetry_shed"],
+            "backlogs": stats["backlogs"], "messages_parsed": stats["received"]}
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--flood-only", action="store_true", help="only the replies-through-a-flood measurement")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--duration", type=float, default=60.0, help="vehicle seconds per headless run (default 60)")
     p.add_argument("--out", default=str(ROOT / "bench" / "results" / "sitl.json"))
     args = p.parse_args(argv)
     r = args.repeat
-    results = {
+    flood = {("on" if shed else "off"): reply_latency_under_flood(shed) for shed in (True, False)}
+    for label, f in flood.items():
+        print(f"replies through a flood, shedding {label}: median {f['median_ms']} ms, p90 {f['p90_ms']} ms, "
+              f"max {f['max_ms']} ms, {f['answered']} answered, {f['lost_after_5s']} lost after 5 s; "
+              f"{f['telemetry_shed']} telemetry frames shed in {f['backlogs']} backlogs, {f['messages_parsed']} parsed")
+    if args.flood_only:
+        out = Path(args.out).with_name("sitl_flood.json")
+        out.write_text(json.dumps(flood, indent=2) + "\n")
+        print(f"wrote {out}", file=sys.stderr)
+        return 0
+    results = {"reply_under_flood": flood,
         "rtf_headless_no_log": statistics.median(rtf_headless(args.duration, False) for _ in range(r)),
         "rtf_headless_mcap_log": statistics.median(rtf_headless(args.duration, True) for _ in range(r)),
     }
@@ -156,7 +207,8 @@ def main(argv=None) -> int:
     results["repeat"] = r
     width = max(len(k) for k in results)
     for k, v in results.items():
-        print(f"{k:<{width}}  {v:.3f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
+        if k != "reply_under_flood":
+            print(f"{k:<{width}}  {v:.3f}" if isinstance(v, float) else f"{k:<{width}}  {v}")
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(results, indent=2) + "\n")
     print(f"wrote {args.out}", file=sys.stderr)

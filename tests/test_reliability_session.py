@@ -98,7 +98,7 @@ DESIGN_KEYS = ("Kp", "Ti", "Td", "T")
 
 
 def _roll_tune(tmp_path_factory, name: str, faults: dict):
-    """One roll tune of a logging SITL (seed 0), through the fault proxy with ``faults``."""
+    """One roll tune of a logging SITL (seed 0), through the fault proxy with ``faults``; yields while the SITL runs."""
     log_dir = tmp_path_factory.mktemp(name)
     # Near real time: the 200 ms are wall time, so a fast simulator would see seconds of lag.
     with SitlProcess(["--speed", "2", "--log-dir", str(log_dir / "sitl")]) as sim:
@@ -106,19 +106,19 @@ def _roll_tune(tmp_path_factory, name: str, faults: dict):
         with FaultProxy(("127.0.0.1", sim.port), seed=20, lifetime=280, **faults) as proxy:
             run, out = tune(proxy.client_url, log_dir, "--axes", "roll")
             counters = proxy.counters()
-        return {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
-                "now": read_vehicle(sim.port)}
+        yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
+               "now": read_vehicle(sim.port)}
 
 
 @pytest.fixture(scope="module")
 def lossy_session(tmp_path_factory):
     """One roll tune at 20 % loss and 200 ms delay each way (+-20 ms jitter)."""
-    return _roll_tune(tmp_path_factory, "lossy", {"loss": 0.2, "delay": 0.2, "jitter": 0.02})
+    yield from _roll_tune(tmp_path_factory, "lossy", {"loss": 0.2, "delay": 0.2, "jitter": 0.02})
 
 
 @pytest.fixture(scope="module")
 def clean_session(tmp_path_factory):
-    return _roll_tune(tmp_path_factory, "clean", {})
+    yield from _roll_tune(tmp_path_factory, "clean", {})
 
 
 def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
