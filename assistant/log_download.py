@@ -96,8 +96,8 @@ class LogClient:
         self.rtt_s: float | None = None  # request -> first LOG_DATA, smoothed
 
     # --- listing ---------------------------------------------------------------
-    def list_logs(self) -> list[LogEntry]:
-        """Every log the vehicle lists (``[]`` when it has none).
+    def list_logs(self, retries: int | None = None) -> list[LogEntry]:
+        """Every log the vehicle lists (``[]`` when it has none); ``retries`` overrides the client's.
 
         Raises
         ------
@@ -108,7 +108,7 @@ class LogClient:
         entries: dict[int, LogEntry] = {}
         wait = self.reply_timeout
         with self.link.subscribe("LOG_ENTRY", kind="reply") as sub:
-            for _ in range(self.retries):
+            for _ in range(self.retries if retries is None else max(1, int(retries))):
                 self.link.send(enc.log_request_list_encode(self.link.target_system, self.link.target_component,
                                                            0, ALL_LOGS))
                 deadline = time.monotonic() + wait
@@ -129,7 +129,7 @@ class LogClient:
                 wait = min(wait * 1.5, 4 * self.reply_timeout)
         if entries:
             return sorted(entries.values(), key=lambda e: e.id)
-        raise LinkTimeoutError(f"no LOG_ENTRY after {self.retries} LOG_REQUEST_LIST: the vehicle serves no logs")
+        raise LinkTimeoutError("no LOG_ENTRY after the LOG_REQUEST_LIST retries: the vehicle serves no logs")
 
     def entry(self, log_id: int) -> LogEntry:
         """The current ``LOG_ENTRY`` of ``log_id`` (its size grows while the vehicle writes it)."""
@@ -293,7 +293,7 @@ class McapWindows:
     def probe(self) -> bool:
         """Whether the vehicle serves an MCAP log being written (fetches its first chunk once)."""
         try:
-            entries = self.client.list_logs()
+            entries = self.client.list_logs(retries=3)  # a vehicle without the protocol costs ~5 s once
         except LinkTimeoutError:
             return False
         if not entries:
