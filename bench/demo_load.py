@@ -54,7 +54,7 @@ def one_demo(speed: str, burners: int, burn_s: float, timeout_s: float = 240.0) 
         load0 = os.getloadavg()[0]
         with tempfile.TemporaryDirectory() as tmp:
             t0 = time.monotonic()
-            run = subprocess.run([sys.executable, "-m", "assistant.cli", "demo", "--speed", speed, "--json",
+            run = subprocess.run([sys.executable, "-m", "cli", "demo", "--speed", speed, "--json",
                                   "--no-report", "--log-dir", tmp], capture_output=True, text=True,
                                  timeout=timeout_s, cwd=ROOT, env=dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg"))
             wall = time.monotonic() - t0

@@ -7,7 +7,7 @@ Each run starts ``python -m sitl --link udpin:127.0.0.1:0 --speed S --log-dir TM
 windows; ``--no-log`` runs, labelled "telemetry", show the 100 Hz telemetry fallback),
 puts a counting UDP relay on loopback between it and the assistant (MAVLink messages and bytes
 counted each way by walking the frames of every datagram), and runs ``mavtune tune --yes --json``
-(``python -m assistant.cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
+(``python -m cli``, all defaults: settling 3 s, T auto, axes tested at once, verify
 re-test included). Reported per run: the assistant's vehicle seconds (first to last telemetry),
 vehicle seconds inside step tests, wall seconds, the SITL's own vehicle time from its stop
 summary, the bytes the vehicle sent per vehicle second (what a telemetry radio would carry at
@@ -16,7 +16,7 @@ share of them, and the log-download wall time (from the assistant's own progress
 "log download" to the next phase); per axis from single-axis tunes (``--axes roll`` ...). At
 --speed max (medians of ``--repeat`` runs) and at --speed 1 (one run; skipped with --quick).
 
-For scale (figures, not tests): DESIGN.md's target is <= 30 s of vehicle time with the
+For scale (figures, not tests): docs/architecture.md's target is <= 30 s of vehicle time with the
 verification re-test and < 10 s wall at max speed; PX4's autotune documents about 40 s;
 ArduCopter's AUTOTUNE needed about 430 s simulated for three axes (issue 6).
 """
@@ -78,7 +78,7 @@ def _one_tune(sitl, tmp: str, speed: str, axes: str, *, sequential: bool, relay:
     with sitl as sim:
         rel = CountingRelay(("127.0.0.1", sim.port), lifetime=timeout_s + 30) if relay else None
         port = rel.client_port if rel else sim.port
-        cmd = [sys.executable, "-m", "assistant.cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
+        cmd = [sys.executable, "-m", "cli", "tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
                "--no-report", "--log-dir", tmp, "--axes", axes, "--timeout", str(timeout_s)]
         if sequential:
             cmd.append("--sequential")
