@@ -198,7 +198,8 @@ def set_stream_rates(link: Link, rates: Mapping[str, float | None], *, timeout: 
             del missing[name]
         if not missing:
             return
-    raise LinkTimeoutError(f"telemetry {', '.join(missing)} not streaming after {rounds} requests")
+    asked = sorted({f"{hz:g} Hz" for hz in missing.values()})
+    raise LinkTimeoutError(f"telemetry {', '.join(missing)} not streaming at {' / '.join(asked)} after {rounds} requests")
 
 
 def _streams_flowing(link: Link, names: set[str], max_spacing_ms: float, wall_s: float) -> set[str]:
