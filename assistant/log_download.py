@@ -191,7 +191,9 @@ class LogClient:
         first = True
         idle = self.reply_timeout if self.rtt_s is None else max(self.reply_timeout / 2, 3 * self.rtt_s)
         last = time.monotonic()
-        while _holes(blocks, ofs, end):
+        # blocks still missing, counted (recomputing the holes for every LOG_DATA is quadratic)
+        missing = sum(1 for k in range(ofs, end, DATA_LEN) if k not in blocks)
+        while missing > 0:
             wait = min(deadline, last + (self.reply_timeout * 2 if first else idle)) - time.monotonic()
             if wait <= 0:
                 break
@@ -208,13 +210,17 @@ class LogClient:
             last = now
             stats.received += 1
             if msg.count == 0 or msg.count < DATA_LEN and msg.ofs + msg.count < end:
-                end = min(end, msg.ofs + msg.count)  # the log ends here
+                new_end = min(end, msg.ofs + msg.count)  # the log ends here
+                missing -= sum(1 for k in range(_ceil_block(new_end, ofs), end, DATA_LEN) if k not in blocks)
+                end = new_end
                 if msg.count == 0:
                     continue
             if msg.ofs in blocks:
                 stats.duplicates += 1
                 continue
             blocks[msg.ofs] = bytes(msg.data[: msg.count])
+            if ofs <= msg.ofs < end and (msg.ofs - ofs) % DATA_LEN == 0:
+                missing -= 1
         return end
 
     def end_transfer(self) -> None:
@@ -228,6 +234,11 @@ class LogClient:
         Path(path).parent.mkdir(parents=True, exist_ok=True)
         Path(path).write_bytes(data)
         return stats
+
+
+def _ceil_block(x: int, ofs: int) -> int:
+    """The first block start at or after ``x`` on the grid ``ofs + k * DATA_LEN``."""
+    return ofs + -(-(x - ofs) // DATA_LEN) * DATA_LEN
 
 
 def _holes(blocks: dict[int, bytes], ofs: int, end: int) -> list[tuple[int, int]]:

@@ -132,7 +132,8 @@ class MavlinkVehicle:
                 tester.prepare(self.rate_hz)  # the vehicle's log if it serves one, else telemetry
                 t0 = self._require(self.telemetry).vehicle_time or 0.0
                 records = tester.run(axes, plan or TestPlan(), gains)
-                self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0
+                # the log download is not test time: the vehicle only hovers meanwhile
+                self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0 - tester.download_vehicle_s
                 gap = max(r.max_gap for r in records.values())
                 if gap <= self.max_gap_s:
                     break

@@ -283,6 +283,7 @@ class StepTester:
         self.source: str | None = None  # "log" or "telemetry", chosen at the first prepare()
         self.source_reason = ""
         self._latencies: list[float] = []  # vehicle s from sending a set-point change to its effect
+        self.download_vehicle_s = 0.0  # vehicle time the last run spent downloading its log window
 
     def prepare(self, rate_hz: float) -> str:
         """Choose the data source (once) and set the streams a test needs; returns the source.
@@ -442,7 +443,8 @@ class StepTester:
             self._wait(t_start + plan.settle, axes, plan.envelope)
             self.on_phase("set-point step")
             t_step = self.command_setpoint({a: plan.amplitude for a in axes})
-            self._wait(t_step + plan.hold - min(self.lead, plan.hold / 2), axes, plan.envelope)
+            lead = self.lead if from_log else 0.0  # telemetry: the windows are cut to the plan instead
+            self._wait(t_step + plan.hold - min(lead, plan.hold / 2), axes, plan.envelope)
             t_dist: dict[str, float] | None = None
             if plan.disturbance != 0.0 and plan.disturb > 0:
                 self.on_phase("disturbance step")
@@ -452,7 +454,7 @@ class StepTester:
                 injected = [self.inject_disturbance(a, plan.disturbance, duration=duration) for a in axes]
                 if all(injected):
                     t_dist = {a: self.telemetry.wait_disturbance_start(a, 2.0 / self.speed_floor) for a in axes}
-                    self._wait(min(t_dist.values()) + plan.disturb - min(self.lead, plan.disturb / 2), axes,
+                    self._wait(min(t_dist.values()) + plan.disturb - min(lead, plan.disturb / 2), axes,
                                plan.envelope)
             self.on_phase("back to level")
             t_off = self.command_setpoint({a: 0.0 for a in axes})  # ends both windows
@@ -464,8 +466,11 @@ class StepTester:
         except (EnvelopeExceededError, CommandRejectedError):
             self.make_safe(axes)
             raise
+        self.download_vehicle_s = 0.0
         if from_log:
+            before = self.telemetry.vehicle_time or t_end
             windows = self._log_windows(axes, log_start, t_start, t_end)
+            self.download_vehicle_s = max(0.0, (self.telemetry.vehicle_time or before) - before)
         else:
             windows = {axis: self.telemetry.window(axis, t_start, t_end) for axis in axes}
         records = {}

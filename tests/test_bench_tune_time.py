@@ -1,4 +1,4 @@
-"""bench/tune_time.py: one real 3-axis tune of the SITL process through the counting relay (--quick)."""
+"""bench/tune_time.py: real 3-axis tunes of the SITL process (--speed 10 and max) through the counting relay (--quick)."""
 
 from __future__ import annotations
 
@@ -20,10 +20,14 @@ def test_quick_run_tunes_and_counts_messages(tmp_path):
     assert run.returncode == 0, run.stderr[-2000:]
     assert "vehicle s" in run.stdout and "msgs down" in run.stdout
     data = json.loads(out.read_text())
-    (r,) = data["runs"]
-    assert r["ok"], r
-    # every command the assistant sent reached the SITL: the relay's count equals the SITL's own
-    assert r["messages_up"] == r["sitl_received"]
-    # the step tests stream ATTITUDE and PID_TUNING (3 axes) at 100 Hz of vehicle time
-    assert r["by_type_down"]["PID_TUNING"] >= 3 * 100 * r["vehicle_test_s"] * 0.9
-    assert r["vehicle_test_s"] <= r["vehicle_s"] <= r["sitl_vehicle_s"]
+    assert [r["speed"] for r in data["runs"]] == ["10", "max"]
+    for r in data["runs"]:
+        assert r["ok"], r
+        # every command the assistant sent reached the SITL: the relay's count equals the SITL's own
+        assert r["messages_up"] == r["sitl_received"]
+        # identified from the vehicle's log: LOG_DATA came, no 100 Hz PID_TUNING stream
+        assert r["source"] == "log" and r["log_data_msgs"] > 0 and r["download_wall_s"] > 0
+        assert r["by_type_down"].get("PID_TUNING", 0) == 0
+        # bytes counted by the relay: at least one 90-byte block per LOG_DATA
+        assert r["bytes_down"] > 90 * r["log_data_msgs"]
+        assert r["vehicle_test_s"] <= r["vehicle_s"] <= r["sitl_vehicle_s"]
