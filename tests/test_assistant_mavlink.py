@@ -168,7 +168,9 @@ def test_step_test_records_vehicle_time_and_stamps_pid_tuning(link, tmp_path):
         assert np.median(dt) == pytest.approx(0.01, abs=1e-3)
         assert np.all(dt > 0)
         # durations in vehicle time: waits end on the first ATTITUDE past the target, so within 2 samples
-        assert r.t_dist - r.t_step == pytest.approx(plan.hold, abs=0.1)  # + the ACK round trip at speed 10
+        # + the disturbance command's round trip, which at speed 10 is 10x its wall time: up to
+        # 0.6 s of vehicle time allows 60 ms of wall clock on a loaded machine (seen: 37 ms)
+        assert plan.hold - 0.02 <= r.t_dist - r.t_step <= plan.hold + 0.6
         assert r.t_off - r.t_dist == pytest.approx(plan.disturb, abs=0.1)
         assert np.all(r.d[r.t < r.t_dist] == 0.0) and np.all(r.d[(r.t >= r.t_dist) & (r.t < r.t_off)] == -2.0)
         # the set-point in force is the commanded amplitude between step and off

@@ -88,9 +88,11 @@ def test_tune_against_a_sitl_started_by_hand(tmp_path):
         out = json.loads(run.stdout)  # exactly one JSON object on stdout
         _check_tune_json(out, tmp_path)
         after = _read_gains(sim.port)
-    # the report has, per axis, the step responses, the model fit, the T trade-off and the loop Bode plot
+    # the report has, per axis, the step responses, the model fit, the loop Bode plot and, where the
+    # design searched T (--method paper), the T trade-off
     report = Path(out["report"]).read_text()
-    assert report.count("data:image/png;base64,") == 4 * len(AXES)
+    searched = sum(out["axes"][a]["design"].get("search") is not None for a in AXES)
+    assert report.count("data:image/png;base64,") == 3 * len(AXES) + searched
     assert all(f"<h2>{axis}</h2>" in report for axis in AXES)
     # every axis holds what the session decided: the design when kept, the original when reverted
     for axis in AXES:
