@@ -252,11 +252,13 @@ def design(
             raise SpecError("T and iae_d fix the paper's design: give method='paper' (--method paper) or leave T auto")
         from tuning.udeopt import design_ude_opt
 
-        return design_ude_opt(model, ref, delta=delta, mu_min=mu_min, pm_min_deg=pm_min_deg,
-                              dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
-                              gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
-                              box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty,
-                              relax=relax, seeds=seeds)
+        ev, T_eq, notes, optimization = design_ude_opt(
+            model, ref, delta=delta, mu_min=mu_min, pm_min_deg=pm_min_deg,
+            dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
+            gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
+            box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty, relax=relax, seeds=seeds)
+        return Design(pid=ev.pid, T=T_eq, ref=ref, model=model, evaluation=ev, iae_d_predicted=ev.sim.IAE_d,
+                      search=None, notes=notes, method="ude-opt", optimization=optimization)
 
     def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
         """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""

@@ -105,9 +105,14 @@ def design_ude_opt(
     relax: bool = True,
     seeds=None,
 ):
-    """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there)."""
-    from tuning.design import Design
+    """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there).
 
+    Returns
+    -------
+    (Evaluation, float, list of str, dict)
+        The evaluation of the chosen controller, the UDE T equivalent (s), notes, and the
+        ``optimization`` record; :func:`tuning.design` wraps them in a ``Design``.
+    """
     base = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min, ms_max=ms_max,
                        noise_max_V=noise_max_V)
     if box is not None:
@@ -208,9 +213,7 @@ def design_ude_opt(
         "T_equivalent": T_eq,
     }
     del w_ms
-    return Design(pid=ev.pid, T=float(T_eq), ref=ref, model=model, evaluation=ev,
-                  iae_d_predicted=ev.sim.IAE_d, search=None, notes=notes + res.notes + ev.warnings,
-                  method="ude-opt", optimization=optimization)
+    return ev, float(T_eq), notes + res.notes + ev.warnings, optimization
 
 
 def _check_box(model: PlantModel, box):
