@@ -337,8 +337,9 @@ def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid
         # the bounds scaled by that mismatch (so the rule is feasible there), and take the lower margins of both.
         mr = loop_margins(reduced, base_pid.realised(0.01))
         if mr.stable:
-            ms_red = 1.0 + (base["Ms"] - 1.0) * (mr.ms - 1.0) / max(base["Ms"] - 1.0, 1e-6)
-            nz_red = base["noise_gain"] * q * mr.noise_gain / base["noise_gain"]
+            # 0.5 % above the rule's own figures: the rule is then an interior point, not one on the bound.
+            ms_red = 1.0 + (mr.ms - 1.0) * 1.005
+            nz_red = mr.noise_gain * q * 1.005
             fr = _margin_floor({"PM_deg": mr.pm_deg, "DM_s": mr.dm_s, "GM_lower": mr.gm_lower, "GM_upper": mr.gm_upper},
                                reduced)
             floor = {k: min(floor[k], fr[k]) for k in floor}
