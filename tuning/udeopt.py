@@ -133,10 +133,11 @@ def design_ude_opt(
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
                                 relax=relax, gm_margin=gm_margin)
-        # The independent check: python-control margins on the 5000-point grid, Nyquist stability.
-        lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min,
-                          ms_max=res.limits.ms_max, noise_max_V=None if math.isinf(res.limits.noise_max_V)
-                          else res.limits.noise_max_V)
+        # The independent check against the user's bounds (or their relaxed levels), not the solver's
+        # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.
+        user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
+        lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, ms_max=user_ms,
+                          noise_max_V=user_noise)
         checks = {name: loop_margins(m, res.pid, quantization_deg=quantization_deg) for name, m in corners}
         fails = {name: lim.margin_failures(m, rtol=5e-4) for name, m in checks.items()}
         tries.append({"ms_target": target_ms, "noise_target": target_noise, "iae_d": res.iae_d_surrogate,
@@ -158,12 +159,12 @@ def design_ude_opt(
             continue
         # Tighten what the dense check found exceeded by the excess, and solve again.
         worst_ms = max(m.ms for m in checks.values())
-        if worst_ms > res.limits.ms_max:
-            target_ms = 1.0 + (target_ms - 1.0) * (res.limits.ms_max - 1.0) / (worst_ms - 1.0) * 0.999
-        if target_noise is not None:
+        if worst_ms > user_ms * (1 + 5e-4):
+            target_ms = 1.0 + (target_ms - 1.0) * (user_ms - 1.0) / (worst_ms - 1.0) * 0.999
+        if target_noise is not None and user_noise is not None:
             worst_n = max(m.noise_gain * q_rad for m in checks.values())
-            if worst_n > res.limits.noise_max_V:
-                target_noise = target_noise * res.limits.noise_max_V / worst_n * 0.999
+            if worst_n > user_noise * (1 + 5e-4):
+                target_noise = target_noise * user_noise / worst_n * 0.999
         # Margins the grid missed (interpolated crossovers, a phase crossing between grid points): a safety
         # distance from the bound for the next solve.
         worst_pm = min(m.pm_deg for m in checks.values())
@@ -181,14 +182,14 @@ def design_ude_opt(
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg,
                   uncertainty=uncertainty)
     checks = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
+    user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
     reported = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
-                           ms_max=res.limits.ms_max,
-                           noise_max_V=None if math.isinf(res.limits.noise_max_V) else res.limits.noise_max_V)
+                           ms_max=user_ms, noise_max_V=user_noise)
     failures = {name: reported.margin_failures(m, rtol=2e-3) for name, m in checks.items()}
     if mu_min is not None and (ev.mu_bar is None or ev.mu_bar < mu_min):
         failures.setdefault("nominal", []).append(f"mu_bar ({ev.mu_bar} < {mu_min:g})")
     feasible = res.feasible and not any(failures.values())
-    slack = {name: m.ms / res.limits.ms_max for name, m in checks.items()}
+    slack = {name: m.ms / user_ms for name, m in checks.items()}
     binding_corner = max(slack, key=slack.get)
     binding = _binding(checks[binding_corner], reported)
     if res.relaxed:
@@ -214,6 +215,15 @@ def design_ude_opt(
     }
     del w_ms
     return ev, float(T_eq), notes + res.notes + ev.warnings, optimization
+
+
+def _user_bounds(limits, target_ms: float, target_noise, ms_max: float, noise_max_V):
+    """The user's Ms and noise bounds at the relaxation level the solver used (not its tightened targets)."""
+    relaxed_ms = limits.ms_max > target_ms * (1 + 1e-12)
+    ms = limits.ms_max if relaxed_ms else ms_max
+    if noise_max_V is None or math.isinf(limits.noise_max_V):
+        return ms, None
+    return ms, noise_max_V * limits.noise_max_V / target_noise
 
 
 def _check_box(model: PlantModel, box):
