@@ -4,12 +4,13 @@ Imports nothing else of the project but ``contract`` (see docs/architecture.md).
 """
 
 from identification.data import StepData
-from identification.errors import IdentificationError, LogReadError, ModelError, NotIdentifiableError
-from identification.models import IdentifiedAxis, PlantModel, Structure
+from identification.exceptions import IdentificationError, LogReadError, ModelError, NotIdentifiableError
+from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 
 # The fitting and reading functions pull in scipy.stats and the log readers (seconds of import):
 # loaded on first use, so that importing the model types (``mavtune design``) stays cheap.
 _LAZY = {"fit_axis": "identification.fit", "model_response": "identification.fit",
+         "default_structure": "identification.fit",
          "read_log": "identification.readers", "find_steps": "identification.segment"}
 
 
@@ -20,15 +21,18 @@ def __getattr__(name):
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'identification' has no attribute {name!r}")
 
+
 __all__ = [
     "IdentificationError",
     "LogReadError",
     "ModelError",
     "NotIdentifiableError",
     "IdentifiedAxis",
+    "DisturbanceStep",
     "PlantModel",
     "Structure",
     "StepData",
+    "default_structure",
     "fit_axis",
     "model_response",
     "read_log",
