@@ -48,10 +48,9 @@ TELEMETRY_MAXLEN = 10_000
 # A reader that finds more than this many bytes queued at once is behind: it sheds the
 # oldest telemetry frames of the backlog before parsing (replies and heartbeats are kept,
 # in order), so that a telemetry flood cannot delay a COMMAND_ACK by the time it takes
-# to decode seconds of stale ATTITUDE. 256 kB is ~2 s of the full 100 Hz stream at --speed 10
-# (a reply waits at most the parse of that, ~0.3 s), so the 100 Hz telemetry fallback, whose
-# samples are its data, loses them only to a reader that far behind.
-BACKLOG_BYTES = 262_144
+# to decode seconds of stale ATTITUDE. 64 kB is ~60 datagrams, 0.45 s of the full 100 Hz stream
+# at --speed 10 (measured: at 128 kB a reader costing 0.5 ms a PID_TUNING lost PARAM_VALUEs).
+BACKLOG_BYTES = 65_536
 BACKLOG_KEEP = 32  # newest telemetry frames kept of a shed backlog (vehicle clock, envelope)
 _MAX_BATCH = 512  # datagrams read per wake-up
 TELEMETRY_MSG_NAMES = (

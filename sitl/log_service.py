@@ -8,7 +8,8 @@
 * ``LOG_REQUEST_DATA(id, ofs, count)`` -> ``LOG_DATA`` messages of 90 bytes from ``ofs``
   (``count = 0xFFFFFFFF``: to the end), at most ``DATA_PER_STEP`` a control step, in
   vehicle time. Requests queue (up to ``MAX_REQUESTS``, served in order), so a client
-  on a lossy link asks for all its holes at once; a request at or past the end is
+  on a lossy link asks for all its holes at once (a range still queued is not queued
+  again, so an impatient client does not get it twice); a request at or past the end is
   answered by one ``LOG_DATA`` with ``count = 0``. Unknown ids: the same empty reply.
 * ``LOG_REQUEST_END`` drops the queue; ``LOG_ERASE`` is ignored (the log of a
   running simulator is not erasable).
@@ -85,6 +86,9 @@ class LogService:
             self.server.counters["log_requests_dropped"] += 1
             return  # the client asks again for what it did not get
         end = msg.ofs + msg.count
+        if any(a <= msg.ofs and min(size, end) <= b for a, b, _ in self._queue):
+            self.server.counters["log_requests_dropped"] += 1
+            return  # still to be sent: a client that re-asks before it arrives must not get it twice
         # A range past the end: after its last full block, an empty LOG_DATA says the log ends (MAVProxy waits for it).
         eof = end > size and size % DATA_LEN == 0
         self._queue.append([msg.ofs, min(size, end), eof])

@@ -113,12 +113,12 @@ def test_a_vehicle_with_a_log_gets_supervision_telemetry_only(tmp_path):
 
 def test_replies_get_through_a_telemetry_flood_that_outruns_the_reader(tmp_path):
     """SITL at --speed max streaming 100 Hz (vehicle) ATTITUDE + PID_TUNING + ATTITUDE_TARGET, and a
-    listener that costs 1 ms a message: the reader falls behind by far more than its backlog bound,
+    listener that costs 0.5 ms a PID_TUNING: the reader falls behind by far more than its backlog bound,
     sheds telemetry, and every PARAM_VALUE still comes back within its 1 s wait."""
     with SitlProcess(["--speed", "max", "--no-log"]) as sim:
         link = _link(f"udpout:127.0.0.1:{sim.port}")
         try:
-            link.add_listener(lambda msg: time.sleep(0.001) if msg.get_type() == "PID_TUNING" else None)
+            link.add_listener(lambda msg: time.sleep(0.0005) if msg.get_type() == "PID_TUNING" else None)
             m = link.mavlink
             for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
                 link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 10_000], timeout=1.0)
