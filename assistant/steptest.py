@@ -501,7 +501,7 @@ class StepTester:
                      ) -> dict[str, dict[str, Any]]:
         """Each axis's samples in ``[t_start, t_end]`` from the vehicle's log, downloaded now."""
         from identification import read_log
-        from identification.errors import IdentificationError
+        from identification import IdentificationError
 
         self.on_phase("log download")
         try:
