@@ -111,6 +111,9 @@ def _add_tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=180.0, help="wall-clock budget of the session, s (default 180)")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wait for the vehicle's heartbeat, s (default 10)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits)")
+    p.add_argument("--vehicle", choices=("auto", "hover", "arducopter"), default="auto",
+                   help="vehicle profile (default auto: from the HEARTBEAT)")
+    p.add_argument("--no-fly", action="store_true", help="ArduCopter: the pilot flies; mavtune only commands the tests")
 
 
 def register(subparsers: Any) -> None:
@@ -248,9 +251,15 @@ def _run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> i
     log_path = log_dir / f"mavtune-{stamp}.mcap"
     backup_path = log_dir / f"backup-{stamp}.json"
     progress = _Progress()
-    vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
-                             connect_timeout=args.connect_timeout, on_phase=progress.sub)
-    pipeline = DefaultPipeline(settings)
+    if _vehicle_kind(args, link) == "arducopter":  # ArduCopter specifics live in its profile
+        from assistant.profiles.arducopter import cli_session
+
+        vehicle, pipeline, config = cli_session(link, args, config, backup_path, on_phase=progress.sub)
+        args.no_report = True  # the HTML report knows the hover pipeline only
+    else:
+        vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
+                                 connect_timeout=args.connect_timeout, on_phase=progress.sub)
+        pipeline = DefaultPipeline(settings)
     session = TuneSession(vehicle, pipeline.as_pipeline(), config, confirm=None if args.yes else _ask,
                           on_phase=progress.phase)
     wall0 = time.monotonic()
@@ -277,6 +286,9 @@ def _run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> i
                wall_s=time.monotonic() - wall0,
                vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
                vehicle_test_s=vehicle.test_vehicle_s, **extra)
+    if hasattr(vehicle, "flight_s"):
+        out.update(vehicle_profile="arducopter", flight_s=vehicle.flight_s, tests_s=vehicle.tests_s,
+                   close_problems=vehicle.close_problems)
     if not args.no_report:
         try:
             from assistant.report import write_tune_report
@@ -292,6 +304,23 @@ def _run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> i
         status(f"mavtune {args.command}: error: {aborted}")
         return 1
     return 0
+
+
+def _vehicle_kind(args: argparse.Namespace, link: Any) -> str:
+    """``--vehicle``, or from the first HEARTBEAT (the link is left open for the session)."""
+    kind = getattr(args, "vehicle", "hover") or "hover"
+    if kind != "auto":
+        return kind
+    from assistant.link import LinkError, LinkTimeoutError
+    from assistant.profiles.arducopter import is_arducopter
+
+    try:
+        link.open()
+        link.wait_vehicle(args.connect_timeout)
+        hb = link.wait("HEARTBEAT", timeout=3.0)
+    except (LinkError, LinkTimeoutError):
+        return "hover"  # the session reports the failure to connect as before
+    return "arducopter" if is_arducopter(hb) else "hover"
 
 
 def _as_cli_error(exc: BaseException | None) -> Exception:

@@ -1,0 +1,453 @@
+"""Flying an ArduCopter over MAVLink for tuning: modes, arming, take-off, attitude steps, torque steps, landing.
+
+Everything waits in vehicle time (``ATTITUDE.time_boot_ms``) under a monotonic wall
+deadline scaled by ``speed_floor``, so the firmware may run at any SITL speed-up.
+
+Excitation: attitude steps through ``SET_ATTITUDE_TARGET`` in GUIDED (attitude
+quaternion, body rates ignored), re-sent every 40 ms of vehicle time because GUIDED
+drops back to level after ``GUID_TIMEOUT`` (3 s) without a set-point. They are
+cleaner than ArduCopter's SYSID mode for this purpose: they need no parameter changes
+and the rate loop sees a broadband input (the shaped angle step) while the vehicle
+holds altitude; SYSID chirps need ``SID_*`` set and last ~20 s per axis. The
+rate-controller output (``PID_TUNING`` P+I+D+FF, normalized units) and the body
+rate (``PID_TUNING.achieved``) give the rate plant; ``ATTITUDE`` gives the angle.
+
+Disturbance (SITL only): ``SIM_ENGINE_MUL`` < 1 on the motors of ``SIM_ENGINE_FAIL``
+scales their thrust from the next physics step, a repeatable torque step.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+
+import numpy as np
+
+from assistant.link import CommandRejectedError, Link, LinkTimeoutError
+from assistant.params import ParamClient
+
+__all__ = [
+    "COPTER_MODES",
+    "FlightError",
+    "EnvelopeError",
+    "CopterTelemetry",
+    "CopterRecord",
+    "StepPlan",
+    "CopterFlight",
+    "DISTURB_MOTORS",
+]
+
+COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
+                "AUTOTUNE": 15, "POSHOLD": 16}
+PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
+_AXIS_NUM = {v: k for k, v in PID_AXIS.items()}
+_MAV_CMD_DO_SET_MODE = 176
+_MAV_CMD_NAV_TAKEOFF = 22
+_MAV_CMD_ARM = 400
+_MAV_CMD_SET_MESSAGE_INTERVAL = 511
+_ATTITUDE_ONLY = 0b0000_0111  # SET_ATTITUDE_TARGET type_mask: body rates ignored, thrust used (climb rate 0 at 0.5)
+_RATES_ONLY = 0b1000_0000  # attitude ignored
+# Motor (1-based) whose thrust loss tilts the axis positive, on a PLUS quad (motor 1 right, 3 front).
+DISTURB_MOTORS = {"roll": 1, "pitch": 3}
+STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
+
+
+class FlightError(RuntimeError):
+    """A flight step did not happen (mode, arming, take-off, landing)."""
+
+
+class EnvelopeError(FlightError):
+    """The attitude left the envelope during a test."""
+
+
+def _quat(roll: float, pitch: float, yaw: float) -> list[float]:
+    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
+    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
+    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
+    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
+            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
+
+
+class CopterTelemetry:
+    """Link listener keeping time series in vehicle time (s).
+
+    ``att``: ATTITUDE ``t, roll, pitch, yaw, p, q, r`` (rad, rad/s); ``pid[axis]``:
+    PID_TUNING ``t, desired, achieved, P, I, D, FF`` stamped with the ATTITUDE before it
+    (PID_TUNING has no time field); ``alt`` relative altitude (m); ``mode``, ``armed``
+    from HEARTBEAT; ``texts`` STATUSTEXTs.
+    """
+
+    def __init__(self, link: Link) -> None:
+        self.link = link
+        self._cond = threading.Condition()
+        self.t: float | None = None
+        self.att: list[tuple[float, ...]] = []
+        self.pid: dict[str, list[tuple[float, ...]]] = {a: [] for a in PID_AXIS.values()}
+        self.alt = math.nan
+        self.mode: int | None = None
+        self.armed = False
+        self.texts: list[tuple[float, str]] = []
+        self.heartbeats = 0
+        link.add_listener(self._on)
+
+    def close(self) -> None:
+        self.link.remove_listener(self._on)
+
+    @property
+    def vehicle_time(self) -> float | None:
+        """Latest ATTITUDE time, s."""
+        return self.t
+
+    @property
+    def first_time(self) -> float | None:
+        return self.att[0][0] if self.att else None
+
+    def _on(self, msg: Any) -> None:
+        kind = msg.get_type()
+        if kind == "ATTITUDE":
+            t = msg.time_boot_ms / 1000.0
+            with self._cond:
+                if self.t is None or t > self.t:
+                    self.t = t
+                    self.att.append((t, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
+                self._cond.notify_all()
+        elif kind == "PID_TUNING":
+            axis = PID_AXIS.get(msg.axis)
+            if axis is not None and self.t is not None:
+                row = (self.t, msg.desired, msg.achieved, msg.P, msg.I, msg.D, msg.FF)
+                with self._cond:
+                    rows = self.pid[axis]
+                    if not rows or rows[-1][0] < self.t:
+                        rows.append(row)
+        elif kind == "HEARTBEAT":
+            with self._cond:
+                self.mode = int(msg.custom_mode)
+                self.armed = bool(msg.base_mode & 128)  # MAV_MODE_FLAG_SAFETY_ARMED
+                self.heartbeats += 1
+                self._cond.notify_all()
+        elif kind == "GLOBAL_POSITION_INT":
+            self.alt = msg.relative_alt / 1000.0
+        elif kind == "STATUSTEXT":
+            self.texts.append((self.t or 0.0, str(msg.text)))
+
+    def wait_until(self, t_vehicle: float, wall_timeout: float) -> float:
+        """Block until vehicle time reaches ``t_vehicle``; returns it (monotonic wall deadline)."""
+        deadline = time.monotonic() + wall_timeout
+        with self._cond:
+            while self.t is None or self.t < t_vehicle:
+                self.link.check()
+                remaining = deadline - time.monotonic()
+                if remaining <= 0:
+                    raise LinkTimeoutError(f"vehicle time stuck at {self.t} s, wanted {t_vehicle:.2f} s "
+                                           f"within {wall_timeout:g} s wall")
+                self._cond.wait(min(remaining, 0.05))
+            return self.t
+
+    def attitude(self) -> tuple[float, ...]:
+        with self._cond:
+            return self.att[-1] if self.att else (0.0,) * 7
+
+    def window(self, axis: str, t0: float, t1: float) -> dict[str, np.ndarray]:
+        """One axis between ``t0`` and ``t1``: PID_TUNING rows and the ATTITUDE angle at their times."""
+        col = {"roll": 1, "pitch": 2, "yaw": 3}[axis]
+        with self._cond:
+            rows = np.array(self.pid[axis], dtype=float).reshape(-1, 7)
+            att = np.array(self.att, dtype=float).reshape(-1, 7)
+        rows = rows[(rows[:, 0] >= t0) & (rows[:, 0] <= t1)]
+        at = att[(att[:, 0] >= t0 - 0.1) & (att[:, 0] <= t1 + 0.1)]
+        angle = np.interp(rows[:, 0], at[:, 0], np.unwrap(at[:, col])) if at.size else np.full(len(rows), np.nan)
+        return {"t": rows[:, 0], "rate_target": rows[:, 1], "rate": rows[:, 2], "P": rows[:, 3], "I": rows[:, 4],
+                "D": rows[:, 5], "FF": rows[:, 6], "u": rows[:, 3:7].sum(axis=1), "angle": angle}
+
+
+@dataclass(frozen=True)
+class StepPlan:
+    """One axis test in vehicle time.
+
+    Parameters
+    ----------
+    amplitude : float, optional
+        Attitude step in rad (roll/pitch) or yaw-rate step in rad/s (yaw). Default 0.1745 (10 deg).
+    settle, hold, back : float, optional
+        Level before the step, step held, level after it, s. Defaults 0.5, 1.5, 1.0.
+    disturbance : float, optional
+        Fraction of one motor's thrust removed for the torque step (``1 - SIM_ENGINE_MUL``);
+        0 = no torque step. Default 0.1.
+    disturb, recover : float, optional
+        Torque step held and level after it, s. Defaults 1.5, 0.5.
+    envelope : float, optional
+        Abort when |roll| or |pitch| exceeds this, rad. Default 0.52 (30 deg).
+    """
+
+    amplitude: float = math.radians(10.0)
+    settle: float = 0.5
+    hold: float = 1.5
+    back: float = 1.0
+    disturbance: float = 0.1
+    disturb: float = 1.5
+    recover: float = 0.5
+    envelope: float = math.radians(30.0)
+
+    def __post_init__(self) -> None:
+        for name in ("amplitude", "settle", "hold", "back", "disturbance", "disturb", "recover", "envelope"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if not 0 <= self.disturbance < 0.5:
+            raise ValueError(f"disturbance must be a thrust fraction in [0, 0.5), got {self.disturbance}")
+        if self.hold <= 0 or min(self.settle, self.back, self.disturb, self.recover) < 0:
+            raise ValueError("durations must be >= 0 s and hold > 0 s")
+
+    @property
+    def duration(self) -> float:
+        return self.settle + self.hold + self.back + (self.disturb + self.recover if self.disturbance else 0.0)
+
+
+@dataclass
+class CopterRecord:
+    """One axis test: samples and phase times (vehicle s).
+
+    ``r`` is the commanded step (the raw set-point, before ATC_INPUT_TC shaping), ``y`` the
+    measured angle (yaw: rate), ``u`` the rate controller's output (P+I+D+FF, normalized),
+    ``rate``/``rate_target`` the body rate and the rate PID's (filtered) target.
+    """
+
+    axis: str
+    t: np.ndarray
+    r: np.ndarray
+    y: np.ndarray
+    u: np.ndarray
+    rate: np.ndarray
+    rate_target: np.ndarray
+    t_step: float
+    t_back: float
+    t_dist: float | None
+    t_off: float
+    t_end: float
+    amplitude: float
+    disturbance: float
+    parts: dict[str, np.ndarray] = field(default_factory=dict)
+
+    @property
+    def max_gap(self) -> float:
+        return float(np.max(np.diff(self.t))) if self.t.size > 1 else math.inf
+
+
+class CopterFlight:
+    """Flight operations on one link.
+
+    Parameters
+    ----------
+    link : Link
+        Open link with the vehicle heard.
+    speed_floor : float, optional
+        Slowest vehicle-time speed assumed for wall deadlines (vehicle s per wall s). Default 0.5.
+    on_phase : callable or None, optional
+        ``on_phase(text)`` progress callback.
+    """
+
+    def __init__(self, link: Link, *, speed_floor: float = 0.5, on_phase: Callable[[str], None] | None = None) -> None:
+        if speed_floor <= 0:
+            raise ValueError(f"speed_floor must be > 0, got {speed_floor}")
+        self.link = link
+        self.speed_floor = float(speed_floor)
+        self.telemetry = CopterTelemetry(link)
+        self.params = ParamClient(link, timeout=1.0, retries=6)
+        self.on_phase = on_phase or (lambda text: None)
+        self.setpoint = (0.0, 0.0, 0.0)  # roll, pitch, yaw (rad)
+        self.yaw_rate: float | None = None
+        self.flight_s = 0.0  # vehicle time spent airborne by this object's take-off/land
+        self._t_takeoff: float | None = None
+        self.disturbing: str | None = None
+
+    # --- basics -------------------------------------------------------------------
+    def now(self) -> float:
+        return self.telemetry.wait_until(-math.inf, 5.0 / self.speed_floor)
+
+    def wall(self, vehicle_s: float) -> float:
+        return vehicle_s / self.speed_floor + 2.0
+
+    def request_streams(self, rate_hz: float = 50.0) -> None:
+        """ATTITUDE, PID_TUNING, ATTITUDE_TARGET at ``rate_hz``; GLOBAL_POSITION_INT at 10 Hz."""
+        if not 0 < rate_hz <= 400:
+            raise ValueError(f"rate_hz must be in (0, 400], got {rate_hz}")
+        for msg_id in STREAMS_HZ:
+            self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / rate_hz], timeout=0.5)
+        self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [33, 1e5], timeout=0.5)
+
+    def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
+        """Set a flight mode and wait for the HEARTBEAT to show it (vehicle-time timeout)."""
+        mode = COPTER_MODES[name]
+        self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(mode)], timeout=0.5)
+        t_end = self.now() + timeout_s
+        while self.telemetry.mode != mode:
+            if self.now() > t_end:
+                raise FlightError(f"mode {name} not shown by HEARTBEAT within {timeout_s:g} s")
+            self.telemetry.wait_until(self.now() + 0.1, self.wall(0.1))
+
+    def arm(self, ready_timeout_s: float = 90.0) -> None:
+        """GUIDED then arm, retried until the pre-arm checks pass (EKF ready ~44 s after boot).
+
+        GUIDED is set right before each try: a mode set in the first seconds after boot is
+        overridden when the firmware reads SITL's RC mode switch.
+        """
+        t_end = self.now() + ready_timeout_s
+        last = ""
+        while True:
+            try:
+                self.set_mode("GUIDED")
+                self.link.command_long(_MAV_CMD_ARM, [1.0], timeout=0.5, retries=3)
+                break
+            except (CommandRejectedError, FlightError) as exc:
+                last = str(exc)
+            if self.now() > t_end:
+                texts = "; ".join(t for _, t in self.telemetry.texts[-3:])
+                raise FlightError(f"not armed within {ready_timeout_s:g} s of vehicle time ({last}; {texts})")
+            self.telemetry.wait_until(self.now() + 1.0, self.wall(1.0))
+        t_end = self.now() + 3.0
+        while not self.telemetry.armed:
+            if self.now() > t_end:
+                raise FlightError("arm accepted but HEARTBEAT does not show armed")
+            self.telemetry.wait_until(self.now() + 0.1, self.wall(0.1))
+
+    def takeoff(self, altitude_m: float = 10.0, timeout_s: float = 30.0) -> float:
+        """NAV_TAKEOFF in GUIDED and wait for 95 % of the altitude; returns the vehicle time reached."""
+        if not 1.0 <= altitude_m <= 100.0:
+            raise ValueError(f"altitude_m must be in [1, 100] m, got {altitude_m}")
+        self.on_phase("take-off")
+        self.link.command_long(_MAV_CMD_NAV_TAKEOFF, [0, 0, 0, 0, 0, 0, altitude_m], timeout=0.5)
+        self._t_takeoff = self.now()
+        t_end = self._t_takeoff + timeout_s
+        while not self.telemetry.alt >= 0.95 * altitude_m:
+            if self.now() > t_end:
+                raise FlightError(f"take-off: at {self.telemetry.alt:.1f} m after {timeout_s:g} s, wanted {altitude_m:g} m")
+            self.telemetry.wait_until(self.now() + 0.1, self.wall(0.1))
+        return self.now()
+
+    def land(self, timeout_s: float = 60.0) -> None:
+        """LAND and wait for the firmware to disarm by itself."""
+        self.on_phase("land")
+        self.set_mode("LAND")
+        t_end = self.now() + timeout_s
+        while self.telemetry.armed:
+            if self.now() > t_end:
+                raise FlightError(f"still armed {timeout_s:g} s after LAND")
+            self.telemetry.wait_until(self.now() + 0.2, self.wall(0.2))
+        if self._t_takeoff is not None:
+            self.flight_s += self.now() - self._t_takeoff
+            self._t_takeoff = None
+
+    # --- set-points --------------------------------------------------------------------
+    def send_setpoint(self) -> None:
+        enc = self.link.encoder
+        stamp = int(self.now() * 1000) & 0xFFFFFFFF
+        if self.yaw_rate is None:
+            msg = enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
+                                                 _ATTITUDE_ONLY, _quat(*self.setpoint), 0.0, 0.0, 0.0, 0.5)
+        else:
+            msg = enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
+                                                 _RATES_ONLY, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, self.yaw_rate, 0.5)
+        self.link.send(msg)
+
+    def hold(self, duration_s: float, envelope: float = math.radians(30.0)) -> float:
+        """Stream the current set-point every 40 ms for ``duration_s`` watching the envelope; returns the end time."""
+        t = self.now()
+        t_end = t + duration_s
+        while t < t_end:
+            self.send_setpoint()
+            t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
+            att = self.telemetry.attitude()
+            if max(abs(att[1]), abs(att[2])) > envelope:
+                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
+                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
+        return t
+
+    def level(self) -> None:
+        """Angle control, level, at the current heading."""
+        self.yaw_rate = None
+        self.setpoint = (0.0, 0.0, self.telemetry.attitude()[3])
+        self.send_setpoint()
+
+    def command(self, axis: str, value: float) -> float:
+        """Change the set-point of ``axis`` (angle in rad, or yaw rate in rad/s) and send it; returns its time."""
+        if axis == "yaw":
+            self.yaw_rate = float(value)
+        else:
+            roll, pitch, yaw = self.setpoint
+            self.setpoint = (value, pitch, yaw) if axis == "roll" else (roll, value, yaw)
+        self.send_setpoint()
+        return self.now()
+
+    # --- disturbance ---------------------------------------------------------------------
+    def disturbance(self, axis: str | None, fraction: float = 0.0) -> float:
+        """Torque step: ``fraction`` of the thrust of the axis's motor removed (``None``: off); returns its time."""
+        if axis is None:
+            self.params.set("SIM_ENGINE_FAIL", 0)
+            self.disturbing = None
+            return self.now()
+        self.params.set("SIM_ENGINE_MUL", 1.0 - fraction)
+        self.disturbing = axis
+        self.params.set("SIM_ENGINE_FAIL", 1 << (DISTURB_MOTORS[axis] - 1))
+        return self.now()
+
+    def make_safe(self) -> list[str]:
+        """Torque step off and level set-point (best effort); returns the problems met."""
+        problems = []
+        if self.disturbing is not None:
+            try:
+                self.disturbance(None)
+            except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
+                problems.append(f"clear torque step: {exc}")
+        try:
+            self.level()
+        except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
+            problems.append(f"level: {exc}")
+        return problems
+
+    # --- the test --------------------------------------------------------------------------
+    def step_test(self, axis: str, plan: StepPlan) -> CopterRecord:
+        """One axis: level, step, level, torque step (roll/pitch, when planned), level."""
+        if axis not in _AXIS_NUM:
+            raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
+        try:
+            self.on_phase(f"{axis}: step")
+            self.level()
+            t0 = self.hold(plan.settle, plan.envelope)
+            t_step = self.command(axis, plan.amplitude)
+            self.hold(plan.hold, plan.envelope)
+            t_back = self.command(axis, 0.0) if axis != "yaw" else self.command("yaw", 0.0)
+            t_end = self.hold(plan.back, plan.envelope)
+            t_dist = None
+            t_off = t_end
+            if plan.disturbance and axis in DISTURB_MOTORS:
+                self.on_phase(f"{axis}: torque step")
+                t_dist = self.disturbance(axis, plan.disturbance)
+                self.hold(plan.disturb, plan.envelope)
+                t_off = self.disturbance(None)
+                t_end = self.hold(plan.recover, plan.envelope)
+            if axis == "yaw":
+                self.level()
+        except BaseException:
+            self.make_safe()
+            raise
+        w = self.telemetry.window(axis, t0, t_end)
+        if axis == "yaw":
+            y = w["rate"]
+        else:
+            y = w["angle"]
+        r = np.where((w["t"] >= t_step) & (w["t"] < t_back), plan.amplitude, 0.0)
+        parts = {k: w[k] for k in ("P", "I", "D", "FF")}
+        return CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
+                            t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
+                            amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
+                            parts=parts)
+
+    def run_tests(self, axes: Iterable[str], plan: StepPlan, yaw_plan: StepPlan | None = None) -> dict[str, CopterRecord]:
+        out = {}
+        for axis in axes:
+            out[axis] = self.step_test(axis, yaw_plan if (axis == "yaw" and yaw_plan is not None) else plan)
+        return out
+
