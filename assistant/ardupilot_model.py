@@ -58,6 +58,7 @@ __all__ = [
     "ap_loop_response",
     "ap_margins",
     "simulate_ap",
+    "settles",
 ]
 
 LOOP_HZ = 400.0
@@ -365,3 +366,18 @@ def simulate_ap(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float, am
         if not math.isfinite(theta) or abs(theta) > 10:
             raise ValueError("the loop diverges (unstable with these settings)")
     return {"t": t, "r": r, "y": y, "u": u, "rate": w}
+
+
+def settles(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float = 4.0) -> bool:
+    """Whether the firmware's loop comes to rest after a 3 deg step and a small torque step (400 Hz simulation).
+
+    An unstable loop does not always diverge here: the output clips at ±1 into a limit cycle.
+    Resting means |rate| < 0.5 deg/s and |angle| < 0.1 deg over the last second.
+    """
+    try:
+        sim = simulate_ap(rate_plant, g, t_end=t_end, amplitude=math.radians(3.0), t_step=0.1, t_back=1.0,
+                          dist=0.02, t_dist=1.5, t_off=2.0)
+    except ValueError:
+        return False
+    tail = sim["t"] > t_end - 1.0
+    return bool(np.max(np.abs(sim["rate"][tail])) < math.radians(0.5) and np.max(np.abs(sim["y"][tail])) < math.radians(0.1))

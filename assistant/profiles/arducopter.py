@@ -28,7 +28,7 @@ import numpy as np
 
 from assistant.ardupilot_flight import CopterFlight, CopterRecord, FlightError, StepPlan
 from assistant.ardupilot_model import (AtcAxis, ap_margins, axis_from_params, axis_to_params, check_ranges,
-                                       map_design, param_names, simulate_ap)
+                                       map_design, param_names, settles, simulate_ap)
 from assistant.evaluation import Measured, measure
 from assistant.link import Link, LinkError
 from assistant.params import ParamError, write_backup
@@ -250,12 +250,18 @@ class ArduCopterPipeline:
         Map outside the documented ranges. Default False.
     min_fit_r2 : float, optional
         Smallest acceptable R² of the rate-plant fit. Default 0.95.
+    gm_min : float, optional
+        Gain margin the automatic T must keep on the design model. Default 1.6: on the
+        identified SITL plant the mapped loop then has GM 1.86, PM 41 deg, DM 12 ms, against
+        GM 2.03, PM 23 deg, DM 7.5 ms for AUTOTUNE's result on the same model (the hover's 2
+        costs about 40 % of the disturbance rejection).
     """
 
     vehicle: ArduCopterVehicle
     settling: float = 0.3
     force: bool = False
     min_fit_r2: float = 0.95
+    gm_min: float = 1.6
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -320,7 +326,7 @@ class ArduCopterPipeline:
         from tuning import ReferenceModel, design
 
         axis = self._axis_of_model[id(model)]
-        result = design(model, ReferenceModel.from_settling(self.settling), T="auto")
+        result = design(model, ReferenceModel.from_settling(self.settling), T="auto", gm_min=self.gm_min)
         pid = result.pid.to_dict()
         current = axis_from_params(axis, self.vehicle.current)
         ref_tc = self.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm
@@ -350,11 +356,7 @@ class ArduCopterPipeline:
         axis = self._axis_for(model)
         g = self.mappings[axis].gains
         m = ap_margins(self.rate_models[axis], g)
-        try:
-            sim = simulate_ap(self.rate_models[axis], g, t_end=3.0, amplitude=0.05, t_step=0.1, dist=0.02, t_dist=1.5)
-            stable = bool(np.max(np.abs(sim["y"][sim["t"] > 2.5])) < 0.2)
-        except ValueError:
-            stable = False
+        stable = settles(self.rate_models[axis], g)
         problems = check_ranges(self.vehicle.mapped[axis])
         return {"stable": stable and not (problems and not self.force), "GM": m["GM"], "PM_deg": m["PM_deg"],
                 "DM_s": m["DM_s"], "Ms": m["Ms"], "wc": m["wc"], "range_problems": problems}

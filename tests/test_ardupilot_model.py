@@ -1,0 +1,93 @@
+"""The ArduCopter controller model and the mapping of a design onto ATC_* (no firmware needed).
+
+Numbers come from first principles: the series identity of the cascade, the exactness of the
+mapping when the design is expressible, and the documented parameter ranges.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from numpy.testing import assert_allclose
+
+from assistant.ardupilot_model import (RANGES, AtcAxis, ap_loop_response, ap_margins, axis_from_params,
+                                       axis_to_params, check_ranges, map_design, param_names, series_coefficients, settles,
+                                       simulate_ap)
+
+PLANT = {"b0": 312.8, "a0": 2.43, "L": 0.0137}  # the roll rate plant identified on the SITL (rad/s² per unit)
+
+
+def _as_pid(g: AtcAxis) -> dict[str, float]:
+    """The ideal PID (+ lead) whose coefficients equal the cascade's: c2 s² + c1 s + c0 + c_1/s."""
+    c2, c1, c0, cm1 = series_coefficients(g)
+    # Kp(1 + 1/(Ti s) + Td s)(alpha s + 1) = Kp alpha Td s² + Kp(Td + alpha) s + Kp(1 + alpha/Ti) + Kp/Ti/s
+    # solve for (Kp, Ti, Td, alpha) from the four coefficients by fixed point on alpha
+    alpha = 0.0
+    for _ in range(200):
+        kp = (c0 - alpha * cm1)
+        ti = kp / cm1
+        td = c1 / kp - alpha
+        alpha = c2 / (kp * td) if td > 0 else 0.0
+    return {"Kp": kp, "Ti": ti, "Td": td, "N": 1e-6, "alpha": alpha, "tau": 1e-7, "beta": 0.0, "gamma": 0.0}
+
+
+@pytest.mark.parametrize("gains", [AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004),
+                                   AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036),
+                                   AtcAxis(ang_p=10.0, P=0.2, I=0.5, D=0.002)])
+def test_expressible_design_maps_back_exactly(gains):
+    pid = _as_pid(gains)
+    res = map_design(pid, AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036), wc=40.0, ang_p_grid=1201)
+    # grid of ATC_ANG_P in steps of 0.0075: K within one step, the rate gains within 1 %
+    assert_allclose(res.gains.ang_p, gains.ang_p, atol=0.0075)
+    assert_allclose([res.gains.P, res.gains.I, res.gains.D], [gains.P, gains.I, gains.D], rtol=0.01, atol=2e-5)
+    assert res.fit_error < 0.01 and res.problems == []
+
+
+def test_series_identity_matches_the_loop_response():
+    # the loop at the plant input, with the filters off, is C_ap(s) G(s)/s ... times the rate plant
+    g = AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004, FLTT=0.0, FLTD=1e9)
+    w = np.logspace(0, 2.5, 50)
+    s = 1j * w
+    c2, c1, c0, cm1 = series_coefficients(g)
+    G = PLANT["b0"] / (s + PLANT["a0"]) * np.exp(-s * PLANT["L"]) / s
+    derivative_hold = np.exp(-s / 800.0)  # the discrete derivative's half period, only on the D term
+    want = (c2 * s**2 * derivative_hold + (g.P + g.D * g.ang_p * derivative_hold) * s + c0 + cm1 / s) * G
+    assert_allclose(ap_loop_response(PLANT, g, w), want, rtol=1e-6)  # FLTD 1e9 Hz, not infinite: 1e-7 off
+
+
+def test_ranges_are_the_documented_ones():
+    assert RANGES["ANG_P"] == (3.0, 12.0) and RANGES["RLL_D_FF"] == (0.0, 0.02) and RANGES["RLL_FF"] == (0.0, 0.5)
+    params = axis_to_params("pitch", AtcAxis(ang_p=36.0, P=0.155, I=0.155, D=0.0006, accel_max=516000.0))
+    problems = check_ranges(params)
+    assert any("ATC_ANG_PIT_P" in p for p in problems) and any("ATC_ACCEL_P_MAX" in p for p in problems)
+    assert axis_from_params("pitch", params).ang_p == 36.0 and set(params) == set(param_names("pitch"))
+
+
+def test_refuses_outside_ranges_unless_forced():
+    # a design asking for ATC_ANG_P 30: constrained to the documented 12 unless force
+    pid = _as_pid(AtcAxis(ang_p=30.0, P=0.15, I=0.15, D=0.0005))
+    current = AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036)
+    res = map_design(pid, current, wc=50.0)
+    assert res.gains.ang_p <= 12.0 and res.problems == []
+    forced = map_design(pid, current, wc=50.0, force=True, ang_p_grid=371)
+    assert_allclose(forced.gains.ang_p, 30.0, atol=0.1)
+    assert any("ATC_ANG_RLL_P" in p for p in forced.problems)
+
+
+def test_margins_and_simulation_agree_on_stability():
+    good = AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004)
+    m = ap_margins(PLANT, good)
+    assert m["PM_deg"] > 30 and m["GM"] > 1.5
+    sim = simulate_ap(PLANT, good, t_end=4.0, amplitude=math.radians(10), t_step=0.2, t_back=2.0)
+    assert abs(sim["y"][-1]) < math.radians(0.2)  # back to level within 2 s
+    bad = AtcAxis(ang_p=6.0, P=0.6, I=1.1, D=0.0004)  # rate P four times larger: beyond the gain margin
+    assert ap_margins(PLANT, bad)["GM"] < 1.0 or ap_margins(PLANT, bad)["PM_deg"] < 0
+    assert settles(PLANT, good) and not settles(PLANT, bad)
+
+
+def test_sqrt_controller_band():
+    g = AtcAxis(ang_p=36.0, P=0.16, I=0.16, D=0.0007, accel_max=516000.0)
+    # accel/2 = 2580 deg/s² clamps to 720 deg/s²: linear only below 720°/s² / 36² = 0.56 deg
+    assert_allclose(math.degrees(g.linear_band_rad), 720.0 / 36.0**2, rtol=1e-9)

@@ -1,0 +1,106 @@
+"""mavtune against the real ArduCopter firmware (SITL, a process on TCP loopback; nothing mocked).
+
+The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it
+these tests skip. Each boots a fresh firmware (EEPROM wiped: default parameters) at SPEEDUP 10,
+so a flight of ~90 s of vehicle time takes ~10-15 s of wall clock; deadlines are in vehicle time
+with wall ceilings for a machine running at half that speed.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from assistant.ardupilot_model import param_names
+from assistant.ardupilot_sitl import ArduCopterSitl, SitlNotFound, find_arducopter
+from assistant.link import Link
+from assistant.params import ParamClient, read_backup
+
+ROOT = Path(__file__).resolve().parents[1]
+try:
+    PEER = find_arducopter()
+except SitlNotFound as exc:
+    PEER = None
+    REASON = str(exc)
+pytestmark = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
+SPEEDUP = 10.0
+ALL_ATC = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)})
+
+
+def _f32_equal(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+def _read(sitl: ArduCopterSitl, names: list[str]) -> tuple[dict[str, float], bool]:
+    """Parameter values and whether the vehicle is armed, over a second connection."""
+    with Link(sitl.connect_url, lost_after=5.0) as link:
+        link.wait_vehicle(10.0)
+        hb = link.wait("HEARTBEAT", timeout=5.0)
+        return ParamClient(link).get_many(names), bool(hb.base_mode & 128)
+
+
+def test_tune_end_to_end(tmp_path):
+    with ArduCopterSitl(SPEEDUP) as sitl:
+        proc = subprocess.run([sys.executable, "-m", "assistant.cli", "tune", "--connect", sitl.connect_url, "--yes",
+                               "--json", "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=400,
+                              cwd=str(ROOT))
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        out = json.loads(proc.stdout)
+        assert out["state"] == "done" and out["vehicle_profile"] == "arducopter"
+        pushed = {}
+        for axis in ("roll", "pitch"):
+            o = out["axes"][axis]
+            assert o["decision"]["decision"] == "kept", o["decision"]
+            # the same index the hover uses: IAE_d (rad s per unit of rate-controller output) of a torque step.
+            # Default gains give ~1.2 (Ti/Kp of the angle loop ~ 1/(I ATC_ANG_P) = 1.6, less the P part);
+            # the design must beat them by at least half, and its prediction hold within 25 % (KeepCriteria)
+            assert o["after"]["IAE_d"] < 0.5 * o["before"]["IAE_d"]
+            assert abs(o["after"]["IAE_d"] - o["predicted"]["IAE_d"]) <= 0.25 * o["predicted"]["IAE_d"]
+            pushed.update(o["design"]["arducopter"]["params"])
+            assert o["design"]["arducopter"]["problems"] == []  # inside the documented ranges
+        assert out["axes"]["yaw"]["decision"]["decision"] == "skipped"
+        assert "yaw is not tuned" in out["axes"]["yaw"]["decision"]["reason"]
+        values, armed = _read(sitl, sorted(pushed) + ["GCS_PID_MASK", "SIM_ENGINE_FAIL"])
+        assert not armed  # landed and disarmed by itself
+        for name, want in pushed.items():
+            assert _f32_equal(values[name], want), (name, values[name], want)
+        backup = read_backup(out["backup"])
+        assert values["GCS_PID_MASK"] == backup["GCS_PID_MASK"] and values["SIM_ENGINE_FAIL"] == 0
+        # flight budget: tests well under a fifth of AUTOTUNE's 432 s for three axes
+        assert out["vehicle_test_s"] < 40.0
+
+
+def test_abort_mid_push_restores_every_parameter(tmp_path):
+    from assistant.profiles.arducopter import ArduCopterPipeline, ArduCopterVehicle
+    from assistant.session import GateLimits, SessionConfig, TuneAborted, TuneSession
+
+    with ArduCopterSitl(SPEEDUP) as sitl:
+        link = Link(sitl.connect_url, lost_after=5.0)
+        vehicle = ArduCopterVehicle(link, tmp_path / "backup.json")
+        pipeline = ArduCopterPipeline(vehicle)
+
+        def confirm(text: str) -> bool:  # right before the push: interrupt it after 5 of its ~22 sets
+            vehicle.fail_after_sets = vehicle._sets + 5
+            return True
+
+        session = TuneSession(vehicle, pipeline.as_pipeline(),
+                              SessionConfig(axes=("roll", "pitch"), limits=GateLimits(dm_min_s=0.005), timeout_s=300),
+                              confirm=confirm)
+        try:
+            with pytest.raises(TuneAborted) as info:
+                session.run()
+        finally:
+            vehicle.close()
+        assert info.value.restored, info.value
+        assert "interrupted" in info.value.reason
+        assert len(vehicle.pushed & set(ALL_ATC)) >= 5  # the push had begun
+        backup = read_backup(tmp_path / "backup.json")
+        values, armed = _read(sitl, ALL_ATC + ["GCS_PID_MASK"])
+        assert not armed
+        for name in ALL_ATC + ["GCS_PID_MASK"]:
+            assert _f32_equal(values[name], backup[name]), (name, values[name], backup[name])
