@@ -21,8 +21,9 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
-from typing import Any, Callable, Iterable
+from typing import Any
 
 import numpy as np
 
@@ -31,13 +32,13 @@ from assistant.params import ParamClient
 
 __all__ = [
     "COPTER_MODES",
-    "FlightError",
-    "EnvelopeError",
-    "CopterTelemetry",
-    "CopterRecord",
-    "StepPlan",
-    "CopterFlight",
     "DISTURB_MOTORS",
+    "CopterFlight",
+    "CopterRecord",
+    "CopterTelemetry",
+    "EnvelopeError",
+    "FlightError",
+    "StepPlan",
 ]
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,

@@ -38,27 +38,28 @@ Units: angles rad, rates rad/s, output normalized (-1..1), gains as the firmware
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field, replace
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 __all__ = [
-    "LOOP_HZ",
     "AXIS_PREFIX",
+    "LOOP_HZ",
     "RANGES",
     "AtcAxis",
     "MappingResult",
-    "param_names",
+    "ap_loop_response",
+    "ap_margins",
     "axis_from_params",
     "axis_to_params",
     "check_ranges",
     "map_design",
+    "param_names",
     "series_coefficients",
-    "ap_loop_response",
-    "ap_margins",
-    "simulate_ap",
     "settles",
+    "simulate_ap",
 ]
 
 LOOP_HZ = 400.0
@@ -108,7 +109,7 @@ class AtcAxis:
 
     ang_p: float
     P: float
-    I: float  # noqa: E741 - the firmware's name
+    I: float
     D: float
     FF: float = 0.0
     D_FF: float = 0.0
@@ -314,9 +315,9 @@ def simulate_ap(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float, am
     (``y`` the angle, ``r`` the raw command), sampled at 400 Hz.
     """
     dt = 1.0 / LOOP_HZ
-    n = int(round(t_end / dt)) + 1
+    n = round(t_end / dt) + 1
     b0, a0, L = rate_plant["b0"], rate_plant["a0"], rate_plant["L"]
-    nd = max(0, int(round(L / dt)))
+    nd = max(0, round(L / dt))
     ad = math.exp(-a0 * dt)
     bd = b0 * (1 - ad) / a0 if a0 > 0 else b0 * dt
     accel = math.radians(g.accel_max / 100.0) if g.accel_max > 0 else math.inf

@@ -15,8 +15,9 @@ import socket
 import subprocess
 import tempfile
 import time
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 __all__ = ["ArduCopterSitl", "SitlNotFound", "find_arducopter", "free_base_port"]
 
@@ -116,7 +117,7 @@ class ArduCopterSitl:
         assert self.run_dir is not None
         return self.run_dir / "logs"
 
-    def __enter__(self) -> "ArduCopterSitl":
+    def __enter__(self) -> ArduCopterSitl:
         if self.run_dir is None:
             self._tmp = tempfile.TemporaryDirectory(prefix="mavtune-arducopter-")
             self.run_dir = Path(self._tmp.name)
@@ -165,7 +166,7 @@ class ArduCopterSitl:
             self._tmp = None
         return code
 
-    def __exit__(self, *exc: Any) -> None:
+    def __exit__(self, *exc: object) -> None:
         self.stop()
 
 

@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import subprocess
 import sys
 import tempfile
@@ -30,10 +29,10 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from assistant.ardupilot_flight import COPTER_MODES, CopterFlight, StepPlan  # noqa: E402
-from assistant.ardupilot_model import param_names  # noqa: E402
-from assistant.ardupilot_sitl import ArduCopterSitl  # noqa: E402
-from assistant.link import Link  # noqa: E402
+from assistant.ardupilot_flight import COPTER_MODES, CopterFlight
+from assistant.ardupilot_model import param_names
+from assistant.ardupilot_sitl import ArduCopterSitl
+from assistant.link import Link
 
 AXES = ("roll", "pitch", "yaw")
 
@@ -94,11 +93,11 @@ def run_autotune(speedup: float, axes_mask: int, limit_s: float = 900.0) -> dict
 def run_mavtune(speedup: float, log_dir: Path) -> dict:
     with ArduCopterSitl(speedup) as sitl:
         proc = subprocess.run([sys.executable, "-m", "assistant.cli", "tune", "--connect", sitl.connect_url, "--yes",
-                               "--json", "--log-dir", str(log_dir)], capture_output=True, text=True, timeout=900,
+                               "--json", "--log-dir", str(log_dir)], check=False, capture_output=True, text=True, timeout=900,
                               cwd=str(ROOT))
         out = json.loads(proc.stdout)
     gains = {}
-    for axis, o in out["axes"].items():
+    for o in out["axes"].values():
         if (o.get("decision") or {}).get("decision") == "kept":
             gains.update(o["design"]["arducopter"]["params"])
     return {"out": out, "gains": gains}

@@ -12,9 +12,20 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from assistant.ardupilot_model import (RANGES, AtcAxis, ap_loop_response, ap_margins, axis_from_params,
-                                       axis_to_params, check_ranges, map_design, param_names, series_coefficients, settles,
-                                       simulate_ap)
+from assistant.ardupilot_model import (
+    RANGES,
+    AtcAxis,
+    ap_loop_response,
+    ap_margins,
+    axis_from_params,
+    axis_to_params,
+    check_ranges,
+    map_design,
+    param_names,
+    series_coefficients,
+    settles,
+    simulate_ap,
+)
 
 PLANT = {"b0": 312.8, "a0": 2.43, "L": 0.0137}  # the roll rate plant identified on the SITL (rad/s² per unit)
 
@@ -50,7 +61,7 @@ def test_series_identity_matches_the_loop_response():
     g = AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004, FLTT=0.0, FLTD=1e9)
     w = np.logspace(0, 2.5, 50)
     s = 1j * w
-    c2, c1, c0, cm1 = series_coefficients(g)
+    c2, _c1, c0, cm1 = series_coefficients(g)
     G = PLANT["b0"] / (s + PLANT["a0"]) * np.exp(-s * PLANT["L"]) / s
     derivative_hold = np.exp(-s / 800.0)  # the discrete derivative's half period, only on the D term
     want = (c2 * s**2 * derivative_hold + (g.P + g.D * g.ang_p * derivative_hold) * s + c0 + cm1 / s) * G

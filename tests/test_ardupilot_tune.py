@@ -47,7 +47,7 @@ def _read(sitl: ArduCopterSitl, names: list[str]) -> tuple[dict[str, float], boo
 def test_tune_end_to_end(tmp_path):
     with ArduCopterSitl(SPEEDUP) as sitl:
         proc = subprocess.run([sys.executable, "-m", "assistant.cli", "tune", "--connect", sitl.connect_url, "--yes",
-                               "--json", "--log-dir", str(tmp_path)], capture_output=True, text=True, timeout=400,
+                               "--json", "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=400,
                               cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-2000:]
         out = json.loads(proc.stdout)

@@ -20,21 +20,31 @@ from __future__ import annotations
 
 import math
 import struct
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any
 
 import numpy as np
 
 from assistant.ardupilot_flight import CopterFlight, CopterRecord, FlightError, StepPlan
-from assistant.ardupilot_model import (AtcAxis, ap_margins, axis_from_params, axis_to_params, check_ranges,
-                                       map_design, param_names, settles, simulate_ap)
+from assistant.ardupilot_model import (
+    AtcAxis,
+    ap_margins,
+    axis_from_params,
+    axis_to_params,
+    check_ranges,
+    map_design,
+    param_names,
+    settles,
+    simulate_ap,
+)
 from assistant.evaluation import Measured, measure
 from assistant.link import Link, LinkError
 from assistant.params import ParamError, write_backup
 from assistant.session import Pipeline
 
-__all__ = ["ArduCopterVehicle", "ArduCopterPipeline", "is_arducopter", "YAW_REASON", "TEST_PARAMS"]
+__all__ = ["TEST_PARAMS", "YAW_REASON", "ArduCopterPipeline", "ArduCopterVehicle", "is_arducopter"]
 
 YAW_REASON = ("yaw is not tuned on ArduCopter yet: its rate loop runs through ATC_RAT_YAW_FLTE (2.5 Hz) and the "
               "motors' reaction torque, and the SIM_ENGINE torque step of a PLUS quad is a roll/pitch disturbance, "
@@ -393,7 +403,8 @@ def cli_session(link: Link, args: Any, config: Any, backup_path: Path,
 
     from assistant.session import GateLimits
 
-    amplitude = math.radians(getattr(args, "amplitude_deg", 10.0) if getattr(args, "amplitude_deg", 5.0) != 5.0 else 10.0)
+    step_deg = getattr(args, "amplitude_deg", 5.0)
+    amplitude = math.radians(10.0 if step_deg == 5.0 else step_deg)  # the hover's default 5 deg -> 10 deg here
     plan = StepPlan(amplitude=amplitude, envelope=math.radians(max(getattr(args, "envelope_deg", 30.0), 30.0)))
     vehicle = ArduCopterVehicle(link, backup_path, plan=plan, fly=not getattr(args, "no_fly", False),
                                 rate_hz=min(getattr(args, "rate", 50.0), 100.0), on_phase=on_phase)
