@@ -92,7 +92,7 @@ def run_autotune(speedup: float, axes_mask: int, limit_s: float = 900.0) -> dict
 
 def run_mavtune(speedup: float, log_dir: Path) -> dict:
     with ArduCopterSitl(speedup) as sitl:
-        proc = subprocess.run([sys.executable, "-m", "assistant.cli", "tune", "--connect", sitl.connect_url, "--yes",
+        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
                                "--json", "--log-dir", str(log_dir)], check=False, capture_output=True, text=True, timeout=900,
                               cwd=str(ROOT))
         out = json.loads(proc.stdout)
@@ -105,7 +105,7 @@ def run_mavtune(speedup: float, log_dir: Path) -> dict:
 
 def run_compare(speedup: float, sets: dict[str, dict[str, float]], axes: tuple[str, ...]) -> dict:
     """Fly the same test with each gain set in one flight; score with one pipeline (one torque-step size)."""
-    from assistant.profiles.arducopter import ArduCopterPipeline, ArduCopterVehicle
+    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle
 
     with ArduCopterSitl(speedup) as sitl:
         link = Link(sitl.connect_url, lost_after=5.0)

@@ -15,7 +15,7 @@ another machine:
 - PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl.py),
   against a bare UDP echo round trip on loopback in this process.
 
-Targets (DESIGN.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
+Targets (docs/architecture.md): design < 1 s per axis, identification < 0.2 s, SITL >= 100x real time.
 """
 
 from __future__ import annotations
@@ -35,7 +35,7 @@ sys.path.insert(0, str(_HERE.parent))
 
 from bench._common import median_time, print_table, write_json  # noqa: E402
 
-AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/params.py: yaw b0 is half)
+AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/param_table.py: yaw b0 is half)
 
 
 def design_speed(repeat: int) -> list[dict]:

@@ -46,7 +46,7 @@ def _read(sitl: ArduCopterSitl, names: list[str]) -> tuple[dict[str, float], boo
 
 def test_tune_end_to_end(tmp_path):
     with ArduCopterSitl(SPEEDUP) as sitl:
-        proc = subprocess.run([sys.executable, "-m", "assistant.cli", "tune", "--connect", sitl.connect_url, "--yes",
+        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
                                "--json", "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=400,
                               cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-2000:]
@@ -76,7 +76,7 @@ def test_tune_end_to_end(tmp_path):
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):
-    from assistant.profiles.arducopter import ArduCopterPipeline, ArduCopterVehicle
+    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle
     from assistant.session import GateLimits, SessionConfig, TuneAborted, TuneSession
 
     with ArduCopterSitl(SPEEDUP) as sitl:
