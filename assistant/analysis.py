@@ -153,7 +153,17 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
             except ValueError as exc:
                 entry["predicted_error"] = str(exc)
         axes[axis] = entry
-    return {"axes": axes}, pipeline
+    out: dict[str, Any] = {"axes": axes}
+    source = str(getattr(next(iter(data.values()), None), "source", "") or "")
+    if source.lower().endswith(".bin"):  # an ArduPilot DataFlash log: ATC_* proposals on its rate loops
+        from assistant.ardupilot_analysis import propose_atc
+
+        note("ArduCopter: rate loops and ATC_* proposal")
+        try:
+            out["arducopter"] = propose_atc(source)
+        except (OSError, ValueError, KeyError) as exc:
+            out["arducopter"] = {"error": f"no ATC_* proposal: {exc}"}
+    return out, pipeline
 
 
 def asdict_measured(m: Measured, test: LogTest) -> dict[str, Any]:

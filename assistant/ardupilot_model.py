@@ -229,11 +229,11 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         A = np.vstack([cols.real, cols.imag])
         b = np.concatenate([(target * weight).real, (target * weight).imag])
         sol = lsq_linear(A, b, bounds=bounds, method="bvls")
-        err = float(np.max(np.abs(cols @ sol.x - target * weight)))
-        if best is None or err < best[0] - 1e-12:
-            best = (err, float(K), sol.x)
+        if best is None or sol.cost < best[0] - 1e-15:  # the K whose bounded least-squares fit is best
+            best = (float(sol.cost), float(K), sol.x, cols)
     assert best is not None
-    err, K, (P, I, D) = best
+    _, K, (P, I, D), cols = best
+    err = float(np.max(np.abs(cols @ np.array([P, I, D]) - target * weight)))  # worst relative error in the band
     notes = []
     fltd = current.FLTD
     if D > 0 and pid["Td"] > 0:  # the design's derivative filter N*Td, as a cut-off in Hz
