@@ -51,7 +51,7 @@ def test_tune_end_to_end(tmp_path):
                               cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-2000:]
         out = json.loads(proc.stdout)
-        assert out["state"] == "done" and out["vehicle_profile"] == "arducopter"
+        assert out["state"] == "done" and out["vehicle_profile"] == "arducopter", (out["abort_reason"], proc.stderr[-1500:])
         pushed = {}
         for axis in ("roll", "pitch"):
             o = out["axes"][axis]
@@ -59,10 +59,10 @@ def test_tune_end_to_end(tmp_path):
             # the same index the hover uses: IAE_d (rad s per unit of rate-controller output) of a torque step.
             # Default gains give ~1.2 (Ti/Kp of the angle loop ~ 1/(I ATC_ANG_P) = 1.6, less the P part);
             # the design must beat them by at least half, and its prediction hold within 25 % (KeepCriteria)
-            assert o["after"]["IAE_d"] < 0.5 * o["before"]["IAE_d"]
-            assert abs(o["after"]["IAE_d"] - o["predicted"]["IAE_d"]) <= 0.25 * o["predicted"]["IAE_d"]
+            assert o["after"]["IAE_d"] < 0.5 * o["before"]["IAE_d"], o["decision"]
+            assert abs(o["after"]["IAE_d"] - o["predicted"]["IAE_d"]) <= 0.25 * o["predicted"]["IAE_d"], o["decision"]
             pushed.update(o["design"]["arducopter"]["params"])
-            assert o["design"]["arducopter"]["problems"] == []  # inside the documented ranges
+            assert o["design"]["arducopter"]["problems"] == [], o["design"]["arducopter"]  # documented ranges
         assert out["axes"]["yaw"]["decision"]["decision"] == "skipped"
         assert "yaw is not tuned" in out["axes"]["yaw"]["decision"]["reason"]
         values, armed = _read(sitl, sorted(pushed) + ["GCS_PID_MASK", "SIM_ENGINE_FAIL"])
@@ -72,7 +72,7 @@ def test_tune_end_to_end(tmp_path):
         backup = read_backup(out["backup"])
         assert values["GCS_PID_MASK"] == backup["GCS_PID_MASK"] and values["SIM_ENGINE_FAIL"] == 0
         # flight budget: tests well under a fifth of AUTOTUNE's 432 s for three axes
-        assert out["vehicle_test_s"] < 40.0
+        assert out["vehicle_test_s"] < 40.0, out["tests_s"]
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):
