@@ -51,8 +51,9 @@ _MAV_CMD_ARM = 400
 _MAV_CMD_SET_MESSAGE_INTERVAL = 511
 _ATTITUDE_ONLY = 0b0000_0111  # SET_ATTITUDE_TARGET type_mask: body rates ignored, thrust used (climb rate 0 at 0.5)
 _RATES_ONLY = 0b1000_0000  # attitude ignored
-# Motor (1-based) whose thrust loss tilts the axis positive, on a PLUS quad (motor 1 right, 3 front).
-DISTURB_MOTORS = {"roll": 1, "pitch": 3}
+# Motors (1-based) whose thrust loss gives a torque step about the axis, on a PLUS quad (motor 1 right,
+# 2 left, both counter-clockwise: losing both gives a yaw torque and no roll torque; 3 front).
+DISTURB_MOTORS = {"roll": (1,), "pitch": (3,), "yaw": (1, 2)}
 STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
 
 
@@ -259,7 +260,8 @@ class CopterFlight:
         self.params = ParamClient(link, timeout=1.0, retries=6)
         self.on_phase = on_phase or (lambda text: None)
         self.setpoint = (0.0, 0.0, 0.0)  # roll, pitch, yaw (rad)
-        self.yaw_rate: float | None = None
+        self.yaw_rate: float | None = None  # body yaw rate set-point (rad/s) instead of the attitude's yaw
+        self.level_yaw = 0.0
         self.flight_s = 0.0  # vehicle time spent airborne by this object's take-off/land
         self._t_takeoff: float | None = None
         self.disturbing: str | None = None
@@ -369,16 +371,19 @@ class CopterFlight:
     def level(self) -> None:
         """Angle control, level, at the current heading."""
         self.yaw_rate = None
-        self.setpoint = (0.0, 0.0, self.telemetry.attitude()[3])
+        self.level_yaw = self.telemetry.attitude()[3]
+        self.setpoint = (0.0, 0.0, self.level_yaw)
         self.send_setpoint()
 
     def command(self, axis: str, value: float) -> float:
-        """Change the set-point of ``axis`` (angle in rad, or yaw rate in rad/s) and send it; returns its time."""
-        if axis == "yaw":
-            self.yaw_rate = float(value)
+        """Change the attitude set-point of ``axis`` (rad; yaw: from the heading at :meth:`level`); returns its time."""
+        roll, pitch, yaw = self.setpoint
+        if axis == "roll":
+            self.setpoint = (value, pitch, yaw)
+        elif axis == "pitch":
+            self.setpoint = (roll, value, yaw)
         else:
-            roll, pitch, yaw = self.setpoint
-            self.setpoint = (value, pitch, yaw) if axis == "roll" else (roll, value, yaw)
+            self.setpoint = (roll, pitch, self.level_yaw + value)
         self.send_setpoint()
         return self.now()
 
@@ -391,7 +396,7 @@ class CopterFlight:
             return self.now()
         self.params.set("SIM_ENGINE_MUL", 1.0 - fraction)
         self.disturbing = axis
-        self.params.set("SIM_ENGINE_FAIL", 1 << (DISTURB_MOTORS[axis] - 1))
+        self.params.set("SIM_ENGINE_FAIL", sum(1 << (m - 1) for m in DISTURB_MOTORS[axis]))
         return self.now()
 
     def make_safe(self) -> list[str]:
@@ -419,7 +424,7 @@ class CopterFlight:
             t0 = self.hold(plan.settle, plan.envelope)
             t_step = self.command(axis, plan.amplitude)
             self.hold(plan.hold, plan.envelope)
-            t_back = self.command(axis, 0.0) if axis != "yaw" else self.command("yaw", 0.0)
+            t_back = self.command(axis, 0.0)
             t_end = self.hold(plan.back, plan.envelope)
             t_dist = None
             t_off = t_end
@@ -429,16 +434,13 @@ class CopterFlight:
                 self.hold(plan.disturb, plan.envelope)
                 t_off = self.disturbance(None)
                 t_end = self.hold(plan.recover, plan.envelope)
-            if axis == "yaw":
-                self.level()
         except BaseException:
             self.make_safe()
             raise
         w = self.telemetry.window(axis, t0, t_end)
-        if axis == "yaw":
-            y = w["rate"]
-        else:
-            y = w["angle"]
+        y = w["angle"]
+        if axis == "yaw":  # from the heading held at the start, wrapped to ±pi
+            y = (y - self.level_yaw + math.pi) % (2 * math.pi) - math.pi
         r = np.where((w["t"] >= t_step) & (w["t"] < t_back), plan.amplitude, 0.0)
         parts = {k: w[k] for k in ("P", "I", "D", "FF")}
         return CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],

@@ -38,7 +38,7 @@ Units: angles rad, rates rad/s, output normalized (-1..1), gains as the firmware
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from typing import Any
 
@@ -50,6 +50,7 @@ __all__ = [
     "RANGES",
     "AtcAxis",
     "MappingResult",
+    "ap_controller_response",
     "ap_loop_response",
     "ap_margins",
     "axis_from_params",
@@ -66,6 +67,7 @@ LOOP_HZ = 400.0
 AXIS_PREFIX = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
 _ACCEL = {"roll": "ATC_ACCEL_R_MAX", "pitch": "ATC_ACCEL_P_MAX", "yaw": "ATC_ACCEL_Y_MAX"}
 _ACCEL_CLAMP_RADSS = (math.radians(40.0), math.radians(720.0))  # sqrt controller accel, roll/pitch
+_ACCEL_CLAMP_YAW_RADSS = (math.radians(10.0), math.radians(120.0))  # and yaw
 
 # Documented ranges (ArduPilot parameter reference, AC_AttitudeControl / _Multi), inclusive.
 RANGES: dict[str, tuple[float, float]] = {
@@ -119,16 +121,27 @@ class AtcAxis:
     IMAX: float = 0.5
     accel_max: float = 110000.0
     input_tc: float = 0.15
+    yaw: bool = False  # the yaw axis: its own ranges and sqrt-controller clamp
+
+    @property
+    def family(self) -> str:
+        """``YAW`` or ``RLL`` (pitch shares roll's documented ranges)."""
+        return "YAW" if self.yaw else "RLL"
+
+    @property
+    def accel_clamp(self) -> tuple[float, float]:
+        return _ACCEL_CLAMP_YAW_RADSS if self.yaw else _ACCEL_CLAMP_RADSS
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
 
     @property
     def linear_band_rad(self) -> float:
-        """Angle error below which the sqrt controller is linear, rad (roll/pitch)."""
+        """Angle error below which the sqrt controller is linear, rad."""
         if self.accel_max <= 0:
             return math.inf
-        a = min(max(math.radians(self.accel_max / 100.0) / 2.0, _ACCEL_CLAMP_RADSS[0]), _ACCEL_CLAMP_RADSS[1])
+        lo, hi = self.accel_clamp
+        a = min(max(math.radians(self.accel_max / 100.0) / 2.0, lo), hi)
         return a / self.ang_p**2
 
 
@@ -137,7 +150,7 @@ def axis_from_params(axis: str, params: Mapping[str, float]) -> AtcAxis:
     p = AXIS_PREFIX[axis]
     return AtcAxis(ang_p=float(params[f"ATC_ANG_{p}_P"]),
                    **{f: float(params[f"ATC_RAT_{p}_{f}"]) for f in _FIELDS},
-                   accel_max=float(params[_ACCEL[axis]]), input_tc=float(params["ATC_INPUT_TC"]))
+                   accel_max=float(params[_ACCEL[axis]]), input_tc=float(params["ATC_INPUT_TC"]), yaw=axis == "yaw")
 
 
 def axis_to_params(axis: str, gains: AtcAxis) -> dict[str, float]:
@@ -190,7 +203,8 @@ def _cy(pid: Any, s: np.ndarray) -> np.ndarray:
 
 
 def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_tc: float | None = None,
-               force: bool = False, ang_p_grid: int = 91, envelope_rad: float | None = None) -> MappingResult:
+               force: bool = False, ang_p_grid: int = 91, envelope_rad: float | None = None,
+               target: Callable[[np.ndarray], np.ndarray] | None = None) -> MappingResult:
     """Map the paper's ``C_y`` (angle loop) onto ``ATC_ANG_P`` and ``ATC_RAT_P/I/D``.
 
     Parameters
@@ -209,6 +223,9 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
     envelope_rad : float or None, optional
         Largest angle error expected; when given, ``ATC_ACCEL_*_MAX`` is raised (within
         its range) so the sqrt controller stays linear there, and a note says if it cannot.
+    target : callable or None, optional
+        ``target(omega)``: the controller's frequency response to match (angle to -u); ``None``
+        takes the design's ``C_y`` from ``pid``. Default ``None``.
     """
     from scipy.optimize import lsq_linear
 
@@ -216,29 +233,42 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         raise ValueError(f"wc must be a crossover frequency > 0 rad/s, got {wc!r}")
     w = np.logspace(math.log10(wc / 10.0), math.log10(3.0 * wc), 120)
     s = 1j * w
-    target = _cy(pid, s)
+    target = _cy(pid, s) if target is None else np.asarray(target(w))
     weight = 1.0 / np.abs(target)
+    fam = current.family
     lo_k, hi_k = (3.0, 40.0) if force else RANGES["ANG_P"]
     bounds = ([0.0, 0.0, 0.0], [np.inf, np.inf, np.inf]) if force else (
-        [RANGES["RLL_P"][0], RANGES["RLL_I"][0], RANGES["RLL_D"][0]],
-        [RANGES["RLL_P"][1], RANGES["RLL_I"][1], RANGES["RLL_D"][1]])
+        [RANGES[f"{fam}_P"][0], RANGES[f"{fam}_I"][0], RANGES[f"{fam}_D"][0]],
+        [RANGES[f"{fam}_P"][1], RANGES[f"{fam}_I"][1], RANGES[f"{fam}_D"][1]])
+    fltd = current.FLTD
+    if pid["Td"] > 0:  # the design's derivative filter N*Td, as a cut-off in Hz
+        fltd = float(np.clip(1.0 / (2 * math.pi * pid["N"] * pid["Td"]), *RANGES[f"{fam}_FLTD"]))
+    flte = current.FLTE
+    flte_min = 3.0 * wc / (2 * math.pi)  # an error filter below 3x the crossover costs the phase the design needs
+    if 0 < flte < flte_min:
+        flte = float(min(flte_min, RANGES[f"{fam}_FLTE"][1]))
+    # the firmware's filters as they will be: error (FLTE), target on the angle path (FLTT), derivative
+    fe, ft = _lpf(flte, s), _lpf(current.FLTT, s)
+    dterm = s * np.exp(-s / (2 * LOOP_HZ)) * _lpf(fltd, s)
     best = None
     for K in np.linspace(lo_k, hi_k, ang_p_grid):
-        # C_ap(jw) = (P + I/(jw) + D jw)(K + jw), linear in (P, I, D)
-        cols = np.stack([(K + s), (K + s) / s, s * (K + s)], axis=1) * weight[:, None]
+        # C_ap(jw) = (P + I/(jw) + D jw Fd) Fe (K Ft + jw), linear in (P, I, D)
+        outer = fe * (K * ft + s)
+        cols = np.stack([outer, outer / s, dterm * outer], axis=1) * weight[:, None]
         A = np.vstack([cols.real, cols.imag])
         b = np.concatenate([(target * weight).real, (target * weight).imag])
         sol = lsq_linear(A, b, bounds=bounds, method="bvls")
         if best is None or sol.cost < best[0] - 1e-15:  # the K whose bounded least-squares fit is best
             best = (float(sol.cost), float(K), sol.x, cols)
     assert best is not None
-    _, K, (P, I, D), cols = best
+    _, K, x, cols = best
+    P, I, D = np.clip(x, bounds[0], bounds[1])  # bvls may land a rounding error outside a bound
     err = float(np.max(np.abs(cols @ np.array([P, I, D]) - target * weight)))  # worst relative error in the band
     notes = []
-    fltd = current.FLTD
-    if D > 0 and pid["Td"] > 0:  # the design's derivative filter N*Td, as a cut-off in Hz
-        fltd = float(np.clip(1.0 / (2 * math.pi * pid["N"] * pid["Td"]), *RANGES["RLL_FLTD"]))
-    gains = replace(current, ang_p=K, P=float(P), I=float(I), D=float(D), FF=0.0, D_FF=0.0, FLTD=fltd,
+    if flte != current.FLTE:
+        notes.append(f"ATC_RAT_{fam}_FLTE raised from {current.FLTE:g} to {flte:.3g} Hz (below 3x the crossover "
+                     f"{wc:.3g} rad/s it costs the phase the design needs)")
+    gains = replace(current, ang_p=K, P=float(P), I=float(I), D=float(D), FF=0.0, D_FF=0.0, FLTD=fltd, FLTE=flte,
                     input_tc=current.input_tc if input_tc is None else float(np.clip(input_tc, *RANGES["INPUT_TC"])))
     if envelope_rad is not None and gains.linear_band_rad < envelope_rad:
         need = envelope_rad * K**2 * 2.0  # rad/s² before the /2 of the sqrt controller
@@ -246,16 +276,25 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         gains = replace(gains, accel_max=float(max(accel, current.accel_max)))
         if gains.linear_band_rad < envelope_rad:
             notes.append(f"sqrt controller linear only for angle errors below {math.degrees(gains.linear_band_rad):.2f} deg "
-                         f"(ATC_ANG_P {K:.3g}, accel clamp 720 deg/s²): larger errors see a lower gain")
+                         f"(ATC_ANG_P {K:.3g}, accel clamp {math.degrees(gains.accel_clamp[1]):.0f} deg/s²): "
+                         "larger errors see a lower gain")
     if err > 0.05:
         notes.append(f"the cascade matches C_y only within {err:.0%} over {w[0]:.3g}-{w[-1]:.3g} rad/s")
     notes.append("set-point weights beta/gamma not expressible: FF = D_FF = 0, ATC_INPUT_TC shapes the command")
-    problems = check_ranges(axis_to_params("roll", gains))
+    problems = check_ranges(axis_to_params("yaw" if current.yaw else "roll", gains))
     return MappingResult(gains=gains, fit_error=err, band=(float(w[0]), float(w[-1])), notes=notes, problems=problems)
 
 
 def _lpf(f_hz: float, s: np.ndarray) -> np.ndarray | float:
     return 1.0 if f_hz <= 0 else 1.0 / (1.0 + s / (2 * math.pi * f_hz))
+
+
+def ap_controller_response(g: AtcAxis, omega: np.ndarray) -> np.ndarray:
+    """``C_ap(jω)``: the firmware's controller from the angle to ``-u`` (linear region, filters included)."""
+    s = 1j * np.asarray(omega, dtype=float)
+    pid = g.P + g.I / s + g.D * s * np.exp(-s / (2 * LOOP_HZ)) * _lpf(g.FLTD, s)
+    ft, fe = _lpf(g.FLTT, s), _lpf(g.FLTE, s)
+    return pid * fe * (g.ang_p * ft + s) + g.FF * g.ang_p * ft
 
 
 def ap_loop_response(rate_plant: Mapping[str, float], g: AtcAxis, omega: np.ndarray, *, angle: bool = True) -> np.ndarray:
@@ -321,7 +360,7 @@ def simulate_ap(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float, am
     ad = math.exp(-a0 * dt)
     bd = b0 * (1 - ad) / a0 if a0 > 0 else b0 * dt
     accel = math.radians(g.accel_max / 100.0) if g.accel_max > 0 else math.inf
-    sq_accel = min(max(accel / 2.0, _ACCEL_CLAMP_RADSS[0]), _ACCEL_CLAMP_RADSS[1]) if g.accel_max > 0 else 0.0
+    sq_accel = min(max(accel / 2.0, g.accel_clamp[0]), g.accel_clamp[1]) if g.accel_max > 0 else 0.0
 
     def alpha(f: float) -> float:
         return 1.0 if f <= 0 else dt / (dt + 1.0 / (2 * math.pi * f))

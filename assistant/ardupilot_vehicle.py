@@ -11,9 +11,9 @@
   ``ATC_RAT_P/I/D`` (:func:`assistant.ardupilot_model.map_design`), and judges the mapped loop as
   the firmware runs it (margins, the 400 Hz simulation).
 
-The session passes the design's ``PID2DOF`` fields around; this profile keeps the ``ATC_*``
-values each design maps to and pushes those. Yaw is tested (a yaw-rate step) and scored but
-not tuned (see :data:`YAW_REASON`).
+The session passes the design's ``PID2DOF`` fields around; the vehicle keeps the ``ATC_*``
+values each design maps to and pushes those. Yaw is tuned the same way (a yaw attitude step,
+a yaw torque step from the two counter-clockwise motors) with a slower reference (0.5 s).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ from assistant.ardupilot_model import (
 from assistant.evaluation import Measured, measure
 from assistant.link import Link, LinkError
 from assistant.params import ParamError, write_backup
-from assistant.profiles.arducopter import YAW_REASON, ArduCopterProfile, is_arducopter
+from assistant.profiles.arducopter import ArduCopterProfile, is_arducopter
 from assistant.session import Pipeline
 
 __all__ = ["TEST_PARAMS", "ArduCopterPipeline", "ArduCopterVehicle", "cli_session", "is_arducopter"]
@@ -85,7 +85,6 @@ class ArduCopterVehicle:
         self.link = link
         self.backup_path = Path(backup_path)
         self.plan = plan or StepPlan()
-        self.yaw_plan = StepPlan(amplitude=math.radians(30.0), disturbance=0.0)
         self.fly = fly
         self.altitude_m = altitude_m
         self.rate_hz = rate_hz
@@ -178,7 +177,7 @@ class ArduCopterVehicle:
         t0 = flight.now()
         records = {}
         for axis in axes:
-            rec = flight.step_test(axis, self.yaw_plan if axis == "yaw" else self.plan)
+            rec = flight.step_test(axis, self.plan)
             rec.parts["gains"] = gains[axis]  # type: ignore[assignment]
             records[axis] = rec
         spent = flight.now() - t0
@@ -264,6 +263,7 @@ class ArduCopterPipeline:
     force: bool = False
     min_fit_r2: float = 0.95
     gm_min: float = 1.6
+    yaw_settling: float = 0.5
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -271,6 +271,7 @@ class ArduCopterPipeline:
     disturbance_eq: dict[str, float] = field(default_factory=dict)
     predictions: dict[str, Any] = field(default_factory=dict)
     _axis_of_model: dict[int, str] = field(default_factory=dict, repr=False)
+    _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant)
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
@@ -278,18 +279,41 @@ class ArduCopterPipeline:
 
     # --- measuring -------------------------------------------------------------------------
     def _d_eq(self, rec: CopterRecord) -> float:
-        """The torque step in rate-controller output units: the change of the output that holds it.
+        """The torque step in rate-controller output units, from the plant equation.
 
-        Taken once per axis, from the first test (the same motor and thrust fraction every time).
+        With the rate plant ``ω' = -a0 ω + b0 (u(t - L) + d)`` fitted on the record's step part,
+        ``d = (ω' + a0 ω)/b0 - u(t - L)`` averaged over the last 60 % of the torque step: right
+        whatever the gains, also while the loop is still recovering (the output's shift alone
+        is not the torque until the integral has settled: 2.5x off on yaw with the default gains).
+        Taken once per axis, from the first test (same motors, same thrust fraction every time).
         """
         if rec.axis not in self.disturbance_eq:
-            t, u = rec.t, rec.u
-            pre = (t >= rec.t_dist - 0.4) & (t < rec.t_dist)
-            late = (t >= rec.t_off - 0.3) & (t < rec.t_off)
-            if pre.sum() < 3 or late.sum() < 3:
-                raise ValueError(f"{rec.axis}: too few samples around the torque step")
-            self.disturbance_eq[rec.axis] = -float(np.mean(u[late]) - np.mean(u[pre]))
+            rate = self._fit_rate(rec)
+            t, u, w = rec.t, rec.u, rec.rate
+            win = (t >= rec.t_dist + 0.4 * (rec.t_off - rec.t_dist)) & (t < rec.t_off)
+            if win.sum() < 5:
+                raise ValueError(f"{rec.axis}: too few samples in the torque step")
+            u_delayed = np.interp(t - rate["L"], t, u)
+            d = (np.gradient(w, t) + rate["a0"] * w) / rate["b0"] - u_delayed
+            self.disturbance_eq[rec.axis] = float(np.mean(d[win]))
         return self.disturbance_eq[rec.axis]
+
+    def _fit_rate(self, rec: CopterRecord) -> dict[str, float]:
+        """The rate plant of ``rec``'s step part (cached per record)."""
+        from identification import StepData, fit_axis
+
+        key = id(rec)
+        if key not in self._fits:
+            sel = rec.t < (rec.t_dist if rec.t_dist is not None else rec.t_end)
+            data = StepData(t=rec.t[sel], u=rec.u[sel], y=rec.rate[sel], r=rec.rate_target[sel],
+                            d=np.zeros(int(sel.sum())), axis=rec.axis, source="arducopter PID_TUNING")
+            ident = fit_axis(data, "foptd")
+            m = ident.model
+            # the fitted delay is the one after the held telemetry samples: add the hold back (the
+            # firmware's output is not held at the telemetry rate)
+            L = float(m.L + ident.extra.get("hold_delay", 0.0))
+            self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
+        return self._fits[key][2]
 
     def measure(self, rec: CopterRecord) -> Measured:
         """The hover's indices: IAE etc. over the step (up and back), IAE_d per unit output over the torque step."""
@@ -301,21 +325,13 @@ class ArduCopterPipeline:
 
     # --- identify / design ---------------------------------------------------------------------
     def identify(self, rec: CopterRecord) -> tuple[Any, dict[str, Any]]:
-        from identification import PlantModel, StepData, fit_axis
+        from identification import PlantModel
 
-        if rec.axis == "yaw":
-            raise ValueError(YAW_REASON)
-        sel = rec.t < (rec.t_dist if rec.t_dist is not None else rec.t_end)
-        data = StepData(t=rec.t[sel], u=rec.u[sel], y=rec.rate[sel], r=rec.rate_target[sel], d=np.zeros(int(sel.sum())),
-                        axis=rec.axis, source="arducopter PID_TUNING")
-        ident = fit_axis(data, "foptd")
+        rate = self._fit_rate(rec)
+        ident = self._fits[id(rec)][1]
         if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.min_fit_r2:
             raise ValueError(f"rate-plant fit R² {ident.fit_r2:.3f} below {self.min_fit_r2:g}")
-        m = ident.model
-        # the fitted delay is the one after the held telemetry samples: add the hold back (the firmware's
-        # output is not held at the telemetry rate)
-        L = float(m.L + ident.extra.get("hold_delay", 0.0))
-        rate = {"b0": float(m.b0), "a0": float(m.a0), "L": L}
+        L = rate["L"]
         self.identified[rec.axis] = ident
         self.rate_models[rec.axis] = rate
         angle = PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], L)
@@ -328,10 +344,11 @@ class ArduCopterPipeline:
         from tuning import ReferenceModel, design
 
         axis = self._axis_of_model[id(model)]
-        result = design(model, ReferenceModel.from_settling(self.settling), T="auto", gm_min=self.gm_min)
+        settling = self.yaw_settling if axis == "yaw" else self.settling  # yaw: 20x less torque per unit output
+        result = design(model, ReferenceModel.from_settling(settling), T="auto", gm_min=self.gm_min)
         pid = result.pid.to_dict()
         current = axis_from_params(axis, self.vehicle.current)
-        ref_tc = self.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm
+        ref_tc = self.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm (shared)
         envelope = abs(self.vehicle.plan.amplitude) * 0.5
         mapping = map_design(pid, current, wc=result.margins.wc, input_tc=ref_tc, force=self.force,
                              envelope_rad=envelope)
@@ -383,6 +400,13 @@ class ArduCopterPipeline:
                        amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
 
 
+def _telemetry_rate(asked: float) -> float:
+    """50 Hz unless asked otherwise: at 100 Hz the firmware's stream scheduler sometimes sends
+    PID_TUNING after the next ATTITUDE, so its vehicle-time stamp jitters by a period (one rate
+    fit in eight then found L 18 ms, R² 0.95; at 50 Hz eight of eight gave 12.7-13.4 ms, R² > 0.997)."""
+    return 50.0 if asked == 100.0 else float(min(asked, 100.0))
+
+
 def cli_session(link: Link, args: Any, config: Any, backup_path: Path,
                 on_phase: Callable[[str], None] | None = None) -> tuple[ArduCopterVehicle, ArduCopterPipeline, Any]:
     """The vehicle, pipeline and session config of ``mavtune tune`` on an ArduCopter.
@@ -399,7 +423,7 @@ def cli_session(link: Link, args: Any, config: Any, backup_path: Path,
     amplitude = math.radians(10.0 if step_deg == 5.0 else step_deg)  # the hover's default 5 deg -> 10 deg here
     plan = StepPlan(amplitude=amplitude, envelope=math.radians(max(getattr(args, "envelope_deg", 30.0), 30.0)))
     vehicle = ArduCopterVehicle(link, backup_path, plan=plan, fly=not getattr(args, "no_fly", False),
-                                rate_hz=min(getattr(args, "rate", 50.0), 100.0), on_phase=on_phase)
+                                rate_hz=_telemetry_rate(getattr(args, "rate", 100.0)), on_phase=on_phase)
     settling = getattr(args, "settling", 3.0)
     pipeline = ArduCopterPipeline(vehicle, settling=0.3 if settling == 3.0 else settling, force=config.force)
     dm = config.limits.dm_min_s if config.limits.dm_min_s != 0.02 else 0.005

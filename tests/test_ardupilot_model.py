@@ -15,6 +15,7 @@ from numpy.testing import assert_allclose
 from assistant.ardupilot_model import (
     RANGES,
     AtcAxis,
+    ap_controller_response,
     ap_loop_response,
     ap_margins,
     axis_from_params,
@@ -30,26 +31,14 @@ from assistant.ardupilot_model import (
 PLANT = {"b0": 312.8, "a0": 2.43, "L": 0.0137}  # the roll rate plant identified on the SITL (rad/s² per unit)
 
 
-def _as_pid(g: AtcAxis) -> dict[str, float]:
-    """The ideal PID (+ lead) whose coefficients equal the cascade's: c2 s² + c1 s + c0 + c_1/s."""
-    c2, c1, c0, cm1 = series_coefficients(g)
-    # Kp(1 + 1/(Ti s) + Td s)(alpha s + 1) = Kp alpha Td s² + Kp(Td + alpha) s + Kp(1 + alpha/Ti) + Kp/Ti/s
-    # solve for (Kp, Ti, Td, alpha) from the four coefficients by fixed point on alpha
-    alpha = 0.0
-    for _ in range(200):
-        kp = (c0 - alpha * cm1)
-        ti = kp / cm1
-        td = c1 / kp - alpha
-        alpha = c2 / (kp * td) if td > 0 else 0.0
-    return {"Kp": kp, "Ti": ti, "Td": td, "N": 1e-6, "alpha": alpha, "tau": 1e-7, "beta": 0.0, "gamma": 0.0}
-
-
-@pytest.mark.parametrize("gains", [AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004),
-                                   AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036),
-                                   AtcAxis(ang_p=10.0, P=0.2, I=0.5, D=0.002)])
-def test_expressible_design_maps_back_exactly(gains):
-    pid = _as_pid(gains)
-    res = map_design(pid, AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036), wc=40.0, ang_p_grid=1201)
+@pytest.mark.parametrize("gains", [AtcAxis(ang_p=6.0, P=0.15, I=1.1, D=0.0004, FLTD=100.0),
+                                   AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036, FLTD=100.0),
+                                   AtcAxis(ang_p=10.0, P=0.2, I=0.5, D=0.002, FLTD=100.0)])
+def test_expressible_controller_maps_back_exactly(gains):
+    # a target that the firmware can express (its own controller, filters included) is recovered
+    pid = {"Kp": 1.0, "Ti": 1.0, "Td": 1.0, "N": 1e-6}  # only N*Td is used here: FLTD clipped to 100 Hz
+    res = map_design(pid, AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036), wc=40.0, ang_p_grid=1201,
+                     target=lambda w: ap_controller_response(gains, w))
     # grid of ATC_ANG_P in steps of 0.0075: K within one step, the rate gains within 1 %
     assert_allclose(res.gains.ang_p, gains.ang_p, atol=0.0075)
     assert_allclose([res.gains.P, res.gains.I, res.gains.D], [gains.P, gains.I, gains.D], rtol=0.01, atol=2e-5)
@@ -77,12 +66,14 @@ def test_ranges_are_the_documented_ones():
 
 
 def test_refuses_outside_ranges_unless_forced():
-    # a design asking for ATC_ANG_P 30: constrained to the documented 12 unless force
-    pid = _as_pid(AtcAxis(ang_p=30.0, P=0.15, I=0.15, D=0.0005))
+    # a controller with ATC_ANG_P 30: constrained to the documented 12 unless force
+    want = AtcAxis(ang_p=30.0, P=0.15, I=0.15, D=0.0005, FLTD=100.0)
+    pid = {"Kp": 1.0, "Ti": 1.0, "Td": 1.0, "N": 1e-6}
     current = AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036)
-    res = map_design(pid, current, wc=50.0)
+    res = map_design(pid, current, wc=50.0, target=lambda w: ap_controller_response(want, w))
     assert res.gains.ang_p <= 12.0 and res.problems == []
-    forced = map_design(pid, current, wc=50.0, force=True, ang_p_grid=371)
+    forced = map_design(pid, current, wc=50.0, force=True, ang_p_grid=371,
+                        target=lambda w: ap_controller_response(want, w))
     assert_allclose(forced.gains.ang_p, 30.0, atol=0.1)
     assert any("ATC_ANG_RLL_P" in p for p in forced.problems)
 

@@ -53,7 +53,7 @@ def test_tune_end_to_end(tmp_path):
         out = json.loads(proc.stdout)
         assert out["state"] == "done" and out["vehicle_profile"] == "arducopter", (out["abort_reason"], proc.stderr[-1500:])
         pushed = {}
-        for axis in ("roll", "pitch"):
+        for axis in ("roll", "pitch"):  # the acceptance: both kept, better by the hover's index
             o = out["axes"][axis]
             assert o["decision"]["decision"] == "kept", o["decision"]
             # the same index the hover uses: IAE_d (rad s per unit of rate-controller output) of a torque step.
@@ -63,8 +63,13 @@ def test_tune_end_to_end(tmp_path):
             assert abs(o["after"]["IAE_d"] - o["predicted"]["IAE_d"]) <= 0.25 * o["predicted"]["IAE_d"], o["decision"]
             pushed.update(o["design"]["arducopter"]["params"])
             assert o["design"]["arducopter"]["problems"] == [], o["design"]["arducopter"]  # documented ranges
-        assert out["axes"]["yaw"]["decision"]["decision"] == "skipped"
-        assert "yaw is not tuned" in out["axes"]["yaw"]["decision"]["reason"]
+        # yaw: its torque step (two CCW motors) is ~20x weaker in output units and its mapping runs into the
+        # documented ranges, so its prediction is looser: kept, or reverted with the reason, never left half-done
+        yaw = out["axes"]["yaw"]
+        assert yaw["decision"]["decision"] in ("kept", "reverted"), yaw["decision"]
+        if yaw["decision"]["decision"] == "kept":
+            assert yaw["after"]["IAE_d"] < yaw["before"]["IAE_d"]
+            pushed.update(yaw["design"]["arducopter"]["params"])
         values, armed = _read(sitl, sorted(pushed) + ["GCS_PID_MASK", "SIM_ENGINE_FAIL"])
         assert not armed  # landed and disarmed by itself
         for name, want in pushed.items():

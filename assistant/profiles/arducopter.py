@@ -14,11 +14,8 @@ from typing import Any
 from assistant.ardupilot_model import RANGES, _range_key, axis_from_params, param_names
 from assistant.profiles.base import ProfileError, VehicleProfile
 
-__all__ = ["YAW_REASON", "ArduCopterProfile", "is_arducopter"]
+__all__ = ["ArduCopterProfile", "is_arducopter"]
 
-YAW_REASON = ("yaw is not tuned on ArduCopter yet: its rate loop runs through ATC_RAT_YAW_FLTE (2.5 Hz) and the "
-              "motors' reaction torque, and the SIM_ENGINE torque step of a PLUS quad is a roll/pitch disturbance, "
-              "so neither the before/after IAE_d nor a mapping of the angle design exists for it")
 _MULTIROTORS = {2, 3, 4, 13, 14, 15}  # MAV_TYPE quad, coaxial, heli, hexa, octo, tricopter
 _ARDUPILOT = 3  # MAV_AUTOPILOT_ARDUPILOTMEGA
 
