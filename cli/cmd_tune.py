@@ -125,8 +125,9 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
     log_path = log_dir / f"mavtune-{stamp}.mcap"
     backup_path = log_dir / f"backup-{stamp}.json"
     progress = _Progress()
-    if _is_arducopter(args, link):  # ArduCopter's vehicle and pipeline live in its profile module
-        from assistant.ardupilot_vehicle import cli_session
+    profile = _profile(args, link)
+    if profile is not None and profile.name == "arducopter":  # it flies its tests: its own vehicle and pipeline
+        from assistant.ardupilot_vehicle import cli_session  # (a profile cannot import them: params imports profiles)
 
         vehicle, pipeline, config = cli_session(link, args, config, backup_path, on_phase=progress.sub)
         args.no_report = True  # the HTML report knows the hover pipeline only
@@ -162,7 +163,7 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                vehicle_test_s=vehicle.test_vehicle_s, **extra)
     if hasattr(vehicle, "flight_s"):
         out.update(vehicle_profile="arducopter", flight_s=vehicle.flight_s, tests_s=vehicle.tests_s,
-                   close_problems=vehicle.close_problems)
+                   close_problems=vehicle.close_problems, log=None)  # no MCAP yet: the vehicle keeps its DataFlash log
     if not args.no_report:
         try:
             from assistant.report import write_tune_report
@@ -180,20 +181,23 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
     return 0
 
 
-def _is_arducopter(args: argparse.Namespace, link: Any) -> bool:
-    """``--vehicle arducopter``, or ``auto`` and the first HEARTBEAT says so (the link stays open)."""
-    if args.vehicle != "auto":
-        return args.vehicle == "arducopter"
-    from assistant.link import LinkError, LinkTimeoutError
-    from assistant.profiles.arducopter import is_arducopter
+def _profile(args: argparse.Namespace, link: Any) -> Any:
+    """The profile ``--vehicle`` names, or (``auto``) the one the first HEARTBEAT matches; the link stays open.
 
+    ``None`` when no vehicle answers or none matches: the session then reports it as before.
+    """
+    from assistant.link import LinkError, LinkTimeoutError
+    from assistant.profiles import ProfileError, by_name, detect
+
+    if args.vehicle != "auto":
+        return by_name(args.vehicle)
     try:
         link.open()
         link.wait_vehicle(args.connect_timeout)
         hb = link.wait("HEARTBEAT", timeout=3.0)
-    except (LinkError, LinkTimeoutError):
-        return False  # the session reports the failure to connect as before
-    return is_arducopter(hb)
+        return detect(hb.autopilot, hb.type)
+    except (LinkError, LinkTimeoutError, ProfileError):
+        return None
 
 
 def _as_cli_error(exc: BaseException | None) -> Exception:
@@ -245,6 +249,10 @@ def _print_summary(out: dict[str, Any]) -> None:
         reason = (o.get("decision") or {}).get("reason")
         if reason:
             lines.append(f"       {reason}")
+        atc = (design.get("arducopter") or {}).get("params")
+        if atc:  # ArduCopter: the firmware's values the design maps to
+            lines.append("       " + ", ".join(f"{k}={v:.4g}" for k, v in atc.items()
+                                              if not k.endswith(("_FF", "_FLTT", "_IMAX"))))
     for key in ("log", "backup", "report"):
         if out.get(key):
             lines.append(f"{key}: {out[key]}")
