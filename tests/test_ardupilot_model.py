@@ -93,3 +93,22 @@ def test_sqrt_controller_band():
     g = AtcAxis(ang_p=36.0, P=0.16, I=0.16, D=0.0007, accel_max=516000.0)
     # accel/2 = 2580 deg/s² clamps to 720 deg/s²: linear only below 720°/s² / 36² = 0.56 deg
     assert_allclose(math.degrees(g.linear_band_rad), 720.0 / 36.0**2, rtol=1e-9)
+
+
+@pytest.mark.parametrize(("autopilot", "vehicle_type", "name"), [(3, 2, "arducopter"), (3, 14, "arducopter"),
+                                                                 (3, 1, None), (12, 2, None)])
+def test_profile_recognised_from_the_heartbeat(autopilot, vehicle_type, name):
+    # MAV_AUTOPILOT_ARDUPILOTMEGA = 3 with a multirotor MAV_TYPE (2 quad, 14 octo); 1 fixed wing; 12 PX4
+    from assistant.profiles import ProfileError, detect
+
+    try:
+        got = detect(autopilot, vehicle_type).name
+    except ProfileError:
+        got = None
+    if name is None:
+        assert got != "arducopter"
+    else:
+        assert got == name
+        profile = detect(autopilot, vehicle_type)
+        assert profile.bounds("ATC_ANG_PIT_P") == (3.0, 12.0) and profile.bounds("ATC_RAT_YAW_P") == (0.1, 2.5)
+        assert set(profile.param_names("yaw")) == set(param_names("yaw"))
