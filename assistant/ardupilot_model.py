@@ -111,7 +111,7 @@ class AtcAxis:
 
     ang_p: float
     P: float
-    I: float
+    I: float  # noqa: E741 - the firmware's name
     D: float
     FF: float = 0.0
     D_FF: float = 0.0
@@ -233,8 +233,8 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         raise ValueError(f"wc must be a crossover frequency > 0 rad/s, got {wc!r}")
     w = np.logspace(math.log10(wc / 10.0), math.log10(3.0 * wc), 120)
     s = 1j * w
-    target = _cy(pid, s) if target is None else np.asarray(target(w))
-    weight = 1.0 / np.abs(target)
+    want = _cy(pid, s) if target is None else np.asarray(target(w))
+    weight = 1.0 / np.abs(want)
     fam = current.family
     lo_k, hi_k = (3.0, 40.0) if force else RANGES["ANG_P"]
     bounds = ([0.0, 0.0, 0.0], [np.inf, np.inf, np.inf]) if force else (
@@ -256,14 +256,14 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         outer = fe * (K * ft + s)
         cols = np.stack([outer, outer / s, dterm * outer], axis=1) * weight[:, None]
         A = np.vstack([cols.real, cols.imag])
-        b = np.concatenate([(target * weight).real, (target * weight).imag])
+        b = np.concatenate([(want * weight).real, (want * weight).imag])
         sol = lsq_linear(A, b, bounds=bounds, method="bvls")
         if best is None or sol.cost < best[0] - 1e-15:  # the K whose bounded least-squares fit is best
             best = (float(sol.cost), float(K), sol.x, cols)
     assert best is not None
     _, K, x, cols = best
-    P, I, D = np.clip(x, bounds[0], bounds[1])  # bvls may land a rounding error outside a bound
-    err = float(np.max(np.abs(cols @ np.array([P, I, D]) - target * weight)))  # worst relative error in the band
+    P, I, D = np.clip(x, bounds[0], bounds[1])  # noqa: E741 - the firmware's names  # bvls may land a rounding error outside a bound
+    err = float(np.max(np.abs(cols @ np.array([P, I, D]) - want * weight)))  # worst relative error in the band
     notes = []
     if flte != current.FLTE:
         notes.append(f"ATC_RAT_{fam}_FLTE raised from {current.FLTE:g} to {flte:.3g} Hz (below 3x the crossover "

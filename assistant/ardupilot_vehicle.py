@@ -43,6 +43,7 @@ from assistant.evaluation import Measured, measure
 from assistant.link import Link, LinkError
 from assistant.params import ParamError, write_backup
 from assistant.profiles.arducopter import ArduCopterProfile, is_arducopter
+from assistant.profiles.base import VehicleProfile
 from assistant.session import Pipeline
 
 __all__ = ["TEST_PARAMS", "ArduCopterPipeline", "ArduCopterVehicle", "cli_session", "is_arducopter"]
@@ -93,7 +94,7 @@ class ArduCopterVehicle:
         self.on_phase = on_phase
         self.flight: CopterFlight | None = None
         self.mapped: dict[str, dict[str, float]] = {}  # axis -> ATC values of the design the session pushes
-        self.profile = ArduCopterProfile(self.mapped)
+        self.profile: VehicleProfile = ArduCopterProfile(self.mapped)
         self.original: dict[str, float] = {}
         self.pushed: set[str] = set()
         self.current: dict[str, float] = {}
@@ -287,6 +288,8 @@ class ArduCopterPipeline:
         is not the torque until the integral has settled: 2.5x off on yaw with the default gains).
         Taken once per axis, from the first test (same motors, same thrust fraction every time).
         """
+        if rec.t_dist is None:
+            raise ValueError(f"{rec.axis}: the test had no torque step")
         if rec.axis not in self.disturbance_eq:
             rate = self._fit_rate(rec)
             t, u, w = rec.t, rec.u, rec.rate

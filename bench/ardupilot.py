@@ -26,13 +26,12 @@ import tempfile
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
-
 from assistant.ardupilot_flight import COPTER_MODES, CopterFlight
 from assistant.ardupilot_model import param_names
 from assistant.ardupilot_sitl import ArduCopterSitl
 from assistant.link import Link
+
+ROOT = Path(__file__).resolve().parents[1]
 
 AXES = ("roll", "pitch", "yaw")
 

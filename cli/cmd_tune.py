@@ -126,6 +126,8 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
     backup_path = log_dir / f"backup-{stamp}.json"
     progress = _Progress()
     profile = _profile(args, link)
+    vehicle: Any
+    pipeline: Any
     if profile is not None and profile.name == "arducopter":  # it flies its tests: its own vehicle and pipeline
         from assistant.ardupilot_vehicle import cli_session  # (a profile cannot import them: params imports profiles)
 
