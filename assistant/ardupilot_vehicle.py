@@ -103,6 +103,10 @@ class ArduCopterVehicle:
         self.flying = False
         self.close_problems: list[str] = []
         self.design_fields: dict[str, dict[str, float]] = {}  # axis -> the design the mapped values came from
+        # quality(record) -> bool: whether a test's data are usable (the pipeline's rate fit); retried once
+        self.quality: Callable[[CopterRecord], bool] | None = None
+        self.quality_retries = 1
+        self.retested: list[str] = []  # axes whose test was flown again
         self.fail_after_sets: int | None = None  # fault injection for tests: raise after this many sets
         self._sets = 0
 
@@ -179,6 +183,13 @@ class ArduCopterVehicle:
         records = {}
         for axis in axes:
             rec = flight.step_test(axis, self.plan)
+            for _ in range(self.quality_retries):  # data a rate fit cannot explain: fly that axis again
+                if self.quality is None or self.quality(rec):
+                    break
+                self.retested.append(axis)
+                if self.on_phase is not None:
+                    self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
+                rec = flight.step_test(axis, self.plan)
             rec.parts["gains"] = gains[axis]  # type: ignore[assignment]
             records[axis] = rec
         spent = flight.now() - t0
@@ -252,11 +263,16 @@ class ArduCopterPipeline:
         Map outside the documented ranges. Default False.
     min_fit_r2 : float, optional
         Smallest acceptable R² of the rate-plant fit. Default 0.95.
+    method : {"ude-opt", "paper"}, optional
+        ``tuning.design``'s method: the optimized UDE design (default: it minimizes the simulated
+        IAE_d under Ms <= 1.4, PM, DM and both gain margins; on the SITL its mapped loop keeps PM ~39 deg,
+        GM ~3.4 with the same IAE_d as the paper's rule at GM 1.6) or the paper's Table 1 with the
+        automatic T.
     gm_min : float, optional
-        Gain margin the automatic T must keep on the design model. Default 1.6: on the
-        identified SITL plant the mapped loop then has GM 1.86, PM 41 deg, DM 12 ms, against
-        GM 2.03, PM 23 deg, DM 7.5 ms for AUTOTUNE's result on the same model (the hover's 2
-        costs about 40 % of the disturbance rejection).
+        Gain margin the automatic T of the paper's rule must keep on the design model. Default 1.6:
+        on the identified SITL plant the mapped loop then has GM 1.86, PM 41 deg, DM 12 ms, against
+        GM 2.03, PM 23 deg, DM 7.5 ms for AUTOTUNE's result on the same model (the hover's 2 costs
+        about 40 % of the disturbance rejection).
     """
 
     vehicle: ArduCopterVehicle
@@ -264,6 +280,7 @@ class ArduCopterPipeline:
     force: bool = False
     min_fit_r2: float = 0.95
     gm_min: float = 1.6
+    method: str = "ude-opt"
     yaw_settling: float = 0.5
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
@@ -273,6 +290,20 @@ class ArduCopterPipeline:
     predictions: dict[str, Any] = field(default_factory=dict)
     _axis_of_model: dict[int, str] = field(default_factory=dict, repr=False)
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant)
+
+    def __post_init__(self) -> None:
+        self.vehicle.quality = self.usable
+
+    def usable(self, rec: CopterRecord) -> bool:
+        """Whether the rate plant fits ``rec``'s step with R² >= 0.98 (clean SITL tests give > 0.997; the bad
+        ones seen on a loaded machine, with PID_TUNING stamps off by a telemetry period, 0.88-0.95)."""
+        from identification import IdentificationError
+
+        try:
+            self._fit_rate(rec)
+        except (IdentificationError, ValueError):
+            return False
+        return bool(self._fits[id(rec)][1].fit_r2 >= max(self.min_fit_r2, 0.98))
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
@@ -348,7 +379,7 @@ class ArduCopterPipeline:
 
         axis = self._axis_of_model[id(model)]
         settling = self.yaw_settling if axis == "yaw" else self.settling  # yaw: 20x less torque per unit output
-        result = design(model, ReferenceModel.from_settling(settling), T="auto", gm_min=self.gm_min)
+        result = design(model, ReferenceModel.from_settling(settling), method=self.method, T="auto", gm_min=self.gm_min)
         pid = result.pid.to_dict()
         current = axis_from_params(axis, self.vehicle.current)
         ref_tc = self.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm (shared)

@@ -165,7 +165,7 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                vehicle_test_s=vehicle.test_vehicle_s, **extra)
     if hasattr(vehicle, "flight_s"):
         out.update(vehicle_profile="arducopter", flight_s=vehicle.flight_s, tests_s=vehicle.tests_s,
-                   close_problems=vehicle.close_problems, log=None)  # no MCAP yet: the vehicle keeps its DataFlash log
+                   close_problems=vehicle.close_problems, retested=vehicle.retested, log=None)  # no MCAP yet: the vehicle keeps its DataFlash log
     if not args.no_report:
         try:
             from assistant.report import write_tune_report

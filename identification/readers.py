@@ -19,41 +19,18 @@ from typing import Iterable
 
 import numpy as np
 
-from identification.data import StepData
-from identification.errors import IdentificationError, LogReadError
+from identification.data import AXES, StepData, from_arrays, wanted_axes
+from identification.exceptions import LogReadError
 
-__all__ = ["AXES", "read_log", "read_csv", "read_mcap", "from_arrays"]
+__all__ = ["read_log", "read_csv", "read_mcap", "sniff_format"]
 
-AXES = ("roll", "pitch", "yaw")
 _MCAP_MAGIC = b"\x89MCAP"
 _DATAFLASH_MAGIC = b"\xa3\x95"
-
-
-def _wanted_axes(axis: str | None) -> tuple[str, ...]:
-    if axis is None or axis == "all":
-        return AXES
-    if axis not in AXES:
-        raise LogReadError(f"axis must be one of roll, pitch, yaw, all; got {axis!r}")
-    return (axis,)
-
-
-def from_arrays(t, u, y, r=None, d=None, axis: str = "roll", source: str = "") -> StepData:
-    """Step data from arrays (see :class:`StepData` for units); samples are sorted by time and
-    repeated time stamps keep their first sample."""
-    t = np.asarray(t, dtype=float)
-    order = np.argsort(t, kind="stable")
-    t_sorted = t[order]
-    _, first = np.unique(t_sorted, return_index=True)
-    pick = order[first]
-    take = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
-    try:
-        return StepData(t[pick], take(u), take(y), take(r), take(d), axis, source)
-    except IdentificationError as exc:
-        raise LogReadError(f"{source or 'data'}: {exc}") from None
+_ULOG_MAGIC = b"ULog\x01\x12\x35"
 
 
 def sniff_format(path: Path) -> str:
-    """``csv``, ``mcap``, ``tlog`` or ``bin`` from the first bytes of the file."""
+    """``csv``, ``mcap``, ``tlog``, ``bin`` or ``ulog`` from the first bytes of the file."""
     try:
         with open(path, "rb") as fh:
             head = fh.read(4096)
@@ -65,6 +42,8 @@ def sniff_format(path: Path) -> str:
         return "mcap"
     if head.startswith(_DATAFLASH_MAGIC):
         return "bin"
+    if head.startswith(_ULOG_MAGIC):
+        return "ulog"
     if len(head) > 9 and head[8] in (0xFE, 0xFD):  # 8-byte µs time stamp, then a MAVLink 1/2 frame
         return "tlog"
     text = head.decode("utf-8", errors="replace").lstrip("\ufeff")  # a byte-order mark is not part of the header
@@ -74,7 +53,7 @@ def sniff_format(path: Path) -> str:
             return "csv"
     suffix = path.suffix.lower()
     raise LogReadError(
-        f"{path}: not a recognised log format (expected CSV with a header row, MCAP, MAVLink .tlog or DataFlash .bin"
+        f"{path}: not a recognised log format (expected CSV with a header row, MCAP, MAVLink .tlog, DataFlash .bin or PX4 .ulg"
         + (f"; the '{suffix}' extension does not match the content)" if suffix else ")")
     )
 
@@ -88,6 +67,7 @@ def read_log(
     output: str = "y",
     setpoint: str = "r",
     disturbance: str = "d",
+    loop: str = "auto",
 ) -> dict[str, StepData]:
     """Read the step data of one or all axes from a log file.
 
@@ -101,6 +81,11 @@ def read_log(
     time, input, output, setpoint, disturbance : str, optional
         CSV column names. Defaults ``t``, ``u``, ``y``, ``r``, ``d`` (the last
         two optional).
+    loop : {"auto", "rate", "angle"}, optional
+        Which loop of an on-board log to read: ``rate`` (rate-controller
+        output -> body rate, rad/s) or ``angle`` (-> attitude, rad).
+        Default ``"auto"``: the rate loop where the log has it (DataFlash
+        ``RATE``/``PIDx``, PX4 ULog), else the angle (CSV, MCAP, tlog).
 
     Returns
     -------
@@ -117,17 +102,25 @@ def read_log(
         raise LogReadError(f"{path}: is a directory, not a log file")
     if not path.is_file():
         raise LogReadError(f"{path}: no such file")
+    if loop not in ("auto", "rate", "angle"):
+        raise LogReadError(f"loop must be auto, rate or angle; got {loop!r}")
     kind = sniff_format(path)
+    if kind in ("csv", "mcap", "tlog") and loop == "rate":
+        raise LogReadError(f"{path}: a {kind} log holds the angle loop only (loop='rate' needs a DataFlash .bin or a PX4 .ulg)")
     if kind == "csv":
         label = axis if axis in AXES else "roll"
         return {label: read_csv(path, time=time, input=input, output=output, setpoint=setpoint, disturbance=disturbance, axis=label)}
     if kind == "mcap":
         return read_mcap(path, axis)
-    from identification import readers_mavlink  # pymavlink is heavy: only for MAVLink logs
+    if kind == "ulog":
+        from identification.readers_ulog import read_ulog  # pyulog: only for ULog files
+
+        return read_ulog(path, axis, loop=loop)
+    from identification.readers_mavlink import read_dataflash, read_tlog  # pymavlink is heavy: only for MAVLink logs
 
     if kind == "tlog":
-        return readers_mavlink.read_tlog(path, axis)
-    return readers_mavlink.read_dataflash(path, axis)
+        return read_tlog(path, axis)
+    return read_dataflash(path, axis, loop=loop)
 
 
 _MAX_LINE = 65536  # characters; a longer CSV line is not step data
@@ -196,8 +189,9 @@ def read_csv(
     t = np.frombuffer(cols[time], dtype=float)
     if np.any(np.diff(t) <= 0):
         raise LogReadError(f"{path}: column '{time}' is not strictly increasing")
+    units = f"u = column '{input}' (V); y = column '{output}' (rad)" + (f"; r = column '{setpoint}' (rad)" if setpoint in cols else "")
     return from_arrays(
-        t, cols[input], cols[output], cols.get(setpoint), cols.get(disturbance), axis=axis, source=str(path)
+        t, cols[input], cols[output], cols.get(setpoint), cols.get(disturbance), axis=axis, source=str(path), units=units
     )
 
 
@@ -222,7 +216,7 @@ def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
     ``y = achieved`` (rad), ``u`` (V), ``r = desired`` (rad), ``d`` (V).
     """
     path = Path(path)
-    wanted = _wanted_axes(axis)
+    wanted = wanted_axes(axis)
     topics = {f"/pid/{a}": a for a in wanted}
     fields: dict[str, dict[str, list[float]]] = {a: {k: [] for k in ("t", "y", "u", "r", "d")} for a in wanted}
     for schema, topic, log_time, raw in _mcap_messages(path, topics):
@@ -245,7 +239,8 @@ def read_mcap(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
             continue
         r = np.asarray(row["r"])
         d = np.asarray(row["d"])
-        out[a] = from_arrays(row["t"], row["u"], row["y"], None if np.isnan(r).any() else r, d if np.any(d) else None, a, str(path))
+        out[a] = from_arrays(row["t"], row["u"], row["y"], None if np.isnan(r).any() else r, d if np.any(d) else None, a, str(path),
+                             units=f"u = /pid/{a}.u + d (V); y = /pid/{a}.achieved (rad); r = /pid/{a}.desired (rad)")
     if not out:
         raise LogReadError(f"{path}: no /pid/{'|'.join(wanted)} messages (schema mavtune.AxisControl) in this MCAP file")
     return out

@@ -76,8 +76,9 @@ def test_tune_end_to_end(tmp_path):
             assert _f32_equal(values[name], want), (name, values[name], want)
         backup = read_backup(out["backup"])
         assert values["GCS_PID_MASK"] == backup["GCS_PID_MASK"] and values["SIM_ENGINE_FAIL"] == 0
-        # flight budget: tests well under a fifth of AUTOTUNE's 432 s for three axes
-        assert out["vehicle_test_s"] < 40.0, out["tests_s"]
+        # flight budget: 2 tests x 3 axes x 5 s = 30 s, plus at most one axis flown again per test (a
+        # loaded machine can spoil one) and the parameter traffic: under a fifth of AUTOTUNE's ~440 s
+        assert out["vehicle_test_s"] < 60.0, (out["tests_s"], out["retested"])
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):
