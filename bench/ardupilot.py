@@ -160,6 +160,7 @@ def main() -> int:
           f"and landing")
     result = {"speedup": args.speedup, "quick": args.quick, "autotune": {k: at[k] for k in ("flight_s", "result", "gains")},
               "mavtune": {"tests_s": out["vehicle_test_s"], "flight_s": out["flight_s"], "gains": mt["gains"],
+                          "retested": out.get("retested", []),
                           "decisions": {a: o["decision"] for a, o in out["axes"].items()}},
               "compare": rows, "disturbance_eq": cmp_["disturbance_eq"], "test_time_ratio": ratio,
               "wall_s": time.monotonic() - wall0}
