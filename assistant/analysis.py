@@ -247,7 +247,17 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
     the whole log. :func:`analyze_axes` gives the typed results.
     """
     results, pipeline = analyze_axes(data, settings, progress=progress)
-    return {"axes": {axis: r.to_dict() for axis, r in results.items()}}, pipeline
+    out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
+    source = str(getattr(next(iter(data.values()), None), "source", "") or "")
+    if source.lower().endswith(".bin"):  # an ArduPilot DataFlash log: ATC_* proposals on its rate loops
+        from assistant.ardupilot_analysis import propose_atc
+
+        (progress or (lambda text: None))("ArduCopter: rate loops and ATC_* proposal")
+        try:
+            out["arducopter"] = propose_atc(source)
+        except (OSError, ValueError, KeyError) as exc:
+            out["arducopter"] = {"error": f"no ATC_* proposal: {exc}"}
+    return out, pipeline
 
 
 def asdict_measured(m: Measured, test: LogTest) -> dict[str, Any]:

@@ -125,9 +125,18 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
     log_path = log_dir / f"mavtune-{stamp}.mcap"
     backup_path = log_dir / f"backup-{stamp}.json"
     progress = _Progress()
-    vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
-                             connect_timeout=args.connect_timeout, on_phase=progress.sub, vehicle=args.vehicle)
-    pipeline = DefaultPipeline(settings)
+    profile = _profile(args, link)
+    vehicle: Any
+    pipeline: Any
+    if profile is not None and profile.name == "arducopter":  # it flies its tests: its own vehicle and pipeline
+        from assistant.ardupilot_vehicle import cli_session  # (a profile cannot import them: params imports profiles)
+
+        vehicle, pipeline, config = cli_session(link, args, config, backup_path, on_phase=progress.sub)
+        args.no_report = True  # the HTML report knows the hover pipeline only
+    else:
+        vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
+                                 connect_timeout=args.connect_timeout, on_phase=progress.sub, vehicle=args.vehicle)
+        pipeline = DefaultPipeline(settings)
     session = TuneSession(vehicle, pipeline.as_pipeline(), config, confirm=None if args.yes else _ask,
                           on_phase=progress.phase)
     wall0 = time.monotonic()
@@ -154,6 +163,9 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                wall_s=time.monotonic() - wall0,
                vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
                vehicle_test_s=vehicle.test_vehicle_s, **extra)
+    if hasattr(vehicle, "flight_s"):
+        out.update(vehicle_profile="arducopter", flight_s=vehicle.flight_s, tests_s=vehicle.tests_s,
+                   close_problems=vehicle.close_problems, retested=vehicle.retested, log=None)  # no MCAP yet: the vehicle keeps its DataFlash log
     if not args.no_report:
         try:
             from assistant.report import write_tune_report
@@ -169,6 +181,25 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
         status(f"mavtune {args.command}: error: {aborted}")
         return 1
     return 0
+
+
+def _profile(args: argparse.Namespace, link: Any) -> Any:
+    """The profile ``--vehicle`` names, or (``auto``) the one the first HEARTBEAT matches; the link stays open.
+
+    ``None`` when no vehicle answers or none matches: the session then reports it as before.
+    """
+    from assistant.link import LinkError, LinkTimeoutError
+    from assistant.profiles import ProfileError, by_name, detect
+
+    if args.vehicle != "auto":
+        return by_name(args.vehicle)
+    try:
+        link.open()
+        link.wait_vehicle(args.connect_timeout)
+        hb = link.wait("HEARTBEAT", timeout=3.0)
+        return detect(hb.autopilot, hb.type)
+    except (LinkError, LinkTimeoutError, ProfileError):
+        return None
 
 
 def _as_cli_error(exc: BaseException | None) -> Exception:
@@ -220,6 +251,10 @@ def _print_summary(out: dict[str, Any]) -> None:
         reason = (o.get("decision") or {}).get("reason")
         if reason:
             lines.append(f"       {reason}")
+        atc = (design.get("arducopter") or {}).get("params")
+        if atc:  # ArduCopter: the firmware's values the design maps to
+            lines.append("       " + ", ".join(f"{k}={v:.4g}" for k, v in atc.items()
+                                              if not k.endswith(("_FF", "_FLTT", "_IMAX"))))
     for key in ("log", "backup", "report"):
         if out.get(key):
             lines.append(f"{key}: {out[key]}")

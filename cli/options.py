@@ -93,6 +93,7 @@ def add_vehicle_option(p: argparse.ArgumentParser) -> None:
 
     p.add_argument("--vehicle", default="auto", choices=("auto", *PROFILES),
                    help="vehicle profile: auto (from the heartbeat; default) or " + ", ".join(PROFILES))
+    p.add_argument("--no-fly", action="store_true", help="ArduCopter: the pilot flies; mavtune only commands the tests")
 
 
 def design_settings(args: argparse.Namespace) -> Any:

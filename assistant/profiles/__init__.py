@@ -9,12 +9,14 @@ from __future__ import annotations
 
 from assistant.profiles.base import ProfileError, VehicleProfile
 from assistant.profiles.hover import HoverProfile
+from assistant.profiles.arducopter import ArduCopterProfile
 
 __all__ = ["PROFILES", "ProfileError", "VehicleProfile", "HoverProfile", "by_name", "detect"]
 
 # name -> profile class, in the order detection tries them.
 PROFILES: dict[str, type[VehicleProfile]] = {
     HoverProfile.name: HoverProfile,
+    ArduCopterProfile.name: ArduCopterProfile,
 }
 
 
