@@ -43,8 +43,9 @@ def wait(conn, type_, timeout=5.0, cond=lambda m: True):
     return None
 
 
-def command(conn, cmd, *params, timeout=6.0, tries=3):
-    """COMMAND_LONG with the retries a real client makes: UDP may drop the ACK in a telemetry flood."""
+def command(conn, cmd, *params, timeout=12.0, tries=6):
+    """COMMAND_LONG with the retries a real client makes: UDP may drop the ACK in a telemetry flood
+    (this raw client parses every 100 Hz frame; on a loaded machine 3 x 2 s lost one ACK in a CI-like run)."""
     p = list(params) + [0.0] * (7 - len(params))
     for confirmation in range(tries):
         conn.mav.command_long_send(1, 1, cmd, confirmation, *p)
