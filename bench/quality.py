@@ -226,7 +226,7 @@ def match_iae_d(proc, reduced, ref, target: float, delta: float, ts: float) -> d
     T = T_from_iae_d(reduced, ref, target)
     best = None
     history = []
-    for it in range(8):
+    for it in range(8):  # noqa: B007 - the count is reported after the loop
         try:
             pid = ours_pid(reduced, ref, T)
         except SpecError as exc:
@@ -493,7 +493,6 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
             u = ude_opt_matched(proc, reduced, base, delta, ts, pid)
             floor = _margin_floor(base, reduced)
-            from tuning import design as _design
 
             seeds = [pid]
             if u.get("pid"):
@@ -698,8 +697,9 @@ def print_report(results: list[dict], summ: dict) -> None:
                 "aMs": a.get("Ms"), "amu": a.get("mu_bar"), "aPM": a.get("PM_deg"), "aDM": a.get("DM_s"), "ang": a.get("noise_gain"),
                 "bIAEd": m.get("IAE_d"), "bIAE": m.get("IAE"), "bng": m.get("noise_gain"),
                 "cIAEd": c.get("IAE_d") if c.get("matched") else None, "cIAE": c.get("IAE") if c.get("matched") else None,
-                "verdict": p.get("skip") or ("unreached:" + ",".join(p["unreached"]) + " " if p["unreached"] else "") + " ".join(f"{k}:{v[k][0].upper() if v[k] != 'n/a' else '-'}" for k in
-                                                    ("a_Ms", "a_mu", "a_PM", "a_DM", "b_IAEd", "b_IAE", "c_IAEd", "c_IAE")),
+                "verdict": p.get("skip") or ("unreached:" + ",".join(p["unreached"]) + " " if p["unreached"] else "")
+                + " ".join(f"{k}:{v[k][0].upper() if v[k] != 'n/a' else '-'}" for k in
+                           ("a_Ms", "a_mu", "a_PM", "a_DM", "b_IAEd", "b_IAE", "c_IAEd", "c_IAE")),
             })
     print("Baseline on the true process | ours (a) at equal IAE_d | ours (b) at equal Ms | ours (c) at equal Ms and "
           "noise gain  (ng = noise gain max|C_y S|)")

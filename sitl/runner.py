@@ -64,7 +64,8 @@ def _sysid(text: str) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     p = SitlArgumentParser(prog="sitl", description="Hover SITL: a simulated 3-DOF hover rig that is a MAVLink 2 vehicle.")
-    p.add_argument("--link", action="append", metavar="URL", help="udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT (repeatable; port 0 = a free one; default udpout:127.0.0.1:14550)")
+    p.add_argument("--link", action="append", metavar="URL", help="udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT "
+                   "(repeatable; port 0 = a free one; default udpout:127.0.0.1:14550)")
     p.add_argument("--speed", type=parse_speed, default=1.0, help="1 = real time (default), K = K times real time, max = free-running")
     p.add_argument("--seed", type=int, default=0, help="seed of the sensor noise (default 0)")
     p.add_argument("--log-dir", default="logs", help="directory of the on-board MCAP log (default logs/)")

@@ -36,7 +36,7 @@ class AxisSample:
     achieved: float
     u: float
     P: float
-    I: float
+    I: float  # noqa: E741 - the PID's integral term, named as in PID_TUNING
     D: float
     FF: float  # 0 unless saturated: then u - (P + I + D), so that u = P + I + D + FF always
     d: float

@@ -249,7 +249,7 @@ def test_structured_fuzz_of_handled_messages(sim):
         cls = rng.choice(classes)
         fmts = re.findall(r"(\d*)([a-zA-Z])", cls.unpacker.format.lstrip("<"))
         ordered = []
-        for (count, fmt), name in zip(fmts, cls.ordered_fieldnames):
+        for (count, fmt), _name in zip(fmts, cls.ordered_fieldnames):
             n = int(count) if count else 1
             if fmt == "s" or fmt == "c":
                 ordered.append(bytes(rng.getrandbits(8) for _ in range(n)) if rng.random() < 0.5 else b"HOV_RLL_KP")

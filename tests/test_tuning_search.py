@@ -5,7 +5,7 @@ import math
 import pytest
 
 from identification.models import PlantModel
-from tuning import PID2DOF, ReferenceModel, design, loop_margins, table1_gains
+from tuning import ReferenceModel, design, table1_gains
 from tuning.errors import NoFeasibleTError, SpecError
 from tuning.filters import noise_limited_filters
 from tuning.search import Constraints

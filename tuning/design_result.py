@@ -71,7 +71,9 @@ class Design:
         return {"IAE_d": self.iae_d_predicted, **self.evaluation.sim.to_dict()}
 
     def to_dict(self) -> dict:
-        """The design fields of the JSON contract (docs/architecture.md): ``Kp Ti Td beta gamma N alpha tau T a0m a1m IAE_d GM PM_deg DM_s mu_bar delta`` + extras.
+        """The design fields of the JSON contract (docs/architecture.md) and extras.
+
+        ``Kp Ti Td beta gamma N alpha tau T a0m a1m IAE_d GM PM_deg DM_s mu_bar delta``.
 
         ``IAE_d`` is eq. (25)'s prediction; ``IAE_d_sim`` the simulated value; the other
         fields are those of ``evaluate`` for the same gains.

@@ -664,7 +664,6 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
         The controller with the fitted weights and ``{"fit_rms", "u_peak", "u_peak_bounded"}``.
     """
     from scipy.optimize import lsq_linear, minimize
-    from scipy.signal import lfilter
 
     ts = ref.settling_estimate_s
     L = model.L

@@ -165,7 +165,7 @@ def simulate_closed_loop(
     if n_steps * nx > _MAX_CELLS:
         raise SpecError(f"simulation of {scenario.t_end:.4g} s at a {step:.3g} s step with a {kd}-sample delay line "
                         f"needs {n_steps} x {nx} states (limit {_MAX_CELLS:.0e}): shorten t_end or coarsen the step")
-    ip, iz, ic = slice(0, npl), slice(npl, npl + kd), slice(npl + kd, nx)
+    ip, ic = slice(0, npl), slice(npl + kd, nx)  # plant and controller rows; the delay line sits between
     # Output rows over the augmented state X = [plant, delay line, controller], inputs v = [r, d].
     y_row = np.zeros(nx)
     y_row[ip] = Cp[0]

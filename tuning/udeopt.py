@@ -129,7 +129,7 @@ def design_ude_opt(
     target_pm, target_dm, gm_margin = pm_min_deg, dm_min_s, 0.01
     corners = box_corners(model, box)
     tries = []
-    for attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
+    for _attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
                                 relax=relax, gm_margin=gm_margin)
