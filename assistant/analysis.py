@@ -108,9 +108,9 @@ def as_record(data: Any, test: LogTest) -> _Record:
 def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, Any], Any]:
     """Identify, design, assess and score every axis of a log (``read_log``'s result).
 
-    Returns the JSON-ready ``{"axes": {axis: {...}}}`` and the pipeline (its
-    fits, designs and predictions feed the report); an axis that cannot be
-    identified carries ``error`` instead of failing the whole log.
+    Returns the JSON-ready ``{"axes": {axis: {...}}}`` and, per axis, the typed
+    ``{"ident": IdentifiedAxis, "design": Design}`` the report plots; an axis that
+    cannot be identified carries ``error`` instead of failing the whole log.
     """
     from identification import IdentificationError, fit_axis
     from identification.segment import find_steps
@@ -120,6 +120,7 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
     pipeline = DefaultPipeline(settings)
     note = progress or (lambda text: None)
     axes: dict[str, Any] = {}
+    fits: dict[str, dict[str, Any]] = {}  # axis -> {"ident", "design"} for the report
     for axis, steps in data.items():
         note(f"{axis}: identify")
         tests = find_tests(steps)
@@ -136,24 +137,29 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
                               + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
             axes[axis] = entry
             continue
-        model = pipeline.adopt(axis, ident)
+        model = pipeline.model(axis, ident)
+        fits[axis] = {"ident": ident}
         note(f"{axis}: design")
         try:
-            pid, design = pipeline.design(model)
-        except ValueError as exc:
+            design = pipeline.design(axis, model)
+            gains = pipeline.profile.gains_from_design(axis, design)
+        except ValueError as exc:  # tuning.TuningError, ProfileError
             entry["design_error"] = str(exc)
             axes[axis] = entry
             continue
-        entry["design"] = design
-        entry["assessment"] = pipeline.assess(model, pid)
+        fits[axis]["design"] = design
+        entry["design"] = {**design.to_dict(), **gains}
+        m = pipeline.assess(axis, model, gains)
+        entry["assessment"] = {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s,
+                               "Ms": m.ms, "noise_gain": m.noise_gain}
         if tests:
             rec = as_record(steps, tests[0])
             try:
-                entry["predicted"] = pipeline.predict(model, pid, rec).to_dict()
+                entry["predicted"] = pipeline.predict(axis, model, gains, rec).measured.to_dict()
             except ValueError as exc:
                 entry["predicted_error"] = str(exc)
         axes[axis] = entry
-    return {"axes": axes}, pipeline
+    return {"axes": axes}, fits
 
 
 def asdict_measured(m: Measured, test: LogTest) -> dict[str, Any]:

@@ -7,7 +7,7 @@ integration on the sample times):
   disturbance): ``IAE = ∫|r - y| dt / |A|``, ``ITAE = ∫(t - t_step)|r - y| dt / |A|``,
   ``RMSE = sqrt(1/T ∫(r - y)^2 dt) / |A|`` and ``TV = Σ|Δu| / |A|`` (V/rad),
   all normalised by the step ``A`` (rad) so they compare with a unit-step
-  prediction; ``overshoot_pct`` and ``settling_s`` (2 % band, DESIGN.md);
+  prediction; ``overshoot_pct`` and ``settling_s`` (2 % band);
 - disturbance window ``[t_dist, t_off)``: ``IAE_d = ∫|r - y| dt / |V|`` in
   rad·s/V, the disturbance part normalised by the step ``V`` (volts) as in eq. (25).
 """
@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from scipy.integrate import trapezoid
 
-__all__ = ["Measured", "KeepCriteria", "Decision", "measure", "decide"]
+__all__ = ["Measured", "KeepCriteria", "Decision", "PREFERENCES", "measure", "hold_effort_tv", "decide"]
 
 
 @dataclass(frozen=True)
@@ -35,6 +35,7 @@ class Measured:
     IAE_d: float | None
     overshoot_pct: float
     settling_s: float | None
+    TV_hold: float | None = None  # effort TV per second while holding a settled set-point (V/s): the noise
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -111,26 +112,70 @@ def measure(t: Any, r: Any, y: Any, u: Any, *, t_step: float, t_off: float, ampl
                     IAE_d=None if iae_d is None else float(iae_d), overshoot_pct=overshoot, settling_s=settling)
 
 
+def hold_effort_tv(t: Any, u: Any, t0: float, t1: float) -> float | None:
+    """Total variation of the effort per second over ``[t0, t1)``, V/s (``None`` with < 3 samples).
+
+    Measured while a settled set-point is held, it is the effort noise the loop makes
+    out of sensor noise and quantization (what wears actuators and heats motors).
+    """
+    t, u = np.asarray(t, dtype=float).reshape(-1), np.asarray(u, dtype=float).reshape(-1)
+    sel = _window(t, t0, t1)
+    if np.count_nonzero(sel) < 3:
+        return None
+    ts, us = t[sel], u[sel]
+    span = float(ts[-1] - ts[0])
+    return float(np.sum(np.abs(np.diff(us)))) / span if span > 0 else None
+
+
+#: ``--prefer``: what the keep decision must see improve, and what it may trade.
+PREFERENCES = ("balanced", "disturbance", "tracking")
+
+
 @dataclass(frozen=True)
 class KeepCriteria:
-    """When a re-tested design is kept.
+    """When a re-tested design is kept: the whole loop, not one index.
+
+    ``prefer="balanced"`` (default) keeps an axis only if disturbance rejection
+    (``metric``, IAE_d) improved by more than ``min_improvement``, lies within
+    ``max_prediction_error`` of the prediction, AND set-point tracking and effort noise
+    are not worse beyond the tolerances: tracking holds if the set-point ``IAE`` grew by
+    at most ``iae_tolerance`` (relative) or if the overshoot grew by at most
+    ``overshoot_tolerance_pct`` points and the settling time is within
+    ``settling_tolerance`` (relative) of the reference model's (the prediction's); the
+    effort noise ``TV_hold`` may grow by at most the factor ``tv_hold_max_ratio``.
+    ``prefer="disturbance"`` trades tracking and effort for disturbance rejection (they
+    are reported, not required); ``prefer="tracking"`` requires the set-point IAE to
+    improve and IAE_d, effort noise not worse beyond the same tolerances.
 
     Parameters
     ----------
     metric : str, optional
-        Index that must improve: ``IAE_d`` (default; falls back to ``IAE``
-        when the vehicle has no disturbance injection) or any other field of
-        :class:`Measured`.
+        Disturbance index: ``IAE_d`` (default; falls back to ``IAE`` when the
+        vehicle has no disturbance injection) or another field of :class:`Measured`.
     min_improvement : float, optional
-        Relative improvement required, ``(before - after)/before``. Default 0
-        (any improvement).
+        Relative improvement of the preferred index required. Default 0.
     max_prediction_error : float, optional
         Largest ``|after - predicted|/predicted`` of ``metric``. Default 0.25.
+    prefer : str, optional
+        ``balanced`` (default), ``disturbance`` or ``tracking``.
+    iae_tolerance : float, optional
+        Set-point IAE may grow by this fraction. Default 0.25.
+    overshoot_tolerance_pct : float, optional
+        Overshoot may grow by this many percentage points. Default 5.
+    settling_tolerance : float, optional
+        Settling time within this fraction above the reference model's. Default 0.25.
+    tv_hold_max_ratio : float, optional
+        Effort noise (TV per second during the hold) may grow by this factor. Default 4.
     """
 
     metric: str = "IAE_d"
     min_improvement: float = 0.0
     max_prediction_error: float = 0.25
+    prefer: str = "balanced"
+    iae_tolerance: float = 0.25
+    overshoot_tolerance_pct: float = 5.0
+    settling_tolerance: float = 0.25
+    tv_hold_max_ratio: float = 4.0
 
     def __post_init__(self) -> None:
         if self.metric not in Measured.__dataclass_fields__:
@@ -139,11 +184,19 @@ class KeepCriteria:
             raise ValueError(f"min_improvement must be in [0, 1), got {self.min_improvement}")
         if not self.max_prediction_error > 0:
             raise ValueError(f"max_prediction_error must be > 0, got {self.max_prediction_error}")
+        if self.prefer not in PREFERENCES:
+            raise ValueError(f"prefer must be one of {', '.join(PREFERENCES)}, got {self.prefer!r}")
+        for name in ("iae_tolerance", "overshoot_tolerance_pct", "settling_tolerance"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
+        if not (math.isfinite(self.tv_hold_max_ratio) and self.tv_hold_max_ratio >= 1):
+            raise ValueError(f"tv_hold_max_ratio must be a finite factor >= 1, got {self.tv_hold_max_ratio}")
 
 
 @dataclass(frozen=True)
 class Decision:
-    """``kept`` or ``reverted`` and why."""
+    """``kept`` or ``reverted`` and why, with the indices it weighed (before, after, predicted)."""
 
     decision: str
     reason: str
@@ -151,6 +204,7 @@ class Decision:
     before: float | None = None
     after: float | None = None
     predicted: float | None = None
+    checks: dict[str, Any] | None = None  # per criterion: before, after, limit, ok
 
     @property
     def kept(self) -> bool:
@@ -160,27 +214,87 @@ class Decision:
         return asdict(self)
 
 
+def _ok(v: Any) -> bool:
+    return v is not None and isinstance(v, (int, float)) and math.isfinite(v)
+
+
+def _tracking(before: Measured, after: Measured, predicted: Measured | None, c: KeepCriteria) -> tuple[bool, dict]:
+    """Set-point tracking not worse beyond the tolerances (IAE, or overshoot + settling against the reference)."""
+    iae_limit = before.IAE * (1 + c.iae_tolerance)
+    iae_ok = _ok(after.IAE) and after.IAE <= iae_limit
+    os_limit = before.overshoot_pct + c.overshoot_tolerance_pct
+    ref_settling = predicted.settling_s if predicted is not None and _ok(predicted.settling_s) else before.settling_s
+    settle_limit = None if not _ok(ref_settling) else ref_settling * (1 + c.settling_tolerance)
+    shape_ok = (after.overshoot_pct <= os_limit and settle_limit is not None and _ok(after.settling_s)
+                and after.settling_s <= settle_limit)
+    return iae_ok or shape_ok, {
+        "IAE": {"before": before.IAE, "after": after.IAE, "limit": iae_limit, "ok": iae_ok},
+        "overshoot_pct": {"before": before.overshoot_pct, "after": after.overshoot_pct, "limit": os_limit},
+        "settling_s": {"before": before.settling_s, "after": after.settling_s, "reference": ref_settling,
+                       "limit": settle_limit, "ok": shape_ok}}
+
+
+def _effort(before: Measured, after: Measured, c: KeepCriteria) -> tuple[bool, dict]:
+    if not (_ok(before.TV_hold) and _ok(after.TV_hold)):
+        return True, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "limit": None,
+                                  "ok": True, "note": "not measured"}}
+    limit = before.TV_hold * c.tv_hold_max_ratio
+    ok = after.TV_hold <= limit
+    return ok, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "limit": limit, "ok": ok}}
+
+
 def decide(before: Measured, after: Measured, predicted: Measured | None,
            criteria: KeepCriteria = KeepCriteria()) -> Decision:
-    """Keep the new gains only if ``after`` beats ``before`` and is close to ``predicted``."""
+    """Keep the new gains only if the whole loop is better as ``criteria.prefer`` asks (see :class:`KeepCriteria`)."""
     metric = criteria.metric
     if getattr(before, metric) is None or getattr(after, metric) is None:
         metric = "IAE"  # no disturbance injection on this vehicle
     b, a = getattr(before, metric), getattr(after, metric)
     p = getattr(predicted, metric) if predicted is not None else None
-    common = dict(metric=metric, before=b, after=a, predicted=p)
-    if a is None or not math.isfinite(a):
-        return Decision("reverted", f"{metric} after the change is not measurable", **common)
-    if b is None or not math.isfinite(b) or b <= 0:
-        return Decision("reverted", f"{metric} before the change is not measurable, so no improvement is shown",
-                        **common)
-    if (b - a) / b <= criteria.min_improvement:
-        return Decision("reverted", f"{metric} did not improve: {a:.4g} after vs {b:.4g} before", **common)
-    if p is not None and math.isfinite(p) and p > 0:
+    track_ok, checks = _tracking(before, after, predicted, criteria)
+    effort_ok, effort = _effort(before, after, criteria)
+    checks.update(effort)
+    common = dict(metric=metric, before=b, after=a, predicted=p, checks=checks)
+
+    def reverted(why: str) -> Decision:
+        return Decision("reverted", why, **common)
+
+    if not _ok(a):
+        return reverted(f"{metric} after the change is not measurable")
+    if not _ok(b) or b <= 0:
+        return reverted(f"{metric} before the change is not measurable, so no improvement is shown")
+    gain = (b - a) / b
+    checks[metric] = {"before": b, "after": a, "predicted": p, "improvement": gain}
+    if criteria.prefer == "tracking":
+        if not (before.IAE > 0 and (before.IAE - after.IAE) / before.IAE > criteria.min_improvement):
+            return reverted(f"set-point IAE did not improve: {after.IAE:.4g} after vs {before.IAE:.4g} before "
+                            f"(--prefer tracking)")
+        if a > b * (1 + criteria.iae_tolerance):
+            return reverted(f"{metric} worse beyond {criteria.iae_tolerance:.0%}: {a:.4g} after vs {b:.4g} before")
+    elif gain <= criteria.min_improvement:
+        return reverted(f"{metric} did not improve: {a:.4g} after vs {b:.4g} before")
+    err = None
+    if _ok(p) and p > 0:
         err = abs(a - p) / p
         if err > criteria.max_prediction_error:
-            return Decision("reverted", f"{metric} {a:.4g} is {err:.0%} off the prediction {p:.4g} "
-                                        f"(limit {criteria.max_prediction_error:.0%})", **common)
-        return Decision("kept", f"{metric} {b:.4g} -> {a:.4g} ({(b - a) / b:.0%} better), "
-                                f"{err:.0%} from the prediction {p:.4g}", **common)
-    return Decision("kept", f"{metric} {b:.4g} -> {a:.4g} (no prediction to compare)", **common)
+            return reverted(f"{metric} {a:.4g} is {err:.0%} off the prediction {p:.4g} "
+                            f"(limit {criteria.max_prediction_error:.0%})")
+    if criteria.prefer != "disturbance":
+        if not track_ok:
+            return reverted(f"set-point tracking worse: IAE {before.IAE:.4g} -> {after.IAE:.4g} "
+                            f"(limit +{criteria.iae_tolerance:.0%}), overshoot {before.overshoot_pct:.1f} -> "
+                            f"{after.overshoot_pct:.1f} %, settling {_s(before.settling_s)} -> {_s(after.settling_s)} "
+                            f"(reference {_s(checks['settling_s']['reference'])}); --prefer disturbance trades it")
+        if not effort_ok:
+            return reverted(f"effort noise worse: TV during the hold {before.TV_hold:.4g} -> {after.TV_hold:.4g} V/s "
+                            f"(limit x{criteria.tv_hold_max_ratio:g}); --prefer disturbance trades it")
+    pred = "no prediction to compare" if err is None else f"{err:.0%} from the prediction {p:.4g}"
+    traded = "" if criteria.prefer != "disturbance" or (track_ok and effort_ok) else \
+        " (tracking/effort traded: --prefer disturbance)"
+    return Decision("kept", f"{metric} {b:.4g} -> {a:.4g} ({gain:.0%} better), {pred}; set-point IAE "
+                            f"{before.IAE:.4g} -> {after.IAE:.4g}, effort TV_hold {_s(before.TV_hold)} -> "
+                            f"{_s(after.TV_hold)}{traded}", **common)
+
+
+def _s(v: Any) -> str:
+    return "-" if not _ok(v) else f"{v:.3g}"

@@ -6,10 +6,10 @@ from pathlib import Path
 from typing import Any, Callable, Iterable, Mapping
 
 from assistant.link import Link, LinkError, LinkTimeoutError
-from assistant.params import GainSets, ParamClient
+from assistant.params import GainSets, ParamClient, RestoreError, RestoreReport, WritePlan
 from assistant.profiles import VehicleProfile, by_name, detect
 from assistant.recorder import McapRecorder
-from assistant.steptest import StepTester, TestPlan, set_idle_telemetry, set_telemetry_rates
+from assistant.steptest import StepTester, TestPlan, VehicleNotReadyError, set_idle_telemetry, set_telemetry_rates
 from assistant.telemetry import Telemetry
 
 __all__ = ["MavlinkVehicle"]
@@ -41,12 +41,15 @@ class MavlinkVehicle:
     vehicle : str or VehicleProfile, optional
         ``"auto"`` picks the profile from the vehicle's heartbeat at ``connect``
         (:func:`assistant.profiles.detect`); a name or a profile forces it. Default ``"auto"``.
+    restore_budget_s : float, optional
+        Wall seconds a restore may take (its own budget, apart from the session's):
+        reads back, writes in a safe order, reads back again until true. Default 40.
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, log_path: str | Path | None = None,
                  rate_hz: float = 100.0, connect_timeout: float = 10.0, speed_floor: float = 0.5,
                  arm: bool = True, on_phase: Callable[[str], None] | None = None,
-                 vehicle: str | VehicleProfile = "auto") -> None:
+                 vehicle: str | VehicleProfile = "auto", restore_budget_s: float = 40.0) -> None:
         self.link = link
         self._profile_choice = vehicle
         self.profile: VehicleProfile | None = vehicle if isinstance(vehicle, VehicleProfile) else None
@@ -69,6 +72,8 @@ class MavlinkVehicle:
         self.test_vehicle_s = 0.0  # vehicle time spent in step tests
         self.max_gap_s = 10.0 / rate_hz  # a test missing more than 10 samples in a row is run again...
         self.gap_retries = 1  # ...once
+        self.restore_budget_s = restore_budget_s
+        self.on_tick: Callable[[], None] | None = None  # the session's abort check, called from every wait
 
     # --- VehicleLike ---------------------------------------------------------------
     def connect(self) -> None:
@@ -82,10 +87,15 @@ class MavlinkVehicle:
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.telemetry = Telemetry(self.link, self.recorder)
         self.params = ParamClient(self.link)
-        self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        self.tester = StepTester(self.link, self.telemetry, speed_floor=self.speed_floor, on_phase=self.on_phase,
+                                 on_tick=self._tick)
         set_idle_telemetry(self.link)
         self.telemetry.wait_first(5.0 / self.speed_floor)
         self.event(f"connected: {self.profile.description}")
+
+    def _tick(self) -> None:
+        if self.on_tick is not None:
+            self.on_tick()
 
     def event(self, text: str) -> None:
         if self.recorder is not None and self.telemetry is not None:
@@ -100,14 +110,23 @@ class MavlinkVehicle:
         self.event(f"backup of {len(params)} parameters to {self.backup_path}")
         return {a: self.gains.get("original", a) for a in self._axes}
 
-    def push(self, gains: Mapping[str, Mapping[str, float]], label: str = "tuned") -> None:
-        """Store ``gains`` as the named set ``label`` (``tuned``, ``original``...) and push it, verified."""
+    def push(self, plan: WritePlan, label: str = "tuned") -> None:
+        """Store ``plan.goal`` as the named set ``label`` and write ``plan`` in its (checked) order, verified."""
         sets = self._require(self.gains)
-        for axis, values in gains.items():
+        for axis, values in plan.goal.items():
             sets.store(label, axis, values)
-        stored = sets.apply(label, list(gains))
-        self.event(f"pushed gain set {label!r} for {','.join(gains)}")
+        stored = sets.push(plan)
+        self.event(f"pushed gain set {label!r} for {','.join(plan.goal)} in {len(plan.steps)} checked writes")
         self._adopt_stored(stored)
+
+    def known_gains(self, axis: str) -> dict[str, float] | None:
+        """The gains of ``axis`` the vehicle last confirmed (no traffic); ``None`` when not known."""
+        return None if self.gains is None else self.gains.known_gains(axis)
+
+    @property
+    def restore_command(self) -> str:
+        """The command that finishes a restore from this session's backup."""
+        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
 
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         axes = list(axes)
@@ -139,15 +158,23 @@ class MavlinkVehicle:
                 set_idle_telemetry(self.link)
         return records
 
-    def restore(self) -> None:
+    def restore(self, safe: Any = None) -> RestoreReport:
+        """Level, no disturbance, then the original gains back in a safe order, read back (its own budget)."""
         sets = self._require(self.gains)
         if self.tester is not None and not self.link.lost:
             problems = self.tester.make_safe(self._axes)
             for p in problems:
                 self.event(f"make safe: {p}")
-        stored = sets.restore()
-        self._adopt_stored(stored)
-        self.event("original gains restored")
+        try:
+            report = sets.restore(safe, deadline_s=self.restore_budget_s)
+        except RestoreError as exc:
+            if exc.report is not None:
+                self._adopt_stored({n: v for n, v in exc.report.actual.items() if v is not None})
+            self.event(f"restore incomplete: {exc}")
+            raise
+        self._adopt_stored({n: v for n, v in report.actual.items() if v is not None})
+        self.event("original gains restored (read back)")
+        return report
 
     def check(self) -> None:
         self.link.check()
@@ -173,11 +200,19 @@ class MavlinkVehicle:
         self.close_problems = problems
 
     def _ensure_armed(self) -> None:
+        """Armed as expected before a test: arm if allowed (and confirm it in the heartbeat), else refuse."""
+        armed_flag = self.link.mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         hb = self.link.wait("HEARTBEAT", timeout=3.0 / self.speed_floor)
-        if hb.base_mode & self.link.mavlink.MAV_MODE_FLAG_SAFETY_ARMED:
+        if hb.base_mode & armed_flag:
             return
+        if not self.arm:
+            raise VehicleNotReadyError("the vehicle is disarmed and arming was not allowed: arm it before the tune")
         self.link.command_long(_ARM, [1.0], timeout=0.5)
         self._armed_by_us = True
+        try:
+            self.link.wait("HEARTBEAT", lambda m: bool(m.base_mode & armed_flag), timeout=3.0 / self.speed_floor)
+        except LinkTimeoutError:
+            raise VehicleNotReadyError("the vehicle accepted the arm command but its heartbeats say disarmed") from None
         self.event("armed")
 
     def _adopt_stored(self, stored: Mapping[str, float]) -> None:

@@ -2,7 +2,7 @@
 
 Every set is retried until the vehicle's echoed ``PARAM_VALUE`` matches the
 value asked for (float32 comparison), with bounded retries and monotonic
-deadlines; a mismatch is an error naming the parameter (docs/safety.md).
+deadlines; a mismatch is an error naming the parameter (docs/assistant.md, Safety).
 """
 
 from __future__ import annotations
@@ -13,7 +13,8 @@ import struct
 import time
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable, Mapping
 
 from assistant.link import Link, LinkLostError, LinkTimeoutError
 from assistant.profiles import VehicleProfile
@@ -23,7 +24,13 @@ __all__ = [
     "ParamMismatchError",
     "ParamTimeoutError",
     "RestoreError",
+    "NoSafeOrderError",
     "ParamClient",
+    "PrefixCheck",
+    "WriteStep",
+    "WritePlan",
+    "plan_writes",
+    "RestoreReport",
     "GainSets",
     "write_backup",
     "read_backup",
@@ -45,11 +52,15 @@ class ParamTimeoutError(TimeoutError):
 
 
 class RestoreError(RuntimeError):
-    """Some parameters could not be put back; ``names`` lists those that may hold new values."""
+    """Some parameters could not be put back; ``names`` lists those not (known to be) at the original.
 
-    def __init__(self, message: str, names: list[str]) -> None:
+    ``report`` (a :class:`RestoreReport`, or None) holds the vehicle's read-back state per parameter.
+    """
+
+    def __init__(self, message: str, names: list[str], report: "RestoreReport | None" = None) -> None:
         super().__init__(message)
         self.names = names
+        self.report = report
 
 
 def _f32(value: float) -> float:
@@ -127,11 +138,11 @@ class ParamClient:
         enc = self.link.encoder
         last_echo: float | None = None
         with self.link.subscribe("PARAM_VALUE", lambda m: m.param_id == name) as sub:
-            for _ in range(self.retries):
+            for k in range(self.retries):
                 self.touched.add(name)
                 self.link.send(enc.param_set_encode(self.link.target_system, self.link.target_component, raw, want, _REAL32))
-                try:
-                    echo = float(sub.get(self.timeout).param_value)
+                try:  # growing waits, one subscription: an echo later than one wait still counts
+                    echo = float(sub.get(self.timeout * min(3.0, 1.5 ** k)).param_value)
                 except LinkTimeoutError:
                     continue
                 if _f32(echo) == want:
@@ -218,11 +229,234 @@ def read_backup(path: str | Path) -> dict[str, float]:
     return out
 
 
+# --- the order of the writes -----------------------------------------------------------------
+#
+# Gains reach the vehicle one parameter at a time, so every prefix of a write sequence is a
+# gain set the vehicle really flies for a moment. ``plan_writes`` chooses an order in which
+# every such set passes ``safe`` (the session's check: stable with margins on the identified
+# model, by the gate's margin code), going through intermediate sets when no direct order
+# exists, and says so when none can be found.
+
+
+class NoSafeOrderError(ParamError):
+    """No order of the writes (even through intermediate sets) keeps every prefix safe."""
+
+
+@dataclass(frozen=True)
+class PrefixCheck:
+    """The verdict of ``safe`` on one gain set: ``ok`` and what it was judged on (JSON-ready)."""
+
+    ok: bool
+    detail: dict[str, Any] = field(default_factory=dict)
+
+
+SafeCheck = Callable[[str, Mapping[str, float]], PrefixCheck]
+
+
+@dataclass(frozen=True)
+class WriteStep:
+    """Write gain ``key`` of ``axis`` to ``value``; ``check`` judged the gain set after this write."""
+
+    axis: str
+    key: str
+    value: float
+    check: PrefixCheck | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"axis": self.axis, "key": self.key, "value": self.value,
+                "check": None if self.check is None else {"ok": self.check.ok, **self.check.detail}}
+
+
+@dataclass
+class WritePlan:
+    """An ordered write sequence from ``start`` to ``goal`` gains (per axis).
+
+    Attributes
+    ----------
+    steps : list of WriteStep
+        In order; each carries the check of the gain set it leaves on the vehicle.
+    via : list of dict
+        Intermediate gain sets passed through (``{"axis", "gains"}``), empty for a direct order.
+    safe : bool
+        Every prefix passed the check (False only for a best-effort restore order).
+    """
+
+    start: dict[str, dict[str, float]]
+    goal: dict[str, dict[str, float]]
+    steps: list[WriteStep] = field(default_factory=list)
+    via: list[dict[str, Any]] = field(default_factory=list)
+    safe: bool = True
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"steps": [s.to_dict() for s in self.steps], "via": self.via, "safe": self.safe}
+
+
+def _same(a: float, b: float) -> bool:
+    return _f32(a) == _f32(b)
+
+
+def _midpoint(a: Mapping[str, float], b: Mapping[str, float]) -> dict[str, float]:
+    """Halfway from ``a`` to ``b``: geometric for positive pairs (gains scale), arithmetic otherwise."""
+    out = {}
+    for k, va in a.items():
+        vb = b.get(k, va)
+        out[k] = math.sqrt(va * vb) if va > 0 and vb > 0 else 0.5 * (va + vb)
+    return out
+
+
+def _order_axis(axis: str, start: Mapping[str, float], goal: Mapping[str, float], safe: SafeCheck,
+                budget: list[int]) -> list[WriteStep] | None:
+    """A write order of one axis whose every prefix passes ``safe`` (depth-first, best margin first)."""
+    keys = [k for k in goal if k in start and not _same(start[k], goal[k])] + [k for k in goal if k not in start]
+    memo: dict[frozenset[str], PrefixCheck] = {}
+    dead: set[frozenset[str]] = set()
+
+    def check(done: frozenset[str]) -> PrefixCheck:
+        if done not in memo:
+            budget[0] -= 1
+            memo[done] = safe(axis, {**start, **{k: goal[k] for k in done}})
+        return memo[done]
+
+    def score(c: PrefixCheck) -> float:
+        return float(c.detail.get("score", 0.0))
+
+    def dfs(done: frozenset[str]) -> list[WriteStep] | None:
+        if len(done) == len(keys):
+            return []
+        if done in dead or budget[0] <= 0:
+            return None
+        options = []
+        for k in keys:
+            if k not in done:
+                c = check(done | {k})
+                if c.ok:
+                    options.append((score(c), k, c))
+        for _, k, c in sorted(options, key=lambda o: -o[0]):
+            rest = dfs(done | {k})
+            if rest is not None:
+                return [WriteStep(axis, k, float(goal[k]), c), *rest]
+        dead.add(done)
+        return None
+
+    return dfs(frozenset())
+
+
+def plan_writes(start: Mapping[str, Mapping[str, float]], goal: Mapping[str, Mapping[str, float]],
+                safe: SafeCheck | None, *, best_effort: bool = False, max_depth: int = 2,
+                max_checks: int = 600) -> WritePlan:
+    """Order the writes from ``start`` to ``goal`` gains so that every prefix passes ``safe``.
+
+    Axes are written one after the other (the others hold their start or goal set, both
+    checked). Within an axis, the order is searched depth first over the sets of gains
+    already written, the prefix with the best margin score first; when no order exists,
+    the axis goes through the midpoint set (geometric for positive gains), recursively
+    up to ``max_depth`` levels.
+
+    Parameters
+    ----------
+    start, goal : mapping axis -> {gain: value}
+        The gains the vehicle holds and the gains wanted.
+    safe : callable or None
+        ``safe(axis, gains) -> PrefixCheck``; ``None`` (no model to check on) writes in
+        the goal's key order, unchecked.
+    best_effort : bool, optional
+        When no safe order exists, return the goal's key order marked ``safe=False``
+        instead of raising (a restore must still put the originals back). Default False.
+    max_depth : int, optional
+        Levels of intermediate sets tried. Default 2.
+    max_checks : int, optional
+        Calls of ``safe`` allowed per axis (each is one margin computation). Default 600.
+
+    Raises
+    ------
+    NoSafeOrderError
+        ``best_effort`` is False and an axis has no safe order.
+    """
+    plan = WritePlan(start={a: dict(g) for a, g in start.items()}, goal={a: dict(g) for a, g in goal.items()})
+    for axis, target in goal.items():
+        begin = dict(start.get(axis, {}))
+        if safe is None:
+            plan.steps += [WriteStep(axis, k, float(v)) for k, v in target.items()
+                           if k not in begin or not _same(begin[k], v)]
+            continue
+        budget = [max_checks]
+        steps = _plan_axis(axis, begin, dict(target), safe, max_depth, budget, plan.via)
+        if steps is None:
+            if not best_effort:
+                raise NoSafeOrderError(f"{axis}: no order of the writes keeps every intermediate gain set stable "
+                                       f"with margins on the identified model (intermediate sets tried too)")
+            plan.safe = False
+            steps = [WriteStep(axis, k, float(v), safe(axis, {**begin, **{kk: target[kk] for kk in
+                                                                      list(target)[:i + 1]}}))
+                     for i, (k, v) in enumerate(target.items())]
+            steps = [s for s in steps if s.key not in begin or not _same(begin[s.key], s.value)]
+        plan.steps += steps
+    return plan
+
+
+def _plan_axis(axis: str, start: dict[str, float], goal: dict[str, float], safe: SafeCheck, depth: int,
+               budget: list[int], via: list[dict[str, Any]]) -> list[WriteStep] | None:
+    direct = _order_axis(axis, start, goal, safe, budget)
+    if direct is not None or depth <= 0 or budget[0] <= 0:
+        return direct
+    mid = _midpoint(start, goal)
+    budget[0] -= 1
+    if not safe(axis, mid).ok:
+        return None
+    first = _plan_axis(axis, start, mid, safe, depth - 1, budget, via)
+    if first is None:
+        return None
+    second = _plan_axis(axis, mid, goal, safe, depth - 1, budget, via)
+    if second is None:
+        return None
+    via.append({"axis": axis, "gains": mid})
+    return first + second
+
+
+# --- named gain sets, the push and the restore ------------------------------------------------
+
+
+@dataclass
+class RestoreReport:
+    """What a restore found on the vehicle, read back per parameter (``None``: no answer).
+
+    Attributes
+    ----------
+    original : dict
+        The backed-up value of every parameter.
+    actual : dict
+        The value the vehicle answered last, per parameter, after the restore.
+    plans : list of WritePlan
+        The write orders used (each re-planned from a fresh read-back).
+    """
+
+    original: dict[str, float]
+    actual: dict[str, float | None]
+    plans: list[WritePlan] = field(default_factory=list)
+
+    @property
+    def differs(self) -> list[str]:
+        """Parameters not (known to be) at their original value."""
+        return sorted(n for n, v in self.original.items()
+                      if self.actual.get(n) is None or not _same(self.actual[n], v))
+
+    @property
+    def complete(self) -> bool:
+        return not self.differs
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"complete": self.complete, "differs": self.differs, "actual": self.actual,
+                "plans": [p.to_dict() for p in self.plans]}
+
+
 class GainSets:
-    """Named gain sets (``original``, ``test``, ``tuned``...) per axis, pushed with one call.
+    """Named gain sets (``original``, ``tuned``...) per axis, written in a safe order, restored until true.
 
     ``snapshot`` reads every parameter the profile may change on the axes and
-    writes the JSON backup *before* any change; ``apply("original")`` restores it.
+    writes the JSON backup *before* any change; ``push`` writes a :class:`WritePlan`
+    step by step, each verified; ``restore`` reads the vehicle back, writes the
+    originals in a safe order and reads back again until they all hold or its own
+    budget runs out.
 
     Parameters
     ----------
@@ -243,16 +477,18 @@ class GainSets:
         self.axes = tuple(profile.check_axis(a) for a in axes)
         self.backup_path = Path(backup_path)
         self.sets: dict[str, dict[str, dict[str, float]]] = {}
+        self.known: dict[str, float] = {}  # last value the vehicle confirmed, per parameter
 
     def snapshot(self) -> dict[str, float]:
         """Read and back up every parameter mavtune may touch; stores the ``original`` set."""
         params = self.client.get_many(self.profile.all_param_names(self.axes))
         write_backup(self.backup_path, params, source=self.client.link.url)
         self.sets["original"] = {a: self.profile.params_to_gains(a, params) for a in self.axes}
+        self.known.update(params)
         return params
 
     def store(self, name: str, axis: str, gains: Mapping[str, float]) -> None:
-        """Remember ``gains`` (PID2DOF fields) as set ``name`` for ``axis``."""
+        """Remember ``gains`` (the profile's gain fields) as set ``name`` for ``axis``."""
         self.sets.setdefault(name, {})[self.profile.check_axis(axis)] = {k: float(v) for k, v in gains.items()}
 
     def get(self, name: str, axis: str) -> dict[str, float]:
@@ -261,57 +497,153 @@ class GainSets:
         except KeyError:
             raise ParamError(f"no gain set {name!r} for axis {axis}") from None
 
-    def apply(self, name: str, axes: Iterable[str] | None = None) -> dict[str, float]:
-        """Push set ``name`` for ``axes`` (default: every axis the set has), each value verified."""
+    def known_gains(self, axis: str) -> dict[str, float] | None:
+        """The gains of ``axis`` the vehicle last confirmed (``None`` if a parameter's value is unknown)."""
+        names = self.profile.param_names(axis)
+        if any(n not in self.known for n in names):
+            return None
+        return self.profile.params_to_gains(axis, self.known)
+
+    def push(self, plan: WritePlan) -> dict[str, float]:
+        """Write ``plan`` in its order, each value verified by its echo; stops at the first failure."""
         if "original" not in self.sets:
             raise ParamError("no backup yet: call snapshot() before changing any gain")
-        chosen = tuple(axes) if axes is not None else tuple(self.sets.get(name, {}))
-        values: dict[str, float] = {}
-        for axis in chosen:
-            values.update(self.profile.gains_to_params(axis, self.get(name, axis)))
-        problems = self.profile.check_params(values)
-        if problems:
-            raise ParamError(f"gain set {name!r}: " + "; ".join(problems))
-        return self.client.set_many(values)
+        for axis, gains in plan.goal.items():
+            problems = self.profile.check_gains(axis, gains)
+            if problems:
+                raise ParamError(f"{axis}: " + "; ".join(problems))
+        stored: dict[str, float] = {}
+        for step in plan.steps:
+            for name, value in self.profile.gains_to_params(step.axis, {step.key: step.value}).items():
+                self.known.pop(name, None)  # unknown until the echo says
+                stored[name] = self.known[name] = self.client.set(name, value)
+        return stored
 
-    def restore(self, deadline_s: float = 20.0) -> dict[str, float]:
-        """Put back the ``original`` value of every parameter this client may have changed.
+    def restore(self, safe: SafeCheck | None = None, deadline_s: float = 30.0) -> RestoreReport:
+        """Put every parameter of the axes back to its ``original`` value, until the vehicle says so.
 
-        Rides out a link cut: a lost link or an unanswered set is retried until
-        ``deadline_s`` (wall s, monotonic) has passed.
+        Reads every parameter back, writes those that differ in an order ``safe``
+        accepts (:func:`plan_writes`, best effort when none), each confirmed by its
+        echo (late echoes count: one subscription spans the whole restore), reads
+        everything back again and repeats until all hold or ``deadline_s`` (wall s,
+        monotonic; the restore's own budget, apart from the session's) has passed.
 
         Raises
         ------
         RestoreError
-            Naming every parameter that may still hold a new value.
+            Naming every parameter whose read-back value is not the original, with
+            the vehicle's actual state (``RestoreError.report``).
         """
         if "original" not in self.sets:
             raise ParamError("no backup yet: nothing to restore")
-        originals: dict[str, float] = {}
+        original: dict[str, float] = {}
         for axis in self.axes:
-            originals.update(self.profile.gains_to_params(axis, self.get("original", axis)))
-        pending = {n: v for n, v in originals.items() if n in self.client.touched}
-        done: dict[str, float] = {}
-        last_error = ""
+            original.update(self.profile.gains_to_params(axis, self.get("original", axis)))
+        report = RestoreReport(original=original, actual={n: None for n in original})
         end = time.monotonic() + deadline_s
-        while pending and time.monotonic() < end:
-            name, value = next(iter(pending.items()))
-            try:
-                done[name] = self.client.set(name, value)
-                del pending[name]
-            except LinkLostError as exc:
-                last_error = str(exc)
+        last_error = ""
+        with self.client.link.subscribe("PARAM_VALUE", lambda m: m.param_id in original) as sub:
+            while True:
                 try:
-                    self.client.link.wait_alive(min(1.0, max(0.0, end - time.monotonic())))
-                except LinkLostError:
-                    continue  # still cut: try again until the deadline
-            except ParamTimeoutError as exc:
-                last_error = str(exc)
-            except ParamMismatchError as exc:
-                last_error = str(exc)
-                break  # the vehicle refuses its own original value: retrying cannot help
-        if pending:
-            names = sorted(pending)
-            raise RestoreError(f"could not restore {', '.join(names)} (may hold new values; last error: {last_error})",
-                               names)
-        return done
+                    report.actual.update(self._read_back(sub, list(original), end))
+                except LinkLostError as exc:
+                    last_error = str(exc)
+                    if not self._ride_out(end):
+                        break
+                    continue
+                self.known.update({n: v for n, v in report.actual.items() if v is not None})
+                if report.complete or time.monotonic() >= end:
+                    break
+                for axis in self.axes:
+                    names = self.profile.param_names(axis)
+                    if not any(n in report.differs for n in names):
+                        continue
+                    now = {n: report.actual[n] for n in names if report.actual[n] is not None}
+                    start = {**self.get("original", axis), **self.profile.params_to_gains(axis, now)}
+                    plan = plan_writes({axis: start}, {axis: self.get("original", axis)}, safe, best_effort=True)
+                    report.plans.append(plan)
+                    try:
+                        for step in plan.steps:
+                            for name, value in self.profile.gains_to_params(axis, {step.key: step.value}).items():
+                                self._write_confirmed(sub, name, value, end)
+                    except (ParamTimeoutError, ParamMismatchError) as exc:
+                        last_error = str(exc)  # state unknown past this write: read back and plan again
+                        break
+                    except LinkLostError as exc:
+                        last_error = str(exc)
+                        self._ride_out(end)
+                        break
+        if not report.complete:
+            names = report.differs
+            state = ", ".join(f"{n}={_fmt(report.actual[n])} (original {original[n]:.6g})" for n in names)
+            raise RestoreError(f"could not restore {', '.join(names)}: the vehicle holds {state}"
+                               + (f" (last error: {last_error})" if last_error else ""), names, report)
+        return report
+
+    # --- restore helpers: one subscription, late answers accepted ----------------------------
+    def _ride_out(self, end: float) -> bool:
+        """Wait for a cut link to come back (until ``end``); True when it did."""
+        try:
+            self.client.link.wait_alive(max(0.0, end - time.monotonic()))
+            return True
+        except LinkLostError:
+            return False
+
+    def _waits(self, end: float) -> Iterable[float]:
+        """Growing waits (1x, 2x, 4x the client's timeout) until ``end``: a slow link gets its time."""
+        wait = self.client.timeout
+        while (left := end - time.monotonic()) > 0:
+            yield min(wait, left)
+            wait = min(2.0 * wait, 4.0 * self.client.timeout)
+
+    def _read_back(self, sub: Any, names: list[str], end: float) -> dict[str, float]:
+        """Every parameter of ``names`` as the vehicle answers now (requests repeated for the missing)."""
+        enc, link = self.client.link.encoder, self.client.link
+        got: dict[str, float] = {}
+        for wait in self._waits(end):
+            missing = [n for n in names if n not in got]
+            if not missing:
+                break
+            for n in missing:
+                link.send(enc.param_request_read_encode(link.target_system, link.target_component,
+                                                         self.client._name_bytes(n), -1))
+            deadline = time.monotonic() + wait
+            while len(got) < len(names) and (left := deadline - time.monotonic()) > 0:
+                try:
+                    msg = sub.get(left)
+                except LinkTimeoutError:
+                    break
+                got[msg.param_id] = float(msg.param_value)  # the latest answer is the state
+        return got
+
+    def _write_confirmed(self, sub: Any, name: str, value: float, end: float, tries: int = 6) -> float:
+        """Set ``name`` and wait (growing waits, late echoes accepted) for an echo of exactly ``value``."""
+        enc, link = self.client.link.encoder, self.client.link
+        want = _f32(value)
+        last: float | None = None
+        self.known.pop(name, None)
+        for k, wait in enumerate(self._waits(end)):
+            if k >= tries:
+                break
+            self.client.touched.add(name)
+            link.send(enc.param_set_encode(link.target_system, link.target_component, self.client._name_bytes(name),
+                                           want, _REAL32))
+            deadline = time.monotonic() + wait
+            while (left := deadline - time.monotonic()) > 0:
+                try:
+                    msg = sub.get(left)
+                except LinkTimeoutError:
+                    break
+                if msg.param_id != name:
+                    continue
+                last = float(msg.param_value)
+                if _f32(last) == want:
+                    self.known[name] = last
+                    return last
+        if last is None:
+            raise ParamTimeoutError(f"parameter {name}: no PARAM_VALUE echo of {value:.6g}")
+        raise ParamMismatchError(f"parameter {name}: vehicle echoes {last:.6g}, not {value:.6g}")
+
+
+def _fmt(value: float | None) -> str:
+    return "no answer" if value is None else f"{value:.6g}"

@@ -7,14 +7,14 @@ to ``identification`` and ``tuning``; nothing is re-implemented here.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, Mapping
 
 import numpy as np
 
-from assistant.evaluation import Measured, measure
+from assistant.evaluation import Measured, hold_effort_tv, measure
 from assistant.profiles import HoverProfile, VehicleProfile
-from assistant.session import Pipeline
+from assistant.session import Pipeline, Prediction
 
 __all__ = ["DesignSettings", "DefaultPipeline", "measure_record"]
 
@@ -59,10 +59,22 @@ def measure_record(record: Any) -> Measured:
     The set-point window is ``[t_step, t_dist)`` and the disturbance window
     ``[t_dist, min(t_off, t_dist + disturb))``: cut to the planned duration, so a
     test that command latency stretched scores over the same span as the others.
+    ``TV_hold`` is the effort's total variation per second over the second half of
+    the set-point hold (the response has settled: what is left is noise).
     """
     t_dist, t_end = _windows(record)
-    return measure(record.t, record.r, record.y, record.u, t_step=record.t_step, t_off=t_end,
-                   amplitude=record.amplitude, t_dist=t_dist, volts=record.volts)
+    m = measure(record.t, record.r, record.y, record.u, t_step=record.t_step, t_off=t_end,
+                amplitude=record.amplitude, t_dist=t_dist, volts=record.volts)
+    hold = _hold_window(record)
+    return m if hold is None else replace(m, TV_hold=hold_effort_tv(record.t, record.u, *hold))
+
+
+def _hold_window(record: Any) -> tuple[float, float] | None:
+    """The steady part of the set-point hold: its second half, up to the disturbance (vehicle s)."""
+    t_dist, t_end = _windows(record)
+    end = t_dist if t_dist is not None else t_end
+    start = record.t_step + 0.5 * (end - record.t_step)
+    return (start, end) if end - start > 0.2 else None
 
 
 def _windows(record: Any) -> tuple[float | None, float]:
@@ -72,74 +84,66 @@ def _windows(record: Any) -> tuple[float | None, float]:
 
 @dataclass
 class DefaultPipeline:
-    """Identification by ``identification.fit_axis``, design by ``tuning.design``.
+    """Identification by ``identification.fit_axis``, design by ``tuning.design``; typed, axis-explicit.
 
-    Keeps the last identified axis and design per axis (``identified``,
-    ``designs``) and the predicted responses (``predictions``) for the report.
+    Every method is told its axis and returns the packages' own types
+    (``IdentifiedAxis``, ``PlantModel``, ``Design``, ``Margins``, :class:`Prediction`);
+    nothing is kept here: the session stores the results on its axis outcomes.
     ``profile`` maps designs onto the vehicle's gains and gives the controller the
     firmware runs (the session binds the connected vehicle's profile).
     """
 
     settings: DesignSettings = field(default_factory=DesignSettings)
     profile: VehicleProfile = field(default_factory=HoverProfile)
-    identified: dict[str, Any] = field(default_factory=dict)
-    designs: dict[str, Any] = field(default_factory=dict)
-    predictions: dict[str, Any] = field(default_factory=dict)
-    _design_models: dict[str, Any] = field(default_factory=dict, repr=False)
 
     def as_pipeline(self) -> Pipeline:
-        return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
-                        measure=measure_record, use_profile=self.use_profile)
+        return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
+                        predict=self.predict, measure=self.measure, use_profile=self.use_profile)
 
     def use_profile(self, profile: VehicleProfile) -> None:
         """Design for ``profile``'s vehicle from now on."""
         self.profile = profile
 
-    def identify(self, record: Any) -> tuple[Any, dict[str, Any]]:
-        from identification import fit_axis
+    def identify(self, axis: str, record: Any) -> Any:
+        """The identified axis of ``record``; ``NotIdentifiableError`` when the fit is too poor."""
+        from identification import NotIdentifiableError, fit_axis
 
         ident = fit_axis(record.to_step_data(), self.settings.structure or self.profile.structure)
         if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.settings.min_fit_r2:
-            raise ValueError(f"fit R² {ident.fit_r2:.3f} below {self.settings.min_fit_r2:g} "
-                             f"({'; '.join(ident.warnings) or 'model does not explain the data'})")
-        return self.adopt(record.axis, ident), ident.to_dict()
+            raise NotIdentifiableError(f"fit R² {ident.fit_r2:.3f} below {self.settings.min_fit_r2:g} "
+                                       f"({'; '.join(ident.warnings) or 'model does not explain the data'})")
+        return ident
 
-    def adopt(self, axis: str, ident: Any) -> Any:
-        """Keep ``ident`` for ``axis`` and return the model to design with.
+    @staticmethod
+    def model(axis: str, ident: Any) -> Any:
+        """The model to design with and check against.
 
         The fitted ``L`` is the pure delay after the held input; a design for the
         sampled on-board controller must also carry the hold's half sample
         (``extra.hold_delay``, docs/interfaces.md).
         """
-        self.identified[axis] = ident
-        model = ident.model.with_delay(ident.model.L + float(ident.extra.get("hold_delay", 0.0)))
-        self._design_models[axis] = model
-        return model
+        return ident.model.with_delay(ident.model.L + float(ident.extra.get("hold_delay", 0.0)))
 
-    def design(self, model: Any) -> tuple[dict[str, float], dict[str, Any]]:
+    def design(self, axis: str, model: Any, constraints: Any = None) -> Any:
+        """``tuning.design`` for ``model`` under ``constraints`` (``tuning.search.Constraints``, the gate's)."""
         from tuning import ReferenceModel, design
 
         ref = ReferenceModel.from_settling(self.settings.settling)
-        result = design(model, ref, T=self.settings.T, delta=self.settings.delta)
-        axis = self._axis_of(model)
-        if axis is not None:
-            self.designs[axis] = result
-        return self.profile.gains_from_design(axis or self.profile.axes[0], result), result.to_dict()
+        kwargs: dict[str, Any] = {}
+        if constraints is not None:
+            kwargs = {"pm_min_deg": constraints.pm_min_deg, "dm_min_s": constraints.dm_min_s,
+                      "gm_min": constraints.gm_min, "mu_min": constraints.mu_min}
+            if constraints.effort_noise_max_V is not None:
+                kwargs["effort_noise_max_V"] = constraints.effort_noise_max_V
+        return design(model, ref, T=self.settings.T, delta=self.settings.delta, **kwargs)
 
-    def _axis_of(self, model: Any) -> str | None:
-        for axis, design_model in self._design_models.items():
-            if design_model is model:
-                return axis
-        return None
-
-    def assess(self, model: Any, pid: dict[str, float]) -> dict[str, Any]:
+    def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
+        """``tuning.margins.loop_margins`` of the loop the vehicle runs with ``gains`` (the profile's controller)."""
         from tuning.margins import loop_margins
 
-        m = loop_margins(model, self.profile.controller(self._axis_of(model) or self.profile.axes[0], pid))
-        return {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s, "Ms": m.ms,
-                "noise_gain": m.noise_gain}
+        return loop_margins(model, self.profile.controller(axis, gains))
 
-    def simulate(self, model: Any, pid: dict[str, float], record: Any) -> Any:
+    def simulate(self, axis: str, model: Any, gains: Mapping[str, float], record: Any) -> Any:
         """The closed-loop response the model predicts for ``record``'s test (time from the step)."""
         from tuning import simulate_closed_loop
 
@@ -150,13 +154,20 @@ class DefaultPipeline:
             kwargs.update(d_step=record.volts, d_time=t_dist - record.t_step)
         else:
             kwargs.update(d_step=0.0)
-        return simulate_closed_loop(model, self.profile.controller(record.axis, pid), **kwargs)
+        return simulate_closed_loop(model, self.profile.controller(axis, gains), **kwargs)
 
-    def predict(self, model: Any, pid: dict[str, float], record: Any) -> Measured:
+    def predict(self, axis: str, model: Any, gains: Mapping[str, float], record: Any) -> Prediction:
         """Indices the design predicts for ``record``'s test, on the same windows as :func:`measure_record`."""
-        sim = self.simulate(model, pid, record)
-        self.predictions[record.axis] = sim
+        sim = self.simulate(axis, model, gains, record)
         t_dist, t_end = _windows(record)
-        return measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=t_end - record.t_step,
-                       amplitude=record.amplitude, t_dist=None if t_dist is None else t_dist - record.t_step,
-                       volts=record.volts)
+        m = measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=t_end - record.t_step,
+                    amplitude=record.amplitude, t_dist=None if t_dist is None else t_dist - record.t_step,
+                    volts=record.volts)
+        hold = _hold_window(record)
+        if hold is not None:
+            m = replace(m, TV_hold=hold_effort_tv(sim.t, sim.u, hold[0] - record.t_step, hold[1] - record.t_step))
+        return Prediction(measured=m, response=sim)
+
+    @staticmethod
+    def measure(axis: str, record: Any) -> Measured:
+        return measure_record(record)

@@ -28,6 +28,12 @@ def _pyplot() -> Any:
     return plt
 
 
+def _legend(ax: Any, **kwargs: Any) -> None:
+    """A legend only when something is labelled (matplotlib warns on stderr otherwise)."""
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(**kwargs)
+
+
 def _png(fig: Any) -> str:
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=90, bbox_inches="tight")
@@ -57,7 +63,7 @@ def figure_steps(axis: str, before: Any | None, after: Any | None, predicted: An
     ax_y.set_ylabel(f"{axis} (deg)")
     ax_u.set_ylabel("effort u (V)")
     ax_u.set_xlabel("time from the set-point step (s)")
-    ax_y.legend(fontsize=8)
+    _legend(ax_y, fontsize=8)
     ax_y.grid(alpha=0.3)
     ax_u.grid(alpha=0.3)
     return fig
@@ -74,7 +80,7 @@ def figure_fit(axis: str, data: Any, ident: Any) -> Any:
     ax.plot(t_model, np.degrees(y_model), "C3--", lw=1, label=f"model {ident.model.describe()} (R²={ident.fit_r2:.3f})")
     ax.set_xlabel("vehicle time (s)")
     ax.set_ylabel(f"{axis} (deg)")
-    ax.legend(fontsize=8)
+    _legend(ax, fontsize=8)
     ax.grid(alpha=0.3)
     return fig
 
@@ -106,7 +112,7 @@ def figure_tradeoff(axis: str, design: Any) -> Any | None:
         ax2 = ax.twinx()
         ax2.plot(T[order], iae[order], "C1s-", ms=3, label="IAE_d")
         ax2.set_ylabel("IAE_d (rad·s/V)")
-    ax.legend(fontsize=8, loc="upper left")
+    _legend(ax, fontsize=8, loc="upper left")
     ax.grid(alpha=0.3)
     ax.set_title(f"{axis}: disturbance rejection vs robustness")
     return fig
@@ -176,14 +182,20 @@ def _page(title: str, parts: list[str]) -> str:
 _INDICES = ("IAE", "ITAE", "RMSE", "TV", "IAE_d", "overshoot_pct", "settling_s")
 
 
-def write_tune_report(path: str | Path, result: Any, pipeline: Any, summary: Mapping[str, Any]) -> Path:
-    """Write the HTML report of a tune session; returns the path."""
+def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any]) -> Path:
+    """Write the HTML report of a tune session from its result alone; returns the path.
+
+    ``result`` is the :class:`assistant.session.SessionResult` (its typed axis outcomes:
+    records, identified axis, design, gains, margins, THE prediction, decision, writes);
+    ``summary`` adds the session's files and timing (the CLI's JSON).
+    """
     path = Path(path)
     parts = [f"<p>Vehicle {html.escape(str(summary.get('connect')))}; state <b>{html.escape(result.state.value)}</b>"
              + (f" ({html.escape(result.abort_reason or '')})" if result.abort_reason else "")
              + f"; vehicle time {_num(summary.get('vehicle_s'), '.1f')} s, wall {_num(summary.get('wall_s'), '.1f')} s."
              f" Log <code>{html.escape(str(summary.get('log')))}</code>, backup "
-             f"<code>{html.escape(str(summary.get('backup')))}</code>.</p>"]
+             f"<code>{html.escape(str(summary.get('backup')))}</code>. On the vehicle: "
+             + html.escape(", ".join(f"{a} {o.on_vehicle}" for a, o in result.axes.items())) + ".</p>"]
     rows = []
     for axis, o in result.axes.items():
         dec = o.decision.decision if o.decision else "-"
@@ -192,35 +204,58 @@ def write_tune_report(path: str | Path, result: Any, pipeline: Any, summary: Map
                 continue
             rows.append([axis, f"<span class='{dec}'>{html.escape(dec)}</span>", label]
                         + [_num(getattr(m, k)) for k in _INDICES])
-    parts.append("<h2>Summary</h2>" + _table(rows, ["axis", "decision", "response", *_INDICES]))
+    parts.append("<h2>Summary</h2>" + _table(rows, ["axis", "decision", "response", *_INDICES])
+                 + "<p>predicted: the design's closed loop on the identified model for the re-test as it ran "
+                   "(the one prediction the summary and the JSON show).</p>")
     for axis, o in result.axes.items():
         parts.append(f"<h2>{axis}</h2>")
         if o.decision:
             parts.append(f"<p><b>{html.escape(o.decision.decision)}</b>: {html.escape(o.decision.reason)}</p>")
-        if o.design:
-            keys = ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "IAE_d", "mu_bar", "PM_deg", "DM_s")
-            parts.append(_table([[_num(o.original.get(k)) if k in o.original else "" for k in keys],
-                                 [_num(o.design.get(k)) for k in keys]], keys))
-            parts.append("<p>first row: original gains; second row: design.</p>")
+        if o.gains:
+            keys = list(o.gains)
+            parts.append(_table([["original"] + [_num(o.original.get(k)) for k in keys],
+                                 ["design"] + [_num(o.gains.get(k)) for k in keys]], ["", *keys]))
+        if o.design is not None or o.margins is not None:
+            m = o.margins
+            mu = o.design.to_dict().get("mu_bar") if o.design is not None else None
+            cells = [_num(getattr(o.design, "T", None)), _num(mu),
+                     _num(m.pm_deg if m else None, ".1f"), _num(m.dm_s if m else None, ".3f"),
+                     _num(m.gm_upper if m else None, ".3g"), _num(m.ms if m else None, ".2f")]
+            parts.append(_table([cells], ["T (s)", "mu_bar", "PM (deg)", "DM (s)", "GM upper", "Ms"]))
+        if o.writes:
+            for label, plan in o.writes:
+                steps = [st for st in plan.steps if st.axis == axis]
+                parts.append(f"<p>writes ({html.escape(label)}), each prefix checked on the identified model: "
+                             + html.escape(", ".join(f"{st.key}={st.value:.4g}" for st in steps)) + "</p>")
         if o.gate:
             parts.append("<p>gate: " + html.escape("; ".join(o.gate)) + "</p>")
         before, after = o.records.get("before"), o.records.get("after")
-        parts.append(_img(figure_steps(axis, before, after, pipeline.predictions.get(axis)), f"{axis} steps"))
-        ident = pipeline.identified.get(axis)
-        if ident is not None and before is not None:
-            parts.append(_img(figure_fit(axis, before.to_step_data(), ident), f"{axis} model fit"))
-        design = pipeline.designs.get(axis)
-        if design is not None:
-            parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
-        if o.plant is not None and o.pid is not None:
-            parts.append(_img(figure_bode(axis, o.plant, o.pid, o.assessment), f"{axis} loop Bode"))
+        response = o.prediction.response if o.prediction is not None else None
+        if before is not None or after is not None:
+            parts.append(_img(figure_steps(axis, before, after, response), f"{axis} steps"))
+        if o.identified is not None and before is not None:
+            parts.append(_img(figure_fit(axis, before.to_step_data(), o.identified), f"{axis} model fit"))
+        if o.design is not None:
+            parts.append(_img(figure_tradeoff(axis, o.design), f"{axis} T trade-off"))
+        if o.plant is not None and o.gains is not None:
+            parts.append(_img(figure_bode(axis, o.plant, o.gains, _assessment(o.margins)), f"{axis} loop Bode"))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(_page("mavtune tune report", parts), encoding="utf-8")
     return path
 
 
-def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping[str, Any], pipeline: Any) -> Path:
-    """Write the HTML report of ``mavtune analyze``; returns the path."""
+def _assessment(m: Any) -> dict[str, Any] | None:
+    if m is None:
+        return None
+    return {"PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM": m.gm_paper, "Ms": m.ms}
+
+
+def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping[str, Any],
+                         fits: Mapping[str, Mapping[str, Any]]) -> Path:
+    """Write the HTML report of ``mavtune analyze``; returns the path.
+
+    ``fits`` maps each axis to its ``{"ident": IdentifiedAxis, "design": Design}`` (either may be absent).
+    """
     path = Path(path)
     parts = [f"<p>Log <code>{html.escape(str(out.get('log')))}</code>.</p>"]
     for axis, entry in out["axes"].items():
@@ -231,10 +266,10 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
         if tests:
             parts.append(_table([[_num(s["t_step"], ".2f")] + [_num(s.get(k)) for k in _INDICES] for s in tests],
                                 ["t_step (s)", *_INDICES]))
-        ident = pipeline.identified.get(axis)
+        ident = fits.get(axis, {}).get("ident")
         if ident is not None:
             parts.append(_img(figure_fit(axis, data[axis], ident), f"{axis} model fit"))
-        design = pipeline.designs.get(axis)
+        design = fits.get(axis, {}).get("design")
         if design is not None:
             d = entry["design"]
             keys = [k for k in ("Kp", "Ti", "Td", "beta", "gamma", "N", "alpha", "tau", "T", "IAE_d", "mu_bar") if k in d]

@@ -1,50 +1,72 @@
-"""The tune session: a state machine with time passed in (a clock object).
+"""The tune session: one state machine for every vehicle, with time passed in (a clock object).
 
 ::
 
     CONNECT -> BACKUP -> per group of axes:
         TEST -> IDENTIFY -> DESIGN -> GATE -> PUSH -> VERIFY -> RETEST -> EVALUATE -> DECIDE
-    -> DONE                      (any failure of the abort check -> ABORTED, original gains restored)
+    -> DONE          (any failure of the abort check -> ABORTED, original gains restored)
 
-A *group* is all the axes at once (``concurrent=True``: the hover rig's axes
-are decoupled, so one test excites the three) or one axis at a time.
-Identification, design, gate and prediction are injected (:class:`Pipeline`)
-and so is the vehicle (:class:`VehicleLike`), which keeps the machine testable
-with a fake clock and a fake vehicle; the real ones are
-:mod:`assistant.pipeline` and :class:`assistant.mavlink_vehicle.MavlinkVehicle`.
+:data:`TRANSITIONS` is the table of allowed moves; :meth:`TuneSession._enter` refuses
+any other. A *group* is all the axes at once (``concurrent=True``: the hover rig's
+axes are decoupled, so one test excites the three) or one axis at a time; GATE goes
+straight to the next group's TEST (or DONE) when nothing is to be pushed.
 
-The one abort check (:meth:`TuneSession._abort_check`) runs between phases
-and catches what phases raise: envelope exceeded, link lost, Ctrl-C, timeout.
-It restores the original gains and raises :class:`TuneAborted`.
+The numerics are injected (:class:`Pipeline`: each step is told its axis and returns
+typed results, kept on the :class:`AxisOutcome`) and so is the vehicle
+(:class:`VehicleLike`), which keeps the machine testable with a fake clock and a fake
+vehicle; the real ones are :mod:`assistant.pipeline` and
+:class:`assistant.mavlink_vehicle.MavlinkVehicle`.
+
+**The abort check** (:meth:`TuneSession.tick`) runs on every tick: on each phase entry
+and from inside every vehicle wait (the vehicle calls ``on_tick``). It checks the
+session budget, the phase's own timeout and the vehicle (link; envelope during a
+test). Whatever stops the session is handled in one place
+(:meth:`TuneSession._abort`): the original gains go back in a safe order, read back
+per parameter, and :class:`TuneAborted` says what the vehicle holds.
+
+**Safe writes**: gains reach the vehicle one parameter at a time, so the order of the
+writes is chosen (:func:`assistant.params.plan_writes`) so that every prefix is stable
+with margins on the identified model, judged by the gate's own margin code
+(``tuning.search.Constraints.margin_failures``); a push for which no such order exists,
+even through intermediate sets, is refused.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any, Callable, Iterable, Mapping, Protocol
 
 from assistant.evaluation import Decision, KeepCriteria, Measured, decide
-from assistant.profiles import HoverProfile, VehicleProfile
+from assistant.params import NoSafeOrderError, PrefixCheck, RestoreError, WritePlan, plan_writes
+from assistant.profiles import HoverProfile, ProfileError, VehicleProfile
 from contract import AXES
+from identification.errors import IdentificationError
+from tuning.errors import TuningError
+from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
+from tuning.search import Constraints
 
 __all__ = [
     "Phase",
+    "TRANSITIONS",
     "Clock",
     "MonotonicClock",
     "VehicleLike",
     "Pipeline",
-    "GateLimits",
+    "Prediction",
     "SessionConfig",
     "AxisOutcome",
     "SessionResult",
     "TuneAborted",
     "SessionTimeout",
-    "GateRefused",
+    "PhaseTimeout",
+    "PromptUnavailable",
     "TuneSession",
     "gate",
+    "relaxed",
+    "DEFAULT_PHASE_TIMEOUTS",
 ]
 
 
@@ -64,11 +86,38 @@ class Phase(str, Enum):
     ABORTED = "aborted"
 
 
-class TuneAborted(RuntimeError):
-    """The session stopped early; ``restored`` tells whether the original gains are back."""
+#: The allowed moves (ABORTED is reachable from every state but DONE, by the abort check).
+TRANSITIONS: dict[Phase, frozenset[Phase]] = {
+    Phase.CONNECT: frozenset({Phase.BACKUP}),
+    Phase.BACKUP: frozenset({Phase.TEST}),
+    Phase.TEST: frozenset({Phase.IDENTIFY}),
+    Phase.IDENTIFY: frozenset({Phase.DESIGN}),
+    Phase.DESIGN: frozenset({Phase.GATE}),
+    Phase.GATE: frozenset({Phase.PUSH, Phase.TEST, Phase.DONE}),  # nothing to push: next group or done
+    Phase.PUSH: frozenset({Phase.VERIFY}),
+    Phase.VERIFY: frozenset({Phase.RETEST}),
+    Phase.RETEST: frozenset({Phase.EVALUATE}),
+    Phase.EVALUATE: frozenset({Phase.DECIDE}),
+    Phase.DECIDE: frozenset({Phase.TEST, Phase.DONE}),
+    Phase.DONE: frozenset(),
+    Phase.ABORTED: frozenset(),
+}
 
-    def __init__(self, reason: str, *, restored: bool, result: "SessionResult | None" = None) -> None:
-        tail = "original gains restored" if restored else "ORIGINAL GAINS NOT RESTORED (use `mavtune params restore`)"
+#: Wall (clock) seconds each phase may last; the session budget bounds the whole.
+DEFAULT_PHASE_TIMEOUTS: dict[str, float] = {
+    "connect": 30.0, "backup": 60.0, "test": 90.0, "identify": 60.0, "design": 120.0, "gate": 60.0,
+    "push": 60.0, "verify": 30.0, "re-test": 90.0, "evaluate": 30.0, "decide": 60.0,
+}
+
+
+class TuneAborted(RuntimeError):
+    """The session stopped early; ``restored`` tells whether the original gains are back (read back)."""
+
+    def __init__(self, reason: str, *, restored: bool, result: "SessionResult | None" = None,
+                 restore_command: str = "") -> None:
+        tail = ("original gains restored" if restored else
+                "ORIGINAL GAINS NOT RESTORED" + (f" (finish with `{restore_command}`)" if restore_command
+                                                 else " (use `mavtune params restore`)"))
         super().__init__(f"tune aborted: {reason}; {tail}")
         self.reason = reason
         self.restored = restored
@@ -76,11 +125,15 @@ class TuneAborted(RuntimeError):
 
 
 class SessionTimeout(TimeoutError):
-    """The session ran past its wall-clock budget."""
+    """The session ran past its budget."""
 
 
-class GateRefused(ValueError):
-    """A design failed the gate (the message lists why)."""
+class PhaseTimeout(SessionTimeout):
+    """One phase ran past its own timeout."""
+
+
+class PromptUnavailable(RuntimeError):
+    """The confirmation could not be asked (no terminal): nothing is pushed, and the summary says why."""
 
 
 class Clock(Protocol):
@@ -96,93 +149,113 @@ class MonotonicClock:
 
 
 class VehicleLike(Protocol):
-    """What the session needs from a vehicle (see :class:`assistant.mavlink_vehicle.MavlinkVehicle`)."""
+    """What the session needs from a vehicle (see :class:`assistant.mavlink_vehicle.MavlinkVehicle`).
+
+    ``on_tick`` is set by the session; the vehicle calls it from inside every wait
+    (it raises to abort). ``restore_command`` is the command line that finishes a
+    restore from the backup.
+    """
 
     profile: VehicleProfile  # known after connect()
+    on_tick: Callable[[], None] | None
+    restore_command: str
 
     def connect(self) -> None: ...
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]: ...
-    def push(self, gains: Mapping[str, Mapping[str, float]], label: str = "tuned") -> None: ...
+    def push(self, plan: WritePlan, label: str = "tuned") -> None: ...
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]: ...
+    def known_gains(self, axis: str) -> dict[str, float] | None: ...
     def test(self, axes: Iterable[str], plan: Any) -> dict[str, Any]: ...
-    def restore(self) -> None: ...
+    def restore(self, safe: Callable[[str, Mapping[str, float]], PrefixCheck] | None) -> Any: ...
     def check(self) -> None: ...
+
+
+@dataclass(frozen=True)
+class Prediction:
+    """What the design predicts for one test: its indices and the simulated response (``t, r, y, u``)."""
+
+    measured: Measured
+    response: Any = None
 
 
 @dataclass
 class Pipeline:
-    """The numerics the session calls, injected.
+    """The numerics the session calls, injected; every step is told its axis.
 
     Attributes
     ----------
     identify : callable
-        ``identify(record) -> (model, info_dict)``; raises ``ValueError`` when the data do not identify.
+        ``identify(axis, record) -> IdentifiedAxis``; raises an
+        ``identification.IdentificationError`` when the data do not identify.
+    model : callable
+        ``model(axis, identified) -> PlantModel``: the plant the design and every
+        check are made on (the identified one with the controller's hold delay).
     design : callable
-        ``design(model) -> (gains_dict, design_dict)``: the vehicle's gains and the
-        design's JSON fields (docs/interfaces.md); raises ``ValueError`` when no design exists.
+        ``design(axis, model, constraints) -> tuning.Design``; raises a
+        ``tuning.TuningError`` when no design meets ``constraints``.
     assess : callable
-        ``assess(model, pid_dict) -> dict`` with ``stable`` (bool, on the
-        identified model with its true delay), ``GM``, ``PM_deg``, ``DM_s``.
+        ``assess(axis, model, gains) -> tuning.margins.Margins`` of the loop the
+        vehicle runs with ``gains`` (its profile's controller).
     predict : callable
-        ``predict(model, pid_dict, record) -> Measured`` the response the
-        design predicts for the same test; may return ``None``.
+        ``predict(axis, model, gains, record) -> Prediction`` for the same test.
     measure : callable
-        ``measure(record) -> Measured`` the indices of a recorded test.
+        ``measure(axis, record) -> Measured``, the indices of a recorded test.
     use_profile : callable or None
-        ``use_profile(profile)`` called once the vehicle is connected and its
-        profile known, so that designs map onto that vehicle. Default None.
+        ``use_profile(profile)`` once the vehicle is connected. Default None.
     """
 
-    identify: Callable[[Any], tuple[Any, dict[str, Any]]]
-    design: Callable[[Any], tuple[dict[str, float], dict[str, Any]]]
-    assess: Callable[[Any, dict[str, float]], dict[str, Any]]
-    predict: Callable[[Any, dict[str, float], Any], Measured | None]
-    measure: Callable[[Any], Measured]
+    identify: Callable[[str, Any], Any]
+    model: Callable[[str, Any], Any]
+    design: Callable[[str, Any, Constraints], Any]
+    assess: Callable[[str, Any, Mapping[str, float]], Any]
+    predict: Callable[[str, Any, Mapping[str, float], Any], Prediction]
+    measure: Callable[[str, Any], Measured]
     use_profile: Callable[[VehicleProfile], None] | None = None
 
 
-@dataclass(frozen=True)
-class GateLimits:
-    """Minimum robustness of a design before it may be pushed.
-
-    Parameters
-    ----------
-    pm_min_deg : float, optional
-        Phase margin, degrees. Default 30.
-    dm_min_s : float, optional
-        Delay margin, s. Default 0.02.
-    gm_min : float or None, optional
-        Gain margin (upper, > 1) if the loop has one; ``None`` skips it.
-        Default ``None`` (PID loops on a double integrator are conditionally
-        stable: their low-frequency gain margin is below 1 by construction).
-    """
-
-    pm_min_deg: float = 30.0
-    dm_min_s: float = 0.02
-    gm_min: float | None = None
+# The packages' own "this axis cannot be done" errors; anything else is a bug and aborts.
+_AXIS_ERRORS = (IdentificationError, TuningError, ProfileError)
 
 
-def gate(pid: Mapping[str, float], assessment: Mapping[str, Any], limits: GateLimits, axis: str,
+def gate(gains: Mapping[str, float], margins: Any, constraints: Constraints, axis: str,
          profile: VehicleProfile | None = None) -> list[str]:
-    """Reasons to refuse pushing gains ``pid`` of ``axis`` (empty list: they may be pushed).
+    """Reasons to refuse pushing ``gains`` of ``axis`` (empty list: they may be pushed).
 
-    ``profile`` (default the hover rig) checks the gains against the vehicle's bounds.
+    ``margins`` is a ``tuning.margins.Margins`` (or ``None`` when they could not be
+    computed); ``constraints`` is the same :class:`tuning.search.Constraints` the
+    automatic design used; ``profile`` (default the hover rig) checks the vehicle's bounds.
     """
     profile = profile or HoverProfile()
-    problems = profile.check_gains(axis, pid)
+    problems = profile.check_gains(axis, gains)
     if any("not finite" in p for p in problems):
-        return [f"gains not finite: {dict(pid)}"]
-    if not assessment.get("stable", False):
-        problems.append("closed loop unstable on the identified model with its true delay")
-        return problems
-    pm, dm, gm = assessment.get("PM_deg"), assessment.get("DM_s"), assessment.get("GM")
-    if pm is None or not math.isfinite(pm) or pm < limits.pm_min_deg:
-        problems.append(f"phase margin {pm} deg below the minimum {limits.pm_min_deg:g} deg")
-    if dm is None or not math.isfinite(dm) or dm < limits.dm_min_s:
-        problems.append(f"delay margin {dm} s below the minimum {limits.dm_min_s:g} s")
-    if limits.gm_min is not None and (gm is None or not math.isfinite(gm) or gm < limits.gm_min):
-        problems.append(f"gain margin {gm} below the minimum {limits.gm_min:g}")
-    return problems
+        return [f"gains not finite: {dict(gains)}"]
+    if margins is None:
+        return problems + ["margins could not be computed on the identified model"]
+    if not margins.stable:
+        return problems + ["closed loop unstable on the identified model with its true delay"]
+    return problems + [f"{f} on the identified model" for f in constraints.margin_failures(margins)]
+
+
+def relaxed(constraints: Constraints, *endpoints: Any) -> Constraints:
+    """``constraints`` loosened to the worse of ``endpoints``' margins (an intermediate set of a
+    write sequence must be as good as the constraints, or as the gains the vehicle flies anyway)."""
+    c = constraints
+    for m in endpoints:
+        if m is None or not m.stable:
+            continue
+        gm_eff = min(1.0 / m.gm_lower if m.gm_lower > 0 else math.inf, m.gm_upper)
+        c = replace(c, pm_min_deg=min(c.pm_min_deg, m.pm_deg), dm_min_s=min(c.dm_min_s, m.dm_s),
+                    gm_min=max(1.0, min(c.gm_min, gm_eff)),
+                    effort_noise_max_V=None if c.effort_noise_max_V is None else max(c.effort_noise_max_V,
+                                                                                     m.effort_noise_V))
+    return c
+
+
+def _margins_dict(m: Any) -> dict[str, Any] | None:
+    if m is None:
+        return None
+    return {"stable": bool(m.stable), "PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM_lower": m.gm_lower,
+            "GM_upper": m.gm_upper, "GM": m.gm_paper, "Ms": m.ms, "effort_noise_V": m.effort_noise_V}
 
 
 @dataclass(frozen=True)
@@ -200,11 +273,19 @@ class SessionConfig:
     dry_run : bool, optional
         Design and report but push nothing. Default False.
     force : bool, optional
-        Push designs the gate refuses. Default False.
-    limits : GateLimits, optional
+        Push designs the gate refuses (never one without a safe write order). Default False.
+    constraints : tuning.search.Constraints, optional
+        The ONE rule set of the automatic design and the push gate. Default: PM 30 deg,
+        GM 2 both ways, the design's effort-noise limit (1 V), DM from ``dm_min_fraction``.
+    dm_min_fraction : float or None, optional
+        The minimum delay margin is at least this fraction of each axis's model delay
+        (on top of ``constraints.dm_min_s``); ``None`` uses ``constraints.dm_min_s`` alone.
+        Default 0.5 (the design's default).
     keep : KeepCriteria, optional
     timeout_s : float, optional
-        Wall-clock budget of the whole session (clock seconds). Default 120.
+        Budget of the whole session (clock s). Default 180.
+    phase_timeouts : mapping, optional
+        Clock seconds per phase (:data:`DEFAULT_PHASE_TIMEOUTS`).
     max_gap_s : float, optional
         Longest telemetry gap (vehicle s) a test may have to be identified or
         evaluated. Default 0.1 (10 samples at 100 Hz).
@@ -215,9 +296,11 @@ class SessionConfig:
     concurrent: bool = True
     dry_run: bool = False
     force: bool = False
-    limits: GateLimits = GateLimits()
+    constraints: Constraints = Constraints(effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+    dm_min_fraction: float | None = 0.5
     keep: KeepCriteria = KeepCriteria()
-    timeout_s: float = 120.0
+    timeout_s: float = 180.0
+    phase_timeouts: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_PHASE_TIMEOUTS))
     max_gap_s: float = 0.1
 
     def __post_init__(self) -> None:
@@ -230,25 +313,34 @@ class SessionConfig:
             raise ValueError(f"axes: repeated axis in {self.axes}")
         if not self.timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0, got {self.timeout_s}")
+        if self.dm_min_fraction is not None and not (math.isfinite(self.dm_min_fraction) and self.dm_min_fraction >= 0):
+            raise ValueError(f"dm_min_fraction must be None or a finite number >= 0, got {self.dm_min_fraction}")
+        for name, value in self.phase_timeouts.items():
+            if name not in DEFAULT_PHASE_TIMEOUTS or not value > 0:
+                raise ValueError(f"phase_timeouts: {name!r}={value!r} (names: {', '.join(DEFAULT_PHASE_TIMEOUTS)}; > 0 s)")
 
 
 @dataclass
 class AxisOutcome:
-    """Everything the session learnt about one axis (the JSON ``axes.<axis>`` object)."""
+    """Everything the session learnt about one axis, typed (the JSON ``axes.<axis>`` object is derived)."""
 
     axis: str
     original: dict[str, float] = field(default_factory=dict)
-    model: dict[str, Any] | None = None
-    design: dict[str, Any] | None = None
+    identified: Any = None  # identification.IdentifiedAxis
+    plant: Any = None  # the PlantModel designed on and checked against
+    constraints: Constraints | None = None
+    design: Any = None  # tuning.Design
+    gains: dict[str, float] | None = None  # what would be pushed (the profile's gain fields)
+    margins: Any = None  # tuning.margins.Margins of ``gains``
+    original_margins: Any = None
     gate: list[str] = field(default_factory=list)
-    assessment: dict[str, Any] | None = None
     before: Measured | None = None
     after: Measured | None = None
-    predicted: Measured | None = None
+    prediction: Prediction | None = None  # THE prediction: for the re-test as it ran, else for the first test
     decision: Decision | None = None
     records: dict[str, Any] = field(default_factory=dict)  # "before"/"after" test records
-    plant: Any = None  # the identified PlantModel
-    pid: dict[str, float] | None = None
+    writes: list[tuple[str, WritePlan]] = field(default_factory=list)  # (label, plan) in push order
+    on_vehicle: str = "original"  # original | designed | mix | unknown
 
     def skip(self, reason: str) -> None:
         self.decision = Decision("skipped", reason, metric="")
@@ -257,36 +349,60 @@ class AxisOutcome:
     def active(self) -> bool:
         return self.decision is None
 
+    @property
+    def predicted(self) -> Measured | None:
+        return self.prediction.measured if self.prediction is not None else None
+
     def to_dict(self) -> dict[str, Any]:
+        design = None
+        if self.design is not None:
+            design = dict(self.design.to_dict())
+            # One predicted number (``predicted``): the design's nominal eq. (25) value is not repeated here.
+            design.pop("IAE_d", None)
+            design.pop("IAE_d_sim", None)
         return {
             "original": self.original,
-            "model": self.model,
-            "design": self.design,
+            "model": self.identified.to_dict() if self.identified is not None else None,
+            "design": design,
+            "gains": self.gains,
+            "margins": _margins_dict(self.margins),
+            "original_margins": _margins_dict(self.original_margins),
+            "constraints": self.constraints.to_dict() if self.constraints is not None else None,
             "gate": self.gate,
             "before": self.before.to_dict() if self.before else None,
             "after": self.after.to_dict() if self.after else None,
             "predicted": self.predicted.to_dict() if self.predicted else None,
             "decision": self.decision.to_dict() if self.decision else None,
+            "writes": [{"label": label, **plan.to_dict()} for label, plan in self.writes],
+            "on_vehicle": self.on_vehicle,
         }
 
 
 @dataclass
 class SessionResult:
-    """The session's outcome: per-axis results, phase log, timing."""
+    """The session's outcome: per-axis results, phase log, timing, the restore's read-back."""
 
     axes: dict[str, AxisOutcome]
     phases: list[tuple[str, str, float]] = field(default_factory=list)  # (phase, axes, clock s)
     state: Phase = Phase.CONNECT
     abort_reason: str | None = None
     restored: bool | None = None
+    restore: Any = None  # assistant.params.RestoreReport of an abort's restore
+    restore_command: str = ""
     elapsed_s: float = 0.0
     extra: dict[str, Any] = field(default_factory=dict)
+
+    def on_vehicle(self) -> dict[str, str]:
+        return {a: o.on_vehicle for a, o in self.axes.items()}
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "state": self.state.value,
             "abort_reason": self.abort_reason,
             "restored": self.restored,
+            "restore": self.restore.to_dict() if self.restore is not None else None,
+            "restore_command": self.restore_command or None,
+            "on_vehicle": self.on_vehicle(),
             "elapsed_s": self.elapsed_s,
             "axes": {a: o.to_dict() for a, o in self.axes.items()},
             **self.extra,
@@ -304,7 +420,8 @@ class TuneSession:
     clock : Clock, optional
         Default :class:`MonotonicClock`.
     confirm : callable or None, optional
-        ``confirm(text) -> bool`` asked before pushing; ``None`` pushes without asking.
+        ``confirm(text) -> bool`` asked before pushing (may raise
+        :class:`PromptUnavailable`); ``None`` pushes without asking.
     on_phase : callable or None, optional
         ``on_phase(phase, axes_text)`` progress callback.
     """
@@ -322,36 +439,81 @@ class TuneSession:
         self._backed_up = False
         self._pushed = False
         self._t0 = 0.0
+        self._phase_t0 = 0.0
+        self._phase = Phase.CONNECT
+        self._entered = False
+        vehicle.on_tick = self.tick
 
-    # --- the abort check -----------------------------------------------------------
-    def _enter(self, phase: Phase, axes: Iterable[str]) -> None:
-        """Every phase starts here: deadline and link, then progress."""
+    # --- the abort check: run on every tick ------------------------------------------------
+    def tick(self) -> None:
+        """Budget, the phase's own timeout, the vehicle (link, envelope): raises to abort."""
         now = self.clock.now()
         self.result.elapsed_s = now - self._t0
         if now - self._t0 > self.config.timeout_s:
-            raise SessionTimeout(f"session exceeded its budget of {self.config.timeout_s:g} s in phase {phase.value}")
-        if phase not in (Phase.CONNECT,):
+            raise SessionTimeout(f"session exceeded its budget of {self.config.timeout_s:g} s in phase "
+                                 f"{self._phase.value}")
+        limit = self.config.phase_timeouts.get(self._phase.value)
+        if limit is not None and now - self._phase_t0 > limit:
+            raise PhaseTimeout(f"phase {self._phase.value} exceeded its timeout of {limit:g} s")
+        if self._phase is not Phase.CONNECT:
             self.vehicle.check()
-        text = ",".join(axes)
+
+    def _enter(self, phase: Phase, axes: Iterable[str]) -> None:
+        """Every phase starts here: the transition table, then the abort check, then progress."""
+        if self._entered and phase not in TRANSITIONS[self._phase]:
+            raise RuntimeError(f"session bug: no transition {self._phase.value} -> {phase.value}")
+        self._entered = True
+        self._phase, self._phase_t0 = phase, self.clock.now()
         self.result.state = phase
-        self.result.phases.append((phase.value, text, now - self._t0))
+        self.tick()
+        text = ",".join(axes)
+        self.result.phases.append((phase.value, text, self._phase_t0 - self._t0))
         self.on_phase(phase, text)
 
-    def _abort_check(self, exc: BaseException) -> TuneAborted:
-        """The one place an abort is handled: restore the original gains, say whether it worked."""
+    def _abort(self, exc: BaseException) -> TuneAborted:
+        """The one place an abort is handled: restore in a safe order, read back, say what the vehicle holds."""
         reason = "interrupted (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else (str(exc) or type(exc).__name__)
         restored = True  # also when nothing was pushed: nothing was changed
+        command = getattr(self.vehicle, "restore_command", "")
         if self._backed_up and self._pushed:
             try:
-                self.vehicle.restore()
+                self.result.restore = self.vehicle.restore(self._prefix_check)
+            except RestoreError as restore_exc:
+                restored = False
+                self.result.restore = restore_exc.report
+                reason += f"; restoring failed: {restore_exc}"
             except (OSError, ValueError, RuntimeError, TimeoutError) as restore_exc:
                 restored = False
                 reason += f"; restoring failed: {restore_exc}"
+            except KeyboardInterrupt:
+                restored = False
+                reason += "; restoring interrupted (Ctrl-C)"
         self.result.state = Phase.ABORTED
         self.result.abort_reason = reason
         self.result.restored = restored
+        self.result.restore_command = "" if restored else command
         self.result.elapsed_s = self.clock.now() - self._t0
-        return TuneAborted(reason, restored=restored, result=self.result)
+        self._note_on_vehicle()
+        return TuneAborted(reason, restored=restored, result=self.result, restore_command=command)
+
+    def _note_on_vehicle(self) -> None:
+        """Per axis, what the vehicle holds by its last confirmed values: original, designed, mix or unknown."""
+        for axis, o in self.result.axes.items():
+            if not self._pushed:
+                o.on_vehicle = "original"
+                continue
+            try:
+                held = self.vehicle.known_gains(axis)
+            except (OSError, ValueError, RuntimeError) as exc:
+                held, o.gate = None, o.gate + [f"state unknown: {exc}"]
+            if held is None:
+                o.on_vehicle = "unknown"
+            elif _same_gains(held, o.original):
+                o.on_vehicle = "original"
+            elif o.gains is not None and _same_gains(held, o.gains):
+                o.on_vehicle = "designed"
+            else:
+                o.on_vehicle = "mix"
 
     # --- running ------------------------------------------------------------------------
     def run(self) -> SessionResult:
@@ -360,8 +522,8 @@ class TuneSession:
         Raises
         ------
         TuneAborted
-            Envelope exceeded, link lost, Ctrl-C, timeout or a failed verify;
-            the original gains were restored when ``restored`` is True.
+            Envelope exceeded, link lost, Ctrl-C, timeout, a failed push or verify; the
+            original gains were restored (read back) when ``restored`` is True.
         """
         self._t0 = self.clock.now()
         try:
@@ -379,12 +541,17 @@ class TuneSession:
                 self._tune_group(group)
             self._enter(Phase.DONE, self.config.axes)
         except (KeyboardInterrupt, Exception) as exc:  # noqa: BLE001 - safety: any failure restores the gains
-            raise self._abort_check(exc) from exc
+            raise self._abort(exc) from exc
         self.result.elapsed_s = self.clock.now() - self._t0
+        self._note_on_vehicle()
         return self.result
 
     def _active(self, group: list[str]) -> list[str]:
         return [a for a in group if self.result.axes[a].active]
+
+    def _gap(self, record: Any) -> float:
+        gap = record.max_gap
+        return float(gap)
 
     def _tune_group(self, group: list[str]) -> None:
         out = self.result.axes
@@ -392,46 +559,36 @@ class TuneSession:
         records = self.vehicle.test(group, self.config.plan)
         for axis in group:
             out[axis].records["before"] = records[axis]
-            out[axis].before = self.pipeline.measure(records[axis])
+            out[axis].before = self.pipeline.measure(axis, records[axis])
 
         self._enter(Phase.IDENTIFY, group)
         for axis in self._active(group):
-            gap = getattr(records[axis], "max_gap", 0.0)
+            gap = self._gap(records[axis])
             if gap > self.config.max_gap_s:
                 out[axis].skip(f"telemetry lost for {gap:.2f} s during the test (overloaded link or host?)")
                 continue
             try:
-                plant, info = self.pipeline.identify(records[axis])
-            except ValueError as exc:
+                out[axis].identified = self.pipeline.identify(axis, records[axis])
+                out[axis].plant = self.pipeline.model(axis, out[axis].identified)
+            except _AXIS_ERRORS as exc:
                 out[axis].skip(f"not identified: {exc}")
-                continue
-            out[axis].plant, out[axis].model = plant, info
+            self.tick()
 
         self._enter(Phase.DESIGN, self._active(group))
         for axis in self._active(group):
+            o = out[axis]
+            o.constraints = self._constraints_for(o.plant)
             try:
-                pid, info = self.pipeline.design(out[axis].plant)
-            except ValueError as exc:
-                out[axis].skip(f"no design: {exc}")
-                continue
-            out[axis].pid, out[axis].design = dict(pid), info
+                o.design = self.pipeline.design(axis, o.plant, o.constraints)
+                o.gains = self.vehicle.profile.gains_from_design(axis, o.design)
+            except _AXIS_ERRORS as exc:
+                o.skip(f"no design: {exc}")
+            self.tick()
 
         self._enter(Phase.GATE, self._active(group))
         for axis in self._active(group):
-            o = out[axis]
-            try:
-                o.assessment = self.pipeline.assess(o.plant, o.pid)
-            except ValueError as exc:
-                o.assessment = {"stable": False, "error": str(exc)}
-            o.gate = gate(o.pid, o.assessment, self.config.limits, axis, self.vehicle.profile)
-            if o.gate and not self.config.force:
-                o.skip("gate refused: " + "; ".join(o.gate))
-                continue
-            try:
-                o.predicted = self.pipeline.predict(o.plant, o.pid, records[axis])
-            except ValueError as exc:
-                o.predicted = None
-                o.gate.append(f"no prediction: {exc}")
+            self._gate_axis(axis, records[axis])
+            self.tick()
 
         ready = self._active(group)
         if not ready:
@@ -440,21 +597,29 @@ class TuneSession:
             for axis in ready:
                 out[axis].decision = Decision("dry-run", "designed and gated; nothing pushed (--dry-run)", metric="")
             return
+        forward = self._plan(ready, "original", "designed")
         if self.confirm is not None:
-            text = "; ".join(f"{a}: " + ", ".join(f"{k}={v:.4g}" for k, v in out[a].pid.items()) for a in ready)
-            if not self.confirm(f"push {text}?"):
+            try:
+                yes = self.confirm(self.prompt_text(ready, forward))
+            except PromptUnavailable as exc:
+                for axis in ready:
+                    out[axis].decision = Decision("not-asked", f"nothing pushed: {exc}", metric="")
+                return
+            if not yes:
                 for axis in ready:
                     out[axis].decision = Decision("declined", "the user declined the push", metric="")
                 return
 
         self._enter(Phase.PUSH, ready)
         self._pushed = True  # from here on an abort restores
-        self.vehicle.push({a: out[a].pid for a in ready}, label="tuned")
+        for axis in ready:
+            out[axis].writes.append(("tuned", forward))
+        self.vehicle.push(forward, label="tuned")
 
         self._enter(Phase.VERIFY, ready)
         stored = self.vehicle.read_gains(ready)
         for axis in ready:
-            for key, want in out[axis].pid.items():
+            for key, want in (out[axis].gains or {}).items():
                 got = stored[axis].get(key)
                 if got is None or not math.isclose(got, want, rel_tol=1e-6, abs_tol=1e-9):
                     raise RuntimeError(f"verify failed: {axis} {key} reads back {got}, pushed {want}")
@@ -466,23 +631,124 @@ class TuneSession:
         for axis in ready:
             o = out[axis]
             o.records["after"] = after[axis]
-            o.after = self.pipeline.measure(after[axis])
+            o.after = self.pipeline.measure(axis, after[axis])
             try:  # the prediction for the test as it really ran (latency can stretch its phases)
-                o.predicted = self.pipeline.predict(o.plant, o.pid, after[axis])
-            except ValueError as exc:
+                o.prediction = self.pipeline.predict(axis, o.plant, o.gains, after[axis])
+            except _AXIS_ERRORS as exc:
                 o.gate.append(f"no prediction for the re-test: {exc}")
+            self.tick()
 
         self._enter(Phase.DECIDE, ready)
-        revert = {}
+        revert = []
         for axis in ready:
             o = out[axis]
-            gap = getattr(after[axis], "max_gap", 0.0)
+            gap = self._gap(after[axis])
             if gap > self.config.max_gap_s:
                 o.decision = Decision("reverted", f"re-test lost telemetry for {gap:.2f} s: not measurable",
                                       metric=self.config.keep.metric)
             else:
                 o.decision = decide(o.before, o.after, o.predicted, self.config.keep)
             if not o.decision.kept:
-                revert[axis] = o.original
+                revert.append(axis)
         if revert:
-            self.vehicle.push(revert, label="original")
+            back = self._plan(revert, "designed", "original", best_effort=True)
+            for axis in revert:
+                out[axis].writes.append(("original", back))
+            self.vehicle.push(back, label="original")
+
+    # --- gate, safe order, prompt ----------------------------------------------------------
+    def _constraints_for(self, plant: Any) -> Constraints:
+        c = self.config.constraints
+        if self.config.dm_min_fraction is not None and plant is not None:
+            c = replace(c, dm_min_s=max(c.dm_min_s, self.config.dm_min_fraction * float(plant.L)))
+        return c
+
+    def _assess(self, axis: str, gains: Mapping[str, float]) -> Any:
+        try:
+            return self.pipeline.assess(axis, self.result.axes[axis].plant, gains)
+        except _AXIS_ERRORS:
+            return None  # e.g. a controller the firmware cannot run (improper F): not safe
+
+    def _gate_axis(self, axis: str, record: Any) -> None:
+        o = self.result.axes[axis]
+        o.margins = self._assess(axis, o.gains)
+        o.original_margins = self._assess(axis, o.original)
+        o.gate = gate(o.gains, o.margins, o.constraints, axis, self.vehicle.profile)
+        if o.gate and not self.config.force:
+            o.skip("gate refused: " + "; ".join(o.gate))
+            return
+        try:
+            plan_writes({axis: o.original}, {axis: o.gains}, self._prefix_check)
+        except NoSafeOrderError as exc:
+            o.skip(f"no safe write order: {exc}")
+            return
+        try:
+            o.prediction = self.pipeline.predict(axis, o.plant, o.gains, record)
+        except _AXIS_ERRORS as exc:
+            o.gate.append(f"no prediction: {exc}")
+
+    def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:
+        """Is the gain set ``gains`` of ``axis`` safe to leave on the vehicle for a moment?
+
+        Stable with margins on the identified model (the gate's margin code), no worse
+        than the session's constraints or, when they are worse, than both ends of the
+        write sequence (the original gains and the design); within the vehicle's bounds.
+        """
+        o = self.result.axes.get(axis)
+        if o is None or o.plant is None:
+            return PrefixCheck(True, {"unchecked": "no identified model for this axis"})
+        problems = self.vehicle.profile.check_gains(axis, gains)
+        m = self._assess(axis, gains)
+        floor = relaxed(o.constraints or self._constraints_for(o.plant), o.original_margins, o.margins)
+        if m is None:
+            problems.append("margins not computable (the controller cannot run these gains)")
+        else:
+            problems += floor.margin_failures(m)
+        detail: dict[str, Any] = {"problems": problems}
+        if m is not None:
+            detail.update(_margins_dict(m) or {})
+            if m.stable:
+                ratios = [m.pm_deg / max(floor.pm_min_deg, 1e-9)]
+                if floor.dm_min_s > 0:
+                    ratios.append(m.dm_s / floor.dm_min_s)
+                detail["score"] = float(min(ratios))
+        return PrefixCheck(not problems, detail)
+
+    def _plan(self, axes: list[str], start: str, goal: str, *, best_effort: bool = False) -> WritePlan:
+        out = self.result.axes
+
+        def gains(axis: str, which: str) -> dict[str, float]:
+            return dict(out[axis].original if which == "original" else (out[axis].gains or {}))
+
+        return plan_writes({a: gains(a, start) for a in axes}, {a: gains(a, goal) for a in axes},
+                           self._prefix_check, best_effort=best_effort)
+
+    def prompt_text(self, axes: list[str], plan: WritePlan) -> str:
+        """What the user is asked: per axis old -> new gains, the predicted change, the margins, the write order."""
+        lines = []
+        for axis in axes:
+            o = self.result.axes[axis]
+            changes = ", ".join(f"{k} {o.original.get(k, math.nan):.4g} -> {v:.4g}" for k, v in (o.gains or {}).items()
+                                if o.original.get(k) is None or not math.isclose(o.original[k], v, rel_tol=1e-6))
+            pred = o.predicted
+            metric = self.config.keep.metric
+            b = getattr(o.before, metric, None) if o.before is not None else None
+            p = getattr(pred, metric, None) if pred is not None else None
+            change = (f"predicted {metric} {b:.4g} -> {p:.4g} ({(b - p) / b:+.0%} better)"
+                      if b and p is not None else f"no prediction of {metric}")
+            m = o.margins
+            margins = (f"margins PM {m.pm_deg:.1f} deg, DM {m.dm_s:.3f} s, GM x{m.gm_upper:.2f}" if m is not None
+                       else "margins unknown")
+            steps = [s for s in plan.steps if s.axis == axis]
+            lines.append(f"  {axis}: {changes}\n    {change}; {margins}; {len(steps)} writes in a checked order"
+                         + (f" via {sum(v['axis'] == axis for v in plan.via)} intermediate set(s)" if plan.via else ""))
+        return "push these gains?\n" + "\n".join(lines)
+
+
+def _same_gains(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
+    import struct
+
+    def f32(x: float) -> float:
+        return struct.unpack("<f", struct.pack("<f", float(x)))[0]
+
+    return set(a) >= set(b) and all(f32(a[k]) == f32(v) for k, v in b.items())

@@ -28,6 +28,8 @@ __all__ = [
     "TestPlan",
     "AxisRecord",
     "EnvelopeExceededError",
+    "VehicleNotReadyError",
+    "ReadyCheck",
     "set_idle_telemetry",
     "set_telemetry_rates",
     "StepTester",
@@ -38,6 +40,35 @@ _ATTITUDE_ONLY = 0b0100_0111  # SET_ATTITUDE_TARGET type_mask: ignore body rates
 
 class EnvelopeExceededError(RuntimeError):
     """The attitude left the configured envelope during a test."""
+
+
+class VehicleNotReadyError(RuntimeError):
+    """Before a test the vehicle was not armed, level and still in time (the message says which)."""
+
+
+@dataclass(frozen=True)
+class ReadyCheck:
+    """What "ready for a test" means: level within ``level_tol`` rad (roll, pitch), every body
+    rate below ``rate_tol`` rad/s, both for ``still_for`` s, reached within ``wait`` s (vehicle time).
+
+    Defaults: 3 deg, 3 deg/s, 0.5 s, 20 s (a rig resting on its stops at 37 deg levels in a few s).
+    """
+
+    level_tol: float = math.radians(3.0)
+    rate_tol: float = math.radians(3.0)
+    still_for: float = 0.5
+    wait: float = 20.0
+
+    def __post_init__(self) -> None:
+        for name in ("level_tol", "rate_tol", "still_for", "wait"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {v!r}")
+
+
+def _wrap(angle: float) -> float:
+    """``angle`` in [-pi, pi)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)
@@ -227,15 +258,20 @@ class StepTester:
     """
 
     def __init__(self, link: Link, telemetry: Telemetry, *, speed_floor: float = 0.5,
-                 on_phase: Callable[[str], None] | None = None) -> None:
+                 on_phase: Callable[[str], None] | None = None, on_tick: Callable[[], None] | None = None,
+                 ready: ReadyCheck | None = None) -> None:
         if speed_floor <= 0:
             raise ValueError(f"speed_floor must be > 0, got {speed_floor}")
         self.link = link
         self.telemetry = telemetry
         self.speed_floor = float(speed_floor)
         self.on_phase = on_phase or (lambda text: None)
+        self.on_tick = on_tick or (lambda: None)
+        self.ready = ready or ReadyCheck()
         self.disturbance_supported: bool | None = None
-        self.setpoint = {"roll": 0.0, "pitch": 0.0, "yaw": 0.0}
+        # The set-point held, absolute (rad). Yaw is taken from the vehicle before the first command:
+        # a set-point is never an absolute move to a yaw of 0 the vehicle is not at.
+        self.setpoint: dict[str, float | None] = {"roll": 0.0, "pitch": 0.0, "yaw": None}
 
     # --- commands -------------------------------------------------------------
     def command_setpoint(self, angles: dict[str, float], *, retries: int = 5, timeout: float = 1.0) -> float:
@@ -247,6 +283,8 @@ class StepTester:
             Vehicle time (s) of the first sample that showed the new set-point
             on every axis of ``angles``.
         """
+        if self.setpoint["yaw"] is None:
+            self.setpoint["yaw"] = float(self.telemetry.attitude.get("yaw", 0.0))
         self.setpoint.update(angles)
         q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
         enc = self.link.encoder
@@ -254,7 +292,8 @@ class StepTester:
         stamps: dict[int, float] = {}
 
         def matches(msg: Any) -> bool:  # runs in the reader thread, before the telemetry listener
-            if msg.axis in want and abs(msg.desired - want[msg.axis]) < 1e-4:
+            # yaw's desired is reported next to the unwrapped angle: compare modulo a turn
+            if msg.axis in want and abs(_wrap(msg.desired - want[msg.axis])) < 1e-4:
                 stamps.setdefault(msg.axis, self.telemetry.vehicle_time or 0.0)
                 return True
             return False
@@ -296,8 +335,10 @@ class StepTester:
         """Level set-point and no disturbance; returns the problems met (the link may be gone)."""
         problems = []
         axes = list(axes)
-        try:
-            self.command_setpoint({a: 0.0 for a in axes}, retries=2, timeout=0.3)
+        try:  # level roll and pitch; yaw holds where it is (never an absolute turn)
+            yaw = self.telemetry.attitude.get("yaw")
+            hold = {a: (float(yaw) if yaw is not None else 0.0) if a == "yaw" else 0.0 for a in axes}
+            self.command_setpoint(hold, retries=2, timeout=0.3)
         except (LinkError, LinkTimeoutError) as exc:
             problems.append(f"level set-point: {exc}")
         if self.disturbance_supported:
@@ -309,20 +350,66 @@ class StepTester:
         return problems
 
     # --- waiting ----------------------------------------------------------------
-    def _wait(self, t_vehicle: float, axes: list[str], envelope: float) -> None:
-        """Wait for vehicle time ``t_vehicle`` watching the envelope at every ATTITUDE."""
+    def _wait(self, t_vehicle: float, axes: list[str], envelope: float,
+              base: dict[str, float] | None = None) -> None:
+        """Wait for vehicle time ``t_vehicle`` watching the envelope (around ``base``) at every ATTITUDE."""
         wall = (t_vehicle - (self.telemetry.vehicle_time or 0.0)) / self.speed_floor + 2.0
         chunk_end = self.telemetry.vehicle_time or 0.0
+        base = base or {}
         while chunk_end < t_vehicle:
             chunk_end = min(t_vehicle, chunk_end + 0.05)
             now = self.telemetry.wait_until(chunk_end, max(wall, 2.0))
             chunk_end = max(chunk_end, now)
+            self.on_tick()
             att = self.telemetry.attitude
             for axis in axes:
-                angle = att.get(axis, 0.0)
+                angle = _wrap(att.get(axis, 0.0) - base.get(axis, 0.0))
                 if abs(angle) > envelope:
                     raise EnvelopeExceededError(f"{axis} at {math.degrees(angle):.1f} deg left the envelope "
                                                 f"of ±{math.degrees(envelope):.1f} deg at t={now:.2f} s")
+
+    # --- before a test ---------------------------------------------------------------
+    def pretest(self, axes: Iterable[str]) -> dict[str, float]:
+        """Bring the vehicle level and still before a test; returns the base attitude of the test.
+
+        Commands roll = pitch = 0 with yaw held where it is, then waits (vehicle time,
+        ``self.ready.wait`` at most) until roll and pitch are within ``level_tol`` and every
+        body rate below ``rate_tol`` for ``still_for`` s. The set-point steps of the test
+        are relative to the returned base (yaw: the attitude at the start of the test).
+
+        Raises
+        ------
+        VehicleNotReadyError
+            Not level and still in time (the message gives the attitude and rates).
+        """
+        c = self.ready
+        self.on_phase("level and still")
+        att = self.telemetry.attitude
+        yaw = float(att.get("yaw", 0.0))
+        self.command_setpoint({"roll": 0.0, "pitch": 0.0, "yaw": yaw})
+        start = self.telemetry.vehicle_time or 0.0
+        now, still_since = start, None
+        wall = c.wait / self.speed_floor + 2.0
+        while True:
+            now = self.telemetry.wait_until(now + 0.05, wall)
+            self.on_tick()
+            att = self.telemetry.attitude
+            level = max(abs(att.get("roll", 0.0)), abs(att.get("pitch", 0.0)))
+            rate = max(abs(att.get(k, 0.0)) for k in ("rollspeed", "pitchspeed", "yawspeed"))
+            if level <= c.level_tol and rate <= c.rate_tol:
+                still_since = now if still_since is None else still_since
+                if now - still_since >= c.still_for:
+                    break
+            else:
+                still_since = None
+            if now - start > c.wait:
+                raise VehicleNotReadyError(
+                    f"not ready for a test after {c.wait:g} s: roll {math.degrees(att.get('roll', 0.0)):.1f} deg, "
+                    f"pitch {math.degrees(att.get('pitch', 0.0)):.1f} deg (level within "
+                    f"{math.degrees(c.level_tol):g} deg asked), largest rate {math.degrees(rate):.1f} deg/s "
+                    f"(still below {math.degrees(c.rate_tol):g} deg/s asked)")
+        base = {"roll": 0.0, "pitch": 0.0, "yaw": float(self.setpoint["yaw"] or 0.0)}
+        return {a: base[a] for a in axes}
 
     # --- the test ----------------------------------------------------------------
     def run(self, axes: Iterable[str], plan: TestPlan, gains: dict[str, dict[str, float]] | None = None
@@ -340,34 +427,36 @@ class StepTester:
         for axis in axes:
             if axis not in AXIS_NUMBER:
                 raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
-        t0 = self.telemetry.wait_first(5.0 / self.speed_floor)
+        self.telemetry.wait_first(5.0 / self.speed_floor)
+        base = self.pretest(axes)
+        t0 = self.telemetry.vehicle_time or 0.0  # the record starts once level and still
         try:
             self.on_phase("settle")
-            t_start = min(t0, self.command_setpoint({a: 0.0 for a in axes}))
-            self._wait(t_start + plan.settle, axes, plan.envelope)
+            t_start = min(t0, self.command_setpoint(dict(base)))
+            self._wait(t_start + plan.settle, axes, plan.envelope, base)
             self.on_phase("set-point step")
-            t_step = self.command_setpoint({a: plan.amplitude for a in axes})
-            self._wait(t_step + plan.hold, axes, plan.envelope)
+            t_step = self.command_setpoint({a: base[a] + plan.amplitude for a in axes})
+            self._wait(t_step + plan.hold, axes, plan.envelope, base)
             t_dist: dict[str, float] | None = None
             if plan.disturbance != 0.0 and plan.disturb > 0:
                 self.on_phase("disturbance step")
                 injected = [self.inject_disturbance(a, plan.disturbance) for a in axes]
                 if all(injected):
                     t_dist = {a: self.telemetry.wait_disturbance_start(a, 2.0 / self.speed_floor) for a in axes}
-                    self._wait(min(t_dist.values()) + plan.disturb, axes, plan.envelope)
+                    self._wait(min(t_dist.values()) + plan.disturb, axes, plan.envelope, base)
             self.on_phase("back to level")
-            t_off = self.command_setpoint({a: 0.0 for a in axes})  # ends both windows
+            t_off = self.command_setpoint(dict(base))  # ends both windows
             if t_dist is not None:
                 for axis in axes:
                     self.inject_disturbance(axis, 0.0)
-            self._wait(t_off + plan.back, axes, plan.envelope)
+            self._wait(t_off + plan.back, axes, plan.envelope, base)
             t_end = self.telemetry.vehicle_time
         except (EnvelopeExceededError, CommandRejectedError):
             self.make_safe(axes)
             raise
         records = {}
         for axis in axes:
-            w = self.telemetry.window(axis, t_start, t_end)
+            w = _relative(self.telemetry.window(axis, t_start, t_end), t_step)
             # The vehicle applied each change at the first sample showing it (not when we saw the echo).
             step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
             off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)
@@ -378,6 +467,16 @@ class StepTester:
                                        hold=plan.hold, disturb=plan.disturb,
                                        gains=dict((gains or {}).get(axis, {})))
         return records
+
+
+def _relative(w: dict[str, np.ndarray], t_step: float) -> dict[str, np.ndarray]:
+    """The window with ``r`` and ``y`` taken relative to the base set-point (the set-point held
+    before the step, in the vehicle's own frame: yaw's may be unwrapped past a turn)."""
+    before = w["r"][w["t"] < t_step]
+    if before.size == 0 or not np.any(np.abs(before) > 0):
+        return w
+    base = float(np.median(before))
+    return {**w, "r": w["r"] - base, "y": w["y"] - base}
 
 
 def _first_time(t: np.ndarray, mask: np.ndarray, default: float) -> float:

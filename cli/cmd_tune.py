@@ -38,12 +38,20 @@ def add_tune_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--envelope-deg", type=float, default=20.0, help="abort when an angle exceeds this, deg (default 20)")
     p.add_argument("--sequential", action="store_true", help="test the axes one at a time (default: all at once)")
     p.add_argument("--force", action="store_true", help="push designs the gate refuses (unsafe)")
-    p.add_argument("--pm-min", type=float, default=30.0, help="minimum phase margin, deg (default 30)")
-    p.add_argument("--dm-min", type=float, default=0.02, help="minimum delay margin, s (default 0.02)")
+    p.add_argument("--pm-min", type=float, default=30.0,
+                   help="minimum phase margin, deg, of the design AND the push gate (default 30)")
+    p.add_argument("--dm-min", type=float, default=None,
+                   help="minimum delay margin, s, of the design and the gate (default: half the model delay)")
+    p.add_argument("--gm-min", type=float, default=2.0,
+                   help="minimum gain margin factor both ways, of the design and the gate (default 2)")
     p.add_argument("--max-prediction-error", type=float, default=0.25,
                    help="keep only if the measured IAE_d is within this fraction of the prediction (default 0.25)")
+    p.add_argument("--prefer", default="balanced", choices=("balanced", "disturbance", "tracking"),
+                   help="keep decision: balanced (IAE_d better, set-point tracking and effort noise not worse "
+                        "beyond tolerances; default), disturbance (trade tracking/effort for IAE_d), tracking")
     p.add_argument("--rate", type=float, default=100.0, help="telemetry rate, Hz (default 100)")
-    p.add_argument("--timeout", type=float, default=180.0, help="wall-clock budget of the session, s (default 180)")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="wall-clock budget of the session, s (default: the session's, 180)")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wait for the vehicle's heartbeat, s (default 10)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits)")
 
@@ -76,16 +84,24 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 def session_config(args: argparse.Namespace) -> Any:
     from assistant.evaluation import KeepCriteria
-    from assistant.session import GateLimits, SessionConfig
+    from assistant.session import SessionConfig
     from assistant.steptest import TestPlan
+    from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
+    from tuning.search import Constraints
 
     axes = parse_axes(args.axes)
-    for name in ("settling", "delta", "rate", "timeout"):
+    for name in ("settling", "delta", "rate"):
         positive(f"--{name}", getattr(args, name))
+    if args.timeout is not None:
+        positive("--timeout", args.timeout)
     positive("--amplitude-deg", args.amplitude_deg)
     positive("--envelope-deg", args.envelope_deg)
     positive("--pm-min", args.pm_min, allow_zero=True)
-    positive("--dm-min", args.dm_min, allow_zero=True)
+    if args.dm_min is not None:
+        positive("--dm-min", args.dm_min, allow_zero=True)
+    positive("--gm-min", args.gm_min)
+    if args.gm_min < 1:
+        raise CliError(f"--gm-min: must be a factor >= 1, got {args.gm_min}")
     positive("--max-prediction-error", args.max_prediction_error)
     if not math.isfinite(args.disturbance) or abs(args.disturbance) > 10:
         raise CliError(f"--disturbance: must be within ±10 V, got {args.disturbance}")
@@ -96,24 +112,34 @@ def session_config(args: argparse.Namespace) -> Any:
                         envelope=math.radians(args.envelope_deg), hold=2.0 * args.settling,
                         disturb=1.5 * args.settling)
         settings = design_settings(args)
+        # ONE rule set: the automatic design searches under it and the gate checks it.
+        constraints = Constraints(pm_min_deg=args.pm_min, dm_min_s=args.dm_min or 0.0, gm_min=args.gm_min,
+                                  effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+        extra = {} if args.timeout is None else {"timeout_s": args.timeout}
         config = SessionConfig(axes=axes, plan=plan, concurrent=not args.sequential, dry_run=args.dry_run,
-                               force=args.force, limits=GateLimits(pm_min_deg=args.pm_min, dm_min_s=args.dm_min),
-                               keep=KeepCriteria(max_prediction_error=args.max_prediction_error), timeout_s=args.timeout)
+                               force=args.force, constraints=constraints,
+                               dm_min_fraction=0.5 if args.dm_min is None else None,
+                               keep=KeepCriteria(max_prediction_error=args.max_prediction_error, prefer=args.prefer),
+                               **extra)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return config, settings
 
 
 def _ask(text: str) -> bool:
+    from assistant.session import PromptUnavailable
+
     if not sys.stdin or not sys.stdin.isatty():
-        status(f"mavtune: {text} -> not asked (stdin is not a terminal; use --yes to push)")
-        return False
-    sys.stderr.write(f"mavtune: {text} [y/N] ")
+        status(f"mavtune: {text}")
+        raise PromptUnavailable("stdin is not a terminal, so the push could not be confirmed (use --yes to push)")
+    sys.stderr.write(f"mavtune: {text}\nmavtune: push? [y/N] ")
     sys.stderr.flush()
     return sys.stdin.readline().strip().lower() in ("y", "yes")
 
 
 def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> int:
+    """Run the session, then the report and the summary; an interrupt at any point still prints
+    a summary that says which gains are on the vehicle."""
     from assistant.pipeline import DefaultPipeline
     from assistant.session import TuneAborted, TuneSession
     from assistant.mavlink_vehicle import MavlinkVehicle
@@ -132,9 +158,11 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                           on_phase=progress.phase)
     wall0 = time.monotonic()
     aborted: Exception | None = None
+    interrupted: str | None = None
     result = None
-    try:
-        with _sigterm_as_interrupt():
+    vehicle_t = t_first = None
+    with _sigterm_as_interrupt():
+        try:
             try:
                 result = session.run()
             except TuneAborted as exc:
@@ -142,33 +170,57 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
             finally:
                 vehicle_t = vehicle.telemetry.vehicle_time if vehicle.telemetry else None
                 t_first = vehicle.telemetry.first_time if vehicle.telemetry else None
-                vehicle.close()
-    except KeyboardInterrupt:
-        raise  # a second Ctrl-C while closing: cli.py reports it
-    if result is None or (aborted is not None and result.state.value == "aborted" and not result.phases[1:]):
-        # failed before anything happened (no vehicle, bad key): one line, nothing on stdout
-        cause = aborted.__cause__ if aborted is not None and aborted.__cause__ is not None else aborted
-        raise _as_cli_error(cause)
-    out = result.to_dict()
-    out.update(command=args.command, connect=url, log=str(log_path), backup=str(backup_path),
-               wall_s=time.monotonic() - wall0,
-               vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
-               vehicle_test_s=vehicle.test_vehicle_s, **extra)
-    if not args.no_report:
-        try:
-            from assistant.report import write_tune_report
+                try:
+                    vehicle.close()
+                except KeyboardInterrupt:
+                    interrupted = "interrupted while closing the link"
+        except KeyboardInterrupt:
+            interrupted = interrupted or "interrupted"  # outside the session's own handling: a second Ctrl-C
+            result = result or session.result
+        if result is None or (aborted is not None and result.state.value == "aborted" and not result.phases[1:]):
+            # failed before anything happened (no vehicle, bad key): one line, nothing on stdout
+            cause = aborted.__cause__ if aborted is not None and aborted.__cause__ is not None else aborted
+            raise _as_cli_error(cause)
+        out = result.to_dict()
+        out.update(command=args.command, connect=url, log=str(log_path), backup=str(backup_path),
+                   wall_s=time.monotonic() - wall0,
+                   vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
+                   vehicle_test_s=vehicle.test_vehicle_s, **extra)
+        if not args.no_report and interrupted is None:
+            try:
+                from assistant.report import write_tune_report
 
-            out["report"] = str(write_tune_report(log_dir / f"report-{stamp}.html", result, pipeline, out))
-        except (OSError, ValueError, RuntimeError) as exc:
-            status(f"mavtune {args.command}: report not written: {exc}")
-    if args.json:
-        emit_json(out)
-    else:
-        _print_summary(out)
+                progress.phase("report", "")
+                out["report"] = str(write_tune_report(log_dir / f"report-{stamp}.html", result, out))
+            except KeyboardInterrupt:
+                interrupted = "interrupted while writing the report (not written)"
+            except (OSError, ValueError, RuntimeError) as exc:
+                status(f"mavtune {args.command}: report not written: {exc}")
+        if interrupted is not None:
+            out["interrupted"] = interrupted
+        try:
+            if args.json:
+                emit_json(out)
+            else:
+                _print_summary(out)
+        except KeyboardInterrupt:
+            status(f"mavtune {args.command}: {interrupted or 'interrupted'}; {_on_vehicle_line(out)}")
+            return 130
     if aborted is not None:
         status(f"mavtune {args.command}: error: {aborted}")
         return 1
+    if interrupted is not None:
+        status(f"mavtune {args.command}: {interrupted}; {_on_vehicle_line(out)}")
+        return 130
     return 0
+
+
+def _on_vehicle_line(out: dict[str, Any]) -> str:
+    """Which gains the vehicle holds, per axis, in words."""
+    words = {"original": "original gains", "designed": "NEW gains", "mix": "A MIX (see restore)",
+             "unknown": "UNKNOWN gains"}
+    text = ", ".join(f"{a}: {words.get(v, v)}" for a, v in (out.get("on_vehicle") or {}).items())
+    return f"on the vehicle: {text}" if text else "on the vehicle: unchanged"
 
 
 def _as_cli_error(exc: BaseException | None) -> Exception:
@@ -204,22 +256,31 @@ def fmt(value: Any, spec: str = ".4g") -> str:
     return "-" if value is None else format(value, spec)
 
 
+def _pair(before: dict[str, Any], after: dict[str, Any], key: str, spec: str = ".4g") -> str:
+    return f"{fmt(before.get(key), spec)} -> {fmt(after.get(key), spec)}"
+
+
 def _print_summary(out: dict[str, Any]) -> None:
     lines = [f"mavtune {out['command']}: {out['state']}  (vehicle time in tests {fmt(out.get('vehicle_test_s'), '.1f')} s "
              f"of {fmt(out.get('vehicle_s'), '.1f')} s, wall {fmt(out.get('wall_s'), '.1f')} s)",
-             f"{'axis':6} {'decision':9} {'b0':>8} {'L':>6} {'T':>6} {'Kp':>8} {'Ti':>6} {'Td':>6} "
-             f"{'IAE_d before':>12} {'after':>8} {'predicted':>9}"]
+             f"{'axis':6} {'decision':9} {'b0':>7} {'L':>6} {'T':>6} {'Kp':>7} {'Ti':>6} {'Td':>6}  "
+             f"{'IAE_d before -> after (pred.)':>30}  {'set-point IAE':>17}  {'effort TV_hold V/s':>19}"]
     for axis, o in out["axes"].items():
-        model, design = o.get("model") or {}, o.get("design") or {}
+        model, gains, design = o.get("model") or {}, o.get("gains") or {}, o.get("design") or {}
         before, after, pred = o.get("before") or {}, o.get("after") or {}, o.get("predicted") or {}
         decision = (o.get("decision") or {}).get("decision", "-")
-        lines.append(f"{axis:6} {decision:9} {fmt(model.get('b0')):>8} {fmt(model.get('L'), '.3f'):>6} "
-                     f"{fmt(design.get('T'), '.3f'):>6} {fmt(design.get('Kp')):>8} {fmt(design.get('Ti'), '.3f'):>6} "
-                     f"{fmt(design.get('Td'), '.3f'):>6} {fmt(before.get('IAE_d')):>12} {fmt(after.get('IAE_d')):>8} "
-                     f"{fmt(pred.get('IAE_d')):>9}")
+        lines.append(f"{axis:6} {decision:9} {fmt(model.get('b0')):>7} {fmt(model.get('L'), '.3f'):>6} "
+                     f"{fmt(design.get('T'), '.3f'):>6} {fmt(gains.get('Kp')):>7} {fmt(gains.get('Ti'), '.3f'):>6} "
+                     f"{fmt(gains.get('Td'), '.3f'):>6}  "
+                     f"{_pair(before, after, 'IAE_d') + ' (' + fmt(pred.get('IAE_d')) + ')':>30}  "
+                     f"{_pair(before, after, 'IAE'):>17}  {_pair(before, after, 'TV_hold', '.0f'):>19}")
         reason = (o.get("decision") or {}).get("reason")
         if reason:
             lines.append(f"       {reason}")
+    lines.append(_on_vehicle_line(out) + ("" if out.get("restored") is not False else
+                                          f"; finish the restore with: {out.get('restore_command')}"))
+    if out.get("interrupted"):
+        lines.append(f"note: {out['interrupted']}")
     for key in ("log", "backup", "report"):
         if out.get(key):
             lines.append(f"{key}: {out[key]}")

@@ -2,29 +2,38 @@
 
 The fake vehicle is a parameter table plus canned test results: it stands in
 for :class:`assistant.mavlink_vehicle.MavlinkVehicle` only (MAVLink itself is tested
-against the real SITL process in test_assistant_mavlink.py / test_e2e_*.py).
+against the real SITL process in test_assistant_mavlink.py / test_e2e_*.py). The fake
+pipeline returns the packages' own types (IdentifiedAxis, PID2DOF, Margins).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import pytest
 
 from assistant.evaluation import KeepCriteria, Measured
+from assistant.params import plan_writes
 from assistant.profiles import HoverProfile
 from contract import HOVER_GAINS
 from assistant.session import (
-    GateLimits,
+    TRANSITIONS,
     Phase,
     Pipeline,
+    Prediction,
+    PromptUnavailable,
     SessionConfig,
     TuneAborted,
     TuneSession,
     gate,
 )
 from assistant.link import LinkLostError
+from identification import IdentifiedAxis, NotIdentifiableError, PlantModel
+from tuning import PID2DOF
+from tuning.errors import NoFeasibleTError
+from tuning.margins import Margins
+from tuning.search import Constraints
 
 AXES = ("roll", "pitch", "yaw")
 # SITL defaults (sitl/param_table.py) as the "original" gains; the tuned set is the paper's Table 3, T = 0.26.
@@ -45,16 +54,47 @@ class FakeRecord:
     axis: str
     gains: dict
     iae_d: float
+    max_gap: float = 0.01
 
 
-def _measured(iae_d: float) -> Measured:
-    return Measured(IAE=0.5, ITAE=0.5, RMSE=0.2, TV=10.0, IAE_d=iae_d, overshoot_pct=0.0, settling_s=3.0)
+def _measured(iae_d: float, iae: float = 0.5, tv_hold: float = 10.0) -> Measured:
+    return Measured(IAE=iae, ITAE=0.5, RMSE=0.2, TV=10.0, IAE_d=iae_d, overshoot_pct=0.0, settling_s=3.0,
+                    TV_hold=tv_hold)
+
+
+def _margins(stable=True, pm=60.0, dm=0.2, gm_upper=3.0, gm_lower=0.1) -> Margins:
+    return Margins(stable=stable, rhp_closed_loop_poles=0 if stable else 2, gm_lower=gm_lower, gm_upper=gm_upper,
+                   gm_paper=0.08, pm_deg=pm, wc=5.0, dm_s=dm, ms=1.5, noise_gain=100.0, hf_gain=100.0,
+                   effort_noise_V=0.1, quantization_deg=0.04)
+
+
+class FakePid:
+    """The design's gains as given (the real PID2DOF refuses non-finite ones, the gate must too)."""
+
+    def __init__(self, gains):
+        self.gains = dict(gains)
+
+    def to_dict(self):
+        return dict(self.gains)
+
+
+@dataclass
+class FakeDesign:
+    pid: FakePid
+    T: float = 0.26
+
+    def to_dict(self):
+        return {**self.pid.to_dict(), "T": self.T, "IAE_d": 0.035}
 
 
 class FakeVehicle:
-    """Parameter table + a response law: IAE_d = Ti/Kp of the gains in force (eq. (25))."""
+    """Parameter table + a response law: IAE_d = Ti/Kp of the gains in force (eq. (25)).
+
+    Every gain set the vehicle holds after each single write is kept in ``held`` (per axis).
+    """
 
     profile = HoverProfile()
+    restore_command = "mavtune params restore --file backup.json --connect udpout:127.0.0.1:1"
 
     def __init__(self, clock: FakeClock, *, test_duration: float = 8.0, fail_on=None, store_scale: float = 1.0):
         self.clock = clock
@@ -66,6 +106,9 @@ class FakeVehicle:
         self.restored = 0
         self.response_factor = 1.0
         self.labels: list[str] = []
+        self.held: list[tuple[str, dict]] = []
+        self.on_tick = None
+        self.ticks = 0
 
     def _maybe_fail(self, name: str) -> None:
         self.calls.append(name)
@@ -80,39 +123,56 @@ class FakeVehicle:
         self._maybe_fail("backup")
         return {a: dict(self.gains[a]) for a in axes}
 
-    def push(self, gains, label="tuned"):
+    def push(self, plan, label="tuned"):
         self._maybe_fail("push")
         self.labels.append(label)
-        for axis, values in gains.items():
-            self.gains[axis].update({k: v * (self.store_scale if k == "Kp" else 1.0) for k, v in values.items()})
+        for step in plan.steps:
+            self.gains[step.axis][step.key] = step.value * (self.store_scale if step.key == "Kp" else 1.0)
+            self.held.append((step.axis, dict(self.gains[step.axis])))
 
     def read_gains(self, axes):
         self._maybe_fail("read_gains")
         return {a: dict(self.gains[a]) for a in axes}
 
+    def known_gains(self, axis):
+        return dict(self.gains[axis])
+
     def test(self, axes, plan):
         self._maybe_fail("test")
-        self.clock.t += self.test_duration
+        for _ in range(4):  # the vehicle's waits tick the session's abort check
+            self.clock.t += self.test_duration / 4
+            self.ticks += 1
+            self.on_tick()
         return {a: FakeRecord(a, dict(self.gains[a]), self.gains[a]["Ti"] / self.gains[a]["Kp"] * self.response_factor)
                 for a in axes}
 
-    def restore(self):
+    def restore(self, safe):
         self._maybe_fail("restore")
         self.restored += 1
-        self.gains = {a: dict(ORIGINAL) for a in AXES}
+        back = plan_writes({a: self.gains[a] for a in AXES}, {a: dict(ORIGINAL) for a in AXES}, safe, best_effort=True)
+        for step in back.steps:
+            self.gains[step.axis][step.key] = step.value
+            self.held.append((step.axis, dict(self.gains[step.axis])))
+        return None
 
     def check(self):
         self._maybe_fail("check")
 
 
-def _pipeline(pid=TUNED, stable=True, pm=60.0, dm=0.2, predicted_iae_d=None):
+def _pipeline(pid=TUNED, stable=True, pm=60.0, dm=0.2, predicted_iae_d=None, margins=None):
     pred = TUNED["Ti"] / TUNED["Kp"] if predicted_iae_d is None else predicted_iae_d
+
+    def ident(axis, rec):
+        return IdentifiedAxis(model=PlantModel.double_integrator(0.1, 0.12), b0_ci=(0.09, 0.11), L_ci=(0.11, 0.13),
+                              fit_r2=0.99, axis=axis)
+
     return Pipeline(
-        identify=lambda rec: ("model-" + rec.axis, {"b0": 0.1, "L": 0.12}),
-        design=lambda model: (dict(pid), {**pid, "T": 0.26}),
-        assess=lambda model, p: {"stable": stable, "PM_deg": pm, "DM_s": dm, "GM": 0.08},
-        predict=lambda model, p, rec: _measured(pred),
-        measure=lambda rec: _measured(rec.iae_d),
+        identify=ident,
+        model=lambda axis, ident: ident.model,
+        design=lambda axis, model, constraints: FakeDesign(FakePid(pid)),
+        assess=margins or (lambda axis, model, g: _margins(stable=stable, pm=pm, dm=dm)),
+        predict=lambda axis, model, g, rec: Prediction(_measured(pred)),
+        measure=lambda axis, rec: _measured(rec.iae_d),
     )
 
 
@@ -154,7 +214,7 @@ def test_worse_after_test_reverts_to_original():
     vehicle.response_factor = 1.0
     pipe = _pipeline()
 
-    def measure(rec):
+    def measure(axis, rec):
         return _measured(rec.iae_d * (20.0 if rec.gains["Kp"] == TUNED["Kp"] else 1.0))
 
     pipe.measure = measure
@@ -204,24 +264,26 @@ def test_gate_refuses_unstable_and_low_margin_designs_unless_forced():
 
     result = _session(vehicle, clock, _pipeline(pm=20.0)).run()
     assert "push" not in vehicle.calls
-    assert all("phase margin" in result.axes[a].decision.reason for a in AXES)
+    assert all("PM (20" in result.axes[a].decision.reason for a in AXES)
 
     result = _session(vehicle, clock, _pipeline(pm=20.0), force=True).run()
     assert "push" in vehicle.calls
     assert all(result.axes[a].decision.decision == "kept" for a in AXES)
 
 
-@pytest.mark.parametrize("pid, assessment, expect", [
-    (TUNED, {"stable": True, "PM_deg": 60.0, "DM_s": 0.2}, []),
-    (TUNED, {"stable": True, "PM_deg": 29.9, "DM_s": 0.2}, ["phase margin"]),
-    (TUNED, {"stable": True, "PM_deg": 60.0, "DM_s": 0.01}, ["delay margin"]),
-    (TUNED, {"stable": False, "PM_deg": 60.0, "DM_s": 0.2}, ["unstable"]),
-    (TUNED, {"stable": True, "PM_deg": math.nan, "DM_s": 0.2}, ["phase margin"]),
-    ({**TUNED, "Td": -1.0}, {"stable": True, "PM_deg": 60.0, "DM_s": 0.2}, ["outside the vehicle bounds"]),
+@pytest.mark.parametrize("gains, margins, expect", [
+    (TUNED, _margins(pm=60.0, dm=0.2), []),
+    (TUNED, _margins(pm=29.9, dm=0.2), ["PM"]),
+    (TUNED, _margins(pm=60.0, dm=0.01), ["DM"]),
+    (TUNED, _margins(pm=60.0, dm=0.2, gm_upper=1.5), ["GM_upper"]),
+    (TUNED, _margins(stable=False), ["unstable"]),
+    (TUNED, None, ["could not be computed"]),
+    ({**TUNED, "Td": -1.0}, _margins(), ["outside the vehicle bounds"]),
 ])
-def test_gate_function(pid, assessment, expect):
-    problems = gate(pid, assessment, GateLimits(pm_min_deg=30.0, dm_min_s=0.02), "roll")
-    assert len(problems) == len(expect)
+def test_gate_function(gains, margins, expect):
+    # the gate's rule set is the design's: tuning.search.Constraints (PM 30, DM 0.02 here, GM 2 both ways)
+    problems = gate(gains, margins, Constraints(pm_min_deg=30.0, dm_min_s=0.02), "roll")
+    assert len(problems) == len(expect), problems
     for problem, word in zip(problems, expect):
         assert word in problem
 
@@ -232,10 +294,10 @@ def test_identification_failure_skips_the_axis_only():
     pipe = _pipeline()
     good = pipe.identify
 
-    def identify(rec):
-        if rec.axis == "pitch":
-            raise ValueError("no excitation")
-        return good(rec)
+    def identify(axis, rec):
+        if axis == "pitch":
+            raise NotIdentifiableError("no excitation")
+        return good(axis, rec)
 
     pipe.identify = identify
     result = _session(vehicle, clock, pipe).run()
@@ -260,7 +322,9 @@ def test_declined_confirmation_pushes_nothing():
     session = TuneSession(vehicle, _pipeline(), SessionConfig(), clock=clock,
                           confirm=lambda text: asked.append(text) or False)
     result = session.run()
-    assert len(asked) == 1 and "Kp=117.8" in asked[0]
+    # old -> new, the predicted change and the margins are in the question
+    assert len(asked) == 1 and "Kp 30 -> 117.8" in asked[0], asked
+    assert "predicted IAE_d" in asked[0] and "PM 60.0 deg" in asked[0] and "DM 0.200 s" in asked[0]
     assert "push" not in vehicle.calls
     assert all(result.axes[a].decision.decision == "declined" for a in AXES)
 
@@ -375,3 +439,171 @@ def test_telemetry_gap_in_the_retest_reverts():
         assert result.axes[axis].decision.decision == "reverted"
         assert "lost telemetry" in result.axes[axis].decision.reason
         assert vehicle.gains[axis] == ORIGINAL
+
+
+# --- the state machine: transitions, ticks, per-phase timeouts --------------------------------
+
+def _moves(result):
+    phases = [Phase(p) for p, _, _ in result.phases]
+    return list(zip(phases, phases[1:]))
+
+
+@pytest.mark.parametrize("config", [{}, {"concurrent": False}, {"dry_run": True}])
+def test_every_move_is_in_the_transition_table(config):
+    clock = FakeClock()
+    result = _session(FakeVehicle(clock), clock, **config).run()
+    for a, b in _moves(result):
+        assert b in TRANSITIONS[a], (a, b)
+    assert result.phases[-1][0] == "done"
+
+
+def test_the_abort_check_runs_inside_the_vehicle_waits():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, test_duration=8.0)
+    # 8 s per test, budget 12 s: the second test passes the budget between two of its ticks
+    with pytest.raises(TuneAborted) as info:
+        _session(vehicle, clock, timeout_s=12.0).run()
+    assert "budget of 12 s in phase re-test" in info.value.reason
+    assert vehicle.ticks == 4 + 3  # stopped at the tick that saw the budget gone (3rd tick: 8 + 6 > 12)
+    assert info.value.restored and all(vehicle.gains[a] == ORIGINAL for a in AXES)
+
+
+def test_a_phase_past_its_own_timeout_aborts():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, test_duration=8.0)
+    with pytest.raises(TuneAborted) as info:
+        _session(vehicle, clock, phase_timeouts={"test": 5.0}).run()
+    assert "phase test exceeded its timeout of 5 s" in info.value.reason
+    assert "push" not in vehicle.calls
+
+
+def test_config_rejects_unknown_phase_timeouts():
+    with pytest.raises(ValueError, match="phase_timeouts"):
+        SessionConfig(phase_timeouts={"tset": 5.0})
+
+
+# --- safe write order ----------------------------------------------------------------------
+
+def _law(axis, model, g):
+    """A loop that goes unstable when Kp is high while N is still the original's (a noisy derivative)."""
+    unstable = g["Kp"] > 60.0 and g["N"] < 0.08
+    return _margins(stable=not unstable)
+
+
+def test_every_prefix_of_every_push_is_checked_and_safe():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    pipe = _pipeline(margins=_law)
+    pipe.measure = lambda axis, rec: _measured(rec.iae_d * (20.0 if rec.gains["Kp"] == TUNED["Kp"] else 1.0))
+    result = _session(vehicle, clock, pipe).run()  # worse after: pushed, then reverted
+    assert vehicle.labels == ["tuned", "original"]
+    # the profile's order (Kp first) would have flown Kp 117.8 with N 0.05: unstable by the law
+    assert not _law("roll", None, {**ORIGINAL, "Kp": TUNED["Kp"]}).stable
+    assert len(vehicle.held) == 2 * 3 * 7  # 7 gains differ per axis, written forward and back
+    for axis, gains in vehicle.held:
+        assert _law(axis, None, gains).stable, (axis, gains)
+    for axis in AXES:
+        labels = [label for label, _ in result.axes[axis].writes]
+        assert labels == ["tuned", "original"]
+        for _, plan in result.axes[axis].writes:
+            assert all(step.check is not None and step.check.ok for step in plan.steps if step.axis == axis)
+    doc = result.to_dict()["axes"]["roll"]["writes"][0]
+    assert [s["key"] for s in doc["steps"] if s["axis"] == "roll"].index("N") < \
+        [s["key"] for s in doc["steps"] if s["axis"] == "roll"].index("Kp")
+
+
+def test_no_safe_order_refuses_the_push():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+
+    def only_the_ends(axis, model, g):  # any mix of old and new is unstable, even halfway
+        ends = all(g[k] == ORIGINAL[k] for k in g) or all(g[k] == TUNED[k] for k in g)
+        return _margins(stable=ends)
+
+    result = _session(vehicle, clock, _pipeline(margins=only_the_ends)).run()
+    assert "push" not in vehicle.calls
+    for axis in AXES:
+        assert result.axes[axis].decision.decision == "skipped"
+        assert "no safe write order" in result.axes[axis].decision.reason
+
+
+def test_without_a_terminal_the_summary_says_so():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+
+    def no_tty(text):
+        raise PromptUnavailable("stdin is not a terminal")
+
+    result = TuneSession(vehicle, _pipeline(), SessionConfig(), clock=clock, confirm=no_tty).run()
+    assert "push" not in vehicle.calls
+    for axis in AXES:
+        d = result.axes[axis].decision
+        assert d.decision == "not-asked" and "not a terminal" in d.reason and "declined" not in d.reason
+
+
+# --- interrupts at any moment ---------------------------------------------------------------
+
+@pytest.mark.parametrize("where, pushed", [
+    (("connect", 1), False), (("backup", 1), False), (("test", 1), False),
+    (("push", 1), True),  # a push interrupted may have landed in part: restored
+    (("read_gains", 1), True), (("test", 2), True), (("check", 16), True),  # 16th abort check: in the re-test
+])
+def test_ctrl_c_in_each_phase_leaves_a_summary_of_what_the_vehicle_holds(where, pushed):
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, fail_on={where: KeyboardInterrupt()})
+    with pytest.raises(TuneAborted) as info:
+        _session(vehicle, clock).run()
+    result = info.value.result
+    assert "interrupted" in info.value.reason and info.value.restored
+    assert vehicle.restored == (1 if pushed else 0)
+    assert result.on_vehicle() == {a: "original" for a in AXES}
+    assert all(vehicle.gains[a] == ORIGINAL for a in AXES)
+    assert result.to_dict()["on_vehicle"] == {a: "original" for a in AXES}
+
+
+def test_ctrl_c_during_the_restore_says_the_new_gains_are_on():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock, fail_on={("test", 2): KeyboardInterrupt(), ("restore", 1): KeyboardInterrupt()})
+    with pytest.raises(TuneAborted) as info:
+        _session(vehicle, clock).run()
+    assert not info.value.restored and "restoring interrupted" in info.value.reason
+    assert info.value.result.on_vehicle() == {a: "designed" for a in AXES}
+    assert FakeVehicle.restore_command in str(info.value)
+
+
+def test_done_reports_the_gains_on_the_vehicle():
+    clock = FakeClock()
+    result = _session(FakeVehicle(clock), clock).run()
+    assert result.on_vehicle() == {a: "designed" for a in AXES}
+
+
+# --- the keep decision weighs the whole loop -----------------------------------------------
+
+@pytest.mark.parametrize("prefer, after_iae, expect", [
+    ("balanced", 0.5 * 1.20, "kept"),  # set-point IAE 20 % worse: within the 25 % tolerance
+    ("balanced", 0.5 * 1.60, "reverted"),  # 60 % worse: reverted although IAE_d improved
+    ("disturbance", 0.5 * 1.60, "kept"),  # traded on request
+])
+def test_keep_needs_tracking_not_worse_unless_traded(prefer, after_iae, expect):
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    pipe = _pipeline()
+    pipe.measure = lambda axis, rec: _measured(rec.iae_d, iae=after_iae if rec.gains["Kp"] == TUNED["Kp"] else 0.5)
+    # the overshoot/settling route does not rescue it: settling 3.0 s vs the reference's 3.0 s is within
+    # tolerance, so make the reference tighter
+    pipe.predict = lambda axis, model, g, rec: Prediction(replace(_measured(TUNED["Ti"] / TUNED["Kp"]), settling_s=2.0))
+    result = _session(vehicle, clock, pipe, keep=KeepCriteria(prefer=prefer)).run()
+    for axis in AXES:
+        assert result.axes[axis].decision.decision == expect, result.axes[axis].decision.reason
+
+
+def test_keep_needs_effort_noise_not_worse_beyond_the_factor():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    pipe = _pipeline()
+    pipe.measure = lambda axis, rec: _measured(rec.iae_d, tv_hold=50.0 if rec.gains["Kp"] == TUNED["Kp"] else 10.0)
+    result = _session(vehicle, clock, pipe).run()  # 5x the effort noise > 4x allowed
+    for axis in AXES:
+        d = result.axes[axis].decision
+        assert d.decision == "reverted" and "effort noise" in d.reason
+        assert d.checks["TV_hold"]["before"] == 10.0 and d.checks["TV_hold"]["after"] == 50.0
