@@ -237,17 +237,21 @@ def gate(gains: Mapping[str, float], margins: Any, constraints: Constraints, axi
 
 
 def relaxed(constraints: Constraints, *endpoints: Any) -> Constraints:
-    """``constraints`` loosened to the worse of ``endpoints``' margins (an intermediate set of a
-    write sequence must be as good as the constraints, or as the gains the vehicle flies anyway)."""
-    c = constraints
+    """The floor of an intermediate gain set of a write sequence (it flies for one parameter round trip).
+
+    Stable with at least half the phase and delay margins of ``constraints`` and the
+    square root of its gain margin (half of it in dB), the effort noise not limited; or,
+    where an endpoint (the gains the vehicle flies anyway, or the design) is worse, that
+    endpoint's margins. The same margin code as the gate judges it.
+    """
+    c = replace(constraints, pm_min_deg=0.5 * constraints.pm_min_deg, dm_min_s=0.5 * constraints.dm_min_s,
+                gm_min=math.sqrt(constraints.gm_min), effort_noise_max_V=None, mu_min=None)
     for m in endpoints:
         if m is None or not m.stable:
             continue
         gm_eff = min(1.0 / m.gm_lower if m.gm_lower > 0 else math.inf, m.gm_upper)
         c = replace(c, pm_min_deg=min(c.pm_min_deg, m.pm_deg), dm_min_s=min(c.dm_min_s, m.dm_s),
-                    gm_min=max(1.0, min(c.gm_min, gm_eff)),
-                    effort_noise_max_V=None if c.effort_noise_max_V is None else max(c.effort_noise_max_V,
-                                                                                     m.effort_noise_V))
+                    gm_min=max(1.0, min(c.gm_min, gm_eff)))
     return c
 
 
@@ -690,9 +694,9 @@ class TuneSession:
     def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:
         """Is the gain set ``gains`` of ``axis`` safe to leave on the vehicle for a moment?
 
-        Stable with margins on the identified model (the gate's margin code), no worse
-        than the session's constraints or, when they are worse, than both ends of the
-        write sequence (the original gains and the design); within the vehicle's bounds.
+        Stable with margins on the identified model (the gate's margin code) above the
+        floor of :func:`relaxed` (half the gate's PM and DM, the root of its GM, or the
+        ends' own when worse); within the vehicle's bounds.
         """
         o = self.result.axes.get(axis)
         if o is None or o.plant is None:

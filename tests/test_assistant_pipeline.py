@@ -12,8 +12,10 @@ def test_design_model_carries_the_hold_half_sample():
     ident = IdentifiedAxis(model=PlantModel.double_integrator(0.1, 0.115), b0_ci=(0.099, 0.101),
                            L_ci=(0.113, 0.117), fit_r2=0.99, axis="roll", extra={"hold_delay": 0.005})
     pipeline = DefaultPipeline()
-    model = pipeline.adopt("roll", ident)
+    model = pipeline.model("roll", ident)
     np.testing.assert_allclose(model.L, 0.120, rtol=0, atol=1e-12)  # exact sum
-    assert model.b0 == ident.model.b0 and pipeline.identified["roll"] is ident
-    _, design = pipeline.design(model)
-    assert pipeline.designs["roll"].model is model  # the design is kept under its axis for the report
+    assert model.b0 == ident.model.b0
+    design = pipeline.design("roll", model)
+    assert design.model is model  # typed: the design says which model it was made on
+    m = pipeline.assess("roll", model, pipeline.profile.gains_from_design("roll", design))
+    assert m.stable and m.pm_deg >= 30.0 - 1e-6  # the design's own constraint (PM 30 deg), met

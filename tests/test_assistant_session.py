@@ -546,7 +546,7 @@ def test_without_a_terminal_the_summary_says_so():
 @pytest.mark.parametrize("where, pushed", [
     (("connect", 1), False), (("backup", 1), False), (("test", 1), False),
     (("push", 1), True),  # a push interrupted may have landed in part: restored
-    (("read_gains", 1), True), (("test", 2), True), (("check", 16), True),  # 16th abort check: in the re-test
+    (("read_gains", 1), True), (("test", 2), True), (("check", 23), True),  # the 23rd abort check: inside the re-test
 ])
 def test_ctrl_c_in_each_phase_leaves_a_summary_of_what_the_vehicle_holds(where, pushed):
     clock = FakeClock()
