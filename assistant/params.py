@@ -108,10 +108,10 @@ class ParamClient:
         raw = self._name_bytes(name)
         enc = self.link.encoder
         with self.link.subscribe("PARAM_VALUE", lambda m: m.param_id == name) as sub:
-            for _ in range(self.retries):
+            for k in range(self.retries):
                 self.link.send(enc.param_request_read_encode(self.link.target_system, self.link.target_component, raw, -1))
-                try:
-                    return float(sub.get(self.timeout).param_value)
+                try:  # growing waits: a late answer to an earlier request still counts
+                    return float(sub.get(self.timeout * min(3.0, 1.5 ** k)).param_value)
                 except LinkTimeoutError:
                     continue
         raise ParamTimeoutError(f"parameter {name}: no PARAM_VALUE after {self.retries} requests (unknown name?)")

@@ -38,7 +38,7 @@ import threading
 import time
 from dataclasses import dataclass, replace
 
-__all__ = ["FaultConfig", "FaultProxy", "free_udp_port", "mavlink_msgid"]
+__all__ = ["FaultConfig", "FaultProxy", "free_udp_port", "mavlink_msgid", "mavlink_msgids"]
 
 LOOPBACK = "127.0.0.1"
 _DIRECTIONS = ("up", "down")
@@ -79,6 +79,12 @@ class FaultConfig:
         Probability that a datagram has ``corrupt_bits`` random bits flipped (0 .. 1).
     corrupt_bits : int, default 1
         Number of distinct bits flipped in a corrupted datagram (>= 1).
+    late_msgid : int or None, default None
+        MAVLink message id whose datagrams arrive late: every datagram carrying a frame
+        of this id gets ``late_delay`` on top (e.g. 22, PARAM_VALUE: echoes that come
+        after the client's per-parameter timeout).
+    late_delay : float, default 0.0
+        Extra delay of those datagrams, s.
     """
 
     loss: float = 0.0
@@ -89,13 +95,17 @@ class FaultConfig:
     reorder_delay: float = 0.05
     corrupt: float = 0.0
     corrupt_bits: int = 1
+    late_msgid: int | None = None
+    late_delay: float = 0.0
 
     def __post_init__(self):
         for name in ("loss", "duplicate", "reorder", "corrupt"):
             p = getattr(self, name)
             if not (isinstance(p, (int, float)) and 0.0 <= p <= 1.0):
                 raise ValueError(f"{name} must be a probability in [0, 1], got {p!r}")
-        for name in ("delay", "jitter", "reorder_delay"):
+        if self.late_msgid is not None and not (isinstance(self.late_msgid, int) and 0 <= self.late_msgid < 1 << 24):
+            raise ValueError(f"late_msgid must be a MAVLink message id (0 .. 2^24 - 1) or None, got {self.late_msgid!r}")
+        for name in ("delay", "jitter", "reorder_delay", "late_delay"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v < 3600.0):
                 raise ValueError(f"{name} must be a duration in s in [0, 3600), got {v!r}")
@@ -112,6 +122,7 @@ _COUNTER_NAMES = (
     "duplicated",
     "reordered",
     "corrupted",
+    "late",  # datagrams held by late_delay (late_msgid)
     "send_errors",  # sendto() refused by the OS (counted, not hidden)
 )
 
@@ -379,6 +390,9 @@ class FaultProxy:
             if u_reorder < cfg.reorder:
                 extra = cfg.reorder_delay
                 counters["reordered"] += 1
+            if cfg.late_msgid is not None and cfg.late_delay > 0 and cfg.late_msgid in mavlink_msgids(payload):
+                extra += cfg.late_delay
+                counters["late"] += 1
             copies = 2 if u_dup < cfg.duplicate else 1
             if copies == 2:
                 counters["duplicated"] += 1
@@ -421,6 +435,22 @@ def mavlink_msgid(payload: bytes) -> int | None:
     if len(payload) >= 6 and payload[0] == 0xFE:
         return payload[5]
     return None
+
+
+def mavlink_msgids(payload: bytes) -> list[int]:
+    """Message ids of every MAVLink frame packed in a datagram (v2 and v1), in order; stops at junk."""
+    ids, i = [], 0
+    while i < len(payload):
+        if payload[i] == 0xFD and i + 10 <= len(payload):
+            signed = payload[i + 2] & 0x01
+            ids.append(payload[i + 7] | (payload[i + 8] << 8) | (payload[i + 9] << 16))
+            i += 12 + payload[i + 1] + (13 if signed else 0)
+        elif payload[i] == 0xFE and i + 6 <= len(payload):
+            ids.append(payload[i + 5])
+            i += 8 + payload[i + 1]
+        else:
+            break
+    return ids
 
 
 def _flip_bits(payload: bytes, nbits: int, rng: random.Random) -> bytes:

@@ -243,7 +243,7 @@ def test_restore_rides_out_a_pause_and_names_what_it_cannot_restore(sim, tmp_pat
             restored = sets.restore(deadline_s=15.0)  # the first sets time out / meet a lost link
         finally:
             resume.join()
-        assert restored == {"HOV_RLL_KP": 30.0, "HOV_RLL_TI": 4.0}  # only what was touched needs putting back
+        assert restored.complete and restored.actual["HOV_RLL_KP"] == 30.0  # read back, not assumed
         assert client.get_many(["HOV_RLL_KP", "HOV_RLL_TI"]) == {"HOV_RLL_KP": 30.0, "HOV_RLL_TI": 4.0}
 
         client.set("HOV_RLL_TD", 0.5)
@@ -253,5 +253,7 @@ def test_restore_rides_out_a_pause_and_names_what_it_cannot_restore(sim, tmp_pat
         t0 = time.monotonic()
         with pytest.raises(RestoreError, match="HOV_RLL_TD") as info:
             sets.restore(deadline_s=3.0)
-        assert info.value.names == ["HOV_RLL_KP", "HOV_RLL_TD", "HOV_RLL_TI"]  # everything ever set
+        # nothing can be read back from a dead vehicle: every parameter's state is unknown, and named
+        assert set(info.value.names) >= {"HOV_RLL_KP", "HOV_RLL_TD", "HOV_RLL_TI"}
+        assert all(v is None for v in info.value.report.actual.values())
         assert time.monotonic() - t0 < 6.0  # bounded by the deadline (+ one attempt)

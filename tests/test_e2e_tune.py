@@ -252,3 +252,61 @@ def test_analyze_reads_the_log_of_a_dry_run(tmp_path):
         # the test found in the log scores like the session measured it: IAE_d within 5 %
         # (the session cuts its window to the plan; the log's window runs to the set-point change)
         assert test["IAE_d"] == pytest.approx(tune["axes"][axis]["before"]["IAE_d"], rel=0.05)
+
+
+def test_two_tunes_in_a_row_against_one_running_sitl(tmp_path):
+    """After the first tune disarms, the rig rests on its stops (roll/pitch -0.65 rad) and yaw is
+    wherever it drifted: the second tune must level it, step relative to where it is, and complete."""
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        outs = []
+        for k in range(2):
+            log_dir = tmp_path / f"run{k}"
+            log_dir.mkdir()
+            run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
+                                      "--no-report", "--log-dir", log_dir), capture_output=True, text=True,
+                                 timeout=200, env=_env(), cwd=ROOT)
+            assert run.returncode == 0, run.stderr[-3000:]
+            outs.append(json.loads(run.stdout))
+            assert outs[-1]["state"] == "done", outs[-1]["abort_reason"]
+        after = _read_gains(sim.port)
+    # the second tune started from the first one's result
+    for axis in AXES:
+        first, second = outs[0]["axes"][axis], outs[1]["axes"][axis]
+        assert second["original"] == pytest.approx(
+            first["gains"] if first["decision"]["decision"] == "kept" else first["original"], rel=1e-6)
+        want = second["gains"] if second["decision"]["decision"] == "kept" else second["original"]
+        for name, value in HoverProfile().gains_to_params(axis, want).items():
+            assert after[name] == pytest.approx(value, rel=1e-6), name
+        assert second["on_vehicle"] in ("designed", "original")
+    # the identified models agree: the second test was a test of the same rig, not of a rig on its stops
+    for axis in AXES:
+        b0 = [o["axes"][axis]["model"]["b0"] for o in outs]
+        assert b0[1] == pytest.approx(b0[0], rel=0.15), (axis, b0)  # 15 %: two tests under different gains
+
+
+def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        proc = subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
+                                     "--axes", "roll", "--log-dir", tmp_path),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+        try:
+            _wait_for_phase(proc, "report")
+            proc.send_signal(signal.SIGINT)
+            out, err = proc.communicate(timeout=60)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.communicate()
+        after = _read_gains(sim.port)
+    assert "Traceback" not in err
+    doc = json.loads(out)
+    assert doc["state"] == "done"
+    if "interrupted" in doc:  # the report may be quicker than the signal; then nothing was interrupted
+        assert proc.returncode == 130
+        assert "report" in doc["interrupted"] and "on the vehicle: roll:" in err
+        assert "report" not in doc or doc.get("report") is None
+    o = doc["axes"]["roll"]
+    held = o["gains"] if o["decision"]["decision"] == "kept" else o["original"]
+    assert doc["on_vehicle"]["roll"] == ("designed" if o["decision"]["decision"] == "kept" else "original")
+    for name, value in HoverProfile().gains_to_params("roll", held).items():
+        assert after[name] == pytest.approx(value, rel=1e-6), name

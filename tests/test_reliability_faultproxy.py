@@ -346,3 +346,40 @@ def test_mavlink_msgid_reads_v1_and_v2_headers():
     assert mavlink_msgid(frame) == 76
     assert mavlink_msgid(bytes([0xFE, 0, 0, 1, 1, 0])) == 0
     assert mavlink_msgid(b"junk") is None
+
+
+def test_mavlink_msgids_reads_every_frame_of_a_datagram():
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    from faultproxy import mavlink_msgids
+
+    mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
+    att = m.MAVLink_attitude_message(1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav)
+    pv = m.MAVLink_param_value_message(b"HOV_RLL_KP", 30.0, 9, 24, 0).pack(mav)
+    assert mavlink_msgids(att + pv) == [30, 22]  # PARAM_VALUE behind an ATTITUDE in one datagram
+    assert mavlink_msgids(pv) == [22]
+    assert mavlink_msgids(b"junk") == []
+
+
+def test_late_msgid_delays_only_the_datagrams_that_carry_it(ends):
+    """PARAM_VALUE (22) echoes 0.3 s late, everything else on time."""
+    from pymavlink.dialects.v20 import ardupilotmega as m
+
+    client, vehicle = ends
+    mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
+    pv = m.MAVLink_param_value_message(b"HOV_RLL_KP", 30.0, 9, 24, 0).pack(mav)
+    hb = m.MAVLink_heartbeat_message(2, 0, 0, 0, 0, 3).pack(mav)
+    late = 0.3
+    with FaultProxy(vehicle.getsockname(), seed=0, lifetime=30, late_msgid=22, late_delay=late) as proxy:
+        client.sendto(b"hello", (LOOPBACK, proxy.client_port))  # the client speaks first
+        assert _receive(vehicle, expect=1)
+        t0 = time.monotonic()
+        for payload in (pv, hb):
+            vehicle.sendto(payload, (LOOPBACK, proxy.vehicle_port))
+        got = _receive(client, expect=2, quiet_s=1.0)
+        c = proxy.counters()["down"]
+    assert [d for d, _ in got] == [hb, pv]  # the heartbeat overtakes the late echo
+    arrival = {d: t - t0 for d, t in got}
+    assert arrival[hb] < 0.1  # on time, within the scheduling granularity of a busy machine
+    assert late <= arrival[pv] <= late + 0.1
+    assert c["late"] == 1

@@ -67,7 +67,8 @@ def mix_problems(out, stderr: str, original: dict, now: dict) -> list[str]:
             names = [f"HOV_{prefix}_{s}" for s in FIELD_SUFFIX.values()]
             kept = o is not None and (o.get("decision") or {}).get("decision") == "kept"
             if kept:
-                want = {f"HOV_{prefix}_{FIELD_SUFFIX[k]}": f32(v) for k, v in o["design"].items() if k in FIELD_SUFFIX}
+                pushed = o.get("gains") or o["design"]
+                want = {f"HOV_{prefix}_{FIELD_SUFFIX[k]}": f32(v) for k, v in pushed.items() if k in FIELD_SUFFIX}
                 bad = [n for n in names if n in want and now[n] != want[n]]
                 if bad:
                     problems.append(f"{axis} kept but {bad} do not hold the design")
@@ -81,6 +82,38 @@ def mix_problems(out, stderr: str, original: dict, now: dict) -> list[str]:
     text = stderr + json.dumps(out)
     missing = sorted(n for n in changed if n not in text)
     return [f"not restored and the error does not name {missing}"] if missing else []
+
+
+def prefix_problems(out) -> list[str]:
+    """Every prefix of every push in ``out`` (the session's JSON), re-checked here on the identified model.
+
+    The session records each write with the margins of the gain set it left on the vehicle;
+    the set is rebuilt from the original gains and the steps, and its margins recomputed
+    independently (tuning.margins.loop_margins on the JSON's model with the hold delay): it
+    must be stable and match what the session recorded (1e-6 relative).
+    """
+    from identification import PlantModel
+    from tuning import PID2DOF
+    from tuning.margins import loop_margins
+
+    problems = []
+    for axis, o in ((out or {}).get("axes") or {}).items():
+        model = o.get("model")
+        if not o.get("writes") or not model:
+            continue
+        plant = PlantModel.double_integrator(model["b0"], model["L"] + (model.get("extra") or {}).get("hold_delay", 0.0))
+        gains = dict(o["original"])
+        for write in o["writes"]:
+            for step in (s for s in write["steps"] if s["axis"] == axis):
+                gains[step["key"]] = step["value"]
+                check = step["check"] or {}
+                m = loop_margins(plant, PID2DOF(**gains))
+                if not (check.get("ok") and m.stable):
+                    problems.append(f"{axis} {write['label']}: after {step['key']} the set {gains} is not safe "
+                                    f"(recorded {check}, recomputed stable={m.stable})")
+                elif abs(m.pm_deg - check["PM_deg"]) > 1e-6 * max(1.0, abs(m.pm_deg)):
+                    problems.append(f"{axis}: recorded PM {check['PM_deg']} != recomputed {m.pm_deg}")
+    return problems
 
 
 def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
@@ -123,6 +156,7 @@ def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
     assert not s["run"].hung and "Traceback" not in s["run"].stderr, s["run"].stderr[-2000:]
     problems = mix_problems(s["out"], s["run"].stderr, s["original"], s["now"])
     assert not problems, (problems, s["run"].stderr[-1500:])
+    assert not prefix_problems(s["out"]), prefix_problems(s["out"])
     restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
 
 
@@ -162,6 +196,7 @@ def test_cut_mid_push_leaves_no_silent_mix(cut_session):
     assert not run.hung and "Traceback" not in run.stderr, run.stderr[-2000:]
     problems = mix_problems(s["out"], run.stderr, s["original"], s["now"])
     assert not problems, (problems, run.stderr[-1500:])
+    assert not prefix_problems(s["out"]), prefix_problems(s["out"])
     if s["id"] == "cut-6s":
         # The link is back long before the session's restore deadline: everything must be restored.
         assert s["out"]["state"] == "done" or s["out"]["restored"], s["out"]["abort_reason"]
@@ -196,3 +231,75 @@ def test_reordered_telemetry_identifies_as_a_clean_link(tmp_path):
     reordered = _identified_roll({"reorder": 0.2, "reorder_delay": 0.05}, tmp_path / "reorder")
     assert abs(reordered["L"] - clean["L"]) < 0.002, (clean, reordered)  # s
     assert abs(reordered["b0"] / clean["b0"] - 1) < 0.01, (clean, reordered)
+
+
+# --- late echoes and a starved client: never a mix --------------------------------------------
+
+PARAM_VALUE_ID = 22
+
+
+@pytest.fixture(scope="module", params=["late", "late+cut"])
+def late_session(request, tmp_path_factory):
+    """A roll tune whose PARAM_VALUE echoes arrive 1.3 s late (the client waits 1 s per try), and
+    the same with the link cut for 6 s at the 4th PARAM_SET (the restore meets the late echoes)."""
+    log_dir = tmp_path_factory.mktemp(request.param.replace("+", "_"))
+    with SitlProcess(["--speed", "2", "--no-log"]) as sim:
+        original = read_vehicle(sim.port)
+        with FaultProxy(("127.0.0.1", sim.port), seed=5, lifetime=280) as proxy:
+            proxy.set(direction="down", late_msgid=PARAM_VALUE_ID, late_delay=1.3)
+            if request.param == "late+cut":
+                proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=6.0)
+            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=260)
+            counters = proxy.counters()
+        yield {"id": request.param, "sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
+               "counters": counters, "now": read_vehicle(sim.port)}
+
+
+def test_late_echoes_never_leave_a_mix(late_session):
+    s = late_session
+    assert s["counters"]["down"]["late"] > 0, "no PARAM_VALUE was delayed: the fault did not act"
+    assert not s["run"].hung and "Traceback" not in s["run"].stderr, s["run"].stderr[-2000:]
+    # read back from the SITL: per axis every original or every designed value
+    problems = mix_problems(s["out"], s["run"].stderr, s["original"], s["now"])
+    assert not problems, (problems, s["run"].stderr[-1500:])
+    assert not prefix_problems(s["out"]), prefix_problems(s["out"])
+    if s["out"] is not None and s["out"]["state"] == "aborted":
+        # the restore read everything back: what it reports is what the SITL holds
+        actual = (s["out"].get("restore") or {}).get("actual") or {}
+        for name, value in actual.items():
+            if value is not None:
+                assert f32(value) == s["now"][name], (name, value, s["now"][name])
+    restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
+
+
+@pytest.fixture(scope="module")
+def starved_session(tmp_path_factory):
+    """A roll tune while burner processes (2 per core, bounded to 150 s, stopped by pid) starve the client."""
+    import os
+    import subprocess
+    import sys
+
+    log_dir = tmp_path_factory.mktemp("starved")
+    burn = "import time\nend = time.monotonic() + 150\nwhile time.monotonic() < end:\n    pass\n"
+    burners = []
+    with SitlProcess(["--speed", "2", "--no-log"]) as sim:
+        original = read_vehicle(sim.port)
+        try:
+            burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2 * (os.cpu_count() or 2))]
+            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, "--axes", "roll", timeout=260)
+        finally:
+            for b in burners:
+                b.kill()
+            for b in burners:
+                b.wait(10)
+        yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
+               "now": read_vehicle(sim.port)}
+
+
+def test_a_starved_client_never_leaves_a_mix(starved_session):
+    s = starved_session
+    assert not s["run"].hung and "Traceback" not in s["run"].stderr, s["run"].stderr[-2000:]
+    problems = mix_problems(s["out"], s["run"].stderr, s["original"], s["now"])
+    assert not problems, (problems, s["run"].stderr[-1500:])
+    assert not prefix_problems(s["out"]), prefix_problems(s["out"])
+    restore_from_backup(s["sim"].port, s["out"], s["log_dir"], s["original"])
