@@ -220,12 +220,12 @@ def _ok(v: Any) -> bool:
 
 def _tracking(before: Measured, after: Measured, predicted: Measured | None, c: KeepCriteria) -> tuple[bool, dict]:
     """Set-point tracking not worse beyond the tolerances (IAE, or overshoot + settling against the reference)."""
-    iae_limit = before.IAE * (1 + c.iae_tolerance)
-    iae_ok = _ok(after.IAE) and after.IAE <= iae_limit
-    os_limit = before.overshoot_pct + c.overshoot_tolerance_pct
+    iae_limit = before.IAE * (1 + c.iae_tolerance) if _ok(before.IAE) else None
+    iae_ok = iae_limit is not None and _ok(after.IAE) and after.IAE <= iae_limit
+    os_limit = before.overshoot_pct + c.overshoot_tolerance_pct if _ok(before.overshoot_pct) else -math.inf
     ref_settling = predicted.settling_s if predicted is not None and _ok(predicted.settling_s) else before.settling_s
     settle_limit = None if not _ok(ref_settling) else ref_settling * (1 + c.settling_tolerance)
-    shape_ok = (after.overshoot_pct <= os_limit and settle_limit is not None and _ok(after.settling_s)
+    shape_ok = (_ok(after.overshoot_pct) and after.overshoot_pct <= os_limit and settle_limit is not None and _ok(after.settling_s)
                 and after.settling_s <= settle_limit)
     return iae_ok or shape_ok, {
         "IAE": {"before": before.IAE, "after": after.IAE, "limit": iae_limit, "ok": iae_ok},
@@ -266,7 +266,8 @@ def decide(before: Measured, after: Measured, predicted: Measured | None,
     gain = (b - a) / b
     checks[metric] = {"before": b, "after": a, "predicted": p, "improvement": gain}
     if criteria.prefer == "tracking":
-        if not (before.IAE > 0 and (before.IAE - after.IAE) / before.IAE > criteria.min_improvement):
+        if not (_ok(before.IAE) and _ok(after.IAE) and before.IAE > 0
+                and (before.IAE - after.IAE) / before.IAE > criteria.min_improvement):
             return reverted(f"set-point IAE did not improve: {after.IAE:.4g} after vs {before.IAE:.4g} before "
                             f"(--prefer tracking)")
         if a > b * (1 + criteria.iae_tolerance):

@@ -575,8 +575,11 @@ class GainSets:
                         break
         if not report.complete:
             names = report.differs
-            state = ", ".join(f"{n}={_fmt(report.actual[n])} (original {original[n]:.6g})" for n in names)
-            raise RestoreError(f"could not restore {', '.join(names)}: the vehicle holds {state}"
+            unknown = [n for n in names if report.actual[n] is None]
+            wrong = [f"{n}={report.actual[n]:.6g} (original {original[n]:.6g})" for n in names if n not in unknown]
+            state = "; ".join(([f"the vehicle holds {', '.join(wrong)}"] if wrong else [])
+                              + ([f"no answer (state unknown) for {', '.join(unknown)}"] if unknown else []))
+            raise RestoreError(f"could not restore {', '.join(names)}: {state}"
                                + (f" (last error: {last_error})" if last_error else ""), names, report)
         return report
 
@@ -645,5 +648,3 @@ class GainSets:
         raise ParamMismatchError(f"parameter {name}: vehicle echoes {last:.6g}, not {value:.6g}")
 
 
-def _fmt(value: float | None) -> str:
-    return "no answer" if value is None else f"{value:.6g}"

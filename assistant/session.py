@@ -34,6 +34,7 @@ even through intermediate sets, is refused.
 from __future__ import annotations
 
 import math
+import struct
 import time
 from dataclasses import dataclass, field, replace
 from enum import Enum
@@ -553,9 +554,10 @@ class TuneSession:
     def _active(self, group: list[str]) -> list[str]:
         return [a for a in group if self.result.axes[a].active]
 
-    def _gap(self, record: Any) -> float:
-        gap = record.max_gap
-        return float(gap)
+    @staticmethod
+    def _gap(record: Any) -> float:
+        """Longest telemetry gap of a test record (``AxisRecord.max_gap``), vehicle s."""
+        return float(record.max_gap)
 
     def _tune_group(self, group: list[str]) -> None:
         out = self.result.axes
@@ -749,10 +751,10 @@ class TuneSession:
         return "push these gains?\n" + "\n".join(lines)
 
 
+def _f32(x: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", float(x)))[0]
+
+
 def _same_gains(a: Mapping[str, float], b: Mapping[str, float]) -> bool:
-    import struct
-
-    def f32(x: float) -> float:
-        return struct.unpack("<f", struct.pack("<f", float(x)))[0]
-
-    return set(a) >= set(b) and all(f32(a[k]) == f32(v) for k, v in b.items())
+    """``a`` holds every gain of ``b`` at the same float32 value (what the vehicle stores)."""
+    return set(a) >= set(b) and all(_f32(a[k]) == _f32(v) for k, v in b.items())

@@ -2,7 +2,7 @@
 
 Run::
 
-    python bench/reliability.py            # everything, ~20 min on 2 cores
+    python bench/reliability.py            # everything, ~25 min on 2 cores
     python bench/reliability.py --quick    # one session per fault, 10^6 fuzz bytes
 
 Prints a table per part and writes ``bench/results/reliability.json``.
@@ -16,7 +16,8 @@ faster than real time) through ``tests/faultproxy.py``. Afterwards every
   the axis was pushed, verified and re-tested, not skipped);
 * ``restored``: aborted, and every parameter is back at its original value;
 * ``named``: aborted, not restored, the error names every changed parameter;
-* ``half_applied``: anything else (a silent mix): must be 0.
+* ``half_applied``: anything else (a silent mix), or a write prefix the session did not
+  check stable (re-checked here on the identified model): must be 0.
 
 Then the backup file is restored with ``mavtune params restore`` and checked.
 """
@@ -39,7 +40,14 @@ from faultproxy import FaultProxy, mavlink_msgid  # noqa: E402
 from sitl.process import SitlProcess  # noqa: E402
 from test_bad_input_files import ANALYZE_NAMES, build_corpus, one_line_error_problems, run_cli, run_cli_batch  # noqa: E402
 from test_reliability_fuzz import HOV_NAMES, RawGcs, run_fuzz, snapshot, stopped_summary  # noqa: E402
-from test_reliability_session import PARAM_SET_ID, mix_problems, read_vehicle, restore_from_backup, tune  # noqa: E402
+from test_reliability_session import (  # noqa: E402
+    PARAM_SET_ID,
+    mix_problems,
+    prefix_problems,
+    read_vehicle,
+    restore_from_backup,
+    tune,
+)
 
 FAULTS = {
     "none": {},
@@ -50,23 +58,45 @@ FAULTS = {
     "duplicate 20%": {"duplicate": 0.2},
     "reorder 20%": {"reorder": 0.2, "reorder_delay": 0.05},
     "corrupt 5%": {"corrupt": 0.05, "corrupt_bits": 3},
+    # PARAM_VALUE echoes 1.3 s late: after the client's 1 s per-parameter wait
+    "late echoes 1.3 s": {"late_msgid": 22, "late_delay": 1.3},
 }
-CUTS = {"cut mid-push 1 s": 1.0, "cut mid-push 6 s": 6.0, "cut mid-push for good": None}
+CUTS = {"cut mid-push 1 s": 1.0, "cut mid-push 6 s": 6.0, "cut mid-push for good": None,
+        "late echoes + cut 6 s": 6.0}
+# Burner processes (2 per core, each bounded to 150 s, stopped by pid) starve the client.
+STARVED = {"CPU-starved client": 2}
+
+
+def _burners(per_core: int) -> list:
+    import os
+    import subprocess
+
+    code = "import time\nend = time.monotonic() + 150\nwhile time.monotonic() < end:\n    pass\n"
+    return [subprocess.Popen([sys.executable, "-c", code]) for _ in range(per_core * (os.cpu_count() or 2))]
 
 
 def one_session(name: str, faults: dict, cut_s, seed: int, work: Path) -> dict:
-    log_dir = work / f"{name.replace(' ', '_').replace('%', 'pc')}-{seed}"
+    log_dir = work / f"{name.replace(' ', '_').replace('%', 'pc').replace('+', 'and')}-{seed}"
     log_dir.mkdir(parents=True)
     with SitlProcess(["--speed", "2", "--no-log", "--seed", str(seed)]) as sim:
         original = read_vehicle(sim.port)
-        with FaultProxy(("127.0.0.1", sim.port), seed=seed, lifetime=400, **faults) as proxy:
-            started = None
-            if name in CUTS:
-                started = proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=cut_s)
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=300)
-            counters = proxy.counters()
+        burners = _burners(STARVED[name]) if name in STARVED else []
+        try:
+            with FaultProxy(("127.0.0.1", sim.port), seed=seed, lifetime=400, **faults) as proxy:
+                started = None
+                if name in CUTS:
+                    started = proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=cut_s)
+                run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=300)
+                counters = proxy.counters()
+        finally:
+            for b in burners:
+                b.kill()
+            for b in burners:
+                b.wait(10)
         now = read_vehicle(sim.port)
-        problems = mix_problems(out, run.stderr, original, now)
+        problems = mix_problems(out, run.stderr, original, now) + prefix_problems(out)
+        prefixes = sum(len([st for st in w["steps"]]) for o in ((out or {}).get("axes") or {}).values()
+                       for w in o.get("writes") or [])
         changed = sorted(n for n in HOV_NAMES if now[n] != original[n])
         if run.hung:
             outcome = "hung"
@@ -92,12 +122,15 @@ def one_session(name: str, faults: dict, cut_s, seed: int, work: Path) -> dict:
             "backup_restores": backup_ok, "exit": run.returncode, "wall_s": round(run.wall_s, 2),
             "cut_happened": None if started is None else started.is_set(),
             "decision": ((out or {}).get("axes", {}).get("roll") or {}).get("decision"),
+            "prefixes_checked": prefixes, "on_vehicle": (out or {}).get("on_vehicle"),
             "error": last if run.returncode else None, "proxy": counters}
 
 
 def sessions(repeats: int, work: Path) -> list[dict]:
     results = []
-    plan = [(n, f, None) for n, f in FAULTS.items()] + [(n, {}, c) for n, c in CUTS.items()]
+    plan = ([(n, f, None) for n, f in FAULTS.items()]
+            + [(n, FAULTS["late echoes 1.3 s"] if n.startswith("late") else {}, c) for n, c in CUTS.items()]
+            + [(n, {}, None) for n in STARVED])
     for name, faults, cut_s in plan:
         for k in range(repeats):
             try:
@@ -197,7 +230,7 @@ def main(argv=None) -> int:
             h = b["huge_file"]
             print(f"  200 MB CSV: peak RSS {h['peak_rss_mb']} MB (30 s log: {h['baseline_peak_rss_mb']} MB), {h['wall_s']} s")
         if "sessions" not in args.skip:
-            print(f"sessions: {len(FAULTS) + len(CUTS)} faults x {repeats}", flush=True)
+            print(f"sessions: {len(FAULTS) + len(CUTS) + len(STARVED)} faults x {repeats}", flush=True)
             rows = sessions(repeats, work)
             table: dict = {}
             for r in rows:
@@ -210,7 +243,8 @@ def main(argv=None) -> int:
                 t["backup_restores"] += bool(r["backup_restores"])
                 t["backup_not_needed"] = t.get("backup_not_needed", 0) + (r["backup_restores"] is None)
             report["sessions"] = {"table": table, "runs": rows,
-                                  "half_applied_total": sum(t["half_applied"] for t in table.values())}
+                                  "half_applied_total": sum(t["half_applied"] for t in table.values()),
+                                  "prefixes_checked_total": sum(r.get("prefixes_checked") or 0 for r in rows)}
     report["wall_s"] = round(time.monotonic() - t0, 1)
     print()
     if "sessions" in report:
@@ -220,7 +254,8 @@ def main(argv=None) -> int:
             print(f"{name:26s} {t['run']:4d} {t['completed']:9d} {t['tuned']:7d} {t['restored']:8d} {t['named']:6d} "
                   f"{t['half_applied']:12d} {t['hung']:4d} {t['backup_restores']:9d}"
                   + (f"  ({t['backup_not_needed']} failed before the backup)" if t.get("backup_not_needed") else ""))
-        print(f"half-applied in total: {report['sessions']['half_applied_total']} (must be 0)")
+        print(f"half-applied in total: {report['sessions']['half_applied_total']} (must be 0); "
+              f"write prefixes checked stable: {report['sessions']['prefixes_checked_total']}")
     if "fuzz" in report:
         f = report["fuzz"]
         print(f"fuzz bytes sent: {f['bytes_total']:,}; crashes {f['crashes']}, not answering {f['not_answering']}, "

@@ -30,8 +30,6 @@ from assistant.session import (
 )
 from assistant.link import LinkLostError
 from identification import IdentifiedAxis, NotIdentifiableError, PlantModel
-from tuning import PID2DOF
-from tuning.errors import NoFeasibleTError
 from tuning.margins import Margins
 from tuning.search import Constraints
 
