@@ -740,7 +740,7 @@ class TuneSession:
             metric = self.config.keep.metric
             b = getattr(o.before, metric, None) if o.before is not None else None
             p = getattr(pred, metric, None) if pred is not None else None
-            change = (f"predicted {metric} {b:.4g} -> {p:.4g} ({(b - p) / b:+.0%} better)"
+            change = (f"predicted {metric} {b:.4g} -> {p:.4g} ({(b - p) / b:.0%} better)"
                       if b and p is not None else f"no prediction of {metric}")
             m = o.margins
             margins = (f"margins PM {m.pm_deg:.1f} deg, DM {m.dm_s:.3f} s, GM x{m.gm_upper:.2f}" if m is not None

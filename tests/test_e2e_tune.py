@@ -310,3 +310,19 @@ def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
     assert doc["on_vehicle"]["roll"] == ("designed" if o["decision"]["decision"] == "kept" else "original")
     for name, value in HoverProfile().gains_to_params("roll", held).items():
         assert after[name] == pytest.approx(value, rel=1e-6), name
+
+
+def test_without_a_terminal_nothing_is_pushed_and_the_summary_says_why(tmp_path):
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+        before = _read_gains(sim.port)
+        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--json", "--axes", "roll",
+                                  "--no-report", "--log-dir", tmp_path), capture_output=True, text=True,
+                             timeout=200, env=_env(), cwd=ROOT, stdin=subprocess.DEVNULL)
+        assert run.returncode == 0, run.stderr[-3000:]
+        out = json.loads(run.stdout)
+        assert _read_gains(sim.port) == before
+    d = out["axes"]["roll"]["decision"]
+    assert d["decision"] == "not-asked" and "not a terminal" in d["reason"] and "declined" not in d["reason"]
+    # what would have been asked: old -> new, the predicted change and the margins
+    assert "Kp 30 ->" in run.stderr and "predicted IAE_d" in run.stderr and "margins PM" in run.stderr
+    assert out["on_vehicle"] == {"roll": "original"}
