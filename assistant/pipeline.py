@@ -132,9 +132,11 @@ class DefaultPipeline:
         kwargs: dict[str, Any] = {}
         if constraints is not None:
             kwargs = {"pm_min_deg": constraints.pm_min_deg, "dm_min_s": constraints.dm_min_s,
-                      "gm_min": constraints.gm_min, "mu_min": constraints.mu_min}
-            if constraints.effort_noise_max_V is not None:
-                kwargs["effort_noise_max_V"] = constraints.effort_noise_max_V
+                      "gm_min": constraints.gm_min, "mu_min": constraints.mu_min,
+                      "noise_max_V": constraints.noise_max_V}
+            for name in ("effort_noise_max_V", "ms_max"):  # None: the design's own default applies
+                if getattr(constraints, name) is not None:
+                    kwargs[name] = getattr(constraints, name)
         return design(model, ref, T=self.settings.T, delta=self.settings.delta, **kwargs)
 
     def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:

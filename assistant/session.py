@@ -47,7 +47,7 @@ from contract import AXES
 from identification.errors import IdentificationError
 from tuning.errors import TuningError
 from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
-from tuning.search import Constraints
+from tuning.search import DEFAULT_MS_MAX, Constraints
 
 __all__ = [
     "Phase",
@@ -68,6 +68,7 @@ __all__ = [
     "gate",
     "relaxed",
     "DEFAULT_PHASE_TIMEOUTS",
+    "GATE_RTOL",
 ]
 
 
@@ -214,6 +215,10 @@ class Pipeline:
     use_profile: Callable[[VehicleProfile], None] | None = None
 
 
+#: Relative tolerance of the gate on each bound: the design's own (``tuning.udeopt`` reports a design
+#: feasible within 2e-3 of its bounds; an optimizer ends on them).
+GATE_RTOL = 2e-3
+
 # The packages' own "this axis cannot be done" errors; anything else is a bug and aborts.
 _AXIS_ERRORS = (IdentificationError, TuningError, ProfileError)
 
@@ -234,19 +239,20 @@ def gate(gains: Mapping[str, float], margins: Any, constraints: Constraints, axi
         return problems + ["margins could not be computed on the identified model"]
     if not margins.stable:
         return problems + ["closed loop unstable on the identified model with its true delay"]
-    return problems + [f"{f} on the identified model" for f in constraints.margin_failures(margins)]
+    return problems + [f"{f} on the identified model" for f in constraints.margin_failures(margins, rtol=GATE_RTOL)]
 
 
 def relaxed(constraints: Constraints, *endpoints: Any) -> Constraints:
     """The floor of an intermediate gain set of a write sequence (it flies for one parameter round trip).
 
     Stable with at least half the phase and delay margins of ``constraints`` and the
-    square root of its gain margin (half of it in dB), the effort noise not limited; or,
+    square root of its gain margin (half of it in dB), Ms and noise not limited; or,
     where an endpoint (the gains the vehicle flies anyway, or the design) is worse, that
     endpoint's margins. The same margin code as the gate judges it.
     """
     c = replace(constraints, pm_min_deg=0.5 * constraints.pm_min_deg, dm_min_s=0.5 * constraints.dm_min_s,
-                gm_min=math.sqrt(constraints.gm_min), effort_noise_max_V=None, mu_min=None)
+                gm_min=math.sqrt(constraints.gm_min), effort_noise_max_V=None, mu_min=None, ms_max=None,
+                noise_max_V=None)
     for m in endpoints:
         if m is None or not m.stable:
             continue
@@ -280,8 +286,9 @@ class SessionConfig:
     force : bool, optional
         Push designs the gate refuses (never one without a safe write order). Default False.
     constraints : tuning.search.Constraints, optional
-        The ONE rule set of the automatic design and the push gate. Default: PM 30 deg,
-        GM 2 both ways, the design's effort-noise limit (1 V), DM from ``dm_min_fraction``.
+        The ONE rule set of the automatic design and the push gate. Default: the design's
+        own defaults (PM 30 deg, GM 2 both ways, Ms 1.4, noise 1 V per sensor step, effort
+        jump 1 V), DM from ``dm_min_fraction``.
     dm_min_fraction : float or None, optional
         The minimum delay margin is at least this fraction of each axis's model delay
         (on top of ``constraints.dm_min_s``); ``None`` uses ``constraints.dm_min_s`` alone.
@@ -301,7 +308,8 @@ class SessionConfig:
     concurrent: bool = True
     dry_run: bool = False
     force: bool = False
-    constraints: Constraints = Constraints(effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+    constraints: Constraints = Constraints(effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V, ms_max=DEFAULT_MS_MAX,
+                                           noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
     dm_min_fraction: float | None = 0.5
     keep: KeepCriteria = KeepCriteria()
     timeout_s: float = 180.0
@@ -692,6 +700,13 @@ class TuneSession:
             o.prediction = self.pipeline.predict(axis, o.plant, o.gains, record)
         except _AXIS_ERRORS as exc:
             o.gate.append(f"no prediction: {exc}")
+            return
+        # The keep decision would revert a design that does not even predict an improvement: skip the push.
+        metric = self.config.keep.metric
+        if self.config.keep.prefer != "tracking" and getattr(o.before, metric, None) is not None:
+            b, p = getattr(o.before, metric), getattr(o.predicted, metric, None)
+            if p is not None and math.isfinite(p) and b > 0 and p >= b and not self.config.force:
+                o.skip(f"the design predicts no improvement of {metric} ({b:.4g} measured, {p:.4g} predicted)")
 
     def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:
         """Is the gain set ``gains`` of ``axis`` safe to leave on the vehicle for a moment?

@@ -62,7 +62,7 @@ def _measured(iae_d: float, iae: float = 0.5, tv_hold: float = 10.0) -> Measured
 
 def _margins(stable=True, pm=60.0, dm=0.2, gm_upper=3.0, gm_lower=0.1) -> Margins:
     return Margins(stable=stable, rhp_closed_loop_poles=0 if stable else 2, gm_lower=gm_lower, gm_upper=gm_upper,
-                   gm_paper=0.08, pm_deg=pm, wc=5.0, dm_s=dm, ms=1.5, noise_gain=100.0, hf_gain=100.0,
+                   gm_paper=0.08, pm_deg=pm, wc=5.0, dm_s=dm, ms=1.3, noise_gain=100.0, hf_gain=100.0,
                    effort_noise_V=0.1, quantization_deg=0.04)
 
 
@@ -605,3 +605,13 @@ def test_keep_needs_effort_noise_not_worse_beyond_the_factor():
         d = result.axes[axis].decision
         assert d.decision == "reverted" and "effort noise" in d.reason
         assert d.checks["TV_hold"]["before"] == 10.0 and d.checks["TV_hold"]["after"] == 50.0
+
+
+def test_a_design_that_predicts_no_improvement_is_not_pushed():
+    clock = FakeClock()
+    vehicle = FakeVehicle(clock)
+    result = _session(vehicle, clock, _pipeline(predicted_iae_d=0.2)).run()  # before: 4/30 = 0.133
+    assert "push" not in vehicle.calls
+    for axis in AXES:
+        d = result.axes[axis].decision
+        assert d.decision == "skipped" and "predicts no improvement" in d.reason
