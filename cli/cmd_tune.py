@@ -186,11 +186,17 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
             # failed before anything happened (no vehicle, bad key): one line, nothing on stdout
             cause = aborted.__cause__ if aborted is not None and aborted.__cause__ is not None else aborted
             raise _as_cli_error(cause)
-        out = result.to_dict()
-        out.update(command=args.command, connect=url, log=str(log_path), backup=str(backup_path),
-                   wall_s=time.monotonic() - wall0,
-                   vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
-                   vehicle_test_s=vehicle.test_vehicle_s, **extra)
+        out: dict[str, Any] = {}
+        for _ in range(2):  # a Ctrl-C here must not lose the summary either
+            try:
+                out = result.to_dict()
+                out.update(command=args.command, connect=url, log=str(log_path), backup=str(backup_path),
+                           wall_s=time.monotonic() - wall0,
+                           vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
+                           vehicle_test_s=vehicle.test_vehicle_s, **extra)
+                break
+            except KeyboardInterrupt:
+                interrupted = interrupted or "interrupted"
         if not args.no_report and interrupted is None:
             try:
                 from assistant.report import write_tune_report
@@ -201,16 +207,17 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                 interrupted = "interrupted while writing the report (not written)"
             except (OSError, ValueError, RuntimeError) as exc:
                 status(f"mavtune {args.command}: report not written: {exc}")
-        if interrupted is not None:
-            out["interrupted"] = interrupted
-        try:
-            if args.json:
-                emit_json(out)
-            else:
-                _print_summary(out)
-        except KeyboardInterrupt:
-            status(f"mavtune {args.command}: {interrupted or 'interrupted'}; {_on_vehicle_line(out)}")
-            return 130
+        for _ in range(2):  # the summary is the point: a Ctrl-C while it is formatted prints it again
+            if interrupted is not None:
+                out["interrupted"] = interrupted
+            try:
+                if args.json:
+                    emit_json(out)
+                else:
+                    _print_summary(out)
+                break
+            except KeyboardInterrupt:
+                interrupted = interrupted or "interrupted while printing the summary"
     if aborted is not None:
         status(f"mavtune {args.command}: error: {aborted}")
         return 1

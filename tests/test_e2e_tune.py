@@ -61,7 +61,9 @@ def _check_tune_json(out, log_dir):
             assert key in o, (axis, key)
         assert o["model"]["fit_r2"] > 0.95, o["model"]
         decision = o["decision"]["decision"]
-        assert decision in ("kept", "reverted"), o["decision"]
+        # skipped only when the design itself predicts no gain (then pushing it would only be reverted)
+        assert decision in ("kept", "reverted") or (
+            decision == "skipped" and "predicts no improvement" in o["decision"]["reason"]), o["decision"]
         if decision == "kept":
             kept += 1
             before, after, predicted = o["before"]["IAE_d"], o["after"]["IAE_d"], o["predicted"]["IAE_d"]
@@ -88,9 +90,11 @@ def test_tune_against_a_sitl_started_by_hand(tmp_path):
         out = json.loads(run.stdout)  # exactly one JSON object on stdout
         _check_tune_json(out, tmp_path)
         after = _read_gains(sim.port)
-    # the report has, per axis, the step responses, the model fit, the T trade-off and the loop Bode plot
+    # the report has, per axis, the step responses, the model fit and the loop Bode plot
     report = Path(out["report"]).read_text()
-    assert report.count("data:image/png;base64,") == 4 * len(AXES)
+    # (the T trade-off only for a design that searched T: the paper method; ude-opt has none)
+    assert report.count("data:image/png;base64,") == sum(3 + bool(out["axes"][a]["design"].get("search"))
+                                                         for a in AXES)
     assert all(f"<h2>{axis}</h2>" in report for axis in AXES)
     # every axis holds what the session decided: the design when kept, the original when reverted
     for axis in AXES:
