@@ -18,7 +18,7 @@ PACKAGES = ("contract", "identification", "tuning", "assistant", "cli", "sitl")
 ALLOWED = {
     "contract": set(),
     "identification": {"contract"},
-    "tuning": {"identification.models", "identification.errors", "identification"},
+    "tuning": {"identification.models", "identification.exceptions", "identification"},
     "assistant": {"contract", "identification", "tuning"},
     "cli": {"contract", "identification", "tuning", "assistant"},
     "sitl": {"contract"},
@@ -48,7 +48,7 @@ def _allowed(pkg: str, name: str) -> bool:
         return True
     rules = ALLOWED[pkg]
     if pkg == "tuning":  # model types only
-        return name in rules or name.startswith(("identification.models", "identification.errors")) or name == "identification"
+        return name in rules or name.startswith(("identification.models", "identification.exceptions")) or name == "identification"
     return top in rules
 
 
@@ -132,7 +132,6 @@ def test_no_import_cycle_inside_a_package(pkg):
     assert cycle is None, f"import cycle in {pkg}: {' -> '.join(cycle)}"
 
 
-@pytest.mark.xfail(strict=True, reason="tuning/evaluation.py and the two errors.py are renamed with the tuning and identification work in flight")
 def test_no_two_packages_share_a_module_name():
     seen: dict[str, list[str]] = {}
     for pkg in PACKAGES:
