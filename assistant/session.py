@@ -44,7 +44,7 @@ from assistant.evaluation import Decision, KeepCriteria, Measured, decide
 from assistant.params import NoSafeOrderError, PrefixCheck, RestoreError, WritePlan, plan_writes
 from assistant.profiles import HoverProfile, ProfileError, VehicleProfile
 from contract import AXES
-from identification.errors import IdentificationError
+from identification import IdentificationError
 from tuning.errors import TuningError
 from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
 from tuning.search import DEFAULT_MS_MAX, Constraints
