@@ -153,6 +153,7 @@ class AxisAnalysis:
     predicted: dict | None = None
     predicted_error: str | None = None
     notes: list = field(default_factory=list)
+    design_result: Any = None  # the tuning Design (for the report's figures)
 
     def to_dict(self) -> dict[str, Any]:
         out: dict[str, Any] = {"loop": self.loop, "units": self.units, "windows": [list(w) for w in self.windows],
@@ -203,31 +204,35 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
         result.error = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
                         + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
         return result
-    model = pipeline.adopt(axis, ident)
+    model = pipeline.model(axis, ident)
     if steps.loop == "rate":
         result.notes.append("rate-loop model only: gains for this vehicle's rate controller are not proposed here")
         return result
     note(f"{axis}: design")
     try:
-        pid, design = pipeline.design(model)
-    except ValueError as exc:
+        design = pipeline.design(axis, model)
+        gains = pipeline.profile.gains_from_design(axis, design)
+    except ValueError as exc:  # tuning.TuningError, ProfileError
         result.design_error = str(exc)
         return result
-    result.design = design
-    result.assessment = pipeline.assess(model, pid)
+    result.design_result = design
+    result.design = {**design.to_dict(), **gains}
+    m = pipeline.assess(axis, model, gains)
+    result.assessment = {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s,
+                         "Ms": m.ms, "noise_gain": m.noise_gain}
     tests = find_tests(responses)
     if tests:
         rec = as_record(responses, tests[0])
         try:
-            result.predicted = pipeline.predict(model, pid, rec).to_dict()
+            result.predicted = pipeline.predict(axis, model, gains, rec).measured.to_dict()
         except ValueError as exc:
             result.predicted_error = str(exc)
     return result
 
 
 def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, AxisAnalysis], Any]:
-    """Every axis of a log (``read_log``'s result) as :class:`AxisAnalysis`, and the pipeline that holds the
-    fits and designs (for the report)."""
+    """Every axis of a log (``read_log``'s result) as :class:`AxisAnalysis`, and the pipeline used (it keeps
+    nothing: the results are typed)."""
     from assistant.pipeline import DefaultPipeline
 
     pipeline = DefaultPipeline(settings)
@@ -242,11 +247,13 @@ def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -
 def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, Any], Any]:
     """Identify, design, assess and score every axis of a log (``read_log``'s result).
 
-    Returns the JSON-ready ``{"axes": {axis: AxisAnalysis.to_dict()}}`` and the pipeline (its fits, designs
-    and predictions feed the report); an axis that cannot be identified carries ``error`` instead of failing
-    the whole log. :func:`analyze_axes` gives the typed results.
+    Returns the JSON-ready ``{"axes": {axis: AxisAnalysis.to_dict()}}`` and, per axis, the typed
+    ``{"ident", "design"}`` the report plots; an axis that cannot be identified carries ``error``
+    instead of failing the whole log. :func:`analyze_axes` gives the typed results.
     """
-    results, pipeline = analyze_axes(data, settings, progress=progress)
+    results, _ = analyze_axes(data, settings, progress=progress)
+    fits = {axis: {"ident": r.identified if r.error is None else None, "design": r.design_result}
+            for axis, r in results.items()}
     out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
     source = str(getattr(next(iter(data.values()), None), "source", "") or "")
     if source.lower().endswith(".bin"):  # an ArduPilot DataFlash log: ATC_* proposals on its rate loops
@@ -257,7 +264,7 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
             out["arducopter"] = propose_atc(source)
         except (OSError, ValueError, KeyError) as exc:
             out["arducopter"] = {"error": f"no ATC_* proposal: {exc}"}
-    return out, pipeline
+    return out, fits
 
 
 def asdict_measured(m: Measured, test: LogTest) -> dict[str, Any]:
