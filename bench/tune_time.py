@@ -105,8 +105,7 @@ def _one_tune(sitl, tmp: str, speed: str, axes: str, *, sequential: bool, relay:
 
     return {
         "speed": speed, "axes": axes, "sequential": sequential,
-        "ok": out.get("state") == "done" and all((o.get("decision") or {}).get("decision") in ("kept", "reverted")
-                                                 for o in out.get("axes", {}).values()),
+        "ok": out.get("state") == "done" and all(_decided(o.get("decision") or {}) for o in out.get("axes", {}).values()),
         "state": out.get("state"), "abort_reason": out.get("abort_reason"),
         "vehicle_s": out.get("vehicle_s"), "vehicle_test_s": out.get("vehicle_test_s"),
         "wall_s": out.get("wall_s"), "wall_process_s": wall_process,
@@ -128,6 +127,12 @@ def _one_tune(sitl, tmp: str, speed: str, axes: str, *, sequential: bool, relay:
         "decisions": {a: (o.get("decision") or {}).get("decision") for a, o in out.get("axes", {}).items()},
         "decision_reasons": {a: (o.get("decision") or {}).get("reason") for a, o in out.get("axes", {}).items()},
     }
+
+
+def _decided(decision: dict) -> bool:
+    """An axis the session finished: kept, reverted, or skipped because its design predicts no gain."""
+    return decision.get("decision") in ("kept", "reverted") or (
+        decision.get("decision") == "skipped" and "predicts no improvement" in (decision.get("reason") or ""))
 
 
 def _median(runs: list[dict], key: str):
