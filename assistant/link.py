@@ -469,7 +469,7 @@ class Link:
         data = transport.recv(_READ_CHUNK)
         if not data and fd is None:
             time.sleep(_POLL_S)  # transports without a file descriptor: poll
-        return data if isinstance(data, (bytes, bytearray)) else (data or "").encode("latin-1")
+        return data if isinstance(data, (bytes, bytearray)) else (data or "").encode("latin-1")  # type: ignore[return-value]  # a bytearray is consumed as bytes
 
     def _batch(self, first: bytes) -> list[bytes]:
         """``first`` and every datagram already queued; a backlog loses its oldest telemetry frames."""
@@ -482,7 +482,7 @@ class Link:
             if not more:
                 break
             more = more if isinstance(more, (bytes, bytearray)) else more.encode("latin-1")
-            batch.append(more)
+            batch.append(more)  # type: ignore[arg-type]  # a bytearray is consumed as bytes
             total += len(more)
         if total <= BACKLOG_BYTES or not self.shed_backlog:
             return batch

@@ -72,6 +72,7 @@ class SimulatorProcess:
         deadline = time.monotonic() + self.ready_timeout
         line = b""
         with selectors.DefaultSelector() as sel:
+            assert self.proc.stdout is not None  # stdout=PIPE
             sel.register(self.proc.stdout, selectors.EVENT_READ)
             while not line.endswith(b"\n"):
                 remaining = deadline - time.monotonic()

@@ -119,18 +119,18 @@ class Telemetry:
                 for axis, volts in started:
                     self.recorder.write("/disturbance", t, {"axis": axis, "volts": volts})
         elif kind == "PID_TUNING":
-            axis = PID_AXIS.get(msg.axis)
+            pid_axis = PID_AXIS.get(msg.axis)
             t = self._stamp_t
-            if axis is None or t is None:
+            if pid_axis is None or t is None:
                 return
             u = msg.P + msg.I + msg.D + msg.FF
             with self._lock:
-                self.axes[axis].append(t, msg.desired, msg.achieved, u)
+                self.axes[pid_axis].append(t, msg.desired, msg.achieved, u)
                 if self.recorder is not None:  # the log holds d as known now; window() looks it up again
-                    d = self._d_volts[axis][bisect.bisect_right(self._d_times[axis], t) - 1]
+                    d = self._d_volts[pid_axis][bisect.bisect_right(self._d_times[pid_axis], t) - 1]
             if self.recorder is not None:
-                self.recorder.write(f"/pid/{axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
-                                                        "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
+                self.recorder.write(f"/pid/{pid_axis}", t, {"desired": msg.desired, "achieved": msg.achieved, "u": u,
+                                                            "P": msg.P, "I": msg.I, "D": msg.D, "FF": msg.FF, "d": d})
         elif kind == "COMMAND_ACK" and msg.command == MAV_CMD_DISTURBANCE and msg.result == 0:
             # The vehicle applies the disturbance from its next control step on and sends the
             # ACK in that step's datagram, before its ATTITUDE: the start time is that ATTITUDE's.

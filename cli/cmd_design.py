@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from typing import Any
 
 from cli.common import CliError, add_json_flag, emit_json, status, to_float_list
 
@@ -124,7 +125,8 @@ def _box_of(data, shift: float):
     """The 95 % (b0, L) box of an identified-model JSON (``b0_ci``, ``L_ci``), L shifted by the hold; None if absent."""
     if not isinstance(data, dict):
         return None
-    b, L = data.get("b0_ci"), data.get("L_ci")
+    b: Any = data.get("b0_ci")  # None or a non-pair raises TypeError/ValueError below
+    L: Any = data.get("L_ci")
     try:
         (b_lo, b_hi), (l_lo, l_hi) = (float(v) for v in b), (float(v) for v in L)
     except (TypeError, ValueError):
@@ -281,7 +283,7 @@ def _run_design(args) -> int:
                  quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max, noise_max_V=args.noise_max,
                  ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max)
     out = des.to_dict()
-    compare = []
+    compare: list[dict[str, Any]] = []
     if args.compare:
         from tuning.classic import classic_tunings
 
@@ -295,10 +297,11 @@ def _run_design(args) -> int:
                                 "pid": paper.pid.to_dict(), "evaluation": paper.evaluation.to_dict()})
             except ValueError as exc:
                 compare.append({"method": "paper", "applicable": False, "reason": str(exc), "pid": None})
-        for c in classic_tunings(model, names):
-            row = c.to_dict()
-            if c.applicable:
-                ev = evaluate(model, c.pid, delta=args.delta, scenario=des.evaluation.scenario,
+        for ct in classic_tunings(model, names):
+            row = ct.to_dict()
+            if ct.applicable:
+                assert ct.pid is not None  # an applicable tuning carries its PID
+                ev = evaluate(model, ct.pid, delta=args.delta, scenario=des.evaluation.scenario,
                               quantization_deg=args.quantization_deg)
                 row["evaluation"] = ev.to_dict()
             compare.append(row)
@@ -316,6 +319,7 @@ def _run_design(args) -> int:
             f" (settling ~{_fmt(ref.settling_estimate_s, 3)} s)\n")
     if des.method == "ude-opt":
         o = des.optimization
+        assert o is not None  # a ude-opt design carries its optimization record
         met = o["met"]
         w.write(f"method  ude-opt: IAE_d minimized with the true delay, {o['structure']} parameters"
                 f" ({'Table 1 row' if o['structure'] == 'table1' else 'feedback gains freed in the 2-DOF structure'})\n")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -152,7 +152,7 @@ def from_arrays(t, u, y, r=None, d=None, axis: str = "roll", source: str = "", *
     t_sorted = t[order]
     _, first = np.unique(t_sorted, return_index=True)
     pick = order[first]
-    take = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
+    take: Callable[[Any], Any] = lambda a: None if a is None else np.asarray(a, dtype=float)[pick]  # noqa: E731
     try:
         return StepData(t[pick], take(u), take(y), take(r), take(d), axis, source, **meta)
     except IdentificationError as exc:

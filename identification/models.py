@@ -177,12 +177,18 @@ class PlantModel:
     @property
     def den(self) -> list[float]:
         """Denominator of G(s), highest power first (monic)."""
-        return [1.0, self.a0] if self.order == 1 else [1.0, float(self.a1), self.a0]
+        if self.order == 1:
+            return [1.0, self.a0]
+        assert self.a1 is not None  # second order
+        return [1.0, float(self.a1), self.a0]
 
     @property
     def a(self) -> list[float]:
         """Denominator coefficients ``[a0, ..., a_{n-1}]`` lowest power first, as in eq. (2)."""
-        return [self.a0] if self.order == 1 else [self.a0, float(self.a1)]
+        if self.order == 1:
+            return [self.a0]
+        assert self.a1 is not None  # second order
+        return [self.a0, float(self.a1)]
 
     def with_delay(self, L: float) -> "PlantModel":
         """Copy with another delay."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -53,15 +54,15 @@ def read_tlog(path: str | Path, axis: str | None = None) -> dict[str, StepData]:
 
     path = Path(path)
     wanted = wanted_axes(axis)
-    t = {a: [] for a in AXES}
-    y = {a: [] for a in AXES}
-    u = {a: [] for a in AXES}
-    r_t = {a: [] for a in AXES}
-    r = {a: [] for a in AXES}
+    t: dict[str, list[float]] = {a: [] for a in AXES}
+    y: dict[str, list[float]] = {a: [] for a in AXES}
+    u: dict[str, list[float]] = {a: [] for a in AXES}
+    r_t: dict[str, list[float]] = {a: [] for a in AXES}
+    r: dict[str, list[float]] = {a: [] for a in AXES}
     vehicle = None  # (system, component) of the first ATTITUDE: ignore other sources
     last_att = None
     beats: list[tuple[float, bool]] = []  # the vehicle's HEARTBEATs: (log time, armed)
-    armed_at = {a: [] for a in AXES}
+    armed_at: dict[str, list[bool]] = {a: [] for a in AXES}
     try:
         log = mavutil.mavlogfile(str(path), robust_parsing=True)
         try:
@@ -181,9 +182,9 @@ def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "au
     out_field = {"roll": "ROut", "pitch": "POut", "yaw": "YOut"}
     rate_field = {"roll": "R", "pitch": "P", "yaw": "Y"}
     pid_name = {"roll": "PIDR", "pitch": "PIDP", "yaw": "PIDY"}
-    att: dict[str, dict[int, object]] = {"ANG": {}, "ATT": {}}
-    rate: dict[int, object] = {}
-    pids: dict[str, dict[int, object]] = {n: {} for n in pid_name.values()}
+    att: dict[str, dict[int, Any]] = {"ANG": {}, "ATT": {}}  # pymavlink DFMessage (duck-typed)
+    rate: dict[int, Any] = {}
+    pids: dict[str, dict[int, Any]] = {n: {} for n in pid_name.values()}
     events, modes, arm = [], [], []
     try:
         log = DFReader.DFReader_binary(str(path), zero_time_base=False)
@@ -221,10 +222,10 @@ def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "au
     kind = "rate" if loop == "rate" or (loop == "auto" and (rate_loop or has_pid)) else "angle"
     if kind == "rate" and not (rate_loop or has_pid):
         raise LogReadError(f"{path}: no RATE or PIDR/PIDP/PIDY messages: this DataFlash log holds no rate loop")
-    t = {a: [] for a in AXES}
-    y = {a: [] for a in AXES}
-    u = {a: [] for a in AXES}
-    r = {a: [] for a in AXES}
+    t: dict[str, list[float]] = {a: [] for a in AXES}
+    y: dict[str, list[float]] = {a: [] for a in AXES}
+    u: dict[str, list[float]] = {a: [] for a in AXES}
+    r: dict[str, list[float]] = {a: [] for a in AXES}
     if kind == "rate" and rate_loop:
         stamps = sorted(rate)
         units = "u = RATE.ROut/POut/YOut (normalized -1..1); y = RATE.R/P/Y (deg/s -> rad/s); r = RATE.RDes/PDes/YDes (deg/s -> rad/s)"

@@ -54,7 +54,7 @@ def _excited_regions(t: np.ndarray, u: np.ndarray, settle: float) -> list[tuple[
     active = spread > 5.0 * quiet + 1e-12 * max(1.0, float(np.abs(u).max()))
     edges = np.diff(np.concatenate([[0], active.astype(int), [0]]))
     begins, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0]
-    return [(int(b), int(min(e + w, u.size - 1))) for b, e in zip(begins, ends)]
+    return [(int(b), int(min(int(e) + w, u.size - 1))) for b, e in zip(begins, ends)]
 
 
 def find_steps(

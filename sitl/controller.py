@@ -87,7 +87,7 @@ class AxisController:
         self.u_max = u_max
         self.P = self.I = self.D = self.u = 0.0
         self.terms = (0.0, 0.0, 0.0)
-        self._yf = None  # filtered measurement of the last step (None: not started)
+        self._yf: float | None = None  # filtered measurement of the last step (None: not started)
         self._y = 0.0
         self._ed = 0.0  # derivative input gamma r - y_f of the last step
         self._r = 0.0

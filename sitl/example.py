@@ -23,12 +23,24 @@ def record(path, seed: int = 0) -> int:
     """Write the example log to ``path``; returns the number of control steps."""
     v = Vehicle(seed=seed)
     steps = int(round(DURATION / v.dt))
-    schedule = {
-        0: lambda log: (v.arm(True), log.event(v.time, "example", "armed")),
-        100: lambda log: (v.set_setpoint(math.radians(5), 0.0, 0.0), log.event(v.time, "example", "roll step 5 deg")),
-        200: lambda log: (v.set_setpoint(math.radians(5), math.radians(-5), 0.0), log.event(v.time, "example", "pitch step -5 deg")),
-        500: lambda log: (v.set_disturbance(0, -2.0), log.disturbance(v.time, 1, -2.0)),
-    }
+
+    def arm(log) -> None:
+        v.arm(True)
+        log.event(v.time, "example", "armed")
+
+    def roll_step(log) -> None:
+        v.set_setpoint(math.radians(5), 0.0, 0.0)
+        log.event(v.time, "example", "roll step 5 deg")
+
+    def pitch_step(log) -> None:
+        v.set_setpoint(math.radians(5), math.radians(-5), 0.0)
+        log.event(v.time, "example", "pitch step -5 deg")
+
+    def disturb(log) -> None:
+        v.set_disturbance(0, -2.0)
+        log.disturbance(v.time, 1, -2.0)
+
+    schedule = {0: arm, 100: roll_step, 200: pitch_step, 500: disturb}
     with McapLog(path) as log:
         log.event(0.0, "example", f"sitl.example seed={seed}")
         for k in range(steps):

@@ -18,6 +18,7 @@
 from __future__ import annotations
 
 from collections import deque
+from typing import BinaryIO
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -51,7 +52,7 @@ class LogService:
         self.log = log
         self.data_per_step = int(data_per_step)
         self._queue: deque = deque()  # [ofs, end, eof] ranges still to send
-        self._reader = None
+        self._reader: BinaryIO | None = None
         server.counters.setdefault("log_entries", 0)
         server.counters.setdefault("log_data", 0)
         server.counters.setdefault("log_requests_dropped", 0)

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import time
 from pathlib import Path
+from typing import Any, BinaryIO
 
 from mcap.writer import CompressionType, IndexType, Writer
 
@@ -46,11 +47,11 @@ class McapLog:
             raise ValueError(f"decimate must be an integer >= 1, got {decimate!r}")
         self.path = Path(path)
         self.decimate = int(decimate)
-        self._file = None
-        self._writer = None
-        self._channels = {}
+        self._file: BinaryIO | None = None
+        self._writer: Any = None  # mcap.writer.Writer (untyped) while open
+        self._channels: dict[str, int] = {}
         self._seq = 0
-        self._last_setpoint = None
+        self._last_setpoint: list[float] | None = None
         self.time_utc = 0  # wall clock at the start, s since 1970 (LOG_ENTRY.time_utc)
         self.size = 0  # bytes readable as complete records (updated by sync)
 
@@ -79,6 +80,7 @@ class McapLog:
         if self._writer is None:
             return self.size
         self._finalize_chunk()
+        assert self._file is not None  # open while the writer is
         self._file.flush()
         self.size = self._file.tell()
         return self.size

@@ -38,8 +38,8 @@ class SitlProcess:
         self.args = args
         self.ready_timeout = ready_timeout
         self.cwd = cwd
-        self.proc = None
-        self.links = []
+        self.proc: subprocess.Popen[bytes] | None = None
+        self.links: list[str] = []
         self.log = None
         self.stderr_text = ""
 
@@ -62,6 +62,7 @@ class SitlProcess:
         deadline = time.monotonic() + self.ready_timeout
         line = b""
         with selectors.DefaultSelector() as sel:
+            assert self.proc.stdout is not None  # stdout=PIPE
             sel.register(self.proc.stdout, selectors.EVENT_READ)
             while not line.endswith(b"\n"):
                 remaining = deadline - time.monotonic()
@@ -79,6 +80,7 @@ class SitlProcess:
         return self
 
     def _finish(self, timeout: float = 10.0) -> str:
+        assert self.proc is not None  # only called once __enter__ started it
         if self.proc.poll() is None:
             self.proc.terminate()
         try:
@@ -94,6 +96,7 @@ class SitlProcess:
     def stop(self) -> int:
         """SIGTERM, wait, return the exit code (stderr kept in ``stderr_text``)."""
         self._finish()
+        assert self.proc is not None
         return self.proc.returncode
 
     def __exit__(self, *exc):

@@ -147,9 +147,9 @@ def _poll(server, timeout: float) -> None:
             return
         if not ready:
             return
-        ready = set(ready)
+        ready_fds = set(ready)
         for link in server.links:
-            for peer, data in link.poll(ready):
+            for peer, data in link.poll(ready_fds):
                 server.feed(peer, data)
         server.flush()  # replies go out before the next wait
         timeout = 0.0

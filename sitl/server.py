@@ -11,6 +11,7 @@ import hashlib
 import math
 import struct
 import sys
+from typing import Any
 
 from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
@@ -124,7 +125,7 @@ class MavlinkServer:
         self.signing_key = signing_key
         self._stream_timestamps: dict[tuple[int, int, int], int] = {}
         self.log = log
-        self.links = []
+        self.links: list[Any] = []  # duck-typed transports (write/recv)
         self._sink = _Capture()
         self.out = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
         if signing_key is not None:
@@ -132,12 +133,12 @@ class MavlinkServer:
             self.out.signing.sign_outgoing = True
             self.out.signing.link_id = 0
             self.out.signing.timestamp = signing_timestamp()
-        self.parsers = []
-        self._pending = []  # frames waiting for flush()
-        self._with_next_step = []  # frames that go out with the next control step's telemetry
+        self.parsers: list[Any] = []  # pymavlink parsers (untyped)
+        self._pending: list[bytes] = []  # frames waiting for flush()
+        self._with_next_step: list[bytes] = []  # frames that go out with the next control step's telemetry
         self._pending_len = 0
         self.counters = {"bytes": 0, "received": 0, "bad_frames": 0, "refused_unsigned": 0, "parser_errors": 0, "handler_errors": 0, "ftp_naks": 0}
-        self.intervals = {}  # message id -> period in control steps (0 = off)
+        self.intervals: dict[int, int] = {}  # message id -> period in control steps (0 = off)
         for msg_id in STREAMED:
             self._set_interval(msg_id, DEFAULT_INTERVAL_US.get(msg_id, -1))
         self._handlers = {
@@ -219,7 +220,7 @@ class MavlinkServer:
         if self.signing_key is not None:
             self.send(cls(*(ordered[cls.ordered_fieldnames.index(n)] for n in cls.fieldnames)))
             return
-        flat = []
+        flat: list[Any] = []
         for value in ordered:  # array fields (e.g. a quaternion) are consecutive struct items
             if isinstance(value, (list, tuple)):
                 flat.extend(value)
@@ -305,6 +306,7 @@ class MavlinkServer:
         index = self.vehicle.params.index_of(name) if name else None
         if index is None:
             return  # unknown name: no reply (docs/interfaces.md section 3)
+        assert name is not None  # index_of found it
         previous = self.vehicle.params.values[index]
         value = float(msg.param_value)
         accepted, stored = self.vehicle.set_param(name, value)

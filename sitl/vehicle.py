@@ -93,7 +93,7 @@ class Vehicle:
         self.armed = False
         self.setpoint = [0.0, 0.0, 0.0]  # roll, pitch, yaw, rad
         self.disturbance = [0.0, 0.0, 0.0]  # V added to each axis input
-        self._disturbance_end = [None, None, None]  # step at which it stops (None: held)
+        self._disturbance_end: list[int | None] = [None, None, None]  # step at which it stops (None: held)
         self._pipeline = deque([(0.0, 0.0, 0.0, 0.0)] * (1 + self.constants.transport_steps))
 
     @property

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 from identification.models import PlantModel
 from tuning.errors import InfeasibleError, LmiSolveError
@@ -55,7 +56,7 @@ class Evaluation:
     def to_dict(self) -> dict:
         """The JSON contract (docs/architecture.md) for ``evaluate`` (plus extras)."""
         m, s = self.margins, self.sim
-        out = dict(self.pid.to_dict())
+        out: dict[str, Any] = dict(self.pid.to_dict())
         out.update(
             IAE=s.IAE, ITAE=s.ITAE, RMSE=s.RMSE, TV=s.TV, IAE_d=s.IAE_d,
             GM=m.gm_paper, PM_deg=m.pm_deg, DM_s=m.dm_s, mu_bar=self.mu_bar, delta=self.delta,

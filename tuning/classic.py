@@ -72,6 +72,7 @@ def process_class(model: PlantModel) -> tuple[str, dict]:
         return "unstable", {}
     if model.b1 != 0.0:
         return "zero", {}
+    assert model.a1 is not None  # second order
     a0, a1 = model.a0, float(model.a1)
     if a0 == 0 and a1 == 0:
         return "double_integrator", {"k": model.b0, "L": L}

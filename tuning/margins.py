@@ -239,6 +239,7 @@ def _nyquist_rhp_count(Lr, L: float, w_min: float) -> int:
         w_hi = 10.0 ** (math.log10(max(w_min, 1e-12)) + decades + 4)
         if abs(complex(np.asarray(Lr(1j * w_hi)).ravel()[0])) < 1e-3:
             break
+    assert w_hi is not None  # the loop above runs at least once
     axis = np.logspace(math.log10(eps), math.log10(w_hi), 12000)
     theta = np.linspace(-math.pi / 2, math.pi / 2, 1001)
     s = np.concatenate([-1j * axis[::-1], eps * np.exp(1j * theta[1:-1]), 1j * axis])

@@ -348,8 +348,7 @@ def _x_of_free(p: PID2DOF, param: _Param) -> np.ndarray:
         alpha = p.alpha if p.alpha > 0 else math.exp(param.bounds[4][0]) * 10
         ratio = p.alpha / p.tau if (p.alpha > 0 and p.tau > 0) else 1.0
         x += [alpha, max(ratio, 1.0)]
-    x = np.log(x)
-    return np.clip(x, [b[0] for b in param.bounds], [b[1] for b in param.bounds])
+    return np.clip(np.log(x), [b[0] for b in param.bounds], [b[1] for b in param.bounds])
 
 
 @dataclass
@@ -589,7 +588,7 @@ def optimize_feedback(
         relaxed = []
     figs = {c.name: _figures(pid, c, lim) for c in corners}
     slack = {name: _slack(f, lim) for name, f in figs.items()}
-    binding = min(slack, key=slack.get)
+    binding = min(slack, key=slack.__getitem__)
     params = {n: float(math.exp(v)) for n, v in zip(param.names, x)}
     return OptimizeResult(pid=pid, structure=structure, params=params, iae_d_surrogate=math.exp(obj),
                           table1_iae_d=structure_iae["table1"], free_iae_d=structure_iae["free"], limits=lim,
@@ -623,6 +622,7 @@ def _table1_x0(model: PlantModel, start: PID2DOF, scale: float):
             a0m = Ki * b0 * T
             x = [math.log(T), math.log(a0m)]
         else:
+            assert model.a1 is not None  # second order
             a1 = float(model.a1)
             # Kp b0 = a0m - a0 + a1m/T, Kd b0 = a1m - a1 + 1/T, Ki b0 = a0m/T
             # -> Kp b0 = Ki b0 T - a0 + (Kd b0 + a1) - 1/T

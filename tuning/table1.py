@@ -49,6 +49,7 @@ def table1_gains(model: PlantModel, ref: ReferenceModel, T: float, *, N: float =
             Td = (a0m - a0 + 1.0 / T) * L / (b0 * Kp)
         f_tau, alpha = 0.0, 0.0
     else:
+        assert model.a1 is not None and ref.a1m is not None  # second order (orders checked equal above)
         a1, a1m = float(model.a1), float(ref.a1m)
         Kp = (a0m - a0 + a1m / T) / b0
         Td = (a1m - a1 + 1.0 / T) / (b0 * Kp)

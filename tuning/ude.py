@@ -25,7 +25,11 @@ def ude_controller(model: PlantModel, ref: ReferenceModel, T: float):
 
     T = _check_T(T)
     ref = ref.for_order(model.order)
-    am = [ref.a0m] if model.order == 1 else [ref.a0m, float(ref.a1m)]
+    if model.order == 1:
+        am = [ref.a0m]
+    else:
+        assert ref.a1m is not None  # for_order(2) gives a second-order reference
+        am = [ref.a0m, float(ref.a1m)]
     a = model.a
     v1 = np.array(am + [1.0])
     v2 = np.array([0.0] + [am[i] - a[i] for i in range(model.order)])

@@ -53,9 +53,10 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     scored.sort(key=lambda s: (s[0], s[1]))
     if scored:
         out.append(scored[0][2])
-    for pid in simc:
-        if loop_margins(model, pid).stable:
-            out.append(pid)
+    for simc_pid in simc:
+        assert simc_pid is not None  # an applicable tuning carries its PID
+        if loop_margins(model, simc_pid).stable:
+            out.append(simc_pid)
     return out
 
 
@@ -190,7 +191,7 @@ def design_ude_opt(
         failures.setdefault("nominal", []).append(f"mu_bar ({ev.mu_bar} < {mu_min:g})")
     feasible = res.feasible and not any(failures.values())
     slack = {name: m.ms / user_ms for name, m in checks.items()}
-    binding_corner = max(slack, key=slack.get)
+    binding_corner = max(slack, key=slack.__getitem__)
     binding = _binding(checks[binding_corner], reported)
     if res.relaxed:
         notes.append("relaxed to find a design: " + "; ".join(res.relaxed))
