@@ -11,8 +11,12 @@
   ``ATC_RAT_P/I/D`` (:func:`assistant.ardupilot_model.map_design`), and judges the mapped loop as
   the firmware runs it (margins, the 400 Hz simulation).
 
-The session passes the design's ``PID2DOF`` fields around; the vehicle keeps the ``ATC_*``
-values each design maps to and pushes those. Yaw is tuned the same way (a yaw attitude step,
+The session's gains of an ArduCopter axis are its ``ATC_*`` values: ``design`` returns a
+:class:`MappedDesign` (the ``tuning.Design`` and the values it maps to), the profile's
+``gains_from_design`` reads them, ``assess`` builds a ``tuning.margins.Margins`` of the mapped
+loop (``ap_margins``; the design must also settle in the 400 Hz simulation), and the vehicle
+writes a ``WritePlan``'s parameter values in the plan's checked order. The gate's rule set is
+:func:`gate_constraints` (stable, PM, DM >= 5 ms). Yaw is tuned the same way (a yaw attitude step,
 a yaw torque step from the two counter-clockwise motors) with a slower reference (0.5 s).
 """
 
@@ -41,12 +45,12 @@ from assistant.ardupilot_model import (
 )
 from assistant.evaluation import Measured, measure
 from assistant.link import Link, LinkError
-from assistant.params import ParamError, write_backup
+from assistant.params import ParamError, RestoreError, RestoreReport, WritePlan, plan_writes, write_backup
 from assistant.profiles.arducopter import ArduCopterProfile, is_arducopter
-from assistant.profiles.base import VehicleProfile
-from assistant.session import Pipeline
+from assistant.profiles.base import ProfileError, VehicleProfile
+from assistant.session import Pipeline, Prediction
 
-__all__ = ["TEST_PARAMS", "ArduCopterPipeline", "ArduCopterVehicle", "cli_session", "is_arducopter"]
+__all__ = ["TEST_PARAMS", "ArduCopterPipeline", "ArduCopterVehicle", "MappedDesign", "cli_session", "gate_constraints", "is_arducopter"]
 
 TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_MUL", "SIM_ENGINE_FAIL")
 
@@ -109,6 +113,8 @@ class ArduCopterVehicle:
         self.retested: list[str] = []  # axes whose test was flown again
         self.fail_after_sets: int | None = None  # fault injection for tests: raise after this many sets
         self._sets = 0
+        self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+        self.restore_budget_s = 40.0  # wall s a restore may take (read back, write, read back again)
 
     # --- VehicleLike ---------------------------------------------------------------------
     def connect(self) -> None:
@@ -143,34 +149,36 @@ class ArduCopterVehicle:
             self._set({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)})
         return {a: {n: params[n] for n in param_names(a)} for a in axes}
 
-    def push(self, gains: Mapping[str, Mapping[str, float]], label: str = "tuned") -> None:
-        """Push each axis's ``ATC_*`` values: the mapped design (``tuned``) or parameter values (``original``)."""
-        values: dict[str, float] = {}
-        for axis, g in gains.items():
-            if all(k.startswith("ATC_") for k in g):
-                values.update(g)
-            else:
-                if axis not in self.mapped:
-                    raise ParamError(f"{axis}: no ATC mapping for the design (design first)")
-                values.update(self.mapped[axis])
-        self._set(values)
+    def push(self, plan: WritePlan, label: str = "tuned") -> None:
+        """Write ``plan``'s ``ATC_*`` values in its (checked) order, each verified by its echo.
+
+        The session's gains of an ArduCopter axis are its ``ATC_*`` values (the profile's
+        vocabulary), so each step's key is a parameter name.
+        """
+        for axis, goal in plan.goal.items():
+            problems = self.profile.check_gains(axis, goal)
+            if problems:
+                raise ParamError(f"{axis}: " + "; ".join(problems))
+        for step in plan.steps:
+            self._tick()
+            self._set(self.profile.gains_to_params(step.axis, {step.key: step.value}))
+
+    def known_gains(self, axis: str) -> dict[str, float] | None:
+        """The ``ATC_*`` values of ``axis`` the vehicle last confirmed (no traffic); ``None`` when one is unknown."""
+        names = param_names(axis)
+        if any(n not in self.current for n in names):
+            return None
+        return {n: self.current[n] for n in names}
+
+    @property
+    def restore_command(self) -> str:
+        """The command that finishes a restore from this session's backup."""
+        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
 
     def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
-        """The design fields of each axis whose pushed ``ATC_*`` values all read back unchanged.
-
-        An axis whose values read back differently returns its parameter values instead, which
-        the session's verify reports as a mismatch.
-        """
-        out = {}
-        for axis in axes:
-            names = param_names(axis)
-            got = self._flight().params.get_many(names)
-            want = self.mapped.get(axis, {})
-            if want and all(_f32(got[n]) == _f32(want[n]) for n in want):
-                out[axis] = dict(self.design_fields.get(axis, {}))
-            else:
-                out[axis] = got
-        return out
+        """The ``ATC_*`` values of each axis as the vehicle reads them back."""
+        client = self._flight().params
+        return {axis: {n: float(v) for n, v in client.get_many(param_names(axis)).items()} for axis in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
@@ -197,13 +205,66 @@ class ArduCopterVehicle:
         self.tests_s.append(spent)
         return records
 
-    def restore(self) -> None:
-        """Torque step off, level, every changed parameter back (verified); raises if one does not go back."""
+    def restore(self, safe: Any = None) -> RestoreReport:
+        """Torque step off, level, every changed parameter back (verified by reading back).
+
+        The ``ATC_*`` values go back in an order ``safe`` accepts (:func:`assistant.params.plan_writes`,
+        best effort when none), then the test's own parameters; everything changed is read back
+        and written again until it holds or ``restore_budget_s`` has passed.
+
+        Raises
+        ------
+        RestoreError
+            Naming every parameter not (known to be) at its original value, with the report.
+        """
+        import time
+
         flight = self._flight()
         for p in flight.make_safe():
             self.close_problems.append(f"make safe: {p}")
         self.fail_after_sets = None
-        self._set({n: v for n, v in self.original.items() if n in self.pushed}, restoring=True)
+        original = {n: v for n, v in self.original.items() if n in self.pushed}
+        report = RestoreReport(original=dict(original), actual={n: None for n in original})
+        end = time.monotonic() + self.restore_budget_s
+        last_error = ""
+        while True:
+            try:
+                self._restore_once(original, safe, report)
+                got = flight.params.get_many(sorted(original))
+                for n in original:
+                    report.actual[n] = float(got[n]) if n in got else None
+                    if n in got:
+                        self.current[n] = float(got[n])
+            except (ParamError, TimeoutError, LinkError) as exc:
+                last_error = str(exc)
+            if report.complete:
+                return report
+            if time.monotonic() > end or self.link.lost:
+                raise RestoreError(f"restore incomplete: {', '.join(report.differs)} not back"
+                                   + (f" ({last_error})" if last_error else ""), report.differs, report)
+
+    def _restore_once(self, original: Mapping[str, float], safe: Any, report: RestoreReport) -> None:
+        """One pass: write every parameter not (known to be) at its original, ATC_* in a checked order."""
+        todo = {n: v for n, v in original.items()
+                if self.current.get(n) is None or _f32(self.current[n]) != _f32(v)}
+        start: dict[str, dict[str, float]] = {}
+        goal: dict[str, dict[str, float]] = {}
+        for axis in ("roll", "pitch", "yaw"):
+            names = [n for n in param_names(axis) if n in todo]
+            if names and all(n in self.current for n in param_names(axis)):
+                start[axis] = {n: self.current[n] for n in param_names(axis)}
+                goal[axis] = {**start[axis], **{n: todo[n] for n in names}}
+        order: list[tuple[str, float]] = []
+        if goal:
+            plan = plan_writes(start, goal, safe, best_effort=True)
+            report.plans.append(plan)
+            order = [(s.key, s.value) for s in plan.steps]
+        done: set[str] = set()
+        for name, value in order + sorted(todo.items()):
+            if name in done or name not in todo:
+                continue
+            done.add(name)
+            self._set({name: value}, restoring=True)
 
     def check(self) -> None:
         self.link.check()
@@ -234,6 +295,10 @@ class ArduCopterVehicle:
     def flight_s(self) -> float:
         return 0.0 if self.flight is None else self.flight.flight_s
 
+    def _tick(self) -> None:
+        if self.on_tick is not None:
+            self.on_tick()
+
     def _flight(self) -> CopterFlight:
         if self.flight is None:
             raise LinkError("vehicle not connected (call connect first)")
@@ -246,6 +311,7 @@ class ArduCopterVehicle:
                 raise KeyboardInterrupt  # injected: an interruption in the middle of a push
             self.pushed.add(name)
             self._sets += 1
+            self.current.pop(name, None)  # unknown until the echo says
             self.current[name] = client.set(name, value)
 
 
@@ -306,8 +372,8 @@ class ArduCopterPipeline:
         return bool(self._fits[id(rec)][1].fit_r2 >= max(self.min_fit_r2, 0.98))
 
     def as_pipeline(self) -> Pipeline:
-        return Pipeline(identify=self.identify, design=self.design, assess=self.assess, predict=self.predict,
-                        measure=self.measure)  # no use_profile: the mapping needs the vehicle's current values
+        return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
+                        predict=self.predict, measure=self.measure)  # no use_profile: the mapping needs the vehicle's values
 
     # --- measuring -------------------------------------------------------------------------
     def _d_eq(self, rec: CopterRecord) -> float:
@@ -349,7 +415,7 @@ class ArduCopterPipeline:
             self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
         return self._fits[key][2]
 
-    def measure(self, rec: CopterRecord) -> Measured:
+    def measure(self, axis: str, rec: CopterRecord) -> Measured:
         """The hover's indices: IAE etc. over the step (up and back), IAE_d per unit output over the torque step."""
         if rec.t_dist is None:
             return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_end, amplitude=rec.amplitude)
@@ -357,27 +423,37 @@ class ArduCopterPipeline:
         return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_off, amplitude=rec.amplitude,
                        t_dist=rec.t_dist, volts=d)
 
-    # --- identify / design ---------------------------------------------------------------------
-    def identify(self, rec: CopterRecord) -> tuple[Any, dict[str, Any]]:
-        from identification import PlantModel
+    # --- identify / model / design ------------------------------------------------------------
+    def identify(self, axis: str, rec: CopterRecord) -> Any:
+        """The rate plant's ``IdentifiedAxis`` (FOPTD from the rate controller's output to the body rate)."""
+        from identification import NotIdentifiableError
 
-        rate = self._fit_rate(rec)
+        try:
+            rate = self._fit_rate(rec)
+        except ValueError as exc:
+            raise NotIdentifiableError(f"rate-plant fit: {exc}") from exc
         ident = self._fits[id(rec)][1]
         if not math.isfinite(ident.fit_r2) or ident.fit_r2 < self.min_fit_r2:
-            raise ValueError(f"rate-plant fit R² {ident.fit_r2:.3f} below {self.min_fit_r2:g}")
-        L = rate["L"]
-        self.identified[rec.axis] = ident
-        self.rate_models[rec.axis] = rate
-        angle = PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], L)
-        self._axis_of_model[id(angle)] = rec.axis
-        info = {"b0": rate["b0"], "a0": rate["a0"], "L": L, "fit_r2": float(ident.fit_r2),
-                "structure": "foptd (rate) -> b0/(s(s+a0)) e^-Ls (angle)", "warnings": list(ident.warnings)}
-        return angle, info
+            raise NotIdentifiableError(f"rate-plant fit R² {ident.fit_r2:.3f} below {self.min_fit_r2:g}")
+        self.identified[axis] = ident
+        self.rate_models[axis] = rate
+        return ident
 
-    def design(self, model: Any) -> tuple[dict[str, float], dict[str, Any]]:
+    def model(self, axis: str, ident: Any) -> Any:
+        """The angle plant ``b0/(s(s+a0)) e^{-Ls}`` of the identified rate plant (``L`` with the telemetry hold)."""
+        from identification import PlantModel
+
+        rate = self.rate_models[axis]
+        return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
+
+    def design(self, axis: str, model: Any, constraints: Any = None) -> "MappedDesign":
+        """``tuning.design`` on the angle plant, mapped onto the axis's ``ATC_*`` values.
+
+        The design keeps its own settings (``method``, ``gm_min``); ``constraints`` is the gate's,
+        which judges the mapped loop (:meth:`assess`).
+        """
         from tuning import ReferenceModel, design
 
-        axis = self._axis_of_model[id(model)]
         settling = self.yaw_settling if axis == "yaw" else self.settling  # yaw: 20x less torque per unit output
         result = design(model, ReferenceModel.from_settling(settling), method=self.method, T="auto", gm_min=self.gm_min)
         pid = result.pid.to_dict()
@@ -387,32 +463,56 @@ class ArduCopterPipeline:
         mapping = map_design(pid, current, wc=result.margins.wc, input_tc=ref_tc, force=self.force,
                              envelope_rad=envelope)
         if mapping.problems and not self.force:
-            raise ValueError("mapping outside the documented ranges: " + "; ".join(mapping.problems))
+            raise ProfileError("mapping outside the documented ranges: " + "; ".join(mapping.problems))
+        params = axis_to_params(axis, mapping.gains)
+        if axis == "pitch":  # one ATC_INPUT_TC for all axes: roll's mapping sets it, pitch's agrees
+            params["ATC_INPUT_TC"] = self.vehicle.mapped.get("roll", {}).get("ATC_INPUT_TC", params["ATC_INPUT_TC"])
         self.designs[axis] = result
         self.mappings[axis] = mapping
-        self.vehicle.mapped[axis] = axis_to_params(axis, mapping.gains)
-        if axis == "pitch":  # one ATC_INPUT_TC for all axes: roll's mapping sets it, pitch's agrees
-            self.vehicle.mapped[axis]["ATC_INPUT_TC"] = self.vehicle.mapped.get("roll", {}).get(
-                "ATC_INPUT_TC", self.vehicle.mapped[axis]["ATC_INPUT_TC"])
+        self.vehicle.mapped[axis] = params
         self.vehicle.design_fields[axis] = dict(pid)
         info = result.to_dict()
-        info["arducopter"] = {"params": self.vehicle.mapped[axis], **mapping.to_dict(),
+        info["arducopter"] = {"params": dict(params), **mapping.to_dict(),
                               "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                  "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
-        return pid, info
+        return MappedDesign(result=result, params=dict(params), info=info)
 
-    def _axis_for(self, model: Any) -> str:
-        return self._axis_of_model[id(model)]
+    def _atc(self, axis: str, gains: Mapping[str, float]) -> tuple[dict[str, float], AtcAxis]:
+        """The axis's full ``ATC_*`` values for ``gains`` (missing ones: the vehicle's current) and the controller."""
+        params = {n: self.vehicle.current[n] for n in param_names(axis) if n in self.vehicle.current}
+        params.update({k: float(v) for k, v in gains.items()})
+        mapped = self.vehicle.mapped.get(axis)
+        if axis in self.mappings and mapped is not None and all(_f32(params.get(n, math.nan)) == _f32(v) for n, v in mapped.items()):
+            return params, self.mappings[axis].gains  # the mapped design itself
+        return params, axis_from_params(axis, params)
 
-    def assess(self, model: Any, pid: dict[str, float]) -> dict[str, Any]:
-        """Margins of the loop the firmware will run with the mapped values (not of the design)."""
-        axis = self._axis_for(model)
-        g = self.mappings[axis].gains
-        m = ap_margins(self.rate_models[axis], g)
-        stable = settles(self.rate_models[axis], g)
-        problems = check_ranges(self.vehicle.mapped[axis])
-        return {"stable": stable and not (problems and not self.force), "GM": m["GM"], "PM_deg": m["PM_deg"],
-                "DM_s": m["DM_s"], "Ms": m["Ms"], "wc": m["wc"], "range_problems": problems}
+    def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
+        """Margins of the loop the firmware runs with the ``ATC_*`` values ``gains`` (not of the design).
+
+        A ``tuning.margins.Margins`` built from :func:`ap_margins` (frequency response of the 400 Hz
+        cascade) and :func:`settles` (the discrete simulation comes to rest); values outside the
+        documented ranges count as unstable unless forced. No noise figures: the gate's constraints
+        for ArduCopter (:func:`cli_session`) check stability, PM and DM.
+        """
+        from tuning.margins import Margins
+
+        params, g = self._atc(axis, gains)
+        rate = self.rate_models[axis]
+        m = ap_margins(rate, g)
+        problems = check_ranges(params)
+        # Stable by the frequency response (positive phase margin, gain margin above 1); the mapped
+        # design must also come to rest in the 400 Hz simulation (the old gate's judgement). Other
+        # sets (the vehicle's own gains, a write order's prefixes) are not asked to: ArduCopter's
+        # defaults (GM ~1.1 on the identified model) ring for longer than that simulation's window.
+        stable = bool(m["PM_deg"] > 0 and m["GM"] > 1 and m["DM_s"] > 0)
+        if stable and axis in self.mappings and g is self.mappings[axis].gains:
+            stable = settles(rate, g)
+        stable = stable and not (problems and not self.force)
+        gm = m["GM"] if math.isfinite(m["GM"]) or m["GM"] == math.inf else math.inf
+        nan = math.nan
+        return Margins(stable=bool(stable), rhp_closed_loop_poles=0 if stable else 1, gm_lower=0.0, gm_upper=gm,
+                       gm_paper=m["GM"], pm_deg=m["PM_deg"], wc=m["wc"], dm_s=m["DM_s"], ms=m["Ms"],
+                       noise_gain=nan, hf_gain=nan, effort_noise_V=nan, quantization_deg=nan)
 
     def simulate(self, axis: str, g: AtcAxis, rec: CopterRecord) -> dict[str, np.ndarray]:
         t0 = rec.t[0]
@@ -422,16 +522,36 @@ class ArduCopterPipeline:
         return simulate_ap(self.rate_models[axis], g, t_end=rec.t_end - t0, amplitude=rec.amplitude,
                            t_step=rec.t_step - t0, t_back=rec.t_back - t0, **kw)
 
-    def predict(self, model: Any, pid: dict[str, float], rec: CopterRecord) -> Measured:
-        axis = self._axis_for(model)
-        sim = self.simulate(axis, self.mappings[axis].gains, rec)
+    def predict(self, axis: str, model: Any, gains: Mapping[str, float], rec: CopterRecord) -> Prediction:
+        """The 400 Hz simulation of the firmware's loop with ``gains`` for ``rec``'s test, measured like the test."""
+        _params, g = self._atc(axis, gains)
+        sim = self.simulate(axis, g, rec)
         self.predictions[axis] = sim
         t0 = rec.t[0]
         if rec.t_dist is None:
-            return measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_end - t0,
-                           amplitude=rec.amplitude)
-        return measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_off - t0,
-                       amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
+            m = measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_end - t0,
+                        amplitude=rec.amplitude)
+        else:
+            m = measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_off - t0,
+                        amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
+        return Prediction(measured=m, response=sim)
+
+
+@dataclass(frozen=True)
+class MappedDesign:
+    """A ``tuning.Design`` with the ``ATC_*`` values it maps to (``params``); ``to_dict`` adds ``arducopter``."""
+
+    result: Any
+    params: dict[str, float]
+    info: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.info)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("result", "params", "info"):
+            raise AttributeError(name)
+        return getattr(self.result, name)
 
 
 def _telemetry_rate(asked: float) -> float:
@@ -451,8 +571,6 @@ def cli_session(link: Link, args: Any, config: Any, backup_path: Path,
     """
     from dataclasses import replace
 
-    from assistant.session import GateLimits
-
     step_deg = getattr(args, "amplitude_deg", 5.0)
     amplitude = math.radians(10.0 if step_deg == 5.0 else step_deg)  # the hover's default 5 deg -> 10 deg here
     plan = StepPlan(amplitude=amplitude, envelope=math.radians(max(getattr(args, "envelope_deg", 30.0), 30.0)))
@@ -460,6 +578,18 @@ def cli_session(link: Link, args: Any, config: Any, backup_path: Path,
                                 rate_hz=_telemetry_rate(getattr(args, "rate", 100.0)), on_phase=on_phase)
     settling = getattr(args, "settling", 3.0)
     pipeline = ArduCopterPipeline(vehicle, settling=0.3 if settling == 3.0 else settling, force=config.force)
-    dm = config.limits.dm_min_s if config.limits.dm_min_s != 0.02 else 0.005
-    config = replace(config, concurrent=True, limits=GateLimits(pm_min_deg=config.limits.pm_min_deg, dm_min_s=dm))
+    config = replace(config, concurrent=True, constraints=gate_constraints(config.constraints, getattr(args, "dm_min", None)),
+                     dm_min_fraction=None)
     return vehicle, pipeline, config
+
+
+def gate_constraints(base: Any = None, dm_min_s: float | None = None) -> Any:
+    """The gate's rule set for the mapped ArduCopter loop: stable, PM (``base``'s, default 30 deg), DM >= 5 ms.
+
+    No gain-margin, Ms or noise bound (the mapped cascade is judged on its frequency response
+    and the 400 Hz simulation, which give no noise figures); the design keeps its own bounds.
+    """
+    from tuning.search import Constraints
+
+    pm = 30.0 if base is None else base.pm_min_deg
+    return Constraints(pm_min_deg=pm, dm_min_s=0.005 if dm_min_s is None else dm_min_s, gm_min=1.0)

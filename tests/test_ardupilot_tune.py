@@ -82,8 +82,8 @@ def test_tune_end_to_end(tmp_path):
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):
-    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle
-    from assistant.session import GateLimits, SessionConfig, TuneAborted, TuneSession
+    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle, gate_constraints
+    from assistant.session import SessionConfig, TuneAborted, TuneSession
 
     with ArduCopterSitl(SPEEDUP) as sitl:
         link = Link(sitl.connect_url, lost_after=5.0)
@@ -95,7 +95,8 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
             return True
 
         session = TuneSession(vehicle, pipeline.as_pipeline(),
-                              SessionConfig(axes=("roll", "pitch"), limits=GateLimits(dm_min_s=0.005), timeout_s=300),
+                              SessionConfig(axes=("roll", "pitch"), constraints=gate_constraints(), dm_min_fraction=None,
+                                            timeout_s=300),
                               confirm=confirm)
         try:
             with pytest.raises(TuneAborted) as info:

@@ -64,7 +64,13 @@ class ArduCopterProfile(VehicleProfile):
         return {n: float(params[n]) for n in param_names(axis) if n in params}
 
     def gains_from_design(self, axis: str, design: Any) -> dict[str, float]:
-        raise ProfileError("ArduCopter designs are mapped by ArduCopterPipeline (they need the current ATC values)")
+        """The ``ATC_*`` values ``ArduCopterPipeline.design`` mapped ``design`` to (its ``params``)."""
+        params = getattr(design, "params", None)
+        if params is None:
+            params = self.mapped.get(axis)
+        if not params:
+            raise ProfileError("ArduCopter designs are mapped by ArduCopterPipeline (they need the current ATC values)")
+        return {k: float(v) for k, v in params.items()}
 
     def controller(self, axis: str, gains: Mapping[str, float]) -> Any:
         return axis_from_params(axis, self.gains_to_params(axis, gains))
