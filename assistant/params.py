@@ -78,7 +78,9 @@ class ParamClient:
         Wait for each reply, in s (wall, monotonic). Default 1 (a lossy link
         with 200 ms each way still answers in time).
     retries : int, optional
-        Attempts per get/set before giving up. Default 6.
+        Attempts per get/set before giving up. Default 10: at 20 % loss each way a round trip
+        is lost 36 % of the time, and 6 tries left a 24-parameter backup unread in about one
+        session in 8 (bench/reliability.py); 10 make that about 1 in 1000.
 
     Attributes
     ----------
@@ -86,7 +88,7 @@ class ParamClient:
         Every parameter a ``PARAM_SET`` was sent for (its value may have changed).
     """
 
-    def __init__(self, link: Link, *, timeout: float = 1.0, retries: int = 6) -> None:
+    def __init__(self, link: Link, *, timeout: float = 1.0, retries: int = 10) -> None:
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
         if retries < 1:
