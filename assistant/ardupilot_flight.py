@@ -29,6 +29,7 @@ import numpy as np
 
 from assistant.link import CommandRejectedError, Link, LinkTimeoutError
 from assistant.params import ParamClient
+from contract import quaternion_from_euler
 
 __all__ = [
     "COPTER_MODES",
@@ -63,14 +64,6 @@ class FlightError(RuntimeError):
 
 class EnvelopeError(FlightError):
     """The attitude left the envelope during a test."""
-
-
-def _quat(roll: float, pitch: float, yaw: float) -> list[float]:
-    cr, sr = math.cos(roll / 2), math.sin(roll / 2)
-    cp, sp = math.cos(pitch / 2), math.sin(pitch / 2)
-    cy, sy = math.cos(yaw / 2), math.sin(yaw / 2)
-    return [cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy]
 
 
 class CopterTelemetry:
@@ -349,7 +342,7 @@ class CopterFlight:
         stamp = int(self.now() * 1000) & 0xFFFFFFFF
         if self.yaw_rate is None:
             msg = enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
-                                                 _ATTITUDE_ONLY, _quat(*self.setpoint), 0.0, 0.0, 0.0, 0.5)
+                                                 _ATTITUDE_ONLY, quaternion_from_euler(*self.setpoint), 0.0, 0.0, 0.0, 0.5)
         else:
             msg = enc.set_attitude_target_encode(stamp, self.link.target_system, self.link.target_component,
                                                  _RATES_ONLY, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, self.yaw_rate, 0.5)
