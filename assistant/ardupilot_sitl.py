@@ -19,6 +19,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+from assistant.simproc import stop_process
+
 __all__ = ["ArduCopterSitl", "SitlNotFound", "find_arducopter", "free_base_port"]
 
 ENV = "MAVTUNE_ARDUCOPTER"
@@ -150,14 +152,7 @@ class ArduCopterSitl:
     def stop(self, timeout: float = 5.0) -> int | None:
         """SIGTERM by pid, wait, then SIGKILL (idempotent); returns the exit code."""
         proc = self.proc
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout)
-        code = proc.returncode if proc is not None else None
+        code = stop_process(proc, signal.SIGTERM, timeout) if proc is not None else None
         if self._out is not None:
             self._out.close()
             self._out = None

@@ -20,6 +20,18 @@ from typing import Any, Sequence
 __all__ = ["SimulatorProcess", "SimulatorError"]
 
 
+def stop_process(proc: subprocess.Popen, sig: int, timeout: float = 5.0) -> int | None:
+    """Send ``sig`` to a running ``proc`` by pid, wait ``timeout`` s, then kill it; returns its exit code."""
+    if proc.poll() is None:
+        proc.send_signal(sig)
+        try:
+            proc.wait(timeout)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait(timeout)
+    return proc.returncode
+
+
 class SimulatorError(RuntimeError):
     """The simulator did not start or stop as expected."""
 
@@ -98,14 +110,8 @@ class SimulatorProcess:
     def _stop(self, timeout: float = 5.0) -> str:
         """SIGINT, wait, then kill; returns the simulator's stderr."""
         proc = self.proc
-        if proc is not None and proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout)
         if proc is not None:
+            stop_process(proc, signal.SIGINT, timeout)
             self.exit_code = proc.returncode
             if proc.stdout is not None:
                 proc.stdout.close()

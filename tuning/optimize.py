@@ -234,18 +234,8 @@ class _DisturbanceSim:
         return b / a[0], a / a[0]
 
     def response(self, p: PID2DOF) -> np.ndarray:
-        from scipy.signal import lfilter
-
         Bc, Ac = self.tustin(p)
-        # Y/D = z^-k Bp Ac / (Ap Ac + z^-k Bp Bc), coefficients in ascending powers of z^-1.
-        num_cl = np.concatenate([np.zeros(self.k), np.convolve(self.Bp, Ac)])
-        a1 = np.convolve(self.Ap, Ac)
-        a2 = np.concatenate([np.zeros(self.k), np.convolve(self.Bp, Bc)])
-        den_cl = np.zeros(max(len(a1), len(a2)))
-        den_cl[:len(a1)] += a1
-        den_cl[:len(a2)] += a2
-        with np.errstate(over="ignore", invalid="ignore"):
-            return lfilter(num_cl, den_cl, self.d)
+        return _path(self, Bc, Ac, self.d)
 
     def iae(self, p: PID2DOF) -> float:
         y = self.response(p)
@@ -728,6 +718,7 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
 
 
 def _path(sim: _DisturbanceSim, Bc, Ac, v):
+    """Response to ``v`` of Y/V = z^-k Bp Ac / (Ap Ac + z^-k Bp Bc), coefficients in ascending powers of z^-1."""
     from scipy.signal import lfilter
 
     num_cl = np.concatenate([np.zeros(sim.k), np.convolve(sim.Bp, Ac)])
