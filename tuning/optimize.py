@@ -111,6 +111,19 @@ class _Corner:
         return np.polyval(self.model.num, s) / np.polyval(self.model.den, s) * np.exp(-s * self.model.L)
 
 
+@dataclass
+class _CornerSet:
+    """The corners stacked for the solver's hot path: one shared grid, ``P`` of shape (corners, grid)."""
+
+    w: np.ndarray
+    P: np.ndarray
+    band: np.ndarray
+
+    @classmethod
+    def of(cls, corners: list) -> "_CornerSet":
+        return cls(corners[0].w, np.stack([c.P for c in corners]), corners[0].band)
+
+
 _REFINE = 16
 
 
@@ -139,52 +152,74 @@ class Limits:
     gm_margin: float = 0.01  # distance the Nyquist curve keeps from the GM segment on the grid
 
 
-def _figures(p: PID2DOF, c: _Corner, lim: Limits, *, pointwise: bool = False):
-    """Ms, Mt, noise gain, PM, DM and the distance to the GM segment on the corner's grid.
-
-    With ``pointwise`` also the constraint vector (>= 0 when met): the Ms, noise and GM-segment
-    bounds at every grid point of the band (a semi-infinite constraint sampled, which is smooth
-    where ``max`` over frequency is not), then PM and DM.
-    """
-    C = controller_response(p, c.w)
-    Lj = C * c.P
-    S = 1.0 / (1.0 + Lj)
-    aS = np.abs(S)
-    aCS = np.abs(C * S)
-    ms = _refined_peak(p, c, aS, "S")
-    mt = _peak(c.w, np.abs(Lj * S))
-    hf = _hf(p)
-    noise = max(_refined_peak(p, c, aCS, "CS"), hf)
-    lm = np.log(np.abs(Lj))
+def _crossing_margins(w: np.ndarray, Lj: np.ndarray, lm: np.ndarray) -> tuple[float, float]:
+    """Smallest PM (deg) and DM (s) over the gain crossovers of one corner's grid (interpolated in log w)."""
     idx = np.nonzero(np.sign(lm[:-1]) != np.sign(lm[1:]))[0]
     pm, dm = math.inf, math.inf
     for i in idx:
         f = lm[i] / (lm[i] - lm[i + 1])
-        wc = math.exp(math.log(c.w[i]) + f * (math.log(c.w[i + 1]) - math.log(c.w[i])))
+        wc = math.exp(math.log(w[i]) + f * (math.log(w[i + 1]) - math.log(w[i])))
         ph0, ph1 = np.angle(-Lj[i]), np.angle(-Lj[i + 1])
         if abs(ph1 - ph0) > math.pi:
             ph1 += -2 * math.pi * np.sign(ph1 - ph0)
         ph = ph0 + f * (ph1 - ph0)
         pm = min(pm, math.degrees(ph))
         dm = min(dm, ph / wc if ph > 0 else ph)
+    return pm, dm
+
+
+def _gm_distance(Lj: np.ndarray, lim: Limits) -> np.ndarray:
+    """Distance of the Nyquist points from the real segment ``[-gm_min, -1/gm_min]``."""
     lo, hi = -lim.gm_min, -1.0 / lim.gm_min
     x, y = Lj.real, Lj.imag
     dx = np.where(x < lo, lo - x, np.where(x > hi, x - hi, 0.0))
-    dist = np.hypot(dx, y)
-    fig = {"Ms": ms, "Mt": mt, "noise_gain": noise, "PM_deg": pm, "DM_s": dm, "gm_segment": float(np.min(dist))}
-    if not pointwise:
-        return fig
-    band = c.band
-    parts = [1.0 - aS[band] / lim.ms_max]
+    return np.hypot(dx, y)
+
+
+def _figures(p: PID2DOF, c: _Corner, lim: Limits) -> dict:
+    """Ms, Mt, noise gain, PM, DM and the distance to the GM segment on the corner's grid (peaks refined)."""
+    C = controller_response(p, c.w)
+    Lj = C * c.P
+    S = 1.0 / (1.0 + Lj)
+    ms = _refined_peak(p, c, np.abs(S), "S")
+    mt = _peak(c.w, np.abs(Lj * S))
+    noise = max(_refined_peak(p, c, np.abs(C * S), "CS"), _hf(p))
+    pm, dm = _crossing_margins(c.w, Lj, np.log(np.abs(Lj)))
+    return {"Ms": ms, "Mt": mt, "noise_gain": noise, "PM_deg": pm, "DM_s": dm,
+            "gm_segment": float(np.min(_gm_distance(Lj, lim)))}
+
+
+def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> np.ndarray:
+    """The solver's constraint vector (>= 0 when met), all corners at once.
+
+    Per corner, in order: the Ms, noise and GM-segment bounds at every grid point of the band
+    (a semi-infinite constraint sampled, which is smooth where ``max`` over frequency is not),
+    the high-frequency noise gain, then PM and DM. The refined peaks of :func:`_figures` are not
+    needed here (the pointwise bounds replace them), so the hot path evaluates the controller
+    once on the shared grid and broadcasts it over the corners' precomputed plant responses.
+    """
+    C = controller_response(p, cs.w)
+    Lj = C * cs.P  # (corners, grid)
+    S = 1.0 / (1.0 + Lj)
+    aS = np.abs(S)
+    aCS = np.abs(C * S)
+    hf = _hf(p)
+    lm = np.log(np.abs(Lj))
+    band = cs.band
+    nc = Lj.shape[0]
+    parts = [1.0 - aS[:, band] / lim.ms_max]
     if math.isfinite(lim.noise_max_V):
-        parts.append(1.0 - aCS[band] * lim.q_rad / lim.noise_max_V)
-        parts.append(np.array([1.0 - hf * lim.q_rad / lim.noise_max_V]))
-    parts.append(np.minimum(dist[band] - lim.gm_margin, 1.0))
-    scal = [(pm - lim.pm_min_deg) / 90.0 if math.isfinite(pm) else 1.0]
-    if lim.dm_min_s > 0:
-        scal.append(min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0)
-    parts.append(np.array(scal))
-    return fig, np.concatenate(parts)
+        parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V)
+        parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
+    parts.append(np.minimum(_gm_distance(Lj[:, band], lim) - lim.gm_margin, 1.0))
+    scal = np.empty((nc, 2 if lim.dm_min_s > 0 else 1))
+    for j in range(nc):
+        pm, dm = _crossing_margins(cs.w, Lj[j], lm[j])
+        scal[j, 0] = (pm - lim.pm_min_deg) / 90.0 if math.isfinite(pm) else 1.0
+        if lim.dm_min_s > 0:
+            scal[j, 1] = min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0
+    parts.append(scal)
+    return np.concatenate(parts, axis=1).ravel()
 
 
 def _hf(p: PID2DOF) -> float:
@@ -461,6 +496,7 @@ def optimize_feedback(
         P = np.asarray(tf(1j * w)).ravel() * np.exp(-1j * w * m.L)
         band = np.nonzero((w >= 1e-2 / scale) & (w <= 1e2 / scale))[0]
         corners.append(_Corner(name, m, w, P, tf, band))
+    cset = _CornerSet.of(corners)
     q_rad = math.radians(quantization_deg)
     evals = 0
     # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design.
@@ -487,7 +523,7 @@ def optimize_feedback(
             except SpecError:
                 cache[key] = (None, 50.0, -np.ones(n_con))
                 return cache[key]
-            g = np.concatenate([_figures(pid, c, lim, pointwise=True)[1] for c in corners])
+            g = _constraints(pid, cset, lim)
             iae = sim.iae(pid)
             obj = math.log(iae) if math.isfinite(iae) and iae > 0 else 50.0
             cache[key] = (pid, obj, g)
@@ -495,7 +531,7 @@ def optimize_feedback(
                 best_seen[:] = [np.array(x, dtype=float), obj]
             return cache[key]
 
-        n_con = len(_figures(start, corners[0], lim, pointwise=True)[1]) * len(corners)
+        n_con = len(_constraints(start, cset, lim))
         if evaluate_x(x0)[2].min() < 0:
             # Phase 1: into the feasible set first (least squares of the violations), then optimize.
             def violation(x):
