@@ -81,6 +81,7 @@ def evaluate(
     quantization_deg: float = DEFAULT_QUANTIZATION_DEG,
     uncertainty: Uncertainty | None = None,
     tau_min: float = DEFAULT_TAU_MIN,
+    margins: Margins | None = None,
 ) -> Evaluation:
     """Margins with the true delay, ``mu_bar`` at ``delta`` and the simulated indices of ``pid``.
 
@@ -99,6 +100,9 @@ def evaluate(
         LMI uncertainty structure; default the paper's.
     tau_min : float, optional
         Lag for an improper F, s. Default 0.01 (the on-board period, as the SITL).
+    margins : Margins or None, optional
+        ``loop_margins(model, pid, quantization_deg=...)`` when the caller has it already (a proper
+        ``pid``); default ``None`` computes it.
 
     Returns
     -------
@@ -107,8 +111,10 @@ def evaluate(
     warnings: list[str] = []
     if not pid.proper:
         pid = pid.realised(tau_min)
+        margins = None  # the caller's were for the unrealised controller
         warnings.append(f"F(s) = (alpha s + 1) with tau = 0 is improper: evaluated with tau = {tau_min:g} s")
-    margins = loop_margins(model, pid, quantization_deg=quantization_deg)
+    if margins is None or margins.quantization_deg != quantization_deg:
+        margins = loop_margins(model, pid, quantization_deg=quantization_deg)
     lmi, lmi_error = None, None
     try:
         lmi = mu_bar(model, pid, delta, uncertainty=uncertainty)

@@ -15,6 +15,7 @@ Closed-loop stability is decided by the Nyquist criterion on the delayed loop.
 
 from __future__ import annotations
 
+import cmath
 import math
 from dataclasses import asdict, dataclass
 
@@ -102,8 +103,9 @@ def _loop_parts(model: PlantModel, pid: PID2DOF):
     return K, control.series(K, control.tf(model.num, model.den))
 
 
-def _characteristic_band(Lr, model: PlantModel) -> tuple[float, float]:
-    freqs = [abs(p) for p in np.concatenate([Lr.poles(), Lr.zeros()]) if abs(p) > 1e-12]
+def _characteristic_band(Lr, model: PlantModel, poles=None) -> tuple[float, float]:
+    poles = Lr.poles() if poles is None else poles
+    freqs = [abs(p) for p in np.concatenate([poles, Lr.zeros()]) if abs(p) > 1e-12]
     if model.L > 0:
         freqs.append(1.0 / model.L)
     if not freqs:
@@ -153,17 +155,18 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
 
     K, Lr = _loop_parts(model, pid)
     L = model.L
-    w_min, w_max = _characteristic_band(Lr, model)
+    poles = Lr.poles()  # python-control's common-denominator roots: computed once, used twice
+    w_min, w_max = _characteristic_band(Lr, model, poles)
     omega = np.logspace(math.log10(w_min) - 4.0, math.log10(w_max) + 4.0, _GRID_POINTS)
     Lrj = np.asarray(Lr(1j * omega)).ravel()
     Lj = Lrj * np.exp(-1j * omega * L)
     Kj = np.asarray(K(1j * omega)).ravel()
 
-    num, den = np.asarray(Lr.num[0][0]), np.asarray(Lr.den[0][0])
+    num, den = [float(c) for c in Lr.num[0][0]], [float(c) for c in Lr.den[0][0]]
 
     def loop(w: float) -> complex:
         s = 1j * w
-        return complex(np.polyval(num, s) / np.polyval(den, s)) * np.exp(-s * L)
+        return _horner(num, s) / _horner(den, s) * cmath.exp(-s * L)
 
     # Gain crossovers |L| = 1.
     logmag = np.log(np.abs(Lj))
@@ -183,11 +186,14 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
     # Phase crossovers: Im L = 0 with Re L < 0. Only those that can set a margin are refined:
     # every one with |L| >= 1 (candidates for gm_lower), the two largest |L| < 1 (gm_upper)
     # and the lowest-frequency one (the paper's GM); the delay makes the rest dense and moot.
+    # (With the delay there are thousands of brackets: selected with numpy, not a Python loop.)
     im = Lj.imag
-    brackets = [i for i in np.nonzero(np.sign(im[:-1]) != np.sign(im[1:]))[0]
-                if Lj[i].real < 0 or Lj[i + 1].real < 0]
-    small = sorted((i for i in brackets if abs(Lj[i]) < 1.0), key=lambda i: -abs(Lj[i]))[:2]
-    chosen = sorted(set([i for i in brackets if abs(Lj[i]) >= 1.0] + small + brackets[:1]))
+    idx = np.nonzero(np.sign(im[:-1]) != np.sign(im[1:]))[0]
+    brackets = idx[(Lj.real[idx] < 0) | (Lj.real[idx + 1] < 0)]
+    mag = np.abs(Lj[brackets])
+    below_one = brackets[mag < 1.0]
+    small = below_one[np.argsort(-mag[mag < 1.0], kind="stable")[:2]]
+    chosen = sorted(set(brackets[mag >= 1.0].tolist() + small.tolist() + brackets[:1].tolist()))
     gains = []
     for i in chosen:
         w = brentq(lambda x: loop(x).imag, omega[i], omega[i + 1], xtol=1e-12, rtol=1e-10)
@@ -203,7 +209,7 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
     S = 1.0 / (1.0 + Lj)
     hf = pid.hf_gain
     q_rad = math.radians(quantization_deg)
-    z = _nyquist_rhp_count(Lr, L, w_min)
+    z = _nyquist_rhp_count(Lr, L, w_min, poles)
     return Margins(
         stable=z == 0,
         rhp_closed_loop_poles=z,
@@ -222,7 +228,19 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
     )
 
 
-def _nyquist_rhp_count(Lr, L: float, w_min: float) -> int:
+def _horner(coeffs: list, s: complex) -> complex:
+    """``numpy.polyval(coeffs, s)`` at one point, in Python complex arithmetic.
+
+    brentq evaluates the loop ~150 times per :func:`loop_margins`; numpy's per-call array set-up
+    cost ten times the arithmetic there.
+    """
+    y = 0j
+    for c in coeffs:
+        y = y * s + c
+    return y
+
+
+def _nyquist_rhp_count(Lr, L: float, w_min: float, poles=None) -> int:
     """Closed-loop RHP poles Z = P - winding of 1 + L(s) along the indented imaginary axis.
 
     The contour runs up the imaginary axis with a small half-circle into the right
@@ -230,20 +248,20 @@ def _nyquist_rhp_count(Lr, L: float, w_min: float) -> int:
     arc on which the strictly proper loop vanishes. Poles on the imaginary axis other
     than at the origin are not handled (none of Table 1's plants has them with a PID).
     """
-    poles = Lr.poles()
+    poles = Lr.poles() if poles is None else poles
     P = int(np.sum(poles.real > 1e-9 * max(1.0, np.max(np.abs(poles)))))
     eps = w_min * 1e-4
-    w_hi = None
-    # Large enough radius: the loop must be small there.
-    for decades in range(4, 14):
-        w_hi = 10.0 ** (math.log10(max(w_min, 1e-12)) + decades + 4)
-        if abs(complex(np.asarray(Lr(1j * w_hi)).ravel()[0])) < 1e-3:
-            break
-    assert w_hi is not None  # the loop above runs at least once
-    axis = np.logspace(math.log10(eps), math.log10(w_hi), 12000)
+    # Large enough radius: the loop must be small there (the first candidate where it is, else the last).
+    w_his = np.array([10.0 ** (math.log10(max(w_min, 1e-12)) + decades + 4) for decades in range(4, 14)])
+    small = np.nonzero(np.abs(np.asarray(Lr(1j * w_his)).ravel()) < 1e-3)[0]
+    w_hi = float(w_his[small[0] if len(small) else -1])
+    axis = 1j * np.logspace(math.log10(eps), math.log10(w_hi), 12000)
     theta = np.linspace(-math.pi / 2, math.pi / 2, 1001)
-    s = np.concatenate([-1j * axis[::-1], eps * np.exp(1j * theta[1:-1]), 1j * axis])
-    f = 1.0 + np.asarray(Lr(s)).ravel() * np.exp(-s * L)
+    arc = eps * np.exp(1j * theta[1:-1])
+    f_up = 1.0 + np.asarray(Lr(axis)).ravel() * np.exp(-axis * L)
+    f_arc = 1.0 + np.asarray(Lr(arc)).ravel() * np.exp(-arc * L)
+    # The loop has real coefficients: 1 + L(-jw) is the conjugate of 1 + L(jw) (half the evaluations).
+    f = np.concatenate([np.conj(f_up[::-1]), f_arc, f_up])
     phase = np.unwrap(np.angle(f))
     winding = (phase[-1] - phase[0]) / (2 * math.pi)
     return int(round(P - winding))

@@ -718,12 +718,15 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
     yb, ub = parts(v_beta)
     yi, ui = parts(v_int)
     yg, ug = parts(v_gam)
-    from control import step_response, tf
+    from scipy.signal import cont2discrete, lfilter
 
     ym = np.zeros(n)
     k = int(round(L / dt)) if L > 0 else 0
-    gm = tf([ref.a0m], [1.0, ref.a0m] if ref.a1m is None else [1.0, ref.a1m, ref.a0m])
-    ym[k:] = np.asarray(step_response(gm, t[:n - k]).outputs).ravel()
+    # The reference model's step response at the samples: exact with a zero-order hold of the constant
+    # step (python-control's step_response gives the same to rounding, but loops in Python over the samples).
+    numd, dend, _ = cont2discrete(([ref.a0m], [1.0, ref.a0m] if ref.a1m is None else [1.0, ref.a1m, ref.a0m]), dt,
+                                  method="zoh")
+    ym[k:] = lfilter(np.atleast_1d(np.squeeze(numd)), dend, np.ones(n - k))
     A = np.stack([yb, yg], axis=1) if pid.Td > 0 else yb[:, None]
     rhs = ym - yi
     res = lsq_linear(A, rhs, bounds=(0.0, 5.0))

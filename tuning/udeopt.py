@@ -180,9 +180,9 @@ def design_ude_opt(
     if u_max is not None and sp["u_peak"] > u_max * (1 + 1e-3):
         notes.append(f"peak effort {sp['u_peak']:.3g} for the {r_step:g} step exceeds u_max {u_max:g} even with "
                      "beta = gamma = 0 (the integral alone): command a smaller step or accept saturation")
+    # The set-point weights leave the loop (PID_y F) unchanged: the last check's margins are the design's.
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg,
-                  uncertainty=uncertainty)
-    checks = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
+                  uncertainty=uncertainty, margins=checks["nominal"])
     user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
     reported = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
                            ms_max=user_ms, noise_max_V=user_noise)
