@@ -26,6 +26,7 @@ finds a constraint exceeded, the bound is tightened by the excess and the solve 
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field, replace
 
@@ -46,6 +47,23 @@ _GRID = 240
 _SLACK = 1e-3  # relative tolerance of a constraint at the optimum
 #: Finite-difference step in log-parameters: above the grid-refinement noise of the peaks (~1e-7).
 _FD_STEP = 1e-5
+
+
+def single_threaded_blas(fn):
+    """Run ``fn`` with BLAS limited to one thread (``threadpoolctl``).
+
+    SLSQP's subproblems are tall and thin (thousands of sampled constraints by a few parameters):
+    BLAS threads only contend for the two cores, and a threaded reduction rounds differently, so
+    the solver's path (and the design) would depend on the machine's core count.
+    """
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1, user_api="blas"):
+            return fn(*args, **kwargs)
+
+    return wrapper
 
 
 def box_corners(model: PlantModel, box) -> list[tuple[str, PlantModel]]:
@@ -429,6 +447,7 @@ def _crossover_scale(model: PlantModel) -> float:
     return 1.0 / max(fast) if fast else 1.0 / math.sqrt(abs(model.b0))
 
 
+@single_threaded_blas
 def optimize_feedback(
     model: PlantModel,
     start,

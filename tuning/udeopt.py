@@ -14,7 +14,7 @@ from tuning.assessment import evaluate
 from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
 from tuning.margins import Margins, loop_margins
-from tuning.optimize import box_corners, fit_setpoint, optimize_feedback
+from tuning.optimize import box_corners, fit_setpoint, optimize_feedback, single_threaded_blas
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
 from tuning.search import Constraints
@@ -86,6 +86,7 @@ def _margin_dict(m: Margins) -> dict:
             "noise_V": m.noise_gain * math.radians(m.quantization_deg)}
 
 
+@single_threaded_blas
 def design_ude_opt(
     model: PlantModel,
     ref: ReferenceModel,
