@@ -24,9 +24,12 @@ identification < 0.2 s, SITL >= 100x real time.
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import resource
 import socket
 import statistics
+import subprocess
 import sys
 import threading
 import time
@@ -39,6 +42,22 @@ sys.path.insert(0, str(_HERE.parent))
 from bench._common import median_time, print_table, write_json  # noqa: E402
 
 AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/param_table.py: yaw b0 is half)
+
+
+def _wall_cpu(fn, repeat: int) -> dict:
+    """Median wall and CPU time of ``fn()`` over ``repeat`` runs after one warm-up (s).
+
+    CPU time (this process) is what a quiet machine's wall clock would be for single-threaded
+    work: on the shared machine the wall clock also counts the waits for a core.
+    """
+    fn()
+    walls, cpus = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+    return {"median_s": statistics.median(walls), "cpu_median_s": statistics.median(cpus), "min_s": min(walls)}
 
 
 def design_speed(repeat: int) -> list[dict]:
@@ -54,11 +73,12 @@ def design_speed(repeat: int) -> list[dict]:
         opt = design(model, ref)
         paper = design(model, ref, method="paper", T="auto", tradeoff_points=0)
         fixed = median_time(lambda: design(model, ref, T=paper.T), repeat)
-        ude = median_time(lambda: design(model, ref), repeat)
-        robust = median_time(lambda: design(model, ref, box=box), repeat)
+        ude = _wall_cpu(lambda: design(model, ref), repeat)
+        robust = _wall_cpu(lambda: design(model, ref, box=box), repeat)
         search = median_time(lambda: design(model, ref, method="paper", T="auto", tradeoff_points=0), repeat)
         classic = median_time(lambda: classic_tunings(model), repeat)
         rows.append({"axis": axis, "T": paper.T, "ude_opt_s": ude["median_s"], "ude_opt_robust_s": robust["median_s"],
+                     "ude_opt_cpu_s": ude["cpu_median_s"], "ude_opt_robust_cpu_s": robust["cpu_median_s"],
                      "paper_auto_s": search["median_s"], "fixed_T_s": fixed["median_s"], "classic_s": classic["median_s"],
                      "ratio_ude_to_fixed": ude["median_s"] / fixed["median_s"],
                      "solver_evaluations": opt.optimization["evaluations"],
@@ -66,23 +86,81 @@ def design_speed(repeat: int) -> list[dict]:
     return rows
 
 
+#: ``mavtune design`` for the hover roll axis, as a user types it.
+CLI_DESIGN = ["design", "--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12", "--settling", "3", "--json"]
+#: The libraries that command imports (python-control brings matplotlib.pyplot; cvxpy is for mu_bar).
+CLI_LIBRARIES = ("numpy", "scipy.optimize", "scipy.signal", "control", "cvxpy")
+_SPLIT = """import json, sys, time
+t0 = time.perf_counter()
+import {libs}
+t1 = time.perf_counter()
+from cli.main import main
+import tuning, tuning.udeopt
+t2 = time.perf_counter()
+rc = main({args!r})
+t3 = time.perf_counter()
+sys.stderr.write(json.dumps({{"libraries_s": t1 - t0, "project_s": t2 - t1, "compute_s": t3 - t2, "rc": rc}}))
+"""
+
+
+def _fresh(cmd: list[str]) -> tuple[float, float, subprocess.CompletedProcess]:
+    """Wall and CPU time (user + sys) of ``cmd`` in a fresh process, s, and its result."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    run = subprocess.run(cmd, capture_output=True, text=True, check=True, timeout=120, cwd=_HERE.parent)
+    wall = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime), run
+
+
+def import_times(stderr: str) -> dict:
+    """Cumulative import time (s) per top-level package from ``python -X importtime`` output.
+
+    A package's figure is the time of the imports it triggered first (a module shared with an
+    earlier import counts there). ``matplotlib.pyplot`` is given apart: python-control imports it.
+    """
+    out: dict[str, float] = {}
+    for line in stderr.splitlines():
+        if not line.startswith("import time:") or "|" not in line:
+            continue
+        _, cum, name = line.split("|", 2)
+        if not cum.strip().isdigit():
+            continue  # the header line
+        depth = (len(name) - len(name.lstrip(" "))) // 2
+        name = name.strip()
+        if depth == 0:
+            top = name.split(".")[0]
+            out[top] = out.get(top, 0.0) + int(cum) / 1e6
+        if name == "matplotlib.pyplot":
+            out["matplotlib.pyplot"] = int(cum) / 1e6
+    return out
+
+
 def cli_design_wall(repeat: int) -> dict:
-    """``mavtune design`` as the user runs it: a fresh interpreter, imports included (wall clock, s)."""
-    import subprocess
+    """``mavtune design`` as the user runs it: fresh interpreters, imports included (wall clock, s).
 
-    cmd = [sys.executable, "-m", "cli", "design", "--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12",
-           "--settling", "3", "--json"]
-    bare = [sys.executable, "-c", "pass"]
-
-    def run(c):
-        t0 = time.perf_counter()
-        subprocess.run(c, capture_output=True, check=True, timeout=120, cwd=_HERE.parent)
-        return time.perf_counter() - t0
-
-    walls = [run(cmd) for _ in range(repeat)]
-    bases = [run(bare) for _ in range(repeat)]
-    return {"wall_median_s": statistics.median(walls), "runs": walls, "python_startup_s": statistics.median(bases),
-            "meets_1.5s": statistics.median(walls) < 1.5, "repeats": repeat}
+    Beside the medians: a bare ``python -c pass``, the libraries' import alone (the floor no
+    change to mavtune can go below), one run split into library imports / mavtune's imports /
+    the computation, and the ``-X importtime`` figures per package.
+    """
+    cmd = [sys.executable, "-m", "cli", *CLI_DESIGN]
+    libs = ", ".join(CLI_LIBRARIES)
+    runs = [_fresh(cmd)[:2] for _ in range(repeat)]
+    bare = [_fresh([sys.executable, "-c", "pass"])[0] for _ in range(repeat)]
+    floor = [_fresh([sys.executable, "-c", f"import {libs}"])[:2] for _ in range(repeat)]
+    splits = []
+    for _ in range(repeat):
+        r = _fresh([sys.executable, "-c", _SPLIT.format(libs=libs, args=CLI_DESIGN)])[2]
+        splits.append(json.loads(r.stderr[r.stderr.rindex("{"):]))
+    imports = import_times(_fresh([sys.executable, "-X", "importtime", "-m", "cli", *CLI_DESIGN])[2].stderr)
+    wall = statistics.median(w for w, _ in runs)
+    return {"wall_median_s": wall, "cpu_median_s": statistics.median(c for _, c in runs), "runs": [w for w, _ in runs],
+            "python_startup_s": statistics.median(bare),
+            "libraries_import_s": statistics.median(w for w, _ in floor),
+            "libraries_import_cpu_s": statistics.median(c for _, c in floor),
+            "split": {k: statistics.median(s[k] for s in splits) for k in ("libraries_s", "project_s", "compute_s")},
+            "import_times_s": {k: v for k, v in sorted(imports.items(), key=lambda kv: -kv[1]) if v >= 0.005},
+            "libraries": list(CLI_LIBRARIES), "meets_1.5s": wall < 1.5, "repeats": repeat}
 
 
 def identification_speed(repeat: int) -> dict:
@@ -174,7 +252,8 @@ def main(argv=None) -> int:
     rep = 1 if args.quick else args.repeat
     print("  design ...", file=sys.stderr, flush=True)
     des = design_speed(rep)
-    cli = cli_design_wall(rep if args.quick else 3)
+    print("  mavtune design (fresh processes) ...", file=sys.stderr, flush=True)
+    cli = cli_design_wall(rep if args.quick else 5)
     print("  identification ...", file=sys.stderr, flush=True)
     ident = identification_speed(rep if args.quick else 3 * rep)
     print("  sitl ...", file=sys.stderr, flush=True)
@@ -182,13 +261,22 @@ def main(argv=None) -> int:
     print("  params ...", file=sys.stderr, flush=True)
     params = param_speed(20 if args.quick else 200)
 
-    rows = [{"what": f"design ude-opt, {d['axis']} (nominal / robust 4 corners; paper T=auto)",
-             "value": f"{1000 * d['ude_opt_s']:.0f} / {1000 * d['ude_opt_robust_s']:.0f} ms; {1000 * d['paper_auto_s']:.0f} ms",
+    rows = [{"what": f"design ude-opt, {d['axis']} (nominal / robust 4 corners [CPU]; paper T=auto)",
+             "value": f"{1000 * d['ude_opt_s']:.0f} / {1000 * d['ude_opt_robust_s']:.0f} ms "
+                      f"[{1000 * d['ude_opt_cpu_s']:.0f} / {1000 * d['ude_opt_robust_cpu_s']:.0f}]; {1000 * d['paper_auto_s']:.0f} ms",
              "baseline": f"fixed T {1000 * d['fixed_T_s']:.0f} ms", "ratio": f"{d['ratio_ude_to_fixed']:.1f}x",
              "target": "< 1 s robust " + ("met" if d["meets_1s"] else "MISSED")} for d in des]
-    rows.append({"what": "`mavtune design` wall clock, hover axis, fresh process", "value": f"{cli['wall_median_s']:.2f} s",
-                 "baseline": f"python startup {cli['python_startup_s']:.2f} s", "ratio": "-",
+    rows.append({"what": f"`mavtune design` wall clock [CPU], hover axis, fresh process (median of {cli['repeats']})",
+                 "value": f"{cli['wall_median_s']:.2f} s [{cli['cpu_median_s']:.2f}]",
+                 "baseline": f"python startup {cli['python_startup_s']:.2f} s; importing {', '.join(cli['libraries'])} "
+                             f"alone {cli['libraries_import_s']:.2f} s [{cli['libraries_import_cpu_s']:.2f}]",
+                 "ratio": f"{cli['wall_median_s'] / cli['libraries_import_s']:.2f}x",
                  "target": "< 1.5 s " + ("met" if cli["meets_1.5s"] else "MISSED")})
+    sp, it = cli["split"], cli["import_times_s"]
+    rows.append({"what": "`mavtune design` split (fresh process): library imports / mavtune imports / computation",
+                 "value": f"{sp['libraries_s']:.2f} / {sp['project_s']:.2f} / {sp['compute_s']:.2f} s",
+                 "baseline": "-X importtime: " + ", ".join(f"{k} {v:.2f}" for k, v in list(it.items())[:6]) + " s",
+                 "ratio": "-", "target": "-"})
     rows.append({"what": f"identification di, {ident['samples']} samples (60 s at 100 Hz)",
                  "value": f"{1000 * ident['fit_di_s']:.0f} ms", "baseline": f"lstsq {1000 * ident['lstsq_s']:.2f} ms",
                  "ratio": f"{ident['ratio_fit_to_lstsq']:.0f}x",

@@ -21,8 +21,14 @@ def test_quick_run(tmp_path):
     assert "SITL real-time factor, headless" in run.stdout
     data = json.loads(out.read_text())
     assert [d["axis"] for d in data["design"]] == ["roll/pitch", "yaw"]
-    assert all(d["ude_opt_robust_s"] > 0 and d["solver_evaluations"] > 0 for d in data["design"])
-    assert data["cli_design"]["wall_median_s"] > data["cli_design"]["python_startup_s"]
+    assert all(d["ude_opt_robust_s"] > 0 and d["ude_opt_robust_cpu_s"] > 0 and d["solver_evaluations"] > 0
+               for d in data["design"])
+    cli = data["cli_design"]
+    assert cli["wall_median_s"] > cli["libraries_import_s"] > cli["python_startup_s"]
+    assert all(cli["split"][k] > 0 for k in ("libraries_s", "project_s", "compute_s"))
+    # python-control is imported by the command (margins), and it imports matplotlib.pyplot
+    assert {"control", "matplotlib.pyplot"} <= set(cli["import_times_s"])
+    assert "`mavtune design` split" in run.stdout
     assert data["identification"]["samples"] == 6001  # 60 s at 100 Hz, both ends
     for key in ("headless", "with_log", "streaming_100Hz"):
         assert data["sitl"][key]["rtf_median"] > 1.0

@@ -1,9 +1,11 @@
 """The ``ude-opt`` design: its claims re-checked independently, optimality against a feasible point, robust mode."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
+from threadpoolctl import threadpool_limits
 
 from identification.models import PlantModel
 from tuning import ReferenceModel, design, evaluate, simulate_closed_loop
@@ -122,3 +124,23 @@ def test_setpoint_follows_the_reference_and_peak_effort_is_bounded():
     assert free.pid.Kp == capped.pid.Kp  # the feedback part is the same; only beta, gamma change
     assert capped.optimization["setpoint_fit"]["u_peak"] <= 3.0 * 1.01
     assert free.optimization["setpoint_fit"]["fit_rms"] < 0.05  # rad per rad of step
+
+
+def test_design_does_not_depend_on_the_blas_thread_count():
+    # SLSQP's subproblems go through BLAS; a threaded reduction rounds differently and, on this flat
+    # optimum, moved the gains by up to 3 % between a 1- and a 2-thread BLAS. The design pins BLAS to
+    # one thread, so the caller's setting (and the machine's core count) must not change it at all.
+    box = ((0.09, 0.11), (0.108, 0.132))
+    with threadpool_limits(limits=2, user_api="blas"):
+        two = design(HOVER, ReferenceModel.from_settling(3.0), box=box)
+    with threadpool_limits(limits=1, user_api="blas"):
+        one = design(HOVER, ReferenceModel.from_settling(3.0), box=box)
+    assert two.pid == one.pid  # exact: the same arithmetic in the same order
+
+
+@pytest.mark.parametrize("beta, gamma", [(0.0, 0.0), (0.37, 1.9), (5.0, 0.2)])
+def test_loop_margins_do_not_depend_on_the_setpoint_weights(beta, gamma):
+    # ude-opt reports the margins of its last check, made before beta and gamma were fitted: valid
+    # because the loop (PID_y F) has no beta or gamma in it. Exact equality, field by field.
+    pid = design(HOVER, ReferenceModel.from_settling(3.0)).pid
+    assert loop_margins(HOVER, replace(pid, beta=beta, gamma=gamma)) == loop_margins(HOVER, pid)
