@@ -210,7 +210,7 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
         return result
     note(f"{axis}: design")
     try:
-        design = pipeline.design(axis, model)
+        design = pipeline.design(axis, model, None, ident)
         gains = pipeline.profile.gains_from_design(axis, design)
     except ValueError as exc:  # tuning.TuningError, ProfileError
         result.design_error = str(exc)

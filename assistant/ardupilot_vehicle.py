@@ -446,11 +446,12 @@ class ArduCopterPipeline:
         rate = self.rate_models[axis]
         return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
 
-    def design(self, axis: str, model: Any, constraints: Any = None) -> "MappedDesign":
+    def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> "MappedDesign":
         """``tuning.design`` on the angle plant, mapped onto the axis's ``ATC_*`` values.
 
         The design keeps its own settings (``method``, ``gm_min``); ``constraints`` is the gate's,
-        which judges the mapped loop (:meth:`assess`).
+        which judges the mapped loop (:meth:`assess`). ``identified`` is not used: the
+        design is nominal, and the mapped loop is judged by the firmware's own filters.
         """
         from tuning import ReferenceModel, design
 

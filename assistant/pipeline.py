@@ -16,7 +16,7 @@ from assistant.evaluation import Measured, hold_effort_tv, measure
 from assistant.profiles import HoverProfile, VehicleProfile
 from assistant.session import Pipeline, Prediction
 
-__all__ = ["DesignSettings", "DefaultPipeline", "measure_record"]
+__all__ = ["DesignSettings", "DefaultPipeline", "identified_box", "measure_record"]
 
 
 @dataclass(frozen=True)
@@ -36,6 +36,12 @@ class DesignSettings:
         (``"di"`` on the hover rig). Default ``None``.
     min_fit_r2 : float, optional
         Smallest acceptable fit R². Default 0.8.
+    method : {"ude-opt", "paper"} or None, optional
+        Design method of :func:`tuning.design`; ``None`` is its default (``"ude-opt"``
+        unless ``T`` is a number). Default ``None``.
+    robust : bool, optional
+        ``ude-opt``: hold the constraints at the four corners of the identified 95 %
+        (b0, L) box too. Default True.
     """
 
     settling: float = 3.0
@@ -43,6 +49,8 @@ class DesignSettings:
     T: Any = "auto"
     structure: str | None = None
     min_fit_r2: float = 0.8
+    method: str | None = None
+    robust: bool = True
 
     def __post_init__(self) -> None:
         if not (isinstance(self.settling, (int, float)) and math.isfinite(self.settling) and self.settling > 0):
@@ -51,6 +59,34 @@ class DesignSettings:
             raise ValueError(f"delta must be finite and > 0, got {self.delta!r}")
         if self.T != "auto" and not (isinstance(self.T, (int, float)) and math.isfinite(self.T) and self.T > 0):
             raise ValueError(f"T must be 'auto' or a time > 0 s, got {self.T!r}")
+        if self.method not in (None, "ude-opt", "paper"):
+            raise ValueError(f"method must be 'ude-opt' or 'paper', got {self.method!r}")
+        if self.robust and (self.method == "paper" or (self.method is None and self.T != "auto")):
+            raise ValueError("a robust design needs the ude-opt method (T automatic)")
+
+
+def identified_box(model: Any, identified: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+    """The (b0, L) box of a robust design: ``identified``'s 95 % intervals about ``model``.
+
+    ``L`` is shifted by the same hold delay as ``model``'s; each interval is widened to
+    contain the model's value (the fit's interval is about its own estimate).
+
+    Raises
+    ------
+    NotIdentifiableError
+        When the b0 interval reaches zero: the sign of the gain is not known, and
+        no design is robust to that.
+    """
+    from identification import NotIdentifiableError
+
+    b_lo, b_hi = (float(v) for v in identified.b0_ci)
+    hold = float(model.L) - float(identified.model.L)
+    l_lo, l_hi = (float(v) + hold for v in identified.L_ci)
+    b0, L = float(model.b0), float(model.L)
+    if not (math.isfinite(b_lo) and math.isfinite(b_hi) and b_lo * b_hi > 0 and b_lo * b0 > 0):
+        raise NotIdentifiableError(f"the 95 % interval of b0 [{b_lo:.4g}, {b_hi:.4g}] does not exclude 0: "
+                                   "too uncertain for a robust design")
+    return (min(b_lo, b0), max(b_hi, b0)), (max(0.0, min(l_lo, L)), max(l_hi, L))
 
 
 def measure_record(record: Any) -> Measured:
@@ -124,8 +160,13 @@ class DefaultPipeline:
         """
         return ident.model.with_delay(ident.model.L + float(ident.extra.get("hold_delay", 0.0)))
 
-    def design(self, axis: str, model: Any, constraints: Any = None) -> Any:
-        """``tuning.design`` for ``model`` under ``constraints`` (``tuning.search.Constraints``, the gate's)."""
+    def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> Any:
+        """``tuning.design`` for ``model`` under ``constraints`` (``tuning.search.Constraints``, the gate's).
+
+        With ``settings.robust`` and ``identified`` given, the constraints also hold at the
+        corners of its 95 % (b0, L) box (``L`` shifted by the hold delay, as :meth:`model`
+        does); the box is widened to contain ``model`` if it does not.
+        """
         from tuning import ReferenceModel, design
 
         ref = ReferenceModel.from_settling(self.settings.settling)
@@ -137,7 +178,9 @@ class DefaultPipeline:
             for name in ("effort_noise_max_V", "ms_max"):  # None: the design's own default applies
                 if getattr(constraints, name) is not None:
                     kwargs[name] = getattr(constraints, name)
-        return design(model, ref, T=self.settings.T, delta=self.settings.delta, **kwargs)
+        if self.settings.robust and identified is not None:
+            kwargs["box"] = identified_box(model, identified)
+        return design(model, ref, method=self.settings.method, T=self.settings.T, delta=self.settings.delta, **kwargs)
 
     def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
         """``tuning.margins.loop_margins`` of the loop the vehicle runs with ``gains`` (the profile's controller)."""

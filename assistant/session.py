@@ -193,8 +193,9 @@ class Pipeline:
         ``model(axis, identified) -> PlantModel``: the plant the design and every
         check are made on (the identified one with the controller's hold delay).
     design : callable
-        ``design(axis, model, constraints) -> tuning.Design``; raises a
-        ``tuning.TuningError`` when no design meets ``constraints``.
+        ``design(axis, model, constraints, identified) -> tuning.Design``; raises a
+        ``tuning.TuningError`` when no design meets ``constraints``. ``identified``
+        (the ``IdentifiedAxis``) gives the intervals of a robust design.
     assess : callable
         ``assess(axis, model, gains) -> tuning.margins.Margins`` of the loop the
         vehicle runs with ``gains`` (its profile's controller).
@@ -208,7 +209,7 @@ class Pipeline:
 
     identify: Callable[[str, Any], Any]
     model: Callable[[str, Any], Any]
-    design: Callable[[str, Any, Constraints], Any]
+    design: Callable[[str, Any, Constraints, Any], Any]
     assess: Callable[[str, Any, Mapping[str, float]], Any]
     predict: Callable[[str, Any, Mapping[str, float], Any], Prediction]
     measure: Callable[[str, Any], Measured]
@@ -593,7 +594,7 @@ class TuneSession:
             o = out[axis]
             o.constraints = self._constraints_for(o.plant)
             try:
-                o.design = self.pipeline.design(axis, o.plant, o.constraints)
+                o.design = self.pipeline.design(axis, o.plant, o.constraints, o.identified)
                 o.gains = self.vehicle.profile.gains_from_design(axis, o.design)
             except _AXIS_ERRORS as exc:
                 o.skip(f"no design: {exc}")

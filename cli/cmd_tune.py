@@ -46,6 +46,9 @@ def add_tune_options(p: argparse.ArgumentParser) -> None:
                    help="minimum gain margin factor both ways, of the design and the gate (default 2)")
     p.add_argument("--ms-max", type=float, default=1.4,
                    help="largest maximum sensitivity Ms, of the design and the gate (default 1.4)")
+    p.add_argument("--noise-max", type=float, default=None, metavar="V",
+                   help="effort noise allowed per sensor step, V, of the design and the gate (default 1): "
+                        "max|C S| x the encoder step")
     p.add_argument("--max-prediction-error", type=float, default=0.25,
                    help="keep only if the measured IAE_d is within this fraction of the prediction (default 0.25)")
     p.add_argument("--prefer", default="balanced", choices=("balanced", "disturbance", "tracking"),
@@ -107,6 +110,9 @@ def session_config(args: argparse.Namespace) -> Any:
     positive("--max-prediction-error", args.max_prediction_error)
     if not (math.isfinite(args.ms_max) and args.ms_max > 1):
         raise CliError(f"--ms-max: must be a finite number > 1, got {args.ms_max}")
+    noise_max = DEFAULT_EFFORT_NOISE_MAX_V if args.noise_max is None else args.noise_max
+    if not (math.isfinite(noise_max) and 0 < noise_max <= 1e6):
+        raise CliError(f"--noise-max: must be in (0, 1e6] V per sensor step, got {noise_max}")
     if not math.isfinite(args.disturbance) or abs(args.disturbance) > 10:
         raise CliError(f"--disturbance: must be within ±10 V, got {args.disturbance}")
     try:
@@ -118,8 +124,8 @@ def session_config(args: argparse.Namespace) -> Any:
         settings = design_settings(args)
         # ONE rule set: the automatic design searches under it and the gate checks it.
         constraints = Constraints(pm_min_deg=args.pm_min, dm_min_s=args.dm_min or 0.0, gm_min=args.gm_min,
-                                  ms_max=args.ms_max, noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V,
-                                  effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+                                  ms_max=args.ms_max, noise_max_V=noise_max,
+                                  effort_noise_max_V=noise_max)
         extra = {} if args.timeout is None else {"timeout_s": args.timeout}
         config = SessionConfig(axes=axes, plan=plan, concurrent=not args.sequential, dry_run=args.dry_run,
                                force=args.force, constraints=constraints,

@@ -82,7 +82,14 @@ def utc_stamp() -> str:
 def add_design_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--settling", type=float, default=3.0, metavar="S", help="set-point settling time, s (default 3)")
     p.add_argument("--delta", type=float, default=1.0, metavar="D", help="H-infinity disturbance rejection level (default 1)")
-    p.add_argument("--T", default="auto", metavar="auto|VALUE", help="UDE filter time constant, s, or auto (LMI trade-off; default)")
+    p.add_argument("--T", default="auto", metavar="auto|VALUE",
+                   help="UDE filter time constant, s (the paper's design at that T), or auto (default)")
+    p.add_argument("--method", choices=("ude-opt", "paper"), default=None,
+                   help="ude-opt: the paper's structure with IAE_d minimized under Ms, noise and margin bounds "
+                        "(default); paper: Table 1 with the LMI choice of T")
+    p.add_argument("--no-robust", dest="robust", action="store_false",
+                   help="design for the identified model only (default: the constraints also hold at the corners "
+                        "of its 95 %% (b0, L) box)")
     p.add_argument("--log-dir", default="logs", metavar="DIR", help="where the log, backup and report go (default logs/)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
 
@@ -101,8 +108,12 @@ def design_settings(args: argparse.Namespace) -> Any:
     from assistant.pipeline import DesignSettings
 
     try:
+        T = parse_T(args.T)
+        method = args.method or ("paper" if T != "auto" else "ude-opt")
+        if method == "ude-opt" and T != "auto":
+            raise CliError("--T fixes the paper's design: add --method paper (or leave T automatic)")
         return DesignSettings(settling=positive("--settling", args.settling), delta=positive("--delta", args.delta),
-                              T=parse_T(args.T))
+                              T=T, method=method, robust=args.robust and method == "ude-opt")
     except ValueError as exc:
         raise CliError(str(exc)) from None
 

@@ -167,7 +167,7 @@ def _pipeline(pid=TUNED, stable=True, pm=60.0, dm=0.2, predicted_iae_d=None, mar
     return Pipeline(
         identify=ident,
         model=lambda axis, ident: ident.model,
-        design=lambda axis, model, constraints: FakeDesign(FakePid(pid)),
+        design=lambda axis, model, constraints, identified: FakeDesign(FakePid(pid)),
         assess=margins or (lambda axis, model, g: _margins(stable=stable, pm=pm, dm=dm)),
         predict=lambda axis, model, g, rec: Prediction(_measured(pred)),
         measure=lambda axis, rec: _measured(rec.iae_d),

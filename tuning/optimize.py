@@ -114,6 +114,49 @@ class _Corner:
 _REFINE = 16
 
 
+def _rhp_poles(model: PlantModel) -> int:
+    """Open-loop RHP poles of the plant (the PID adds none)."""
+    poles = np.roots(np.trim_zeros(np.asarray(model.den, dtype=float), "f"))
+    return int(np.sum(poles.real > 1e-9 * max(1.0, float(np.max(np.abs(poles), initial=0.0)))))
+
+
+def _wrap(x: float) -> float:
+    return float((x + math.pi) % (2.0 * math.pi) - math.pi)
+
+
+def nyquist_stable(p: PID2DOF, c: "_Corner", Lj: np.ndarray | None = None) -> bool | None:
+    """Closed-loop stability of ``p`` on corner ``c`` by the Nyquist count on the corner's grid.
+
+    ``Z = P - N`` with ``N`` the winding of ``1 + L`` along the imaginary axis (indented into
+    the right half-plane around the origin), as :func:`tuning.margins.loop_margins` counts it
+    on its dense contour; here the grid covers the band, the low-frequency end is the
+    asymptote ``c0 / s^m`` (the PID's integrator and the plant's) and above the grid
+    ``|L| < 1`` is required, so a whole evaluation costs one pass over the grid. The pointwise
+    constraints keep the curve off ``-1`` only at the points evaluated; an optimizer step can
+    jump across it (an unstable plant then loses its one encirclement), which this catches.
+    Returns None when the grid's end is not yet small enough to decide.
+    """
+    if Lj is None:
+        Lj = controller_response(p, c.w) * c.P
+    if abs(Lj[-1]) > 0.5:
+        return None
+    den = np.trim_zeros(np.asarray(c.model.den, dtype=float), "f")
+    num = np.trim_zeros(np.asarray(c.model.num, dtype=float), "f")
+    m_plant = len(den) - len(np.trim_zeros(den, "b"))
+    den_nz = np.trim_zeros(den, "b")
+    if num.size == 0 or num[-1] == 0.0:
+        return None  # a zero at the origin: the asymptote below is not the plant's
+    m = 1 + m_plant
+    c0 = (p.Kp / p.Ti) * num[-1] / den_nz[-1]
+    theta0 = math.atan2(0.0, c0) - m * math.pi / 2.0
+    f = 1.0 + Lj
+    ph = np.unwrap(np.angle(f))
+    d_pos = _wrap(float(ph[0]) - theta0) + float(ph[-1] - ph[0]) - float(np.angle(f[-1]))
+    winding = (2.0 * d_pos - m * math.pi) / (2.0 * math.pi)
+    z = _rhp_poles(c.model) - winding
+    return abs(z) < 0.25
+
+
 def _refined_peak(p: PID2DOF, c: _Corner, mag: np.ndarray, kind: str) -> float:
     """Peak of |S| (``"S"``) or |C S| (``"CS"``) refined on a fine grid between the grid neighbours."""
     k = int(np.argmax(mag))
@@ -488,6 +531,8 @@ def optimize_feedback(
                 cache[key] = (None, 50.0, -np.ones(n_con))
                 return cache[key]
             g = np.concatenate([_figures(pid, c, lim, pointwise=True)[1] for c in corners])
+            if any(nyquist_stable(pid, c) is False for c in corners):
+                g = np.minimum(g, -1.0)  # off the stable set: the step jumped across -1
             iae = sim.iae(pid)
             obj = math.log(iae) if math.isfinite(iae) and iae > 0 else 50.0
             cache[key] = (pid, obj, g)
@@ -690,6 +735,9 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
     ym[k:] = np.asarray(step_response(gm, t[:n - k]).outputs).ravel()
     A = np.stack([yb, yg], axis=1) if pid.Td > 0 else yb[:, None]
     rhs = ym - yi
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(rhs))):
+        raise SpecError(f"the set-point fit diverged: the loop sampled at {dt:.3g} s over {t_end:.3g} s is not "
+                        f"stable with Kp={pid.Kp:.4g}, Ti={pid.Ti:.4g}, Td={pid.Td:.4g}")
     res = lsq_linear(A, rhs, bounds=(0.0, 5.0))
     xw = res.x
     info = {}

@@ -30,30 +30,36 @@ _RECHECKS = 2
 
 def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: float | None,
            ms_max: float) -> list[PID2DOF]:
-    """Stabilizing starting controllers: the best Table 1 design over a T grid, and SIMC where it applies."""
+    """Stabilizing starting controllers: the best Table 1 design over a T grid, and SIMC where it applies.
+
+    When no Table 1 design of ``ref`` comes near ``ms_max`` (an unstable plant, where a local
+    solver from a far seed stops at a relaxed bound), the grid is repeated with faster and
+    slower reference models (``a0m`` x 1/4 ... 4): they shape the feedback of the row too.
+    """
     from tuning.classic import classic_tunings
 
-    ts = ref.settling_estimate_s
-    cands = []
-    for T in np.geomspace(ts / 300.0, 2.0 * ts, 9):
-        try:
-            pid = noise_limited_filters(table1_gains(model, ref, float(T), N=0.1), quantization_rad=q_rad,
-                                        effort_noise_max_V=noise_max_V or 1e9)[0]
-        except SpecError:
-            continue
-        cands.append(pid)
-    simc = [c.pid for c in classic_tunings(model, ["simc"]) if c.applicable]
-    out = []
-    scored = []
-    for pid in cands:
-        m = loop_margins(model, pid)
-        if m.stable:
-            near = m.ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
-            scored.append((not near, abs(pid.Ti / pid.Kp) if near else m.ms, pid))
-    scored.sort(key=lambda s: (s[0], s[1]))
-    if scored:
-        out.append(scored[0][2])
-    for simc_pid in simc:
+    out: list[PID2DOF] = []
+    for k in (1.0, 0.5, 2.0, 0.25, 4.0):
+        r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
+        ts = r.settling_estimate_s
+        scored = []
+        for T in np.geomspace(ts / 300.0, 2.0 * ts, 9):
+            try:
+                pid = noise_limited_filters(table1_gains(model, r, float(T), N=0.1), quantization_rad=q_rad,
+                                            effort_noise_max_V=noise_max_V or 1e9)[0]
+            except SpecError:
+                continue
+            m = loop_margins(model, pid)
+            if m.stable:
+                near = m.ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
+                scored.append((not near, abs(pid.Ti / pid.Kp) if near else m.ms, pid))
+        scored.sort(key=lambda s: (s[0], s[1]))
+        near = bool(scored) and not scored[0][0]
+        if scored and (k == 1.0 or near):
+            out.append(scored[0][2])  # the user's reference first; another only where it comes near
+        if near:
+            break
+    for simc_pid in (c.pid for c in classic_tunings(model, ["simc"]) if c.applicable):
         assert simc_pid is not None  # an applicable tuning carries its PID
         if loop_margins(model, simc_pid).stable:
             out.append(simc_pid)
