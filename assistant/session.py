@@ -707,7 +707,13 @@ class TuneSession:
         if self.config.keep.prefer != "tracking" and getattr(o.before, metric, None) is not None:
             b, p = getattr(o.before, metric), getattr(o.predicted, metric, None)
             if p is not None and math.isfinite(p) and b > 0 and p >= b and not self.config.force:
-                o.skip(f"the design predicts no improvement of {metric} ({b:.4g} measured, {p:.4g} predicted)")
+                why = f"the design predicts no improvement of {metric} ({b:.4g} measured, {p:.4g} predicted)"
+                om, ms_max = o.original_margins, o.constraints.ms_max if o.constraints is not None else None
+                if om is not None and om.stable and ms_max is not None and om.ms > ms_max:
+                    # The current gains buy their rejection with robustness: say so, and how to match it.
+                    why += (f"; the current gains have Ms {om.ms:.3g}, above the {ms_max:g} the design keeps"
+                            f" (--ms-max {min(om.ms, 2.0):.2g} designs at that robustness)")
+                o.skip(why)
 
     def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:
         """Is the gain set ``gains`` of ``axis`` safe to leave on the vehicle for a moment?
