@@ -39,6 +39,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     from tuning.classic import classic_tunings
 
     out: list[PID2DOF] = []
+    others = []
     for k in (1.0, 0.5, 2.0, 0.25, 4.0):
         r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
         ts = r.settling_estimate_s
@@ -54,11 +55,17 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
                 near = m.ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
                 scored.append((not near, abs(pid.Ti / pid.Kp) if near else m.ms, pid))
         scored.sort(key=lambda s: (s[0], s[1]))
-        near = bool(scored) and not scored[0][0]
-        if scored and (k == 1.0 or near):
-            out.append(scored[0][2])  # the user's reference first; another only where it comes near
-        if near:
-            break
+        if k == 1.0:
+            out += [pid for _, _, pid in scored[:1]]
+            if scored and not scored[0][0]:
+                break
+        else:
+            others += scored
+    if others:
+        # The user's reference gave no seed near the bound: the best of the others too (the solver
+        # runs from each and keeps the better), e.g. on an unstable plant.
+        others.sort(key=lambda s: (s[0], s[1]))
+        out.append(others[0][2])
     for simc_pid in (c.pid for c in classic_tunings(model, ["simc"]) if c.applicable):
         assert simc_pid is not None  # an applicable tuning carries its PID
         if loop_margins(model, simc_pid).stable:
