@@ -24,7 +24,7 @@ import numpy as np
 from identification.models import PlantModel
 from tuning.pid import PID2DOF
 
-__all__ = ["Margins", "loop_margins", "loop_frequency_response", "DEFAULT_QUANTIZATION_DEG"]
+__all__ = ["Margins", "loop_margins", "loop_stability", "loop_frequency_response", "DEFAULT_QUANTIZATION_DEG"]
 
 #: Encoder resolution of the paper's hover rig (Section VI), deg.
 DEFAULT_QUANTIZATION_DEG = 0.04
@@ -135,6 +135,25 @@ def loop_frequency_response(model: PlantModel, pid: PID2DOF, omega=None):
     return omega, np.asarray(Lr(1j * omega)).ravel() * np.exp(-1j * omega * model.L)
 
 
+def _loop_on_grid(model: PlantModel, pid: PID2DOF):
+    """The loop's parts and ``L(jw)`` on the margins' grid (the band +- 4 decades, 5000 points)."""
+    K, Lr = _loop_parts(model, pid)
+    poles = Lr.poles()  # python-control's common-denominator roots: computed once, used twice
+    w_min, w_max = _characteristic_band(Lr, model, poles)
+    omega = np.logspace(math.log10(w_min) - 4.0, math.log10(w_max) + 4.0, _GRID_POINTS)
+    Lrj = np.asarray(Lr(1j * omega)).ravel()
+    return K, Lr, poles, w_min, omega, Lrj * np.exp(-1j * omega * model.L)
+
+
+def loop_stability(model: PlantModel, pid: PID2DOF) -> tuple[bool, float]:
+    """``(stable, Ms)`` exactly as :func:`loop_margins` gives them, without the crossover refinements.
+
+    For screening many candidate controllers (the ude-opt seeds): about half the cost.
+    """
+    _, Lr, poles, w_min, _, Lj = _loop_on_grid(model, pid)
+    return _nyquist_rhp_count(Lr, model.L, w_min, poles) == 0, float(np.max(np.abs(1.0 / (1.0 + Lj))))
+
+
 def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = DEFAULT_QUANTIZATION_DEG) -> Margins:
     """Margins of the 2-DOF PID ``pid`` on ``model`` with the true delay.
 
@@ -153,13 +172,8 @@ def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = D
     """
     from scipy.optimize import brentq
 
-    K, Lr = _loop_parts(model, pid)
+    K, Lr, poles, w_min, omega, Lj = _loop_on_grid(model, pid)
     L = model.L
-    poles = Lr.poles()  # python-control's common-denominator roots: computed once, used twice
-    w_min, w_max = _characteristic_band(Lr, model, poles)
-    omega = np.logspace(math.log10(w_min) - 4.0, math.log10(w_max) + 4.0, _GRID_POINTS)
-    Lrj = np.asarray(Lr(1j * omega)).ravel()
-    Lj = Lrj * np.exp(-1j * omega * L)
     Kj = np.asarray(K(1j * omega)).ravel()
 
     num, den = [float(c) for c in Lr.num[0][0]], [float(c) for c in Lr.den[0][0]]

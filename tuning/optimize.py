@@ -123,6 +123,11 @@ class _Corner:
     tf: object = None  # python-control TransferFunction of the rational part
     band: object = None  # grid indices where the pointwise constraints are imposed
 
+    @functools.cached_property
+    def nyquist_constants(self):
+        """The plant's part of :func:`nyquist_stable` (see :func:`_nyquist_constants`), computed once."""
+        return _nyquist_constants(self.model)
+
     def response(self, w: np.ndarray) -> np.ndarray:
         """P(jw) e^{-jwL} off the grid (Horner on the coefficients: the TF call costs ~150 us each time)."""
         s = 1j * w
@@ -143,6 +148,66 @@ class _CornerSet:
 
 
 _REFINE = 16
+
+
+def _rhp_poles(model: PlantModel) -> int:
+    """Open-loop RHP poles of the plant (the PID adds none)."""
+    poles = np.roots(np.trim_zeros(np.asarray(model.den, dtype=float), "f"))
+    return int(np.sum(poles.real > 1e-9 * max(1.0, float(np.max(np.abs(poles), initial=0.0)))))
+
+
+def _wrap(x: float) -> float:
+    return float((x + math.pi) % (2.0 * math.pi) - math.pi)
+
+
+def nyquist_stable(p: PID2DOF, c: "_Corner", Lj: np.ndarray | None = None) -> bool | None:
+    """Closed-loop stability of ``p`` on corner ``c`` by the Nyquist count on the corner's grid.
+
+    ``Z = P - N`` with ``N`` the winding of ``1 + L`` along the imaginary axis (indented into
+    the right half-plane around the origin), as :func:`tuning.margins.loop_margins` counts it
+    on its dense contour; here the grid covers the band, the low-frequency end is the
+    asymptote ``c0 / s^m`` (the PID's integrator and the plant's) and above the grid
+    ``|L| < 1`` is required, so a whole evaluation costs one pass over the grid. The pointwise
+    constraints keep the curve off ``-1`` only at the points evaluated; an optimizer step can
+    jump across it (an unstable plant then loses its one encirclement), which this catches.
+    Returns None when the grid's end is not yet small enough to decide.
+    """
+    if Lj is None:
+        Lj = controller_response(p, c.w) * c.P
+    return _nyquist_rows(p, [c], Lj[None, :])[0]
+
+
+def _nyquist_constants(model: PlantModel):
+    """``(P, m, num0, den0)`` of the Nyquist count: open-loop RHP poles, poles at the origin (PID's
+    integrator included) and the lowest non-zero coefficients; None with a zero at the origin."""
+    den = np.trim_zeros(np.asarray(model.den, dtype=float), "f")
+    num = np.trim_zeros(np.asarray(model.num, dtype=float), "f")
+    m_plant = len(den) - len(np.trim_zeros(den, "b"))
+    den_nz = np.trim_zeros(den, "b")
+    if num.size == 0 or num[-1] == 0.0:
+        return None  # a zero at the origin: the asymptote below is not the plant's
+    return _rhp_poles(model), 1 + m_plant, num[-1], den_nz[-1]
+
+
+def _nyquist_rows(p: PID2DOF, corners: list, Lj: np.ndarray) -> list:
+    """:func:`nyquist_stable` for each row of ``Lj`` (one corner each): one unwrap for all of them.
+
+    The plant's constants are computed once per corner (they cost more than the count itself).
+    """
+    ph = np.unwrap(np.angle(1.0 + Lj), axis=-1)
+    out = []
+    for j, c in enumerate(corners):
+        k = c.nyquist_constants
+        if abs(Lj[j, -1]) > 0.5 or k is None:
+            out.append(None)
+            continue
+        rhp, m, num0, den0 = k
+        c0 = (p.Kp / p.Ti) * num0 / den0
+        theta0 = math.atan2(0.0, c0) - m * math.pi / 2.0
+        d_pos = _wrap(float(ph[j, 0]) - theta0) + float(ph[j, -1] - ph[j, 0]) - float(np.angle(1.0 + Lj[j, -1]))
+        winding = (2.0 * d_pos - m * math.pi) / (2.0 * math.pi)
+        out.append(abs(rhp - winding) < 0.25)
+    return out
 
 
 def _refined_peak(p: PID2DOF, c: _Corner, mag: np.ndarray, kind: str) -> float:
@@ -207,8 +272,8 @@ def _figures(p: PID2DOF, c: _Corner, lim: Limits) -> dict:
             "gm_segment": float(np.min(_gm_distance(Lj, lim)))}
 
 
-def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> np.ndarray:
-    """The solver's constraint vector (>= 0 when met), all corners at once.
+def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray, np.ndarray]:
+    """The solver's constraint vector (>= 0 when met), all corners at once, and the loop ``L(jw)`` per corner.
 
     Per corner, in order: the Ms, noise and GM-segment bounds at every grid point of the band
     (a semi-infinite constraint sampled, which is smooth where ``max`` over frequency is not),
@@ -237,7 +302,7 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> np.ndarray:
         if lim.dm_min_s > 0:
             scal[j, 1] = min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0
     parts.append(scal)
-    return np.concatenate(parts, axis=1).ravel()
+    return np.concatenate(parts, axis=1).ravel(), Lj
 
 
 def _hf(p: PID2DOF) -> float:
@@ -542,7 +607,9 @@ def optimize_feedback(
             except SpecError:
                 cache[key] = (None, 50.0, -np.ones(n_con))
                 return cache[key]
-            g = _constraints(pid, cset, lim)
+            g, Lj = _constraints(pid, cset, lim)
+            if any(s is False for s in _nyquist_rows(pid, corners, Lj)):
+                g = np.minimum(g, -1.0)  # off the stable set: the step jumped across -1
             iae = sim.iae(pid)
             obj = math.log(iae) if math.isfinite(iae) and iae > 0 else 50.0
             cache[key] = (pid, obj, g)
@@ -550,7 +617,7 @@ def optimize_feedback(
                 best_seen[:] = [np.array(x, dtype=float), obj]
             return cache[key]
 
-        n_con = len(_constraints(start, cset, lim))
+        n_con = len(_constraints(start, cset, lim)[0])
         if evaluate_x(x0)[2].min() < 0:
             # Phase 1: into the feasible set first (least squares of the violations), then optimize.
             def violation(x):
@@ -748,6 +815,9 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
     ym[k:] = lfilter(np.atleast_1d(np.squeeze(numd)), dend, np.ones(n - k))
     A = np.stack([yb, yg], axis=1) if pid.Td > 0 else yb[:, None]
     rhs = ym - yi
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(rhs))):
+        raise SpecError(f"the set-point fit diverged: the loop sampled at {dt:.3g} s over {t_end:.3g} s is not "
+                        f"stable with Kp={pid.Kp:.4g}, Ti={pid.Ti:.4g}, Td={pid.Td:.4g}")
     res = lsq_linear(A, rhs, bounds=(0.0, 5.0))
     xw = res.x
     info = {}

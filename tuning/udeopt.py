@@ -13,7 +13,7 @@ from identification.models import PlantModel
 from tuning.assessment import evaluate
 from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
-from tuning.margins import Margins, loop_margins
+from tuning.margins import Margins, loop_margins, loop_stability
 from tuning.optimize import box_corners, fit_setpoint, optimize_feedback, single_threaded_blas
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
@@ -30,32 +30,45 @@ _RECHECKS = 2
 
 def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: float | None,
            ms_max: float) -> list[PID2DOF]:
-    """Stabilizing starting controllers: the best Table 1 design over a T grid, and SIMC where it applies."""
+    """Stabilizing starting controllers: the best Table 1 design over a T grid, and SIMC where it applies.
+
+    When no Table 1 design of ``ref`` comes near ``ms_max`` (an unstable plant, where a local
+    solver from a far seed stops at a relaxed bound), the grid is repeated with faster and
+    slower reference models (``a0m`` x 1/4 ... 4): they shape the feedback of the row too.
+    """
     from tuning.classic import classic_tunings
 
-    ts = ref.settling_estimate_s
-    cands = []
-    for T in np.geomspace(ts / 300.0, 2.0 * ts, 9):
-        try:
-            pid = noise_limited_filters(table1_gains(model, ref, float(T), N=0.1), quantization_rad=q_rad,
-                                        effort_noise_max_V=noise_max_V or 1e9)[0]
-        except SpecError:
-            continue
-        cands.append(pid)
-    simc = [c.pid for c in classic_tunings(model, ["simc"]) if c.applicable]
-    out = []
-    scored = []
-    for pid in cands:
-        m = loop_margins(model, pid)
-        if m.stable:
-            near = m.ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
-            scored.append((not near, abs(pid.Ti / pid.Kp) if near else m.ms, pid))
-    scored.sort(key=lambda s: (s[0], s[1]))
-    if scored:
-        out.append(scored[0][2])
-    for simc_pid in simc:
+    out: list[PID2DOF] = []
+    others = []
+    for k in (1.0, 0.5, 2.0, 0.25, 4.0):
+        r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
+        ts = r.settling_estimate_s
+        scored = []
+        for T in np.geomspace(ts / 300.0, 2.0 * ts, 9):
+            try:
+                pid = noise_limited_filters(table1_gains(model, r, float(T), N=0.1), quantization_rad=q_rad,
+                                            effort_noise_max_V=noise_max_V or 1e9)[0]
+            except SpecError:
+                continue
+            stable, ms = loop_stability(model, pid)
+            if stable:
+                near = ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
+                scored.append((not near, abs(pid.Ti / pid.Kp) if near else ms, pid))
+        scored.sort(key=lambda s: (s[0], s[1]))
+        if k == 1.0:
+            out += [pid for _, _, pid in scored[:1]]
+            if scored and not scored[0][0]:
+                break
+        else:
+            others += scored
+    if others:
+        # The user's reference gave no seed near the bound: the best of the others too (the solver
+        # runs from each and keeps the better), e.g. on an unstable plant.
+        others.sort(key=lambda s: (s[0], s[1]))
+        out.append(others[0][2])
+    for simc_pid in (c.pid for c in classic_tunings(model, ["simc"]) if c.applicable):
         assert simc_pid is not None  # an applicable tuning carries its PID
-        if loop_margins(model, simc_pid).stable:
+        if loop_stability(model, simc_pid)[0]:
             out.append(simc_pid)
     return out
 
@@ -122,7 +135,7 @@ def design_ude_opt(
     if u_max is not None and not (math.isfinite(u_max) and u_max > 0):
         raise SpecError(f"u_max must be a finite effort > 0, got {u_max!r}")
     q_rad = math.radians(quantization_deg)
-    extra = [p.realised(0.01) for p in (seeds or []) if loop_margins(model, p.realised(0.01)).stable]
+    extra = [p.realised(0.01) for p in (seeds or []) if loop_stability(model, p.realised(0.01))[0]]
     seeds = _seeds(model, ref, q_rad, noise_max_V, ms_max) + extra
     if not seeds:
         raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and SIMC)")
