@@ -142,9 +142,14 @@ class _CornerSet:
     P: np.ndarray
     band: np.ndarray
 
+    logw: list = field(default_factory=list)
+
     @classmethod
     def of(cls, corners: list) -> "_CornerSet":
-        return cls(corners[0].w, np.stack([c.P for c in corners]), corners[0].band)
+        w, band = corners[0].w, corners[0].band
+        if np.array_equal(band, np.arange(len(w))):
+            band = slice(None)  # the whole grid: views, not fancy-index copies
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w])
 
 
 _REFINE = 16
@@ -237,17 +242,33 @@ class Limits:
 
 def _crossing_margins(w: np.ndarray, Lj: np.ndarray, lm: np.ndarray) -> tuple[float, float]:
     """Smallest PM (deg) and DM (s) over the gain crossovers of one corner's grid (interpolated in log w)."""
-    idx = np.nonzero(np.sign(lm[:-1]) != np.sign(lm[1:]))[0]
-    pm, dm = math.inf, math.inf
-    for i in idx:
-        f = lm[i] / (lm[i] - lm[i + 1])
-        wc = math.exp(math.log(w[i]) + f * (math.log(w[i + 1]) - math.log(w[i])))
-        ph0, ph1 = np.angle(-Lj[i]), np.angle(-Lj[i + 1])
+    pm, dm = _crossings([math.log(v) for v in w], Lj[None, :], lm[None, :])
+    return pm[0], dm[0]
+
+
+def _crossings(logw: list, Lj: np.ndarray, lm: np.ndarray) -> tuple[list, list]:
+    """:func:`_crossing_margins` for each row of ``Lj`` (``lm = log|Lj|``), the crossovers found for all rows at once.
+
+    Scalar arithmetic per crossover (``math.atan2`` is what ``np.angle`` computes, bit for bit).
+    """
+    sg = np.sign(lm)
+    rows, cols = np.nonzero(sg[:, :-1] != sg[:, 1:])
+    n = Lj.shape[0]
+    pm, dm = [math.inf] * n, [math.inf] * n
+    if len(rows) == 0:
+        return pm, dm
+    re, im = Lj.real, Lj.imag
+    for j, i in zip(rows.tolist(), cols.tolist()):
+        a, b = float(lm[j, i]), float(lm[j, i + 1])
+        f = a / (a - b)
+        wc = math.exp(logw[i] + f * (logw[i + 1] - logw[i]))
+        ph0 = math.atan2(-float(im[j, i]), -float(re[j, i]))
+        ph1 = math.atan2(-float(im[j, i + 1]), -float(re[j, i + 1]))
         if abs(ph1 - ph0) > math.pi:
-            ph1 += -2 * math.pi * np.sign(ph1 - ph0)
+            ph1 += -2 * math.pi * math.copysign(1.0, ph1 - ph0)
         ph = ph0 + f * (ph1 - ph0)
-        pm = min(pm, math.degrees(ph))
-        dm = min(dm, ph / wc if ph > 0 else ph)
+        pm[j] = min(pm[j], math.degrees(ph))
+        dm[j] = min(dm[j], ph / wc if ph > 0 else ph)
     return pm, dm
 
 
@@ -296,8 +317,8 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
         parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
     parts.append(np.minimum(_gm_distance(Lj[:, band], lim) - lim.gm_margin, 1.0))
     scal = np.empty((nc, 2 if lim.dm_min_s > 0 else 1))
-    for j in range(nc):
-        pm, dm = _crossing_margins(cs.w, Lj[j], lm[j])
+    pms, dms = _crossings(cs.logw, Lj, lm)
+    for j, (pm, dm) in enumerate(zip(pms, dms)):
         scal[j, 0] = (pm - lim.pm_min_deg) / 90.0 if math.isfinite(pm) else 1.0
         if lim.dm_min_s > 0:
             scal[j, 1] = min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0
