@@ -8,8 +8,9 @@ another machine:
 
 - design ``ude-opt`` (the default) per hover axis, nominal and robust (a +-10 % (b0, L) box), the
   paper's ``T="auto"`` search, against one ``design`` at a fixed T (the evaluation without a search);
-- ``mavtune design`` as the user runs it (fresh interpreter, imports included) against a bare
-  ``python -c pass``;
+- ``mavtune design`` as the user runs it (fresh interpreters, imports included; wall and CPU medians)
+  against a bare ``python -c pass`` and against importing the libraries it needs alone, with one run
+  split into library imports / mavtune's imports / the design and ``-X importtime`` per package;
 - ``fit_axis`` on 60 s of 100 Hz closed-loop data (bench/identification.py's generator), against
   a plain ``numpy.linalg.lstsq`` of the same number of samples and 4 regressors;
 - the SITL's own real-time factor at --speed max: headless, with the MCAP log, streaming the

@@ -200,7 +200,7 @@ def _nyquist_rows(p: PID2DOF, corners: list, Lj: np.ndarray) -> list:
     The plant's constants are computed once per corner (they cost more than the count itself).
     """
     ph = np.unwrap(np.angle(1.0 + Lj), axis=-1)
-    out = []
+    out: list[bool | None] = []
     for j, c in enumerate(corners):
         k = c.nyquist_constants
         if abs(Lj[j, -1]) > 0.5 or k is None:
