@@ -24,7 +24,7 @@ import numpy as np
 from identification.models import PlantModel
 from tuning.pid import PID2DOF
 
-__all__ = ["Margins", "loop_margins", "loop_stability", "loop_frequency_response", "DEFAULT_QUANTIZATION_DEG"]
+__all__ = ["Margins", "loop_margins", "loop_stability", "loop_ms", "loop_frequency_response", "DEFAULT_QUANTIZATION_DEG"]
 
 #: Encoder resolution of the paper's hover rig (Section VI), deg.
 DEFAULT_QUANTIZATION_DEG = 0.04
@@ -152,6 +152,12 @@ def loop_stability(model: PlantModel, pid: PID2DOF) -> tuple[bool, float]:
     """
     _, Lr, poles, w_min, _, Lj = _loop_on_grid(model, pid)
     return _nyquist_rhp_count(Lr, model.L, w_min, poles) == 0, float(np.max(np.abs(1.0 / (1.0 + Lj))))
+
+
+def loop_ms(model: PlantModel, pid: PID2DOF) -> float:
+    """Ms exactly as :func:`loop_margins` gives it, without the Nyquist count (a quarter of the cost)."""
+    Lj = _loop_on_grid(model, pid)[-1]
+    return float(np.max(np.abs(1.0 / (1.0 + Lj))))
 
 
 def loop_margins(model: PlantModel, pid: PID2DOF, *, quantization_deg: float = DEFAULT_QUANTIZATION_DEG) -> Margins:

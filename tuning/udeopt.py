@@ -13,7 +13,7 @@ from identification.models import PlantModel
 from tuning.assessment import evaluate
 from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
-from tuning.margins import Margins, loop_margins, loop_stability
+from tuning.margins import Margins, loop_margins, loop_ms, loop_stability
 from tuning.optimize import box_corners, fit_setpoint, optimize_feedback, single_threaded_blas
 from tuning.pid import PID2DOF
 from tuning.reference import ReferenceModel
@@ -39,38 +39,52 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     from tuning.classic import classic_tunings
 
     out: list[PID2DOF] = []
-    others = []
+    others: list = []
     for k in (1.0, 0.5, 2.0, 0.25, 4.0):
         r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
         ts = r.settling_estimate_s
-        scored = []
+        cands = []
         for T in np.geomspace(ts / 300.0, 2.0 * ts, 9):
             try:
                 pid = noise_limited_filters(table1_gains(model, r, float(T), N=0.1), quantization_rad=q_rad,
                                             effort_noise_max_V=noise_max_V or 1e9)[0]
             except SpecError:
                 continue
-            stable, ms = loop_stability(model, pid)
-            if stable:
-                near = ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
-                scored.append((not near, abs(pid.Ti / pid.Kp) if near else ms, pid))
-        scored.sort(key=lambda s: (s[0], s[1]))
+            ms = loop_ms(model, pid)
+            if not math.isfinite(ms) and not loop_stability(model, pid)[0]:
+                continue  # (an unstable loop's nan/inf must not enter the sort below)
+            near = ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
+            cands.append(((not near, abs(pid.Ti / pid.Kp) if near else ms), pid))
         if k == 1.0:
-            out += [pid for _, _, pid in scored[:1]]
-            if scored and not scored[0][0]:
+            best = _first_stable(model, cands)
+            out += [best[1]] if best else []
+            if best and not best[0][0]:
                 break
         else:
-            others += scored
-    if others:
+            others += cands
+    best = _first_stable(model, others)
+    if best:
         # The user's reference gave no seed near the bound: the best of the others too (the solver
         # runs from each and keeps the better), e.g. on an unstable plant.
-        others.sort(key=lambda s: (s[0], s[1]))
-        out.append(others[0][2])
+        out.append(best[1])
     for simc_pid in (c.pid for c in classic_tunings(model, ["simc"]) if c.applicable):
         assert simc_pid is not None  # an applicable tuning carries its PID
         if loop_stability(model, simc_pid)[0]:
             out.append(simc_pid)
     return out
+
+
+def _first_stable(model: PlantModel, cands: list):
+    """The best ``(key, pid)`` of ``cands`` whose loop is stable, or None.
+
+    The Nyquist count is run in key order until one is stable (the sort is stable: ties keep their
+    order), which picks what filtering the stable ones first and sorting them would, at a fraction
+    of the counts.
+    """
+    for key, pid in sorted(cands, key=lambda c: c[0]):
+        if loop_stability(model, pid)[0]:
+            return key, pid
+    return None
 
 
 def _binding(m: Margins, c: Constraints) -> list[str]:
