@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping
+from typing import Any, Callable, Iterable, Mapping, TypeVar
 
 from assistant.link import Link, LinkError, LinkTimeoutError
 from assistant.params import GainSets, ParamClient, RestoreError, RestoreReport, WritePlan
@@ -15,6 +15,7 @@ from assistant.telemetry import Telemetry
 __all__ = ["MavlinkVehicle"]
 
 _ARM = 400  # MAV_CMD_COMPONENT_ARM_DISARM
+_T = TypeVar("_T")
 
 
 class MavlinkVehicle:
@@ -148,10 +149,11 @@ class MavlinkVehicle:
                 # Asked again on a retry: the ACK a lossy link gave may have been a late one
                 # of an earlier request, and the stream it was for never started.
                 tester.prepare(self.rate_hz)  # the vehicle's log if it serves one, else telemetry
-                t0 = self._require(self.telemetry).vehicle_time or 0.0
+                telemetry = self._require(self.telemetry)
+                t0 = telemetry.vehicle_time or 0.0
                 records = tester.run(axes, plan or TestPlan(), gains)
                 # the log download is not test time: the vehicle only hovers meanwhile
-                self.test_vehicle_s += (self.telemetry.vehicle_time or t0) - t0 - tester.download_vehicle_s
+                self.test_vehicle_s += (telemetry.vehicle_time or t0) - t0 - tester.download_vehicle_s
                 gap = max(r.max_gap for r in records.values())
                 if gap <= self.max_gap_s:
                     break
@@ -232,7 +234,7 @@ class MavlinkVehicle:
             self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})
 
     @staticmethod
-    def _require(obj: Any) -> Any:
+    def _require(obj: _T | None) -> _T:
         if obj is None:
             raise LinkError("vehicle not connected (call connect first)")
         return obj

@@ -440,7 +440,7 @@ class RestoreReport:
     def differs(self) -> list[str]:
         """Parameters not (known to be) at their original value."""
         return sorted(n for n, v in self.original.items()
-                      if self.actual.get(n) is None or not _same(self.actual[n], v))
+                      if (got := self.actual.get(n)) is None or not _same(got, v))
 
     @property
     def complete(self) -> bool:
@@ -560,7 +560,7 @@ class GainSets:
                     names = self.profile.param_names(axis)
                     if not any(n in report.differs for n in names):
                         continue
-                    now = {n: report.actual[n] for n in names if report.actual[n] is not None}
+                    now = {n: got for n in names if (got := report.actual[n]) is not None}
                     start = {**self.get("original", axis), **self.profile.params_to_gains(axis, now)}
                     plan = plan_writes({axis: start}, {axis: self.get("original", axis)}, safe, best_effort=True)
                     report.plans.append(plan)
@@ -576,13 +576,13 @@ class GainSets:
                         self._ride_out(end)
                         break
         if not report.complete:
-            names = report.differs
-            unknown = [n for n in names if report.actual[n] is None]
-            wrong = [f"{n}={report.actual[n]:.6g} (original {original[n]:.6g})" for n in names if n not in unknown]
+            differs = report.differs
+            unknown = [n for n in differs if report.actual[n] is None]
+            wrong = [f"{n}={report.actual[n]:.6g} (original {original[n]:.6g})" for n in differs if n not in unknown]
             state = "; ".join(([f"the vehicle holds {', '.join(wrong)}"] if wrong else [])
                               + ([f"no answer (state unknown) for {', '.join(unknown)}"] if unknown else []))
-            raise RestoreError(f"could not restore {', '.join(names)}: {state}"
-                               + (f" (last error: {last_error})" if last_error else ""), names, report)
+            raise RestoreError(f"could not restore {', '.join(differs)}: {state}"
+                               + (f" (last error: {last_error})" if last_error else ""), differs, report)
         return report
 
     # --- restore helpers: one subscription, late answers accepted ----------------------------

@@ -646,6 +646,8 @@ class TuneSession:
             o = out[axis]
             o.records["after"] = after[axis]
             o.after = self.pipeline.measure(axis, after[axis])
+            if o.gains is None:  # only designed axes are pushed
+                raise RuntimeError(f"{axis}: re-tested without designed gains")
             try:  # the prediction for the test as it really ran (latency can stretch its phases)
                 o.prediction = self.pipeline.predict(axis, o.plant, o.gains, after[axis])
             except _AXIS_ERRORS as exc:
@@ -661,6 +663,8 @@ class TuneSession:
                 o.decision = Decision("reverted", f"re-test lost telemetry for {gap:.2f} s: not measurable",
                                       metric=self.config.keep.metric)
             else:
+                if o.before is None or o.after is None:  # both tests were measured above
+                    raise RuntimeError(f"{axis}: no measurement to decide on")
                 o.decision = decide(o.before, o.after, o.predicted, self.config.keep)
             if not o.decision.kept:
                 revert.append(axis)
@@ -685,6 +689,8 @@ class TuneSession:
 
     def _gate_axis(self, axis: str, record: Any) -> None:
         o = self.result.axes[axis]
+        if o.gains is None or o.constraints is None:  # only designed axes reach the gate
+            raise RuntimeError(f"{axis}: gated before a design")
         o.margins = self._assess(axis, o.gains)
         o.original_margins = self._assess(axis, o.original)
         o.gate = gate(o.gains, o.margins, o.constraints, axis, self.vehicle.profile)

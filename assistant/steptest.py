@@ -356,11 +356,11 @@ class StepTester:
             self.setpoint["yaw"] = float(self.telemetry.attitude.get("yaw", 0.0))
         previous = [self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"]]
         self.setpoint.update(angles)
-        q = quaternion_from_euler(self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"])
+        full = self._held()
+        q = quaternion_from_euler(*full)
         enc = self.link.encoder
         want = {AXIS_NUMBER[a]: v for a, v in angles.items()}
         stamps: dict[int, float] = {}
-        full = [self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"]]
 
         def matches(msg: Any) -> bool:  # runs in the reader thread, before the telemetry listener
             if msg.get_type() == "ATTITUDE_TARGET":  # the whole set-point in force, stamped
@@ -396,6 +396,13 @@ class StepTester:
                         self._latencies.append(max(stamps.values()) - sent_at)
                     return max(stamps.values())
         raise LinkTimeoutError(f"set-point {angles} not confirmed by {confirm} after {retries} tries")
+
+    def _held(self) -> list[float]:
+        """The absolute set-point held, [roll, pitch, yaw] (rad); yaw is known from the first command on."""
+        roll, pitch, yaw = self.setpoint["roll"], self.setpoint["pitch"], self.setpoint["yaw"]
+        if roll is None or pitch is None or yaw is None:
+            raise RuntimeError(f"set-point not complete: {self.setpoint}")
+        return [roll, pitch, yaw]
 
     @property
     def lead(self) -> float:
@@ -524,8 +531,8 @@ class StepTester:
         self.telemetry.wait_first(5.0 / self.speed_floor)
         base = self.pretest(axes)
         t0 = self.telemetry.vehicle_time or 0.0  # the record starts once level and still
-        from_log = self.source == "log" and self.windows is not None
-        log_start = self.windows.mark() if from_log else None  # every control step of the test lies after it
+        log_start = self.windows.mark() if self.source == "log" and self.windows is not None else None  # every control step of the test lies after it
+        from_log = log_start is not None
         try:
             self.on_phase("settle")
             t_start = min(t0, self.command_setpoint(dict(base)))
@@ -552,11 +559,13 @@ class StepTester:
                     self.inject_disturbance(axis, 0.0)
             self._wait(t_off + plan.back, axes, plan.envelope, base)
             t_end = self.telemetry.vehicle_time
+            if t_end is None:  # wait_first() above saw an ATTITUDE: the vehicle time is never unset again
+                raise RuntimeError("no vehicle time at the end of the test")
         except (EnvelopeExceededError, CommandRejectedError):
             self.make_safe(axes)
             raise
         self.download_vehicle_s = 0.0
-        if from_log:
+        if log_start is not None:
             before = self.telemetry.vehicle_time or t_end
             windows = self._log_windows(axes, log_start, t_start, t_end)
             self.download_vehicle_s = max(0.0, (self.telemetry.vehicle_time or before) - before)
@@ -592,6 +601,8 @@ class StepTester:
         from identification import read_log
         from identification import IdentificationError
 
+        if self.windows is None:
+            raise RuntimeError("no log windows: the test data comes from telemetry")
         self.on_phase("log download")
         try:
             path = self.windows.fetch(log_start, timeout=max(60.0, 20.0 / self.speed_floor))
@@ -616,7 +627,7 @@ class StepTester:
         return out
 
 
-def _relative(w: dict[str, np.ndarray], t_step: float) -> dict[str, np.ndarray]:
+def _relative(w: dict[str, Any], t_step: float) -> dict[str, Any]:
     """The window with ``r`` and ``y`` taken relative to the base set-point (the set-point held
     before the step, in the vehicle's own frame: yaw's may be unwrapped past a turn)."""
     before = w["r"][w["t"] < t_step]
