@@ -1,7 +1,7 @@
 """Shared helpers of the benchmarks: true test processes, Skogestad's half rule, timing, tables, JSON.
 
-Run as scripts, the bench files put the repository root first on ``sys.path`` (their own
-folder would shadow the ``identification`` and ``sitl`` packages).
+The bench scripts run as modules from the repository root (``python -m bench.quality``), so
+``bench._common``, ``testkit`` and the packages all import from there.
 """
 
 from __future__ import annotations

@@ -26,16 +26,12 @@ import tempfile
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]  # bench/identification.py would shadow the package
-sys.path.insert(0, str(_HERE.parent))
+from assistant.ardupilot_flight import COPTER_MODES, CopterFlight
+from assistant.ardupilot_model import param_names
+from assistant.ardupilot_sitl import ArduCopterSitl
+from assistant.link import Link
 
-from assistant.ardupilot_flight import COPTER_MODES, CopterFlight  # noqa: E402
-from assistant.ardupilot_model import param_names  # noqa: E402
-from assistant.ardupilot_sitl import ArduCopterSitl  # noqa: E402
-from assistant.link import Link  # noqa: E402
-
-ROOT = _HERE.parent
+ROOT = Path(__file__).resolve().parents[1]
 
 AXES = ("roll", "pitch", "yaw")
 

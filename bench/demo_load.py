@@ -1,6 +1,6 @@
 """``mavtune demo`` on a busy machine: with CPU-burning processes beside it, at --speed 10 and max.
 
-    python bench/demo_load.py [--quick] [--burners 2] [--repeat 1] [--out bench/results/demo_load.json]
+    python -m bench.demo_load [--quick] [--burners 2] [--repeat 1] [--out bench/results/demo_load.json]
 
 Each run starts ``--burners`` processes that spin the CPU (``python -c`` busy loops that end
 by themselves after ``--burn-s`` wall seconds, and are stopped by pid when the run ends),
@@ -21,11 +21,7 @@ import tempfile
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from bench._common import ROOT, print_table, write_json  # noqa: E402
+from bench._common import ROOT, print_table, write_json
 
 _BURN = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end:\n    pass\n"
 

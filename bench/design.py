@@ -3,7 +3,7 @@
 Axes: the hover rig's roll/pitch (0.1/s^2 e^-0.12s) and a yaw-like axis with another b0 and a
 small a1. Prints a table and writes bench/results/design.json. Target (docs/architecture.md): < 1 s per axis.
 
-    python bench/design.py [--repeat 5]
+    python -m bench.design [--repeat 5]
 """
 
 from __future__ import annotations
@@ -13,15 +13,10 @@ import json
 import platform
 import statistics
 import time
-import sys
 from pathlib import Path
 
-# bench/identification.py would shadow the package when this runs as a script.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from identification.models import PlantModel  # noqa: E402
-from tuning import ReferenceModel, design  # noqa: E402
+from identification.models import PlantModel
+from tuning import ReferenceModel, design
 
 AXES = {
     "roll": PlantModel.double_integrator(0.1, 0.12),

@@ -1,6 +1,6 @@
 """Tuning quality: the paper's design against ZN, AMIGO, SIMC and IMC, simulated on the TRUE process.
 
-    python bench/quality.py [--quick] [--no-plot] [--out bench/results/quality.json]
+    python -m bench.quality [--quick] [--no-plot] [--out bench/results/quality.json]
 
 Processes: the paper's Examples 1-3 and the hover rig (with the paper's own baselines) and a
 batch after Astrom & Hagglund's test processes for PID rules (FOPTD from delay- to
@@ -35,11 +35,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from bench._common import RESULTS, TrueProcess, half_rule, print_table, write_json  # noqa: E402
+from bench._common import RESULTS, TrueProcess, half_rule, print_table, write_json
 
 #: Relative difference below which two figures are a tie (simulation and matching accuracy).
 TIE = 0.01

@@ -2,14 +2,14 @@
 
 Run::
 
-    python bench/reliability.py            # everything, ~25 min on 2 cores
-    python bench/reliability.py --quick    # one session per fault, 10^6 fuzz bytes
+    python -m bench.reliability            # everything, ~25 min on 2 cores
+    python -m bench.reliability --quick    # one session per fault, 10^6 fuzz bytes
 
 Prints a table per part and writes ``bench/results/reliability.json``.
 
 Sessions: ``mavtune tune --axes roll`` as a process against the SITL process
 (``--speed 2``: the faults act in wall time, so the vehicle must not run much
-faster than real time) through ``tests/faultproxy.py``. Afterwards every
+faster than real time) through ``testkit/faultproxy.py``. Afterwards every
 ``HOV_*`` parameter is read directly from the SITL. Outcomes:
 
 * ``completed``: state ``done``, the gains are what the JSON says (``tuned``: and
@@ -31,23 +31,14 @@ import time
 from pathlib import Path
 from tempfile import TemporaryDirectory
 
-ROOT = Path(__file__).resolve().parents[1]
-# bench/ holds scripts named like the packages (bench/sitl.py): import the packages, not them.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
+from sitl.process import SitlProcess
+from testkit.bad_files import ANALYZE_NAMES, build_corpus
+from testkit.cli_runs import one_line_error_problems, run_cli, run_cli_batch
+from testkit.fault_sessions import PARAM_SET_ID, mix_problems, prefix_problems, read_vehicle, restore_from_backup, tune
+from testkit.faultproxy import FaultProxy, mavlink_msgid
+from testkit.fuzz import HOV_NAMES, RawGcs, run_fuzz, snapshot, stopped_summary
 
-from faultproxy import FaultProxy, mavlink_msgid  # noqa: E402
-from sitl.process import SitlProcess  # noqa: E402
-from test_bad_input_files import ANALYZE_NAMES, build_corpus, one_line_error_problems, run_cli, run_cli_batch  # noqa: E402
-from test_reliability_fuzz import HOV_NAMES, RawGcs, run_fuzz, snapshot, stopped_summary  # noqa: E402
-from test_reliability_session import (  # noqa: E402
-    PARAM_SET_ID,
-    mix_problems,
-    prefix_problems,
-    read_vehicle,
-    restore_from_backup,
-    tune,
-)
+ROOT = Path(__file__).resolve().parents[1]
 
 FAULTS = {
     "none": {},

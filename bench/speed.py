@@ -32,11 +32,9 @@ import threading
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
+from bench._common import median_time, print_table, write_json
 
-from bench._common import median_time, print_table, write_json  # noqa: E402
+_HERE = Path(__file__).resolve().parent
 
 AXES = {"roll/pitch": (0.1, 0.12), "yaw": (0.05, 0.12)}  # b0 rad/(V s^2), L s (sitl/param_table.py: yaw b0 is half)
 
@@ -103,7 +101,7 @@ def identification_speed(repeat: int) -> dict:
 
 
 def sitl_speed(repeat: int, duration: float) -> dict:
-    from bench import sitl as bench_sitl
+    from bench import sitl_speed as bench_sitl
 
     out = {}
     for label, fn in (("headless", lambda: bench_sitl.rtf_headless(duration, log=False)),
@@ -152,7 +150,7 @@ def _udp_echo_ms(n: int) -> float:
 
 
 def param_speed(n: int) -> dict:
-    from bench import sitl as bench_sitl
+    from bench import sitl_speed as bench_sitl
 
     echo = _udp_echo_ms(n)
     out = {"udp_echo_median_ms": echo}

@@ -1,6 +1,6 @@
 """Tune time: full 3-axis tunes of the Hover SITL with ``mavtune tune``, vehicle and wall seconds, messages.
 
-    python bench/tune_time.py [--quick] [--repeat 3] [--out bench/results/tune_time.json]
+    python -m bench.tune_time [--quick] [--repeat 3] [--out bench/results/tune_time.json]
 
 Each run starts ``python -m sitl --link udpin:127.0.0.1:0 --speed S --log-dir TMP`` as a process
 (it logs on board and serves the log: the assistant identifies from the downloaded test
@@ -33,11 +33,7 @@ import tempfile
 import time
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from bench._common import ROOT, CountingRelay, print_table, write_json  # noqa: E402
+from bench._common import ROOT, CountingRelay, print_table, write_json
 
 TARGET_VEHICLE_S = 30.0
 TARGET_WALL_MAX_S = 10.0

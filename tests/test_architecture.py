@@ -4,7 +4,8 @@ Every import statement of every module is checked against the allowed directions
 including imports inside functions. ``contract`` is the one module both ends of the
 MAVLink link may import; it imports nothing of ours and nothing outside the standard
 library. ``cli`` is the user's entry point and may import everything but ``sitl``
-(the simulator is started as a process).
+(the simulator is started as a process). ``testkit`` is what the tests and the benchmarks
+share: it may import every package, and no package may import it (nor ``tests`` or ``bench``).
 """
 
 import ast
@@ -14,7 +15,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("contract", "identification", "tuning", "assistant", "cli", "sitl")
+PACKAGES = ("contract", "identification", "tuning", "assistant", "cli", "sitl", "testkit")
 ALLOWED = {
     "contract": set(),
     "identification": {"contract"},
@@ -22,6 +23,7 @@ ALLOWED = {
     "assistant": {"contract", "identification", "tuning"},
     "cli": {"contract", "identification", "tuning", "assistant"},
     "sitl": {"contract"},
+    "testkit": {"contract", "identification", "tuning", "assistant", "cli", "sitl"},
 }
 
 
@@ -166,5 +168,9 @@ def test_the_rules_catch_violations(tmp_path):
     assert not _allowed("sitl", "identification")
     assert _allowed("assistant", "tuning.design")
     assert _allowed("sitl", "contract.axes")
+    assert not _allowed("assistant", "testkit.faultproxy")
+    assert not _allowed("testkit", "tests.test_ident_fit")
+    assert not _allowed("testkit", "bench._common")
+    assert _allowed("testkit", "sitl.process")
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None

@@ -1,7 +1,7 @@
 """The assistant's log download (assistant/log_download.py) and the link's reply/telemetry queues.
 
 Against the SITL process over UDP on loopback, directly or through the seeded fault
-proxy (tests/faultproxy.py). What arrives is compared byte for byte with the file the
+proxy (testkit/faultproxy.py). What arrives is compared byte for byte with the file the
 SITL writes: every byte below a listed size is final.
 """
 
@@ -18,9 +18,9 @@ from assistant.log_download import LogClient, McapWindows
 from assistant.params import ParamClient
 from assistant.steptest import StepTester
 from assistant.telemetry import Telemetry
-from faultproxy import FaultProxy
 from identification import read_log
 from sitl.process import SitlProcess
+from testkit.faultproxy import FaultProxy
 
 pytestmark = pytest.mark.timeout(180)
 

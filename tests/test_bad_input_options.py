@@ -12,9 +12,10 @@ from pathlib import Path
 
 import pytest
 
-from faultproxy import free_udp_port
-from test_bad_input_files import (command_available, hover_step_data, one_line_error_problems, run_cli, run_cli_batch,
-                                  run_many, write_csv)
+from test_bad_input_files import command_available, run_many
+from testkit.bad_files import hover_step_data, write_csv
+from testkit.cli_runs import one_line_error_problems, run_cli, run_cli_batch
+from testkit.faultproxy import free_udp_port
 
 MODEL = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]  # paper Section VI hover axis
 PID = "Kp=113.7,Ti=1.84,Td=0.32,beta=0,gamma=0,N=0.1"  # paper Table 3, LQR synth.
@@ -121,7 +122,7 @@ def runs(tmp_path_factory):
     """Run every case of the commands that exist; {id: CliRun or skip reason}.
 
     ``sitl`` cases run as fresh processes (``mavtune sitl`` replaces its process
-    with ``python -m sitl``); the others run batched (test_bad_input_files.run_cli_batch).
+    with ``python -m sitl``); the others run batched (testkit.cli_runs.run_cli_batch).
     """
     tmp = tmp_path_factory.mktemp("bad_options")
     t, u, y, r = hover_step_data(30.0)

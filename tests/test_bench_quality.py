@@ -11,11 +11,10 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT))
+from bench._common import TrueProcess, half_rule, mavlink_frames
+from bench.quality import ours_pid, reference_for, simulate_true
 
-from bench._common import TrueProcess, half_rule, mavlink_frames  # noqa: E402
-from bench.quality import ours_pid, reference_for, simulate_true  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.timeout(480)
 
@@ -110,7 +109,7 @@ def test_mavlink_frames_counts_packed_frames():
 
 def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
     out = tmp_path / "quality.json"
-    run = subprocess.run([sys.executable, str(ROOT / "bench" / "quality.py"), "--quick", "--out", str(out)],
+    run = subprocess.run([sys.executable, "-m", "bench.quality", "--quick", "--out", str(out)],
                          capture_output=True, text=True, timeout=400, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Traceback" not in run.stderr

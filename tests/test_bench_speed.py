@@ -15,7 +15,7 @@ pytestmark = pytest.mark.timeout(200)
 
 def test_quick_run(tmp_path):
     out = tmp_path / "speed.json"
-    run = subprocess.run([sys.executable, str(ROOT / "bench" / "speed.py"), "--quick", "--out", str(out)],
+    run = subprocess.run([sys.executable, "-m", "bench.speed", "--quick", "--out", str(out)],
                          capture_output=True, text=True, timeout=180, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "SITL real-time factor, headless" in run.stdout

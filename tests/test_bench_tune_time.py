@@ -15,7 +15,7 @@ pytestmark = pytest.mark.timeout(300)
 
 def test_quick_run_tunes_and_counts_messages(tmp_path):
     out = tmp_path / "tune_time.json"
-    run = subprocess.run([sys.executable, str(ROOT / "bench" / "tune_time.py"), "--quick", "--out", str(out)],
+    run = subprocess.run([sys.executable, "-m", "bench.tune_time", "--quick", "--out", str(out)],
                          capture_output=True, text=True, timeout=280, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "vehicle s" in run.stdout and "msgs down" in run.stdout

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from identification import PlantModel
-from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate
+from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -14,90 +14,13 @@ import math
 
 import numpy as np
 import pytest
-from scipy import signal, stats
+from scipy import stats
 
-from identification import StepData, find_steps, fit_axis
-from test_ident_closedloop import QUANT, default_pid
+from testkit.closedloop import closed_loop, identify, random_case
 
 N_CASES = 24
 
 
-def _zoh(a, b, h):
-    """Exact ZOH matrices ``(Ad, Bd)`` of ``x' = a x + b u`` over ``h`` s (scipy)."""
-    c = np.zeros((1, a.shape[0]))
-    ad, bd, *_ = signal.cont2discrete((a, b, c, np.zeros((1, 1))), h, method="zoh")
-    return ad, bd
-
-
-NOISE = math.radians(0.02)  # rad, white measurement noise on top of the 0.04 deg quantization
-
-
-def closed_loop(b0, L, *, t_end=60.0, dt=0.01, bias=0.0, loads=(), setpoints=(), noise_std=NOISE,
-                quant=QUANT, seed=0, pid=None):
-    """Closed-loop data of ``b0/s^2 e^{-Ls}``: ``loads`` ``[(t, volts), ...]`` and ``bias`` (V) act at the plant
-    input before the delay and are not logged; ``setpoints`` ``[(t, rad), ...]`` (held) are not logged either.
-
-    The PID is ``Kp (beta r - y + (r - y)/(Ti s) - Td s/(N Td s + 1) y)`` with the gains of
-    ``default_pid(b0, L)`` (or ``pid``), discretised by ZOH of its state-space form.
-    """
-    rng = np.random.default_rng(seed)
-    g = pid or default_pid(b0, L)
-    n = int(round(t_end / dt)) + 1
-    t = dt * np.arange(n)
-    r = np.zeros(n)
-    for ts, level in sorted(setpoints):
-        r[t >= ts] = level
-    d = np.full(n, bias)
-    for ts, volts in loads:
-        d[t >= ts] += volts
-    # plant x = [angle, rate]
-    a_p, b_p = np.array([[0.0, 1.0], [0.0, 0.0]]), np.array([[0.0], [b0]])
-    m = int(math.floor(L / dt + 1e-12))
-    eps = L - m * dt
-    # over [t_k, t_k+1) the plant gets the input of sample k-m-1 for eps s, then that of k-m
-    sub = [(lag, _zoh(a_p, b_p, h)) for lag, h in ((m + 1, eps), (m, dt - eps)) if h > 1e-12]
-    # controller states: integral of the error, derivative filter state (Td s/(N Td s + 1) = (1/N)(1 - 1/(N Td s + 1)))
-    tf = g["N"] * g["Td"]
-    a_c = np.array([[0.0, 0.0], [0.0, -1.0 / tf]])
-    b_c = np.array([[1.0 / g["Ti"], 0.0], [0.0, 1.0 / tf]])  # inputs [e, y]
-    c_full = np.zeros((1, 2))
-    ad_c, bd_c, *_ = signal.cont2discrete((a_c, b_c, c_full, np.zeros((1, 2))), dt, method="zoh")
-    x_p, x_c = np.zeros(2), np.zeros(2)
-    applied = np.zeros(n)
-    u_log, y_log = np.zeros(n), np.zeros(n)
-    noise = noise_std * rng.standard_normal(n)
-    for k in range(n):
-        meas = x_p[0] + noise[k]
-        meas = quant * round(meas / quant) if quant > 0 else meas
-        y_log[k] = meas
-        deriv = (g["Td"] / tf) * (meas - x_c[1])  # Td s/(N Td s + 1) y = (Td/tf)(y - low-passed y)
-        u = g["Kp"] * (g["beta"] * r[k] - meas + x_c[0] - deriv)
-        x_c = ad_c @ x_c + bd_c @ np.array([r[k] - meas, meas])
-        u_log[k] = u
-        applied[k] = u + d[k]
-        for lag, (ad, bd) in sub:
-            x_p = ad @ x_p + bd[:, 0] * (applied[k - lag] if k >= lag else 0.0)
-    return StepData(t=t, u=u_log, y=y_log, axis="roll", source="synthetic, unrecorded disturbances")
-
-
-def random_case(seed):
-    """One row of the truth table: plant, bias, set-point steps and 0-3 load steps, all seeded."""
-    rng = np.random.default_rng(1000 + seed)
-    b0 = float(np.exp(rng.uniform(np.log(0.05), np.log(0.5))))
-    L = float(rng.uniform(0.03, 0.2))
-    bias = float(rng.uniform(-0.5, 0.5))
-    times = np.cumsum(rng.uniform(4.0, 8.0, size=12)) - 2.0
-    setpoints = [(float(ts), math.radians(float(rng.uniform(-8.0, 8.0)))) for ts in times if ts < 58.0]
-    n_loads = seed % 4  # 0, 1, 2, 3 in turn: six cases each
-    loads = [(float(rng.uniform(5.0, 55.0)), float(rng.choice([-1, 1]) * rng.uniform(0.5, 3.0))) for _ in range(n_loads)]
-    return dict(b0=b0, L=L, bias=bias, setpoints=setpoints, loads=loads, seed=seed)
-
-
-def identify(case):
-    """What ``mavtune identify log.csv`` does: windows found without a set-point, then the default fit."""
-    data = closed_loop(case["b0"], case["L"], bias=case["bias"], loads=case["loads"], setpoints=case["setpoints"],
-                       seed=case["seed"])
-    return data, fit_axis(data, None, find_steps(data) or None)
 
 
 def test_generator_is_the_plant_it_claims():

@@ -1,4 +1,4 @@
-"""fit_axis on seeded synthetic closed-loop data (tests/test_ident_closedloop.py).
+"""fit_axis on seeded synthetic closed-loop data (testkit/closedloop.py).
 
 Tolerances: the issue's "done when" for the rig (b0 within 3 %, L within
 10 ms) is used for every truth-table case; interval coverage is checked by
@@ -14,7 +14,7 @@ import pytest
 from scipy import signal, stats
 
 from identification import IdentificationError, NotIdentifiableError, PlantModel, StepData, find_steps, fit_axis
-from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate
+from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, simulate
 
 NOISE = math.radians(0.02)  # rad, white measurement noise on top of the 0.04 deg quantization
 

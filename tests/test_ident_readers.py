@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from identification import LogReadError, fit_axis, read_log
-from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate
+from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, simulate
 
 
 @pytest.fixture(scope="module")

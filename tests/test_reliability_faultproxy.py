@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from numpy.testing import assert_allclose
 
-from faultproxy import LOOPBACK, FaultConfig, FaultProxy, mavlink_msgid
+from testkit.faultproxy import LOOPBACK, FaultConfig, FaultProxy, mavlink_msgid
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -351,7 +351,7 @@ def test_mavlink_msgid_reads_v1_and_v2_headers():
 def test_mavlink_msgids_reads_every_frame_of_a_datagram():
     from pymavlink.dialects.v20 import ardupilotmega as m
 
-    from faultproxy import mavlink_msgids
+    from testkit.faultproxy import mavlink_msgids
 
     mav = m.MAVLink(None, srcSystem=1, srcComponent=1)
     att = m.MAVLink_attitude_message(1, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0).pack(mav)

@@ -1,7 +1,7 @@
 """Tune sessions through the fault proxy: lossy, delayed and cut links never leave a silent mix of gains.
 
 ``mavtune tune`` runs as a process against the SITL process, through
-:class:`faultproxy.FaultProxy`. Afterwards every ``HOV_*`` parameter is read
+:class:`testkit.faultproxy.FaultProxy`. Afterwards every ``HOV_*`` parameter is read
 back *directly* from the SITL (a separate UDP peer, not through the proxy)
 and checked against what the assistant says it did:
 
@@ -16,116 +16,17 @@ and the backup file restores every parameter with ``mavtune params restore``.
 
 from __future__ import annotations
 
-import json
-import struct
 from pathlib import Path
 
 import pytest
 
-from faultproxy import FaultProxy, mavlink_msgid
 from sitl.process import SitlProcess
-from test_bad_input_files import run_cli
-from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
-from test_reliability_fuzz import HOV_NAMES, RawGcs
+from testkit.fuzz import HOV_NAMES
+from testkit.fault_sessions import PARAM_SET_ID, f32, mix_problems, prefix_problems, read_vehicle, restore_from_backup, tune
+from testkit.faultproxy import FaultProxy, mavlink_msgid
 
 pytestmark = pytest.mark.timeout(300)
-PARAM_SET_ID = 23
-AXIS_PREFIX = HOVER_AXIS_PREFIX
-FIELD_SUFFIX = {g.field: g.suffix for g in HOVER_GAINS}
 SPEED = "10"  # vehicle seconds per wall second: a roll tune takes ~6 s of wall time
-
-
-def f32(x: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", float(x)))[0]
-
-
-def read_vehicle(port: int) -> dict:
-    """Every HOV_* parameter straight from the SITL (not through the proxy)."""
-    with RawGcs(port) as gcs:
-        values = {name: gcs.read_param(name, timeout=0.5, tries=6) for name in HOV_NAMES}
-    assert None not in values.values(), values
-    return values
-
-
-def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0):
-    run = run_cli(["tune", "--connect", url, "--yes", "--json", "--no-report", "--log-dir", log_dir,
-                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir)
-    out = json.loads(run.stdout) if run.stdout.strip() else None
-    return run, out
-
-
-def mix_problems(out, stderr: str, original: dict, now: dict) -> list[str]:
-    """How the vehicle's gains contradict what the assistant reported (empty list: consistent)."""
-    changed = {n for n in HOV_NAMES if now[n] != original[n]}
-    if out is None:
-        named = {n for n in changed if n in stderr}
-        return [] if named == changed else [f"no JSON and the error does not name {sorted(changed - named)}"]
-    if out["state"] == "done":
-        problems = []
-        for axis, prefix in AXIS_PREFIX.items():
-            o = out["axes"].get(axis)
-            names = [f"HOV_{prefix}_{s}" for s in FIELD_SUFFIX.values()]
-            kept = o is not None and (o.get("decision") or {}).get("decision") == "kept"
-            if kept:
-                pushed = o.get("gains") or o["design"]
-                want = {f"HOV_{prefix}_{FIELD_SUFFIX[k]}": f32(v) for k, v in pushed.items() if k in FIELD_SUFFIX}
-                bad = [n for n in names if n in want and now[n] != want[n]]
-                if bad:
-                    problems.append(f"{axis} kept but {bad} do not hold the design")
-            else:
-                bad = [n for n in names if n in changed]
-                if bad:
-                    problems.append(f"{axis} not kept but {bad} changed")
-        return problems
-    if out.get("restored"):
-        return [f"reported restored but {sorted(changed)} differ from the backup"] if changed else []
-    text = stderr + json.dumps(out)
-    missing = sorted(n for n in changed if n not in text)
-    return [f"not restored and the error does not name {missing}"] if missing else []
-
-
-def prefix_problems(out) -> list[str]:
-    """Every prefix of every push in ``out`` (the session's JSON), re-checked here on the identified model.
-
-    The session records each write with the margins of the gain set it left on the vehicle;
-    the set is rebuilt from the original gains and the steps, and its margins recomputed
-    independently (tuning.margins.loop_margins on the JSON's model with the hold delay): it
-    must be stable and match what the session recorded (1e-6 relative).
-    """
-    from identification import PlantModel
-    from tuning import PID2DOF
-    from tuning.margins import loop_margins
-
-    problems = []
-    for axis, o in ((out or {}).get("axes") or {}).items():
-        model = o.get("model")
-        if not o.get("writes") or not model:
-            continue
-        plant = PlantModel.double_integrator(model["b0"], model["L"] + (model.get("extra") or {}).get("hold_delay", 0.0))
-        gains = dict(o["original"])
-        for write in o["writes"]:
-            for step in (s for s in write["steps"] if s["axis"] == axis):
-                gains[step["key"]] = step["value"]
-                check = step["check"] or {}
-                m = loop_margins(plant, PID2DOF(**gains))
-                if not (check.get("ok") and m.stable):
-                    problems.append(f"{axis} {write['label']}: after {step['key']} the set {gains} is not safe "
-                                    f"(recorded {check}, recomputed stable={m.stable})")
-                elif abs(m.pm_deg - check["PM_deg"]) > 1e-6 * max(1.0, abs(m.pm_deg)):
-                    problems.append(f"{axis}: recorded PM {check['PM_deg']} != recomputed {m.pm_deg}")
-    return problems
-
-
-def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
-    backups = [Path(out["backup"])] if out and out.get("backup") else sorted(log_dir.glob("backup-*.json"))
-    assert backups and backups[0].is_file(), "no backup file was written"
-    saved = json.loads(backups[0].read_text())["params"]
-    # The backup holds every parameter the session may change (the tuned axes' gains).
-    assert {n: f32(v) for n, v in saved.items()} == {n: original[n] for n in saved}, "the backup is not the originals"
-    run = run_cli(["params", "restore", "--file", backups[0], "--connect", f"udpout:127.0.0.1:{port}", "--json"],
-                  timeout=60, cwd=log_dir)
-    assert run.returncode == 0, run.stderr[-1500:]
-    assert read_vehicle(port) == original
 
 
 DESIGN_KEYS = ("Kp", "Ti", "Td", "T")

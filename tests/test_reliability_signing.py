@@ -12,7 +12,7 @@ import secrets
 import pytest
 
 from sitl.process import SitlProcess
-from test_reliability_fuzz import RawGcs, stopped_summary
+from testkit.fuzz import RawGcs, stopped_summary
 
 pytestmark = pytest.mark.timeout(60)
 NAME = "HOV_RLL_KP"

@@ -282,7 +282,7 @@ def test_disturbance_ack_travels_with_the_first_step_that_carries_it():
     """The accepted MAV_CMD_USER_1 ACK shares a datagram with the next control step's ATTITUDE,
     after the ACK (docs/interfaces.md): a link that reorders datagrams cannot move the start
     time a client reads from 'the ATTITUDE after the ACK'."""
-    from test_reliability_fuzz import RawGcs
+    from testkit.fuzz import RawGcs
 
     with SitlProcess(["--speed", "1", "--no-log"]) as s, RawGcs(s.port) as gcs:
         m = gcs.m

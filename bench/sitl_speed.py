@@ -1,6 +1,6 @@
 """Benchmark of the Hover SITL: real-time factor at --speed max and the PARAM_SET round trip.
 
-``python bench/sitl.py [--repeat 3] [--out bench/results/sitl.json]``
+``python -m bench.sitl_speed [--repeat 3] [--out bench/results/sitl.json]``
 
 - real-time factor (vehicle s per wall s) headless with no log, with the MCAP
   log, and with ATTITUDE + 3x PID_TUNING streamed at 100 Hz (vehicle time):
@@ -30,13 +30,10 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MAVLINK20", "1")
-# Run as a script, this file's directory comes first on sys.path and its name
-# would shadow the sitl package.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 
-from pymavlink import mavutil  # noqa: E402
+from pymavlink import mavutil
 
-from sitl.process import SitlProcess  # noqa: E402
+from sitl.process import SitlProcess
 
 mavlink = mavutil.mavlink
 ROOT = Path(__file__).resolve().parents[1]
@@ -140,7 +137,6 @@ def param_round_trip(speed: str, n: int = 200) -> dict:
 
 def reply_latency_under_flood(shed: bool, n: int = 30, listener_cost_s: float = 0.0005) -> dict:
     """PARAM_VALUE latency (ms) through the assistant's Link while telemetry floods it (see module doc)."""
-    sys.path.insert(0, str(ROOT))
     from assistant.link import Link  # noqa: PLC0415 - the bench measures the assistant's reader too
 
     with SitlProcess(["--speed", "max", "--no-log"]) as sim:
