@@ -86,7 +86,7 @@ def cli_design_wall(repeat: int) -> dict:
 def identification_speed(repeat: int) -> dict:
     import numpy as np
 
-    from bench import identification as bench_ident  # the identification owner's generator
+    from testkit import closedloop as bench_ident  # the identification tests' generator
     from identification import fit_axis
 
     data = bench_ident.simulate(bench_ident.RIG_B0, bench_ident.RIG_L, t_end=60.0, noise_std=math.radians(0.02),
