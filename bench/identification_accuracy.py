@@ -19,14 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-# This file is named like the package: run as a script, its own folder must not shadow `identification`.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path.insert(0, str(ROOT / "tests"))  # the synthetic closed loop lives with the tests
+from identification import fit_axis
+from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, closed_loop, identify, random_case, simulate
 
-from identification import fit_axis  # noqa: E402
-from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate  # noqa: E402
-from test_ident_disturbance import closed_loop, identify, random_case  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 NOISE_DEG = (0.0, 0.02, 0.05, 0.1, 0.2)
 LENGTHS_S = (10.0, 20.0, 40.0, 60.0)
