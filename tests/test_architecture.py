@@ -6,6 +6,9 @@ MAVLink link may import; it imports nothing of ours and nothing outside the stan
 library. ``cli`` is the user's entry point and may import everything but ``sitl``
 (the simulator is started as a process). ``testkit`` is what the tests and the benchmarks
 share: it may import every package, and no package may import it (nor ``tests`` or ``bench``).
+``bench`` and ``testkit`` never import the tests, and nothing edits ``sys.path``: the bench
+scripts run as modules from the repository root (``python -m bench.quality``) and pytest adds
+the root (``pythonpath`` in pyproject.toml).
 """
 
 import ast
@@ -155,6 +158,39 @@ def test_tuning_takes_only_model_types_from_identification():
     assert not bad, bad
 
 
+def _files(*dirs: str) -> list[Path]:
+    return sorted(p for d in dirs for p in (ROOT / d).rglob("*.py") if ".venv" not in p.parts)
+
+
+TEST_MODULES = {p.stem for p in (ROOT / "tests").glob("*.py")}
+
+
+def _test_imports(path: Path):
+    """(line, module) of every import of ``tests`` or of a module living in tests/."""
+    for line, name, level in _imports(path):
+        if level == 0 and (name.split(".")[0] == "tests" or name.split(".")[0] in TEST_MODULES):
+            yield line, name
+
+
+def _sys_path_uses(path: Path):
+    """Lines that touch ``sys.path``."""
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"), filename=str(path))):
+        if isinstance(node, ast.Attribute) and node.attr == "path" and isinstance(node.value, ast.Name) and node.value.id == "sys":
+            yield node.lineno
+
+
+def test_bench_and_testkit_never_import_the_tests():
+    bad = [f"{f.relative_to(ROOT)}:{line} imports {name}" for f in _files("bench", "testkit") for line, name in _test_imports(f)]
+    assert not bad, "bench/ and testkit/ must not import tests/ (shared helpers belong in testkit/):\n" + "\n".join(bad)
+
+
+def test_nothing_edits_sys_path():
+    files = _files(*PACKAGES, "tests", "bench")
+    assert any(f.parent.name == "bench" for f in files)
+    bad = [f"{f.relative_to(ROOT)}:{line}" for f in files for line in _sys_path_uses(f)]
+    assert not bad, "sys.path edited (run bench scripts as python -m bench.<script>):\n" + "\n".join(bad)
+
+
 def test_the_rules_catch_violations(tmp_path):
     # The checkers themselves must be able to fail.
     bad = tmp_path / "x.py"
@@ -174,3 +210,7 @@ def test_the_rules_catch_violations(tmp_path):
     assert _allowed("testkit", "sitl.process")
     assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
     assert _cycle({"a": {"b"}, "b": set()}) is None
+    script = tmp_path / "bench_x.py"
+    script.write_text("import sys\nsys.path.insert(0, 'tests')\nfrom test_ident_fit import x\nimport tests.faults\nimport testkit\n")
+    assert list(_sys_path_uses(script)) == [2]
+    assert [n for _, n in _test_imports(script)] == ["test_ident_fit", "tests.faults"]
