@@ -193,8 +193,9 @@ class Pipeline:
         ``model(axis, identified) -> PlantModel``: the plant the design and every
         check are made on (the identified one with the controller's hold delay).
     design : callable
-        ``design(axis, model, constraints) -> tuning.Design``; raises a
-        ``tuning.TuningError`` when no design meets ``constraints``.
+        ``design(axis, model, constraints, identified) -> tuning.Design``; raises a
+        ``tuning.TuningError`` when no design meets ``constraints``. ``identified``
+        (the ``IdentifiedAxis``) gives the intervals of a robust design.
     assess : callable
         ``assess(axis, model, gains) -> tuning.margins.Margins`` of the loop the
         vehicle runs with ``gains`` (its profile's controller).
@@ -208,7 +209,7 @@ class Pipeline:
 
     identify: Callable[[str, Any], Any]
     model: Callable[[str, Any], Any]
-    design: Callable[[str, Any, Constraints], Any]
+    design: Callable[[str, Any, Constraints, Any], Any]
     assess: Callable[[str, Any, Mapping[str, float]], Any]
     predict: Callable[[str, Any, Mapping[str, float], Any], Prediction]
     measure: Callable[[str, Any], Measured]
@@ -593,7 +594,7 @@ class TuneSession:
             o = out[axis]
             o.constraints = self._constraints_for(o.plant)
             try:
-                o.design = self.pipeline.design(axis, o.plant, o.constraints)
+                o.design = self.pipeline.design(axis, o.plant, o.constraints, o.identified)
                 o.gains = self.vehicle.profile.gains_from_design(axis, o.design)
             except _AXIS_ERRORS as exc:
                 o.skip(f"no design: {exc}")
@@ -712,7 +713,13 @@ class TuneSession:
         if self.config.keep.prefer != "tracking" and getattr(o.before, metric, None) is not None:
             b, p = getattr(o.before, metric), getattr(o.predicted, metric, None)
             if p is not None and math.isfinite(p) and b > 0 and p >= b and not self.config.force:
-                o.skip(f"the design predicts no improvement of {metric} ({b:.4g} measured, {p:.4g} predicted)")
+                why = f"the design predicts no improvement of {metric} ({b:.4g} measured, {p:.4g} predicted)"
+                om, ms_max = o.original_margins, o.constraints.ms_max if o.constraints is not None else None
+                if om is not None and om.stable and ms_max is not None and om.ms > ms_max:
+                    # The current gains buy their rejection with robustness: say so, and how to match it.
+                    why += (f"; the current gains have Ms {om.ms:.3g}, above the {ms_max:g} the design keeps"
+                            f" (--ms-max {min(om.ms, 2.0):.2g} designs at that robustness)")
+                o.skip(why)
 
     def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:
         """Is the gain set ``gains`` of ``axis`` safe to leave on the vehicle for a moment?
