@@ -1,6 +1,6 @@
 """``mavtune demo`` with each design: what a user gets on the bundled vehicle, measured.
 
-    python bench/demo_designs.py [--quick] [--speed 10] [--out bench/results/demo_designs.json]
+    python -m bench.demo_designs [--quick] [--speed 10] [--out bench/results/demo_designs.json]
 
 Runs ``mavtune demo --json --no-report`` (the SITL as a real process, loopback MAVLink)
 once per design setting, the same simulator seed each time, and prints per axis the kept
@@ -20,11 +20,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-_HERE = Path(__file__).resolve().parent
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != _HERE]
-sys.path.insert(0, str(_HERE.parent))
-
-from bench._common import ROOT, print_table, write_json  # noqa: E402
+from bench._common import ROOT, print_table, write_json
 
 AXES = ("roll", "pitch", "yaw")
 BASELINE = ("paper (Ms ~2.3, forced)", ["--method", "paper", "--force"])
