@@ -1,6 +1,6 @@
 """Speed: design with the T search per axis, identification of 60 s at 100 Hz, SITL real-time factor, PARAM round trip.
 
-    python bench/speed.py [--quick] [--repeat 5] [--out bench/results/speed.json]
+    python -m bench.speed [--quick] [--repeat 5] [--out bench/results/speed.json]
 
 Medians of repeated runs (the machine is shared: read medians and ratios). Each figure has a
 baseline measured in the same process where one is meaningful, so the ratio carries over to
