@@ -8,9 +8,9 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from identification.models import PlantModel
-from tuning import ReferenceModel, design, evaluate, simulate_closed_loop
+from tuning import PID2DOF, ReferenceModel, design, evaluate, simulate_closed_loop
 from tuning.classic import classic_tunings
-from tuning.margins import loop_margins
+from tuning.margins import loop_margins, loop_ms, loop_stability
 from tuning.optimize import controller_response
 
 HOVER = PlantModel.double_integrator(0.1, 0.125)  # 0.12 s + the 5 ms sample hold, as `tune` designs it
@@ -144,3 +144,52 @@ def test_loop_margins_do_not_depend_on_the_setpoint_weights(beta, gamma):
     # because the loop (PID_y F) has no beta or gamma in it. Exact equality, field by field.
     pid = design(HOVER, ReferenceModel.from_settling(3.0)).pid
     assert loop_margins(HOVER, replace(pid, beta=beta, gamma=gamma)) == loop_margins(HOVER, pid)
+
+
+@pytest.mark.parametrize("model, kp", [
+    (HOVER, 30.0), (HOVER, 400.0),  # a stable hover loop and one with far too much gain
+    (PlantModel(b0=1.5, a0=-1.0, L=0.3), 1.0),  # open-loop unstable plant
+    (PlantModel(b0=1.0, a0=1.0, a1=2.0, L=0.5), 0.8),
+])
+def test_screening_functions_give_exactly_the_margins_figures(model, kp):
+    # The seeds are screened with loop_stability / loop_ms instead of the full loop_margins: the
+    # same grid and the same Nyquist count, so the figures must be equal, not merely close.
+    pid = PID2DOF(Kp=kp, Ti=2.0, Td=0.4, N=0.1)
+    m = loop_margins(model, pid)
+    assert loop_stability(model, pid) == (m.stable, m.ms)
+    assert loop_ms(model, pid) == m.ms
+
+
+@pytest.mark.parametrize("model, ts", [(HOVER, 3.0), (PlantModel(b0=1.0, a0=-1.0, L=0.2), 4.0),
+                                       (PlantModel(b0=1.0, a0=1.0, L=1.0), 10.0)])
+def test_seed_screening_picks_what_checking_every_candidate_would(model, ts):
+    # _seeds runs the Nyquist count lazily, in key order; the eager rule it replaces: keep the stable
+    # candidates, sort by (not near the Ms bound, Ti/Kp if near else Ms), take the first.
+    from tuning.filters import noise_limited_filters
+    from tuning.table1 import table1_gains
+    from tuning.udeopt import _seeds
+
+    ref = ReferenceModel.from_settling(ts, order=model.order)
+    got = _seeds(model, ref, Q_RAD, 1.0, 1.4)
+
+    def best(r):
+        scored = []
+        for T in np.geomspace(r.settling_estimate_s / 300.0, 2.0 * r.settling_estimate_s, 9):
+            try:
+                pid = noise_limited_filters(table1_gains(model, r, float(T), N=0.1), quantization_rad=Q_RAD,
+                                            effort_noise_max_V=1.0)[0]
+            except ValueError:
+                continue
+            m = loop_margins(model, pid)
+            if m.stable:
+                near = m.ms <= 1.0 + 1.3 * 0.4
+                scored.append((not near, abs(pid.Ti / pid.Kp) if near else m.ms, pid))
+        return sorted(scored, key=lambda s: (s[0], s[1]))
+
+    first = best(ref)
+    assert first and got[0] == first[0][2]
+    if first[0][0]:  # not near the bound: the best of the faster/slower references is the second seed
+        others = sorted((s for k in (0.5, 2.0, 0.25, 4.0) for s in best(
+            ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k)))),
+            key=lambda s: (s[0], s[1]))
+        assert got[1] == others[0][2]
