@@ -332,20 +332,177 @@ class _Fit:
     capped: bool = False
 
 
-def _segmented(model: _Integral, bounds, dt: float, ssr_whole: float = float("inf"), L_whole: float = 0.0, length: float = 4.0):
-    """Delay and the regions where unrecorded input steps may lie, from a fit in pieces.
+def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
+    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
 
-    Every window is cut into pieces of about ``length`` s, each with its own initial conditions and bias: an
-    unrecorded step then spoils only the piece it falls in. Pieces misfitted beyond the others (four times
-    the median mean square of the pieces kept) are left out and the delay fitted again (trimmed least
-    squares); the regions are those pieces and the borders across which the pieces' biases jump.
-    Returns ``(L, [(t_lo, t_hi, window), ...])``.
+
+def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[float, int, float] | None:
+    """The one more step that reduces the residual most, anywhere in the data: ``(time, window, SSR reduction)``.
+
+    The forced response at ``L`` and the ``steps`` given are in the model; the matched filter scores every
+    sample time (more than ``_STEP_EDGE`` from a window's ends, two samples from a step already placed), then a
+    scalar search places the best one between samples.
     """
+    q = _orth(model.design(L, steps))
+    r = model.y - q @ (q.T @ model.y)
+    best = None
+    for w, rows in enumerate(model.rows):
+        t = model.t[rows]
+        taus = t[(t > t[0] + _STEP_EDGE) & (t < t[-1] - _STEP_EDGE)]
+        for ts, ww in steps:
+            if ww == w:
+                taus = taus[np.abs(taus - ts) > 2.0 * dt]
+        if taus.size == 0:
+            continue
+        scores = _step_scores(model, q, r, w, taus)
+        i = int(np.argmax(scores))
+        if best is None or scores[i] > best[2]:
+            best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]))
+    if best is None or not best[2] > 0.0:
+        return None
+    tau, w, score, a, b = best
+    q0 = _orth(model.fixed(steps))
+    y0 = model.y - q0 @ (q0.T @ model.y)
+    ssr_here = float(r @ r)
+    res = optimize.minimize_scalar(lambda x: _joint_ssr(model, q0, y0, L, float(x), w), bounds=(a, b), method="bounded",
+                                   options={"xatol": 1e-4})
+    if ssr_here - float(res.fun) > score:
+        return float(res.x), w, ssr_here - float(res.fun)
+    return tau, w, score
+
+
+def _refine_jointly(model: _Integral, L: float, steps: list, bounds, reach: float = 1.0) -> tuple[float, list, float]:
+    """Delay and step times together by Gauss-Newton on the residual with the linear parameters projected
+    out (variable projection, ``scipy.optimize.least_squares`` with Kaufman's Jacobian): a later step and a
+    longer delay trade off along a valley that coordinate searches cross only slowly. Each step time stays
+    within ``reach`` s of its start, inside its window. Returns ``(L, steps, ssr)``."""
+    windows = [w for _, w in steps]
+    spans = model.win.spans
+    lo = [bounds[0]] + [max(ts - reach, spans[w][0] + _STEP_EDGE) for ts, w in steps]
+    hi = [max(bounds[1], bounds[0] + 1e-9)] + [max(min(ts + reach, spans[w][1] - _STEP_EDGE), lo[1 + j] + 1e-9)
+                                               for j, (ts, w) in enumerate(steps)]
+    q0 = _orth(np.column_stack([model.yregs, model.nuisance]))
+    y0 = model.y - q0 @ (q0.T @ model.y)
+    k = model.k
+    cache: dict = {}
+
+    def evaluate(theta: np.ndarray):
+        key = theta.tobytes()
+        if key not in cache:
+            cache.clear()
+            L_, times = float(theta[0]), theta[1:]
+            x = np.column_stack([model.forced(L_)] + [model.step_column(float(ts), w) for ts, w in zip(times, windows)])
+            x = x - q0 @ (q0.T @ x)
+            scale = np.maximum(np.linalg.norm(x, axis=0), 1e-300)
+            qx, rx = np.linalg.qr(x / scale)
+            try:
+                coef = np.linalg.solve(rx, qx.T @ y0) / scale
+            except np.linalg.LinAlgError:
+                coef = np.linalg.lstsq(x, y0, rcond=None)[0]
+            resid = y0 - x @ coef
+            # d(column)/d(theta): each nonlinear parameter moves one column (Kaufman: the projection's own
+            # derivative is left out)
+            s = model.t - L_
+            cols = [-(model.held.first(s) if k == 2 else model.held.value(s)) * coef[0]]
+            for j, (ts, w) in enumerate(zip(times, windows)):
+                col = np.zeros(model.t.size)
+                rr = model.rows[w]
+                col[rr] = -np.maximum(model.t[rr] - ts, 0.0) ** (k - 1) / math.factorial(k - 1) * (model.t[rr] > ts)
+                cols.append(col * coef[1 + j])
+            d = np.column_stack(cols)
+            d = d - q0 @ (q0.T @ d)
+            d = d - qx @ (qx.T @ d)
+            cache[key] = (resid, -d)
+        return cache[key]
+
+    x0 = np.clip(np.array([L] + [ts for ts, _ in steps]), lo, hi)
+    r0 = evaluate(x0)[0]
+    ssr0 = float(r0 @ r0)
+    try:
+        res = optimize.least_squares(lambda th: evaluate(th)[0], x0, jac=lambda th: evaluate(th)[1], bounds=(lo, hi),
+                                     x_scale=[0.01] + [0.05] * len(steps), max_nfev=30)
+    except (ValueError, np.linalg.LinAlgError):
+        return L, steps, ssr0
+    if not 2.0 * res.cost < ssr0:
+        return L, steps, ssr0
+    return float(res.x[0]), [(float(ts), w) for ts, w in zip(res.x[1:], windows)], 2.0 * float(res.cost)
+
+
+def _ssr(model: _Integral, L: float, steps) -> tuple[float, np.ndarray]:
+    design = model.design(L, steps)
+    resid = model.y - design @ _linear_solve(design, model.y)
+    return float(resid @ resid), resid
+
+
+def _scan_steps(model: _Integral, L: float, coef: np.ndarray, dt: float, max_steps: int, half: float = 1.5) -> list:
+    """Candidate step times from a local change-point scan: ``[(time, window), ...]``, strongest first.
+
+    With the shared model (``coef = [b0, a...]`` at ``L``) taken out of the output, what is left of each window is
+    its initial-condition polynomial plus ``sum_j s_j (t - t_j)_+^k / k!`` plus noise. Around every sample a
+    ``2 half`` s neighbourhood is fitted with its own polynomial and one step there: the residual reduction is one
+    correlation of the remainder with the step column made orthogonal to the polynomial (a matched filter of
+    fixed shape, so a step elsewhere does not pull it, unlike a fit over the whole window). The strongest peak is
+    taken, its step subtracted and the scan repeated (matching pursuit) while the peak is over 20 times the
+    typical (median) score, the noise's (steps closer than 0.3 s are one).
+    """
+    x = np.column_stack([model.forced(L), model.yregs])
+    rest = model.y - x @ coef
+    k = model.k
+    h = max(8, int(round(half / dt)))
+    out = []
+    for w, rows in enumerate(model.rows):
+        e = rest[rows].copy()
+        t = model.t[rows]
+        hw = min(h, (e.size - 1) // 2)
+        if hw < 8:
+            continue
+        s = dt * np.arange(-hw, hw + 1)
+        poly = np.column_stack([s**m for m in range(k + 1)])
+        step = np.maximum(s, 0.0) ** k / math.factorial(k)
+        qp, _ = np.linalg.qr(poly)
+        kern = step - qp @ (qp.T @ step)
+        kk, ks = float(kern @ kern), float(kern @ step)
+        centres = np.arange(hw, e.size - hw)
+        inside = (t[centres] > t[0] + _STEP_EDGE) & (t[centres] < t[-1] - _STEP_EDGE)
+        typical = None
+        for _ in range(max_steps):
+            corr = np.correlate(e, kern, mode="valid")
+            scores = np.where(inside, corr * corr / kk, 0.0)
+            if typical is None:
+                typical = float(np.median(scores[inside])) / 0.455 if inside.any() else 0.0  # chi^2(1) median
+            i = int(np.argmax(scores))
+            if not scores[i] > 20.0 * typical:
+                break
+            ts = float(t[centres[i]])
+            if 0 < i < scores.size - 1:  # between samples: the vertex of the parabola through the peak
+                a, b, c = scores[i - 1], scores[i], scores[i + 1]
+                den = a - 2.0 * b + c
+                if den < 0.0:
+                    ts += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * dt
+            e -= corr[i] / ks * np.maximum(t - ts, 0.0) ** k / math.factorial(k)
+            inside &= np.abs(t[centres] - ts) > 0.3
+            out.append((float(scores[i]), ts, w))
+    out.sort(key=lambda c: -c[0])
+    return [(ts, w) for _, ts, w in out[:max_steps]]
+
+
+def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whole: float, length: float = 4.0) -> tuple[float, np.ndarray]:
+    """A delay that unrecorded steps do not spoil: a fit in pieces of about ``length`` s, each with its own
+    initial conditions and bias, leaving out the pieces misfitted beyond the others (trimmed least squares).
+
+    A step spoils only the piece it falls in, and the shared ``b0`` and ``L`` of the rest. If the pieces' free
+    biases do not explain the data at least twice as well as one bias per window there is nothing to trim and
+    ``L_whole`` is returned (about 5 ms for 60 s of 100 Hz). Returns ``(L, [b0, a...])``.
+    """
+    n_shared = 1 + model.n_a
+
+    def whole() -> tuple[float, np.ndarray]:
+        design = model.design(L_whole, [])
+        return L_whole, _linear_solve(design, model.y)[:n_shared]
+
     win = model.win
     cut = _Windows([], [], [], [])
-    owner = []
-    for w, (t, y, keep) in enumerate(zip(win.t, win.y, win.keep)):
-        t0, t1 = win.spans[w]
+    for t, y, keep, (t0, t1) in zip(win.t, win.y, win.keep, win.spans):
         edges = np.linspace(t0, t1, max(1, int((t1 - t0) // length)) + 1)
         for a, b in zip(edges[:-1], edges[1:]):
             sel = (t >= a) & (t <= b)
@@ -354,239 +511,101 @@ def _segmented(model: _Integral, bounds, dt: float, ssr_whole: float = float("in
                 cut.y.append(y[sel])
                 cut.keep.append(keep[sel])
                 cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
-                owner.append(w)
     if len(cut.t) < 3:
-        return _solve_delay(model, [], bounds, dt)[0], [(a + _STEP_EDGE, b - _STEP_EDGE, w) for w, (a, b) in enumerate(win.spans)]
-    if np.isfinite(ssr_whole):  # a quick look first: the pieces at the whole fit's delay
-        pieces = _Integral(model.held, cut, model.kind)
-        design = pieces.design(L_whole, [])
-        resid = pieces.y - design @ _linear_solve(design, pieces.y)
-        if float(resid @ resid) * 2.0 >= ssr_whole:
-            return L_whole, []
+        return whole()
+    pieces = _Integral(model.held, cut, model.kind)
+    design = pieces.design(L_whole, [])
+    resid = pieces.y - design @ _linear_solve(design, pieces.y)
+    if float(resid @ resid) * 2.0 >= ssr_whole:
+        return whole()
     good = np.ones(len(cut.t), dtype=bool)
+    L = L_whole
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
         sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
                        [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
-        L = _solve_delay(_Integral(model.held, sub, model.kind), [], bounds, dt)[0]
-        pieces = _Integral(model.held, cut, model.kind)
+        kept = _Integral(model.held, sub, model.kind)
+        L = _solve_delay(kept, [], bounds, dt)[0]
+        coef = _linear_solve(kept.design(L, []), kept.y)[:n_shared]
         design = pieces.design(L, [])
-        beta = _linear_solve(design, pieces.y)
-        resid = pieces.y - design @ beta
+        resid = pieces.y - design @ _linear_solve(design, pieces.y)
         ms = np.array([float(np.mean(resid[r] ** 2)) for r in pieces.rows])
         # first the better half (a step spoils the shared b0, so every piece misfits), then all that fit as well
         new_good = ms <= (np.median(ms) if good.all() else 4.0 * float(np.median(ms[good])))
         if new_good.sum() < 2 or (new_good == good).all():
             break
         good = new_good
-    if float(resid @ resid) * 2.0 >= ssr_whole:  # free biases piece by piece explain no more than one bias: no steps
-        return L, []
-    bias = beta[1 + pieces.n_a : 1 + pieces.n_a + pieces.nuisance.shape[1]].reshape(-1, pieces.k + 1)[:, -1]
-    regions = [(a, b, owner[i]) for i, (a, b) in enumerate(cut.spans) if not good[i]]
-    jumps = np.abs(np.diff(bias))
-    same = np.array([owner[i] == owner[i + 1] for i in range(len(owner) - 1)])
-    if jumps.size and same.any():
-        scale = 1.4826 * float(np.median(np.abs(jumps[same] - np.median(jumps[same])))) + 1e-12 * float(np.abs(bias).max() + 1e-300)
-        for i in np.flatnonzero(same & (jumps > 6.0 * scale + 0.05 * float(np.median(np.abs(bias)) + 0.0))):
-            edge = cut.spans[i][1]
-            regions.append((edge - 0.5 * length, edge + 0.5 * length, owner[i]))
-    out = []
-    for a, b, w in regions:  # inside the window, away from its ends
-        lo, hi = max(a - 0.5, win.spans[w][0] + _STEP_EDGE), min(b + 0.5, win.spans[w][1] - _STEP_EDGE)
-        if hi > lo:
-            out.append((lo, hi, w))
-    return L, out
-
-
-def _place_locally(model: _Integral, L: float, region, dt: float, fixed=()) -> tuple[float, float] | None:
-    """Best step time in ``region`` from the data around it alone (the region +- 2 s, its own initial
-    conditions and bias), so that steps elsewhere do not pull it; ``fixed``: step times already placed
-    there. Returns ``(time, SSR reduction)``."""
-    lo, hi, w = region
-    t, y, keep = model.win.t[w], model.win.y[w], model.win.keep[w]
-    sel = (t >= lo - 2.0) & (t <= hi + 2.0)
-    if sel.sum() < 16 or keep[sel].sum() < 16:
-        return None
-    sub = _Integral(model.held, _Windows([t[sel]], [y[sel]], [keep[sel]], [(float(t[sel][0]), float(t[sel][-1]))]), model.kind)
-    others = [(ts, 0) for ts in fixed]
-    q = _orth(sub.design(L, others))
-    r = sub.y - q @ (q.T @ sub.y)
-    g = max(2.0 * dt, 0.02)
-    taus = np.arange(lo, hi, g)
-    for ts in fixed:
-        taus = taus[np.abs(taus - ts) > 2.0 * g]
-    if taus.size == 0:
-        return None
-    scores = _step_scores(sub, q, r, 0, taus)
-    i = int(np.argmax(scores))
-    q0 = _orth(sub.fixed(others))
-    y0 = sub.y - q0 @ (q0.T @ sub.y)
-    res = optimize.minimize_scalar(lambda x: _joint_ssr(sub, q0, y0, L, float(x), 0),
-                                   bounds=(max(taus[i] - 2 * g, lo), min(taus[i] + 2 * g, hi)), method="bounded",
-                                   options={"xatol": 1e-4})
-    return float(res.x), float(scores[i])
-
-
-def _misfit_regions(model: _Integral, L: float, steps, length: float = 4.0) -> list:
-    """Pieces of about ``length`` s whose residual (of the full model) is four times the median mean square."""
-    design = model.design(L, steps)
-    resid = model.y - design @ _linear_solve(design, model.y)
-    pieces = []
-    for w, rows in enumerate(model.rows):
-        t = model.t[rows]
-        edges = np.linspace(t[0], t[-1], max(1, int((t[-1] - t[0]) // length)) + 1)
-        for a, b in zip(edges[:-1], edges[1:]):
-            sel = (t >= a) & (t <= b)
-            if sel.sum() >= 8:
-                pieces.append((float(np.mean(resid[rows][sel] ** 2)), a, b, w))
-    if len(pieces) < 3:
-        return []
-    med = float(np.median([p[0] for p in pieces]))
-    out = []
-    for ms, a, b, w in pieces:
-        lo, hi = max(a - 0.5, model.win.spans[w][0] + _STEP_EDGE), min(b + 0.5, model.win.spans[w][1] - _STEP_EDGE)
-        if ms > 4.0 * med and hi > lo:
-            out.append((lo, hi, w))
-    return out
-
-
-def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
-    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
-
-
-def _rescan(model: _Integral, L: float, steps: list, regions: list, dt: float) -> list:
-    """One pass of coordinate descent on the step times: each step in turn is taken out and placed again
-    anywhere in its region (matched filter, then a scalar search) with the others in the model."""
-    steps = list(steps)
-    g = max(2.0 * dt, 0.02)
-    for j in range(len(steps)):
-        others = steps[:j] + steps[j + 1 :]
-        lo, hi, w = regions[j]
-        q0 = _orth(model.fixed(others))
-        y0 = model.y - q0 @ (q0.T @ model.y)
-        x = model.forced(L)
-        x = x - q0 @ (q0.T @ x)
-        q = np.column_stack([q0, x / max(float(np.linalg.norm(x)), 1e-300)])
-        r = y0 - q[:, -1] * float(q[:, -1] @ y0)
-        taus = np.arange(lo, hi, g)
-        for ts, ww in others:
-            if ww == w:
-                taus = taus[np.abs(taus - ts) > 2.0 * g]
-        if taus.size == 0:
-            continue
-        scores = _step_scores(model, q, r, w, taus)
-        i = int(np.argmax(scores))
-        res = optimize.minimize_scalar(lambda v, q0=q0, y0=y0, w=w: _joint_ssr(model, q0, y0, L, float(v), w),
-                                       bounds=(max(taus[i] - 2 * g, lo), min(taus[i] + 2 * g, hi)), method="bounded",
-                                       options={"xatol": 1e-4})
-        steps[j] = (float(res.x), w)
-    return steps
-
-
-def _refine_jointly(model: _Integral, L: float, steps: list, regions: list | None, bounds) -> tuple[float, list]:
-    """Delay and step times together by Gauss-Newton on the residual with the linear parameters projected
-    out (variable projection, ``scipy.optimize.least_squares``): a later step and a longer delay trade off
-    along a valley that coordinate searches cross only slowly. ``regions``: bounds of each step time
-    (default: 1 s either side, inside its window)."""
-    windows = [w for _, w in steps]
-    if regions is None:
-        regions = [(max(ts - 1.0, model.win.spans[w][0] + _STEP_EDGE), min(ts + 1.0, model.win.spans[w][1] - _STEP_EDGE), w)
-                   for ts, w in steps]
-    q0 = _orth(np.column_stack([model.yregs, model.nuisance]))
-    y0 = model.y - q0 @ (q0.T @ model.y)
-
-    def resid(theta: np.ndarray) -> np.ndarray:
-        x = np.column_stack([model.forced(float(theta[0]))] + [model.step_column(float(ts), w) for ts, w in zip(theta[1:], windows)])
-        x = x - q0 @ (q0.T @ x)
-        g = x.T @ x
-        coef = np.linalg.lstsq(g + 1e-13 * np.trace(g) * np.eye(g.shape[0]), x.T @ y0, rcond=None)[0]
-        return y0 - x @ coef
-
-    lo = [bounds[0]] + [r[0] for r in regions]
-    hi = [max(bounds[1], bounds[0] + 1e-9)] + [max(r[1], r[0] + 1e-9) for r in regions]
-    x0 = np.clip(np.array([L] + [ts for ts, _ in steps]), lo, hi)
-    try:
-        res = optimize.least_squares(resid, x0, bounds=(lo, hi), x_scale=[0.01] + [0.05] * len(steps), max_nfev=40)
-    except (ValueError, np.linalg.LinAlgError):
-        return L, steps
-    r0 = resid(x0)
-    if not 2.0 * res.cost < float(r0 @ r0):
-        return L, steps
-    return float(res.x[0]), [(float(ts), w) for ts, w in zip(res.x[1:], windows)]
+    return L, coef
 
 
 def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     """Delay and the unrecorded input steps, their count by BIC.
 
-    Steps act together (one missing step spoils the fit of all the others), so they are not added one by
-    one: the fit in pieces (:func:`_segmented`) gives a delay and the regions that hold steps, each region
-    gets up to two steps placed from its own neighbourhood, every step is then placed again in its region
-    with all the others in the model (coordinate descent, with the delay between passes), and the least
+    Forward selection: the step that reduces the residual most (matched filter over every sample time, with
+    the delay and the steps found so far in the model) is added while it improves the criterion, the delay and
+    all step times refined together after each; then every step is placed again with the others in the model
+    (a step placed early, while the others were missing, may sit where it only made up for them) and the least
     significant steps are removed while the criterion improves (backward elimination).
     """
     L0, ssr0 = _solve_delay(model, [], bounds, dt)
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
-    L, regions = _segmented(model, bounds, dt, ssr0, L0)
-    if not regions:
-        return _Fit(L0, [], ssr0, [(0, ssr0)])
-    steps: list = []
-    owned: list = []
-    n_placed = 0
-    ssr = float("inf")
-    for _ in range(3):  # regions from the pieces, then from the misfit the steps placed so far leave
-        found = []
-        for reg in regions:  # up to two steps a region (a gust and its end; two changes close together)
-            first = _place_locally(model, L, reg, dt)
-            if first is None:
-                continue
-            found.append((first[1], first[0], reg))
-            second = _place_locally(model, L, reg, dt, fixed=(first[0],))
-            if second is not None:
-                found.append((second[1], second[0], reg))
-        for _, ts, reg in sorted(found, key=lambda f: -f[0])[: max_steps - n_placed]:  # the strongest first
-            steps.append((ts, reg[2]))
-            owned.append(reg)
-            n_placed += 1
-        if not steps:
-            return _Fit(L0, [], ssr0, [(0, ssr0)])
-        for _ in range(4):
-            steps = _rescan(model, L, steps, owned, dt)
-            L, ssr_new = _solve_delay(model, steps, bounds, dt, near=L)
-            done = ssr_new >= ssr * (1.0 - 1e-6)
-            ssr = ssr_new
-            if done:
-                break
-        regions = [r for r in _misfit_regions(model, L, steps) if not any(r[2] == o[2] and r[0] < o[1] and o[0] < r[1] for o in owned)]
-        if not regions or n_placed >= max_steps:
+    L, coef = _trimmed_delay(model, bounds, dt, ssr0, L0)
+    path = [(0, ssr0)]
+    capped = False
+    steps = _scan_steps(model, L, coef, dt, max_steps)
+    if steps:
+        L, steps, _ = _refine_jointly(model, L, steps, bounds)
+        L, ssr = _solve_delay(model, steps, bounds, dt)
+        path.append((len(steps), ssr))
+    else:
+        L, ssr = L0, ssr0
+    # Forward, the criterion with all n samples: a misfit (a step still missing) correlates the residual, and its
+    # effective sample size would stall the search; the count is chosen afterwards with the richest model's.
+    n = model.y.size
+    while True:
+        cand = _best_step(model, L, steps, dt)
+        # refining moves a real step's reduction a little, never from noise level to significance: skip the work
+        if cand is None or _criterion(model, ssr - cand[2], len(steps) + 1, n) >= _criterion(model, ssr, len(steps), n):
             break
-    design = model.design(L, steps)
-    n_eff = effective_samples(model.y - design @ _linear_solve(design, model.y))
-    path = [(len(steps), ssr)]
+        if len(steps) >= max_steps:
+            capped = True
+            break
+        trial = steps + [(cand[0], cand[1])]
+        L_t, trial, _ = _refine_jointly(model, L, trial, bounds)
+        L_t, ssr_t = _solve_delay(model, trial, bounds, dt)
+        if _criterion(model, ssr_t, len(trial), n) >= _criterion(model, ssr, len(steps), n):
+            break
+        L, steps, ssr = L_t, trial, ssr_t
+        path.append((len(steps), ssr))
+    if not steps:
+        return _Fit(L0, [], ssr0, path)
+    for j in range(len(steps)):  # coordinate descent: each step placed again with all the others in the model
+        others = steps[:j] + steps[j + 1 :]
+        cand = _best_step(model, L, others, dt)
+        if cand is not None and abs(cand[0] - steps[j][0]) > 2.0 * dt:
+            trial = others[:j] + [(cand[0], cand[1])] + others[j:]
+            L_t, trial, _ = _refine_jointly(model, L, trial, bounds)
+            ssr_t = _ssr(model, L_t, trial)[0]
+            if ssr_t < ssr:
+                L, steps, ssr = L_t, trial, ssr_t
+    ssr, resid = _ssr(model, L, steps)
+    n_eff = effective_samples(resid)
     crit = _criterion(model, ssr, len(steps), n_eff)
     while steps:  # backward elimination
-        trials = []
-        for j in range(len(steps)):
-            rest = steps[:j] + steps[j + 1 :]
-            q = _orth(model.design(L, rest))
-            r = model.y - q @ (q.T @ model.y)
-            trials.append((float(r @ r), j))
-        ssr_rm, j = min(trials, key=lambda x: x[0])
+        trials = [(_ssr(model, L, steps[:j] + steps[j + 1 :])[0], j) for j in range(len(steps))]
+        ssr_rm, j = min(trials)
         c_rm = _criterion(model, ssr_rm, len(steps) - 1, n_eff)
         if c_rm >= crit:
             break
-        steps, owned = steps[:j] + steps[j + 1 :], owned[:j] + owned[j + 1 :]
+        steps = steps[:j] + steps[j + 1 :]
         ssr, crit = ssr_rm, c_rm
         path.append((len(steps), ssr))
     c0 = _criterion(model, ssr0, 0, n_eff)
-    path.append((0, ssr0))
     if not steps or c0 <= crit:
         return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
-    steps = _rescan(model, L, steps, owned, dt)
-    L, steps = _refine_jointly(model, L, steps, owned, bounds)
+    L, steps, _ = _refine_jointly(model, L, sorted(steps), bounds)
     L, ssr = _solve_delay(model, steps, bounds, dt)
-    out = _Fit(L, steps, ssr, path, criteria=[crit, c0])
-    out.capped = n_placed == max_steps and len(steps) == max_steps
-    return out
+    return _Fit(L, steps, ssr, path, criteria=[crit, c0], capped=capped and len(steps) == max_steps)
 
 
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto"):
@@ -624,7 +643,8 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         if pair.any():
             group = [st for st, p in zip(sol.steps, pair) if p]
             keep.append((float(np.mean([ts for ts, _ in group])), group[0][1]))
-            L, keep = _refine_jointly(model, sol.L, sorted(keep), None, delay_bounds)
+        if keep:  # the steps left had traded off against the dropped ones: delay and times again, together
+            L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), delay_bounds)
         L, ssr = _solve_delay(model, keep, delay_bounds, dt)
         sol = _Fit(L, keep, ssr, sol.path, sol.criteria, sol.capped and len(keep) == len(sol.steps))
     return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)

@@ -75,6 +75,10 @@ class HeldInput:
         j = np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 1)
         return j, s - self.t[j]
 
+    def value(self, s: np.ndarray) -> np.ndarray:
+        """The held input at each ``s`` (input units)."""
+        return self.u[self._locate(s)[0]]
+
     def first(self, s: np.ndarray) -> np.ndarray:
         """``∫ u`` from ``t[0]`` to each ``s`` (input units · s)."""
         j, delta = self._locate(s)
