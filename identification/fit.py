@@ -168,8 +168,11 @@ class _Integral:
     bias), steps (t - t_j)_+^k/k!]``.
     """
 
-    def __init__(self, held: HeldInput, win: _Windows, kind: str) -> None:
+    def __init__(self, held: HeldInput, win: _Windows, kind: str, parent: tuple["_Integral", np.ndarray] | None = None) -> None:
+        """``parent``: a model on the same held input and a superset of the samples, and the indices of these
+        samples in it (the forced columns, which do not depend on the windows, are taken from it)."""
         self.held, self.win, self.kind = held, win, kind
+        self.parent = parent
         self.k, self.n_a = _ORDER[kind]
         self.t = np.concatenate([t[m] for t, m in zip(win.t, win.keep)])
         self.y = np.concatenate([y[m] for y, m in zip(win.y, win.keep)])
@@ -188,6 +191,8 @@ class _Integral:
         self.nuisance = _block_diag(blocks)
         self.rows = [np.flatnonzero(self.window_of == i) for i in range(len(win.t))]
         self._grids: dict = {}
+        self._blockq: tuple | None = None
+        self._grids_blocked: dict = {}
         self._last_forced: tuple[float, np.ndarray] | None = None
 
     @property
@@ -195,6 +200,8 @@ class _Integral:
         return 1 + self.n_a + self.nuisance.shape[1]
 
     def forced(self, L: float | np.ndarray) -> np.ndarray:
+        if self.parent is not None:
+            return self.parent[0].forced(L)[self.parent[1]]
         if np.ndim(L) == 0:  # the searches over step times ask for one delay many times: keep the last
             if self._last_forced is None or self._last_forced[0] != float(L):
                 s = self.t - float(L)
@@ -206,6 +213,9 @@ class _Integral:
     def delay_grid(self, bounds: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The delays of the coarse search (step half a sample, at most 200) and their forced columns, cached."""
         key = (bounds, dt)
+        if key not in self._grids and self.parent is not None:
+            grid, x = self.parent[0].delay_grid(bounds, dt)
+            self._grids[key] = (grid, x[self.parent[1]])
         if key not in self._grids:
             lo, hi = bounds
             step = max(dt / 2.0, (hi - lo) / 200.0)  # a bracket only: refined by the scalar search
@@ -227,13 +237,46 @@ class _Integral:
     def design(self, L: float, steps) -> np.ndarray:
         return np.column_stack([self.forced(L), self.fixed(steps)])
 
+    def projector(self, steps) -> "_Projector":
+        """The projection onto the complement of the columns that do not depend on ``L`` (``fixed(steps)``)."""
+        return _Projector(self, steps)
 
-def _ssr_of_delays(model: _Integral, q: np.ndarray, y_perp: np.ndarray, Ls: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
-    """Concentrated residual sum of squares at each delay (the other columns projected out by ``q``);
-    ``x``: the forced columns at ``Ls`` when already computed."""
+
+class _Projector:
+    """``x - P x`` for the columns ``fixed(steps)`` of a model: each window's polynomial block by block (the
+    windows' rows are contiguous; one QR per window, once per model), then the few shared columns (``-I y``,
+    steps) as projected. Many short windows (the pieces of the trimmed fit: 15 windows, 45 columns) cost a tenth
+    of one QR of all the columns."""
+
+    def __init__(self, model: _Integral, steps) -> None:
+        if model._blockq is None:
+            width = model.k + 1
+            q_all = np.zeros((model.t.size, width))
+            for i, rows in enumerate(model.rows):
+                sl = slice(int(rows[0]), int(rows[-1]) + 1)
+                qb = _orth(model.nuisance[sl, i * width : (i + 1) * width])
+                q_all[sl, : qb.shape[1]] = qb
+            model._blockq = (q_all, np.array([int(r[0]) for r in model.rows]), model.window_of)
+        self.q_all, self.starts, self.block_of = model._blockq
+        shared = [model.yregs] + [model.step_column(ts, w)[:, None] for ts, w in steps]
+        self.q = _orth(self._blocks(np.column_stack(shared)))
+
+    def _blocks(self, x: np.ndarray) -> np.ndarray:
+        x2 = x.reshape(x.shape[0], -1)
+        coef = np.add.reduceat(self.q_all[:, :, None] * x2[:, None, :], self.starts, axis=0)  # (windows, k+1, m)
+        out = x2 - np.einsum("nk,nkm->nm", self.q_all, coef[self.block_of])
+        return out.reshape(x.shape)
+
+    def __call__(self, x: np.ndarray) -> np.ndarray:
+        x = self._blocks(x)
+        return x - self.q @ (self.q.T @ x)
+
+
+def _ssr_of_delays(model: _Integral, perp: "_Projector", y_perp: np.ndarray, Ls: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
+    """Concentrated residual sum of squares at each delay (the other columns projected out by ``perp``);
+    ``x``: the forced columns at ``Ls`` with the windows' polynomials already projected out."""
     yy = float(y_perp @ y_perp)
-    x = model.forced(Ls) if x is None else x
-    x = x - q @ (q.T @ x)
+    x = perp(model.forced(Ls)) if x is None else x - perp.q @ (perp.q.T @ x)
     xx = np.einsum("ij,ij->j", x, x)
     xy = x.T @ y_perp
     return yy - np.where(xx > 1e-300, xy * xy / np.maximum(xx, 1e-300), 0.0)
@@ -241,20 +284,25 @@ def _ssr_of_delays(model: _Integral, q: np.ndarray, y_perp: np.ndarray, Ls: np.n
 
 def _solve_delay(model: _Integral, steps, bounds: tuple[float, float], dt: float, near: float | None = None) -> tuple[float, float]:
     """Delay by a grid over ``bounds`` (or only around ``near``) then bounded scalar refinement; returns ``(L, ssr)``."""
-    q = _orth(model.fixed(steps))
-    y_perp = model.y - q @ (q.T @ model.y)
+    perp = model.projector(steps)
+    y_perp = perp(model.y)
     lo, hi = bounds
     if not hi > lo:
-        return float(lo), float(_ssr_of_delays(model, q, y_perp, np.array([lo]))[0])
+        return float(lo), float(_ssr_of_delays(model, perp, y_perp, np.array([lo]))[0])
     grid, x = model.delay_grid(bounds, dt)
+    key = (bounds, dt)
+    if key not in model._grids_blocked:  # the windows' polynomials out of the grid's columns: once per model
+        model._grids_blocked[key] = perp._blocks(x)
+    x = model._grids_blocked[key]
     if near is not None:  # a local search: the grid points within 3 of `near`
         i = int(np.clip(np.searchsorted(grid, near), 0, grid.size - 1))
         sel = slice(max(i - 3, 0), min(i + 4, grid.size))
         grid, x = grid[sel], x[:, sel]
-    costs = _ssr_of_delays(model, q, y_perp, grid, x)
+    costs = _ssr_of_delays(model, perp, y_perp, grid, x)
     k = int(np.argmin(costs))
     a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
-    res = optimize.minimize_scalar(lambda L: float(_ssr_of_delays(model, q, y_perp, np.array([L]))[0]),
+    # 1 us: a hundredth of the smallest standard error seen
+    res = optimize.minimize_scalar(lambda L: float(_ssr_of_delays(model, perp, y_perp, np.array([L]))[0]),
                                    bounds=(a, b), method="bounded", options={"xatol": 1e-6})
     if res.fun <= costs[k]:
         return float(res.x), float(res.fun)
@@ -429,61 +477,109 @@ def _refine_jointly(model: _Integral, L: float, steps: list, bounds, reach: floa
 
 
 def _ssr(model: _Integral, L: float, steps) -> tuple[float, np.ndarray]:
-    design = model.design(L, steps)
-    resid = model.y - design @ _linear_solve(design, model.y)
+    """Residual sum of squares and residual of the linear fit at ``L`` with ``steps``."""
+    perp = model.projector(steps)
+    y, x = perp(model.y), perp(model.forced(L))
+    xx = float(x @ x)
+    resid = y - x * (float(x @ y) / xx) if xx > 1e-300 else y
     return float(resid @ resid), resid
 
 
-def _scan_steps(model: _Integral, L: float, coef: np.ndarray, dt: float, max_steps: int, half: float = 1.5) -> list:
+def _shared_coef(model: _Integral, L: float) -> np.ndarray:
+    """``[b0, a...]`` of the linear fit at ``L`` without steps (Frisch-Waugh: the windows' polynomials projected out)."""
+    blocks = model.projector([])._blocks
+    x = blocks(np.column_stack([model.forced(L), model.yregs]))
+    return _linear_solve(x, blocks(model.y))
+
+
+def _scan_steps(model: _Integral, L: float, coef: np.ndarray, dt: float, max_steps: int, half: float = 0.75) -> list:
     """Candidate step times from a local change-point scan: ``[(time, window), ...]``, strongest first.
 
     With the shared model (``coef = [b0, a...]`` at ``L``) taken out of the output, what is left of each window is
     its initial-condition polynomial plus ``sum_j s_j (t - t_j)_+^k / k!`` plus noise. Around every sample a
-    ``2 half`` s neighbourhood is fitted with its own polynomial and one step there: the residual reduction is one
-    correlation of the remainder with the step column made orthogonal to the polynomial (a matched filter of
-    fixed shape, so a step elsewhere does not pull it, unlike a fit over the whole window). The strongest peak is
-    taken, its step subtracted and the scan repeated (matching pursuit) while the peak is over 20 times the
-    typical (median) score, the noise's (steps closer than 0.3 s are one).
+    ``2 half`` s neighbourhood is fitted with its own polynomial and one step there: its residual reduction is one
+    correlation with the step column made orthogonal to the polynomial (a matched filter of fixed shape, so a
+    step elsewhere does not pull it, unlike a fit over the whole window). Matching pursuit: the strongest peak
+    is taken and its step (local size) subtracted, while the peak is over 20 times the typical (median) score,
+    the noise's; then each step is taken out and placed again with the others subtracted (two sweeps; a step
+    next to a stronger one was first placed with that one still in), and dropped if it is no longer a peak.
+    Steps closer than 0.3 s are one.
     """
-    x = np.column_stack([model.forced(L), model.yregs])
-    rest = model.y - x @ coef
+    rest = model.y - np.column_stack([model.forced(L), model.yregs]) @ coef
     k = model.k
+    fact = math.factorial(k)
     h = max(8, int(round(half / dt)))
-    out = []
+    scans = []
     for w, rows in enumerate(model.rows):
-        e = rest[rows].copy()
         t = model.t[rows]
-        hw = min(h, (e.size - 1) // 2)
+        hw = min(h, (t.size - 1) // 2)
         if hw < 8:
             continue
         s = dt * np.arange(-hw, hw + 1)
-        poly = np.column_stack([s**m for m in range(k + 1)])
-        step = np.maximum(s, 0.0) ** k / math.factorial(k)
-        qp, _ = np.linalg.qr(poly)
+        qp, _ = np.linalg.qr(np.column_stack([s**m for m in range(k + 1)]))
+        step = np.maximum(s, 0.0) ** k / fact
         kern = step - qp @ (qp.T @ step)
-        kk, ks = float(kern @ kern), float(kern @ step)
-        centres = np.arange(hw, e.size - hw)
+        kern /= np.sqrt(float(kern @ kern))
+        centres = np.arange(hw, t.size - hw)
         inside = (t[centres] > t[0] + _STEP_EDGE) & (t[centres] < t[-1] - _STEP_EDGE)
-        typical = None
-        for _ in range(max_steps):
-            corr = np.correlate(e, kern, mode="valid")
-            scores = np.where(inside, corr * corr / kk, 0.0)
-            if typical is None:
-                typical = float(np.median(scores[inside])) / 0.455 if inside.any() else 0.0  # chi^2(1) median
-            i = int(np.argmax(scores))
-            if not scores[i] > 20.0 * typical:
-                break
-            ts = float(t[centres[i]])
-            if 0 < i < scores.size - 1:  # between samples: the vertex of the parabola through the peak
-                a, b, c = scores[i - 1], scores[i], scores[i + 1]
-                den = a - 2.0 * b + c
-                if den < 0.0:
-                    ts += float(np.clip(0.5 * (a - c) / den, -0.5, 0.5)) * dt
-            e -= corr[i] / ks * np.maximum(t - ts, 0.0) ** k / math.factorial(k)
-            inside &= np.abs(t[centres] - ts) > 0.3
-            out.append((float(scores[i]), ts, w))
-    out.sort(key=lambda c: -c[0])
-    return [(ts, w) for _, ts, w in out[:max_steps]]
+        scans.append(dict(w=w, t=t, e=rest[rows].copy(), kern=kern, gain=float(kern @ step), centres=centres, inside=inside))
+    if not scans:
+        return []
+
+    def peak(sc: dict, near: float | None = None, taken=()) -> tuple[float, float, float]:
+        """(score, time, size) of the best step in ``sc``'s window (within 0.3 s of ``near`` if given) that stands
+        out of the noise (score 0 if none); ``taken``: ``(time, score)`` of the steps placed there."""
+        corr = np.correlate(sc["e"], sc["kern"], mode="valid")
+        tc = sc["t"][sc["centres"]]
+        ok = sc["inside"] & (np.abs(tc - near) < 0.3 if near is not None else True)
+        # a step placed a little off leaves a misfit in proportion to it: near one, stand out of that too
+        threshold = np.full(tc.size, 20.0 * typical)
+        for ts, score in taken:
+            ok &= np.abs(tc - ts) > 0.3
+            threshold += np.where(np.abs(tc - ts) < 2.0 * half, 0.005 * score, 0.0)
+        raw = corr * corr
+        ok &= raw > threshold
+        # only a local maximum: next to a step placed (a little off), the misfit's own peak is excluded, its
+        # shoulder would be taken
+        ok[1:-1] &= (raw[1:-1] >= raw[:-2]) & (raw[1:-1] >= raw[2:])
+        scores = np.where(ok, raw, 0.0)
+        i = int(np.argmax(scores))
+        ts = float(tc[i])
+        if 0 < i < scores.size - 1:  # between samples: the vertex of the parabola
+            a, b, c = raw[i - 1], raw[i], raw[i + 1]
+            if a - 2.0 * b + c < 0.0:
+                ts += float(np.clip(0.5 * (a - c) / (a - 2.0 * b + c), -0.5, 0.5)) * dt
+        return float(scores[i]), ts, float(corr[i]) / sc["gain"]
+
+    def move(sc: dict, ts: float, size: float) -> None:
+        sc["e"] -= size * np.maximum(sc["t"] - ts, 0.0) ** k / fact
+
+    typical = float(np.median(np.concatenate([np.correlate(sc["e"], sc["kern"], mode="valid")[sc["inside"]] ** 2
+                                              for sc in scans]))) / 0.455  # chi^2(1) median: the noise's scale
+    picks: list = []  # [score, time, size, scan]
+    for _ in range(max_steps):
+        found = [(peak(sc, taken=[(p[1], p[0]) for p in picks if p[3] is sc]), sc) for sc in scans]
+        (score, ts, size), sc = max(found, key=lambda f: f[0][0])
+        if not score > 0.0:
+            break
+        move(sc, ts, size)
+        picks.append([score, ts, size, sc])
+    for _ in range(2):
+        for p in picks:
+            if p[3] is None:
+                continue
+            move(p[3], p[1], -p[2])  # back in
+            score, ts, size = peak(p[3], near=p[1], taken=[(o[1], o[0]) for o in picks if o is not p and o[3] is p[3]])
+            if not score > 0.0:
+                p[3] = None
+                continue
+            move(p[3], ts, size)
+            p[:3] = [score, ts, size]
+    out: list = []
+    for p in sorted((p for p in picks if p[3] is not None), key=lambda p: -p[0]):
+        if not any(o[3] is p[3] and abs(o[1] - p[1]) < 0.3 for o in out):  # a pair that met: one step
+            out.append(p)
+    return [(p[1], p[3]["w"]) for p in out]
 
 
 def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whole: float, length: float = 4.0) -> tuple[float, np.ndarray]:
@@ -494,16 +590,15 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     biases do not explain the data at least twice as well as one bias per window there is nothing to trim and
     ``L_whole`` is returned (about 5 ms for 60 s of 100 Hz). Returns ``(L, [b0, a...])``.
     """
-    n_shared = 1 + model.n_a
-
     def whole() -> tuple[float, np.ndarray]:
-        design = model.design(L_whole, [])
-        return L_whole, _linear_solve(design, model.y)[:n_shared]
+        return L_whole, _shared_coef(model, L_whole)
 
     win = model.win
     cut = _Windows([], [], [], [])
-    for t, y, keep, (t0, t1) in zip(win.t, win.y, win.keep, win.spans):
+    index = []  # the model's row of every kept sample of each piece
+    for w, (t, y, keep, (t0, t1)) in enumerate(zip(win.t, win.y, win.keep, win.spans)):
         edges = np.linspace(t0, t1, max(1, int((t1 - t0) // length)) + 1)
+        pos = np.cumsum(keep) - 1
         for a, b in zip(edges[:-1], edges[1:]):
             sel = (t >= a) & (t <= b)
             if sel.sum() >= 8 and keep[sel].sum() >= 8:
@@ -511,23 +606,21 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
                 cut.y.append(y[sel])
                 cut.keep.append(keep[sel])
                 cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
+                index.append(model.rows[w][pos[sel & keep]])
     if len(cut.t) < 3:
         return whole()
-    pieces = _Integral(model.held, cut, model.kind)
-    design = pieces.design(L_whole, [])
-    resid = pieces.y - design @ _linear_solve(design, pieces.y)
-    if float(resid @ resid) * 2.0 >= ssr_whole:
+    pieces = _Integral(model.held, cut, model.kind, parent=(model, np.concatenate(index)))
+    if _ssr(pieces, L_whole, [])[0] * 2.0 >= ssr_whole:
         return whole()
     good = np.ones(len(cut.t), dtype=bool)
     L = L_whole
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
         sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
                        [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
-        kept = _Integral(model.held, sub, model.kind)
+        kept = _Integral(model.held, sub, model.kind, parent=(model, np.concatenate([i for i, g in zip(index, good) if g])))
         L = _solve_delay(kept, [], bounds, dt)[0]
-        coef = _linear_solve(kept.design(L, []), kept.y)[:n_shared]
-        design = pieces.design(L, [])
-        resid = pieces.y - design @ _linear_solve(design, pieces.y)
+        coef = _shared_coef(kept, L)
+        resid = _ssr(pieces, L, [])[1]
         ms = np.array([float(np.mean(resid[r] ** 2)) for r in pieces.rows])
         # first the better half (a step spoils the shared b0, so every piece misfits), then all that fit as well
         new_good = ms <= (np.median(ms) if good.all() else 4.0 * float(np.median(ms[good])))

@@ -135,25 +135,35 @@ def test_truth_table_b0_within_3_percent_and_L_within_10_ms(table):
 
 
 def test_truth_table_intervals_cover_at_their_rate(table):
-    # 95 % intervals over 24 cases. b0: the observed rate must lie in the binomial 99.9 % range of a true 95 %
-    # (>= 19/24). L: the closed loop feeds the quantization noise back into u, which biases output error by about
-    # a millisecond (docs/identification.md, Limits) -- comparable to the interval's half-width on these clean
-    # logs, so L covers less (measured 17-19 of 24); required: the range of a true 80 % (>= 14/24).
+    # 95 % intervals over 24 cases: for b0 and for L the observed rate must lie in the binomial 99.9 % range of a
+    # true 95 % (>= 19 of 24; measured 23-24 for both, and 94 % for L over 120 such fits with other noise seeds).
+    need = stats.binom.ppf(0.001, N_CASES, 0.95)
     cover_b0 = sum(f.b0_ci[0] <= c["b0"] <= f.b0_ci[1] for c, f in table)
     cover_L = sum(f.L_ci[0] <= c["L"] <= f.L_ci[1] for c, f in table)
-    assert cover_b0 >= stats.binom.ppf(0.001, N_CASES, 0.95), cover_b0
-    assert cover_L >= stats.binom.ppf(0.001, N_CASES, 0.80), cover_L
+    assert cover_b0 >= need, cover_b0
+    assert cover_L >= need, cover_L
     assert cover_b0 < N_CASES or cover_L < N_CASES  # not absurdly wide either
+
+
+def test_truth_table_intervals_are_narrow(table):
+    # Coverage alone is met by wide intervals. 60 s of 100 Hz with 0.02 deg noise pin L to a fraction of the
+    # 10 ms sample time: the median 95 % half-width must be below 2 ms (a fifth of the 10 ms the fit must meet;
+    # measured 0.5 ms) and that of b0 below 0.5 % (a sixth of the 3 %; measured 0.02 %).
+    half_L = np.median([(f.L_ci[1] - f.L_ci[0]) / 2.0 for _, f in table])
+    half_b0 = np.median([(f.b0_ci[1] - f.b0_ci[0]) / 2.0 / f.model.b0 for _, f in table])
+    assert half_L < 0.002, half_L
+    assert half_b0 < 0.005, half_b0
 
 
 def test_truth_table_load_steps_found(table):
     # Each true load step is matched by a found one within 0.1 s (after the plant's delay) and 10 % of its size,
-    # in at least 85 % of the load steps (measured 32 of 36); no case with no load step reports more than one.
+    # in at least 90 % of the load steps (measured 36 of 36); no case with no load step reports one (measured:
+    # no step found that is not in the log).
     matched = total = 0
     for c, f in table:
         for ts, volts in c["loads"]:
             total += 1
             matched += any(abs(d.t - (ts + c["L"])) < 0.1 and abs(d.size - volts) < 0.1 * abs(volts) for d in f.disturbances)
         if not c["loads"]:
-            assert len(f.disturbances) <= 1, (c, f.disturbances)
-    assert matched >= 0.85 * total, (matched, total)
+            assert not f.disturbances, (c, f.disturbances)
+    assert matched >= 0.9 * total, (matched, total)
