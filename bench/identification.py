@@ -24,9 +24,9 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
 sys.path.insert(0, str(ROOT / "tests"))  # the synthetic closed loop lives with the tests
 
-from identification import fit_axis  # noqa: E402
+from identification import find_steps, fit_axis  # noqa: E402
 from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate  # noqa: E402
-from test_ident_disturbance import closed_loop, identify, random_case  # noqa: E402
+from test_ident_disturbance import closed_loop, random_case  # noqa: E402
 
 NOISE_DEG = (0.0, 0.02, 0.05, 0.1, 0.2)
 LENGTHS_S = (10.0, 20.0, 40.0, 60.0)
@@ -78,13 +78,16 @@ def speed(repeats: int) -> dict:
 
 def disturbances(cases: int) -> dict:
     """The truth table of tests/test_ident_disturbance.py: bias, set-point steps, 0-3 unrecorded load steps, no set-point
-    column; fraction within 3 % / 10 ms, coverage of the 95 % intervals, and the time of each fit."""
+    column; fraction within 3 % / 10 ms, coverage and median half-width of the 95 % intervals, and the time of each fit
+    (segmentation and fit, not the simulation)."""
     rows, times = [], []
     for seed in range(cases):
         case = random_case(seed)
+        data = closed_loop(case["b0"], case["L"], bias=case["bias"], loads=case["loads"], setpoints=case["setpoints"],
+                           seed=case["seed"])
         t0 = time.perf_counter()
         try:
-            _, fit = identify(case)
+            fit = fit_axis(data, None, find_steps(data) or None)
         except ValueError as exc:  # the package's errors are ValueErrors: a refused case counts as a miss
             rows.append(dict(seed=seed, loads=len(case["loads"]), ok=False, error=str(exc)[:120]))
             continue
@@ -92,34 +95,41 @@ def disturbances(cases: int) -> dict:
         rows.append(dict(seed=seed, loads=len(case["loads"]), steps_found=len(fit.disturbances),
                          b0_err_pct=100.0 * (fit.model.b0 / case["b0"] - 1.0), L_err_ms=1000.0 * (fit.model.L - case["L"]),
                          ok=abs(fit.model.b0 / case["b0"] - 1.0) < 0.03 and abs(fit.model.L - case["L"]) < 0.010,
-                         b0_covered=fit.b0_ci[0] <= case["b0"] <= fit.b0_ci[1], L_covered=fit.L_ci[0] <= case["L"] <= fit.L_ci[1]))
+                         b0_covered=fit.b0_ci[0] <= case["b0"] <= fit.b0_ci[1], L_covered=fit.L_ci[0] <= case["L"] <= fit.L_ci[1],
+                         b0_ci_half_pct=50.0 * (fit.b0_ci[1] - fit.b0_ci[0]) / fit.model.b0,
+                         L_ci_half_ms=500.0 * (fit.L_ci[1] - fit.L_ci[0])))
     good = [r for r in rows if "error" not in r]
     return {
         "cases": cases,
         "within_3pct_10ms": sum(r["ok"] for r in rows) / cases,
         "b0_ci_coverage": sum(r["b0_covered"] for r in good) / cases,
         "L_ci_coverage": sum(r["L_covered"] for r in good) / cases,
+        "b0_ci_half_pct_median": statistics.median(r["b0_ci_half_pct"] for r in good) if good else None,
+        "L_ci_half_ms_median": statistics.median(r["L_ci_half_ms"] for r in good) if good else None,
         "fit_median_s": statistics.median(times) if times else None,
         "rows": rows,
     }
 
 
 def speed_with_disturbance(repeats: int) -> dict:
-    """60 s at 100 Hz with one unrecorded 2 V load step at 30 s: disturbance search on (default) and off."""
+    """60 s at 100 Hz with one unrecorded 2 V load step at 30 s, and the same log without it: the fit with the
+    disturbance search (default) and without disturbance terms (``disturbances=0``: one bias only)."""
     levels = (0.0875, 0.0, -0.0875, 0.0)  # rad: 5 deg steps every 10 s
-    data = closed_loop(RIG_B0, RIG_L, bias=0.2, loads=[(30.0, -2.0)], pid=dict(RIG_PID), seed=0,
-                       setpoints=[(1.0 + 10 * k, levels[k % 4]) for k in range(6)])
     out = {}
-    for label, kw in (("auto", {}), ("off", {"disturbances": 0})):
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
-            try:
-                fit_axis(data, **kw)
-            except ValueError:
-                pass  # with the search off the unrecorded step leaves no model: timed all the same
-            times.append(time.perf_counter() - t0)
-        out[f"{label}_median_s"] = statistics.median(times)
+    for name, loads in (("load", [(30.0, -2.0)]), ("clean", [])):
+        data = closed_loop(RIG_B0, RIG_L, bias=0.2, loads=loads, pid=dict(RIG_PID), seed=0,
+                           setpoints=[(1.0 + 10 * k, levels[k % 4]) for k in range(6)])
+        for label, kw in (("auto", {}), ("off", {"disturbances": 0})):
+            times = []
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                try:
+                    fit_axis(data, **kw)
+                except ValueError:
+                    pass  # with the search off the unrecorded step leaves no model: timed all the same
+                times.append(time.perf_counter() - t0)
+            key = f"{label}_median_s" if name == "load" else f"clean_{label}_median_s"
+            out[key] = statistics.median(times)
     return out
 
 
@@ -143,10 +153,13 @@ def main(argv=None) -> int:
     dist = disturbances(args.cases)
     print(f"unrecorded disturbances (truth table, {dist['cases']} seeded cases, no set-point column): "
           f"{100 * dist['within_3pct_10ms']:.0f} % within 3 %/10 ms; 95 % intervals cover b0 {100 * dist['b0_ci_coverage']:.0f} %, "
-          f"L {100 * dist['L_ci_coverage']:.0f} %; median fit {1000 * dist['fit_median_s']:.0f} ms")
+          f"L {100 * dist['L_ci_coverage']:.0f} % (median half-width b0 {dist['b0_ci_half_pct_median']:.3f} %, "
+          f"L {dist['L_ci_half_ms_median']:.2f} ms); median fit {1000 * dist['fit_median_s']:.0f} ms")
     sd = speed_with_disturbance(max(3, args.repeats // 3))
     print(f"60 s at 100 Hz with an unrecorded load step: {1000 * sd['auto_median_s']:.0f} ms with the disturbance search, "
-          f"{1000 * sd['off_median_s']:.0f} ms without")
+          f"{1000 * sd['off_median_s']:.0f} ms without disturbance terms (the fit then fails: timed all the same); "
+          f"the same log without the load step: {1000 * sd['clean_auto_median_s']:.0f} ms with the search, "
+          f"{1000 * sd['clean_off_median_s']:.0f} ms without")
     sp = speed(args.repeats)
     print(
         f"speed, {sp['samples']} samples (60 s at 100 Hz): di median {1000 * sp['di_median_s']:.1f} ms "

@@ -262,24 +262,37 @@ class _Projector:
         self.q = _orth(self._blocks(np.column_stack(shared)))
 
     def _blocks(self, x: np.ndarray) -> np.ndarray:
-        x2 = x.reshape(x.shape[0], -1)
-        coef = np.add.reduceat(self.q_all[:, :, None] * x2[:, None, :], self.starts, axis=0)  # (windows, k+1, m)
-        out = x2 - np.einsum("nk,nkm->nm", self.q_all, coef[self.block_of])
-        return out.reshape(x.shape)
+        if x.ndim == 1:
+            coef = np.add.reduceat(self.q_all * x[:, None], self.starts, axis=0)  # (windows, k+1)
+            return x - np.einsum("nk,nk->n", self.q_all, coef[self.block_of])
+        out = np.array(x, dtype=float, copy=True)
+        ends = list(self.starts[1:]) + [x.shape[0]]
+        for a, b in zip(self.starts, ends):  # matrices: a product per window (BLAS)
+            qb = self.q_all[a:b]
+            out[a:b] -= qb @ (qb.T @ out[a:b])
+        return out
+
+    def shared(self, x: np.ndarray) -> np.ndarray:
+        """``x`` (the windows' polynomials already out) less its part in the shared columns."""
+        return x - self.q @ (self.q.T @ x)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        x = self._blocks(x)
-        return x - self.q @ (self.q.T @ x)
+        return self.shared(self._blocks(x))
 
 
 def _ssr_of_delays(model: _Integral, perp: "_Projector", y_perp: np.ndarray, Ls: np.ndarray, x: np.ndarray | None = None) -> np.ndarray:
     """Concentrated residual sum of squares at each delay (the other columns projected out by ``perp``);
     ``x``: the forced columns at ``Ls`` with the windows' polynomials already projected out."""
-    yy = float(y_perp @ y_perp)
-    x = perp(model.forced(Ls)) if x is None else x - perp.q @ (perp.q.T @ x)
+    grid = x is not None
+    x = perp.shared(x) if grid else perp(model.forced(Ls))
     xx = np.einsum("ij,ij->j", x, x)
     xy = x.T @ y_perp
-    return yy - np.where(xx > 1e-300, xy * xy / np.maximum(xx, 1e-300), 0.0)
+    coef = np.where(xx > 1e-300, xy / np.maximum(xx, 1e-300), 0.0)
+    if grid:  # a bracket only: yy - xy^2/xx (its rounding matters only between grid points of noise-free data)
+        return float(y_perp @ y_perp) - coef * xy
+    # the residual itself, not yy - xy^2/xx: on noise-free data that difference is all rounding
+    r = y_perp[:, None] - x * coef
+    return np.einsum("ij,ij->j", r, r)
 
 
 def _solve_delay(model: _Integral, steps, bounds: tuple[float, float], dt: float, near: float | None = None) -> tuple[float, float]:

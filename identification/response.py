@@ -36,6 +36,9 @@ class HeldInput:
         self.t = t
         self.u = u
         h = np.diff(t)
+        # on a uniform time base the sample before each time is arithmetic (searchsorted was a third of a fit)
+        self._uniform = h.size > 0 and float(np.ptp(h)) <= 1e-9 * float(np.median(h))
+        self._h0 = float(np.median(h)) if h.size else 1.0
         self.c = np.concatenate([[0.0], np.cumsum(u[:-1] * h)])
         self.dd = np.concatenate([[0.0], np.cumsum(self.c[:-1] * h + u[:-1] * h * h / 2.0)])
 
@@ -72,7 +75,10 @@ class HeldInput:
         return cls(t_all, u_all)
 
     def _locate(self, s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        j = np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 1)
+        if self._uniform:  # the integrals are continuous: a sample off at a boundary (rounding) changes nothing
+            j = np.clip(np.floor((s - self.t[0]) / self._h0).astype(np.intp), 0, self.t.size - 1)
+        else:
+            j = np.clip(np.searchsorted(self.t, s, side="right") - 1, 0, self.t.size - 1)
         return j, s - self.t[j]
 
     def value(self, s: np.ndarray) -> np.ndarray:
