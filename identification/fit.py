@@ -284,7 +284,7 @@ def _ssr_of_delays(model: _Integral, perp: "_Projector", y_perp: np.ndarray, Ls:
     """Concentrated residual sum of squares at each delay (the other columns projected out by ``perp``);
     ``x``: the forced columns at ``Ls`` with the windows' polynomials already projected out."""
     grid = x is not None
-    x = perp.shared(x) if grid else perp(model.forced(Ls))
+    x = perp.shared(x) if x is not None else perp(model.forced(Ls))
     xx = np.einsum("ij,ij->j", x, x)
     xy = x.T @ y_perp
     coef = np.where(xx > 1e-300, xy / np.maximum(xx, 1e-300), 0.0)
@@ -314,12 +314,12 @@ def _solve_delay(model: _Integral, steps, bounds: tuple[float, float], dt: float
     costs = _ssr_of_delays(model, perp, y_perp, grid, x)
     k = int(np.argmin(costs))
     a, b = grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]
-    # 1 us: a hundredth of the smallest standard error seen
     res = optimize.minimize_scalar(lambda L: float(_ssr_of_delays(model, perp, y_perp, np.array([L]))[0]),
                                    bounds=(a, b), method="bounded", options={"xatol": 1e-6})
-    if res.fun <= costs[k]:
+    at_grid = float(_ssr_of_delays(model, perp, y_perp, np.array([grid[k]]))[0])  # as the scalar search computes it
+    if res.fun <= at_grid:
         return float(res.x), float(res.fun)
-    return float(grid[k]), float(costs[k])
+    return float(grid[k]), at_grid
 
 
 def _step_scores(model: _Integral, q: np.ndarray, r: np.ndarray, w: int, taus: np.ndarray) -> np.ndarray:
