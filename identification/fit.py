@@ -11,9 +11,10 @@ unrecorded input steps (``s_j = b0 Δ_j``). The input integrals are exact for th
 ``L``; the output integrals are trapezoidal (no differentiation of a noisy signal). So the delay is one
 scalar minimisation of a concentrated sum of squares, and everything else is linear least squares.
 
-Unrecorded input changes (a gust, a payload shift) are found from the data: the step time that most
-reduces the residual (a matched filter against the projected residual), refined by a scalar search,
-then ``L`` again; the number of steps is chosen by BIC with the residuals' effective sample size.
+Unrecorded input changes (a gust, a payload shift) are found from the data: a local change-point scan of the
+output less a model that the steps do not spoil (a trimmed fit in pieces) proposes them, the delay and the step
+times are refined together (variable projection), and the number of steps is chosen by BIC with the residuals'
+effective sample size.
 """
 
 from __future__ import annotations
@@ -646,11 +647,13 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
 def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     """Delay and the unrecorded input steps, their count by BIC.
 
-    Forward selection: the step that reduces the residual most (matched filter over every sample time, with
-    the delay and the steps found so far in the model) is added while it improves the criterion, the delay and
-    all step times refined together after each; then every step is placed again with the others in the model
-    (a step placed early, while the others were missing, may sit where it only made up for them) and the least
-    significant steps are removed while the criterion improves (backward elimination).
+    The local scan (:func:`_scan_steps`, on the output less the model of the trimmed fit in pieces) proposes the
+    steps, and the delay and their times are refined together. Then forward selection: the step that reduces
+    the residual most anywhere (matched filter over every sample time, with the delay and the steps so far in the
+    model) is added while it improves the criterion; every step is placed again with the others in the model (a
+    step placed while others were missing may sit where it only made up for them); and the least significant
+    steps are removed while the criterion improves (backward elimination, with the richest model's effective
+    sample size).
     """
     L0, ssr0 = _solve_delay(model, [], bounds, dt)
     if max_steps <= 0:
