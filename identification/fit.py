@@ -662,9 +662,8 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     path = [(0, ssr0)]
     capped = False
     steps = _scan_steps(model, L, coef, dt, max_steps)
-    if steps:
-        L, steps, _ = _refine_jointly(model, L, steps, bounds)
-        L, ssr = _solve_delay(model, steps, bounds, dt)
+    if steps:  # (the delay is refined with the times; the search over the whole grid comes at the end)
+        L, steps, ssr = _refine_jointly(model, L, steps, bounds)
         path.append((len(steps), ssr))
     else:
         L, ssr = L0, ssr0
