@@ -731,7 +731,10 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
     sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
     u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
-    for _ in range(3):  # steps that are not significant, or a pair that cancels, are dropped and the rest refitted
+    # Steps that are not significant, or a pair that cancels, are dropped and the rest refitted: one weak step a
+    # round (two close steps can each be insignificant and together not); every round drops one, so it ends by
+    # the break with the estimates of the steps kept.
+    for _ in range(len(sol.steps) + 1):
         beta, resid, se, bandwidth = _estimate(model, sol)
         s0 = model.n_lin_fixed
         n_a = model.n_a
@@ -747,10 +750,13 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         weak = ((np.abs(sizes) < 3.0 * size_se) | (np.abs(sizes) < 0.01 * u_scale)) & ~pair
         if not (weak.any() or pair.any()):
             break
-        keep = [st for st, bad, p in zip(sol.steps, weak, pair) if not bad and not p]
         if pair.any():
+            keep = [st for st, p in zip(sol.steps, pair) if not p]
             group = [st for st, p in zip(sol.steps, pair) if p]
             keep.append((float(np.mean([ts for ts, _ in group])), group[0][1]))
+        else:
+            z = np.where(weak, np.abs(sizes) / np.maximum(size_se, 1e-300), np.inf)
+            keep = [st for j, st in enumerate(sol.steps) if j != int(np.argmin(z))]
         if keep:  # the steps left had traded off against the dropped ones: delay and times again, together
             L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), delay_bounds)
         L, ssr = _solve_delay(model, keep, delay_bounds, dt)
