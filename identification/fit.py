@@ -713,6 +713,9 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
         return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
     L, steps, _ = _refine_jointly(model, L, sorted(steps), bounds)
     L, ssr = _solve_delay(model, steps, bounds, dt)
+    if capped and len(steps) == max_steps:  # at the cap: would one more step pass the criterion the count is chosen by?
+        cand = _best_step(model, L, steps, dt)
+        capped = cand is not None and _criterion(model, ssr - cand[2], len(steps) + 1, n_eff) < _criterion(model, ssr, len(steps), n_eff)
     return _Fit(L, steps, ssr, path, criteria=[crit, c0], capped=capped and len(steps) == max_steps)
 
 
