@@ -76,15 +76,15 @@ def speed(repeats: int) -> dict:
     return out
 
 
-def disturbances(cases: int) -> dict:
+def disturbances(cases: int, noise_seed: int | None = None) -> dict:
     """The truth table of tests/test_ident_disturbance.py: bias, set-point steps, 0-3 unrecorded load steps, no set-point
     column; fraction within 3 % / 10 ms, coverage and median half-width of the 95 % intervals, and the time of each fit
-    (segmentation and fit, not the simulation)."""
+    (segmentation and fit, not the simulation). ``noise_seed``: other noise on the same cases (default: the test's)."""
     rows, times = [], []
     for seed in range(cases):
         case = random_case(seed)
         data = closed_loop(case["b0"], case["L"], bias=case["bias"], loads=case["loads"], setpoints=case["setpoints"],
-                           seed=case["seed"])
+                           seed=case["seed"] if noise_seed is None else noise_seed + seed)
         t0 = time.perf_counter()
         try:
             fit = fit_axis(data, None, find_steps(data) or None)
@@ -138,10 +138,11 @@ def main(argv=None) -> int:
     parser.add_argument("--seeds", type=int, default=8, help="runs per table cell (default 8)")
     parser.add_argument("--repeats", type=int, default=15, help="timing repeats (default 15)")
     parser.add_argument("--cases", type=int, default=24, help="truth-table cases with unrecorded disturbances (default 24)")
-    parser.add_argument("--quick", action="store_true", help="2 seeds, 3 repeats, 6 cases")
+    parser.add_argument("--noise-seeds", type=int, default=4, help="truth-table repeats with other noise (default 4)")
+    parser.add_argument("--quick", action="store_true", help="2 seeds, 3 repeats, 6 cases, no other noise")
     args = parser.parse_args(argv)
     if args.quick:
-        args.seeds, args.repeats, args.cases = 2, 3, 6
+        args.seeds, args.repeats, args.cases, args.noise_seeds = 2, 3, 6, 0
     rows = accuracy(args.seeds)
     print(f"rig 0.1/s^2 e^(-0.12s), LQR-synth PID, 0.04 deg quantization + white noise, {args.seeds} seeds per cell")
     print(f"{'noise deg':>9} {'len s':>6} {'b0 rms %':>9} {'b0 max %':>9} {'L rms ms':>9} {'L max ms':>9} {'cov b0':>7} {'cov L':>6}")
@@ -155,6 +156,16 @@ def main(argv=None) -> int:
           f"{100 * dist['within_3pct_10ms']:.0f} % within 3 %/10 ms; 95 % intervals cover b0 {100 * dist['b0_ci_coverage']:.0f} %, "
           f"L {100 * dist['L_ci_coverage']:.0f} % (median half-width b0 {dist['b0_ci_half_pct_median']:.3f} %, "
           f"L {dist['L_ci_half_ms_median']:.2f} ms); median fit {1000 * dist['fit_median_s']:.0f} ms")
+    others = [disturbances(args.cases, 1000 * (k + 1)) for k in range(args.noise_seeds)]
+    if others:
+        n = args.cases * len(others)
+        ok = sum(sum(r["ok"] for r in d["rows"]) for d in others)
+        cov_b0 = sum(sum(r.get("b0_covered", False) for r in d["rows"]) for d in others)
+        cov_L = sum(sum(r.get("L_covered", False) for r in d["rows"]) for d in others)
+        dist["other_noise"] = dict(noise_seeds=len(others), fits=n, within_3pct_10ms=ok / n, b0_ci_coverage=cov_b0 / n,
+                                   L_ci_coverage=cov_L / n)
+        print(f"  the same cases with {len(others)} other noise seeds ({n} fits): {ok} within 3 %/10 ms; "
+              f"95 % intervals cover b0 {100 * cov_b0 / n:.1f} %, L {100 * cov_L / n:.1f} %")
     sd = speed_with_disturbance(max(3, args.repeats // 3))
     print(f"60 s at 100 Hz with an unrecorded load step: {1000 * sd['auto_median_s']:.0f} ms with the disturbance search, "
           f"{1000 * sd['off_median_s']:.0f} ms without disturbance terms (the fit then fails: timed all the same); "
