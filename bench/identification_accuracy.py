@@ -4,7 +4,7 @@ Synthetic closed loop of the rig 0.1/s^2 e^{-0.12 s} under the paper's LQR-synth
 quantization plus white noise, an unknown 0.2 V bias, set-point steps of 5 deg every 10 s (the generator of
 tests/test_ident_closedloop.py). Prints a table and writes bench/results/identification.json.
 
-    python bench/identification.py [--seeds N] [--repeats N]
+    python -m bench.identification_accuracy [--seeds N] [--repeats N] [--cases N] [--noise-seeds N] [--quick]
 """
 
 from __future__ import annotations
@@ -19,14 +19,10 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
-# This file is named like the package: run as a script, its own folder must not shadow `identification`.
-sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).resolve().parent]
-sys.path.insert(0, str(ROOT / "tests"))  # the synthetic closed loop lives with the tests
+from identification import find_steps, fit_axis
+from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, closed_loop, random_case, simulate
 
-from identification import find_steps, fit_axis  # noqa: E402
-from test_ident_closedloop import RIG_B0, RIG_L, RIG_PID, simulate  # noqa: E402
-from test_ident_disturbance import closed_loop, random_case  # noqa: E402
+ROOT = Path(__file__).resolve().parents[1]
 
 NOISE_DEG = (0.0, 0.02, 0.05, 0.1, 0.2)
 LENGTHS_S = (10.0, 20.0, 40.0, 60.0)
