@@ -169,11 +169,14 @@ class _Integral:
     bias), steps (t - t_j)_+^k/k!]``.
     """
 
-    def __init__(self, held: HeldInput, win: _Windows, kind: str, parent: tuple["_Integral", np.ndarray] | None = None) -> None:
+    def __init__(self, held: HeldInput, win: _Windows, kind: str, parent: tuple["_Integral", np.ndarray] | None = None,
+                 same_windows: bool = False) -> None:
         """``parent``: a model on the same held input and a superset of the samples, and the indices of these
-        samples in it (the forced columns, which do not depend on the windows, are taken from it)."""
+        samples in it (the forced columns, which do not depend on the windows, are taken from it);
+        ``same_windows``: the windows are some of the parent's, whole (so are the grid's projected columns)."""
         self.held, self.win, self.kind = held, win, kind
         self.parent = parent
+        self.same_windows = same_windows
         self.k, self.n_a = _ORDER[kind]
         self.t = np.concatenate([t[m] for t, m in zip(win.t, win.keep)])
         self.y = np.concatenate([y[m] for y, m in zip(win.y, win.keep)])
@@ -237,6 +240,16 @@ class _Integral:
 
     def design(self, L: float, steps) -> np.ndarray:
         return np.column_stack([self.forced(L), self.fixed(steps)])
+
+    def blocked_grid(self, bounds: tuple[float, float], dt: float) -> np.ndarray:
+        """The forced columns of :meth:`delay_grid` with the windows' polynomials projected out, cached."""
+        key = (bounds, dt)
+        if key not in self._grids_blocked:
+            if self.parent is not None and self.same_windows:
+                self._grids_blocked[key] = self.parent[0].blocked_grid(bounds, dt)[self.parent[1]]
+            else:
+                self._grids_blocked[key] = self.projector([])._blocks(self.delay_grid(bounds, dt)[1])
+        return self._grids_blocked[key]
 
     def projector(self, steps) -> "_Projector":
         """The projection onto the complement of the columns that do not depend on ``L`` (``fixed(steps)``)."""
@@ -303,11 +316,8 @@ def _solve_delay(model: _Integral, steps, bounds: tuple[float, float], dt: float
     lo, hi = bounds
     if not hi > lo:
         return float(lo), float(_ssr_of_delays(model, perp, y_perp, np.array([lo]))[0])
-    grid, x = model.delay_grid(bounds, dt)
-    key = (bounds, dt)
-    if key not in model._grids_blocked:  # the windows' polynomials out of the grid's columns: once per model
-        model._grids_blocked[key] = perp._blocks(x)
-    x = model._grids_blocked[key]
+    grid = model.delay_grid(bounds, dt)[0]
+    x = model.blocked_grid(bounds, dt)  # the windows' polynomials out of the grid's columns: once per model
     if near is not None:  # a local search: the grid points within 3 of `near`
         i = int(np.clip(np.searchsorted(grid, near), 0, grid.size - 1))
         sel = slice(max(i - 3, 0), min(i + 4, grid.size))
@@ -631,7 +641,8 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
         sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
                        [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
-        kept = _Integral(model.held, sub, model.kind, parent=(model, np.concatenate([i for i, g in zip(index, good) if g])))
+        rows = np.concatenate([r for r, g in zip(pieces.rows, good) if g])
+        kept = _Integral(model.held, sub, model.kind, parent=(pieces, rows), same_windows=True)
         L = _solve_delay(kept, [], bounds, dt)[0]
         coef = _shared_coef(kept, L)
         resid = _ssr(pieces, L, [])[1]

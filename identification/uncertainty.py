@@ -73,9 +73,12 @@ def hac_covariance(
     bread = np.linalg.pinv(jac.T @ jac)[rows]  # (q, p)
     # Sandwich restricted to `rows`: project the scores first, then a lag-weighted sum of their covariances.
     h = (jac * resid[:, None]) @ bread.T  # (n, q)
-    nfft = 1 << int(np.ceil(np.log2(2 * n)))
-    spec = np.fft.rfft(h, nfft, axis=0)
-    cross = np.fft.irfft(spec[:, :, None] * np.conj(spec[:, None, :]), nfft, axis=0)[: bandwidth + 1]
+    if bandwidth <= 64:  # a few lags: products of the shifted scores (BLAS) beat q^2 FFTs of the whole series
+        cross = np.stack([h[lag:].T @ h[: n - lag] for lag in range(bandwidth + 1)])
+    else:
+        nfft = 1 << int(np.ceil(np.log2(2 * n)))
+        spec = np.fft.rfft(h, nfft, axis=0)
+        cross = np.fft.irfft(spec[:, :, None] * np.conj(spec[:, None, :]), nfft, axis=0)[: bandwidth + 1]
     weights = 1.0 - np.arange(bandwidth + 1) / (bandwidth + 1.0)
     lagged = np.tensordot(weights[1:], cross[1:], axes=(0, 0))
     cov = cross[0] + lagged + lagged.T
