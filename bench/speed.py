@@ -11,11 +11,11 @@ another machine:
 - ``mavtune design`` as the user runs it (fresh interpreters, imports included; wall and CPU medians)
   against a bare ``python -c pass`` and against importing the libraries it needs alone, with one run
   split into library imports / mavtune's imports / the design and ``-X importtime`` per package;
-- ``fit_axis`` on 60 s of 100 Hz closed-loop data (bench/identification.py's generator), against
+- ``fit_axis`` on 60 s of 100 Hz closed-loop data (testkit.closedloop, the generator of bench/identification_accuracy.py), against
   a plain ``numpy.linalg.lstsq`` of the same number of samples and 4 regressors;
 - the SITL's own real-time factor at --speed max: headless, with the MCAP log, streaming the
-  100 Hz telemetry (bench/sitl.py);
-- PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl.py),
+  100 Hz telemetry (bench/sitl_speed.py);
+- PARAM_SET -> PARAM_VALUE round trip with the SITL at --speed 1 and max (bench/sitl_speed.py),
   against a bare UDP echo round trip on loopback in this process.
 
 Targets (docs/architecture.md): design < 1 s per axis with the robust check, `mavtune design` < 1.5 s wall,

@@ -69,8 +69,10 @@ def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
 
 def test_tune_completes_at_20pct_loss_and_200ms_delay_with_the_clean_links_design(lossy_session, clean_session):
     """The test data come from the vehicle's own log, downloaded whole whatever the loss: the
-    design matches the clean link's within 2 % (identification's own run-to-run scatter on the
-    same seed is under 1 %; before, lost telemetry samples biased the fit and skipped the axis)."""
+    identified model matches the clean link's within 2 % (identification's own run-to-run scatter
+    on the same seed is under 1 %; before, lost telemetry samples biased the fit and skipped the
+    axis), and so does the design within 5 %: the robust design binds at a corner of the 95 %
+    (b0, L) box, whose width scatters from run to run more than the estimate (measured: T 2.1 %)."""
     run, out = lossy_session["run"], lossy_session["out"]
     assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
     assert "data source: log" in run.stderr, run.stderr[-800:]
@@ -78,9 +80,12 @@ def test_tune_completes_at_20pct_loss_and_200ms_delay_with_the_clean_links_desig
     assert decision["decision"] in ("kept", "reverted"), decision
     clean = clean_session["out"]
     assert clean_session["run"].returncode == 0 and clean["state"] == "done", clean_session["run"].stderr[-800:]
+    lossy_model, clean_model = out["axes"]["roll"]["model"], clean["axes"]["roll"]["model"]
+    for key in ("b0", "L"):
+        assert abs(lossy_model[key] / clean_model[key] - 1) < 0.02, (key, lossy_model[key], clean_model[key])
     lossy_design, clean_design = out["axes"]["roll"]["design"], clean["axes"]["roll"]["design"]
     for key in DESIGN_KEYS:
-        assert abs(lossy_design[key] / clean_design[key] - 1) < 0.02, (key, lossy_design[key], clean_design[key])
+        assert abs(lossy_design[key] / clean_design[key] - 1) < 0.05, (key, lossy_design[key], clean_design[key])
 
 
 # A 1 s cut (ridden out by the push's retries) runs in bench/reliability.py; CI time goes to the hard cases.
