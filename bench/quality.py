@@ -44,6 +44,8 @@ MATCH_TOL = 0.01
 #: ude-opt against a rule: a tie within 2 % of IAE_d is a tie (issue target), Ms and noise gain equal within 1 %.
 TIE_UDE = 0.02
 EQUAL_TOL = 0.01
+#: Designs per comparison while the reduced model's bounds are rescaled to meet the rule's Ms and noise gain on the true process.
+MATCH_TRIES = 6
 #: The issue's targets, printed with the figures of the run.
 TARGETS = {"win_share_vs_simc": 0.90, "win_share_vs_amigo": 0.90, "median_ratio_to_limit": 1.05, "infeasible": 0}
 
@@ -316,7 +318,7 @@ def _margin_floor(base: dict, reduced) -> dict:
 def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid=None) -> dict:
     """ude-opt designed on the reduced model with the baseline's Ms and noise gain as bounds, scored on the true process.
 
-    The bounds act on the reduced model; they are rescaled (at most 3 designs) until the TRUE process's
+    The bounds act on the reduced model; they are rescaled (at most MATCH_TRIES designs) until the TRUE process's
     Ms and noise gain are at most the baseline's (1 % tolerance). The baseline's controller is one of the
     solver's starting points (it is a feasible point of the bounds on the model it was designed on).
     """
@@ -340,7 +342,7 @@ def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid
                                reduced)
             floor = {k: min(floor[k], fr[k]) for k in floor}
     out = {"matched": False, "why": "no try"}
-    for it in range(3):
+    for it in range(MATCH_TRIES):
         try:
             d = design(reduced, ref, delta=delta, ms_max=max(ms_red, 1.02), noise_max_V=nz_red, relax=False,
                        seeds=[base_pid] if base_pid is not None else None, **floor)
