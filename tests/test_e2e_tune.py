@@ -148,7 +148,10 @@ def _wait_for_phase(proc, phase, timeout=120.0):
 
 
 def test_sigint_during_retest_restores_the_original_gains(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    # The re-test lasts about 15 vehicle s: 1.5 s of wall clock at --speed 10, where a loaded CI
+    # run once delayed this process past it (the tune finished first, rc 0); 5 s at --speed 3, so
+    # the Ctrl-C sent when the phase line is read lands inside it.
+    with SitlProcess(["--speed", "3", "--no-log"]) as sim:
         original = _read_gains(sim.port)
         proc = _start_tune(sim.port, tmp_path)
         try:
