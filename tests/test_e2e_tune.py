@@ -123,9 +123,16 @@ def test_dry_run_changes_nothing(tmp_path):
 
 
 def _start_tune(port, log_dir, *extra):
-    return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json", "--no-report",
-                                 "--log-dir", log_dir, *extra),
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+    # A background job of a non-interactive shell (`bash -c 'pytest &'`, a CI runner) inherits SIGINT
+    # ignored, and so would the tune: Python then installs no Ctrl-C handler. With a handler in this
+    # process for the moment of the fork, the child starts with the default, as from a terminal.
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json", "--no-report",
+                                     "--log-dir", log_dir, *extra),
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+    finally:
+        signal.signal(signal.SIGINT, previous)
 
 
 def _wait_for_phase(proc, phase, timeout=120.0):
@@ -148,10 +155,7 @@ def _wait_for_phase(proc, phase, timeout=120.0):
 
 
 def test_sigint_during_retest_restores_the_original_gains(tmp_path):
-    # The re-test lasts about 15 vehicle s: 1.5 s of wall clock at --speed 10, where a loaded CI
-    # run once delayed this process past it (the tune finished first, rc 0); 5 s at --speed 3, so
-    # the Ctrl-C sent when the phase line is read lands inside it.
-    with SitlProcess(["--speed", "3", "--no-log"]) as sim:
+    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
         original = _read_gains(sim.port)
         proc = _start_tune(sim.port, tmp_path)
         try:
