@@ -122,14 +122,14 @@ def test_dry_run_changes_nothing(tmp_path):
         assert _read_gains(sim.port) == before
 
 
-def _start_tune(port, log_dir, *extra):
+def _start_tune(port, log_dir, *extra, report=False):
     # A background job of a non-interactive shell (`bash -c 'pytest &'`, a CI runner) inherits SIGINT
     # ignored, and so would the tune: Python then installs no Ctrl-C handler. With a handler in this
     # process for the moment of the fork, the child starts with the default, as from a terminal.
     previous = signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
-        return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json", "--no-report",
-                                     "--log-dir", log_dir, *extra),
+        return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
+                                     *(() if report else ("--no-report",)), "--log-dir", log_dir, *extra),
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
     finally:
         signal.signal(signal.SIGINT, previous)
@@ -297,9 +297,7 @@ def test_two_tunes_in_a_row_against_one_running_sitl(tmp_path):
 
 def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        proc = subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
-                                     "--axes", "roll", "--log-dir", tmp_path),
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
+        proc = _start_tune(sim.port, tmp_path, "--axes", "roll", report=True)
         try:
             _wait_for_phase(proc, "report")
             proc.send_signal(signal.SIGINT)
