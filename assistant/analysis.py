@@ -2,7 +2,7 @@
 
 A *test* in a log is a set-point step (a jump of ``r``), optionally followed
 by a disturbance step (a jump of ``d`` from 0) before the next set-point
-change: the pattern :class:`assistant.steptest.StepTester` records and the
+change: the pattern :class:`assistant.vehicles.hover.steptest.StepTester` records and the
 paper's Section VI experiment uses.
 """
 
@@ -98,7 +98,7 @@ def score_test(data: Any, test: LogTest) -> Measured:
 
 @dataclass
 class _Record:
-    """A log test shaped like :class:`assistant.steptest.AxisRecord` for the prediction."""
+    """A log test shaped like :class:`assistant.vehicles.hover.steptest.AxisRecord` for the prediction."""
 
     axis: str
     t: np.ndarray
@@ -234,8 +234,9 @@ def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -
     """Every axis of a log (``read_log``'s result) as :class:`AxisAnalysis`, and the pipeline used (it keeps
     nothing: the results are typed)."""
     from assistant.pipeline import DefaultPipeline
+    from assistant.vehicles.hover import HoverProfile  # the logs of an on-board 2-DOF PID (MCAP, CSV, tlog)
 
-    pipeline = DefaultPipeline(settings)
+    pipeline = DefaultPipeline(HoverProfile(), settings)
     note = progress or (lambda text: None)
     results: dict[str, AxisAnalysis] = {}
     for axis, steps in data.items():
@@ -256,14 +257,13 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
             for axis, r in results.items()}
     out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
     source = str(getattr(next(iter(data.values()), None), "source", "") or "")
-    if source.lower().endswith(".bin"):  # an ArduPilot DataFlash log: ATC_* proposals on its rate loops
-        from assistant.ardupilot_analysis import propose_atc
+    from assistant.vehicles import profile_of_log
 
-        (progress or (lambda text: None))("ArduCopter: rate loops and ATC_* proposal")
-        try:
-            out["arducopter"] = propose_atc(source)
-        except (OSError, ValueError, KeyError) as exc:
-            out["arducopter"] = {"error": f"no ATC_* proposal: {exc}"}
+    profile = profile_of_log(source)
+    proposal = profile.propose_from_log(source, progress) if profile is not None else None
+    if profile is not None and proposal is not None:  # the vehicle's own parameters, under its name
+        out["vehicle"] = profile.name
+        out[profile.name] = proposal
     return out, fits
 
 

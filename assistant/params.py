@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Mapping
 
 from assistant.link import Link, LinkLostError, LinkTimeoutError
-from assistant.profiles import VehicleProfile
+from assistant.vehicles.base import VehicleProfile
 
 __all__ = [
     "ParamError",
@@ -473,21 +473,51 @@ class GainSets:
     """
 
     def __init__(self, client: ParamClient, axes: Iterable[str], backup_path: str | Path, *,
-                 profile: VehicleProfile) -> None:
+                 profile: VehicleProfile, extra: Iterable[str] = ()) -> None:
         self.client = client
         self.profile = profile
         self.axes = tuple(profile.check_axis(a) for a in axes)
         self.backup_path = Path(backup_path)
+        self.extra = tuple(extra)
         self.sets: dict[str, dict[str, dict[str, float]]] = {}
         self.known: dict[str, float] = {}  # last value the vehicle confirmed, per parameter
+        self.extra_original: dict[str, float] = {}
+        self.extra_changed: set[str] = set()
 
     def snapshot(self) -> dict[str, float]:
-        """Read and back up every parameter mavtune may touch; stores the ``original`` set."""
-        params = self.client.get_many(self.profile.all_param_names(self.axes))
+        """Read and back up every parameter mavtune may touch; stores the ``original`` set.
+
+        The ``extra`` parameters (those a test sets, not gains: ``GCS_PID_MASK``...) are backed up
+        too and put back by :meth:`restore_extra`.
+        """
+        names = list(dict.fromkeys(self.profile.all_param_names(self.axes) + list(self.extra)))
+        params = self.client.get_many(names)
         write_backup(self.backup_path, params, source=self.client.link.url)
         self.sets["original"] = {a: self.profile.params_to_gains(a, params) for a in self.axes}
+        self.extra_original = {n: params[n] for n in self.extra}
         self.known.update(params)
         return params
+
+    def set_extra(self, values: Mapping[str, float]) -> dict[str, float]:
+        """Set backed-up ``extra`` parameters (a test's own), each verified by its echo."""
+        stored = {}
+        for name, value in values.items():
+            if name not in self.extra_original:
+                raise ParamError(f"{name} is not a backed-up test parameter of this session")
+            self.extra_changed.add(name)
+            self.known.pop(name, None)
+            stored[name] = self.known[name] = self.client.set(name, value)
+        return stored
+
+    def restore_extra(self) -> dict[str, float]:
+        """Put every ``extra`` parameter a test changed back to its original, verified; returns them."""
+        back = {n: self.extra_original[n] for n in sorted(self.extra_changed)}
+        stored = {}
+        for name, value in back.items():
+            self.known.pop(name, None)
+            stored[name] = self.known[name] = self.client.set(name, value)
+            self.extra_changed.discard(name)
+        return stored
 
     def store(self, name: str, axis: str, gains: Mapping[str, float]) -> None:
         """Remember ``gains`` (the profile's gain fields) as set ``name`` for ``axis``."""

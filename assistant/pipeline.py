@@ -1,6 +1,6 @@
 """The numerics a tune session calls: identification, design, assessment, prediction.
 
-Thin adapters from recorded step tests (:class:`assistant.steptest.AxisRecord`)
+Thin adapters from recorded step tests (:class:`assistant.vehicles.hover.steptest.AxisRecord`)
 to ``identification`` and ``tuning``; nothing is re-implemented here.
 """
 
@@ -13,10 +13,10 @@ from typing import Any, Mapping
 import numpy as np
 
 from assistant.evaluation import Measured, hold_effort_tv, measure
-from assistant.profiles import HoverProfile, VehicleProfile
+from assistant.vehicles.base import VehicleProfile
 from assistant.session import Pipeline, Prediction
 
-__all__ = ["DesignSettings", "DefaultPipeline", "identified_box", "measure_record"]
+__all__ = ["DesignSettings", "DefaultPipeline", "design_for", "identified_box", "measure_record"]
 
 
 @dataclass(frozen=True)
@@ -89,6 +89,30 @@ def identified_box(model: Any, identified: Any) -> tuple[tuple[float, float], tu
     return (min(b_lo, b0), max(b_hi, b0)), (max(0.0, min(l_lo, L)), max(l_hi, L))
 
 
+def design_for(model: Any, settings: DesignSettings, constraints: Any = None, identified: Any = None, *,
+               settling: float | None = None) -> Any:
+    """``tuning.design`` of ``model`` with ``settings`` under ``constraints`` (``tuning.search.Constraints``).
+
+    With ``settings.robust`` and ``identified`` given, the constraints also hold at the corners of
+    its 95 % (b0, L) box (:func:`identified_box`). ``settling`` overrides ``settings.settling``
+    (a vehicle's per-axis default).
+    """
+    from tuning import ReferenceModel, design
+
+    ref = ReferenceModel.from_settling(settings.settling if settling is None else settling)
+    kwargs: dict[str, Any] = {}
+    if constraints is not None:
+        kwargs = {"pm_min_deg": constraints.pm_min_deg, "dm_min_s": constraints.dm_min_s,
+                  "gm_min": constraints.gm_min, "mu_min": constraints.mu_min,
+                  "noise_max_V": constraints.noise_max_V}
+        for name in ("effort_noise_max_V", "ms_max"):  # None: the design's own default applies
+            if getattr(constraints, name) is not None:
+                kwargs[name] = getattr(constraints, name)
+    if settings.robust and identified is not None:
+        kwargs["box"] = identified_box(model, identified)
+    return design(model, ref, method=settings.method, T=settings.T, delta=settings.delta, **kwargs)
+
+
 def measure_record(record: Any) -> Measured:
     """Measured indices of one recorded test (see :func:`assistant.evaluation.measure`).
 
@@ -129,8 +153,8 @@ class DefaultPipeline:
     firmware runs (the session binds the connected vehicle's profile).
     """
 
+    profile: VehicleProfile
     settings: DesignSettings = field(default_factory=DesignSettings)
-    profile: VehicleProfile = field(default_factory=HoverProfile)
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
@@ -167,20 +191,7 @@ class DefaultPipeline:
         corners of its 95 % (b0, L) box (``L`` shifted by the hold delay, as :meth:`model`
         does); the box is widened to contain ``model`` if it does not.
         """
-        from tuning import ReferenceModel, design
-
-        ref = ReferenceModel.from_settling(self.settings.settling)
-        kwargs: dict[str, Any] = {}
-        if constraints is not None:
-            kwargs = {"pm_min_deg": constraints.pm_min_deg, "dm_min_s": constraints.dm_min_s,
-                      "gm_min": constraints.gm_min, "mu_min": constraints.mu_min,
-                      "noise_max_V": constraints.noise_max_V}
-            for name in ("effort_noise_max_V", "ms_max"):  # None: the design's own default applies
-                if getattr(constraints, name) is not None:
-                    kwargs[name] = getattr(constraints, name)
-        if self.settings.robust and identified is not None:
-            kwargs["box"] = identified_box(model, identified)
-        return design(model, ref, method=self.settings.method, T=self.settings.T, delta=self.settings.delta, **kwargs)
+        return design_for(model, self.settings, constraints, identified)
 
     def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
         """``tuning.margins.loop_margins`` of the loop the vehicle runs with ``gains`` (the profile's controller)."""

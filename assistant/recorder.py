@@ -14,7 +14,7 @@ from typing import Any
 
 from contract import SCHEMA_OF_TOPIC, register_topics
 
-__all__ = ["McapRecorder"]
+__all__ = ["McapRecorder", "record_axis_test"]
 
 class McapRecorder:
     """Context manager writing one MCAP file; thread-safe ``write``.
@@ -89,3 +89,21 @@ class McapRecorder:
 
     def __exit__(self, *exc: Any) -> None:
         self.close()
+
+
+def record_axis_test(recorder: McapRecorder, record: Any) -> None:
+    """Write one axis test of a cascade vehicle (a record with ``t, r, y, u, rate, rate_target``) to the log.
+
+    ``/pid/<axis>``: ``desired`` = the rate target (rad/s), ``achieved`` = the body rate, ``u`` = the rate
+    controller's output (the firmware's normalized units); ``/setpoint`` and ``/attitude``: the axis's
+    commanded and measured angle (rad), the other axes null.
+    """
+    axis = record.axis
+    for k in range(len(record.t)):
+        t = float(record.t[k])
+        if not math.isfinite(t) or t < 0:
+            continue
+        recorder.write(f"/pid/{axis}", t, {"desired": float(record.rate_target[k]), "achieved": float(record.rate[k]),
+                                         "u": float(record.u[k])})
+        recorder.write("/setpoint", t, {axis: float(record.r[k])})
+        recorder.write("/attitude", t, {axis: float(record.y[k])})

@@ -15,7 +15,7 @@ The numerics are injected (:class:`Pipeline`: each step is told its axis and ret
 typed results, kept on the :class:`AxisOutcome`) and so is the vehicle
 (:class:`VehicleLike`), which keeps the machine testable with a fake clock and a fake
 vehicle; the real ones are :mod:`assistant.pipeline` and
-:class:`assistant.mavlink_vehicle.MavlinkVehicle`.
+:class:`assistant.vehicles.hover.vehicle.MavlinkVehicle`.
 
 **The abort check** (:meth:`TuneSession.tick`) runs on every tick: on each phase entry
 and from inside every vehicle wait (the vehicle calls ``on_tick``). It checks the
@@ -42,7 +42,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol
 
 from assistant.evaluation import Decision, KeepCriteria, Measured, decide
 from assistant.params import NoSafeOrderError, PrefixCheck, RestoreError, WritePlan, plan_writes
-from assistant.profiles import HoverProfile, ProfileError, VehicleProfile
+from assistant.vehicles.base import ProfileError, VehicleProfile
 from contract import AXES
 from identification import IdentificationError
 from tuning.errors import TuningError
@@ -151,7 +151,7 @@ class MonotonicClock:
 
 
 class VehicleLike(Protocol):
-    """What the session needs from a vehicle (see :class:`assistant.mavlink_vehicle.MavlinkVehicle`).
+    """What the session needs from a vehicle (see :class:`assistant.vehicles.hover.vehicle.MavlinkVehicle`).
 
     ``on_tick`` is set by the session; the vehicle calls it from inside every wait
     (it raises to abort). ``restore_command`` is the command line that finishes a
@@ -225,14 +225,13 @@ _AXIS_ERRORS = (IdentificationError, TuningError, ProfileError)
 
 
 def gate(gains: Mapping[str, float], margins: Any, constraints: Constraints, axis: str,
-         profile: VehicleProfile | None = None) -> list[str]:
+         profile: VehicleProfile) -> list[str]:
     """Reasons to refuse pushing ``gains`` of ``axis`` (empty list: they may be pushed).
 
     ``margins`` is a ``tuning.margins.Margins`` (or ``None`` when they could not be
     computed); ``constraints`` is the same :class:`tuning.search.Constraints` the
-    automatic design used; ``profile`` (default the hover rig) checks the vehicle's bounds.
+    automatic design used; ``profile`` checks the vehicle's bounds.
     """
-    profile = profile or HoverProfile()
     problems = profile.check_gains(axis, gains)
     if any("not finite" in p for p in problems):
         return [f"gains not finite: {dict(gains)}"]
@@ -279,7 +278,7 @@ class SessionConfig:
     axes : tuple of str, optional
         Axes to tune. Default all three.
     plan : object, optional
-        Test plan handed to ``vehicle.test`` (:class:`assistant.steptest.TestPlan`).
+        Test plan handed to ``vehicle.test`` (:class:`assistant.vehicles.hover.steptest.TestPlan`).
     concurrent : bool, optional
         Test all axes at once (decoupled rig) instead of one at a time. Default True.
     dry_run : bool, optional
@@ -294,6 +293,10 @@ class SessionConfig:
         The minimum delay margin is at least this fraction of each axis's model delay
         (on top of ``constraints.dm_min_s``); ``None`` uses ``constraints.dm_min_s`` alone.
         Default 0.5 (the design's default).
+    gate_constraints : tuning.search.Constraints or None, optional
+        The gate's own rule set, for a vehicle whose firmware runs a loop other than the design's
+        (a cascade the design is mapped onto: its profile documents it); ``None``: the gate checks
+        ``constraints``, the design's. Default None.
     keep : KeepCriteria, optional
     timeout_s : float, optional
         Budget of the whole session (clock s). Default 180.
@@ -312,6 +315,7 @@ class SessionConfig:
     constraints: Constraints = Constraints(effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V, ms_max=DEFAULT_MS_MAX,
                                            noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
     dm_min_fraction: float | None = 0.5
+    gate_constraints: Constraints | None = None
     keep: KeepCriteria = KeepCriteria()
     timeout_s: float = 180.0
     phase_timeouts: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_PHASE_TIMEOUTS))
@@ -343,6 +347,7 @@ class AxisOutcome:
     identified: Any = None  # identification.IdentifiedAxis
     plant: Any = None  # the PlantModel designed on and checked against
     constraints: Constraints | None = None
+    gate_constraints: Constraints | None = None  # the gate's, when not the design's
     design: Any = None  # tuning.Design
     gains: dict[str, float] | None = None  # what would be pushed (the profile's gain fields)
     margins: Any = None  # tuning.margins.Margins of ``gains``
@@ -382,6 +387,7 @@ class AxisOutcome:
             "margins": _margins_dict(self.margins),
             "original_margins": _margins_dict(self.original_margins),
             "constraints": self.constraints.to_dict() if self.constraints is not None else None,
+            "gate_constraints": self.gate_constraints.to_dict() if self.gate_constraints is not None else None,
             "gate": self.gate,
             "before": self.before.to_dict() if self.before else None,
             "after": self.after.to_dict() if self.after else None,
@@ -593,6 +599,7 @@ class TuneSession:
         for axis in self._active(group):
             o = out[axis]
             o.constraints = self._constraints_for(o.plant)
+            o.gate_constraints = self.config.gate_constraints
             try:
                 o.design = self.pipeline.design(axis, o.plant, o.constraints, o.identified)
                 o.gains = self.vehicle.profile.gains_from_design(axis, o.design)
@@ -694,7 +701,7 @@ class TuneSession:
             raise RuntimeError(f"{axis}: gated before a design")
         o.margins = self._assess(axis, o.gains)
         o.original_margins = self._assess(axis, o.original)
-        o.gate = gate(o.gains, o.margins, o.constraints, axis, self.vehicle.profile)
+        o.gate = gate(o.gains, o.margins, o.gate_constraints or o.constraints, axis, self.vehicle.profile)
         if o.gate and not self.config.force:
             o.skip("gate refused: " + "; ".join(o.gate))
             return
@@ -733,7 +740,7 @@ class TuneSession:
             return PrefixCheck(True, {"unchecked": "no identified model for this axis"})
         problems = self.vehicle.profile.check_gains(axis, gains)
         m = self._assess(axis, gains)
-        floor = relaxed(o.constraints or self._constraints_for(o.plant), o.original_margins, o.margins)
+        floor = relaxed(o.gate_constraints or o.constraints or self._constraints_for(o.plant), o.original_margins, o.margins)
         if m is None:
             problems.append("margins not computable (the controller cannot run these gains)")
         else:

@@ -26,9 +26,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from assistant.ardupilot_flight import COPTER_MODES, CopterFlight
+from assistant.vehicles.arducopter.flight import COPTER_MODES, CopterFlight
 from assistant.ardupilot_model import param_names
-from assistant.ardupilot_sitl import ArduCopterSitl
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from assistant.link import Link
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -104,12 +104,14 @@ def run_mavtune(speedup: float, log_dir: Path) -> dict:
 
 def run_compare(speedup: float, sets: dict[str, dict[str, float]], axes: tuple[str, ...]) -> dict:
     """Fly the same test with each gain set in one flight; score with one pipeline (one torque-step size)."""
-    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle
+    from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline
+    from assistant.vehicles.arducopter.profile import ArduCopterProfile
+    from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 
     with ArduCopterSitl(speedup) as sitl:
         link = Link(sitl.connect_url, lost_after=5.0)
         with tempfile.TemporaryDirectory() as tmp:
-            vehicle = ArduCopterVehicle(link, Path(tmp) / "backup.json")
+            vehicle = ArduCopterVehicle(link, Path(tmp) / "backup.json", profile=ArduCopterProfile())
             pipeline = ArduCopterPipeline(vehicle)
             vehicle.connect()
             try:
@@ -117,9 +119,11 @@ def run_compare(speedup: float, sets: dict[str, dict[str, float]], axes: tuple[s
                 defaults = dict(vehicle.original)
                 scores: dict[str, dict] = {}
                 for name in ("default", *[k for k in sets if k != "default"]):
-                    vehicle._set({**{k: v for k, v in defaults.items() if k.startswith("ATC_")}, **sets.get(name, {})})
+                    values = {**{k: v for k, v in defaults.items() if k.startswith("ATC_")}, **sets.get(name, {})}
+                    for key, value in values.items():  # each verified by its echo
+                        vehicle.flight.params.set(key, value)
                     records = vehicle.test(axes)
-                    scores[name] = {a: pipeline.measure(r).to_dict() for a, r in records.items()}
+                    scores[name] = {a: pipeline.measure(a, r).to_dict() for a, r in records.items()}
             finally:
                 vehicle.close()
     return {"scores": scores, "disturbance_eq": pipeline.disturbance_eq}

@@ -79,8 +79,15 @@ def _print_analyze(out: dict[str, Any]) -> None:
         for i, s in enumerate(o.get("tests", [])):
             lines.append(f"   test {i + 1} at {s['t_step']:.2f} s: IAE={s['IAE']:.4g} overshoot={s['overshoot_pct']:.1f}% "
                          f"settling={fmt(s['settling_s'], '.2f')} s IAE_d={fmt(s['IAE_d'])}")
-    for axis, o in (out.get("arducopter") or {}).items():  # ArduPilot .BIN: the ATC_* proposal
-        lines.append(f"ArduCopter {axis}: " + (o["error"] if isinstance(o, dict) and o.get("error") else
+    vehicle = out.get("vehicle")
+    proposal = out.get(vehicle) if vehicle else None
+    if isinstance(proposal, dict) and isinstance(proposal.get("error"), str):
+        lines.append(f"{vehicle}: {proposal['error']}")
+        proposal = None
+    for axis, o in (proposal or {}).items():  # a vehicle's log: the proposal in its own parameters
+        if not isinstance(o, dict):
+            continue
+        lines.append(f"{vehicle} {axis}: " + (o["error"] if o.get("error") else
                      ", ".join(f"{k}={v:.4g}" for k, v in o["proposed"].items()) +
                      f"  (PM {o['margins_proposed']['PM_deg']:.0f} deg, GM {o['margins_proposed']['GM']:.2f})"))
     if out.get("report"):

@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from cli.common import CliError, add_json_flag, status
-from cli.cmd_tune import add_tune_options, run_tune, session_config
+from cli.cmd_tune import add_tune_options, check_options, given_options, run_tune
 from cli.options import positive
 
 __all__ = ["register"]
@@ -16,7 +16,7 @@ def register(subparsers: Any) -> None:
     """Add ``demo`` to the ``mavtune`` parser."""
     p = subparsers.add_parser("demo", help="start the bundled simulator and tune it end to end",
                               description="Start `mavtune sitl` on a free loopback port, tune all axes, stop it; log and report in logs/.")
-    add_tune_options(p)
+    add_tune_options(p, demo=True)
     p.add_argument("--speed", default="10", help="simulator speed: 1, K (times real time) or max (default 10)")
     p.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
     add_json_flag(p)
@@ -26,7 +26,10 @@ def register(subparsers: Any) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from assistant.simproc import SimulatorProcess
 
-    session_config(args)  # bad options fail before the simulator starts
+    from assistant.vehicles.tune_options import GENERIC_DEFAULTS
+
+    given = {k: v for k, v in given_options(args).items() if v is not None}
+    check_options({**GENERIC_DEFAULTS, **given, "given": frozenset(given)})  # bad options fail before the simulator starts
     speed = str(args.speed).strip().lower()
     if speed != "max":
         try:

@@ -31,7 +31,7 @@ def register(subparsers: Any) -> None:
 
 def _cmd_params(args: argparse.Namespace) -> int:
     from assistant.params import ParamClient, read_backup, write_backup
-    from assistant.profiles import by_name, detect
+    from assistant.vehicles import by_name, detect
 
     url = parse_connect_url(args.connect)
     pairs: dict[str, float] = {}

@@ -29,35 +29,57 @@ from cli.options import (
 __all__ = ["register", "add_tune_options", "run_tune", "session_config", "fmt"]
 
 
-def add_tune_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--axes", default="roll,pitch,yaw", help="axes to tune, comma-separated (default roll,pitch,yaw)")
-    add_vehicle_option(p)
-    add_design_options(p)
-    p.add_argument("--amplitude-deg", type=float, default=5.0, help="set-point step, deg (default 5)")
-    p.add_argument("--disturbance", type=float, default=-2.0, metavar="V", help="disturbance step, V (default -2; 0: none)")
-    p.add_argument("--envelope-deg", type=float, default=20.0, help="abort when an angle exceeds this, deg (default 20)")
-    p.add_argument("--sequential", action="store_true", help="test the axes one at a time (default: all at once)")
-    p.add_argument("--force", action="store_true", help="push designs the gate refuses (unsafe)")
-    p.add_argument("--pm-min", type=float, default=30.0,
+def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
+    """The options of :data:`assistant.vehicles.tune_options.TUNE_OPTIONS`, unset (``None``) unless given.
+
+    What is left out takes the connected vehicle's default (``VehicleProfile.resolve_options``); a
+    given option the vehicle cannot honour is refused. ``demo`` (the bundled simulator) offers no
+    ``--vehicle`` and no ``--no-fly``.
+    """
+    from cli.options import _per_vehicle
+
+    def d(dest: str) -> str:
+        return _per_vehicle(dest)
+
+    p.add_argument("--axes", default=None, help="axes to tune, comma-separated (default roll,pitch,yaw)")
+    if not demo:
+        add_vehicle_option(p)
+        p.add_argument("--no-fly", action="store_true", default=None,
+                       help="the pilot flies (a multirotor); mavtune only commands the tests")
+    add_design_options(p, vehicle_defaults=True)
+    p.add_argument("--amplitude-deg", type=float, default=None, help=f"set-point step, deg (default {d('amplitude_deg')})")
+    from assistant.vehicles import PROFILES
+
+    units = "; ".join(f"{name}: {cls.disturbance_unit}" for name, cls in PROFILES.items())
+    p.add_argument("--disturbance", type=float, default=None,
+                   help=f"disturbance step, in the vehicle's unit ({units}); 0: none (default {d('disturbance')})")
+    p.add_argument("--envelope-deg", type=float, default=None,
+                   help=f"abort when an angle exceeds this, deg (default {d('envelope_deg')})")
+    p.add_argument("--sequential", action="store_true", default=None,
+                   help="tune the axes one at a time: test, design, push, re-test each (default: all at once)")
+    p.add_argument("--force", action="store_true", default=None, help="push designs the gate refuses (unsafe)")
+    p.add_argument("--pm-min", type=float, default=None,
                    help="minimum phase margin, deg, of the design AND the push gate (default 30)")
     p.add_argument("--dm-min", type=float, default=None,
                    help="minimum delay margin, s, of the design and the gate (default: half the model delay)")
-    p.add_argument("--gm-min", type=float, default=2.0,
-                   help="minimum gain margin factor both ways, of the design and the gate (default 2)")
-    p.add_argument("--ms-max", type=float, default=1.4,
+    p.add_argument("--gm-min", type=float, default=None,
+                   help=f"minimum gain margin factor both ways, of the design and the gate (default {d('gm_min')})")
+    p.add_argument("--ms-max", type=float, default=None,
                    help="largest maximum sensitivity Ms, of the design and the gate (default 1.4)")
-    p.add_argument("--noise-max", type=float, default=None, metavar="V",
-                   help="effort noise allowed per sensor step, V, of the design and the gate (default 1): "
-                        "max|C S| x the encoder step")
-    p.add_argument("--max-prediction-error", type=float, default=0.25,
+    p.add_argument("--noise-max", type=float, default=None, metavar="U",
+                   help="effort noise allowed per sensor step, in the vehicle's effort unit (V on an on-board 2-DOF PID), of the design "
+                        "and the gate (default 1): max|C S| x the sensor step")
+    p.add_argument("--max-prediction-error", type=float, default=None,
                    help="keep only if the measured IAE_d is within this fraction of the prediction (default 0.25)")
-    p.add_argument("--prefer", default="balanced", choices=("balanced", "disturbance", "tracking"),
+    p.add_argument("--prefer", default=None, choices=("balanced", "disturbance", "tracking"),
                    help="keep decision: balanced (IAE_d better, set-point tracking and effort noise not worse "
                         "beyond tolerances; default), disturbance (trade tracking/effort for IAE_d), tracking")
-    p.add_argument("--rate", type=float, default=100.0, help="telemetry rate, Hz (default 100)")
+    p.add_argument("--rate", type=float, default=None, help=f"telemetry rate, Hz (default {d('rate')})")
     p.add_argument("--timeout", type=float, default=None,
                    help="wall-clock budget of the session, s (default: the session's, 180)")
-    p.add_argument("--connect-timeout", type=float, default=10.0, help="wait for the vehicle's heartbeat, s (default 10)")
+    p.add_argument("--connect-timeout", type=float, default=None, help="wait for the vehicle's heartbeat, s (default 10)")
+    p.add_argument("--restore-budget", type=float, default=None, metavar="S",
+                   help="wall-clock seconds a restore may take to put the gains back and read them back (default 40)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits)")
 
 
@@ -87,54 +109,82 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 
 
 
-def session_config(args: argparse.Namespace) -> Any:
+def given_options(args: argparse.Namespace) -> dict[str, Any]:
+    """``dest -> value`` of every tune option on ``args`` (``None``: not given)."""
+    from assistant.vehicles import TUNE_OPTIONS
+
+    return {o.dest: getattr(args, o.dest, None) for o in TUNE_OPTIONS}
+
+
+def check_options(options: dict[str, Any]) -> None:
+    """Checks that hold on every vehicle (ranges, combinations); CliError naming the option."""
+    parse_axes(str(options["axes"]))
+    for name in ("settling", "delta", "rate", "amplitude_deg", "envelope_deg", "connect_timeout", "restore_budget"):
+        positive("--" + name.replace("_", "-"), float(options[name]))
+    if options["timeout"] is not None:
+        positive("--timeout", options["timeout"])
+    positive("--pm-min", options["pm_min"], allow_zero=True)
+    if options["dm_min"] is not None:
+        positive("--dm-min", options["dm_min"], allow_zero=True)
+    positive("--gm-min", options["gm_min"])
+    if options["gm_min"] < 1:
+        raise CliError(f"--gm-min: must be a factor >= 1, got {options['gm_min']}")
+    positive("--max-prediction-error", options["max_prediction_error"])
+    if not (math.isfinite(options["ms_max"]) and options["ms_max"] > 1):
+        raise CliError(f"--ms-max: must be a finite number > 1, got {options['ms_max']}")
+    noise = options["noise_max"]
+    if noise is not None and not (math.isfinite(noise) and 0 < noise <= 1e6):
+        raise CliError(f"--noise-max: must be in (0, 1e6] per sensor step, got {noise}")
+    if not math.isfinite(options["disturbance"]):
+        raise CliError(f"--disturbance: must be a finite number, got {options['disturbance']}")
+    if options["amplitude_deg"] >= options["envelope_deg"]:
+        raise CliError(f"--amplitude-deg: {options['amplitude_deg']:g} deg must be inside the envelope "
+                       f"(--envelope-deg {options['envelope_deg']:g} deg)")
+    if "robust" in options.get("given", ()) and options["robust"] and (options["method"] == "paper"
+                                                                         or str(options["T"]) != "auto"):
+        raise CliError("--robust: the paper's design (--method paper or a fixed --T) is not robust-designed; "
+                       "leave --robust out or use --method ude-opt")
+
+
+def session_config(options: dict[str, Any]) -> Any:
+    """The generic session config and design settings of resolved tune ``options`` (a vehicle may adapt them)."""
     from assistant.evaluation import KeepCriteria
     from assistant.session import SessionConfig
-    from assistant.steptest import TestPlan
     from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
     from tuning.search import Constraints
 
-    axes = parse_axes(args.axes)
-    for name in ("settling", "delta", "rate"):
-        positive(f"--{name}", getattr(args, name))
-    if args.timeout is not None:
-        positive("--timeout", args.timeout)
-    positive("--amplitude-deg", args.amplitude_deg)
-    positive("--envelope-deg", args.envelope_deg)
-    positive("--pm-min", args.pm_min, allow_zero=True)
-    if args.dm_min is not None:
-        positive("--dm-min", args.dm_min, allow_zero=True)
-    positive("--gm-min", args.gm_min)
-    if args.gm_min < 1:
-        raise CliError(f"--gm-min: must be a factor >= 1, got {args.gm_min}")
-    positive("--max-prediction-error", args.max_prediction_error)
-    if not (math.isfinite(args.ms_max) and args.ms_max > 1):
-        raise CliError(f"--ms-max: must be a finite number > 1, got {args.ms_max}")
-    noise_max = DEFAULT_EFFORT_NOISE_MAX_V if args.noise_max is None else args.noise_max
-    if not (math.isfinite(noise_max) and 0 < noise_max <= 1e6):
-        raise CliError(f"--noise-max: must be in (0, 1e6] V per sensor step, got {noise_max}")
-    if not math.isfinite(args.disturbance) or abs(args.disturbance) > 10:
-        raise CliError(f"--disturbance: must be within ±10 V, got {args.disturbance}")
+    check_options(options)
+    axes = parse_axes(str(options["axes"]))
+    noise_max = DEFAULT_EFFORT_NOISE_MAX_V if options["noise_max"] is None else float(options["noise_max"])
     try:
-        # Hold each step about twice the settling time: 4/(zeta wn) underestimates the 2 % settling
-        # of a critically damped reference, and a step still moving would leak into IAE_d.
-        plan = TestPlan(amplitude=math.radians(args.amplitude_deg), disturbance=args.disturbance,
-                        envelope=math.radians(args.envelope_deg), hold=2.0 * args.settling,
-                        disturb=1.5 * args.settling)
-        settings = design_settings(args)
+        settings = design_settings(options)
         # ONE rule set: the automatic design searches under it and the gate checks it.
-        constraints = Constraints(pm_min_deg=args.pm_min, dm_min_s=args.dm_min or 0.0, gm_min=args.gm_min,
-                                  ms_max=args.ms_max, noise_max_V=noise_max,
-                                  effort_noise_max_V=noise_max)
-        extra = {} if args.timeout is None else {"timeout_s": args.timeout}
-        config = SessionConfig(axes=axes, plan=plan, concurrent=not args.sequential, dry_run=args.dry_run,
-                               force=args.force, constraints=constraints,
-                               dm_min_fraction=0.5 if args.dm_min is None else None,
-                               keep=KeepCriteria(max_prediction_error=args.max_prediction_error, prefer=args.prefer),
+        constraints = Constraints(pm_min_deg=float(options["pm_min"]), dm_min_s=float(options["dm_min"] or 0.0),
+                                  gm_min=float(options["gm_min"]), ms_max=float(options["ms_max"]),
+                                  noise_max_V=noise_max, effort_noise_max_V=noise_max)
+        extra = {} if options["timeout"] is None else {"timeout_s": float(options["timeout"])}
+        config = SessionConfig(axes=axes, concurrent=not options["sequential"], dry_run=bool(options["dry_run"]),
+                               force=bool(options["force"]), constraints=constraints,
+                               dm_min_fraction=0.5 if options["dm_min"] is None else None,
+                               keep=KeepCriteria(max_prediction_error=float(options["max_prediction_error"]),
+                                                 prefer=str(options["prefer"])),
                                **extra)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return config, settings
+
+
+def resolve(profile: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The options of a session of ``args`` on ``profile``'s vehicle: given, else the vehicle's defaults."""
+    from assistant.vehicles import OptionRefused
+
+    given = given_options(args)
+    try:
+        options = profile.resolve_options(given)
+    except OptionRefused as exc:
+        raise CliError(str(exc)) from None
+    options["given"] = frozenset(k for k, v in given.items() if v is not None)
+    return options
 
 
 def _ask(text: str) -> bool:
@@ -151,30 +201,26 @@ def _ask(text: str) -> bool:
 def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> int:
     """Run the session, then the report and the summary; an interrupt at any point still prints
     a summary that says which gains are on the vehicle."""
-    from assistant.pipeline import DefaultPipeline
     from assistant.session import TuneAborted, TuneSession
-    from assistant.mavlink_vehicle import MavlinkVehicle
+    from assistant.vehicles import ProfileError
 
-    config, settings = session_config(args)
     link = make_link(args, url)
+    profile = _profile(args, link)  # the vehicle is known from here on: its defaults apply
+    options = resolve(profile, args)
+    config, settings = session_config(options)
     log_dir = Path(args.log_dir)
     stamp = utc_stamp()
     log_path = log_dir / f"mavtune-{stamp}.mcap"
     backup_path = log_dir / f"backup-{stamp}.json"
     progress = _Progress()
-    profile = _profile(args, link)
-    vehicle: Any
-    pipeline: Any
-    if profile is not None and profile.name == "arducopter":  # it flies its tests: its own vehicle and pipeline
-        from assistant.ardupilot_vehicle import cli_session  # (a profile cannot import them: params imports profiles)
-
-        vehicle, pipeline, config = cli_session(link, args, config, backup_path, on_phase=progress.sub)
-        args.no_report = True  # the HTML report knows the hover pipeline only
-    else:
-        vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
-                                 connect_timeout=args.connect_timeout, on_phase=progress.sub, vehicle=args.vehicle)
-        pipeline = DefaultPipeline(settings)
-    session = TuneSession(vehicle, pipeline.as_pipeline(), config, confirm=None if args.yes else _ask,
+    try:
+        parts = profile.session_parts(link, options, config, settings, backup_path=backup_path, log_path=log_path,
+                                      on_phase=progress.sub)
+    except (ProfileError, ValueError) as exc:
+        link.close()
+        raise CliError(first_line(exc)) from None
+    vehicle = parts.vehicle
+    session = TuneSession(vehicle, parts.pipeline, parts.config, confirm=None if args.yes else _ask,
                           on_phase=progress.phase)
     wall0 = time.monotonic()
     aborted: Exception | None = None
@@ -209,9 +255,7 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                            wall_s=time.monotonic() - wall0,
                            vehicle_s=(vehicle_t - t_first) if vehicle_t is not None and t_first is not None else None,
                            vehicle_test_s=vehicle.test_vehicle_s, **extra)
-                if hasattr(vehicle, "flight_s"):  # ArduCopter: flight figures; no MCAP yet (its DataFlash log stays on board)
-                    out.update(vehicle_profile="arducopter", flight_s=vehicle.flight_s, tests_s=vehicle.tests_s,
-                               close_problems=vehicle.close_problems, retested=vehicle.retested, log=None)
+                out.update(vehicle_profile=profile.name, **parts.summary())
                 break
             except KeyboardInterrupt:
                 interrupted = interrupted or "interrupted"
@@ -248,20 +292,25 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
 def _profile(args: argparse.Namespace, link: Any) -> Any:
     """The profile ``--vehicle`` names, or (``auto``) the one the first HEARTBEAT matches; the link stays open.
 
-    ``None`` when no vehicle answers or none matches: the session then reports it as before.
+    Raises
+    ------
+    CliError
+        No vehicle answered within ``--connect-timeout``, or none of the profiles knows it.
     """
     from assistant.link import LinkError, LinkTimeoutError
-    from assistant.profiles import ProfileError, by_name, detect
+    from assistant.vehicles import ProfileError, by_name, detect
 
-    if args.vehicle != "auto":
+    if getattr(args, "vehicle", "auto") != "auto":
         return by_name(args.vehicle)
+    timeout = 10.0 if args.connect_timeout is None else float(args.connect_timeout)
     try:
         link.open()
-        link.wait_vehicle(args.connect_timeout)
-        hb = link.wait("HEARTBEAT", timeout=3.0)
+        link.wait_vehicle(timeout)
+        hb = link.vehicle_heartbeat
         return detect(hb.autopilot, hb.type)
-    except (LinkError, LinkTimeoutError, ProfileError):
-        return None
+    except (LinkError, LinkTimeoutError, ProfileError) as exc:
+        link.close()
+        raise CliError(first_line(exc)) from None
 
 
 def _on_vehicle_line(out: dict[str, Any]) -> str:
@@ -326,8 +375,8 @@ def _print_summary(out: dict[str, Any]) -> None:
         reason = (o.get("decision") or {}).get("reason")
         if reason:
             lines.append(f"       {reason}")
-        atc = (design.get("arducopter") or {}).get("params")
-        if atc:  # ArduCopter: the firmware's values the design maps to
+        atc = (design.get(out.get("vehicle_profile") or "") or {}).get("params")
+        if atc:  # a cascade firmware: the values the design maps to
             lines.append("       " + ", ".join(f"{k}={v:.4g}" for k, v in atc.items()
                                               if not k.endswith(("_FF", "_FLTT", "_IMAX"))))
     lines.append(_on_vehicle_line(out) + ("" if out.get("restored") is not False else

@@ -79,41 +79,65 @@ def utc_stamp() -> str:
     return datetime.now(timezone.utc).strftime("%Y%m%d-%H%M%S")
 
 
-def add_design_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--settling", type=float, default=3.0, metavar="S", help="set-point settling time, s (default 3)")
-    p.add_argument("--delta", type=float, default=1.0, metavar="D", help="H-infinity disturbance rejection level (default 1)")
-    p.add_argument("--T", default="auto", metavar="auto|VALUE",
+def add_design_options(p: argparse.ArgumentParser, *, vehicle_defaults: bool = False) -> None:
+    """``--settling``, ``--delta``, ``--T``, ``--method``, ``--(no-)robust``, ``--log-dir``, ``--no-report``.
+
+    With ``vehicle_defaults`` (``tune``, ``demo``) an option left out is ``None`` and the connected
+    vehicle's default applies (``assistant.vehicles.VehicleProfile.resolve_options``).
+    """
+    unset = vehicle_defaults
+    p.add_argument("--settling", type=float, default=None if unset else 3.0, metavar="S",
+                   help="set-point settling time, s (default " + (_per_vehicle("settling") if unset else "3") + ")")
+    p.add_argument("--delta", type=float, default=None if unset else 1.0, metavar="D",
+                   help="H-infinity disturbance rejection level (default 1)")
+    p.add_argument("--T", default=None if unset else "auto", metavar="auto|VALUE",
                    help="UDE filter time constant, s (the paper's design at that T), or auto (default)")
     p.add_argument("--method", choices=("ude-opt", "paper"), default=None,
                    help="ude-opt: the paper's structure with IAE_d minimized under Ms, noise and margin bounds "
                         "(default); paper: Table 1 with the LMI choice of T")
-    p.add_argument("--no-robust", dest="robust", action="store_false",
-                   help="design for the identified model only (default: the constraints also hold at the corners "
-                        "of its 95 %% (b0, L) box)")
+    p.add_argument("--robust", dest="robust", action=argparse.BooleanOptionalAction, default=None if unset else True,
+                   help="hold the constraints at the corners of the identified 95 %% (b0, L) box too; --no-robust: "
+                        "design for the identified model only (default " + (_per_vehicle("robust") if unset else "robust") + ")")
     p.add_argument("--log-dir", default="logs", metavar="DIR", help="where the log, backup and report go (default logs/)")
     p.add_argument("--no-report", action="store_true", help="do not write the HTML report")
 
 
+def _per_vehicle(dest: str) -> str:
+    """``hover 5, arducopter 10``: each vehicle's default of tune option ``dest`` (its own or the generic one)."""
+    from assistant.vehicles import PROFILES
+    from assistant.vehicles.tune_options import GENERIC_DEFAULTS
+
+    def text(v: Any) -> str:
+        if isinstance(v, bool):
+            return "on" if v else "off"
+        return f"{v:g}" if isinstance(v, float) else str(v)
+
+    values = {name: cls.tune_defaults.get(dest, GENERIC_DEFAULTS[dest]) for name, cls in PROFILES.items()}
+    if len(set(map(str, values.values()))) == 1:
+        return text(next(iter(values.values())))
+    return ", ".join(f"{name} {text(v)}" for name, v in values.items())
+
+
 def add_vehicle_option(p: argparse.ArgumentParser) -> None:
     """``--vehicle auto|NAME``: the vehicle profile (default: detected from the heartbeat)."""
-    from assistant.profiles import PROFILES
+    from assistant.vehicles import PROFILES
 
     p.add_argument("--vehicle", default="auto", choices=("auto", *PROFILES),
                    help="vehicle profile: auto (from the heartbeat; default) or " + ", ".join(PROFILES))
-    p.add_argument("--no-fly", action="store_true", help="ArduCopter: the pilot flies; mavtune only commands the tests")
 
 
-def design_settings(args: argparse.Namespace) -> Any:
-    """``--settling``, ``--delta``, ``--T`` (the options of :func:`add_design_options`), checked."""
+def design_settings(args: Any) -> Any:
+    """``--settling``, ``--delta``, ``--T``, ``--method``, ``--robust`` (an argparse namespace or a mapping), checked."""
     from assistant.pipeline import DesignSettings
 
+    get = args.get if isinstance(args, dict) else (lambda k: getattr(args, k))
     try:
-        T = parse_T(args.T)
-        method = args.method or ("paper" if T != "auto" else "ude-opt")
+        T = parse_T(str(get("T")))
+        method = get("method") or ("paper" if T != "auto" else "ude-opt")
         if method == "ude-opt" and T != "auto":
             raise CliError("--T fixes the paper's design: add --method paper (or leave T automatic)")
-        return DesignSettings(settling=positive("--settling", args.settling), delta=positive("--delta", args.delta),
-                              T=T, method=method, robust=args.robust and method == "ude-opt")
+        return DesignSettings(settling=positive("--settling", float(get("settling"))), delta=positive("--delta", float(get("delta"))),
+                              T=T, method=method, robust=bool(get("robust")) and method == "ude-opt")
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
@@ -130,6 +154,7 @@ def make_link(args: argparse.Namespace, url: str) -> Any:
             raise CliError(f"--signing-key: {args.signing_key} does not exist") from None
         except (OSError, ValueError) as exc:
             raise CliError(f"--signing-key: {exc}") from None
-    positive("--connect-timeout", args.connect_timeout)
+    if getattr(args, "connect_timeout", None) is not None:
+        positive("--connect-timeout", args.connect_timeout)
     # 5 missed heartbeats (not 3): a loaded 2-core machine can starve the simulator for seconds
     return Link(url, signing_key=key, lost_after=5.0)

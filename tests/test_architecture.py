@@ -138,9 +138,14 @@ def test_no_import_cycle_inside_a_package(pkg):
 
 
 def test_no_two_packages_share_a_module_name():
+    """Except the vehicle packages' own modules: every vehicle has the same shape (profile.py, vehicle.py,
+    ...), always imported by its qualified name (``assistant.vehicles.<name>.profile``)."""
     seen: dict[str, list[str]] = {}
+    vehicles = ROOT / "assistant" / "vehicles"
     for pkg in PACKAGES:
         for f in _modules(pkg):
+            if f.parent.parent == vehicles:
+                continue
             if f.name not in ("__init__.py", "__main__.py"):
                 seen.setdefault(f.stem, []).append(str(f.relative_to(ROOT)))
     clashes = {name: paths for name, paths in seen.items() if len(paths) > 1}
@@ -214,3 +219,51 @@ def test_the_rules_catch_violations(tmp_path):
     script.write_text("import sys\nsys.path.insert(0, 'tests')\nfrom test_ident_fit import x\nimport tests.faults\nimport testkit\n")
     assert list(_sys_path_uses(script)) == [2]
     assert [n for _, n in _test_imports(script)] == ["test_ident_fit", "tests.faults"]
+
+
+def _vehicle_names() -> set[str]:
+    from assistant.vehicles import PACKAGES as VEHICLES, PROFILES
+
+    return set(VEHICLES) | set(PROFILES)
+
+
+def _front_door() -> list[Path]:
+    """The modules that must work for every vehicle alike: the CLI and the session state machine."""
+    return _modules("cli") + [ROOT / "assistant" / "session.py", ROOT / "assistant" / "pipeline.py"]
+
+
+def _names_a_vehicle(path: Path) -> list[str]:
+    """Where ``path`` imports a vehicle package or names a vehicle in its code (docstrings and prose aside)."""
+    names = _vehicle_names()
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    bad = []
+    for node in ast.walk(tree):
+        modules = ([node.module] if isinstance(node, ast.ImportFrom) and node.module else
+                   [a.name for a in node.names] if isinstance(node, ast.Import) else [])
+        for module in modules:
+            parts = module.split(".")
+            if parts[:2] == ["assistant", "vehicles"] and len(parts) > 2 and parts[2] in names:
+                bad.append(f"line {node.lineno}: imports {module}")
+        if isinstance(node, ast.Constant) and isinstance(node.value, str) and node.value.lower() in names:
+            bad.append(f"line {node.lineno}: the vehicle name {node.value!r}")
+        elif isinstance(node, (ast.Name, ast.Attribute)):
+            ident = (node.id if isinstance(node, ast.Name) else node.attr).lower()
+            if any(n in ident for n in names if n != "hover") or ident.startswith("hover"):
+                bad.append(f"line {node.lineno}: {ident}")
+    return bad
+
+
+@pytest.mark.parametrize("path", _front_door(), ids=lambda p: str(p.relative_to(ROOT)))
+def test_cli_and_session_name_no_vehicle(path):
+    """The vehicle comes from its profile (``assistant.vehicles``): the CLI and the session import no vehicle
+    package and compare nothing with a vehicle's name (docs/architecture.md, "Adding a vehicle")."""
+    bad = _names_a_vehicle(path)
+    assert not bad, f"{path.relative_to(ROOT)} names a vehicle: " + "; ".join(bad)
+
+
+def test_the_vehicle_name_check_finds_a_vehicle_name(tmp_path):
+    """The check above fails on code that picks a vehicle by name (so it can fail)."""
+    src = tmp_path / "probe.py"
+    src.write_text("from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle\n"
+                   "if profile.name == 'arducopter':\n    vehicle = ArduCopterVehicle()\n")
+    assert len(_names_a_vehicle(src)) == 3

@@ -23,7 +23,7 @@ pytestmark = pytest.mark.skipif(not BIN.is_file(), reason=f"ArduPilot DataFlash 
 
 @pytest.fixture(scope="module")
 def proposal():
-    from assistant.ardupilot_analysis import propose_atc
+    from assistant.vehicles.arducopter.analysis import propose_atc
 
     return propose_atc(BIN)
 

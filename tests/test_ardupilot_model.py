@@ -99,7 +99,7 @@ def test_sqrt_controller_band():
                                                                  (3, 1, None), (12, 2, None)])
 def test_profile_recognised_from_the_heartbeat(autopilot, vehicle_type, name):
     # MAV_AUTOPILOT_ARDUPILOTMEGA = 3 with a multirotor MAV_TYPE (2 quad, 14 octo); 1 fixed wing; 12 PX4
-    from assistant.profiles import ProfileError, detect
+    from assistant.vehicles import ProfileError, detect
 
     try:
         got = detect(autopilot, vehicle_type).name

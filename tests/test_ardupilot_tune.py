@@ -17,7 +17,7 @@ from pathlib import Path
 import pytest
 
 from assistant.ardupilot_model import param_names
-from assistant.ardupilot_sitl import ArduCopterSitl, SitlNotFound, find_arducopter
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
 
@@ -82,20 +82,32 @@ def test_tune_end_to_end(tmp_path):
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):
-    from assistant.ardupilot_vehicle import ArduCopterPipeline, ArduCopterVehicle, gate_constraints
     from assistant.session import SessionConfig, TuneAborted, TuneSession
+    from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline, gate_constraints
+    from assistant.vehicles.arducopter.profile import ArduCopterProfile
+    from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 
     with ArduCopterSitl(SPEEDUP) as sitl:
         link = Link(sitl.connect_url, lost_after=5.0)
-        vehicle = ArduCopterVehicle(link, tmp_path / "backup.json")
+        vehicle = ArduCopterVehicle(link, tmp_path / "backup.json", profile=ArduCopterProfile())
         pipeline = ArduCopterPipeline(vehicle)
 
         def confirm(text: str) -> bool:  # right before the push: interrupt it after 5 of its ~22 sets
-            vehicle.fail_after_sets = vehicle._sets + 5
+            client = vehicle.flight.params
+            real_set, calls = client.set, [0]
+
+            def interrupted_set(name: str, value: float) -> float:  # the fault: Ctrl-C in the middle of the push
+                calls[0] += 1
+                if calls[0] > 5:
+                    client.set = real_set  # the restore writes normally
+                    raise KeyboardInterrupt
+                return real_set(name, value)
+
+            client.set = interrupted_set
             return True
 
         session = TuneSession(vehicle, pipeline.as_pipeline(),
-                              SessionConfig(axes=("roll", "pitch"), constraints=gate_constraints(), dm_min_fraction=None,
+                              SessionConfig(axes=("roll", "pitch"), gate_constraints=gate_constraints(None), dm_min_fraction=None,
                                             timeout_s=300),
                               confirm=confirm)
         try:

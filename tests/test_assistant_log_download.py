@@ -16,7 +16,7 @@ import pytest
 from assistant.link import BACKLOG_BYTES, Link, split_frames
 from assistant.log_download import LogClient, McapWindows
 from assistant.params import ParamClient
-from assistant.steptest import StepTester
+from assistant.vehicles.hover.steptest import StepTester
 from assistant.telemetry import Telemetry
 from identification import read_log
 from sitl.process import SitlProcess

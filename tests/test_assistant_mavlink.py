@@ -22,10 +22,10 @@ from assistant.params import (
     ParamMismatchError,
     read_backup,
 )
-from assistant.profiles import HoverProfile
+from assistant.vehicles.hover import HoverProfile
 from contract import AXES, hover_param_names, hover_spec
 from assistant.recorder import McapRecorder
-from assistant.steptest import EnvelopeExceededError, StepTester, TestPlan, set_telemetry_rates
+from assistant.vehicles.hover.steptest import EnvelopeExceededError, StepTester, TestPlan, set_telemetry_rates
 from assistant.telemetry import Telemetry
 from sitl.process import SitlProcess
 

@@ -1,7 +1,7 @@
 """The tune session's state machine with a fake clock and a fake vehicle at the session's interface.
 
 The fake vehicle is a parameter table plus canned test results: it stands in
-for :class:`assistant.mavlink_vehicle.MavlinkVehicle` only (MAVLink itself is tested
+for :class:`assistant.vehicles.hover.vehicle.MavlinkVehicle` only (MAVLink itself is tested
 against the real SITL process in test_assistant_mavlink.py / test_e2e_*.py). The fake
 pipeline returns the packages' own types (IdentifiedAxis, PID2DOF, Margins).
 """
@@ -15,7 +15,7 @@ import pytest
 
 from assistant.evaluation import KeepCriteria, Measured
 from assistant.params import plan_writes
-from assistant.profiles import HoverProfile
+from assistant.vehicles.hover import HoverProfile
 from contract import HOVER_GAINS
 from assistant.session import (
     TRANSITIONS,
@@ -280,7 +280,7 @@ def test_gate_refuses_unstable_and_low_margin_designs_unless_forced():
 ])
 def test_gate_function(gains, margins, expect):
     # the gate's rule set is the design's: tuning.search.Constraints (PM 30, DM 0.02 here, GM 2 both ways)
-    problems = gate(gains, margins, Constraints(pm_min_deg=30.0, dm_min_s=0.02), "roll")
+    problems = gate(gains, margins, Constraints(pm_min_deg=30.0, dm_min_s=0.02), "roll", HoverProfile())
     assert len(problems) == len(expect), problems
     for problem, word in zip(problems, expect):
         assert word in problem

@@ -21,7 +21,7 @@ import pytest
 
 from assistant.link import Link
 from assistant.params import ParamClient
-from assistant.profiles import HoverProfile
+from assistant.vehicles.hover import HoverProfile
 from contract import AXES, hover_param_names
 from sitl.process import SitlProcess
 

@@ -14,6 +14,7 @@ import math
 import pytest
 
 from assistant.params import NoSafeOrderError, PrefixCheck, plan_writes
+from assistant.vehicles.hover import HoverProfile
 from assistant.pipeline import DefaultPipeline
 from assistant.session import relaxed
 from identification import PlantModel
@@ -27,7 +28,7 @@ MODEL = PlantModel.double_integrator(0.1, 0.125)  # the paper's axis + the 5 ms 
 
 @pytest.fixture(scope="module")
 def goal():
-    p = DefaultPipeline()
+    p = DefaultPipeline(HoverProfile())
     c = Constraints(pm_min_deg=30.0, dm_min_s=0.5 * MODEL.L, effort_noise_max_V=1.0)
     return p.profile.gains_from_design("roll", p.design("roll", MODEL, c)), c
 

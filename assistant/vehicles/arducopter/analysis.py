@@ -4,7 +4,7 @@ The rate plant ``b0/(s+a0) e^{-Ls}`` of roll and pitch is identified from ``RATE
 (``ROut``/``POut`` → ``R``/``P``, 400 Hz with ATTITUDE_FAST logging; the reader is
 ``identification.readers_mavlink.read_dataflash``) inside the step windows found on the angle
 (``identification.find_steps``); the gains in force come from the log's ``PARM`` messages. The
-design and its mapping are those of ``mavtune tune`` (:class:`assistant.ardupilot_vehicle.ArduCopterPipeline`),
+design and its mapping are those of ``mavtune tune`` (:class:`assistant.vehicles.arducopter.vehicle.ArduCopterPipeline`),
 on the same firmware model.
 """
 

@@ -5,7 +5,7 @@ what differs between the hover rig and an ArduCopter — parameter names, units 
 bounds, how a design maps onto the firmware's controller, the loop the firmware
 really runs, how an axis is excited and where the data comes from — lives behind
 :class:`VehicleProfile`. A profile is chosen from the vehicle's ``HEARTBEAT``
-(:func:`assistant.profiles.detect`) or by name (``--vehicle``).
+(:func:`assistant.vehicles.detect`) or by name (``--vehicle``).
 
 Gains
 -----
@@ -20,15 +20,40 @@ from __future__ import annotations
 
 import math
 from abc import ABC, abstractmethod
-from typing import Any, Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable, Iterable, Mapping
 
+from assistant.vehicles.tune_options import GENERIC_DEFAULTS, OptionRefused, option
 from contract import AXES, check_axis
 
-__all__ = ["ProfileError", "VehicleProfile"]
+__all__ = ["ProfileError", "VehicleProfile", "SessionParts", "OptionRefused"]
 
 
 class ProfileError(ValueError):
     """A design cannot be expressed by the vehicle's controller, or a profile is unknown."""
+
+
+@dataclass
+class SessionParts:
+    """What a profile builds for one tune session (:meth:`VehicleProfile.session_parts`).
+
+    Attributes
+    ----------
+    vehicle : object
+        The ``assistant.session.VehicleLike`` of this vehicle (not connected yet).
+    pipeline : object
+        The ``assistant.session.Pipeline`` (identify, design, assess, predict, measure).
+    config : object
+        The ``assistant.session.SessionConfig`` the session runs with.
+    summary : callable
+        ``summary() -> dict``: the vehicle's own figures for the JSON (flight time...), after the run.
+    """
+
+    vehicle: Any
+    pipeline: Any
+    config: Any
+    summary: Callable[[], dict[str, Any]] = field(default=lambda: {})
 
 
 class VehicleProfile(ABC):
@@ -58,6 +83,71 @@ class VehicleProfile(ABC):
     structure: str = "di"
     concurrent_tests: bool = True
     disturbance_injection: bool = False
+    #: This vehicle's defaults of tune options whose generic default does not fit it (dest -> value).
+    tune_defaults: Mapping[str, Any] = {}
+    #: Tune options this vehicle cannot honour when given (dest -> the reason, one clause).
+    refused_options: Mapping[str, str] = {}
+    #: What ``--disturbance`` means on this vehicle (its unit), for the help and messages.
+    disturbance_unit: str = "V"
+
+    # --- the one factory of a tune session ---------------------------------------------------
+    def resolve_options(self, given: Mapping[str, Any]) -> dict[str, Any]:
+        """The options a session on this vehicle runs with.
+
+        Parameters
+        ----------
+        given : mapping
+            ``dest -> value`` of the tune options (:data:`assistant.vehicles.tune_options.TUNE_OPTIONS`);
+            ``None`` means the user did not give it.
+
+        Returns
+        -------
+        dict
+            Every option: the user's value where given, else this vehicle's default, else the
+            generic one.
+
+        Raises
+        ------
+        OptionRefused
+            An option the user gave is one this vehicle cannot honour.
+        """
+        for dest, value in given.items():
+            if value is not None and dest in self.refused_options:
+                raise OptionRefused(f"{option(dest).flag}: not available on {self.name} ({self.refused_options[dest]})")
+        out = {**GENERIC_DEFAULTS, **self.tune_defaults}
+        out.update({k: v for k, v in given.items() if v is not None})
+        return out
+
+    @abstractmethod
+    def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
+                      backup_path: Path, log_path: Path | None,
+                      on_phase: Callable[[str], None] | None = None) -> SessionParts:
+        """The vehicle, pipeline and session config of one tune on this vehicle.
+
+        Parameters
+        ----------
+        link : assistant.link.Link
+            The link (open or not).
+        options : mapping
+            :meth:`resolve_options`'s result.
+        config : assistant.session.SessionConfig
+            The generic config built from ``options``; the profile may adapt it (and says so).
+        settings : assistant.pipeline.DesignSettings
+            Design settings built from ``options``.
+        backup_path, log_path : Path
+            The parameter backup (JSON) and the session log (MCAP; ``None``: none).
+        on_phase : callable or None
+            Progress lines inside a phase.
+        """
+
+    @classmethod
+    def writes_log(cls, source: str) -> bool:
+        """True if ``source`` is a log file in this vehicle's on-board format (by name/format)."""
+        return False
+
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
+        """Offline: this vehicle's own parameter proposal for the log file ``source`` (``None``: not its log)."""
+        return None
 
     # --- recognising the vehicle ---------------------------------------------------------
     @classmethod

@@ -44,7 +44,7 @@ def find_arducopter(path: str | Path | None = None) -> Path:
     SitlNotFound
         Nothing usable there.
     """
-    repo = Path(__file__).resolve().parents[1]
+    repo = Path(__file__).resolve().parents[3]
     candidates = [Path(path)] if path is not None else (
         [Path(os.environ[ENV])] if os.environ.get(ENV) else [repo.parent / "shared" / "peers" / "arducopter"])
     for cand in candidates:

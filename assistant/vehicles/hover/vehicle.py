@@ -7,9 +7,9 @@ from typing import Any, Callable, Iterable, Mapping, TypeVar
 
 from assistant.link import Link, LinkError, LinkTimeoutError
 from assistant.params import GainSets, ParamClient, RestoreError, RestoreReport, WritePlan
-from assistant.profiles import VehicleProfile, by_name, detect
+from assistant.vehicles import VehicleProfile, by_name, detect
 from assistant.recorder import McapRecorder
-from assistant.steptest import StepTester, TestPlan, VehicleNotReadyError, set_idle_telemetry
+from assistant.vehicles.hover.steptest import StepTester, TestPlan, VehicleNotReadyError, set_idle_telemetry
 from assistant.telemetry import Telemetry
 
 __all__ = ["MavlinkVehicle"]
@@ -41,7 +41,7 @@ class MavlinkVehicle:
         Progress callback for test phases.
     vehicle : str or VehicleProfile, optional
         ``"auto"`` picks the profile from the vehicle's heartbeat at ``connect``
-        (:func:`assistant.profiles.detect`); a name or a profile forces it. Default ``"auto"``.
+        (:func:`assistant.vehicles.detect`); a name or a profile forces it. Default ``"auto"``.
     restore_budget_s : float, optional
         Wall seconds a restore may take (its own budget, apart from the session's):
         reads back, writes in a safe order, reads back again until true. Default 40.

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping
+from pathlib import Path
+from typing import Any, Callable, Mapping
 
-from assistant.profiles.base import VehicleProfile
+from assistant.vehicles.base import ProfileError, SessionParts, VehicleProfile
 from contract import HOVER_GAINS, hover_param_name, hover_spec
 
 __all__ = ["HoverProfile"]
@@ -31,6 +32,39 @@ class HoverProfile(VehicleProfile):
     structure = "di"
     concurrent_tests = True
     disturbance_injection = True
+    refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot"}
+
+    def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
+                      backup_path: Path, log_path: Path | None,
+                      on_phase: Callable[[str], None] | None = None) -> SessionParts:
+        """The hover rig's session: :class:`~assistant.vehicles.hover.vehicle.MavlinkVehicle` and the
+        generic pipeline (the design IS the on-board controller); ``config`` as built."""
+        from dataclasses import replace
+
+        from assistant.pipeline import DefaultPipeline
+        from assistant.vehicles.hover.steptest import TestPlan
+        from assistant.vehicles.hover.vehicle import MavlinkVehicle
+
+        settling = float(options["settling"])
+        try:
+            # Hold each step about twice the settling time: 4/(zeta wn) underestimates the 2 % settling
+            # of a critically damped reference, and a step still moving would leak into IAE_d.
+            plan = TestPlan(amplitude=math.radians(float(options["amplitude_deg"])), disturbance=float(options["disturbance"]),
+                            envelope=math.radians(float(options["envelope_deg"])), hold=2.0 * settling,
+                            disturb=1.5 * settling)
+        except ValueError as exc:
+            raise ProfileError(f"test plan on {self.name}: {exc}") from None
+        if not abs(plan.disturbance) <= 10.0:
+            raise ProfileError(f"--disturbance: must be within the rig's ±10 V, got {plan.disturbance:g} V")
+        vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=float(options["rate"]),
+                                 connect_timeout=float(options["connect_timeout"]), on_phase=on_phase, vehicle=self,
+                                 restore_budget_s=float(options["restore_budget"]))
+        return SessionParts(vehicle=vehicle, pipeline=DefaultPipeline(self, settings).as_pipeline(),
+                            config=replace(config, plan=plan))
+
+    @classmethod
+    def writes_log(cls, source: str) -> bool:
+        return str(source).lower().endswith(".mcap")
 
     @classmethod
     def matches(cls, autopilot: int, vehicle_type: int) -> bool:

@@ -1,0 +1,292 @@
+"""ArduCopter in a tune session: the vehicle (flight, tests, verified pushes, restore).
+
+:class:`ArduCopterVehicle` is a ``VehicleLike``: it backs up every ``ATC_*`` parameter it may
+change (and the ones it sets for the test: ``GCS_PID_MASK``, ``SIM_ENGINE_*`` on SITL) through
+the one push/verify/restore implementation, :class:`assistant.params.GainSets`; arms in GUIDED
+and takes off before the first test (unless ``fly=False``: the pilot flies, mavtune only
+commands the tests), flies attitude steps and torque steps per axis, records the session in MCAP,
+and lands at ``close``. The session's gains of an ArduCopter axis are its ``ATC_*`` values (the
+profile's vocabulary), so a ``WritePlan``'s keys are parameter names.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from assistant.link import Link, LinkError
+from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
+from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.arducopter.flight import CopterFlight, CopterRecord, FlightError, StepPlan
+from assistant.ardupilot_model import param_names
+from assistant.vehicles.tune_options import OptionRefused
+
+__all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
+
+TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_MUL", "SIM_ENGINE_FAIL")
+_AXES = ("roll", "pitch", "yaw")
+
+
+class ArduCopterVehicle:
+    """``VehicleLike`` for ArduCopter over one link (see module doc).
+
+    Parameters
+    ----------
+    link : Link
+        The link (opened by ``connect`` if not yet).
+    backup_path : str or Path
+        Where the JSON backup of every parameter it may change goes, before any change.
+    profile : ArduCopterProfile
+        The vehicle's profile (its ``mapped`` values are the designs the session pushes).
+    plan : StepPlan, optional
+        The test of one axis: attitude step and torque step. Default ``StepPlan()``.
+    fly : bool, optional
+        Arm, take off before the first test and land at ``close``. Default True.
+    altitude_m : float, optional
+        Take-off altitude, m. Default 10.
+    rate_hz : float, optional
+        Telemetry rate (vehicle time), Hz. Default 50.
+    speed_floor : float, optional
+        Slowest vehicle-time speed assumed for wall deadlines. Default 0.5.
+    sitl : bool or None, optional
+        The vehicle is ArduPilot's SITL (the torque step needs ``SIM_ENGINE_*``). Default: when
+        ``SIM_ENGINE_MUL`` exists.
+    connect_timeout : float, optional
+        Wall s to wait for the first heartbeat. Default 10.
+    restore_budget_s : float, optional
+        Wall s a restore may take (read back, write, read back again). Default 40.
+    log_path : str or Path or None, optional
+        The session's MCAP log (events, parameters, the tests' samples); ``None``: none. Default None.
+    on_phase : callable or None, optional
+        Progress lines.
+    disturbance_given : bool, optional
+        The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
+        ``connect`` refuses instead of leaving it out. Default False.
+    """
+
+    def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
+                 altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
+                 log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
+                 disturbance_given: bool = False) -> None:
+        self.link = link
+        self.backup_path = Path(backup_path)
+        self.plan = plan or StepPlan()
+        self.fly = fly
+        self.altitude_m = altitude_m
+        self.rate_hz = rate_hz
+        self.speed_floor = speed_floor
+        self.sitl = sitl
+        self.connect_timeout = connect_timeout
+        self.restore_budget_s = restore_budget_s
+        self.log_path = Path(log_path) if log_path is not None else None
+        self.on_phase = on_phase
+        self.disturbance_given = disturbance_given
+        self.flight: CopterFlight | None = None
+        self.gains: GainSets | None = None
+        self.recorder: McapRecorder | None = None
+        self.profile = profile
+        self.mapped: dict[str, dict[str, float]] = profile.mapped  # axis -> ATC values of the design the session pushes
+        self.original: dict[str, float] = {}
+        self.test_vehicle_s = 0.0
+        self.tests_s: list[float] = []
+        self.flying = False
+        self.close_problems: list[str] = []
+        self.design_fields: dict[str, dict[str, float]] = {}  # axis -> the design the mapped values came from
+        # quality(record) -> bool: whether a test's data are usable (the pipeline's rate fit); retried once
+        self.quality: Callable[[CopterRecord], bool] | None = None
+        self.quality_retries = 1
+        self.retested: list[str] = []  # axes whose test was flown again
+        self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+
+    # --- VehicleLike ---------------------------------------------------------------------
+    def connect(self) -> None:
+        self.link.open()
+        self.link.wait_vehicle(self.connect_timeout)
+        self.flight = CopterFlight(self.link, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        self.flight.request_streams(self.rate_hz)
+        self.flight.now()
+        if self.sitl is None:
+            try:
+                self.flight.params.get("SIM_ENGINE_MUL")
+                self.sitl = True
+            except TimeoutError:
+                self.sitl = False
+        if not self.sitl and self.plan.disturbance:
+            # the torque step needs SITL's SIM_ENGINE_*: a real vehicle has none to fly
+            if self.disturbance_given:
+                raise OptionRefused("--disturbance: this ArduCopter is not SITL (no SIM_ENGINE_MUL): its torque "
+                                    "step cannot be flown; give --disturbance 0")
+            self.plan = StepPlan(**{**self.plan.__dict__, "disturbance": 0.0})
+            if self.on_phase is not None:
+                self.on_phase("not SITL: no torque step (the keep decision has the attitude step only)")
+        if self.log_path is not None:
+            self.recorder = McapRecorder(self.log_path).__enter__()
+        self.event(f"connected: {self.profile.description}" + ("" if self.sitl else " (no SITL: no torque step)"))
+
+    @property
+    def telemetry(self) -> Any:
+        return None if self.flight is None else self.flight.telemetry
+
+    @property
+    def current(self) -> dict[str, float]:
+        """The last values the vehicle confirmed, per parameter."""
+        return {} if self.gains is None else self.gains.known
+
+    @property
+    def pushed(self) -> set[str]:
+        """Every parameter this session has written (gains and test parameters)."""
+        return set() if self.flight is None else set(self.flight.params.touched)
+
+    def event(self, text: str) -> None:
+        if self.recorder is not None:
+            t = (self.flight.telemetry.t if self.flight is not None else None) or 0.0
+            self.recorder.event(t, text)
+
+    def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        """Back up every ``ATC_*`` parameter of every axis and the test's own; returns the tuned axes' gains."""
+        axes = tuple(axes)
+        extra = [n for n in TEST_PARAMS if self.sitl or n == "GCS_PID_MASK"]
+        self.gains = GainSets(self._flight().params, _AXES, self.backup_path, profile=self.profile, extra=extra)
+        params = self.gains.snapshot()
+        self.original = dict(params)
+        self._log_params(params, None)
+        self.event(f"backup of {len(params)} parameters to {self.backup_path}")
+        if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
+            self._log_params(self.gains.set_extra({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)}), params)
+        return {a: self.gains.get("original", a) for a in axes}
+
+    def push(self, plan: WritePlan, label: str = "tuned") -> None:
+        """Store ``plan.goal`` as the set ``label`` and write it in its (checked) order, each verified."""
+        sets = self._gains()
+        for axis, values in plan.goal.items():
+            sets.store(label, axis, values)
+        previous = dict(sets.known)
+        self._tick()
+        stored = sets.push(plan)
+        self._log_params(stored, previous)
+        self.event(f"pushed gain set {label!r} for {','.join(plan.goal)} in {len(plan.steps)} checked writes")
+
+    def known_gains(self, axis: str) -> dict[str, float] | None:
+        """The ``ATC_*`` values of ``axis`` the vehicle last confirmed (no traffic); ``None`` when one is unknown."""
+        return None if self.gains is None else self.gains.known_gains(axis)
+
+    @property
+    def restore_command(self) -> str:
+        """The command that finishes a restore from this session's backup."""
+        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
+
+    def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        """The ``ATC_*`` values of each axis as the vehicle reads them back."""
+        client = self._flight().params
+        return {axis: {n: float(v) for n, v in client.get_many(param_names(axis)).items()} for axis in axes}
+
+    def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
+        flight = self._flight()
+        if self.fly and not self.flying:
+            flight.arm()
+            flight.takeoff(self.altitude_m)
+            self.flying = True
+            self.event(f"airborne at {self.altitude_m:g} m")
+        axes = list(axes)
+        gains = {a: dict(self.current) for a in axes}
+        t0 = flight.now()
+        records = {}
+        for axis in axes:
+            self.event(f"step test on {axis}")
+            rec = flight.step_test(axis, self.plan)
+            for _ in range(self.quality_retries):  # data a rate fit cannot explain: fly that axis again
+                if self.quality is None or self.quality(rec):
+                    break
+                self.retested.append(axis)
+                if self.on_phase is not None:
+                    self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
+                rec = flight.step_test(axis, self.plan)
+            rec.parts["gains"] = gains[axis]  # type: ignore[assignment]
+            records[axis] = rec
+            if self.recorder is not None:
+                record_axis_test(self.recorder, rec)
+        spent = flight.now() - t0
+        self.test_vehicle_s += spent
+        self.tests_s.append(spent)
+        return records
+
+    def restore(self, safe: Any = None) -> RestoreReport:
+        """Torque step off, level, then every changed gain back in a safe order, read back (its own budget).
+
+        Raises
+        ------
+        RestoreError
+            Naming every parameter not (known to be) at its original value, with the report.
+        """
+        flight = self._flight()
+        for p in flight.make_safe():
+            self.close_problems.append(f"make safe: {p}")
+        try:
+            report = self._gains().restore(safe, deadline_s=self.restore_budget_s)
+        except RestoreError as exc:
+            self.event(f"restore incomplete: {exc}")
+            raise
+        self.event("original gains restored (read back)")
+        return report
+
+    def check(self) -> None:
+        self.link.check()
+
+    # --- extras -------------------------------------------------------------------------------
+    def restore_test_params(self) -> None:
+        """Put back what the test itself changed (GCS_PID_MASK, SIM_ENGINE_*), not the tuned gains."""
+        if self.gains is not None:
+            self._log_params(self.gains.restore_extra(), None)
+
+    def close(self) -> None:
+        """Land (if we flew) and put back the test's own parameters; problems are collected, not raised."""
+        flight = self.flight
+        if flight is not None and not self.link.lost:
+            try:
+                flight.make_safe()
+                if self.flying:
+                    flight.land()
+                    self.flying = False
+                    self.event("landed")
+                self.restore_test_params()
+            except (FlightError, LinkError, TimeoutError, ParamError) as exc:
+                self.close_problems.append(f"close: {exc}")
+            flight.telemetry.close()
+        for p in self.close_problems:
+            self.event(f"close: {p}")
+        if self.recorder is not None:
+            self.recorder.close()
+        self.link.close()
+
+    @property
+    def flight_s(self) -> float:
+        return 0.0 if self.flight is None else self.flight.flight_s
+
+    def summary(self) -> dict[str, Any]:
+        """The vehicle's own figures for the session's JSON."""
+        return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
+                "retested": list(self.retested)}
+
+    def _tick(self) -> None:
+        if self.on_tick is not None:
+            self.on_tick()
+
+    def _flight(self) -> CopterFlight:
+        if self.flight is None:
+            raise LinkError("vehicle not connected (call connect first)")
+        return self.flight
+
+    def _gains(self) -> GainSets:
+        if self.gains is None:
+            raise ParamError("no backup yet: call backup() before changing any parameter")
+        return self.gains
+
+    def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
+        if self.recorder is None:
+            return
+        t = (self.flight.telemetry.t if self.flight is not None else None) or 0.0
+        for name, value in params.items():
+            prev = None if previous is None else previous.get(name)
+            self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})
