@@ -118,18 +118,30 @@ def figure_tradeoff(axis: str, design: Any) -> Any | None:
     return fig
 
 
-def figure_bode(axis: str, model: Any, pid: Mapping[str, float], assessment: Mapping[str, Any] | None) -> Any:
-    """Bode plot of the loop ``PID_y F G e^{-Ls}`` with the margins of the assessment."""
-    import control
+def figure_bode(axis: str, model: Any, pid: Mapping[str, float] | None, assessment: Mapping[str, Any] | None, *,
+                response: tuple[np.ndarray, np.ndarray] | None = None) -> Any:
+    """Bode plot of the loop ``PID_y F G e^{-Ls}`` with the margins of the assessment.
 
-    from tuning import PID2DOF
-
+    ``response`` ``(omega rad/s, L(jω) with the delay)`` plots a loop given by its frequency response
+    instead (a firmware's cascade); ``pid`` is then not used.
+    """
     plt = _pyplot()
-    loop = control.series(control.tf(PID2DOF(**pid).feedback_ss()), control.tf(model.num, model.den))
-    w = np.logspace(-2, 3, 800)
-    resp = control.frequency_response(loop, w)
-    mag = np.abs(resp.complex).reshape(-1)
-    phase = np.degrees(np.unwrap(np.angle(resp.complex).reshape(-1)) - w * model.L)  # the true delay, exactly
+    if response is None:
+        import control
+
+        from tuning import PID2DOF
+
+        if pid is None:
+            raise ValueError("figure_bode needs pid or response")
+        loop = control.series(control.tf(PID2DOF(**pid).feedback_ss()), control.tf(model.num, model.den))
+        w = np.logspace(-2, 3, 800)
+        resp = control.frequency_response(loop, w)
+        mag = np.abs(resp.complex).reshape(-1)
+        phase = np.degrees(np.unwrap(np.angle(resp.complex).reshape(-1)) - w * model.L)  # the true delay, exactly
+    else:
+        w, loop_jw = (np.asarray(a).reshape(-1) for a in response)
+        mag = np.abs(loop_jw)
+        phase = np.degrees(np.unwrap(np.angle(loop_jw)))
     phase -= 360.0 * math.ceil(phase[0] / 360.0)  # start in (-360, 0]: integrators read -180/-270, not +90
     fig, (ax_m, ax_p) = plt.subplots(2, 1, figsize=(8, 5), sharex=True)
     ax_m.semilogx(w, 20 * np.log10(mag), "C0-")
@@ -144,7 +156,8 @@ def figure_bode(axis: str, model: Any, pid: Mapping[str, float], assessment: Map
     if assessment:
         pm, dm = assessment.get("PM_deg"), assessment.get("DM_s")
         ax_m.set_title(f"{axis} loop: PM {_num(pm, '.1f')} deg, DM {_num(dm, '.3f')} s, "
-                       f"GM {_num(assessment.get('GM'), '.3g')}, Ms {_num(assessment.get('Ms'), '.2f')}")
+                       f"GM lower {_num(assessment.get('GM_lower'), '.3g')} / upper {_num(assessment.get('GM_upper'), '.3g')}, "
+                       f"Ms {_num(assessment.get('Ms'), '.2f')}")
     ax_m.set_ylabel("|L| (dB)")
     ax_p.set_ylabel("phase (deg)")
     ax_p.set_xlabel("ω (rad/s)")
@@ -182,12 +195,15 @@ def _page(title: str, parts: list[str]) -> str:
 _INDICES = ("IAE", "ITAE", "RMSE", "TV", "IAE_d", "overshoot_pct", "settling_s")
 
 
-def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any]) -> Path:
+def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any], *,
+                      loop_response: Any = None) -> Path:
     """Write the HTML report of a tune session from its result alone; returns the path.
 
     ``result`` is the :class:`assistant.session.SessionResult` (its typed axis outcomes:
     records, identified axis, design, gains, margins, THE prediction, decision, writes);
-    ``summary`` adds the session's files and timing (the CLI's JSON).
+    ``summary`` adds the session's files and timing (the CLI's JSON). ``loop_response``
+    (the pipeline's ``loop_response(axis, model, gains, omega)``) draws the Bode plot of the loop the
+    vehicle runs; ``None``: the 2-DOF PID of the gains on the model.
     """
     path = Path(path)
     parts = [f"<p>Vehicle {html.escape(str(summary.get('connect')))}; state <b>{html.escape(result.state.value)}</b>"
@@ -233,12 +249,17 @@ def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any])
         response = o.prediction.response if o.prediction is not None else None
         if before is not None or after is not None:
             parts.append(_img(figure_steps(axis, before, after, response), f"{axis} steps"))
-        if o.identified is not None and before is not None:
+        if o.identified is not None and before is not None and hasattr(before, "to_step_data"):
             parts.append(_img(figure_fit(axis, before.to_step_data(), o.identified), f"{axis} model fit"))
         if o.design is not None:
             parts.append(_img(figure_tradeoff(axis, o.design), f"{axis} T trade-off"))
         if o.plant is not None and o.gains is not None:
-            parts.append(_img(figure_bode(axis, o.plant, o.gains, _assessment(o.margins)), f"{axis} loop Bode"))
+            response = None
+            if loop_response is not None:
+                omega = np.logspace(-2, 3.5, 1200)
+                response = (omega, loop_response(axis, o.plant, o.gains, omega))
+            parts.append(_img(figure_bode(axis, o.plant, o.gains, _assessment(o.margins), response=response),
+                              f"{axis} loop Bode"))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(_page("mavtune tune report", parts), encoding="utf-8")
     return path
@@ -247,7 +268,7 @@ def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any])
 def _assessment(m: Any) -> dict[str, Any] | None:
     if m is None:
         return None
-    return {"PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM": m.gm_paper, "Ms": m.ms}
+    return {"PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper, "Ms": m.ms}
 
 
 def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping[str, Any],

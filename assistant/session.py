@@ -205,6 +205,10 @@ class Pipeline:
         ``measure(axis, record) -> Measured``, the indices of a recorded test.
     use_profile : callable or None
         ``use_profile(profile)`` once the vehicle is connected. Default None.
+    loop_response : callable or None
+        ``loop_response(axis, model, gains, omega) -> L(jω)``: the loop the vehicle runs with
+        ``gains``, broken at the plant input, with the delay (the report's Bode plot). ``None``: the
+        2-DOF PID of the gains on the model. Default None.
     """
 
     identify: Callable[[str, Any], Any]
@@ -214,6 +218,7 @@ class Pipeline:
     predict: Callable[[str, Any, Mapping[str, float], Any], Prediction]
     measure: Callable[[str, Any], Measured]
     use_profile: Callable[[VehicleProfile], None] | None = None
+    loop_response: Callable[[str, Any, Mapping[str, float], Any], Any] | None = None
 
 
 #: Relative tolerance of the gate on each bound: the design's own (``tuning.udeopt`` reports a design

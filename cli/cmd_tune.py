@@ -264,7 +264,8 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
                 from assistant.report import write_tune_report
 
                 progress.phase("report", "")
-                out["report"] = str(write_tune_report(log_dir / f"report-{stamp}.html", result, out))
+                out["report"] = str(write_tune_report(log_dir / f"report-{stamp}.html", result, out,
+                                                     loop_response=parts.pipeline.loop_response))
             except KeyboardInterrupt:
                 interrupted = "interrupted while writing the report (not written)"
             except (OSError, ValueError, RuntimeError) as exc:

@@ -230,6 +230,15 @@ class CopterRecord:
     def max_gap(self) -> float:
         return float(np.max(np.diff(self.t))) if self.t.size > 1 else math.inf
 
+    def to_step_data(self) -> Any:
+        """The rate-plant data of the attitude step (before the torque step) as ``identification.StepData``:
+        ``u`` the rate controller's output, ``y`` the body rate (rad/s), ``r`` the rate target."""
+        from identification import StepData
+
+        sel = self.t < (self.t_dist if self.t_dist is not None else self.t_end)
+        return StepData(t=self.t[sel], u=self.u[sel], y=self.rate[sel], r=self.rate_target[sel],
+                        d=np.zeros(int(sel.sum())), axis=self.axis, source="rate controller output -> body rate")
+
 
 class CopterFlight:
     """Flight operations on one link.

@@ -22,6 +22,7 @@ import numpy as np
 
 from assistant.ardupilot_model import (
     AtcAxis,
+    ap_loop_response,
     ap_margins,
     axis_from_params,
     axis_to_params,
@@ -96,7 +97,13 @@ class ArduCopterPipeline:
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
-                        predict=self.predict, measure=self.measure)  # no use_profile: the mapping needs the vehicle's values
+                        predict=self.predict, measure=self.measure,  # no use_profile: the mapping needs the vehicle's values
+                        loop_response=self.loop_response)
+
+    def loop_response(self, axis: str, model: Any, gains: Mapping[str, float], omega: Any) -> np.ndarray:
+        """``L(jω)`` of the firmware's cascade with the ``ATC_*`` values ``gains`` on the identified rate plant."""
+        _params, g = self._atc(axis, gains)
+        return ap_loop_response(self.rate_models[axis], g, np.asarray(omega, dtype=float))
 
     # --- measuring -------------------------------------------------------------------------
     def _d_eq(self, rec: CopterRecord) -> float:
@@ -123,13 +130,11 @@ class ArduCopterPipeline:
 
     def _fit_rate(self, rec: CopterRecord) -> dict[str, float]:
         """The rate plant of ``rec``'s step part (cached per record)."""
-        from identification import StepData, fit_axis
+        from identification import fit_axis
 
         key = id(rec)
         if key not in self._fits:
-            sel = rec.t < (rec.t_dist if rec.t_dist is not None else rec.t_end)
-            data = StepData(t=rec.t[sel], u=rec.u[sel], y=rec.rate[sel], r=rec.rate_target[sel],
-                            d=np.zeros(int(sel.sum())), axis=rec.axis, source="arducopter PID_TUNING")
+            data = rec.to_step_data()
             ident = fit_axis(data, "foptd")
             m = ident.model
             # the fitted delay is the one after the held telemetry samples: add the hold back (the
