@@ -6,7 +6,7 @@ import argparse
 from typing import Any
 
 from cli.common import CliError, add_json_flag, status
-from cli.cmd_tune import add_tune_options, check_options, given_options, run_tune
+from cli.cmd_tune import add_tune_options, check_given, run_tune
 from cli.options import positive
 
 __all__ = ["register"]
@@ -26,10 +26,7 @@ def register(subparsers: Any) -> None:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from assistant.simproc import SimulatorProcess
 
-    from assistant.vehicles.tune_options import GENERIC_DEFAULTS
-
-    given = {k: v for k, v in given_options(args).items() if v is not None}
-    check_options({**GENERIC_DEFAULTS, **given, "given": frozenset(given)})  # bad options fail before the simulator starts
+    check_given(args)  # bad options fail before the simulator starts
     speed = str(args.speed).strip().lower()
     if speed != "max":
         try:

@@ -116,7 +116,17 @@ def given_options(args: argparse.Namespace) -> dict[str, Any]:
     return {o.dest: getattr(args, o.dest, None) for o in TUNE_OPTIONS}
 
 
-def check_options(options: dict[str, Any]) -> None:
+def check_given(args: argparse.Namespace) -> None:
+    """The checks of :func:`check_options` that need no vehicle: the given values, before connecting."""
+    from assistant.vehicles.tune_options import GENERIC_DEFAULTS
+
+    given = {k: v for k, v in given_options(args).items() if v is not None}
+    # the step inside the envelope: only when both are given (a vehicle's own default may take part)
+    check_options({**GENERIC_DEFAULTS, **given, "given": frozenset(given)},
+                  cross={"amplitude_deg", "envelope_deg"} <= set(given))
+
+
+def check_options(options: dict[str, Any], *, cross: bool = True) -> None:
     """Checks that hold on every vehicle (ranges, combinations); CliError naming the option."""
     parse_axes(str(options["axes"]))
     for name in ("settling", "delta", "rate", "amplitude_deg", "envelope_deg", "connect_timeout", "restore_budget"):
@@ -137,7 +147,7 @@ def check_options(options: dict[str, Any]) -> None:
         raise CliError(f"--noise-max: must be in (0, 1e6] per sensor step, got {noise}")
     if not math.isfinite(options["disturbance"]):
         raise CliError(f"--disturbance: must be a finite number, got {options['disturbance']}")
-    if options["amplitude_deg"] >= options["envelope_deg"]:
+    if cross and options["amplitude_deg"] >= options["envelope_deg"]:
         raise CliError(f"--amplitude-deg: {options['amplitude_deg']:g} deg must be inside the envelope "
                        f"(--envelope-deg {options['envelope_deg']:g} deg)")
     if "robust" in options.get("given", ()) and options["robust"] and (options["method"] == "paper"
@@ -204,6 +214,7 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
     from assistant.session import TuneAborted, TuneSession
     from assistant.vehicles import ProfileError
 
+    check_given(args)  # bad input fails before any traffic
     link = make_link(args, url)
     profile = _profile(args, link)  # the vehicle is known from here on: its defaults apply
     options = resolve(profile, args)
