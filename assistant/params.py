@@ -34,9 +34,18 @@ __all__ = [
     "GainSets",
     "write_backup",
     "read_backup",
+    "decode_value",
+    "encode_value",
 ]
 
 _REAL32 = 9  # MAV_PARAM_TYPE_REAL32
+_MAV_AUTOPILOT_PX4 = 12
+_CAP_BYTEWISE = 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
+_MAV_CMD_REQUEST_MESSAGE = 512
+_AUTOPILOT_VERSION = 148
+# Integer MAV_PARAM_TYPEs: (struct code, bytes). Bytewise encoding puts the integer's bytes
+# (little-endian) at the start of PARAM_VALUE.param_value's four bytes.
+_INT_TYPES = {1: ("<B", 1), 2: ("<b", 1), 3: ("<H", 2), 4: ("<h", 2), 5: ("<I", 4), 6: ("<i", 4)}
 
 
 class ParamError(ValueError):
@@ -67,6 +76,48 @@ def _f32(value: float) -> float:
     return struct.unpack("<f", struct.pack("<f", float(value)))[0]
 
 
+def _value_bytes(msg: Any) -> bytes:
+    """The four bytes of ``PARAM_VALUE.param_value`` as received (a float's NaN payload does not survive Python)."""
+    buf = bytes(msg.get_msgbuf())
+    head = 10 if buf[:1] == b"\xfd" else 6
+    raw = buf[head:head + 4]
+    return raw if len(raw) == 4 else struct.pack("<f", msg.param_value)
+
+
+def decode_value(msg: Any, bytewise: bool) -> float:
+    """The value a ``PARAM_VALUE`` carries: integers of a bytewise vehicle from the bit pattern, else the float."""
+    kind = _INT_TYPES.get(int(msg.param_type))
+    if not bytewise or kind is None:
+        return float(msg.param_value)
+    fmt, size = kind
+    return float(struct.unpack(fmt, _value_bytes(msg)[:size])[0])
+
+
+def encode_value(name: str, value: float, param_type: int, bytewise: bool) -> float:
+    """The ``param_value`` float of a ``PARAM_SET`` of ``value``: an integer's bytes for a bytewise vehicle.
+
+    Raises
+    ------
+    ParamError
+        ``value`` is not an integer of the parameter's type, or its bit pattern is a
+        signalling NaN (Python cannot carry that float unchanged).
+    """
+    kind = _INT_TYPES.get(int(param_type))
+    if not bytewise or kind is None:
+        return _f32(value)
+    fmt, size = kind
+    if value != int(value):
+        raise ParamError(f"parameter {name}: {value!r} is not an integer (its type is integer)")
+    try:
+        raw = struct.pack(fmt, int(value)).ljust(4, b"\0")
+    except struct.error:
+        raise ParamError(f"parameter {name}: {int(value)} is out of the range of its integer type") from None
+    out = struct.unpack("<f", raw)[0]
+    if struct.pack("<f", out) != raw:
+        raise ParamError(f"parameter {name}: {int(value)} cannot be sent bytewise (its bit pattern is a signalling NaN)")
+    return out
+
+
 class ParamClient:
     """The MAVLink parameter protocol against the link's vehicle.
 
@@ -81,23 +132,73 @@ class ParamClient:
         Attempts per get/set before giving up. Default 10: at 20 % loss each way a round trip
         is lost 36 % of the time, and 6 tries left a 24-parameter backup unread in about one
         session in 8 (bench/reliability.py); 10 make that about 1 in 1000.
+    bytewise : bool or None, optional
+        Whether the vehicle encodes integer parameters bytewise (PX4: the int32 bit pattern in
+        the float field) rather than by C cast (ArduPilot: the value as a float). Default
+        ``None``: bytewise when the HEARTBEAT says ``MAV_AUTOPILOT_PX4``; :meth:`detect_encoding`
+        asks the vehicle's ``AUTOPILOT_VERSION`` capabilities instead.
 
     Attributes
     ----------
     touched : set of str
         Every parameter a ``PARAM_SET`` was sent for (its value may have changed).
+    types : dict of str to int
+        The ``MAV_PARAM_TYPE`` of every parameter heard (an integer is sent with its type).
     """
 
-    def __init__(self, link: Link, *, timeout: float = 1.0, retries: int = 10) -> None:
+    def __init__(self, link: Link, *, timeout: float = 1.0, retries: int = 10, bytewise: bool | None = None) -> None:
         if timeout <= 0:
             raise ValueError(f"timeout must be > 0 s, got {timeout}")
         if retries < 1:
             raise ValueError(f"retries must be >= 1, got {retries}")
+        if bytewise is not None and not isinstance(bytewise, bool):
+            raise ValueError(f"bytewise must be True, False or None, got {bytewise!r}")
         self.link = link
         self.timeout = float(timeout)
         self.retries = int(retries)
         self.history: list[dict[str, Any]] = []  # every verified set: name, value
         self.touched: set[str] = set()
+        self.types: dict[str, int] = {}
+        self._bytewise = bytewise
+
+    @property
+    def bytewise(self) -> bool:
+        """Whether integers travel bytewise (see the ``bytewise`` parameter)."""
+        if self._bytewise is None:
+            hb = self.link.vehicle_heartbeat
+            return hb is not None and int(hb.autopilot) == _MAV_AUTOPILOT_PX4
+        return self._bytewise
+
+    def detect_encoding(self, timeout: float = 3.0) -> bool:
+        """Ask ``AUTOPILOT_VERSION`` (MAV_CMD_REQUEST_MESSAGE) whether the vehicle says PARAM_ENCODE_BYTEWISE; returns it.
+
+        Raises
+        ------
+        ParamTimeoutError
+            No AUTOPILOT_VERSION within ``timeout`` s.
+        """
+        with self.link.subscribe("AUTOPILOT_VERSION") as sub:
+            deadline = time.monotonic() + timeout
+            while (left := deadline - time.monotonic()) > 0:
+                self.link.command_long(_MAV_CMD_REQUEST_MESSAGE, [_AUTOPILOT_VERSION], timeout=min(left, self.timeout),
+                                       retries=1, accept_unsupported=True)
+                try:
+                    msg = sub.get(min(left, self.timeout))
+                except LinkTimeoutError:
+                    continue
+                self._bytewise = bool(int(msg.capabilities) & _CAP_BYTEWISE)
+                return self._bytewise
+        raise ParamTimeoutError(f"no AUTOPILOT_VERSION within {timeout:g} s")
+
+    def decode(self, msg: Any) -> float:
+        """The value of a ``PARAM_VALUE`` (and remember its type)."""
+        self.types[msg.param_id] = int(msg.param_type)
+        return decode_value(msg, self.bytewise)
+
+    def encode(self, name: str, value: float) -> tuple[float, int]:
+        """``(param_value, param_type)`` of a ``PARAM_SET`` of ``value`` (the type as last heard; REAL32 if unknown)."""
+        kind = self.types.get(name, _REAL32)
+        return encode_value(name, value, kind, self.bytewise), kind
 
     @staticmethod
     def _name_bytes(name: str) -> bytes:
@@ -113,7 +214,7 @@ class ParamClient:
             for k in range(self.retries):
                 self.link.send(enc.param_request_read_encode(self.link.target_system, self.link.target_component, raw, -1))
                 try:  # growing waits: a late answer to an earlier request still counts
-                    return float(sub.get(self.timeout * min(3.0, 1.5 ** k)).param_value)
+                    return self.decode(sub.get(self.timeout * min(3.0, 1.5 ** k)))
                 except LinkTimeoutError:
                     continue
         raise ParamTimeoutError(f"parameter {name}: no PARAM_VALUE after {self.retries} requests (unknown name?)")
@@ -136,15 +237,18 @@ class ParamClient:
         value = float(value)
         if not math.isfinite(value):
             raise ParamError(f"parameter {name}: value must be finite, got {value!r}")
+        if self.bytewise and name not in self.types:
+            self.get(name)  # an integer must be sent with its type: learn it first
+        field_value, kind = self.encode(name, value)
         want = _f32(value)
         enc = self.link.encoder
         last_echo: float | None = None
         with self.link.subscribe("PARAM_VALUE", lambda m: m.param_id == name) as sub:
             for k in range(self.retries):
                 self.touched.add(name)
-                self.link.send(enc.param_set_encode(self.link.target_system, self.link.target_component, raw, want, _REAL32))
+                self.link.send(enc.param_set_encode(self.link.target_system, self.link.target_component, raw, field_value, kind))
                 try:  # growing waits, one subscription: an echo later than one wait still counts
-                    echo = float(sub.get(self.timeout * min(3.0, 1.5 ** k)).param_value)
+                    echo = self.decode(sub.get(self.timeout * min(3.0, 1.5 ** k)))
                 except LinkTimeoutError:
                     continue
                 if _f32(echo) == want:
@@ -196,7 +300,7 @@ class ParamClient:
                     continue
                 count = int(msg.param_count)
                 if 0 <= msg.param_index < count:
-                    by_index[int(msg.param_index)] = (msg.param_id, float(msg.param_value))
+                    by_index[int(msg.param_index)] = (msg.param_id, self.decode(msg))
         return dict(sorted(by_index.values()))
 
 
@@ -618,13 +722,14 @@ class GainSets:
                     msg = sub.get(left)
                 except LinkTimeoutError:
                     break
-                got[msg.param_id] = float(msg.param_value)  # the latest answer is the state
+                got[msg.param_id] = self.client.decode(msg)  # the latest answer is the state
         return got
 
     def _write_confirmed(self, sub: Any, name: str, value: float, end: float, tries: int = 6) -> float:
         """Set ``name`` and wait (growing waits, late echoes accepted) for an echo of exactly ``value``."""
         enc, link = self.client.link.encoder, self.client.link
         want = _f32(value)
+        field_value, kind = self.client.encode(name, value)
         last: float | None = None
         self.known.pop(name, None)
         for k, wait in enumerate(self._waits(end)):
@@ -632,7 +737,7 @@ class GainSets:
                 break
             self.client.touched.add(name)
             link.send(enc.param_set_encode(link.target_system, link.target_component, self.client._name_bytes(name),
-                                           want, _REAL32))
+                                           field_value, kind))
             deadline = time.monotonic() + wait
             while (left := deadline - time.monotonic()) > 0:
                 try:
@@ -641,7 +746,7 @@ class GainSets:
                     break
                 if msg.param_id != name:
                     continue
-                last = float(msg.param_value)
+                last = self.client.decode(msg)
                 if _f32(last) == want:
                     self.known[name] = last
                     return last
