@@ -1,0 +1,196 @@
+"""PX4's own log: download the ULog over LOG_REQUEST, and cut each flown test's record out of it.
+
+The ULog holds the rate loop at its own rate (with ``SDLOG_PROFILE`` 24: 250 Hz on SIH), which
+MAVLink telemetry does not carry: ``vehicle_torque_setpoint.xyz`` (the rate controller's
+normalized output), ``vehicle_angular_velocity.xyz`` (the filtered body rate the controller
+sees), ``vehicle_rates_setpoint`` (the attitude loop's output), ``vehicle_attitude`` and
+``vehicle_attitude_setpoint`` (quaternions). ULog timestamps are µs since boot, the same clock
+as ``ATTITUDE.time_boot_ms``: a test's phase times (vehicle s) index the log directly. The
+parameter changes of the disturbance are in the log with their times, which replace the
+client-side ones.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from assistant.link import Link
+from assistant.log_download import LogClient, LogEntry, TransferStats
+from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Record, Px4Test
+
+__all__ = ["LogDownload", "download_latest", "read_records", "Px4LogError", "TOPICS"]
+
+TOPICS = ("vehicle_torque_setpoint", "vehicle_angular_velocity", "vehicle_rates_setpoint", "vehicle_attitude",
+          "vehicle_attitude_setpoint", "actuator_motors")
+_AXIS_INDEX = {"roll": 0, "pitch": 1, "yaw": 2}
+
+
+class Px4LogError(ValueError):
+    """The ULog lacks what a record needs (topic, time span)."""
+
+
+@dataclass(frozen=True)
+class LogDownload:
+    """One downloaded log: where it went, its entry, the transfer's figures, and the wall time spent waiting for its size to settle."""
+
+    path: Path
+    entry: LogEntry
+    stats: TransferStats
+    settle_wall_s: float
+
+    @property
+    def rate_mb_s(self) -> float:
+        return self.entry.size / 1e6 / self.stats.wall_s if self.stats.wall_s > 0 else float("nan")
+
+
+def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.0, timeout: float = 300.0,
+                    poll_s: float = 0.3) -> LogDownload:
+    """Download the vehicle's newest log to ``path`` once its size has stopped growing.
+
+    PX4 keeps writing its buffer for a moment after the disarm: the size ``LOG_ENTRY`` gives
+    right after it is short (measured: 34 kB short of 3.4 MB). The size is polled until two
+    listings ``poll_s`` apart agree.
+
+    Parameters
+    ----------
+    link : Link
+        Open link with the vehicle heard.
+    path : str or Path
+        Where the ``.ulg`` goes.
+    settle_timeout : float, optional
+        Wall seconds to wait for the size to settle (then the last size is taken). Default 10.
+    timeout : float, optional
+        Wall seconds for the transfer. Default 300.
+    poll_s : float, optional
+        Wall seconds between two listings. Default 0.3.
+
+    Raises
+    ------
+    Px4LogError
+        The vehicle lists no log.
+    """
+    if poll_s <= 0 or settle_timeout <= 0 or timeout <= 0:
+        raise ValueError("poll_s, settle_timeout and timeout must be > 0 s")
+    client = LogClient(link)
+    t0 = time.monotonic()
+    deadline = t0 + settle_timeout
+    entries = client.list_logs()
+    if not entries:
+        raise Px4LogError("the vehicle lists no log (LOG_ENTRY num_logs 0)")
+    entry = max(entries, key=lambda e: e.id)
+    while time.monotonic() < deadline:
+        next_poll = time.monotonic() + poll_s
+        while time.monotonic() < next_poll:  # a listing costs a round trip: poll, do not spin
+            time.sleep(0.02)
+        now = client.entry(entry.id)
+        if now.size == entry.size:
+            break
+        entry = now
+    settle = time.monotonic() - t0
+    stats = client.download(entry, path, timeout=timeout)
+    return LogDownload(path=Path(path), entry=entry, stats=stats, settle_wall_s=settle)
+
+
+def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:
+    for d in ulog.data_list:
+        if d.name == name and d.multi_id == 0:
+            return d.data
+    return None
+
+
+def _euler(q: np.ndarray) -> np.ndarray:
+    q0, q1, q2, q3 = q
+    roll = np.arctan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2))
+    pitch = np.arcsin(np.clip(2.0 * (q0 * q2 - q3 * q1), -1.0, 1.0))
+    yaw = np.unwrap(np.arctan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3)))
+    return np.vstack([roll, pitch, yaw])
+
+
+def _quat(data: Mapping[str, np.ndarray], prefix: str) -> np.ndarray:
+    return np.vstack([np.asarray(data[f"{prefix}[{i}]"], dtype=float) for i in range(4)])
+
+
+def _first_after(t: np.ndarray, x: np.ndarray, t_from: float, t_to: float, cond: Any) -> float | None:
+    sel = np.flatnonzero((t >= t_from) & (t <= t_to) & cond(x))
+    return float(t[sel[0]]) if sel.size else None
+
+
+def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px4Record]:
+    """Each flown test's record from the ULog at ``path``, at the rate-controller output's rate.
+
+    The set-point step times are the logged attitude set-point's (``vehicle_attitude_setpoint``,
+    the first sample past half the step), the torque-step times the logged parameter changes;
+    the flight's own times are the fallback.
+
+    Raises
+    ------
+    Px4LogError
+        A topic is missing or the log does not cover a test.
+    """
+    from pyulog import ULog
+
+    try:
+        ulog = ULog(str(path), list(TOPICS), disable_str_exceptions=True)
+    except Exception as exc:  # noqa: BLE001 - pyulog raises many types for a damaged file
+        raise Px4LogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
+    data = {name: _topic(ulog, name) for name in TOPICS}
+    for name in TOPICS[:4]:
+        if data[name] is None:
+            raise Px4LogError(f"{path}: no {name} in this ULog (log with SDLOG_PROFILE bit 3/4 for the rate loop)")
+    torque, gyro, rates_sp, att = (data[n] for n in TOPICS[:4])
+    assert torque is not None and gyro is not None and rates_sp is not None and att is not None
+    t_u = torque["timestamp"] * 1e-6
+    t_w = gyro["timestamp"] * 1e-6
+    t_rs = rates_sp["timestamp"] * 1e-6
+    t_a = att["timestamp"] * 1e-6
+    angles = _euler(_quat(att, "q"))
+    att_sp = data["vehicle_attitude_setpoint"]
+    sp_t, sp_angles = (att_sp["timestamp"] * 1e-6, _euler(_quat(att_sp, "q_d"))) if att_sp is not None else (None, None)
+    changes: dict[str, list[tuple[float, float]]] = {}
+    for stamp, name, value in ulog.changed_parameters:
+        changes.setdefault(name, []).append((stamp * 1e-6, float(value)))
+    out = {}
+    for axis, test in tests.items():
+        k = _AXIS_INDEX[axis]
+        sel = (t_u >= test.t0) & (t_u <= test.t_end)
+        if sel.sum() < 50:
+            raise Px4LogError(f"{path}: the log does not cover the {axis} test ({test.t0:.2f}..{test.t_end:.2f} s)")
+        t = t_u[sel]
+        u = np.asarray(torque[f"xyz[{k}]"], dtype=float)[sel]
+        rate = np.interp(t, t_w, np.asarray(gyro[f"xyz[{k}]"], dtype=float))
+        rate_target = np.interp(t, t_rs, np.asarray(rates_sp[("roll", "pitch", "yaw")[k]], dtype=float))
+        y = np.interp(t, t_a, angles[k])
+        t_step, t_back = test.t_step, test.t_back
+        parts: dict[str, np.ndarray] = {}
+        if sp_t is not None and sp_angles is not None:
+            sp = sp_angles[k] - (test.level_yaw if axis == "yaw" else 0.0)
+            if axis == "yaw":
+                sp = (sp + np.pi) % (2 * np.pi) - np.pi
+            half = 0.5 * test.amplitude
+            up = _first_after(sp_t, sp, test.t_step - 0.2, test.t_back, lambda x: np.abs(x) > abs(half))
+            down = _first_after(sp_t, sp, test.t_back - 0.2, test.t_end, lambda x: np.abs(x) < abs(half))
+            t_step = up if up is not None else t_step
+            t_back = down if down is not None and down > t_step else t_back
+            parts["attitude_sp"] = np.interp(t, sp_t, sp)
+        if axis == "yaw":
+            y = (y - test.level_yaw + np.pi) % (2 * np.pi) - np.pi
+        t_dist, t_off = test.t_dist, test.t_off
+        if t_dist is not None:
+            name = f"CA_ROTOR{DISTURB_ROTORS[axis][0]}_CT"
+            stamps = [ts for ts, _ in changes.get(name, []) if test.t_back <= ts <= test.t_end + 0.5]
+            if len(stamps) >= 2:
+                t_dist, t_off = stamps[0], stamps[1]
+        r = np.where((t >= t_step) & (t < t_back), test.amplitude, 0.0)
+        parts["motors"] = np.vstack([np.interp(t, data["actuator_motors"]["timestamp"] * 1e-6,
+                                               np.asarray(data["actuator_motors"][f"control[{i}]"], dtype=float))
+                                     for i in range(4)]) if data["actuator_motors"] is not None else np.zeros((0, t.size))
+        out[axis] = Px4Record(axis=axis, t=t, r=r, y=y, u=u, rate=rate, rate_target=rate_target, t_step=t_step,
+                              t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=test.t_end, amplitude=test.amplitude,
+                              disturbance=test.disturbance, parts=parts)
+    return out
