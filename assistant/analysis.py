@@ -200,10 +200,15 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
         result.error = f"not identified: {exc}"
         return result
     result.identified = ident
-    if not ident.fit_r2 >= settings.min_fit_r2:
-        result.error = (f"not identified: fit R² {ident.fit_r2:.3f} below {settings.min_fit_r2:g}"
+    from identification.quality import judge_fit
+
+    verdict = judge_fit(steps, ident, settings.min_fit_r2, u_limit=None if normalized else 10.0)
+    if not verdict.ok:
+        result.error = (f"not identified: {verdict.reason}"
                         + (f" ({'; '.join(ident.warnings)})" if ident.warnings else ""))
         return result
+    if verdict.fit_r2 < settings.min_fit_r2:
+        result.notes.append(f"identified against the noise floor: {verdict.reason}")
     model = pipeline.model(axis, ident)
     if steps.loop == "rate":
         result.notes.append("rate-loop model only: gains for this vehicle's rate controller are not proposed here")
