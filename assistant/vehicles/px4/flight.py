@@ -568,7 +568,8 @@ class Px4Flight:
             self.phase(f"{axis}: step")
             self.level()
             yaw0 = self.level_yaw
-            t0 = self.stream(plan.settle, plan.envelope)
+            t0 = self.now()
+            self.stream(plan.settle, plan.envelope)
             t_step = self.command(axis, plan.amplitude)
             self.stream(plan.hold, plan.envelope)
             t_back = self.command(axis, 0.0)

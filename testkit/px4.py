@@ -1,0 +1,90 @@
+"""One PX4 SIH test flight, downloaded and identified: what tests/test_px4_flight.py and bench/px4_flight.py share."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from assistant.link import Link
+from assistant.params import ParamClient
+from assistant.vehicles.px4 import (
+    LogDownload,
+    Px4Flight,
+    Px4Peer,
+    Px4Plan,
+    Px4Record,
+    Px4Test,
+    RateFit,
+    download_latest,
+    expected_fit,
+    fit_rate,
+    read_records,
+)
+
+
+@dataclass
+class FlightRun:
+    """What one flight gave: phase times (vehicle s), wall times (s), the records, the fits."""
+
+    speed: float
+    instance: int
+    tests: dict[str, Px4Test]
+    phases: list[tuple[str, float]]
+    airborne_s: float
+    flight_wall_s: float
+    hover_thrust: float
+    download: LogDownload
+    armed_read: dict[str, Any]
+    records: dict[str, Px4Record] = field(default_factory=dict)
+    fits: dict[str, RateFit] = field(default_factory=dict)
+    expected: dict[str, dict[str, float]] = field(default_factory=dict)
+    ct_original: dict[str, float] = field(default_factory=dict)
+    ct_after: dict[str, float] = field(default_factory=dict)
+    armed_after: bool = True
+    problems: list[str] = field(default_factory=list)
+
+
+def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, plan: Px4Plan | None = None,
+        altitude_m: float = 5.0) -> FlightRun:
+    """Start PX4 SIH at ``speed``, fly the tests of ``axes``, download the ULog and fit each axis's rate plant.
+
+    While airborne (in Hold, before OFFBOARD: no set-points to stream) the log being written is
+    listed and its first 64 kB read over LOG_REQUEST, to measure whether and how fast that works mid-flight.
+    """
+    plan = plan or Px4Plan()
+    with Px4Peer(speed, run_dir=tmp / "px4") as peer, Link(peer.connect_url) as link:
+        link.wait_vehicle(15.0)
+        client = ParamClient(link, timeout=1.0, retries=6)
+        flight = Px4Flight(link, speed_floor=max(0.3, speed / 10.0), params=client)
+        armed_read: dict[str, Any] = {}
+
+        def probe(text: str) -> None:
+            if text == "offboard" and not armed_read:
+                from assistant.log_download import LogClient
+
+                lc = LogClient(link)
+                w = time.monotonic()
+                entries = lc.list_logs()
+                data, stats = lc.read(entries[-1].id, 0, 64 * 1024, timeout=30.0)
+                lc.end_transfer()
+                armed_read.update(size=entries[-1].size, bytes=len(data), wall_s=time.monotonic() - w,
+                                  ulog_magic=data[:7] == b"ULog\x01\x12\x35")
+
+        flight._on_phase = probe
+        w0 = time.monotonic()
+        tests = flight.fly(axes, plan, altitude_m=altitude_m)
+        wall = time.monotonic() - w0
+        ct_after = client.get_many(sorted(flight.ct_original))
+        dl = download_latest(link, tmp / "flight.ulg")
+        run = FlightRun(speed=speed, instance=peer.instance, tests=tests, phases=list(flight.phases),
+                        airborne_s=flight.flight_s, flight_wall_s=wall, hover_thrust=flight.hover_thrust, download=dl,
+                        armed_read=armed_read, ct_original=dict(flight.ct_original), ct_after=ct_after,
+                        armed_after=flight.telemetry.armed,
+                        problems=list(flight.problems))
+    run.records = read_records(dl.path, tests)
+    for axis, rec in run.records.items():
+        run.fits[axis] = fit_rate(rec)
+        run.expected[axis] = expected_fit(rec)
+    return run

@@ -1,0 +1,60 @@
+"""One roll test flown on the real PX4 firmware (SIH, a process on UDP loopback; nothing mocked), its ULog
+downloaded over LOG_REQUEST, its rate plant identified and checked against SIH's physics.
+
+The firmware is found at $MAVTUNE_PX4 or <repo>/../shared/peers/px4; without it the test skips.
+Speed factor 5 (measured 4.6x on a loaded 2-core machine): ~35 s of vehicle time in ~8 s of wall
+clock; every wait is in vehicle time with wall ceilings for a machine at a third of that speed.
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from assistant.vehicles.px4 import SIH, Px4NotFound, find_px4
+from testkit.px4 import fly
+
+try:
+    find_px4()
+    REASON = ""
+except Px4NotFound as exc:
+    REASON = str(exc)
+pytestmark = pytest.mark.skipif(bool(REASON), reason=REASON)
+
+
+def test_roll_test_flown_downloaded_identified(tmp_path):
+    run = fly(tmp_path, ("roll",), speed=5.0)
+    test = run.tests["roll"]
+    # the flight: landed and disarmed, the disturbance's CT values back (read from the vehicle)
+    assert not run.armed_after and not run.problems
+    assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
+    assert [p for p, _ in run.phases][:3] == ["arm", "take-off", "offboard"] and run.phases[-1][0] == "land"
+    assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off < test.t_end  # type: ignore[operator]
+    # a log is served while it is still written (armed, in Hold), bytes of a ULog
+    assert run.armed_read["ulog_magic"] and run.armed_read["bytes"] == 64 * 1024
+    # the download is whole: PX4 wrote the same file (its size settled after the disarm)
+    disk = sorted((tmp_path / "px4" / "rootfs" / "log").glob("*/*.ulg"))[-1]
+    assert run.download.path.read_bytes() == disk.read_bytes()
+
+    rec = run.records["roll"]
+    assert rec.t.size > 200 and rec.max_gap < 0.02  # 250 Hz rate loop, no dropouts
+    # the step is in the log at the commanded time (PX4 stamps the set-point on arrival: within 0.1 s)
+    assert abs(rec.t_step - test.t_step) < 0.1 and abs(rec.t_dist - test.t_dist) < 0.1  # type: ignore[operator]
+    # the response: the roll angle reached the 10 deg step (SIH's EKF tilt is off by up to 1-2 deg)
+    hold = (rec.t > rec.t_step + 0.8) & (rec.t < rec.t_back)
+    assert abs(rec.y[hold].mean() - rec.amplitude) < math.radians(2.0)
+
+    fit = run.fits["roll"]
+    # Physics (the peer's README): b0 = 4 L T_MAX / (sqrt(2) I) = 113 rad/s^2 per unit torque set-point
+    # (PX4's allocator gives each motor ±1/sqrt(2) per unit roll torque), a0 = KDW/I = 1 /s.
+    assert SIH.b0("roll") == pytest.approx(113.14, rel=1e-3)
+    # The FOPTD structure lumps the 0.05 s motor lag and the 40 Hz gyro filter into L, biasing b0 low
+    # (expected_fit: the same structure fitted to the noise-free physics driven by this u gave 98 of 113).
+    # Tolerance ±15 % against that: the fit's own 95 % interval on SIH's noise is ±8-10 %.
+    expected = run.expected["roll"]
+    assert 0.75 * SIH.b0("roll") < expected["b0"] < SIH.b0("roll")
+    assert fit.b0 == pytest.approx(expected["b0"], rel=0.15), (fit.to_dict(), expected)
+    # the delay: the motor lag (0.05 s) seen as a delay, plus the gyro filter and a sample: 0.02..0.08 s
+    assert 0.02 < fit.L < 0.08
+    assert fit.b0_ci[0] < fit.b0 < fit.b0_ci[1] and (fit.b0_ci[1] - fit.b0_ci[0]) / fit.b0 < 0.5
