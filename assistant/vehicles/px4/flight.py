@@ -329,7 +329,9 @@ class Px4Flight:
         while not cond():
             if self.now() > t_end:
                 texts = "; ".join(t for _, t in self.telemetry.texts[-3:])
-                raise Px4FlightError(f"{what} not within {timeout_s:g} s of vehicle time" + (f" ({texts})" if texts else ""))
+                tm = self.telemetry
+                raise Px4FlightError(f"{what} not within {timeout_s:g} s of vehicle time (mode 0x{tm.mode or 0:08x}, "
+                                     f"armed {tm.armed}, {tm.rel_alt:.1f} m)" + (f"; last messages: {texts}" if texts else ""))
             self.telemetry.wait_until(self.now() + step_s, self.wall(step_s))
         return self.now()
 
