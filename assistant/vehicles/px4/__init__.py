@@ -14,7 +14,7 @@ from assistant.vehicles.px4.flight import (
     custom_mode,
 )
 from assistant.vehicles.px4.ident import SIH, RateFit, SihPhysics, expected_fit, fit_rate
-from assistant.vehicles.px4.params import (
+from assistant.vehicles.px4.parameters import (
     CONTEXT,
     PARAMS,
     TUNED,

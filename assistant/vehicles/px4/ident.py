@@ -66,9 +66,10 @@ def fit_rate(rec: Px4Record) -> RateFit:
                     axis=rec.axis, source="px4 ULog vehicle_torque_setpoint -> vehicle_angular_velocity", loop="rate")
     ident = fit_axis(data, "foptd", u_limit=None)
     m = ident.model
-    a0_ci = tuple(ident.extra.get("a0_ci", (math.nan, math.nan)))
-    return RateFit(axis=rec.axis, b0=float(m.b0), a0=float(m.a0), L=float(m.L), b0_ci=tuple(ident.b0_ci),  # type: ignore[arg-type]
-                   a0_ci=a0_ci, L_ci=tuple(ident.L_ci), fit_r2=float(ident.fit_r2), ident=ident)  # type: ignore[arg-type]
+    lo, hi = ident.extra.get("a0_ci", (math.nan, math.nan))
+    return RateFit(axis=rec.axis, b0=float(m.b0), a0=float(m.a0), L=float(m.L),
+                   b0_ci=(float(ident.b0_ci[0]), float(ident.b0_ci[1])), a0_ci=(float(lo), float(hi)),
+                   L_ci=(float(ident.L_ci[0]), float(ident.L_ci[1])), fit_r2=float(ident.fit_r2), ident=ident)
 
 
 @dataclass(frozen=True)

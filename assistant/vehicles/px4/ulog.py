@@ -116,8 +116,9 @@ def _quat(data: Mapping[str, np.ndarray], prefix: str) -> np.ndarray:
     return np.vstack([np.asarray(data[f"{prefix}[{i}]"], dtype=float) for i in range(4)])
 
 
-def _first_after(t: np.ndarray, x: np.ndarray, t_from: float, t_to: float, cond: Any) -> float | None:
-    sel = np.flatnonzero((t >= t_from) & (t <= t_to) & cond(x))
+def _first_after(t: np.ndarray, mask: np.ndarray, t_from: float, t_to: float) -> float | None:
+    """The first time in ``t_from..t_to`` where ``mask`` holds."""
+    sel = np.flatnonzero((t >= t_from) & (t <= t_to) & mask)
     return float(t[sel[0]]) if sel.size else None
 
 
@@ -172,9 +173,9 @@ def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px
             sp = sp_angles[k] - (test.level_yaw if axis == "yaw" else 0.0)
             if axis == "yaw":
                 sp = (sp + np.pi) % (2 * np.pi) - np.pi
-            half = 0.5 * test.amplitude
-            up = _first_after(sp_t, sp, test.t_step - 0.2, test.t_back, lambda x: np.abs(x) > abs(half))
-            down = _first_after(sp_t, sp, test.t_back - 0.2, test.t_end, lambda x: np.abs(x) < abs(half))
+            past_half = np.abs(sp) > 0.5 * abs(test.amplitude)
+            up = _first_after(sp_t, past_half, test.t_step - 0.2, test.t_back)
+            down = _first_after(sp_t, ~past_half, test.t_back - 0.2, test.t_end)
             t_step = up if up is not None else t_step
             t_back = down if down is not None and down > t_step else t_back
             parts["attitude_sp"] = np.interp(t, sp_t, sp)
