@@ -1,4 +1,9 @@
-"""ArduCopter's attitude controller as the firmware runs it, and how a 2-DOF PID design maps onto it.
+"""ArduCopter's attitude controller: its ``ATC_*`` parameters, ranges, and the cascade form they set.
+
+The numerics (frequency responses, margins, the 400 Hz simulation, the mapping of a design)
+are :mod:`tuning.cascade`'s, with the form :data:`tuning.cascade.ARDUPILOT`; this module
+converts ``ATC_*`` values to and from :class:`AtcAxis` and :class:`AtcAxis` to
+:class:`tuning.cascade.CascadeGains`, and keeps the names the rest of mavtune calls.
 
 What the firmware runs per roll/pitch axis (AC_AttitudeControl + AC_PID, 400 Hz main loop)::
 
@@ -40,9 +45,13 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
+from functools import cached_property
 from typing import Any
 
 import numpy as np
+
+from tuning import cascade
+from tuning.cascade import ARDUPILOT, ARDUPILOT_YAW, CascadeForm, CascadeGains
 
 __all__ = [
     "AXIS_PREFIX",
@@ -63,11 +72,9 @@ __all__ = [
     "simulate_ap",
 ]
 
-LOOP_HZ = 400.0
+LOOP_HZ = ARDUPILOT.loop_hz
 AXIS_PREFIX = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}
 _ACCEL = {"roll": "ATC_ACCEL_R_MAX", "pitch": "ATC_ACCEL_P_MAX", "yaw": "ATC_ACCEL_Y_MAX"}
-_ACCEL_CLAMP_RADSS = (math.radians(40.0), math.radians(720.0))  # sqrt controller accel, roll/pitch
-_ACCEL_CLAMP_YAW_RADSS = (math.radians(10.0), math.radians(120.0))  # and yaw
 
 # Documented ranges (ArduPilot parameter reference, AC_AttitudeControl / _Multi), inclusive.
 RANGES: dict[str, tuple[float, float]] = {
@@ -79,6 +86,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "INPUT_TC": (0.0, 1.0), "ACCEL_MAX": (0.0, 180000.0),
 }
 _FIELDS = ("P", "I", "D", "FF", "D_FF", "FLTT", "FLTE", "FLTD", "IMAX")
+_FORCED_ANG_P = (3.0, 40.0)  # --force: ATC_ANG_P up to 40 (AUTOTUNE itself goes to 36)
 
 
 def _range_key(name: str) -> str:
@@ -100,13 +108,17 @@ def param_names(axis: str) -> list[str]:
     return [f"ATC_ANG_{p}_P", *[f"ATC_RAT_{p}_{f}" for f in _FIELDS], _ACCEL[axis], "ATC_INPUT_TC"]
 
 
+def _cdeg_to_rad(accel_cdeg: float) -> float:
+    return math.radians(accel_cdeg / 100.0) if accel_cdeg > 0 else 0.0
+
+
 @dataclass(frozen=True)
 class AtcAxis:
     """One axis's attitude-controller settings as the firmware stores them.
 
     ``ang_p`` 1/s; ``P`` s/rad; ``I`` 1/rad; ``D`` s²/rad; ``FF`` s/rad; ``D_FF`` s²/rad;
     filters in Hz (``FLTE`` 0 = off); ``IMAX`` normalized; ``accel_max`` cdeg/s²
-    (0 = no limit); ``input_tc`` s.
+    (0 = no limit); ``input_tc`` s. ``D_FF`` is not modelled (mavtune keeps it 0).
     """
 
     ang_p: float
@@ -129,8 +141,20 @@ class AtcAxis:
         return "YAW" if self.yaw else "RLL"
 
     @property
+    def form(self) -> CascadeForm:
+        """The cascade form this axis runs (yaw: its own sqrt-controller clamp)."""
+        return ARDUPILOT_YAW if self.yaw else ARDUPILOT
+
+    @property
     def accel_clamp(self) -> tuple[float, float]:
-        return _ACCEL_CLAMP_YAW_RADSS if self.yaw else _ACCEL_CLAMP_RADSS
+        return self.form.sqrt_accel_clamp
+
+    @cached_property
+    def cascade(self) -> CascadeGains:
+        """The settings as :class:`tuning.cascade.CascadeGains` (rad/s² for the accel limit)."""
+        return CascadeGains(ang_p=self.ang_p, P=self.P, I=self.I, D=self.D, FF=self.FF, filt_target_hz=self.FLTT,
+                            filt_error_hz=self.FLTE, filt_d_hz=self.FLTD, imax=self.IMAX,
+                            accel_max=_cdeg_to_rad(self.accel_max), input_tc=self.input_tc)
 
     def to_dict(self) -> dict[str, float]:
         return asdict(self)
@@ -138,11 +162,7 @@ class AtcAxis:
     @property
     def linear_band_rad(self) -> float:
         """Angle error below which the sqrt controller is linear, rad."""
-        if self.accel_max <= 0:
-            return math.inf
-        lo, hi = self.accel_clamp
-        a = min(max(math.radians(self.accel_max / 100.0) / 2.0, lo), hi)
-        return a / self.ang_p**2
+        return cascade.linear_band(self.cascade, self.form)
 
 
 def axis_from_params(axis: str, params: Mapping[str, float]) -> AtcAxis:
@@ -195,17 +215,10 @@ class MappingResult:
                 "notes": list(self.notes), "problems": list(self.problems)}
 
 
-def _cy(pid: Any, s: np.ndarray) -> np.ndarray:
-    """The design's feedback controller ``C_y(s) = Kp(1 + 1/(Ti s) + Td s/(N Td s + 1)) F(s)``."""
-    kp, ti, td, n, alpha, tau = pid["Kp"], pid["Ti"], pid["Td"], pid["N"], pid["alpha"], pid["tau"]
-    d = td * s / (n * td * s + 1.0) if td > 0 else 0.0
-    return kp * (1.0 + 1.0 / (ti * s) + d) * (alpha * s + 1.0) / (tau * s + 1.0)
-
-
 def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_tc: float | None = None,
                force: bool = False, ang_p_grid: int = 91, envelope_rad: float | None = None,
                target: Callable[[np.ndarray], np.ndarray] | None = None) -> MappingResult:
-    """Map the paper's ``C_y`` (angle loop) onto ``ATC_ANG_P`` and ``ATC_RAT_P/I/D``.
+    """Map the paper's ``C_y`` (angle loop) onto ``ATC_ANG_P`` and ``ATC_RAT_P/I/D`` (:func:`tuning.cascade.map_design`).
 
     Parameters
     ----------
@@ -227,74 +240,28 @@ def map_design(pid: Mapping[str, float], current: AtcAxis, *, wc: float, input_t
         ``target(omega)``: the controller's frequency response to match (angle to -u); ``None``
         takes the design's ``C_y`` from ``pid``. Default ``None``.
     """
-    from scipy.optimize import lsq_linear
-
-    if not (math.isfinite(wc) and wc > 0):
-        raise ValueError(f"wc must be a crossover frequency > 0 rad/s, got {wc!r}")
-    w = np.logspace(math.log10(wc / 10.0), math.log10(3.0 * wc), 120)
-    s = 1j * w
-    want = _cy(pid, s) if target is None else np.asarray(target(w))
-    weight = 1.0 / np.abs(want)
     fam = current.family
-    lo_k, hi_k = (3.0, 40.0) if force else RANGES["ANG_P"]
-    bounds = ([0.0, 0.0, 0.0], [np.inf, np.inf, np.inf]) if force else (
-        [RANGES[f"{fam}_P"][0], RANGES[f"{fam}_I"][0], RANGES[f"{fam}_D"][0]],
-        [RANGES[f"{fam}_P"][1], RANGES[f"{fam}_I"][1], RANGES[f"{fam}_D"][1]])
-    fltd = current.FLTD
-    if pid["Td"] > 0:  # the design's derivative filter N*Td, as a cut-off in Hz
-        fltd = float(np.clip(1.0 / (2 * math.pi * pid["N"] * pid["Td"]), *RANGES[f"{fam}_FLTD"]))
-    flte = current.FLTE
-    flte_min = 3.0 * wc / (2 * math.pi)  # an error filter below 3x the crossover costs the phase the design needs
-    if 0 < flte < flte_min:
-        flte = float(min(flte_min, RANGES[f"{fam}_FLTE"][1]))
-    # the firmware's filters as they will be: error (FLTE), target on the angle path (FLTT), derivative
-    fe, ft = _lpf(flte, s), _lpf(current.FLTT, s)
-    dterm = s * np.exp(-s / (2 * LOOP_HZ)) * _lpf(fltd, s)
-    best = None
-    for K in np.linspace(lo_k, hi_k, ang_p_grid):
-        # C_ap(jw) = (P + I/(jw) + D jw Fd) Fe (K Ft + jw), linear in (P, I, D)
-        outer = fe * (K * ft + s)
-        cols = np.stack([outer, outer / s, dterm * outer], axis=1) * weight[:, None]
-        A = np.vstack([cols.real, cols.imag])
-        b = np.concatenate([(want * weight).real, (want * weight).imag])
-        sol = lsq_linear(A, b, bounds=bounds, method="bvls")
-        if best is None or sol.cost < best[0] - 1e-15:  # the K whose bounded least-squares fit is best
-            best = (float(sol.cost), float(K), sol.x, cols)
-    assert best is not None
-    _, K, x, cols = best
-    P, I, D = np.clip(x, bounds[0], bounds[1])  # noqa: E741 - the firmware's names  # bvls may land a rounding error outside a bound
-    err = float(np.max(np.abs(cols @ np.array([P, I, D]) - want * weight)))  # worst relative error in the band
-    notes = []
-    if flte != current.FLTE:
-        notes.append(f"ATC_RAT_{fam}_FLTE raised from {current.FLTE:g} to {flte:.3g} Hz (below 3x the crossover "
-                     f"{wc:.3g} rad/s it costs the phase the design needs)")
-    gains = replace(current, ang_p=K, P=float(P), I=float(I), D=float(D), FF=0.0, D_FF=0.0, FLTD=fltd, FLTE=flte,
+    unbounded = (0.0, math.inf)
+    bounds = {"ang_p": _FORCED_ANG_P if force else RANGES["ANG_P"],
+              **{k: unbounded if force else RANGES[f"{fam}_{k}"] for k in ("P", "I", "D")},
+              "filt_d_hz": RANGES[f"{fam}_FLTD"], "filt_error_hz": RANGES[f"{fam}_FLTE"],
+              "accel_max": (0.0, _cdeg_to_rad(RANGES["ACCEL_MAX"][1]))}
+    m = cascade.map_design(pid, current.cascade, current.form, wc=wc, bounds=bounds, ang_p_grid=ang_p_grid,
+                           envelope_rad=envelope_rad, target=target,
+                           names={"filt_error_hz": f"ATC_RAT_{fam}_FLTE", "ang_p": "ATC_ANG_P"})
+    g = m.gains
+    accel = current.accel_max if g.accel_max == current.cascade.accel_max else math.degrees(g.accel_max) * 100.0
+    gains = replace(current, ang_p=g.ang_p, P=g.P, I=g.I, D=g.D, FF=0.0, D_FF=0.0, FLTD=g.filt_d_hz,
+                    FLTE=g.filt_error_hz, accel_max=float(accel),
                     input_tc=current.input_tc if input_tc is None else float(np.clip(input_tc, *RANGES["INPUT_TC"])))
-    if envelope_rad is not None and gains.linear_band_rad < envelope_rad:
-        need = envelope_rad * K**2 * 2.0  # rad/s² before the /2 of the sqrt controller
-        accel = min(math.degrees(need) * 100.0, RANGES["ACCEL_MAX"][1])
-        gains = replace(gains, accel_max=float(max(accel, current.accel_max)))
-        if gains.linear_band_rad < envelope_rad:
-            notes.append(f"sqrt controller linear only for angle errors below {math.degrees(gains.linear_band_rad):.2f} deg "
-                         f"(ATC_ANG_P {K:.3g}, accel clamp {math.degrees(gains.accel_clamp[1]):.0f} deg/s²): "
-                         "larger errors see a lower gain")
-    if err > 0.05:
-        notes.append(f"the cascade matches C_y only within {err:.0%} over {w[0]:.3g}-{w[-1]:.3g} rad/s")
-    notes.append("set-point weights beta/gamma not expressible: FF = D_FF = 0, ATC_INPUT_TC shapes the command")
+    notes = [*m.notes, "set-point weights beta/gamma not expressible: FF = D_FF = 0, ATC_INPUT_TC shapes the command"]
     problems = check_ranges(axis_to_params("yaw" if current.yaw else "roll", gains))
-    return MappingResult(gains=gains, fit_error=err, band=(float(w[0]), float(w[-1])), notes=notes, problems=problems)
-
-
-def _lpf(f_hz: float, s: np.ndarray) -> np.ndarray | float:
-    return 1.0 if f_hz <= 0 else 1.0 / (1.0 + s / (2 * math.pi * f_hz))
+    return MappingResult(gains=gains, fit_error=m.fit_error, band=m.band, notes=notes, problems=problems)
 
 
 def ap_controller_response(g: AtcAxis, omega: np.ndarray) -> np.ndarray:
     """``C_ap(jω)``: the firmware's controller from the angle to ``-u`` (linear region, filters included)."""
-    s = 1j * np.asarray(omega, dtype=float)
-    pid = g.P + g.I / s + g.D * s * np.exp(-s / (2 * LOOP_HZ)) * _lpf(g.FLTD, s)
-    ft, fe = _lpf(g.FLTT, s), _lpf(g.FLTE, s)
-    return pid * fe * (g.ang_p * ft + s) + g.FF * g.ang_p * ft
+    return cascade.controller_response(g.cascade, g.form, omega)
 
 
 def ap_loop_response(rate_plant: Mapping[str, float], g: AtcAxis, omega: np.ndarray, *, angle: bool = True) -> np.ndarray:
@@ -304,108 +271,30 @@ def ap_loop_response(rate_plant: Mapping[str, float], g: AtcAxis, omega: np.ndar
     ``b0/(s + a0) e^{-Ls}``. The discrete derivative adds half a 400 Hz period.
     ``angle=False``: the rate loop alone (yaw: the angle P is outside the rate loop's test).
     """
-    s = 1j * np.asarray(omega, dtype=float)
-    dt = 1.0 / LOOP_HZ
-    G = rate_plant["b0"] / (s + rate_plant["a0"]) * np.exp(-s * rate_plant["L"])
-    pid = g.P + g.I / s + g.D * s * np.exp(-s * dt / 2) * _lpf(g.FLTD, s)
-    ft, fe = _lpf(g.FLTT, s), _lpf(g.FLTE, s)
-    outer = g.ang_p * ft / s if angle else 0.0
-    return (pid * fe * (1.0 + outer) + g.FF * outer) * G
+    return cascade.loop_response(rate_plant, g.cascade, g.form, omega, angle=angle)
 
 
 def ap_margins(rate_plant: Mapping[str, float], g: AtcAxis, *, angle: bool = True) -> dict[str, float]:
-    """Gain/phase/delay margins and Ms of :func:`ap_loop_response` (python-control on the frequency data).
+    """Gain/phase/delay margins and Ms of :func:`ap_loop_response` (:func:`tuning.cascade.margins`, cached).
 
     Stability is taken from the discrete simulation (:func:`simulate_ap` stays bounded) by the caller.
     """
-    import control
-
-    omega = np.logspace(-1, math.log10(math.pi * LOOP_HZ), 4000)
-    resp = ap_loop_response(rate_plant, g, omega, angle=angle)
-    frd = control.frd(resp, omega)
-    gm, pm, _sm, wpc, wgc, _wms = control.stability_margins(frd)
-    ms = float(np.max(1.0 / np.abs(1.0 + resp)))
-    return {"GM": float(gm), "PM_deg": float(pm), "wc": float(wgc), "w180": float(wpc),
-            "DM_s": float(math.radians(pm) / wgc) if wgc and math.isfinite(wgc) and wgc > 0 else math.inf, "Ms": ms}
-
-
-def _sqrt_controller(error: float, p: float, accel: float, dt: float) -> float:
-    """ArduPilot's sqrt_controller (AP_Math/control.cpp), as documented: linear, then sqrt."""
-    if accel <= 0:
-        out = error * p
-    elif p == 0:
-        out = math.copysign(math.sqrt(2 * accel * abs(error)), error)
-    else:
-        linear = accel / p**2
-        out = error * p if abs(error) <= linear else math.copysign(math.sqrt(2 * accel * (abs(error) - linear / 2)), error)
-    if dt > 0:  # never overshoot the error in one step
-        out = max(min(out, abs(error) / dt), -abs(error) / dt)
-    return out
+    return cascade.margins(rate_plant, g.cascade, g.form, angle=angle).to_dict()
 
 
 def simulate_ap(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float, amplitude: float = 0.0,
                 t_step: float = 0.0, t_back: float | None = None, dist: float = 0.0, t_dist: float | None = None,
                 t_off: float | None = None, axis: str = "roll") -> dict[str, np.ndarray]:
-    """The firmware's loop at 400 Hz on the identified rate plant: angle command steps and a torque step.
+    """The firmware's loop at 400 Hz on the identified rate plant (:func:`tuning.cascade.simulate`).
 
     The input shaper is ArduPilot's first-order angle shaping (``ATC_INPUT_TC``) with
     the rate change limited by ``ATC_ACCEL_MAX``; ``dist`` is added to the plant input
     (normalized output units) from ``t_dist`` to ``t_off``. Returns ``t, r, y, u, rate``
-    (``y`` the angle, ``r`` the raw command), sampled at 400 Hz.
+    (``y`` the angle, ``r`` the raw command), sampled at 400 Hz. ``axis`` is not used (the
+    yaw form comes from ``g.yaw``).
     """
-    dt = 1.0 / LOOP_HZ
-    n = round(t_end / dt) + 1
-    b0, a0, L = rate_plant["b0"], rate_plant["a0"], rate_plant["L"]
-    nd = max(0, round(L / dt))
-    ad = math.exp(-a0 * dt)
-    bd = b0 * (1 - ad) / a0 if a0 > 0 else b0 * dt
-    accel = math.radians(g.accel_max / 100.0) if g.accel_max > 0 else math.inf
-    sq_accel = min(max(accel / 2.0, g.accel_clamp[0]), g.accel_clamp[1]) if g.accel_max > 0 else 0.0
-
-    def alpha(f: float) -> float:
-        return 1.0 if f <= 0 else dt / (dt + 1.0 / (2 * math.pi * f))
-
-    at, ae, ad_ = alpha(g.FLTT), alpha(g.FLTE), alpha(g.FLTD)
-    t = np.arange(n) * dt
-    r = np.zeros(n)
-    y = np.zeros(n)
-    u = np.zeros(n)
-    w = np.zeros(n)
-    queue = [0.0] * (nd + 1)
-    theta = omega = 0.0
-    tgt = tgt_rate = 0.0
-    ftgt = err = deriv = integ = 0.0
-    for k in range(n):
-        tk = t[k]
-        cmd = amplitude if (amplitude and tk >= t_step and (t_back is None or tk < t_back)) else 0.0
-        r[k] = cmd
-        # input shaping: desired rate toward the command with time constant input_tc, accel-limited
-        if g.input_tc > 0:
-            want = _sqrt_controller(cmd - tgt, 1.0 / g.input_tc, accel, dt)
-            step = accel * dt
-            tgt_rate = min(max(want, tgt_rate - step), tgt_rate + step)
-            tgt += tgt_rate * dt
-        else:
-            tgt, tgt_rate = cmd, 0.0
-        rate_t = _sqrt_controller(tgt - theta, g.ang_p, sq_accel, dt) + tgt_rate
-        ftgt += at * (rate_t - ftgt)
-        err_last = err
-        err += ae * ((ftgt - omega) - err)
-        deriv += ad_ * ((err - err_last) / dt - deriv)
-        integ = max(min(integ + g.I * err * dt, g.IMAX), -g.IMAX)
-        out = g.P * err + integ + g.D * deriv + g.FF * ftgt
-        out = max(min(out, 1.0), -1.0)
-        u[k] = out
-        d = dist if (t_dist is not None and tk >= t_dist and (t_off is None or tk < t_off)) else 0.0
-        queue.append(out + d)
-        u_del = queue.pop(0)
-        omega = ad * omega + bd * u_del
-        theta += omega * dt
-        y[k] = theta
-        w[k] = omega
-        if not math.isfinite(theta) or abs(theta) > 10:
-            raise ValueError("the loop diverges (unstable with these settings)")
-    return {"t": t, "r": r, "y": y, "u": u, "rate": w}
+    return cascade.simulate(rate_plant, g.cascade, g.form, t_end=t_end, amplitude=amplitude, t_step=t_step,
+                            t_back=t_back, dist=dist, t_dist=t_dist, t_off=t_off).as_dict()
 
 
 def settles(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float = 4.0) -> bool:
@@ -414,10 +303,4 @@ def settles(rate_plant: Mapping[str, float], g: AtcAxis, *, t_end: float = 4.0) 
     An unstable loop does not always diverge here: the output clips at ±1 into a limit cycle.
     Resting means |rate| < 0.5 deg/s and |angle| < 0.1 deg over the last second.
     """
-    try:
-        sim = simulate_ap(rate_plant, g, t_end=t_end, amplitude=math.radians(3.0), t_step=0.1, t_back=1.0,
-                          dist=0.02, t_dist=1.5, t_off=2.0)
-    except ValueError:
-        return False
-    tail = sim["t"] > t_end - 1.0
-    return bool(np.max(np.abs(sim["rate"][tail])) < math.radians(0.5) and np.max(np.abs(sim["y"][tail])) < math.radians(0.1))
+    return cascade.settles(rate_plant, g.cascade, g.form, t_end=t_end)
