@@ -17,7 +17,8 @@ import sys
 import tempfile
 from pathlib import Path
 
-from assistant.vehicles.px4 import SIH, Px4NotFound, find_px4
+from assistant.vehicles.px4.ident import SIH
+from assistant.vehicles.px4.peer import Px4NotFound, find_px4
 from bench._common import print_table, write_json
 from testkit.px4 import fly
 

@@ -9,19 +9,10 @@ from typing import Any
 
 from assistant.link import Link
 from assistant.params import ParamClient
-from assistant.vehicles.px4 import (
-    LogDownload,
-    Px4Flight,
-    Px4Peer,
-    Px4Plan,
-    Px4Record,
-    Px4Test,
-    RateFit,
-    download_latest,
-    expected_fit,
-    fit_rate,
-    read_records,
-)
+from assistant.vehicles.px4.flight import Px4Flight, Px4Plan, Px4Record, Px4Test
+from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate
+from assistant.vehicles.px4.peer import Px4Peer
+from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
 
 
 @dataclass

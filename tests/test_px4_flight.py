@@ -12,7 +12,8 @@ import math
 
 import pytest
 
-from assistant.vehicles.px4 import SIH, Px4NotFound, find_px4
+from assistant.vehicles.px4.ident import SIH
+from assistant.vehicles.px4.peer import Px4NotFound, find_px4
 from testkit.px4 import fly
 
 try:

@@ -16,7 +16,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from assistant.link import Link
 from assistant.params import ParamClient, ParamError, decode_value, encode_value
-from assistant.vehicles.px4 import PARAMS, Px4NotFound, Px4Peer, find_px4, param_names
+from assistant.vehicles.px4.parameters import PARAMS, param_names
+from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 
 try:
     PEER = find_px4()

@@ -14,7 +14,9 @@ from pathlib import Path
 
 import pytest
 
-from assistant.vehicles.px4 import SIH, Px4Test, expected_fit, fit_rate, read_records
+from assistant.vehicles.px4.flight import Px4Test
+from assistant.vehicles.px4.ident import SIH, expected_fit, fit_rate
+from assistant.vehicles.px4.ulog import read_records
 
 ROOT = Path(__file__).resolve().parents[1]
 ULG = ROOT.parent / "shared" / "data" / "px4-sih" / "px4-sih-steps.ulg"

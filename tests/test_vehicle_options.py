@@ -86,6 +86,8 @@ def test_option_honoured_or_refused(name, dest, tmp_path):
     profile = by_name(name)
     default = profile.tune_defaults.get(dest, GENERIC_DEFAULTS[dest])
     value = (not default) if isinstance(default, bool) else GIVEN[dest]
+    if value == default:  # this vehicle's default is the test value: take another
+        value = {"axes": "roll"}[dest]
     assert value != default
     if dest in profile.refused_options:
         with pytest.raises(OptionRefused) as info:

@@ -23,7 +23,7 @@ __all__ = ["PACKAGES", "PROFILES", "ProfileError", "OptionRefused", "SessionPart
            "VehicleProfile", "by_name", "detect", "profile_of_log"]
 
 #: The vehicle packages, in the order detection tries them.
-PACKAGES: tuple[str, ...] = ("hover", "arducopter")
+PACKAGES: tuple[str, ...] = ("hover", "arducopter", "px4")
 
 # name -> profile class (each package's ``PROFILE``), in the order of PACKAGES.
 PROFILES: dict[str, type[VehicleProfile]] = {}

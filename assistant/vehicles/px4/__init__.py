@@ -1,38 +1,9 @@
-"""PX4 multicopters: the SIH peer, parameters, the flight, the ULog, the rate-plant fit."""
+"""PX4 multicopters: the profile (light: the registry imports it), the SIH peer (``peer``), the parameter
+table (``parameters``), the flight (``flight``), the ULog (``ulog``), the rate-plant fit (``ident``), the
+firmware's cascade (``firmware``) and the session's vehicle (``vehicle``)."""
 
-from assistant.vehicles.px4.flight import (
-    DISTURB_ROTORS,
-    HOLD_MODE,
-    OFFBOARD_MODE,
-    Px4EnvelopeError,
-    Px4Flight,
-    Px4FlightError,
-    Px4Plan,
-    Px4Record,
-    Px4Telemetry,
-    Px4Test,
-    custom_mode,
-)
-from assistant.vehicles.px4.ident import SIH, RateFit, SihPhysics, expected_fit, fit_rate
-from assistant.vehicles.px4.parameters import (
-    CONTEXT,
-    PARAMS,
-    TUNED,
-    Px4Param,
-    axis_params,
-    bounds,
-    check_params,
-    firmware_defaults,
-    is_integer,
-    param_names,
-)
-from assistant.vehicles.px4.peer import BOOT_PARAMS, Px4NotFound, Px4Peer, Px4PeerError, find_px4, free_instance
-from assistant.vehicles.px4.ulog import LogDownload, Px4LogError, download_latest, read_records
+from assistant.vehicles.px4.profile import Px4Profile
 
-__all__ = [
-    "BOOT_PARAMS", "CONTEXT", "DISTURB_ROTORS", "HOLD_MODE", "OFFBOARD_MODE", "PARAMS", "SIH", "TUNED",
-    "LogDownload", "Px4EnvelopeError", "Px4Flight", "Px4FlightError", "Px4LogError", "Px4NotFound", "Px4Param",
-    "Px4Peer", "Px4PeerError", "Px4Plan", "Px4Record", "Px4Telemetry", "Px4Test", "RateFit", "SihPhysics",
-    "axis_params", "bounds", "check_params", "custom_mode", "download_latest", "expected_fit", "find_px4",
-    "firmware_defaults", "fit_rate", "free_instance", "is_integer", "param_names", "read_records",
-]
+PROFILE = Px4Profile
+
+__all__ = ["PROFILE", "Px4Profile"]

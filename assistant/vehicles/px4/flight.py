@@ -107,6 +107,15 @@ class Px4Telemetry:
     def close(self) -> None:
         self.link.remove_listener(self._on)
 
+    @property
+    def vehicle_time(self) -> float | None:
+        """Latest ATTITUDE time, s."""
+        return self.t
+
+    @property
+    def first_time(self) -> float | None:
+        return self.att[0][0] if self.att else None
+
     def _on(self, msg: Any) -> None:
         kind = msg.get_type()
         if kind == "ATTITUDE":
@@ -245,6 +254,16 @@ class Px4Record:
     @property
     def max_gap(self) -> float:
         return float(np.max(np.diff(self.t))) if self.t.size > 1 else math.inf
+
+    def to_step_data(self) -> Any:
+        """The rate-plant data of the attitude step (before the torque step) as ``identification.StepData``:
+        ``u`` the torque set-point, ``y`` the body rate (rad/s), ``r`` the rate set-point."""
+        from identification import StepData
+
+        sel = self.t < (self.t_dist if self.t_dist is not None else self.t_end)
+        return StepData(t=self.t[sel], u=self.u[sel], y=self.rate[sel], r=self.rate_target[sel],
+                        d=np.zeros(int(sel.sum())), axis=self.axis,
+                        source="px4 ULog vehicle_torque_setpoint -> vehicle_angular_velocity", loop="rate")
 
 
 class Px4Flight:

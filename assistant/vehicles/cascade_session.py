@@ -1,0 +1,323 @@
+"""What every cascade autopilot shares in a tune session (as PX4's ``rate_control`` library is shared).
+
+A cascade firmware runs an angle P feeding a rate PID; mavtune identifies the rate plant
+``b0/(s+a0) e^{-Ls}`` from the rate controller's output to the body rate, designs the paper's
+2-DOF PID on the angle plant ``b0/(s(s+a0)) e^{-Ls}`` (:func:`assistant.pipeline.design_for`: the
+same design, constraints and robust box as every vehicle), maps it onto the firmware's form
+(:func:`tuning.cascade.map_design`) and judges the mapped loop as the firmware runs it (margins of
+the cascade at its loop rate, its discrete simulation). The firmware's names, ranges, PID form,
+filters and loop rate come from a :class:`Firmware` adapter, one per vehicle package.
+
+:class:`CascadePipeline` is that pipeline for any :class:`Firmware`; its ``design`` returns a
+:class:`MappedDesign` (the ``tuning.Design`` and the parameter values it maps to) whose values the
+profile's ``gains_from_design`` reads.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from types import SimpleNamespace
+from typing import Any, Protocol
+
+import numpy as np
+
+from assistant.evaluation import Measured, measure
+from assistant.pipeline import DesignSettings, design_for
+from assistant.session import Pipeline, Prediction
+from assistant.vehicles.base import ProfileError
+
+__all__ = ["Firmware", "CascadePipeline", "MappedDesign", "cascade_gate"]
+
+
+def _f32(v: float) -> float:
+    return struct.unpack("<f", struct.pack("<f", float(v)))[0]
+
+
+class Firmware(Protocol):
+    """A cascade firmware's vocabulary: parameter names, ranges, its form of the cascade."""
+
+    name: str
+
+    def param_names(self, axis: str) -> tuple[str, ...]:
+        """The parameters of ``axis`` the session may change."""
+
+    def form(self, axis: str, params: Mapping[str, float]) -> Any:
+        """The ``tuning.cascade.CascadeForm`` the firmware runs on ``axis`` (loop rate from ``params``)."""
+
+    def to_gains(self, axis: str, params: Mapping[str, float]) -> Any:
+        """``tuning.cascade.CascadeGains`` of the parameter values ``params`` (filters included)."""
+
+    def to_params(self, axis: str, gains: Any) -> dict[str, float]:
+        """The values of :meth:`param_names` that realise ``gains``."""
+
+    def map_bounds(self, axis: str, force: bool) -> dict[str, tuple[float, float]]:
+        """Bounds of ``map_design`` (``ang_p``, ``P``, ``I``, ``D``), from the documented ranges (none if forced)."""
+
+    def check(self, params: Mapping[str, float]) -> list[str]:
+        """Problems of ``params`` against the documented ranges."""
+
+
+class _Vehicle(Protocol):
+    current: dict[str, float]
+    mapped: dict[str, dict[str, float]]
+    quality: Any
+    plan: Any
+
+
+@dataclass
+class CascadePipeline:
+    """Identification, design, mapping and judgement for a cascade firmware (see module doc).
+
+    Parameters
+    ----------
+    vehicle : object
+        The session's vehicle: ``current`` (the values it confirmed), ``mapped`` (axis -> the values
+        of the design it will push), ``plan`` (``amplitude``), and ``quality`` (set here: the test
+        is flown again when the rate fit cannot explain it).
+    firmware : Firmware
+    settings : DesignSettings, optional
+        How to design (method, T, delta, robust; ``settling`` the angle set-point settling time, s).
+    force : bool, optional
+        Map outside the documented ranges. Default False.
+    min_fit_r2 : float, optional
+        Smallest R² of the rate-plant fit below which the data are judged against their own noise
+        (``identification.quality``) instead. Default 0.95.
+    yaw_settling : float or None, optional
+        Yaw's own settling time, s; ``None``: ``settings.settling``. Default None.
+    retest_r2 : float or None, optional
+        A test whose rate fit has R² below this is flown again once (``None``: never). Default None.
+    """
+
+    vehicle: Any
+    firmware: Any
+    settings: DesignSettings = field(default_factory=lambda: DesignSettings(settling=0.3))
+    force: bool = False
+    min_fit_r2: float = 0.95
+    yaw_settling: float | None = None
+    retest_r2: float | None = None
+    identified: dict[str, Any] = field(default_factory=dict)
+    rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
+    designs: dict[str, Any] = field(default_factory=dict)
+    mappings: dict[str, Any] = field(default_factory=dict)
+    disturbance_eq: dict[str, float] = field(default_factory=dict)
+    _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant)
+
+    def __post_init__(self) -> None:
+        if self.retest_r2 is not None:
+            self.vehicle.quality = self.usable
+
+    def usable(self, rec: Any) -> bool:
+        """Whether the rate plant fits ``rec``'s step with R² >= ``retest_r2``."""
+        from identification import IdentificationError
+
+        try:
+            self._fit_rate(rec)
+        except (IdentificationError, ValueError):
+            return False
+        return bool(self._fits[id(rec)][1].fit_r2 >= (self.retest_r2 or 0.0))
+
+    def as_pipeline(self) -> Pipeline:
+        return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
+                        predict=self.predict, measure=self.measure, loop_response=self.loop_response)
+
+    # --- measuring -------------------------------------------------------------------------
+    def _d_eq(self, rec: Any) -> float:
+        """The torque step in rate-controller output units, from the plant equation.
+
+        With the rate plant ``ω' = -a0 ω + b0 (u(t - L) + d)`` fitted on the record's step part,
+        ``d = (ω' + a0 ω)/b0 - u(t - L)`` averaged over the last 60 % of the torque step: right
+        whatever the gains, also while the loop is still recovering. Taken once per axis, from the
+        first test (same motors, same thrust fraction every time).
+        """
+        if rec.t_dist is None:
+            raise ValueError(f"{rec.axis}: the test had no torque step")
+        if rec.axis not in self.disturbance_eq:
+            rate = self._fit_rate(rec)
+            t, u, w = rec.t, rec.u, rec.rate
+            win = (t >= rec.t_dist + 0.4 * (rec.t_off - rec.t_dist)) & (t < rec.t_off)
+            if win.sum() < 5:
+                raise ValueError(f"{rec.axis}: too few samples in the torque step")
+            u_delayed = np.interp(t - rate["L"], t, u)
+            d = (np.gradient(w, t) + rate["a0"] * w) / rate["b0"] - u_delayed
+            self.disturbance_eq[rec.axis] = float(np.mean(d[win]))
+        return self.disturbance_eq[rec.axis]
+
+    def _fit_rate(self, rec: Any) -> dict[str, float]:
+        """The rate plant of ``rec``'s step part (cached per record)."""
+        from identification import fit_axis
+
+        key = id(rec)
+        if key not in self._fits:
+            ident = fit_axis(rec.to_step_data(), "foptd", u_limit=None)
+            m = ident.model
+            # the fitted delay is the one after the held samples: add the hold back (the firmware's
+            # output is not held at the log's rate)
+            L = float(m.L + ident.extra.get("hold_delay", 0.0))
+            self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
+        return self._fits[key][2]
+
+    def measure(self, axis: str, rec: Any) -> Measured:
+        """IAE etc. over the attitude step (up and back), IAE_d per unit output over the torque step."""
+        if rec.t_dist is None:
+            return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_end, amplitude=rec.amplitude)
+        return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_off, amplitude=rec.amplitude,
+                       t_dist=rec.t_dist, volts=self._d_eq(rec))
+
+    # --- identify / model / design ------------------------------------------------------------
+    def identify(self, axis: str, rec: Any) -> Any:
+        """The rate plant's ``IdentifiedAxis`` (FOPTD from the rate controller's output to the body rate).
+
+        A fit below ``min_fit_r2`` is judged against the noise the data carry
+        (``identification.quality.judge_fit``: a noisy gyro is the noise floor, not a misfit).
+        """
+        from identification import NotIdentifiableError
+
+        try:
+            rate = self._fit_rate(rec)
+        except ValueError as exc:
+            raise NotIdentifiableError(f"rate-plant fit: {exc}") from exc
+        ident = self._fits[id(rec)][1]
+        if not math.isfinite(ident.fit_r2):
+            raise NotIdentifiableError("rate-plant fit: R² not finite")
+        if ident.fit_r2 < self.min_fit_r2:
+            from identification.quality import judge_fit
+
+            verdict = judge_fit(rec.to_step_data(), ident, self.min_fit_r2, u_limit=None)
+            if not verdict.ok:
+                raise NotIdentifiableError(f"rate-plant fit: {verdict.reason}")
+        self.identified[axis] = ident
+        self.rate_models[axis] = rate
+        return ident
+
+    def model(self, axis: str, ident: Any) -> Any:
+        """The angle plant ``b0/(s(s+a0)) e^{-Ls}`` of the identified rate plant (``L`` with the hold)."""
+        from identification import PlantModel
+
+        rate = self.rate_models[axis]
+        return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
+
+    def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> "MappedDesign":
+        """The design on the angle plant, mapped onto the axis's parameters (``firmware``'s form).
+
+        ``constraints`` are the design's; the mapped loop is judged by the gate (:meth:`assess`).
+        """
+        from tuning import cascade
+
+        settling = self.yaw_settling if (axis == "yaw" and self.yaw_settling is not None) else self.settings.settling
+        result = design_for(model, self.settings, constraints, identified, settling=settling)
+        pid = result.pid.to_dict()
+        current = self.vehicle.current
+        form = self.firmware.form(axis, current)
+        envelope = abs(self.vehicle.plan.amplitude) * 0.5
+        mapping = cascade.map_design(pid, self.firmware.to_gains(axis, current), form, wc=result.margins.wc,
+                                     bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
+        params = self.firmware.to_params(axis, mapping.gains)
+        problems = self.firmware.check(params)
+        if problems and not self.force:
+            raise ProfileError("mapping outside the documented ranges: " + "; ".join(problems))
+        self.designs[axis] = result
+        self.mappings[axis] = (mapping, params)
+        self.vehicle.mapped[axis] = params
+        notes = [*mapping.notes, f"set-point weights beta/gamma not expressible on {self.firmware.name}'s cascade"]
+        info = result.to_dict()
+        info[self.firmware.name] = {"params": dict(params), "notes": notes, "problems": problems,
+                                    "fit_error": mapping.fit_error,
+                                    "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
+                                                       "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
+        return MappedDesign(result=result, params=dict(params), info=info)
+
+    def _gains(self, axis: str, gains: Mapping[str, float]) -> tuple[dict[str, float], Any, Any]:
+        """The axis's full values for ``gains`` (missing ones: the vehicle's current), its cascade gains and form."""
+        params = {**self.vehicle.current, **{k: float(v) for k, v in gains.items()}}
+        form = self.firmware.form(axis, params)
+        return params, self.firmware.to_gains(axis, params), form
+
+    def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
+        """Margins of the loop the firmware runs with the values ``gains`` (not of the design).
+
+        A ``tuning.margins.Margins`` from ``tuning.cascade.margins`` (the cascade at the loop
+        rate, discrete); the mapped design must also come to rest in the simulation
+        (``tuning.cascade.settles``); values outside the documented ranges count as unstable
+        unless forced. No noise figures (NaN).
+        """
+        from tuning import cascade
+        from tuning.margins import Margins
+
+        params, g, form = self._gains(axis, gains)
+        rate = self.rate_models[axis]
+        m = cascade.margins(rate, g, form, discrete=True)
+        problems = self.firmware.check({n: params[n] for n in self.firmware.param_names(axis) if n in params})
+        stable = bool(m.PM_deg > 0 and m.GM > 1 and m.DM_s > 0)
+        mapped = self.vehicle.mapped.get(axis)
+        if stable and mapped is not None and all(_f32(params.get(n, math.nan)) == _f32(v) for n, v in mapped.items()):
+            stable = cascade.settles(rate, g, form)
+        stable = stable and not (problems and not self.force)
+        nan = math.nan
+        return Margins(stable=bool(stable), rhp_closed_loop_poles=0 if stable else 1, gm_lower=0.0, gm_upper=m.GM,
+                       gm_paper=m.GM, pm_deg=m.PM_deg, wc=m.wc, dm_s=m.DM_s, ms=m.Ms,
+                       noise_gain=nan, hf_gain=nan, effort_noise_V=nan, quantization_deg=nan)
+
+    def loop_response(self, axis: str, model: Any, gains: Mapping[str, float], omega: Any) -> np.ndarray:
+        """``L(jω)`` of the firmware's cascade with the values ``gains`` on the identified rate plant."""
+        from tuning import cascade
+
+        _params, g, form = self._gains(axis, gains)
+        return cascade.loop_response(self.rate_models[axis], g, form, np.asarray(omega, dtype=float))
+
+    def predict(self, axis: str, model: Any, gains: Mapping[str, float], rec: Any) -> Prediction:
+        """The firmware's loop at its rate with ``gains`` for ``rec``'s test, measured like the test."""
+        from tuning import cascade
+
+        _params, g, form = self._gains(axis, gains)
+        t0 = rec.t[0]
+        kw: dict[str, Any] = {}
+        if rec.t_dist is not None:
+            kw = {"dist": self._d_eq(rec), "t_dist": rec.t_dist - t0, "t_off": rec.t_off - t0}
+        sim = cascade.simulate(self.rate_models[axis], g, form, t_end=rec.t_end - t0, amplitude=rec.amplitude,
+                               t_step=rec.t_step - t0, t_back=rec.t_back - t0, **kw)
+        if rec.t_dist is None:
+            m = measure(sim.t, sim.r, sim.y, sim.u, t_step=rec.t_step - t0, t_off=rec.t_end - t0,
+                        amplitude=rec.amplitude)
+        else:
+            m = measure(sim.t, sim.r, sim.y, sim.u, t_step=rec.t_step - t0, t_off=rec.t_off - t0,
+                        amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
+        shift = rec.t_step - t0  # the report plots from the set-point step
+        return Prediction(measured=m, response=SimpleNamespace(t=sim.t - shift, r=sim.r, y=sim.y, u=sim.u))
+
+
+@dataclass(frozen=True)
+class MappedDesign:
+    """A ``tuning.Design`` with the parameter values it maps to (``params``); ``to_dict`` adds them."""
+
+    result: Any
+    params: dict[str, float]
+    info: dict[str, Any]
+
+    def to_dict(self) -> dict[str, Any]:
+        return dict(self.info)
+
+    def __getattr__(self, name: str) -> Any:
+        if name in ("result", "params", "info"):
+            raise AttributeError(name)
+        return getattr(self.result, name)
+
+
+def cascade_gate(design: Any, given: Mapping[str, Any] | None = None, *, dm_floor_s: float = 0.005) -> Any:
+    """The gate's rule set for a mapped cascade (the firmware's loop, not the design's).
+
+    Stable, PM >= the design's, DM >= the user's ``--dm-min`` or ``dm_floor_s``; gain margin and Ms
+    only where the user gave ``--gm-min``/``--ms-max`` (the design holds its own bounds on the
+    design loop; the firmware's filters move them a little). No noise bound: the cascade's
+    frequency response gives no sensor-step noise figure.
+    """
+    from tuning.search import Constraints
+
+    given = given or {}
+    pm = 30.0 if design is None else design.pm_min_deg
+    dm = given.get("dm_min")
+    return Constraints(pm_min_deg=pm, dm_min_s=dm_floor_s if dm is None else float(dm),
+                       gm_min=float(given["gm_min"]) if given.get("gm_min") is not None else 1.0,
+                       ms_max=float(given["ms_max"]) if given.get("ms_max") is not None else None)

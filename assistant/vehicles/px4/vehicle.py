@@ -1,0 +1,247 @@
+"""PX4 in a tune session: the vehicle (flights, tests from the ULog, verified pushes, restore).
+
+:class:`Px4Vehicle` is a ``VehicleLike``. Each ``test`` is one flight (:meth:`Px4Flight.fly`: arm in
+Hold, take off, OFFBOARD attitude steps and the allocator's torque steps, Hold, land, disarm),
+then the vehicle's own ULog is downloaded over LOG_REQUEST and each axis's record cut from it at
+the rate controller's rate (:mod:`assistant.vehicles.px4.ulog`). So the vehicle is on the ground
+while mavtune identifies, designs, gates and pushes: it never hovers while it computes. PX4 logs
+from arming to disarm; the rate loop needs ``SDLOG_PROFILE`` bits 3 and 4 (set at boot).
+
+Pushes and restores go through :class:`assistant.params.GainSets` (``MC_*`` values, each verified
+by its echo); the torque step's ``CA_ROTORn_CT`` are backed up as the test's own parameters and
+read back at the end.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+from assistant.link import Link, LinkError
+from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
+from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Flight, Px4FlightError, Px4Plan
+from assistant.vehicles.px4.parameters import CONTEXT, param_names
+from assistant.vehicles.px4.ulog import Px4LogError, download_latest, read_records
+
+__all__ = ["Px4Vehicle", "TEST_PARAMS"]
+
+_AXES = ("roll", "pitch", "yaw")
+#: What a test sets besides the gains: the thrust coefficients of the torque step's rotors.
+TEST_PARAMS = tuple(sorted({f"CA_ROTOR{i}_CT" for rotors in DISTURB_ROTORS.values() for i in rotors}))
+
+
+class Px4Vehicle:
+    """``VehicleLike`` for a PX4 multicopter over one link (see module doc).
+
+    Parameters
+    ----------
+    link : Link
+        The link (opened by ``connect`` if not yet; ``udpout:`` sends a HEARTBEAT first).
+    backup_path : str or Path
+        Where the JSON backup of every parameter it may change goes, before any change.
+    profile : Px4Profile
+        The vehicle's profile (its ``mapped`` values are the designs the session pushes).
+    plan : Px4Plan, optional
+        The test of one axis. Default ``Px4Plan()``.
+    altitude_m : float, optional
+        Take-off altitude, m. Default 2.5 (PX4's ``MIS_TAKEOFF_ALT`` default: a short climb).
+    rate_hz : float, optional
+        MAVLink telemetry rate for the flight's supervision, Hz. Default 50.
+    speed_floor : float, optional
+        Slowest vehicle-time speed assumed for wall deadlines. Default 0.5.
+    connect_timeout : float, optional
+        Wall s to wait for the first heartbeat. Default 10.
+    restore_budget_s : float, optional
+        Wall s a restore may take. Default 40.
+    log_path : str or Path or None, optional
+        The session's MCAP log; ``None``: none. Default None.
+    log_dir : str or Path or None, optional
+        Where the downloaded ULogs go. Default: beside the backup.
+    on_phase : callable or None, optional
+        Progress lines.
+    """
+
+    def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: Px4Plan | None = None,
+                 altitude_m: float = 2.5, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 connect_timeout: float = 10.0, restore_budget_s: float = 40.0, log_path: str | Path | None = None,
+                 log_dir: str | Path | None = None, on_phase: Callable[[str], None] | None = None) -> None:
+        self.link = link
+        self.backup_path = Path(backup_path)
+        self.profile = profile
+        self.mapped: dict[str, dict[str, float]] = profile.mapped
+        self.plan = plan or Px4Plan()
+        self.altitude_m = altitude_m
+        self.rate_hz = rate_hz
+        self.speed_floor = speed_floor
+        self.connect_timeout = connect_timeout
+        self.restore_budget_s = restore_budget_s
+        self.log_path = Path(log_path) if log_path is not None else None
+        self.log_dir = Path(log_dir) if log_dir is not None else self.backup_path.parent
+        self.on_phase = on_phase
+        self.flight: Px4Flight | None = None
+        self.gains: GainSets | None = None
+        self.recorder: McapRecorder | None = None
+        self.context: dict[str, float] = {}
+        self.test_vehicle_s = 0.0
+        self.tests_s: list[float] = []
+        self.flights_s: list[float] = []
+        self.downloads: list[dict[str, Any]] = []
+        self.close_problems: list[str] = []
+        self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
+        self.on_tick: Callable[[], None] | None = None
+
+    # --- VehicleLike ---------------------------------------------------------------------
+    def connect(self) -> None:
+        self.link.open()
+        self.link.wait_vehicle(self.connect_timeout)
+        self.flight = Px4Flight(self.link, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        self.flight.request_streams(self.rate_hz)
+        self.flight.now()
+        self.context = self.flight.params.get_many(list(CONTEXT))
+        if self.log_path is not None:
+            self.recorder = McapRecorder(self.log_path).__enter__()
+        self.event(f"connected: {self.profile.description}")
+
+    @property
+    def telemetry(self) -> Any:
+        return None if self.flight is None else self.flight.telemetry
+
+    @property
+    def current(self) -> dict[str, float]:
+        """The last values the vehicle confirmed, per parameter (with the filters and loop rate read)."""
+        return {**self.context, **({} if self.gains is None else self.gains.known)}
+
+    def event(self, text: str) -> None:
+        if self.recorder is not None:
+            self.recorder.event(self._t(), text)
+
+    def _t(self) -> float:
+        t = self.flight.telemetry.t if self.flight is not None else None
+        return float(t) if t is not None else 0.0
+
+    def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        """Back up every ``MC_*`` parameter of every axis and the torque step's ``CA_ROTORn_CT``."""
+        axes = tuple(axes)
+        self.gains = GainSets(self._flight().params, _AXES, self.backup_path, profile=self.profile, extra=TEST_PARAMS)
+        params = self.gains.snapshot()
+        self._log_params(params, None)
+        self.event(f"backup of {len(params)} parameters to {self.backup_path}")
+        return {a: self.gains.get("original", a) for a in axes}
+
+    def push(self, plan: WritePlan, label: str = "tuned") -> None:
+        """Store ``plan.goal`` as the set ``label`` and write it in its (checked) order, each verified."""
+        sets = self._gains()
+        for axis, values in plan.goal.items():
+            sets.store(label, axis, values)
+        previous = dict(sets.known)
+        self._tick()
+        stored = sets.push(plan)
+        self._log_params(stored, previous)
+        self.event(f"pushed gain set {label!r} for {','.join(plan.goal)} in {len(plan.steps)} checked writes")
+
+    def known_gains(self, axis: str) -> dict[str, float] | None:
+        return None if self.gains is None else self.gains.known_gains(axis)
+
+    @property
+    def restore_command(self) -> str:
+        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
+
+    def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
+        client = self._flight().params
+        return {axis: {n: float(v) for n, v in client.get_many(list(param_names(axis))).items()} for axis in axes}
+
+    def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
+        """One flight testing ``axes``, then the ULog downloaded and each axis's record cut from it."""
+        flight = self._flight()
+        axes = list(axes)
+        flown_before = flight.flight_s
+        self.event(f"flight: step tests on {','.join(axes)}")
+        tests = flight.fly(axes, self.plan, altitude_m=self.altitude_m)
+        self.flights_s.append(flight.flight_s - flown_before)
+        self.event(f"landed after {self.flights_s[-1]:.1f} s airborne")
+        if self.on_phase is not None:
+            self.on_phase("log download")
+        path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.flights_s)}.ulg"
+        try:
+            got = download_latest(self.link, path)
+        except (Px4LogError, TimeoutError) as exc:
+            raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
+        self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s})
+        records = read_records(path, tests)
+        spent = sum(t.t_end - t.t0 for t in tests.values())
+        self.test_vehicle_s += spent
+        self.tests_s.append(spent)
+        for axis, rec in records.items():
+            rec.parts["gains"] = dict(self.current)  # type: ignore[assignment]
+            if self.recorder is not None:
+                record_axis_test(self.recorder, rec)
+        return records
+
+    def restore(self, safe: Any = None) -> RestoreReport:
+        """Torque step off, Hold, then every changed gain back in a safe order, read back (its own budget)."""
+        flight = self._flight()
+        for p in flight.make_safe():
+            self.close_problems.append(f"make safe: {p}")
+        try:
+            report = self._gains().restore(safe, deadline_s=self.restore_budget_s)
+        except RestoreError as exc:
+            self.event(f"restore incomplete: {exc}")
+            raise
+        self.event("original gains restored (read back)")
+        return report
+
+    def check(self) -> None:
+        self.link.check()
+
+    # --- extras -------------------------------------------------------------------------------
+    def close(self) -> None:
+        """Torque step off, land if still armed, the test's own parameters back; problems are collected."""
+        flight = self.flight
+        if flight is not None and not self.link.lost:
+            try:
+                self.close_problems += flight.make_safe()
+                if flight.telemetry.armed:
+                    flight.land()
+                    self.event("landed")
+                if self.gains is not None:
+                    self._log_params(self.gains.restore_extra(), None)
+            except (Px4FlightError, LinkError, TimeoutError, ParamError) as exc:
+                self.close_problems.append(f"close: {exc}")
+            flight.telemetry.close()
+        for p in self.close_problems:
+            self.event(f"close: {p}")
+        if self.recorder is not None:
+            self.recorder.close()
+        self.link.close()
+
+    @property
+    def flight_s(self) -> float:
+        return 0.0 if self.flight is None else self.flight.flight_s
+
+    def summary(self) -> dict[str, Any]:
+        return {"flight_s": self.flight_s, "flights_s": list(self.flights_s), "tests_s": list(self.tests_s),
+                "ulogs": list(self.downloads), "close_problems": list(self.close_problems)}
+
+    def _tick(self) -> None:
+        if self.on_tick is not None:
+            self.on_tick()
+
+    def _flight(self) -> Px4Flight:
+        if self.flight is None:
+            raise LinkError("vehicle not connected (call connect first)")
+        return self.flight
+
+    def _gains(self) -> GainSets:
+        if self.gains is None:
+            raise ParamError("no backup yet: call backup() before changing any parameter")
+        return self.gains
+
+    def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
+        if self.recorder is None:
+            return
+        t = self._t()
+        for name, value in params.items():
+            prev = None if previous is None else previous.get(name)
+            self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})
