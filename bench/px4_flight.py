@@ -39,7 +39,10 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     with tempfile.TemporaryDirectory(prefix="mavtune-bench-px4-") as tmp:
         run = fly(Path(tmp), axes, speed=args.speed)
-        size = run.download.entry.size
+    if run.error is not None or run.download is None:
+        print(f"the flight aborted: {run.error}", file=sys.stderr)
+        return 1
+    size = run.download.entry.size
     print(f"PX4 SIH instance {run.instance}, speed factor {run.speed:g}; hover thrust {run.hover_thrust:.3f}")
     print(f"airborne (take-off command to disarm): {run.airborne_s:.1f} s vehicle time, flight {run.flight_wall_s:.1f} s wall "
           f"({run.airborne_s / run.flight_wall_s:.2f}x)")

@@ -12,6 +12,7 @@ from assistant.params import ParamClient
 from assistant.vehicles.px4 import (
     LogDownload,
     Px4Flight,
+    Px4FlightError,
     Px4Peer,
     Px4Plan,
     Px4Record,
@@ -35,7 +36,7 @@ class FlightRun:
     airborne_s: float
     flight_wall_s: float
     hover_thrust: float
-    download: LogDownload
+    download: LogDownload | None
     armed_read: dict[str, Any]
     records: dict[str, Px4Record] = field(default_factory=dict)
     fits: dict[str, RateFit] = field(default_factory=dict)
@@ -44,6 +45,7 @@ class FlightRun:
     ct_after: dict[str, float] = field(default_factory=dict)
     armed_after: bool = True
     problems: list[str] = field(default_factory=list)
+    error: Px4FlightError | None = None  # the flight's abort, if any (then no download)
 
 
 def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, plan: Px4Plan | None = None,
@@ -74,15 +76,22 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
 
         flight._on_phase = probe
         w0 = time.monotonic()
-        tests = flight.fly(axes, plan, altitude_m=altitude_m)
+        error: Px4FlightError | None = None
+        tests: dict[str, Px4Test] = {}
+        try:
+            tests = flight.fly(axes, plan, altitude_m=altitude_m)
+        except Px4FlightError as exc:  # the abort under test: the vehicle is read back below
+            error = exc
         wall = time.monotonic() - w0
         ct_after = client.get_many(sorted(flight.ct_original))
-        dl = download_latest(link, tmp / "flight.ulg")
+        armed = link.wait("HEARTBEAT", timeout=5.0).base_mode & 128
+        dl = download_latest(link, tmp / "flight.ulg") if error is None else None
         run = FlightRun(speed=speed, instance=peer.instance, tests=tests, phases=list(flight.phases),
                         airborne_s=flight.flight_s, flight_wall_s=wall, hover_thrust=flight.hover_thrust, download=dl,
                         armed_read=armed_read, ct_original=dict(flight.ct_original), ct_after=ct_after,
-                        armed_after=flight.telemetry.armed,
-                        problems=list(flight.problems))
+                        armed_after=bool(armed), problems=list(flight.problems), error=error)
+    if dl is None:
+        return run
     run.records = read_records(dl.path, tests)
     for axis, rec in run.records.items():
         run.fits[axis] = fit_rate(rec)

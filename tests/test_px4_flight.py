@@ -12,7 +12,7 @@ import math
 
 import pytest
 
-from assistant.vehicles.px4 import SIH, Px4NotFound, find_px4
+from assistant.vehicles.px4 import SIH, Px4EnvelopeError, Px4NotFound, Px4Plan, find_px4
 from testkit.px4 import fly
 
 try:
@@ -33,6 +33,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off < test.t_end  # type: ignore[operator]
     # a log is served while it is still written (armed, in Hold), bytes of a ULog
     assert run.armed_read["ulog_magic"] and run.armed_read["bytes"] == 64 * 1024
+    assert run.download is not None
     # the download is whole: PX4 wrote the same file (its size settled after the disarm)
     disk = sorted((tmp_path / "px4" / "rootfs" / "log").glob("*/*.ulg"))[-1]
     assert run.download.path.read_bytes() == disk.read_bytes()
@@ -58,3 +59,16 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     # the delay: the motor lag (0.05 s) seen as a delay, plus the gyro filter and a sample: 0.02..0.08 s
     assert 0.02 < fit.L < 0.08
     assert fit.b0_ci[0] < fit.b0 < fit.b0_ci[1] and (fit.b0_ci[1] - fit.b0_ci[0]) / fit.b0 < 0.5
+
+
+def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
+    # CT x2 on the right pair: the allocator commands those rotors a third less, a torque step ~4x the
+    # default's (5 deg peak); the envelope of 8 deg is left during it, the 5 deg step stays inside (overshoot < 4 %)
+    plan = Px4Plan(amplitude=math.radians(5.0), disturbance=1.0, envelope=math.radians(8.0), disturb=3.0)
+    run = fly(tmp_path, ("roll",), speed=5.0, plan=plan)
+    assert isinstance(run.error, Px4EnvelopeError), run.error
+    assert "roll: torque step" in [p for p, _ in run.phases]  # left during the torque step, not the attitude step
+    assert not run.problems, run.problems
+    # make_safe put the allocator's coefficients back (read back from the vehicle), then PX4 landed and disarmed
+    assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
+    assert not run.armed_after and run.phases[-1][0] == "land"
