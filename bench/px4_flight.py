@@ -3,7 +3,8 @@
 Starts the PX4 SIH peer ($MAVTUNE_PX4 or <repo>/../shared/peers/px4) at ``--speed``, flies each
 axis's test (10 deg attitude step and back; for every axis a CA_ROTORn_CT x1.25 torque step),
 lands, downloads the ULog over LOG_REQUEST and fits each axis's rate plant (torque set-point ->
-body rate), next to what SIH's physics gives and what the same FOPTD fit of that physics gives.
+body rate), next to what SIH's physics gives and what the same FOPTD fit of that physics gives, and each
+torque step in torque set-point units (from the fitted plant equation) next to SIH's physics.
 
     python -m bench.px4_flight [--speed 5] [--axes roll,pitch,yaw]
 
@@ -60,17 +61,20 @@ def main(argv: list[str] | None = None) -> int:
         exp = run.expected[axis]
         rows.append({"axis": axis, "b0": fit.b0, "b0_lo": fit.b0_ci[0], "b0_hi": fit.b0_ci[1], "a0": fit.a0, "L": fit.L,
                      "r2": fit.fit_r2, "b0_phys": SIH.b0(axis), "b0_phys_fit": exp["b0"], "ratio": fit.b0 / exp["b0"],
-                     "L_phys_fit": exp["L"], "a0_phys": SIH.a0(axis)})
+                     "L_phys_fit": exp["L"], "a0_phys": SIH.a0(axis), "d_eq": run.d_eq.get(axis),
+                     "d_phys": SIH.torque_step(axis, run.tests[axis].disturbance) if axis in run.d_eq else None})
     print_table(rows, [("axis", "axis", ""), ("b0", "b0", ".4g"), ("b0_lo", "b0 95% lo", ".4g"), ("b0_hi", "hi", ".4g"),
                        ("a0", "a0 1/s", ".3g"), ("L", "L s", ".3f"), ("r2", "R2", ".3f"), ("b0_phys", "b0 physics", ".4g"),
                        ("b0_phys_fit", "FOPTD of physics", ".4g"), ("ratio", "fit/physics-fit", ".3f"),
-                       ("L_phys_fit", "its L", ".3f"), ("a0_phys", "a0 physics", ".3g")])
+                       ("L_phys_fit", "its L", ".3f"), ("a0_phys", "a0 physics", ".3g"), ("d_eq", "torque step", ".4f"),
+                       ("d_phys", "physics", ".4f")])
+    print("torque step in torque set-point units: from the fitted plant equation, and SIH's physics (yaw: magnitude)")
     path = write_json("px4_flight", {
         "speed": run.speed, "airborne_s": run.airborne_s, "flight_wall_s": run.flight_wall_s,
         "hover_thrust": run.hover_thrust, "phases": run.phases, "tests": {a: t.to_dict() for a, t in run.tests.items()},
         "armed_read": ar, "download": {"bytes": size, "wall_s": dl.stats.wall_s, "mb_s": dl.rate_mb_s,
                                        "rounds": dl.stats.rounds, "settle_wall_s": dl.settle_wall_s},
-        "fits": {a: f.to_dict() for a, f in run.fits.items()}, "expected": run.expected, "table": rows,
+        "fits": {a: f.to_dict() for a, f in run.fits.items()}, "expected": run.expected, "d_eq": run.d_eq, "table": rows,
     }, args.out)
     print(f"wrote {path}")
     return 0

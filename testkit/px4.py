@@ -22,6 +22,7 @@ from assistant.vehicles.px4 import (
     expected_fit,
     fit_rate,
     read_records,
+    torque_step_equivalent,
 )
 
 
@@ -41,6 +42,7 @@ class FlightRun:
     records: dict[str, Px4Record] = field(default_factory=dict)
     fits: dict[str, RateFit] = field(default_factory=dict)
     expected: dict[str, dict[str, float]] = field(default_factory=dict)
+    d_eq: dict[str, float] = field(default_factory=dict)  # torque step, torque set-point units
     ct_original: dict[str, float] = field(default_factory=dict)
     ct_after: dict[str, float] = field(default_factory=dict)
     armed_after: bool = True
@@ -96,4 +98,6 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
     for axis, rec in run.records.items():
         run.fits[axis] = fit_rate(rec)
         run.expected[axis] = expected_fit(rec)
+        if rec.t_dist is not None:
+            run.d_eq[axis] = torque_step_equivalent(rec, run.fits[axis])
     return run

@@ -42,6 +42,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     assert rec.t.size > 200 and rec.max_gap < 0.02  # 250 Hz rate loop, no dropouts
     # the step is in the log at the commanded time (PX4 stamps the set-point on arrival: within 0.1 s)
     assert abs(rec.t_step - test.t_step) < 0.1 and abs(rec.t_dist - test.t_dist) < 0.1  # type: ignore[operator]
+    assert abs(rec.t_off - test.t_off) < 0.1  # the ULog's parameter changes: on, then back
     # the response: the roll angle reached the 10 deg step (SIH's EKF tilt is off by up to 1-2 deg)
     hold = (rec.t > rec.t_step + 0.8) & (rec.t < rec.t_back)
     assert abs(rec.y[hold].mean() - rec.amplitude) < math.radians(2.0)
@@ -59,6 +60,12 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     # the delay: the motor lag (0.05 s) seen as a delay, plus the gyro filter and a sample: 0.02..0.08 s
     assert 0.02 < fit.L < 0.08
     assert fit.b0_ci[0] < fit.b0 < fit.b0_ci[1] and (fit.b0_ci[1] - fit.b0_ci[0]) / fit.b0 < 0.5
+    # the torque step: CT x1.25 on the right pair makes the pairs' commands differ by 2 m_h 0.25/2.25 (m_h =
+    # g/(4 T_MAX) = 0.49): 0.218 N m = +0.077 in torque set-point units (physics, SIH.torque_step). From the
+    # plant equation it is about -mean(u) once recovered, so the b0 bias barely enters; ±10 %: the hover
+    # thrust (0.48-0.50) and the mean of the noisy output over 1.5 s
+    assert SIH.torque_step("roll", 0.25) == pytest.approx(0.0770, abs=1e-4)
+    assert run.d_eq["roll"] == pytest.approx(SIH.torque_step("roll", 0.25), rel=0.10)
 
 
 def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import pytest
 
-from assistant.vehicles.px4 import SIH, Px4Test, expected_fit, fit_rate, read_records
+from assistant.vehicles.px4 import SIH, Px4Test, expected_fit, fit_rate, read_records, torque_step_equivalent
 
 ROOT = Path(__file__).resolve().parents[1]
 ULG = ROOT.parent / "shared" / "data" / "px4-sih" / "px4-sih-steps.ulg"
@@ -74,3 +74,25 @@ def test_judgement_refuses_a_wrong_model():
                                     extra=dict(fit.ident.extra))
         verdict = judge_fit(data, wrong, 0.8)
         assert not verdict.ok and verdict.lowband_r2 < 0.8, verdict
+
+
+@pytest.mark.parametrize("axis, steps, dist", [
+    ("roll", (36.0, 37.512, 39.600, 41.6), (63.812, 65.812, 70.900, 75.9)),
+    ("pitch", (49.912, 51.412, 53.512, 55.5), (80.0, 82.000, 87.100, 92.1)),
+])
+def test_torque_steps_against_physics(axis, steps, dist):
+    # the README's timeline: the CA_ROTORn_CT x1.25 torque steps (roll: right pair, pitch: front pair)
+    t0, t_step, t_back, t_end = steps
+    d0, t_dist, t_off, d_end = dist
+    amp = math.radians(10.0)
+    step = Px4Test(axis=axis, t0=t0, t_step=t_step, t_back=t_back, t_dist=None, t_off=t_end, t_end=t_end,
+                   amplitude=amp, disturbance=0.0)
+    held = Px4Test(axis=axis, t0=d0, t_step=d0, t_back=d0, t_dist=t_dist, t_off=t_off, t_end=d_end,
+                   amplitude=amp, disturbance=0.25)
+    recs = read_records(ULG, {axis: step})
+    rec_d = read_records(ULG, {axis: held})[axis]
+    assert abs(rec_d.t_dist - t_dist) < 0.005 and abs(rec_d.t_off - t_off) < 0.005  # the ULog's parameter changes
+    d = torque_step_equivalent(rec_d, fit_rate(recs[axis]))
+    # physics: 2 m_h 0.25/2.25 between the pairs, m_h = g/(4 T_MAX): ±0.077 in torque set-point units
+    # (roll +: right down; pitch -: nose down); ±10 %: the hover thrust and the noisy output's mean
+    assert d == pytest.approx(SIH.torque_step(axis, 0.25), rel=0.10)

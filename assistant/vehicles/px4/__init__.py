@@ -13,7 +13,7 @@ from assistant.vehicles.px4.flight import (
     Px4Test,
     custom_mode,
 )
-from assistant.vehicles.px4.ident import SIH, RateFit, SihPhysics, expected_fit, fit_rate
+from assistant.vehicles.px4.ident import SIH, RateFit, SihPhysics, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.parameters import (
     CONTEXT,
     PARAMS,
@@ -34,5 +34,5 @@ __all__ = [
     "LogDownload", "Px4EnvelopeError", "Px4Flight", "Px4FlightError", "Px4LogError", "Px4NotFound", "Px4Param",
     "Px4Peer", "Px4PeerError", "Px4Plan", "Px4Record", "Px4Telemetry", "Px4Test", "RateFit", "SihPhysics",
     "axis_params", "bounds", "check_params", "custom_mode", "download_latest", "expected_fit", "find_px4",
-    "firmware_defaults", "fit_rate", "free_instance", "is_integer", "param_names", "read_records",
+    "firmware_defaults", "fit_rate", "free_instance", "is_integer", "param_names", "read_records", "torque_step_equivalent",
 ]

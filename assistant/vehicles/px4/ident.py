@@ -24,7 +24,7 @@ import numpy as np
 
 from assistant.vehicles.px4.flight import Px4Record
 
-__all__ = ["RateFit", "fit_rate", "SihPhysics", "SIH", "expected_fit"]
+__all__ = ["RateFit", "fit_rate", "SihPhysics", "SIH", "expected_fit", "torque_step_equivalent"]
 
 
 @dataclass(frozen=True)
@@ -97,6 +97,21 @@ class SihPhysics:
     def a0(self, axis: str) -> float:
         return self.kdw / self.inertia[("roll", "pitch", "yaw").index(axis)]
 
+    def torque_step(self, axis: str, rise: float, mass: float = 1.0, g: float = 9.80665) -> float:
+        """The CA_ROTORn_CT torque step in torque set-point units (roll +: right down; pitch −: nose down).
+
+        The allocator, believing two rotors ``1 + rise`` times stronger, keeps their commands in the ratio
+        ``1 : 1 + rise`` to the other two; with the real total thrust at the weight (each motor ``m_h`` =
+        ``m g / (4 T_MAX)`` on average) the pairs differ by ``2 m_h rise / (2 + rise)``. Roll/pitch torque
+        ``2 L T_MAX`` times that, yaw ``2 Q_MAX`` times it (magnitude), over the torque of a unit set-point.
+        """
+        k = ("roll", "pitch", "yaw").index(axis)
+        m_h = mass * g / (4.0 * self.t_max)
+        diff = 2.0 * m_h * rise / (2.0 + rise)
+        if k < 2:
+            return (1.0 if k == 0 else -1.0) * 2.0 * self.arm * self.t_max * diff / (4.0 * self.arm * self.t_max / math.sqrt(2.0))
+        return 2.0 * self.q_max * diff / (4.0 * self.q_max)
+
     def simulate(self, axis: str, t: np.ndarray, u: np.ndarray) -> np.ndarray:
         """The body rate the physics gives for the input ``u`` (held between samples), through the gyro filter."""
         from scipy import signal
@@ -130,3 +145,26 @@ def expected_fit(rec: Px4Record, physics: SihPhysics = SIH) -> dict[str, float]:
                      amplitude=rec.amplitude, disturbance=0.0)
     fit = fit_rate(twin)
     return {"b0_physics": physics.b0(rec.axis), "a0_physics": physics.a0(rec.axis), "b0": fit.b0, "a0": fit.a0, "L": fit.L}
+
+
+def torque_step_equivalent(rec: Px4Record, fit: RateFit) -> float:
+    """The torque step of ``rec`` in torque set-point units, from the fitted plant equation.
+
+    With ``ω' = -a0 ω + b0 (u(t - L) + d)``: ``d = (ω' + a0 ω)/b0 - u(t - L)`` averaged over the
+    last 60 % of the torque step (right also while the loop still recovers), as the ArduCopter
+    pipeline measures its motor-loss step.
+
+    Raises
+    ------
+    ValueError
+        The record has no torque step, or too few samples in it.
+    """
+    if rec.t_dist is None:
+        raise ValueError(f"{rec.axis}: the test had no torque step")
+    t, u, w = rec.t, rec.u, rec.rate
+    win = (t >= rec.t_dist + 0.4 * (rec.t_off - rec.t_dist)) & (t < rec.t_off)
+    if win.sum() < 5:
+        raise ValueError(f"{rec.axis}: too few samples in the torque step")
+    u_delayed = np.interp(t - fit.L, t, u)
+    d = (np.gradient(w, t) + fit.a0 * w) / fit.b0 - u_delayed
+    return float(np.mean(d[win]))

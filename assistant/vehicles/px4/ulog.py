@@ -153,9 +153,13 @@ def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px
     angles = _euler(_quat(att, "q"))
     att_sp = data["vehicle_attitude_setpoint"]
     sp_t, sp_angles = (att_sp["timestamp"] * 1e-6, _euler(_quat(att_sp, "q_d"))) if att_sp is not None else (None, None)
+    # the times a parameter's value changed (PX4 logs a changed parameter again when another one changes)
     changes: dict[str, list[tuple[float, float]]] = {}
+    last = {k: float(v) for k, v in ulog.initial_parameters.items()}
     for stamp, name, value in ulog.changed_parameters:
-        changes.setdefault(name, []).append((stamp * 1e-6, float(value)))
+        if last.get(name) != float(value):
+            changes.setdefault(name, []).append((stamp * 1e-6, float(value)))
+        last[name] = float(value)
     out = {}
     for axis, test in tests.items():
         k = _AXIS_INDEX[axis]
