@@ -58,7 +58,9 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
     listed and its first 64 kB read over LOG_REQUEST, to measure whether and how fast that works mid-flight.
     """
     plan = plan or Px4Plan()
-    with Px4Peer(speed, run_dir=tmp / "px4") as peer, Link(peer.connect_url) as link:
+    # lost_after 10 heartbeat periods: on a loaded machine the reader of a log download can lag seconds behind
+    # the datagrams (measured: a 3.1 s silence at a load average of 15), heartbeats queued behind LOG_DATA
+    with Px4Peer(speed, run_dir=tmp / "px4") as peer, Link(peer.connect_url, lost_after=10.0) as link:
         link.wait_vehicle(15.0)
         client = ParamClient(link, timeout=1.0, retries=6)
         flight = Px4Flight(link, speed_floor=max(0.3, speed / 10.0), params=client)
