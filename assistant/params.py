@@ -196,9 +196,15 @@ class ParamClient:
         return decode_value(msg, self.bytewise)
 
     def encode(self, name: str, value: float) -> tuple[float, int]:
-        """``(param_value, param_type)`` of a ``PARAM_SET`` of ``value`` (the type as last heard; REAL32 if unknown)."""
+        """``(param_value, param_type)`` of a ``PARAM_SET`` of ``value``.
+
+        A bytewise vehicle gets the type as last heard (REAL32 if unknown); any other vehicle the float
+        value typed REAL32, as before (it converts by C cast).
+        """
+        if not self.bytewise:
+            return _f32(value), _REAL32
         kind = self.types.get(name, _REAL32)
-        return encode_value(name, value, kind, self.bytewise), kind
+        return encode_value(name, value, kind, True), kind
 
     @staticmethod
     def _name_bytes(name: str) -> bytes:
