@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from assistant.link import Link
 from assistant.params import ParamClient, ParamError, decode_value, encode_value
-from assistant.vehicles.px4 import PARAMS, Px4NotFound, Px4Peer, find_px4, param_names
+from assistant.vehicles.px4 import PARAMS, Px4NotFound, Px4Peer, find_px4, is_px4_multirotor, param_names
 
 try:
     PEER = find_px4()
@@ -77,6 +77,8 @@ def test_table_is_pxs_metadata():
 def test_read_and_write_on_px4(tmp_path):
     with Px4Peer(1.0, run_dir=tmp_path) as peer, Link(peer.connect_url) as link:
         link.wait_vehicle(15.0)
+        hb = link.vehicle_heartbeat
+        assert is_px4_multirotor(hb.autopilot, hb.type) and link.target_system == peer.instance + 1
         client = ParamClient(link)
         assert client.bytewise  # from the HEARTBEAT (MAV_AUTOPILOT_PX4) ...
         assert client.detect_encoding()  # ... and from AUTOPILOT_VERSION's PARAM_ENCODE_BYTEWISE
@@ -89,3 +91,19 @@ def test_read_and_write_on_px4(tmp_path):
         assert client.get("MC_ROLLRATE_P") == pytest.approx(0.16, abs=1e-7)
         with pytest.raises(ParamError):  # a float for an integer parameter is refused here, not sent as bits
             client.set("SDLOG_PROFILE", 2.5)
+
+
+@needs_peer
+def test_two_peers_get_their_own_instances(tmp_path):
+    # instances are machine-global (/tmp/px4_lock-N): the second start must pick another free one
+    with Px4Peer(1.0, run_dir=tmp_path / "a") as a, Px4Peer(1.0, run_dir=tmp_path / "b") as b:
+        assert a.instance != b.instance and a.connect_url != b.connect_url
+        for peer in (a, b):
+            with Link(peer.connect_url) as link:
+                assert link.wait_vehicle(15.0) == (peer.instance + 1, 1)
+    assert a.proc is not None and a.proc.returncode == 0 and b.proc is not None and b.proc.returncode == 0
+
+
+def test_absent_peer_is_a_clear_error(tmp_path):
+    with pytest.raises(Px4NotFound, match="MAVTUNE_PX4"):
+        find_px4(tmp_path)

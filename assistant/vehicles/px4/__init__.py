@@ -24,6 +24,7 @@ from assistant.vehicles.px4.parameters import (
     check_params,
     firmware_defaults,
     is_integer,
+    is_px4_multirotor,
     param_names,
 )
 from assistant.vehicles.px4.peer import BOOT_PARAMS, Px4NotFound, Px4Peer, Px4PeerError, find_px4, free_instance
@@ -34,5 +35,5 @@ __all__ = [
     "LogDownload", "Px4EnvelopeError", "Px4Flight", "Px4FlightError", "Px4LogError", "Px4NotFound", "Px4Param",
     "Px4Peer", "Px4PeerError", "Px4Plan", "Px4Record", "Px4Telemetry", "Px4Test", "RateFit", "SihPhysics",
     "axis_params", "bounds", "check_params", "custom_mode", "download_latest", "expected_fit", "find_px4",
-    "firmware_defaults", "fit_rate", "free_instance", "is_integer", "param_names", "read_records", "torque_step_equivalent",
+    "firmware_defaults", "fit_rate", "free_instance", "is_integer", "is_px4_multirotor", "param_names", "read_records", "torque_step_equivalent",
 ]

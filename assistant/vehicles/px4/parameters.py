@@ -18,10 +18,17 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 
 __all__ = ["Px4Param", "PARAMS", "AXES", "TUNED", "CONTEXT", "param_names", "axis_params", "bounds",
-           "check_params", "firmware_defaults", "is_integer"]
+           "check_params", "firmware_defaults", "is_integer", "is_px4_multirotor"]
 
 INF = math.inf
 AXES = ("roll", "pitch", "yaw")
+_MAV_AUTOPILOT_PX4 = 12
+_MULTIROTORS = {2, 3, 4, 13, 14, 15}  # MAV_TYPE quad, coaxial, heli, hexa, octo, tricopter
+
+
+def is_px4_multirotor(autopilot: int, vehicle_type: int) -> bool:
+    """Whether a HEARTBEAT's ``autopilot``/``type`` is PX4 (``MAV_AUTOPILOT_PX4``) on a multirotor."""
+    return int(autopilot) == _MAV_AUTOPILOT_PX4 and int(vehicle_type) in _MULTIROTORS
 
 
 @dataclass(frozen=True)
