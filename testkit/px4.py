@@ -9,8 +9,8 @@ from typing import Any
 
 from assistant.link import Link
 from assistant.params import ParamClient
-from assistant.vehicles.px4.flight import Px4Flight, Px4Plan, Px4Record, Px4Test
-from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate
+from assistant.vehicles.px4.flight import Px4Flight, Px4FlightError, Px4Plan, Px4Record, Px4Test
+from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.peer import Px4Peer
 from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
 
@@ -26,15 +26,17 @@ class FlightRun:
     airborne_s: float
     flight_wall_s: float
     hover_thrust: float
-    download: LogDownload
+    download: LogDownload | None
     armed_read: dict[str, Any]
     records: dict[str, Px4Record] = field(default_factory=dict)
     fits: dict[str, RateFit] = field(default_factory=dict)
     expected: dict[str, dict[str, float]] = field(default_factory=dict)
+    d_eq: dict[str, float] = field(default_factory=dict)  # torque step, torque set-point units
     ct_original: dict[str, float] = field(default_factory=dict)
     ct_after: dict[str, float] = field(default_factory=dict)
     armed_after: bool = True
     problems: list[str] = field(default_factory=list)
+    error: Px4FlightError | None = None  # the flight's abort, if any (then no download)
 
 
 def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, plan: Px4Plan | None = None,
@@ -45,7 +47,9 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
     listed and its first 64 kB read over LOG_REQUEST, to measure whether and how fast that works mid-flight.
     """
     plan = plan or Px4Plan()
-    with Px4Peer(speed, run_dir=tmp / "px4") as peer, Link(peer.connect_url) as link:
+    # lost_after 10 heartbeat periods: on a loaded machine the reader of a log download can lag seconds behind
+    # the datagrams (measured: a 3.1 s silence at a load average of 15), heartbeats queued behind LOG_DATA
+    with Px4Peer(speed, run_dir=tmp / "px4") as peer, Link(peer.connect_url, lost_after=10.0) as link:
         link.wait_vehicle(15.0)
         client = ParamClient(link, timeout=1.0, retries=6)
         flight = Px4Flight(link, speed_floor=max(0.3, speed / 10.0), params=client)
@@ -65,17 +69,26 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
 
         flight._on_phase = probe
         w0 = time.monotonic()
-        tests = flight.fly(axes, plan, altitude_m=altitude_m)
+        error: Px4FlightError | None = None
+        tests: dict[str, Px4Test] = {}
+        try:
+            tests = flight.fly(axes, plan, altitude_m=altitude_m)
+        except Px4FlightError as exc:  # the abort under test: the vehicle is read back below
+            error = exc
         wall = time.monotonic() - w0
         ct_after = client.get_many(sorted(flight.ct_original))
-        dl = download_latest(link, tmp / "flight.ulg")
+        armed = link.wait("HEARTBEAT", timeout=5.0).base_mode & 128
+        dl = download_latest(link, tmp / "flight.ulg") if error is None else None
         run = FlightRun(speed=speed, instance=peer.instance, tests=tests, phases=list(flight.phases),
                         airborne_s=flight.flight_s, flight_wall_s=wall, hover_thrust=flight.hover_thrust, download=dl,
                         armed_read=armed_read, ct_original=dict(flight.ct_original), ct_after=ct_after,
-                        armed_after=flight.telemetry.armed,
-                        problems=list(flight.problems))
+                        armed_after=bool(armed), problems=list(flight.problems), error=error)
+    if dl is None:
+        return run
     run.records = read_records(dl.path, tests)
     for axis, rec in run.records.items():
         run.fits[axis] = fit_rate(rec)
         run.expected[axis] = expected_fit(rec)
+        if rec.t_dist is not None:
+            run.d_eq[axis] = torque_step_equivalent(rec, run.fits[axis])
     return run

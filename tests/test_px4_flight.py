@@ -12,6 +12,7 @@ import math
 
 import pytest
 
+from assistant.vehicles.px4.flight import Px4EnvelopeError, Px4Plan
 from assistant.vehicles.px4.ident import SIH
 from assistant.vehicles.px4.peer import Px4NotFound, find_px4
 from testkit.px4 import fly
@@ -34,6 +35,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off < test.t_end  # type: ignore[operator]
     # a log is served while it is still written (armed, in Hold), bytes of a ULog
     assert run.armed_read["ulog_magic"] and run.armed_read["bytes"] == 64 * 1024
+    assert run.download is not None
     # the download is whole: PX4 wrote the same file (its size settled after the disarm)
     disk = sorted((tmp_path / "px4" / "rootfs" / "log").glob("*/*.ulg"))[-1]
     assert run.download.path.read_bytes() == disk.read_bytes()
@@ -42,6 +44,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     assert rec.t.size > 200 and rec.max_gap < 0.02  # 250 Hz rate loop, no dropouts
     # the step is in the log at the commanded time (PX4 stamps the set-point on arrival: within 0.1 s)
     assert abs(rec.t_step - test.t_step) < 0.1 and abs(rec.t_dist - test.t_dist) < 0.1  # type: ignore[operator]
+    assert abs(rec.t_off - test.t_off) < 0.1  # the ULog's parameter changes: on, then back
     # the response: the roll angle reached the 10 deg step (SIH's EKF tilt is off by up to 1-2 deg)
     hold = (rec.t > rec.t_step + 0.8) & (rec.t < rec.t_back)
     assert abs(rec.y[hold].mean() - rec.amplitude) < math.radians(2.0)
@@ -59,3 +62,22 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     # the delay: the motor lag (0.05 s) seen as a delay, plus the gyro filter and a sample: 0.02..0.08 s
     assert 0.02 < fit.L < 0.08
     assert fit.b0_ci[0] < fit.b0 < fit.b0_ci[1] and (fit.b0_ci[1] - fit.b0_ci[0]) / fit.b0 < 0.5
+    # the torque step: CT x1.25 on the right pair makes the pairs' commands differ by 2 m_h 0.25/2.25 (m_h =
+    # g/(4 T_MAX) = 0.49): 0.218 N m = +0.077 in torque set-point units (physics, SIH.torque_step). From the
+    # plant equation it is about -mean(u) once recovered, so the b0 bias barely enters; ±10 %: the hover
+    # thrust (0.48-0.50) and the mean of the noisy output over 1.5 s
+    assert SIH.torque_step("roll", 0.25) == pytest.approx(0.0770, abs=1e-4)
+    assert run.d_eq["roll"] == pytest.approx(SIH.torque_step("roll", 0.25), rel=0.10)
+
+
+def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
+    # CT x2 on the right pair: the allocator commands those rotors a third less, a torque step ~4x the
+    # default's (5 deg peak); the envelope of 8 deg is left during it, the 5 deg step stays inside (overshoot < 4 %)
+    plan = Px4Plan(amplitude=math.radians(5.0), disturbance=1.0, envelope=math.radians(8.0), disturb=3.0)
+    run = fly(tmp_path, ("roll",), speed=5.0, plan=plan)
+    assert isinstance(run.error, Px4EnvelopeError), run.error
+    assert "roll: torque step" in [p for p, _ in run.phases]  # left during the torque step, not the attitude step
+    assert not run.problems, run.problems
+    # make_safe put the allocator's coefficients back (read back from the vehicle), then PX4 landed and disarmed
+    assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
+    assert not run.armed_after and run.phases[-1][0] == "land"

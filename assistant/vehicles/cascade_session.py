@@ -321,3 +321,83 @@ def cascade_gate(design: Any, given: Mapping[str, Any] | None = None, *, dm_floo
     return Constraints(pm_min_deg=pm, dm_min_s=dm_floor_s if dm is None else float(dm),
                        gm_min=float(given["gm_min"]) if given.get("gm_min") is not None else 1.0,
                        ms_max=float(given["ms_max"]) if given.get("ms_max") is not None else None)
+
+
+def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[str, Any], angles: Mapping[str, Any],
+                    axes: tuple[str, ...], *, settings: DesignSettings | None = None, constraints: Any = None,
+                    amplitude_rad: float = math.radians(10.0)) -> dict[str, Any]:
+    """Offline proposals of a cascade firmware's log: per axis the rate plant, the values in force and the design's.
+
+    Parameters
+    ----------
+    firmware : Firmware
+    params : mapping
+        The parameter values the log records (the gains in force, filters, loop rate).
+    rates, angles : mapping
+        ``identification.read_log`` of the log's rate loop and angle loop, per axis.
+    axes : tuple of str
+        The axes to propose for.
+    settings, constraints : optional
+        The design's (default: 0.3 s settling, the design's own bounds).
+    amplitude_rad : float, optional
+        The angle step the mapping keeps the angle loop linear for (half of it). Default 10 deg.
+
+    Returns
+    -------
+    dict
+        Per axis: ``model`` (b0, a0, L, fit_r2), ``windows``, ``current`` and ``proposed`` values,
+        ``margins_current``/``margins_proposed`` of the firmware's loop, ``notes``, ``problems``; or
+        ``error`` saying why not, and which test to fly.
+    """
+    from identification import IdentificationError, fit_axis
+    from identification.segment import find_steps
+    from tuning import TuningError
+
+    out: dict[str, Any] = {}
+    for axis in axes:
+        names = firmware.param_names(axis)
+        missing = [n for n in names if n not in params]
+        if missing:
+            out[axis] = {"error": "the log records no " + ", ".join(missing)}
+            continue
+        if axis not in rates or axis not in angles:
+            out[axis] = {"error": "the log has no rate-loop samples for this axis"}
+            continue
+        windows = find_steps(angles[axis])
+        if not windows:
+            out[axis] = {"error": f"no attitude step in the log: fly a {math.degrees(amplitude_rad):.0f} deg {axis} step "
+                                  "(mavtune tune flies it) to identify this axis"}
+            continue
+        try:
+            ident = fit_axis(rates[axis], "foptd", windows, u_limit=None)
+        except IdentificationError as exc:
+            out[axis] = {"error": f"not identified: {exc}"}
+            continue
+        vehicle = SimpleNamespace(current=dict(params), mapped={}, plan=SimpleNamespace(amplitude=amplitude_rad),
+                                  quality=None)
+        pipe = CascadePipeline(vehicle, firmware, settings=settings or DesignSettings(settling=0.3))
+        m = ident.model
+        plant = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L + ident.extra.get("hold_delay", 0.0))}
+        pipe.rate_models[axis] = plant
+        current = {n: float(params[n]) for n in names}
+        entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2),
+                                           "b0_ci": [float(v) for v in ident.b0_ci],
+                                           "L_ci": [float(v) for v in ident.L_ci]},
+                                 "windows": [list(w) for w in windows], "current": current}
+        entry["margins_current"] = _margins_json(pipe.assess(axis, None, current))
+        try:
+            design = pipe.design(axis, pipe.model(axis, ident), constraints, ident)
+        except (TuningError, ProfileError, ValueError) as exc:
+            entry["error"] = f"no design: {exc}"
+            out[axis] = entry
+            continue
+        info = design.info[firmware.name]
+        entry.update(design=design.result.pid.to_dict(), T=design.result.T, proposed=dict(design.params),
+                     margins_proposed=_margins_json(pipe.assess(axis, None, design.params)), notes=info["notes"],
+                     problems=info["problems"])
+        out[axis] = entry
+    return out
+
+
+def _margins_json(m: Any) -> dict[str, Any]:
+    return {"stable": bool(m.stable), "PM_deg": m.pm_deg, "GM": m.gm_upper, "DM_s": m.dm_s, "Ms": m.ms, "wc": m.wc}

@@ -134,3 +134,18 @@ class Px4Profile(VehicleProfile):
     @classmethod
     def writes_log(cls, source: str) -> bool:
         return str(source).lower().endswith(".ulg")
+
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
+        """``MC_*`` proposals for a ULog (:func:`~assistant.vehicles.px4.analysis.propose_mc`); yaw: why not."""
+        from assistant.vehicles.px4.analysis import propose_mc
+
+        if not self.writes_log(source):
+            return None
+        if progress is not None:
+            progress("PX4: rate loops and MC_* proposal")
+        try:
+            out = propose_mc(source)
+        except (OSError, ValueError, KeyError) as exc:
+            return {"error": f"no MC_* proposal: {exc}"}
+        out["yaw"] = {"error": f"not proposed: {YAW_REASON}"}
+        return out

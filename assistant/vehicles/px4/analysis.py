@@ -1,0 +1,40 @@
+"""Offline: ``MC_*`` proposals from a PX4 ULog (``.ulg``).
+
+The rate plant ``b0/(s+a0) e^{-Ls}`` of roll and pitch is identified from ``vehicle_torque_setpoint``
+to ``vehicle_angular_velocity`` (``identification.readers_ulog``) inside the attitude-step windows
+found on the angle; the gains in force are the log's parameters (initial values with their changes
+applied). The design and its mapping are those of ``mavtune tune`` on PX4 (the shared cascade
+pipeline with PX4's firmware adapter).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+__all__ = ["propose_mc", "read_params"]
+
+
+def read_params(path: str | Path) -> dict[str, float]:
+    """The parameter values a ULog records: its initial values, then its changes in order (the last holds)."""
+    from pyulog import ULog
+
+    ulog = ULog(str(path), [], disable_str_exceptions=True)
+    params = {str(k): float(v) for k, v in ulog.initial_parameters.items()}
+    for _stamp, name, value in ulog.changed_parameters:
+        params[str(name)] = float(value)
+    return params
+
+
+def propose_mc(path: str | Path) -> dict[str, Any]:
+    """Identify, design and map roll and pitch of a ULog; the JSON-ready proposal per axis (or why not)."""
+    from identification import read_log
+
+    from assistant.vehicles.cascade_session import propose_offline
+    from assistant.vehicles.px4.firmware import PX4_FIRMWARE
+    from assistant.vehicles.px4.profile import Px4Profile
+
+    params = read_params(path)
+    rates = read_log(path, loop="rate")
+    angles = read_log(path, loop="angle")
+    return propose_offline(PX4_FIRMWARE, params, rates, angles, Px4Profile.axes)
