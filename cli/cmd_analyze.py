@@ -64,6 +64,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 
 def _print_analyze(out: dict[str, Any]) -> None:
     lines = [f"mavtune analyze {out['log']}"]
+    own = out.get("vehicle")  # a vehicle's log: its proposal is in its own parameters, below
     for axis, o in out["axes"].items():
         if o.get("error"):
             lines.append(f"{axis}: {o['error']}")
@@ -73,7 +74,8 @@ def _print_analyze(out: dict[str, Any]) -> None:
         lines.append(f"{axis}: {o.get('loop', 'angle')} loop, model {m.get('structure', 'di')} b0={m['b0']:.4g}{extra} "
                      f"L={m['L']:.3f} s (R²={m['fit_r2']:.3f}); proposed "
                      + (", ".join(f"{k}={d[k]:.4g}" for k in ("Kp", "Ti", "Td", "beta", "N", "alpha", "tau", "T") if k in d)
-                        if d else (f"no design ({o['design_error']})" if o.get("design_error") else "nothing"))
+                        if d else (f"no design ({o['design_error']})" if o.get("design_error") else
+                              (f"see the {own} values below" if own else "nothing")))
                      + "".join(f"\n   note: {n}" for n in o.get("notes", []) + m.get("warnings", []))
                      + (f"\n   fields: {o['units']}" if o.get("units") else ""))
         for i, s in enumerate(o.get("tests", [])):

@@ -363,7 +363,8 @@ def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[s
         if axis not in rates or axis not in angles:
             out[axis] = {"error": "the log has no rate-loop samples for this axis"}
             continue
-        windows = find_steps(angles[axis])
+        windows = [w for w in find_steps(angles[axis], threshold=0.4 * amplitude_rad, max_length=2.5)
+                   if _held_step(angles[axis], w)]
         if not windows:
             out[axis] = {"error": f"no attitude step in the log: fly a {math.degrees(amplitude_rad):.0f} deg {axis} step "
                                   "(mavtune tune flies it) to identify this axis"}
@@ -397,6 +398,20 @@ def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[s
                      problems=info["problems"])
         out[axis] = entry
     return out
+
+
+def _held_step(data: Any, window: tuple[float, float], tol_rad: float = math.radians(0.3)) -> bool:
+    """Whether the set-point of ``data`` is held flat within ``window`` after its step (a test's step, not
+    a position controller's moving attitude set-point)."""
+    if data.r is None:
+        return True
+    sel = (data.t >= window[0]) & (data.t <= window[1])
+    r = np.asarray(data.r)[sel]
+    if r.size < 10:
+        return False
+    jump = int(np.argmax(np.abs(np.diff(r)))) + 1
+    before, after = r[:jump], r[jump:]
+    return bool(before.size > 2 and after.size > 2 and np.ptp(before) < tol_rad and np.ptp(after) < tol_rad)
 
 
 def _margins_json(m: Any) -> dict[str, Any]:

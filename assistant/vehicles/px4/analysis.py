@@ -36,5 +36,29 @@ def propose_mc(path: str | Path) -> dict[str, Any]:
 
     params = read_params(path)
     rates = read_log(path, loop="rate")
-    angles = read_log(path, loop="angle")
+    angles = _with_setpoint(path, read_log(path, loop="angle"))
     return propose_offline(PX4_FIRMWARE, params, rates, angles, Px4Profile.axes)
+
+
+def _with_setpoint(path: str | Path, angles: dict[str, Any]) -> dict[str, Any]:
+    """``angles`` with ``r`` = the logged attitude set-point (``vehicle_attitude_setpoint.q_d``), so the
+    attitude steps are found on it; unchanged when the log has none."""
+    from dataclasses import replace
+
+    import numpy as np
+    from pyulog import ULog
+
+    ulog = ULog(str(path), ["vehicle_attitude_setpoint"], disable_str_exceptions=True)
+    sp = next((d.data for d in ulog.data_list if d.name == "vehicle_attitude_setpoint" and d.multi_id == 0), None)
+    if sp is None or not all(f"q_d[{i}]" in sp for i in range(4)) or sp["timestamp"].size < 2:
+        return angles
+    q0, q1, q2, q3 = (np.asarray(sp[f"q_d[{i}]"], dtype=float) for i in range(4))
+    euler = {"roll": np.arctan2(2.0 * (q0 * q1 + q2 * q3), 1.0 - 2.0 * (q1 * q1 + q2 * q2)),
+             "pitch": np.arcsin(np.clip(2.0 * (q0 * q2 - q3 * q1), -1.0, 1.0))}
+    t = sp["timestamp"] * 1e-6
+
+    def held(times: Any, values: Any) -> Any:  # the set-point holds until the next one (no ramps between samples)
+        return values[np.clip(np.searchsorted(t, times, side="right") - 1, 0, t.size - 1)]
+
+    return {axis: (replace(data, r=held(data.t, euler[axis])) if axis in euler else data)
+            for axis, data in angles.items()}
