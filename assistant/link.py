@@ -527,8 +527,10 @@ class Link:
         if src != (self._target.system, self._target.component):
             return
         self.stats["from_vehicle"] += 1
+        # Any message from the vehicle shows the link alive: a reader starved by a loaded host works
+        # through a backlog of LOG_DATA behind which the heartbeats wait (seen: 3.1 s behind at load 20).
+        self._last_heartbeat = time.monotonic()
         if msg_type == "HEARTBEAT":
-            self._last_heartbeat = time.monotonic()
             if self._silent:
                 with self._state_lock:
                     if self._silent:  # the vehicle is back (a link cut that healed): usable again, e.g. to restore
@@ -550,7 +552,7 @@ class Link:
         silent = time.monotonic() - self._last_heartbeat
         if silent > self.lost_after * self.heartbeat_period:
             with self._state_lock:
-                self._lost_reason = f"no heartbeat from the vehicle for {silent:.1f} s"
+                self._lost_reason = f"nothing heard from the vehicle for {silent:.1f} s"
                 self._silent = True
             self._wake_all()
 

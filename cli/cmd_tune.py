@@ -46,6 +46,9 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
         add_vehicle_option(p)
         p.add_argument("--no-fly", action="store_true", default=None,
                        help="the pilot flies (a multirotor); mavtune only commands the tests")
+        p.add_argument("--land-between", action="store_true", default=None,
+                       help="a multirotor lands after each test and takes off for the next, so it never hovers "
+                            "while mavtune computes (default: it holds in the air)")
     add_design_options(p, vehicle_defaults=True)
     p.add_argument("--amplitude-deg", type=float, default=None, help=f"set-point step, deg (default {d('amplitude_deg')})")
     from assistant.vehicles import PROFILES

@@ -46,6 +46,7 @@ class TuneOption:
 TUNE_OPTIONS: tuple[TuneOption, ...] = (
     TuneOption("--axes", "axes", "roll,pitch,yaw"),
     TuneOption("--no-fly", "no_fly", False),
+    TuneOption("--land-between", "land_between", False),
     TuneOption("--settling", "settling", 3.0, "s"),
     TuneOption("--delta", "delta", 1.0),
     TuneOption("--T", "T", "auto", "s"),

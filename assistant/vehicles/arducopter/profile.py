@@ -71,7 +71,8 @@ class ArduCopterProfile(VehicleProfile):
         vehicle = ArduCopterVehicle(link, backup_path, profile=self, plan=plan, fly=not options["no_fly"], rate_hz=float(options["rate"]),
                                     connect_timeout=float(options["connect_timeout"]),
                                     restore_budget_s=float(options["restore_budget"]), log_path=log_path,
-                                    on_phase=on_phase, disturbance_given="disturbance" in given)
+                                    on_phase=on_phase, disturbance_given="disturbance" in given,
+                                    land_between=bool(options["land_between"]))
         pipeline = ArduCopterPipeline(vehicle, settings=settings, force=bool(options["force"]),
                                       yaw_settling=None if "settling" in given else 0.5)
         gate = gate_constraints(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})

@@ -60,6 +60,9 @@ class ArduCopterVehicle:
         The session's MCAP log (events, parameters, the tests' samples); ``None``: none. Default None.
     on_phase : callable or None, optional
         Progress lines.
+    land_between : bool, optional
+        Land after each test and take off for the next (it never hovers while mavtune computes).
+        Default False.
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
@@ -69,7 +72,7 @@ class ArduCopterVehicle:
                  altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
-                 disturbance_given: bool = False) -> None:
+                 disturbance_given: bool = False, land_between: bool = False) -> None:
         self.link = link
         self.backup_path = Path(backup_path)
         self.plan = plan or StepPlan()
@@ -83,6 +86,7 @@ class ArduCopterVehicle:
         self.log_path = Path(log_path) if log_path is not None else None
         self.on_phase = on_phase
         self.disturbance_given = disturbance_given
+        self.land_between = land_between
         self.flight: CopterFlight | None = None
         self.gains: GainSets | None = None
         self.recorder: McapRecorder | None = None
@@ -210,6 +214,11 @@ class ArduCopterVehicle:
         spent = flight.now() - t0
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
+        if self.land_between and self.fly and self.flying:
+            flight.make_safe()
+            flight.land()
+            self.flying = False
+            self.event("landed (--land-between)")
         return records
 
     def restore(self, safe: Any = None) -> RestoreReport:

@@ -32,7 +32,8 @@ class HoverProfile(VehicleProfile):
     structure = "di"
     concurrent_tests = True
     disturbance_injection = True
-    refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot"}
+    refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot",
+                       "land_between": "the hover rig stands on its pivot and never flies: there is nothing to land"}
 
     def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
                       backup_path: Path, log_path: Path | None,

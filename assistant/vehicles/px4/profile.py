@@ -123,7 +123,8 @@ class Px4Profile(VehicleProfile):
             raise ProfileError(f"test plan on {self.name}: {exc}") from None
         vehicle = Px4Vehicle(link, backup_path, profile=self, plan=plan, rate_hz=float(options["rate"]),
                              connect_timeout=float(options["connect_timeout"]),
-                             restore_budget_s=float(options["restore_budget"]), log_path=log_path, on_phase=on_phase)
+                             restore_budget_s=float(options["restore_budget"]), log_path=log_path,
+                             land_between=bool(options["land_between"]), on_phase=on_phase)
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]))
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}

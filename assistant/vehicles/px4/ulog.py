@@ -50,7 +50,7 @@ class LogDownload:
 
 
 def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.0, timeout: float = 300.0,
-                    poll_s: float = 0.3) -> LogDownload:
+                    poll_s: float = 0.3, settle: bool = True) -> LogDownload:
     """Download the vehicle's newest log to ``path`` once its size has stopped growing.
 
     PX4 keeps writing its buffer for a moment after the disarm: the size ``LOG_ENTRY`` gives
@@ -69,6 +69,9 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
         Wall seconds for the transfer. Default 300.
     poll_s : float, optional
         Wall seconds between two listings. Default 0.3.
+    settle : bool, optional
+        Wait for the size to settle (a landed flight's log); ``False`` takes the log as far as it is
+        written now (the vehicle still armed: its size grows). Default True.
 
     Raises
     ------
@@ -84,7 +87,7 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
     if not entries:
         raise Px4LogError("the vehicle lists no log (LOG_ENTRY num_logs 0)")
     entry = max(entries, key=lambda e: e.id)
-    while time.monotonic() < deadline:
+    while settle and time.monotonic() < deadline:
         next_poll = time.monotonic() + poll_s
         while time.monotonic() < next_poll:  # a listing costs a round trip: poll, do not spin
             time.sleep(0.02)

@@ -1,11 +1,12 @@
 """PX4 in a tune session: the vehicle (flights, tests from the ULog, verified pushes, restore).
 
 :class:`Px4Vehicle` is a ``VehicleLike``. Each ``test`` is one flight (:meth:`Px4Flight.fly`: arm in
-Hold, take off, OFFBOARD attitude steps and the allocator's torque steps, Hold, land, disarm),
-then the vehicle's own ULog is downloaded over LOG_REQUEST and each axis's record cut from it at
-the rate controller's rate (:mod:`assistant.vehicles.px4.ulog`). So the vehicle is on the ground
-while mavtune identifies, designs, gates and pushes: it never hovers while it computes. PX4 logs
-from arming to disarm; the rate loop needs ``SDLOG_PROFILE`` bits 3 and 4 (set at boot).
+Hold and take off before the first, OFFBOARD attitude steps and the allocator's torque steps,
+then Hold), then the vehicle's own ULog is downloaded over LOG_REQUEST (PX4 serves the log it is
+writing) and each axis's record cut from it at the rate controller's rate
+(:mod:`assistant.vehicles.px4.ulog`); the vehicle waits in Hold meanwhile, or lands between tests
+(``land_between``). PX4 logs from arming to disarm; the rate loop needs ``SDLOG_PROFILE`` bits 3
+and 4 (set at boot).
 
 Pushes and restores go through :class:`assistant.params.GainSets` (``MC_*`` values, each verified
 by its echo); the torque step's ``CA_ROTORn_CT`` are backed up as the test's own parameters and
@@ -59,6 +60,9 @@ class Px4Vehicle:
         The session's MCAP log; ``None``: none. Default None.
     log_dir : str or Path or None, optional
         Where the downloaded ULogs go. Default: beside the backup.
+    land_between : bool, optional
+        Land after each test and take off for the next (the vehicle never hovers while mavtune
+        computes); else it waits in Hold. Default False.
     on_phase : callable or None, optional
         Progress lines.
     """
@@ -66,7 +70,8 @@ class Px4Vehicle:
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: Px4Plan | None = None,
                  altitude_m: float = 2.5, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  connect_timeout: float = 10.0, restore_budget_s: float = 40.0, log_path: str | Path | None = None,
-                 log_dir: str | Path | None = None, on_phase: Callable[[str], None] | None = None) -> None:
+                 log_dir: str | Path | None = None, land_between: bool = False,
+                 on_phase: Callable[[str], None] | None = None) -> None:
         self.link = link
         self.backup_path = Path(backup_path)
         self.profile = profile
@@ -79,6 +84,7 @@ class Px4Vehicle:
         self.restore_budget_s = restore_budget_s
         self.log_path = Path(log_path) if log_path is not None else None
         self.log_dir = Path(log_dir) if log_dir is not None else self.backup_path.parent
+        self.land_between = land_between
         self.on_phase = on_phase
         self.flight: Px4Flight | None = None
         self.gains: GainSets | None = None
@@ -86,7 +92,7 @@ class Px4Vehicle:
         self.context: dict[str, float] = {}
         self.test_vehicle_s = 0.0
         self.tests_s: list[float] = []
-        self.flights_s: list[float] = []
+        self.airborne = False
         self.downloads: list[dict[str, Any]] = []
         self.close_problems: list[str] = []
         self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
@@ -153,27 +159,50 @@ class Px4Vehicle:
         return {axis: {n: float(v) for n, v in client.get_many(list(param_names(axis))).items()} for axis in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
-        """One flight testing ``axes``, then the ULog downloaded and each axis's record cut from it."""
+        """Fly the tests of ``axes`` (taking off first if on the ground), hold, download the ULog, cut the records.
+
+        In the air the vehicle waits in Hold while the log so far is downloaded (PX4 serves a log it
+        is still writing) and mavtune computes; with ``land_between`` it lands after each test and
+        takes off again for the next (the log of a landed flight is whole).
+        """
         flight = self._flight()
         axes = list(axes)
-        flown_before = flight.flight_s
-        self.event(f"flight: step tests on {','.join(axes)}")
-        tests = flight.fly(axes, self.plan, altitude_m=self.altitude_m)
-        self.flights_s.append(flight.flight_s - flown_before)
-        self.event(f"landed after {self.flights_s[-1]:.1f} s airborne")
-        if self.on_phase is not None:
-            self.on_phase("log download")
-        path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.flights_s)}.ulg"
+        self.event(f"step tests on {','.join(axes)}")
         try:
-            got = download_latest(self.link, path)
+            if not self.airborne:
+                flight.request_streams(self.rate_hz)
+                flight.wait_ready()
+                flight.read_ct()
+                flight.phase("arm")
+                flight.arm()
+                self.airborne = True
+                flight.takeoff(self.altitude_m)
+                self.event(f"airborne at {self.altitude_m:g} m")
+                flight.measure_hover()
+            flight.offboard()
+            tests = {a: flight.step_test(a, self.plan) for a in axes}
+            flight.hold_mode()
+            if self.land_between:
+                flight.land()
+                self.airborne = False
+                self.event("landed")
+        except BaseException:
+            self.close_problems += flight.make_safe()
+            raise
+        if self.on_phase is not None:
+            self.on_phase("log download" + (" (in Hold)" if self.airborne else ""))
+        path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
+        try:
+            got = download_latest(self.link, path, settle=not self.airborne)
         except (Px4LogError, TimeoutError) as exc:
             raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
-        self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s})
+        self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
+                               "airborne": self.airborne})
         records = read_records(path, tests)
         spent = sum(t.t_end - t.t0 for t in tests.values())
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
-        for axis, rec in records.items():
+        for rec in records.values():
             rec.parts["gains"] = dict(self.current)  # type: ignore[assignment]
             if self.recorder is not None:
                 record_axis_test(self.recorder, rec)
@@ -204,6 +233,7 @@ class Px4Vehicle:
                 self.close_problems += flight.make_safe()
                 if flight.telemetry.armed:
                     flight.land()
+                    self.airborne = False
                     self.event("landed")
                 if self.gains is not None:
                     self._log_params(self.gains.restore_extra(), None)
@@ -218,10 +248,15 @@ class Px4Vehicle:
 
     @property
     def flight_s(self) -> float:
-        return 0.0 if self.flight is None else self.flight.flight_s
+        """Vehicle seconds airborne (take-off command to disarm; up to now while still in the air)."""
+        if self.flight is None:
+            return 0.0
+        up = self.flight._t_takeoff
+        now = self.flight.telemetry.t
+        return self.flight.flight_s + (now - up if up is not None and now is not None else 0.0)
 
     def summary(self) -> dict[str, Any]:
-        return {"flight_s": self.flight_s, "flights_s": list(self.flights_s), "tests_s": list(self.tests_s),
+        return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
                 "ulogs": list(self.downloads), "close_problems": list(self.close_problems)}
 
     def _tick(self) -> None:
