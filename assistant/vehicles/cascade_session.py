@@ -40,6 +40,8 @@ class Firmware(Protocol):
     """A cascade firmware's vocabulary: parameter names, ranges, its form of the cascade."""
 
     name: str
+    #: How long the mapped loop's simulated test (``tuning.cascade.settles``) may take to come to rest, s.
+    settle_s: float
 
     def param_names(self, axis: str) -> tuple[str, ...]:
         """The parameters of ``axis`` the session may change."""
@@ -253,7 +255,7 @@ class CascadePipeline:
         stable = bool(m.PM_deg > 0 and m.GM > 1 and m.DM_s > 0)
         mapped = self.vehicle.mapped.get(axis)
         if stable and mapped is not None and all(_f32(params.get(n, math.nan)) == _f32(v) for n, v in mapped.items()):
-            stable = cascade.settles(rate, g, form)
+            stable = cascade.settles(rate, g, form, t_end=float(getattr(self.firmware, "settle_s", 4.0)))
         stable = stable and not (problems and not self.force)
         nan = math.nan
         return Margins(stable=bool(stable), rhp_closed_loop_poles=0 if stable else 1, gm_lower=0.0, gm_upper=m.GM,

@@ -22,6 +22,9 @@ class Px4Firmware:
     """The :class:`~assistant.vehicles.cascade_session.Firmware` of PX4 multicopters (see module doc)."""
 
     name = "px4"
+    # PX4's defaults on SIH ring for ~5 s after the settle test's torque step (angle P 4, a slow
+    # integrator): 4 s (ArduPilot's window) calls them unsettled; 8 s separates them from a limit cycle.
+    settle_s = 8.0
 
     def param_names(self, axis: str) -> tuple[str, ...]:
         return param_names(axis)

@@ -50,7 +50,7 @@ class LogDownload:
 
 
 def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.0, timeout: float = 300.0,
-                    poll_s: float = 0.3, settle: bool = True) -> LogDownload:
+                    poll_s: float = 0.3, settle: bool = True, previous: str | Path | None = None) -> LogDownload:
     """Download the vehicle's newest log to ``path`` once its size has stopped growing.
 
     PX4 keeps writing its buffer for a moment after the disarm: the size ``LOG_ENTRY`` gives
@@ -72,6 +72,9 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
     settle : bool, optional
         Wait for the size to settle (a landed flight's log); ``False`` takes the log as far as it is
         written now (the vehicle still armed: its size grows). Default True.
+    previous : str or Path or None, optional
+        An earlier download of the same log (a file is only ever appended to): only the bytes past
+        it are fetched. Default None.
 
     Raises
     ------
@@ -95,9 +98,16 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
         if now.size == entry.size:
             break
         entry = now
-    settle = time.monotonic() - t0
-    stats = client.download(entry, path, timeout=timeout)
-    return LogDownload(path=Path(path), entry=entry, stats=stats, settle_wall_s=settle)
+    settle_s = time.monotonic() - t0
+    head = Path(previous).read_bytes() if previous is not None and Path(previous).is_file() else b""
+    if head and 0 < len(head) < entry.size:
+        tail, stats = client.read(entry.id, len(head), entry.size - len(head), timeout=timeout)
+        client.end_transfer()
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_bytes(head + tail)
+    else:
+        stats = client.download(entry, path, timeout=timeout)
+    return LogDownload(path=Path(path), entry=entry, stats=stats, settle_wall_s=settle_s)
 
 
 def _topic(ulog: Any, name: str) -> dict[str, np.ndarray] | None:

@@ -193,7 +193,10 @@ class Px4Vehicle:
             self.on_phase("log download" + (" (in Hold)" if self.airborne else ""))
         path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
         try:
-            got = download_latest(self.link, path, settle=not self.airborne)
+            # the same log as the last download while still armed (one log per arming): fetch its new bytes only
+            same = self.downloads and self.downloads[-1]["airborne"]
+            got = download_latest(self.link, path, settle=not self.airborne,
+                                  previous=self.downloads[-1]["path"] if same else None)
         except (Px4LogError, TimeoutError) as exc:
             raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
