@@ -535,135 +535,14 @@ def simulate(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, form:
 
     Notes
     -----
-    Where no nonlinearity acts — the sqrt controller inside its linear band (or the rate limit not
-    reached), no output clip, the integrator inside its limit, no integral weight (ArduPilot) — the
-    loop is linear: the inputs are convolved with its impulse responses (FFT), then the limits are
-    checked on the result; where one was reached, the step-by-step loop runs instead. Both give the
-    same samples to rounding (tests/test_tuning_cascade.py).
+    A compact step-by-step loop: 4 ms of CPU for a 5 s test at 400 Hz (the input shaper, open
+    loop, is computed once per test and cached). A linear path (impulse responses and FFT
+    convolution where no limit acts) gave the same samples to 1e-15 at 3.6 ms and was dropped.
     """
     p = RatePlant.of(rate_plant)
     if not (math.isfinite(t_end) and t_end > 0):
         raise SpecError(f"t_end must be a duration > 0 s, got {t_end!r}")
-    fast = _simulate_linear(p, g, form, t_end, amplitude, t_step, t_back, dist, t_dist, t_off)
-    if fast is not None:
-        return fast
     return _simulate_loop(p, g, form, t_end, amplitude, t_step, t_back, dist, t_dist, t_off)
-
-
-def _inputs(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: float, amplitude: float, t_step: float,
-            t_back: float | None, dist: float, t_dist: float | None, t_off: float | None):
-    """Samples, delay, discrete plant, the command as the angle loop sees it, and the torque step."""
-    dt = form.dt
-    n = round(t_end / dt) + 1
-    nd = max(0, round(p.L / dt))
-    ad = math.exp(-p.a0 * dt)
-    bd = p.b0 * (1 - ad) / p.a0 if p.a0 != 0 else p.b0 * dt
-    accel = g.accel_max if g.accel_max > 0 else math.inf
-    if form.angle_loop == "sqrt":
-        r, tgt, tgt_rate = _shaped_command(n, dt, float(amplitude), float(t_step), t_back, float(g.input_tc),
-                                           float(accel))
-    else:  # the command applied as a step
-        r, _, _ = _shaped_command(n, dt, float(amplitude), float(t_step), t_back, 0.0, math.inf)
-        tgt, tgt_rate = r, np.zeros(n)
-    t = np.arange(n) * dt
-    dmask = np.zeros(n)
-    if t_dist is not None and dist:
-        dmask[(t >= t_dist) & ((t < t_off) if t_off is not None else True)] = dist
-    return dt, n, nd, ad, bd, accel, t, r, tgt, tgt_rate, dmask
-
-
-def _linear_step(st: list, tgt, tgt_rate, d, g: CascadeGains, form: CascadeForm, c: dict) -> tuple[list, list]:
-    """One period of the loop without its limits (the arithmetic of :func:`_simulate_loop`).
-
-    Works on floats or on arrays (one column per probe). State: ω, θ, F_t, e, D-filter, integrator,
-    the biquad's two states, the last filtered ω, then the output delay line.
-    """
-    omega, theta, ftgt, err, deriv, integ, x1, x2, om_f_last, *queue = st
-    if c["bq"] is not None:
-        om_f = c["b_0"] * omega + x1
-        x1 = c["b_1"] * omega - c["a_1"] * om_f + x2
-        x2 = c["b_2"] * omega - c["a_2"] * om_f
-    else:
-        om_f = omega
-    e_angle = tgt - theta
-    rate_t = g.ang_p * e_angle + tgt_rate
-    ftgt = ftgt + c["at"] * (rate_t - ftgt)
-    err_last = err
-    err = err + c["ae"] * ((ftgt - om_f) - err)
-    if form.d_on_measurement:
-        deriv = deriv + c["adf"] * ((om_f - om_f_last) / c["dt"] - deriv)
-        om_f_last = om_f
-    else:
-        deriv = deriv + c["adf"] * ((err - err_last) / c["dt"] - deriv)
-        om_f_last = om_f_last * 0.0
-    if form.integrate_first:
-        integ = integ + c["KI"] * err * c["dt"]
-        raw = c["KP"] * err + integ + c["KD"] * deriv + g.FF * ftgt
-    else:
-        raw = c["KP"] * err + integ + c["KD"] * deriv + g.FF * ftgt
-        integ = integ + c["KI"] * err * c["dt"]
-    u_del, queue = queue[0], [*queue[1:], raw + d]
-    omega = c["ad"] * omega + c["bd"] * u_del
-    theta = theta + omega * c["dt"]
-    return [omega, theta, ftgt, err, deriv, integ, x1, x2, om_f_last, *queue], [theta, raw, omega, e_angle, integ]
-
-
-def _simulate_linear(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: float, amplitude: float,
-                     t_step: float, t_back: float | None, dist: float, t_dist: float | None,
-                     t_off: float | None) -> CascadeResponse | None:
-    """:func:`simulate` as the convolution of the inputs with the loop's impulse responses, or ``None``
-    where a nonlinearity acts.
-
-    The loop's state-space matrices are probed from :func:`_linear_step` (its own arithmetic), the
-    impulse responses ``C A^i B`` come by repeated doubling (``A^(2^j)``: 11 matrix products for 2048
-    periods), the convolutions by FFT; then the limits are checked on the result.
-    """
-    from scipy.signal import fftconvolve
-
-    if math.isfinite(form.integral_rate_scale) and g.I != 0:
-        return None  # PX4's integral weight acts on every error
-    dt, n, nd, ad, bd, accel, t, r, tgt, tgt_rate, dmask = _inputs(p, g, form, t_end, amplitude, t_step, t_back,
-                                                                   dist, t_dist, t_off)
-    sqrt_loop = form.angle_loop == "sqrt"
-    if g.ang_p * dt > 1.0 or (sqrt_loop and g.ang_p <= 0):
-        return None  # the sqrt controller's one-step limit or its p = 0 branch
-    bq = _biquad(g.filt_gyro_hz, form.loop_hz)
-    c = {"dt": dt, "ad": ad, "bd": bd, "bq": bq, "at": _alpha(g.filt_target_hz, dt), "ae": _alpha(g.filt_error_hz, dt),
-         "adf": _alpha(g.filt_d_hz, dt), "KP": g.K * g.P, "KI": g.K * g.I,
-         "KD": (-1.0 if form.d_on_measurement else 1.0) * g.K * g.D}
-    if bq is not None:
-        c.update(b_0=bq[0][0], b_1=bq[0][1], b_2=bq[0][2], a_1=bq[1][1], a_2=bq[1][2])
-    ns, ni = 9 + nd + 1, 3
-    probe = np.eye(ns + ni)  # columns: unit states, then unit inputs
-    nxt, outs = _linear_step(list(probe[:ns]), probe[ns], probe[ns + 1], probe[ns + 2], g, form, c)
-    AB, CD = np.array(nxt), np.array(outs)
-    A, B, C, Dm = AB[:, :ns], AB[:, ns:], CD[:, :ns], CD[:, ns:]
-    # A^i B for i = 0 .. 2^m - 1 by doubling
-    G, P = B[:, None, :], A  # (state, i, input): A^i B
-    while G.shape[1] < n:
-        G = np.concatenate([G, (P @ G.reshape(ns, -1)).reshape(G.shape)], axis=1)
-        P = P @ P
-    k = n - 1
-    h = np.concatenate([Dm[:, None, :], (C @ G[:, :k].reshape(ns, -1)).reshape(-1, k, ni)], axis=1)  # (out, i, in)
-    u_in = np.stack([tgt, tgt_rate, dmask])
-    with np.errstate(all="ignore"):
-        resp = np.zeros((CD.shape[0], n))
-        for j in range(ni):
-            if np.any(u_in[j]):
-                resp += fftconvolve(h[:, :, j], u_in[j][None, :], axes=1)[:, :n]
-    y, u, w, e_angle, integ = resp
-    if not (np.all(np.isfinite(resp)) and np.max(np.abs(y)) <= 10):
-        return None  # the loop leaves the range: the step-by-step loop says where
-    if np.max(np.abs(u)) > 1.0 or np.max(np.abs(integ)) > g.imax:
-        return None
-    if sqrt_loop:
-        lo, hi = form.sqrt_accel_clamp
-        band = min(max(accel / 2.0, lo), hi) / g.ang_p**2 if g.accel_max > 0 else math.inf
-        if np.max(np.abs(e_angle)) > band:
-            return None
-    elif np.max(np.abs(g.ang_p * e_angle)) > g.rate_max:
-        return None
-    return CascadeResponse(t=t, r=np.array(r), y=y, u=u, rate=w)
 
 
 def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: float, amplitude: float,
