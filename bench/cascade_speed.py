@@ -1,6 +1,6 @@
 """Speed of the cascade numerics of an ArduCopter tune (issue 20): margins, simulation, mapping, one axis's gate.
 
-    python -m bench.cascade_speed [--repeat 5] [--no-old-gate] [--out bench/results/cascade_speed.json]
+    python -m bench.cascade_speed [--repeat 5] [--no-old-gate] [--quick] [--out bench/results/cascade_speed.json]
 
 On the identified ArduCopter SITL roll model ``310.2/(s + 2.065) e^{-Ls}``, L = 0.01166 s of fit plus
 0.01 s, the half period of the 50 Hz telemetry hold (as ``assistant/ardupilot_vehicle.py`` forms it),
@@ -115,8 +115,11 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--repeat", type=int, default=5)
     ap.add_argument("--no-old-gate", action="store_true", help="skip the gate with the old (FRD) margins (~1 min)")
+    ap.add_argument("--quick", action="store_true", help="one repeat, no old gate (the smoke test)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args(argv)
+    if args.quick:
+        args.repeat, args.no_old_gate = 1, True
     if args.repeat < 1:
         ap.error("--repeat must be >= 1")
 
