@@ -24,17 +24,16 @@ from testkit.bad_files import ANALYZE_NAMES, BadFile, build_corpus
 from testkit.cli_runs import one_line_error_problems, run_cli, run_cli_batch
 
 
-def command_available(name: str) -> bool:
+def registered_commands() -> set[str]:
     from cli.main import build_parser
 
     sub = next(a for a in build_parser()._actions if a.dest == "command")
-    return name in sub.choices
+    return set(sub.choices)
 
 
-def require_command(name: str) -> None:
-    if not command_available(name):
-        pytest.skip(f"`mavtune {name}` is not registered yet")
-
+def test_every_command_the_corpus_feeds_is_registered():
+    """A missing command is a failure here, not a skip of every case that uses it."""
+    assert {"identify", "analyze"} <= registered_commands()
 
 
 @pytest.fixture(scope="module")
@@ -82,15 +81,12 @@ def cli_runs(corpus, tmp_path_factory):
     fresh = [("identify", f"good.{k}") for k in good] + [("identify", "huge_sparse.csv")]
     batched = [("identify", b.name) for b in bad if b.name != "huge_sparse.csv"]
     batched += [("analyze", name) for name in ANALYZE_NAMES]
-    fresh = [k for k in fresh if command_available(k[0])]
-    batched = [k for k in batched if command_available(k[0])]
     runs = dict(zip(batched, run_cli_batch([[c, paths[n], "--json"] for c, n in batched], cwd=cwd)))
     runs.update(zip(fresh, run_many([[c, paths[n], "--json"] for c, n in fresh], cwd=cwd)))
     return runs
 
 
 def _cli_run(cli_runs, command, name):
-    require_command(command)
     return cli_runs[(command, name)]
 
 
@@ -124,15 +120,12 @@ def test_analyze_bad_file_gives_one_line_error(corpus, cli_runs, name):
     assert not problems, (_bad(corpus, name).what, problems, run.stderr[-1500:])
 
 
-@pytest.mark.parametrize("name", _params(BAD_NAMES))
+# huge_sparse.csv is read through the CLI with its peak RSS measured (test_huge_file_is_read_in_bounded_memory)
+@pytest.mark.parametrize("name", _params([n for n in BAD_NAMES if n != "huge_sparse.csv"]))
 def test_read_log_raises_a_value_error(corpus, name):
-    identification = pytest.importorskip("identification")
-    read_log = getattr(identification, "read_log", None)
-    if read_log is None:
-        pytest.skip("identification.read_log not landed yet")
+    from identification import read_log
+
     bad = _bad(corpus, name)
-    if name == "huge_sparse.csv":
-        pytest.skip("read through the CLI with its peak RSS measured (test_huge_file_is_read_in_bounded_memory)")
     if not bad.reader_refuses:
         data = read_log(bad.path)  # readable: refused later, by the fit (checked through the CLI above)
         assert data
@@ -155,7 +148,6 @@ def test_huge_file_is_read_in_bounded_memory(cli_runs):
 
 def test_batch_runner_matches_fresh_processes(corpus, tmp_path):
     """The batched runs above see what a user's fresh `mavtune` process does (exit code, stderr, stdout)."""
-    require_command("identify")
     argvs = [["identify", _bad(corpus, n).path, "--json"] for n in ("nan_rows.csv", "truncated_half.mcap")]
     argvs.append(["identify", corpus[0]["csv"], "--json"])
     batched = run_cli_batch(argvs, cwd=tmp_path)

@@ -2,7 +2,7 @@
 
 All cases run as real subprocesses (``python -m cli ...``), two at a
 time (the machine has two cores), with a timeout; each parametrized test then
-checks one case. A command that is not registered yet is skipped.
+checks one case. Every command the cases use must be registered (a missing one fails).
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from test_bad_input_files import command_available, run_many
+from test_bad_input_files import registered_commands, run_many
 from testkit.bad_files import hover_step_data, write_csv
 from testkit.cli_runs import one_line_error_problems, run_cli, run_cli_batch
 from testkit.faultproxy import free_udp_port
@@ -109,17 +109,13 @@ def _cases(tmp: Path):
 _XFAIL: dict = {}
 
 
-def _sitl_available() -> bool:
-    return (Path(__file__).resolve().parents[1] / "sitl" / "__main__.py").exists()
-
-
-def _available(command: str) -> bool:
-    return _sitl_available() if command == "sitl" else command_available(command)
+def test_every_command_of_the_cases_is_registered(tmp_path):
+    assert {c[1] for c in _cases(tmp_path)} <= registered_commands()
 
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory):
-    """Run every case of the commands that exist; {id: CliRun or skip reason}.
+    """Run every case; {id: CliRun}.
 
     ``sitl`` cases run as fresh processes (``mavtune sitl`` replaces its process
     with ``python -m sitl``); the others run batched (testkit.cli_runs.run_cli_batch).
@@ -129,9 +125,6 @@ def runs(tmp_path_factory):
     good_csv = write_csv(tmp / "good.csv", t, u, y, r)
     out, fresh, batched = {}, [], []
     for case_id, command, args, _expect in _cases(tmp):
-        if not _available(command):
-            out[case_id] = f"`mavtune {command}` is not registered yet"
-            continue
         argv = [command, *(a.format(good_csv=good_csv) for a in args), "--json"]
         (fresh if command == "sitl" else batched).append((case_id, argv))
     out.update(zip([c for c, _ in batched], run_cli_batch([a for _, a in batched], cwd=tmp)))
@@ -151,8 +144,6 @@ def _ids():
 ])
 def test_wrong_option_value_gives_one_line_error(runs, case_id, expect):
     run = runs[case_id]
-    if isinstance(run, str):
-        pytest.skip(run)
     problems = one_line_error_problems(run)
     assert not problems, (case_id, run.args, problems, run.stderr[-1500:])
     last = run.stderr.strip().splitlines()[-1]
@@ -161,8 +152,6 @@ def test_wrong_option_value_gives_one_line_error(runs, case_id, expect):
 
 def test_positive_control_design_with_good_options_succeeds():
     """The same harness sees a good command succeed (so the failures above are real)."""
-    if not command_available("design"):
-        pytest.skip("`mavtune design` is not registered yet")
     run = run_cli(["design", *MODEL, "--settling", "3", "--json"])
     assert run.returncode == 0, run.stderr[-1500:]
     assert "Kp" in json.loads(run.stdout)

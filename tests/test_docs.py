@@ -20,7 +20,7 @@ def _files(*suffixes: str) -> list[Path]:
                   and not _SKIP_DIRS.intersection(p.relative_to(ROOT).parts) and p != Path(__file__).resolve())
 
 
-def _citations(path: Path) -> list[tuple[int, str, Path]]:
+def _citations(path: Path, root: Path = ROOT) -> list[tuple[int, str, Path]]:
     """(line, cited text, resolved path) of every document ``path`` cites."""
     out = []
     for n, line in enumerate(path.read_text(encoding="utf-8", errors="replace").splitlines(), 1):
@@ -32,18 +32,18 @@ def _citations(path: Path) -> list[tuple[int, str, Path]]:
             if "://" in line and doc in line.split("://", 1)[1]:
                 continue  # part of a web address
             # A bare name is relative to the citing file's folder or to the repository root.
-            candidates = [(path.parent / doc).resolve(), (ROOT / doc).resolve()]
+            candidates = [(path.parent / doc).resolve(), (root / doc).resolve()]
             found = next((c for c in candidates if c.exists()), candidates[-1])
             out.append((n, doc, found))
     return out
 
 
-def _problems(files: list[Path]) -> list[str]:
+def _problems(files: list[Path], root: Path = ROOT) -> list[str]:
     bad = []
     for f in files:
-        for n, cited, resolved in _citations(f):
-            where = f"{f.relative_to(ROOT)}:{n}"
-            if ROOT not in resolved.parents and resolved != ROOT:
+        for n, cited, resolved in _citations(f, root):
+            where = f"{f.relative_to(root)}:{n}"
+            if root not in resolved.parents and resolved != root:
                 bad.append(f"{where} cites {cited}, outside the repository")
             elif not resolved.exists():
                 bad.append(f"{where} cites {cited}, which does not exist")
@@ -58,13 +58,16 @@ def test_every_cited_document_exists(kind):
     assert not bad, "\n".join(bad)
 
 
-def test_the_check_can_fail(tmp_path, monkeypatch):
-    doc = ROOT / "docs" / "__probe_test_docs__.md"
-    doc.write_text("see [gone](nowhere.md) and ../shared/DESIGN.md and docs/architecture.md\n", encoding="utf-8")
-    try:
-        bad = _problems([doc])
-    finally:
-        doc.unlink()
+def test_the_check_can_fail(tmp_path):
+    # A repository of its own in tmp_path: the check never writes into the real docs/.
+    root = tmp_path / "repo"
+    (root / "docs").mkdir(parents=True)
+    (root / "docs" / "architecture.md").write_text("# architecture\n", encoding="utf-8")
+    doc = root / "docs" / "probe.md"
+    doc.write_text("see [gone](nowhere.md) and ../shared/DESIGN.md and docs/architecture.md and [out](../../out.md)\n",
+                   encoding="utf-8")
+    bad = _problems([doc], root)
     assert any("nowhere.md" in b and "does not exist" in b for b in bad), bad
     assert any("DESIGN.md" in b for b in bad), bad
+    assert any("out.md" in b and "outside the repository" in b for b in bad), bad
     assert not any("architecture.md" in b for b in bad), bad

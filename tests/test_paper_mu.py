@@ -76,9 +76,10 @@ def test_example2_proposed_above_amigo():
     assert prop > amigo
 
 
-@pytest.mark.xfail(strict=False, raises=LmiSolveError,
-                   reason="Example 1 (time scale ~300 s, b0 ~ 0.01) is too ill-conditioned for CLARABEL: "
-                          "the H-2PID LMI does not solve, so the printed 0.0037 < 0.0105 ordering is not reproduced")
+@pytest.mark.xfail(strict=True, raises=LmiSolveError,
+                   reason="Example 1 (time scale ~300 s, b0 ~ 0.01) is too ill-conditioned for CLARABEL 0.10 "
+                          "(pinned in pyproject.toml): the H-2PID LMI does not solve, so the printed 0.0037 < 0.0105 "
+                          "ordering is not reproduced; strict, so a solver that solves it makes this fail and be revisited")
 def test_example1_proposed_above_h2pid():
     ex1 = PlantModel.from_tf([3.6215], [330.46, 1.0], 11.7)
     h2 = mu_bar(ex1, PID2DOF(Kp=3.067, Ti=37, Td=0.48, beta=0.16, gamma=0.11, N=0.1)).mu_bar
