@@ -31,6 +31,31 @@ def _link(url: str) -> Link:
     return link
 
 
+def _attitude_times(link: Link, n: int, *, wall_s: float = 60.0) -> list:
+    """The next ``n`` ATTITUDE messages (a wall-clock ceiling only bounds a hang)."""
+    got = []
+    deadline = time.monotonic() + wall_s
+    with link.subscribe("ATTITUDE") as sub:
+        while len(got) < n:
+            assert time.monotonic() < deadline, f"{len(got)} of {n} ATTITUDE in {wall_s:g} s"
+            got.append(sub.get(deadline - time.monotonic()))
+    return got
+
+
+def _wait_vehicle_s(link: Link, seconds: float, *, wall_s: float = 60.0) -> None:
+    """Return once ``seconds`` of vehicle time (ATTITUDE ``time_boot_ms``) have passed from now."""
+    deadline = time.monotonic() + wall_s
+    with link.subscribe("ATTITUDE") as sub:
+        t0 = sub.get(wall_s).time_boot_ms
+        while sub.get(max(0.0, deadline - time.monotonic())).time_boot_ms - t0 < 1000 * seconds:
+            pass
+
+
+def _stream_attitude(link: Link, period_s: float) -> None:
+    m = link.mavlink
+    link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [m.MAVLINK_MSG_ID_ATTITUDE, period_s * 1e6], timeout=1.0)
+
+
 @pytest.mark.parametrize("faults, seed", [
     ({}, 1),
     ({"loss": 0.2, "delay": 0.05, "jitter": 0.02}, 2),
@@ -38,12 +63,15 @@ def _link(url: str) -> Link:
 ])
 def test_download_is_the_vehicle_file_byte_for_byte(tmp_path, faults, seed):
     with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
-        time.sleep(1.0)  # ~10 vehicle seconds of log (disarmed: ~25 kB)
         with FaultProxy(("127.0.0.1", sim.port), seed=seed, lifetime=150, **faults) as proxy:
             link = _link(proxy.client_url)
             try:
                 client = LogClient(link)
-                (entry,) = client.list_logs()
+                deadline = time.monotonic() + 60.0
+                while True:  # ~10 vehicle seconds of log (disarmed: ~25 kB), however slow the machine
+                    (entry,) = client.list_logs()
+                    if entry.size >= 20_000 or time.monotonic() > deadline:
+                        break
                 stats = client.download(entry, tmp_path / "dl.mcap", timeout=120)
             finally:
                 link.close()
@@ -63,17 +91,19 @@ def test_a_window_of_the_growing_log_reads_as_mcap_with_every_control_step(tmp_p
         try:
             windows = McapWindows(LogClient(link), tmp_path, "w")
             assert windows.probe()
-            time.sleep(0.5)
+            _stream_attitude(link, 0.1)
+            _wait_vehicle_s(link, 1.0)  # the window does not start in the log's first chunk
             start = windows.mark()
-            time.sleep(0.5)  # ~5 vehicle seconds
-            path = windows.fetch(start)
+            _wait_vehicle_s(link, 5.0)
+            path = windows.fetch(start, windows.mark())
         finally:
             link.close()
     data = read_log(path)
     assert set(data) == {"roll", "pitch", "yaw"}
     t = data["roll"].t
-    # every 0.01 s step from the mark on, nothing before it (the first chunk holds no /pid data)
-    assert 3.0 < t[-1] - t[0] < 8.0
+    # every 0.01 s step from the mark on, nothing before it (the first chunk holds no /pid data):
+    # 5 vehicle s between the marks, +-2 s for the ATTITUDE and mark round trips at 10x
+    assert 3.0 < t[-1] - t[0] < 7.0
     np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)
     assert windows.downloads[0]["bytes"] < Path(sim.log).stat().st_size  # only the window was fetched
 
@@ -101,13 +131,13 @@ def test_a_vehicle_with_a_log_gets_supervision_telemetry_only(tmp_path):
             tel = Telemetry(link)
             tester = StepTester(link, tel, log_dir=tmp_path)
             assert tester.prepare(100.0) == "log"
-            with link.subscribe(["ATTITUDE", "PID_TUNING"]) as sub:
-                time.sleep(1.0)  # ~10 vehicle seconds
-                got = sub.drain()
+            with link.subscribe("PID_TUNING") as pid:
+                got = _attitude_times(link, 200)  # 10 vehicle seconds at 20 Hz
+                pid_tuning = pid.drain()
         finally:
             link.close()
-    att = [m.time_boot_ms for m in got if m.get_type() == "ATTITUDE"]
-    assert not [m for m in got if m.get_type() == "PID_TUNING"]
+    att = [m.time_boot_ms for m in got]
+    assert not pid_tuning
     assert np.median(np.diff(att)) == 50  # ms: 20 Hz in vehicle time
 
 
@@ -122,7 +152,9 @@ def test_replies_get_through_a_telemetry_flood_that_outruns_the_reader(tmp_path)
             m = link.mavlink
             for msg_id in (m.MAVLINK_MSG_ID_ATTITUDE, m.MAVLINK_MSG_ID_PID_TUNING, m.MAVLINK_MSG_ID_ATTITUDE_TARGET):
                 link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 10_000], timeout=1.0)
-            time.sleep(1.0)
+            deadline = time.monotonic() + 30.0
+            while link.stats["backlogs"] == 0 and time.monotonic() < deadline:  # the flood is on
+                time.sleep(0.05)
             params = ParamClient(link)
             t0 = time.monotonic()
             values = [params.get("HOV_RLL_KP") for _ in range(20)]
