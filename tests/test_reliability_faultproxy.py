@@ -89,6 +89,14 @@ def _receive(sock, *, expect=None, quiet_s=0.3, limit_s=10.0):
     return _Collector(sock, limit_s).wait(expect, quiet_s)
 
 
+def _wait_for(condition, wall_s=10.0):
+    """Poll ``condition`` until true; the wall-clock ceiling only bounds a hang."""
+    deadline = time.monotonic() + wall_s
+    while not condition():
+        assert time.monotonic() < deadline, "condition not met within %g s" % wall_s
+        time.sleep(0.01)
+
+
 def _seqs(received):
     return [_HEADER.unpack_from(d)[0] for d, _ in received]
 
@@ -232,21 +240,25 @@ def test_timed_cut_ends_by_itself(ends):
     client, vehicle = ends
     with FaultProxy(vehicle.getsockname(), seed=0, lifetime=30) as proxy:
         addr = (LOOPBACK, proxy.client_port)
-        proxy.cut(0.3)
+        # 1 s: sending 10 datagrams takes microseconds, so a busy scheduler still sends them inside the cut
+        t0 = time.monotonic()
+        proxy.cut(1.0)
         _send(client, addr, 10)
-        assert _receive(vehicle, quiet_s=0.1) == []
-        time.sleep(0.35)
-        assert not proxy.is_cut
+        _wait_for(lambda: proxy.counters()["up"]["dropped_cut"] == 10)
+        _wait_for(lambda: not proxy.is_cut)
+        assert time.monotonic() - t0 >= 1.0  # it ended by itself, not before its time
         _send(client, addr, 10)
         assert len(_receive(vehicle, expect=10)) == 10
+    assert proxy.counters()["up"]["dropped_cut"] == 10
 
 
 def test_cut_drops_datagrams_already_in_flight(ends):
     client, vehicle = ends
-    with FaultProxy(vehicle.getsockname(), seed=0, delay=0.2, lifetime=30) as proxy:
+    # 1 s of delay: the 20 sends and the cut are done long before the first one is due
+    with FaultProxy(vehicle.getsockname(), seed=0, delay=1.0, lifetime=30) as proxy:
         _send(client, (LOOPBACK, proxy.client_port), 20)
         proxy.cut()
-        time.sleep(0.3)
+        _wait_for(lambda: proxy.counters()["up"]["dropped_cut"] == 20)  # every one fell due inside the cut
         proxy.restore()
         assert _receive(vehicle, quiet_s=0.3) == []
         c = proxy.counters()["up"]
@@ -321,18 +333,21 @@ def test_bad_proxy_arguments_name_the_argument():
 def test_cut_when_starts_at_the_nth_matching_datagram(ends):
     client, vehicle = ends
     with FaultProxy(vehicle.getsockname(), seed=0, lifetime=30) as proxy:
-        started = proxy.cut_when(lambda p: p.startswith(b"SET"), after=3, duration=0.3)
+        # Cut for good (restored below): however the scheduler spaces the sends, none after SET2 passes.
+        started = proxy.cut_when(lambda p: p.startswith(b"SET"), after=3, duration=None)
         collector = _Collector(vehicle)
         for i in range(6):
             client.sendto(b"SET%d" % i, (LOOPBACK, proxy.client_port))
             client.sendto(b"other%d" % i, (LOOPBACK, proxy.client_port))
-            time.sleep(0.01)
-        assert started.wait(1.0)
+            if i < 2:  # a cut drops what is still in flight too: let these arrive before SET2 is sent
+                _wait_for(lambda i=i: len(collector.items) == 2 * (i + 1))
+        assert started.wait(5.0)
+        _wait_for(lambda: proxy.counters()["up"]["received"] == 12)
         got = [d for d, _ in collector.wait(quiet_s=0.2)]
-        time.sleep(0.35)
+        proxy.restore()
         client.sendto(b"after", (LOOPBACK, proxy.client_port))
         assert [d for d, _ in _receive(vehicle, expect=1)] == [b"after"]
-    # SET0, SET1 pass with their 'other's; from SET2 on everything is dropped for 0.3 s.
+    # SET0, SET1 pass with their 'other's; from SET2 on everything is dropped until the restore.
     assert got == [b"SET0", b"other0", b"SET1", b"other1"]
 
 
