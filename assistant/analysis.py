@@ -218,8 +218,8 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
     result.design_result = design
     result.design = {**design.to_dict(), **gains}
     m = pipeline.assess(axis, model, gains)
-    result.assessment = {"stable": bool(m.stable), "GM": m.gm_paper, "PM_deg": m.pm_deg, "DM_s": m.dm_s,
-                         "Ms": m.ms, "noise_gain": m.noise_gain}
+    result.assessment = {"stable": bool(m.stable), "GM": m.gm_paper, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper,
+                         "PM_deg": m.pm_deg, "DM_s": m.dm_s, "Ms": m.ms, "noise_gain": m.noise_gain}
     tests = find_tests(responses)
     if tests:
         rec = as_record(responses, tests[0])

@@ -23,7 +23,7 @@ import numpy as np
 
 from tuning.performance import window_indices
 
-__all__ = ["Measured", "KeepCriteria", "Decision", "PREFERENCES", "measure", "hold_effort_tv", "decide"]
+__all__ = ["Measured", "KeepCriteria", "Decision", "PREFERENCES", "measure", "hold_effort_tv", "decide", "ms_advice"]
 
 
 @dataclass(frozen=True)
@@ -289,13 +289,68 @@ def decide(before: Measured, after: Measured, predicted: Measured | None,
         if not effort_ok:
             return reverted(f"effort noise worse: TV during the hold {before.TV_hold:.4g} -> {after.TV_hold:.4g} V/s "
                             f"(limit x{criteria.tv_hold_max_ratio:g}); --prefer disturbance trades it")
-    pred = "no prediction to compare" if err is None else f"{err:.0%} from the prediction {p:.4g}"
+    pred = "no prediction to compare" if err is None else \
+        f"{err:.0%} from the prediction {p:.4g} (limit {criteria.max_prediction_error:.0%})"
     traded = "" if criteria.prefer != "disturbance" or (track_ok and effort_ok) else \
         " (tracking/effort traded: --prefer disturbance)"
-    return Decision("kept", f"{metric} {b:.4g} -> {a:.4g} ({gain:.0%} better), {pred}; set-point IAE "
-                            f"{before.IAE:.4g} -> {after.IAE:.4g}, effort TV_hold {_s(before.TV_hold)} -> "
-                            f"{_s(after.TV_hold)}{traded}", **common)
+    unit = _UNITS.get(metric, "")
+    return Decision("kept", f"{metric} {b:.4g} -> {a:.4g}{unit} ({gain:.0%} better), {pred}; "
+                            f"{_tracking_words(checks, criteria)}, {_effort_words(checks, criteria)}{traded}", **common)
+
+
+_UNITS = {"IAE_d": " rad·s/V", "IAE": " rad·s"}
+
+
+def _tracking_words(checks: dict, c: KeepCriteria) -> str:
+    """The set-point check of a kept axis with the tolerance it applied (the IAE's, or the shape's when IAE grew more)."""
+    iae = checks["IAE"]
+    if not (_ok(iae["before"]) and _ok(iae["after"])):
+        return "set-point IAE not measured"
+    words = f"set-point IAE {iae['before']:.4g} -> {iae['after']:.4g} rad·s"
+    if iae["before"] > 0:
+        words += f" ({iae['after'] / iae['before'] - 1:+.0%}"
+        words += f", within +{c.iae_tolerance:.0%})" if iae["ok"] else f", beyond +{c.iae_tolerance:.0%})"
+    if not iae["ok"]:
+        o, t = checks["overshoot_pct"], checks["settling_s"]
+        verdict = "within" if t["ok"] else "beyond"
+        words += (f", shape {verdict} tolerance: overshoot {_s(o['before'])} -> {_s(o['after'])} % "
+                  f"(limit +{c.overshoot_tolerance_pct:g} points), settling {_s(t['after'])} s "
+                  f"(limit {_s(t['limit'])} s: the reference's {_s(t['reference'])} s +{c.settling_tolerance:.0%})")
+    return words
+
+
+def _effort_words(checks: dict, c: KeepCriteria) -> str:
+    tv = checks["TV_hold"]
+    if tv.get("limit") is None:
+        return "effort TV_hold not measured"
+    ratio = f" (x{tv['after'] / tv['before']:.2g}, " if tv["before"] > 0 else " ("
+    return (f"effort TV_hold {_s(tv['before'])} -> {_s(tv['after'])} V/s{ratio}"
+            f"{'within' if tv['ok'] else 'beyond'} x{c.tv_hold_max_ratio:g})")
 
 
 def _s(v: Any) -> str:
     return "-" if not _ok(v) else f"{v:.3g}"
+
+
+MS_ADVICE_CAP = 2.0  # the highest --ms-max the advice suggests (the paper's own designs run at Ms 2.25-2.35)
+
+
+def ms_advice(current_ms: float, ms_max: float) -> str:
+    """Why a design at ``ms_max`` cannot beat current gains of robustness ``current_ms``, and what would.
+
+    Used when the design predicts no improvement. Ms is printed with as many digits as it
+    takes to show it above the bound; the suggested ``--ms-max`` is the current gains' Ms
+    rounded *up* to 0.01 (so never the bound already in force), at most
+    :data:`MS_ADVICE_CAP`. Empty when the current gains are not less robust than the bound.
+    """
+    if not (math.isfinite(current_ms) and math.isfinite(ms_max)) or current_ms <= ms_max:
+        return ""
+    digits = next((d for d in range(3, 8) if float(f"{current_ms:.{d}g}") > ms_max), 8)
+    shown = f"{current_ms:.{digits}g}"
+    head = f"the current gains have Ms {shown}, above the {ms_max:g} the design keeps"
+    match = math.ceil(current_ms * 100 - 1e-9) / 100
+    if match <= MS_ADVICE_CAP:
+        return f"{head} (--ms-max {match:g} designs at that robustness)"
+    if ms_max < MS_ADVICE_CAP:
+        return f"{head} (--ms-max {MS_ADVICE_CAP:g} designs closer to it; Ms {shown} itself is beyond the advised {MS_ADVICE_CAP:g})"
+    return f"{head} (Ms {shown} is beyond the advised {MS_ADVICE_CAP:g}: --ms-max {match:g} would match it)"

@@ -23,6 +23,7 @@ __all__ = [
     "ParamError",
     "ParamMismatchError",
     "ParamTimeoutError",
+    "ParamUnknownError",
     "RestoreError",
     "NoSafeOrderError",
     "ParamClient",
@@ -49,6 +50,10 @@ class ParamMismatchError(ParamError):
 
 class ParamTimeoutError(TimeoutError):
     """The vehicle did not answer a parameter request in time."""
+
+
+class ParamUnknownError(ParamError):
+    """The vehicle's parameter list has no parameter of that name."""
 
 
 class RestoreError(RuntimeError):
@@ -121,6 +126,47 @@ class ParamClient:
     def get_many(self, names: Iterable[str]) -> dict[str, float]:
         """Read several parameters by name."""
         return {name: self.get(name) for name in names}
+
+    def get_known(self, names: Iterable[str], *, list_timeout: float = 30.0) -> dict[str, float]:
+        """Read parameters by name and tell an unknown name at once (a vehicle does not answer one).
+
+        Each name is asked once, with one wait of ``timeout``; if any stays unanswered the
+        vehicle's whole list is read (:meth:`list`, ``list_timeout`` s) and the missing values are
+        taken from it.
+
+        Raises
+        ------
+        ParamUnknownError
+            A name is not in the vehicle's list; the message names it, with the closest names.
+        """
+        import difflib
+
+        names = list(names)
+        for name in names:
+            self._name_bytes(name)
+        saved, self.retries = self.retries, 1
+        out: dict[str, float] = {}
+        try:
+            for name in names:
+                try:
+                    out[name] = self.get(name)
+                except ParamTimeoutError:
+                    pass
+        finally:
+            self.retries = saved
+        missing = [n for n in names if n not in out]
+        if missing:
+            listed = self.list(timeout=list_timeout)
+            unknown = [n for n in missing if n not in listed]
+            if unknown:
+                hints = []
+                for n in unknown:
+                    close = difflib.get_close_matches(n, listed, n=3, cutoff=0.6)
+                    hints.append(f"{n}" + (f" (did you mean {', '.join(close)}?)" if close else ""))
+                raise ParamUnknownError(f"no such parameter on the vehicle: {', '.join(hints)} "
+                                        f"(its list has {len(listed)} parameters)")
+            out.update({n: listed[n] for n in missing})
+        return {n: out[n] for n in names}
 
     def set(self, name: str, value: float) -> float:
         """Set one parameter and verify the echo; returns the stored value.

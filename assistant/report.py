@@ -142,15 +142,24 @@ def figure_bode(axis: str, model: Any, pid: Mapping[str, float], assessment: Map
             ax.axvline(w[i], color="C3", ls=":", lw=0.8)
     ax_p.set_ylim(max(-540.0, float(phase.min()) - 10.0), min(90.0, float(phase.max()) + 10.0))
     if assessment:
-        pm, dm = assessment.get("PM_deg"), assessment.get("DM_s")
-        ax_m.set_title(f"{axis} loop: PM {_num(pm, '.1f')} deg, DM {_num(dm, '.3f')} s, "
-                       f"GM {_num(assessment.get('GM'), '.3g')}, Ms {_num(assessment.get('Ms'), '.2f')}")
+        ax_m.set_title(bode_title(axis, assessment))
     ax_m.set_ylabel("|L| (dB)")
     ax_p.set_ylabel("phase (deg)")
     ax_p.set_xlabel("ω (rad/s)")
     for ax in (ax_m, ax_p):
         ax.grid(alpha=0.3, which="both")
     return fig
+
+
+def bode_title(axis: str, assessment: Mapping[str, Any]) -> str:
+    """The Bode plot's title: the margins under the names and digits the report's table uses."""
+    pm, dm = assessment.get("PM_deg"), assessment.get("DM_s")
+    if "GM_lower" in assessment or "GM_upper" in assessment:
+        gm = (f"GM lower {_num(assessment.get('GM_lower'), '.3g')}, "
+              f"GM upper {_num(assessment.get('GM_upper'), '.3g')}")
+    else:
+        gm = f"GM {_num(assessment.get('GM'), '.3g')}"
+    return f"{axis} loop: PM {_num(pm, '.1f')} deg, DM {_num(dm, '.3f')} s, {gm}, Ms {_num(assessment.get('Ms'), '.2f')}"
 
 
 def _num(value: Any, spec: str = ".4g") -> str:
@@ -180,6 +189,17 @@ def _page(title: str, parts: list[str]) -> str:
 
 
 _INDICES = ("IAE", "ITAE", "RMSE", "TV", "IAE_d", "overshoot_pct", "settling_s")
+_TUNE_INDICES = (*_INDICES, "TV_hold")
+_UNITS = {"IAE": "rad·s", "ITAE": "rad·s²", "RMSE": "rad", "TV": "V", "IAE_d": "rad·s/V", "overshoot_pct": "%",
+          "settling_s": "s", "TV_hold": "V/s"}
+TV_NOTE = ("TV, the total variation of the effort over the test (V), is predicted without sensor noise; the "
+           "measured TV also holds the effort the sensor noise causes, all through the test, which is why it is "
+           "far larger. TV_hold (V/s) measures that noise part on its own, while the set-point is held; the "
+           "keep decision weighs TV_hold, not TV.")
+
+
+def _head(k: str) -> str:
+    return f"{k} ({_UNITS[k]})" if k in _UNITS else k
 
 
 def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any]) -> Path:
@@ -203,10 +223,10 @@ def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any])
             if m is None:
                 continue
             rows.append([axis, f"<span class='{dec}'>{html.escape(dec)}</span>", label]
-                        + [_num(getattr(m, k)) for k in _INDICES])
-    parts.append("<h2>Summary</h2>" + _table(rows, ["axis", "decision", "response", *_INDICES])
+                        + [_num(getattr(m, k, None)) for k in _TUNE_INDICES])
+    parts.append("<h2>Summary</h2>" + _table(rows, ["axis", "decision", "response", *map(_head, _TUNE_INDICES)])
                  + "<p>predicted: the design's closed loop on the identified model for the re-test as it ran "
-                   "(the one prediction the summary and the JSON show).</p>")
+                   "(the one prediction the summary and the JSON show). " + html.escape(TV_NOTE) + "</p>")
     for axis, o in result.axes.items():
         parts.append(f"<h2>{axis}</h2>")
         if o.decision:
@@ -220,8 +240,9 @@ def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any])
             mu = o.design.to_dict().get("mu_bar") if o.design is not None else None
             cells = [_num(getattr(o.design, "T", None)), _num(mu),
                      _num(m.pm_deg if m else None, ".1f"), _num(m.dm_s if m else None, ".3f"),
-                     _num(m.gm_upper if m else None, ".3g"), _num(m.ms if m else None, ".2f")]
-            parts.append(_table([cells], ["T (s)", "mu_bar", "PM (deg)", "DM (s)", "GM upper", "Ms"]))
+                     _num(m.gm_lower if m else None, ".3g"), _num(m.gm_upper if m else None, ".3g"),
+                     _num(m.ms if m else None, ".2f")]
+            parts.append(_table([cells], ["T (s)", "mu_bar", "PM (deg)", "DM (s)", "GM lower", "GM upper", "Ms"]))
         if o.writes:
             for label, plan in o.writes:
                 steps = [st for st in plan.steps if st.axis == axis]
@@ -247,7 +268,7 @@ def write_tune_report(path: str | Path, result: Any, summary: Mapping[str, Any])
 def _assessment(m: Any) -> dict[str, Any] | None:
     if m is None:
         return None
-    return {"PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM": m.gm_paper, "Ms": m.ms}
+    return {"PM_deg": m.pm_deg, "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper, "Ms": m.ms}
 
 
 def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping[str, Any],

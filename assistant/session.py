@@ -40,7 +40,7 @@ from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any, Callable, Iterable, Mapping, Protocol
 
-from assistant.evaluation import Decision, KeepCriteria, Measured, decide
+from assistant.evaluation import Decision, KeepCriteria, Measured, decide, ms_advice
 from assistant.params import NoSafeOrderError, PrefixCheck, RestoreError, WritePlan, plan_writes
 from assistant.profiles import HoverProfile, ProfileError, VehicleProfile
 from contract import AXES
@@ -717,8 +717,7 @@ class TuneSession:
                 om, ms_max = o.original_margins, o.constraints.ms_max if o.constraints is not None else None
                 if om is not None and om.stable and ms_max is not None and om.ms > ms_max:
                     # The current gains buy their rejection with robustness: say so, and how to match it.
-                    why += (f"; the current gains have Ms {om.ms:.3g}, above the {ms_max:g} the design keeps"
-                            f" (--ms-max {min(om.ms, 2.0):.2g} designs at that robustness)")
+                    why += "; " + ms_advice(om.ms, ms_max)
                 o.skip(why)
 
     def _prefix_check(self, axis: str, gains: Mapping[str, float]) -> PrefixCheck:

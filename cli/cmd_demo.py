@@ -16,7 +16,7 @@ def register(subparsers: Any) -> None:
     """Add ``demo`` to the ``mavtune`` parser."""
     p = subparsers.add_parser("demo", help="start the bundled simulator and tune it end to end",
                               description="Start `mavtune sitl` on a free loopback port, tune all axes, stop it; log and report in logs/.")
-    add_tune_options(p)
+    add_tune_options(p, vehicle=False)  # its simulator is the bundled Hover SITL: nothing to choose or fly
     p.add_argument("--speed", default="10", help="simulator speed: 1, K (times real time) or max (default 10)")
     p.add_argument("--seed", type=int, default=0, help="simulator noise seed (default 0)")
     add_json_flag(p)

@@ -118,7 +118,29 @@ def _load_model(args):
     if not args.num or not args.den:
         raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
     delay = to_float_list("--delay", [args.delay])[0]
-    return PlantModel.from_tf(to_float_list("--num", args.num), to_float_list("--den", args.den), delay)
+    model = PlantModel.from_tf(to_float_list("--num", args.num), to_float_list("--den", args.den), delay)
+    _check_scale(model)
+    return model
+
+
+# Plant coefficients the design and the margins are verified on (1e-6..1e6 measured): beyond,
+# their frequency grids and solvers meet overflow or empty ranges instead of a model.
+COEFF_RANGE = (1e-6, 1e6)
+
+
+def _check_scale(model) -> None:
+    """Refuse ``--num``/``--den`` whose monic coefficients are outside :data:`COEFF_RANGE`, naming the range."""
+    lo, hi = COEFF_RANGE
+    n = 2 if model.a1 is not None else 1
+    b0 = abs(model.b0)
+    if not lo <= b0 <= hi:
+        raise CliError(f"--num: the plant gain b0 = {model.b0:g} (1/s^{n} per unit input, after dividing by the "
+                       f"leading --den coefficient) is outside the {lo:g}..{hi:g} mavtune designs for: rescale the input "
+                       f"or output units")
+    for name, v in (("a0", model.a0), ("a1", model.a1), ("b1", model.b1)):
+        if v is not None and v != 0 and not lo <= abs(v) <= hi:
+            raise CliError(f"--den/--num: the coefficient {name} = {v:g} is outside the {lo:g}..{hi:g} (or 0) mavtune "
+                           f"designs for: rescale the time unit")
 
 
 def _box_of(data, shift: float):
@@ -220,7 +242,8 @@ def _print_figures(d: dict, out) -> None:
     if d["stable"]:
         iae_d = d.get("IAE_d_sim", d["IAE_d"])
         out.write(f"sim     set-point IAE={_fmt(d['IAE'])} ITAE={_fmt(d['ITAE'])} RMSE={_fmt(d['RMSE'])} overshoot={_fmt(d['overshoot_pct'], 3)} %"
-                  f"  settling={_fmt(d['settling_s'], 3)} s  peak effort={_fmt(d['u_peak'], 3)}\n")
+                  f"  settling={_fmt(d['settling_s'], 3)} s  peak effort={_fmt(d['u_peak'], 3)} V"
+                  f" (step {_fmt(d['scenario']['r_step'])})\n")
         out.write(f"        disturbance IAE_d={_fmt(iae_d)} ITAE_d={_fmt(d['ITAE_d'])} RMSE_d={_fmt(d['RMSE_d'])}  TV={_fmt(d['TV'])}"
                   f"  (d step {_fmt(d['scenario']['d_step'])} at {_fmt(d['scenario']['d_time'], 3)} s)\n")
     out.write(f"warnings {'; '.join(d.get('warnings', [])) or 'none'}\n")
@@ -332,8 +355,10 @@ def _run_design(args) -> int:
                 + (f"   RELAXED: {'; '.join(o['relaxed'])}" if o["relaxed"] else "")
                 + ("" if o["feasible"] else "   INFEASIBLE (see notes)") + "\n")
         w.write(f"        UDE T equivalent {_fmt(des.T)} s; set-point weights fitted to the reference model "
-                f"(rms error {_fmt(o['setpoint_fit']['fit_rms'], 3)}); peak effort {_fmt(o['setpoint_fit']['u_peak'], 3)}"
-                f" for a {_fmt(o['r_step'])} step" + (f" (limit {_fmt(o['u_max'])})" if o["u_max"] else "") + "\n")
+                f"(rms error {_fmt(o['setpoint_fit']['fit_rms'], 3)})"
+                # one peak effort is printed, the simulated one (sim line); here only its bound
+                + (f"; peak effort of a {_fmt(o['r_step'])} step bounded by --u-max {_fmt(o['u_max'])} V" if o["u_max"] else "")
+                + "\n")
     else:
         w.write(f"T       {_fmt(des.T)} s   IAE_d predicted (eq. 25) {_fmt(des.iae_d_predicted)}")
         if des.search is not None:

@@ -17,7 +17,10 @@ __all__ = ["register"]
 def register(subparsers: Any) -> None:
     """Add ``params`` to the ``mavtune`` parser."""
     p = subparsers.add_parser("params", help="list, get, set, back up or restore the vehicle's parameters",
-                              description="Parameter protocol with verified sets; backup/restore cover every HOV_<AX>_* gain.")
+                              description="Any parameter of the vehicle by name, sets verified by their echo; an unknown "
+                                          "name is refused, named. backup/restore cover every gain the vehicle's profile "
+                                          "tunes: HOV_<AX>_* on the Hover SITL, ATC_RAT_*/ATC_ANG_* on ArduCopter "
+                                          "(--vehicle, default from the heartbeat).")
     p.add_argument("action", choices=("list", "get", "set", "backup", "restore"))
     p.add_argument("names", nargs="*", metavar="NAME[=VALUE]", help="get: NAME...; set: NAME=VALUE...")
     p.add_argument("--connect", required=True, metavar="URL")
@@ -63,8 +66,9 @@ def _cmd_params(args: argparse.Namespace) -> int:
             values = client.list()
             out = {"params": values}
         elif args.action == "get":
-            out = {"params": client.get_many(args.names)}
+            out = {"params": client.get_known(args.names)}
         elif args.action == "set":
+            client.get_known(pairs)  # an unknown name is refused before anything is written
             out = {"params": client.set_many(pairs)}
         elif args.action == "backup":
             path = Path(args.file) if args.file else Path("logs") / f"backup-{utc_stamp()}.json"

@@ -17,21 +17,27 @@ from typing import Any, Iterator
 from cli.common import CliError, add_json_flag, emit_json, first_line, status
 from cli.options import (
     add_design_options,
+    add_restore_budget_option,
     add_vehicle_option,
     design_settings,
     make_link,
     parse_axes,
     parse_connect_url,
     positive,
+    restore_budget,
     utc_stamp,
 )
 
 __all__ = ["register", "add_tune_options", "run_tune", "session_config", "fmt"]
 
 
-def add_tune_options(p: argparse.ArgumentParser) -> None:
+def add_tune_options(p: argparse.ArgumentParser, *, vehicle: bool = True) -> None:
+    """The options of a tune; ``vehicle=False`` leaves out ``--vehicle``/``--no-fly`` (demo: always the hover SITL)."""
     p.add_argument("--axes", default="roll,pitch,yaw", help="axes to tune, comma-separated (default roll,pitch,yaw)")
-    add_vehicle_option(p)
+    if vehicle:
+        add_vehicle_option(p)
+    else:
+        p.set_defaults(vehicle="hover", no_fly=False)
     add_design_options(p)
     p.add_argument("--amplitude-deg", type=float, default=5.0, help="set-point step, deg (default 5)")
     p.add_argument("--disturbance", type=float, default=-2.0, metavar="V", help="disturbance step, V (default -2; 0: none)")
@@ -59,6 +65,7 @@ def add_tune_options(p: argparse.ArgumentParser) -> None:
                    help="wall-clock budget of the session, s (default: the session's, 180)")
     p.add_argument("--connect-timeout", type=float, default=10.0, help="wait for the vehicle's heartbeat, s (default 10)")
     p.add_argument("--signing-key", metavar="FILE", help="MAVLink 2 signing key file (32 raw bytes or 64 hex digits)")
+    add_restore_budget_option(p)
 
 
 def register(subparsers: Any) -> None:
@@ -99,8 +106,12 @@ def session_config(args: argparse.Namespace) -> Any:
         positive(f"--{name}", getattr(args, name))
     if args.timeout is not None:
         positive("--timeout", args.timeout)
+    restore_budget(args)
     positive("--amplitude-deg", args.amplitude_deg)
     positive("--envelope-deg", args.envelope_deg)
+    if args.amplitude_deg >= args.envelope_deg:
+        raise CliError(f"--amplitude-deg: the step must stay inside the envelope (below --envelope-deg "
+                       f"{args.envelope_deg:g} deg), got {args.amplitude_deg:g} deg")
     positive("--pm-min", args.pm_min, allow_zero=True)
     if args.dm_min is not None:
         positive("--dm-min", args.dm_min, allow_zero=True)
@@ -169,10 +180,12 @@ def run_tune(args: argparse.Namespace, url: str, *, extra: dict[str, Any]) -> in
         from assistant.ardupilot_vehicle import cli_session  # (a profile cannot import them: params imports profiles)
 
         vehicle, pipeline, config = cli_session(link, args, config, backup_path, on_phase=progress.sub)
+        vehicle.restore_budget_s = restore_budget(args)
         args.no_report = True  # the HTML report knows the hover pipeline only
     else:
         vehicle = MavlinkVehicle(link, backup_path, log_path=log_path, rate_hz=args.rate,
-                                 connect_timeout=args.connect_timeout, on_phase=progress.sub, vehicle=args.vehicle)
+                                 connect_timeout=args.connect_timeout, on_phase=progress.sub, vehicle=args.vehicle,
+                                 restore_budget_s=restore_budget(args))
         pipeline = DefaultPipeline(settings)
     session = TuneSession(vehicle, pipeline.as_pipeline(), config, confirm=None if args.yes else _ask,
                           on_phase=progress.phase)
@@ -253,15 +266,23 @@ def _profile(args: argparse.Namespace, link: Any) -> Any:
     from assistant.link import LinkError, LinkTimeoutError
     from assistant.profiles import ProfileError, by_name, detect
 
-    if args.vehicle != "auto":
-        return by_name(args.vehicle)
+    forced = None if args.vehicle == "auto" else by_name(args.vehicle)
     try:
         link.open()
         link.wait_vehicle(args.connect_timeout)
+    except LinkTimeoutError as exc:  # said now: the session would only wait as long again
+        raise CliError(first_line(exc)) from None
+    except LinkError:
+        return forced
+    try:
         hb = link.wait("HEARTBEAT", timeout=3.0)
-        return detect(hb.autopilot, hb.type)
+        found = detect(hb.autopilot, hb.type)
     except (LinkError, LinkTimeoutError, ProfileError):
-        return None
+        return forced  # a vehicle no profile knows: --vehicle is how to force one
+    if forced is not None and forced.name != found.name:
+        raise CliError(f"--vehicle {args.vehicle}: the vehicle on {link.url} is {found.name} "
+                       f"(HEARTBEAT autopilot {hb.autopilot}, type {hb.type}): use --vehicle {found.name} or auto")
+    return found
 
 
 def _on_vehicle_line(out: dict[str, Any]) -> str:

@@ -35,6 +35,7 @@ def build_parser() -> OneLineParser:
 
 def _run_sitl(argv: Sequence[str]) -> int:
     # The simulator is its own process: the assistant reaches it only over MAVLink.
+    os.environ["MAVTUNE_SITL_PROG"] = "mavtune sitl"  # sitl.runner.PROG_ENV: its --help and errors name this command
     os.execv(sys.executable, [sys.executable, "-m", "sitl", *argv])
     return 0  # not reached
 

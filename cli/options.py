@@ -13,7 +13,7 @@ from cli.common import CliError
 from contract import AXES
 
 __all__ = ["parse_connect_url", "parse_axes", "positive", "parse_T", "utc_stamp", "add_design_options",
-           "design_settings", "make_link", "add_vehicle_option"]
+           "design_settings", "make_link", "add_vehicle_option", "add_restore_budget_option", "restore_budget"]
 
 _URL_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:]+):([^:]+)$")
 
@@ -101,6 +101,21 @@ def add_vehicle_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--vehicle", default="auto", choices=("auto", *PROFILES),
                    help="vehicle profile: auto (from the heartbeat; default) or " + ", ".join(PROFILES))
     p.add_argument("--no-fly", action="store_true", help="ArduCopter: the pilot flies; mavtune only commands the tests")
+
+
+def add_restore_budget_option(p: argparse.ArgumentParser) -> None:
+    """``--restore-budget S``: wall seconds a restore of the original gains may take (default 40)."""
+    p.add_argument("--restore-budget", type=float, default=40.0, metavar="S",
+                   help="wall-clock time a restore of the original gains may take (read back, write, read back "
+                        "again), s (default 40); after it the summary names every parameter not restored")
+
+
+def restore_budget(args: argparse.Namespace) -> float:
+    """``--restore-budget``, checked: finite, > 0 and at most an hour."""
+    value = positive("--restore-budget", args.restore_budget)
+    if value > 3600:
+        raise CliError(f"--restore-budget: must be at most 3600 s, got {value:g} s")
+    return value
 
 
 def design_settings(args: argparse.Namespace) -> Any:

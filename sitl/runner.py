@@ -23,11 +23,19 @@ DT = 0.01
 MAX_POLL_ROUNDS = 8  # bounded socket reads per control step
 
 
+PROG_ENV = "MAVTUNE_SITL_PROG"  # set by `mavtune sitl`, which execs this module: its usage names that command
+
+
+def prog() -> str:
+    """How the simulator was invoked, for usage and error lines: ``mavtune sitl`` or ``python -m sitl``."""
+    return os.environ.get(PROG_ENV) or "python -m sitl"
+
+
 class SitlArgumentParser(argparse.ArgumentParser):
     """One-line errors on bad input, exit code 2 (never a traceback)."""
 
     def error(self, message):
-        self.exit(2, f"sitl: error: {message}\n")
+        self.exit(2, f"{self.prog}: error: {message}\n")
 
 
 def _number_above_zero(text: str, message: str) -> float:
@@ -63,7 +71,7 @@ def _sysid(text: str) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = SitlArgumentParser(prog="sitl", description="Hover SITL: a simulated 3-DOF hover rig that is a MAVLink 2 vehicle.")
+    p = SitlArgumentParser(prog=prog(), description="Hover SITL: a simulated 3-DOF hover rig that is a MAVLink 2 vehicle.")
     p.add_argument("--link", action="append", metavar="URL", help="udpin:HOST:PORT, udpout:HOST:PORT or tcpin:HOST:PORT "
                    "(repeatable; port 0 = a free one; default udpout:127.0.0.1:14550)")
     p.add_argument("--speed", type=parse_speed, default=1.0, help="1 = real time (default), K = K times real time, max = free-running")
@@ -187,5 +195,5 @@ def main(argv=None) -> int:
     try:
         return run(args)
     except (ValueError, OSError) as exc:
-        sys.stderr.write(f"sitl: error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}\n")
+        sys.stderr.write(f"{prog()}: error: {str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__}\n")
         return 2

@@ -79,17 +79,33 @@ def _check_tune_json(out, log_dir):
     return kept
 
 
-def test_tune_against_a_sitl_started_by_hand(tmp_path):
+def _tune(port, log_dir, *extra, timeout=200):
+    run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--json", "--log-dir", log_dir, *extra),
+                         capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
+    assert run.returncode == 0, run.stderr[-3000:]
+    assert "Traceback" not in run.stderr
+    return run, json.loads(run.stdout)  # exactly one JSON object on stdout
+
+
+@pytest.fixture(scope="module")
+def two_tunes(tmp_path_factory):
+    """Two full 3-axis tunes in a row against one SITL, the first with the default (robust) design
+    and its report, the second (design not under test: --no-robust) from where the first left the rig.
+    The tests below only read these results."""
+    dirs = [tmp_path_factory.mktemp(f"run{k}") for k in range(2)]
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
         before = _read_gains(sim.port)
-        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
-                                  "--log-dir", tmp_path), capture_output=True, text=True, timeout=200, env=_env(),
-                             cwd=ROOT)
-        assert run.returncode == 0, run.stderr[-3000:]
-        assert "Traceback" not in run.stderr
-        out = json.loads(run.stdout)  # exactly one JSON object on stdout
-        _check_tune_json(out, tmp_path)
-        after = _read_gains(sim.port)
+        first = _tune(sim.port, dirs[0], "--yes")
+        after_first = _read_gains(sim.port)
+        second = _tune(sim.port, dirs[1], "--yes", "--no-report", "--no-robust")
+        after_second = _read_gains(sim.port)
+    return {"dirs": dirs, "before": before, "runs": [first[0], second[0]], "outs": [first[1], second[1]],
+            "after": [after_first, after_second]}
+
+
+def test_tune_against_a_sitl_started_by_hand(two_tunes):
+    out, before, after = two_tunes["outs"][0], two_tunes["before"], two_tunes["after"][0]
+    _check_tune_json(out, two_tunes["dirs"][0])
     # the report has, per axis, the step responses, the model fit and the loop Bode plot
     report = Path(out["report"]).read_text()
     # (the T trade-off only for a design that searched T: the paper method; ude-opt has none)
@@ -109,17 +125,23 @@ def test_tune_against_a_sitl_started_by_hand(tmp_path):
     assert backup == before
 
 
-def test_dry_run_changes_nothing(tmp_path):
+@pytest.fixture(scope="module")
+def dry_run(tmp_path_factory):
+    """One dry run of roll and pitch (design not under test: --no-robust); its log is analyzed below."""
+    log_dir = tmp_path_factory.mktemp("dry")
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
         before = _read_gains(sim.port)
-        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--dry-run", "--json",
-                                  "--axes", "roll", "--no-report", "--log-dir", tmp_path),
-                             capture_output=True, text=True, timeout=200, env=_env(), cwd=ROOT)
-        assert run.returncode == 0, run.stderr[-3000:]
-        out = json.loads(run.stdout)
-        assert out["axes"]["roll"]["decision"]["decision"] == "dry-run"
-        assert out["axes"]["roll"]["design"]["Kp"] > 0
-        assert _read_gains(sim.port) == before
+        run, out = _tune(sim.port, log_dir, "--dry-run", "--axes", "roll,pitch", "--no-report", "--no-robust")
+        after = _read_gains(sim.port)
+    return {"log_dir": log_dir, "before": before, "after": after, "out": out}
+
+
+def test_dry_run_changes_nothing(dry_run):
+    out = dry_run["out"]
+    for axis in ("roll", "pitch"):
+        assert out["axes"][axis]["decision"]["decision"] == "dry-run"
+        assert out["axes"][axis]["design"]["Kp"] > 0
+    assert dry_run["after"] == dry_run["before"]
 
 
 def _start_tune(port, log_dir, *extra, report=False):
@@ -155,9 +177,11 @@ def _wait_for_phase(proc, phase, timeout=120.0):
 
 
 def test_sigint_during_retest_restores_the_original_gains(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    # At --speed 4 the roll re-test lasts about 4 s of wall clock after its phase line: the signal,
+    # sent on that line, lands inside it even when this process is descheduled for seconds.
+    with SitlProcess(["--speed", "4", "--no-log"]) as sim:
         original = _read_gains(sim.port)
-        proc = _start_tune(sim.port, tmp_path)
+        proc = _start_tune(sim.port, tmp_path, "--axes", "roll", "--no-robust")
         try:
             _wait_for_phase(proc, "re-test")  # the tuned gains are on the vehicle now
             proc.send_signal(signal.SIGINT)
@@ -176,7 +200,7 @@ def test_sigint_during_retest_restores_the_original_gains(tmp_path):
 
 def test_sitl_killed_mid_tune_gives_a_clean_error(tmp_path):
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        proc = _start_tune(sim.port, tmp_path)
+        proc = _start_tune(sim.port, tmp_path, "--axes", "roll")
         try:
             # design takes seconds of wall time: killing the vehicle then makes the push meet a dead link
             _wait_for_phase(proc, "design")
@@ -198,7 +222,8 @@ def test_sitl_killed_mid_tune_gives_a_clean_error(tmp_path):
 
 
 def test_demo_tunes_the_three_axes(tmp_path):
-    run = subprocess.run(_cli("demo", "--json", "--log-dir", tmp_path), capture_output=True, text=True,
+    # the default (robust) design is under test in two_tunes; here the command is
+    run = subprocess.run(_cli("demo", "--json", "--no-robust", "--log-dir", tmp_path), capture_output=True, text=True,
                          timeout=200, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout)
@@ -211,7 +236,7 @@ def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
     example = ROOT / "logs" / "example-hover.mcap"
     if not example.is_file():
         pytest.skip("logs/example-hover.mcap not generated yet (python -m sitl.example)")
-    run = subprocess.run(_cli("analyze", example, "--json", "--log-dir", tmp_path), capture_output=True, text=True,
+    run = subprocess.run(_cli("analyze", example, "--json", "--no-robust", "--log-dir", tmp_path), capture_output=True, text=True,
                          timeout=120, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout)
@@ -249,11 +274,9 @@ def test_params_cli_backup_set_restore(tmp_path):
         assert _read_gains(sim.port) == saved
 
 
-def test_analyze_reads_the_log_of_a_dry_run(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        tune = _run_json("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--dry-run", "--axes", "roll,pitch",
-                         "--no-report", "--log-dir", tmp_path, timeout=200)
-    out = _run_json("analyze", tune["log"], "--no-report", "--log-dir", tmp_path)
+def test_analyze_reads_the_log_of_a_dry_run(dry_run, tmp_path):
+    tune = dry_run["out"]
+    out = _run_json("analyze", tune["log"], "--no-report", "--no-robust", "--log-dir", tmp_path)
     for axis in ("roll", "pitch"):
         online, offline = tune["axes"][axis]["model"], out["axes"][axis]["model"]
         # the same samples (the session's own MCAP): b0 within 5 %, L within 0.02 s (different fit windows)
@@ -265,21 +288,12 @@ def test_analyze_reads_the_log_of_a_dry_run(tmp_path):
         assert test["IAE_d"] == pytest.approx(tune["axes"][axis]["before"]["IAE_d"], rel=0.05)
 
 
-def test_two_tunes_in_a_row_against_one_running_sitl(tmp_path):
+def test_two_tunes_in_a_row_against_one_running_sitl(two_tunes):
     """After the first tune disarms, the rig rests on its stops (roll/pitch -0.65 rad) and yaw is
     wherever it drifted: the second tune must level it, step relative to where it is, and complete."""
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        outs = []
-        for k in range(2):
-            log_dir = tmp_path / f"run{k}"
-            log_dir.mkdir()
-            run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--yes", "--json",
-                                      "--no-report", "--log-dir", log_dir), capture_output=True, text=True,
-                                 timeout=200, env=_env(), cwd=ROOT)
-            assert run.returncode == 0, run.stderr[-3000:]
-            outs.append(json.loads(run.stdout))
-            assert outs[-1]["state"] == "done", outs[-1]["abort_reason"]
-        after = _read_gains(sim.port)
+    outs, after = two_tunes["outs"], two_tunes["after"][1]
+    for out in outs:
+        assert out["state"] == "done", out["abort_reason"]
     # the second tune started from the first one's result
     for axis in AXES:
         first, second = outs[0]["axes"][axis], outs[1]["axes"][axis]
@@ -297,7 +311,7 @@ def test_two_tunes_in_a_row_against_one_running_sitl(tmp_path):
 
 def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        proc = _start_tune(sim.port, tmp_path, "--axes", "roll", report=True)
+        proc = _start_tune(sim.port, tmp_path, "--axes", "roll", "--no-robust", report=True)
         try:
             _wait_for_phase(proc, "report")
             proc.send_signal(signal.SIGINT)
@@ -310,10 +324,12 @@ def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
     assert "Traceback" not in err
     doc = json.loads(out)
     assert doc["state"] == "done"
-    if "interrupted" in doc:  # the report may be quicker than the signal; then nothing was interrupted
-        assert proc.returncode == 130
-        assert "report" in doc["interrupted"] and "on the vehicle: roll:" in err
-        assert "report" not in doc or doc.get("report") is None
+    # The signal goes on the phase line, before the report imports matplotlib and draws four
+    # plots (seconds of CPU): it lands inside the report, and the summary must say so.
+    assert "interrupted" in doc, ("the signal missed the report", err[-1500:])
+    assert proc.returncode == 130
+    assert "report" in doc["interrupted"] and "on the vehicle: roll:" in err
+    assert doc.get("report") is None
     o = doc["axes"]["roll"]
     held = o["gains"] if o["decision"]["decision"] == "kept" else o["original"]
     assert doc["on_vehicle"]["roll"] == ("designed" if o["decision"]["decision"] == "kept" else "original")
@@ -325,7 +341,7 @@ def test_without_a_terminal_nothing_is_pushed_and_the_summary_says_why(tmp_path)
     with SitlProcess(["--speed", "10", "--no-log"]) as sim:
         before = _read_gains(sim.port)
         run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--json", "--axes", "roll",
-                                  "--no-report", "--log-dir", tmp_path), capture_output=True, text=True,
+                                  "--no-robust", "--no-report", "--log-dir", tmp_path), capture_output=True, text=True,
                              timeout=200, env=_env(), cwd=ROOT, stdin=subprocess.DEVNULL)
         assert run.returncode == 0, run.stderr[-3000:]
         out = json.loads(run.stdout)
