@@ -627,7 +627,7 @@ class GainSets:
             wrong = [f"{n}={report.actual[n]:.6g} (original {original[n]:.6g})" for n in differs if n not in unknown]
             state = "; ".join(([f"the vehicle holds {', '.join(wrong)}"] if wrong else [])
                               + ([f"no answer (state unknown) for {', '.join(unknown)}"] if unknown else []))
-            raise RestoreError(f"could not restore {', '.join(differs)}: {state}"
+            raise RestoreError(f"could not restore {', '.join(differs)} within the {deadline_s:g} s restore budget: {state}"
                                + (f" (last error: {last_error})" if last_error else ""), differs, report)
         return report
 

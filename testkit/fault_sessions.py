@@ -27,8 +27,10 @@ def f32(x: float) -> float:
 
 def read_vehicle(port: int) -> dict:
     """Every HOV_* parameter straight from the SITL (not through the proxy)."""
+    # Up to 30 tries of 1 s each (a late answer to an earlier try counts): a SITL starved by a busy
+    # machine answers late, not never; 3 s per name (6 x 0.5 s) failed a loaded run.
     with RawGcs(port) as gcs:
-        values = {name: gcs.read_param(name, timeout=0.5, tries=6) for name in HOV_NAMES}
+        values = {name: gcs.read_param(name, timeout=1.0, tries=30) for name in HOV_NAMES}
     assert None not in values.values(), values
     return values
 

@@ -32,14 +32,18 @@ SPEED = "10"  # vehicle seconds per wall second: a roll tune takes ~6 s of wall 
 DESIGN_KEYS = ("Kp", "Ti", "Td", "T")
 
 
-def _roll_tune(tmp_path_factory, name: str, faults: dict):
+# The design is not what these sessions test (test_e2e_tune and the tuning tests cover it): the
+# non-robust design of the identified model is a fraction of the robust one's CPU.
+FAST = ("--axes", "roll", "--no-robust")
+
+
+def _roll_tune(tmp_path_factory, name: str, faults: dict, speed: str = "2"):
     """One roll tune of a logging SITL (seed 0), through the fault proxy with ``faults``; yields while the SITL runs."""
     log_dir = tmp_path_factory.mktemp(name)
-    # Near real time: the 200 ms are wall time, so a fast simulator would see seconds of lag.
-    with SitlProcess(["--speed", "2", "--log-dir", str(log_dir / "sitl")]) as sim:
+    with SitlProcess(["--speed", speed, "--log-dir", str(log_dir / "sitl")]) as sim:
         original = read_vehicle(sim.port)
         with FaultProxy(("127.0.0.1", sim.port), seed=20, lifetime=280, **faults) as proxy:
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll")
+            run, out = tune(proxy.client_url, log_dir, *FAST)
             counters = proxy.counters()
         yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir, "counters": counters,
                "now": read_vehicle(sim.port)}
@@ -47,13 +51,17 @@ def _roll_tune(tmp_path_factory, name: str, faults: dict):
 
 @pytest.fixture(scope="module")
 def lossy_session(tmp_path_factory):
-    """One roll tune at 20 % loss and 200 ms delay each way (+-20 ms jitter)."""
+    """One roll tune at 20 % loss and 200 ms delay each way (+-20 ms jitter).
+
+    Near real time (--speed 2): the 200 ms are wall time, so a fast simulator would see seconds of lag."""
     yield from _roll_tune(tmp_path_factory, "lossy", {"loss": 0.2, "delay": 0.2, "jitter": 0.02})
 
 
 @pytest.fixture(scope="module")
 def clean_session(tmp_path_factory):
-    yield from _roll_tune(tmp_path_factory, "clean", {})
+    """The same tune over a clean link: no wall-clock delay to scale, so at --speed 10 (same seed, same
+    vehicle-time test: the identified model does not depend on the speed)."""
+    yield from _roll_tune(tmp_path_factory, "clean", {}, speed=SPEED)
 
 
 def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
@@ -71,8 +79,7 @@ def test_tune_completes_at_20pct_loss_and_200ms_delay_with_the_clean_links_desig
     """The test data come from the vehicle's own log, downloaded whole whatever the loss: the
     identified model matches the clean link's within 2 % (identification's own run-to-run scatter
     on the same seed is under 1 %; before, lost telemetry samples biased the fit and skipped the
-    axis), and so does the design within 5 %: the robust design binds at a corner of the 95 %
-    (b0, L) box, whose width scatters from run to run more than the estimate (measured: T 2.1 %)."""
+    axis), and so does the design within 5 % (both designed for the identified model, --no-robust)."""
     run, out = lossy_session["run"], lossy_session["out"]
     assert run.returncode == 0 and out["state"] == "done", (out or {}).get("abort_reason", run.stderr[-800:])
     assert "data source: log" in run.stderr, run.stderr[-800:]
@@ -90,6 +97,9 @@ def test_tune_completes_at_20pct_loss_and_200ms_delay_with_the_clean_links_desig
 
 # A 1 s cut (ridden out by the push's retries) runs in bench/reliability.py; CI time goes to the hard cases.
 CUTS = {"cut-6s": 6.0, "cut-for-good": None}
+# The restore's wall-clock budget: the 6 s cut must be ridden out inside it (the default 40 s);
+# a link cut for good can only exhaust it, so 5 s of it tell as much as 40.
+RESTORE_BUDGET = {"cut-6s": [], "cut-for-good": ["--restore-budget", "5"]}
 
 
 @pytest.fixture(scope="module", params=list(CUTS))
@@ -102,7 +112,7 @@ def cut_session(request, tmp_path_factory):
         with FaultProxy(("127.0.0.1", sim.port), seed=3, lifetime=280) as proxy:
             # Backup only reads: the 4th PARAM_SET of the session is the 4th gain of the push.
             started = proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=cut_s)
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=120)
+            run, out = tune(proxy.client_url, log_dir, *FAST, *RESTORE_BUDGET[request.param], timeout=120)
         yield {"id": request.param, "sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
                "cut": started.is_set(), "now": read_vehicle(sim.port)}
 
@@ -120,6 +130,8 @@ def test_cut_mid_push_leaves_no_silent_mix(cut_session):
         assert s["out"]["state"] == "done" or s["out"]["restored"], s["out"]["abort_reason"]
     if s["id"] == "cut-for-good":
         assert run.returncode != 0 and not s["out"]["restored"]
+        # the restore gave up at its budget (--restore-budget 5), not at the default 40 s, and says so
+        assert "within the 5 s restore budget" in run.stderr, run.stderr[-1500:]
         changed = [n for n in HOV_NAMES if s["now"][n] != s["original"][n]]
         assert changed, "a push cut at its 4th parameter left nothing changed: the cut missed the push"
 
@@ -133,7 +145,7 @@ def test_cut_mid_push_backup_restores_everything(cut_session):
 def _identified_roll(faults: dict, log_dir: Path) -> dict:
     with SitlProcess(["--speed", "2", "--no-log", "--seed", "100"]) as sim:
         with FaultProxy(("127.0.0.1", sim.port), seed=100, lifetime=200, **faults) as proxy:
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", "--dry-run", timeout=180)
+            run, out = tune(proxy.client_url, log_dir, *FAST, "--dry-run", timeout=180)
     assert out is not None and out["axes"]["roll"].get("model"), run.stderr[-1500:]
     return out["axes"]["roll"]["model"]
 
@@ -167,7 +179,7 @@ def late_session(request, tmp_path_factory):
             proxy.set(direction="down", late_msgid=PARAM_VALUE_ID, late_delay=1.3)
             if request.param == "late+cut":
                 proxy.cut_when(lambda p: mavlink_msgid(p) == PARAM_SET_ID, after=4, duration=6.0)
-            run, out = tune(proxy.client_url, log_dir, "--axes", "roll", timeout=260)
+            run, out = tune(proxy.client_url, log_dir, *FAST, timeout=260)
             counters = proxy.counters()
         yield {"id": request.param, "sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
                "counters": counters, "now": read_vehicle(sim.port)}
@@ -204,7 +216,7 @@ def starved_session(tmp_path_factory):
         original = read_vehicle(sim.port)
         try:
             burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2 * (os.cpu_count() or 2))]
-            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, "--axes", "roll", timeout=260)
+            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260)
         finally:
             for b in burners:
                 b.kill()
