@@ -112,6 +112,9 @@ def test_tune_against_a_sitl_started_by_hand(two_tunes):
     assert report.count("data:image/png;base64,") == sum(3 + bool(out["axes"][a]["design"].get("search"))
                                                          for a in AXES)
     assert all(f"<h2>{axis}</h2>" in report for axis in AXES)
+    # one name per margin: the table's columns are the Bode titles' (assistant.report.bode_title)
+    assert report.count("<th>GM lower</th>") == len(AXES) and report.count("<th>GM upper</th>") == len(AXES)
+    assert "TV_hold (V/s)" in report and "predicted without sensor noise" in report  # measured TV >> predicted, said why
     # every axis holds what the session decided: the design when kept, the original when reverted
     for axis in AXES:
         o = out["axes"][axis]
