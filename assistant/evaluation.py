@@ -307,6 +307,8 @@ def _tracking_words(checks: dict, c: KeepCriteria) -> str:
     if not (_ok(iae["before"]) and _ok(iae["after"])):
         return "set-point IAE not measured"
     words = f"set-point IAE {iae['before']:.4g} -> {iae['after']:.4g} rad·s"
+    if "ok" not in iae:  # the set-point IAE is the decision's metric itself (no disturbance injection)
+        return words
     if iae["before"] > 0:
         words += f" ({iae['after'] / iae['before'] - 1:+.0%}"
         words += f", within +{c.iae_tolerance:.0%})" if iae["ok"] else f", beyond +{c.iae_tolerance:.0%})"
