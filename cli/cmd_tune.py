@@ -23,6 +23,7 @@ from cli.options import (
     parse_axes,
     parse_connect_url,
     positive,
+    restore_budget,
     utc_stamp,
 )
 
@@ -151,8 +152,10 @@ def check_options(options: dict[str, Any], *, cross: bool = True) -> None:
     if not math.isfinite(options["disturbance"]):
         raise CliError(f"--disturbance: must be a finite number, got {options['disturbance']}")
     if cross and options["amplitude_deg"] >= options["envelope_deg"]:
-        raise CliError(f"--amplitude-deg: {options['amplitude_deg']:g} deg must be inside the envelope "
-                       f"(--envelope-deg {options['envelope_deg']:g} deg)")
+        raise CliError(f"--amplitude-deg: the step must stay inside the envelope (below --envelope-deg "
+                       f"{options['envelope_deg']:g} deg), got {options['amplitude_deg']:g} deg")
+    if options["restore_budget"] > 3600:
+        raise CliError(f"--restore-budget: must be at most 3600 s, got {options['restore_budget']:g} s")
     if "robust" in options.get("given", ()) and options["robust"] and (options["method"] == "paper"
                                                                          or str(options["T"]) != "auto"):
         raise CliError("--robust: the paper's design (--method paper or a fixed --T) is not robust-designed; "
@@ -315,17 +318,27 @@ def _profile(args: argparse.Namespace, link: Any) -> Any:
     from assistant.link import LinkError, LinkTimeoutError
     from assistant.vehicles import ProfileError, by_name, detect
 
-    if getattr(args, "vehicle", "auto") != "auto":
-        return by_name(args.vehicle)
+    forced = None if getattr(args, "vehicle", "auto") == "auto" else by_name(args.vehicle)
     timeout = 10.0 if args.connect_timeout is None else float(args.connect_timeout)
     try:
         link.open()
         link.wait_vehicle(timeout)
-        hb = link.vehicle_heartbeat
-        return detect(hb.autopilot, hb.type)
-    except (LinkError, LinkTimeoutError, ProfileError) as exc:
+    except (LinkError, LinkTimeoutError) as exc:  # said now: the session would only wait as long again
         link.close()
         raise CliError(first_line(exc)) from None
+    hb = link.vehicle_heartbeat
+    try:
+        found = detect(hb.autopilot, hb.type)
+    except ProfileError as exc:
+        if forced is not None:
+            return forced  # a vehicle no profile knows: --vehicle is how to force one
+        link.close()
+        raise CliError(first_line(exc)) from None
+    if forced is not None and forced.name != found.name:
+        link.close()
+        raise CliError(f"--vehicle {args.vehicle}: the vehicle on {link.url} is {found.name} "
+                       f"(HEARTBEAT autopilot {hb.autopilot}, type {hb.type}): use --vehicle {found.name} or auto")
+    return found
 
 
 def _on_vehicle_line(out: dict[str, Any]) -> str:
