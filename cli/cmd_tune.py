@@ -23,7 +23,6 @@ from cli.options import (
     parse_axes,
     parse_connect_url,
     positive,
-    restore_budget,
     utc_stamp,
 )
 
