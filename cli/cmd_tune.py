@@ -124,9 +124,19 @@ def check_given(args: argparse.Namespace) -> None:
     from assistant.vehicles.tune_options import GENERIC_DEFAULTS
 
     given = {k: v for k, v in given_options(args).items() if v is not None}
-    # the step inside the envelope: only when both are given (a vehicle's own default may take part)
+    # the step inside the envelope: when both are given; a step alone beyond every vehicle's envelope too
     check_options({**GENERIC_DEFAULTS, **given, "given": frozenset(given)},
                   cross={"amplitude_deg", "envelope_deg"} <= set(given))
+    if "amplitude_deg" in given and "envelope_deg" not in given:
+        from assistant.vehicles import PROFILES
+
+        envelopes: dict[float, list[str]] = {}
+        for name, cls in PROFILES.items():
+            envelopes.setdefault(float(cls.tune_defaults.get("envelope_deg", GENERIC_DEFAULTS["envelope_deg"])), []).append(name)
+        if float(given["amplitude_deg"]) >= max(envelopes):
+            text = ", ".join(f"{e:g} deg on {' and '.join(names)}" for e, names in sorted(envelopes.items()))
+            raise CliError(f"--amplitude-deg: the step must stay inside the envelope (below --envelope-deg, by default "
+                           f"{text}), got {float(given['amplitude_deg']):g} deg")
 
 
 def check_options(options: dict[str, Any], *, cross: bool = True) -> None:

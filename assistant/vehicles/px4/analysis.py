@@ -26,18 +26,17 @@ def read_params(path: str | Path) -> dict[str, float]:
     return params
 
 
-def propose_mc(path: str | Path) -> dict[str, Any]:
-    """Identify, design and map roll and pitch of a ULog; the JSON-ready proposal per axis (or why not)."""
+def propose_mc(path: str | Path, axes: tuple[str, ...] = ("roll", "pitch")) -> dict[str, Any]:
+    """Identify, design and map ``axes`` of a ULog; the JSON-ready proposal per axis (or why not)."""
     from identification import read_log
 
     from assistant.vehicles.cascade_session import propose_offline
     from assistant.vehicles.px4.firmware import PX4_FIRMWARE
-    from assistant.vehicles.px4.profile import Px4Profile
 
     params = read_params(path)
     rates = read_log(path, loop="rate")
     angles = _with_setpoint(path, read_log(path, loop="angle"))
-    return propose_offline(PX4_FIRMWARE, params, rates, angles, Px4Profile.axes)
+    return propose_offline(PX4_FIRMWARE, params, rates, angles, axes)
 
 
 def _with_setpoint(path: str | Path, angles: dict[str, Any]) -> dict[str, Any]:

@@ -145,7 +145,7 @@ class Px4Profile(VehicleProfile):
         if progress is not None:
             progress("PX4: rate loops and MC_* proposal")
         try:
-            out = propose_mc(source)
+            out = propose_mc(source, self.axes)
         except (OSError, ValueError, KeyError) as exc:
             return {"error": f"no MC_* proposal: {exc}"}
         out["yaw"] = {"error": f"not proposed: {YAW_REASON}"}
