@@ -16,7 +16,8 @@ from typing import Any, Mapping
 
 import numpy as np
 
-__all__ = ["figure_steps", "figure_fit", "figure_tradeoff", "figure_bode", "write_tune_report", "write_analyze_report"]
+__all__ = ["figure_steps", "figure_fit", "figure_tradeoff", "figure_bode", "write_tune_report", "write_analyze_report",
+           "figure_spectra", "flight_parts"]
 
 
 def _pyplot() -> Any:
@@ -277,6 +278,53 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
             parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
             parts.append(_img(figure_bode(axis, design.model, design.pid.to_dict(), entry.get("assessment")),
                               f"{axis} loop Bode"))
+    parts += flight_parts(out.get("flight"))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(_page("mavtune analyze report", parts), encoding="utf-8")
     return path
+
+
+def figure_spectra(flight: Mapping[str, Any]) -> Any | None:
+    """Welch PSD of the body rate per axis (``assistant.loghealth.rate_spectrum``), log scale; ``None`` without one."""
+    axes = {a: f["spectrum"] for a, f in (flight.get("axes") or {}).items() if f.get("spectrum")}
+    if not axes:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(8, 3.5))
+    for axis, sp in axes.items():
+        f, p = np.asarray(sp["f_hz"]), np.asarray(sp["psd"])
+        ax.semilogy(f[1:], np.maximum(p[1:], 1e-16), lw=1, label=f"{axis} ({sp['source']}, rms {sp['rms']:.3g} rad/s)")
+    first = next(iter(axes.values()))
+    ax.axvline(first["rms_above_hz"], color="0.5", ls=":", lw=0.8)
+    ax.set_xlabel("frequency (Hz)")
+    ax.set_ylabel("rate PSD ((rad/s)²/Hz)")
+    ax.set_title("noise and vibration: body-rate spectra in flight (Welch)")
+    _legend(ax, fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    return fig
+
+
+def flight_parts(flight: Mapping[str, Any] | None) -> list[str]:
+    """HTML of the flight summary: tracking, rate noise, gains in force and margins, and the test to fly per axis."""
+    if not flight:
+        return []
+    parts = [f"<h2>The flight</h2><p>{html.escape(str(flight.get('format')))} log; gains from "
+             f"{html.escape(str(flight.get('gains_source')))}; identified: "
+             f"{html.escape(', '.join(flight.get('identified') or []) or 'no axis')}.</p>"]
+    rows = []
+    for axis, f in (flight.get("axes") or {}).items():
+        tr, sp, m = f.get("tracking") or {}, f.get("spectrum") or {}, f.get("margins") or {}
+        gains = ", ".join(f"{k}={_num(v)}" for k, v in (f.get("gains") or {}).items()) or "-"
+        rows.append([axis, _num(tr.get("rms")), _num(tr.get("max_abs")), html.escape(str(tr.get("unit", "-"))),
+                     _num(sp.get("rms")), _num(sp.get("rms_above")), _num(sp.get("peak_hz"), ".3g"), html.escape(gains),
+                     _num(m.get("PM_deg"), ".1f"), _num(m.get("GM"), ".3g"), _num(m.get("Ms"), ".2f")])
+    parts.append(_table(rows, ["axis", "tracking rms", "max |e|", "unit", "rate rms (rad/s)", "rms > 10 Hz", "peak (Hz)",
+                               "gains in force", "PM (deg)", "GM", "Ms"]))
+    parts.append(_img(figure_spectra(flight), "rate spectra"))
+    for axis, f in (flight.get("axes") or {}).items():
+        if f.get("why_not_identified") != "identified":
+            parts.append(f"<h3>{axis}: not identified</h3><p>Why: {html.escape(str(f.get('why_not_identified')))}</p>"
+                         f"<p>Test to fly: {html.escape(str(f.get('test')))}</p>")
+        elif f.get("margins_note"):
+            parts.append(f"<p>{axis}: {html.escape(str(f['margins_note']))}</p>")
+    return parts

@@ -42,11 +42,10 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     data = read_log(args.log, axis, time=args.time, input=args.input, output=args.output)
     live = sys.stderr.isatty() and not args.json  # piped stderr stays one line on error
     out, pipeline = analyze_log(data, settings, progress=(lambda text: status(f"mavtune analyze: {text}")) if live else None)
-    if all("error" in entry for entry in out["axes"].values()):
-        if not out["axes"]:
-            raise CliError("no axis in the log")
-        raise CliError("; ".join(f"{axis}: {entry['error']}" for axis, entry in out["axes"].items()))
+    if not out["axes"]:
+        raise CliError("no axis in the log")
     out = {"command": "analyze", "log": str(args.log), **out}
+    out["flight"] = _flight(data, out, args.log)  # every readable log gives a report, identified or not
     if not args.no_report:
         try:
             from assistant.report import write_analyze_report
@@ -83,6 +82,34 @@ def _print_analyze(out: dict[str, Any]) -> None:
         lines.append(f"ArduCopter {axis}: " + (o["error"] if isinstance(o, dict) and o.get("error") else
                      ", ".join(f"{k}={v:.4g}" for k, v in o["proposed"].items()) +
                      f"  (PM {o['margins_proposed']['PM_deg']:.0f} deg, GM {o['margins_proposed']['GM']:.2f})"))
+    lines += _flight_lines(out.get("flight") or {})
     if out.get("report"):
         lines.append(f"report: {out['report']}")
     sys.stdout.write("\n".join(lines) + "\n")
+
+
+def _flight(data: Any, out: dict[str, Any], log: str) -> dict[str, Any]:
+    from assistant.loghealth import flight_summary
+
+    return flight_summary(data, out, log)
+
+
+def _flight_lines(flight: dict[str, Any]) -> list[str]:
+    """Tracking, rate noise, gains in force and margins per axis; the test to fly where nothing was identified."""
+    lines = []
+    for axis, f in (flight.get("axes") or {}).items():
+        tr, sp, m = f.get("tracking"), f.get("spectrum"), f.get("margins")
+        parts = []
+        if tr:
+            parts.append(f"tracking error rms {tr['rms']:.3g} {tr['unit']} (max {tr['max_abs']:.3g})")
+        if sp:
+            parts.append(f"rate noise rms {sp['rms']:.3g} rad/s, above {sp['rms_above_hz']:g} Hz {fmt(sp['rms_above'], '.3g')}, "
+                         f"peak {fmt(sp['peak_hz'], '.3g')} Hz")
+        if f.get("gains"):
+            parts.append("gains " + ", ".join(f"{k}={v:.4g}" for k, v in f["gains"].items()))
+        if m:
+            parts.append(f"margins PM {fmt(m.get('PM_deg'), '.0f')} deg, GM {fmt(m.get('GM'), '.2f')}, Ms {fmt(m.get('Ms'), '.2f')}")
+        lines.append(f"{axis} in flight: " + "; ".join(parts))
+        if f.get("why_not_identified") != "identified":
+            lines.append(f"   to identify {axis}, fly: {f['test']}")
+    return lines
