@@ -13,11 +13,11 @@ import sys
 import traceback
 from typing import Sequence
 
-from cli import cmd_analyze, cmd_demo, cmd_design, cmd_identify, cmd_params, cmd_tune
+from cli import cmd_analyze, cmd_demo, cmd_design, cmd_fleet, cmd_identify, cmd_params, cmd_tune
 from cli.common import OneLineParser, first_line
 
 # Command modules in the order their commands appear in --help (a missing one is an ImportError).
-_COMMANDS = (cmd_design, cmd_identify, cmd_tune, cmd_demo, cmd_analyze, cmd_params)
+_COMMANDS = (cmd_design, cmd_identify, cmd_tune, cmd_demo, cmd_analyze, cmd_fleet, cmd_params)
 
 
 def build_parser() -> OneLineParser:
