@@ -32,6 +32,8 @@ def register(subparsers: Any) -> None:
     p.add_argument("--vehicle-pattern", default=None, metavar="REGEX",
                    help="file-name regular expression with groups vehicle and date (default: the name before a date "
                         "YYYYMMDD[-HHMMSS]; else the folder name)")
+    p.add_argument("--no-propose", action="store_true",
+                   help="identify and score only, no designs (a drift check; about 10x cheaper per log)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     add_design_options(p)
     add_json_flag(p)
@@ -69,7 +71,8 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
         if not args.json:
             status(f"mavtune fleet: {len(paths)} logs, " + (f"scheduler {args.scheduler}" if args.scheduler else "local cluster"))
         run = run_fleet(paths, settings, cache_dir=cache, scheduler=args.scheduler, workers=args.workers,
-                        pattern=args.vehicle_pattern or VEHICLE_PATTERN, progress=progress)
+                        pattern=args.vehicle_pattern or VEHICLE_PATTERN, progress=progress,
+                        propose=not args.no_propose)
     except FleetError as exc:
         raise CliError(str(exc)) from None
     df = fleet_table(run.records)

@@ -132,7 +132,7 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: str | None
 def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, scheduler: str | None = None,
               workers: int | None = None, pattern: str = VEHICLE_PATTERN, progress: bool = True,
               on_record: Callable[[dict[str, Any]], None] | None = None, memory_limit: str | None = None,
-              retries: int = 1) -> FleetRun:
+              retries: int = 1, propose: bool = True) -> FleetRun:
     """Analyse every log of ``paths`` (already expanded) on Dask, the cache first; returns a :class:`FleetRun`.
 
     Parameters
@@ -157,6 +157,8 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
         Per local worker (``"2GB"``); default Dask's ``auto``.
     retries : int, optional
         Dask retries of a task whose worker died. Default 1.
+    propose : bool, optional
+        Design and propose gains per log (``analyze``'s work); ``False`` identifies only. Default True.
     """
     import time
 
@@ -166,7 +168,7 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
     if not paths:
         raise FleetError("no logs to analyse")
     cache = Path(cache_dir)
-    key = settings_key(settings)
+    key = settings_key(settings, propose)
     t0 = time.monotonic()
     client, cluster = _client(scheduler, workers, memory_limit)
     records: dict[int, dict[str, Any]] = {}
@@ -198,7 +200,7 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
             k = f"mavtune-analyze-{fp['sha256']}-{key}"
             index_of.setdefault(k, []).append(i)
             if k not in futures:
-                futures[k] = client.submit(analyze_url, path, settings, pattern=pattern, sha256=fp["sha256"], key=k,
+                futures[k] = client.submit(analyze_url, path, settings, pattern=pattern, sha256=fp["sha256"], key=k, propose=propose,
                                            retries=retries, pure=False)
         for fut in as_completed(list(futures.values())):
             try:

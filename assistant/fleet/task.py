@@ -108,7 +108,30 @@ def _identity_from_params(kind: str, path: str) -> dict[str, Any]:
     return out
 
 
-def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha256: str | None = None) -> dict[str, Any]:
+class _NoProposal:
+    """The analysis pipeline without its design step: identification, margins of the gains in force, no proposal."""
+
+    def __init__(self, inner: Any) -> None:
+        self._inner = inner
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._inner, name)
+
+    def design(self, *args: Any, **kwargs: Any) -> Any:
+        raise ValueError("no proposal: the fleet ran with --no-propose")
+
+
+def _identify_only(data: dict[str, Any], settings: Any) -> dict[str, Any]:
+    """``analyze_log`` without the designs (and so without DataFlash's ``ATC_*`` proposal)."""
+    from assistant.analysis import analyze_axis
+    from assistant.pipeline import DefaultPipeline
+
+    pipeline = _NoProposal(DefaultPipeline(settings))
+    return {"axes": {axis: analyze_axis(axis, steps, settings, pipeline, lambda text: None).to_dict() for axis, steps in data.items()}}
+
+
+def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha256: str | None = None,
+                propose: bool = True) -> dict[str, Any]:
     """Analyse one log as ``mavtune analyze --no-report --json`` does; returns the fleet record (JSON-ready).
 
     Parameters
@@ -122,6 +145,9 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
         File-name regular expression with groups ``vehicle`` and ``date``. Default :data:`VEHICLE_PATTERN`.
     sha256 : str or None, optional
         The file's hash, stored in the record. Default ``None``.
+    propose : bool, optional
+        Design and propose gains, as ``analyze`` does; ``False`` identifies and scores only (a
+        drift check: the b0/L outlier rules use nothing else), ~10x cheaper. Default True.
     """
     import tempfile
 
@@ -131,7 +157,7 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
     from identification.readers import sniff_format
 
     t0 = time.perf_counter()
-    record: dict[str, Any] = {"file": path, "name": Path(_local(path)).name, "sha256": sha256, "cache_version": CACHE_VERSION,
+    record: dict[str, Any] = {"file": path, "name": Path(_local(path)).name, "sha256": sha256, "cache_version": CACHE_VERSION, "propose": propose,
                               **vehicle_and_date(path, pattern), "worker_pid": os.getpid()}
     tmp = None
     try:
@@ -152,7 +178,7 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
             from assistant.analysis import analyze_log
             from assistant.loghealth import flight_summary
 
-            out, _ = analyze_log(data, settings)
+            out = analyze_log(data, settings)[0] if propose else _identify_only(data, settings)
             out["flight"] = flight_summary(data, out, local)
             record.update(_identity_from_params(kind, local))
             identified = out["flight"]["identified"]
@@ -185,7 +211,7 @@ def plain(obj: Any) -> Any:
     return str(obj)
 
 
-def settings_key(settings: Any) -> str:
+def settings_key(settings: Any, propose: bool = True) -> str:
     """A short hash of the settings and :data:`CACHE_VERSION`: the cache holds one result per (file, settings)."""
-    text = repr(sorted(asdict(settings).items())) + f"v{CACHE_VERSION}"
+    text = repr(sorted(asdict(settings).items())) + f"v{CACHE_VERSION}" + ("" if propose else "-identify-only")
     return hashlib.sha256(text.encode()).hexdigest()[:12]
