@@ -11,6 +11,7 @@ to fly.
 from __future__ import annotations
 
 import math
+from functools import lru_cache
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -113,7 +114,8 @@ def _mcap_params(path: Path) -> dict[str, float]:
     return out
 
 
-def _dataflash_params(path: Path) -> dict[str, float]:
+@lru_cache(maxsize=4)
+def _dataflash_params_cached(path: str, _stamp: tuple) -> dict[str, float]:
     from pymavlink import DFReader
 
     out: dict[str, float] = {}
@@ -126,14 +128,35 @@ def _dataflash_params(path: Path) -> dict[str, float]:
     return out
 
 
-def _ulog_params(path: Path) -> dict[str, float]:
+def _stamp(path: Path) -> tuple:
+    st = path.stat()
+    return (st.st_size, st.st_mtime_ns)
+
+
+def _dataflash_params(path: Path) -> dict[str, float]:
+    """``PARM`` values of a DataFlash log (the last of each name); cached per file (a pass over a BIN costs seconds)."""
+    return dict(_dataflash_params_cached(str(path), _stamp(Path(path))))
+
+
+@lru_cache(maxsize=4)
+def _ulog_header_cached(path: str, _stamp: tuple) -> tuple[dict[str, float], dict[str, Any]]:
     from pyulog import ULog
 
-    ulog = ULog(str(path), [], disable_str_exceptions=True)  # no topic: header, info and parameters only
+    ulog = ULog(path, [], disable_str_exceptions=True)  # no topic: header, info and parameters only
     params = {str(k): float(v) for k, v in ulog.initial_parameters.items()}
     for _t, name, value in ulog.changed_parameters:
         params[str(name)] = float(value)
-    return params
+    return params, {str(k): v for k, v in ulog.msg_info_dict.items()}
+
+
+def _ulog_header(path: Path) -> tuple[dict[str, float], dict[str, Any]]:
+    """Parameters (changes applied) and info of a ULog; cached per file."""
+    params, info = _ulog_header_cached(str(path), _stamp(Path(path)))
+    return dict(params), dict(info)
+
+
+def _ulog_params(path: Path) -> dict[str, float]:
+    return _ulog_header(path)[0]
 
 
 _AP_NAMES = {"roll": "RLL", "pitch": "PIT", "yaw": "YAW"}

@@ -54,6 +54,7 @@ def _stop(procs):
             p.wait()
 
 
+@pytest.mark.timeout(1800)  # three fleet runs of 9 logs: about 2 min on 2 idle cores, far more on a loaded machine
 @pytest.mark.skipif(not DASK.is_file(), reason=f"no dask command beside {sys.executable}")
 def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
     corpus_dir, manifest = corpus
@@ -67,7 +68,7 @@ def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
     stepped = table[table["file"].str.contains("20260301") & (table["axis"] == "roll")]
     assert (stepped["status"] == "identified").all() and stepped["b0"].notna().all()
 
-    again = _fleet(corpus_dir, tmp_path / "local")  # same cache: nothing recomputed, the same table
+    again = _fleet(corpus_dir, tmp_path / "local", "--workers", "2")  # same cache: nothing recomputed, the same table
     assert again["computed"] == 0 and again["cached"] == manifest["n_logs"]
     pd.testing.assert_frame_equal(_table(again), table)
 

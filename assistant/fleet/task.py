@@ -96,11 +96,11 @@ def _identity_from_params(kind: str, path: str) -> dict[str, Any]:
 
             out["sysid"] = _dataflash_params(Path(path)).get("SYSID_THISMAV")
         elif kind == "ulog":
-            from pyulog import ULog
+            from assistant.loghealth import _ulog_header
 
-            ulog = ULog(path, [], disable_str_exceptions=True)
-            out["sysid"] = ulog.initial_parameters.get("MAV_SYS_ID")
-            out["serial"] = ulog.msg_info_dict.get("sys_uuid") or ulog.msg_info_dict.get("ver_hw_subtype")
+            params, info = _ulog_header(Path(path))
+            out["sysid"] = params.get("MAV_SYS_ID")
+            out["serial"] = info.get("sys_uuid")
     except Exception as exc:  # noqa: BLE001 - identity is best effort; the reason is kept in the record
         out["identity_error"] = f"{type(exc).__name__}: {exc}"
     if out["sysid"] is not None:
