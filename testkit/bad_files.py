@@ -234,6 +234,7 @@ def build_corpus(directory: Path, *, huge_mb: int = 200) -> tuple[dict[str, Path
 
 
 # A subset for `analyze`: it shares identify's reader (whose refusals are all
-# checked above and in-process), so one file per format and failure class.
-ANALYZE_NAMES = ["empty.csv", "nan_rows.csv", "unsorted.csv", "constant.csv", "huge_sparse.csv", "truncated_half.mcap",
+# checked above and in-process), so one file per format and failure class. Not constant.csv: it is readable,
+# and `analyze` reports any readable log (exit 0, each axis saying why it is not identified; tests/test_fleet_analyze.py).
+ANALYZE_NAMES = ["empty.csv", "nan_rows.csv", "unsorted.csv", "huge_sparse.csv", "truncated_half.mcap",
                  "other_schema.mcap", "json_not_object.mcap", "random.tlog", "random.bin", "missing.csv", "directory.mcap"]

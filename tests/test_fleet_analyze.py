@@ -83,3 +83,17 @@ def test_hover_log_reports_margins_of_the_gains_in_force(tmp_path):
     # docs/sitl.md: the default gains on 0.1/s^2 e^{-0.12 s} have PM about 40 deg and GM 3.8; this rig is within
     # 3 % of that b0 and Kp is at most 38/30 of the default: PM 30-50 deg, a stable loop.
     assert m["stable"] and 30 < m["PM_deg"] < 50 and m["GM"] > 2
+
+
+def test_a_readable_log_with_nothing_to_identify_is_a_report_not_an_error(tmp_path):
+    """testkit.bad_files' constant.csv (no excitation): identify refuses it, analyze reports it with the reason."""
+    from testkit.bad_files import build_corpus
+
+    _good, bad = build_corpus(tmp_path / "corpus", huge_mb=1)
+    constant = next(b.path for b in bad if b.name == "constant.csv")
+    run = _analyze(constant, "--json", "--no-report", "--log-dir", tmp_path)
+    assert run.returncode == 0, run.stderr
+    roll = json.loads(run.stdout)["flight"]["axes"]["roll"]
+    assert roll["why_not_identified"].startswith("not identified:")
+    assert roll["tracking"] is None  # no set-point column: no tracking error, said by its absence
+    assert roll["spectrum"]["rms"] == 0.0  # a constant angle has no rate
