@@ -85,7 +85,7 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
                            "computed": run.computed, "cached": run.cached, "workers": run.workers, "scheduler": run.scheduler,
                            "wall_s": run.wall_s, "flagged": flags, "cache_dir": str(cache), **files}
     if not args.no_report:
-        from assistant.fleet.report import write_fleet_report
+        from assistant.fleet.fleet_report import write_fleet_report
         from assistant.fleet.table import RULES
 
         try:

@@ -1,7 +1,7 @@
 """Offline analysis of a fleet's logs on Dask: tasks, cache, the fleet table with outliers, the HTML fleet report.
 
 ``assistant.fleet.run`` orchestrates (``dask.distributed``), ``task`` is what a worker runs on one log,
-``table`` builds the table and its outlier rules, ``report`` the HTML. Nothing here talks to a vehicle.
+``table`` builds the table and its outlier rules, ``fleet_report`` the HTML. Nothing here talks to a vehicle.
 """
 
 from assistant.fleet.run import FleetError, FleetRun, expand_paths, run_fleet
