@@ -64,3 +64,18 @@ def test_an_unreadable_log_is_one_row_with_its_reason():
     rows = rows_from_records([{"file": "x.ulg", "vehicle": "x", "status": "unreadable", "reason": "x.ulg: empty file"}])
     assert rows == [{"vehicle": "x", "kind": None, "date": None, "file": "x.ulg", "status": "unreadable", "sysid": None,
                      "serial": None, "sha256": None, "seconds": None, "cached": None, "axis": None, "reason": "x.ulg: empty file"}]
+
+
+def test_fleet_report_states_the_rules_and_the_flags(tmp_path):
+    from assistant.fleet.fleet_report import write_fleet_report
+    from assistant.fleet.table import RULES
+
+    df = mark_outliers(_fleet(1))
+    for col in ("status", "reason", "b0_lo", "b0_hi", "L_lo", "L_hi"):
+        df[col] = "identified" if col == "status" else np.nan
+    flags = flagged_vehicles(df)
+    path = write_fleet_report(tmp_path / "fleet.html", df, flags, {"computed": len(df), "cached": 0, "workers": 2, "wall_s": 1.0}, RULES)
+    text = path.read_text(encoding="utf-8")
+    assert f"|z| &gt; {Z_MAX:g}" in text and "own first 3" in text  # the thresholds, stated
+    assert all(f"<td>{v}</td>" in text for v in flags)
+    assert text.count("<img") == 5  # mcap: b0 and L of roll and pitch, and the asymmetry
