@@ -79,3 +79,12 @@ def test_fleet_report_states_the_rules_and_the_flags(tmp_path):
     assert f"|z| &gt; {Z_MAX:g}" in text and "own first 3" in text  # the thresholds, stated
     assert all(f"<td>{v}</td>" in text for v in flags)
     assert text.count("<img") == 5  # mcap: b0 and L of roll and pitch, and the asymmetry
+
+
+def test_an_axis_that_fails_where_the_fleet_identifies_it_flags_the_vehicle():
+    df = _fleet(2)
+    df = df[df["vehicle"] != "v00"].copy()
+    sel = (df["vehicle"] == "v05") & (df["axis"] == "roll") & df["file"].str.endswith(("_1.mcap", "_4.mcap"))
+    df.loc[sel, ["b0", "L"]] = np.nan  # roll not identified in two of its logs; pitch identified in them
+    flags = flagged_vehicles(mark_outliers(df))
+    assert any("roll not identified in 2 of 6" in w for w in flags["v05"]), flags.get("v05")

@@ -9,7 +9,9 @@ thousands of logs). Outliers are robust z-scores, ``z = (x - median) / s`` with
 - **roll/pitch asymmetry**: ``ln(b0_roll / b0_pitch)`` of each log against the fleet, same rule.
 
 A log is an outlier when ``|z| > Z_MAX``; a vehicle is **flagged** when at least ``MIN_LOGS`` of its logs are
-outliers on the same axis and quantity (one odd fit flags nothing). ``marginal`` (PM < 30 deg or GM < 2
+outliers on the same axis and quantity (one odd fit flags nothing), or when an axis is not identified in at least
+``MIN_LOGS`` of its logs that identify another axis, where the fleet's logs of that kind identify it at least
+``ID_RATE`` of the time (the same tests fit everywhere else: a motor that saturates, a model that no longer holds). ``marginal`` (PM < 30 deg or GM < 2
 with the gains in force) is reported apart.
 """
 
@@ -23,19 +25,22 @@ from typing import Any, Iterable
 import numpy as np
 
 __all__ = ["rows_from_records", "fleet_table", "mark_outliers", "flagged_vehicles", "write_table", "RULES",
-           "Z_MAX", "REL_FLOOR", "BASELINE", "MIN_LOGS"]
+           "Z_MAX", "REL_FLOOR", "BASELINE", "MIN_LOGS", "ID_RATE"]
 
 Z_MAX = 3.5  # Iglewicz and Hoaglin's cut for the modified z-score
 REL_FLOOR = 0.02  # 2 %: the scale never goes below this fraction of the median (repeatability of a fit)
 BASELINE = 3  # logs of a vehicle's own history that define its normal
 MIN_LOGS = 2  # outlying logs on one axis and quantity that flag a vehicle
+ID_RATE = 0.8  # an axis the fleet identifies this often in logs with tests: failing it repeatedly is a flag
 PM_MIN_DEG, GM_MIN = 30.0, 2.0
 
 RULES = (f"robust z = (x - median) / s, s = max(1.4826 MAD, {REL_FLOOR:.0%} of |median|, the median standard error of x); "
          f"a log is an outlier when |z| > {Z_MAX:g} against the fleet (every identified log of the same kind and axis) or "
          f"against its vehicle's own first {BASELINE} identified logs; roll/pitch asymmetry ln(b0_roll/b0_pitch) is "
          f"scored against the fleet the same way; a vehicle is flagged when at least {MIN_LOGS} of its logs are outliers on "
-         f"the same axis and quantity. Marginal (reported apart): PM < {PM_MIN_DEG:g} deg or GM < {GM_MIN:g} with the gains in force.")
+         f"the same axis and quantity, or when an axis is not identified in at least {MIN_LOGS} of its logs that identify another "
+         f"axis while the fleet's logs of that kind identify it at least {ID_RATE:.0%} of the time. "
+         f"Marginal (reported apart): PM < {PM_MIN_DEG:g} deg or GM < {GM_MIN:g} with the gains in force.")
 
 _COLUMNS = ["vehicle", "kind", "date", "file", "axis", "status", "reason", "loop", "structure", "b0", "b0_lo", "b0_hi",
             "b0_se", "a0", "L", "L_lo", "L_hi", "L_se", "fit_r2", "gains", "PM_deg", "GM", "DM_s", "Ms", "IAE_d_pred",
@@ -168,12 +173,27 @@ def flagged_vehicles(df: Any) -> dict[str, list[str]]:
                     if n >= MIN_LOGS:
                         why.append(f"{axis} {q} off its {'fleet' if name == 'fleet' else 'own history'} in {n} of {len(h)} logs "
                                    f"(median z {h.loc[h[col].abs() > Z_MAX, col].median():+.1f})")
+        why += _unidentified(df, g)
         asym = g[(g["axis"] == "roll") & (g["z_asym"].abs() > Z_MAX)]
         if len(asym) >= MIN_LOGS:
             why.append(f"roll/pitch asymmetry in {len(asym)} logs (b0 ratio {asym['asym'].median():.3f})")
         if why:
             flags[str(veh)] = why
     return flags
+
+
+def _unidentified(df: Any, g: Any) -> list[str]:
+    """The axes of one vehicle's logs ``g`` that fail where the fleet's same tests identify them (see module doc)."""
+    why = []
+    tested = set(df.loc[df["b0"].notna(), "file"])  # logs with at least one identified axis: they had tests
+    for (kind, axis), h in g[g["file"].isin(tested)].groupby(["kind", "axis"]):
+        fleet = df[(df["kind"] == kind) & (df["axis"] == axis) & df["file"].isin(tested)]
+        rate = float(fleet["b0"].notna().mean()) if len(fleet) >= 3 else 0.0
+        n = int(h["b0"].isna().sum())
+        if rate >= ID_RATE and n >= MIN_LOGS:
+            why.append(f"{axis} not identified in {n} of {len(h)} logs with tests, where the fleet's identify it "
+                       f"{rate:.0%} of the time")
+    return why
 
 
 def fleet_table(records: Iterable[dict[str, Any]]) -> Any:
