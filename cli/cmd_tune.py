@@ -187,7 +187,7 @@ def session_config(options: dict[str, Any]) -> Any:
         constraints = Constraints(pm_min_deg=float(options["pm_min"]), dm_min_s=float(options["dm_min"] or 0.0),
                                   gm_min=float(options["gm_min"]), ms_max=float(options["ms_max"]),
                                   noise_max_V=noise_max, effort_noise_max_V=noise_max)
-        extra = {} if options["timeout"] is None else {"timeout_s": float(options["timeout"])}
+        extra: dict[str, Any] = {} if options["timeout"] is None else {"timeout_s": float(options["timeout"])}
         config = SessionConfig(axes=axes, concurrent=not options["sequential"], dry_run=bool(options["dry_run"]),
                                force=bool(options["force"]), constraints=constraints,
                                dm_min_fraction=0.5 if options["dm_min"] is None else None,

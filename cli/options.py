@@ -130,7 +130,9 @@ def design_settings(args: Any) -> Any:
     """``--settling``, ``--delta``, ``--T``, ``--method``, ``--robust`` (an argparse namespace or a mapping), checked."""
     from assistant.pipeline import DesignSettings
 
-    get = args.get if isinstance(args, dict) else (lambda k: getattr(args, k))
+    def get(key: str) -> Any:
+        return args[key] if isinstance(args, dict) else getattr(args, key)
+
     try:
         T = parse_T(str(get("T")))
         method = get("method") or ("paper" if T != "auto" else "ude-opt")

@@ -10,6 +10,8 @@ from ``RATE`` ``ROut/POut/YOut`` of the same ``TimeUS``. Yaw is unwrapped.
 
 from __future__ import annotations
 
+import functools
+
 import math
 from pathlib import Path
 from typing import Any
@@ -162,25 +164,24 @@ def _flight_segments(events, modes, arm, t0: float, t1: float):
     return tuple(out), tuple(excluded)
 
 
-def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "auto") -> dict[str, StepData]:
-    """Axes from an ArduPilot DataFlash log.
+def _stamp(path: Path) -> tuple[int, int]:
+    """``(size, mtime_ns)`` of ``path`` (0, 0 when it cannot be read: the parser then says why)."""
+    try:
+        st = path.stat()
+    except OSError:
+        return 0, 0
+    return st.st_size, st.st_mtime_ns
 
-    ``loop="rate"`` (the default when the log has it): ``u`` = ``RATE.ROut/POut/YOut`` (normalized), ``y`` =
-    ``RATE.R/P/Y`` (deg/s -> rad/s), ``r`` = ``RATE.RDes/...``; without ``RATE`` the ``PIDR/PIDP/PIDY``
-    records (``u = P + I + D + FF + DFF``, ``y = Act``, ``r = Tar``, rad/s). ``loop="angle"``: ``y``, ``r``
-    from ``ANG`` (or the older loop-rate ``ATT``) ``Roll/Pitch/Yaw``, ``DesRoll/...`` (deg -> rad), ``u`` from
-    ``RATE`` of the same ``TimeUS``. ``segments``: in the air (``EV`` NOT_LANDED to LAND_COMPLETE, armed),
-    cut at ``MODE`` changes.
+
+@functools.lru_cache(maxsize=2)
+def _parse_dataflash(path: str, size: int, mtime_ns: int) -> tuple[Any, ...]:
+    """The records of a DataFlash log :func:`read_dataflash` uses, parsed once per file version.
+
+    ``analyze`` reads one log's rate loop, angle loop and every axis (six reads): DFReader's parse is
+    99 % of that time. Keyed by size and mtime, so a file written again is parsed again.
     """
     from pymavlink import DFReader
 
-    path = Path(path)
-    wanted = wanted_axes(axis)
-    if loop not in ("auto", "rate", "angle"):
-        raise LogReadError(f"loop must be auto, rate or angle; got {loop!r}")
-    angle_field = {"roll": "Roll", "pitch": "Pitch", "yaw": "Yaw"}
-    out_field = {"roll": "ROut", "pitch": "POut", "yaw": "YOut"}
-    rate_field = {"roll": "R", "pitch": "P", "yaw": "Y"}
     pid_name = {"roll": "PIDR", "pitch": "PIDP", "yaw": "PIDY"}
     att: dict[str, dict[int, Any]] = {"ANG": {}, "ATT": {}}  # pymavlink DFMessage (duck-typed)
     rate: dict[int, Any] = {}
@@ -210,6 +211,28 @@ def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "au
             log.close()  # the file and its mmap
     except Exception as exc:  # noqa: BLE001 - DFReader raises many types for a damaged file
         raise LogReadError(f"{path}: not a readable DataFlash log ({type(exc).__name__}: {exc})") from None
+    return att, rate, pids, events, modes, arm
+
+
+def read_dataflash(path: str | Path, axis: str | None = None, *, loop: str = "auto") -> dict[str, StepData]:
+    """Axes from an ArduPilot DataFlash log.
+
+    ``loop="rate"`` (the default when the log has it): ``u`` = ``RATE.ROut/POut/YOut`` (normalized), ``y`` =
+    ``RATE.R/P/Y`` (deg/s -> rad/s), ``r`` = ``RATE.RDes/...``; without ``RATE`` the ``PIDR/PIDP/PIDY``
+    records (``u = P + I + D + FF + DFF``, ``y = Act``, ``r = Tar``, rad/s). ``loop="angle"``: ``y``, ``r``
+    from ``ANG`` (or the older loop-rate ``ATT``) ``Roll/Pitch/Yaw``, ``DesRoll/...`` (deg -> rad), ``u`` from
+    ``RATE`` of the same ``TimeUS``. ``segments``: in the air (``EV`` NOT_LANDED to LAND_COMPLETE, armed),
+    cut at ``MODE`` changes.
+    """
+    path = Path(path)
+    wanted = wanted_axes(axis)
+    if loop not in ("auto", "rate", "angle"):
+        raise LogReadError(f"loop must be auto, rate or angle; got {loop!r}")
+    angle_field = {"roll": "Roll", "pitch": "Pitch", "yaw": "Yaw"}
+    out_field = {"roll": "ROut", "pitch": "POut", "yaw": "YOut"}
+    rate_field = {"roll": "R", "pitch": "P", "yaw": "Y"}
+    pid_name = {"roll": "PIDR", "pitch": "PIDP", "yaw": "PIDY"}
+    att, rate, pids, events, modes, arm = _parse_dataflash(str(path.resolve()), *_stamp(path))
     has_pid = all(pids[pid_name[a]] for a in wanted)
     if rate:  # a RATE record without the measured rates (R, P, Y) holds only the controller output
         first = next(iter(rate.values()))

@@ -195,23 +195,33 @@ class ArduCopterVehicle:
             self.event(f"airborne at {self.altitude_m:g} m")
         axes = list(axes)
         gains = {a: dict(self.current) for a in axes}
-        t0 = flight.now()
-        records = {}
-        for axis in axes:
+        records: dict[str, Any] = {}
+        spent = 0.0
+
+        def fly(axis: str) -> Any:  # one axis's test; its vehicle time counts, the numerics between do not
+            nonlocal spent
             self.event(f"step test on {axis}")
+            t0 = flight.now()
             rec = flight.step_test(axis, self.plan)
-            for _ in range(self.quality_retries):  # data a rate fit cannot explain: fly that axis again
-                if self.quality is None or self.quality(rec):
+            spent += flight.now() - t0
+            return rec
+
+        for axis in axes:
+            records[axis] = fly(axis)
+        # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
+        # not keep the vehicle hovering between two tests)
+        for axis in axes:
+            for _ in range(self.quality_retries):
+                if self.quality is None or self.quality(records[axis]):
                     break
                 self.retested.append(axis)
                 if self.on_phase is not None:
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
-                rec = flight.step_test(axis, self.plan)
-            rec.parts["gains"] = gains[axis]  # type: ignore[assignment]
-            records[axis] = rec
+                records[axis] = fly(axis)
+        for axis, rec in records.items():
+            rec.parts["gains"] = gains[axis]
             if self.recorder is not None:
                 record_axis_test(self.recorder, rec)
-        spent = flight.now() - t0
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
         if self.land_between and self.fly and self.flying:
