@@ -192,16 +192,26 @@ class Px4Vehicle:
         if self.on_phase is not None:
             self.on_phase("log download" + (" (in Hold)" if self.airborne else ""))
         path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
-        try:
-            # the same log as the last download while still armed (one log per arming): fetch its new bytes only
-            same = self.downloads and self.downloads[-1]["airborne"]
-            got = download_latest(self.link, path, settle=not self.airborne,
-                                  previous=self.downloads[-1]["path"] if same else None)
-        except (Px4LogError, TimeoutError) as exc:
-            raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
+        # the same log as the last download while still armed (one log per arming): fetch its new bytes only
+        same = self.downloads and self.downloads[-1]["airborne"]
+        previous: str | Path | None = self.downloads[-1]["path"] if same else None
+        for attempt in range(4):
+            try:
+                got = download_latest(self.link, path, settle=not self.airborne, previous=previous)
+            except (Px4LogError, TimeoutError) as exc:
+                raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
+            try:
+                records = read_records(path, tests)
+                break
+            except Px4LogError:
+                # armed, PX4's logger writes from a buffer: on a loaded host the last test may not be in the
+                # file yet (seen at a load average of ~25); wait in Hold and fetch the bytes written since
+                if not self.airborne or attempt == 3:
+                    raise
+                previous = path
+                flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
-        records = read_records(path, tests)
         spent = sum(t.t_end - t.t0 for t in tests.values())
         self.test_vehicle_s += spent
         self.tests_s.append(spent)

@@ -1,0 +1,225 @@
+"""mavtune vs PX4's own autotune (``mc_autotune_attitude_control``) on the real PX4 SIH: airborne time and each result.
+
+Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same speed factor:
+
+1. PX4's autotune as PX4 documents it: take-off to the altitude mavtune uses (2.5 m), Hold,
+   MAV_CMD_DO_AUTOTUNE_ENABLE (212, param1 1) repeated every second (its COMMAND_ACK carries the
+   progress: 20 roll, 40 pitch, 60 yaw, 80 verification, 95 waiting for disarm), land, disarm; the
+   gains it writes after the disarm are read back. Airborne = take-off command to disarm (vehicle s).
+2. ``mavtune tune --connect ... --yes --land-between`` (a process, as a user runs it; it lands after
+   each test, so it is not airborne while it downloads and computes). Airborne = the sum of its
+   flights, take-off command to disarm.
+3. The same as 2 with ``--ms-max`` = the autotune result's Ms on mavtune's identified rate plants
+   (the smaller of roll's and pitch's): the comparison at equal robustness.
+4. One flight flying the same test (``Px4Plan()``: 10 deg attitude step and back, then the
+   allocator's torque step, CT x1.25 on two rotors) with the default gains, the autotune's and
+   each mavtune result, one after the other (Hold between, each set pushed and verified there),
+   measured with one measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken
+   from the default-gains test).
+
+Ms/PM/GM of each result are ``tuning.cascade.margins`` of PX4's cascade at its loop rate on the
+rate plant mavtune identified. Prints a table and the losses; writes bench/results/px4.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+from assistant.link import Link, LinkTimeoutError
+from assistant.params import ParamClient
+from assistant.vehicles.px4.flight import Px4Flight
+from assistant.vehicles.px4.parameters import CONTEXT, param_names
+from assistant.vehicles.px4.peer import Px4Peer
+
+ROOT = Path(__file__).resolve().parents[1]
+AXES = ("roll", "pitch")
+ALL_MC = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)})
+_AUTOTUNE = 212  # MAV_CMD_DO_AUTOTUNE_ENABLE
+_ACCEPTED, _IN_PROGRESS, _FAILED = 0, 5, 4
+ALTITUDE_M = 2.5  # Px4Vehicle's take-off altitude: the same climb and descent for both
+
+
+def run_autotune(speed: float, limit_s: float = 200.0) -> dict[str, Any]:
+    """PX4's autotune on a fresh SIH; returns its airborne time, progress timeline and the gains it wrote."""
+    with Px4Peer(speed) as peer, Link(peer.connect_url, lost_after=10.0) as link:
+        link.wait_vehicle(15.0)
+        params = ParamClient(link, timeout=1.0, retries=6)
+        f = Px4Flight(link, speed_floor=max(0.3, speed / 10.0), params=params)
+        f.request_streams(50.0)
+        f.wait_ready()
+        before = params.get_many(ALL_MC)
+        context = params.get_many(list(CONTEXT))  # filters, loop rate: for the margins
+        f.arm()
+        f.takeoff(ALTITUDE_M)
+        t_cmd = f.now()
+        timeline: list[tuple[float, int, int]] = []  # (vehicle s after the command, result, progress)
+        enc = link.encoder
+        with link.subscribe("COMMAND_ACK", lambda m: m.command == _AUTOTUNE) as sub:
+            while True:
+                link.send(enc.command_long_encode(link.target_system, link.target_component, _AUTOTUNE, 0,
+                                                  1.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0))
+                t_next = f.now() + 1.0
+                try:
+                    ack = sub.get(f.wall(1.0))
+                except LinkTimeoutError:
+                    ack = None
+                if ack is not None:
+                    progress = int(getattr(ack, "progress", 0) or 0)
+                    timeline.append((f.now() - t_cmd, int(ack.result), progress))
+                    if ack.result == _FAILED:
+                        raise RuntimeError(f"PX4 autotune failed: {timeline[-5:]}")
+                    if ack.result == _ACCEPTED or (ack.result == _IN_PROGRESS and progress >= 95):
+                        break
+                if f.now() - t_cmd > limit_s:
+                    raise RuntimeError(f"PX4 autotune not done after {limit_s:g} s: {timeline[-5:]}")
+                f.telemetry.wait_until(t_next, f.wall(1.0))
+        t_done = f.now()
+        f.land()  # PX4 writes the gains right after this disarm
+        t_end = f.now() + 10.0
+        gains = params.get_many(ALL_MC)
+        while all(gains[n] == before[n] for n in ("MC_ROLL_P", "MC_PITCH_P")) and f.now() < t_end:
+            f.sleep(0.5)
+            gains = params.get_many(ALL_MC)
+        return {"airborne_s": f.flight_s, "tune_s": t_done - t_cmd, "gains": gains, "applied": gains != before,
+                "timeline": timeline, "context": context}
+
+
+def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]:
+    """``mavtune tune --land-between`` on a fresh SIH; the kept axes' values and the JSON summary."""
+    with Px4Peer(speed) as peer:
+        w0 = time.monotonic()
+        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
+                               "--land-between", "--log-dir", str(log_dir), *extra], check=False, capture_output=True,
+                              text=True, timeout=1800, cwd=str(ROOT))
+        wall = time.monotonic() - w0
+    if proc.returncode != 0 or not proc.stdout.strip():
+        raise RuntimeError(f"mavtune tune {' '.join(extra)} failed ({proc.returncode}): {proc.stderr[-1500:]}")
+    out = json.loads(proc.stdout)
+    gains: dict[str, float] = {}
+    for axis in AXES:
+        o = out["axes"][axis]
+        if (o.get("decision") or {}).get("decision") == "kept":
+            gains.update(o["design"]["px4"]["params"])
+    return {"out": out, "gains": gains, "wall_s": wall}
+
+
+def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str, float]) -> dict[str, float]:
+    """Ms, PM, GM of PX4's cascade with ``values`` on the identified rate plant of ``axis`` (discrete, loop rate)."""
+    from assistant.vehicles.px4.firmware import PX4_FIRMWARE
+    from tuning import cascade
+
+    g = PX4_FIRMWARE.to_gains(axis, values)
+    m = cascade.margins(models[axis], g, PX4_FIRMWARE.form(axis, values), discrete=True)
+    return {"Ms": float(m.Ms), "PM_deg": float(m.PM_deg), "GM": float(m.GM)}
+
+
+def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, Any]:
+    """One flight: each gain set pushed in Hold (verified), then the same roll and pitch test; one measure."""
+    from assistant.vehicles.cascade_session import CascadePipeline
+    from assistant.vehicles.px4.firmware import PX4_FIRMWARE
+    from assistant.vehicles.px4.flight import Px4Plan
+    from assistant.vehicles.px4.profile import Px4Profile
+    from assistant.vehicles.px4.vehicle import Px4Vehicle
+
+    with Px4Peer(speed) as peer, tempfile.TemporaryDirectory() as tmp:
+        link = Link(peer.connect_url, lost_after=10.0)
+        vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan())
+        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE)
+        scores: dict[str, dict[str, Any]] = {}
+        vehicle.connect()
+        try:
+            assert vehicle.flight is not None
+            original = vehicle.backup(("roll", "pitch", "yaw"))
+            defaults = {k: v for values in original.values() for k, v in values.items()}
+            context = dict(vehicle.context)  # the filters and loop rate the margins need
+            for name, values in sets.items():
+                for key, value in {**{k: defaults[k] for k in ALL_MC}, **values}.items():
+                    vehicle.flight.params.set(key, value)  # each verified by its echo
+                records = vehicle.test(AXES)
+                scores[name] = {a: pipeline.measure(a, r).to_dict() for a, r in records.items()}
+            airborne = vehicle.flight_s
+        finally:
+            vehicle.close()  # lands, the CT values back
+    return {"scores": scores, "disturbance_eq": dict(pipeline.disturbance_eq), "airborne_s": airborne,
+            "context": context, "defaults": defaults}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--speed", type=float, default=5.0, help="SIH speed factor of every run (default 5)")
+    args = ap.parse_args()
+    wall0 = time.monotonic()
+    at = run_autotune(args.speed)
+    print(f"PX4 autotune: {at['tune_s']:.1f} s from the command to 'waiting for disarm', airborne {at['airborne_s']:.1f} s,"
+          f" gains written: {at['applied']}", flush=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        mt = run_mavtune(args.speed, Path(tmp), [])
+        out = mt["out"]
+        models = {a: {k: float(out["axes"][a]["model"][k]) for k in ("b0", "a0", "L")} for a in AXES}
+        defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at["context"]}
+        at_values = {**defaults, **at["gains"]}
+        ms_at = min(margins_on(models, a, at_values)["Ms"] for a in AXES)
+        print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s, tests {out['vehicle_test_s']:.1f} s; "
+              f"autotune's Ms {ms_at:.3f}", flush=True)
+        mt_ms = run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
+    out_ms = mt_ms["out"]
+    print(f"mavtune --ms-max {ms_at:.3f}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s", flush=True)
+    at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
+    sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], f"mavtune Ms<={ms_at:.2f}": mt_ms["gains"]}
+    cmp_ = run_compare(args.speed, sets)
+    airborne = {"default": None, "autotune": at["airborne_s"], "mavtune": out["flight_s"],
+                f"mavtune Ms<={ms_at:.2f}": out_ms["flight_s"]}
+    rows = []
+    for axis in AXES:
+        for name, values in sets.items():
+            s = cmp_["scores"][name][axis]
+            m = margins_on(models, axis, {**defaults, **values})
+            rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
+                         "IAE_d": s["IAE_d"], **m, "airborne_s": airborne[name]})
+    print(f"\n{'axis':6} {'gains':17} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'PM deg':>7} "
+          f"{'GM':>6} {'airborne s':>10}")
+    for r in rows:
+        a = "-" if r["airborne_s"] is None else f"{r['airborne_s']:.1f}"
+        print(f"{r['axis']:6} {r['gains']:17} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
+              f"{r['Ms']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {a:>10}")
+    losses = []
+    for axis in AXES:
+        ref = next(r for r in rows if r["axis"] == axis and r["gains"] == "autotune")
+        for r in rows:
+            if r["axis"] != axis or not r["gains"].startswith("mavtune"):
+                continue
+            for key, label in (("IAE", "step IAE"), ("IAE_d", "disturbance IAE_d")):
+                if r[key] > ref[key]:
+                    losses.append(f"{axis} {r['gains']}: {label} {r[key]:.4g} vs the autotune's {ref[key]:.4g} "
+                                  f"(+{100 * (r[key] / ref[key] - 1):.0f} %)")
+    for name in ("mavtune", f"mavtune Ms<={ms_at:.2f}"):
+        if airborne[name] > at["airborne_s"]:
+            losses.append(f"{name}: airborne {airborne[name]:.1f} s vs the autotune's {at['airborne_s']:.1f} s")
+    print("\nlosses against PX4's autotune:" + ("".join(f"\n  {x}" for x in losses) if losses else " none"))
+    decisions = {n: {a: o["decision"]["decision"] + ": " + o["decision"]["reason"] for a, o in r["axes"].items()
+                     if a in AXES} for n, r in (("mavtune", out), ("mavtune_ms", out_ms))}
+    result = {"speed": args.speed, "altitude_m": ALTITUDE_M,
+              "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline")},
+              "mavtune": {"airborne_s": out["flight_s"], "tests_s": out["vehicle_test_s"], "gains": mt["gains"],
+                          "wall_s": mt["wall_s"], "decisions": decisions["mavtune"]},
+              "mavtune_ms": {"ms_max": ms_at, "airborne_s": out_ms["flight_s"], "tests_s": out_ms["vehicle_test_s"],
+                             "gains": mt_ms["gains"], "wall_s": mt_ms["wall_s"], "decisions": decisions["mavtune_ms"]},
+              "models": models, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
+              "compare_airborne_s": cmp_["airborne_s"], "losses": losses, "wall_s": time.monotonic() - wall0}
+    for k, v in decisions.items():
+        print(f"{k}: " + "; ".join(f"{a} {d}" for a, d in v.items()))
+    path = ROOT / "bench" / "results" / "px4.json"
+    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    print(f"wrote {path} ({result['wall_s']:.0f} s wall)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
