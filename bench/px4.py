@@ -13,7 +13,7 @@ Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same spe
    (the smaller of roll's and pitch's): the comparison at equal robustness.
 4. One flight flying the same test (``Px4Plan()``: 10 deg attitude step and back, then the
    allocator's torque step, CT x1.25 on two rotors) with the default gains, the autotune's and
-   each mavtune result, one after the other (Hold between, each set pushed and verified there),
+   each mavtune result, one after the other (landed between, each set pushed and verified there),
    measured with one measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken
    from the default-gains test).
 
@@ -99,9 +99,12 @@ def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]
                                "--land-between", "--log-dir", str(log_dir), *extra], check=False, capture_output=True,
                               text=True, timeout=1800, cwd=str(ROOT))
         wall = time.monotonic() - w0
-    if proc.returncode != 0 or not proc.stdout.strip():
-        raise RuntimeError(f"mavtune tune {' '.join(extra)} failed ({proc.returncode}): {proc.stderr[-1500:]}")
-    out = json.loads(proc.stdout)
+    try:
+        out = json.loads(proc.stdout)
+    except ValueError:
+        raise RuntimeError(f"mavtune tune {' '.join(extra)} failed ({proc.returncode}): {proc.stderr[-1500:]}") from None
+    if out["state"] != "done":  # an aborted session restored the defaults: that is its result
+        print(f"mavtune {' '.join(extra)}: {out['state']}: {out.get('abort_reason')}", flush=True)
     gains: dict[str, float] = {}
     for axis in AXES:
         o = out["axes"][axis]
@@ -130,7 +133,9 @@ def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, An
 
     with Px4Peer(speed) as peer, tempfile.TemporaryDirectory() as tmp:
         link = Link(peer.connect_url, lost_after=10.0)
-        vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan())
+        # land after each set's test: the log of a landed flight is whole (a log read again while still
+        # armed, from where the last download ended, got no LOG_DATA in 300 s in one run at a load of ~19)
+        vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan(), land_between=True)
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE)
         scores: dict[str, dict[str, Any]] = {}
         vehicle.connect()
@@ -149,6 +154,12 @@ def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, An
             vehicle.close()  # lands, the CT values back
     return {"scores": scores, "disturbance_eq": dict(pipeline.disturbance_eq), "airborne_s": airborne,
             "context": context, "defaults": defaults}
+
+
+def _save(result: dict[str, Any]) -> Path:
+    path = ROOT / "bench" / "results" / "px4.json"
+    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
+    return path
 
 
 def main() -> int:
@@ -172,6 +183,8 @@ def main() -> int:
     out_ms = mt_ms["out"]
     print(f"mavtune --ms-max {ms_at:.3f}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s", flush=True)
     at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
+    _save({"complete": False, "autotune": at, "mavtune": {"out": out, "gains": mt["gains"]},
+           "mavtune_ms": {"ms_max": ms_at, "out": out_ms, "gains": mt_ms["gains"]}})
     sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], f"mavtune Ms<={ms_at:.2f}": mt_ms["gains"]}
     cmp_ = run_compare(args.speed, sets)
     airborne = {"default": None, "autotune": at["airborne_s"], "mavtune": out["flight_s"],
@@ -203,7 +216,8 @@ def main() -> int:
         if airborne[name] > at["airborne_s"]:
             losses.append(f"{name}: airborne {airborne[name]:.1f} s vs the autotune's {at['airborne_s']:.1f} s")
     print("\nlosses against PX4's autotune:" + ("".join(f"\n  {x}" for x in losses) if losses else " none"))
-    decisions = {n: {a: o["decision"]["decision"] + ": " + o["decision"]["reason"] for a, o in r["axes"].items()
+    decisions = {n: {a: (o.get("decision") or {}).get("decision", r["state"]) + ": "
+                     + str((o.get("decision") or {}).get("reason", r.get("abort_reason"))) for a, o in r["axes"].items()
                      if a in AXES} for n, r in (("mavtune", out), ("mavtune_ms", out_ms))}
     result = {"speed": args.speed, "altitude_m": ALTITUDE_M,
               "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline")},
@@ -215,9 +229,7 @@ def main() -> int:
               "compare_airborne_s": cmp_["airborne_s"], "losses": losses, "wall_s": time.monotonic() - wall0}
     for k, v in decisions.items():
         print(f"{k}: " + "; ".join(f"{a} {d}" for a, d in v.items()))
-    path = ROOT / "bench" / "results" / "px4.json"
-    path.write_text(json.dumps(result, indent=1, default=float) + "\n")
-    print(f"wrote {path} ({result['wall_s']:.0f} s wall)")
+    print(f"wrote {_save(result)} ({result['wall_s']:.0f} s wall)")
     return 0
 
 

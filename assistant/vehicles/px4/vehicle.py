@@ -204,9 +204,10 @@ class Px4Vehicle:
                 records = read_records(path, tests)
                 break
             except Px4LogError:
-                # armed, PX4's logger writes from a buffer: on a loaded host the last test may not be in the
-                # file yet (seen at a load average of ~25); wait in Hold and fetch the bytes written since
-                if not self.airborne or attempt == 3:
+                # PX4's logger writes from a buffer: on a loaded host the last test may not be in the file yet,
+                # armed or just landed (a stalled logger passes the size-settled check; seen at a load average
+                # of ~20): wait and fetch the bytes written since (a log is only appended to)
+                if attempt == 3:
                     raise
                 previous = path
                 flight.sleep(2.0)
