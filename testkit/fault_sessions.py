@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import struct
+import time
 from pathlib import Path
 
 from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
@@ -27,10 +28,16 @@ def f32(x: float) -> float:
 
 def read_vehicle(port: int) -> dict:
     """Every HOV_* parameter straight from the SITL (not through the proxy)."""
-    # Up to 30 tries of 1 s each (a late answer to an earlier try counts): a SITL starved by a busy
-    # machine answers late, not never; 3 s per name (6 x 0.5 s) failed a loaded run.
+    # Tries of 1 s (a late answer to an earlier try counts) until one 60 s wall-clock ceiling for
+    # all names: a SITL starved by a busy machine answers late, not never; 3 s per name
+    # (6 x 0.5 s) failed a loaded run.
+    deadline = time.monotonic() + 60.0
+    values: dict = {}
     with RawGcs(port) as gcs:
-        values = {name: gcs.read_param(name, timeout=1.0, tries=30) for name in HOV_NAMES}
+        for name in HOV_NAMES:
+            values[name] = None
+            while values[name] is None and time.monotonic() < deadline:
+                values[name] = gcs.read_param(name, timeout=1.0, tries=1)
     assert None not in values.values(), values
     return values
 

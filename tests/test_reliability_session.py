@@ -37,7 +37,7 @@ DESIGN_KEYS = ("Kp", "Ti", "Td", "T")
 FAST = ("--axes", "roll", "--no-robust")
 
 
-def _roll_tune(tmp_path_factory, name: str, faults: dict, speed: str = "2"):
+def _roll_tune(tmp_path_factory, name: str, faults: dict, speed: str = "2"):  # near real time: see lossy_session
     """One roll tune of a logging SITL (seed 0), through the fault proxy with ``faults``; yields while the SITL runs."""
     log_dir = tmp_path_factory.mktemp(name)
     with SitlProcess(["--speed", speed, "--log-dir", str(log_dir / "sitl")]) as sim:
@@ -59,9 +59,8 @@ def lossy_session(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def clean_session(tmp_path_factory):
-    """The same tune over a clean link: no wall-clock delay to scale, so at --speed 10 (same seed, same
-    vehicle-time test: the identified model does not depend on the speed)."""
-    yield from _roll_tune(tmp_path_factory, "clean", {}, speed=SPEED)
+    """The same tune over a clean link, at the lossy one's speed (same seed, same pace)."""
+    yield from _roll_tune(tmp_path_factory, "clean", {})
 
 
 def test_lossy_link_never_leaves_a_mix_and_the_backup_restores(lossy_session):
