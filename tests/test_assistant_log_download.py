@@ -93,17 +93,23 @@ def test_a_window_of_the_growing_log_reads_as_mcap_with_every_control_step(tmp_p
             assert windows.probe()
             _stream_attitude(link, 0.1)
             _wait_vehicle_s(link, 1.0)  # the window does not start in the log's first chunk
+            w0 = time.monotonic()
             start = windows.mark()
             _wait_vehicle_s(link, 5.0)
-            path = windows.fetch(start, windows.mark())
+            end = windows.mark()
+            wall = time.monotonic() - w0
+            path = windows.fetch(start, end)
         finally:
             link.close()
     data = read_log(path)
     assert set(data) == {"roll", "pitch", "yaw"}
     t = data["roll"].t
-    # every 0.01 s step from the mark on, nothing before it (the first chunk holds no /pid data):
-    # 5 vehicle s between the marks, +-2 s for the ATTITUDE and mark round trips at 10x
-    assert 3.0 < t[-1] - t[0] < 7.0
+    # every 0.01 s step from the mark on, nothing before it (the first chunk holds no /pid data).
+    # Between the marks the vehicle ran at least the 5 s its ATTITUDE showed (an ATTITUDE is never
+    # newer than the vehicle; 0.05 s: a few steps). No upper bound from the wall clock: a SITL that
+    # fell behind catches up faster than 10x. The window starts after the first 1 s waited.
+    assert t[-1] - t[0] >= 5.0 - 0.05, (t[-1] - t[0], wall)
+    assert t[0] >= 1.0 - 0.05, t[0]
     np.testing.assert_allclose(np.diff(t), 0.01, atol=1e-6)
     assert windows.downloads[0]["bytes"] < Path(sim.log).stat().st_size  # only the window was fetched
 
