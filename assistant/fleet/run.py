@@ -124,7 +124,8 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: str | None
         except (OSError, TimeoutError, ValueError) as exc:
             raise FleetError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
     n = workers or os.cpu_count() or 1
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address=None,
+    # Every server on loopback at a free port (the HTTP one too: None still tries :8787).
+    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
                            memory_limit=memory_limit or "auto", silence_logs=40)
     return Client(cluster), cluster
 
