@@ -93,13 +93,19 @@ def main(argv: list[str] | None = None) -> int:
               f"of {len(healthy)} healthy; computed {run.computed}, cached {run.cached}, {entry['wall_s']:.0f} s", flush=True)
         for v, why in flags.items():
             print(f"   {v}: {'; '.join(why)}")
-    rate = healthy_flagged / healthy_total if healthy_total else float("nan")
+        _write(per_seed, healthy_flagged, healthy_total, args.propose)  # after each seed: a long run keeps what it did
+    rate = _write(per_seed, healthy_flagged, healthy_total, args.propose)
     print(f"false-positive rate over {len(args.seeds)} seeds: {healthy_flagged}/{healthy_total} healthy vehicles = {rate:.3f}")
-    RESULTS.parent.mkdir(parents=True, exist_ok=True)
-    RESULTS.write_text(json.dumps({"seeds": per_seed, "false_positive_rate": rate, "healthy_flagged": healthy_flagged,
-                                   "healthy_total": healthy_total, "propose": args.propose}, indent=1) + "\n", encoding="utf-8")
     print(f"wrote {RESULTS.relative_to(ROOT)}")
     return 0
+
+
+def _write(per_seed: list, healthy_flagged: int, healthy_total: int, propose: bool) -> float:
+    rate = healthy_flagged / healthy_total if healthy_total else float("nan")
+    RESULTS.parent.mkdir(parents=True, exist_ok=True)
+    RESULTS.write_text(json.dumps({"seeds": per_seed, "false_positive_rate": rate, "healthy_flagged": healthy_flagged,
+                                   "healthy_total": healthy_total, "propose": propose}, indent=1) + "\n", encoding="utf-8")
+    return rate
 
 
 if __name__ == "__main__":

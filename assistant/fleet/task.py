@@ -156,7 +156,7 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
     from identification import IdentificationError, read_log
     from identification.readers import sniff_format
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {"file": path, "name": Path(_local(path)).name, "sha256": sha256, "cache_version": CACHE_VERSION, "propose": propose,
                               **vehicle_and_date(path, pattern), "worker_pid": os.getpid()}
     tmp = None
@@ -191,6 +191,7 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
         if tmp is not None:
             tmp.cleanup()
         record["seconds"] = time.perf_counter() - t0
+        record["cpu_seconds"] = time.process_time() - c0
     return record
 
 
