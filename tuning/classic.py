@@ -31,7 +31,7 @@ from identification.models import PlantModel
 from tuning.errors import SpecError
 from tuning.pid import PID2DOF
 
-__all__ = ["ClassicTuning", "classic_tunings", "METHODS", "process_class"]
+__all__ = ["ClassicTuning", "classic_tunings", "imc_at", "METHODS", "process_class", "simc_at"]
 
 METHODS = ("zn", "amigo", "simc", "imc")
 _N = 0.1
@@ -160,13 +160,13 @@ def _amigo(cls: str, p: dict) -> ClassicTuning:
     return _na("amigo", f"AMIGO covers stable and integrating FOPTD processes only (this one is {cls.replace('_', ' ')})")
 
 
-def _simc(cls: str, p: dict) -> ClassicTuning:
+def _simc(cls: str, p: dict, tc_factor: float = 1.0) -> ClassicTuning:
     L = p.get("L", 0.0)
     if cls in ("unstable", "oscillatory", "zero"):
         return _na("simc", f"no SIMC rule for this process class ({cls})")
     if L <= 0:
         return _na("simc", "SIMC's default tau_c = theta needs a delay (L > 0)")
-    tc = L
+    tc = L * tc_factor
     if cls == "foptd":
         K, T = p["K"], p["T"]
         return ClassicTuning("simc", True, "FOPTD PI rule, tau_c = theta", _pid(T / (K * (tc + L)), min(T, 4 * (tc + L))))
@@ -185,18 +185,36 @@ def _simc(cls: str, p: dict) -> ClassicTuning:
     return ClassicTuning("simc", True, how, _series_to_parallel(1 / (4 * k2 * (tc + L) ** 2), t, t))
 
 
-def _imc(cls: str, p: dict) -> ClassicTuning:
+def _imc(cls: str, p: dict, lam_factor: float = 1.0) -> ClassicTuning:
     if cls == "foptd":
         K, T, L = p["K"], p["T"], p["L"]
-        lam = max(L, 0.1 * T)
+        lam = max(L, 0.1 * T) * lam_factor
         return ClassicTuning("imc", True, f"FOPTD PID rule, lambda={lam:.4g} s",
                              _pid((2 * T + L) / (K * (2 * lam + L)), T + L / 2, T * L / (2 * T + L)))
     if cls == "soptd":
         K, T1, T2, L = p["K"], p["T1"], p["T2"], p["L"]
-        lam = max(L, 0.1 * T1)
+        lam = max(L, 0.1 * T1) * lam_factor
         return ClassicTuning("imc", True, f"SOPTD PID rule, lambda={lam:.4g} s",
                              _pid((T1 + T2) / (K * (lam + L)), T1 + T2, T1 * T2 / (T1 + T2)))
     return _na("imc", f"the IMC-PID rules cover stable FOPTD/SOPTD processes only (this one is {cls.replace('_', ' ')})")
+
+
+def simc_at(model: PlantModel, tc_factor: float) -> PID2DOF:
+    """SIMC's PID with ``tau_c = tc_factor * theta`` (1: the rule's default); ``SpecError`` where SIMC does not apply."""
+    cls, p = process_class(model)
+    c = _simc(cls, p, tc_factor)
+    if c.pid is None:
+        raise SpecError(c.reason)
+    return c.pid
+
+
+def imc_at(model: PlantModel, lam_factor: float) -> PID2DOF:
+    """IMC's PID with ``lambda = lam_factor * max(theta, 0.1 T)`` (1: the default); ``SpecError`` where IMC does not apply."""
+    cls, p = process_class(model)
+    c = _imc(cls, p, lam_factor)
+    if c.pid is None:
+        raise SpecError(c.reason)
+    return c.pid
 
 
 def classic_tunings(model: PlantModel, methods=METHODS) -> list[ClassicTuning]:

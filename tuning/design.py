@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -13,14 +14,15 @@ from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V, noise_limited_filters
 from tuning.lmi import Uncertainty
 from tuning.margins import DEFAULT_QUANTIZATION_DEG
 from tuning.pid import PID2DOF
+from tuning.problem import DesignProblem, ModelUncertainty, Objective, Seeds, default_constraints
 from tuning.reference import ReferenceModel
 from tuning.design_result import Design
-from tuning.search import (DEFAULT_DM_MIN_FRACTION, DEFAULT_GM_MIN, DEFAULT_MS_MAX, DEFAULT_PM_MIN_DEG, Constraints,
-                           search_T)
+from tuning.search import DEFAULT_GM_MIN, DEFAULT_MS_MAX, DEFAULT_PM_MIN_DEG, Constraints, search_T
 from tuning.simulate import Scenario
 from tuning.table1 import T_from_iae_d, iae_d_predicted, table1_gains
+from tuning.unmodelled import Unmodelled
 
-__all__ = ["Design", "design", "tradeoff_curve", "METHODS", "DEFAULT_METHOD"]
+__all__ = ["Design", "design", "solve", "tradeoff_curve", "METHODS", "DEFAULT_METHOD"]
 
 #: Design methods: ``ude-opt`` (default, docs/tuning.md) and ``paper`` (Table 1 with the T rule of Remark 5).
 METHODS = ("ude-opt", "paper")
@@ -85,6 +87,7 @@ def design(
     u_max: float | None = None,
     relax: bool = True,
     seeds=None,
+    unmodelled: Unmodelled | None = None,
 ) -> Design:
     """The UDE-based 2-DOF PID: optimized (``ude-opt``, default) or the paper's Table 1 with T given/auto.
 
@@ -140,7 +143,16 @@ def design(
         ``ude-opt``: when nothing meets the bounds, relax the noise cap, then Ms up to 2 (stated in the
         result); ``False`` returns the best try marked infeasible instead. Default True.
     seeds : list of PID2DOF or None, optional
-        ``ude-opt``: extra stabilizing starting controllers for the solver (e.g. a rule's). Default none.
+        ``ude-opt``: extra starting controllers for the solver (e.g. a rule's), besides the Table 1
+        row, the classic rules at their constraint-matched member and the global stage. Default none.
+    unmodelled : Unmodelled or None, optional
+        ``ude-opt``: the dynamics the model leaves out (e.g. ``Unmodelled(lag_s=0.5)``: the process
+        is at worst ``model/(0.5 s + 1)``); the constraints hold over it too. Default ``None``.
+
+    Notes
+    -----
+    The keywords build a :class:`tuning.DesignProblem` and :func:`solve` it; build the problem
+    directly for the seed options (rules, global stage) and to keep it.
 
     Returns
     -------
@@ -155,12 +167,48 @@ def design(
     """
     if not isinstance(model, PlantModel):
         raise SpecError(f"model must be a PlantModel, got {type(model).__name__}")
-    if not isinstance(ref, ReferenceModel):
-        raise SpecError(f"ref must be a ReferenceModel, got {type(ref).__name__}")
-    ref = ref.for_order(model.order)
+    constraints = default_constraints(model, pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
+                                      effort_noise_max_V=effort_noise_max_V, ms_max=ms_max, noise_max_V=noise_max_V)
+    problem = DesignProblem(
+        model, ref, constraints=constraints,
+        uncertainty=ModelUncertainty(box=box, unmodelled=unmodelled, lmi=uncertainty),
+        objective=Objective(r_step=r_step, u_max=u_max, delta=delta),
+        seeds=Seeds(extra=tuple(seeds or ())), method=method, T=T, iae_d=iae_d, N=N, tau=tau,
+        quantization_deg=quantization_deg, scenario=scenario, relax=relax, T_range=T_range, max_iter=max_iter,
+        tradeoff_points=tradeoff_points)
+    return solve(problem)
+
+
+def solve(problem: DesignProblem) -> Design:
+    """The design of ``problem``: ``ude-opt`` (default) or the paper's Table 1 with T given or automatic.
+
+    Parameters
+    ----------
+    problem : DesignProblem
+
+    Returns
+    -------
+    Design
+
+    Raises
+    ------
+    SpecError
+        Invalid problem.
+    NoFeasibleTError
+        ``method="paper"``, ``T="auto"`` and no T meets the constraints.
+    """
+    if not isinstance(problem, DesignProblem):
+        raise SpecError(f"problem must be a tuning.DesignProblem, got {type(problem).__name__}")
+    model, T, iae_d = problem.model, problem.T, problem.iae_d
+    constraints = problem.constraints
+    assert constraints is not None  # DesignProblem fills the defaults
+    delta = problem.objective.delta
+    quantization_deg = problem.quantization_deg
+    ref = problem.ref.for_order(model.order)
     q_rad = math.radians(quantization_deg)
     _check_time_scales(model, ref, T)
     auto = T is None or (isinstance(T, str) and T.lower() == "auto")
+    method = problem.method
     if method is None:
         method = DEFAULT_METHOD if (auto and iae_d is None) else "paper"
     if method not in METHODS:
@@ -170,13 +218,14 @@ def design(
             raise SpecError("T and iae_d fix the paper's design: give method='paper' (--method paper) or leave T auto")
         from tuning.udeopt import design_ude_opt
 
-        ev, T_eq, notes, optimization = design_ude_opt(
-            model, ref, delta=delta, mu_min=mu_min, pm_min_deg=pm_min_deg,
-            dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
-            gm_min=gm_min, ms_max=ms_max, noise_max_V=noise_max_V, quantization_deg=quantization_deg,
-            box=box, r_step=r_step, u_max=u_max, scenario=scenario, uncertainty=uncertainty, relax=relax, seeds=seeds)
+        ev, T_eq, notes, optimization = design_ude_opt(replace(problem, ref=ref))
         return Design(pid=ev.pid, T=T_eq, ref=ref, model=model, evaluation=ev, iae_d_predicted=ev.sim.IAE_d,
-                      search=None, notes=notes, method="ude-opt", optimization=optimization)
+                      search=None, notes=notes, method="ude-opt", optimization=optimization,
+                      seed=optimization.get("seed"))
+    uncertainty = problem.uncertainty.lmi
+    scenario = problem.scenario
+    effort_noise_max_V = constraints.effort_noise_max_V or DEFAULT_EFFORT_NOISE_MAX_V
+    N, tau = problem.N, problem.tau
 
     def make_pid_and_notes(T_val: float) -> tuple[PID2DOF, list[str]]:
         """Table 1 gains at ``T_val`` with N and tau by the noise rule (or as given)."""
@@ -191,15 +240,14 @@ def design(
         if T is not None:
             raise SpecError("give either T or iae_d, not both")
         T_val = T_from_iae_d(model, ref, iae_d)
-    elif T is None or (isinstance(T, str) and T.lower() == "auto"):
-        constraints = Constraints(
-            pm_min_deg=pm_min_deg,
-            dm_min_s=DEFAULT_DM_MIN_FRACTION * model.L if dm_min_s is None else dm_min_s,
-            gm_min=gm_min, mu_min=mu_min,
-            effort_noise_max_V=effort_noise_max_V,
+    elif auto:
+        paper_constraints = Constraints(
+            pm_min_deg=constraints.pm_min_deg, dm_min_s=constraints.dm_min_s, gm_min=constraints.gm_min,
+            mu_min=constraints.mu_min, effort_noise_max_V=effort_noise_max_V,
         )
-        search = search_T(model, make_pid, constraints, delta=delta, T_range=T_range or _T_range(model, ref),
-                          uncertainty=uncertainty, max_iter=max_iter, quantization_deg=quantization_deg)
+        search = search_T(model, make_pid, paper_constraints, delta=delta,
+                          T_range=problem.T_range or _T_range(model, ref), uncertainty=uncertainty,
+                          max_iter=problem.max_iter, quantization_deg=quantization_deg)
         T_val = search.T
     elif isinstance(T, str):
         try:
@@ -215,8 +263,8 @@ def design(
                             "(100 times the reference settling time)")
     pid, filter_notes = make_pid_and_notes(T_val)
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg, uncertainty=uncertainty)
-    if search is not None and tradeoff_points > 0:
-        Ts = np.unique(np.concatenate([T_val * np.geomspace(0.5, 3.0, tradeoff_points), [T_val]]))
+    if search is not None and problem.tradeoff_points > 0:
+        Ts = np.unique(np.concatenate([T_val * np.geomspace(0.5, 3.0, problem.tradeoff_points), [T_val]]))
         search.tradeoff = tradeoff_curve(model, ref, Ts, make_pid, delta=delta, constraints=search.constraints,
                                          quantization_deg=quantization_deg, uncertainty=uncertainty)
     return Design(pid=pid, T=float(T_val), ref=ref, model=model, evaluation=ev,

@@ -39,7 +39,11 @@ class Design:
         ``"paper"`` or ``"ude-opt"``.
     optimization : dict or None
         ``ude-opt`` only: structure used (``table1`` or ``free``), constraints met, relaxation,
-        binding constraints and corner, per-corner margins, set-point fit, solver figures.
+        binding constraints and corner, per-corner margins, set-point fit, solver figures,
+        every seed tried.
+    seed : str or None
+        ``ude-opt`` only: the starting point the design came from (``table1``, a rule ``zn``,
+        ``amigo``, ``simc``, ``imc``, a global-stage point ``grid<i>``, or a given seed's name).
     """
 
     pid: PID2DOF
@@ -52,6 +56,7 @@ class Design:
     notes: list[str] = field(default_factory=list)
     method: str = "paper"
     optimization: dict | None = None
+    seed: str | None = None
 
     @property
     def margins(self):
@@ -92,6 +97,7 @@ class Design:
             out["structure"] = self.optimization["structure"]
             out["feasible"] = self.optimization["feasible"]
             out["relaxed"] = list(self.optimization["relaxed"])
+            out["seed"] = self.seed
             out["optimization"] = self.optimization
         else:
             out["binding"] = None if self.search is None else self.search.binding

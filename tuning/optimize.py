@@ -29,6 +29,7 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -66,15 +67,22 @@ def single_threaded_blas(fn):
     return wrapper
 
 
-def box_corners(model: PlantModel, box) -> list[tuple[str, PlantModel]]:
-    """The nominal model and the four corners of a ``((b0_lo, b0_hi), (L_lo, L_hi))`` box."""
-    out = [("nominal", model)]
-    if box is None:
-        return out
-    (b_lo, b_hi), (l_lo, l_hi) = box
-    for bn, b in (("b0_lo", b_lo), ("b0_hi", b_hi)):
-        for ln, L in (("L_lo", l_lo), ("L_hi", l_hi)):
-            out.append((f"{bn},{ln}", replace(model, b0=float(b), L=max(float(L), 0.0))))
+def box_corners(model: PlantModel, box, unmodelled=None) -> list[tuple[str, Any]]:
+    """The nominal model and the four corners of a ``((b0_lo, b0_hi), (L_lo, L_hi))`` box.
+
+    With an :class:`tuning.unmodelled.Unmodelled` bound that has a lag, each of them also divided
+    by ``(lag s + 1)`` (named ``"<corner>+lag"``): the worst process the bound admits there.
+    """
+    out: list[tuple[str, Any]] = [("nominal", model)]
+    if box is not None:
+        (b_lo, b_hi), (l_lo, l_hi) = box
+        for bn, b in (("b0_lo", b_lo), ("b0_hi", b_hi)):
+            for ln, L in (("L_lo", l_lo), ("L_hi", l_hi)):
+                out.append((f"{bn},{ln}", replace(model, b0=float(b), L=max(float(L), 0.0))))
+    if unmodelled is not None and unmodelled.lag_s is not None:
+        from tuning.unmodelled import perturbed
+
+        out += [(f"{name}+lag", perturbed(m, unmodelled.lag_s, f"{name}+lag")) for name, m in list(out)]
     return out
 
 
@@ -143,13 +151,15 @@ class _CornerSet:
     band: np.ndarray
 
     logw: list = field(default_factory=list)
+    W: np.ndarray | None = None  # |W(jw)| of a multiplicative unmodelled-dynamics weight on the grid, or None
 
     @classmethod
-    def of(cls, corners: list) -> "_CornerSet":
+    def of(cls, corners: list, unmodelled=None) -> "_CornerSet":
         w, band = corners[0].w, corners[0].band
         if np.array_equal(band, np.arange(len(w))):
             band = slice(None)  # the whole grid: views, not fancy-index copies
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w])
+        W = None if unmodelled is None else unmodelled.weight_mag(w)
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W)
 
 
 _REFINE = 16
@@ -311,9 +321,11 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     lm = np.log(np.abs(Lj))
     band = cs.band
     nc = Lj.shape[0]
-    parts = [1.0 - aS[:, band] / lim.ms_max]
+    # A multiplicative weight W: the worst case over |Delta| <= |W| is |S|/(1 - |W T|) (and |C S| likewise).
+    wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S))[:, band]
+    parts = [1.0 - aS[:, band] / lim.ms_max - wt]
     if math.isfinite(lim.noise_max_V):
-        parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V)
+        parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V - wt)
         parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
     parts.append(np.minimum(_gm_distance(Lj[:, band], lim) - lim.gm_margin, 1.0))
     scal = np.empty((nc, 2 if lim.dm_min_s > 0 else 1))
@@ -323,6 +335,13 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
         if lim.dm_min_s > 0:
             scal[j, 1] = min(dm / lim.dm_min_s - 1.0, 1.0) if math.isfinite(dm) else 1.0
     parts.append(scal)
+    # The peaks between grid points (a parabola through the maximum and its neighbours, as _figures
+    # refines them): a narrow |S| or |C S| peak then does not slip between the sampled bounds.
+    peaks = np.empty((nc, 2))
+    for j in range(nc):
+        peaks[j, 0] = 1.0 - _peak(cs.w, aS[j]) / lim.ms_max
+        peaks[j, 1] = 1.0 - _peak(cs.w, aCS[j]) * lim.q_rad / lim.noise_max_V if math.isfinite(lim.noise_max_V) else 1.0
+    parts.append(peaks)
     return np.concatenate(parts, axis=1).ravel(), Lj
 
 
@@ -507,6 +526,10 @@ class OptimizeResult:
     binding_corner : str
     evaluations : int
     notes : list of str
+    seed : str
+        Name of the starting point the kept optimum came from.
+    seeds : list of dict
+        Every starting point at the bounds met: ``name, feasible, iae_d_sampled`` (and ``k``, a rule's detuning).
     """
 
     pid: PID2DOF
@@ -522,6 +545,8 @@ class OptimizeResult:
     binding_corner: str
     evaluations: int
     notes: list = field(default_factory=list)
+    seed: str = ""
+    seeds: list = field(default_factory=list)
 
 
 def _crossover_scale(model: PlantModel) -> float:
@@ -551,6 +576,9 @@ def optimize_feedback(
     relax: bool = True,
     gm_margin: float = 0.01,
     max_iter: int = 30,
+    unmodelled=None,
+    families=None,
+    global_stage: bool = True,
 ) -> OptimizeResult:
     """Minimize the IAE_d of ``model``'s loop with the true delay under the constraints (module doc).
 
@@ -558,9 +586,10 @@ def optimize_feedback(
     ----------
     model : PlantModel
         Nominal model; the IAE_d is minimized on it.
-    start : PID2DOF or list of PID2DOF
-        Stabilizing starting controllers (e.g. a Table 1 design, SIMC): the Table 1 row starts from
-        the first, the free gains from the row's optimum and from the others.
+    start : PID2DOF, list of PID2DOF or of (name, PID2DOF)
+        Starting controllers (e.g. a Table 1 design), named (unnamed ones are ``seed<i>``): the free
+        gains start from each feasible one (or from each, phase 1 first, when none is feasible), the
+        Table 1 row from the best free optimum.
     ms_max : float, optional
         Largest maximum sensitivity. Default 1.4.
     noise_max_V : float or None, optional
@@ -582,6 +611,15 @@ def optimize_feedback(
         rung (the result is then marked infeasible). Default True.
     max_iter : int, optional
         SLSQP iterations per solve. Default 30.
+    unmodelled : tuning.unmodelled.Unmodelled or None, optional
+        Unmodelled-dynamics bound held besides the box (its lag as extra corners, its weight as the
+        worst case of Ms and noise). Default ``None``.
+    families : dict or None, optional
+        ``name -> (k -> PID2DOF)``: rules detuned along their family (:func:`tuning.seeds.rule_families`);
+        each is matched to the bounds (:func:`tuning.seeds.match_family`) and, when feasible, seeds the
+        solver. Default ``None``.
+    global_stage : bool, optional
+        Add the global stage's seeds (:func:`tuning.seeds.grid_seeds`). Default True.
 
     Returns
     -------
@@ -591,17 +629,20 @@ def optimize_feedback(
 
     import control
 
-    seeds_in = list(start) if isinstance(start, (list, tuple)) else [start]
-    start = seeds_in[0]
+    raw = list(start) if isinstance(start, list) else [start]
+    named_in: list[tuple[str, PID2DOF]] = [s if isinstance(s, tuple) else (f"seed{i}", s) for i, s in enumerate(raw)]
+    if not named_in:
+        raise SpecError("optimize_feedback needs at least one starting controller")
+    start = named_in[0][1]
     scale = _crossover_scale(model)
     corners = []
-    for name, m in box_corners(model, box):
+    for name, m in box_corners(model, box, unmodelled):
         w = np.logspace(math.log10(1e-2 / scale), math.log10(1e2 / scale), _GRID)
         tf = control.tf(m.num, m.den)
         P = np.asarray(tf(1j * w)).ravel() * np.exp(-1j * w * m.L)
         band = np.nonzero((w >= 1e-2 / scale) & (w <= 1e2 / scale))[0]
         corners.append(_Corner(name, m, w, P, tf, band))
-    cset = _CornerSet.of(corners)
+    cset = _CornerSet.of(corners, unmodelled)
     q_rad = math.radians(quantization_deg)
     evals = 0
     # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design.
@@ -671,23 +712,27 @@ def optimize_feedback(
         sign = math.copysign(1.0, start.Kp)
         if lead is None:
             lead = model.structure.table1_row == 4
+        pool = _seed_pool(named_in, families, global_stage, cset, corners, lim, scale, sign, abs(start.Kp), sim)
+        seed_log = [{**{k: v for k, v in e.items() if k != "pid"}, "gains": e["pid"].to_dict()} for e in pool]
         if free:
-            # Free gains first, from every seed: the best of them also seeds the Table 1 row.
+            # Free gains first, from every feasible seed (every seed when none is): the best also seeds the row.
             param2 = _free_param(model, scale, sign, abs(start.Kp), lead)
-            for seed in seeds_in:
-                x, pid, obj, gmin = run(param2, _x_of_free(seed, param2), lim)
+            feasible_pool = [e for e in pool if e["feasible"]]
+            for e in feasible_pool or pool:
+                x, pid, obj, gmin = run(param2, _x_of_free(e["pid"], param2), lim)
                 if pid is not None and gmin >= -_SLACK:
-                    candidates.append(("free", param2, x, pid, obj))
+                    candidates.append(("free", param2, x, pid, obj, e["name"]))
                     structure_iae["free"] = min(structure_iae["free"], math.exp(obj))
         row_seeds = sorted((c for c in candidates), key=lambda c: c[4])[:1]
-        for seed in ([c[3] for c in row_seeds] + ([] if row_seeds else [start])) if table1 else []:
+        for seed, seed_name in ([(c[3], c[5]) for c in row_seeds] + ([] if row_seeds else [(start, named_in[0][0])])) \
+                if table1 else []:
             t1 = _table1_x0(model, seed, scale)
             if t1 is None:
                 continue
             param1, x1 = t1
             x, pid, obj, gmin = run(param1, x1, lim)
             if pid is not None and gmin >= -_SLACK:
-                candidates.append(("table1", param1, x, pid, obj))
+                candidates.append(("table1", param1, x, pid, obj, seed_name))
                 structure_iae["table1"] = min(structure_iae["table1"], math.exp(obj))
         if candidates:
             # Free gains are kept only when they beat the row by more than the 1 % surrogate accuracy.
@@ -709,8 +754,9 @@ def optimize_feedback(
                               table1_iae_d=math.inf, free_iae_d=math.inf, limits=lim,
                               relaxed=["every rung of the relaxation order"], feasible=False, corners=figs,
                               binding_corner="nominal", evaluations=evals,
-                              notes=["no parameter choice met the constraints even with the noise cap lifted and Ms <= 2"])
-    (structure, param, x, pid, obj), lim = best
+                              notes=["no parameter choice met the constraints even with the noise cap lifted and Ms <= 2"],
+                              seed=named_in[0][0], seeds=seed_log)
+    (structure, param, x, pid, obj, seed_name), lim = best
     if lim.noise_max_V != base_noise or lim.ms_max != ms_max:
         relaxed = []
         if lim.noise_max_V != base_noise:
@@ -726,7 +772,35 @@ def optimize_feedback(
     return OptimizeResult(pid=pid, structure=structure, params=params, iae_d_surrogate=math.exp(obj),
                           table1_iae_d=structure_iae["table1"], free_iae_d=structure_iae["free"], limits=lim,
                           relaxed=relaxed, feasible=True, corners=figs, binding_corner=binding, evaluations=evals,
-                          notes=notes)
+                          notes=notes, seed=seed_name, seeds=seed_log)
+
+
+def _seed_pool(named, families, global_stage, cset, corners, lim, scale, sign, kp_ref, sim):
+    """Every starting point at the bounds ``lim``: ``{name, pid, feasible, iae_d_sampled[, k]}``, the given ones first.
+
+    A rule enters at the fastest member of its family that meets the bounds (``k`` reported); one
+    with no such member is left out. The global stage adds its best grid points.
+    """
+    from tuning.seeds import grid_seeds, match_family
+
+    def feasible(p: PID2DOF) -> bool:
+        # The tolerance of the solver's own best feasible point: a rule tuned onto a bound is on it.
+        g, Lj = _constraints(p, cset, lim)
+        return bool(g.min() >= -_SLACK * 0.1) and not any(v is False for v in _nyquist_rows(p, corners, Lj))
+
+    out = []
+    for name, p in named:
+        out.append({"name": name, "pid": p, "feasible": feasible(p)})
+    for name, fam in (families or {}).items():
+        m = match_family(lambda k, f=fam: f(k).realised(0.01), feasible)
+        if m is not None:
+            out.append({"name": name, "pid": m[1], "feasible": True, "k": m[0]})
+    if global_stage:
+        for i, p in enumerate(grid_seeds(cset, lim, scale, sign, kp_ref, feasible)):
+            out.append({"name": f"grid{i + 1}", "pid": p, "feasible": True})
+    for e in out:
+        e["iae_d_sampled"] = sim.iae(e["pid"]) if e["feasible"] else None
+    return out
 
 
 def _table1_x0(model: PlantModel, start: PID2DOF, scale: float):

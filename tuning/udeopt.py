@@ -6,6 +6,7 @@ See :mod:`tuning.optimize` for the problem and docs/tuning.md ("ude-opt") for th
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -26,19 +27,21 @@ __all__ = ["design_ude_opt"]
 _BINDING = 0.01
 #: Re-solves with a tightened bound when the independent check finds one exceeded.
 _RECHECKS = 2
+#: Relative tolerance of the bounds the design reports met (the session's gate uses the same).
+_REPORT_RTOL = 2e-3
 
 
 def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: float | None,
-           ms_max: float) -> list[PID2DOF]:
-    """Stabilizing starting controllers: the best Table 1 design over a T grid, and SIMC where it applies.
+           ms_max: float) -> list[tuple[str, PID2DOF]]:
+    """The Table 1 starting controllers: the best Table 1 design of ``ref`` over a T grid (``table1``).
+
+    The classic rules and the global stage enter in :func:`tuning.optimize.optimize_feedback`, at the bounds.
 
     When no Table 1 design of ``ref`` comes near ``ms_max`` (an unstable plant, where a local
     solver from a far seed stops at a relaxed bound), the grid is repeated with faster and
     slower reference models (``a0m`` x 1/4 ... 4): they shape the feedback of the row too.
     """
-    from tuning.classic import classic_tunings
-
-    out: list[PID2DOF] = []
+    out: list[tuple[str, PID2DOF]] = []
     others: list = []
     for k in (1.0, 0.5, 2.0, 0.25, 4.0):
         r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
@@ -57,7 +60,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
             cands.append(((not near, abs(pid.Ti / pid.Kp) if near else ms), pid))
         if k == 1.0:
             best = _first_stable(model, cands)
-            out += [best[1]] if best else []
+            out += [("table1", best[1])] if best else []
             if best and not best[0][0]:
                 break
         else:
@@ -66,11 +69,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     if best:
         # The user's reference gave no seed near the bound: the best of the others too (the solver
         # runs from each and keeps the better), e.g. on an unstable plant.
-        out.append(best[1])
-    for simc_pid in (c.pid for c in classic_tunings(model, ["simc"]) if c.applicable):
-        assert simc_pid is not None  # an applicable tuning carries its PID
-        if loop_stability(model, simc_pid)[0]:
-            out.append(simc_pid)
+        out.append(("table1-scaled-ref", best[1]))
     return out
 
 
@@ -114,64 +113,68 @@ def _margin_dict(m: Margins) -> dict:
 
 
 @single_threaded_blas
-def design_ude_opt(
-    model: PlantModel,
-    ref: ReferenceModel,
-    *,
-    delta: float,
-    mu_min: float | None,
-    pm_min_deg: float,
-    dm_min_s: float,
-    gm_min: float,
-    ms_max: float,
-    noise_max_V: float | None,
-    quantization_deg: float,
-    box,
-    r_step: float,
-    u_max: float | None,
-    scenario,
-    uncertainty,
-    relax: bool = True,
-    seeds=None,
-):
-    """The ``ude-opt`` design (called by :func:`tuning.design`; arguments as there).
+def design_ude_opt(problem):
+    """The ``ude-opt`` design of a :class:`tuning.DesignProblem` (called by :func:`tuning.solve`).
 
     Returns
     -------
     (Evaluation, float, list of str, dict)
         The evaluation of the chosen controller, the UDE T equivalent (s), notes, and the
-        ``optimization`` record; :func:`tuning.design` wraps them in a ``Design``.
+        ``optimization`` record; :func:`tuning.solve` wraps them in a ``Design``.
     """
+    from tuning.seeds import rule_families
+
+    model, ref, c = problem.model, problem.ref, problem.constraints
+    delta, r_step, u_max = problem.objective.delta, problem.objective.r_step, problem.objective.u_max
+    mu_min, pm_min_deg, dm_min_s, gm_min = c.mu_min, c.pm_min_deg, c.dm_min_s, c.gm_min
+    ms_max, noise_max_V = problem.ms_max, c.noise_max_V
+    quantization_deg, scenario, relax = problem.quantization_deg, problem.scenario, problem.relax
+    uncertainty, unmodelled = problem.uncertainty.lmi, problem.uncertainty.unmodelled
+    box = problem.uncertainty.box
     base = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min, ms_max=ms_max,
                        noise_max_V=noise_max_V)
     if box is not None:
         box = _check_box(model, box)
-    if u_max is not None and not (math.isfinite(u_max) and u_max > 0):
-        raise SpecError(f"u_max must be a finite effort > 0, got {u_max!r}")
     q_rad = math.radians(quantization_deg)
-    extra = [p.realised(0.01) for p in (seeds or []) if loop_stability(model, p.realised(0.01))[0]]
+    extra = []
+    for i, sd in enumerate(problem.seeds.extra):
+        name, p = sd if isinstance(sd, tuple) else (f"given{i + 1}" if len(problem.seeds.extra) > 1 else "given", sd)
+        p = p.realised(0.01)
+        if loop_stability(model, p)[0]:
+            extra.append((name, p))
     seeds = _seeds(model, ref, q_rad, noise_max_V, ms_max) + extra
+    families = {k: f for k, f in rule_families(model).items() if k in problem.seeds.rules}
     if not seeds:
-        raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and SIMC)")
+        # No Table 1 row stabilizes: a rule's published tuning starts the solver (phase 1 pulls it in).
+        seeds = [(k, f(1.0).realised(0.01)) for k, f in families.items() if loop_stability(model, f(1.0).realised(0.01))[0]]
+    if not seeds:
+        raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and the classic rules)")
     notes: list[str] = []
     target_ms, target_noise = ms_max, noise_max_V
     target_pm, target_dm, gm_margin = pm_min_deg, dm_min_s, 0.01
-    corners = box_corners(model, box)
-    tries = []
+    corners = box_corners(model, box, unmodelled)
+    tries: list[dict] = []
+    passing: list[tuple] = []  # tries within the reported tolerance of every bound
     for _attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
-                                relax=relax, gm_margin=gm_margin)
+                                relax=relax, gm_margin=gm_margin, unmodelled=unmodelled, families=families,
+                                global_stage=problem.seeds.global_stage)
         # The independent check against the user's bounds (or their relaxed levels), not the solver's
         # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.
         user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
         lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, ms_max=user_ms,
                           noise_max_V=user_noise)
-        checks = {name: loop_margins(m, res.pid, quantization_deg=quantization_deg) for name, m in corners}
+        checks = _checks(corners, res.pid, quantization_deg, unmodelled)
         fails = {name: lim.margin_failures(m, rtol=5e-4) for name, m in checks.items()}
         tries.append({"ms_target": target_ms, "noise_target": target_noise, "iae_d": res.iae_d_surrogate,
                       "failures": {k: v for k, v in fails.items() if v}})
-        if not res.feasible or not any(fails.values()):
+        if res.feasible and not any(lim.margin_failures(m, rtol=_REPORT_RTOL) for m in checks.values()):
+            passing.append((res.iae_d_surrogate, len(passing), res, checks, target_ms, target_noise))
+        close = not any(lim.margin_failures(m, rtol=_REPORT_RTOL / 2) for m in checks.values())
+        if not res.feasible or not any(fails.values()) or close:
+            # (within half the reported tolerance: a re-solve at tightened targets costs a solve and can
+            # only end in a worse basin, e.g. a noise cap at the DC floor 1/|P(0)| of any integral controller)
             if mu_min is None or not res.feasible:
                 break
             from tuning.lmi import mu_bar as _mu
@@ -204,6 +207,29 @@ def design_ude_opt(
             target_dm = target_dm * dm_min_s / max(worst_dm, 1e-9 * dm_min_s) * 1.001
         if any(m.gm_upper < gm_min * (1 - 5e-4) or m.gm_lower > (1 / gm_min) * (1 + 5e-4) for m in checks.values()):
             gm_margin *= 4.0
+    if passing and mu_min is None:
+        # A re-solve at tightened targets can land in a worse basin: the best try that meets the bounds
+        # within the reported tolerance is the design (with mu_min, the last try is the one certified).
+        _, _, best_res, best_checks, best_ms, best_noise = min(passing, key=lambda t: (t[0], t[1]))
+        if best_res is not res and (not res.feasible or any(
+                lim.margin_failures(m, rtol=_REPORT_RTOL) for m in checks.values())
+                or best_res.iae_d_surrogate < res.iae_d_surrogate):
+            res, checks, target_ms, target_noise = best_res, best_checks, best_ms, best_noise
+    # Never worse than a starting point: a seed the solver left better than its optimum (the independent
+    # check tightened the targets away from it) is the design when it meets the bounds the design reports.
+    user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
+    lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, ms_max=user_ms, noise_max_V=user_noise)
+    for e in sorted((e for e in res.seeds if e["feasible"] and e["iae_d_sampled"] is not None
+                     and e["iae_d_sampled"] < res.iae_d_surrogate * (1 - 1e-6)), key=lambda e: e["iae_d_sampled"]):
+        cand = PID2DOF(**e["gains"])
+        cand_checks = _checks(corners, cand, quantization_deg, unmodelled)
+        if not any(lim.margin_failures(m, rtol=5e-4) for m in cand_checks.values()):
+            notes.append(f"the seed {e['name']} (IAE_d {e['iae_d_sampled']:.4g}, sampled) beat the optimum from "
+                         f"{res.seed} ({res.iae_d_surrogate:.4g}): kept as it is")
+            res = replace(res, pid=cand, structure="seed", params={}, iae_d_surrogate=e["iae_d_sampled"],
+                          seed=e["name"], feasible=True)
+            checks = cand_checks
+            break
     pid, sp = fit_setpoint(model, res.pid, ref, r_step=r_step, u_max=u_max)
     if u_max is not None and sp["u_peak"] > u_max * (1 + 1e-3):
         notes.append(f"peak effort {sp['u_peak']:.3g} for the {r_step:g} step exceeds u_max {u_max:g} even with "
@@ -214,7 +240,7 @@ def design_ude_opt(
     user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
     reported = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
                            ms_max=user_ms, noise_max_V=user_noise)
-    failures = {name: reported.margin_failures(m, rtol=2e-3) for name, m in checks.items()}
+    failures = {name: reported.margin_failures(m, rtol=_REPORT_RTOL) for name, m in checks.items()}
     if mu_min is not None and (ev.mu_bar is None or ev.mu_bar < mu_min):
         failures.setdefault("nominal", []).append(f"mu_bar ({ev.mu_bar} < {mu_min:g})")
     feasible = res.feasible and not any(failures.values())
@@ -229,7 +255,6 @@ def design_ude_opt(
         notes.append(f"feedback gains freed within the 2-DOF structure: the Table 1 row reached IAE_d "
                      f"{res.table1_iae_d:.4g}, free gains {res.free_iae_d:.4g} (sampled-loop figures)")
     T_eq = abs(ref.a0m * pid.Ti / (model.b0 * pid.Kp))
-    w_ms = ev.margins
     optimization = {
         "structure": res.structure, "params": res.params, "feasible": feasible, "relaxed": list(res.relaxed),
         "constraints": base.to_dict(), "met": reported.to_dict(), "binding": binding,
@@ -237,13 +262,29 @@ def design_ude_opt(
         "box": None if box is None else {"b0": list(box[0]), "L": list(box[1])},
         "corners": {name: _margin_dict(m) for name, m in checks.items()},
         "failures": {k: v for k, v in failures.items() if v},
-        "Mt": res.corners["nominal"]["Mt"], "iae_d_sampled": res.iae_d_surrogate,
+        "Mt": checks["nominal"].mt, "iae_d_sampled": res.iae_d_surrogate,
+        "seed": res.seed, "seeds": res.seeds,
+        "unmodelled": None if unmodelled is None else unmodelled.to_dict(),
         "table1_iae_d_sampled": res.table1_iae_d, "free_iae_d_sampled": res.free_iae_d,
         "setpoint_fit": sp, "u_max": u_max, "r_step": r_step, "evaluations": res.evaluations, "tries": tries,
         "T_equivalent": T_eq,
     }
-    del w_ms
     return ev, float(T_eq), notes + res.notes + ev.warnings, optimization
+
+
+def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled) -> dict:
+    """The independent check: python-control margins at every corner (5000-point grid, Nyquist count).
+
+    With a multiplicative weight, ``"nominal+weight"`` carries the nominal margins with the worst
+    case of Ms and the noise gain over the weight's set (:func:`tuning.unmodelled.worst_case`).
+    """
+    out = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
+    if unmodelled is not None and unmodelled.weight is not None:
+        from tuning.unmodelled import worst_case
+
+        wc = worst_case(corners[0][1], pid, unmodelled)
+        out["nominal+weight"] = replace(out["nominal"], ms=wc["Ms_wc"], noise_gain=wc["noise_gain_wc"])
+    return out
 
 
 def _user_bounds(limits, target_ms: float, target_noise, ms_max: float, noise_max_V):
