@@ -102,12 +102,15 @@ def test_robust_mode_holds_ms_at_the_four_corners():
 
 
 def test_relaxation_is_stated_never_silent():
-    # A noise cap no PID with integral action can meet on the hover at Ms 1.4: relaxed, and said so.
-    d = design(HOVER, ReferenceModel.from_settling(3.0), noise_max_V=0.02)
+    # A noise cap no controller with integral action can meet: |C S| -> 1/|P(0)| = 1/K as w -> 0, so on
+    # e^-s/(s+1) (K = 1) a cap of half of 1/K per sensor step is below every such loop's noise gain.
+    # (On the hover's double integrator |C S| -> 0 at w -> 0: a slow enough loop meets any cap.)
+    cap = 0.5 * Q_RAD
+    d = design(PlantModel(b0=1.0, a0=1.0, L=1.0), ReferenceModel.from_settling(10.0, order=1), noise_max_V=cap)
     o = d.optimization
     assert o["relaxed"] and "noise cap" in o["relaxed"][0]
     assert any("relaxed" in n for n in d.notes)
-    assert o["met"]["noise_max_V"] > 0.02
+    assert o["met"]["noise_max_V"] > cap
 
 
 def test_paper_method_is_unchanged():
@@ -187,9 +190,9 @@ def test_seed_screening_picks_what_checking_every_candidate_would(model, ts):
         return sorted(scored, key=lambda s: (s[0], s[1]))
 
     first = best(ref)
-    assert first and got[0] == first[0][2]
+    assert first and got[0] == ("table1", first[0][2])
     if first[0][0]:  # not near the bound: the best of the faster/slower references is the second seed
         others = sorted((s for k in (0.5, 2.0, 0.25, 4.0) for s in best(
             ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k)))),
             key=lambda s: (s[0], s[1]))
-        assert got[1] == others[0][2]
+        assert got[1] == ("table1-scaled-ref", others[0][2])

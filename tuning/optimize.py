@@ -48,6 +48,9 @@ _GRID = 240
 _SLACK = 1e-3  # relative tolerance of a constraint at the optimum
 #: Finite-difference step in log-parameters: above the grid-refinement noise of the peaks (~1e-7).
 _FD_STEP = 1e-5
+#: Multi-start: SLSQP iterations from every seed, then the best this many run to convergence.
+_SCREEN_ITER = 4
+_FINALISTS = 2
 
 
 def single_threaded_blas(fn):
@@ -152,6 +155,7 @@ class _CornerSet:
 
     logw: list = field(default_factory=list)
     W: np.ndarray | None = None  # |W(jw)| of a multiplicative unmodelled-dynamics weight on the grid, or None
+    dc_noise: np.ndarray | None = None  # per corner 1/|P(0)|: |C S| of any integral controller tends to it as w -> 0
 
     @classmethod
     def of(cls, corners: list, unmodelled=None) -> "_CornerSet":
@@ -159,7 +163,9 @@ class _CornerSet:
         if np.array_equal(band, np.arange(len(w))):
             band = slice(None)  # the whole grid: views, not fancy-index copies
         W = None if unmodelled is None else unmodelled.weight_mag(w)
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W)
+        dc = np.array([abs(float(c.model.den[-1]) / float(c.model.num[-1])) if c.model.num[-1] != 0 else 0.0
+                       for c in corners])
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, dc)
 
 
 _REFINE = 16
@@ -327,6 +333,11 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     if math.isfinite(lim.noise_max_V):
         parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V - wt)
         parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
+        dc = 1.0 - cs.dc_noise * lim.q_rad / lim.noise_max_V
+        if np.any(dc < -_SLACK * 0.1):
+            # Below the grid: the integral action's |C S(0)| = 1/|P(0)| exceeds the cap whatever the gains
+            # (a loop slowed under the grid would hide it); within the tolerance it is met, not a row.
+            parts.append(dc[:, None])
     parts.append(np.minimum(_gm_distance(Lj[:, band], lim) - lim.gm_margin, 1.0))
     scal = np.empty((nc, 2 if lim.dm_min_s > 0 else 1))
     pms, dms = _crossings(cs.logw, Lj, lm)
@@ -653,7 +664,8 @@ def optimize_feedback(
         dt = model.L / math.ceil(model.L / dt - 1e-9)
     sim = _DisturbanceSim(model, dt, t_end)
 
-    def run(param: _Param, x0: np.ndarray, lim: Limits):
+    def run(param: _Param, x0: np.ndarray, lim: Limits, iters: int | None = None):
+        iters = max_iter if iters is None else iters
         nonlocal evals
         cache: dict = {}
         best_seen: list = [None, math.inf]  # the best feasible point evaluated (SLSQP may stop beside it)
@@ -686,14 +698,14 @@ def optimize_feedback(
                 g = np.minimum(np.asarray(evaluate_x(x)[2]), 0.0)
                 return float(np.sum(g * g)) * 1e3
 
-            r1 = minimize(violation, x0, method="SLSQP", bounds=param.bounds, options={"maxiter": max_iter, "ftol": 1e-12, "eps": _FD_STEP})
+            r1 = minimize(violation, x0, method="SLSQP", bounds=param.bounds, options={"maxiter": iters, "ftol": 1e-12, "eps": _FD_STEP})
             x0 = r1.x
             if evaluate_x(x0)[2].min() < -_SLACK:
                 pid, obj, g = evaluate_x(x0)
                 return x0, pid, obj, float(g.min())
         res = minimize(lambda x: evaluate_x(x)[1], x0, method="SLSQP", bounds=param.bounds,
                        constraints=[{"type": "ineq", "fun": lambda x: np.asarray(evaluate_x(x)[2])}],
-                       options={"maxiter": max_iter, "ftol": 1e-6, "eps": _FD_STEP})
+                       options={"maxiter": iters, "ftol": 1e-6, "eps": _FD_STEP})
         x = res.x
         pid, obj, g = evaluate_x(x)
         if best_seen[0] is not None and (g.min() < -_SLACK * 0.1 or best_seen[1] < obj):
@@ -715,13 +727,19 @@ def optimize_feedback(
         pool = _seed_pool(named_in, families, global_stage, cset, corners, lim, scale, sign, abs(start.Kp), sim)
         seed_log = [{**{k: v for k, v in e.items() if k != "pid"}, "gains": e["pid"].to_dict()} for e in pool]
         if free:
-            # Free gains first, from every feasible seed (every seed when none is): the best also seeds the row.
+            # Free gains first, from every given seed (phase 1 pulls an infeasible one in) and every matched
+            # rule and grid point: the best also seeds the Table 1 row.
+            # Multi-start in two stages: a few iterations from each, then the best _FINALISTS run to convergence.
             param2 = _free_param(model, scale, sign, abs(start.Kp), lead)
-            feasible_pool = [e for e in pool if e["feasible"]]
-            for e in feasible_pool or pool:
-                x, pid, obj, gmin = run(param2, _x_of_free(e["pid"], param2), lim)
+            short = []
+            for e in pool:
+                x, pid, obj, gmin = run(param2, _x_of_free(e["pid"], param2), lim, _SCREEN_ITER)
+                short.append((gmin < -_SLACK, obj, len(short), x, e["name"]))
+            short.sort(key=lambda r: r[:3])
+            for _, _, _, x0, name in short[:_FINALISTS]:
+                x, pid, obj, gmin = run(param2, x0, lim)
                 if pid is not None and gmin >= -_SLACK:
-                    candidates.append(("free", param2, x, pid, obj, e["name"]))
+                    candidates.append(("free", param2, x, pid, obj, name))
                     structure_iae["free"] = min(structure_iae["free"], math.exp(obj))
         row_seeds = sorted((c for c in candidates), key=lambda c: c[4])[:1]
         for seed, seed_name in ([(c[3], c[5]) for c in row_seeds] + ([] if row_seeds else [(start, named_in[0][0])])) \

@@ -94,7 +94,7 @@ def match_family(family: Callable[[float], PID2DOF], feasible: Callable[[PID2DOF
 
 
 def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: Callable[[PID2DOF], bool], *,
-               keep: int = 2, n_ti: int = 10, n_td: int = 7, n_kp: int = 25, refine: int = 8,
+               keep: int = 1, n_ti: int = 10, n_td: int = 7, n_kp: int = 25, refine: int = 8,
                lead: bool = False) -> list[PID2DOF]:
     """The global stage: up to ``keep`` feasible PIDs of least ``Ti/|Kp|`` over a (Ti, Td, N) grid (module doc).
 

@@ -160,6 +160,7 @@ def design_ude_opt(problem):
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
                                 relax=relax, gm_margin=gm_margin, unmodelled=unmodelled, families=families,
                                 global_stage=problem.seeds.global_stage)
+        res_targets = (target_ms, target_noise)  # what this solve was given (the loop may tighten them below)
         # The independent check against the user's bounds (or their relaxed levels), not the solver's
         # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.
         user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
@@ -207,6 +208,7 @@ def design_ude_opt(problem):
             target_dm = target_dm * dm_min_s / max(worst_dm, 1e-9 * dm_min_s) * 1.001
         if any(m.gm_upper < gm_min * (1 - 5e-4) or m.gm_lower > (1 / gm_min) * (1 + 5e-4) for m in checks.values()):
             gm_margin *= 4.0
+    target_ms, target_noise = res_targets
     if passing and mu_min is None:
         # A re-solve at tightened targets can land in a worse basin: the best try that meets the bounds
         # within the reported tolerance is the design (with mu_min, the last try is the one certified).
