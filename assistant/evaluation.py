@@ -23,7 +23,8 @@ import numpy as np
 
 from tuning.performance import window_indices
 
-__all__ = ["Measured", "KeepCriteria", "Decision", "PREFERENCES", "measure", "hold_effort_tv", "decide"]
+__all__ = ["Measured", "KeepCriteria", "Decision", "PREFERENCES", "measure", "hold_effort_tv", "hold_noise_through",
+           "decide"]
 
 
 @dataclass(frozen=True)
@@ -127,6 +128,32 @@ def hold_effort_tv(t: Any, u: Any, t0: float, t1: float) -> float | None:
     return float(tv) / span if span > 0 else None
 
 
+def hold_noise_through(t: Any, u: Any, t0: float, t1: float, ratio: Any) -> float | None:
+    """The hold's effort noise (TV per second, V/s) a new controller would make of the noise of ``[t0, t1)``.
+
+    The effort recorded while a settled set-point is held is the sensor noise through the old
+    loop's ``C S``; through the new loop it is that effort filtered by ``ratio(omega)`` =
+    ``C_new S_new / (C_old S_old)`` (rad/s -> complex): applied bin by bin to the FFT of the
+    detrended effort, the trend kept, then measured as :func:`hold_effort_tv` measures it.
+    ``None`` with fewer than 8 samples.
+    """
+    from scipy.signal import detrend
+
+    t, u = np.asarray(t, dtype=float).reshape(-1), np.asarray(u, dtype=float).reshape(-1)
+    sel = _window(t, t0, t1)
+    if np.count_nonzero(sel) < 8:
+        return None
+    ts, us = t[sel], u[sel]
+    dt = float(np.median(np.diff(ts)))
+    wiggle = detrend(us, type="linear")
+    spectrum = np.fft.rfft(wiggle)
+    w = 2.0 * math.pi * np.fft.rfftfreq(len(wiggle), dt)
+    h = np.ones(len(w), dtype=complex)
+    h[1:] = np.asarray(ratio(w[1:]), dtype=complex)
+    predicted = (us - wiggle) + np.fft.irfft(spectrum * h, len(wiggle))
+    return hold_effort_tv(ts, predicted, float(ts[0]), float(ts[-1]) + 0.5 * dt)
+
+
 #: ``--prefer``: what the keep decision must see improve, and what it may trade.
 PREFERENCES = ("balanced", "disturbance", "tracking")
 
@@ -142,7 +169,11 @@ class KeepCriteria:
     at most ``iae_tolerance`` (relative) or if the overshoot grew by at most
     ``overshoot_tolerance_pct`` points and the settling time is within
     ``settling_tolerance`` (relative) of the reference model's (the prediction's); the
-    effort noise ``TV_hold`` may grow by at most the factor ``tv_hold_max_ratio``.
+    effort noise ``TV_hold`` is judged against its own prediction (the noise of the hold
+    before through the design's ``C S``, :func:`hold_noise_through`): at most
+    ``1 + tv_hold_tolerance`` times it, and within the user's noise cap (the measured
+    ratio times the design's noise gain at most the cap, same tolerance). Without a
+    prediction it may grow by at most the factor ``tv_hold_max_ratio`` of before.
     ``prefer="disturbance"`` trades tracking and effort for disturbance rejection (they
     are reported, not required); ``prefer="tracking"`` requires the set-point IAE to
     improve and IAE_d, effort noise not worse beyond the same tolerances.
@@ -165,7 +196,10 @@ class KeepCriteria:
     settling_tolerance : float, optional
         Settling time within this fraction above the reference model's. Default 0.25.
     tv_hold_max_ratio : float, optional
-        Effort noise (TV per second during the hold) may grow by this factor. Default 4.
+        Without a prediction of the hold's noise: it may grow by this factor. Default 4.
+    tv_hold_tolerance : float, optional
+        The hold's noise may exceed its prediction by this fraction (a noise figure of a
+        few seconds of data scatters by tens of percent). Default 0.5.
     """
 
     metric: str = "IAE_d"
@@ -176,6 +210,7 @@ class KeepCriteria:
     overshoot_tolerance_pct: float = 5.0
     settling_tolerance: float = 0.25
     tv_hold_max_ratio: float = 4.0
+    tv_hold_tolerance: float = 0.5
 
     def __post_init__(self) -> None:
         if self.metric not in Measured.__dataclass_fields__:
@@ -186,7 +221,7 @@ class KeepCriteria:
             raise ValueError(f"max_prediction_error must be > 0, got {self.max_prediction_error}")
         if self.prefer not in PREFERENCES:
             raise ValueError(f"prefer must be one of {', '.join(PREFERENCES)}, got {self.prefer!r}")
-        for name in ("iae_tolerance", "overshoot_tolerance_pct", "settling_tolerance"):
+        for name in ("iae_tolerance", "overshoot_tolerance_pct", "settling_tolerance", "tv_hold_tolerance"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{name} must be a finite number >= 0, got {v!r}")
@@ -234,25 +269,47 @@ def _tracking(before: Measured, after: Measured, predicted: Measured | None, c: 
                        "limit": settle_limit, "ok": shape_ok}}
 
 
-def _effort(before: Measured, after: Measured, c: KeepCriteria) -> tuple[bool, dict]:
-    if not (_ok(before.TV_hold) and _ok(after.TV_hold)):
-        return True, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "limit": None,
+def _effort(before: Measured, after: Measured, predicted: Measured | None, c: KeepCriteria,
+            noise: tuple[float, float] | None) -> tuple[bool, dict]:
+    """The hold's noise against its prediction and the noise cap (or, unpredicted, against a multiple of before)."""
+    p = predicted.TV_hold if predicted is not None else None
+    if not _ok(after.TV_hold) or not (_ok(p) and p > 0 or _ok(before.TV_hold)):
+        return True, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "predicted": p, "limit": None,
                                   "ok": True, "note": "not measured"}}
-    limit = before.TV_hold * c.tv_hold_max_ratio
+    if not (_ok(p) and p > 0):
+        limit = before.TV_hold * c.tv_hold_max_ratio
+        ok = after.TV_hold <= limit
+        return ok, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "predicted": None, "limit": limit,
+                                "ok": ok, "basis": f"x{c.tv_hold_max_ratio:g} of before (no prediction)"}}
+    limit = p * (1 + c.tv_hold_tolerance)
+    basis = f"prediction +{c.tv_hold_tolerance:.0%}"
+    row: dict[str, Any] = {"before": before.TV_hold, "after": after.TV_hold, "predicted": p}
+    if noise is not None and _ok(noise[0]) and _ok(noise[1]) and noise[0] > 0:
+        # The measured/predicted ratio scales the design's noise gain: that must stay within the user's cap.
+        design_V, cap_V = noise
+        row.update(noise_V_design=design_V, noise_max_V=cap_V, noise_V_measured=design_V * after.TV_hold / p)
+        cap_limit = p * cap_V / design_V * (1 + c.tv_hold_tolerance)
+        if cap_limit < limit:
+            limit, basis = cap_limit, f"noise cap {cap_V:.3g} V per sensor step +{c.tv_hold_tolerance:.0%}"
     ok = after.TV_hold <= limit
-    return ok, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "limit": limit, "ok": ok}}
+    row.update(limit=limit, ok=ok, basis=basis)
+    return ok, {"TV_hold": row}
 
 
 def decide(before: Measured, after: Measured, predicted: Measured | None,
-           criteria: KeepCriteria = KeepCriteria()) -> Decision:
-    """Keep the new gains only if the whole loop is better as ``criteria.prefer`` asks (see :class:`KeepCriteria`)."""
+           criteria: KeepCriteria = KeepCriteria(), *, noise: tuple[float, float] | None = None) -> Decision:
+    """Keep the new gains only if the whole loop is better as ``criteria.prefer`` asks (see :class:`KeepCriteria`).
+
+    ``noise``: ``(design's noise gain x sensor step, the user's cap)``, V per sensor step, to judge the
+    hold's measured noise against the cap as well as against ``predicted.TV_hold``.
+    """
     metric = criteria.metric
     if getattr(before, metric) is None or getattr(after, metric) is None:
         metric = "IAE"  # no disturbance injection on this vehicle
     b, a = getattr(before, metric), getattr(after, metric)
     p = getattr(predicted, metric) if predicted is not None else None
     track_ok, checks = _tracking(before, after, predicted, criteria)
-    effort_ok, effort = _effort(before, after, criteria)
+    effort_ok, effort = _effort(before, after, predicted, criteria, noise)
     checks.update(effort)
     common = dict(metric=metric, before=b, after=a, predicted=p, checks=checks)
 
@@ -287,14 +344,18 @@ def decide(before: Measured, after: Measured, predicted: Measured | None,
                             f"{after.overshoot_pct:.1f} %, settling {_s(before.settling_s)} -> {_s(after.settling_s)} "
                             f"(reference {_s(checks['settling_s']['reference'])}); --prefer disturbance trades it")
         if not effort_ok:
-            return reverted(f"effort noise worse: TV during the hold {before.TV_hold:.4g} -> {after.TV_hold:.4g} V/s "
-                            f"(limit x{criteria.tv_hold_max_ratio:g}); --prefer disturbance trades it")
+            e = checks["TV_hold"]
+            return reverted(f"effort noise beyond its limit: TV during the hold {before.TV_hold:.4g} -> "
+                            f"{after.TV_hold:.4g} V/s (predicted {_s(e.get('predicted'))}, limit {e['limit']:.4g}: "
+                            f"{e['basis']}); --prefer disturbance trades it")
     pred = "no prediction to compare" if err is None else f"{err:.0%} from the prediction {p:.4g}"
     traded = "" if criteria.prefer != "disturbance" or (track_ok and effort_ok) else \
         " (tracking/effort traded: --prefer disturbance)"
+    hold_p = checks["TV_hold"].get("predicted")
     return Decision("kept", f"{metric} {b:.4g} -> {a:.4g} ({gain:.0%} better), {pred}; set-point IAE "
                             f"{before.IAE:.4g} -> {after.IAE:.4g}, effort TV_hold {_s(before.TV_hold)} -> "
-                            f"{_s(after.TV_hold)}{traded}", **common)
+                            f"{_s(after.TV_hold)}" + (f" (predicted {_s(hold_p)})" if _ok(hold_p) else "")
+                    + traded, **common)
 
 
 def _s(v: Any) -> str:

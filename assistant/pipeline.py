@@ -12,7 +12,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from assistant.evaluation import Measured, hold_effort_tv, measure
+from assistant.evaluation import Measured, hold_effort_tv, hold_noise_through, measure
 from assistant.profiles import HoverProfile, VehicleProfile
 from assistant.session import Pipeline, Prediction
 
@@ -167,20 +167,14 @@ class DefaultPipeline:
         corners of its 95 % (b0, L) box (``L`` shifted by the hold delay, as :meth:`model`
         does); the box is widened to contain ``model`` if it does not.
         """
-        from tuning import ReferenceModel, design
+        from tuning import DesignProblem, ModelUncertainty, Objective, ReferenceModel, solve
 
-        ref = ReferenceModel.from_settling(self.settings.settling)
-        kwargs: dict[str, Any] = {}
-        if constraints is not None:
-            kwargs = {"pm_min_deg": constraints.pm_min_deg, "dm_min_s": constraints.dm_min_s,
-                      "gm_min": constraints.gm_min, "mu_min": constraints.mu_min,
-                      "noise_max_V": constraints.noise_max_V}
-            for name in ("effort_noise_max_V", "ms_max"):  # None: the design's own default applies
-                if getattr(constraints, name) is not None:
-                    kwargs[name] = getattr(constraints, name)
-        if self.settings.robust and identified is not None:
-            kwargs["box"] = identified_box(model, identified)
-        return design(model, ref, method=self.settings.method, T=self.settings.T, delta=self.settings.delta, **kwargs)
+        box = identified_box(model, identified) if self.settings.robust and identified is not None else None
+        problem = DesignProblem.for_constraints(
+            model, ReferenceModel.from_settling(self.settings.settling), constraints,
+            uncertainty=ModelUncertainty(box=box), objective=Objective(delta=self.settings.delta),
+            method=self.settings.method, T=self.settings.T)
+        return solve(problem)
 
     def assess(self, axis: str, model: Any, gains: Mapping[str, float]) -> Any:
         """``tuning.margins.loop_margins`` of the loop the vehicle runs with ``gains`` (the profile's controller)."""
@@ -208,10 +202,37 @@ class DefaultPipeline:
         m = measure(sim.t, sim.r, sim.y, sim.u, t_step=0.0, t_off=t_end - record.t_step,
                     amplitude=record.amplitude, t_dist=None if t_dist is None else t_dist - record.t_step,
                     volts=record.volts)
+        return Prediction(measured=replace(m, TV_hold=self.predict_hold_noise(axis, model, gains, record)),
+                          response=sim)
+
+    def predict_hold_noise(self, axis: str, model: Any, gains: Mapping[str, float], record: Any) -> float | None:
+        """The hold's effort noise (TV_hold, V/s) ``gains`` would make of the noise ``record`` measured.
+
+        The settled hold of ``record`` (run with ``record.gains``) is its sensor noise through the old
+        loop's ``C S``; through the new loop it is filtered by ``C_new S_new / (C_old S_old) = T_new / T_old``
+        (:func:`assistant.evaluation.hold_noise_through`, the loops on ``model``). ``None`` when the record
+        ran with these very gains (a re-test predicts nothing of its own noise) or has no hold.
+        """
+        from tuning.margins import loop_frequency_response
+
         hold = _hold_window(record)
-        if hold is not None:
-            m = replace(m, TV_hold=hold_effort_tv(sim.t, sim.u, hold[0] - record.t_step, hold[1] - record.t_step))
-        return Prediction(measured=m, response=sim)
+        old = getattr(record, "gains", None) or {}
+        if hold is None or not old or all(math.isclose(float(old.get(k, math.nan)), float(v), rel_tol=1e-9)
+                                          for k, v in gains.items()):
+            return None
+        from assistant.profiles import ProfileError
+
+        try:
+            new_c, old_c = self.profile.controller(axis, gains), self.profile.controller(axis, old)
+        except (ProfileError, KeyError, ValueError):
+            return None  # the record's gains are not a controller of this profile: no prediction (the x4 rule)
+
+        def ratio(w: np.ndarray) -> np.ndarray:
+            ln = loop_frequency_response(model, new_c, w)[1]
+            lo = loop_frequency_response(model, old_c, w)[1]
+            return (ln / (1.0 + ln)) / (lo / (1.0 + lo))
+
+        return hold_noise_through(record.t, record.u, *hold, ratio)
 
     @staticmethod
     def measure(axis: str, record: Any) -> Measured:

@@ -650,7 +650,10 @@ class TuneSession:
             if o.gains is None:  # only designed axes are pushed
                 raise RuntimeError(f"{axis}: re-tested without designed gains")
             try:  # the prediction for the test as it really ran (latency can stretch its phases)
-                o.prediction = self.pipeline.predict(axis, o.plant, o.gains, after[axis])
+                first, o.prediction = o.prediction, self.pipeline.predict(axis, o.plant, o.gains, after[axis])
+                if first is not None and o.prediction.measured.TV_hold is None:  # hold noise: from the test before
+                    o.prediction = replace(o.prediction, measured=replace(o.prediction.measured,
+                                                                          TV_hold=first.measured.TV_hold))
             except _AXIS_ERRORS as exc:
                 o.gate.append(f"no prediction for the re-test: {exc}")
             self.tick()
@@ -666,7 +669,10 @@ class TuneSession:
             else:
                 if o.before is None or o.after is None:  # both tests were measured above
                     raise RuntimeError(f"{axis}: no measurement to decide on")
-                o.decision = decide(o.before, o.after, o.predicted, self.config.keep)
+                cap = o.constraints.noise_max_V if o.constraints is not None else None
+                noise = (o.margins.noise_gain * math.radians(o.margins.quantization_deg), cap) \
+                    if o.margins is not None and cap is not None else None
+                o.decision = decide(o.before, o.after, o.predicted, self.config.keep, noise=noise)
             if not o.decision.kept:
                 revert.append(axis)
         if revert:

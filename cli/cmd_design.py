@@ -41,6 +41,9 @@ def register(subparsers) -> None:
                    help="ude-opt: largest maximum sensitivity Ms, in (1, 2] (default 1.4)")
     g.add_argument("--robust", action="store_true",
                    help="ude-opt: the constraints hold at the 4 corners of the model file's 95%% (b0, L) box")
+    g.add_argument("--unmodelled-lag", type=float, metavar="TAU",
+                   help="ude-opt: the model is a reduction; the true process is at worst model/(TAU s + 1): "
+                        "Ms, noise and margins hold on both (default: a model file's 'unmodelled' bound, else none)")
     g.add_argument("--u-max", type=float, metavar="V",
                    help="ude-opt: actuator limit for the peak effort of the commanded --step (default: reported only)")
     g.add_argument("--step", type=float, default=1.0, metavar="R",
@@ -114,11 +117,27 @@ def _load_model(args):
             model = model.with_delay(model.L + shift)
             status(f"delay: identified {model.L - hold:.4g} s + sample hold {hold:.4g} s")
         args._box = _box_of(data, shift)
+        args._unmodelled = _unmodelled_of(data)
         return model
     if not args.num or not args.den:
         raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
     delay = to_float_list("--delay", [args.delay])[0]
     return PlantModel.from_tf(to_float_list("--num", args.num), to_float_list("--den", args.den), delay)
+
+
+def _unmodelled_of(data):
+    """The model file's unmodelled-dynamics bound (``{"unmodelled": {"lag_s": T}}`` or a ``weight``), or None."""
+    from tuning import SpecError, Unmodelled
+
+    u = data.get("unmodelled") if isinstance(data, dict) else None
+    if u is None:
+        return None
+    if not isinstance(u, dict) or not ({"lag_s", "weight"} & set(u)):
+        raise CliError("--model-file: 'unmodelled' must be an object with lag_s (s) and/or weight ([num, den])")
+    try:
+        return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), source="model file")
+    except SpecError as exc:
+        raise CliError(f"--model-file: unmodelled: {exc}") from None
 
 
 def _box_of(data, shift: float):
@@ -245,6 +264,8 @@ def _table(rows: list[dict], cols: list[str], out) -> None:
 
 def _run_design(args) -> int:
     args._box = None
+    args._unmodelled = None
+    _check_range("--unmodelled-lag", args.unmodelled_lag, 0.0, 1e6, lo_open=True)
     _check_range("--ms-max", args.ms_max, 1.0, 2.0, lo_open=True)
     _check_range("--pm-min", args.pm_min, 0.0, 89.0)
     _check_range("--gm-min", args.gm_min, 1.0, 100.0)
@@ -275,13 +296,22 @@ def _run_design(args) -> int:
         box = args._box
         if box is None:
             raise CliError("--robust needs a --model-file with 95 % intervals b0_ci and L_ci (from mavtune identify)")
+    unmodelled = args._unmodelled
+    if args.unmodelled_lag is not None:
+        from tuning import Unmodelled
+
+        unmodelled = Unmodelled(lag_s=args.unmodelled_lag, source="--unmodelled-lag")
+    if unmodelled is not None and method != "ude-opt":
+        raise CliError("an unmodelled-dynamics bound (--unmodelled-lag or the model file's) needs --method ude-opt")
+    if unmodelled is not None and unmodelled.source == "model file":
+        status(f"unmodelled dynamics from the model file: {unmodelled.to_dict()}")
     from tuning import design, evaluate
 
     status(f"designing for {model.describe()} ({method}) ...")
     des = design(model, ref, method=method, T=T, iae_d=args.iae_d, delta=args.delta, mu_min=args.mu_min,
                  pm_min_deg=args.pm_min, dm_min_s=args.dm_min, gm_min=args.gm_min, N=args.N, tau=args.tau,
                  quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max, noise_max_V=args.noise_max,
-                 ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max)
+                 ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max, unmodelled=unmodelled)
     out = des.to_dict()
     compare: list[dict[str, Any]] = []
     if args.compare:
@@ -328,6 +358,16 @@ def _run_design(args) -> int:
                 + (f", mu_bar >= {_fmt(met['mu_min'])}" if met.get("mu_min") else "")
                 + (f"; robust over b0 {o['box']['b0']}, L {o['box']['L']} (binding corner {o['binding_corner']})"
                    if o["robust"] else "") + "\n")
+        if o.get("unmodelled"):
+            u = o["unmodelled"]
+            w.write("        held over the unmodelled dynamics ("
+                    + (f"the process at worst model/({_fmt(u['lag_s'])} s + 1)" if u.get("lag_s") else "")
+                    + ("; " if u.get("lag_s") and u.get("weight") else "")
+                    + (f"multiplicative weight {u['weight']}" if u.get("weight") else "") + f", from {u['source']})\n")
+        seed = next((e for e in o.get("seeds", []) if e["name"] == o.get("seed")), None)
+        w.write(f"        started from {o.get('seed')}"
+                + (f" (the rule detuned by k = {_fmt(seed['k'], 3)} to meet the bounds)" if seed and seed.get("k") else "")
+                + f"; {sum(1 for e in o.get('seeds', []) if e['feasible'])} of {len(o.get('seeds', []))} seeds feasible\n")
         w.write(f"        binding: {'; '.join(o['binding']) or 'none'}"
                 + (f"   RELAXED: {'; '.join(o['relaxed'])}" if o["relaxed"] else "")
                 + ("" if o["feasible"] else "   INFEASIBLE (see notes)") + "\n")

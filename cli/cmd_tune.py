@@ -313,7 +313,7 @@ def _print_summary(out: dict[str, Any]) -> None:
     lines = [f"mavtune {out['command']}: {out['state']}  (vehicle time in tests {fmt(out.get('vehicle_test_s'), '.1f')} s "
              f"of {fmt(out.get('vehicle_s'), '.1f')} s, wall {fmt(out.get('wall_s'), '.1f')} s)",
              f"{'axis':6} {'decision':9} {'b0':>7} {'L':>6} {'T':>6} {'Kp':>7} {'Ti':>6} {'Td':>6}  "
-             f"{'IAE_d before -> after (pred.)':>30}  {'set-point IAE':>17}  {'effort TV_hold V/s':>19}"]
+             f"{'IAE_d before -> after (pred.)':>30}  {'set-point IAE':>17}  {'effort TV_hold V/s (pred.)':>27}"]
     for axis, o in out["axes"].items():
         model, gains, design = o.get("model") or {}, o.get("gains") or {}, o.get("design") or {}
         before, after, pred = o.get("before") or {}, o.get("after") or {}, o.get("predicted") or {}
@@ -322,7 +322,8 @@ def _print_summary(out: dict[str, Any]) -> None:
                      f"{fmt(design.get('T'), '.3f'):>6} {fmt(gains.get('Kp')):>7} {fmt(gains.get('Ti'), '.3f'):>6} "
                      f"{fmt(gains.get('Td'), '.3f'):>6}  "
                      f"{_pair(before, after, 'IAE_d') + ' (' + fmt(pred.get('IAE_d')) + ')':>30}  "
-                     f"{_pair(before, after, 'IAE'):>17}  {_pair(before, after, 'TV_hold', '.0f'):>19}")
+                     f"{_pair(before, after, 'IAE'):>17}  "
+                     f"{_pair(before, after, 'TV_hold', '.3g') + ' (' + fmt(pred.get('TV_hold'), '.3g') + ')':>27}")
         reason = (o.get("decision") or {}).get("reason")
         if reason:
             lines.append(f"       {reason}")

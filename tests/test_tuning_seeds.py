@@ -1,0 +1,173 @@
+"""``ude-opt`` seeds (the classic rules at their constraint-matched member, the global stage), the design
+problem object, and the unmodelled-dynamics bound (issue 21)."""
+
+import json
+import math
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from identification.models import PlantModel
+from tuning import (DesignProblem, ModelUncertainty, PID2DOF, ReferenceModel, Seeds, SpecError, Unmodelled, design,
+                    evaluate, loop_margins, solve)
+from tuning.classic import classic_tunings
+from tuning.optimize import controller_response
+from tuning.unmodelled import perturbed, worst_case
+
+Q_RAD = math.radians(0.04)
+
+
+def dense(plant, pid, n: int = 200_000) -> dict:
+    """Ms and noise gain max|C S| on a dense log grid by plain numpy (no tuning code but eq. (17)'s controller)."""
+    w = np.logspace(-5, 4, n)
+    s = 1j * w
+    P = np.polyval(plant.num, s) / np.polyval(plant.den, s) * np.exp(-s * plant.L)
+    C = controller_response(pid, w)
+    S = 1 / (1 + C * P)
+    return {"Ms": float(np.max(np.abs(S))), "noise_gain": float(np.max(np.abs(C * S)))}
+
+
+def simc_pi(model: PlantModel, tc: float) -> PID2DOF:
+    """SIMC's FOPTD PI (Skogestad 2003) with closed-loop time constant ``tc``: Kc = T/(K (tc + L)), tau_I = min(T, 4 (tc + L))."""
+    K, T, L = model.b0 / model.a0, 1.0 / model.a0, model.L
+    return PID2DOF(Kp=T / (K * (tc + L)), Ti=min(T, 4 * (tc + L)))
+
+
+def test_issue_example_reaches_the_best_pid_under_the_same_bounds():
+    # Issue 21: e^-s/(0.3 s + 1), Ms <= 1.4, noise cap = a SIMC PI's noise gain at Ms 1.4. Before: Kp 0.35,
+    # Ti 3.9, IAE_d 10.2 (the Table 1 basin); SIMC's PI gives about 2.7 and the best PID about 2.5.
+    model = PlantModel.from_tf([1 / 0.3], [1, 1 / 0.3], 1.0)
+    tc = brentq(lambda t: loop_margins(model, simc_pi(model, t)).ms - 1.4, 0.05, 20.0)
+    simc = simc_pi(model, tc)
+    cap = loop_margins(model, simc).noise_gain * Q_RAD
+    simc_iae = evaluate(model, simc).sim.IAE_d
+    assert 2.6 < simc_iae < 2.8  # the issue's "about 2.7"
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), ms_max=1.4, noise_max_V=cap)
+    o = d.optimization
+    assert o["feasible"] and not o["relaxed"]
+    # Within 5 % of the issue's best PID (2.5), and not worse than SIMC at the same bounds.
+    assert d.evaluation.sim.IAE_d <= 1.05 * 2.5
+    assert d.evaluation.sim.IAE_d <= simc_iae
+    # The bounds hold on a dense grid (0.2 %: the design reports its bounds met within 2e-3).
+    f = dense(model, d.pid)
+    assert f["Ms"] <= 1.4 * 1.002 and f["noise_gain"] * Q_RAD <= cap * 1.002
+    # The JSON names the seed that won, one of those tried.
+    assert d.seed in {e["name"] for e in o["seeds"]} and d.to_dict()["seed"] == d.seed
+
+
+@pytest.mark.parametrize("model, ts", [
+    (PlantModel(b0=1 / 0.3, a0=1 / 0.3, L=1.0), 10.0),  # delay-dominant FOPTD
+    (PlantModel(b0=1.0, a0=1.0, L=1.0), 10.0),  # balanced FOPTD
+    (PlantModel(b0=0.01, a0=0.01, a1=0.2, L=1.0), 40.0),  # SOPTD 1/((10 s + 1)^2) e^-s
+    (PlantModel(b0=1.0, a0=0.0, L=1.0), 20.0),  # integrating e^-s/s
+])
+def test_never_worse_than_a_feasible_rule(model, ts):
+    # Bounds at each applicable rule's own Ms and noise gain (1 % above: the rule is feasible as published):
+    # the design is at least as good as the rule, on the simulated IAE_d (2 %: the solver's sampled loop).
+    ref = ReferenceModel.from_settling(ts, order=model.order)
+    for c in classic_tunings(model):
+        if not c.applicable:
+            continue
+        rule = c.pid.realised(0.01)
+        m = loop_margins(model, rule)
+        if not m.stable or m.ms > 2.0:
+            continue
+        floor = {"pm_min_deg": min(30.0, 0.98 * m.pm_deg), "dm_min_s": min(model.L / 2, 0.98 * m.dm_s),
+                 "gm_min": max(1.0, min(2.0, m.gm_upper / 1.02, 1.0 / (1.02 * m.gm_lower) if m.gm_lower > 0 else 2.0))}
+        d = design(model, ref, ms_max=max(1.0 + (m.ms - 1.0) * 1.01, 1.02), noise_max_V=m.noise_gain * Q_RAD * 1.01,
+                   relax=False, **floor)
+        assert d.optimization["feasible"], (c.method, d.notes)
+        rule_iae = evaluate(model, rule).sim.IAE_d
+        assert d.evaluation.sim.IAE_d <= rule_iae * 1.02, (c.method, d.seed, d.evaluation.sim.IAE_d, rule_iae)
+        seeds = {e["name"]: e for e in d.optimization["seeds"]}
+        assert c.method in seeds and seeds[c.method]["feasible"], c.method  # the rule entered as a seed
+
+
+def test_rule_seeds_are_matched_to_the_bounds():
+    # Ms 1.4 on e^-s/(s+1): ZN (Ms 2.3 as published) enters detuned (k < 1) to meet the bound on the model.
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    d = design(model, ReferenceModel.from_settling(10.0, order=1))
+    seeds = {e["name"]: e for e in d.optimization["seeds"]}
+    assert 0 < seeds["zn"]["k"] < 1
+    zn = PID2DOF(**seeds["zn"]["gains"])
+    assert loop_margins(model, zn).ms <= 1.4 * 1.002
+    assert any(n.startswith("grid") for n in seeds)  # the global stage
+
+
+def test_design_problem_is_what_design_builds():
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    ref = ReferenceModel.from_settling(10.0, order=1)
+    a = design(model, ref, ms_max=1.5)
+    from tuning.problem import default_constraints
+
+    b = solve(DesignProblem(model, ref, constraints=default_constraints(model, ms_max=1.5)))
+    assert a.pid == b.pid and a.seed == b.seed
+    with pytest.raises(SpecError, match="constraints"):
+        DesignProblem(model, ref, constraints={"ms_max": 1.4})
+    with pytest.raises(SpecError, match="seed rules"):
+        Seeds(rules=("pid-tuner",))
+    # Without the rules and the global stage the solver starts from the Table 1 row only.
+    c = solve(DesignProblem(model, ref, seeds=Seeds(rules=(), global_stage=False)))
+    assert {e["name"] for e in c.optimization["seeds"]} <= {"table1", "table1-scaled-ref"}
+
+
+def test_unmodelled_lag_holds_ms_on_the_lagged_process():
+    # The half-rule FOPTD of 1/(s+1)^3 is e^{-1.5 s}/(1.5 s + 1): 1 s of lag went into the delay.
+    model = PlantModel(b0=1 / 1.5, a0=1 / 1.5, L=1.5)
+    ref = ReferenceModel.from_settling(15.0, order=1)
+    tau = 1.0
+    worst = perturbed(model, tau)
+    plain = design(model, ref)
+    held = design(model, ref, unmodelled=Unmodelled(lag_s=tau))
+    # Without the bound the design's Ms on model/(tau s + 1) exceeds 1.4; with it, 1.4 holds on both.
+    assert dense(worst, plain.pid)["Ms"] > 1.4 * 1.01
+    assert dense(worst, held.pid)["Ms"] <= 1.4 * 1.002
+    assert dense(model, held.pid)["Ms"] <= 1.4 * 1.002
+    o = held.optimization
+    assert o["feasible"] and "nominal+lag" in o["corners"] and o["unmodelled"]["lag_s"] == tau
+    # What it costs: some disturbance rejection on the model, never a gain.
+    assert held.evaluation.sim.IAE_d >= plain.evaluation.sim.IAE_d * 0.995
+
+
+def test_unmodelled_weight_holds_the_worst_case_ms():
+    # W(s) = 0.5 s/(0.5 s + 1) covers model/(0.5 s + 1) (|1/(tau s + 1) - 1| = |tau s/(tau s + 1)|).
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    u = Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]))
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), unmodelled=u)
+    assert d.optimization["feasible"]
+    wc = worst_case(model, d.pid, u)
+    assert wc["WT_max"] < 1 and wc["Ms_wc"] <= 1.4 * 1.002
+    assert dense(perturbed(model, 0.5), d.pid)["Ms"] <= 1.4 * 1.002  # a member of the set
+    with pytest.raises(SpecError, match="stable"):
+        Unmodelled(weight=([1.0], [1.0, -1.0]))
+    with pytest.raises(SpecError, match="lag_s"):
+        Unmodelled(lag_s=-1.0)
+
+
+def test_pipeline_passes_one_problem():
+    from assistant.pipeline import DefaultPipeline, DesignSettings
+    from tuning import Constraints
+
+    hover = PlantModel.double_integrator(0.1, 0.125)
+    pipe = DefaultPipeline(DesignSettings(robust=False))
+    d = pipe.design("roll", hover, Constraints(dm_min_s=0.06, ms_max=None, noise_max_V=1.0), None)
+    assert d.method == "ude-opt" and d.optimization["met"]["ms_max"] == 1.4 and d.optimization["feasible"]
+
+
+def test_cli_unmodelled_lag_json():
+    out = subprocess.run([sys.executable, "-m", "cli", "design", "--num", "1", "--den", "1", "1", "--delay", "1",
+                          "--settling", "10", "--unmodelled-lag", "0.5", "--json"], capture_output=True, text=True,
+                         timeout=120)
+    assert out.returncode == 0, out.stderr
+    d = json.loads(out.stdout)
+    assert d["optimization"]["unmodelled"]["lag_s"] == 0.5 and "nominal+lag" in d["optimization"]["corners"]
+    assert d["optimization"]["corners"]["nominal+lag"]["Ms"] <= 1.4 * 1.002
+    assert d["seed"] in {e["name"] for e in d["optimization"]["seeds"]}
+    bad = subprocess.run([sys.executable, "-m", "cli", "design", "--num", "1", "--den", "1", "1", "--delay", "1",
+                          "--settling", "10", "--unmodelled-lag", "0.5", "--method", "paper", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode != 0 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
+    assert "ude-opt" in bad.stderr
