@@ -47,7 +47,10 @@ EQUAL_TOL = 0.01
 #: Designs per comparison while the reduced model's bounds are rescaled to meet the rule's Ms and noise gain on the true process.
 MATCH_TRIES = 6
 #: The issue's targets, printed with the figures of the run.
-TARGETS = {"win_share_vs_simc": 0.90, "win_share_vs_amigo": 0.90, "median_ratio_to_limit": 1.05, "infeasible": 0}
+TARGETS = {"win_share_vs_simc": 0.95, "win_share_vs_amigo": 0.95, "worst_loss": 1.1, "ms_true_max": 1.44,
+           "median_ratio_to_limit": 1.05, "infeasible": 0}
+#: A win needs the true process's Ms and noise gain within this factor of the bound the design was given (issue 21).
+TRUE_BOUND_TOL = 1.03
 
 
 def processes(quick: bool = False) -> list[tuple[TrueProcess, int, float, list]]:
@@ -81,6 +84,78 @@ def processes(quick: bool = False) -> list[tuple[TrueProcess, int, float, list]]
         keep = {"hover rig", "ex2 1/(s+1)^4", "foptd T=1"}
         return [p for p in paper + batch if p[0].name in keep]
     return paper + batch
+
+
+# --- the model a user has, and what it leaves out ------------------------------------------------
+
+def _response(plant, w):
+    import numpy as np
+
+    s = 1j * w
+    return np.polyval(plant.num, s) / np.polyval(plant.den, s) * np.exp(-s * plant.L)
+
+
+def gap_weight(model, other, source: str):
+    """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale.
+
+    With the half rule, ``other`` is the process reduced (what a user who reduced it has); from data, the
+    higher-order fit of the same record.
+    """
+    import numpy as np
+
+    from tuning import Unmodelled
+    from tuning.design import time_scale
+
+    w = np.logspace(-3, 3, 600) / time_scale(model)
+    gap = np.abs(_response(other, w) / _response(model, w) - 1.0)
+    return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source)
+
+
+def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
+    """A simulated open-loop unit step test of ``proc`` (noise ``noise`` of the final value on y), as StepData.
+
+    The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it, at 2000 samples.
+    """
+    import numpy as np
+    from scipy.signal import lsim
+
+    from identification import StepData
+
+    span = 40.0 * (sum(proc.lags) + proc.L + sum(proc.rhp_zeros) + (1.0 if proc.integrators else 0.0))
+    t = np.linspace(0.0, span, 2000)
+    t_step = 0.05 * span
+    u = np.where(t >= t_step, 1.0, 0.0)
+    ud = np.where(t >= t_step + proc.L, 1.0, 0.0)
+    _, y, _ = lsim((proc.num, proc.den), ud, t)
+    scale = max(abs(float(y[-1])), 1e-9)
+    y = y + np.random.default_rng(seed).normal(0.0, noise * scale, len(t))
+    return StepData(t=t, u=u, y=y, r=None, axis="roll", source=f"simulated step test of {proc.name}")
+
+
+def fitted_model(proc: TrueProcess, order: int):
+    """``(model, unmodelled, info)`` a user gets from a step test: ``identification.fit_axis`` FOPTD/SOPTD.
+
+    The unmodelled bound is the gap to the other structure's fit of the same record (FOPTD <-> SOPTD),
+    unless the identification reports one (``extra["unmodelled"]``).
+    """
+    from identification import fit_axis
+    from tuning import Unmodelled
+
+    data = step_test(proc)
+    span = float(data.t[-1])
+    fits = {}
+    for structure in ("foptd", "soptd"):
+        fits[structure] = fit_axis(data, structure, delay_bounds=(0.0, 0.5 * span), u_limit=None)
+    main = fits["foptd" if order == 1 else "soptd"]
+    other = fits["soptd" if order == 1 else "foptd"]
+    info = {"fit_r2": main.fit_r2, "model": main.model.describe(), "other_fit_r2": other.fit_r2,
+            "warnings": list(main.warnings)[:3]}
+    reported = main.extra.get("unmodelled") if isinstance(main.extra, dict) else None
+    if isinstance(reported, dict):
+        um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification")
+    else:
+        um = gap_weight(main.model, other.model, "gap to the other structure's fit")
+    return main.model, um, info
 
 
 # --- scoring on the true process --------------------------------------------------------------
@@ -315,60 +390,34 @@ def _margin_floor(base: dict, reduced) -> dict:
             "gm_min": max(1.0, min(2.0, base["GM_upper"] / 1.02, (1.0 / (1.02 * gl)) if gl > 0 else 2.0))}
 
 
-def ude_opt_matched(proc, reduced, base: dict, delta: float, ts: float, base_pid=None) -> dict:
-    """ude-opt designed on the reduced model with the baseline's Ms and noise gain as bounds, scored on the true process.
+def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled) -> dict:
+    """ude-opt as a user runs it: one design on the model, the rule's Ms and noise gain (on the true process) as
+    bounds, the unmodelled-dynamics bound on, the rule as a seed; scored on the true process.
 
-    The bounds act on the reduced model; they are rescaled (at most MATCH_TRIES designs) until the TRUE process's
-    Ms and noise gain are at most the baseline's (1 % tolerance). The baseline's controller is one of the
-    solver's starting points (it is a feasible point of the bounds on the model it was designed on).
+    ``matched`` (a comparison at equal Ms and noise gain) needs the design feasible on the model without
+    relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the bounds.
     """
     from tuning import SpecError, design
-
-    from tuning import loop_margins
 
     q = math.radians(0.04)
     ref = reference_for(ts, reduced)
     floor = _margin_floor(base, reduced)
-    ms_red, nz_red = base["Ms"], base["noise_gain"] * q
-    if base_pid is not None:
-        # The bounds are on the true process; on the reduced model the rule's own figures differ. Start from
-        # the bounds scaled by that mismatch (so the rule is feasible there), and take the lower margins of both.
-        mr = loop_margins(reduced, base_pid.realised(0.01))
-        if mr.stable:
-            # 0.5 % above the rule's own figures: the rule is then an interior point, not one on the bound.
-            ms_red = 1.0 + (mr.ms - 1.0) * 1.005
-            nz_red = mr.noise_gain * q * 1.005
-            fr = _margin_floor({"PM_deg": mr.pm_deg, "DM_s": mr.dm_s, "GM_lower": mr.gm_lower, "GM_upper": mr.gm_upper},
-                               reduced)
-            floor = {k: min(floor[k], fr[k]) for k in floor}
-    out = {"matched": False, "why": "no try"}
-    for it in range(MATCH_TRIES):
-        try:
-            d = design(reduced, ref, delta=delta, ms_max=max(ms_red, 1.02), noise_max_V=nz_red, relax=False,
-                       seeds=[base_pid] if base_pid is not None else None, **floor)
-        except SpecError as exc:
-            return {"matched": False, "why": str(exc)[:120]}
-        s = score(proc, reduced, d.pid, delta, ts, lmi=False)
-        o = d.optimization
-        out = {**s, "feasible_reduced": o["feasible"], "relaxed": o["relaxed"], "structure": o["structure"],
-               "iterations": it + 1, "ms_bound": ms_red, "noise_bound_V": nz_red}
-        if not s["stable"]:
-            out.update(matched=False, why="unstable on the true process")
-            ms_red = 1.0 + (ms_red - 1.0) * 0.7
-            continue
-        ms_ok = s["Ms"] <= base["Ms"] * (1 + EQUAL_TOL)
-        nz_ok = s["noise_gain"] <= base["noise_gain"] * (1 + EQUAL_TOL)
-        out["matched"] = ms_ok and nz_ok and o["feasible"] and not o["relaxed"]
-        if out["matched"] or not (o["feasible"] and not o["relaxed"]):
-            if not out["matched"]:
-                out["why"] = "no design met the bounds on the reduced model: " + "; ".join(o["relaxed"] or ["infeasible"])
-            break
-        if not ms_ok:
-            ms_red = 1.0 + (ms_red - 1.0) * (base["Ms"] - 1.0) / (s["Ms"] - 1.0) * 0.995
-        if not nz_ok:
-            nz_red *= base["noise_gain"] / s["noise_gain"] * 0.995
-    if not out.get("matched") and "why" not in out:
-        out["why"] = f"true-process Ms {out.get('Ms', math.nan):.4g} / noise gain {out.get('noise_gain', math.nan):.4g} above the baseline's"
+    try:
+        d = design(reduced, ref, delta=delta, ms_max=max(base["Ms"], 1.02), noise_max_V=base["noise_gain"] * q,
+                   relax=False, seeds=[("rule", base_pid)] if base_pid is not None else None, unmodelled=unmodelled,
+                   **floor)
+    except SpecError as exc:
+        return {"matched": False, "why": str(exc)[:120]}
+    s = score(proc, reduced, d.pid, delta, ts, lmi=False)
+    o = d.optimization
+    ms_ok = s["stable"] and s["Ms"] <= base["Ms"] * TRUE_BOUND_TOL
+    nz_ok = s["noise_gain"] <= base["noise_gain"] * TRUE_BOUND_TOL
+    out = {**s, "feasible_reduced": o["feasible"], "relaxed": o["relaxed"], "structure": o["structure"], "seed": d.seed,
+           "Ms_reduced": d.margins.ms, "matched": bool(o["feasible"] and not o["relaxed"] and ms_ok and nz_ok)}
+    if not out["matched"]:
+        out["why"] = ("infeasible on the model" if not o["feasible"] else
+                      f"true-process Ms {s['Ms']:.3g} (bound {base['Ms']:.3g}), noise gain {s['noise_gain']:.3g} "
+                      f"(bound {base['noise_gain']:.3g})")
     return out
 
 
@@ -395,21 +444,27 @@ def limit_row(proc, reduced, ms_max: float, noise_gain: float, floor: dict, seed
     return s
 
 
-def ude_default(proc, reduced, ts: float, delta: float) -> dict:
-    """The product's default design (ude-opt, Ms <= 1.4, 1 V per step) on the reduced model, scored on the true process,
-    and the limit row at the same bounds on the true process."""
+def ude_default(proc, reduced, ts: float, delta: float, unmodelled=None) -> dict:
+    """The product's default design (ude-opt, Ms <= 1.4, 1 V per step) on the reduced model with the unmodelled
+    bound on, scored on the true process; the same without the bound (its cost in IAE_d); and the limit row at
+    the same bounds on the true process."""
     from tuning import SpecError, design
 
     ref = reference_for(ts, reduced)
     try:
-        d = design(reduced, ref, delta=delta)
+        d = design(reduced, ref, delta=delta, unmodelled=unmodelled)
+        plain = design(reduced, ref, delta=delta) if unmodelled is not None else d
     except SpecError as exc:
         return {"error": str(exc)[:120], "feasible": False}
     o = d.optimization
     s = score(proc, reduced, d.pid, delta, ts, lmi=False)
-    s.update(feasible=o["feasible"], relaxed=o["relaxed"], structure=o["structure"],
+    sp = score(proc, reduced, plain.pid, delta, ts, lmi=False) if plain is not d else s
+    s.update(feasible=o["feasible"], relaxed=o["relaxed"], structure=o["structure"], seed=d.seed,
              table1_iae_d_sampled=o["table1_iae_d_sampled"], free_iae_d_sampled=o["free_iae_d_sampled"],
-             Ms_reduced=d.margins.ms, mu_bar_reduced=d.mu_bar)
+             Ms_reduced=d.margins.ms, mu_bar_reduced=d.mu_bar,
+             unbounded={"Ms": sp["Ms"], "IAE_d": sp["IAE_d"], "seed": plain.seed},
+             bound_cost=s["IAE_d"] / sp["IAE_d"] if sp.get("IAE_d") else math.nan,
+             ms_true_ok=s["Ms"] <= TARGETS["ms_true_max"])
     floor = {"pm_min_deg": 30.0, "dm_min_s": reduced.L / 2.0, "gm_min": 2.0}
     lim = limit_row(proc, reduced, 1.4, 1.0 / math.radians(0.04), floor, [d.pid], ts)
     s["limit"] = lim
@@ -447,11 +502,17 @@ def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> s
     return "win" if better else "loss"
 
 
-def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list) -> dict:
+def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list, *,
+                    from_data: bool = False) -> dict:
     from tuning import NoFeasibleTError, Scenario, SpecError, design
     from tuning.classic import classic_tunings
 
-    reduced = half_rule(proc, order)
+    ident = None
+    if from_data:
+        reduced, unmodelled, ident = fitted_model(proc, order)
+    else:
+        reduced = half_rule(proc, order)
+        unmodelled = gap_weight(reduced, proc, "half-rule gap")
     classics = classic_tunings(reduced)
     baselines = [(c.method.upper(), c.pid) for c in classics if c.applicable]
     not_applicable = {c.method.upper(): c.reason for c in classics if not c.applicable}
@@ -489,7 +550,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_opt_matched(proc, reduced, base, delta, ts, pid)
+            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled)
             floor = _margin_floor(base, reduced)
 
             seeds = [pid]
@@ -530,9 +591,10 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
     else:
         auto.update(error="no feasible T on the reduced model at 1x, 2x, 4x the settling time")
     auto["errors"] = errors
-    ude = ude_default(proc, reduced, ts_auto, delta)
+    ude = ude_default(proc, reduced, ts_auto, delta, unmodelled)
     curve = tradeoff(proc, reduced, auto["ts"], auto.get("T"))
     return {"process": proc.describe(), "name": proc.name, "family": proc.family, "reduced": reduced.describe(),
+            "identified": ident, "unmodelled": unmodelled.source,
             "reduced_model": reduced.to_dict(), "delta": delta, "pairs": pairs, "auto": auto, "ude_default": ude,
             "not_applicable": not_applicable, "curve": curve}
 
@@ -607,7 +669,9 @@ def ude_report(results: list[dict]) -> dict:
             if "verdict" not in p:
                 continue
             u, lim = p.get("u", {}), p.get("limit", {})
-            out["pairs"].append({"process": r["name"], "rule": p["rule"], "Ms": p["base"]["Ms"],
+            loss = u["IAE_d"] / p["base"]["IAE_d"] if u.get("matched") and p["base"]["IAE_d"] else math.nan
+            out["pairs"].append({"process": r["name"], "rule": p["rule"], "Ms": p["base"]["Ms"], "r_rule": loss,
+                                 "seed": u.get("seed"), "uMs_any": u.get("Ms"),
                                  "ng": p["base"]["noise_gain"], "IAEd": p["base"]["IAE_d"],
                                  "uMs": u.get("Ms") if u.get("matched") else None,
                                  "ung": u.get("noise_gain") if u.get("matched") else None,
@@ -619,7 +683,9 @@ def ude_report(results: list[dict]) -> dict:
         vs = [q["verdict"].split()[0] for q in rows]
         rb = [q["rb"] for q in rows if q["rb"] is not None and math.isfinite(q["rb"])]
         ru = [q["ru"] for q in rows if q["ru"] is not None and math.isfinite(q["ru"])]
+        rr = [q["r_rule"] for q in rows if math.isfinite(q["r_rule"])]
         out["by_rule"][rule] = {"n": len(vs), "win": vs.count("win"), "tie": vs.count("tie"), "loss": vs.count("loss"),
+                                "worst_ratio_to_rule": max(rr, default=None), "unmatched": sum(1 for q in rows if q["uMs"] is None),
                                 "win_share": vs.count("win") / len(vs) if vs else None,
                                 "rule_ratio_median": statistics.median(rb) if rb else None, "rule_ratio_worst": max(rb, default=None),
                                 "ude_ratio_median": statistics.median(ru) if ru else None, "ude_ratio_worst": max(ru, default=None)}
@@ -630,6 +696,8 @@ def ude_report(results: list[dict]) -> dict:
         out["default"].append({"process": r["name"], "Ms": d.get("Ms"), "ng": d.get("noise_gain"), "IAEd": d.get("IAE_d"),
                                "limIAEd": lim, "ratio": d.get("ratio_to_limit"), "structure": d.get("structure"),
                                "feasible": d.get("feasible"), "relaxed": "; ".join(d.get("relaxed") or []) or d.get("error", ""),
+                               "Ms0": (d.get("unbounded") or {}).get("Ms"), "IAEd0": (d.get("unbounded") or {}).get("IAE_d"),
+                               "cost": d.get("bound_cost"), "seed": d.get("seed"), "ms_ok": d.get("ms_true_ok"),
                                "pMs": pa.get("Ms"), "pIAEd": pa.get("IAE_d"),
                                "pratio": pa.get("IAE_d", math.nan) / lim if lim and math.isfinite(lim) else None})
     ratios = [q["ratio"] for q in out["default"] if q["ratio"] is not None and math.isfinite(q["ratio"])]
@@ -637,9 +705,18 @@ def ude_report(results: list[dict]) -> dict:
     relaxed = sum(1 for q in out["default"] if q["feasible"] and q["relaxed"])
     hover = [q for q in out["pairs"] if q["process"] == "hover rig"]
     simc, amigo = out["by_rule"].get("SIMC", {}), out["by_rule"].get("AMIGO", {})
+    worst = max((q["r_rule"] for q in out["pairs"] if math.isfinite(q["r_rule"])), default=None)
+    ms_true = [q["Ms"] for q in out["default"] if q["Ms"] is not None]
+    costs = [q["cost"] for q in out["default"] if q["cost"] is not None and math.isfinite(q["cost"])]
     out["targets"] = {
         "win_share_vs_simc": {"value": simc.get("win_share"), "target": TARGETS["win_share_vs_simc"]},
         "win_share_vs_amigo": {"value": amigo.get("win_share"), "target": TARGETS["win_share_vs_amigo"]},
+        "worst_loss_ratio": {"value": worst, "target": TARGETS["worst_loss"],
+                             "unmatched": sum(1 for q in out["pairs"] if q["uMs"] is None)},
+        "ms_true_with_bound": {"value": max(ms_true, default=None), "of": len(ms_true),
+                               "over": sum(1 for v in ms_true if v > TARGETS["ms_true_max"]), "target": TARGETS["ms_true_max"],
+                               "bound_cost_median": statistics.median(costs) if costs else None,
+                               "bound_cost_worst": max(costs, default=None)},
         "median_ratio_to_limit": {"value": statistics.median(ratios) if ratios else None,
                                   "worst": max(ratios, default=None), "target": TARGETS["median_ratio_to_limit"]},
         "hover_beats_simc_and_lqr": {"value": {q["rule"]: q["verdict"] for q in hover}, "target": "win vs SIMC and LQR"},
@@ -648,6 +725,8 @@ def ude_report(results: list[dict]) -> dict:
     t = out["targets"]
     t["win_share_vs_simc"]["met"] = (simc.get("win_share") or 0) >= TARGETS["win_share_vs_simc"]
     t["win_share_vs_amigo"]["met"] = (amigo.get("win_share") or 0) >= TARGETS["win_share_vs_amigo"]
+    t["worst_loss_ratio"]["met"] = worst is not None and worst <= TARGETS["worst_loss"] and not t["worst_loss_ratio"]["unmatched"]
+    t["ms_true_with_bound"]["met"] = bool(ms_true) and max(ms_true) <= TARGETS["ms_true_max"] and len(ms_true) == len(out["default"])
     t["median_ratio_to_limit"]["met"] = bool(ratios) and statistics.median(ratios) <= TARGETS["median_ratio_to_limit"]
     t["hover_beats_simc_and_lqr"]["met"] = all(q["verdict"].startswith("win") for q in hover if q["rule"] in ("SIMC", "LQR")) and bool(hover)
     t["infeasible"]["met"] = infeasible == 0
@@ -661,23 +740,28 @@ def print_ude_report(rep: dict) -> None:
     print_table(rep["pairs"], [("process", "process", ""), ("rule", "rule", ""), ("Ms", "Ms", ".3g"), ("ng", "ng", ".3g"),
                                ("IAEd", "rule IAE_d", ".4g"), ("uMs", "|ude Ms", ".3g"), ("ung", "ude ng", ".3g"),
                                ("uIAEd", "ude IAE_d", ".4g"), ("limIAEd", "|limit IAE_d", ".4g"), ("rb", "r rule", ".3f"),
-                               ("ru", "r ude", ".3f"), ("verdict", "ude vs rule (2 % tie)", "")])
+                               ("ru", "r ude", ".3f"), ("r_rule", "ude/rule", ".3f"), ("seed", "seed", ""),
+                               ("verdict", "ude vs rule (2 % tie; a win needs true Ms, ng <= 1.03x the bound)", "")])
     print()
     print("ude-opt per rule: wins/ties/losses, IAE_d ratio to the limit (median / worst)")
     print_table([{"rule": k, **v} for k, v in rep["by_rule"].items()],
                 [("rule", "rule", ""), ("n", "pairs", "d"), ("win", "win", "d"), ("tie", "tie", "d"), ("loss", "loss", "d"),
                  ("win_share", "win share", ".0%"), ("rule_ratio_median", "rule r med", ".3f"),
                  ("rule_ratio_worst", "rule r worst", ".3f"), ("ude_ratio_median", "ude r med", ".3f"),
-                 ("ude_ratio_worst", "ude r worst", ".3f")])
+                 ("ude_ratio_worst", "ude r worst", ".3f"), ("worst_ratio_to_rule", "ude/rule worst", ".3f"),
+                 ("unmatched", "unmatched", "d")])
     print()
-    print("Default designs (Ms <= 1.4, 1 V per 0.04 deg step, PM >= 30, DM >= L/2, GM 2) on the reduced model, scored "
-          "on the true process, against the limit at the same bounds; the paper's auto design for reference")
+    print("Default designs (Ms <= 1.4, 1 V per 0.04 deg step, PM >= 30, DM >= L/2, GM 2) on the reduced model with the "
+          "unmodelled-dynamics bound on (and without it), scored on the true process, against the limit at the same "
+          "bounds; the paper's auto design for reference")
     print_table(rep["default"], [("process", "process", ""), ("Ms", "Ms", ".3g"), ("IAEd", "ude IAE_d", ".4g"),
+                                 ("Ms0", "|Ms no bound", ".3g"), ("IAEd0", "IAE_d no bound", ".4g"),
+                                 ("cost", "bound cost", ".3f"), ("seed", "seed", ""),
                                  ("limIAEd", "limit IAE_d", ".4g"), ("ratio", "ude/limit", ".3f"), ("structure", "structure", ""),
                                  ("pMs", "|paper Ms", ".3g"), ("pIAEd", "paper IAE_d", ".4g"), ("pratio", "paper/limit", ".3f"),
                                  ("relaxed", "relaxed / error", "")])
     print()
-    print("Targets (issue 15), this run:")
+    print("Targets (issues 15 and 21), this run:")
     for k, v in rep["targets"].items():
         print(f"  {k:28s} {'MET' if v['met'] else 'NOT MET':8s} value={v['value']}  target={v['target']}"
               + (f"  worst={v['worst']:.3f}" if v.get("worst") else "") + (f"  relaxed={v['relaxed']}" if "relaxed" in v else ""))
@@ -791,25 +875,31 @@ def plot_plane(results: list[dict], path: Path) -> None:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="three processes only (smoke test)")
+    parser.add_argument("--from-data", action="store_true",
+                        help="design on what identification.fit_axis fits from a simulated open-loop step test of the "
+                             "true process (noise 0.5 %%) instead of the half-rule reduction (unstable processes left out)")
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
     t0 = time.perf_counter()
     results = []
     for proc, order, delta, paper_b in processes(args.quick):
+        if args.from_data and proc.unstable:
+            print(f"  {proc.name}: left out (--from-data: an unstable process has no open-loop step test)", file=sys.stderr)
+            continue
         t1 = time.perf_counter()
-        results.append(compare_process(proc, order, delta, paper_b))
+        results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data))
         print(f"  {proc.name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
     summ = summary(results)
     print_report(results, summ)
     rep = ude_report(results)
     print_ude_report(rep)
     elapsed = time.perf_counter() - t0
-    out = write_json("quality", {"processes": results, "summary": summ, "ude": rep, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
+    out = write_json("quality-from-data" if args.from_data else "quality", {"processes": results, "from_data": args.from_data, "summary": summ, "ude": rep, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
                                  "tie_tolerance": TIE, "match_tolerance": MATCH_TOL}, args.out)
     print(f"written {out}  ({elapsed:.0f} s)")
     if not args.no_plot:
-        png = (args.out.with_suffix(".png") if args.out else RESULTS / "quality.png")
+        png = (args.out.with_suffix(".png") if args.out else RESULTS / ("quality-from-data.png" if args.from_data else "quality.png"))
         plot_plane(results, png)
         print(f"written {png}")
     return 0

@@ -85,7 +85,8 @@ def box_corners(model: PlantModel, box, unmodelled=None) -> list[tuple[str, Any]
     if unmodelled is not None and unmodelled.lag_s is not None:
         from tuning.unmodelled import perturbed
 
-        out += [(f"{name}+lag", perturbed(m, unmodelled.lag_s, f"{name}+lag")) for name, m in list(out)]
+        out += [(f"{name}+lag", perturbed(m, unmodelled.lag_s, f"{name}+lag", lag_in_delay=unmodelled.lag_in_delay))
+                for name, m in list(out)]
     return out
 
 

@@ -281,7 +281,7 @@ def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled) -> dict:
     case of Ms and the noise gain over the weight's set (:func:`tuning.unmodelled.worst_case`).
     """
     out = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
-    if unmodelled is not None and unmodelled.weight is not None:
+    if unmodelled is not None and unmodelled.has_weight:
         from tuning.unmodelled import worst_case
 
         wc = worst_case(corners[0][1], pid, unmodelled)

@@ -39,11 +39,21 @@ class Unmodelled:
         stable; ``None``: none. Default ``None``.
     source : str, optional
         Where the bound comes from (reported). Default ``"user"``.
+    weight_table : ((float, ...), (float, ...)) or None, optional
+        A multiplicative weight given by samples ``(omega, |W|)`` (rad/s, increasing; magnitudes >= 0),
+        e.g. from a residual spectrum or the gap to a higher-order fit: interpolated linearly in
+        log-log, held constant beyond the ends. Default ``None``.
+    lag_in_delay : bool, optional
+        The lag is part of the model's delay (a reduction moved it there: Skogestad's half rule,
+        an FOPTD fit of a higher-order step response): the perturbed process is
+        ``model e^{lag s} / (lag s + 1)``, the delay less ``lag``. Default False (the lag comes on top).
     """
 
     lag_s: float | None = None
     weight: tuple | None = None
     source: str = "user"
+    lag_in_delay: bool = False
+    weight_table: tuple | None = None
 
     def __post_init__(self) -> None:
         if self.lag_s is not None:
@@ -51,6 +61,8 @@ class Unmodelled:
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
                 raise SpecError(f"lag_s (the unmodelled lag) must be a time > 0 s, got {v!r}")
             object.__setattr__(self, "lag_s", float(v))
+        if not isinstance(self.lag_in_delay, bool):
+            raise SpecError(f"lag_in_delay must be True or False, got {self.lag_in_delay!r}")
         if self.weight is not None:
             try:
                 num, den = self.weight
@@ -67,21 +79,43 @@ class Unmodelled:
                 raise SpecError("weight must be stable (denominator roots in the left half-plane)")
             object.__setattr__(self, "weight", (num, den))
 
+        if self.weight_table is not None:
+            try:
+                wt, mag = (tuple(float(v) for v in a) for a in self.weight_table)
+            except (TypeError, ValueError):
+                raise SpecError(f"weight_table must be (omega, |W|) sequences, got {self.weight_table!r}") from None
+            ok = len(wt) == len(mag) >= 2 and all(math.isfinite(v) for v in wt + mag)
+            if not ok or min(wt) <= 0 or min(mag) < 0 or any(b <= a for a, b in zip(wt, wt[1:])):
+                raise SpecError("weight_table must hold >= 2 increasing frequencies > 0 and magnitudes >= 0, all finite")
+            object.__setattr__(self, "weight_table", (wt, mag))
+
     @property
     def active(self) -> bool:
-        return self.lag_s is not None or self.weight is not None
+        return self.lag_s is not None or self.weight is not None or self.weight_table is not None
+
+    @property
+    def has_weight(self) -> bool:
+        return self.weight is not None or self.weight_table is not None
 
     def weight_mag(self, w: np.ndarray) -> np.ndarray | None:
-        """``|W(jw)|`` on ``w`` (rad/s), or None without a weight."""
-        if self.weight is None:
-            return None
-        num, den = self.weight
-        s = 1j * np.asarray(w, dtype=float)
-        return np.abs(np.polyval(num, s) / np.polyval(den, s))
+        """``|W(jw)|`` on ``w`` (rad/s), or None without a weight (the larger of the two when both are given)."""
+        w = np.asarray(w, dtype=float)
+        out = None
+        if self.weight is not None:
+            num, den = self.weight
+            s = 1j * w
+            out = np.abs(np.polyval(num, s) / np.polyval(den, s))
+        if self.weight_table is not None:
+            wt, mag = (np.asarray(a) for a in self.weight_table)
+            tab = np.exp(np.interp(np.log(w), np.log(wt), np.log(np.maximum(mag, 1e-300))))
+            out = tab if out is None else np.maximum(out, tab)
+        return out
 
     def to_dict(self) -> dict[str, Any]:
         return {"lag_s": self.lag_s, "weight": None if self.weight is None else [list(self.weight[0]), list(self.weight[1])],
-                "source": self.source}
+                "weight_table": None if self.weight_table is None else [list(self.weight_table[0]),
+                                                                        list(self.weight_table[1])],
+                "lag_in_delay": self.lag_in_delay, "source": self.source}
 
 
 @dataclass(frozen=True)
@@ -97,10 +131,11 @@ class LaggedPlant:
         return f"{self.name or 'plant'}: num {list(self.num)}, den {list(self.den)}, delay {self.L:g} s"
 
 
-def perturbed(model: Any, lag_s: float, name: str = "") -> LaggedPlant:
-    """``model / (lag_s s + 1)`` with the model's delay."""
+def perturbed(model: Any, lag_s: float, name: str = "", *, lag_in_delay: bool = False) -> LaggedPlant:
+    """``model / (lag_s s + 1)`` with the model's delay (``lag_in_delay``: the delay less ``lag_s``, not below 0)."""
     den = np.polymul(np.asarray(model.den, dtype=float), [lag_s, 1.0])
-    return LaggedPlant(tuple(float(c) for c in model.num), tuple(float(c) for c in den), float(model.L), name)
+    L = max(float(model.L) - lag_s, 0.0) if lag_in_delay else float(model.L)
+    return LaggedPlant(tuple(float(c) for c in model.num), tuple(float(c) for c in den), L, name)
 
 
 def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 5000) -> dict[str, float]:
