@@ -277,6 +277,7 @@ def _effort(before: Measured, after: Measured, predicted: Measured | None, c: Ke
         return True, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "predicted": p, "limit": None,
                                   "ok": True, "note": "not measured"}}
     if not (_ok(p) and p > 0):
+        assert before.TV_hold is not None  # checked above: measured when there is no prediction
         limit = before.TV_hold * c.tv_hold_max_ratio
         ok = after.TV_hold <= limit
         return ok, {"TV_hold": {"before": before.TV_hold, "after": after.TV_hold, "predicted": None, "limit": limit,

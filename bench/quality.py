@@ -881,22 +881,35 @@ def main(argv=None) -> int:
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
+    from identification import IdentificationError
+
     t0 = time.perf_counter()
     results = []
+    skipped: dict[str, str] = {}
     for proc, order, delta, paper_b in processes(args.quick):
         if args.from_data and proc.unstable:
-            print(f"  {proc.name}: left out (--from-data: an unstable process has no open-loop step test)", file=sys.stderr)
+            skipped[proc.name] = "left out: an unstable process has no open-loop step test"
+            print(f"  {proc.name}: {skipped[proc.name]}", file=sys.stderr)
             continue
         t1 = time.perf_counter()
-        results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data))
+        try:
+            results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data))
+        except IdentificationError as exc:  # --from-data: the fit is the thing measured; its failure is a result
+            skipped[proc.name] = f"identification failed: {exc}"
+            print(f"  {proc.name}: {skipped[proc.name][:160]}", file=sys.stderr)
+            continue
         print(f"  {proc.name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
     summ = summary(results)
     print_report(results, summ)
     rep = ude_report(results)
     print_ude_report(rep)
     elapsed = time.perf_counter() - t0
-    out = write_json("quality-from-data" if args.from_data else "quality", {"processes": results, "from_data": args.from_data, "summary": summ, "ude": rep, "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick,
-                                 "tie_tolerance": TIE, "match_tolerance": MATCH_TOL}, args.out)
+    if skipped:
+        print(f"\n{len(skipped)} process(es) not designed: " + "; ".join(f"{k}: {v[:100]}" for k, v in skipped.items()))
+    data = {"processes": results, "from_data": args.from_data, "skipped": skipped, "summary": summ, "ude": rep,
+            "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick, "tie_tolerance": TIE,
+            "match_tolerance": MATCH_TOL}
+    out = write_json("quality-from-data" if args.from_data else "quality", data, args.out)
     print(f"written {out}  ({elapsed:.0f} s)")
     if not args.no_plot:
         png = (args.out.with_suffix(".png") if args.out else RESULTS / ("quality-from-data.png" if args.from_data else "quality.png"))

@@ -121,12 +121,27 @@ def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
     assert data["summary"]["ALL"]["pairs"] > 0
     assert out.with_suffix(".png").stat().st_size > 10_000
     # ude-opt beside the paper's design, the limit row and the issue's targets.
-    assert "limit = best PID optimized on the true process" in run.stdout and "Targets (issue 15)" in run.stdout
+    assert "limit = best PID optimized on the true process" in run.stdout and "Targets (issues 15 and 21)" in run.stdout
     ude = data["ude"]
-    assert set(ude["targets"]) == {"win_share_vs_simc", "win_share_vs_amigo", "median_ratio_to_limit",
-                                   "hover_beats_simc_and_lqr", "infeasible"}
+    assert set(ude["targets"]) == {"win_share_vs_simc", "win_share_vs_amigo", "worst_loss_ratio", "ms_true_with_bound",
+                                   "median_ratio_to_limit", "hover_beats_simc_and_lqr", "infeasible"}
     for q in ude["pairs"]:
-        if q["uIAEd"] is not None:  # matched: at most the rule's Ms and noise gain on the true process (1 %)
-            assert q["uMs"] <= q["Ms"] * 1.01 and q["ung"] <= q["ng"] * 1.01
+        if q["uIAEd"] is not None:  # matched: the true process's Ms and noise gain within 1.03x the rule's (issue 21)
+            assert q["uMs"] <= q["Ms"] * 1.03 and q["ung"] <= q["ng"] * 1.03
+            assert q["seed"]  # the seed that won is named
         # The limit is the best PID found on the true process: never worse than a feasible point it started from.
         assert q["limIAEd"] <= q["IAEd"] * (1 + 1e-9)
+
+
+def test_step_test_and_gap_weight():
+    # The simulated open-loop step test of bench --from-data: the true response plus 0.5 % noise; the gap
+    # weight |other/model - 1| is 0 where the two agree (the half-rule model of a FOPTD is the FOPTD itself).
+    from bench.quality import gap_weight, step_test
+
+    proc = TrueProcess("foptd", "balanced", 2.0, (1.0,), 1.0)
+    data = step_test(proc)
+    late = data.t > data.t[-1] * 0.8
+    assert abs(float(np.mean(data.y[late])) - 2.0) < 0.01  # the static gain, noise averaged out
+    assert float(np.std(data.y[late])) == pytest.approx(0.005 * 2.0, rel=0.2)
+    w = gap_weight(half_rule(proc, 1), proc, "test")
+    assert max(w.weight_table[1]) < 1e-9

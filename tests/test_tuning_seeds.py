@@ -11,7 +11,7 @@ import pytest
 from scipy.optimize import brentq
 
 from identification.models import PlantModel
-from tuning import (DesignProblem, ModelUncertainty, PID2DOF, ReferenceModel, Seeds, SpecError, Unmodelled, design,
+from tuning import (DesignProblem, PID2DOF, ReferenceModel, Seeds, SpecError, Unmodelled, design,
                     evaluate, loop_margins, solve)
 from tuning.classic import classic_tunings
 from tuning.optimize import controller_response

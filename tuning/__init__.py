@@ -17,8 +17,8 @@ from tuning.table1 import T_from_iae_d, iae_d_predicted, table1_gains
 from tuning.unmodelled import Unmodelled
 
 __all__ = [
-    "Constraints", "Design", "DesignProblem", "Evaluation", "ModelUncertainty", "Objective", "Seeds", "Unmodelled", "InfeasibleError", "LmiResult", "LmiSolveError", "Margins",
-    "NoFeasibleTError", "PID2DOF", "ReferenceModel", "Scenario", "SearchResult", "SimIndices", "SimResult",
-    "SpecError", "T_from_iae_d", "TuningError", "Uncertainty", "design", "evaluate", "iae_d_predicted",
-    "indices", "loop_margins", "mu_bar", "simulate_closed_loop", "solve", "table1_gains", "tradeoff_curve",
+    "Constraints", "Design", "DesignProblem", "Evaluation", "InfeasibleError", "LmiResult", "LmiSolveError", "Margins",
+    "ModelUncertainty", "NoFeasibleTError", "Objective", "PID2DOF", "ReferenceModel", "Scenario", "SearchResult", "Seeds",
+    "SimIndices", "SimResult", "SpecError", "T_from_iae_d", "TuningError", "Uncertainty", "Unmodelled", "design", "evaluate",
+    "iae_d_predicted", "indices", "loop_margins", "mu_bar", "simulate_closed_loop", "solve", "table1_gains", "tradeoff_curve",
 ]

@@ -156,7 +156,7 @@ class _CornerSet:
 
     logw: list = field(default_factory=list)
     W: np.ndarray | None = None  # |W(jw)| of a multiplicative unmodelled-dynamics weight on the grid, or None
-    dc_noise: np.ndarray | None = None  # per corner 1/|P(0)|: |C S| of any integral controller tends to it as w -> 0
+    dc_noise: np.ndarray = field(default_factory=lambda: np.zeros(1))  # per corner 1/|P(0)|: |C S(w -> 0)| with integral action
 
     @classmethod
     def of(cls, corners: list, unmodelled=None) -> "_CornerSet":
@@ -732,7 +732,7 @@ def optimize_feedback(
             # rule and grid point: the best also seeds the Table 1 row.
             # Multi-start in two stages: a few iterations from each, then the best _FINALISTS run to convergence.
             param2 = _free_param(model, scale, sign, abs(start.Kp), lead)
-            short = []
+            short: list[tuple] = []
             for e in pool:
                 x, pid, obj, gmin = run(param2, _x_of_free(e["pid"], param2), lim, _SCREEN_ITER)
                 short.append((gmin < -_SLACK, obj, len(short), x, e["name"]))

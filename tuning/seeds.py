@@ -25,6 +25,7 @@ from typing import Callable
 import numpy as np
 
 from identification.models import PlantModel
+from tuning.classic import imc_at, simc_at
 from tuning.errors import SpecError
 from tuning.pid import PID2DOF
 
@@ -42,20 +43,22 @@ def rule_families(model: PlantModel) -> dict[str, Callable[[float], PID2DOF]]:
     ``Kp`` times ``k``, ``Ti`` and ``Td`` as the rule gives them. Rules that do not apply to the
     model's class are left out (:func:`tuning.classic.classic_tunings` says why).
     """
-    from tuning.classic import classic_tunings, imc_at, simc_at
+    from tuning.classic import classic_tunings
 
     out: dict[str, Callable[[float], PID2DOF]] = {}
     for c in classic_tunings(model):
         if not c.applicable or c.pid is None:
             continue
-        pid = c.pid
-        if c.method == "simc":
-            out["simc"] = (lambda k: simc_at(model, 1.0 / k))
-        elif c.method == "imc":
-            out["imc"] = (lambda k: imc_at(model, 1.0 / k))
-        else:
-            out[c.method] = (lambda k, p=pid: replace(p, Kp=p.Kp * k))
+        out[c.method] = _family(model, c.method, c.pid)
     return out
+
+
+def _family(model: PlantModel, method: str, pid: PID2DOF) -> Callable[[float], PID2DOF]:
+    if method == "simc":
+        return lambda k: simc_at(model, 1.0 / k)
+    if method == "imc":
+        return lambda k: imc_at(model, 1.0 / k)
+    return lambda k: replace(pid, Kp=pid.Kp * k)
 
 
 def match_family(family: Callable[[float], PID2DOF], feasible: Callable[[PID2DOF], bool]) -> tuple[float, PID2DOF] | None:

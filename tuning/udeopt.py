@@ -17,6 +17,7 @@ from tuning.filters import noise_limited_filters
 from tuning.margins import Margins, loop_margins, loop_ms, loop_stability
 from tuning.optimize import box_corners, fit_setpoint, optimize_feedback, single_threaded_blas
 from tuning.pid import PID2DOF
+from tuning.problem import DesignProblem
 from tuning.reference import ReferenceModel
 from tuning.search import Constraints
 from tuning.table1 import table1_gains
@@ -113,7 +114,7 @@ def _margin_dict(m: Margins) -> dict:
 
 
 @single_threaded_blas
-def design_ude_opt(problem):
+def design_ude_opt(problem: DesignProblem):
     """The ``ude-opt`` design of a :class:`tuning.DesignProblem` (called by :func:`tuning.solve`).
 
     Returns
@@ -125,6 +126,7 @@ def design_ude_opt(problem):
     from tuning.seeds import rule_families
 
     model, ref, c = problem.model, problem.ref, problem.constraints
+    assert c is not None  # DesignProblem fills the defaults
     delta, r_step, u_max = problem.objective.delta, problem.objective.r_step, problem.objective.u_max
     mu_min, pm_min_deg, dm_min_s, gm_min = c.mu_min, c.pm_min_deg, c.dm_min_s, c.gm_min
     ms_max, noise_max_V = problem.ms_max, c.noise_max_V
