@@ -145,7 +145,7 @@ def fitted_model(proc: TrueProcess, order: int):
     span = float(data.t[-1])
     fits = {}
     for structure in ("foptd", "soptd"):
-        fits[structure] = fit_axis(data, structure, delay_bounds=(0.0, 0.5 * span), u_limit=None)
+        fits[structure] = fit_axis(data, structure, delay_bounds=(0.0, span / 8.0), u_limit=None)
     main = fits["foptd" if order == 1 else "soptd"]
     other = fits["soptd" if order == 1 else "foptd"]
     info = {"fit_r2": main.fit_r2, "model": main.model.describe(), "other_fit_r2": other.fit_r2,

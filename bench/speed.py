@@ -27,6 +27,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import resource
 import socket
 import statistics
@@ -76,12 +77,14 @@ def design_speed(repeat: int) -> list[dict]:
         robust = _wall_cpu(lambda: design(model, ref, box=box), repeat)
         search = median_time(lambda: design(model, ref, method="paper", T="auto", tradeoff_points=0), repeat)
         classic = median_time(lambda: classic_tunings(model), repeat)
-        rows.append({"axis": axis, "T": paper.T, "ude_opt_s": ude["median_s"], "ude_opt_robust_s": robust["median_s"],
+        rows.append({"axis": axis, "load_1min": os.getloadavg()[0], "cores": os.cpu_count(),
+                     "T": paper.T, "ude_opt_s": ude["median_s"], "ude_opt_robust_s": robust["median_s"],
                      "ude_opt_cpu_s": ude["cpu_median_s"], "ude_opt_robust_cpu_s": robust["cpu_median_s"],
                      "paper_auto_s": search["median_s"], "fixed_T_s": fixed["median_s"], "classic_s": classic["median_s"],
                      "ratio_ude_to_fixed": ude["median_s"] / fixed["median_s"],
                      "solver_evaluations": opt.optimization["evaluations"],
-                     "meets_1s": robust["median_s"] < 1.0, "repeats": repeat})
+                     "meets_1s": robust["median_s"] < 1.0, "meets_1s_cpu": robust["cpu_median_s"] < 1.0,
+                     "seed": opt.seed, "repeats": repeat})
     return rows
 
 
@@ -264,7 +267,9 @@ def main(argv=None) -> int:
              "value": f"{1000 * d['ude_opt_s']:.0f} / {1000 * d['ude_opt_robust_s']:.0f} ms "
                       f"[{1000 * d['ude_opt_cpu_s']:.0f} / {1000 * d['ude_opt_robust_cpu_s']:.0f}]; {1000 * d['paper_auto_s']:.0f} ms",
              "baseline": f"fixed T {1000 * d['fixed_T_s']:.0f} ms", "ratio": f"{d['ratio_ude_to_fixed']:.1f}x",
-             "target": "< 1 s robust " + ("met" if d["meets_1s"] else "MISSED")} for d in des]
+             "target": "< 1 s robust " + ("met" if d["meets_1s"] else "MISSED")
+             + f" (CPU {'met' if d['meets_1s_cpu'] else 'MISSED'}; load {d['load_1min']:.1f} on {d['cores']} cores)"}
+            for d in des]
     rows.append({"what": f"`mavtune design` wall clock [CPU], hover axis, fresh process (median of {cli['repeats']})",
                  "value": f"{cli['wall_median_s']:.2f} s [{cli['cpu_median_s']:.2f}]",
                  "baseline": f"python startup {cli['python_startup_s']:.2f} s; importing {', '.join(cli['libraries'])} "

@@ -97,8 +97,7 @@ def match_family(family: Callable[[float], PID2DOF], feasible: Callable[[PID2DOF
 
 
 def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: Callable[[PID2DOF], bool], *,
-               keep: int = 1, n_ti: int = 10, n_td: int = 7, n_kp: int = 25, refine: int = 8,
-               lead: bool = False) -> list[PID2DOF]:
+               keep: int = 1, n_ti: int = 10, n_td: int = 7, n_kp: int = 25, refine: int = 8) -> list[PID2DOF]:
     """The global stage: up to ``keep`` feasible PIDs of least ``Ti/|Kp|`` over a (Ti, Td, N) grid (module doc).
 
     Parameters
@@ -117,16 +116,13 @@ def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: 
         ``pid -> bool``: every constraint of the solver (PM, DM, Nyquist stability) at every corner.
     keep, n_ti, n_td, n_kp, refine : int, optional
         Seeds returned; grid sizes (``n_td`` includes Td = 0, a PI); bisection steps on the
-        largest feasible ``Kp``. Defaults 2, 10, 7, 25, 8.
-    lead : bool, optional
-        Not used by the grid (the lead F is refined by the solver from ``alpha = tau``); kept
-        in the signature so that callers pass the parameterization they solve. Default False.
+        largest feasible ``Kp``. Defaults 1, 10, 7, 25, 8. (No lead F on the grid: the solver
+        refines it from ``alpha = tau``.)
 
     Returns
     -------
     list of PID2DOF
     """
-    del lead
     sub = slice(None, None, 2)  # every other grid frequency: a coarse stage, the solver refines
     w = cset.w[sub]
     P = cset.P[:, sub]
@@ -172,9 +168,7 @@ def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: 
         return []
     lo = np.log(kps[last[idx]])
     hi = np.log(np.where(last[idx] + 1 < n_kp, kps[np.minimum(last[idx] + 1, n_kp - 1)], kps[-1] * 10.0))
-    sh = shape[idx]
-    TI_i, TD_i, NN_i, hf_i = TI[idx], TD[idx], NN[idx], hf_shape[idx]
-    shape, hf_shape, TI, TD, NN = sh, hf_i, TI_i, TD_i, NN_i
+    shape, hf_shape, TI, TD, NN = shape[idx], hf_shape[idx], TI[idx], TD[idx], NN[idx]  # ok() reads these
     for _ in range(refine):
         mid = 0.5 * (lo + hi)
         g = ok(np.exp(mid))
