@@ -1,0 +1,162 @@
+"""What a model leaves out: an unmodelled-dynamics bound the design holds its Ms and margins over.
+
+A low-order model of a higher-order process (a half-rule reduction, an FOPTD fit of a
+step test) misses lags. Two forms of the bound, either of which the identification or the
+user can give (``mavtune design --unmodelled-lag TAU``):
+
+- ``lag_s``: the true process is at worst ``model / (lag_s s + 1)``; the design holds every
+  constraint on that process as well as on the model (one more corner per corner of the
+  (b0, L) box, :func:`perturbed`);
+- ``weight``: a multiplicative uncertainty ``P_true = P (1 + Delta)``, ``|Delta(jw)| <= |W(jw)|``
+  with ``W = num/den``; the design holds the worst case ``|S| / (1 - |W T|) <= Ms_max``
+  and ``|C S| / (1 - |W T|)`` within the noise bound at every frequency (robust stability:
+  ``|W T| < 1``).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from tuning.errors import SpecError
+
+__all__ = ["Unmodelled", "LaggedPlant", "perturbed", "worst_case"]
+
+
+@dataclass(frozen=True)
+class Unmodelled:
+    """An unmodelled-dynamics bound (module doc).
+
+    Parameters
+    ----------
+    lag_s : float or None, optional
+        Time constant of the worst extra lag, s (> 0); ``None``: none. Default ``None``.
+    weight : ((float, ...), (float, ...)) or None, optional
+        Multiplicative uncertainty weight ``W(s)`` as (num, den), highest power first, proper and
+        stable; ``None``: none. Default ``None``.
+    source : str, optional
+        Where the bound comes from (reported). Default ``"user"``.
+    weight_table : ((float, ...), (float, ...)) or None, optional
+        A multiplicative weight given by samples ``(omega, |W|)`` (rad/s, increasing; magnitudes >= 0),
+        e.g. from a residual spectrum or the gap to a higher-order fit: interpolated linearly in
+        log-log, held constant beyond the ends. Default ``None``.
+    lag_in_delay : bool, optional
+        The lag is part of the model's delay (a reduction moved it there: Skogestad's half rule,
+        an FOPTD fit of a higher-order step response): the perturbed process is
+        ``model e^{lag s} / (lag s + 1)``, the delay less ``lag``. Default False (the lag comes on top).
+    """
+
+    lag_s: float | None = None
+    weight: tuple | None = None
+    source: str = "user"
+    lag_in_delay: bool = False
+    weight_table: tuple | None = None
+
+    def __post_init__(self) -> None:
+        if self.lag_s is not None:
+            v = self.lag_s
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
+                raise SpecError(f"lag_s (the unmodelled lag) must be a time > 0 s, got {v!r}")
+            object.__setattr__(self, "lag_s", float(v))
+        if not isinstance(self.lag_in_delay, bool):
+            raise SpecError(f"lag_in_delay must be True or False, got {self.lag_in_delay!r}")
+        if self.weight is not None:
+            try:
+                num, den = self.weight
+                num = tuple(float(c) for c in num)
+                den = tuple(float(c) for c in den)
+            except (TypeError, ValueError):
+                raise SpecError(f"weight must be (num, den) coefficient lists, got {self.weight!r}") from None
+            if not num or not den or not all(math.isfinite(c) for c in num + den) or all(c == 0 for c in den):
+                raise SpecError(f"weight must have finite coefficients and a non-zero denominator, got {self.weight!r}")
+            if len(np.trim_zeros(np.array(num), "f")) > len(np.trim_zeros(np.array(den), "f")):
+                raise SpecError("weight must be proper (numerator order <= denominator order)")
+            poles = np.roots(np.trim_zeros(np.array(den), "f"))
+            if np.any(poles.real >= 0):
+                raise SpecError("weight must be stable (denominator roots in the left half-plane)")
+            object.__setattr__(self, "weight", (num, den))
+
+        if self.weight_table is not None:
+            try:
+                wt, mag = (tuple(float(v) for v in a) for a in self.weight_table)
+            except (TypeError, ValueError):
+                raise SpecError(f"weight_table must be (omega, |W|) sequences, got {self.weight_table!r}") from None
+            ok = len(wt) == len(mag) >= 2 and all(math.isfinite(v) for v in wt + mag)
+            if not ok or min(wt) <= 0 or min(mag) < 0 or any(b <= a for a, b in zip(wt, wt[1:])):
+                raise SpecError("weight_table must hold >= 2 increasing frequencies > 0 and magnitudes >= 0, all finite")
+            object.__setattr__(self, "weight_table", (wt, mag))
+
+    @property
+    def active(self) -> bool:
+        return self.lag_s is not None or self.weight is not None or self.weight_table is not None
+
+    @property
+    def has_weight(self) -> bool:
+        return self.weight is not None or self.weight_table is not None
+
+    def weight_mag(self, w: np.ndarray) -> np.ndarray | None:
+        """``|W(jw)|`` on ``w`` (rad/s), or None without a weight (the larger of the two when both are given)."""
+        w = np.asarray(w, dtype=float)
+        out = None
+        if self.weight is not None:
+            num, den = self.weight
+            s = 1j * w
+            out = np.abs(np.polyval(num, s) / np.polyval(den, s))
+        if self.weight_table is not None:
+            wt, mag = (np.asarray(a) for a in self.weight_table)
+            tab = np.exp(np.interp(np.log(w), np.log(wt), np.log(np.maximum(mag, 1e-300))))
+            out = tab if out is None else np.maximum(out, tab)
+        return out
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"lag_s": self.lag_s, "weight": None if self.weight is None else [list(self.weight[0]), list(self.weight[1])],
+                "weight_table": None if self.weight_table is None else [list(self.weight_table[0]),
+                                                                        list(self.weight_table[1])],
+                "lag_in_delay": self.lag_in_delay, "source": self.source}
+
+
+@dataclass(frozen=True)
+class LaggedPlant:
+    """``num/den e^{-Ls}`` of any order: a model times an unmodelled lag (what margins and the solver read)."""
+
+    num: tuple
+    den: tuple
+    L: float
+    name: str = ""
+
+    def describe(self) -> str:
+        return f"{self.name or 'plant'}: num {list(self.num)}, den {list(self.den)}, delay {self.L:g} s"
+
+
+def perturbed(model: Any, lag_s: float, name: str = "", *, lag_in_delay: bool = False) -> LaggedPlant:
+    """``model / (lag_s s + 1)`` with the model's delay (``lag_in_delay``: the delay less ``lag_s``, not below 0)."""
+    den = np.polymul(np.asarray(model.den, dtype=float), [lag_s, 1.0])
+    L = max(float(model.L) - lag_s, 0.0) if lag_in_delay else float(model.L)
+    return LaggedPlant(tuple(float(c) for c in model.num), tuple(float(c) for c in den), L, name)
+
+
+def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 5000) -> dict[str, float]:
+    """Worst case of Ms and the noise gain over the weight's set ``P (1 + Delta)``, ``|Delta| <= |W|``.
+
+    ``Ms_wc = max |S| / (1 - |W T|)``, ``noise_gain_wc = max |C S| / (1 - |W T|)`` on a log grid of
+    ``points`` frequencies four decades each side of the loop's band (:func:`tuning.margins.loop_frequency_response`),
+    and ``WT_max = max |W T|`` (robust stability needs it < 1; beyond, both are ``inf``).
+    """
+    from tuning.margins import loop_frequency_response
+
+    w0, _ = loop_frequency_response(model, pid)  # the default grid spans the band (two decades below, one above)
+    omega = np.logspace(math.log10(w0[0]) - 2.0, math.log10(w0[-1]) + 3.0, points)
+    omega, Lj = loop_frequency_response(model, pid, omega)
+    s = 1j * omega
+    P = np.polyval(model.num, s) / np.polyval(model.den, s) * np.exp(-s * model.L)
+    S = 1.0 / (1.0 + Lj)
+    W = unmodelled.weight_mag(omega)
+    wt = np.zeros_like(omega) if W is None else W * np.abs(Lj * S)
+    wt_max = float(np.max(wt))
+    if wt_max >= 1.0:
+        return {"Ms_wc": math.inf, "noise_gain_wc": math.inf, "WT_max": wt_max}
+    return {"Ms_wc": float(np.max(np.abs(S) / (1.0 - wt))), "noise_gain_wc": float(np.max(np.abs(Lj / P * S) / (1.0 - wt))),
+            "WT_max": wt_max}
