@@ -682,8 +682,10 @@ class TuneSession:
                 if o.before is None or o.after is None:  # both tests were measured above
                     raise RuntimeError(f"{axis}: no measurement to decide on")
                 cap = o.constraints.noise_max_V if o.constraints is not None else None
-                noise = (o.margins.noise_gain * math.radians(o.margins.quantization_deg), cap) \
-                    if o.margins is not None and cap is not None else None
+                step_noise = (o.margins.noise_gain * math.radians(o.margins.quantization_deg)
+                              if o.margins is not None else math.nan)
+                # a cascade firmware's loop has no sensor-step noise figure (NaN): no cap to judge by
+                noise = (step_noise, cap) if cap is not None and math.isfinite(step_noise) else None
                 o.decision = decide(o.before, o.after, o.predicted, self.config.keep, noise=noise)
             if not o.decision.kept:
                 revert.append(axis)
