@@ -11,10 +11,9 @@ Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same spe
    flights, take-off command to disarm.
 3. The same as 2 with ``--ms-max`` = the autotune result's Ms on mavtune's identified rate plants
    (the smaller of roll's and pitch's): the comparison at equal robustness.
-4. One flight flying the same test (``Px4Plan()``: 10 deg attitude step and back, then the
-   allocator's torque step, CT x1.25 on two rotors) with the default gains, the autotune's and
-   each mavtune result, one after the other (landed between, each set pushed and verified there),
-   measured with one measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken
+4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
+   CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
+   each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken
    from the default-gains test).
 
 Ms/PM/GM of each result are ``tuning.cascade.margins`` of PX4's cascade at its loop rate on the
@@ -124,34 +123,45 @@ def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str,
 
 
 def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, Any]:
-    """One flight: each gain set pushed in Hold (verified), then the same roll and pitch test; one measure."""
+    """Each gain set in its own fresh-SIH flight through the same roll and pitch test; one measure for all.
+
+    One ``CascadePipeline`` scores every record, so the torque-step equivalent is the one taken from the
+    first set's (the defaults') test. A fresh SIH per set: a second arming in one PX4 process sometimes
+    logged its first test too late to be read (seen twice at a load average of ~20).
+    """
     from assistant.vehicles.cascade_session import CascadePipeline
     from assistant.vehicles.px4.firmware import PX4_FIRMWARE
     from assistant.vehicles.px4.flight import Px4Plan
     from assistant.vehicles.px4.profile import Px4Profile
     from assistant.vehicles.px4.vehicle import Px4Vehicle
 
-    with Px4Peer(speed) as peer, tempfile.TemporaryDirectory() as tmp:
-        link = Link(peer.connect_url, lost_after=10.0)
-        # land after each set's test: the log of a landed flight is whole (a log read again while still
-        # armed, from where the last download ended, got no LOG_DATA in 300 s in one run at a load of ~19)
-        vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan(), land_between=True)
-        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE)
-        scores: dict[str, dict[str, Any]] = {}
-        vehicle.connect()
-        try:
-            assert vehicle.flight is not None
-            original = vehicle.backup(("roll", "pitch", "yaw"))
-            defaults = {k: v for values in original.values() for k, v in values.items()}
-            context = dict(vehicle.context)  # the filters and loop rate the margins need
-            for name, values in sets.items():
-                for key, value in {**{k: defaults[k] for k in ALL_MC}, **values}.items():
-                    vehicle.flight.params.set(key, value)  # each verified by its echo
+    pipeline: CascadePipeline | None = None
+    scores: dict[str, dict[str, Any]] = {}
+    airborne: dict[str, float] = {}
+    context: dict[str, float] = {}
+    defaults: dict[str, float] = {}
+    for name, values in sets.items():
+        with Px4Peer(speed) as peer, tempfile.TemporaryDirectory() as tmp:
+            link = Link(peer.connect_url, lost_after=10.0)
+            vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan(),
+                                 land_between=True)
+            if pipeline is None:
+                pipeline = CascadePipeline(vehicle, PX4_FIRMWARE)
+            vehicle.connect()
+            try:
+                assert vehicle.flight is not None
+                original = vehicle.backup(("roll", "pitch", "yaw"))
+                defaults = {k: v for vals in original.values() for k, v in vals.items()}
+                context = dict(vehicle.context)  # the filters and loop rate the margins need
+                for key, value in values.items():  # on the ground, each verified by its echo
+                    vehicle.flight.params.set(key, value)
                 records = vehicle.test(AXES)
                 scores[name] = {a: pipeline.measure(a, r).to_dict() for a, r in records.items()}
-            airborne = vehicle.flight_s
-        finally:
-            vehicle.close()  # lands, the CT values back
+                airborne[name] = vehicle.flight_s
+            finally:
+                vehicle.close()
+        print(f"  flown: {name}", flush=True)
+    assert pipeline is not None
     return {"scores": scores, "disturbance_eq": dict(pipeline.disturbance_eq), "airborne_s": airborne,
             "context": context, "defaults": defaults}
 
@@ -165,13 +175,19 @@ def _save(result: dict[str, Any]) -> Path:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speed", type=float, default=5.0, help="SIH speed factor of every run (default 5)")
+    ap.add_argument("--reuse", action="store_true",
+                    help="take the autotune and mavtune runs from an incomplete bench/results/px4.json, fly the comparison")
     args = ap.parse_args()
     wall0 = time.monotonic()
-    at = run_autotune(args.speed)
+    saved = json.loads((ROOT / "bench" / "results" / "px4.json").read_text()) if args.reuse else None
+    if saved is not None and saved.get("complete") is not False:
+        print("--reuse: bench/results/px4.json holds no incomplete run", file=sys.stderr)
+        return 2
+    at = saved["autotune"] if saved is not None else run_autotune(args.speed)
     print(f"PX4 autotune: {at['tune_s']:.1f} s from the command to 'waiting for disarm', airborne {at['airborne_s']:.1f} s,"
           f" gains written: {at['applied']}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        mt = run_mavtune(args.speed, Path(tmp), [])
+        mt = saved["mavtune"] if saved is not None else run_mavtune(args.speed, Path(tmp), [])
         out = mt["out"]
         models = {a: {k: float(out["axes"][a]["model"][k]) for k in ("b0", "a0", "L")} for a in AXES}
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at["context"]}
@@ -179,12 +195,11 @@ def main() -> int:
         ms_at = min(margins_on(models, a, at_values)["Ms"] for a in AXES)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s, tests {out['vehicle_test_s']:.1f} s; "
               f"autotune's Ms {ms_at:.3f}", flush=True)
-        mt_ms = run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
+        mt_ms = saved["mavtune_ms"] if saved is not None else run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
     out_ms = mt_ms["out"]
     print(f"mavtune --ms-max {ms_at:.3f}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s", flush=True)
     at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
-    _save({"complete": False, "autotune": at, "mavtune": {"out": out, "gains": mt["gains"]},
-           "mavtune_ms": {"ms_max": ms_at, "out": out_ms, "gains": mt_ms["gains"]}})
+    _save({"complete": False, "autotune": at, "mavtune": mt, "mavtune_ms": mt_ms})
     sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], f"mavtune Ms<={ms_at:.2f}": mt_ms["gains"]}
     cmp_ = run_compare(args.speed, sets)
     airborne = {"default": None, "autotune": at["airborne_s"], "mavtune": out["flight_s"],
@@ -222,11 +237,11 @@ def main() -> int:
     result = {"speed": args.speed, "altitude_m": ALTITUDE_M,
               "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline")},
               "mavtune": {"airborne_s": out["flight_s"], "tests_s": out["vehicle_test_s"], "gains": mt["gains"],
-                          "wall_s": mt["wall_s"], "decisions": decisions["mavtune"]},
+                          "wall_s": mt.get("wall_s"), "decisions": decisions["mavtune"]},
               "mavtune_ms": {"ms_max": ms_at, "airborne_s": out_ms["flight_s"], "tests_s": out_ms["vehicle_test_s"],
-                             "gains": mt_ms["gains"], "wall_s": mt_ms["wall_s"], "decisions": decisions["mavtune_ms"]},
+                             "gains": mt_ms["gains"], "wall_s": mt_ms.get("wall_s"), "decisions": decisions["mavtune_ms"]},
               "models": models, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
-              "compare_airborne_s": cmp_["airborne_s"], "losses": losses, "wall_s": time.monotonic() - wall0}
+              "compare_airborne_s": cmp_["airborne_s"], "reused_runs": saved is not None, "losses": losses, "wall_s": time.monotonic() - wall0}
     for k, v in decisions.items():
         print(f"{k}: " + "; ".join(f"{a} {d}" for a, d in v.items()))
     print(f"wrote {_save(result)} ({result['wall_s']:.0f} s wall)")

@@ -47,6 +47,7 @@ def _read_other_link(peer: Px4Peer, names: list[str]) -> tuple[dict[str, float],
         return ParamClient(link, timeout=1.0, retries=6).get_many(names), bool(hb.base_mode & 128)
 
 
+@pytest.mark.timeout(1500)  # a whole session: ~4-8 min of wall clock at a load average of ~20 (design, downloads)
 def test_tune_end_to_end(tmp_path):
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
@@ -86,6 +87,7 @@ def test_tune_end_to_end(tmp_path):
     assert out["vehicle_test_s"] < 40.0, out["tests_s"]
 
 
+@pytest.mark.timeout(900)
 def test_abort_mid_push_restores_every_parameter(tmp_path):
     from assistant.session import TuneAborted, TuneSession
     from assistant.vehicles.px4.profile import Px4Profile
