@@ -13,8 +13,8 @@ Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same spe
    (the smaller of roll's and pitch's): the comparison at equal robustness.
 4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
    CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
-   each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken
-   from the default-gains test).
+   each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one
+   measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken from the default-gains test).
 
 Ms/PM/GM of each result are ``tuning.cascade.margins`` of PX4's cascade at its loop rate on the
 rate plant mavtune identified. Prints a table and the losses; writes bench/results/px4.json.
