@@ -209,7 +209,7 @@ class Px4Vehicle:
                 # of ~20): wait and fetch the bytes written since (a log is only appended to)
                 if attempt == 3:
                     raise
-                previous = path
+                previous = path if self.airborne else None  # landed: the whole (small) log again
                 flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
