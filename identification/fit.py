@@ -39,8 +39,10 @@ DEFAULT_DELAY_BOUNDS = (0.0, 0.5)  #: s, search range of L
 DEFAULT_U_LIMIT = 10.0  #: V, actuator limit of the rig
 _MIN_SAMPLES = 20
 _ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2)}  # integration order k, number of denominator terms
+_QUIET_LEAD = 20  # samples: an input constant this long from the log start was constant before it (a test from rest)
 _STEP_EDGE = 0.3  # s: no disturbance step this close to a window's ends (it would be a bias or nothing)
 _STEP_PENALTY = 3.0  # BIC penalty per step in units of log(n_eff): its size, its time, and the search over times
+_ZONE_WEIGHT = 4.0  # extra penalty (x _STEP_PENALTY) of a step where a recorded input change's response misfits
 
 
 @dataclass
@@ -198,6 +200,7 @@ class _Integral:
         self._blockq: tuple | None = None
         self._grids_blocked: dict = {}
         self._last_forced: tuple[float, np.ndarray] | None = None
+        self.zones: list[tuple[float, float]] = []  # response zones of recorded input changes (_response_zones)
 
     @property
     def n_lin_fixed(self) -> int:
@@ -209,10 +212,10 @@ class _Integral:
         if np.ndim(L) == 0:  # the searches over step times ask for one delay many times: keep the last
             if self._last_forced is None or self._last_forced[0] != float(L):
                 s = self.t - float(L)
-                self._last_forced = (float(L), self.held.second(s) if self.k == 2 else self.held.first(s))
+                self._last_forced = (float(L), self.held.integral(s, self.k))
             return self._last_forced[1]
         s = self.t[:, None] - np.atleast_1d(L)[None, :]
-        return (self.held.second(s.ravel()) if self.k == 2 else self.held.first(s.ravel())).reshape(s.shape)
+        return self.held.integral(s.ravel(), self.k).reshape(s.shape)
 
     def delay_grid(self, bounds: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The delays of the coarse search (step half a sample, at most 200) and their forced columns, cached."""
@@ -404,8 +407,39 @@ class _Fit:
     capped: bool = False
 
 
-def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
-    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
+def _criterion(model: _Integral, ssr: float, steps: Sequence[tuple[float, int]], n_eff: float) -> float:
+    """BIC of a fit with the unrecorded ``steps``: each costs ``_STEP_PENALTY log(n_eff)``, more in a response zone."""
+    pen = sum(_step_weight(model, ts) for ts, _ in steps)
+    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * pen * math.log(max(n_eff, 2.0))
+
+
+def _step_weight(model: _Integral, ts: float) -> float:
+    """1, or ``1 + _ZONE_WEIGHT`` for a step in the response zone of a recorded input change (``model.zones``)."""
+    return 1.0 + _ZONE_WEIGHT * any(a <= ts <= b for a, b in model.zones)
+
+
+def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: float) -> list[tuple[float, float]]:
+    """Where structural misfit is expected: from each recorded jump of the input (one sample's change of a quarter
+    of its range or more: an open-loop step, a proportional kick) for ``5 (L + T_sum)``, the time the fit without
+    steps takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
+
+    A process of higher order than the structure leaves its misfit there, and a step of the input fits that well
+    (on ``1/(s+1)^3`` a first-order fit placed three 0.5-1.7 s after the real one; on ``1/(s+1)^4``, eight, with
+    the delay at 8.9 s for 1.8); a load step there must explain ``1 + _ZONE_WEIGHT`` times the evidence.
+    """
+    span = float(np.ptp(u_in))
+    jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
+    if jumps.size == 0:
+        return []
+    coef = _shared_coef(model, L0)
+    a = coef[1 : 1 + model.n_a]  # a_{k-1} first
+    t_sum = 0.0
+    if model.n_a and a[-1] > 0.0:
+        t_sum = float(a[-2] / a[-1]) if model.n_a == 2 else float(1.0 / a[-1])
+    length = 5.0 * (L0 + max(t_sum, 0.0))
+    duration = sum(t1 - t0 for t0, t1 in model.win.spans)
+    length = min(length, 0.5 * duration)
+    return [(float(t_all[j]), float(t_all[j]) + length) for j in jumps] if length > 0 else []
 
 
 def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[float, int, float] | None:
@@ -427,12 +461,18 @@ def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[floa
         if taus.size == 0:
             continue
         scores = _step_scores(model, q, r, w, taus)
-        i = int(np.argmax(scores))
-        if best is None or scores[i] > best[2]:
-            best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]))
+        # ranked by the evidence a step needs where it is (a response zone asks more): a load elsewhere is not
+        # hidden behind a larger misfit the criterion refuses
+        weight = np.ones(taus.size)
+        for a, b in model.zones:
+            weight[(taus >= a) & (taus <= b)] = 1.0 + _ZONE_WEIGHT
+        i = int(np.argmax(scores / weight))
+        if best is None or scores[i] / weight[i] > best[5]:
+            best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]),
+                    float(scores[i] / weight[i]))
     if best is None or not best[2] > 0.0:
         return None
-    tau, w, score, a, b = best
+    tau, w, score, a, b, _ = best
     q0 = _orth(model.fixed(steps))
     y0 = model.y - q0 @ (q0.T @ model.y)
     ssr_here = float(r @ r)
@@ -475,7 +515,7 @@ def _refine_jointly(model: _Integral, L: float, steps: list, bounds, reach: floa
             # d(column)/d(theta): each nonlinear parameter moves one column (Kaufman: the projection's own
             # derivative is left out)
             s = model.t - L_
-            cols = [-(model.held.first(s) if k == 2 else model.held.value(s)) * coef[0]]
+            cols = [-model.held.integral(s, k - 1) * coef[0]]
             for j, (ts, w) in enumerate(zip(times, windows)):
                 col = np.zeros(model.t.size)
                 rr = model.rows[w]
@@ -655,6 +695,32 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     return L, coef
 
 
+def _zone_check(model: _Integral, L: float, steps: list, ssr: float, bounds, dt: float, L0: float, ssr0: float):
+    """The steps in response zones against the fit without them, judged with the effective sample size of the fit
+    without steps: a structural misfit correlates that residual over the response, so the evidence it gives a
+    step counts for few samples, while a load explains most of it (the criterion with all samples, or with a
+    many-step fit's whiter residual, took the misfit for eight loads and a delay of 8.9 s for 1.8). The delay is
+    searched over its whole range at each trial (the zone steps had pulled it). Returns ``(L, steps, ssr)``."""
+    n_eff0 = effective_samples(_ssr(model, L0, [])[1])
+    crit = _criterion(model, ssr, steps, n_eff0)
+    while any(_step_weight(model, ts) > 1.0 for ts, _ in steps):
+        outside = [st for st in steps if _step_weight(model, st[0]) == 1.0]
+        trials = [outside] + [steps[:j] + steps[j + 1 :] for j, st in enumerate(steps) if _step_weight(model, st[0]) > 1.0]
+        best = None
+        for rest in trials:
+            L_r, ssr_r = _solve_delay(model, rest, bounds, dt) if rest else (L0, ssr0)
+            c_r = _criterion(model, ssr_r, rest, n_eff0)
+            if best is None or c_r < best[0]:
+                best = (c_r, L_r, ssr_r, rest)
+            if rest is outside and c_r < crit:
+                break  # all the zone's steps out at once: the usual case of a structural misfit
+        assert best is not None
+        if best[0] >= crit:
+            break
+        crit, L, ssr, steps = best
+    return L, steps, ssr
+
+
 def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     """Delay and the unrecorded input steps, their count by BIC.
 
@@ -669,6 +735,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     L0, ssr0 = _solve_delay(model, [], bounds, dt)
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
+    model.zones = _response_zones(model, model.held.u, model.held.t, L0)
     L, coef = _trimmed_delay(model, bounds, dt, ssr0, L0)
     path = [(0, ssr0)]
     capped = False
@@ -684,7 +751,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     while True:
         cand = _best_step(model, L, steps, dt)
         # refining moves a real step's reduction a little, never from noise level to significance: skip the work
-        if cand is None or _criterion(model, ssr - cand[2], len(steps) + 1, n) >= _criterion(model, ssr, len(steps), n):
+        if cand is None or _criterion(model, ssr - cand[2], steps + [(cand[0], cand[1])], n) >= _criterion(model, ssr, steps, n):
             break
         if len(steps) >= max_steps:
             capped = True
@@ -692,7 +759,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
         trial = steps + [(cand[0], cand[1])]
         L_t, trial, _ = _refine_jointly(model, L, trial, bounds)
         L_t, ssr_t = _solve_delay(model, trial, bounds, dt)
-        if _criterion(model, ssr_t, len(trial), n) >= _criterion(model, ssr, len(steps), n):
+        if _criterion(model, ssr_t, trial, n) >= _criterion(model, ssr, steps, n):
             break
         L, steps, ssr = L_t, trial, ssr_t
         path.append((len(steps), ssr))
@@ -709,32 +776,51 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
                 L, steps, ssr = L_t, trial, ssr_t
     ssr, resid = _ssr(model, L, steps)
     n_eff = effective_samples(resid)
-    crit = _criterion(model, ssr, len(steps), n_eff)
+    crit = _criterion(model, ssr, steps, n_eff)
     while steps:  # backward elimination
-        trials = [(_ssr(model, L, steps[:j] + steps[j + 1 :])[0], j) for j in range(len(steps))]
-        ssr_rm, j = min(trials)
-        c_rm = _criterion(model, ssr_rm, len(steps) - 1, n_eff)
+        trials = [(_criterion(model, ssr_j, rest, n_eff), ssr_j, j) for j in range(len(steps))
+                  for rest in [steps[:j] + steps[j + 1 :]] for ssr_j in [_ssr(model, L, rest)[0]]]
+        c_rm, ssr_rm, j = min(trials)
         if c_rm >= crit:
             break
         steps = steps[:j] + steps[j + 1 :]
         ssr, crit = ssr_rm, c_rm
         path.append((len(steps), ssr))
-    c0 = _criterion(model, ssr0, 0, n_eff)
+    c0 = _criterion(model, ssr0, [], n_eff)
     if not steps or c0 <= crit:
         return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
+    if any(_step_weight(model, ts) > 1.0 for ts, _ in steps):
+        L, steps, ssr = _zone_check(model, L, steps, ssr, bounds, dt, L0, ssr0)
+        if not steps:
+            return _Fit(L0, [], ssr0, path + [(0, ssr0)], criteria=[crit, c0])
     L, steps, _ = _refine_jointly(model, L, sorted(steps), bounds)
     L, ssr = _solve_delay(model, steps, bounds, dt)
     if capped and len(steps) == max_steps:  # at the cap: would one more step pass the criterion the count is chosen by?
         cand = _best_step(model, L, steps, dt)
-        capped = cand is not None and _criterion(model, ssr - cand[2], len(steps) + 1, n_eff) < _criterion(model, ssr, len(steps), n_eff)
+        capped = cand is not None and _criterion(model, ssr - cand[2], steps + [(cand[0], cand[1])], n_eff) < _criterion(model, ssr, steps, n_eff)
     return _Fit(L, steps, ssr, path, criteria=[crit, c0], capped=capped and len(steps) == max_steps)
+
+
+def _history(data: StepData, u_in: np.ndarray, delay_max: float) -> float:
+    """Seconds at the log's start left out of the cost because the input before the log is unknown.
+
+    A closed-loop effort moves from the first sample: the first ``delay_max`` s are left out (the delay could reach
+    back before the log). An input that holds its first value for ``_QUIET_LEAD`` samples or more is a test started
+    from rest: it is taken to have held that value before the log too (``HeldInput``), and nothing is left out.
+    Leaving out ``delay_max`` there would drop the rest before the step, the samples that tell the input bias from
+    the response (with ``--delay-max 10`` on a step at 8 s the fit saw a ramp and returned a negative gain).
+    """
+    scale = float(np.max(np.abs(u_in))) if u_in.size else 0.0
+    moved = np.flatnonzero(np.abs(u_in - u_in[0]) > 1e-9 * max(scale, 1e-300))
+    lead = int(moved[0]) if moved.size else u_in.size
+    return 0.0 if lead >= _QUIET_LEAD else delay_max
 
 
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto"):
     u_in, saturated = _input(data, u_limit)
     dt = data.dt  # a median over the log: computed once
     held = HeldInput.bridging_gaps(data.t, u_in, dt)
-    win = _select(data, spans, saturated, history=delay_bounds[1])
+    win = _select(data, spans, saturated, history=_history(data, u_in, delay_bounds[1]))
     model = _Integral(held, win, structure)
     n_kept = model.y.size
     n_params = model.n_lin_fixed + 1
@@ -745,6 +831,8 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
     sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
     u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
+    if u_scale < 0.1 * float(np.ptp(u_fit)):  # an input that sits still most of the time (a step test): its range
+        u_scale = float(np.ptp(u_fit))
     # Steps that are not significant, or a pair that cancels, are dropped and the rest refitted: one weak step a
     # round (two close steps can each be insignificant and together not); every round drops one, so it ends by
     # the break with the estimates of the steps kept.
