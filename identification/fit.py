@@ -32,6 +32,7 @@ from identification.exceptions import IdentificationError, NotIdentifiableError
 from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
 from identification.uncertainty import effective_samples, hac_covariance
+from identification.unmodelled import _OutputError, unmodelled_lag
 
 __all__ = ["fit_axis", "model_response", "default_structure", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
 
@@ -39,7 +40,8 @@ DEFAULT_DELAY_BOUNDS = (0.0, 0.5)  #: s, search range of L
 DEFAULT_U_LIMIT = 10.0  #: V, actuator limit of the rig
 _MIN_SAMPLES = 20
 _ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2)}  # integration order k, number of denominator terms
-_QUIET_LEAD = 20  # samples: an input constant this long from the log start was constant before it (a test from rest)
+_QUIET_LEAD = 20  # samples: an input still this long from the log start was still before it (a test from rest)
+_QUIET_TOL = 0.03  # "still": within this fraction of the input's range of its first value
 _STEP_EDGE = 0.3  # s: no disturbance step this close to a window's ends (it would be a bias or nothing)
 _STEP_PENALTY = 3.0  # BIC penalty per step in units of log(n_eff): its size, its time, and the search over times
 _ZONE_WEIGHT = 4.0  # extra penalty (x _STEP_PENALTY) of a step where a recorded input change's response misfits
@@ -695,6 +697,44 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     return L, coef
 
 
+def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: int = 4):
+    """The delay among the integral form's best local minima whose model simulates the data best (output error), and
+    the delay range of the rest of the fit around it. Returns ``(L, ssr, bounds)``.
+
+    The integral form's sum of squares is an equation error: over a wide delay range (``--delay-max 10`` on a
+    closed-loop step test of ``1/(s+1)^4``) it can be lowest at a delay where the model's own integrals of the
+    measured output do the fitting (an SOPTD with ``a1 < 0`` at L = 8.4 s, R^2 0.95 simulated, for 0.9995 at
+    L = 0.75 s). Simulating each candidate from the input tells them apart.
+    """
+    lo, hi = bounds
+    if not hi > lo:
+        return L_best, _solve_delay(model, [], bounds, dt)[1], bounds
+    grid = model.delay_grid(bounds, dt)[0]
+    perp = model.projector([])
+    costs = _ssr_of_delays(model, perp, perp(model.y), grid, model.blocked_grid(bounds, dt))
+    inner = np.flatnonzero((costs[1:-1] <= costs[:-2]) & (costs[1:-1] <= costs[2:])) + 1
+    ends = [i for i in (0, grid.size - 1) if grid.size > 1 and costs[i] <= costs[1 if i == 0 else i - 1]]
+    minima = sorted(list(inner) + ends, key=lambda i: costs[i])[:count]
+    cands = [L_best] + [_solve_delay(model, [], bounds, dt, near=float(grid[i]))[0] for i in minima]
+    t_all, y_all = np.concatenate(model.win.t), np.concatenate(model.win.y)
+    oe = _OutputError(model.held, model.win.spans, t_all, y_all, dt, [])
+    tried: list[float] = []
+    best = (np.inf, L_best)
+    for L in cands:
+        if any(abs(L - c) < dt for c in tried):
+            continue
+        tried.append(L)
+        coef = _shared_coef(model, L)
+        den = np.concatenate([[1.0], coef[1 : 1 + model.n_a]])
+        with np.errstate(all="ignore"):
+            ssr_oe = oe.residual(oe.prepare(den), L)[0]
+        if np.isfinite(ssr_oe) and ssr_oe < best[0]:
+            best = (ssr_oe, L)
+    L = best[1]
+    width = max(0.1 * (hi - lo), 10.0 * dt)
+    return L, _ssr(model, L, [])[0], (max(lo, L - width), min(hi, L + width))
+
+
 def _zone_check(model: _Integral, L: float, steps: list, ssr: float, bounds, dt: float, L0: float, ssr0: float):
     """The steps in response zones against the fit without them, judged with the effective sample size of the fit
     without steps: a structural misfit correlates that residual over the response, so the evidence it gives a
@@ -804,14 +844,16 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
 def _history(data: StepData, u_in: np.ndarray, delay_max: float) -> float:
     """Seconds at the log's start left out of the cost because the input before the log is unknown.
 
-    A closed-loop effort moves from the first sample: the first ``delay_max`` s are left out (the delay could reach
-    back before the log). An input that holds its first value for ``_QUIET_LEAD`` samples or more is a test started
-    from rest: it is taken to have held that value before the log too (``HeldInput``), and nothing is left out.
+    An effort that moves from the first sample: the first ``delay_max`` s are left out (the delay could reach back
+    before the log). An input that stays within ``_QUIET_TOL`` of its range of its first value for ``_QUIET_LEAD``
+    samples or more is a test started from rest (open loop, or a loop at rest feeding back its noise): it is taken
+    to have held that value before the log too (``HeldInput``), and nothing is left out.
     Leaving out ``delay_max`` there would drop the rest before the step, the samples that tell the input bias from
     the response (with ``--delay-max 10`` on a step at 8 s the fit saw a ramp and returned a negative gain).
     """
-    scale = float(np.max(np.abs(u_in))) if u_in.size else 0.0
-    moved = np.flatnonzero(np.abs(u_in - u_in[0]) > 1e-9 * max(scale, 1e-300))
+    span = float(np.ptp(u_in)) if u_in.size else 0.0
+    # still: within a few % of the input's range (a closed loop at rest feeds back only its noise)
+    moved = np.flatnonzero(np.abs(u_in - u_in[0]) > _QUIET_TOL * span)
     lead = int(moved[0]) if moved.size else u_in.size
     return 0.0 if lead >= _QUIET_LEAD else delay_max
 
@@ -829,7 +871,10 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     u_fit = np.concatenate([np.interp(t, data.t, u_in) for t in win.t])
     if np.ptp(u_fit) <= 1e-12 * max(1.0, np.abs(u_fit).max()):
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
-    sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
+    search = delay_bounds
+    if structure != "di":  # the rational structures' equation error can be lowest at a wrong delay: simulate to choose
+        search = _arbitrate_delay(model, delay_bounds, dt, _solve_delay(model, [], delay_bounds, dt)[0])[2]
+    sol = _solve(model, search, dt, _max_steps(win, disturbances))
     u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
     if u_scale < 0.1 * float(np.ptp(u_fit)):  # an input that sits still most of the time (a step test): its range
         u_scale = float(np.ptp(u_fit))
@@ -860,10 +905,11 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
             z = np.where(weak, np.abs(sizes) / np.maximum(size_se, 1e-300), np.inf)
             keep = [st for j, st in enumerate(sol.steps) if j != int(np.argmin(z))]
         if keep:  # the steps left had traded off against the dropped ones: delay and times again, together
-            L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), delay_bounds)
-        L, ssr = _solve_delay(model, keep, delay_bounds, dt)
+            L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), search)
+        L, ssr = _solve_delay(model, keep, search, dt)
         sol = _Fit(L, keep, ssr, sol.path, sol.criteria, sol.capped and len(keep) == len(sol.steps))
-    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)
+    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit,
+                   search)
 
 
 def _estimate(model: _Integral, sol: _Fit):
@@ -914,7 +960,7 @@ def _check_gain(b0: float, se_b0: float, cause) -> None:
         )
 
 
-def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit):
+def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit, search):
     z = float(stats.norm.ppf(0.5 + confidence / 2.0))
     b0, L = float(beta[0]), float(sol.L)
     n_a = model.n_a
@@ -922,7 +968,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     n_bias = model.nuisance.shape[1]
     se_steps = se[2 + n_a : 2 + n_a + len(sol.steps)]
     se_times = se[2 + n_a + len(sol.steps) :]
-    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, delay_bounds, dt))
+    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, search, dt))
     ssr = float(resid @ resid)
     centred = np.concatenate([model.y[r] - model.y[r].mean() for r in model.rows])
     sst = float(centred @ centred)
@@ -1024,6 +1070,11 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
         loop=data.loop,
         units=data.units,
     )
+    try:
+        out.unmodelled = unmodelled_lag(model.held, win.spans, data.t, data.y, dt, model_obj, [ts for ts, _ in sol.steps],
+                                        delay_bounds)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        warnings.append(f"unmodelled dynamics not estimated ({exc})")
     if structure != "di":
         # the integral form's R^2 leans on the measured output's integrals: report the simulation's
         extra["fit_r2_integral_form"] = float(r2)
@@ -1166,9 +1217,18 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
             "n_params": k,
         }
     ranked = sorted(fits, key=lambda kind: criteria[kind]["bic"])
+    # A process that settles is not an integrator, whatever the criterion says of the misfits: a rational fit whose
+    # a0 is positive beyond its interval (a finite static gain) rules the double integrator out.
+    settles = [k for k in ("foptd", "soptd") if k in fits and fits[k].extra["a0_ci"][0] > 0.0]
+    if ranked[0] == "di" and settles:
+        ranked = [k for k in ranked if k != "di"] + ["di"]
     best = ranked[0]
     runner = ranked[1] if len(ranked) > 1 else None
     reason = f"{best} has the lowest BIC ({criteria[best]['bic']:.1f}"
+    if settles and "di" in fits and criteria["di"]["bic"] < criteria[best]["bic"]:
+        reason = (f"{best} has the lowest BIC but di's ({criteria[best]['bic']:.1f}; di {criteria['di']['bic']:.1f}, "
+                  f"ruled out: the process settles, {settles[0]} has a0 > 0 beyond its interval")
+        runner = None
     reason += f"; next {runner} {criteria[runner]['bic']:.1f}" if runner else ""
     reason += f"; n_eff = {n_eff:.0f} of {n} samples)"
     chosen = fits[best]

@@ -112,48 +112,41 @@ def closed_loop_step(num, den, L: float, pid: dict, *, t_end: float, dt: float, 
     return StepData(t=t, u=u, y=y_log, r=r, axis=axis, source="synthetic closed-loop step")
 
 
-def _foptd(p):
-    K, T = p[0], p[1]
-    return [K], [T, 1.0]
+def ls_reference(data: StepData, structure: str, *, delay_max: float, start: dict | None = None) -> dict:
+    """Direct least-squares fit of ``K e^{-Ls}/(T s + 1)`` (``foptd``) or ``K e^{-Ls}/((T1 s + 1)(T2 s + 1))``
+    (``soptd``): the model simulated from the recorded input (at rest at its first value) against ``y``
+    (``scipy.optimize.least_squares``), multi-started over the delay (``soptd`` also from ``start``, a ``foptd``
+    result: its lag split in two).
 
-
-def _soptd(p):
-    K, T = p[0], p[1]
-    return [K], [T * T, 2.0 * T, 1.0]
-
-
-def ls_reference(data: StepData, structure: str, *, delay_max: float) -> dict:
-    """Direct least-squares fit of ``K e^{-Ls}/(T s + 1)`` (``foptd``) or ``K e^{-Ls}/(T s + 1)^2`` (``soptd``, the
-    issue's reference) and, for ``soptd``, of the free ``K e^{-Ls}/(T1 s + 1)(T2 s + 1)``: the model simulated from
-    the recorded input (at rest at its first value) against ``y``, multi-started over the delay.
-
-    Returns ``{"K", "T" (list), "L", "r2"}`` of the best fit (``r2`` about the mean of ``y``).
+    Returns ``{"K", "T" (list, s), "L" (s), "r2"}`` of the best fit (``r2`` about the mean of ``y``).
     """
     t, u, y = data.t, data.u, data.y
     sst = float(np.sum((y - y.mean()) ** 2))
 
     def model(p):
-        K, L = p[0], p[-1]
-        lags = p[1:-1]
         den = np.array([1.0])
-        for tau in lags:
+        for tau in p[1:-1]:
             den = np.polymul(den, [tau, 1.0])
-        return simulate_input([K], den, L, t, u)
+        return simulate_input([p[0]], den, p[-1], t, u)
 
-    best = None
     span = float(t[-1] - t[0])
-    n_lags = 1 if structure == "foptd" else 2
-    for L0 in np.linspace(0.0, delay_max, 4)[:3]:
-        for T0 in (0.02 * span, 0.1 * span):
-            p0 = [float(np.ptp(y) / max(np.ptp(u), 1e-12))] + [T0 * (0.5 ** i) for i in range(n_lags)] + [min(L0, delay_max)]
-            lo = [-np.inf] + [1e-6] * n_lags + [0.0]
-            hi = [np.inf] + [10.0 * span] * n_lags + [max(delay_max, 1e-9)]
-            try:
-                res = optimize.least_squares(lambda p: model(p) - y, p0, bounds=(lo, hi), x_scale="jac", max_nfev=200)
-            except ValueError:
-                continue
-            if best is None or res.cost < best.cost:
-                best = res
+    k0 = float(np.ptp(y) / max(np.ptp(u), 1e-12))
+    if structure == "foptd":
+        starts = [[k0, T0, L0] for L0 in (0.05 * delay_max, 0.3 * delay_max) for T0 in (0.02 * span, 0.1 * span)]
+    else:
+        starts = [[k0, 0.01 * span, 0.005 * span, 0.1 * delay_max]]
+        if start is not None:
+            T = start["T"][0]
+            starts += [[start["K"], 0.6 * T, 0.4 * T, start["L"]], [start["K"], 0.5 * T, 0.5 * T, 0.5 * start["L"]]]
+    best = None
+    for p0 in starts:
+        n_lags = len(p0) - 2
+        lo = [-np.inf] + [1e-6] * n_lags + [0.0]
+        hi = [np.inf] + [10.0 * span] * n_lags + [max(delay_max, 1e-9)]
+        p0 = list(np.clip(p0, np.array(lo) + 1e-9, np.array(hi) - 1e-9))
+        res = optimize.least_squares(lambda p: model(p) - y, p0, bounds=(lo, hi), x_scale="jac", max_nfev=100)
+        if best is None or res.cost < best.cost:
+            best = res
     assert best is not None
     ssr = 2.0 * float(best.cost)
     return {"K": float(best.x[0]), "T": [float(v) for v in best.x[1:-1]], "L": float(best.x[-1]), "r2": 1.0 - ssr / sst}
