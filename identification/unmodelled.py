@@ -1,7 +1,8 @@
-"""What a fitted structure leaves out: an unmodelled-lag bound from a fit one lag richer.
+"""What a fitted structure leaves out: an unmodelled-lag bound from a richer fit.
 
-The reference is the fitted model with one more lag, ``G_ref = k G(s) e^{-(L' - L)s} / (tau s + 1)``, its gain,
-delay and lag fitted by output error (the model simulated from the recorded input, each window's free response,
+The reference is the fitted model with one or two more (equal) lags, ``G_ref = k G(s) e^{-(L' - L)s} / (tau s + 1)^m``,
+``m`` in {1, 2} (the better fit; a higher-order tail has more phase than one lag gives), its gain, delay and lag
+fitted by output error (the model simulated from the recorded input, each window's free response,
 input bias and the fit's unrecorded steps re-estimated, as ``model_response`` does). The gap between the two is
 reported as the smallest ``tau_u`` whose lag weight covers it over the band a PID's crossover can reach::
 
@@ -101,7 +102,7 @@ def _band(model: PlantModel, dt: float, t_scale: float) -> np.ndarray:
 
 def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.ndarray, y: np.ndarray, dt: float,
                    model: PlantModel, steps: Sequence[float], delay_bounds: tuple[float, float]) -> dict[str, Any]:
-    """The ``unmodelled`` field of an identified axis: the lag bound of the fit one lag richer.
+    """The ``unmodelled`` field of an identified axis: the lag bound of the richer fit.
 
     Parameters
     ----------
@@ -127,7 +128,7 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         lag covers the gap in the band), ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s),
         ``max_rel_error`` (the largest ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is
         better by BIC, with its residual's effective sample size), and the reference:
-        ``reference_lag`` (s), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by
+        ``reference_lag`` (s, its ``tau``), ``reference_lags`` (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by
         output error).
     """
     oe = _OutputError(held, spans, t, y, dt, steps)
@@ -138,40 +139,38 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     lo, hi = delay_bounds
     base = oe.prepare(den)
     L0, ssr0, r0, _ = oe.best_delay(base, max(lo, model.L - 2.0 * dt), min(hi, model.L + 2.0 * dt) if hi > lo else lo)
-    best = (ssr0, 0.0, L0, r0)
-    for tau in np.geomspace(dt, 2.0 * t_scale, _TAUS):
-        prep = oe.prepare(np.polymul(den, [tau, 1.0]))
-        L, ssr, r, _ = oe.best_delay(prep, max(lo, model.L - 2.0 * tau - dt), min(max(hi, lo), model.L + dt))
-        if ssr < best[0]:
-            best = (ssr, float(tau), L, r)
-    ssr, tau, L_ref, resid = best
+    best = (ssr0, 0.0, 1, L0, r0)
+
+    def fit_lag(tau: float, m: int):
+        prep = oe.prepare(np.polymul(den, np.poly(np.full(m, -1.0 / tau)) * tau**m))
+        return oe.best_delay(prep, max(lo, model.L - 2.0 * m * tau - dt), min(max(hi, lo), model.L + dt))
+
+    for m in (1, 2):  # one lag more, or two equal ones (a higher-order tail: one lag underestimates its phase)
+        for tau in np.geomspace(dt, 2.0 * t_scale / m, _TAUS):
+            L, ssr, r, _ = fit_lag(float(tau), m)
+            if ssr < best[0]:
+                best = (ssr, float(tau), m, L, r)
+    ssr, tau, m, L_ref, resid = best
     if tau > 0:  # refine the lag around the best of the grid
         step = (2.0 * t_scale / dt) ** (1.0 / (_TAUS - 1))
-
-        def cost(log_tau: float) -> float:
-            tt = math.exp(log_tau)
-            prep = oe.prepare(np.polymul(den, [tt, 1.0]))
-            return oe.best_delay(prep, max(lo, model.L - 2.0 * tt - dt), min(max(hi, lo), model.L + dt))[1]
-
-        res = optimize.minimize_scalar(cost, bounds=(math.log(tau / step), math.log(tau * step)), method="bounded",
-                                       options={"xatol": 0.1})
+        res = optimize.minimize_scalar(lambda x: fit_lag(math.exp(x), m)[1], bounds=(math.log(tau / step), math.log(tau * step)),
+                                       method="bounded", options={"xatol": 0.1})
         if res.fun < ssr:
             tau = math.exp(float(res.x))
-            prep = oe.prepare(np.polymul(den, [tau, 1.0]))
-            L_ref, ssr, resid, _ = oe.best_delay(prep, max(lo, model.L - 2.0 * tau - dt), min(max(hi, lo), model.L + dt))
+            L_ref, ssr, resid, _ = fit_lag(tau, m)
     n_eff = effective_samples(resid) if resid.size > 8 else 1.0
     # one more parameter (the lag): BIC's price
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
     w = _band(model, dt, t_scale)
     out: dict[str, Any] = {"kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
                            "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
-                           "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
+                           "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
     if tau <= 0.0:  # no lag fits better than none
         return out
     s = 1j * w
-    ratio = np.exp(-s * (L_ref - model.L)) / (tau * s + 1.0)  # G_ref / (k G), k = G_ref(0)/G(0)
+    ratio = np.exp(-s * (L_ref - model.L)) / (tau * s + 1.0) ** m  # G_ref / (k G), k = G_ref(0)/G(0)
     # the reference's static gain over the model's (same denominator but the lag: the ratio of the b0)
-    k = float(oe.residual(oe.prepare(np.polymul(den, [tau, 1.0])), L_ref)[2] / model.b0)
+    k = float(oe.residual(oe.prepare(np.polymul(den, np.poly(np.full(m, -1.0 / tau)) * tau**m)), L_ref)[2] / model.b0)
     delta = np.abs(ratio - 1.0)
     need = np.where(delta < 1.0, delta / (w * np.sqrt(np.maximum(1.0 - delta**2, 1e-300))), np.inf)
     tau_u = float(np.max(need))
