@@ -203,6 +203,7 @@ class _Integral:
         self._grids_blocked: dict = {}
         self._last_forced: tuple[float, np.ndarray] | None = None
         self.zones: list[tuple[float, float]] = []  # response zones of recorded input changes (_response_zones)
+        self.step_zones: list[tuple[float, float]] = []  # and of the steps found, in a record that has recorded ones
 
     @property
     def n_lin_fixed(self) -> int:
@@ -416,14 +417,18 @@ def _criterion(model: _Integral, ssr: float, steps: Sequence[tuple[float, int]],
 
 
 def _step_weight(model: _Integral, ts: float) -> float:
-    """1, or ``1 + _ZONE_WEIGHT`` for a step in the response zone of a recorded input change (``model.zones``)."""
-    return 1.0 + _ZONE_WEIGHT * any(a <= ts <= b for a, b in model.zones)
+    """1, or ``1 + _ZONE_WEIGHT`` for a step in the response zone of a recorded input change (``model.zones``), or
+    infinite in the zone's first fifth (the rise, ``L + T_sum``: there a step is the structure's misfit)."""
+    for a, b in model.zones + [z for z in model.step_zones if z[0] < ts]:
+        if a <= ts <= b:
+            return math.inf if ts <= a + 0.2 * (b - a) else 1.0 + _ZONE_WEIGHT
+    return 1.0
 
 
-def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: float) -> list[tuple[float, float]]:
+def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
     """Where structural misfit is expected: from each recorded jump of the input (one sample's change of a quarter
     of its range or more: an open-loop step, a proportional kick) for ``5 (L + T_sum)``, the time the fit without
-    steps takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
+    steps (``coef`` at ``L0``: the fit in pieces, which a load does not spoil) takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
 
     A process of higher order than the structure leaves its misfit there, and a step of the input fits that well
     (on ``1/(s+1)^3`` a first-order fit placed three 0.5-1.7 s after the real one; on ``1/(s+1)^4``, eight, with
@@ -433,7 +438,6 @@ def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: f
     jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
     if jumps.size == 0:
         return []
-    coef = _shared_coef(model, L0)
     a = coef[1 : 1 + model.n_a]  # a_{k-1} first
     t_sum = 0.0
     if model.n_a and a[-1] > 0.0:
@@ -468,6 +472,7 @@ def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[floa
         weight = np.ones(taus.size)
         for a, b in model.zones:
             weight[(taus >= a) & (taus <= b)] = 1.0 + _ZONE_WEIGHT
+            weight[(taus >= a) & (taus <= a + 0.2 * (b - a))] = np.inf
         i = int(np.argmax(scores / weight))
         if best is None or scores[i] / weight[i] > best[5]:
             best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]),
@@ -648,6 +653,28 @@ def _scan_steps(model: _Integral, L: float, coef: np.ndarray, dt: float, max_ste
     return [(p[1], p[3]["w"]) for p in out]
 
 
+def _in_pieces(model: _Integral, count) -> "_Integral | None":
+    """The model on its windows cut into ``count(t0, t1)`` pieces each, with their own initial conditions and bias
+    (the forced columns shared with ``model``); ``None`` if fewer than 3 pieces of 8 samples or more."""
+    win = model.win
+    cut = _Windows([], [], [], [])
+    index = []  # the model's row of every kept sample of each piece
+    for w, (t, y, keep, (t0, t1)) in enumerate(zip(win.t, win.y, win.keep, win.spans)):
+        edges = np.linspace(t0, t1, count(t0, t1) + 1)
+        pos = np.cumsum(keep) - 1
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t >= a) & (t <= b)
+            if sel.sum() >= 8 and keep[sel].sum() >= 8:
+                cut.t.append(t[sel])
+                cut.y.append(y[sel])
+                cut.keep.append(keep[sel])
+                cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
+                index.append(model.rows[w][pos[sel & keep]])
+    if len(cut.t) < 3:
+        return None
+    return _Integral(model.held, cut, model.kind, parent=(model, np.concatenate(index)))
+
+
 def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whole: float, length: float = 4.0) -> tuple[float, np.ndarray]:
     """A delay that unrecorded steps do not spoil: a fit in pieces of about ``length`` s, each with its own
     initial conditions and bias, leaving out the pieces misfitted beyond the others (trimmed least squares).
@@ -659,30 +686,18 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     def whole() -> tuple[float, np.ndarray]:
         return L_whole, _shared_coef(model, L_whole)
 
-    win = model.win
-    cut = _Windows([], [], [], [])
-    index = []  # the model's row of every kept sample of each piece
-    for w, (t, y, keep, (t0, t1)) in enumerate(zip(win.t, win.y, win.keep, win.spans)):
-        edges = np.linspace(t0, t1, max(1, int((t1 - t0) // length)) + 1)
-        pos = np.cumsum(keep) - 1
-        for a, b in zip(edges[:-1], edges[1:]):
-            sel = (t >= a) & (t <= b)
-            if sel.sum() >= 8 and keep[sel].sum() >= 8:
-                cut.t.append(t[sel])
-                cut.y.append(y[sel])
-                cut.keep.append(keep[sel])
-                cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
-                index.append(model.rows[w][pos[sel & keep]])
-    if len(cut.t) < 3:
+    cut = _in_pieces(model, lambda t0, t1: max(1, int((t1 - t0) // length)))
+    if cut is None:
         return whole()
-    pieces = _Integral(model.held, cut, model.kind, parent=(model, np.concatenate(index)))
+    pieces = cut
     if _ssr(pieces, L_whole, [])[0] * 2.0 >= ssr_whole:
         return whole()
-    good = np.ones(len(cut.t), dtype=bool)
+    good = np.ones(len(pieces.win.t), dtype=bool)
     L = L_whole
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
-        sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
-                       [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
+        cw = pieces.win
+        sub = _Windows([x for x, g in zip(cw.t, good) if g], [x for x, g in zip(cw.y, good) if g],
+                       [x for x, g in zip(cw.keep, good) if g], [x for x, g in zip(cw.spans, good) if g])
         rows = np.concatenate([r for r, g in zip(pieces.rows, good) if g])
         kept = _Integral(model.held, sub, model.kind, parent=(pieces, rows), same_windows=True)
         L = _solve_delay(kept, [], bounds, dt)[0]
@@ -709,23 +724,27 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
     lo, hi = bounds
     if not hi > lo:
         return L_best, _solve_delay(model, [], bounds, dt)[1], bounds
-    grid = model.delay_grid(bounds, dt)[0]
-    perp = model.projector([])
-    costs = _ssr_of_delays(model, perp, perp(model.y), grid, model.blocked_grid(bounds, dt))
-    inner = np.flatnonzero((costs[1:-1] <= costs[:-2]) & (costs[1:-1] <= costs[2:])) + 1
-    ends = [i for i in (0, grid.size - 1) if grid.size > 1 and costs[i] <= costs[1 if i == 0 else i - 1]]
-    minima = sorted(list(inner) + ends, key=lambda i: costs[i])[:count]
-    cands = [L_best] + [_solve_delay(model, [], bounds, dt, near=float(grid[i]))[0] for i in minima]
+    # in pieces, each with its own initial conditions and input bias: an unrecorded load then spoils only the piece
+    # it starts in (about equally for every candidate), where the whole windows' fit is wrong at every delay
+    pm = _in_pieces(model, lambda t0, t1: 8) or model
+    grid = pm.delay_grid(bounds, dt)[0]
+    cands = [L_best]
+    for m in (model, pm):
+        perp = m.projector([])
+        costs = _ssr_of_delays(m, perp, perp(m.y), grid, m.blocked_grid(bounds, dt))
+        inner = np.flatnonzero((costs[1:-1] <= costs[:-2]) & (costs[1:-1] <= costs[2:])) + 1
+        ends = [i for i in (0, grid.size - 1) if grid.size > 1 and costs[i] <= costs[1 if i == 0 else i - 1]]
+        minima = sorted(list(inner) + ends, key=lambda i: costs[i])[:count]
+        cands += [_solve_delay(m, [], bounds, dt, near=float(grid[i]))[0] for i in minima]
     t_all, y_all = np.concatenate(model.win.t), np.concatenate(model.win.y)
-    oe = _OutputError(model.held, model.win.spans, t_all, y_all, dt, [])
+    oe = _OutputError(model.held, pm.win.spans, t_all, y_all, dt, [])
     tried: list[float] = []
     best = (np.inf, L_best)
     for L in cands:
         if any(abs(L - c) < dt for c in tried):
             continue
         tried.append(L)
-        coef = _shared_coef(model, L)
-        den = np.concatenate([[1.0], coef[1 : 1 + model.n_a]])
+        den = np.concatenate([[1.0], _shared_coef(pm, L)[1 : 1 + model.n_a]])
         with np.errstate(all="ignore"):
             ssr_oe = oe.residual(oe.prepare(den), L)[0]
         if np.isfinite(ssr_oe) and ssr_oe < best[0]:
@@ -737,11 +756,17 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
 
 def _zone_check(model: _Integral, L: float, steps: list, ssr: float, bounds, dt: float, L0: float, ssr0: float):
     """The steps in response zones against the fit without them, judged with the effective sample size of the fit
-    without steps: a structural misfit correlates that residual over the response, so the evidence it gives a
+    without them (with the steps elsewhere): a structural misfit correlates that residual over the response, so the evidence it gives a
     step counts for few samples, while a load explains most of it (the criterion with all samples, or with a
     many-step fit's whiter residual, took the misfit for eight loads and a delay of 8.9 s for 1.8). The delay is
     searched over its whole range at each trial (the zone steps had pulled it). Returns ``(L, steps, ssr)``."""
-    n_eff0 = effective_samples(_ssr(model, L0, [])[1])
+    # a load's response misfits as a recorded step's does: the steps found open zones too (two steps 1.1 s apart
+    # stood for one load of 1/(s+1)^3 in an FOPTD)
+    length = model.zones[0][1] - model.zones[0][0] if model.zones else 0.0
+    model.step_zones = [(ts, ts + length) for ts, _ in steps]
+    outside = [st for st in steps if _step_weight(model, st[0]) == 1.0]
+    L_out = _solve_delay(model, outside, bounds, dt)[0] if outside else L0
+    n_eff0 = effective_samples(_ssr(model, L_out, outside)[1])  # the misfit left with the loads elsewhere modelled
     crit = _criterion(model, ssr, steps, n_eff0)
     while any(_step_weight(model, ts) > 1.0 for ts, _ in steps):
         outside = [st for st in steps if _step_weight(model, st[0]) == 1.0]
@@ -775,11 +800,14 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     L0, ssr0 = _solve_delay(model, [], bounds, dt)
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
-    model.zones = _response_zones(model, model.held.u, model.held.t, L0)
     L, coef = _trimmed_delay(model, bounds, dt, ssr0, L0)
+    model.zones = _response_zones(model, model.held.u, model.held.t, L, coef)
+    # a step in a response zone is judged with the effective sample size of the fit without steps (_zone_check):
+    # screened so before the joint refinements, the costly part (seconds on a misfit of 8000 samples)
+    n_eff0 = effective_samples(_ssr(model, L0, [])[1]) if model.zones else float(model.y.size)
     path = [(0, ssr0)]
     capped = False
-    steps = _scan_steps(model, L, coef, dt, max_steps)
+    steps = [st for st in _scan_steps(model, L, coef, dt, max_steps) if _step_weight(model, st[0]) == 1.0]
     if steps:  # (the delay is refined with the times; the search over the whole grid comes at the end)
         L, steps, ssr = _refine_jointly(model, L, steps, bounds)
         path.append((len(steps), ssr))
@@ -797,6 +825,9 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
             capped = True
             break
         trial = steps + [(cand[0], cand[1])]
+        if _step_weight(model, cand[0]) > 1.0 and (_criterion(model, ssr - cand[2], trial, n_eff0)
+                                                    >= _criterion(model, ssr, steps, n_eff0)):
+            break
         L_t, trial, _ = _refine_jointly(model, L, trial, bounds)
         L_t, ssr_t = _solve_delay(model, trial, bounds, dt)
         if _criterion(model, ssr_t, trial, n) >= _criterion(model, ssr, steps, n):
@@ -829,7 +860,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     c0 = _criterion(model, ssr0, [], n_eff)
     if not steps or c0 <= crit:
         return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
-    if any(_step_weight(model, ts) > 1.0 for ts, _ in steps):
+    if model.zones:
         L, steps, ssr = _zone_check(model, L, steps, ssr, bounds, dt, L0, ssr0)
         if not steps:
             return _Fit(L0, [], ssr0, path + [(0, ssr0)], criteria=[crit, c0])

@@ -91,5 +91,6 @@ def test_a_real_load_is_still_found(t_load):
     fit = fit_axis(data, "soptd", delay_bounds=(0.0, delay_max), u_limit=None)
     assert len(fit.disturbances) == 1, fit.disturbances
     d = fit.disturbances[0]
-    assert abs(d.t - t_load) < 0.3 and abs(d.size - 0.3) < 0.03, d
+    # a step's time is where the output shows it: the model's delay after the change of the input
+    assert abs(d.t - fit.model.L - t_load) < 0.3 and abs(d.size - 0.3) < 0.03, (d, fit.model)
     assert fit.model.b0 > 0
