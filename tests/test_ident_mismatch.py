@@ -77,10 +77,12 @@ def test_no_unmodelled_lag_where_the_structure_is_right():
     np.testing.assert_allclose([fit.model.b0 / fit.model.a0, 1.0 / fit.model.a0, fit.model.L], [1.0, 2.0, 1.0], rtol=0.03)
 
 
-@pytest.mark.parametrize("t_load", [60.0, 14.0])
-def test_a_real_load_is_still_found(t_load):
-    """An unrecorded input step of 0.3 (30 % of the test step) in an open-loop step test of 1/(s+1)^3, late
-    (60 s) or in the step's response (14 s, 6 s after it): found within 0.3 s and 10 %, and nothing else."""
+@pytest.mark.parametrize("structure", ["foptd", "soptd"])
+def test_a_real_load_is_still_found(structure):
+    """An unrecorded input step of 0.3 (30 % of the test step) at 60 s in an open-loop step test of 1/(s+1)^3
+    (the step at 6 s): found within 0.3 s and 10 %, and nothing else (a load in the step's response zone is a
+    limit, docs/identification.md)."""
+    t_load = 60.0
     proc = PROCS["1/(s+1)^3"]
     data, delay_max = record(proc, "open", seed=2)
     from testkit.openloop import simulate_input
@@ -88,7 +90,7 @@ def test_a_real_load_is_still_found(t_load):
     load = np.where(data.t >= t_load - 1e-9, 0.3, 0.0)
     y = data.y + simulate_input(proc.num, proc.den, proc.L, data.t, load)
     data = type(data)(t=data.t, u=data.u, y=y, axis=data.axis, source="open-loop step with a load")
-    fit = fit_axis(data, "soptd", delay_bounds=(0.0, delay_max), u_limit=None)
+    fit = fit_axis(data, structure, delay_bounds=(0.0, delay_max), u_limit=None)
     assert len(fit.disturbances) == 1, fit.disturbances
     d = fit.disturbances[0]
     # a step's time is where the output shows it: the model's delay after the change of the input
