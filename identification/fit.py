@@ -31,6 +31,7 @@ from identification.data import StepData
 from identification.exceptions import IdentificationError, NotIdentifiableError
 from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
+from identification.segment import setpoint_steps
 from identification.uncertainty import effective_samples, hac_covariance
 from identification.unmodelled import _OutputError, unmodelled_lag
 
@@ -203,6 +204,7 @@ class _Integral:
         self._grids_blocked: dict = {}
         self._last_forced: tuple[float, np.ndarray] | None = None
         self.zones: list[tuple[float, float]] = []  # response zones of recorded input changes (_response_zones)
+        self.changes: list[float] = []  # times of the recorded input changes (_recorded_changes)
         self.step_zones: list[tuple[float, float]] = []  # and of the steps found, in a record that has recorded ones
 
     @property
@@ -425,18 +427,27 @@ def _step_weight(model: _Integral, ts: float) -> float:
     return 1.0
 
 
-def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
-    """Where structural misfit is expected: from each recorded jump of the input (one sample's change of a quarter
-    of its range or more: an open-loop step, a proportional kick) for ``5 (L + T_sum)``, the time the fit without
+def _recorded_changes(data: StepData, u_in: np.ndarray) -> list[float]:
+    """Times (s) of the recorded input changes: a jump of the plant input of a quarter of its range or more in one
+    sample (an open-loop step, a proportional kick), and the set-point's steps where the log has it."""
+    span = float(np.ptp(u_in))
+    jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
+    times = [float(data.t[j]) for j in jumps]
+    if data.r is not None:
+        times += [float(data.t[j]) for j in setpoint_steps(data.t, data.r, None, 0.5)]
+    return sorted(set(times))
+
+
+def _response_zones(model: _Integral, changes: Sequence[float], L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
+    """Where structural misfit is expected: from each recorded input change (:func:`_recorded_changes`) for
+    ``5 (L + T_sum)``, the time the fit without
     steps (``coef`` at ``L0``: the fit in pieces, which a load does not spoil) takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
 
     A process of higher order than the structure leaves its misfit there, and a step of the input fits that well
     (on ``1/(s+1)^3`` a first-order fit placed three 0.5-1.7 s after the real one; on ``1/(s+1)^4``, eight, with
     the delay at 8.9 s for 1.8); a load step there must explain ``1 + _ZONE_WEIGHT`` times the evidence.
     """
-    span = float(np.ptp(u_in))
-    jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
-    if jumps.size == 0:
+    if not changes:
         return []
     a = coef[1 : 1 + model.n_a]  # a_{k-1} first
     t_sum = 0.0
@@ -445,7 +456,9 @@ def _response_zones(model: _Integral, u_in: np.ndarray, t_all: np.ndarray, L0: f
     length = 5.0 * (L0 + max(t_sum, 0.0))
     duration = sum(t1 - t0 for t0, t1 in model.win.spans)
     length = min(length, 0.5 * duration)
-    return [(float(t_all[j]), float(t_all[j]) + length) for j in jumps] if length > 0 else []
+    # from a little before the change: a step fitted to the misfit of the change's first moments (an inverse
+    # response) lands up to a few tenths of a second before it
+    return [(tc - 0.05 * length, tc + length) for tc in changes] if length > 0 else []
 
 
 def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[float, int, float] | None:
@@ -740,6 +753,7 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
     oe = _OutputError(model.held, pm.win.spans, t_all, y_all, dt, [])
     tried: list[float] = []
     best = (np.inf, L_best)
+    best_key: tuple[bool, float] | None = None
     for L in cands:
         if any(abs(L - c) < dt for c in tried):
             continue
@@ -747,8 +761,11 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
         den = np.concatenate([[1.0], _shared_coef(pm, L)[1 : 1 + model.n_a]])
         with np.errstate(all="ignore"):
             ssr_oe = oe.residual(oe.prepare(den), L)[0]
-        if np.isfinite(ssr_oe) and ssr_oe < best[0]:
-            best = (ssr_oe, L)
+        # an unstable candidate's free responses fit any piece: a stable one first (an unstable plant is still
+        # chosen where no candidate is stable)
+        key = (bool(np.any(np.roots(den).real > 0.0)), ssr_oe)
+        if np.isfinite(ssr_oe) and (best_key is None or key < best_key):
+            best, best_key = (ssr_oe, L), key
     L = best[1]
     width = max(0.1 * (hi - lo), 10.0 * dt)
     return L, _ssr(model, L, [])[0], (max(lo, L - width), min(hi, L + width))
@@ -801,7 +818,7 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
     L, coef = _trimmed_delay(model, bounds, dt, ssr0, L0)
-    model.zones = _response_zones(model, model.held.u, model.held.t, L, coef)
+    model.zones = _response_zones(model, model.changes, L, coef)
     # a step in a response zone is judged with the effective sample size of the fit without steps (_zone_check):
     # screened so before the joint refinements, the costly part (seconds on a misfit of 8000 samples)
     n_eff0 = effective_samples(_ssr(model, L0, [])[1]) if model.zones else float(model.y.size)
@@ -895,6 +912,7 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     held = HeldInput.bridging_gaps(data.t, u_in, dt)
     win = _select(data, spans, saturated, history=_history(data, u_in, delay_bounds[1]))
     model = _Integral(held, win, structure)
+    model.changes = _recorded_changes(data, u_in)
     n_kept = model.y.size
     n_params = model.n_lin_fixed + 1
     if n_kept < max(_MIN_SAMPLES, n_params + 5):
