@@ -99,6 +99,7 @@ def main(argv=None) -> int:
     for proc in mismatch_processes(args.quick):
         for mode in MODES:
             rows.extend(run_case(proc, mode))
+            print(f"{proc.name} {mode}: " + ", ".join(f"{r['structure']} {'ok' if r['passed'] else 'FAIL'}" for r in rows[-2:]), file=sys.stderr, flush=True)
     for r in rows:
         r["steps"] = len(r.get("disturbances", []))
         r["tau_u"] = (r.get("unmodelled") or {}).get("tau")

@@ -429,10 +429,12 @@ def _step_weight(model: _Integral, ts: float) -> float:
 
 def _recorded_changes(data: StepData, u_in: np.ndarray) -> list[float]:
     """Times (s) of the recorded input changes: a jump of the plant input of a quarter of its range or more in one
-    sample (an open-loop step, a proportional kick), and the set-point's steps where the log has it."""
+    sample (an open-loop step, a proportional kick; none if they come more than once per 5 s), and the set-point's
+    steps where the log has it."""
     span = float(np.ptp(u_in))
     jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
-    times = [float(data.t[j]) for j in jumps]
+    # jumps as common as once per 5 s are the effort's noise (a derivative term on a quantized angle), not changes
+    times = [float(data.t[j]) for j in jumps] if jumps.size <= float(np.ptp(data.t)) / 5.0 else []
     if data.r is not None:
         times += [float(data.t[j]) for j in setpoint_steps(data.t, data.r, None, 0.5)]
     return sorted(set(times))
@@ -440,8 +442,8 @@ def _recorded_changes(data: StepData, u_in: np.ndarray) -> list[float]:
 
 def _response_zones(model: _Integral, changes: Sequence[float], L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
     """Where structural misfit is expected: from each recorded input change (:func:`_recorded_changes`) for
-    ``5 (L + T_sum)``, the time the fit without
-    steps (``coef`` at ``L0``: the fit in pieces, which a load does not spoil) takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
+    ``5 (L + T_sum)``, the time the fit without steps (``coef`` at ``L0``: the fit in pieces, which a load does not
+    spoil) takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
 
     A process of higher order than the structure leaves its misfit there, and a step of the input fits that well
     (on ``1/(s+1)^3`` a first-order fit placed three 0.5-1.7 s after the real one; on ``1/(s+1)^4``, eight, with
