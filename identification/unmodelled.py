@@ -28,7 +28,7 @@ from identification.uncertainty import effective_samples
 
 __all__ = ["unmodelled_lag"]
 
-_TAUS = 6  # lags tried (log-spaced, a factor 3-6 apart), each with its delay searched
+_TAUS = 4  # lags tried per order (log-spaced), each with its delay searched: the cost of the bound (30-60 % of a fit)
 
 
 class _OutputError:
@@ -82,7 +82,7 @@ class _OutputError:
             return lo, ssr, r, b0
         with np.errstate(all="ignore"):
             res = optimize.minimize_scalar(lambda L: self.residual(prepared, float(L))[0], bounds=(lo, hi),
-                                           method="bounded", options={"xatol": self.dt / 10.0})
+                                           method="bounded", options={"xatol": self.dt / 4.0})
         L = float(res.x)
         ssr, r, b0 = self.residual(prepared, L)
         return L, ssr, r, b0
@@ -138,26 +138,36 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     t_scale = max(model.L + t_sum, 10.0 * dt)
     lo, hi = delay_bounds
     base = oe.prepare(den)
-    L0, ssr0, r0, _ = oe.best_delay(base, max(lo, model.L - 2.0 * dt), min(hi, model.L + 2.0 * dt) if hi > lo else lo)
+    L0 = model.L  # the model as fitted, simulated
+    ssr0, r0, _ = oe.residual(base, L0)
     best = (ssr0, 0.0, 1, L0, r0)
 
-    def fit_lag(tau: float, m: int):
+    def fit_lag(tau: float, m: int, search: bool = False):
+        """``(L, ssr, residual)`` of the model with ``m`` lags ``tau``: the delay shortened by the lags' sum (what
+        they add at low frequency), or searched around it."""
         prep = oe.prepare(np.polymul(den, np.poly(np.full(m, -1.0 / tau)) * tau**m))
-        return oe.best_delay(prep, max(lo, model.L - 2.0 * m * tau - dt), min(max(hi, lo), model.L + dt))
+        if search:
+            return oe.best_delay(prep, max(lo, model.L - 2.0 * m * tau - dt), min(max(hi, lo), model.L + dt))[:3]
+        L = max(lo, model.L - m * tau)
+        return (L,) + oe.residual(prep, L)[:2]
 
     for m in (1, 2):  # one lag more, or two equal ones (a higher-order tail: one lag underestimates its phase)
+        if m == 2 and best[1] == 0.0:
+            break  # no lag helped: two will not
         for tau in np.geomspace(dt, 2.0 * t_scale / m, _TAUS):
-            L, ssr, r, _ = fit_lag(float(tau), m)
+            L, ssr, r = fit_lag(float(tau), m)
             if ssr < best[0]:
                 best = (ssr, float(tau), m, L, r)
     ssr, tau, m, L_ref, resid = best
-    if tau > 0:  # refine the lag around the best of the grid
+    if tau > 0:  # refine the lag around the best of the grid, then its delay
         step = (2.0 * t_scale / dt) ** (1.0 / (_TAUS - 1))
         res = optimize.minimize_scalar(lambda x: fit_lag(math.exp(x), m)[1], bounds=(math.log(tau / step), math.log(tau * step)),
-                                       method="bounded", options={"xatol": 0.1})
+                                       method="bounded", options={"xatol": 0.25})
         if res.fun < ssr:
             tau = math.exp(float(res.x))
-            L_ref, ssr, resid, _ = fit_lag(tau, m)
+        L_s, ssr_s, r_s = fit_lag(tau, m, search=True)
+        if ssr_s <= ssr or res.fun < ssr:
+            L_ref, ssr, resid = L_s, ssr_s, r_s
     n_eff = effective_samples(resid) if resid.size > 8 else 1.0
     # one more parameter (the lag): BIC's price
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
