@@ -10,7 +10,7 @@ thousands of logs). Outliers are robust z-scores, ``z = (x - median) / s`` with
 
 A log is an outlier when ``|z| > Z_MAX``; a vehicle is **flagged** when at least ``MIN_LOGS`` of its logs are
 outliers on the same axis and quantity (one odd fit flags nothing), or when an axis is not identified in at least
-``MIN_LOGS`` of its logs that identify another axis, where the fleet's logs of that kind identify it at least
+``MIN_LOGS`` of its logs that identify another axis, where the other vehicles' logs of that kind identify it at least
 ``ID_RATE`` of the time (the same tests fit everywhere else: a motor that saturates, a model that no longer holds). ``marginal`` (PM < 30 deg or GM < 2
 with the gains in force) is reported apart.
 """
@@ -39,7 +39,7 @@ RULES = (f"robust z = (x - median) / s, s = max(1.4826 MAD, {REL_FLOOR:.0%} of |
          f"against its vehicle's own first {BASELINE} identified logs; roll/pitch asymmetry ln(b0_roll/b0_pitch) is "
          f"scored against the fleet the same way; a vehicle is flagged when at least {MIN_LOGS} of its logs are outliers on "
          f"the same axis and quantity, or when an axis is not identified in at least {MIN_LOGS} of its logs that identify another "
-         f"axis while the fleet's logs of that kind identify it at least {ID_RATE:.0%} of the time. "
+         f"axis while the other vehicles' logs of that kind identify it at least {ID_RATE:.0%} of the time. "
          f"Marginal (reported apart): PM < {PM_MIN_DEG:g} deg or GM < {GM_MIN:g} with the gains in force.")
 
 _COLUMNS = ["vehicle", "kind", "date", "file", "axis", "status", "reason", "loop", "structure", "b0", "b0_lo", "b0_hi",
@@ -187,7 +187,8 @@ def _unidentified(df: Any, g: Any) -> list[str]:
     why = []
     tested = set(df.loc[df["b0"].notna(), "file"])  # logs with at least one identified axis: they had tests
     for (kind, axis), h in g[g["file"].isin(tested)].groupby(["kind", "axis"]):
-        fleet = df[(df["kind"] == kind) & (df["axis"] == axis) & df["file"].isin(tested)]
+        # the rest of the fleet: the vehicle's own failures do not lower the rate it is judged against
+        fleet = df[(df["kind"] == kind) & (df["axis"] == axis) & df["file"].isin(tested) & ~df["file"].isin(g["file"])]
         rate = float(fleet["b0"].notna().mean()) if len(fleet) >= 3 else 0.0
         n = int(h["b0"].isna().sum())
         if rate >= ID_RATE and n >= MIN_LOGS:
