@@ -70,7 +70,7 @@ def main(argv: list[str] | None = None) -> int:
         d, manifest = _corpus(root, seed)
         paths = [x for x in expand_paths([str(d)])]
         t0 = time.monotonic()
-        run = run_fleet(paths, DesignSettings(), cache_dir=root / "fpcache", workers=args.workers, progress=False,
+        run = run_fleet(paths, DesignSettings(method="ude-opt"), cache_dir=root / "fpcache", workers=args.workers, progress=False,
                         propose=args.propose)
         df = fleet_table(run.records)
         flags = flagged_vehicles(df)

@@ -192,7 +192,7 @@ def _unidentified(df: Any, g: Any) -> list[str]:
         rate = float(fleet["b0"].notna().mean()) if len(fleet) >= 3 else 0.0
         n = int(h["b0"].isna().sum())
         if rate >= ID_RATE and n >= MIN_LOGS:
-            why.append(f"{axis} not identified in {n} of {len(h)} logs with tests, where the fleet's identify it "
+            why.append(f"{axis} not identified in {n} of {len(h)} logs with tests, where the other vehicles' identify it "
                        f"{rate:.0%} of the time")
     return why
 
