@@ -106,7 +106,9 @@ def cut_session(request, tmp_path_factory):
     """One roll tune whose link is cut at the 4th PARAM_SET (mid-push), for 6 s or for good."""
     cut_s = CUTS[request.param]
     log_dir = tmp_path_factory.mktemp(request.param)
-    with SitlProcess(["--speed", SPEED, "--no-log"]) as sim:
+    # A logging SITL: the test data come from its downloaded log, which a starved client cannot lose
+    # (from 100 Hz telemetry a loaded machine lost seconds and the axis was skipped: no push to cut).
+    with SitlProcess(["--speed", SPEED, "--log-dir", str(log_dir / "sitl")]) as sim:
         original = read_vehicle(sim.port)
         with FaultProxy(("127.0.0.1", sim.port), seed=3, lifetime=280) as proxy:
             # Backup only reads: the 4th PARAM_SET of the session is the 4th gain of the push.
