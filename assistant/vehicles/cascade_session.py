@@ -162,11 +162,23 @@ class CascadePipeline:
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: Any) -> Measured:
-        """IAE etc. over the attitude step (up and back), IAE_d per unit output over the torque step."""
-        if rec.t_dist is None:
+        """IAE etc. over the attitude step (up and back), IAE_d per unit output over the torque step.
+
+        A test whose rate fit fails gives no torque-step size, so no IAE_d (the axis is then not
+        identified either, and skipped with the reason): one bad axis does not stop the session.
+        """
+        from identification import IdentificationError
+
+        volts = None
+        if rec.t_dist is not None:
+            try:
+                volts = self._d_eq(rec)
+            except (IdentificationError, ValueError):
+                volts = None
+        if volts is None:
             return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_end, amplitude=rec.amplitude)
         return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_off, amplitude=rec.amplitude,
-                       t_dist=rec.t_dist, volts=self._d_eq(rec))
+                       t_dist=rec.t_dist, volts=volts)
 
     # --- identify / model / design ------------------------------------------------------------
     def identify(self, axis: str, rec: Any) -> Any:

@@ -4,7 +4,9 @@
 gives ``torque = K·(P·e + I∫e − D·dω/dt) + FF·ω_sp`` on the gyro low-passed at ``IMU_GYRO_CUTOFF``
 (2nd order), the derivative low-passed again at ``IMU_DGYRO_CUTOFF`` (1st order), at the rate of
 ``vehicle_angular_velocity`` (``IMU_INTEG_RATE``, 250 Hz on SIH): ``tuning.cascade.PX4`` at that rate.
-The filters are shared by all axes and are read, never written; ``K`` is kept, P/I/D mapped.
+The filters are shared by all axes and are read, never written; ``K`` is kept, P/I/D mapped. The
+rate plant is identified up to ``vehicle_angular_velocity``, after the gyro filter, so that filter
+is part of the identified plant and not applied again; the D-term filter is.
 """
 
 from __future__ import annotations
@@ -47,8 +49,11 @@ class Px4Firmware:
         def context(name: str) -> float:
             return float(params.get(name, PARAMS[name].default if name in PARAMS else 0.0))
 
+        # No gyro filter here: the rate plant is identified up to vehicle_angular_velocity, the gyro already
+        # low-passed at IMU_GYRO_CUTOFF, the same signal the controller gets; the filter is in the plant
+        # (its delay and lag). The derivative's own IMU_DGYRO_CUTOFF filter comes on top of it.
         return CascadeGains(ang_p=get("att_P"), P=get("P"), I=get("I"), D=get("D"), FF=get("FF"), K=get("K"),
-                            filt_gyro_hz=context("IMU_GYRO_CUTOFF"), filt_d_hz=context("IMU_DGYRO_CUTOFF"),
+                            filt_gyro_hz=0.0, filt_d_hz=context("IMU_DGYRO_CUTOFF"),
                             imax=get("int_lim"), rate_max=math.radians(get("rate_max")))
 
     def to_params(self, axis: str, gains: Any) -> dict[str, float]:
