@@ -192,9 +192,9 @@ class Px4Vehicle:
         if self.on_phase is not None:
             self.on_phase("log download" + (" (in Hold)" if self.airborne else ""))
         path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
-        # the same log as the last download while still armed (one log per arming): fetch its new bytes only
-        same = self.downloads and self.downloads[-1]["airborne"]
-        previous: str | Path | None = self.downloads[-1]["path"] if same else None
+        # The whole log each time: fetching only the bytes past an earlier download of a log PX4 is still
+        # writing got no LOG_DATA at all for 300 s (twice, at a load average of ~20), the whole log always came.
+        previous: str | Path | None = None
         for attempt in range(4):
             try:
                 got = download_latest(self.link, path, settle=not self.airborne, previous=previous)
@@ -209,7 +209,6 @@ class Px4Vehicle:
                 # of ~20): wait and fetch the bytes written since (a log is only appended to)
                 if attempt == 3:
                     raise
-                previous = path if self.airborne else None  # landed: the whole (small) log again
                 flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
