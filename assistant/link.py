@@ -552,7 +552,7 @@ class Link:
         silent = time.monotonic() - self._last_heartbeat
         if silent > self.lost_after * self.heartbeat_period:
             with self._state_lock:
-                self._lost_reason = f"nothing heard from the vehicle for {silent:.1f} s"
+                self._lost_reason = f"no heartbeat (nor any message) from the vehicle for {silent:.1f} s"
                 self._silent = True
             self._wake_all()
 

@@ -231,7 +231,7 @@ class DefaultPipeline:
         if hold is None or not old or all(math.isclose(float(old.get(k, math.nan)), float(v), rel_tol=1e-9)
                                           for k, v in gains.items()):
             return None
-        from assistant.profiles import ProfileError
+        from assistant.vehicles.base import ProfileError
 
         try:
             new_c, old_c = self.profile.controller(axis, gains), self.profile.controller(axis, old)

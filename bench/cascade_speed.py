@@ -3,7 +3,7 @@
     python -m bench.cascade_speed [--repeat 5] [--no-old-gate] [--quick] [--out bench/results/cascade_speed.json]
 
 On the identified ArduCopter SITL roll model ``310.2/(s + 2.065) e^{-Ls}``, L = 0.01166 s of fit plus
-0.01 s, the half period of the 50 Hz telemetry hold (as ``assistant/ardupilot_vehicle.py`` forms it),
+0.01 s, the half period of the 50 Hz telemetry hold (as ``assistant/vehicles/arducopter/pipeline.py`` forms it),
 with the design ``ArduCopterPipeline`` makes (``ude-opt``, 0.3 s settling) mapped onto ``ATC_*`` from
 ArduCopter's default gains. Medians over ``--repeat`` runs (the machine is shared):
 
@@ -66,8 +66,8 @@ def _design():
 def _gate_session(model: Any, mapping: Any):
     """A ``TuneSession`` on one roll axis with the ArduCopter pipeline, as ``cli_session`` builds it (no link)."""
     from assistant.ardupilot_model import axis_to_params
-    from assistant.ardupilot_vehicle import ArduCopterPipeline, gate_constraints
-    from assistant.profiles.arducopter import ArduCopterProfile
+    from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline, gate_constraints
+    from assistant.vehicles.arducopter.profile import ArduCopterProfile
     from assistant.session import SessionConfig, TuneSession
 
     params = axis_to_params("roll", mapping.gains)
@@ -77,10 +77,10 @@ def _gate_session(model: Any, mapping: Any):
     pipeline = ArduCopterPipeline(vehicle)
     pipeline.rate_models["roll"] = dict(RATE)
     pipeline.mappings["roll"] = mapping
-    config = SessionConfig(axes=("roll",), constraints=gate_constraints(), dm_min_fraction=None)
+    config = SessionConfig(axes=("roll",), gate_constraints=gate_constraints(None), dm_min_fraction=None)
     session = TuneSession(vehicle, pipeline.as_pipeline(), config)
     o = session.result.axes["roll"]
-    o.plant, o.original, o.gains, o.constraints = model, dict(DEFAULTS), dict(params), gate_constraints()
+    o.plant, o.original, o.gains, o.constraints = model, dict(DEFAULTS), dict(params), gate_constraints(None)
     return session
 
 
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.repeat < 1:
         ap.error("--repeat must be >= 1")
 
-    import assistant.ardupilot_vehicle as vehicle_mod
+    import assistant.vehicles.arducopter.pipeline as vehicle_mod
     from assistant.ardupilot_model import AtcAxis, ap_margins, axis_from_params, map_design, settles, simulate_ap
     from tuning import cascade
 

@@ -12,7 +12,7 @@ writes into ``OUT`` logs named ``<vehicle>_<YYYYMMDD-HHMMSS>.<ext>`` and ``manif
   drifts down 2.5 % per flight after its third (a weakening motor/prop), one vehicle's delay grows by
   20 ms (two control steps, a new filter) from its fourth flight.
 - **ArduCopter SITL** (``.BIN``): the real firmware (the peer in ``$MAVTUNE_ARDUCOPTER``), flown with
-  :class:`assistant.ardupilot_flight.CopterFlight`: GUIDED take-off, 10 deg roll and pitch steps, land;
+  :class:`assistant.vehicles.arducopter.flight.CopterFlight`: GUIDED take-off, 10 deg roll and pitch steps, land;
   ``LOG_BITMASK`` 137181 (ATTITUDE_FAST). Planted: one vehicle with motor 1 (roll) at 75 % thrust for the
   whole flight (``SIM_ENGINE_FAIL``/``SIM_ENGINE_MUL``). Real flights are slow (a minute of vehicle time each),
   so they are flown once into ``--arducopter-cache`` and reused by every seed.
@@ -120,8 +120,8 @@ def record_hover(path: Path, vehicle: HoverVehicle, flight: int, seed: int, *, s
 
 def fly_arducopter(path: Path, *, weak_motor: float | None = None, speedup: float = 10.0) -> dict[str, Any]:
     """One real ArduCopter SITL flight (roll and pitch steps) into ``path`` (its DataFlash log)."""
-    from assistant.ardupilot_flight import DISTURB_MOTORS, CopterFlight, StepPlan
-    from assistant.ardupilot_sitl import ArduCopterSitl
+    from assistant.vehicles.arducopter.flight import DISTURB_MOTORS, CopterFlight, StepPlan
+    from assistant.vehicles.arducopter.sitl import ArduCopterSitl
     from assistant.link import Link
 
     with ArduCopterSitl(speedup) as sitl:
@@ -221,7 +221,7 @@ def make_corpus(out: str | Path, *, seed: int = 0, hover_vehicles: int = 20, hov
     first_bin = None
     if arducopter_vehicles > 0:
         try:
-            from assistant.ardupilot_sitl import find_arducopter
+            from assistant.vehicles.arducopter.sitl import find_arducopter
 
             find_arducopter()
             cache = Path(arducopter_cache) if arducopter_cache else out / ".arducopter"

@@ -228,7 +228,7 @@ class Px4Test:
 class Px4Record:
     """One axis test: samples (from the ULog) and phase times (vehicle s).
 
-    The fields of :class:`assistant.ardupilot_flight.CopterRecord`: ``r`` the commanded attitude
+    The fields of :class:`assistant.vehicles.arducopter.flight.CopterRecord`: ``r`` the commanded attitude
     step (rad), ``y`` the measured angle (rad; yaw from the heading held at the start), ``u`` the
     rate controller's output (``vehicle_torque_setpoint``, normalized), ``rate``/``rate_target``
     the body rate and the attitude loop's rate set-point (rad/s). ``parts`` holds more logged
