@@ -64,7 +64,7 @@ def _design():
 
 
 def _gate_session(model: Any, mapping: Any):
-    """A ``TuneSession`` on one roll axis with the ArduCopter pipeline, as ``cli_session`` builds it (no link)."""
+    """A ``TuneSession`` on one roll axis with the ArduCopter pipeline, as the profile's ``session_parts`` builds it (no link)."""
     from assistant.ardupilot_model import axis_to_params
     from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline, gate_constraints
     from assistant.vehicles.arducopter.profile import ArduCopterProfile

@@ -219,7 +219,7 @@ class ArduCopterPipeline:
         A ``tuning.margins.Margins`` built from :func:`ap_margins` (frequency response of the 400 Hz
         cascade) and :func:`settles` (the discrete simulation comes to rest); values outside the
         documented ranges count as unstable unless forced. No noise figures: the gate's constraints
-        for ArduCopter (:func:`cli_session`) check stability, PM and DM.
+        for ArduCopter (:func:`gate_constraints`, set by the profile's ``session_parts``) check stability, PM and DM.
         """
         from tuning.margins import Margins
 
