@@ -63,8 +63,10 @@ def test_tune_end_to_end(tmp_path):
             o = out["axes"][axis]
             decision = o["decision"]
             # either way with a reason (SIH's noise decides some runs: the integrator measured roll kept and
-            # pitch reverted on set-point IAE at load 20); never left half-done
-            assert decision["decision"] in ("kept", "reverted"), decision
+            # pitch reverted on set-point IAE at load 20), or skipped before any push because the design at the
+            # default Ms 1.4 predicts no gain over PX4's defaults (which run at Ms ~2.3); never left half-done
+            assert decision["decision"] in ("kept", "reverted") or (
+                decision["decision"] == "skipped" and "predicts no improvement" in decision["reason"]), decision
             assert decision["reason"], decision
             assert o["design"]["px4"]["problems"] == [], o["design"]["px4"]  # inside PX4's documented ranges
             if decision["decision"] == "kept":

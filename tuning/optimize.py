@@ -893,6 +893,7 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
 
     ts = ref.settling_estimate_s
     L = model.L
+    t_end_given = t_end
     t_end = t_end or max(3.0 * ts, 10.0 * pid.Ti) + 2 * L
     dt = max(t_end / 3000.0, 1e-6)
     if L > 0:
@@ -930,6 +931,11 @@ def fit_setpoint(model: PlantModel, pid: PID2DOF, ref: ReferenceModel, *, r_step
     A = np.stack([yb, yg], axis=1) if pid.Td > 0 else yb[:, None]
     rhs = ym - yi
     if not (np.all(np.isfinite(A)) and np.all(np.isfinite(rhs))):
+        short = max(6.0 * ts, 50.0 * L) + 2 * L
+        if t_end_given is None and short < t_end:
+            # A slow integrator (10 Ti of an open-loop-unstable plant: 962 s) overflows the sampled loop's
+            # rounding; the set-point part is matched over the reference's own horizon instead.
+            return fit_setpoint(model, pid, ref, r_step=r_step, u_max=u_max, t_end=short)
         raise SpecError(f"the set-point fit diverged: the loop sampled at {dt:.3g} s over {t_end:.3g} s is not "
                         f"stable with Kp={pid.Kp:.4g}, Ti={pid.Ti:.4g}, Td={pid.Td:.4g}")
     res = lsq_linear(A, rhs, bounds=(0.0, 5.0))
