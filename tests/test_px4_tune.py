@@ -97,7 +97,9 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
     from cli.main import build_parser
 
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
-        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes"])
+        # --force: the push must happen for the abort to cut it, also in a run where the design predicts no
+        # gain over PX4's defaults (Ms 2.3) and the axis would be skipped before any write
+        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force"])
         profile = Px4Profile()
         options = resolve(profile, args)
         config, settings = session_config(options)
