@@ -11,15 +11,15 @@ profile's vocabulary), so a ``WritePlan``'s keys are parameter names.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 from assistant.link import Link, LinkError
-from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
+from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.cascade_vehicle import CascadeVehicle
 from assistant.vehicles.arducopter.flight import CopterFlight, CopterRecord, FlightError, StepPlan
-from assistant.ardupilot_model import param_names
 from assistant.vehicles.tune_options import OptionRefused
 
 __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
@@ -28,7 +28,7 @@ TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_MUL", "SIM_ENGINE_FAIL")
 _AXES = ("roll", "pitch", "yaw")
 
 
-class ArduCopterVehicle:
+class ArduCopterVehicle(CascadeVehicle):
     """``VehicleLike`` for ArduCopter over one link (see module doc).
 
     Parameters
@@ -143,11 +143,6 @@ class ArduCopterVehicle:
         """Every parameter this session has written (gains and test parameters)."""
         return set() if self.flight is None else set(self.flight.params.touched)
 
-    def event(self, text: str) -> None:
-        if self.recorder is not None:
-            t = (self.flight.telemetry.t if self.flight is not None else None) or 0.0
-            self.recorder.event(t, text)
-
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         """Back up every ``ATC_*`` parameter of every axis and the test's own; returns the tuned axes' gains."""
         axes = tuple(axes)
@@ -160,31 +155,6 @@ class ArduCopterVehicle:
         if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
             self._log_params(self.gains.set_extra({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)}), params)
         return {a: self.gains.get("original", a) for a in axes}
-
-    def push(self, plan: WritePlan, label: str = "tuned") -> None:
-        """Store ``plan.goal`` as the set ``label`` and write it in its (checked) order, each verified."""
-        sets = self._gains()
-        for axis, values in plan.goal.items():
-            sets.store(label, axis, values)
-        previous = dict(sets.known)
-        self._tick()
-        stored = sets.push(plan)
-        self._log_params(stored, previous)
-        self.event(f"pushed gain set {label!r} for {','.join(plan.goal)} in {len(plan.steps)} checked writes")
-
-    def known_gains(self, axis: str) -> dict[str, float] | None:
-        """The ``ATC_*`` values of ``axis`` the vehicle last confirmed (no traffic); ``None`` when one is unknown."""
-        return None if self.gains is None else self.gains.known_gains(axis)
-
-    @property
-    def restore_command(self) -> str:
-        """The command that finishes a restore from this session's backup."""
-        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
-
-    def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
-        """The ``ATC_*`` values of each axis as the vehicle reads them back."""
-        client = self._flight().params
-        return {axis: {n: float(v) for n, v in client.get_many(param_names(axis)).items()} for axis in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
@@ -231,28 +201,6 @@ class ArduCopterVehicle:
             self.event("landed (--land-between)")
         return records
 
-    def restore(self, safe: Any = None) -> RestoreReport:
-        """Torque step off, level, then every changed gain back in a safe order, read back (its own budget).
-
-        Raises
-        ------
-        RestoreError
-            Naming every parameter not (known to be) at its original value, with the report.
-        """
-        flight = self._flight()
-        for p in flight.make_safe():
-            self.close_problems.append(f"make safe: {p}")
-        try:
-            report = self._gains().restore(safe, deadline_s=self.restore_budget_s)
-        except RestoreError as exc:
-            self.event(f"restore incomplete: {exc}")
-            raise
-        self.event("original gains restored (read back)")
-        return report
-
-    def check(self) -> None:
-        self.link.check()
-
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
         """Put back what the test itself changed (GCS_PID_MASK, SIM_ENGINE_*), not the tuned gains."""
@@ -288,24 +236,8 @@ class ArduCopterVehicle:
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
                 "retested": list(self.retested)}
 
-    def _tick(self) -> None:
-        if self.on_tick is not None:
-            self.on_tick()
-
     def _flight(self) -> CopterFlight:
         if self.flight is None:
             raise LinkError("vehicle not connected (call connect first)")
         return self.flight
 
-    def _gains(self) -> GainSets:
-        if self.gains is None:
-            raise ParamError("no backup yet: call backup() before changing any parameter")
-        return self.gains
-
-    def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
-        if self.recorder is None:
-            return
-        t = (self.flight.telemetry.t if self.flight is not None else None) or 0.0
-        for name, value in params.items():
-            prev = None if previous is None else previous.get(name)
-            self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})

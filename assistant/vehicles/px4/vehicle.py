@@ -15,15 +15,16 @@ read back at the end.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
 from assistant.link import Link, LinkError
-from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
+from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.cascade_vehicle import CascadeVehicle
 from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Flight, Px4FlightError, Px4Plan
-from assistant.vehicles.px4.parameters import CONTEXT, param_names
+from assistant.vehicles.px4.parameters import CONTEXT
 from assistant.vehicles.px4.ulog import Px4LogError, download_latest, read_records
 
 __all__ = ["Px4Vehicle", "TEST_PARAMS"]
@@ -33,7 +34,7 @@ _AXES = ("roll", "pitch", "yaw")
 TEST_PARAMS = tuple(sorted({f"CA_ROTOR{i}_CT" for rotors in DISTURB_ROTORS.values() for i in rotors}))
 
 
-class Px4Vehicle:
+class Px4Vehicle(CascadeVehicle):
     """``VehicleLike`` for a PX4 multicopter over one link (see module doc).
 
     Parameters
@@ -119,14 +120,6 @@ class Px4Vehicle:
         """The last values the vehicle confirmed, per parameter (with the filters and loop rate read)."""
         return {**self.context, **({} if self.gains is None else self.gains.known)}
 
-    def event(self, text: str) -> None:
-        if self.recorder is not None:
-            self.recorder.event(self._t(), text)
-
-    def _t(self) -> float:
-        t = self.flight.telemetry.t if self.flight is not None else None
-        return float(t) if t is not None else 0.0
-
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         """Back up every ``MC_*`` parameter of every axis and the torque step's ``CA_ROTORn_CT``."""
         axes = tuple(axes)
@@ -135,28 +128,6 @@ class Px4Vehicle:
         self._log_params(params, None)
         self.event(f"backup of {len(params)} parameters to {self.backup_path}")
         return {a: self.gains.get("original", a) for a in axes}
-
-    def push(self, plan: WritePlan, label: str = "tuned") -> None:
-        """Store ``plan.goal`` as the set ``label`` and write it in its (checked) order, each verified."""
-        sets = self._gains()
-        for axis, values in plan.goal.items():
-            sets.store(label, axis, values)
-        previous = dict(sets.known)
-        self._tick()
-        stored = sets.push(plan)
-        self._log_params(stored, previous)
-        self.event(f"pushed gain set {label!r} for {','.join(plan.goal)} in {len(plan.steps)} checked writes")
-
-    def known_gains(self, axis: str) -> dict[str, float] | None:
-        return None if self.gains is None else self.gains.known_gains(axis)
-
-    @property
-    def restore_command(self) -> str:
-        return f"mavtune params restore --file {self.backup_path} --connect {self.link.url}"
-
-    def read_gains(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
-        client = self._flight().params
-        return {axis: {n: float(v) for n, v in client.get_many(list(param_names(axis))).items()} for axis in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         """Fly the tests of ``axes`` (taking off first if on the ground), hold, download the ULog, cut the records.
@@ -221,22 +192,6 @@ class Px4Vehicle:
                 record_axis_test(self.recorder, rec)
         return records
 
-    def restore(self, safe: Any = None) -> RestoreReport:
-        """Torque step off, Hold, then every changed gain back in a safe order, read back (its own budget)."""
-        flight = self._flight()
-        for p in flight.make_safe():
-            self.close_problems.append(f"make safe: {p}")
-        try:
-            report = self._gains().restore(safe, deadline_s=self.restore_budget_s)
-        except RestoreError as exc:
-            self.event(f"restore incomplete: {exc}")
-            raise
-        self.event("original gains restored (read back)")
-        return report
-
-    def check(self) -> None:
-        self.link.check()
-
     # --- extras -------------------------------------------------------------------------------
     def close(self) -> None:
         """Torque step off, land if still armed, the test's own parameters back; problems are collected."""
@@ -272,24 +227,8 @@ class Px4Vehicle:
         return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
                 "ulogs": list(self.downloads), "close_problems": list(self.close_problems)}
 
-    def _tick(self) -> None:
-        if self.on_tick is not None:
-            self.on_tick()
-
     def _flight(self) -> Px4Flight:
         if self.flight is None:
             raise LinkError("vehicle not connected (call connect first)")
         return self.flight
 
-    def _gains(self) -> GainSets:
-        if self.gains is None:
-            raise ParamError("no backup yet: call backup() before changing any parameter")
-        return self.gains
-
-    def _log_params(self, params: Mapping[str, float], previous: Mapping[str, float] | None) -> None:
-        if self.recorder is None:
-            return
-        t = self._t()
-        for name, value in params.items():
-            prev = None if previous is None else previous.get(name)
-            self.recorder.write("/params", t, {"name": name, "value": float(value), "previous": prev, "accepted": True})
