@@ -79,6 +79,8 @@ def _check_tune_json(out, log_dir):
     return kept
 
 
+# The tunes run against a logging SITL: their test data come from its downloaded log, which a loaded
+# machine cannot lose (from 100 Hz telemetry a busy CI lost samples and the axes were skipped).
 def _tune(port, log_dir, *extra, timeout=200):
     run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--json", "--log-dir", log_dir, *extra),
                          capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
@@ -93,7 +95,7 @@ def two_tunes(tmp_path_factory):
     and its report, the second (design not under test: --no-robust) from where the first left the rig.
     The tests below only read these results."""
     dirs = [tmp_path_factory.mktemp(f"run{k}") for k in range(2)]
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path_factory.mktemp("sitl"))]) as sim:
         before = _read_gains(sim.port)
         first = _tune(sim.port, dirs[0], "--yes")
         after_first = _read_gains(sim.port)
@@ -132,7 +134,7 @@ def test_tune_against_a_sitl_started_by_hand(two_tunes):
 def dry_run(tmp_path_factory):
     """One dry run of roll and pitch (design not under test: --no-robust); its log is analyzed below."""
     log_dir = tmp_path_factory.mktemp("dry")
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    with SitlProcess(["--speed", "10", "--log-dir", str(log_dir / "sitl")]) as sim:
         before = _read_gains(sim.port)
         run, out = _tune(sim.port, log_dir, "--dry-run", "--axes", "roll,pitch", "--no-report", "--no-robust")
         after = _read_gains(sim.port)
@@ -202,8 +204,11 @@ def test_sigint_during_retest_restores_the_original_gains(tmp_path):
 
 
 def test_sitl_killed_mid_tune_gives_a_clean_error(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
-        proc = _start_tune(sim.port, tmp_path, "--axes", "roll")
+    # A logging SITL: the test data come from its log, which a loaded machine cannot lose (from
+    # telemetry the axis could be skipped, and nothing pushed to meet the dead link). A dead vehicle
+    # can only exhaust the restore budget: 5 s of it tell as much as the default 40.
+    with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
+        proc = _start_tune(sim.port, tmp_path, "--axes", "roll", "--restore-budget", "5")
         try:
             # design takes seconds of wall time: killing the vehicle then makes the push meet a dead link
             _wait_for_phase(proc, "design")
@@ -313,7 +318,7 @@ def test_two_tunes_in_a_row_against_one_running_sitl(two_tunes):
 
 
 def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
         proc = _start_tune(sim.port, tmp_path, "--axes", "roll", "--no-robust", report=True)
         try:
             _wait_for_phase(proc, "report")
@@ -341,7 +346,7 @@ def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
 
 
 def test_without_a_terminal_nothing_is_pushed_and_the_summary_says_why(tmp_path):
-    with SitlProcess(["--speed", "10", "--no-log"]) as sim:
+    with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
         before = _read_gains(sim.port)
         run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--json", "--axes", "roll",
                                   "--no-robust", "--no-report", "--log-dir", tmp_path), capture_output=True, text=True,
