@@ -32,13 +32,13 @@ class CliRun:
         return self.returncode is None
 
 
-def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None) -> CliRun:
-    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child)."""
+def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, nice: int = 0) -> CliRun:
+    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child); ``nice`` lowers its priority."""
     cmd = [sys.executable, "-m", "cli", *map(str, args)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     start = time.monotonic()
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                            cwd=cwd or ROOT, env=env)
+                            cwd=cwd or ROOT, env=env, preexec_fn=(lambda: os.nice(nice)) if nice else None)
     chunks = {"out": [], "err": []}
     readers = [threading.Thread(target=lambda s=s, k=k: chunks[k].append(s.read()), daemon=True)
                for s, k in ((proc.stdout, "out"), (proc.stderr, "err"))]

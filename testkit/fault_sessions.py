@@ -42,9 +42,9 @@ def read_vehicle(port: int) -> dict:
     return values
 
 
-def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0):
+def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0, nice: int = 0):
     run = run_cli(["tune", "--connect", url, "--yes", "--json", "--no-report", "--log-dir", log_dir,
-                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir)
+                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir, nice=nice)
     out = json.loads(run.stdout) if run.stdout.strip() else None
     return run, out
 

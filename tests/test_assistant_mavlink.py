@@ -171,7 +171,8 @@ def test_step_test_records_vehicle_time_and_stamps_pid_tuning(link, tmp_path):
         # + the disturbance command's round trip, which at speed 10 is 10x its wall time: up to
         # 0.6 s of vehicle time allows 60 ms of wall clock on a loaded machine (seen: 37 ms)
         assert plan.hold - 0.02 <= r.t_dist - r.t_step <= plan.hold + 0.6
-        assert r.t_off - r.t_dist == pytest.approx(plan.disturb, abs=0.1)
+        # the disturbance ends on the set-point command, so it too lasts its plan plus that round trip
+        assert plan.disturb - 0.02 <= r.t_off - r.t_dist <= plan.disturb + 0.6
         assert np.all(r.d[r.t < r.t_dist] == 0.0) and np.all(r.d[(r.t >= r.t_dist) & (r.t < r.t_off)] == -2.0)
         # the set-point in force is the commanded amplitude between step and off
         inside = (r.t >= r.t_step) & (r.t < r.t_off)

@@ -29,7 +29,9 @@ FAST = ("--axes", "roll", "--no-robust")
 
 @pytest.fixture(scope="module")
 def starved_session(tmp_path_factory):
-    """A roll tune while burner processes (2 per core, bounded to 150 s, stopped by pid) starve the client."""
+    """A roll tune whose client runs at a lower priority (nice 5: a third of a burner's CPU weight) beside
+    one burner process per core (bounded to 150 s, stopped by pid): the burners take the client's CPU,
+    and the tests running beside this one (the suite's other worker) see two burners, not four."""
     import os
     import subprocess
     import sys
@@ -40,8 +42,8 @@ def starved_session(tmp_path_factory):
     with SitlProcess(["--speed", "2", "--no-log"]) as sim:
         original = read_vehicle(sim.port)
         try:
-            burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(2 * (os.cpu_count() or 2))]
-            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260)
+            burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(os.cpu_count() or 2)]
+            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260, nice=5)
         finally:
             for b in burners:
                 b.kill()
