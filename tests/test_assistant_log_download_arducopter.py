@@ -59,6 +59,19 @@ def _command(link: Link, command: int, params, timeout: float = 1.0) -> int:
     return link.command_long(command, params, timeout=timeout, retries=10)
 
 
+def _vehicle_time(link: Link, timeout: float = 10.0) -> float:
+    """The vehicle's clock (s since boot), from its next SYSTEM_TIME."""
+    with link.subscribe("SYSTEM_TIME") as sub:
+        return sub.get(timeout).time_boot_ms / 1000.0
+
+
+def _wait_vehicle_time(link: Link, t: float, wall_ceiling: float = 60.0) -> None:
+    """Wait until the vehicle's clock passes ``t`` s (speed 10: 1/10 of it in wall clock on an idle machine)."""
+    deadline = time.monotonic() + wall_ceiling
+    while _vehicle_time(link) < t:
+        assert time.monotonic() < deadline, f"vehicle time did not reach {t} s within {wall_ceiling} s of wall clock"
+
+
 def test_download_an_arducopter_dataflash_log(tmp_path):
     from pymavlink import DFReader
 
@@ -79,12 +92,13 @@ def test_download_an_arducopter_dataflash_log(tmp_path):
             client = LogClient(link, reply_timeout=1.0)
             assert client.list_logs() == []  # num_logs 0 before the first arming
             m = link.mavlink
-            time.sleep(6.0)  # ~60 s of simulated time: EKF and GPS ready
+            _command(link, m.MAV_CMD_SET_MESSAGE_INTERVAL, [m.MAVLINK_MSG_ID_SYSTEM_TIME, 100_000])  # 10 Hz of vehicle time
+            _wait_vehicle_time(link, 60.0)  # EKF and GPS ready
             _command(link, m.MAV_CMD_DO_SET_MODE, [1, 4])  # custom mode GUIDED
             _command(link, m.MAV_CMD_COMPONENT_ARM_DISARM, [1, 21196])  # forced: logging starts at arming
-            time.sleep(2.0)  # ~20 s armed on the ground
+            _wait_vehicle_time(link, _vehicle_time(link) + 20.0)  # armed on the ground
             _command(link, m.MAV_CMD_COMPONENT_ARM_DISARM, [0, 21196])
-            time.sleep(1.0)
+            _wait_vehicle_time(link, _vehicle_time(link) + 10.0)  # the logger closes the file
             entries = client.list_logs()
             assert entries and entries[-1].size > 10_000, entries
             t0 = time.monotonic()
@@ -101,8 +115,9 @@ def test_download_an_arducopter_dataflash_log(tmp_path):
             proc.wait(10)
     data = (tmp_path / "copter.bin").read_bytes()
     assert len(data) == entries[-1].size
-    on_disk = sorted((tmp_path / "run" / "logs").glob("*.BIN"))
-    assert on_disk and on_disk[-1].read_bytes()[: len(data)] == data  # the firmware's own file, byte for byte
+    # the firmware's own file of that log number, byte for byte
+    on_disk = tmp_path / "run" / "logs" / f"{entries[-1].id:08d}.BIN"
+    assert on_disk.read_bytes()[: len(data)] == data, sorted(p.name for p in on_disk.parent.glob("*.BIN"))
     log = DFReader.DFReader_binary(str(tmp_path / "copter.bin"))
     kinds = set()
     while (msg := log.recv_msg()) is not None and len(kinds) < 400:
