@@ -259,7 +259,7 @@ class CopterFlight:
         self.link = link
         self.speed_floor = float(speed_floor)
         self.telemetry = CopterTelemetry(link)
-        self.params = ParamClient(link, timeout=1.0, retries=6)
+        self.params = ParamClient(link)  # the default tries: a starved firmware answers late, not never
         self.on_phase = on_phase or (lambda text: None)
         self.setpoint = (0.0, 0.0, 0.0)  # roll, pitch, yaw (rad)
         self.yaw_rate: float | None = None  # body yaw rate set-point (rad/s) instead of the attitude's yaw

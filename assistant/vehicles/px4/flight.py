@@ -297,7 +297,7 @@ class Px4Flight:
         self.link = link
         self.speed_floor = float(speed_floor)
         self.telemetry = Px4Telemetry(link)
-        self.params = params if params is not None else ParamClient(link, timeout=1.0, retries=6)
+        self.params = params if params is not None else ParamClient(link)  # the default tries: a starved firmware answers late, not never
         self._on_phase = on_phase or (lambda text: None)
         self.hover_thrust = 0.5
         self.setpoint = (0.0, 0.0, 0.0)  # roll, pitch, yaw (rad) of the attitude phases
