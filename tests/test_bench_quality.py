@@ -16,7 +16,7 @@ from bench.quality import ours_pid, reference_for, simulate_true
 
 ROOT = Path(__file__).resolve().parents[1]
 
-pytestmark = pytest.mark.timeout(480)
+pytestmark = pytest.mark.timeout(620)
 
 
 def test_half_rule_reproduces_the_papers_example_2():
@@ -110,7 +110,7 @@ def test_mavlink_frames_counts_packed_frames():
 def test_quick_run_prints_the_tables_and_writes_json(tmp_path):
     out = tmp_path / "quality.json"
     run = subprocess.run([sys.executable, "-m", "bench.quality", "--quick", "--out", str(out)],
-                         capture_output=True, text=True, timeout=400, cwd=ROOT)
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Traceback" not in run.stderr
     for header in ("ours (a) at equal IAE_d", "Automatic design", "Share of comparisons where ours wins"):

@@ -10,13 +10,13 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-pytestmark = pytest.mark.timeout(300)
+pytestmark = pytest.mark.timeout(620)  # a wall ceiling for a starved machine: the quick run takes ~25 s idle
 
 
 def test_quick_run_tunes_and_counts_messages(tmp_path):
     out = tmp_path / "tune_time.json"
     run = subprocess.run([sys.executable, "-m", "bench.tune_time", "--quick", "--out", str(out)],
-                         capture_output=True, text=True, timeout=280, cwd=ROOT)
+                         capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "vehicle s" in run.stdout and "msgs down" in run.stdout
     data = json.loads(out.read_text())
