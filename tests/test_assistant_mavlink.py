@@ -154,11 +154,15 @@ def _setup_test(link, recorder=None):
     return tel, StepTester(link, tel)
 
 
-def test_step_test_records_vehicle_time_and_stamps_pid_tuning(link, tmp_path):
+def test_step_test_records_vehicle_time_and_stamps_pid_tuning(tmp_path):
+    # Real time (--speed 1): a phase ends on a command's round trip, which at speed 10 is ten times
+    # its wall time in vehicle seconds (a loaded run: 0.8 s of wall clock became 8 s of hold).
     path = tmp_path / "test.mcap"
-    with McapRecorder(path) as rec:
+    with SitlProcess(["--speed", "1", "--no-log"]) as sim, Link(f"udpout:127.0.0.1:{sim.port}") as link, \
+            McapRecorder(path) as rec:
+        link.wait_vehicle(5.0)
         tel, tester = _setup_test(link, rec)
-        plan = TestPlan(hold=1.0, disturb=1.0, back=0.5, settle=0.3)
+        plan = TestPlan(hold=2.0, disturb=2.0, back=0.5, settle=0.3)
         records = tester.run(["roll", "pitch"], plan)
         tel.close()
     for axis in ("roll", "pitch"):
@@ -168,11 +172,10 @@ def test_step_test_records_vehicle_time_and_stamps_pid_tuning(link, tmp_path):
         assert np.median(dt) == pytest.approx(0.01, abs=1e-3)
         assert np.all(dt > 0)
         # durations in vehicle time: waits end on the first ATTITUDE past the target, so within 2 samples
-        # + the disturbance command's round trip, which at speed 10 is 10x its wall time: up to
-        # 0.6 s of vehicle time allows 60 ms of wall clock on a loaded machine (seen: 37 ms)
-        assert plan.hold - 0.02 <= r.t_dist - r.t_step <= plan.hold + 0.6
-        # the disturbance ends on the set-point command, so it too lasts its plan plus that round trip
-        assert plan.disturb - 0.02 <= r.t_off - r.t_dist <= plan.disturb + 0.6
+        # + the next command's round trip: up to 1 s of wall clock on a loaded machine, still half of
+        # a phase (a phase of twice its plan fails)
+        assert plan.hold - 0.02 <= r.t_dist - r.t_step <= plan.hold + 1.0
+        assert plan.disturb - 0.02 <= r.t_off - r.t_dist <= plan.disturb + 1.0
         assert np.all(r.d[r.t < r.t_dist] == 0.0) and np.all(r.d[(r.t >= r.t_dist) & (r.t < r.t_off)] == -2.0)
         # the set-point in force is the commanded amplitude between step and off
         inside = (r.t >= r.t_step) & (r.t < r.t_off)

@@ -117,6 +117,10 @@ def test_streams_arm_setpoint_and_disturbance(sim):
     assert att is not None and abs(att.roll - 0.1) < 0.01  # 10 % of the step: settled
     pid = wait(conn, "PID_TUNING", cond=lambda m: m.axis == 1)
     assert abs(pid.desired - 0.1) < 1e-6
+    # The streams are checked: stop them, so the ACKs below do not drown in a 100 Hz flood of vehicle
+    # time at --speed max (a loaded run lost all six tries of one ACK in the socket's buffer).
+    for msg_id in (mavlink.MAVLINK_MSG_ID_ATTITUDE, mavlink.MAVLINK_MSG_ID_PID_TUNING, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET):
+        assert command(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, -1).result == mavlink.MAV_RESULT_ACCEPTED
     ack = command(conn, 31010, 2, 2.0, 0.5)
     assert ack.result == mavlink.MAV_RESULT_ACCEPTED and ack.result_param2 == 2  # the axis, to match ACKs
     assert command(conn, 31010, 1, 2.0, 0.5).result == mavlink.MAV_RESULT_ACCEPTED
