@@ -1,0 +1,32 @@
+"""Suite-wide order: the longest modules first, so the two xdist workers finish together.
+
+``--dist loadscope`` hands out whole modules in collection order; alphabetical order left the
+reliability sessions (minutes of wall clock each, mostly waiting on the near-real-time SITL) for
+the end, with one worker idle. The list only orders: a module missing from it runs after these.
+"""
+
+from __future__ import annotations
+
+# Wall time per module on the 2-core machine, longest first (python -m pytest --durations=0).
+LONGEST_FIRST = (
+    "test_e2e_tune",
+    "test_px4_tune",
+    "test_reliability_late",
+    "test_reliability_session",
+    "test_fleet_distributed",
+    "test_cli_design",
+    "test_bench_quality",
+    "test_ident_cli",
+    "test_tuning_udeopt",
+    "test_ardupilot_tune",
+    "test_bench_tune_time",
+    "test_tuning_seeds",
+    "test_bench_speed",
+    "test_reliability_cut",
+)
+_RANK = {name: k for k, name in enumerate(LONGEST_FIRST)}
+
+
+def pytest_collection_modifyitems(session, config, items):
+    # stable sort: within a module, and among the unlisted modules, the collected order stays
+    items.sort(key=lambda item: _RANK.get(item.module.__name__.rsplit(".", 1)[-1], len(_RANK)) if item.module else len(_RANK))
