@@ -125,6 +125,11 @@ def _run(args) -> int:
                 print(f"      fields: {f.units}")
             for d in f.disturbances:
                 print(f"      disturbance: {d.describe()} (+- {d.size_se:.2g}), modelled")
+            um = f.unmodelled or {}
+            if um.get("significant"):
+                bound = (f"the model times 1/({um['tau']:.3g} s + 1) covers a fit one lag richer up to {um['band'][1]:.3g} rad/s"
+                         if um.get("tau") is not None else "a fit one lag richer differs by more than a lag can bound")
+                print(f"      unmodelled dynamics: {bound}")
             for w in f.warnings:
                 print(f"      warning: {w}")
         for name, msg in errors.items():

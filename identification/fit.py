@@ -31,7 +31,9 @@ from identification.data import StepData
 from identification.exceptions import IdentificationError, NotIdentifiableError
 from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
+from identification.segment import setpoint_steps
 from identification.uncertainty import effective_samples, hac_covariance
+from identification.unmodelled import _OutputError, unmodelled_lag
 
 __all__ = ["fit_axis", "model_response", "default_structure", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
 
@@ -39,8 +41,11 @@ DEFAULT_DELAY_BOUNDS = (0.0, 0.5)  #: s, search range of L
 DEFAULT_U_LIMIT = 10.0  #: V, actuator limit of the rig
 _MIN_SAMPLES = 20
 _ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2)}  # integration order k, number of denominator terms
+_QUIET_LEAD = 20  # samples: an input still this long from the log start was still before it (a test from rest)
+_QUIET_TOL = 0.03  # "still": within this fraction of the input's range of its first value
 _STEP_EDGE = 0.3  # s: no disturbance step this close to a window's ends (it would be a bias or nothing)
 _STEP_PENALTY = 3.0  # BIC penalty per step in units of log(n_eff): its size, its time, and the search over times
+_ZONE_WEIGHT = 4.0  # extra penalty (x _STEP_PENALTY) of a step where a recorded input change's response misfits
 
 
 @dataclass
@@ -198,6 +203,9 @@ class _Integral:
         self._blockq: tuple | None = None
         self._grids_blocked: dict = {}
         self._last_forced: tuple[float, np.ndarray] | None = None
+        self.zones: list[tuple[float, float]] = []  # response zones of recorded input changes (_response_zones)
+        self.changes: list[float] = []  # times of the recorded input changes (_recorded_changes)
+        self.step_zones: list[tuple[float, float]] = []  # and of the steps found, in a record that has recorded ones
 
     @property
     def n_lin_fixed(self) -> int:
@@ -209,10 +217,10 @@ class _Integral:
         if np.ndim(L) == 0:  # the searches over step times ask for one delay many times: keep the last
             if self._last_forced is None or self._last_forced[0] != float(L):
                 s = self.t - float(L)
-                self._last_forced = (float(L), self.held.second(s) if self.k == 2 else self.held.first(s))
+                self._last_forced = (float(L), self.held.integral(s, self.k))
             return self._last_forced[1]
         s = self.t[:, None] - np.atleast_1d(L)[None, :]
-        return (self.held.second(s.ravel()) if self.k == 2 else self.held.first(s.ravel())).reshape(s.shape)
+        return self.held.integral(s.ravel(), self.k).reshape(s.shape)
 
     def delay_grid(self, bounds: tuple[float, float], dt: float) -> tuple[np.ndarray, np.ndarray]:
         """The delays of the coarse search (step half a sample, at most 200) and their forced columns, cached."""
@@ -404,8 +412,55 @@ class _Fit:
     capped: bool = False
 
 
-def _criterion(model: _Integral, ssr: float, n_steps: int, n_eff: float) -> float:
-    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * n_steps * math.log(max(n_eff, 2.0))
+def _criterion(model: _Integral, ssr: float, steps: Sequence[tuple[float, int]], n_eff: float) -> float:
+    """BIC of a fit with the unrecorded ``steps``: each costs ``_STEP_PENALTY log(n_eff)``, more in a response zone."""
+    pen = sum(_step_weight(model, ts) for ts, _ in steps)
+    return n_eff * math.log(max(ssr / model.y.size, 1e-300)) + _STEP_PENALTY * pen * math.log(max(n_eff, 2.0))
+
+
+def _step_weight(model: _Integral, ts: float) -> float:
+    """1, or ``1 + _ZONE_WEIGHT`` for a step in the response zone of a recorded input change (``model.zones``), or
+    infinite in the zone's first fifth (the rise, ``L + T_sum``: there a step is the structure's misfit)."""
+    for a, b in model.zones + [z for z in model.step_zones if z[0] < ts]:
+        if a <= ts <= b:
+            return math.inf if ts <= a + 0.2 * (b - a) else 1.0 + _ZONE_WEIGHT
+    return 1.0
+
+
+def _recorded_changes(data: StepData, u_in: np.ndarray) -> list[float]:
+    """Times (s) of the recorded input changes: a jump of the plant input of a quarter of its range or more in one
+    sample (an open-loop step, a proportional kick; none if they come more than once per 5 s), and the set-point's
+    steps where the log has it."""
+    span = float(np.ptp(u_in))
+    jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
+    # jumps as common as once per 5 s are the effort's noise (a derivative term on a quantized angle), not changes
+    times = [float(data.t[j]) for j in jumps] if jumps.size <= float(np.ptp(data.t)) / 5.0 else []
+    if data.r is not None:
+        times += [float(data.t[j]) for j in setpoint_steps(data.t, data.r, None, 0.5)]
+    return sorted(set(times))
+
+
+def _response_zones(model: _Integral, changes: Sequence[float], L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
+    """Where structural misfit is expected: from each recorded input change (:func:`_recorded_changes`) for
+    ``5 (L + T_sum)``, the time the fit without steps (``coef`` at ``L0``: the fit in pieces, which a load does not
+    spoil) takes to settle (``T_sum = a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it does not settle).
+
+    A process of higher order than the structure leaves its misfit there, and a step of the input fits that well
+    (on ``1/(s+1)^3`` a first-order fit placed three 0.5-1.7 s after the real one; on ``1/(s+1)^4``, eight, with
+    the delay at 8.9 s for 1.8); a load step there must explain ``1 + _ZONE_WEIGHT`` times the evidence.
+    """
+    if not changes:
+        return []
+    a = coef[1 : 1 + model.n_a]  # a_{k-1} first
+    t_sum = 0.0
+    if model.n_a and a[-1] > 0.0:
+        t_sum = float(a[-2] / a[-1]) if model.n_a == 2 else float(1.0 / a[-1])
+    length = 5.0 * (L0 + max(t_sum, 0.0))
+    duration = sum(t1 - t0 for t0, t1 in model.win.spans)
+    length = min(length, 0.5 * duration)
+    # from a little before the change: a step fitted to the misfit of the change's first moments (an inverse
+    # response) lands up to a few tenths of a second before it
+    return [(tc - 0.05 * length, tc + length) for tc in changes] if length > 0 else []
 
 
 def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[float, int, float] | None:
@@ -427,12 +482,19 @@ def _best_step(model: _Integral, L: float, steps: list, dt: float) -> tuple[floa
         if taus.size == 0:
             continue
         scores = _step_scores(model, q, r, w, taus)
-        i = int(np.argmax(scores))
-        if best is None or scores[i] > best[2]:
-            best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]))
+        # ranked by the evidence a step needs where it is (a response zone asks more): a load elsewhere is not
+        # hidden behind a larger misfit the criterion refuses
+        weight = np.ones(taus.size)
+        for a, b in model.zones:
+            weight[(taus >= a) & (taus <= b)] = 1.0 + _ZONE_WEIGHT
+            weight[(taus >= a) & (taus <= a + 0.2 * (b - a))] = np.inf
+        i = int(np.argmax(scores / weight))
+        if best is None or scores[i] / weight[i] > best[5]:
+            best = (float(taus[i]), w, float(scores[i]), float(taus[max(i - 1, 0)]), float(taus[min(i + 1, taus.size - 1)]),
+                    float(scores[i] / weight[i]))
     if best is None or not best[2] > 0.0:
         return None
-    tau, w, score, a, b = best
+    tau, w, score, a, b, _ = best
     q0 = _orth(model.fixed(steps))
     y0 = model.y - q0 @ (q0.T @ model.y)
     ssr_here = float(r @ r)
@@ -475,7 +537,7 @@ def _refine_jointly(model: _Integral, L: float, steps: list, bounds, reach: floa
             # d(column)/d(theta): each nonlinear parameter moves one column (Kaufman: the projection's own
             # derivative is left out)
             s = model.t - L_
-            cols = [-(model.held.first(s) if k == 2 else model.held.value(s)) * coef[0]]
+            cols = [-model.held.integral(s, k - 1) * coef[0]]
             for j, (ts, w) in enumerate(zip(times, windows)):
                 col = np.zeros(model.t.size)
                 rr = model.rows[w]
@@ -606,6 +668,28 @@ def _scan_steps(model: _Integral, L: float, coef: np.ndarray, dt: float, max_ste
     return [(p[1], p[3]["w"]) for p in out]
 
 
+def _in_pieces(model: _Integral, count) -> "_Integral | None":
+    """The model on its windows cut into ``count(t0, t1)`` pieces each, with their own initial conditions and bias
+    (the forced columns shared with ``model``); ``None`` if fewer than 3 pieces of 8 samples or more."""
+    win = model.win
+    cut = _Windows([], [], [], [])
+    index = []  # the model's row of every kept sample of each piece
+    for w, (t, y, keep, (t0, t1)) in enumerate(zip(win.t, win.y, win.keep, win.spans)):
+        edges = np.linspace(t0, t1, count(t0, t1) + 1)
+        pos = np.cumsum(keep) - 1
+        for a, b in zip(edges[:-1], edges[1:]):
+            sel = (t >= a) & (t <= b)
+            if sel.sum() >= 8 and keep[sel].sum() >= 8:
+                cut.t.append(t[sel])
+                cut.y.append(y[sel])
+                cut.keep.append(keep[sel])
+                cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
+                index.append(model.rows[w][pos[sel & keep]])
+    if len(cut.t) < 3:
+        return None
+    return _Integral(model.held, cut, model.kind, parent=(model, np.concatenate(index)))
+
+
 def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whole: float, length: float = 4.0) -> tuple[float, np.ndarray]:
     """A delay that unrecorded steps do not spoil: a fit in pieces of about ``length`` s, each with its own
     initial conditions and bias, leaving out the pieces misfitted beyond the others (trimmed least squares).
@@ -617,30 +701,18 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
     def whole() -> tuple[float, np.ndarray]:
         return L_whole, _shared_coef(model, L_whole)
 
-    win = model.win
-    cut = _Windows([], [], [], [])
-    index = []  # the model's row of every kept sample of each piece
-    for w, (t, y, keep, (t0, t1)) in enumerate(zip(win.t, win.y, win.keep, win.spans)):
-        edges = np.linspace(t0, t1, max(1, int((t1 - t0) // length)) + 1)
-        pos = np.cumsum(keep) - 1
-        for a, b in zip(edges[:-1], edges[1:]):
-            sel = (t >= a) & (t <= b)
-            if sel.sum() >= 8 and keep[sel].sum() >= 8:
-                cut.t.append(t[sel])
-                cut.y.append(y[sel])
-                cut.keep.append(keep[sel])
-                cut.spans.append((float(t[sel][0]), float(t[sel][-1])))
-                index.append(model.rows[w][pos[sel & keep]])
-    if len(cut.t) < 3:
+    cut = _in_pieces(model, lambda t0, t1: max(1, int((t1 - t0) // length)))
+    if cut is None:
         return whole()
-    pieces = _Integral(model.held, cut, model.kind, parent=(model, np.concatenate(index)))
+    pieces = cut
     if _ssr(pieces, L_whole, [])[0] * 2.0 >= ssr_whole:
         return whole()
-    good = np.ones(len(cut.t), dtype=bool)
+    good = np.ones(len(pieces.win.t), dtype=bool)
     L = L_whole
     for _ in range(5):  # a piece that holds a step is misfitted whatever the delay: leave the worst pieces out
-        sub = _Windows([x for x, g in zip(cut.t, good) if g], [x for x, g in zip(cut.y, good) if g],
-                       [x for x, g in zip(cut.keep, good) if g], [x for x, g in zip(cut.spans, good) if g])
+        cw = pieces.win
+        sub = _Windows([x for x, g in zip(cw.t, good) if g], [x for x, g in zip(cw.y, good) if g],
+                       [x for x, g in zip(cw.keep, good) if g], [x for x, g in zip(cw.spans, good) if g])
         rows = np.concatenate([r for r, g in zip(pieces.rows, good) if g])
         kept = _Integral(model.held, sub, model.kind, parent=(pieces, rows), same_windows=True)
         L = _solve_delay(kept, [], bounds, dt)[0]
@@ -653,6 +725,84 @@ def _trimmed_delay(model: _Integral, bounds, dt: float, ssr_whole: float, L_whol
             break
         good = new_good
     return L, coef
+
+
+def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: int = 4):
+    """The delay among the integral form's best local minima whose model simulates the data best (output error), and
+    the delay range of the rest of the fit around it. Returns ``(L, ssr, bounds)``.
+
+    The integral form's sum of squares is an equation error: over a wide delay range (``--delay-max 10`` on a
+    closed-loop step test of ``1/(s+1)^4``) it can be lowest at a delay where the model's own integrals of the
+    measured output do the fitting (an SOPTD with ``a1 < 0`` at L = 8.4 s, R^2 0.95 simulated, for 0.9995 at
+    L = 0.75 s). Simulating each candidate from the input tells them apart.
+    """
+    lo, hi = bounds
+    if not hi > lo:
+        return L_best, _solve_delay(model, [], bounds, dt)[1], bounds
+    # in pieces, each with its own initial conditions and input bias: an unrecorded load then spoils only the piece
+    # it starts in (about equally for every candidate), where the whole windows' fit is wrong at every delay
+    pm = _in_pieces(model, lambda t0, t1: 8) or model
+    grid = pm.delay_grid(bounds, dt)[0]
+    cands = [L_best]
+    for m in (model, pm):
+        perp = m.projector([])
+        costs = _ssr_of_delays(m, perp, perp(m.y), grid, m.blocked_grid(bounds, dt))
+        inner = np.flatnonzero((costs[1:-1] <= costs[:-2]) & (costs[1:-1] <= costs[2:])) + 1
+        ends = [i for i in (0, grid.size - 1) if grid.size > 1 and costs[i] <= costs[1 if i == 0 else i - 1]]
+        minima = sorted(list(inner) + ends, key=lambda i: costs[i])[:count]
+        cands += [_solve_delay(m, [], bounds, dt, near=float(grid[i]))[0] for i in minima]
+    t_all, y_all = np.concatenate(model.win.t), np.concatenate(model.win.y)
+    oe = _OutputError(model.held, pm.win.spans, t_all, y_all, dt, [])
+    tried: list[float] = []
+    best = (np.inf, L_best)
+    best_key: tuple[bool, float] | None = None
+    for L in cands:
+        if any(abs(L - c) < dt for c in tried):
+            continue
+        tried.append(L)
+        den = np.concatenate([[1.0], _shared_coef(pm, L)[1 : 1 + model.n_a]])
+        with np.errstate(all="ignore"):
+            ssr_oe = oe.residual(oe.prepare(den), L)[0]
+        # an unstable candidate's free responses fit any piece: a stable one first (an unstable plant is still
+        # chosen where no candidate is stable)
+        key = (bool(np.any(np.roots(den).real > 0.0)), ssr_oe)
+        if np.isfinite(ssr_oe) and (best_key is None or key < best_key):
+            best, best_key = (ssr_oe, L), key
+    L = best[1]
+    width = max(0.1 * (hi - lo), 10.0 * dt)
+    return L, _ssr(model, L, [])[0], (max(lo, L - width), min(hi, L + width))
+
+
+def _zone_check(model: _Integral, L: float, steps: list, ssr: float, bounds, dt: float, L0: float, ssr0: float):
+    """The steps in response zones against the fit without them, judged with the effective sample size of the fit
+    without them (with the steps elsewhere): a structural misfit correlates that residual over the response, so the evidence it gives a
+    step counts for few samples, while a load explains most of it (the criterion with all samples, or with a
+    many-step fit's whiter residual, took the misfit for eight loads and a delay of 8.9 s for 1.8). The delay is
+    searched over its whole range at each trial (the zone steps had pulled it). Returns ``(L, steps, ssr)``."""
+    # a load's response misfits as a recorded step's does: the steps found open zones too (two steps 1.1 s apart
+    # stood for one load of 1/(s+1)^3 in an FOPTD)
+    length = model.zones[0][1] - model.zones[0][0] if model.zones else 0.0
+    model.step_zones = [(ts, ts + length) for ts, _ in steps]
+    outside = [st for st in steps if _step_weight(model, st[0]) == 1.0]
+    L_out = _solve_delay(model, outside, bounds, dt)[0] if outside else L0
+    n_eff0 = effective_samples(_ssr(model, L_out, outside)[1])  # the misfit left with the loads elsewhere modelled
+    crit = _criterion(model, ssr, steps, n_eff0)
+    while any(_step_weight(model, ts) > 1.0 for ts, _ in steps):
+        outside = [st for st in steps if _step_weight(model, st[0]) == 1.0]
+        trials = [outside] + [steps[:j] + steps[j + 1 :] for j, st in enumerate(steps) if _step_weight(model, st[0]) > 1.0]
+        best = None
+        for rest in trials:
+            L_r, ssr_r = _solve_delay(model, rest, bounds, dt) if rest else (L0, ssr0)
+            c_r = _criterion(model, ssr_r, rest, n_eff0)
+            if best is None or c_r < best[0]:
+                best = (c_r, L_r, ssr_r, rest)
+            if rest is outside and c_r < crit:
+                break  # all the zone's steps out at once: the usual case of a structural misfit
+        assert best is not None
+        if best[0] >= crit:
+            break
+        crit, L, ssr, steps = best
+    return L, steps, ssr
 
 
 def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
@@ -670,9 +820,13 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     if max_steps <= 0:
         return _Fit(L0, [], ssr0, [(0, ssr0)])
     L, coef = _trimmed_delay(model, bounds, dt, ssr0, L0)
+    model.zones = _response_zones(model, model.changes, L, coef)
+    # a step in a response zone is judged with the effective sample size of the fit without steps (_zone_check):
+    # screened so before the joint refinements, the costly part (seconds on a misfit of 8000 samples)
+    n_eff0 = effective_samples(_ssr(model, L0, [])[1]) if model.zones else float(model.y.size)
     path = [(0, ssr0)]
     capped = False
-    steps = _scan_steps(model, L, coef, dt, max_steps)
+    steps = [st for st in _scan_steps(model, L, coef, dt, max_steps) if _step_weight(model, st[0]) == 1.0]
     if steps:  # (the delay is refined with the times; the search over the whole grid comes at the end)
         L, steps, ssr = _refine_jointly(model, L, steps, bounds)
         path.append((len(steps), ssr))
@@ -684,15 +838,18 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
     while True:
         cand = _best_step(model, L, steps, dt)
         # refining moves a real step's reduction a little, never from noise level to significance: skip the work
-        if cand is None or _criterion(model, ssr - cand[2], len(steps) + 1, n) >= _criterion(model, ssr, len(steps), n):
+        if cand is None or _criterion(model, ssr - cand[2], steps + [(cand[0], cand[1])], n) >= _criterion(model, ssr, steps, n):
             break
         if len(steps) >= max_steps:
             capped = True
             break
         trial = steps + [(cand[0], cand[1])]
+        if _step_weight(model, cand[0]) > 1.0 and (_criterion(model, ssr - cand[2], trial, n_eff0)
+                                                    >= _criterion(model, ssr, steps, n_eff0)):
+            break
         L_t, trial, _ = _refine_jointly(model, L, trial, bounds)
         L_t, ssr_t = _solve_delay(model, trial, bounds, dt)
-        if _criterion(model, ssr_t, len(trial), n) >= _criterion(model, ssr, len(steps), n):
+        if _criterion(model, ssr_t, trial, n) >= _criterion(model, ssr, steps, n):
             break
         L, steps, ssr = L_t, trial, ssr_t
         path.append((len(steps), ssr))
@@ -709,33 +866,55 @@ def _solve(model: _Integral, bounds, dt: float, max_steps: int) -> _Fit:
                 L, steps, ssr = L_t, trial, ssr_t
     ssr, resid = _ssr(model, L, steps)
     n_eff = effective_samples(resid)
-    crit = _criterion(model, ssr, len(steps), n_eff)
+    crit = _criterion(model, ssr, steps, n_eff)
     while steps:  # backward elimination
-        trials = [(_ssr(model, L, steps[:j] + steps[j + 1 :])[0], j) for j in range(len(steps))]
-        ssr_rm, j = min(trials)
-        c_rm = _criterion(model, ssr_rm, len(steps) - 1, n_eff)
+        trials = [(_criterion(model, ssr_j, rest, n_eff), ssr_j, j) for j in range(len(steps))
+                  for rest in [steps[:j] + steps[j + 1 :]] for ssr_j in [_ssr(model, L, rest)[0]]]
+        c_rm, ssr_rm, j = min(trials)
         if c_rm >= crit:
             break
         steps = steps[:j] + steps[j + 1 :]
         ssr, crit = ssr_rm, c_rm
         path.append((len(steps), ssr))
-    c0 = _criterion(model, ssr0, 0, n_eff)
+    c0 = _criterion(model, ssr0, [], n_eff)
     if not steps or c0 <= crit:
         return _Fit(L0, [], ssr0, path, criteria=[crit, c0])
+    if model.zones:
+        L, steps, ssr = _zone_check(model, L, steps, ssr, bounds, dt, L0, ssr0)
+        if not steps:
+            return _Fit(L0, [], ssr0, path + [(0, ssr0)], criteria=[crit, c0])
     L, steps, _ = _refine_jointly(model, L, sorted(steps), bounds)
     L, ssr = _solve_delay(model, steps, bounds, dt)
     if capped and len(steps) == max_steps:  # at the cap: would one more step pass the criterion the count is chosen by?
         cand = _best_step(model, L, steps, dt)
-        capped = cand is not None and _criterion(model, ssr - cand[2], len(steps) + 1, n_eff) < _criterion(model, ssr, len(steps), n_eff)
+        capped = cand is not None and _criterion(model, ssr - cand[2], steps + [(cand[0], cand[1])], n_eff) < _criterion(model, ssr, steps, n_eff)
     return _Fit(L, steps, ssr, path, criteria=[crit, c0], capped=capped and len(steps) == max_steps)
+
+
+def _history(data: StepData, u_in: np.ndarray, delay_max: float) -> float:
+    """Seconds at the log's start left out of the cost because the input before the log is unknown.
+
+    An effort that moves from the first sample: the first ``delay_max`` s are left out (the delay could reach back
+    before the log). An input that stays within ``_QUIET_TOL`` of its range of its first value for ``_QUIET_LEAD``
+    samples or more is a test started from rest (open loop, or a loop at rest feeding back its noise): it is taken
+    to have held that value before the log too (``HeldInput``), and nothing is left out.
+    Leaving out ``delay_max`` there would drop the rest before the step, the samples that tell the input bias from
+    the response (with ``--delay-max 10`` on a step at 8 s the fit saw a ramp and returned a negative gain).
+    """
+    span = float(np.ptp(u_in)) if u_in.size else 0.0
+    # still: within a few % of the input's range (a closed loop at rest feeds back only its noise)
+    moved = np.flatnonzero(np.abs(u_in - u_in[0]) > _QUIET_TOL * span)
+    lead = int(moved[0]) if moved.size else u_in.size
+    return 0.0 if lead >= _QUIET_LEAD else delay_max
 
 
 def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto"):
     u_in, saturated = _input(data, u_limit)
     dt = data.dt  # a median over the log: computed once
     held = HeldInput.bridging_gaps(data.t, u_in, dt)
-    win = _select(data, spans, saturated, history=delay_bounds[1])
+    win = _select(data, spans, saturated, history=_history(data, u_in, delay_bounds[1]))
     model = _Integral(held, win, structure)
+    model.changes = _recorded_changes(data, u_in)
     n_kept = model.y.size
     n_params = model.n_lin_fixed + 1
     if n_kept < max(_MIN_SAMPLES, n_params + 5):
@@ -743,8 +922,13 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     u_fit = np.concatenate([np.interp(t, data.t, u_in) for t in win.t])
     if np.ptp(u_fit) <= 1e-12 * max(1.0, np.abs(u_fit).max()):
         raise NotIdentifiableError("no excitation: the plant input is constant in the fitted window(s)")
-    sol = _solve(model, delay_bounds, dt, _max_steps(win, disturbances))
+    search = delay_bounds
+    if structure != "di":  # the rational structures' equation error can be lowest at a wrong delay: simulate to choose
+        search = _arbitrate_delay(model, delay_bounds, dt, _solve_delay(model, [], delay_bounds, dt)[0])[2]
+    sol = _solve(model, search, dt, _max_steps(win, disturbances))
     u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
+    if u_scale < 0.1 * float(np.ptp(u_fit)):  # an input that sits still most of the time (a step test): its range
+        u_scale = float(np.ptp(u_fit))
     # Steps that are not significant, or a pair that cancels, are dropped and the rest refitted: one weak step a
     # round (two close steps can each be insignificant and together not); every round drops one, so it ends by
     # the break with the estimates of the steps kept.
@@ -772,10 +956,11 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
             z = np.where(weak, np.abs(sizes) / np.maximum(size_se, 1e-300), np.inf)
             keep = [st for j, st in enumerate(sol.steps) if j != int(np.argmin(z))]
         if keep:  # the steps left had traded off against the dropped ones: delay and times again, together
-            L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), delay_bounds)
-        L, ssr = _solve_delay(model, keep, delay_bounds, dt)
+            L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), search)
+        L, ssr = _solve_delay(model, keep, search, dt)
         sol = _Fit(L, keep, ssr, sol.path, sol.criteria, sol.capped and len(keep) == len(sol.steps))
-    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit)
+    return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit,
+                   search)
 
 
 def _estimate(model: _Integral, sol: _Fit):
@@ -826,7 +1011,7 @@ def _check_gain(b0: float, se_b0: float, cause) -> None:
         )
 
 
-def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit):
+def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit, search):
     z = float(stats.norm.ppf(0.5 + confidence / 2.0))
     b0, L = float(beta[0]), float(sol.L)
     n_a = model.n_a
@@ -834,7 +1019,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     n_bias = model.nuisance.shape[1]
     se_steps = se[2 + n_a : 2 + n_a + len(sol.steps)]
     se_times = se[2 + n_a + len(sol.steps) :]
-    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, delay_bounds, dt))
+    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, search, dt))
     ssr = float(resid @ resid)
     centred = np.concatenate([model.y[r] - model.y[r].mean() for r in model.rows])
     sst = float(centred @ centred)
@@ -936,6 +1121,11 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
         loop=data.loop,
         units=data.units,
     )
+    try:
+        out.unmodelled = unmodelled_lag(model.held, win.spans, data.t, data.y, dt, model_obj, [ts for ts, _ in sol.steps],
+                                        delay_bounds)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        warnings.append(f"unmodelled dynamics not estimated ({exc})")
     if structure != "di":
         # the integral form's R^2 leans on the measured output's integrals: report the simulation's
         extra["fit_r2_integral_form"] = float(r2)
@@ -1078,9 +1268,18 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
             "n_params": k,
         }
     ranked = sorted(fits, key=lambda kind: criteria[kind]["bic"])
+    # A process that settles is not an integrator, whatever the criterion says of the misfits: a rational fit whose
+    # a0 is positive beyond its interval (a finite static gain) rules the double integrator out.
+    settles = [k for k in ("foptd", "soptd") if k in fits and fits[k].extra["a0_ci"][0] > 0.0]
+    if ranked[0] == "di" and settles:
+        ranked = [k for k in ranked if k != "di"] + ["di"]
     best = ranked[0]
     runner = ranked[1] if len(ranked) > 1 else None
     reason = f"{best} has the lowest BIC ({criteria[best]['bic']:.1f}"
+    if settles and "di" in fits and criteria["di"]["bic"] < criteria[best]["bic"]:
+        reason = (f"{best} has the lowest BIC but di's ({criteria[best]['bic']:.1f}; di {criteria['di']['bic']:.1f}, "
+                  f"ruled out: the process settles, {settles[0]} has a0 > 0 beyond its interval")
+        runner = None
     reason += f"; next {runner} {criteria[runner]['bic']:.1f}" if runner else ""
     reason += f"; n_eff = {n_eff:.0f} of {n} samples)"
     chosen = fits[best]

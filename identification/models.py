@@ -284,6 +284,11 @@ class IdentifiedAxis:
         ``angle`` (``y`` in rad) or ``rate`` (``y`` in rad/s).
     units : str
         Units and log fields the data came from (the reader's ``StepData.units``).
+    unmodelled : dict or None
+        How much the data disagree with the structure (``identification.unmodelled.unmodelled_lag``):
+        ``kind`` "lag" and ``tau`` (s), the lag ``tau_u`` whose weight ``tau_u s/(tau_u s + 1)`` bounds
+        ``|G_ref/(k G) - 1|`` over ``band`` (rad/s) for the fit one lag richer ``G_ref`` (``gain_ratio`` k;
+        ``tau`` 0: the richer fit is no better, ``None``: no lag bounds the gap). ``None`` when not estimated.
     """
 
     model: PlantModel
@@ -299,6 +304,7 @@ class IdentifiedAxis:
     disturbances: list[DisturbanceStep] = field(default_factory=list)
     loop: str = "angle"
     units: str = ""
+    unmodelled: dict[str, Any] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """The identified-axis JSON (docs/architecture.md); ``PlantModel.from_dict`` reads it back."""
@@ -316,6 +322,8 @@ class IdentifiedAxis:
             loop=self.loop,
             units=self.units,
         )
+        if self.unmodelled is not None:
+            out["unmodelled"] = dict(self.unmodelled)
         if self.extra:
             out["extra"] = self.extra
         return out

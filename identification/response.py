@@ -95,6 +95,10 @@ class HeldInput:
         j, delta = self._locate(s)
         return self.dd[j] + self.c[j] * delta + self.u[j] * delta * delta / 2.0
 
+    def integral(self, s: np.ndarray, k: int) -> np.ndarray:
+        """The ``k``-th integral (``k`` in 0..2; 0 is the held value itself) at each ``s``."""
+        return (self.value, self.first, self.second)[k](s)
+
 
 def discretize(den: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
     """First-order-hold discretisation ``(numd, dend)`` of ``s/den(s)`` at step ``dt`` (s).

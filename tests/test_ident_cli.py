@@ -17,9 +17,9 @@ from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, simulate
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _run(*args, stdin=None):
+def _run(*args, stdin=None, timeout=120):
     proc = subprocess.run(
-        [sys.executable, "-m", "cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=120
+        [sys.executable, "-m", "cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=timeout
     )
     return proc.returncode, proc.stdout, proc.stderr
 
@@ -96,3 +96,29 @@ def test_bad_input_is_one_line(tmp_path, content, args, match):
     assert code != 0 and out == ""
     lines = err.strip().splitlines()
     assert len(lines) == 1 and match in lines[0] and "Traceback" not in err, err
+
+
+def test_identify_open_loop_step_of_example2(tmp_path):
+    """Issue 21's case: the paper's Example 2 ``1/(s+1)^4``, 160 s at 50 Hz, a unit step at 8 s, 0.5 % noise on y.
+    ``--structure auto`` returned a double integrator with two phantom input changes; a plain least-squares fit
+    reaches R^2 0.998 (FOPTD) and 0.9994 (SOPTD): the fit must come within 0.5 % of it, settle (positive gain,
+    static gain 1 within 2 %), report no input change and its unmodelled-lag bound."""
+    from testkit.openloop import step_test
+
+    data = step_test([1.0], np.poly([-1.0] * 4), t_end=160.0, dt=0.02, t_step=8.0, seed=1)
+    path = tmp_path / "ex2.csv"
+    np.savetxt(path, np.column_stack([data.t, data.u, data.y]), delimiter=",", header="t,u,y", comments="", fmt="%.17g")
+    common = ("--delay-max", "10", "--no-u-limit", "--json")
+    code, out, err = _run("identify", str(path), "--structure", "auto", *common, timeout=600)
+    assert code == 0, err
+    roll = json.loads(out)["axes"]["roll"]
+    assert roll["structure"] in ("foptd", "soptd"), roll["extra"]["reason"]
+    assert roll["b0"] > 0 and roll["a0"] > 0 and abs(roll["b0"] / roll["a0"] - 1.0) < 0.02
+    assert roll["disturbances"] == []
+    assert roll["fit_r2"] >= 0.998 - 0.005
+    assert roll["unmodelled"]["kind"] == "lag" and roll["unmodelled"]["tau"] is not None
+    code, out, err = _run("identify", str(path), "--structure", "foptd", "--disturbances", "0", *common, timeout=600)
+    assert code == 0, err
+    roll = json.loads(out)["axes"]["roll"]
+    assert roll["fit_r2"] >= 0.998 - 0.005 and roll["b0"] > 0  # was R^2 0.67
+    assert roll["unmodelled"]["significant"] and roll["unmodelled"]["tau"] > 0.05  # an FOPTD of a 4th-order process

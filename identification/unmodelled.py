@@ -1,0 +1,188 @@
+"""What a fitted structure leaves out: an unmodelled-lag bound from a richer fit.
+
+The reference is the fitted model with one or two more (equal) lags, ``G_ref = k G(s) e^{-(L' - L)s} / (tau s + 1)^m``,
+``m`` in {1, 2} (the better fit; a higher-order tail has more phase than one lag gives), its gain, delay and lag
+fitted by output error (the model simulated from the recorded input, each window's free response,
+input bias and the fit's unrecorded steps re-estimated, as ``model_response`` does). The gap between the two is
+reported as the smallest ``tau_u`` whose lag weight covers it over the band a PID's crossover can reach::
+
+    |G_ref(jw) / (k G(jw)) - 1| <= |tau_u jw / (tau_u jw + 1)|   for 0 < w <= w_max
+
+(``k``, the static gain ratio, is reported apart: a lag weight is 0 at w = 0), ``w_max`` the frequency where the
+model's phase lag beyond its integrators reaches 180 deg. So ``k G(s)/(tau_u s + 1)``'s multiplicative disk
+holds the richer fit: a design that keeps its robustness for every plant ``G (1 + W Delta)``, ``|Delta| <= 1``,
+``W = tau_u s/(tau_u s + 1)``, keeps it on the process too.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import numpy as np
+from scipy import optimize, signal
+
+from identification.models import PlantModel
+from identification.response import HeldInput, discretize, filter_first_integral, free_responses
+from identification.uncertainty import effective_samples
+
+__all__ = ["unmodelled_lag"]
+
+_TAUS = 4  # lags tried per order (log-spaced), each with its delay searched: the cost of the bound (30-60 % of a fit)
+
+
+class _OutputError:
+    """Sum of squares of ``b0/den(s) e^{-Ls}`` simulated from the input on each window's uniform grid, the
+    window's free response, input bias and steps projected out (``b0`` shared)."""
+
+    def __init__(self, held: HeldInput, spans: Sequence[tuple[float, float]], t: np.ndarray, y: np.ndarray, dt: float,
+                 steps: Sequence[float]) -> None:
+        self.held, self.dt = held, dt
+        self.grids, self.ys, self.steps = [], [], []
+        for t0, t1 in spans:
+            tg = t0 + dt * np.arange(int(np.floor((t1 - t0) / dt + 1e-9)) + 1)
+            if tg.size < 8:
+                continue
+            self.grids.append(tg)
+            self.ys.append(np.interp(tg, t, y))
+            self.steps.append([ts for ts in steps if t0 < ts < t1])
+        self.n = int(sum(g.size for g in self.grids))
+
+    def prepare(self, den: np.ndarray):
+        sg = discretize(den, self.dt)
+        qs = []
+        for tg, st in zip(self.grids, self.steps):
+            cols = [free_responses(sg, tg.size), filter_first_integral(sg, tg - tg[0])[:, None]]
+            cols += [filter_first_integral(sg, np.maximum(tg - ts, 0.0))[:, None] for ts in st]
+            x = np.column_stack(cols)
+            scale = np.linalg.norm(x, axis=0)
+            scale[scale == 0.0] = 1.0
+            q, r = np.linalg.qr(x / scale)
+            qs.append(q[:, np.abs(np.diag(r)) > 1e-10 * max(1.0, float(np.abs(np.diag(r)).max()))])
+        return sg, qs
+
+    def residual(self, prepared, L: float) -> tuple[float, np.ndarray, float]:
+        """``(ssr, residual, b0)`` at delay ``L``."""
+        sg, qs = prepared
+        xs, ys = [], []
+        for tg, y, q in zip(self.grids, self.ys, qs):
+            f = filter_first_integral(sg, self.held.first(tg - L))
+            xs.append(f - q @ (q.T @ f))
+            ys.append(y - q @ (q.T @ y))
+        x, yv = np.concatenate(xs), np.concatenate(ys)
+        xx = float(x @ x)
+        b0 = float(x @ yv) / xx if xx > 1e-300 else 0.0
+        r = yv - b0 * x
+        return float(r @ r), r, b0
+
+    def best_delay(self, prepared, lo: float, hi: float) -> tuple[float, float, np.ndarray, float]:
+        """``(L, ssr, residual, b0)`` with ``L`` searched in ``[lo, hi]``."""
+        if hi - lo <= 1e-9:
+            ssr, r, b0 = self.residual(prepared, lo)
+            return lo, ssr, r, b0
+        with np.errstate(all="ignore"):
+            res = optimize.minimize_scalar(lambda L: self.residual(prepared, float(L))[0], bounds=(lo, hi),
+                                           method="bounded", options={"xatol": self.dt / 4.0})
+        L = float(res.x)
+        ssr, r, b0 = self.residual(prepared, L)
+        return L, ssr, r, b0
+
+
+def _band(model: PlantModel, dt: float, t_scale: float) -> np.ndarray:
+    """Frequencies (rad/s) from ``w_max/1000`` up to ``w_max``: where the model's phase lag beyond its integrators
+    reaches 180 deg (a PID's crossover lies below), at most half the Nyquist frequency."""
+    w = np.geomspace(1e-3 / t_scale, min(1e3 / t_scale, math.pi / (2.0 * dt)), 400)
+    _, h = signal.freqs(model.num, model.den, worN=w)
+    integrators = len(model.den) - len(np.trim_zeros(np.asarray(model.den, dtype=float), "b"))
+    excess = np.unwrap(np.angle(h)) + integrators * math.pi / 2.0 - w * model.L
+    over = np.flatnonzero(excess <= -math.pi)
+    w_max = float(w[over[0]]) if over.size else float(w[-1])
+    return np.geomspace(w_max / 1000.0, w_max, 200)
+
+
+def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.ndarray, y: np.ndarray, dt: float,
+                   model: PlantModel, steps: Sequence[float], delay_bounds: tuple[float, float]) -> dict[str, Any]:
+    """The ``unmodelled`` field of an identified axis: the lag bound of the richer fit.
+
+    Parameters
+    ----------
+    held : HeldInput
+        The plant input the fit used.
+    spans : sequence of (float, float)
+        The fitted windows, s.
+    t, y : ndarray
+        The data's times (s) and output.
+    dt : float
+        Sample interval, s.
+    model : PlantModel
+        The fitted model.
+    steps : sequence of float
+        Times (s) of the fit's unrecorded input steps.
+    delay_bounds : (float, float)
+        The fit's delay search range, s.
+
+    Returns
+    -------
+    dict
+        ``kind`` ("lag"), ``tau`` (s, the bound ``tau_u``; 0 when no lag fits better than none, ``None`` when no
+        lag covers the gap in the band), ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s),
+        ``max_rel_error`` (the largest ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is
+        better by BIC, with its residual's effective sample size), and the reference:
+        ``reference_lag`` (s, its ``tau``), ``reference_lags`` (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by
+        output error).
+    """
+    oe = _OutputError(held, spans, t, y, dt, steps)
+    den = np.asarray(model.den, dtype=float)
+    a = model.a
+    t_sum = (a[1] / a[0] if model.order == 2 else 1.0 / a[0]) if a[0] > 0 else 0.0
+    t_scale = max(model.L + t_sum, 10.0 * dt)
+    lo, hi = delay_bounds
+    base = oe.prepare(den)
+    L0 = model.L  # the model as fitted, simulated
+    ssr0, r0, _ = oe.residual(base, L0)
+    best = (ssr0, 0.0, 1, L0, r0)
+
+    def fit_lag(tau: float, m: int, search: bool = False):
+        """``(L, ssr, residual)`` of the model with ``m`` lags ``tau``: the delay shortened by the lags' sum (what
+        they add at low frequency), or searched around it."""
+        prep = oe.prepare(np.polymul(den, np.poly(np.full(m, -1.0 / tau)) * tau**m))
+        if search:
+            return oe.best_delay(prep, max(lo, model.L - 2.0 * m * tau - dt), min(max(hi, lo), model.L + dt))[:3]
+        L = max(lo, model.L - m * tau)
+        return (L,) + oe.residual(prep, L)[:2]
+
+    for m in (1, 2):  # one lag more, or two equal ones (a higher-order tail: one lag underestimates its phase)
+        if m == 2 and best[1] == 0.0:
+            break  # no lag helped: two will not
+        for tau in np.geomspace(dt, 2.0 * t_scale / m, _TAUS):
+            L, ssr, r = fit_lag(float(tau), m)
+            if ssr < best[0]:
+                best = (ssr, float(tau), m, L, r)
+    ssr, tau, m, L_ref, resid = best
+    if tau > 0:  # refine the lag around the best of the grid, then its delay
+        step = (2.0 * t_scale / dt) ** (1.0 / (_TAUS - 1))
+        res = optimize.minimize_scalar(lambda x: fit_lag(math.exp(x), m)[1], bounds=(math.log(tau / step), math.log(tau * step)),
+                                       method="bounded", options={"xatol": 0.25})
+        if res.fun < ssr:
+            tau = math.exp(float(res.x))
+        L_s, ssr_s, r_s = fit_lag(tau, m, search=True)
+        if ssr_s <= ssr or res.fun < ssr:
+            L_ref, ssr, resid = L_s, ssr_s, r_s
+    n_eff = effective_samples(resid) if resid.size > 8 else 1.0
+    # one more parameter (the lag): BIC's price
+    significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
+    w = _band(model, dt, t_scale)
+    out: dict[str, Any] = {"kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
+                           "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
+                           "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
+    if tau <= 0.0:  # no lag fits better than none
+        return out
+    s = 1j * w
+    ratio = np.exp(-s * (L_ref - model.L)) / (tau * s + 1.0) ** m  # G_ref / (k G), k = G_ref(0)/G(0)
+    # the reference's static gain over the model's (same denominator but the lag: the ratio of the b0)
+    k = float(oe.residual(oe.prepare(np.polymul(den, np.poly(np.full(m, -1.0 / tau)) * tau**m)), L_ref)[2] / model.b0)
+    delta = np.abs(ratio - 1.0)
+    need = np.where(delta < 1.0, delta / (w * np.sqrt(np.maximum(1.0 - delta**2, 1e-300))), np.inf)
+    tau_u = float(np.max(need))
+    out.update(tau=tau_u if math.isfinite(tau_u) else None, gain_ratio=k, max_rel_error=float(delta.max()))
+    return out

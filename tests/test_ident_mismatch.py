@@ -1,0 +1,110 @@
+"""Identification under model mismatch: step tests of processes of higher order than the structure.
+
+The truth table of issue 21 (``bench/identification_mismatch.py`` prints it with timings): open-loop and
+closed-loop step tests, 0.5 % noise, of the higher-order and non-minimum-phase processes of ``bench/quality.py``
+and the paper's Examples 1 and 2. FOPTD and SOPTD fits must reach an R^2 within 0.5 % of the direct least-squares
+fit of the same structure (``scipy.optimize.least_squares`` on the simulated response, ``testkit.openloop``),
+have a positive gain and report no unrecorded input change (the records have none). The unmodelled-lag bound is
+checked against the true process, and real loads in the same records must still be found.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import signal
+
+from bench.identification_mismatch import R2_TOL, mismatch_processes, record, run_case
+from identification import fit_axis
+from testkit.openloop import step_test
+
+PROCS = {p.name: p for p in mismatch_processes()}
+EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
+
+
+#: Cases that do not pass yet (bench/identification_mismatch.py measured them; docs/identification.md, Limits):
+#: strict, so a fix shows. SOPTD of the first-order Example 1 (an over-parameterized pole: a negative gain), SOPTD
+#: of the inverse response (1-2s)/(s+1)^3 (b0's standard error over 50 %: refused), and one phantom step of the
+#: FOPTD of 1/(s+1)^8 open loop.
+KNOWN = {("ex1 tank", "open", "soptd"), ("ex1 tank", "closed", "soptd"), ("nmp a=2", "open", "soptd"),
+         ("nmp a=2", "closed", "soptd"), ("1/(s+1)^8", "open", "foptd")}
+CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason="known limit"))
+         if (name, mode, structure) in KNOWN else (name, mode, structure)
+         for name in sorted(PROCS) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
+
+
+@pytest.mark.parametrize("name, mode, structure", CASES)
+def test_mismatch_truth_table(name, mode, structure, _rows={}):  # noqa: B006 (a cache: each record fitted once)
+    if (name, mode) not in _rows:
+        _rows[(name, mode)] = {r["structure"]: r for r in run_case(PROCS[name], mode)}
+    for row in [_rows[(name, mode)][structure]]:
+        what = f"{name} {mode}-loop {row['structure']}: {row.get('model', row['error'])}"
+        assert not row["error"], what
+        assert row["r2"] >= row["ref_r2"] - R2_TOL, f"{what}: R^2 {row['r2']:.5f}, least squares {row['ref_r2']:.5f}"
+        assert row["gain"] > 0, what
+        assert not row["disturbances"], f"{what}: unrecorded input changes reported: {row['disturbances']}"
+
+
+def test_issue_example2_auto_is_not_an_integrator():
+    """The issue's case: 160 s at 50 Hz, a unit step at 8 s, 0.5 % noise, --structure auto --delay-max 10."""
+    data = step_test([1.0], EX2, t_end=160.0, dt=0.02, t_step=8.0, seed=1)
+    fit = fit_axis(data, "auto", delay_bounds=(0.0, 10.0), u_limit=None)
+    assert fit.extra["structure_choice"] != "di", fit.extra["reason"]
+    assert fit.model.b0 > 0 and fit.model.a0 > 0
+    assert abs(fit.model.b0 / fit.model.a0 - 1.0) < 0.02  # static gain 1, the record settles (2 %: the noise)
+    assert not fit.disturbances
+    assert fit.fit_r2 > 0.998 - R2_TOL  # the issue's least-squares FOPTD reaches 0.998, SOPTD 0.9994
+
+
+def test_unmodelled_lag_bounds_the_true_process():
+    """The FOPTD of 1/(s+1)^4 leaves out lags. The bound tau_u covers the richer fit over the whole band, and the
+    true process's |G_true/(k G) - 1| over its lower half (up to w_max/2, a PID's crossover region at Ms 1.4),
+    within 0.01 (the fits' error at low frequency, where both are small); near w_max (the model's phase
+    crossover) the step test no longer shows the tail: 0.44 true for 0.31 (documented in docs/identification.md).
+    tau_u is of the size of the lags left out (between 0.05 s and the 3 s they sum to beyond the kept one)."""
+    data = step_test([1.0], EX2, t_end=160.0, dt=0.02, t_step=8.0, seed=1)
+    fit = fit_axis(data, "foptd", delay_bounds=(0.0, 10.0), u_limit=None)
+    um = fit.to_dict()["unmodelled"]
+    assert um["kind"] == "lag" and um["significant"], um
+    tau = um["tau"]
+    assert 0.05 < tau < 3.0, um
+    w = np.geomspace(um["band"][0], um["band"][1] / 2.0, 100)
+    _, g_true = signal.freqs([1.0], EX2, worN=w)
+    _, g = signal.freqs(fit.model.num, fit.model.den, worN=w)
+    rel = np.abs(g_true / (um["gain_ratio"] * g * np.exp(-1j * w * fit.model.L)) - 1.0)
+    bound = np.abs(tau * 1j * w / (tau * 1j * w + 1.0))
+    assert np.all(rel <= bound + 0.01), float(np.max(rel - bound))
+    # the contract over the whole band: the bound covers the richer fit the JSON names
+    w = np.geomspace(*um["band"], 200)
+    gap = np.abs(np.exp(-1j * w * (um["reference_L"] - fit.model.L)) / (um["reference_lag"] * 1j * w + 1.0) ** um["reference_lags"] - 1.0)
+    assert np.all(gap <= np.abs(tau * 1j * w / (tau * 1j * w + 1.0)) + 1e-9)
+
+
+def test_no_unmodelled_lag_where_the_structure_is_right():
+    """A true FOPTD ``e^{-s}/(2 s + 1)`` fitted as FOPTD: nothing left out beyond the noise (tau_u < 5 % of T)."""
+    data = step_test([1.0], [2.0, 1.0], 1.0, t_end=120.0, dt=0.02, t_step=6.0, seed=3)
+    fit = fit_axis(data, "foptd", delay_bounds=(0.0, 7.5), u_limit=None)
+    assert fit.unmodelled is not None
+    assert fit.unmodelled["tau"] is not None and fit.unmodelled["tau"] < 0.1, fit.unmodelled
+    np.testing.assert_allclose([fit.model.b0 / fit.model.a0, 1.0 / fit.model.a0, fit.model.L], [1.0, 2.0, 1.0], rtol=0.03)
+
+
+@pytest.mark.parametrize("structure", ["foptd", "soptd"])
+def test_a_real_load_is_still_found(structure):
+    """An unrecorded input step of 0.3 (30 % of the test step) at 60 s in an open-loop step test of 1/(s+1)^3
+    (the step at 6 s): found within 0.3 s and 10 %, and nothing else (a load in the step's response zone is a
+    limit, docs/identification.md)."""
+    t_load = 60.0
+    proc = PROCS["1/(s+1)^3"]
+    data, delay_max = record(proc, "open", seed=2)
+    from testkit.openloop import simulate_input
+
+    load = np.where(data.t >= t_load - 1e-9, 0.3, 0.0)
+    y = data.y + simulate_input(proc.num, proc.den, proc.L, data.t, load)
+    data = type(data)(t=data.t, u=data.u, y=y, axis=data.axis, source="open-loop step with a load")
+    fit = fit_axis(data, structure, delay_bounds=(0.0, delay_max), u_limit=None)
+    assert len(fit.disturbances) == 1, fit.disturbances
+    d = fit.disturbances[0]
+    # a step's time is where the output shows it: the model's delay after the change of the input
+    assert abs(d.t - fit.model.L - t_load) < 0.3 and abs(d.size - 0.3) < 0.03, (d, fit.model)
+    assert fit.model.b0 > 0
