@@ -31,7 +31,6 @@ from identification.data import StepData
 from identification.exceptions import IdentificationError, NotIdentifiableError
 from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
-from identification.segment import setpoint_steps
 from identification.uncertainty import effective_samples, hac_covariance
 from identification.unmodelled import _OutputError, unmodelled_lag
 
@@ -428,16 +427,46 @@ def _step_weight(model: _Integral, ts: float) -> float:
 
 
 def _recorded_changes(data: StepData, u_in: np.ndarray) -> list[float]:
-    """Times (s) of the recorded input changes: a jump of the plant input of a quarter of its range or more in one
-    sample (an open-loop step, a proportional kick; none if they come more than once per 5 s), and the set-point's
-    steps where the log has it."""
-    span = float(np.ptp(u_in))
-    jumps = np.flatnonzero(np.abs(np.diff(u_in)) >= 0.25 * span) + 1 if span > 0 else np.array([], dtype=int)
-    # jumps as common as once per 5 s are the effort's noise (a derivative term on a quantized angle), not changes
-    times = [float(data.t[j]) for j in jumps] if jumps.size <= float(np.ptp(data.t)) / 5.0 else []
-    if data.r is not None:
-        times += [float(data.t[j]) for j in setpoint_steps(data.t, data.r, None, 0.5)]
+    """Times (s) of the recorded input changes: where the plant input or the set-point jumps by a quarter of its
+    range or more in one sample and then holds its new level (:func:`_held_jumps`): an open-loop step, a set-point
+    step. None from a signal whose jumps come more than once per 5 s.
+
+    A signal that moves on after its jump is not a step test's input: a proportional kick (the set-point's step is
+    there too), a derivative spike, and in a rate loop both the effort and the reference (the attitude controller's
+    output, which jumps at an attitude step and decays with the error; PX4's rate set-point would open a zone every
+    few seconds and the load steps of its torque disturbances were judged as misfit).
+    """
+    dur = float(np.ptp(data.t))
+    times: list[float] = []
+    for x in (u_in, data.r):
+        if x is None:
+            continue
+        idx = _held_jumps(data.t, np.asarray(x, dtype=float))
+        if idx.size <= dur / 5.0:
+            times += [float(data.t[j]) for j in idx]
     return sorted(set(times))
+
+
+def _held_jumps(t: np.ndarray, x: np.ndarray, hold: float = 0.5) -> np.ndarray:
+    """Indices ``j`` where ``x`` jumps by a quarter of its range or more from ``x[j-1]`` and stays within
+    ``_QUIET_TOL`` of its range of ``x[j]`` for ``hold`` s and at least ``_QUIET_LEAD`` samples."""
+    span = float(np.ptp(x)) if x.size else 0.0
+    if not span > 0.0:
+        return np.array([], dtype=int)
+    dt = float(np.median(np.diff(t)))
+    n = max(_QUIET_LEAD, int(math.ceil(hold / dt)) if dt > 0 else _QUIET_LEAD)
+    jumps = np.flatnonzero(np.abs(np.diff(x)) >= 0.25 * span) + 1
+    held = [j for j in jumps if j + n <= x.size and float(np.max(np.abs(x[j : j + n] - x[j]))) <= _QUIET_TOL * span]
+    return np.asarray(held, dtype=int)
+
+
+def _settle_sum(model: _Integral, coef: np.ndarray) -> float:
+    """``T_sum`` (s) of the fit ``coef = [b0, a...]``: ``a1/a0`` or ``1/a0``, the sum of its time constants; 0 if it
+    does not settle (an integrator, ``a0 <= 0``)."""
+    a = coef[1 : 1 + model.n_a]  # a_{k-1} first
+    if not model.n_a or not a[-1] > 0.0:
+        return 0.0
+    return max(float(a[-2] / a[-1]) if model.n_a == 2 else float(1.0 / a[-1]), 0.0)
 
 
 def _response_zones(model: _Integral, changes: Sequence[float], L0: float, coef: np.ndarray) -> list[tuple[float, float]]:
@@ -451,11 +480,7 @@ def _response_zones(model: _Integral, changes: Sequence[float], L0: float, coef:
     """
     if not changes:
         return []
-    a = coef[1 : 1 + model.n_a]  # a_{k-1} first
-    t_sum = 0.0
-    if model.n_a and a[-1] > 0.0:
-        t_sum = float(a[-2] / a[-1]) if model.n_a == 2 else float(1.0 / a[-1])
-    length = 5.0 * (L0 + max(t_sum, 0.0))
+    length = 5.0 * (L0 + _settle_sum(model, coef))
     duration = sum(t1 - t0 for t0, t1 in model.win.spans)
     length = min(length, 0.5 * duration)
     # from a little before the change: a step fitted to the misfit of the change's first moments (an inverse
@@ -740,8 +765,11 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
     if not hi > lo:
         return L_best, _solve_delay(model, [], bounds, dt)[1], bounds
     # in pieces, each with its own initial conditions and input bias: an unrecorded load then spoils only the piece
-    # it starts in (about equally for every candidate), where the whole windows' fit is wrong at every delay
-    pm = _in_pieces(model, lambda t0, t1: 8) or model
+    # it starts in (about equally for every candidate), where the whole windows' fit is wrong at every delay. A piece
+    # spans 5 settling times of the best fit at least: shorter, its free response fits anything (PX4's 2 s attitude
+    # step windows of a 1.7 s rate lag, cut in 8, chose L = 0.15 s for 0.034 s and a negative gain)
+    piece = 5.0 * (L_best + _settle_sum(model, _shared_coef(model, L_best)))
+    pm = _in_pieces(model, lambda t0, t1: int(np.clip((t1 - t0) // piece, 1, 8)) if piece > 0 else 8) or model
     grid = pm.delay_grid(bounds, dt)[0]
     cands = [L_best]
     for m in (model, pm):
