@@ -797,6 +797,8 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
         if np.isfinite(ssr_oe) and (best_key is None or key < best_key):
             best, best_key = (ssr_oe, L), key
     L = best[1]
+    if abs(L - L_best) < dt:  # the equation error's own minimum: its search range as it was
+        return L_best, _ssr(model, L_best, [])[0], bounds
     width = max(0.1 * (hi - lo), 10.0 * dt)
     return L, _ssr(model, L, [])[0], (max(lo, L - width), min(hi, L + width))
 
@@ -955,8 +957,11 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         search = _arbitrate_delay(model, delay_bounds, dt, _solve_delay(model, [], delay_bounds, dt)[0])[2]
     sol = _solve(model, search, dt, _max_steps(win, disturbances))
     u_scale = float(np.percentile(np.abs(u_fit - np.median(u_fit)), 95))
-    if u_scale < 0.1 * float(np.ptp(u_fit)):  # an input that sits still most of the time (a step test): its range
-        u_scale = float(np.ptp(u_fit))
+    # an input held between a few changes (a step test: 95 % of it can sit at one level, the percentile 0): its
+    # range. Not an effort that moves every sample with rare large peaks (ArduCopter's rate loop: its range would
+    # drop its real load steps as small)
+    if np.mean(np.abs(np.diff(u_fit)) <= 1e-9 * float(np.ptp(u_fit))) >= 0.9:
+        u_scale = max(u_scale, float(np.ptp(u_fit)))
     # Steps that are not significant, or a pair that cancels, are dropped and the rest refitted: one weak step a
     # round (two close steps can each be insignificant and together not); every round drops one, so it ends by
     # the break with the estimates of the steps kept.
