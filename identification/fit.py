@@ -1157,6 +1157,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     try:
         out.unmodelled = unmodelled_lag(model.held, win.spans, data.t, data.y, dt, model_obj, [ts for ts, _ in sol.steps],
                                         delay_bounds)
+        extra["unmodelled"] = out.unmodelled  # where bench/quality.py's from-data designs read it
     except (np.linalg.LinAlgError, ValueError) as exc:
         warnings.append(f"unmodelled dynamics not estimated ({exc})")
     if structure != "di":

@@ -288,7 +288,10 @@ class IdentifiedAxis:
         How much the data disagree with the structure (``identification.unmodelled.unmodelled_lag``):
         ``kind`` "lag" and ``tau`` (s), the lag ``tau_u`` whose weight ``tau_u s/(tau_u s + 1)`` bounds
         ``|G_ref/(k G) - 1|`` over ``band`` (rad/s) for the fit one lag richer ``G_ref`` (``gain_ratio`` k;
-        ``tau`` 0: the richer fit is no better, ``None``: no lag bounds the gap). ``None`` when not estimated.
+        ``tau`` 0: the richer fit is no better, ``None``: no lag bounds the gap), and the same bound as
+        ``tuning.Unmodelled`` reads it: ``weight`` ``[[tau_u, 0], [tau_u, 1]]`` when significant, else ``None``;
+        ``lag_s`` ``None``. ``None`` when not estimated. ``extra["unmodelled"]`` is the same dict (not repeated in
+        :meth:`to_dict`).
     """
 
     model: PlantModel
@@ -324,6 +327,6 @@ class IdentifiedAxis:
         )
         if self.unmodelled is not None:
             out["unmodelled"] = dict(self.unmodelled)
-        if self.extra:
-            out["extra"] = self.extra
+        if self.extra:  # its mirror of unmodelled (the object's readers) once in the JSON
+            out["extra"] = {k: v for k, v in self.extra.items() if k != "unmodelled"}
         return out

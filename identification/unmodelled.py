@@ -124,7 +124,9 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     Returns
     -------
     dict
-        ``kind`` ("lag"), ``tau`` (s, the bound ``tau_u``; 0 when no lag fits better than none, ``None`` when no
+        ``weight`` (``[[tau_u, 0], [tau_u, 1]]``: ``W(s) = tau_u s/(tau_u s + 1)`` as ``tuning.Unmodelled``'s
+        ``(num, den)``, when the richer fit is significant and a lag bounds the gap; else ``None``), ``lag_s``
+        (``None``: the weight holds the bound), ``source`` ("identification"), ``kind`` ("lag"), ``tau`` (s, the bound ``tau_u``; 0 when no lag fits better than none, ``None`` when no
         lag covers the gap in the band), ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s),
         ``max_rel_error`` (the largest ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is
         better by BIC, with its residual's effective sample size), and the reference:
@@ -172,7 +174,9 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     # one more parameter (the lag): BIC's price
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
     w = _band(model, dt, t_scale)
-    out: dict[str, Any] = {"kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
+    # lag_s / weight: the bound in tuning.Unmodelled's terms (what `mavtune design --model-file` reads)
+    out: dict[str, Any] = {"lag_s": None, "weight": None, "source": "identification",
+                           "kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
                            "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
                            "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
     if tau <= 0.0:  # no lag fits better than none
@@ -185,4 +189,8 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     need = np.where(delta < 1.0, delta / (w * np.sqrt(np.maximum(1.0 - delta**2, 1e-300))), np.inf)
     tau_u = float(np.max(need))
     out.update(tau=tau_u if math.isfinite(tau_u) else None, gain_ratio=k, max_rel_error=float(delta.max()))
+    if significant and math.isfinite(tau_u) and tau_u > 0.0:
+        # the multiplicative weight W = tau_u s/(tau_u s + 1) itself: it covers the gap (a lag_s corner would be
+        # one plant of its set, model/(tau_u s + 1), whose gap to the model is |W| exactly)
+        out["weight"] = [[tau_u, 0.0], [tau_u, 1.0]]
     return out

@@ -122,3 +122,10 @@ def test_identify_open_loop_step_of_example2(tmp_path):
     roll = json.loads(out)["axes"]["roll"]
     assert roll["fit_r2"] >= 0.998 - 0.005 and roll["b0"] > 0  # was R^2 0.67
     assert roll["unmodelled"]["significant"] and roll["unmodelled"]["tau"] > 0.05  # an FOPTD of a 4th-order process
+    # the contract with tuning: the design holds its Ms over the weight W = tau_u s/(tau_u s + 1) the file carries
+    tau_u = roll["unmodelled"]["tau"]
+    assert roll["unmodelled"]["weight"] == [[tau_u, 0.0], [tau_u, 1.0]] and "unmodelled" not in roll["extra"]
+    code, out, err = _run("design", "--model-file", "-", "--settling", "20", "--json", stdin=json.dumps(roll))
+    assert code == 0, err
+    held = json.loads(out)["optimization"]["unmodelled"]
+    assert held["weight"] == [[tau_u, 0.0], [tau_u, 1.0]] and held["source"] == "model file", held
