@@ -32,7 +32,7 @@ from identification.exceptions import IdentificationError, NotIdentifiableError
 from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 from identification.response import HeldInput, discretize, filter_first_integral, free_responses
 from identification.uncertainty import effective_samples, hac_covariance
-from identification.unmodelled import _OutputError, unmodelled_lag
+from identification.lagbound import _OutputError, unmodelled_lag
 
 __all__ = ["fit_axis", "model_response", "default_structure", "DEFAULT_DELAY_BOUNDS", "DEFAULT_U_LIMIT"]
 
@@ -766,10 +766,10 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
         return L_best, _solve_delay(model, [], bounds, dt)[1], bounds
     # in pieces, each with its own initial conditions and input bias: an unrecorded load then spoils only the piece
     # it starts in (about equally for every candidate), where the whole windows' fit is wrong at every delay. A piece
-    # spans 5 settling times of the best fit at least: shorter, its free response fits anything (PX4's 2 s attitude
-    # step windows of a 1.7 s rate lag, cut in 8, chose L = 0.15 s for 0.034 s and a negative gain)
-    piece = 5.0 * (L_best + _settle_sum(model, _shared_coef(model, L_best)))
-    pm = _in_pieces(model, lambda t0, t1: int(np.clip((t1 - t0) // piece, 1, 8)) if piece > 0 else 8) or model
+    # spans twice the longest delay tried at least: its own initial conditions take up what came before it, so the
+    # delay shows only in the response to its own input (PX4's 2 s attitude-step windows, delays up to 0.5 s, cut
+    # in 8, chose L = 0.15 s for 0.034 s and a negative gain)
+    pm = _in_pieces(model, lambda t0, t1: int(np.clip((t1 - t0) // (2.0 * hi), 1, 8))) or model
     grid = pm.delay_grid(bounds, dt)[0]
     cands = [L_best]
     for m in (model, pm):

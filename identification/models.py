@@ -285,7 +285,7 @@ class IdentifiedAxis:
     units : str
         Units and log fields the data came from (the reader's ``StepData.units``).
     unmodelled : dict or None
-        How much the data disagree with the structure (``identification.unmodelled.unmodelled_lag``):
+        How much the data disagree with the structure (``identification.lagbound.unmodelled_lag``):
         ``kind`` "lag" and ``tau`` (s), the lag ``tau_u`` whose weight ``tau_u s/(tau_u s + 1)`` bounds
         ``|G_ref/(k G) - 1|`` over ``band`` (rad/s) for the fit one lag richer ``G_ref`` (``gain_ratio`` k;
         ``tau`` 0: the richer fit is no better, ``None``: no lag bounds the gap), and the same bound as
