@@ -126,12 +126,12 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     dict
         ``weight`` (``[[tau_u, 0], [tau_u, 1]]``: ``W(s) = tau_u s/(tau_u s + 1)`` as ``tuning.Unmodelled``'s
         ``(num, den)``, when the richer fit is significant and a lag bounds the gap; else ``None``), ``lag_s``
-        (``None``: the weight holds the bound), ``source`` ("identification"), ``kind`` ("lag"), ``tau`` (s, the bound ``tau_u``; 0 when no lag fits better than none, ``None`` when no
-        lag covers the gap in the band), ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s),
-        ``max_rel_error`` (the largest ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is
-        better by BIC, with its residual's effective sample size), and the reference:
-        ``reference_lag`` (s, its ``tau``), ``reference_lags`` (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by
-        output error).
+        (``None``: the weight holds the bound), ``source`` ("identification"), ``kind`` ("lag"), ``tau`` (s, the
+        bound ``tau_u``; 0 when no lag fits better than none, ``None`` when no lag covers the gap in the band),
+        ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s), ``max_rel_error`` (the largest
+        ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is better by BIC, with its residual's
+        effective sample size), and the reference: ``reference_lag`` (s, its ``tau``), ``reference_lags``
+        (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by output error).
     """
     oe = _OutputError(held, spans, t, y, dt, steps)
     den = np.asarray(model.den, dtype=float)
