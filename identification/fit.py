@@ -992,8 +992,51 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
             L, keep, _ = _refine_jointly(model, sol.L, sorted(keep), search)
         L, ssr = _solve_delay(model, keep, search, dt)
         sol = _Fit(L, keep, ssr, sol.path, sol.criteria, sol.capped and len(keep) == len(sol.steps))
+    # steps in a recorded change's response zone (not a found step's: those moved with the refinements)
+    zoned = [st for st in sol.steps if any(a <= st[0] <= b for a, b in model.zones)]
+    if structure != "di" and zoned:
+        rest = [st for st in sol.steps if st not in zoned]
+        L_r, ssr_r = _solve_delay(model, rest, search, dt)
+        alt = _Fit(L_r, rest, ssr_r, sol.path, sol.criteria)
+        if _richer_explains(data, model, win, dt, delay_bounds, sol, beta, alt, _estimate(model, alt)[0]):
+            sol = alt
+            beta, resid, se, bandwidth = _estimate(model, sol)
     return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit,
                    search)
+
+
+def _plant(model: _Integral, beta: np.ndarray, L: float) -> PlantModel:
+    a = beta[1 : 1 + model.n_a]
+    if model.n_a == 1:
+        return PlantModel(b0=float(beta[0]), a0=float(a[0]), L=L)
+    return PlantModel(b0=float(beta[0]), a0=float(a[1]), a1=float(a[0]), b1=0.0, L=L)
+
+
+def _richer_explains(data, model: _Integral, win, dt: float, delay_bounds, sol: _Fit, beta, alt: _Fit, beta_alt) -> bool:
+    """Whether the structure with one or two more lags (:func:`identification.lagbound.unmodelled_lag`'s richer
+    fit) and without the steps in response zones (``alt``) simulates the data as well as the fit with them
+    (``sol``), by output error: then they are the structure's misfit, not loads (the FOPTD of a step test of
+    ``1/(s+1)^8`` took a step of -0.35 thirteen seconds after the real one, its static gain 1.5 for 1)."""
+    t_all, y_all = data.t, data.y
+    try:
+        with np.errstate(all="ignore"):
+            m_s, m_a = _plant(model, beta, sol.L), _plant(model, beta_alt, alt.L)
+            oe_s = _OutputError(model.held, win.spans, t_all, y_all, dt, [ts for ts, _ in sol.steps])
+            ssr_s = oe_s.residual(oe_s.prepare(np.asarray(m_s.den, dtype=float)), sol.L)[0]
+            oe_a = _OutputError(model.held, win.spans, t_all, y_all, dt, [ts for ts, _ in alt.steps])
+            ssr_a, r_a, _ = oe_a.residual(oe_a.prepare(np.asarray(m_a.den, dtype=float)), alt.L)
+            ref = unmodelled_lag(model.held, win.spans, t_all, y_all, dt, m_a, [ts for ts, _ in alt.steps], delay_bounds)
+    except (np.linalg.LinAlgError, ValueError):
+        return False
+    ssr_ref = ref["ssr_ratio"] * ssr_a
+    if not (np.isfinite(ssr_ref) and np.isfinite(ssr_s) and ssr_s > 0.0):
+        return False
+    # BIC with the misfit's effective sample size: the lag costs one parameter, each step what _criterion asks of
+    # it there (_STEP_PENALTY times its zone weight)
+    n_eff = effective_samples(r_a) if r_a.size > 8 else float(r_a.size)
+    k = sum(1.0 + _ZONE_WEIGHT for st in sol.steps if st not in alt.steps)
+    lag_cost = math.log(max(n_eff, 2.0)) if ref["reference_lag"] > 0 else 0.0
+    return bool(n_eff * math.log(max(ssr_ref, 1e-300) / ssr_s) + lag_cost <= _STEP_PENALTY * k * math.log(max(n_eff, 2.0)))
 
 
 def _estimate(model: _Integral, sol: _Fit):

@@ -24,10 +24,9 @@ EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
 
 #: Cases that do not pass yet (bench/identification_mismatch.py measured them; docs/identification.md, Limits):
 #: strict, so a fix shows. SOPTD of the first-order Example 1 (an over-parameterized pole: a negative gain), SOPTD
-#: of the inverse response (1-2s)/(s+1)^3 (b0's standard error over 50 %: refused), and one phantom step of the
-#: FOPTD of 1/(s+1)^8 open loop.
+#: of the inverse response (1-2s)/(s+1)^3 (b0's standard error over 50 %: refused).
 KNOWN = {("ex1 tank", "open", "soptd"), ("ex1 tank", "closed", "soptd"), ("nmp a=2", "open", "soptd"),
-         ("nmp a=2", "closed", "soptd"), ("1/(s+1)^8", "open", "foptd")}
+         ("nmp a=2", "closed", "soptd")}
 CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason="known limit"))
          if (name, mode, structure) in KNOWN else (name, mode, structure)
          for name in sorted(PROCS) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
