@@ -25,9 +25,11 @@ EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
 #: Cases that do not pass yet (bench/identification_mismatch.py measured them; docs/identification.md, Limits):
 #: strict, so a fix shows. SOPTD of the first-order Example 1 (an over-parameterized pole: a negative gain), SOPTD
 #: of the inverse response (1-2s)/(s+1)^3 (b0's standard error over 50 %: refused).
-KNOWN = {("ex1 tank", "open", "soptd"), ("ex1 tank", "closed", "soptd"), ("nmp a=2", "open", "soptd"),
-         ("nmp a=2", "closed", "soptd")}
-CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason="known limit"))
+_OVERPARAMETERIZED = "SOPTD of a first-order process: the second pole is over-parameterized and the gain comes out negative"
+_INVERSE_RESPONSE = "SOPTD of the inverse response (1-2s)/(s+1)^3: b0's standard error is over 50 %, so the fit is refused"
+KNOWN = {("ex1 tank", "open", "soptd"): _OVERPARAMETERIZED, ("ex1 tank", "closed", "soptd"): _OVERPARAMETERIZED,
+         ("nmp a=2", "open", "soptd"): _INVERSE_RESPONSE, ("nmp a=2", "closed", "soptd"): _INVERSE_RESPONSE}
+CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(name, mode, structure)]))
          if (name, mode, structure) in KNOWN else (name, mode, structure)
          for name in sorted(PROCS) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
 
