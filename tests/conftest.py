@@ -14,6 +14,7 @@ LONGEST_FIRST = (
     "test_reliability_late",
     "test_reliability_session",
     "test_fleet_distributed",
+    "test_ident_mismatch",
     "test_cli_design",
     "test_bench_quality",
     "test_ident_cli",
