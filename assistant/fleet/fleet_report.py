@@ -8,6 +8,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from assistant.fleet.table import off
 from assistant.report import _img, _num, _page, _pyplot, _table
 
 __all__ = ["figure_trend", "figure_asymmetry", "write_fleet_report"]
@@ -29,7 +30,7 @@ def figure_trend(df: Any, kind: str, axis: str, q: str) -> Any | None:
         y = h[q].to_numpy(float)
         yerr = np.vstack([np.clip(y - lo, 0, None), np.clip(hi - y, 0, None)]) if np.isfinite(lo).all() and np.isfinite(hi).all() else None
         ax.errorbar(h["when"], y, yerr=yerr, fmt="-o", ms=2.5, lw=0.8, alpha=0.7, label=str(veh))
-        bad = h[(h[f"z_fleet_{q}"].abs() > 3.5) | (h[f"z_own_{q}"].abs() > 3.5)]
+        bad = h[off(h, "fleet", q) | off(h, "own", q)]
         if not bad.empty:
             ax.plot(bad["when"], bad[q], "o", mfc="none", mec="red", ms=9, mew=1.5)
     unit = {"b0": "b0 (per unit effort)", "L": "L (s)"}[q]
@@ -55,7 +56,7 @@ def figure_asymmetry(df: Any, kind: str) -> Any | None:
     for veh, h in g.groupby("vehicle"):
         h = h.sort_values("when")
         ax.plot(h["when"], h["asym"], "-o", ms=2.5, lw=0.8, alpha=0.7, label=str(veh))
-    bad = g[g["z_asym"].abs() > 3.5]
+    bad = g[g["z_asym"].abs() > g["asym_cut"]]
     if not bad.empty:
         ax.plot(bad["when"], bad["asym"], "o", mfc="none", mec="red", ms=9, mew=1.5)
     ax.axhline(1.0, color="0.5", lw=0.8)

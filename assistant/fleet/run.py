@@ -93,6 +93,7 @@ class FleetRun:
     scheduler: str = ""
     wall_s: float = 0.0
     worker_memory: dict[str, Any] = field(default_factory=dict)
+    phases: dict[str, float] = field(default_factory=dict)  # seconds: connect (cluster start), fingerprint, analyse
 
 
 def _cache_file(cache_dir: Path, sha: str, key: str) -> Path:
@@ -133,7 +134,7 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: str | None
 def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, scheduler: str | None = None,
               workers: int | None = None, pattern: str = VEHICLE_PATTERN, progress: bool = True,
               on_record: Callable[[dict[str, Any]], None] | None = None, memory_limit: str | None = None,
-              retries: int = 1, propose: bool = True) -> FleetRun:
+              retries: int = 1, propose: bool = True, client: Any = None) -> FleetRun:
     """Analyse every log of ``paths`` (already expanded) on Dask, the cache first; returns a :class:`FleetRun`.
 
     Parameters
@@ -160,6 +161,9 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
         Dask retries of a task whose worker died. Default 1.
     propose : bool, optional
         Design and propose gains per log (``analyze``'s work); ``False`` identifies only. Default True.
+    client : dask.distributed.Client or None, optional
+        A connected client to run on (the caller keeps and closes it; ``scheduler`` and ``workers`` are then
+        unused): a benchmark warms its workers once and times runs apart from the cluster's start. Default None.
     """
     import time
 
@@ -171,13 +175,21 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
     cache = Path(cache_dir)
     key = settings_key(settings, propose)
     t0 = time.monotonic()
-    client, cluster = _client(scheduler, workers, memory_limit)
+    own = client is None
+    if own:
+        client, cluster = _client(scheduler, workers, memory_limit)
+    else:
+        cluster = None
     records: dict[int, dict[str, Any]] = {}
     run = FleetRun(records=[], scheduler=str(client.scheduler.address) if client.scheduler else "")
     try:
         run.workers = len(client.scheduler_info(n_workers=-1).get("workers", {}))
         bar = tqdm(total=len(paths), desc="mavtune fleet", unit="log", disable=not progress, file=None, dynamic_ncols=True)
+        t1 = time.monotonic()
+        run.phases["connect"] = t1 - t0
         prints = client.gather(client.map(fingerprint, paths, pure=False, retries=retries))
+        t2 = time.monotonic()
+        run.phases["fingerprint"] = t2 - t1
         pending = {}
         for i, (path, fp) in enumerate(zip(paths, prints)):
             if fp.get("sha256") is None:
@@ -221,9 +233,11 @@ def run_fleet(paths: list[str], settings: Any, *, cache_dir: str | Path, schedul
             run.computed += 1
             fut.release()
         bar.close()
+        run.phases["analyse"] = time.monotonic() - t2
         run.worker_memory = _worker_memory(client)
     finally:
-        client.close()
+        if own:
+            client.close()
         if cluster is not None:
             cluster.close()
     run.records = [records[i] for i in range(len(paths))]

@@ -4,12 +4,22 @@ pandas holds the table and writes it (CSV; Parquet through pyarrow, typed and co
 thousands of logs). Outliers are robust z-scores, ``z = (x - median) / s`` with
 ``s = max(1.4826 MAD, REL_FLOOR |median|, median standard error of x)``:
 
-- **fleet**: each log's b0 and L against every identified log of the same log kind and axis;
-- **own history**: against the vehicle's own first ``BASELINE`` identified logs (by date);
-- **roll/pitch asymmetry**: ``ln(b0_roll / b0_pitch)`` of each log against the fleet, same rule.
+- **fleet**: each log's b0 and L against the *other vehicles* of the same log kind and axis, one value per
+  vehicle (the median of its logs): the population is the vehicles, not the logs (a vehicle's logs share its
+  build, they are not independent draws), and a vehicle is never part of its own reference. The median and MAD of
+  the others are estimates from few values, and a fleet of ``n`` vehicles is ``n`` tests, so the cut is not
+  ``Z_MAX`` but :func:`fleet_cut`: the |z| a healthy vehicle of a normal population exceeds with probability
+  ``P_FALSE / n``, where ``P_FALSE = P(|N(0,1)| > Z_MAX)`` — a healthy fleet then has at most the chance ``Z_MAX``
+  gives one value with a known scale that *any* of its vehicles is off (9.6 for 20 vehicles, 6.5 for 40, 25 for
+  10). With ``Z_MAX`` on each log against all logs, the corpus's 20 hover vehicles (delay spread by their motors'
+  10 % time-constant spread) put 5 healthy vehicles off in 5 seeds, every log of them (``bench.fleet_flags``);
+- **own history**: against the vehicle's own first ``BASELINE`` identified logs (by date), cut ``Z_MAX``
+  (there the scale is the fit's repeatability, ``REL_FLOOR`` or the stated standard error, not a spread
+  estimated from three logs);
+- **roll/pitch asymmetry**: ``ln(b0_roll / b0_pitch)`` of each log against the other vehicles, as the fleet rule.
 
-A log is an outlier when ``|z| > Z_MAX``; a vehicle is **flagged** when at least ``MIN_LOGS`` of its logs are
-outliers on the same axis and quantity (one odd fit flags nothing), or when an axis is not identified in at least
+A log is an outlier when its |z| passes the cut; a vehicle is **flagged** when at least ``MIN_LOGS`` of its logs
+are outliers on the same axis and quantity (one odd fit flags nothing), or when an axis is not identified in at least
 ``MIN_LOGS`` of its logs that identify another axis, where the other vehicles' logs of that kind identify it at least
 ``ID_RATE`` of the time (the same tests fit everywhere else: a motor that saturates, a model that no longer holds). ``marginal`` (PM < 30 deg or GM < 2
 with the gains in force) is reported apart.
@@ -17,6 +27,7 @@ with the gains in force) is reported apart.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 from pathlib import Path
@@ -24,20 +35,80 @@ from typing import Any, Iterable
 
 import numpy as np
 
-__all__ = ["rows_from_records", "fleet_table", "mark_outliers", "flagged_vehicles", "write_table", "RULES",
-           "Z_MAX", "REL_FLOOR", "BASELINE", "MIN_LOGS", "ID_RATE"]
+__all__ = ["rows_from_records", "fleet_table", "mark_outliers", "flagged_vehicles", "off", "write_table", "RULES", "fleet_cut",
+           "fleet_false", "Z_MAX", "P_FALSE", "REL_FLOOR", "BASELINE", "MIN_LOGS", "ID_RATE"]
 
 Z_MAX = 3.5  # Iglewicz and Hoaglin's cut for the modified z-score
+P_FALSE = 2.0 * 0.5 * math.erfc(Z_MAX / math.sqrt(2.0))  # P(|N(0,1)| > Z_MAX) = 4.65e-4: a healthy vehicle's chance per test
 REL_FLOOR = 0.02  # 2 %: the scale never goes below this fraction of the median (repeatability of a fit)
 BASELINE = 3  # logs of a vehicle's own history that define its normal
 MIN_LOGS = 2  # outlying logs on one axis and quantity that flag a vehicle
 ID_RATE = 0.8  # an axis the fleet identifies this often in logs with tests: failing it repeatedly is a flag
 PM_MIN_DEG, GM_MIN = 30.0, 2.0
 
-RULES = (f"robust z = (x - median) / s, s = max(1.4826 MAD, {REL_FLOOR:.0%} of |median|, the median standard error of x); "
-         f"a log is an outlier when |z| > {Z_MAX:g} against the fleet (every identified log of the same kind and axis) or "
-         f"against its vehicle's own first {BASELINE} identified logs; roll/pitch asymmetry ln(b0_roll/b0_pitch) is "
-         f"scored against the fleet the same way; a vehicle is flagged when at least {MIN_LOGS} of its logs are outliers on "
+@functools.lru_cache(maxsize=256)
+def fleet_cut(m: int, p: float = P_FALSE, draws: int = 100_000, seed: int = 20261224) -> float:
+    """The |z| a healthy vehicle exceeds with probability ``p`` when the median and ``1.4826 MAD`` come from ``m`` others.
+
+    On a normal population (the statistic does not depend on its mean and scale): ``draws`` reference sets of ``m``
+    values give the median ``med_i`` and scale ``s_i``; a new value ``x ~ N(0, 1)`` has ``P(|x - med_i| > c s_i) =
+    Q(c s_i + med_i) + Q(c s_i - med_i)`` exactly (``Q`` the normal tail), so the average over the sets is the
+    tail of ``|z|`` with no Monte Carlo noise in the new value (good far in the tail); ``c`` solves ``tail = p``.
+
+    Parameters
+    ----------
+    m : int
+        Reference vehicles; below 2 there is no fleet to compare with and the cut is ``inf``.
+    p : float, optional
+        Two-sided false-alarm probability. Default :data:`P_FALSE`.
+    draws : int, optional
+        Reference sets. Default 100,000 (the cut is then good to about 1 %).
+    seed : int, optional
+        ``numpy.random.default_rng`` seed (the cut is the same on every run). Default 20261224.
+    """
+    from scipy import optimize, stats
+
+    if int(m) != m:
+        raise ValueError(f"m: {m} is not a whole number of vehicles")
+    if not 0.0 < p < 1.0:
+        raise ValueError(f"p: {p} is not a probability in (0, 1)")
+    if draws < 1000:
+        raise ValueError(f"draws: {draws} is too few for a tail quantile")
+    if m < 2:
+        return math.inf
+    rng = np.random.default_rng(seed)
+    chunk = max(1000, 4_000_000 // int(m))
+    med, s = [], []
+    for start in range(0, draws, chunk):
+        x = rng.normal(size=(min(chunk, draws - start), int(m)))
+        mc = np.median(x, axis=1)
+        med.append(mc)
+        s.append(1.4826 * np.median(np.abs(x - mc[:, None]), axis=1))
+    med_a, s_a = np.concatenate(med), np.concatenate(s)
+
+    def excess(log_c: float) -> float:
+        c = math.exp(log_c)
+        return float(np.mean(stats.norm.sf(c * s_a + med_a) + stats.norm.sf(c * s_a - med_a))) - p
+
+    return math.exp(optimize.brentq(excess, math.log(0.1), math.log(1e12), xtol=1e-6))
+
+
+def fleet_false(n: int) -> float:
+    """Per-vehicle false-alarm probability in a fleet of ``n`` vehicles: ``P_FALSE / n`` (Bonferroni), so that the
+    chance that *any* healthy vehicle of the fleet is called off, per kind, axis and quantity, is at most ``P_FALSE``."""
+    return P_FALSE / max(int(n), 1)
+
+
+RULES = (f"robust z = (x - median) / s, s = max(1.4826 MAD, {REL_FLOOR:.0%} of |median|, the median standard error of x). "
+         f"Against the fleet: each log's b0 and L against the other vehicles of the same kind and axis (one value per "
+         f"vehicle, the median of its logs), an outlier when |z| exceeds the cut for a fleet of n vehicles: the |z| a "
+         f"healthy vehicle exceeds with probability {P_FALSE:.2g}/n when the median and MAD come from its n - 1 others, so "
+         f"that a healthy fleet has at most a {P_FALSE:.2g} chance (that of |z| > {Z_MAX:g} with a known scale) of any "
+         f"vehicle off, per kind, axis and quantity: {fleet_cut(4, fleet_false(5)):.0f} for 5 vehicles, "
+         f"{fleet_cut(9, fleet_false(10)):.0f} for 10, {fleet_cut(19, fleet_false(20)):.1f} for 20, "
+         f"{fleet_cut(39, fleet_false(40)):.1f} for 40, no comparison below 3. Against its own history: the vehicle's "
+         f"first {BASELINE} identified logs, |z| > {Z_MAX:g}. Roll/pitch asymmetry ln(b0_roll/b0_pitch) is scored against "
+         f"the other vehicles as the fleet rule. A vehicle is flagged when at least {MIN_LOGS} of its logs are outliers on "
          f"the same axis and quantity, or when an axis is not identified in at least {MIN_LOGS} of its logs that identify another "
          f"axis while the other vehicles' logs of that kind identify it at least {ID_RATE:.0%} of the time. "
          f"Marginal (reported apart): PM < {PM_MIN_DEG:g} deg or GM < {GM_MIN:g} with the gains in force.")
@@ -112,52 +183,91 @@ def _scale(x: np.ndarray, se: np.ndarray) -> tuple[float, float]:
     return med, max(1.4826 * mad, REL_FLOOR * abs(med), floor_se)
 
 
+def _against_others(x: Any, vehicle: Any, se: Any | None, abs_floor: float | None = None) -> tuple[Any, Any]:
+    """Each row's z against the other vehicles (one value each: the median of its rows) and the cut for their number.
+
+    ``se`` is the rows' standard error (its median over the others floors the scale), ``abs_floor`` an absolute
+    floor on the scale instead of ``REL_FLOOR |median|`` (for a log ratio).
+    """
+    import pandas as pd
+
+    per_vehicle = x.groupby(vehicle).median()
+    se_vehicle = se.groupby(vehicle).median() if se is not None else None
+    z = pd.Series(np.nan, index=x.index)
+    cut = pd.Series(np.nan, index=x.index)
+    for veh, rows in x.groupby(vehicle):
+        others = per_vehicle.drop(veh).to_numpy(float)
+        m = len(others)
+        if m < 2:
+            continue
+        med = float(np.median(others))
+        mad = float(np.median(np.abs(others - med)))
+        floor = abs_floor if abs_floor is not None else REL_FLOOR * abs(med)
+        if se_vehicle is not None:
+            se_o = se_vehicle.drop(veh).to_numpy(float)
+            if np.isfinite(se_o).any():
+                floor = max(floor, float(np.nanmedian(se_o)))
+        s = max(1.4826 * mad, floor)
+        z[rows.index] = (rows - med) / s
+        cut[rows.index] = fleet_cut(m, fleet_false(m + 1))
+    return z, cut
+
+
 def mark_outliers(df: Any) -> Any:
-    """Add ``z_fleet_<q>``, ``z_own_<q>`` for q in b0, L, ``z_asym`` and ``outlier`` (text: what is off) to the table."""
+    """Add ``z_fleet_<q>``, ``z_own_<q>`` for q in b0, L, ``z_asym``, their cuts ``fleet_cut`` and ``asym_cut``, and
+    ``outlier`` (text: what is off) to the table."""
     import pandas as pd
 
     df = df.copy()
-    for col in ("z_fleet_b0", "z_own_b0", "z_fleet_L", "z_own_L", "z_asym", "asym"):
+    for col in ("z_fleet_b0", "z_own_b0", "z_fleet_L", "z_own_L", "fleet_cut", "z_asym", "asym", "asym_cut"):
         df[col] = np.nan
-    ok = df["b0"].notna() if "b0" in df else pd.Series(False, index=df.index)
-    for q in ("b0", "L"):
-        se_col = f"{q}_se"
-        for (_kind, _axis), g in df[ok].groupby(["kind", "axis"]):
-            if len(g) >= 3:
-                med, s = _scale(g[q].to_numpy(float), g[se_col].to_numpy(float))
-                df.loc[g.index, f"z_fleet_{q}"] = (g[q] - med) / s
+    ok = (df["b0"].notna() & df["L"].notna()) if "b0" in df else pd.Series(False, index=df.index)
+    for (_kind, _axis), g in df[ok].groupby(["kind", "axis"]):
+        for q in ("b0", "L"):
+            z, cut = _against_others(g[q], g["vehicle"], g[f"{q}_se"])
+            df.loc[g.index, f"z_fleet_{q}"] = z
+            df.loc[g.index, "fleet_cut"] = cut
             for _veh, h in g.groupby("vehicle"):
                 h = h.sort_values("date")
                 base = h.iloc[:BASELINE]
                 if len(base) >= 2:
-                    med, s = _scale(base[q].to_numpy(float), base[se_col].to_numpy(float))
+                    med, s = _scale(base[q].to_numpy(float), base[f"{q}_se"].to_numpy(float))
                     df.loc[h.index, f"z_own_{q}"] = (h[q] - med) / s
     # roll/pitch asymmetry per log
     ident = df[ok & df["axis"].isin(["roll", "pitch"])]
     piv = ident.pivot_table(index="file", columns="axis", values="b0", aggfunc="first")
     if {"roll", "pitch"} <= set(piv.columns):
         ratio = np.log(piv["roll"] / piv["pitch"]).dropna()
-        kinds = df.drop_duplicates("file").set_index("file")["kind"]
-        for _kind, files in ratio.groupby(kinds.reindex(ratio.index)):
-            if len(files) >= 3:
-                med = float(np.median(files))
-                mad = float(np.median(np.abs(files - med)))
-                s = max(1.4826 * mad, REL_FLOOR)  # ln-ratio: 2 % is 0.02
-                z = (files - med) / s
-                for f, zv in z.items():
-                    sel = (df["file"] == f) & df["axis"].isin(["roll", "pitch"])
-                    df.loc[sel, "z_asym"] = zv
-                    df.loc[sel, "asym"] = float(np.exp(files[f]))
+        logs = df.drop_duplicates("file").set_index("file")
+        kinds, vehicles = logs["kind"].reindex(ratio.index), logs["vehicle"].reindex(ratio.index)
+        for _kind, files in ratio.groupby(kinds):
+            z, cut = _against_others(files, vehicles.reindex(files.index), None, abs_floor=REL_FLOOR)  # ln-ratio: 2 % is 0.02
+            for f in files.index:
+                sel = (df["file"] == f) & df["axis"].isin(["roll", "pitch"])
+                df.loc[sel, "z_asym"] = z[f]
+                df.loc[sel, "asym_cut"] = cut[f]
+                df.loc[sel, "asym"] = float(np.exp(files[f]))
     out = []
     for _, r in df.iterrows():
-        what = [f"{name} {q} z={r[col]:+.1f}" for q in ("b0", "L") for name, col in (("fleet", f"z_fleet_{q}"), ("own", f"z_own_{q}"))
-                if pd.notna(r[col]) and abs(r[col]) > Z_MAX]
-        if pd.notna(r["z_asym"]) and abs(r["z_asym"]) > Z_MAX and r["axis"] == "roll":
-            what.append(f"roll/pitch asymmetry {r['asym']:.3f} z={r['z_asym']:+.1f}")
+        what = []
+        for q in ("b0", "L"):
+            zf, zo = r[f"z_fleet_{q}"], r[f"z_own_{q}"]
+            if pd.notna(zf) and abs(zf) > r["fleet_cut"]:
+                what.append(f"fleet {q} z={zf:+.1f} (cut {r['fleet_cut']:.1f})")
+            if pd.notna(zo) and abs(zo) > Z_MAX:
+                what.append(f"own {q} z={zo:+.1f}")
+        if pd.notna(r["z_asym"]) and abs(r["z_asym"]) > r["asym_cut"] and r["axis"] == "roll":
+            what.append(f"roll/pitch asymmetry {r['asym']:.3f} z={r['z_asym']:+.1f} (cut {r['asym_cut']:.1f})")
         out.append("; ".join(what))
     df["outlier"] = out
     df["marginal"] = (df["PM_deg"] < PM_MIN_DEG) | (df["GM"] < GM_MIN)
     return df
+
+
+def off(df: Any, name: str, q: str) -> Any:
+    """Rows outlying on ``q`` (b0, L) against ``name`` (``"fleet"``: its cut per row; ``"own"``: ``Z_MAX``)."""
+    col = df[f"z_{name}_{q}"].abs()
+    return col > (df["fleet_cut"] if name == "fleet" else Z_MAX)
 
 
 def flagged_vehicles(df: Any) -> dict[str, list[str]]:
@@ -169,12 +279,14 @@ def flagged_vehicles(df: Any) -> dict[str, list[str]]:
             for q in ("b0", "L"):
                 for name in ("fleet", "own"):
                     col = f"z_{name}_{q}"
-                    n = int((h[col].abs() > Z_MAX).sum())
+                    bad = off(h, name, q)
+                    n = int(bad.sum())
                     if n >= MIN_LOGS:
+                        cut = f", cut {h.loc[bad, 'fleet_cut'].median():.1f}" if name == "fleet" else ""
                         why.append(f"{axis} {q} off its {'fleet' if name == 'fleet' else 'own history'} in {n} of {len(h)} logs "
-                                   f"(median z {h.loc[h[col].abs() > Z_MAX, col].median():+.1f})")
+                                   f"(median z {h.loc[bad, col].median():+.1f}{cut})")
         why += _unidentified(df, g)
-        asym = g[(g["axis"] == "roll") & (g["z_asym"].abs() > Z_MAX)]
+        asym = g[(g["axis"] == "roll") & (g["z_asym"].abs() > g["asym_cut"])]
         if len(asym) >= MIN_LOGS:
             why.append(f"roll/pitch asymmetry in {len(asym)} logs (b0 ratio {asym['asym'].median():.3f})")
         if why:

@@ -17,7 +17,7 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any
 
-__all__ = ["CACHE_VERSION", "fingerprint", "analyze_url", "vehicle_and_date", "is_url", "VEHICLE_PATTERN", "plain",
+__all__ = ["CACHE_VERSION", "fingerprint", "analyze_url", "warm", "vehicle_and_date", "is_url", "VEHICLE_PATTERN", "plain",
            "settings_key"]
 
 CACHE_VERSION = 1  # bump when the record's content changes: cached results of older code are then recomputed
@@ -193,6 +193,25 @@ def analyze_url(path: str, settings: Any, *, pattern: str = VEHICLE_PATTERN, sha
         record["seconds"] = time.perf_counter() - t0
         record["cpu_seconds"] = time.process_time() - c0
     return record
+
+
+def warm() -> float:
+    """Import what :func:`analyze_url` imports (identification, analysis, design, readers); returns the seconds it took.
+
+    A new worker pays this on its first task; ``client.run(warm)`` pays it on every worker at once, before a timed run.
+    """
+    t0 = time.perf_counter()
+    import cvxpy  # noqa: F401 - the designs' solver
+    import fsspec  # noqa: F401
+    from threadpoolctl import threadpool_limits  # noqa: F401
+
+    import assistant.analysis  # noqa: F401
+    import assistant.loghealth  # noqa: F401
+    import assistant.pipeline  # noqa: F401
+    import identification  # noqa: F401
+    import identification.readers  # noqa: F401
+
+    return time.perf_counter() - t0
 
 
 def plain(obj: Any) -> Any:
