@@ -82,17 +82,27 @@ def main(argv: list[str] | None = None) -> int:
         healthy_total += len(healthy)
         healthy_flagged += len(fp)
         kinds = df.drop_duplicates("file")["kind"].value_counts(dropna=False).to_dict()
+        margin = {}  # how close the healthy vehicles come to the fleet rule's cut: max |z| / cut per kind, axis, quantity
+        h = df[df["vehicle"].isin(healthy) & df["fleet_cut"].notna()]
+        for (kind, axis), g in h.groupby(["kind", "axis"]):
+            for q in ("b0", "L"):
+                ratio = (g[f"z_fleet_{q}"].abs() / g["fleet_cut"]).max()
+                margin[f"{kind} {axis} {q}"] = {"max_z": round(float(g[f"z_fleet_{q}"].abs().max()), 2),
+                                                "cut": round(float(g["fleet_cut"].median()), 2), "max_z_over_cut": round(float(ratio), 3)}
         entry = {"seed": seed, "logs": len(paths), "logs_in_table": int(logs_in_table), "rows": len(df),
                  "kinds": {str(k): int(v) for k, v in kinds.items()},
                  "status": {str(k): int(v) for k, v in df.drop_duplicates("file")["status"].value_counts().items()},
                  "planted": planted, "flagged": flags, "missed": missed, "false_positives": fp,
-                 "healthy": len(healthy), "computed": run.computed, "cached": run.cached, "wall_s": time.monotonic() - t0}
+                 "healthy": len(healthy), "healthy_fleet_z": margin, "computed": run.computed, "cached": run.cached, "wall_s": time.monotonic() - t0}
         per_seed.append(entry)
         print(f"seed {seed}: {len(paths)} logs, {logs_in_table} in the table ({len(df)} rows; {entry['status']}); "
               f"planted {planted}; flagged {sorted(flags)}; missed {missed or 'none'}; false positives {fp or 'none'} "
               f"of {len(healthy)} healthy; computed {run.computed}, cached {run.cached}, {entry['wall_s']:.0f} s", flush=True)
         for v, why in flags.items():
             print(f"   {v}: {'; '.join(why)}")
+        closest = max(margin.items(), key=lambda kv: kv[1]["max_z_over_cut"], default=None)
+        if closest:
+            print(f"   healthy vehicles against the fleet: at most |z| {closest[1]['max_z']} ({closest[0]}; cut {closest[1]['cut']})")
         _write(per_seed, healthy_flagged, healthy_total, args.propose)  # after each seed: a long run keeps what it did
     rate = _write(per_seed, healthy_flagged, healthy_total, args.propose)
     print(f"false-positive rate over {len(args.seeds)} seeds: {healthy_flagged}/{healthy_total} healthy vehicles = {rate:.3f}")

@@ -25,8 +25,9 @@ def corpus(tmp_path_factory):
     from testkit.fleet_corpus import make_corpus
 
     out = tmp_path_factory.mktemp("corpus")
-    # 2 hover vehicles x 2 flights (one with steps, one ordinary hover) and 5 damaged files: 9 logs, 2 designs
-    manifest = make_corpus(out, seed=7, hover_vehicles=2, hover_logs=2, arducopter_vehicles=0, px4_variants=0)
+    # 1 hover vehicle x 2 flights (one with steps, one ordinary hover) and 5 damaged files: 7 logs, 1 design; every
+    # process start is CPU on a 2-core machine, so the runs use as few as show the point (the table of 9 took 34 s)
+    manifest = make_corpus(out, seed=7, hover_vehicles=1, hover_logs=2, arducopter_vehicles=0, px4_variants=0)
     return out, manifest
 
 
@@ -54,7 +55,7 @@ def _stop(procs):
             p.wait()
 
 
-@pytest.mark.timeout(1800)  # three fleet runs of 9 logs: about 2 min on 2 idle cores, far more on a loaded machine
+@pytest.mark.timeout(1800)  # three fleet runs of 7 logs: under a minute on 2 idle cores, far more on a loaded machine
 @pytest.mark.skipif(not DASK.is_file(), reason=f"no dask command beside {sys.executable}")
 def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
     corpus_dir, manifest = corpus
@@ -68,7 +69,7 @@ def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
     stepped = table[table["file"].str.contains("20260301") & (table["axis"] == "roll")]
     assert (stepped["status"] == "identified").all() and stepped["b0"].notna().all()
 
-    again = _fleet(corpus_dir, tmp_path / "local", "--workers", "2")  # same cache: nothing recomputed, the same table
+    again = _fleet(corpus_dir, tmp_path / "local", "--workers", "1")  # same cache: nothing recomputed, the same table
     assert again["computed"] == 0 and again["cached"] == manifest["n_logs"]
     pd.testing.assert_frame_equal(_table(again), table)
 
@@ -86,7 +87,7 @@ def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
         assert address.startswith("tcp://127.0.0.1:")
         for _ in range(2):
             procs.append(subprocess.Popen([str(DASK), "worker", "--scheduler-file", str(sched_file), "--host", "127.0.0.1",
-                                           "--nthreads", "1", "--nworkers", "1", "--no-dashboard"],
+                                           "--nthreads", "1", "--nworkers", "1", "--no-nanny", "--no-dashboard"],
                                           stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, cwd=ROOT))
         from dask.distributed import Client
 

@@ -1,8 +1,10 @@
 """The fleet table (one row per log and axis) and its outlier rules.
 
 pandas holds the table and writes it (CSV; Parquet through pyarrow, typed and compact for
-thousands of logs). Outliers are robust z-scores, ``z = (x - median) / s`` with
-``s = max(1.4826 MAD, REL_FLOOR |median|, median standard error of x)``:
+thousands of logs). Outliers are robust z-scores, ``z = (x - median) / sqrt(s^2 + se_x^2)`` with
+``s = max(1.4826 MAD, REL_FLOOR |median|, median standard error of the reference)`` and ``se_x`` the log's own
+standard error (a fit that states its L to +-35 ms is no evidence that L moved 100 ms: intervals are compared,
+not points):
 
 - **fleet**: each log's b0 and L against the *other vehicles* of the same log kind and axis, one value per
   vehicle (the median of its logs): the population is the vehicles, not the logs (a vehicle's logs share its
@@ -99,7 +101,8 @@ def fleet_false(n: int) -> float:
     return P_FALSE / max(int(n), 1)
 
 
-RULES = (f"robust z = (x - median) / s, s = max(1.4826 MAD, {REL_FLOOR:.0%} of |median|, the median standard error of x). "
+RULES = (f"robust z = (x - median) / sqrt(s^2 + se^2), s = max(1.4826 MAD, {REL_FLOOR:.0%} of |median|, the median standard "
+         f"error of the reference), se the log's own standard error of x. "
          f"Against the fleet: each log's b0 and L against the other vehicles of the same kind and axis (one value per "
          f"vehicle, the median of its logs), an outlier when |z| exceeds the cut for a fleet of n vehicles: the |z| a "
          f"healthy vehicle exceeds with probability {P_FALSE:.2g}/n when the median and MAD come from its n - 1 others, so "
@@ -208,7 +211,8 @@ def _against_others(x: Any, vehicle: Any, se: Any | None, abs_floor: float | Non
             if np.isfinite(se_o).any():
                 floor = max(floor, float(np.nanmedian(se_o)))
         s = max(1.4826 * mad, floor)
-        z[rows.index] = (rows - med) / s
+        own_se = se[rows.index].fillna(0.0) if se is not None else 0.0
+        z[rows.index] = (rows - med) / np.sqrt(s**2 + own_se**2)  # the log's own uncertainty: its interval, not its point
         cut[rows.index] = fleet_cut(m, fleet_false(m + 1))
     return z, cut
 
@@ -232,7 +236,7 @@ def mark_outliers(df: Any) -> Any:
                 base = h.iloc[:BASELINE]
                 if len(base) >= 2:
                     med, s = _scale(base[q].to_numpy(float), base[f"{q}_se"].to_numpy(float))
-                    df.loc[h.index, f"z_own_{q}"] = (h[q] - med) / s
+                    df.loc[h.index, f"z_own_{q}"] = (h[q] - med) / np.sqrt(s**2 + h[f"{q}_se"].fillna(0.0) ** 2)
     # roll/pitch asymmetry per log
     ident = df[ok & df["axis"].isin(["roll", "pitch"])]
     piv = ident.pivot_table(index="file", columns="axis", values="b0", aggfunc="first")
