@@ -83,7 +83,7 @@ def _cmd_fleet(args: argparse.Namespace) -> int:
     out: dict[str, Any] = {"command": "fleet", "logs": len(paths), "rows": len(df), "vehicles": int(logs["vehicle"].nunique()),
                            "status": {str(k): int(v) for k, v in logs["status"].value_counts().items()},
                            "computed": run.computed, "cached": run.cached, "workers": run.workers, "scheduler": run.scheduler,
-                           "wall_s": run.wall_s, "flagged": flags, "cache_dir": str(cache), **files}
+                           "wall_s": run.wall_s, "phases": run.phases, "flagged": flags, "cache_dir": str(cache), **files}
     if not args.no_report:
         from assistant.fleet.fleet_report import write_fleet_report
         from assistant.fleet.table import RULES

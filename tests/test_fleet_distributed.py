@@ -64,6 +64,7 @@ def test_scheduler_and_two_workers_give_the_local_table(corpus, tmp_path):
     names = {Path(f).name for f in table["file"]}
     assert names == {f["file"] for f in manifest["files"]} | set(manifest["corrupt"])  # every log is a row
     assert local["computed"] == manifest["n_logs"] and local["cached"] == 0
+    assert set(local["phases"]) == {"connect", "fingerprint", "analyse"} and 0 < local["phases"]["analyse"] < local["wall_s"]
     broken = table[table["file"].str.contains("broken")]
     assert set(broken["status"]) == {"unreadable"} and broken["reason"].str.len().min() > 10
     stepped = table[table["file"].str.contains("20260301") & (table["axis"] == "roll")]
