@@ -64,11 +64,10 @@ def _cli_analyze(path: str, log_dir: Path) -> float:
 
 
 def _cluster(workers: int):
-    from dask.distributed import Client, LocalCluster
+    from assistant.fleet.run import _client
 
-    cluster = LocalCluster(n_workers=workers, threads_per_worker=1, processes=True, host="127.0.0.1",
-                           dashboard_address="127.0.0.1:0", silence_logs=40)
-    return cluster, Client(cluster)
+    client, cluster = _client(None, workers, None)  # the local cluster mavtune fleet starts
+    return cluster, client
 
 
 def _pool_run(paths: list[str], settings: object, workers: int, propose: bool) -> float:
@@ -152,6 +151,7 @@ def main(argv: list[str] | None = None) -> int:
                     start_s = time.monotonic() - t0
                     t1 = time.monotonic()
                     warm_by_worker = client.run(warm)
+                    trim = sorted(set(client.run(lambda: os.environ.get("MALLOC_TRIM_THRESHOLD_")).values()), key=str)
                     warm_s = time.monotonic() - t1
                     load_run = _load()
                     run = run_fleet(paths, settings, cache_dir=tmp / f"cache-{rep}-{workers}", client=client, progress=False,
@@ -161,7 +161,7 @@ def main(argv: list[str] | None = None) -> int:
                     cluster.close()
                 peak = [m.get("peak_rss", 0) for m in run.worker_memory.values() if isinstance(m, dict)]
                 entry = {"workers": workers, "repeat": rep, "load_start": load_start, "load_run": load_run, "load_end": _load(),
-                         "start_s": start_s, "warm_s": warm_s, "warm_import_s": sorted(warm_by_worker.values()),
+                         "start_s": start_s, "warm_s": warm_s, "malloc_trim_threshold": trim, "warm_import_s": sorted(warm_by_worker.values()),
                          "run_s": run.wall_s, "phases": run.phases, "logs_per_min": 60.0 * n / run.wall_s,
                          "per_log_s": run.wall_s / n, "task_s_mean": sum(r.get("seconds") or 0.0 for r in run.records) / n,
                          "peak_rss_mb": [round(x / 2**20, 1) for x in peak], "computed": run.computed}

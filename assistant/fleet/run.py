@@ -124,10 +124,16 @@ def _client(scheduler: str | None, workers: int | None, memory_limit: str | None
             return Client(scheduler, timeout="20s"), None
         except (OSError, TimeoutError, ValueError) as exc:
             raise FleetError(f"--scheduler {scheduler}: cannot connect ({exc})") from None
+    import dask
+
     n = workers or os.cpu_count() or 1
-    # Every server on loopback at a free port (the HTTP one too: None still tries :8787).
-    cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
-                           memory_limit=memory_limit or "auto", silence_logs=40)
+    # Dask's nanny starts workers with MALLOC_TRIM_THRESHOLD_=65536 (memory back to the OS early): the analysis
+    # allocates and frees many arrays of ~100 kB and takes 40 % more CPU so (measured); glibc's default instead.
+    environ = {**dask.config.get("distributed.nanny.pre-spawn-environ"), "MALLOC_TRIM_THRESHOLD_": None}
+    with dask.config.set({"distributed.nanny.pre-spawn-environ": environ}):
+        # Every server on loopback at a free port (the HTTP one too: None still tries :8787).
+        cluster = LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1", dashboard_address="127.0.0.1:0",
+                               memory_limit=memory_limit or "auto", silence_logs=40)
     return Client(cluster), cluster
 
 
