@@ -304,7 +304,10 @@ class McapWindows:
     def probe(self) -> bool:
         """Whether the vehicle serves an MCAP log being written (fetches its first chunk once)."""
         try:
-            entries = self.client.list_logs(retries=3)  # a vehicle without the protocol costs ~5 s once
+            # 6 tries: at 20 % loss each way 3 missed the list in ~1 session of 20 (0.36^3) and the test
+            # fell back to telemetry; a vehicle without the protocol costs ~16 s once (ours and
+            # ArduPilot answer an empty list at once)
+            entries = self.client.list_logs(retries=6)
         except LinkTimeoutError:
             return False
         if not entries:

@@ -83,6 +83,20 @@ class FitVerdict:
     reason: str
 
 
+_STILL_SETPOINT = 1e-6  # rad: a set-point that moved less has not moved (a held one rounds to ~1e-16)
+
+
+def _unexcited(data: StepData) -> bool:
+    """An angle loop whose recorded set-point is constant and with no recorded disturbance (rate loops'
+    set-points move all the time, and open-loop records have none: both are judged by the fit)."""
+    if data.loop != "angle" or data.r is None or len(data.r) == 0:
+        return False
+    r = np.asarray(data.r, dtype=float)
+    still = float(np.nanmax(r) - np.nanmin(r)) < _STILL_SETPOINT  # rounding of a held set-point
+    undisturbed = data.d is None or not np.any(np.asarray(data.d, dtype=float) != 0.0)
+    return still and undisturbed
+
+
 def judge_fit(data: StepData, ident: IdentifiedAxis, min_r2: float, *, cutoff_hz: float = LOWBAND_HZ,
               u_limit: float | None = None) -> FitVerdict:
     """Judge ``ident`` against the noise ``data`` carry.
@@ -92,6 +106,11 @@ def judge_fit(data: StepData, ident: IdentifiedAxis, min_r2: float, *, cutoff_hz
     the fit reports no structured residual. The verdict is stored in ``ident.extra`` as
     ``fit_r2_lowband`` and ``lowband_hz``.
     """
+    if _unexcited(data):
+        # The fit would rest on the input changes it estimated itself (a yaw held still fitted a
+        # double integrator with L 0.4 s to a phantom 0.07 V step at R² 0.83).
+        return FitVerdict(False, float(ident.fit_r2), float("nan"), float("nan"),
+                          "nothing excited the axis: its set-point never moved and no disturbance is recorded")
     low = lowband_r2(data, ident, cutoff_hz=cutoff_hz, u_limit=u_limit)
     ident.extra["fit_r2_lowband"] = low
     ident.extra["lowband_hz"] = cutoff_hz

@@ -19,6 +19,10 @@ from identification import fit_axis
 from testkit.openloop import step_test
 
 PROCS = {p.name: p for p in mismatch_processes()}
+#: The suite's half of bench/identification_mismatch.py's table (which runs all eight, ~2 min of CPU): the
+#: paper's two examples, the highest order, and the stronger inverse response; with every known limit.
+SUITE = ("ex1 tank", "ex2 1/(s+1)^4", "1/(s+1)^8", "nmp a=2")
+assert set(SUITE) <= set(PROCS), sorted(PROCS)
 EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
 
 
@@ -31,7 +35,7 @@ KNOWN = {("ex1 tank", "open", "soptd"): _OVERPARAMETERIZED, ("ex1 tank", "closed
          ("nmp a=2", "open", "soptd"): _INVERSE_RESPONSE, ("nmp a=2", "closed", "soptd"): _INVERSE_RESPONSE}
 CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(name, mode, structure)]))
          if (name, mode, structure) in KNOWN else (name, mode, structure)
-         for name in sorted(PROCS) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
+         for name in sorted(SUITE) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
 
 
 @pytest.mark.parametrize("name, mode, structure", CASES)
