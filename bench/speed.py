@@ -259,7 +259,7 @@ def main(argv=None) -> int:
     print("  identification ...", file=sys.stderr, flush=True)
     ident = identification_speed(rep if args.quick else 3 * rep)
     print("  sitl ...", file=sys.stderr, flush=True)
-    sitl = sitl_speed(1 if args.quick else 3, 10.0 if args.quick else 60.0)
+    sitl = sitl_speed(1 if args.quick else 3, 3.0 if args.quick else 60.0)
     print("  params ...", file=sys.stderr, flush=True)
     params = param_speed(20 if args.quick else 200)
 
