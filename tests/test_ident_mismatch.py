@@ -19,9 +19,9 @@ from identification import fit_axis
 from testkit.openloop import step_test
 
 PROCS = {p.name: p for p in mismatch_processes()}
-#: The suite's half of bench/identification_mismatch.py's table (which runs all eight, ~2 min of CPU): the
-#: paper's two examples, the highest order, and the stronger inverse response; with every known limit.
-SUITE = ("ex1 tank", "ex2 1/(s+1)^4", "1/(s+1)^8", "nmp a=2")
+#: The suite's part of bench/identification_mismatch.py's table (which runs all eight, ~2 min of CPU): the
+#: paper's two examples and the stronger inverse response, with every known limit.
+SUITE = ("ex1 tank", "ex2 1/(s+1)^4", "nmp a=2")
 assert set(SUITE) <= set(PROCS), sorted(PROCS)
 EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
 
