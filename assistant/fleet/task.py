@@ -20,7 +20,9 @@ from typing import Any
 __all__ = ["CACHE_VERSION", "fingerprint", "analyze_url", "warm", "vehicle_and_date", "is_url", "VEHICLE_PATTERN", "plain",
            "settings_key"]
 
-CACHE_VERSION = 2  # 2: identification of higher-order records and of unexcited axes. Bump when the record's content changes: cached results of older code are then recomputed
+# Bump when the record's content changes: cached results of older code are then recomputed
+# (2: the identification of higher-order records and of unexcited axes).
+CACHE_VERSION = 2
 _CHUNK = 1 << 20
 
 #: Default file-name pattern: the vehicle is the name before a date ``YYYYMMDD[-HHMMSS]`` or ``YYYY-MM-DD``.
