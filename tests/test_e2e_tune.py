@@ -242,8 +242,7 @@ def test_demo_tunes_the_three_axes(tmp_path):
 
 def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
     example = ROOT / "logs" / "example-hover.mcap"
-    if not example.is_file():
-        pytest.skip("logs/example-hover.mcap not generated yet (python -m sitl.example)")
+    assert example.is_file(), "logs/example-hover.mcap is committed (python -m sitl.example writes it)"
     run = subprocess.run(_cli("analyze", example, "--json", "--no-robust", "--log-dir", tmp_path), capture_output=True, text=True,
                          timeout=120, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
