@@ -1,9 +1,10 @@
 """mavtune against the real ArduCopter firmware (SITL, a process on TCP loopback; nothing mocked).
 
 The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it
-these tests skip. Each boots a fresh firmware (EEPROM wiped: default parameters) at SPEEDUP 10,
-so a flight of ~90 s of vehicle time takes ~10-15 s of wall clock; deadlines are in vehicle time
-with wall ceilings for a machine running at half that speed.
+these tests skip. Each boots a fresh firmware (EEPROM wiped: default parameters) at SPEEDUP 5,
+so a flight of ~90 s of vehicle time takes ~20-30 s of wall clock; deadlines are in vehicle time
+with wall ceilings for a machine running at half that speed. (At SPEEDUP 10 a loaded machine's
+late attitude targets, streamed in wall time, spoiled a flown step: roll reverted on set-point IAE.)
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ except SitlNotFound as exc:
     PEER = None
     REASON = str(exc)
 pytestmark = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
-SPEEDUP = 10.0
+SPEEDUP = 5.0
 ALL_ATC = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)})
 
 
@@ -76,8 +77,8 @@ def test_tune_end_to_end(tmp_path):
             assert _f32_equal(values[name], want), (name, values[name], want)
         backup = read_backup(out["backup"])
         assert values["GCS_PID_MASK"] == backup["GCS_PID_MASK"] and values["SIM_ENGINE_FAIL"] == 0
-        # flight budget: 2 tests x 3 axes x 5 s = 30 s on an idle machine. At speed-up 10 every wall
-        # second of command latency is 10 s of vehicle time, so a loaded machine stretches the phases
+        # flight budget: 2 tests x 3 axes x 5 s = 30 s on an idle machine. At speed-up 5 every wall
+        # second of command latency is 5 s of vehicle time, so a loaded machine stretches the phases
         # (seen: 84 s with a PX4 running beside): the budget is the one that matters to the user, under
         # a fifth of AUTOTUNE's ~440 s (bench/ardupilot.py measures the idle figure)
         assert out["vehicle_test_s"] < 88.0, (out["tests_s"], out["retested"])
