@@ -4,6 +4,16 @@
 parameter straight from the SITL (not through the proxy); ``mix_problems`` and
 ``prefix_problems`` say how the vehicle's gains or the recorded write prefixes contradict
 what the assistant reported; ``restore_from_backup`` restores with ``mavtune params restore``.
+
+What the tests/test_reliability_*.py sessions check, from the vehicle afterwards:
+
+* state ``done``: each axis holds either all of its designed gains (kept) or
+  all of its original ones (reverted/skipped), never some of each;
+* ``aborted`` with ``restored``: every parameter is back at its original value;
+* ``aborted`` without ``restored``: the error names every parameter that is
+  not at its original value;
+
+and the backup file restores every parameter with ``mavtune params restore``.
 """
 
 from __future__ import annotations
@@ -18,6 +28,9 @@ from testkit.cli_runs import run_cli
 from testkit.fuzz import HOV_NAMES, RawGcs
 
 PARAM_SET_ID = 23
+# The design is not what these sessions test (test_e2e_tune and the tuning tests cover it): the
+# non-robust design of the identified model is a fraction of the robust one's CPU.
+FAST = ("--axes", "roll", "--no-robust")
 AXIS_PREFIX = HOVER_AXIS_PREFIX
 FIELD_SUFFIX = {g.field: g.suffix for g in HOVER_GAINS}
 

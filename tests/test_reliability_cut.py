@@ -1,17 +1,7 @@
 """Tune sessions through the fault proxy: a link cut mid-push (for 6 s, or for good) never leaves a silent mix.
 
-``mavtune tune`` runs as a process against the SITL process, through
-:class:`testkit.faultproxy.FaultProxy`. Afterwards every ``HOV_*`` parameter is read
-back *directly* from the SITL (a separate UDP peer, not through the proxy)
-and checked against what the assistant says it did:
-
-* state ``done``: each axis holds either all of its designed gains (kept) or
-  all of its original ones (reverted/skipped), never some of each;
-* ``aborted`` with ``restored``: every parameter is back at its original value;
-* ``aborted`` without ``restored``: the error names every parameter that is
-  not at its original value;
-
-and the backup file restores every parameter with ``mavtune params restore``.
+``mavtune tune`` runs as a process against the SITL process, through the fault proxy; the vehicle is
+judged afterwards as :mod:`testkit.fault_sessions` says.
 """
 
 from __future__ import annotations
@@ -20,16 +10,11 @@ import pytest
 
 from sitl.process import SitlProcess
 from testkit.fuzz import HOV_NAMES
-from testkit.fault_sessions import PARAM_SET_ID, mix_problems, prefix_problems, read_vehicle, restore_from_backup, tune
+from testkit.fault_sessions import FAST, PARAM_SET_ID, mix_problems, prefix_problems, read_vehicle, restore_from_backup, tune
 from testkit.faultproxy import FaultProxy, mavlink_msgid
 
 pytestmark = pytest.mark.timeout(300)
 SPEED = "10"  # vehicle seconds per wall second: a roll tune takes ~6 s of wall time
-
-
-# The design is not what these sessions test (test_e2e_tune and the tuning tests cover it): the
-# non-robust design of the identified model is a fraction of the robust one's CPU.
-FAST = ("--axes", "roll", "--no-robust")
 
 
 # A 1 s cut (ridden out by the push's retries) runs in bench/reliability.py; CI time goes to the hard cases.

@@ -1,17 +1,7 @@
 """Tune sessions through the fault proxy: reordered telemetry identifies as a clean link does.
 
-``mavtune tune`` runs as a process against the SITL process, through
-:class:`testkit.faultproxy.FaultProxy`. Afterwards every ``HOV_*`` parameter is read
-back *directly* from the SITL (a separate UDP peer, not through the proxy)
-and checked against what the assistant says it did:
-
-* state ``done``: each axis holds either all of its designed gains (kept) or
-  all of its original ones (reverted/skipped), never some of each;
-* ``aborted`` with ``restored``: every parameter is back at its original value;
-* ``aborted`` without ``restored``: the error names every parameter that is
-  not at its original value;
-
-and the backup file restores every parameter with ``mavtune params restore``.
+``mavtune tune`` runs as a process against the SITL process, through the fault proxy; the vehicle is
+judged afterwards as :mod:`testkit.fault_sessions` says.
 """
 
 from __future__ import annotations
@@ -21,13 +11,10 @@ from pathlib import Path
 import pytest
 
 from sitl.process import SitlProcess
-from testkit.fault_sessions import tune
+from testkit.fault_sessions import FAST, tune
 from testkit.faultproxy import FaultProxy
 
 pytestmark = pytest.mark.timeout(300)
-# The design is not what these sessions test (test_e2e_tune and the tuning tests cover it): the
-# non-robust design of the identified model is a fraction of the robust one's CPU.
-FAST = ("--axes", "roll", "--no-robust")
 
 
 def _identified_roll(faults: dict, log_dir: Path) -> dict:
