@@ -531,9 +531,13 @@ class TuneSession:
                 held = self.vehicle.known_gains(axis)
             except (OSError, ValueError, RuntimeError) as exc:
                 held, o.gate = None, o.gate + [f"state unknown: {exc}"]
+            # a parameter shared with a kept axis holds that axis's value (see the revert in _tune_group)
+            shared = self._shared_with_kept(axis)
+            if held is not None and shared:
+                held = {k: v for k, v in held.items() if k not in shared}
             if held is None:
                 o.on_vehicle = "unknown"
-            elif _same_gains(held, o.original):
+            elif _same_gains(held, {k: v for k, v in o.original.items() if k not in shared}):
                 o.on_vehicle = "original"
             elif o.gains is not None and _same_gains(held, o.gains):
                 o.on_vehicle = "designed"
@@ -690,7 +694,9 @@ class TuneSession:
             if not o.decision.kept:
                 revert.append(axis)
         if revert:
-            back = self._plan(revert, "designed", "original", best_effort=True)
+            # a parameter shared with a kept axis (ArduCopter's one ATC_INPUT_TC) keeps the kept axis's value
+            back = self._plan(revert, "designed", "original", best_effort=True,
+                              exclude={a: self._shared_with_kept(a) for a in revert})
             for axis in revert:
                 out[axis].writes.append(("original", back))
             self.vehicle.push(back, label="original")
@@ -767,11 +773,24 @@ class TuneSession:
                 detail["score"] = float(min(ratios))
         return PrefixCheck(not problems, detail)
 
-    def _plan(self, axes: list[str], start: str, goal: str, *, best_effort: bool = False) -> WritePlan:
+    def _shared_with_kept(self, axis: str) -> set[str]:
+        """The gains of ``axis`` that set a parameter a kept *other* axis also sets (one firmware parameter)."""
+        profile, axes = self.vehicle.profile, self.result.axes
+        if axes[axis].decision is not None and axes[axis].decision.kept:
+            return set()
+        kept = {n for a, o in axes.items() if a != axis and o.decision is not None and o.decision.kept
+                for n in profile.gains_to_params(a, o.gains or {})}
+        mine = {**axes[axis].original, **(axes[axis].gains or {})}
+        return {k for k, v in mine.items() if kept & set(profile.gains_to_params(axis, {k: v}))}
+
+    def _plan(self, axes: list[str], start: str, goal: str, *, best_effort: bool = False,
+              exclude: Mapping[str, set[str]] | None = None) -> WritePlan:
         out = self.result.axes
+        skip = exclude or {}
 
         def gains(axis: str, which: str) -> dict[str, float]:
-            return dict(out[axis].original if which == "original" else (out[axis].gains or {}))
+            chosen = out[axis].original if which == "original" else (out[axis].gains or {})
+            return {k: v for k, v in chosen.items() if k not in skip.get(axis, ())}
 
         return plan_writes({a: gains(a, start) for a in axes}, {a: gains(a, goal) for a in axes},
                            self._prefix_check, best_effort=best_effort)

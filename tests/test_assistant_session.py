@@ -615,3 +615,45 @@ def test_a_design_that_predicts_no_improvement_is_not_pushed():
     for axis in AXES:
         d = result.axes[axis].decision
         assert d.decision == "skipped" and "predicts no improvement" in d.reason
+
+
+class SharedTauProfile(HoverProfile):
+    """The hover's parameters, except that one ``HOV_TAU`` serves every axis (as ArduCopter's ``ATC_INPUT_TC``)."""
+
+    def gains_to_params(self, axis, gains):
+        params = super().gains_to_params(axis, {k: v for k, v in gains.items() if k != "tau"})
+        return {**params, **({"HOV_TAU": float(gains["tau"])} if "tau" in gains else {})}
+
+
+class SharedKeyVehicle(FakeVehicle):
+    """A firmware with one parameter shared by every axis: writing ``tau`` on one axis sets it on all."""
+
+    profile = SharedTauProfile()
+
+    def push(self, plan, label="tuned"):
+        super().push(plan, label)
+        for step in plan.steps:
+            if step.key == "tau":
+                for axis in AXES:
+                    self.gains[axis]["tau"] = step.value
+
+
+def test_revert_of_one_axis_leaves_a_shared_parameter_to_the_kept_axis():
+    # roll is kept, pitch and yaw are reverted: their revert must not write the shared tau back to its
+    # original, or the kept roll loop would run with a value it was not tested with
+    clock = FakeClock()
+    vehicle = SharedKeyVehicle(clock)
+    pipe = _pipeline()
+
+    def measure(axis, rec):
+        worse = axis != "roll" and rec.gains["Kp"] == TUNED["Kp"]
+        return _measured(rec.iae_d * (20.0 if worse else 1.0))
+
+    pipe.measure = measure
+    result = _session(vehicle, clock, pipe).run()
+    assert [result.axes[a].decision.decision for a in AXES] == ["kept", "reverted", "reverted"]
+    assert vehicle.gains["roll"] == TUNED
+    for axis in ("pitch", "yaw"):
+        assert vehicle.gains[axis] == {**ORIGINAL, "tau": TUNED["tau"]}
+        assert result.axes[axis].on_vehicle == "original"  # its own gains; tau is the kept roll's
+    assert result.axes["roll"].on_vehicle == "designed"

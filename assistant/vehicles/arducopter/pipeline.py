@@ -192,8 +192,10 @@ class ArduCopterPipeline:
         if mapping.problems and not self.force:
             raise ProfileError("mapping outside the documented ranges: " + "; ".join(mapping.problems))
         params = axis_to_params(axis, mapping.gains)
-        if axis == "pitch":  # one ATC_INPUT_TC for all axes: roll's mapping sets it, pitch's agrees
-            params["ATC_INPUT_TC"] = self.vehicle.mapped.get("roll", {}).get("ATC_INPUT_TC", params["ATC_INPUT_TC"])
+        # one ATC_INPUT_TC for all axes: the first axis mapped sets it, the others agree
+        shared = [m["ATC_INPUT_TC"] for a, m in self.vehicle.mapped.items() if a != axis and "ATC_INPUT_TC" in m]
+        if shared:
+            params["ATC_INPUT_TC"] = shared[0]
         self.designs[axis] = result
         self.mappings[axis] = mapping
         self.vehicle.mapped[axis] = params
