@@ -31,3 +31,41 @@ _RANK = {name: k for k, name in enumerate(LONGEST_FIRST)}
 def pytest_collection_modifyitems(session, config, items):
     # stable sort: within a module, and among the unlisted modules, the collected order stays
     items.sort(key=lambda item: _RANK.get(item.module.__name__.rsplit(".", 1)[-1], len(_RANK)) if item.module else len(_RANK))
+
+
+# Opt-in CPU accounting per module (MAVTUNE_CPU_PROFILE=<path prefix>): what the suite costs the machine,
+# its own process plus every child it reaped (the SITLs, the firmware, the CLI runs), per xdist worker.
+import json  # noqa: E402
+import os  # noqa: E402
+import resource  # noqa: E402
+
+import pytest  # noqa: E402
+
+_CPU: dict[str, list[float]] = {}
+
+
+def _cpu_s() -> float:
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_protocol(item, nextitem):
+    if not os.environ.get("MAVTUNE_CPU_PROFILE"):
+        yield
+        return
+    import time
+
+    c0, w0 = _cpu_s(), time.monotonic()
+    yield
+    acc = _CPU.setdefault(item.module.__name__ if item.module else "?", [0.0, 0.0])
+    acc[0] += _cpu_s() - c0
+    acc[1] += time.monotonic() - w0
+
+
+def pytest_sessionfinish(session, exitstatus):
+    prefix = os.environ.get("MAVTUNE_CPU_PROFILE")
+    if prefix and _CPU:
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "main")
+        with open(f"{prefix}.{worker}.json", "w", encoding="utf-8") as fh:
+            json.dump(_CPU, fh)

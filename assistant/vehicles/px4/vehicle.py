@@ -165,6 +165,9 @@ class Px4Vehicle(CascadeVehicle):
         path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
         # The whole log each time: fetching only the bytes past an earlier download of a log PX4 is still
         # writing got no LOG_DATA at all for 300 s (twice, at a load average of ~20), the whole log always came.
+        # Retried on an idle machine with two short tries (LOG_REQUEST_END and a fresh listing between): in a
+        # tune the request at an offset went unanswered in 2 runs of 2, though a scripted arm-hold-step
+        # sequence was served; the whole log (13-17 MB) then came in 14-24 s.
         previous: str | Path | None = None
         for attempt in range(4):
             try:
