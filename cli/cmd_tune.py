@@ -49,6 +49,9 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
         p.add_argument("--land-between", action="store_true", default=None,
                        help="a multirotor lands after each test and takes off for the next, so it never hovers "
                             "while mavtune computes (default: it holds in the air)")
+        p.add_argument("--pilot-on-sticks", action="store_true", default=None,
+                       help="a pilot is on the sticks and takes over after a lost link: fly even when the vehicle's "
+                            "own GCS failsafe (ArduPilot FS_GCS_ENABLE) would not land or return it (default: refuse)")
     add_design_options(p, vehicle_defaults=True)
     p.add_argument("--amplitude-deg", type=float, default=None, help=f"set-point step, deg (default {d('amplitude_deg')})")
     from assistant.vehicles import PROFILES

@@ -27,11 +27,18 @@ from typing import Any, Callable, Iterable, Mapping
 from assistant.vehicles.tune_options import GENERIC_DEFAULTS, OptionRefused, option
 from contract import AXES, check_axis
 
-__all__ = ["ProfileError", "VehicleProfile", "SessionParts", "OptionRefused"]
+__all__ = ["ProfileError", "FailsafeRefused", "VehicleProfile", "SessionParts", "OptionRefused"]
 
 
 class ProfileError(ValueError):
     """A design cannot be expressed by the vehicle's controller, or a profile is unknown."""
+
+
+class FailsafeRefused(RuntimeError):
+    """The vehicle's own GCS failsafe would not land or return it after a lost link: mavtune does not fly it.
+
+    The message names the parameter, its value and the command that sets it.
+    """
 
 
 @dataclass

@@ -5,19 +5,33 @@ are the profile's parameter values, pushed and restored through :class:`assistan
 and recorded in the session's MCAP log. A subclass sets ``link``, ``backup_path``, ``profile``,
 ``flight`` (its flight object: ``params``, ``telemetry.t``, ``make_safe()``), ``gains``, ``recorder``,
 ``restore_budget_s``, ``close_problems`` and ``on_tick``, and flies its own tests.
+
+**A lost link.** The vehicle's own GCS failsafe lands or returns it (the subclass checks before
+take-off that it will). The restore then first waits, within ``restore_budget_s``, for the link
+to come back; once back, it restores only if :meth:`CascadeVehicle.safe_state` says the vehicle
+is disarmed or landing/returning by itself, and otherwise reads back and says what the vehicle
+holds. A link that never comes back ends in a :class:`~assistant.params.RestoreError` stating,
+per parameter, the last value the vehicle confirmed.
 """
 
 from __future__ import annotations
 
+import struct
+import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any
 
-from assistant.link import Link, LinkError
+from assistant.link import Link, LinkError, LinkLostError, LinkTimeoutError
 from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
 from assistant.recorder import McapRecorder
 
 __all__ = ["CascadeVehicle"]
+
+
+def same_value(a: float, b: float) -> bool:
+    """Equal as the vehicle stores them (float32)."""
+    return bool(struct.pack("<f", float(a)) == struct.pack("<f", float(b)))
 
 
 class CascadeVehicle:
@@ -32,6 +46,17 @@ class CascadeVehicle:
     restore_budget_s: float
     close_problems: list[str]
     on_tick: Callable[[], None] | None
+    on_phase: Callable[[str], None] | None
+    #: What happened to the link in the restore (``lost``, ``back``, the vehicle's state then); set by :meth:`restore`.
+    link_report: dict[str, Any]
+
+    def safe_state(self, heartbeat: Any) -> tuple[bool, str]:
+        """``(safe, words)``: whether the vehicle of ``heartbeat`` is disarmed or landing/returning by itself.
+
+        The subclass decodes its own flight modes; the default trusts nothing but disarmed.
+        """
+        armed = bool(heartbeat.base_mode & 128)
+        return (not armed, "armed" if armed else "disarmed")
 
     def event(self, text: str) -> None:
         if self.recorder is not None:
@@ -72,6 +97,13 @@ class CascadeVehicle:
             Naming every parameter not (known to be) at its original value, with the report.
         """
         flight = self._flight()
+        lost, heartbeat = self._await_link()
+        if lost:
+            safe_now, state = self.safe_state(heartbeat)
+            self.link_report.update(back=True, vehicle=state, restored_after_loss=safe_now)
+            self.event(f"link back: the vehicle is {state}")
+            if not safe_now:
+                self._refuse_in_flight(state)
         for p in flight.make_safe():
             self.close_problems.append(f"make safe: {p}")
         try:
@@ -84,6 +116,95 @@ class CascadeVehicle:
 
     def check(self) -> None:
         self.link.check()
+
+    # --- a lost link ------------------------------------------------------------------------
+    def _say(self, text: str) -> None:
+        self.event(text)
+        if getattr(self, "on_phase", None) is not None:
+            self.on_phase(text)  # type: ignore[misc]
+
+    def _await_link(self) -> tuple[bool, Any]:
+        """``(was_lost, heartbeat)``: a fresh HEARTBEAT, waiting within the restore budget if the link is lost.
+
+        Raises
+        ------
+        RestoreError
+            The link did not come back within the budget (the per-parameter state, by the last
+            confirmed values, is in the message and the report).
+        """
+        if not hasattr(self, "link_report"):
+            self.link_report = {}
+        end = time.monotonic() + self.restore_budget_s
+        lost, told = self.link.lost, False
+        probe = (self.link.lost_after + 1.0) * self.link.heartbeat_period  # silent this long: the link counts as lost
+        while True:
+            if lost and not told:
+                told = True
+                self.link_report.update(lost=True, back=False)
+                self._say(f"link lost: waiting up to {self.restore_budget_s:g} s (--restore-budget) for it to come "
+                          "back, while the vehicle's own failsafe acts")
+            left = end - time.monotonic()
+            if left <= 0:
+                break
+            if self.link.lost:
+                lost = True
+                try:
+                    self.link.wait_alive(left)
+                except LinkLostError:
+                    if end - time.monotonic() > 0.1:  # closed, or the transport failed: it never comes back
+                        break
+                    continue
+            try:
+                return lost, self.link.wait("HEARTBEAT", timeout=min(max(left, 0.01), probe))
+            except (LinkLostError, LinkTimeoutError):
+                lost = True
+        self.link_report.update(lost=True, back=False)
+        self._raise_state(f"the link did not come back within the {self.restore_budget_s:g} s restore budget", None)
+        raise AssertionError("unreachable")  # _raise_state raises
+
+    def _refuse_in_flight(self, state: str) -> None:
+        """The link is back but the vehicle flies on its own: read back what it holds and stop there."""
+        names = list(self.parameter_state())
+        try:
+            now = self._flight().params.get_many(names)
+        except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
+            self.close_problems.append(f"read back after the link came back: {exc}")
+            now = None
+        self._raise_state(f"the link is back but the vehicle is {state}, not landing or returning by itself: "
+                          "no parameter written in flight", now)
+
+    def parameter_state(self, actual: Mapping[str, float] | None = None) -> dict[str, dict[str, Any]]:
+        """Per backed-up parameter: ``original``, ``value`` (``actual``, else the last confirmed), ``state``.
+
+        ``state`` is ``original``, ``changed`` or ``unknown`` (no confirmed value).
+        """
+        gains = self.gains
+        if gains is None or "original" not in gains.sets:
+            return {}
+        original: dict[str, float] = {}
+        for axis in gains.axes:
+            original.update(self.profile.gains_to_params(axis, gains.get("original", axis)))
+        original.update(gains.extra_original)
+        held = dict(gains.known) if actual is None else dict(actual)
+        out = {}
+        for name, value in original.items():
+            got = held.get(name)
+            state = "unknown" if got is None else ("original" if same_value(got, value) else "changed")
+            out[name] = {"original": value, "value": got, "state": state}
+        return out
+
+    def _raise_state(self, why: str, actual: Mapping[str, float] | None) -> None:
+        state = self.parameter_state(actual)
+        source = "as read back" if actual is not None else "by the last confirmed values"
+        changed = [f"{n}={s['value']:.6g} (original {s['original']:.6g})" for n, s in state.items() if s["state"] == "changed"]
+        unknown = [n for n, s in state.items() if s["state"] == "unknown"]
+        words = (f"{source} the vehicle holds " + (", ".join(changed) if changed else "every parameter at its original")
+                 + (f"; unknown: {', '.join(unknown)}" if unknown else "")
+                 + (f"; the other {len(state) - len(changed) - len(unknown)} at their original" if changed else ""))
+        report = RestoreReport(original={n: s["original"] for n, s in state.items()},
+                               actual={n: s["value"] for n, s in state.items()})
+        self.event(f"restore not done: {why}; {words}")
+        raise RestoreError(f"{why}; {words}", [n for n, s in state.items() if s["state"] != "original"], report)
 
     def _t(self) -> float:
         """The vehicle time now (its latest ATTITUDE), s; 0 before any."""

@@ -47,6 +47,7 @@ TUNE_OPTIONS: tuple[TuneOption, ...] = (
     TuneOption("--axes", "axes", "roll,pitch,yaw"),
     TuneOption("--no-fly", "no_fly", False),
     TuneOption("--land-between", "land_between", False),
+    TuneOption("--pilot-on-sticks", "pilot_on_sticks", False),
     TuneOption("--settling", "settling", 3.0, "s"),
     TuneOption("--delta", "delta", 1.0),
     TuneOption("--T", "T", "auto", "s"),

@@ -39,11 +39,24 @@ __all__ = [
     "CopterTelemetry",
     "EnvelopeError",
     "FlightError",
+    "GCS_FAILSAFE_ACTIONS",
+    "SAFE_MODES",
+    "GcsFailsafe",
     "StepPlan",
 ]
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
-                "AUTOTUNE": 15, "POSHOLD": 16}
+                "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17, "SMART_RTL": 21}
+#: Modes in which the vehicle is landing or returning by itself (the GCS failsafe's): parameters may be restored.
+SAFE_MODES = frozenset({"RTL", "LAND", "SMART_RTL"})
+#: ArduCopter's ``FS_GCS_ENABLE`` values -> (what the vehicle does on a lost GCS link, whether it lands or returns).
+#: From GUIDED (where mavtune flies) 2, "continue the mission in AUTO", is an RTL; 7 brakes and then
+#: loiters where it is, which lands nothing.
+GCS_FAILSAFE_ACTIONS: dict[int, tuple[str, bool]] = {
+    0: ("disabled: the vehicle keeps flying where mavtune left it", False),
+    1: ("RTL", True), 2: ("RTL (outside AUTO)", True), 3: ("SmartRTL or RTL", True), 4: ("SmartRTL or land", True),
+    5: ("land", True), 6: ("DO_LAND_START or RTL", True), 7: ("brake, then loiter in place", False),
+}
 PID_AXIS = {1: "roll", 2: "pitch", 3: "yaw"}
 _AXIS_NUM = {v: k for k, v in PID_AXIS.items()}
 _MAV_CMD_DO_SET_MODE = 176
@@ -64,6 +77,38 @@ class FlightError(RuntimeError):
 
 class EnvelopeError(FlightError):
     """The attitude left the envelope during a test."""
+
+
+@dataclass(frozen=True)
+class GcsFailsafe:
+    """The vehicle's own reaction to a lost GCS link (``FS_GCS_ENABLE``, ``FS_GCS_TIMEOUT``).
+
+    Attributes
+    ----------
+    enable : int
+        ``FS_GCS_ENABLE``.
+    timeout_s : float
+        ``FS_GCS_TIMEOUT``, s of vehicle time without a GCS heartbeat before it acts.
+    action : str
+        What it does then, in words.
+    lands : bool
+        True when that lands or returns the vehicle.
+    """
+
+    enable: int
+    timeout_s: float
+    action: str
+    lands: bool
+
+    @classmethod
+    def from_params(cls, params: dict[str, float]) -> "GcsFailsafe":
+        enable = int(params["FS_GCS_ENABLE"])
+        action, lands = GCS_FAILSAFE_ACTIONS.get(enable, (f"unknown value {enable}", False))
+        return cls(enable, float(params["FS_GCS_TIMEOUT"]), action, lands)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"FS_GCS_ENABLE": self.enable, "FS_GCS_TIMEOUT": self.timeout_s, "action": self.action,
+                "lands": self.lands}
 
 
 class CopterTelemetry:
@@ -282,6 +327,15 @@ class CopterFlight:
         for msg_id in STREAMS_HZ:
             self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / rate_hz], timeout=0.5)
         self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [33, 1e5], timeout=0.5)
+
+    def gcs_failsafe(self) -> GcsFailsafe:
+        """The vehicle's GCS failsafe, read (``FS_GCS_ENABLE``, ``FS_GCS_TIMEOUT``)."""
+        return GcsFailsafe.from_params(self.params.get_many(["FS_GCS_ENABLE", "FS_GCS_TIMEOUT"]))
+
+    def mode_name(self) -> str:
+        """The flight mode the last HEARTBEAT showed, by name (``"mode N"`` for one not in :data:`COPTER_MODES`)."""
+        mode = self.telemetry.mode
+        return next((k for k, v in COPTER_MODES.items() if v == mode), f"mode {mode}")
 
     def set_mode(self, name: str, timeout_s: float = 3.0) -> None:
         """Set a flight mode and wait for the HEARTBEAT to show it (vehicle-time timeout)."""

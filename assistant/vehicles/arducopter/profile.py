@@ -72,7 +72,8 @@ class ArduCopterProfile(VehicleProfile):
                                     connect_timeout=float(options["connect_timeout"]),
                                     restore_budget_s=float(options["restore_budget"]), log_path=log_path,
                                     on_phase=on_phase, disturbance_given="disturbance" in given,
-                                    land_between=bool(options["land_between"]))
+                                    land_between=bool(options["land_between"]),
+                                    pilot_on_sticks=bool(options["pilot_on_sticks"]))
         pipeline = ArduCopterPipeline(vehicle, settings=settings, force=bool(options["force"]),
                                       yaw_settling=None if "settling" in given else 0.5)
         gate = gate_constraints(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})

@@ -16,10 +16,12 @@ from pathlib import Path
 from typing import Any
 
 from assistant.link import Link, LinkError
-from assistant.params import GainSets, ParamError
+from assistant.params import GainSets, ParamError, RestoreError
 from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.base import FailsafeRefused
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
-from assistant.vehicles.arducopter.flight import CopterFlight, CopterRecord, FlightError, StepPlan
+from assistant.vehicles.arducopter.flight import (COPTER_MODES, SAFE_MODES, CopterFlight, CopterRecord, FlightError,
+                                                  GcsFailsafe, StepPlan)
 from assistant.vehicles.tune_options import OptionRefused
 
 __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
@@ -66,13 +68,18 @@ class ArduCopterVehicle(CascadeVehicle):
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
+    pilot_on_sticks : bool, optional
+        A pilot is on the sticks and takes over after a lost link: fly even when the vehicle's GCS
+        failsafe (``FS_GCS_ENABLE``) would not land or return it. Default False: ``connect``
+        refuses with :class:`~assistant.vehicles.base.FailsafeRefused` (``fly=False`` is a pilot
+        flying: no check).
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
                  altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
-                 disturbance_given: bool = False, land_between: bool = False) -> None:
+                 disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False) -> None:
         self.link = link
         self.backup_path = Path(backup_path)
         self.plan = plan or StepPlan()
@@ -87,6 +94,9 @@ class ArduCopterVehicle(CascadeVehicle):
         self.on_phase = on_phase
         self.disturbance_given = disturbance_given
         self.land_between = land_between
+        self.pilot_on_sticks = pilot_on_sticks
+        self.failsafe: GcsFailsafe | None = None  # read at connect when mavtune flies
+        self.link_report: dict[str, Any] = {}
         self.flight: CopterFlight | None = None
         self.gains: GainSets | None = None
         self.recorder: McapRecorder | None = None
@@ -125,9 +135,41 @@ class ArduCopterVehicle(CascadeVehicle):
             self.plan = StepPlan(**{**self.plan.__dict__, "disturbance": 0.0})
             if self.on_phase is not None:
                 self.on_phase("not SITL: no torque step (the keep decision has the attitude step only)")
+        if self.fly:
+            self.check_failsafe()
         if self.log_path is not None:
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.event(f"connected: {self.profile.description}" + ("" if self.sitl else " (no SITL: no torque step)"))
+
+    def check_failsafe(self) -> GcsFailsafe:
+        """Read the GCS failsafe; refuse (:class:`FailsafeRefused`) if it would not land or return the vehicle.
+
+        ``pilot_on_sticks`` flies anyway, and says so.
+        """
+        fs = self.failsafe = self._flight().gcs_failsafe()
+        if fs.lands:
+            if self.on_phase is not None:
+                self.on_phase(f"GCS failsafe: {fs.action} after {fs.timeout_s:g} s without the link "
+                              f"(FS_GCS_ENABLE {fs.enable}, FS_GCS_TIMEOUT {fs.timeout_s:g})")
+        elif self.pilot_on_sticks:
+            if self.on_phase is not None:
+                self.on_phase(f"GCS failsafe off (FS_GCS_ENABLE {fs.enable}): flying because a pilot is on the "
+                              "sticks (--pilot-on-sticks)")
+        else:
+            raise FailsafeRefused(
+                f"not flying: FS_GCS_ENABLE is {fs.enable} ({fs.action}), so a lost link would not land or return "
+                f"the vehicle; set it with `mavtune params set FS_GCS_ENABLE=5 --connect {self.link.url}` "
+                f"(5 land, 1 RTL; FS_GCS_TIMEOUT {fs.timeout_s:g} s), or give --pilot-on-sticks if a pilot is on "
+                "the sticks")
+        return fs
+
+    def safe_state(self, heartbeat: Any) -> tuple[bool, str]:
+        """Disarmed, or armed in RTL, LAND or SMART_RTL (the GCS failsafe's modes): parameters may be restored."""
+        mode = next((k for k, v in COPTER_MODES.items() if v == int(heartbeat.custom_mode)),
+                    f"mode {int(heartbeat.custom_mode)}")
+        if not heartbeat.base_mode & 128:
+            return True, f"disarmed ({mode})"
+        return mode in SAFE_MODES, f"armed in {mode}"
 
     @property
     def telemetry(self) -> Any:
@@ -210,13 +252,20 @@ class ArduCopterVehicle(CascadeVehicle):
     def close(self) -> None:
         """Land (if we flew) and put back the test's own parameters; problems are collected, not raised."""
         flight = self.flight
+        if flight is not None and self.link.lost and not self.link_report.get("lost") and self.pushed:
+            # lost before any gain was pushed: the test's own parameters still wait for the link (its budget)
+            try:
+                _, heartbeat = self._await_link()
+                self.link_report.update(back=True, vehicle=self.safe_state(heartbeat)[1])
+            except RestoreError as exc:
+                self.close_problems.append(f"close: {exc}")
         if flight is not None and not self.link.lost:
             try:
                 flight.make_safe()
-                if self.flying:
+                if self.flying and flight.telemetry.armed:
                     flight.land()
-                    self.flying = False
                     self.event("landed")
+                self.flying = False
                 self.restore_test_params()
             except (FlightError, LinkError, TimeoutError, ParamError) as exc:
                 self.close_problems.append(f"close: {exc}")
@@ -234,7 +283,10 @@ class ArduCopterVehicle(CascadeVehicle):
     def summary(self) -> dict[str, Any]:
         """The vehicle's own figures for the session's JSON."""
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
-                "retested": list(self.retested)}
+                "retested": list(self.retested),
+                "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
+                "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
+                "parameters": self.parameter_state()}
 
     def _flight(self) -> CopterFlight:
         if self.flight is None:

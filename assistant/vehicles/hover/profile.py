@@ -33,7 +33,8 @@ class HoverProfile(VehicleProfile):
     concurrent_tests = True
     disturbance_injection = True
     refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot",
-                       "land_between": "the hover rig stands on its pivot and never flies: there is nothing to land"}
+                       "land_between": "the hover rig stands on its pivot and never flies: there is nothing to land",
+                       "pilot_on_sticks": "the hover rig stands on its pivot and never flies: no failsafe to override"}
 
     def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
                       backup_path: Path, log_path: Path | None,

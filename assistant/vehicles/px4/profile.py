@@ -56,6 +56,8 @@ class Px4Profile(VehicleProfile):
     refused_options = {
         "no_fly": "the tests are OFFBOARD attitude set-points, which need PX4 in OFFBOARD mode; a pilot on the "
                   "sticks takes it out of OFFBOARD",
+        "pilot_on_sticks": "mavtune does not check PX4's data-link failsafe (NAV_DLL_ACT) yet, so there is no "
+                           "refusal to override; keep NAV_DLL_ACT at 2 (Return) or 3 (Land)",
     }
 
     def __init__(self, mapped: dict[str, dict[str, float]] | None = None) -> None:
