@@ -29,6 +29,7 @@ from pathlib import Path
 from assistant.vehicles.arducopter.flight import COPTER_MODES, CopterFlight
 from assistant.ardupilot_model import param_names
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl
+from testkit.arducopter import set_gcs_failsafe
 from assistant.link import Link
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -91,6 +92,7 @@ def run_autotune(speedup: float, axes_mask: int, limit_s: float = 900.0) -> dict
 
 def run_mavtune(speedup: float, log_dir: Path) -> dict:
     with ArduCopterSitl(speedup) as sitl:
+        set_gcs_failsafe(sitl.connect_url, speedup)  # the peer boots with FS_GCS_ENABLE 0: mavtune would refuse to fly
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
                                "--json", "--log-dir", str(log_dir)], check=False, capture_output=True, text=True, timeout=900,
                               cwd=str(ROOT))
@@ -109,6 +111,7 @@ def run_compare(speedup: float, sets: dict[str, dict[str, float]], axes: tuple[s
     from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 
     with ArduCopterSitl(speedup) as sitl:
+        set_gcs_failsafe(sitl.connect_url, speedup)
         link = Link(sitl.connect_url, lost_after=5.0)
         with tempfile.TemporaryDirectory() as tmp:
             vehicle = ArduCopterVehicle(link, Path(tmp) / "backup.json", profile=ArduCopterProfile())

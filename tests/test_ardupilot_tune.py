@@ -21,6 +21,7 @@ from assistant.ardupilot_model import param_names
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
+from testkit.arducopter import set_gcs_failsafe
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -47,6 +48,7 @@ def _read(sitl: ArduCopterSitl, names: list[str]) -> tuple[dict[str, float], boo
 
 def test_tune_end_to_end(tmp_path):
     with ArduCopterSitl(SPEEDUP) as sitl:
+        set_gcs_failsafe(sitl.connect_url, SPEEDUP)  # the peer boots with FS_GCS_ENABLE 0, which mavtune refuses to fly
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
                                "--json", "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=400,
                               cwd=str(ROOT))
@@ -91,6 +93,7 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
     from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 
     with ArduCopterSitl(SPEEDUP) as sitl:
+        set_gcs_failsafe(sitl.connect_url, SPEEDUP)
         link = Link(sitl.connect_url, lost_after=5.0)
         vehicle = ArduCopterVehicle(link, tmp_path / "backup.json", profile=ArduCopterProfile())
         pipeline = ArduCopterPipeline(vehicle)
