@@ -102,14 +102,23 @@ def _tune_with_cut(tmp_path: Path, cut_s: float | None, *extra: str):
                 proxy.cut(cut_s)
                 cut["wall"] = time.monotonic()
 
-    reader = threading.Thread(target=watch, daemon=True)
-    reader.start()
+    chunks: list[str] = []
+
+    def read_stdout() -> None:
+        assert proc.stdout is not None
+        chunks.append(proc.stdout.read())
+
+    readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
+    for r in readers:  # each pipe has one reader (communicate() would race the watcher for stderr)
+        r.start()
     try:
-        stdout, _ = proc.communicate(timeout=300)
+        proc.wait(timeout=300)
     except subprocess.TimeoutExpired:
         proc.kill()
-        stdout, _ = proc.communicate()
-    reader.join(10)
+        proc.wait()
+    for r in readers:
+        r.join(10)
+    stdout = "".join(chunks)
     return {"proxy": proxy, "sitl": sitl, "observer": observer, "rc": proc.returncode, "stdout": stdout,
             "stderr": "".join(lines), "cut": cut}
 
@@ -188,3 +197,29 @@ def test_cut_for_good_lands_reports_and_the_command_restores(tmp_path):
         assert not wrong, wrong
     finally:
         _close(run)
+
+
+def test_refuses_to_fly_without_a_gcs_failsafe_unless_a_pilot_is_on_the_sticks(tmp_path):
+    """The peer as it boots (FS_GCS_ENABLE 0): one line naming the parameter, its value and the command; the override flies."""
+    from assistant.vehicles.arducopter.profile import ArduCopterProfile
+    from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
+
+    with ArduCopterSitl(SPEEDUP) as sitl:
+        url = sitl.connect_url
+        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", url, "--yes", "--json", "--log-dir",
+                               str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=str(ROOT), check=False)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode != 0 and proc.stdout == "" and len(lines) == 1, (proc.returncode, proc.stderr[-1500:])
+        assert "FS_GCS_ENABLE is 0" in lines[0] and f"`mavtune params set FS_GCS_ENABLE=5 --connect {url}`" in lines[0], lines
+        assert "--pilot-on-sticks" in lines[0] and "Traceback" not in proc.stderr
+        assert not list(tmp_path.glob("backup-*.json")), "refused before the backup: nothing read, nothing changed"
+        said: list[str] = []
+        vehicle = ArduCopterVehicle(Link(url, lost_after=5.0), tmp_path / "backup.json", profile=ArduCopterProfile(),
+                                    pilot_on_sticks=True, on_phase=said.append)
+        try:
+            vehicle.connect()  # the same check passes, and says why
+            assert vehicle.failsafe is not None and vehicle.failsafe.enable == 0 and not vehicle.failsafe.lands
+            assert any("--pilot-on-sticks" in s for s in said), said
+            assert vehicle.summary()["failsafe"]["pilot_on_sticks"] is True
+        finally:
+            vehicle.close()

@@ -186,6 +186,10 @@ class CascadeVehicle:
             original.update(self.profile.gains_to_params(axis, gains.get("original", axis)))
         original.update(gains.extra_original)
         held = dict(gains.known) if actual is None else dict(actual)
+        if actual is None and self.flight is not None:
+            # a test's own parameters (SIM_ENGINE_*...) are also written by the flight: its last verified set counts
+            latest = {h["name"]: h["value"] for h in self.flight.params.history}
+            held.update({n: latest[n] for n in gains.extra_original if n in latest})
         out = {}
         for name, value in original.items():
             got = held.get(name)

@@ -247,6 +247,8 @@ class ArduCopterVehicle(CascadeVehicle):
     def restore_test_params(self) -> None:
         """Put back what the test itself changed (GCS_PID_MASK, SIM_ENGINE_*), not the tuned gains."""
         if self.gains is not None:
+            # the torque step writes SIM_ENGINE_* through the flight's client: those count as changed too
+            self.gains.extra_changed |= {n for n in self.gains.extra_original if n in self._flight().params.touched}
             self._log_params(self.gains.restore_extra(), None)
 
     def close(self) -> None:

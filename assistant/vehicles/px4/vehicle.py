@@ -223,6 +223,15 @@ class Px4Vehicle(CascadeVehicle):
         now = self.flight.telemetry.t
         return self.flight.flight_s + (now - up if up is not None and now is not None else 0.0)
 
+    def safe_state(self, heartbeat: Any) -> tuple[bool, str]:
+        """Disarmed, or armed in AUTO.RTL, AUTO.LAND or AUTO.PRECLAND (the data-link failsafe's): restorable."""
+        main, sub = (int(heartbeat.custom_mode) >> 16) & 0xFF, (int(heartbeat.custom_mode) >> 24) & 0xFF
+        name = {(4, 3): "Hold", (4, 5): "Return", (4, 6): "Land", (4, 9): "Precision land", (6, 0): "Offboard"}.get(
+            (main, sub), f"mode {main}.{sub}")
+        if not heartbeat.base_mode & 128:
+            return True, f"disarmed ({name})"
+        return (main, sub) in {(4, 5), (4, 6), (4, 9)}, f"armed in {name}"
+
     def summary(self) -> dict[str, Any]:
         return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
                 "ulogs": list(self.downloads), "close_problems": list(self.close_problems)}
