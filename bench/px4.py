@@ -36,6 +36,7 @@ from assistant.params import ParamClient
 from assistant.vehicles.px4.flight import Px4Flight
 from assistant.vehicles.px4.parameters import CONTEXT, param_names
 from assistant.vehicles.px4.peer import Px4Peer
+from testkit.px4 import set_datalink_failsafe
 
 ROOT = Path(__file__).resolve().parents[1]
 AXES = ("roll", "pitch")
@@ -93,6 +94,7 @@ def run_autotune(speed: float, limit_s: float = 200.0) -> dict[str, Any]:
 def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]:
     """``mavtune tune --land-between`` on a fresh SIH; the kept axes' values and the JSON summary."""
     with Px4Peer(speed) as peer:
+        set_datalink_failsafe(peer)  # the peer boots with NAV_DLL_ACT 0, which mavtune refuses to fly
         w0 = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
                                "--land-between", "--log-dir", str(log_dir), *extra], check=False, capture_output=True,
@@ -142,6 +144,7 @@ def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, An
     defaults: dict[str, float] = {}
     for name, values in sets.items():
         with Px4Peer(speed) as peer, tempfile.TemporaryDirectory() as tmp:
+            set_datalink_failsafe(peer)
             link = Link(peer.connect_url, lost_after=10.0)
             vehicle = Px4Vehicle(link, Path(tmp) / "backup.json", profile=Px4Profile(), plan=Px4Plan(),
                                  land_between=True)

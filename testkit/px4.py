@@ -92,3 +92,25 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
         if rec.t_dist is not None:
             run.d_eq[axis] = torque_step_equivalent(rec, run.fits[axis])
     return run
+
+
+API_PORT_BASE = 14540  # where PX4 instance N's API/offboard link sends (the peer README's port table)
+
+
+def set_datalink_failsafe(peer: Px4Peer, value: int = 3, timeout: float = 60.0) -> None:
+    """``mavtune params set NAV_DLL_ACT=value`` (3 Land), as a user runs it before a tune, over the API link.
+
+    The peer boots with ``NAV_DLL_ACT`` 0, which ``mavtune tune`` refuses to fly; its GCS link answers
+    only its first sender, which must be the tune, so the write goes over the API link
+    (``udpin:127.0.0.1:14540+N``). AssertionError if the command fails.
+    """
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-m", "cli", "params", "set", f"NAV_DLL_ACT={value}", "--connect",
+                           f"udpin:127.0.0.1:{API_PORT_BASE + peer.instance}", "--json"],
+                          check=False, capture_output=True, text=True, timeout=timeout, cwd=str(root))
+    assert proc.returncode == 0, proc.stderr[-1000:]
+    assert json.loads(proc.stdout)["params"]["NAV_DLL_ACT"] == value, proc.stdout

@@ -22,6 +22,7 @@ from assistant.params import ParamClient, read_backup
 from assistant.vehicles.px4.parameters import param_names
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 from assistant.vehicles.px4.vehicle import TEST_PARAMS
+from testkit.px4 import set_datalink_failsafe
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -50,6 +51,7 @@ def _read_other_link(peer: Px4Peer, names: list[str]) -> tuple[dict[str, float],
 @pytest.mark.timeout(1500)  # a whole session: ~4-8 min of wall clock at a load average of ~20 (design, downloads)
 def test_tune_end_to_end(tmp_path):
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
+        set_datalink_failsafe(peer)  # the peer boots with NAV_DLL_ACT 0, which mavtune refuses to fly
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
                                "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=1200,
                               cwd=str(ROOT))
@@ -99,6 +101,7 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
     from cli.main import build_parser
 
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
+        set_datalink_failsafe(peer)
         # --force: the push must happen for the abort to cut it, also in a run where the design predicts no
         # gain over PX4's defaults (Ms 2.3) and the axis would be skipped before any write
         args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force"])

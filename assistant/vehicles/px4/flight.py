@@ -44,6 +44,8 @@ __all__ = [
     "Px4FlightError",
     "Px4EnvelopeError",
     "custom_mode",
+    "DLL_ACTIONS",
+    "DatalinkFailsafe",
 ]
 
 AXES = ("roll", "pitch", "yaw")
@@ -70,6 +72,33 @@ def custom_mode(main: int, sub: int = 0) -> int:
 
 HOLD_MODE = custom_mode(_MAIN_AUTO, _SUB_LOITER)  # PX4's Hold = AUTO.LOITER
 OFFBOARD_MODE = custom_mode(_MAIN_OFFBOARD)
+
+
+#: PX4's ``NAV_DLL_ACT`` values -> (what the vehicle does on a lost data link, whether it lands or returns).
+DLL_ACTIONS: dict[int, tuple[str, bool]] = {
+    0: ("disabled: the vehicle keeps flying where mavtune left it", False), 1: ("Hold: it loiters in place", False),
+    2: ("Return", True), 3: ("Land", True), 5: ("Terminate: it falls", False), 6: ("Disarm: it falls", False),
+}
+
+
+@dataclass(frozen=True)
+class DatalinkFailsafe:
+    """PX4's own reaction to a lost data link (``NAV_DLL_ACT`` after ``COM_DL_LOSS_T`` s of vehicle time)."""
+
+    action_value: int
+    timeout_s: float
+    action: str
+    lands: bool
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, float]) -> "DatalinkFailsafe":
+        value = int(params["NAV_DLL_ACT"])
+        action, lands = DLL_ACTIONS.get(value, (f"unknown value {value}", False))
+        return cls(value, float(params["COM_DL_LOSS_T"]), action, lands)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"NAV_DLL_ACT": self.action_value, "COM_DL_LOSS_T": self.timeout_s, "action": self.action,
+                "lands": self.lands}
 
 
 class Px4FlightError(RuntimeError):
@@ -353,6 +382,10 @@ class Px4Flight:
                                      f"armed {tm.armed}, {tm.rel_alt:.1f} m)" + (f"; last messages: {texts}" if texts else ""))
             self.telemetry.wait_until(self.now() + step_s, self.wall(step_s))
         return self.now()
+
+    def datalink_failsafe(self) -> DatalinkFailsafe:
+        """The vehicle's data-link failsafe, read (``NAV_DLL_ACT``, ``COM_DL_LOSS_T``)."""
+        return DatalinkFailsafe.from_params(self.params.get_many(["NAV_DLL_ACT", "COM_DL_LOSS_T"]))
 
     def set_mode(self, main: int, sub: int = 0, timeout_s: float = 3.0) -> None:
         """MAV_CMD_DO_SET_MODE (custom) and wait for the HEARTBEAT to show it."""

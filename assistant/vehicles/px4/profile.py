@@ -56,8 +56,6 @@ class Px4Profile(VehicleProfile):
     refused_options = {
         "no_fly": "the tests are OFFBOARD attitude set-points, which need PX4 in OFFBOARD mode; a pilot on the "
                   "sticks takes it out of OFFBOARD",
-        "pilot_on_sticks": "mavtune does not check PX4's data-link failsafe (NAV_DLL_ACT) yet, so there is no "
-                           "refusal to override; keep NAV_DLL_ACT at 2 (Return) or 3 (Land)",
     }
 
     def __init__(self, mapped: dict[str, dict[str, float]] | None = None) -> None:
@@ -126,7 +124,8 @@ class Px4Profile(VehicleProfile):
         vehicle = Px4Vehicle(link, backup_path, profile=self, plan=plan, rate_hz=float(options["rate"]),
                              connect_timeout=float(options["connect_timeout"]),
                              restore_budget_s=float(options["restore_budget"]), log_path=log_path,
-                             land_between=bool(options["land_between"]), on_phase=on_phase)
+                             land_between=bool(options["land_between"]), on_phase=on_phase,
+                             pilot_on_sticks=bool(options["pilot_on_sticks"]))
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]))
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}

@@ -22,8 +22,9 @@ from typing import Any
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
+from assistant.vehicles.base import FailsafeRefused
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
-from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Flight, Px4FlightError, Px4Plan
+from assistant.vehicles.px4.flight import DISTURB_ROTORS, DatalinkFailsafe, Px4Flight, Px4FlightError, Px4Plan
 from assistant.vehicles.px4.parameters import CONTEXT
 from assistant.vehicles.px4.ulog import Px4LogError, download_latest, read_records
 
@@ -66,13 +67,16 @@ class Px4Vehicle(CascadeVehicle):
         computes); else it waits in Hold. Default False.
     on_phase : callable or None, optional
         Progress lines.
+    pilot_on_sticks : bool, optional
+        A pilot takes over after a lost link: fly even when ``NAV_DLL_ACT`` would not land or return
+        the vehicle. Default False: ``connect`` refuses (:class:`~assistant.vehicles.base.FailsafeRefused`).
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: Px4Plan | None = None,
                  altitude_m: float = 2.5, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  connect_timeout: float = 10.0, restore_budget_s: float = 40.0, log_path: str | Path | None = None,
                  log_dir: str | Path | None = None, land_between: bool = False,
-                 on_phase: Callable[[str], None] | None = None) -> None:
+                 on_phase: Callable[[str], None] | None = None, pilot_on_sticks: bool = False) -> None:
         self.link = link
         self.backup_path = Path(backup_path)
         self.profile = profile
@@ -87,6 +91,9 @@ class Px4Vehicle(CascadeVehicle):
         self.log_dir = Path(log_dir) if log_dir is not None else self.backup_path.parent
         self.land_between = land_between
         self.on_phase = on_phase
+        self.pilot_on_sticks = pilot_on_sticks
+        self.failsafe: DatalinkFailsafe | None = None
+        self.link_report: dict[str, Any] = {}
         self.flight: Px4Flight | None = None
         self.gains: GainSets | None = None
         self.recorder: McapRecorder | None = None
@@ -107,9 +114,28 @@ class Px4Vehicle(CascadeVehicle):
         self.flight.request_streams(self.rate_hz)
         self.flight.now()
         self.context = self.flight.params.get_many(list(CONTEXT))
+        self.check_failsafe()
         if self.log_path is not None:
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.event(f"connected: {self.profile.description}")
+
+    def check_failsafe(self) -> DatalinkFailsafe:
+        """Read ``NAV_DLL_ACT``; refuse (:class:`FailsafeRefused`) if it would not land or return the vehicle."""
+        fs = self.failsafe = self._flight().datalink_failsafe()
+        say = self.on_phase or (lambda text: None)
+        if fs.lands:
+            say(f"data-link failsafe: {fs.action} after {fs.timeout_s:g} s without the link "
+                f"(NAV_DLL_ACT {fs.action_value}, COM_DL_LOSS_T {fs.timeout_s:g})")
+        elif self.pilot_on_sticks:
+            say(f"data-link failsafe does not land (NAV_DLL_ACT {fs.action_value}): flying because a pilot is on "
+                "the sticks (--pilot-on-sticks)")
+        else:
+            raise FailsafeRefused(
+                f"not flying: NAV_DLL_ACT is {fs.action_value} ({fs.action}), so a lost link would not land or "
+                f"return the vehicle; set it with `mavtune params set NAV_DLL_ACT=3 --connect {self.link.url}` "
+                f"(3 Land, 2 Return; COM_DL_LOSS_T {fs.timeout_s:g} s), or give --pilot-on-sticks if a pilot is on "
+                "the sticks")
+        return fs
 
     @property
     def telemetry(self) -> Any:
@@ -234,7 +260,10 @@ class Px4Vehicle(CascadeVehicle):
 
     def summary(self) -> dict[str, Any]:
         return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
-                "ulogs": list(self.downloads), "close_problems": list(self.close_problems)}
+                "ulogs": list(self.downloads), "close_problems": list(self.close_problems),
+                "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
+                "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
+                "parameters": self.parameter_state()}
 
     def _flight(self) -> Px4Flight:
         if self.flight is None:
