@@ -4,7 +4,8 @@
 are the profile's parameter values, pushed and restored through :class:`assistant.params.GainSets`
 and recorded in the session's MCAP log. A subclass sets ``link``, ``backup_path``, ``profile``,
 ``flight`` (its flight object: ``params``, ``telemetry.t``, ``make_safe()``), ``gains``, ``recorder``,
-``restore_budget_s``, ``close_problems`` and ``on_tick``, and flies its own tests.
+``restore_budget_s``, ``close_problems``, ``on_tick``, ``on_phase`` and ``link_report`` (empty), and flies
+its own tests.
 
 **A lost link.** The vehicle's own GCS failsafe lands or returns it (the subclass checks before
 take-off that it will). The restore then first waits, within ``restore_budget_s``, for the link
@@ -20,7 +21,7 @@ import struct
 import time
 from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
-from typing import Any
+from typing import Any, NoReturn
 
 from assistant.link import Link, LinkError, LinkLostError, LinkTimeoutError
 from assistant.params import GainSets, ParamError, RestoreError, RestoreReport, WritePlan
@@ -47,7 +48,8 @@ class CascadeVehicle:
     close_problems: list[str]
     on_tick: Callable[[], None] | None
     on_phase: Callable[[str], None] | None
-    #: What happened to the link in the restore (``lost``, ``back``, the vehicle's state then); set by :meth:`restore`.
+    #: What happened to the link in the restore (``lost``, ``back``, the vehicle's state then); the subclass
+    #: starts it empty, :meth:`restore` fills it.
     link_report: dict[str, Any]
 
     def safe_state(self, heartbeat: Any) -> tuple[bool, str]:
@@ -120,8 +122,8 @@ class CascadeVehicle:
     # --- a lost link ------------------------------------------------------------------------
     def _say(self, text: str) -> None:
         self.event(text)
-        if getattr(self, "on_phase", None) is not None:
-            self.on_phase(text)  # type: ignore[misc]
+        if self.on_phase is not None:
+            self.on_phase(text)
 
     def _await_link(self) -> tuple[bool, Any]:
         """``(was_lost, heartbeat)``: a fresh HEARTBEAT, waiting within the restore budget if the link is lost.
@@ -132,8 +134,6 @@ class CascadeVehicle:
             The link did not come back within the budget (the per-parameter state, by the last
             confirmed values, is in the message and the report).
         """
-        if not hasattr(self, "link_report"):
-            self.link_report = {}
         end = time.monotonic() + self.restore_budget_s
         lost, told = self.link.lost, False
         probe = (self.link.lost_after + 1.0) * self.link.heartbeat_period  # silent this long: the link counts as lost
@@ -160,9 +160,8 @@ class CascadeVehicle:
                 lost = True
         self.link_report.update(lost=True, back=False)
         self._raise_state(f"the link did not come back within the {self.restore_budget_s:g} s restore budget", None)
-        raise AssertionError("unreachable")  # _raise_state raises
 
-    def _refuse_in_flight(self, state: str) -> None:
+    def _refuse_in_flight(self, state: str) -> NoReturn:
         """The link is back but the vehicle flies on its own: read back what it holds and stop there."""
         names = list(self.parameter_state())
         try:
@@ -197,7 +196,8 @@ class CascadeVehicle:
             out[name] = {"original": value, "value": got, "state": state}
         return out
 
-    def _raise_state(self, why: str, actual: Mapping[str, float] | None) -> None:
+    def _raise_state(self, why: str, actual: Mapping[str, float] | None) -> NoReturn:
+        """Raise the :class:`RestoreError` that says ``why`` and, per parameter, what the vehicle holds."""
         state = self.parameter_state(actual)
         source = "as read back" if actual is not None else "by the last confirmed values"
         changed = [f"{n}={s['value']:.6g} (original {s['original']:.6g})" for n, s in state.items() if s["state"] == "changed"]
