@@ -51,7 +51,8 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
                             "while mavtune computes (default: it holds in the air)")
         p.add_argument("--pilot-on-sticks", action="store_true", default=None,
                        help="a pilot is on the sticks and takes over after a lost link: fly even when the vehicle's "
-                            "own GCS failsafe (ArduPilot FS_GCS_ENABLE) would not land or return it (default: refuse)")
+                            "own GCS failsafe (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT) would not land or return it "
+                            "(default: refuse)")
     add_design_options(p, vehicle_defaults=True)
     p.add_argument("--amplitude-deg", type=float, default=None, help=f"set-point step, deg (default {d('amplitude_deg')})")
     from assistant.vehicles import PROFILES
