@@ -124,7 +124,8 @@ class Px4Profile(VehicleProfile):
         vehicle = Px4Vehicle(link, backup_path, profile=self, plan=plan, rate_hz=float(options["rate"]),
                              connect_timeout=float(options["connect_timeout"]),
                              restore_budget_s=float(options["restore_budget"]), log_path=log_path,
-                             land_between=bool(options["land_between"]), on_phase=on_phase)
+                             land_between=bool(options["land_between"]), on_phase=on_phase,
+                             pilot_on_sticks=bool(options["pilot_on_sticks"]))
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]))
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
