@@ -54,6 +54,9 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
     """
     if data.r is None or np.ptp(data.r) == 0:
         return []
+    data = _in_flight(data)  # a step before arming (the heading settling on the ground) is no test
+    if data is None or data.r is None or np.ptp(data.r) == 0:
+        return []
     t, r = data.t, data.r
     d = data.d if data.d is not None else np.zeros_like(t)
     thr = threshold if threshold is not None else 0.2 * float(np.ptp(r))
@@ -88,6 +91,53 @@ def find_tests(data: Any, *, threshold: float | None = None, min_length: float =
             continue
         tests.append(LogTest(t_step=t_step, t_off=t_off, r0=r0, amplitude=amp, t_dist=t_dist, volts=volts))
     return tests
+
+
+def _in_flight(data: Any) -> Any:
+    """``data`` from its first to its last sample in the reader's flight segments (armed spans); all of
+    it when the reader gave none; ``None`` when no sample is in flight."""
+    segments = getattr(data, "segments", ())
+    if not segments:
+        return data
+    keep = np.zeros(data.t.size, dtype=bool)
+    for t0, t1 in segments:
+        keep |= (data.t >= t0) & (data.t <= t1)
+    if keep.sum() < 2:
+        return None
+    return data if keep.all() else data.select(float(data.t[keep][0]), float(data.t[keep][-1]))
+
+
+def delay_parts(identified: Any) -> dict[str, float]:
+    """The delay a design uses (s) and its parts: the fit's pure delay and the hold's half sample.
+
+    ``design_s = fit_s + hold_s`` (``DefaultPipeline.model``, docs/interfaces.md); this is the delay
+    every report shows, so that the figure read is the one the gains were designed for.
+    """
+    fit = float(identified.model.L)
+    hold = float(identified.extra.get("hold_delay", 0.0))
+    return {"design_s": fit + hold, "fit_s": fit, "hold_s": hold}
+
+
+def stream_too_slow(steps: Any, identified: Any) -> str | None:
+    """Why the samples cannot resolve the loop's delay, or ``None`` when they can.
+
+    The rule: a pure delay is seen in sampled data to about one sample period ``dt``; a fit whose
+    delay is below ``dt`` (the search's lower bound, 0, included) has not measured it. A design on it
+    would count on a phase margin the loop may not have: at a crossover ``wc`` the unseen delay costs
+    up to ``wc dt`` rad (ArduCopter's rate loop designed from its 400 Hz DataFlash log crosses at
+    ~30 rad/s: a 50 Hz telemetry stream, 20 ms a sample, leaves 34 deg unknown, more than the 30 deg
+    the design keeps).
+    """
+    sel = np.zeros(steps.t.size, dtype=bool)
+    for t0, t1 in (identified.extra.get("windows") or [(steps.t[0], steps.t[-1])]):
+        sel |= (steps.t >= t0) & (steps.t <= t1)
+    t = steps.t[sel] if sel.sum() > 2 else steps.t
+    dt = float(np.median(np.diff(t)))
+    fit = float(identified.model.L)
+    if not (dt > 0 and fit < dt):
+        return None
+    return (f"not identified: too slow for the loop: samples every {dt * 1e3:.0f} ms ({1 / dt:.0f} Hz) cannot resolve its delay "
+            f"(the fit's L = {fit * 1e3:.1f} ms is below one sample period); no gains are proposed from it")
 
 
 def score_test(data: Any, test: LogTest) -> Measured:
@@ -160,6 +210,7 @@ class AxisAnalysis:
                                "tests": self.tests}
         if self.identified is not None:
             out["model"] = self.identified.to_dict()
+            out["delay"] = delay_parts(self.identified)
         for key in ("error", "design", "design_error", "assessment", "predicted", "predicted_error"):
             value = getattr(self, key)
             if value is not None:
@@ -182,8 +233,12 @@ def _responses(steps: Any) -> Any:
         return steps
 
 
-def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any) -> AxisAnalysis:
-    """Identify one axis, and for the angle loop design, assess and predict; see :func:`analyze_log`."""
+def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any, vehicle: str | None = None) -> AxisAnalysis:
+    """Identify one axis, and for the angle loop design, assess and predict; see :func:`analyze_log`.
+
+    ``vehicle``: the name of the log's vehicle when its proposal is in its own parameters (then no
+    hover-format design here); ``None`` otherwise. Default None.
+    """
     from identification import IdentificationError, fit_axis
     from identification.segment import find_steps
 
@@ -209,7 +264,14 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
         return result
     if verdict.fit_r2 < settings.min_fit_r2:
         result.notes.append(f"identified against the noise floor: {verdict.reason}")
+    slow = stream_too_slow(steps, ident)
+    if slow is not None:
+        result.error = slow
+        return result
     model = pipeline.model(axis, ident)
+    if vehicle is not None:  # one proposal per log: the vehicle's own parameters, never the hover's 2-DOF PID
+        result.notes.append(f"this {vehicle} log's gains are proposed in {vehicle}'s own parameters (under \"{vehicle}\")")
+        return result
     if steps.loop == "rate":
         result.notes.append("rate-loop model only: gains for this vehicle's rate controller are not proposed here")
         return result
@@ -235,9 +297,10 @@ def analyze_axis(axis: str, steps: Any, settings: Any, pipeline: Any, note: Any)
     return result
 
 
-def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -> tuple[dict[str, AxisAnalysis], Any]:
+def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None,
+                 vehicle: str | None = None) -> tuple[dict[str, AxisAnalysis], Any]:
     """Every axis of a log (``read_log``'s result) as :class:`AxisAnalysis`, and the pipeline used (it keeps
-    nothing: the results are typed)."""
+    nothing: the results are typed). ``vehicle``: see :func:`analyze_axis`."""
     from assistant.pipeline import DefaultPipeline
     from assistant.vehicles.hover import HoverProfile  # the logs of an on-board 2-DOF PID (MCAP, CSV, tlog)
 
@@ -246,7 +309,7 @@ def analyze_axes(data: dict[str, Any], settings: Any, *, progress: Any = None) -
     results: dict[str, AxisAnalysis] = {}
     for axis, steps in data.items():
         note(f"{axis}: identify")
-        results[axis] = analyze_axis(axis, steps, settings, pipeline, note)
+        results[axis] = analyze_axis(axis, steps, settings, pipeline, note, vehicle)
     return results, pipeline
 
 
@@ -257,18 +320,23 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
     ``{"ident", "design"}`` the report plots; an axis that cannot be identified carries ``error``
     instead of failing the whole log. :func:`analyze_axes` gives the typed results.
     """
-    results, _ = analyze_axes(data, settings, progress=progress)
-    fits = {axis: {"ident": r.identified if r.error is None else None, "design": r.design_result}
-            for axis, r in results.items()}
-    out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
     source = str(getattr(next(iter(data.values()), None), "source", "") or "")
     from assistant.vehicles import profile_of_log
 
     profile = profile_of_log(source)
-    proposal = profile.propose_from_log(source, progress) if profile is not None else None
-    if profile is not None and proposal is not None:  # the vehicle's own parameters, under its name
-        out["vehicle"] = profile.name
-        out[profile.name] = proposal
+    own = profile if profile is not None and profile.proposes_from_logs else None
+    results, _ = analyze_axes(data, settings, progress=progress, vehicle=own.name if own is not None else None)
+    fits = {axis: {"ident": r.identified if r.error is None else None, "design": r.design_result}
+            for axis, r in results.items()}
+    out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
+    if own is not None:  # the vehicle's own parameters, under its name: the log's one proposal
+        proposal = own.propose_from_log(source, progress)
+        if proposal is None:  # its telemetry, not its on-board log
+            why = sorted({r.error for r in results.values() if r.error})
+            proposal = {"error": f"no {own.name} proposal from this log: "
+                                 + ("; ".join(why) if why else f"{own.name} gains are proposed from its on-board log")}
+        out["vehicle"] = own.name
+        out[own.name] = proposal
     return out, fits
 
 

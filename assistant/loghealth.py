@@ -92,6 +92,15 @@ _TESTS = {
 }
 
 
+#: A known vehicle's on-board log: where its rate loop is sampled fast enough to identify.
+_ONBOARD_KIND = {"arducopter": "bin", "px4": "ulog"}
+
+
+def _advice_kind(kind: str, vehicle: str | None) -> str:
+    """The log to fly for: a known vehicle's telemetry (too slow for its rate loop) points at its on-board log."""
+    return _ONBOARD_KIND.get(vehicle or "", kind) if kind == "tlog" else kind
+
+
 def test_to_fly(kind: str, axis: str, reason: str | None) -> dict[str, str]:
     """Which test identifies ``axis`` of a ``kind`` log (``sniff_format``'s name), and why this log could not."""
     return {"test": _TESTS.get(kind, _TESTS["csv"]).replace("per axis", f"on {axis}"),
@@ -264,7 +273,7 @@ def flight_summary(data: Mapping[str, Any], out: Mapping[str, Any], path: str | 
         margins, why_no_margins = margins_in_force(kind, axis, model, gains.get(axis), out.get("arducopter"))
         axes[axis] = {"tracking": tracking_error(steps), "spectrum": rate_spectrum(steps), "gains": gains.get(axis),
                       "margins": margins, "margins_note": why_no_margins,
-                      **test_to_fly(kind, axis, entry.get("error"))}
+                      **test_to_fly(_advice_kind(kind, out.get("vehicle")), axis, entry.get("error"))}
     identified = [a for a, e in out["axes"].items() if "error" not in e]
     return {"kind": kind, "format": LOG_KINDS.get(kind, kind), "gains_source": source, "identified": identified,
             "axes": axes}

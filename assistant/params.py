@@ -666,13 +666,27 @@ class GainSets:
         return stored
 
     def restore_extra(self) -> dict[str, float]:
-        """Put every ``extra`` parameter a test changed back to its original, verified; returns them."""
-        back = {n: self.extra_original[n] for n in sorted(self.extra_changed)}
+        """Put every ``extra`` parameter back to its original, verified; returns those written.
+
+        The vehicle is read back first: a test's flight code may set an extra parameter directly
+        (``SIM_ENGINE_MUL`` of a torque step), not through :meth:`set_extra`, and whatever set it,
+        the backup's value is what must be left. Those it reads at their original are not written;
+        the others are written in the order of ``extra`` (a switch before the value it enables:
+        ``SIM_ENGINE_FAIL`` before ``SIM_ENGINE_MUL``).
+        """
+        names = [n for n in self.extra if n in self.extra_original]
+        if not names:
+            return {}
+        now = self.client.get_many(names)
+        back = {n: self.extra_original[n] for n in names
+                if n in self.extra_changed or not _same(now[n], self.extra_original[n])}
         stored = {}
         for name, value in back.items():
             self.known.pop(name, None)
             stored[name] = self.known[name] = self.client.set(name, value)
             self.extra_changed.discard(name)
+        for name in names:
+            self.known.setdefault(name, now[name])
         return stored
 
     def store(self, name: str, axis: str, gains: Mapping[str, float]) -> None:

@@ -304,6 +304,10 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
         parts.append(f"<h2>{axis}</h2>")
         if entry.get("error"):
             parts.append(f"<p>{html.escape(entry['error'])}</p>")
+        if entry.get("delay"):
+            parts.append(f"<p>{html.escape(_delay_line(entry['delay']))}</p>")
+        for note in entry.get("notes", []):
+            parts.append(f"<p>note: {html.escape(str(note))}</p>")
         tests = entry.get("tests", [])
         if tests:
             parts.append(_table([[_num(s["t_step"], ".2f")] + [_num(s.get(k)) for k in _INDICES] for s in tests],
@@ -319,10 +323,40 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
             parts.append(_img(figure_tradeoff(axis, design), f"{axis} T trade-off"))
             parts.append(_img(figure_bode(axis, design.model, design.pid.to_dict(), entry.get("assessment")),
                               f"{axis} loop Bode"))
+    parts += vehicle_proposal_parts(out)
     parts += flight_parts(out.get("flight"))
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(_page("mavtune analyze report", parts), encoding="utf-8")
     return path
+
+
+def _delay_line(delay: Mapping[str, float]) -> str:
+    return (f"delay designed for: {delay['design_s']:.4f} s (fit {delay['fit_s']:.4f} s + hold {delay['hold_s']:.4f} s)")
+
+
+def vehicle_proposal_parts(out: Mapping[str, Any]) -> list[str]:
+    """HTML of a vehicle log's one proposal, in its own parameters (``out[out["vehicle"]]``): per axis the
+    current and proposed values (the text's ``.4g``), the margins and the delay designed for, or why none."""
+    vehicle = out.get("vehicle")
+    proposal = out.get(vehicle) if vehicle else None
+    if not isinstance(proposal, Mapping):
+        return []
+    parts = [f"<h2>Proposal: {html.escape(str(vehicle))} parameters</h2>"]
+    if isinstance(proposal.get("error"), str):
+        return parts + [f"<p>{html.escape(proposal['error'])}</p>"]
+    for axis, o in proposal.items():
+        if not isinstance(o, Mapping):
+            continue
+        if o.get("error"):
+            parts.append(f"<p>{html.escape(axis)}: {html.escape(str(o['error']))}</p>")
+            continue
+        cur = o.get("current") or {}
+        rows = [[html.escape(k), _num(cur.get(k)), _num(v)] for k, v in o["proposed"].items()]
+        m = o.get("margins_proposed") or {}
+        parts.append(f"<h3>{html.escape(axis)}</h3>" + _table(rows, ["parameter", "current", "proposed"])
+                     + f"<p>margins PM {_num(m.get('PM_deg'), '.0f')} deg, GM {_num(m.get('GM'), '.2f')}"
+                     + (f"; {html.escape(_delay_line(o['delay']))}" if o.get("delay") else "") + "</p>")
+    return parts
 
 
 def figure_spectra(flight: Mapping[str, Any]) -> Any | None:

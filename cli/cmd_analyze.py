@@ -64,6 +64,7 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
 def _print_analyze(out: dict[str, Any]) -> None:
     lines = [f"mavtune analyze {out['log']}"]
     own = out.get("vehicle")  # a vehicle's log: its proposal is in its own parameters, below
+    own_proposal = out.get(own) if own else None
     for axis, o in out["axes"].items():
         if o.get("error"):
             lines.append(f"{axis}: {o['error']}")
@@ -71,10 +72,10 @@ def _print_analyze(out: dict[str, Any]) -> None:
         m, d = o["model"], o.get("design") or {}
         extra = "".join(f" {k}={m[k]:.4g}" for k in ("a0", "a1") if k in m)
         lines.append(f"{axis}: {o.get('loop', 'angle')} loop, model {m.get('structure', 'di')} b0={m['b0']:.4g}{extra} "
-                     f"L={m['L']:.3f} s (R²={m['fit_r2']:.3f}); proposed "
+                     f"{_delay_text(o.get('delay'), m['L'])} (R²={m['fit_r2']:.3f}); proposed "
                      + (", ".join(f"{k}={d[k]:.4g}" for k in ("Kp", "Ti", "Td", "beta", "N", "alpha", "tau", "T") if k in d)
                         if d else (f"no design ({o['design_error']})" if o.get("design_error") else
-                              (f"see the {own} values below" if own else "nothing")))
+                              (_own_pointer(own, own_proposal, axis) if own else "nothing")))
                      + "".join(f"\n   note: {n}" for n in o.get("notes", []) + m.get("warnings", []))
                      + (f"\n   fields: {o['units']}" if o.get("units") else ""))
         for i, s in enumerate(o.get("tests", [])):
@@ -88,13 +89,34 @@ def _print_analyze(out: dict[str, Any]) -> None:
     for axis, o in (proposal or {}).items():  # a vehicle's log: the proposal in its own parameters
         if not isinstance(o, dict):
             continue
+        m = o.get("model") or {}
         lines.append(f"{vehicle} {axis}: " + (o["error"] if o.get("error") else
                      ", ".join(f"{k}={v:.4g}" for k, v in o["proposed"].items()) +
-                     f"  (PM {o['margins_proposed']['PM_deg']:.0f} deg, GM {o['margins_proposed']['GM']:.2f})"))
+                     f"  (PM {o['margins_proposed']['PM_deg']:.0f} deg, GM {o['margins_proposed']['GM']:.2f}; "
+                     f"designed for {_delay_text(o.get('delay'), m.get('L', float('nan')))})"))
     lines += _flight_lines(out.get("flight") or {})
     if out.get("report"):
         lines.append(f"report: {out['report']}")
     sys.stdout.write("\n".join(lines) + "\n")
+
+
+def _delay_text(delay: dict[str, float] | None, fallback: float) -> str:
+    """The delay the design uses, with its parts: ``L=0.0129 s (fit 0.0117 + hold 0.0012)``."""
+    if not delay:
+        return f"L={fallback:.4f} s"
+    return f"L={delay['design_s']:.4f} s (fit {delay['fit_s']:.4f} + hold {delay['hold_s']:.4f})"
+
+
+def _own_pointer(own: str, proposal: Any, axis: str) -> str:
+    """Where an axis's proposal is on a vehicle's log: its own parameters below, or why there is none."""
+    entry = proposal.get(axis) if isinstance(proposal, dict) else None
+    if isinstance(entry, dict) and entry.get("proposed"):
+        return f"in {own} parameters, below"
+    if isinstance(entry, dict) and entry.get("error"):
+        return f"no {own} proposal ({entry['error']})"
+    if isinstance(proposal, dict) and isinstance(proposal.get("error"), str):
+        return f"no {own} proposal (below)"
+    return f"no {own} proposal for {axis}"
 
 
 def _flight(data: Any, out: dict[str, Any], log: str) -> dict[str, Any]:

@@ -56,8 +56,42 @@ def detect(autopilot: int, vehicle_type: int) -> VehicleProfile:
 
 
 def profile_of_log(source: str) -> VehicleProfile | None:
-    """The profile whose firmware writes log files like ``source`` (by its format), or ``None``."""
+    """The profile of the vehicle that wrote ``source``, or ``None``.
+
+    An on-board log by its format (``.bin``: ArduCopter, ``.ulg``: PX4, ``.mcap``: hover); a MAVLink
+    telemetry log (``.tlog``) by its vehicle's first ``HEARTBEAT``.
+    """
     for cls in PROFILES.values():
         if cls.writes_log(str(source)):
             return cls()
+    if str(source).lower().endswith(".tlog"):
+        beat = _tlog_heartbeat(str(source))
+        if beat is not None:
+            for cls in PROFILES.values():
+                if cls.matches(*beat):
+                    return cls()
+    return None
+
+
+_MAV_TYPE_GCS = 6
+_HEARTBEATS_READ = 50  # the vehicle's HEARTBEAT comes within its first few (1 Hz, among a GCS's)
+
+
+def _tlog_heartbeat(path: str) -> tuple[int, int] | None:
+    """``(autopilot, type)`` of the first non-GCS ``HEARTBEAT`` of a tlog; ``None`` when there is none."""
+    from pymavlink import mavutil
+
+    try:
+        log = mavutil.mavlogfile(path, robust_parsing=True)
+    except OSError:
+        return None
+    try:
+        for _ in range(_HEARTBEATS_READ):
+            msg = log.recv_match(type="HEARTBEAT")
+            if msg is None:
+                return None
+            if int(msg.type) != _MAV_TYPE_GCS:
+                return int(msg.autopilot), int(msg.type)
+    finally:
+        log.close()
     return None

@@ -75,9 +75,13 @@ class VehicleProfile(ABC):
     disturbance_injection : bool
         True when the vehicle accepts the disturbance-injection command
         (``contract.MAV_CMD_DISTURBANCE``): the test then measures load rejection.
+    proposes_from_logs : bool
+        True when ``mavtune analyze`` proposes this vehicle's gains in its own parameters
+        (:meth:`propose_from_log`), so a log of it gets no design in the hover's 2-DOF PID fields.
     """
 
     name: str = ""
+    proposes_from_logs: bool = False
     description: str = ""
     axes: tuple[str, ...] = AXES
     structure: str = "di"

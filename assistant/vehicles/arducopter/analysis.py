@@ -47,6 +47,8 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
     mapping's ``notes``, or ``error`` when it cannot be identified or designed.
     """
     from identification import IdentificationError, PlantModel, fit_axis
+
+    from assistant.analysis import delay_parts
     from identification.readers_mavlink import read_dataflash
     from identification.segment import find_steps
     from tuning import ReferenceModel, TuningError, design
@@ -71,10 +73,12 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
             out[axis] = {"error": f"not identified: {exc}"}
             continue
         m = ident.model
-        L = float(m.L + ident.extra.get("hold_delay", 0.0))
+        delay = delay_parts(ident)
+        L = delay["design_s"]  # the fit's pure delay and the rate loop's hold, as `mavtune tune` designs
         plant = {"b0": float(m.b0), "a0": float(m.a0), "L": L}
         current = axis_from_params(axis, params)
-        entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2)}, "windows": [list(w) for w in windows],
+        entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2)}, "delay": delay,
+                                 "windows": [list(w) for w in windows],
                                  "current": axis_to_params(axis, current), "margins_current": ap_margins(plant, current)}
         try:
             d = design(PlantModel.from_tf([plant["b0"]], [1.0, plant["a0"], 0.0], L), ReferenceModel.from_settling(settling),
@@ -88,4 +92,5 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
         entry.update(design=d.pid.to_dict(), T=d.T, proposed=axis_to_params(axis, mapping.gains),
                      margins_proposed=ap_margins(plant, mapping.gains), notes=mapping.notes, problems=mapping.problems)
         out[axis] = entry
+    out["yaw"] = {"error": "yaw is not proposed from a log (roll and pitch only; `mavtune tune` designs yaw in flight)"}
     return out

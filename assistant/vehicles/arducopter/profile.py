@@ -36,6 +36,7 @@ class ArduCopterProfile(VehicleProfile):
     """
 
     name = "arducopter"
+    proposes_from_logs = True
     description = "ArduCopter (ArduPilot multirotor): ATC_ANG_*_P -> ATC_RAT_*_P/I/D cascade, 400 Hz"
     structure = "foptd"
     concurrent_tests = True

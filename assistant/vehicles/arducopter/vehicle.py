@@ -24,7 +24,8 @@ from assistant.vehicles.tune_options import OptionRefused
 
 __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
 
-TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_MUL", "SIM_ENGINE_FAIL")
+# restored in this order: the failed-motor mask off before its thrust multiplier goes back
+TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
 _AXES = ("roll", "pitch", "yaw")
 
 
@@ -217,9 +218,12 @@ class ArduCopterVehicle(CascadeVehicle):
                     flight.land()
                     self.flying = False
                     self.event("landed")
-                self.restore_test_params()
             except (FlightError, LinkError, TimeoutError, ParamError) as exc:
                 self.close_problems.append(f"close: {exc}")
+            try:  # whatever the landing did: the test's own parameters back
+                self.restore_test_params()
+            except (LinkError, TimeoutError, ParamError) as exc:
+                self.close_problems.append(f"close: test parameters not restored: {exc}")
             flight.telemetry.close()
         for p in self.close_problems:
             self.event(f"close: {p}")

@@ -39,6 +39,7 @@ class Px4Profile(VehicleProfile):
     """
 
     name = "px4"
+    proposes_from_logs = True
     description = "PX4 multicopter: MC_<AX>_P -> MC_<AX>RATE_P/I/D cascade (mc_att_control, mc_rate_control)"
     axes = ("roll", "pitch")
     structure = "foptd"

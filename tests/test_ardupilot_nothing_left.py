@@ -1,0 +1,163 @@
+"""Nothing left behind: after each of the four outcomes of ``mavtune tune`` on the real ArduCopter firmware
+(a kept tune, a reverted tune, a ``--dry-run`` and an abort by Ctrl-C mid-flight) every parameter the tune
+may touch reads back, over a second connection, equal to what it read before the run and to the backup file.
+
+The set read back: every ``ATC_*`` of the three axes (gains, filters, shared ``ATC_INPUT_TC``), the test's
+own (``GCS_PID_MASK``, ``SIM_ENGINE_FAIL``, ``SIM_ENGINE_MUL``), the log bits (``LOG_BITMASK``) and the
+system-identification mode's ``SID_*``; then the whole parameter list, whose only changes may be the values
+the firmware writes itself. One SITL serves the four runs (module fixture, SPEEDUP 5 as in
+tests/test_ardupilot_tune.py), roll only to keep the CPU down. The firmware is found at
+$MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it these tests skip.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from assistant.ardupilot_model import param_names
+from assistant.link import Link
+from assistant.params import ParamClient, read_backup
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
+from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
+
+ROOT = Path(__file__).resolve().parents[1]
+try:
+    PEER = find_arducopter()
+except SitlNotFound as exc:
+    PEER = None
+    REASON = str(exc)
+pytestmark = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
+SPEEDUP = 5.0
+SID = ("SID_AXIS", "SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT")
+WATCHED = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)} | set(TEST_PARAMS)
+                 | {"LOG_BITMASK"} | set(SID))
+# Written by the firmware itself, not by mavtune: the sensors' IDs, calibration and ground references it
+# learns after boot (INS_*, BARO*_GND_*, COMPASS_DEC from the GPS fix), the learned hover throttle, the
+# flight statistics and the mission's item count (home is item 0, stored at arming).
+FIRMWARE_WRITES = ("INS_", "BARO", "COMPASS_DEC", "MOT_THST_HOVER", "STAT_", "MIS_TOTAL")
+RUN_TIMEOUT_S = 240.0  # wall ceiling of one run (~30 s idle at SPEEDUP 5)
+
+
+@pytest.fixture(scope="module")
+def sitl():
+    with ArduCopterSitl(SPEEDUP) as s:
+        yield s
+
+
+def _connect(sitl: ArduCopterSitl) -> Link:
+    link = Link(sitl.connect_url, lost_after=5.0)
+    link.open()
+    link.wait_vehicle(10.0)
+    return link
+
+
+def _read(sitl: ArduCopterSitl, *, full: bool = False) -> tuple[dict[str, float], dict[str, float], bool]:
+    """The watched parameters, the whole list (``full``) and whether armed, over a connection of our own."""
+    with _connect(sitl) as link:
+        hb = link.wait("HEARTBEAT", timeout=5.0)
+        client = ParamClient(link)
+        everything = client.list(timeout=60.0) if full else {}
+        return client.get_many(WATCHED), everything, bool(hb.base_mode & 128)
+
+
+def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | None = None) -> tuple[int, dict, str]:
+    """``mavtune tune --axes roll --yes --json`` as a child; ``interrupt_on``: Ctrl-C (SIGINT) at the first
+    stderr line containing it after the re-test began."""
+    cmd = [sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--axes", "roll", "--yes", "--json",
+           "--no-report", "--log-dir", str(log_dir), *extra]
+    env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
+    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
+                            cwd=str(ROOT), env=env)
+    err: list[str] = []
+    sent = threading.Event()
+
+    def watch() -> None:  # the phase lines: the abort is triggered by what the tune says it does
+        retest = False
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            err.append(line)
+            retest = retest or "re-test" in line
+            if interrupt_on and retest and interrupt_on in line and not sent.is_set():
+                proc.send_signal(signal.SIGINT)
+                sent.set()
+
+    reader = threading.Thread(target=watch, daemon=True)
+    reader.start()
+    try:
+        out, _ = proc.communicate(timeout=RUN_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail(f"tune {' '.join(extra)} did not end within {RUN_TIMEOUT_S:g} s: {''.join(err)[-1500:]}")
+    reader.join(5.0)
+    if interrupt_on:
+        assert sent.is_set(), f"no {interrupt_on!r} line after the re-test began: {''.join(err)[-1500:]}"
+    stderr = "".join(err)
+    assert out.strip(), f"no JSON (rc {proc.returncode}): {stderr[-1500:]}"
+    return proc.returncode, json.loads(out), stderr
+
+
+def _same(a: float, b: float) -> bool:
+    return a == b  # float32 values read back from the same firmware: equal exactly
+
+
+def _check_nothing_left(sitl, before: dict[str, float], full_before: dict[str, float], out: dict) -> None:
+    after, full_after, armed = _read(sitl, full=True)
+    assert not armed, "still armed after the run"
+    changed = {n: (before[n], after[n]) for n in WATCHED if not _same(after[n], before[n])}
+    assert not changed, f"left behind (before, after): {changed}"
+    backup = read_backup(out["backup"])
+    assert set(TEST_PARAMS) | {"ATC_RAT_RLL_P"} <= set(backup)
+    wrong = {n: (v, after[n]) for n, v in backup.items() if n in after and not _same(after[n], v)}
+    assert not wrong, f"differs from the backup (backup, after): {wrong}"
+    others = {n: (v, full_after.get(n)) for n, v in full_before.items()
+              if full_after.get(n) != v and not n.startswith(FIRMWARE_WRITES)}
+    assert not others, f"other parameters changed: {others}"
+
+
+def _kept_design(out: dict) -> dict[str, float]:
+    return dict(out["axes"]["roll"]["design"]["arducopter"]["params"])
+
+
+def test_four_outcomes_leave_nothing_behind(sitl, tmp_path):
+    # 1. --dry-run: flies both tests' parts (torque step included), pushes nothing
+    before, full, _ = _read(sitl, full=True)
+    assert before["SIM_ENGINE_FAIL"] == 0
+    rc, out, err = _tune(sitl, tmp_path / "dry", "--dry-run")
+    assert rc == 0 and out["axes"]["roll"]["decision"]["decision"] == "dry-run", (out.get("abort_reason"), err[-1500:])
+    assert "torque step" in err  # the SIM_ENGINE_* step was flown
+    _check_nothing_left(sitl, before, full, out)
+
+    # 2. reverted: a keep tolerance no re-test can meet (the measured IAE_d within 1e-9 of the prediction)
+    rc, out, err = _tune(sitl, tmp_path / "revert", "--max-prediction-error", "1e-9")
+    o = out["axes"]["roll"]
+    assert rc == 0 and o["decision"]["decision"] == "reverted", (o["decision"], err[-1500:])
+    assert o.get("after"), o  # it was pushed and re-tested
+    _check_nothing_left(sitl, before, full, out)
+
+    # 3. abort: Ctrl-C while the re-test's torque step flies (designed gains on, a motor at SIM_ENGINE_MUL)
+    rc, out, err = _tune(sitl, tmp_path / "abort", interrupt_on="torque step")
+    assert rc != 0 and out["state"] == "aborted", (rc, out.get("abort_reason"), err[-1500:])
+    _check_nothing_left(sitl, before, full, out)
+
+    # 4. kept: the designed ATC_* stay; everything else reads as before
+    rc, out, err = _tune(sitl, tmp_path / "kept")
+    assert rc == 0 and out["axes"]["roll"]["decision"]["decision"] == "kept", (out["axes"]["roll"]["decision"], err[-1500:])
+    design = _kept_design(out)
+    after, full_after, armed = _read(sitl, full=True)
+    assert not armed
+    for name, want in design.items():
+        assert after[name] == pytest.approx(want, rel=1e-6, abs=1e-9), (name, after[name], want)
+    untouched = {n: (before[n], after[n]) for n in WATCHED if n not in design and not _same(after[n], before[n])}
+    assert not untouched, f"left behind (before, after): {untouched}"
+    others = {n: (v, full_after.get(n)) for n, v in full.items()
+              if n not in design and full_after.get(n) != v and not n.startswith(FIRMWARE_WRITES)}
+    assert not others, f"other parameters changed: {others}"
