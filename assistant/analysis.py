@@ -330,7 +330,9 @@ def analyze_log(data: dict[str, Any], settings: Any, *, progress: Any = None) ->
             for axis, r in results.items()}
     out: dict[str, Any] = {"axes": {axis: r.to_dict() for axis, r in results.items()}}
     if own is not None:  # the vehicle's own parameters, under its name: the log's one proposal
-        proposal = own.propose_from_log(source, progress)
+        rate_models = {a: r.identified for a, r in results.items()
+                       if r.error is None and r.identified is not None and r.loop == "rate"}
+        proposal = own.propose_from_log(source, progress, identified=rate_models)
         if proposal is None:  # its telemetry, not its on-board log
             why = sorted({r.error for r in results.values() if r.error})
             proposal = {"error": f"no {own.name} proposal from this log: "

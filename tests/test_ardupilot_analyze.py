@@ -8,6 +8,7 @@ b0 ≈ 311 per unit output (rad/s², as the body rate is converted to rad/s), a0
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -54,5 +55,103 @@ def test_cli_analyze_reports_the_proposal(tmp_path):
                           capture_output=True, text=True, timeout=120, cwd=str(ROOT))
     assert proc.returncode == 0, proc.stderr[-1000:]
     out = json.loads(proc.stdout)
-    assert set(out["arducopter"]) == {"roll", "pitch"}
+    assert {a for a, o in out["arducopter"].items() if o.get("proposed")} == {"roll", "pitch"}  # yaw: why not
     assert "ATC_ANG_RLL_P" in out["arducopter"]["roll"]["proposed"]
+
+
+# --- `mavtune analyze` agrees with itself (issue 20), on the full .BIN and the .tlog of the same flight --------
+DATA = ROOT.parent / "shared" / "data" / "ardupilot-sitl"
+FULL_BIN, TLOG = DATA / "copter-steps.BIN", DATA / "copter-steps.tlog"
+ARMED_AT = 42.95  # the README's timeline: armed (GUIDED), boot time s
+_HOVER_FIELDS = ("Kp", "Ti", "Td")
+
+
+def _analyze(log: Path, tmp: Path) -> tuple[dict, str, str]:
+    """The JSON, the text and the HTML report of one log (two runs of the CLI, as a user would)."""
+    if not log.is_file():
+        pytest.skip(f"{log.name} not found at {log}")
+    runs = []
+    for extra in (["--json"], []):
+        proc = subprocess.run([sys.executable, "-m", "cli", "analyze", str(log), "--log-dir", str(tmp), *extra],
+                              check=False, capture_output=True, text=True, timeout=240, cwd=str(ROOT))
+        assert proc.returncode == 0, proc.stderr[-1500:]
+        runs.append(proc.stdout)
+    out = json.loads(runs[0])
+    return out, runs[1], Path(out["report"]).read_text(encoding="utf-8")
+
+
+@pytest.fixture(scope="module")
+def full_bin(tmp_path_factory):
+    return _analyze(FULL_BIN, tmp_path_factory.mktemp("bin"))
+
+
+@pytest.fixture(scope="module")
+def tlog(tmp_path_factory):
+    return _analyze(TLOG, tmp_path_factory.mktemp("tlog"))
+
+
+def test_bin_one_proposal_alike_in_text_json_and_report(full_bin):
+    out, text, page = full_bin
+    assert out["vehicle"] == "arducopter"
+    proposed = {a: o["proposed"] for a, o in out["arducopter"].items() if isinstance(o, dict) and o.get("proposed")}
+    assert set(proposed) == {"roll", "pitch"}
+    for axis, o in out["axes"].items():  # the per-axis entries point at it: no second (hover-format) proposal
+        assert "design" not in o, (axis, o.get("design"))
+        assert not any(f"{k}=" in line for line in text.splitlines() if line.startswith(f"{axis}:") for k in _HOVER_FIELDS)
+    for axis, params in proposed.items():
+        line = next(ln for ln in text.splitlines() if ln.startswith(f"arducopter {axis}: "))
+        for name, value in params.items():  # the same values at the text's precision, in the text and the report
+            assert f"{name}={value:.4g}" in line, (name, line)
+            assert re.search(rf"<tr><td>{name}</td><td>[^<]*</td><td>{re.escape(format(value, '.4g'))}</td></tr>", page), name
+    assert "proposed nothing" not in text and "proposed nothing" not in page
+    yaw = next(ln for ln in text.splitlines() if ln.startswith("yaw:"))
+    assert "no arducopter proposal" in yaw  # says why, where the JSON does
+    assert "error" in out["arducopter"]["yaw"]
+
+
+def test_bin_delay_shown_is_the_designs_with_its_parts(full_bin):
+    out, text, page = full_bin
+    for axis in ("roll", "pitch"):
+        o = out["arducopter"][axis]
+        d = o["delay"]
+        # the design's delay is the fit's pure delay and the hold's half period of the 400 Hz loop (1.25 ms)
+        assert d["design_s"] == pytest.approx(d["fit_s"] + d["hold_s"], abs=1e-12)
+        assert d["hold_s"] == pytest.approx(0.5 / 400.0, rel=0.01)
+        assert o["model"]["L"] == pytest.approx(d["design_s"], abs=1e-12)  # what the design and margins used
+        assert out["axes"][axis]["delay"] == pytest.approx(d, abs=1e-4)  # the axis summary: the same figure
+        shown = f"L={d['design_s']:.4f} s (fit {d['fit_s']:.4f} + hold {d['hold_s']:.4f})"
+        assert shown in next(ln for ln in text.splitlines() if ln.startswith(f"{axis}:")), shown
+        assert shown in next(ln for ln in text.splitlines() if ln.startswith(f"arducopter {axis}:")), shown
+        assert f"{d['design_s']:.4f} s (fit {d['fit_s']:.4f} s + hold {d['hold_s']:.4f} s)" in page
+
+
+def test_tlog_of_an_arducopter_gets_no_hover_gains(tlog):
+    out, text, page = tlog
+    assert out["vehicle"] == "arducopter"  # from the tlog's HEARTBEAT (ARDUPILOTMEGA, QUADROTOR)
+    for axis, o in out["axes"].items():
+        assert "design" not in o, (axis, o.get("design"))
+    for k in _HOVER_FIELDS:
+        assert f"{k}=" not in text and f"<th>{k}</th>" not in page, k
+    assert "error" in out["arducopter"] and "too slow" in out["arducopter"]["error"]
+
+
+def test_tlog_too_slow_for_the_rate_loop_says_so(tlog):
+    out, text, _ = tlog
+    # the rule: a delay is seen to one sample period; the fit's L below it (here 0, the bound) is not measured.
+    # The tlog streams ATTITUDE/PID_TUNING at 50 Hz (20 ms), the rate loop's delay is ~12 ms (the .BIN's fit)
+    for axis in ("roll", "pitch"):
+        o = out["axes"][axis]
+        assert "too slow" in o.get("error", ""), o.get("error")
+        assert "20 ms" in o["error"] and "50 Hz" in o["error"]
+        assert f"{axis}: not identified: too slow" in text
+        advice = out["flight"]["axes"][axis]["test"]
+        assert "ATTITUDE_FAST" in advice  # fly for the on-board log, not the same 50 Hz telemetry again
+
+
+def test_only_armed_flight_is_scored(tlog, full_bin):
+    for out in (tlog[0], full_bin[0]):
+        for axis, o in out["axes"].items():
+            assert all(s["t_step"] >= ARMED_AT for s in o["tests"]), (axis, [s["t_step"] for s in o["tests"]])
+    # the README's timeline: two yaw-rate steps (72.06, 76.06 s) start a test each
+    yaw = tlog[0]["axes"]["yaw"]["tests"]
+    assert [round(s["t_step"]) for s in yaw] == [72, 76] or len(yaw) <= 2, [s["t_step"] for s in yaw]

@@ -68,9 +68,10 @@ def _read(sitl: ArduCopterSitl, *, full: bool = False) -> tuple[dict[str, float]
         return client.get_many(WATCHED), everything, bool(hb.base_mode & 128)
 
 
-def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | None = None) -> tuple[int, dict, str]:
-    """``mavtune tune --axes roll --yes --json`` as a child; ``interrupt_on``: Ctrl-C (SIGINT) at the first
-    stderr line containing it after the re-test began."""
+def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | None = None,
+          nth: int = 1) -> tuple[int, dict, str]:
+    """``mavtune tune --axes roll --yes --json`` as a child; ``interrupt_on``: Ctrl-C (SIGINT) at the
+    ``nth`` stderr line containing it."""
     cmd = [sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--axes", "roll", "--yes", "--json",
            "--no-report", "--log-dir", str(log_dir), *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
@@ -80,12 +81,12 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
     sent = threading.Event()
 
     def watch() -> None:  # the phase lines: the abort is triggered by what the tune says it does
-        retest = False
+        seen = 0
         assert proc.stderr is not None
         for line in proc.stderr:
             err.append(line)
-            retest = retest or "re-test" in line
-            if interrupt_on and retest and interrupt_on in line and not sent.is_set():
+            seen += bool(interrupt_on) and interrupt_on in line
+            if interrupt_on and seen == nth and not sent.is_set():
                 proc.send_signal(signal.SIGINT)
                 sent.set()
 
@@ -99,7 +100,7 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
         pytest.fail(f"tune {' '.join(extra)} did not end within {RUN_TIMEOUT_S:g} s: {''.join(err)[-1500:]}")
     reader.join(5.0)
     if interrupt_on:
-        assert sent.is_set(), f"no {interrupt_on!r} line after the re-test began: {''.join(err)[-1500:]}"
+        assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {''.join(err)[-1500:]}"
     stderr = "".join(err)
     assert out.strip(), f"no JSON (rc {proc.returncode}): {stderr[-1500:]}"
     return proc.returncode, json.loads(out), stderr
@@ -143,8 +144,9 @@ def test_four_outcomes_leave_nothing_behind(sitl, tmp_path):
     assert o.get("after"), o  # it was pushed and re-tested
     _check_nothing_left(sitl, before, full, out)
 
-    # 3. abort: Ctrl-C while the re-test's torque step flies (designed gains on, a motor at SIM_ENGINE_MUL)
-    rc, out, err = _tune(sitl, tmp_path / "abort", interrupt_on="torque step")
+    # 3. abort: Ctrl-C as the re-test's step begins (the second step line: the designed gains on, in the air)
+    rc, out, err = _tune(sitl, tmp_path / "abort", interrupt_on=": step", nth=2)
+    assert out["axes"]["roll"].get("design"), out["axes"]["roll"]  # it was designed and pushed before the Ctrl-C
     assert rc != 0 and out["state"] == "aborted", (rc, out.get("abort_reason"), err[-1500:])
     _check_nothing_left(sitl, before, full, out)
 

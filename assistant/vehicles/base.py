@@ -149,8 +149,13 @@ class VehicleProfile(ABC):
         """True if ``source`` is a log file in this vehicle's on-board format (by name/format)."""
         return False
 
-    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
-        """Offline: this vehicle's own parameter proposal for the log file ``source`` (``None``: not its log)."""
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None,
+                         identified: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+        """Offline: this vehicle's own parameter proposal for the log file ``source`` (``None``: not its log).
+
+        ``identified``: the rate-loop models ``mavtune analyze`` fitted on the same log, per axis
+        (``IdentifiedAxis``); a profile that designs on them shows one model and one delay. Default None.
+        """
         return None
 
     # --- recognising the vehicle ---------------------------------------------------------

@@ -39,8 +39,12 @@ def read_params(path: str | Path) -> dict[str, float]:
     return params
 
 
-def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6, force: bool = False) -> dict[str, Any]:
+def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6, force: bool = False,
+                identified: Any = None) -> dict[str, Any]:
     """Identify, design and map roll and pitch of a DataFlash log; returns the JSON-ready proposal per axis.
+
+    ``identified`` (axis -> ``IdentifiedAxis`` of the rate loop, e.g. ``mavtune analyze``'s own fit of the
+    same log) is designed on instead of fitting again, so the log has one model and one delay. Default None.
 
     Each axis carries ``model`` (b0 rad/s² per unit output, a0 1/s, L s, fit R²), ``current`` and
     ``proposed`` ``ATC_*`` values, ``margins`` of the loop the firmware would run with each, the
@@ -67,8 +71,9 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
         if not windows:
             out[axis] = {"error": "no attitude step in the log"}
             continue
+        given = (identified or {}).get(axis)
         try:
-            ident = fit_axis(rates[axis], "foptd", windows, u_limit=None)
+            ident = given if given is not None else fit_axis(rates[axis], "foptd", windows, u_limit=None)
         except IdentificationError as exc:
             out[axis] = {"error": f"not identified: {exc}"}
             continue
@@ -78,7 +83,7 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
         plant = {"b0": float(m.b0), "a0": float(m.a0), "L": L}
         current = axis_from_params(axis, params)
         entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2)}, "delay": delay,
-                                 "windows": [list(w) for w in windows],
+                                 "windows": [list(w) for w in (ident.extra.get("windows") or windows)],
                                  "current": axis_to_params(axis, current), "margins_current": ap_margins(plant, current)}
         try:
             d = design(PlantModel.from_tf([plant["b0"]], [1.0, plant["a0"], 0.0], L), ReferenceModel.from_settling(settling),

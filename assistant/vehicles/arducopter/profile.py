@@ -84,8 +84,10 @@ class ArduCopterProfile(VehicleProfile):
     def writes_log(cls, source: str) -> bool:
         return str(source).lower().endswith(".bin")
 
-    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
-        """``ATC_*`` proposals for a DataFlash log (:func:`~assistant.vehicles.arducopter.analysis.propose_atc`)."""
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None,
+                         identified: Any = None) -> dict[str, Any] | None:
+        """``ATC_*`` proposals for a DataFlash log (:func:`~assistant.vehicles.arducopter.analysis.propose_atc`),
+        designed on ``identified`` (the analysis's rate models) where given."""
         from assistant.vehicles.arducopter.analysis import propose_atc
 
         if not self.writes_log(source):
@@ -93,7 +95,7 @@ class ArduCopterProfile(VehicleProfile):
         if progress is not None:
             progress("ArduCopter: rate loops and ATC_* proposal")
         try:
-            return propose_atc(source)
+            return propose_atc(source, identified=identified)
         except (OSError, ValueError, KeyError) as exc:
             return {"error": f"no ATC_* proposal: {exc}"}
 

@@ -137,8 +137,9 @@ class Px4Profile(VehicleProfile):
     def writes_log(cls, source: str) -> bool:
         return str(source).lower().endswith(".ulg")
 
-    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
-        """``MC_*`` proposals for a ULog (:func:`~assistant.vehicles.px4.analysis.propose_mc`); yaw: why not."""
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None,
+                         identified: Any = None) -> dict[str, Any] | None:
+        """``MC_*`` proposals for a ULog (:func:`~assistant.vehicles.px4.analysis.propose_mc`, its own fit); yaw: why not."""
         from assistant.vehicles.px4.analysis import propose_mc
 
         if not self.writes_log(source):
