@@ -90,15 +90,21 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
                 proc.send_signal(signal.SIGINT)
                 sent.set()
 
-    reader = threading.Thread(target=watch, daemon=True)
-    reader.start()
+    chunks: list[str] = []
+    assert proc.stdout is not None
+    readers = [threading.Thread(target=watch, daemon=True),
+               threading.Thread(target=lambda: chunks.append(proc.stdout.read()), daemon=True)]  # type: ignore[union-attr]
+    for r in readers:
+        r.start()
     try:
-        out, _ = proc.communicate(timeout=RUN_TIMEOUT_S)
+        proc.wait(timeout=RUN_TIMEOUT_S)
     except subprocess.TimeoutExpired:
         proc.kill()
-        proc.communicate()
+        proc.wait()
         pytest.fail(f"tune {' '.join(extra)} did not end within {RUN_TIMEOUT_S:g} s: {''.join(err)[-1500:]}")
-    reader.join(5.0)
+    for r in readers:
+        r.join(10.0)
+    out = "".join(chunks)
     if interrupt_on:
         assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {''.join(err)[-1500:]}"
     stderr = "".join(err)

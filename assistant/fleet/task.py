@@ -21,8 +21,9 @@ __all__ = ["CACHE_VERSION", "fingerprint", "analyze_url", "warm", "vehicle_and_d
            "settings_key"]
 
 # Bump when the record's content changes: cached results of older code are then recomputed
-# (2: the identification of higher-order records and of unexcited axes).
-CACHE_VERSION = 2
+# (2: the identification of higher-order records and of unexcited axes; 3: armed tests only, a stream too
+# slow for its loop refused, a known vehicle's log proposed in its own parameters, the delay's parts).
+CACHE_VERSION = 3
 _CHUNK = 1 << 20
 
 #: Default file-name pattern: the vehicle is the name before a date ``YYYYMMDD[-HHMMSS]`` or ``YYYY-MM-DD``.
