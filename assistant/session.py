@@ -776,7 +776,8 @@ class TuneSession:
     def _shared_with_kept(self, axis: str) -> set[str]:
         """The gains of ``axis`` that set a parameter a kept *other* axis also sets (one firmware parameter)."""
         profile, axes = self.vehicle.profile, self.result.axes
-        if axes[axis].decision is not None and axes[axis].decision.kept:
+        mine_decision = axes[axis].decision
+        if mine_decision is not None and mine_decision.kept:
             return set()
         kept = {n for a, o in axes.items() if a != axis and o.decision is not None and o.decision.kept
                 for n in profile.gains_to_params(a, o.gains or {})}
