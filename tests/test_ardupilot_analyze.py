@@ -152,6 +152,7 @@ def test_only_armed_flight_is_scored(tlog, full_bin):
     for out in (tlog[0], full_bin[0]):
         for axis, o in out["axes"].items():
             assert all(s["t_step"] >= ARMED_AT for s in o["tests"]), (axis, [s["t_step"] for s in o["tests"]])
-    # the README's timeline: two yaw-rate steps (72.06, 76.06 s) start a test each
+    # the README's timeline: the +30 and -30 deg/s yaw-rate steps (72.06, 76.06 s) start a test each; before
+    # this fix the heading settling on the ground (2.6, 4.5, 5.9 s, before arming at 42.95 s) was scored instead
     yaw = tlog[0]["axes"]["yaw"]["tests"]
-    assert [round(s["t_step"]) for s in yaw] == [72, 76] or len(yaw) <= 2, [s["t_step"] for s in yaw]
+    assert [round(s["t_step"]) for s in yaw] == [72, 76], [s["t_step"] for s in yaw]
