@@ -210,7 +210,8 @@ class AxisAnalysis:
                                "tests": self.tests}
         if self.identified is not None:
             out["model"] = self.identified.to_dict()
-            out["delay"] = delay_parts(self.identified)
+            if self.error is None:  # the delay a design on this model uses (none on a refused model)
+                out["delay"] = delay_parts(self.identified)
         for key in ("error", "design", "design_error", "assessment", "predicted", "predicted_error"):
             value = getattr(self, key)
             if value is not None:

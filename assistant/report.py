@@ -304,7 +304,7 @@ def write_analyze_report(path: str | Path, data: Mapping[str, Any], out: Mapping
         parts.append(f"<h2>{axis}</h2>")
         if entry.get("error"):
             parts.append(f"<p>{html.escape(entry['error'])}</p>")
-        if entry.get("delay"):
+        if entry.get("delay") and not entry.get("error"):
             parts.append(f"<p>{html.escape(_delay_line(entry['delay']))}</p>")
         for note in entry.get("notes", []):
             parts.append(f"<p>note: {html.escape(str(note))}</p>")

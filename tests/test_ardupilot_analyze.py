@@ -136,13 +136,14 @@ def test_tlog_of_an_arducopter_gets_no_hover_gains(tlog):
 
 
 def test_tlog_too_slow_for_the_rate_loop_says_so(tlog):
-    out, text, _ = tlog
+    out, text, page = tlog
+    assert "delay designed for" not in page  # nothing is designed on a delay the data did not measure
     # the rule: a delay is seen to one sample period; the fit's L below it (here 0, the bound) is not measured.
     # The tlog streams ATTITUDE/PID_TUNING at 50 Hz (20 ms), the rate loop's delay is ~12 ms (the .BIN's fit)
     for axis in ("roll", "pitch"):
         o = out["axes"][axis]
         assert "too slow" in o.get("error", ""), o.get("error")
-        assert "20 ms" in o["error"] and "50 Hz" in o["error"]
+        assert "20 ms" in o["error"] and "50 Hz" in o["error"] and "delay" not in o
         assert f"{axis}: not identified: too slow" in text
         advice = out["flight"]["axes"][axis]["test"]
         assert "ATTITUDE_FAST" in advice  # fly for the on-board log, not the same 50 Hz telemetry again
