@@ -82,9 +82,13 @@ class VehicleProfile(ABC):
     disturbance_injection : bool
         True when the vehicle accepts the disturbance-injection command
         (``contract.MAV_CMD_DISTURBANCE``): the test then measures load rejection.
+    proposes_from_logs : bool
+        True when ``mavtune analyze`` proposes this vehicle's gains in its own parameters
+        (:meth:`propose_from_log`), so a log of it gets no design in the hover's 2-DOF PID fields.
     """
 
     name: str = ""
+    proposes_from_logs: bool = False
     description: str = ""
     axes: tuple[str, ...] = AXES
     structure: str = "di"
@@ -152,8 +156,13 @@ class VehicleProfile(ABC):
         """True if ``source`` is a log file in this vehicle's on-board format (by name/format)."""
         return False
 
-    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None) -> dict[str, Any] | None:
-        """Offline: this vehicle's own parameter proposal for the log file ``source`` (``None``: not its log)."""
+    def propose_from_log(self, source: str, progress: Callable[[str], None] | None = None,
+                         identified: Mapping[str, Any] | None = None) -> dict[str, Any] | None:
+        """Offline: this vehicle's own parameter proposal for the log file ``source`` (``None``: not its log).
+
+        ``identified``: the rate-loop models ``mavtune analyze`` fitted on the same log, per axis
+        (``IdentifiedAxis``); a profile that designs on them shows one model and one delay. Default None.
+        """
         return None
 
     # --- recognising the vehicle ---------------------------------------------------------

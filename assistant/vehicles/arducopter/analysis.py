@@ -39,14 +39,20 @@ def read_params(path: str | Path) -> dict[str, float]:
     return params
 
 
-def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6, force: bool = False) -> dict[str, Any]:
+def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6, force: bool = False,
+                identified: Any = None) -> dict[str, Any]:
     """Identify, design and map roll and pitch of a DataFlash log; returns the JSON-ready proposal per axis.
+
+    ``identified`` (axis -> ``IdentifiedAxis`` of the rate loop, e.g. ``mavtune analyze``'s own fit of the
+    same log) is designed on instead of fitting again, so the log has one model and one delay. Default None.
 
     Each axis carries ``model`` (b0 rad/s² per unit output, a0 1/s, L s, fit R²), ``current`` and
     ``proposed`` ``ATC_*`` values, ``margins`` of the loop the firmware would run with each, the
     mapping's ``notes``, or ``error`` when it cannot be identified or designed.
     """
     from identification import IdentificationError, PlantModel, fit_axis
+
+    from assistant.analysis import delay_parts
     from identification.readers_mavlink import read_dataflash
     from identification.segment import find_steps
     from tuning import ReferenceModel, TuningError, design
@@ -65,16 +71,19 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
         if not windows:
             out[axis] = {"error": "no attitude step in the log"}
             continue
+        given = (identified or {}).get(axis)
         try:
-            ident = fit_axis(rates[axis], "foptd", windows, u_limit=None)
+            ident = given if given is not None else fit_axis(rates[axis], "foptd", windows, u_limit=None)
         except IdentificationError as exc:
             out[axis] = {"error": f"not identified: {exc}"}
             continue
         m = ident.model
-        L = float(m.L + ident.extra.get("hold_delay", 0.0))
+        delay = delay_parts(ident)
+        L = delay["design_s"]  # the fit's pure delay and the rate loop's hold, as `mavtune tune` designs
         plant = {"b0": float(m.b0), "a0": float(m.a0), "L": L}
         current = axis_from_params(axis, params)
-        entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2)}, "windows": [list(w) for w in windows],
+        entry: dict[str, Any] = {"model": {**plant, "fit_r2": float(ident.fit_r2)}, "delay": delay,
+                                 "windows": [list(w) for w in (ident.extra.get("windows") or windows)],
                                  "current": axis_to_params(axis, current), "margins_current": ap_margins(plant, current)}
         try:
             d = design(PlantModel.from_tf([plant["b0"]], [1.0, plant["a0"], 0.0], L), ReferenceModel.from_settling(settling),
@@ -88,4 +97,5 @@ def propose_atc(path: str | Path, *, settling: float = 0.3, gm_min: float = 1.6,
         entry.update(design=d.pid.to_dict(), T=d.T, proposed=axis_to_params(axis, mapping.gains),
                      margins_proposed=ap_margins(plant, mapping.gains), notes=mapping.notes, problems=mapping.problems)
         out[axis] = entry
+    out["yaw"] = {"error": "yaw is not proposed from a log (roll and pitch only; `mavtune tune` designs yaw in flight)"}
     return out
