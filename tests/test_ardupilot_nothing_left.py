@@ -27,6 +27,7 @@ from assistant.link import Link
 from assistant.params import ParamClient, read_backup
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
+from testkit.arducopter import set_gcs_failsafe
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -49,6 +50,7 @@ RUN_TIMEOUT_S = 240.0  # wall ceiling of one run (~30 s idle at SPEEDUP 5)
 @pytest.fixture(scope="module")
 def sitl():
     with ArduCopterSitl(SPEEDUP) as s:
+        set_gcs_failsafe(s.connect_url, SPEEDUP)  # as a user must before mavtune flies (the peer's default is off)
         yield s
 
 
