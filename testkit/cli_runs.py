@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import concurrent.futures
+import contextlib
+import io
 import json
 import os
 import subprocess
@@ -16,6 +18,33 @@ ROOT = Path(__file__).resolve().parents[1]
 CLI_TIMEOUT_S = 60.0  # a bad file must fail fast; this only bounds a hang
 
 # -- running the CLI -------------------------------------------------------
+
+
+def run_main(args, *, stdin: str | None = None, cwd=None) -> subprocess.CompletedProcess:
+    """``mavtune *args`` run in this process by ``cli.main.main``, stdout/stderr/stdin captured.
+
+    What a child process would print and return, without its ~2 s of CPU for importing the numerics
+    (python-control alone: 1.7 s), which over a module's dozens of runs is most of its cost. Use a
+    child process (:func:`run_cli`) where the process itself is under test: signals, peak memory,
+    a hang, stdout holding exactly one JSON object.
+    """
+    from cli.main import main
+
+    out, err = io.StringIO(), io.StringIO()
+    old_stdin, old_cwd = sys.stdin, os.getcwd()
+    try:
+        if cwd is not None:
+            os.chdir(cwd)
+        sys.stdin = io.StringIO(stdin or "")
+        with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+            try:
+                rc = main([str(a) for a in args])
+            except SystemExit as exc:  # argparse's usage errors
+                rc = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        sys.stdin = old_stdin
+        os.chdir(old_cwd)
+    return subprocess.CompletedProcess(list(args), rc, out.getvalue(), err.getvalue())
 
 
 @dataclass
@@ -32,13 +61,23 @@ class CliRun:
         return self.returncode is None
 
 
-def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, nice: int = 0) -> CliRun:
-    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child); ``nice`` lowers its priority."""
+def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, nice: int = 0, cpus: set[int] | None = None) -> CliRun:
+    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child).
+
+    ``nice`` lowers its priority; ``cpus`` pins it (and its threads) to those CPUs.
+    """
     cmd = [sys.executable, "-m", "cli", *map(str, args)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     start = time.monotonic()
+
+    def lower() -> None:
+        if nice:
+            os.nice(nice)
+        if cpus:
+            os.sched_setaffinity(0, cpus)
+
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                            cwd=cwd or ROOT, env=env, preexec_fn=(lambda: os.nice(nice)) if nice else None)
+                            cwd=cwd or ROOT, env=env, preexec_fn=lower if (nice or cpus) else None)
     chunks = {"out": [], "err": []}
     readers = [threading.Thread(target=lambda s=s, k=k: chunks[k].append(s.read()), daemon=True)
                for s, k in ((proc.stdout, "out"), (proc.stderr, "err"))]

@@ -7,23 +7,31 @@ the end, with one worker idle. The list only orders: a module missing from it ru
 
 from __future__ import annotations
 
-# Wall time per module on the 2-core machine, longest first (python -m pytest --durations=0).
+# Wall time per module on the 2-core machine, longest first (MAVTUNE_CPU_PROFILE=/tmp/p python -m pytest: wall and CPU).
 LONGEST_FIRST = (
     "test_e2e_tune",
-    "test_px4_tune",
-    "test_reliability_late",
     "test_reliability_session",
-    "test_fleet_distributed",
-    "test_ident_mismatch",
+    "test_reliability_late",
+    "test_ardupilot_nothing_left",
     "test_cli_design",
-    "test_bench_quality",
-    "test_ident_cli",
-    "test_tuning_udeopt",
+    "test_ardupilot_linkloss",
+    "test_fleet_distributed",
+    "test_px4_tune",
     "test_ardupilot_tune",
-    "test_bench_tune_time",
-    "test_tuning_seeds",
-    "test_bench_speed",
+    "test_ardupilot_analyze",
+    "test_ident_cli",
+    "test_reliability_starved",
+    "test_ident_onboard_logs",
     "test_reliability_cut",
+    "test_bench_quality",
+    "test_ident_mismatch",
+    "test_bench_tune_time",
+    "test_bench_speed",
+    "test_tuning_seeds",
+    "test_ident_fit",
+    "test_tuning_udeopt",
+    "test_px4_flight",
+    "test_reliability_reorder",
 )
 _RANK = {name: k for k, name in enumerate(LONGEST_FIRST)}
 

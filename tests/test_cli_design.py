@@ -1,4 +1,5 @@
-"""`mavtune design` / `mavtune evaluate` as a user runs them (subprocess, real CLI)."""
+"""`mavtune design` / `mavtune evaluate` as a user runs them: the command's own entry point (``cli.main.main``)
+in this process, and once as a child process (exit code, stdout holding exactly the JSON)."""
 
 import json
 import subprocess
@@ -6,12 +7,23 @@ import sys
 
 import pytest
 
+from testkit.cli_runs import run_main
+
 HOVER = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]
 
 
 def run(*args, stdin=None):
-    return subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True,
-                          timeout=120, input=stdin)
+    return run_main(args, stdin=stdin)
+
+
+def test_design_as_a_child_process_prints_one_json_object():
+    proc = subprocess.run([sys.executable, "-m", "cli", "design", *HOVER, "--settling", "3", "--method", "paper", "--T", "0.26", "--json"],
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["T"] == pytest.approx(0.26)  # the whole stdout is the one object
+    bad = subprocess.run([sys.executable, "-m", "cli", "design", "--num", "1e300", "--den", "1", "1"],
+                         capture_output=True, text=True, timeout=120)
+    assert bad.returncode == 2 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
 
 
 def test_design_table3_row_T026_json():

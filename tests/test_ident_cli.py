@@ -1,4 +1,5 @@
-"""``mavtune identify`` as a real subprocess: one JSON object on stdout, one-line errors, plots, strict."""
+"""``mavtune identify`` by its entry point (and once as a child process): one JSON object on stdout, one-line errors,
+plots, strict."""
 
 from __future__ import annotations
 
@@ -12,16 +13,24 @@ import numpy as np
 import pytest
 
 from identification import PlantModel
+from testkit.cli_runs import run_main
 from testkit.closedloop import RIG_B0, RIG_L, RIG_PID, simulate
 
 ROOT = Path(__file__).resolve().parents[1]
 
 
 def _run(*args, stdin=None, timeout=120):
-    proc = subprocess.run(
-        [sys.executable, "-m", "cli", *args], cwd=ROOT, input=stdin, capture_output=True, text=True, timeout=timeout
-    )
+    # the command's own entry point in this process (see testkit.cli_runs.run_main); the child process
+    # is exercised by test_identify_as_a_child_process below
+    proc = run_main(args, stdin=stdin, cwd=ROOT)
     return proc.returncode, proc.stdout, proc.stderr
+
+
+def test_identify_as_a_child_process(rig_csv):
+    proc = subprocess.run([sys.executable, "-m", "cli", "identify", str(rig_csv), "--json"], cwd=ROOT,
+                          capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)  # stdout is exactly one JSON object
 
 
 @pytest.fixture(scope="module")

@@ -16,9 +16,9 @@ pytestmark = pytest.mark.timeout(300)
 
 @pytest.fixture(scope="module")
 def starved_session(tmp_path_factory):
-    """A roll tune whose client runs at a lower priority (nice 5: a third of a burner's CPU weight) beside
-    one burner process per core (bounded to 150 s, stopped by pid): the burners take the client's CPU,
-    and the tests running beside this one (the suite's other worker) see two burners, not four."""
+    """A roll tune whose client runs at a lower priority (nice 5: a third of a burner's CPU weight), pinned
+    to one CPU with a burner pinned there too (bounded to 150 s, stopped by pid): the client gets about a
+    quarter of that CPU, whatever else runs, while the rest of the machine is left to the suite."""
     import os
     import subprocess
     import sys
@@ -29,8 +29,9 @@ def starved_session(tmp_path_factory):
     with SitlProcess(["--speed", "2", "--no-log"]) as sim:
         original = read_vehicle(sim.port)
         try:
-            burners = [subprocess.Popen([sys.executable, "-c", burn]) for _ in range(os.cpu_count() or 2)]
-            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260, nice=5)
+            cpu = {min(os.sched_getaffinity(0))}
+            burners = [subprocess.Popen([sys.executable, "-c", burn], preexec_fn=lambda: os.sched_setaffinity(0, cpu))]
+            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260, nice=5, cpus=cpu)
         finally:
             for b in burners:
                 b.kill()
