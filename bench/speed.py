@@ -188,8 +188,9 @@ def sitl_speed(repeat: int, duration: float) -> dict:
     out = {}
     for label, fn in (("headless", lambda: bench_sitl.rtf_headless(duration, log=False)),
                       ("with_log", lambda: bench_sitl.rtf_headless(duration, log=True)),
-                      # the streaming run must last long enough in wall time for the client to connect
-                      ("streaming_100Hz", lambda: bench_sitl.rtf_streaming_sitl_side(max(5 * duration, 60.0)))):
+                      # the streaming run must last long enough in wall time for the client to connect: at
+                      # speed max 60 vehicle s were 0.4 s of wall clock, and a first run (no bytecode yet) missed it
+                      ("streaming_100Hz", lambda: bench_sitl.rtf_streaming_sitl_side(max(5 * duration, 300.0)))):
         vals = [fn() for _ in range(repeat)]
         out[label] = {"rtf_median": statistics.median(vals), "rtf_min": min(vals), "runs": vals}
     out["duration_vehicle_s"] = duration
