@@ -7,6 +7,11 @@ the end, with one worker idle. The list only orders: a module missing from it ru
 
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
 # Wall time per module on the 2-core machine, longest first (MAVTUNE_CPU_PROFILE=/tmp/p python -m pytest: wall and CPU).
 LONGEST_FIRST = (
     "test_e2e_tune",
@@ -34,6 +39,18 @@ LONGEST_FIRST = (
     "test_reliability_reorder",
 )
 _RANK = {name: k for k, name in enumerate(LONGEST_FIRST)}
+
+
+def pytest_configure(config):
+    # Every test starts Python processes (the CLI, the SITL, bench scripts): hundreds of them. With
+    # PYTHONDONTWRITEBYTECODE set (as on this CI's image) none writes the project's bytecode, and each
+    # recompiles the project's modules on import (0.3 s of CPU each). Compiled once here, in the
+    # controller; the cache is the one any Python run leaves (__pycache__/, ignored by git).
+    if not hasattr(config, "workerinput") and sys.dont_write_bytecode:
+        import compileall
+
+        for package in ("assistant", "cli", "contract", "identification", "sitl", "tuning", "testkit", "bench"):
+            compileall.compile_dir(str(ROOT / package), quiet=1)
 
 
 def pytest_collection_modifyitems(session, config, items):
