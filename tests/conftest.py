@@ -83,9 +83,11 @@ def pytest_runtest_protocol(item, nextitem):
 
     c0, w0 = _cpu_s(), time.monotonic()
     yield
-    acc = _CPU.setdefault(item.module.__name__ if item.module else "?", [0.0, 0.0])
-    acc[0] += _cpu_s() - c0
-    acc[1] += time.monotonic() - w0
+    cpu, wall = _cpu_s() - c0, time.monotonic() - w0
+    for key in (item.module.__name__ if item.module else "?", item.nodeid):  # per module, and per test
+        acc = _CPU.setdefault(key, [0.0, 0.0])
+        acc[0] += cpu
+        acc[1] += wall
 
 
 def pytest_sessionfinish(session, exitstatus):

@@ -404,6 +404,10 @@ class Px4Flight:
                 break
             except CommandRejectedError as exc:
                 last = str(exc)
+            except LinkTimeoutError as exc:  # a loaded host: the ACK is late or lost; the deadline is vehicle time
+                if self.telemetry.armed:
+                    break
+                last = str(exc)
             if self.now() > t_end:
                 texts = "; ".join(t for _, t in self.telemetry.texts[-3:])
                 raise Px4FlightError(f"not armed within {ready_timeout_s:g} s of vehicle time ({last}; {texts})")
