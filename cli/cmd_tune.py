@@ -60,6 +60,10 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
     units = "; ".join(f"{name}: {cls.disturbance_unit}" for name, cls in PROFILES.items())
     p.add_argument("--disturbance", type=float, default=None,
                    help=f"disturbance step, in the vehicle's unit ({units}); 0: none (default {d('disturbance')})")
+    p.add_argument("--disturbance-test", default=None, choices=("injection", "sysid", "engine"),
+                   help="how the disturbance test is made: the vehicle's own injection (default), ArduCopter's "
+                        "SYSID mixer chirp (sysid, any ArduCopter), or the ArduPilot SITL's SIM_ENGINE_MUL "
+                        "torque step (engine, SITL only); ArduCopter's default is sysid")
     p.add_argument("--envelope-deg", type=float, default=None,
                    help=f"abort when an angle exceeds this, deg (default {d('envelope_deg')})")
     p.add_argument("--sequential", action="store_true", default=None,

@@ -55,6 +55,7 @@ TUNE_OPTIONS: tuple[TuneOption, ...] = (
     TuneOption("--no-robust", "robust", True),
     TuneOption("--amplitude-deg", "amplitude_deg", 5.0, "deg"),
     TuneOption("--disturbance", "disturbance", -2.0),
+    TuneOption("--disturbance-test", "disturbance_test", "injection"),
     TuneOption("--envelope-deg", "envelope_deg", 20.0, "deg"),
     TuneOption("--sequential", "sequential", False),
     TuneOption("--force", "force", False),

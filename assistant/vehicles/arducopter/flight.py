@@ -12,8 +12,11 @@ holds altitude; SYSID chirps need ``SID_*`` set and last ~20 s per axis. The
 rate-controller output (``PID_TUNING`` P+I+D+FF, normalized units) and the body
 rate (``PID_TUNING.achieved``) give the rate plant; ``ATTITUDE`` gives the angle.
 
-Disturbance (SITL only): ``SIM_ENGINE_MUL`` < 1 on the motors of ``SIM_ENGINE_FAIL``
-scales their thrust from the next physics step, a repeatable torque step.
+Disturbance, two ways. SITL only: ``SIM_ENGINE_MUL`` < 1 on the motors of ``SIM_ENGINE_FAIL``
+scales their thrust from the next physics step, a repeatable torque step. Any ArduCopter:
+the SYSID flight mode (25) with ``SID_AXIS`` 10/11/12 adds a chirp to the mixer's roll, pitch
+or yaw input, a real torque input (:meth:`CopterFlight.sysid_test`); the mode flies on the
+pilot's sticks (centred by ``RC_CHANNELS_OVERRIDE``, throttle mid = the learned hover).
 """
 
 from __future__ import annotations
@@ -43,10 +46,12 @@ __all__ = [
     "SAFE_MODES",
     "GcsFailsafe",
     "StepPlan",
+    "SysidPlan",
+    "SysidRecord",
 ]
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
-                "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17, "SMART_RTL": 21}
+                "AUTOTUNE": 15, "POSHOLD": 16, "BRAKE": 17, "SMART_RTL": 21, "SYSTEMID": 25}
 #: Modes in which the vehicle is landing or returning by itself (the GCS failsafe's): parameters may be restored.
 SAFE_MODES = frozenset({"RTL", "LAND", "SMART_RTL"})
 #: ArduCopter's ``FS_GCS_ENABLE`` values -> (what the vehicle does on a lost GCS link, whether it lands or returns).
@@ -69,6 +74,11 @@ _RATES_ONLY = 0b1000_0000  # attitude ignored
 # 2 left, both counter-clockwise: losing both gives a yaw torque and no roll torque; 3 front).
 DISTURB_MOTORS = {"roll": (1,), "pitch": (3,), "yaw": (1, 2)}
 STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
+#: ``SID_AXIS`` of the mixer input of each axis (ArduCopter's SYSID mode).
+SID_MIXER_AXIS = {"roll": 10, "pitch": 11, "yaw": 12}
+SYSID_DELAY_S = 1.0  # the mode waits this long after it starts before the chirp begins (firmware constant)
+_RC_RELEASE = 0
+_RC_IGNORE = 65535
 
 
 class FlightError(RuntimeError):
@@ -127,6 +137,7 @@ class CopterTelemetry:
         self.att: list[tuple[float, ...]] = []
         self.pid: dict[str, list[tuple[float, ...]]] = {a: [] for a in PID_AXIS.values()}
         self.alt = math.nan
+        self.climb = 0.0  # m/s, up
         self.mode: int | None = None
         self.armed = False
         self.texts: list[tuple[float, str]] = []
@@ -170,6 +181,7 @@ class CopterTelemetry:
                 self._cond.notify_all()
         elif kind == "GLOBAL_POSITION_INT":
             self.alt = msg.relative_alt / 1000.0
+            self.climb = -msg.vz / 100.0
         elif kind == "STATUSTEXT":
             self.texts.append((self.t or 0.0, str(msg.text)))
 
@@ -246,6 +258,80 @@ class StepPlan:
         return self.settle + self.hold + self.back + (self.disturb + self.recover if self.disturbance else 0.0)
 
 
+@dataclass(frozen=True)
+class SysidPlan:
+    """ArduCopter's SYSID mode chirp at the mixer input of one axis (the ``SID_*`` values).
+
+    Parameters
+    ----------
+    magnitude : float, optional
+        ``SID_MAGNITUDE``: chirp amplitude in mixer units (the rate controller's normalized
+        output). Default 0.05 (the 10 % thrust step of one motor is ~0.04 on the SITL quad).
+    f_start_hz, f_stop_hz : float, optional
+        ``SID_F_START_HZ``, ``SID_F_STOP_HZ``: sweep from, to, Hz. Defaults 1.0, 8.0 (around the
+        angle loop's crossover, below the 25 Hz of 50 Hz telemetry).
+    t_rec : float, optional
+        ``SID_T_REC``: the sweep's length (with its 2 cycles at ``f_start_hz`` first), s. Default 8.
+    t_fade_in, t_fade_out : float, optional
+        ``SID_T_FADE_IN``, ``SID_T_FADE_OUT``, s. Defaults 1.0, 1.0.
+    """
+
+    magnitude: float = 0.05
+    f_start_hz: float = 1.0
+    f_stop_hz: float = 8.0
+    t_rec: float = 8.0
+    t_fade_in: float = 1.0
+    t_fade_out: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name in ("magnitude", "f_start_hz", "f_stop_hz", "t_rec", "t_fade_in", "t_fade_out"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ValueError(f"{name} must be a finite number, got {v!r}")
+        if not 0 < self.magnitude <= 0.2:
+            raise ValueError(f"magnitude must be in (0, 0.2] mixer units, got {self.magnitude}")
+        if not 0 < self.f_start_hz <= self.f_stop_hz <= 100:
+            raise ValueError(f"need 0 < f_start_hz <= f_stop_hz <= 100, got {self.f_start_hz}, {self.f_stop_hz}")
+        if self.t_rec <= 2.0 / self.f_start_hz or min(self.t_fade_in, self.t_fade_out) < 0:
+            raise ValueError("t_rec must exceed the 2 cycles at f_start_hz, fades must be >= 0 s")
+        if self.t_fade_in + self.t_fade_out > self.t_rec:
+            raise ValueError("the fades must fit in t_rec")
+
+    def params(self, axis: str) -> dict[str, float]:
+        """The ``SID_*`` values for ``axis`` (``SID_AXIS`` first: it enables the others)."""
+        return {"SID_AXIS": float(SID_MIXER_AXIS[axis]), "SID_MAGNITUDE": self.magnitude,
+                "SID_F_START_HZ": self.f_start_hz, "SID_F_STOP_HZ": self.f_stop_hz,
+                "SID_T_FADE_IN": self.t_fade_in, "SID_T_REC": self.t_rec, "SID_T_FADE_OUT": self.t_fade_out}
+
+    @property
+    def duration(self) -> float:
+        """Vehicle s in SYSID mode: the firmware's delay, the sweep, 0.5 s to see the response end."""
+        return SYSID_DELAY_S + self.t_rec + 0.5
+
+
+@dataclass
+class SysidRecord:
+    """One SYSID-mode run: telemetry samples (vehicle s) and when the mode started.
+
+    ``t_start`` is the vehicle time of the mode's "SystemID Starting" text (the chirp begins
+    :data:`SYSID_DELAY_S` later); ``angle`` (rad), ``rate`` (rad/s), ``u`` the rate controller's
+    output (P+I+D+FF, without the injection).
+    """
+
+    axis: str
+    t: np.ndarray
+    angle: np.ndarray
+    rate: np.ndarray
+    u: np.ndarray
+    t_start: float
+    plan: SysidPlan
+    stopped: str | None = None  # the firmware's reason when it stopped the chirp early
+
+    @property
+    def max_gap(self) -> float:
+        return float(np.max(np.diff(self.t))) if self.t.size > 1 else math.inf
+
+
 @dataclass
 class CopterRecord:
     """One axis test: samples and phase times (vehicle s).
@@ -270,6 +356,7 @@ class CopterRecord:
     amplitude: float
     disturbance: float
     parts: dict[str, np.ndarray] = field(default_factory=dict)
+    sysid: SysidRecord | None = None  # the SYSID-mode disturbance test flown after the step, if any
 
     @property
     def max_gap(self) -> float:
@@ -312,6 +399,8 @@ class CopterFlight:
         self.flight_s = 0.0  # vehicle time spent airborne by this object's take-off/land
         self._t_takeoff: float | None = None
         self.disturbing: str | None = None
+        self.sticks = False  # RC override of sticks 1-4 active
+        self.throttle_trim = 0.0  # µs added to mid throttle while the sticks are ours
 
     # --- basics -------------------------------------------------------------------
     def now(self) -> float:
@@ -455,9 +544,88 @@ class CopterFlight:
         self.params.set("SIM_ENGINE_FAIL", sum(1 << (m - 1) for m in DISTURB_MOTORS[axis]))
         return self.now()
 
+    def rc_override(self, centred: bool, throttle: float = 1500.0) -> None:
+        """Sticks 1-4 centred (roll, pitch, yaw; throttle ``throttle`` µs) or released; the others untouched
+        (channel 5 is the SITL's mode switch)."""
+        value = 1500 if centred else _RC_RELEASE
+        thr = int(round(throttle)) if centred else _RC_RELEASE
+        enc = self.link.encoder
+        self.link.send(enc.rc_channels_override_encode(self.link.target_system, self.link.target_component,
+                                                       value, value, thr, value, *([_RC_IGNORE] * 4)))
+        self.sticks = centred
+
+    def hold_sticks(self, duration_s: float, envelope: float = math.radians(30.0)) -> float:
+        """Keep the sticks centred (every 40 ms) for ``duration_s``, watching the envelope; returns the end time."""
+        t = self.now()
+        t_end = t + duration_s
+        while t < t_end:
+            # the pilot's throttle: mid stick is the learned hover throttle, which may be off; a slow PI on
+            # the climb rate holds the height (80 µs per m/s: ~2 m/s² per m/s on a hover at 35 % throttle)
+            climb = self.telemetry.climb
+            self.throttle_trim = min(150.0, max(-150.0, self.throttle_trim - 40.0 * climb * 0.04))
+            self.rc_override(True, min(1700.0, max(1300.0, 1500.0 + self.throttle_trim - 80.0 * climb)))
+            t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
+            att = self.telemetry.attitude()
+            if max(abs(att[1]), abs(att[2])) > envelope:
+                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
+                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s in SYSID")
+        return t
+
+    def sysid_test(self, axis: str, plan: SysidPlan, envelope: float = math.radians(30.0)) -> SysidRecord:
+        """The SYSID mode's chirp at the mixer input of ``axis``, from a level hover in GUIDED and back to it.
+
+        The ``SID_*`` values are written first (``SID_AXIS`` before the ones it enables); the caller
+        backs them up and restores them. SYSID is entered from STABILIZE (the firmware accepts its
+        attitude axes only from a manual-throttle mode), the sticks centred by RC override (throttle
+        mid is the learned hover throttle), and left for GUIDED, the sticks released, which holds the
+        position again.
+        """
+        if axis not in SID_MIXER_AXIS:
+            raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
+        self.on_phase(f"{axis}: SYSID mixer chirp {plan.magnitude:g} from {plan.f_start_hz:g} to {plan.f_stop_hz:g} Hz")
+        for name, value in plan.params(axis).items():
+            self.params.set(name, value)
+        n_texts = len(self.telemetry.texts)
+        try:
+            self.level()
+            self.hold(0.3, envelope)
+            self.rc_override(True)
+            # the mode accepts attitude axes only from a manual-throttle mode: STABILIZE on centred sticks
+            self.set_mode("STABILIZE")
+            self.hold_sticks(0.3, envelope)
+            try:
+                self.set_mode("SYSTEMID")
+            except CommandRejectedError as exc:
+                texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
+                raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
+            starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
+            if not starts:
+                raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
+            t_start = starts[0]
+            t_end = self.hold_sticks(t_start + plan.duration - self.now(), envelope)
+        except BaseException:
+            self.make_safe()
+            raise
+        stops = [text for _, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Stopped")]
+        self.make_safe()
+        w = self.telemetry.window(axis, t_start, t_end)
+        return SysidRecord(axis=axis, t=w["t"], angle=w["angle"], rate=w["rate"], u=w["u"], t_start=t_start,
+                           plan=plan, stopped=stops[0] if stops else None)
+
     def make_safe(self) -> list[str]:
-        """Torque step off and level set-point (best effort); returns the problems met."""
+        """Torque step off, back to GUIDED with the sticks released, level set-point (best effort); returns
+        the problems met."""
         problems = []
+        if self.telemetry.mode in (COPTER_MODES["SYSTEMID"], COPTER_MODES["STABILIZE"]) and self.sticks:
+            try:
+                self.set_mode("GUIDED")
+            except (OSError, ValueError, RuntimeError, TimeoutError) as exc:
+                problems.append(f"leave SYSID: {exc}")
+        if self.sticks:
+            try:
+                self.rc_override(False)
+            except (OSError, ValueError, RuntimeError) as exc:
+                problems.append(f"release sticks: {exc}")
         if self.disturbing is not None:
             try:
                 self.disturbance(None)

@@ -144,12 +144,33 @@ class ArduCopterPipeline:
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: CopterRecord) -> Measured:
-        """The hover's indices: IAE etc. over the step (up and back), IAE_d per unit output over the torque step."""
+        """The hover's indices: IAE etc. over the step (up and back), IAE_d per unit output over the torque
+        step, or from the SYSID mixer chirp (:func:`~assistant.vehicles.arducopter.sysid.estimate`)."""
         if rec.t_dist is None:
-            return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_end, amplitude=rec.amplitude)
+            m = measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_end, amplitude=rec.amplitude)
+            return m if rec.sysid is None else self._sysid_measure(axis, rec, m)
         d = self._d_eq(rec)
         return measure(rec.t, rec.r, rec.y, rec.u, t_step=rec.t_step, t_off=rec.t_off, amplitude=rec.amplitude,
                        t_dist=rec.t_dist, volts=d)
+
+    def _sysid_measure(self, axis: str, rec: CopterRecord, m: Measured) -> Measured:
+        """``m`` with the IAE_d of the SYSID chirp flown after the step (the vehicle's JSON gets the estimate)."""
+        from dataclasses import replace as _replace
+
+        from assistant.vehicles.arducopter.sysid import SysidError, estimate
+
+        assert rec.sysid is not None
+        gains: Mapping[str, float] = rec.parts.get("gains") or self.vehicle.current  # type: ignore[assignment]
+        try:
+            result = estimate(rec.sysid, self._fit_rate(rec), self._atc(axis, gains)[1], duration=self.vehicle.plan.disturb)
+        except SysidError as exc:
+            self.vehicle.sysid_results.append({"axis": axis, "error": str(exc)})
+            return m
+        self.vehicle.sysid_results.append({"axis": axis, "t_start": rec.sysid.t_start, **result.to_dict()})
+        if self.vehicle.on_phase is not None:
+            self.vehicle.on_phase(f"{axis}: SYSID disturbance response {result.band_hz[0]:g}-{result.band_hz[1]:g} Hz, "
+                                  f"IAE_d {result.IAE_d:.3f} rad·s per unit (fit rms {result.fit_rms:.2f})")
+        return _replace(m, IAE_d=result.IAE_d)
 
     # --- identify / model / design ------------------------------------------------------------
     def identify(self, axis: str, rec: CopterRecord) -> Any:

@@ -41,13 +41,14 @@ class ArduCopterProfile(VehicleProfile):
     structure = "foptd"
     concurrent_tests = True
     disturbance_injection = False
-    disturbance_unit = "fraction of one motor's thrust removed (SITL: SIM_ENGINE_MUL)"
+    disturbance_unit = ("fraction of one motor's thrust removed by the SITL's SIM_ENGINE_MUL (--disturbance-test engine); "
+                        "0 turns the disturbance test off (also the SYSID one)")
     # The angle loop settles in ~0.3 s, not the hover's 3 s; 10 deg steps stand out of the
     # EKF's attitude noise; GM 1.6 on the design model leaves the mapped loop GM ~1.9 (the
     # hover's 2 costs ~40 % of the disturbance rejection, docs/ardupilot.md); PID_TUNING at
     # 100 Hz jitters by a period in vehicle time (one rate fit in eight off), 50 Hz does not.
     tune_defaults = {"settling": 0.3, "amplitude_deg": 10.0, "envelope_deg": 30.0, "gm_min": 1.6, "rate": 50.0,
-                     "disturbance": 0.1, "robust": False}
+                     "disturbance": 0.1, "robust": False, "disturbance_test": "sysid"}
 
     def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
                       backup_path: Path, log_path: Path | None,
@@ -58,23 +59,30 @@ class ArduCopterProfile(VehicleProfile):
         settling unless the user gave ``--settling``."""
         from dataclasses import replace
 
-        from assistant.vehicles.arducopter.flight import StepPlan
+        from assistant.vehicles.arducopter.flight import StepPlan, SysidPlan
         from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline, gate_constraints
         from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 
         given = options.get("given", frozenset())
+        test = str(options.get("disturbance_test") or "sysid")
+        if test not in ("sysid", "engine"):
+            raise ProfileError(f"--disturbance-test: {self.name} flies sysid (SYSID mixer chirp) or engine "
+                               f"(SITL's SIM_ENGINE_MUL step), got {test!r}")
         try:
             plan = StepPlan(amplitude=math.radians(float(options["amplitude_deg"])),
                             envelope=math.radians(float(options["envelope_deg"])),
-                            disturbance=float(options["disturbance"]))
+                            disturbance=float(options["disturbance"]) if test == "engine" else 0.0)
         except ValueError as exc:
             raise ProfileError(f"test plan on {self.name}: {exc}") from None
         vehicle = ArduCopterVehicle(link, backup_path, profile=self, plan=plan, fly=not options["no_fly"], rate_hz=float(options["rate"]),
                                     connect_timeout=float(options["connect_timeout"]),
                                     restore_budget_s=float(options["restore_budget"]), log_path=log_path,
-                                    on_phase=on_phase, disturbance_given="disturbance" in given,
+                                    on_phase=on_phase,
+                                    disturbance_given=test == "engine" and ("disturbance" in given or "disturbance_test" in given),
                                     land_between=bool(options["land_between"]),
-                                    pilot_on_sticks=bool(options["pilot_on_sticks"]))
+                                    pilot_on_sticks=bool(options["pilot_on_sticks"]),
+                                    disturbance_test=test,
+                                    sysid_magnitude=SysidPlan().magnitude if test == "sysid" and float(options["disturbance"]) > 0 else 0.0)
         pipeline = ArduCopterPipeline(vehicle, settings=settings, force=bool(options["force"]),
                                       yaw_settling=None if "settling" in given else 0.5)
         gate = gate_constraints(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})

@@ -1,10 +1,12 @@
 """ArduCopter in a tune session: the vehicle (flight, tests, verified pushes, restore).
 
 :class:`ArduCopterVehicle` is a ``VehicleLike``: it backs up every ``ATC_*`` parameter it may
-change (and the ones it sets for the test: ``GCS_PID_MASK``, ``SIM_ENGINE_*`` on SITL) through
+change (and the ones it sets for the test: ``GCS_PID_MASK``, ``SID_*`` of the SYSID disturbance test,
+``SIM_ENGINE_*`` on SITL) through
 the one push/verify/restore implementation, :class:`assistant.params.GainSets`; arms in GUIDED
 and takes off before the first test (unless ``fly=False``: the pilot flies, mavtune only
-commands the tests), flies attitude steps and torque steps per axis, records the session in MCAP,
+commands the tests), flies attitude steps and a disturbance test per axis (SYSID mode's mixer chirp,
+or on SITL the ``SIM_ENGINE_MUL`` torque step), records the session in MCAP,
 and lands at ``close``. The session's gains of an ArduCopter axis are its ``ATC_*`` values (the
 profile's vocabulary), so a ``WritePlan``'s keys are parameter names.
 """
@@ -21,13 +23,18 @@ from assistant.recorder import McapRecorder, record_axis_test
 from assistant.vehicles.base import FailsafeRefused
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
 from assistant.vehicles.arducopter.flight import (COPTER_MODES, SAFE_MODES, CopterFlight, CopterRecord, FlightError,
-                                                  GcsFailsafe, StepPlan)
+                                                  GcsFailsafe, StepPlan, SysidPlan)
 from assistant.vehicles.tune_options import OptionRefused
 
 __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
 
-# restored in this order: the failed-motor mask off before its thrust multiplier goes back
-TEST_PARAMS = ("GCS_PID_MASK", "SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
+# restored in this order: the failed-motor mask off before its thrust multiplier goes back; the SYSID
+# mode's values while SID_AXIS (which enables them) is still set, SID_AXIS last
+SIM_PARAMS = ("SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
+SID_PARAMS = ("SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT",
+              "SID_AXIS")
+TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS)
+SYSID_AXES = ("roll", "pitch")  # the mixer chirp flown after their step (yaw's index is a rate, not an angle)
 _AXES = ("roll", "pitch", "yaw")
 
 
@@ -69,6 +76,12 @@ class ArduCopterVehicle(CascadeVehicle):
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
+    disturbance_test : {"sysid", "engine"}, optional
+        The disturbance test: ``"sysid"`` the SYSID mode's mixer chirp (any ArduCopter; roll and pitch,
+        after their step), ``"engine"`` the SITL's ``SIM_ENGINE_MUL`` torque step (``plan.disturbance``).
+        Default ``"engine"``.
+    sysid_magnitude : float, optional
+        ``SID_MAGNITUDE`` of the chirp (mixer units); 0: no SYSID test. Default 0.05.
     pilot_on_sticks : bool, optional
         A pilot is on the sticks and takes over after a lost link: fly even when the vehicle's GCS
         failsafe (``FS_GCS_ENABLE``) would not land or return it. Default False: ``connect``
@@ -80,7 +93,10 @@ class ArduCopterVehicle(CascadeVehicle):
                  altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
-                 disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False) -> None:
+                 disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False,
+                 disturbance_test: str = "engine", sysid_magnitude: float = 0.05) -> None:
+        if disturbance_test not in ("sysid", "engine"):
+            raise ValueError(f"disturbance_test must be 'sysid' or 'engine', got {disturbance_test!r}")
         self.link = link
         self.backup_path = Path(backup_path)
         self.plan = plan or StepPlan()
@@ -96,6 +112,11 @@ class ArduCopterVehicle(CascadeVehicle):
         self.disturbance_given = disturbance_given
         self.land_between = land_between
         self.pilot_on_sticks = pilot_on_sticks
+        self.disturbance_test = disturbance_test
+        self.sysid_magnitude = float(sysid_magnitude)
+        self.sysid_plan: SysidPlan | None = (SysidPlan(magnitude=self.sysid_magnitude)
+                                             if disturbance_test == "sysid" and self.sysid_magnitude > 0 else None)
+        self.sysid_results: list[dict[str, Any]] = []  # per SYSID run: axis, gains label, the estimate (the pipeline's)
         self.failsafe: GcsFailsafe | None = None  # read at connect when mavtune flies
         self.link_report: dict[str, Any] = {}
         self.flight: CopterFlight | None = None
@@ -128,11 +149,12 @@ class ArduCopterVehicle(CascadeVehicle):
                 self.sitl = True
             except TimeoutError:
                 self.sitl = False
-        if not self.sitl and self.plan.disturbance:
+        if self.disturbance_test == "engine" and not self.sitl and self.plan.disturbance:
             # the torque step needs SITL's SIM_ENGINE_*: a real vehicle has none to fly
             if self.disturbance_given:
-                raise OptionRefused("--disturbance: this ArduCopter is not SITL (no SIM_ENGINE_MUL): its torque "
-                                    "step cannot be flown; give --disturbance 0")
+                raise OptionRefused("--disturbance-test engine: this ArduCopter is not SITL (no SIM_ENGINE_MUL): its "
+                                    "torque step cannot be flown; give --disturbance-test sysid (the SYSID mode's "
+                                    "mixer chirp) or --disturbance 0")
             self.plan = StepPlan(**{**self.plan.__dict__, "disturbance": 0.0})
             if self.on_phase is not None:
                 self.on_phase("not SITL: no torque step (the keep decision has the attitude step only)")
@@ -140,7 +162,9 @@ class ArduCopterVehicle(CascadeVehicle):
             self.check_failsafe()
         if self.log_path is not None:
             self.recorder = McapRecorder(self.log_path).__enter__()
-        self.event(f"connected: {self.profile.description}" + ("" if self.sitl else " (no SITL: no torque step)"))
+        self.event(f"connected: {self.profile.description}; disturbance test: "
+                   + ("SYSID mixer chirp" if self.sysid_plan is not None
+                      else "SIM_ENGINE_MUL torque step" if self.plan.disturbance else "none"))
 
     def check_failsafe(self) -> GcsFailsafe:
         """Read the GCS failsafe; refuse (:class:`FailsafeRefused`) if it would not land or return the vehicle.
@@ -189,7 +213,8 @@ class ArduCopterVehicle(CascadeVehicle):
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         """Back up every ``ATC_*`` parameter of every axis and the test's own; returns the tuned axes' gains."""
         axes = tuple(axes)
-        extra = [n for n in TEST_PARAMS if self.sitl or n == "GCS_PID_MASK"]
+        extra = [n for n in TEST_PARAMS if n == "GCS_PID_MASK" or (self.sitl and n in SIM_PARAMS)
+                 or ((self.sitl or self.sysid_plan is not None) and n in SID_PARAMS)]
         self.gains = GainSets(self._flight().params, _AXES, self.backup_path, profile=self.profile, extra=extra)
         params = self.gains.snapshot()
         self.original = dict(params)
@@ -216,6 +241,9 @@ class ArduCopterVehicle(CascadeVehicle):
             self.event(f"step test on {axis}")
             t0 = flight.now()
             rec = flight.step_test(axis, self.plan)
+            if self.sysid_plan is not None and axis in SYSID_AXES:
+                self.event(f"SYSID mixer chirp on {axis}")
+                rec.sysid = flight.sysid_test(axis, self.sysid_plan, self.plan.envelope)
             spent += flight.now() - t0
             return rec
 
@@ -246,7 +274,7 @@ class ArduCopterVehicle(CascadeVehicle):
 
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
-        """Put back what the test itself changed (GCS_PID_MASK, SIM_ENGINE_*), not the tuned gains."""
+        """Put back what the test itself changed (GCS_PID_MASK, SIM_ENGINE_*, SID_*), not the tuned gains."""
         if self.gains is not None:
             # the torque step writes SIM_ENGINE_* through the flight's client: those count as changed too
             self.gains.extra_changed |= {n for n in self.gains.extra_original if n in self._flight().params.touched}
@@ -290,6 +318,10 @@ class ArduCopterVehicle(CascadeVehicle):
         """The vehicle's own figures for the session's JSON."""
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
                 "retested": list(self.retested),
+                "disturbance_test": {"method": "sysid" if self.sysid_plan is not None
+                                     else "engine" if self.plan.disturbance else "none",
+                                     "sysid_plan": self.sysid_plan.__dict__ if self.sysid_plan is not None else None,
+                                     "runs": list(self.sysid_results)},
                 "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
                 "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
                 "parameters": self.parameter_state()}

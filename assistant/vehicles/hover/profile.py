@@ -34,7 +34,8 @@ class HoverProfile(VehicleProfile):
     disturbance_injection = True
     refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot",
                        "land_between": "the hover rig stands on its pivot and never flies: there is nothing to land",
-                       "pilot_on_sticks": "the hover rig stands on its pivot and never flies: no failsafe to override"}
+                       "pilot_on_sticks": "the hover rig stands on its pivot and never flies: no failsafe to override",
+                       "disturbance_test": "the hover rig has one disturbance test, its own voltage injection"}
 
     def session_parts(self, link: Any, options: Mapping[str, Any], config: Any, settings: Any, *,
                       backup_path: Path, log_path: Path | None,

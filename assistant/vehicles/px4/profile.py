@@ -55,6 +55,8 @@ class Px4Profile(VehicleProfile):
                      "gm_min": 1.6, "rate": 50.0, "disturbance": 0.25, "timeout": 900.0}
     phase_timeouts = {"test": 300.0, "re-test": 300.0}
     refused_options = {
+        "disturbance_test": "PX4 has one disturbance test here, its peer README's method; sysid and engine are "
+                            "ArduCopter's",
         "no_fly": "the tests are OFFBOARD attitude set-points, which need PX4 in OFFBOARD mode; a pilot on the "
                   "sticks takes it out of OFFBOARD",
     }
