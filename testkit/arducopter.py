@@ -14,8 +14,9 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
-__all__ = ["LAND", "GCS_TIMEOUT_WALL_S", "set_gcs_failsafe"]
+__all__ = ["LAND", "GCS_TIMEOUT_WALL_S", "TUNED_ROLL", "set_gcs_failsafe", "sysid_vs_engine"]
 
 ROOT = Path(__file__).resolve().parents[1]
 LAND = 5  # FS_GCS_ENABLE 5: land when the GCS link is lost
@@ -35,3 +36,49 @@ def set_gcs_failsafe(url: str, speedup: float, value: int = LAND, timeout: float
     out = json.loads(proc.stdout)
     assert out["params"]["FS_GCS_ENABLE"] == value and out["params"]["FS_GCS_TIMEOUT"] == gcs_timeout, out
     return gcs_timeout
+
+
+#: What ``mavtune tune --axes roll`` left on the SITL (docs/ardupilot.md), for tests and benches of the tuned loop.
+TUNED_ROLL = {"ATC_ANG_RLL_P": 11.4, "ATC_RAT_RLL_P": 0.0926, "ATC_RAT_RLL_I": 1.084, "ATC_RAT_RLL_D": 0.00061,
+              "ATC_RAT_RLL_FLTD": 100.0, "ATC_ACCEL_R_MAX": 129960.0, "ATC_INPUT_TC": 0.103}
+
+
+def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Path) -> dict[str, tuple[float, Any]]:
+    """Fly roll's step with the SIM_ENGINE_MUL torque step, then the SYSID mixer chirp, for each gain set.
+
+    One flight (arm, take off, the sets in order, land) on the SITL at ``url``, the GCS failsafe set.
+    Returns per set ``(IAE_d of the torque step as the pipeline measures it, SysidResult)``, both per
+    unit of rate-controller output over the torque step's 1.5 s.
+    """
+    from assistant.ardupilot_model import param_names
+    from assistant.link import Link
+    from assistant.vehicles.arducopter.flight import CopterFlight, StepPlan, SysidPlan
+    from assistant.vehicles.arducopter.pipeline import ArduCopterPipeline
+    from assistant.vehicles.arducopter.profile import ArduCopterProfile
+    from assistant.vehicles.arducopter.sysid import estimate
+    from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
+
+    out: dict[str, tuple[float, Any]] = {}
+    with Link(url, lost_after=5.0) as link:
+        link.wait_vehicle(10.0)
+        flight = CopterFlight(link, speed_floor=1.0)
+        flight.request_streams(50.0)
+        flight.params.set("GCS_PID_MASK", 7)
+        # the pipeline's own measurement of the torque step (plant-equation size, IAE_d per unit)
+        pipeline = ArduCopterPipeline(ArduCopterVehicle(link, backup_dir / "b.json", profile=ArduCopterProfile()))
+        flight.arm()
+        flight.takeoff(10.0)
+        for name, gains in sets.items():
+            for k, v in gains.items():
+                flight.params.set(k, v)
+            params = flight.params.get_many(param_names("roll"))
+            rec = flight.step_test("roll", StepPlan())
+            rec.parts["gains"] = params  # type: ignore[assignment]
+            sysid = flight.sysid_test("roll", SysidPlan())
+            pipeline.disturbance_eq.clear()  # each set's own torque-step size
+            engine = pipeline.measure("roll", rec).IAE_d
+            assert engine is not None and rec.t_dist is not None
+            out[name] = (engine, estimate(sysid, pipeline._fit_rate(rec), pipeline._atc("roll", params)[1],
+                                          duration=rec.t_off - rec.t_dist))
+        flight.land()
+    return out

@@ -73,6 +73,15 @@ def test_tune_end_to_end(tmp_path):
         if yaw["decision"]["decision"] == "kept":
             assert yaw["after"]["IAE_d"] < yaw["before"]["IAE_d"]
             pushed.update(yaw["design"]["arducopter"]["params"])
+        # the disturbance test is the SYSID mode's mixer chirp (any ArduCopter): one run per axis before and
+        # after, and the SITL's SIM_ENGINE_MUL is never written
+        dist = out["disturbance_test"]
+        assert dist["method"] == "sysid", dist
+        runs = [r for r in dist["runs"] if r["axis"] in ("roll", "pitch")]
+        assert len(runs) == 4 and all("IAE_d" in r for r in runs), runs
+        assert {out["axes"][r["axis"]]["before"]["IAE_d"] for r in runs} | {out["axes"][r["axis"]]["after"]["IAE_d"] for r in runs} \
+            == {r["IAE_d"] for r in runs}  # the keep decision's IAE_d is the SYSID test's
+        assert out["parameters"]["SIM_ENGINE_MUL"]["state"] == "original"
         values, armed = _read(sitl, sorted(pushed) + ["GCS_PID_MASK", "SIM_ENGINE_FAIL"])
         assert not armed  # landed and disarmed by itself
         for name, want in pushed.items():

@@ -281,6 +281,12 @@ class ArduCopterPipeline:
         if rec.t_dist is None:
             m = measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_end - t0,
                         amplitude=rec.amplitude)
+            if rec.sysid is not None:  # the SYSID test's index: a unit torque step on the identified plant
+                from dataclasses import replace as _replace
+
+                from assistant.vehicles.arducopter.sysid import iae_d_of
+
+                m = _replace(m, IAE_d=iae_d_of(self.rate_models[axis], g, self.vehicle.plan.disturb))
         else:
             m = measure(sim["t"], sim["r"], sim["y"], sim["u"], t_step=rec.t_step - t0, t_off=rec.t_off - t0,
                         amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))

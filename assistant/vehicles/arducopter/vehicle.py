@@ -34,7 +34,7 @@ SIM_PARAMS = ("SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
 SID_PARAMS = ("SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT",
               "SID_AXIS")
 TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS)
-SYSID_AXES = ("roll", "pitch")  # the mixer chirp flown after their step (yaw's index is a rate, not an angle)
+SYSID_AXES = ("roll", "pitch", "yaw")  # the mixer chirp flown after their step
 _AXES = ("roll", "pitch", "yaw")
 
 
