@@ -4,7 +4,8 @@ may touch reads back, over a second connection, equal to what it read before the
 
 The set read back: every ``ATC_*`` of the three axes (gains, filters, shared ``ATC_INPUT_TC``), the test's
 own (``GCS_PID_MASK``, ``SIM_ENGINE_FAIL``, ``SIM_ENGINE_MUL``), the log bits (``LOG_BITMASK``) and the
-system-identification mode's ``SID_*``; then the whole parameter list, whose only changes may be the values
+system-identification mode's ``SID_*`` (the default disturbance test writes them; the reverted run flies
+the SITL's ``SIM_ENGINE_*`` torque step instead); then the whole parameter list, whose only changes may be the values
 the firmware writes itself. One SITL serves the four runs (module fixture, SPEEDUP 5 as in
 tests/test_ardupilot_tune.py), roll only to keep the CPU down. The firmware is found at
 $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it these tests skip.
@@ -137,18 +138,20 @@ def _kept_design(out: dict) -> dict[str, float]:
 
 
 def test_four_outcomes_leave_nothing_behind(sitl, tmp_path):
-    # 1. --dry-run: flies both tests' parts (torque step included), pushes nothing
+    # 1. --dry-run: flies both tests' parts (the SYSID disturbance test included), pushes nothing
     before, full, _ = _read(sitl, full=True)
     assert before["SIM_ENGINE_FAIL"] == 0
     rc, out, err = _tune(sitl, tmp_path / "dry", "--dry-run")
     assert rc == 0 and out["axes"]["roll"]["decision"]["decision"] == "dry-run", (out.get("abort_reason"), err[-1500:])
-    assert "torque step" in err  # the SIM_ENGINE_* step was flown
+    assert "SYSID mixer chirp" in err  # the SID_* test was flown
     _check_nothing_left(sitl, before, full, out)
 
-    # 2. reverted: a keep tolerance no re-test can meet (the measured IAE_d within 1e-9 of the prediction)
-    rc, out, err = _tune(sitl, tmp_path / "revert", "--max-prediction-error", "1e-9")
+    # 2. reverted: a keep tolerance no re-test can meet (the measured IAE_d within 1e-9 of the prediction),
+    # with the SITL's SIM_ENGINE_* torque step as the disturbance test
+    rc, out, err = _tune(sitl, tmp_path / "revert", "--max-prediction-error", "1e-9", "--disturbance-test", "engine")
     o = out["axes"]["roll"]
     assert rc == 0 and o["decision"]["decision"] == "reverted", (o["decision"], err[-1500:])
+    assert "torque step" in err  # the SIM_ENGINE_* step was flown
     assert o.get("after"), o  # it was pushed and re-tested
     _check_nothing_left(sitl, before, full, out)
 

@@ -30,7 +30,7 @@ CLI_ONLY = {"yes"}
 # A value other than every vehicle's default, per option.
 GIVEN: dict[str, Any] = {
     "axes": "roll,pitch", "no_fly": True, "land_between": True, "pilot_on_sticks": True, "settling": 0.77, "delta": 1.3, "T": "0.41", "method": "paper",
-    "robust": False, "amplitude_deg": 3.3, "disturbance": 0.0, "envelope_deg": 17.5, "sequential": True,
+    "robust": False, "amplitude_deg": 3.3, "disturbance": 0.0, "disturbance_test": "engine", "envelope_deg": 17.5, "sequential": True,
     "force": True, "pm_min": 33.0, "dm_min": 0.0123, "gm_min": 2.7, "ms_max": 1.55, "noise_max": 0.66,
     "max_prediction_error": 0.31, "prefer": "tracking", "rate": 37.0, "timeout": 321.0, "connect_timeout": 4.5,
     "restore_budget": 7.5, "dry_run": True, "yes": True,
