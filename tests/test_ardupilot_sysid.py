@@ -6,14 +6,15 @@ One flight at speed-up 10: with the firmware's default roll gains and with a tun
 mixer chirp (``SID_AXIS`` 10, 0.05, 1-8 Hz). Both give IAE_d of a unit torque step held 1.5 s, in
 rad·s per unit of rate-controller output, and they must agree within 30 %:
 
-- the torque step's size in output units is itself an estimate (the plant equation averaged over
-  the last 60 % of the step, while GUIDED's altitude hold is still making up the lost thrust, so the
-  torque grows under it);
-- the SYSID value rests on the plant gain ``b0`` fitted to the measured disturbance response
-  within ~5 % (fit rms 0.05-0.12), and IAE_d moves ~1.5 % per % of ``b0`` on the default gains.
+- the SYSID value is a model's: the 400 Hz simulation of the cascade on the plant gain ``b0`` fitted
+  to the measured disturbance response (fit rms 0.05-0.12, ``b0`` within ~15 % of the step's). That
+  simulation has a threshold in ``b0`` above which the loop rings (its pure delay is pessimistic at
+  high frequency, docs/ardupilot.md); the default gains sit near it, where 5 % of ``b0`` can move the
+  simulated IAE_d by 20-25 % (seen: 1.48-2.26 on one plant), the tuned ones far from it;
+- the torque step's size is steady (the plant-equation estimate over the step's thirds: 0.086-0.088).
 
-Measured (2 flights, 4 gain sets each; docs/ardupilot.md): 0.99-1.03 with the default, soft and
-medium sets, 0.86-0.95 with the tuned one; one near-marginal set (GM ~1.1) read 2x off once.
+Measured (bench/ardupilot_sysid.py, 2 flights; docs/ardupilot.md): ratio 1.04-1.12 with the default
+gains, 0.96-1.01 with the tuned ones; a set at the edge of ringing in the 400 Hz model read up to 2x high.
 The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it the
 test skips.
 """
@@ -82,3 +83,46 @@ def test_sysid_plan_checks_its_arguments():
         SysidPlan(f_start_hz=0.2, t_rec=8.0)  # two cycles at 0.2 Hz are 10 s
     assert SysidPlan().params("pitch")["SID_AXIS"] == 11
     assert list(SysidPlan().params("roll"))[0] == "SID_AXIS"  # written first: it enables the others
+
+
+@needs_peer
+@pytest.mark.timeout(300)
+def test_no_fly_tune_uses_the_sysid_test(tmp_path):
+    """``--no-fly``, as on a real vehicle: the "pilot" (this test, on SERIAL0) holds the copter in a GUIDED
+    hover; mavtune, on SERIAL1, flies only the tests, and its keep decision has the SYSID test's IAE_d
+    before and after, with SIM_ENGINE_* never written."""
+    import json
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from assistant.link import Link
+    from assistant.vehicles.arducopter.flight import CopterFlight
+
+    root = Path(__file__).resolve().parents[1]
+    with ArduCopterSitl(SPEEDUP) as sitl:
+        set_gcs_failsafe(sitl.connect_url, SPEEDUP)
+        with Link(sitl.connect_url, lost_after=5.0) as pilot:
+            pilot.wait_vehicle(10.0)
+            flight = CopterFlight(pilot, speed_floor=1.0)
+            flight.request_streams(10.0)
+            flight.arm()
+            flight.takeoff(10.0)
+            proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", f"tcp:127.0.0.1:{sitl.port + 2}",
+                                   "--axes", "roll", "--no-fly", "--yes", "--json", "--no-report", "--log-dir",
+                                   str(tmp_path)], check=False, capture_output=True, text=True, timeout=240, cwd=str(root))
+            assert proc.returncode == 0, proc.stderr[-2000:]
+            out = json.loads(proc.stdout)
+            assert flight.telemetry.armed  # the pilot's vehicle is still flying: mavtune did not land it
+            flight.land()
+    assert out["state"] == "done", (out.get("abort_reason"), proc.stderr[-1500:])
+    assert out["flight_s"] == 0  # mavtune flew nothing but the tests
+    runs = out["disturbance_test"]["runs"]
+    assert out["disturbance_test"]["method"] == "sysid" and len(runs) == 2, out["disturbance_test"]
+    roll = out["axes"]["roll"]
+    assert [roll["before"]["IAE_d"], roll["after"]["IAE_d"]] == [r["IAE_d"] for r in runs], (roll, runs)
+    assert roll["decision"]["metric"] == "IAE_d" and roll["decision"]["before"] == runs[0]["IAE_d"], roll["decision"]
+    assert out["parameters"]["SIM_ENGINE_MUL"]["state"] == "original"
+    sid = {n: p["state"] for n, p in out["parameters"].items() if n.startswith("SID_")}
+    assert len(sid) == 7 and set(sid.values()) == {"original"}, sid  # backed up, written, put back
+    assert "SYSID mixer chirp" in proc.stderr and "torque step" not in proc.stderr
