@@ -4,7 +4,7 @@ One flight at speed-up 10: with the firmware's default roll gains and with a tun
 ``mavtune tune`` left on this SITL), the roll axis flies the attitude step with the SITL's
 ``SIM_ENGINE_MUL`` torque step (10 % of motor 1's thrust, 1.5 s), then ArduCopter's SYSID mode's
 mixer chirp (``SID_AXIS`` 10, 0.05, 1-8 Hz). Both give IAE_d of a unit torque step held 1.5 s, in
-rad·s per unit of rate-controller output, and they must agree within 30 %:
+rad·s per unit of rate-controller output, and they must agree within 20 %:
 
 - the SYSID value is a model's: the 400 Hz simulation of the cascade on the plant gain ``b0`` fitted
   to the measured disturbance response (fit rms 0.05-0.12, ``b0`` within ~15 % of the step's). That
@@ -13,8 +13,9 @@ rad·s per unit of rate-controller output, and they must agree within 30 %:
   simulated IAE_d by 20-25 % (seen: 1.48-2.26 on one plant), the tuned ones far from it;
 - the torque step's size is steady (the plant-equation estimate over the step's thirds: 0.086-0.088).
 
-Measured (bench/ardupilot_sysid.py, 2 flights; docs/ardupilot.md): ratio 1.04-1.12 with the default
-gains, 0.96-1.01 with the tuned ones; a set at the edge of ringing in the 400 Hz model read up to 2x high.
+Measured (bench/ardupilot_sysid.py, ten flights; docs/ardupilot.md): ratio 1.01-1.12 with the default
+gains (1.01-1.03 with the 5 s sweep), 0.95-1.01 with the tuned ones; a set at the edge of ringing in
+the 400 Hz model read up to 2x high.
 The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it the
 test skips.
 """
@@ -33,7 +34,7 @@ except SitlNotFound as exc:
     REASON = str(exc)
 needs_peer = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
 SPEEDUP = 10.0
-TOLERANCE = 0.30  # relative, see the module doc
+TOLERANCE = 0.20  # relative, see the module doc
 
 
 @needs_peer

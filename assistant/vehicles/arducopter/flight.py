@@ -271,17 +271,18 @@ class SysidPlan:
         ``SID_F_START_HZ``, ``SID_F_STOP_HZ``: sweep from, to, Hz. Defaults 1.0, 8.0 (around the
         angle loop's crossover, below the 25 Hz of 50 Hz telemetry).
     t_rec : float, optional
-        ``SID_T_REC``: the sweep's length (with its 2 cycles at ``f_start_hz`` first), s. Default 8.
+        ``SID_T_REC``: the sweep's length (with its 2 cycles at ``f_start_hz`` first), s. Default 5
+        (8 s gave the same IAE_d within a few %, for 3 s more hover per axis and test).
     t_fade_in, t_fade_out : float, optional
-        ``SID_T_FADE_IN``, ``SID_T_FADE_OUT``, s. Defaults 1.0, 1.0.
+        ``SID_T_FADE_IN``, ``SID_T_FADE_OUT``, s. Defaults 0.5, 0.5.
     """
 
     magnitude: float = 0.05
     f_start_hz: float = 1.0
     f_stop_hz: float = 8.0
-    t_rec: float = 8.0
-    t_fade_in: float = 1.0
-    t_fade_out: float = 1.0
+    t_rec: float = 5.0
+    t_fade_in: float = 0.5
+    t_fade_out: float = 0.5
 
     def __post_init__(self) -> None:
         for name in ("magnitude", "f_start_hz", "f_stop_hz", "t_rec", "t_fade_in", "t_fade_out"):
