@@ -20,7 +20,11 @@ same normalized units as the ``SIM_ENGINE_MUL`` step's equivalent ``d``. From th
    the 400 Hz simulation of that loop (:func:`~assistant.ardupilot_model.simulate_ap`), per unit
    of output: rad·s per unit, the same index as the torque step's. A step's IAE_d is mostly
    set below the sweep (the integral's slow return), where the measurement cannot reach; the
-   fitted model carries the sweep's evidence there through the known controller.
+   fitted model carries the sweep's evidence there through the known controller. For a
+   well-damped loop the IAE is the integral of the error, ``1/K_i`` of the controller from the
+   angle to the output whatever the plant, so the figure then equals the prediction; what the
+   sweep measures is whether the loop is as damped as modelled (the fitted ``b0``, ``fit_rms``):
+   a loop that rings has an IAE above that integral, and one the model cannot explain gets none.
 """
 
 from __future__ import annotations
@@ -41,6 +45,7 @@ __all__ = ["SysidError", "SysidResult", "chirp", "estimate", "iae_d_of"]
 
 _FS = 50.0  # Hz: the telemetry rate the record is resampled to
 _MIN_COHERENCE = 0.8
+_MAX_FIT_RMS = 0.35  # the model must explain the response (seen 0.05-0.13 on the SITL): else no IAE_d
 
 
 class SysidError(ValueError):
@@ -150,7 +155,9 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
     Raises
     ------
     SysidError
-        The run was stopped early, its telemetry has gaps, or no band is coherent.
+        The run was stopped early, its telemetry has gaps, no band is coherent, or the fitted model
+        leaves a log residual above 0.35 rms (then the keep decision has no IAE_d from it and uses
+        the step's IAE).
     """
     if rec.stopped:
         raise SysidError(f"{rec.axis}: the firmware stopped the chirp ({rec.stopped})")
@@ -186,6 +193,9 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
     fit = optimize.least_squares(residual, x0=[0.0, 0.0], bounds=([-0.7, -0.1], [0.7, 0.1]))
     fitted = {"b0": b0 * math.exp(fit.x[0]), "a0": a0, "L": L}
     rms = float(np.sqrt(np.mean(fit.fun ** 2)))
+    if rms > _MAX_FIT_RMS:
+        raise SysidError(f"{rec.axis}: the cascade's model does not explain the measured disturbance response "
+                         f"(fit rms {rms:.2f} > {_MAX_FIT_RMS:g}): no IAE_d from this run")
     return SysidResult(IAE_d=iae_d_of(fitted, g, duration), duration_s=float(duration), b0=fitted["b0"], a0=a0,
                        L=L, b0_step=b0, L_step=L, tau_s=float(fit.x[1]), magnitude_ratio=ratio,
                        band_hz=(float(f[sel][0]), float(f[sel][-1])), fit_rms=rms, points=int(sel.sum()))
