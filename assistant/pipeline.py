@@ -90,20 +90,21 @@ def identified_box(model: Any, identified: Any) -> tuple[tuple[float, float], tu
 
 
 def design_for(model: Any, settings: DesignSettings, constraints: Any = None, identified: Any = None, *,
-               settling: float | None = None) -> Any:
+               settling: float | None = None, finalists: int | None = None) -> Any:
     """``tuning.design`` of ``model`` with ``settings`` under ``constraints`` (``tuning.search.Constraints``).
 
     With ``settings.robust`` and ``identified`` given, the constraints also hold at the corners of
     its 95 % (b0, L) box (:func:`identified_box`). ``settling`` overrides ``settings.settling``
-    (a vehicle's per-axis default).
+    (a vehicle's per-axis default). ``finalists``: how many screened starts ``ude-opt`` runs to
+    convergence (``tuning.Seeds.finalists``; ``None``: its default).
     """
-    from tuning import DesignProblem, ModelUncertainty, Objective, ReferenceModel, solve
+    from tuning import DesignProblem, ModelUncertainty, Objective, ReferenceModel, Seeds, solve
 
     box = identified_box(model, identified) if settings.robust and identified is not None else None
     ref = ReferenceModel.from_settling(settings.settling if settling is None else settling)
     problem = DesignProblem.for_constraints(model, ref, constraints, uncertainty=ModelUncertainty(box=box),
                                             objective=Objective(delta=settings.delta), method=settings.method,
-                                            T=settings.T)
+                                            T=settings.T, **({} if finalists is None else {"seeds": Seeds(finalists=finalists)}))
     return solve(problem)
 
 

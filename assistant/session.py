@@ -493,6 +493,9 @@ class TuneSession:
         self.tick()
         text = ",".join(axes)
         self.result.phases.append((phase.value, text, self._phase_t0 - self._t0))
+        note = getattr(self.vehicle, "on_session_phase", None)  # optional: a vehicle that times its phases
+        if note is not None:
+            note(phase.value)
         self.on_phase(phase, text)
 
     def _abort(self, exc: BaseException) -> TuneAborted:

@@ -13,13 +13,21 @@ Three SITL runs from the same default parameters (the firmware's ``start`` wipes
    scored by the same indices (IAE of the step, IAE_d per unit of rate-controller output;
    the torque step's size in output units is taken once, from the default-gains test).
 
-Prints a table and writes bench/results/ardupilot.json.
+``--mavtune-only`` skips AUTOTUNE (runs 2 and 3 only, default against mavtune), for the airborne
+time at speed-up 1, where AUTOTUNE alone flies for minutes; ``--axes`` picks mavtune's axes.
+Either way the JSON keeps mavtune's armed time split over the phases (``airborne``, see
+docs/ardupilot.md) and the tests' time per phase.
+
+Prints a table and writes bench/results/ardupilot.json (``ardupilot-quick.json`` with ``--quick``,
+``ardupilot-mavtune-<axes>-x<speed-up>.json`` with ``--mavtune-only``).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
 import subprocess
 import sys
 import tempfile
@@ -90,13 +98,16 @@ def run_autotune(speedup: float, axes_mask: int, limit_s: float = 900.0) -> dict
             link.close()
 
 
-def run_mavtune(speedup: float, log_dir: Path) -> dict:
+def run_mavtune(speedup: float, log_dir: Path, axes: tuple[str, ...] = AXES, extra: tuple[str, ...] = ()) -> dict:
     with ArduCopterSitl(speedup) as sitl:
         set_gcs_failsafe(sitl.connect_url, speedup)  # the peer boots with FS_GCS_ENABLE 0: mavtune would refuse to fly
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
-                               "--json", "--log-dir", str(log_dir)], check=False, capture_output=True, text=True, timeout=900,
-                              cwd=str(ROOT))
+                               "--json", "--axes", ",".join(axes), "--log-dir", str(log_dir), *extra], check=False,
+                              capture_output=True, text=True, timeout=900, cwd=str(ROOT))
+        if not proc.stdout.strip():
+            raise RuntimeError(f"mavtune tune printed no JSON: {proc.stderr.strip()[-500:]}")
         out = json.loads(proc.stdout)
+        sys.stderr.write(proc.stderr)  # its progress lines, with their wall-clock stamps
     gains = {}
     for o in out["axes"].values():
         if (o.get("decision") or {}).get("decision") == "kept":
@@ -136,20 +147,34 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="AUTOTUNE roll only (about 105 s of flight)")
     ap.add_argument("--speedup", type=float, default=10.0)
+    ap.add_argument("--mavtune-only", action="store_true", help="no AUTOTUNE run: mavtune and the flown comparison only")
+    ap.add_argument("--land-between", action="store_true", help="mavtune lands while it computes (its --land-between)")
+    ap.add_argument("--axes", default=None, help="mavtune's axes, comma-separated (default roll,pitch,yaw; --quick: roll)")
     args = ap.parse_args()
     wall0 = time.monotonic()
     mask = 1 if args.quick else 7
-    at = run_autotune(args.speedup, mask)
-    print(f"AUTOTUNE: {at['result']} after {at['flight_s']:.1f} s in AUTOTUNE", flush=True)
+    axes = tuple(args.axes.split(",")) if args.axes else (("roll",) if args.quick else AXES)
+    if not set(axes) <= set(AXES):
+        ap.error(f"--axes: give some of {', '.join(AXES)}")
+    load0 = os.getloadavg()
+    at = None if args.mavtune_only else run_autotune(args.speedup, mask)
+    if at is not None:
+        print(f"AUTOTUNE: {at['result']} after {at['flight_s']:.1f} s in AUTOTUNE", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        mt = run_mavtune(args.speedup, Path(tmp))
+        mt = run_mavtune(args.speedup, Path(tmp), axes, ("--land-between",) if args.land_between else ())
     out = mt["out"]
-    print(f"mavtune: {out['state']}, {out['vehicle_test_s']:.1f} s of tests, {out['flight_s']:.1f} s airborne", flush=True)
-    axes = ("roll",) if args.quick else ("roll", "pitch", "yaw")
-    cmp_ = run_compare(args.speedup, {"AUTOTUNE": at["gains"], "mavtune": mt["gains"]}, axes)
+    air = out.get("airborne") or {}
+    print(f"mavtune: {out['state']}, {out['vehicle_test_s']:.1f} s of tests, {out['flight_s']:.1f} s airborne, "
+          f"armed {air.get('armed_s', math.nan):.1f} s (x{args.speedup:g}); in-air compute "
+          f"{air.get('compute_wall_s', math.nan):.2f} s wall = {air.get('compute_armed_s', math.nan):.1f} s armed", flush=True)
+    print(f"\n{'phase':22} {'armed s':>8} {'wall s':>7} {'CPU s':>6}")
+    for name, p in (air.get("phases") or {}).items():
+        print(f"{name:22} {p['armed_s']:8.2f} {p['wall_s']:7.2f} {p.get('cpu_s', math.nan):6.2f}")
+    sets = {"mavtune": mt["gains"]} if at is None else {"AUTOTUNE": at["gains"], "mavtune": mt["gains"]}
+    cmp_ = run_compare(args.speedup, sets, axes)
     rows = []
     for axis in axes:
-        for name in ("default", "AUTOTUNE", "mavtune"):
+        for name in ("default", *sets):
             s = cmp_["scores"][name][axis]
             rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
                          "IAE_d": s["IAE_d"]})
@@ -157,17 +182,25 @@ def main() -> int:
     for r in rows:
         d = "-" if r["IAE_d"] is None else f"{r['IAE_d']:.4g}"
         print(f"{r['axis']:6} {r['gains']:9} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {d:>8}")
-    ratio = out["vehicle_test_s"] / at["flight_s"]
-    print(f"\nflight time: AUTOTUNE {at['flight_s']:.1f} s (axes mask {mask}); mavtune tests {out['vehicle_test_s']:.1f} s "
-          f"({ratio:.2f} of AUTOTUNE's), airborne {out['flight_s']:.1f} s with take-off, compute at x{args.speedup:g} "
-          f"and landing")
-    result = {"speedup": args.speedup, "quick": args.quick, "autotune": {k: at[k] for k in ("flight_s", "result", "gains")},
+    ratio = None if at is None else out["vehicle_test_s"] / at["flight_s"]
+    if at is not None:
+        print(f"\nflight time: AUTOTUNE {at['flight_s']:.1f} s (axes mask {mask}); mavtune tests {out['vehicle_test_s']:.1f} s "
+              f"({ratio:.2f} of AUTOTUNE's), airborne {out['flight_s']:.1f} s with take-off, compute at x{args.speedup:g} "
+              f"and landing")
+    load1 = os.getloadavg()
+    print(f"load average (1 min) {load0[0]:.1f} at the start, {load1[0]:.1f} at the end (2 cores)")
+    result = {"speedup": args.speedup, "quick": args.quick, "mavtune_only": args.mavtune_only, "axes": list(axes),
+              "land_between": args.land_between,
+              "autotune": None if at is None else {k: at[k] for k in ("flight_s", "result", "gains")},
               "mavtune": {"tests_s": out["vehicle_test_s"], "flight_s": out["flight_s"], "gains": mt["gains"],
+                          "airborne": air, "tests_by_phase": out.get("tests_by_phase"),
                           "retested": out.get("retested", []),
                           "decisions": {a: o["decision"] for a, o in out["axes"].items()}},
               "compare": rows, "disturbance_eq": cmp_["disturbance_eq"], "test_time_ratio": ratio,
-              "wall_s": time.monotonic() - wall0}
-    path = ROOT / "bench" / "results" / ("ardupilot-quick.json" if args.quick else "ardupilot.json")
+              "load_avg_1min": [load0[0], load1[0]], "wall_s": time.monotonic() - wall0}
+    name = ("ardupilot-quick.json" if args.quick else "ardupilot.json") if not args.mavtune_only else \
+        f"ardupilot-mavtune-{'-'.join(axes)}-x{args.speedup:g}{'-land-between' if args.land_between else ''}.json"
+    path = ROOT / "bench" / "results" / name
     path.write_text(json.dumps(result, indent=1) + "\n")
     print(f"wrote {path} ({result['wall_s']:.0f} s wall)")
     return 0

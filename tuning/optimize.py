@@ -591,6 +591,7 @@ def optimize_feedback(
     unmodelled=None,
     families=None,
     global_stage: bool = True,
+    finalists: int = _FINALISTS,
 ) -> OptimizeResult:
     """Minimize the IAE_d of ``model``'s loop with the true delay under the constraints (module doc).
 
@@ -632,6 +633,8 @@ def optimize_feedback(
         solver. Default ``None``.
     global_stage : bool, optional
         Add the global stage's seeds (:func:`tuning.seeds.grid_seeds`). Default True.
+    finalists : int, optional
+        How many of the screened starts run to convergence (the best by the screening). Default 2.
 
     Returns
     -------
@@ -641,6 +644,8 @@ def optimize_feedback(
 
     import control
 
+    if not (isinstance(finalists, int) and finalists >= 1):
+        raise SpecError(f"finalists must be an integer >= 1, got {finalists!r}")
     raw = list(start) if isinstance(start, list) else [start]
     named_in: list[tuple[str, PID2DOF]] = [s if isinstance(s, tuple) else (f"seed{i}", s) for i, s in enumerate(raw)]
     if not named_in:
@@ -730,14 +735,14 @@ def optimize_feedback(
         if free:
             # Free gains first, from every given seed (phase 1 pulls an infeasible one in) and every matched
             # rule and grid point: the best also seeds the Table 1 row.
-            # Multi-start in two stages: a few iterations from each, then the best _FINALISTS run to convergence.
+            # Multi-start in two stages: a few iterations from each, then the best `finalists` run to convergence.
             param2 = _free_param(model, scale, sign, abs(start.Kp), lead)
             short: list[tuple] = []
             for e in pool:
                 x, pid, obj, gmin = run(param2, _x_of_free(e["pid"], param2), lim, _SCREEN_ITER)
                 short.append((gmin < -_SLACK, obj, len(short), x, e["name"]))
             short.sort(key=lambda r: r[:3])
-            for _, _, _, x0, name in short[:_FINALISTS]:
+            for _, _, _, x0, name in short[:finalists]:
                 x, pid, obj, gmin = run(param2, x0, lim)
                 if pid is not None and gmin >= -_SLACK:
                     candidates.append(("free", param2, x, pid, obj, name))

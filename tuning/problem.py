@@ -104,11 +104,15 @@ class Seeds:
         Classic rules (``zn, amigo, simc, imc``) entered at their constraint-matched member. Default all four.
     global_stage : bool, optional
         The coarse (Ti, Td, N) grid of :func:`tuning.seeds.grid_seeds`. Default True.
+    finalists : int, optional
+        How many screened starts the solver runs to convergence (:func:`tuning.optimize.optimize_feedback`).
+        Default 2.
     """
 
     extra: tuple = ()
     rules: tuple = SEED_RULES
     global_stage: bool = True
+    finalists: int = 2
 
     def __post_init__(self) -> None:
         extra = tuple(self.extra or ())
@@ -121,6 +125,8 @@ class Seeds:
         if bad:
             raise SpecError(f"seed rules must be among {', '.join(SEED_RULES)}, got {', '.join(map(str, bad))}")
         object.__setattr__(self, "rules", tuple(self.rules))
+        if not (isinstance(self.finalists, int) and not isinstance(self.finalists, bool) and self.finalists >= 1):
+            raise SpecError(f"finalists must be an integer >= 1, got {self.finalists!r}")
 
 
 @dataclass(frozen=True)

@@ -161,7 +161,7 @@ def design_ude_opt(problem: DesignProblem):
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
                                 relax=relax, gm_margin=gm_margin, unmodelled=unmodelled, families=families,
-                                global_stage=problem.seeds.global_stage)
+                                global_stage=problem.seeds.global_stage, finalists=problem.seeds.finalists)
         res_targets = (target_ms, target_noise)  # what this solve was given (the loop may tighten them below)
         # The independent check against the user's bounds (or their relaxed levels), not the solver's
         # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.

@@ -11,6 +11,7 @@ cascade, its discrete simulation). ``design`` returns a :class:`MappedDesign` (t
 
 from __future__ import annotations
 
+import importlib
 import math
 import struct
 from collections.abc import Mapping
@@ -39,7 +40,13 @@ from assistant.vehicles.arducopter.flight import CopterRecord
 from assistant.vehicles.arducopter.vehicle import ArduCopterVehicle
 from assistant.vehicles.base import ProfileError
 
-__all__ = ["ArduCopterPipeline", "MappedDesign", "gate_constraints"]
+__all__ = ["ArduCopterPipeline", "MappedDesign", "gate_constraints", "NUMERICS_MODULES"]
+
+#: What the fit, the design and the gate import on first use (python-control alone, with the
+#: matplotlib it loads, took 4.5 s of wall clock on a loaded 2-core machine): imported when the
+#: pipeline is built, before take-off, so the airborne compute never waits for an import.
+NUMERICS_MODULES = ("identification.fit", "tuning.udeopt", "tuning.optimize", "tuning.margins", "tuning.cascade",
+                    "tuning.assessment", "tuning.simulate", "tuning.lmi", "control", "scipy.signal", "scipy.optimize")
 
 
 def _f32(v: float) -> float:
@@ -65,6 +72,10 @@ class ArduCopterPipeline:
     yaw_settling : float or None, optional
         Yaw's own settling time, s (its torque per unit output is 20x less); ``None``: ``settings.settling``
         for every axis (a settling time the user gave is never replaced). Default 0.5.
+    finalists : int, optional
+        Screened starts ``ude-opt`` runs to convergence (``tuning.Seeds.finalists``). Default 1: on
+        ArduCopter's rate plants the second finalist never gave a better design (IAE_d equal to 1e-5,
+        tests/test_ardupilot_airtime.py) and cost a third of the design's time, which is spent hovering.
     """
 
     vehicle: ArduCopterVehicle
@@ -72,6 +83,7 @@ class ArduCopterPipeline:
     force: bool = False
     min_fit_r2: float = 0.95
     yaw_settling: float | None = 0.5
+    finalists: int = 1
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -83,6 +95,8 @@ class ArduCopterPipeline:
 
     def __post_init__(self) -> None:
         self.vehicle.quality = self.usable
+        for name in NUMERICS_MODULES:  # on the ground: see NUMERICS_MODULES
+            importlib.import_module(name)
 
     def usable(self, rec: CopterRecord) -> bool:
         """Whether the rate plant fits ``rec``'s step with R² >= 0.98 (clean SITL tests give > 0.997; the bad
@@ -182,7 +196,7 @@ class ArduCopterPipeline:
         a robust design (``settings.robust``).
         """
         settling = self.yaw_settling if (axis == "yaw" and self.yaw_settling is not None) else self.settings.settling
-        result = design_for(model, self.settings, constraints, identified, settling=settling)
+        result = design_for(model, self.settings, constraints, identified, settling=settling, finalists=self.finalists)
         pid = result.pid.to_dict()
         current = axis_from_params(axis, self.vehicle.current)
         ref_tc = self.settings.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm (shared)

@@ -11,10 +11,12 @@ profile's vocabulary), so a ``WritePlan``'s keys are parameter names.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from assistant.airtime import AirTime
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError, RestoreError
 from assistant.recorder import McapRecorder, record_axis_test
@@ -47,7 +49,8 @@ class ArduCopterVehicle(CascadeVehicle):
     fly : bool, optional
         Arm, take off before the first test and land at ``close``. Default True.
     altitude_m : float, optional
-        Take-off altitude, m. Default 10.
+        Take-off altitude, m. Default 4 (LAND descends at 0.5 m/s below 10 m: from 10 m the landing alone
+        was 23 s of the flight, from 4 m it is about 10 s).
     rate_hz : float, optional
         Telemetry rate (vehicle time), Hz. Default 50.
     speed_floor : float, optional
@@ -77,7 +80,7 @@ class ArduCopterVehicle(CascadeVehicle):
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
-                 altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 altitude_m: float = 4.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
                  disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False) -> None:
@@ -114,6 +117,18 @@ class ArduCopterVehicle(CascadeVehicle):
         self.quality_retries = 1
         self.retested: list[str] = []  # axes whose test was flown again
         self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+        self.airtime = AirTime()  # phase marks and armed spans: where the airborne seconds go
+        self.tests_by_phase: dict[str, float] = {}  # session phase -> vehicle s in its tests
+        self._phase = "test"
+
+    def on_session_phase(self, phase: str) -> None:
+        """The session entered ``phase`` (its name): marked on the vehicle's clock."""
+        self._phase = phase
+        self._mark(phase)
+
+    def _mark(self, phase: str) -> None:
+        self.airtime.mark(phase, None if self.flight is None else self.flight.telemetry.vehicle_time, time.monotonic(),
+                          time.thread_time())
 
     # --- VehicleLike ---------------------------------------------------------------------
     def connect(self) -> None:
@@ -201,11 +216,15 @@ class ArduCopterVehicle(CascadeVehicle):
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
+        phase = self._phase
         if self.fly and not self.flying:
+            self._mark("take-off")
             flight.arm()
+            self.airtime.armed(flight.now())
             flight.takeoff(self.altitude_m)
             self.flying = True
             self.event(f"airborne at {self.altitude_m:g} m")
+            self._mark(phase)
         axes = list(axes)
         gains = {a: dict(self.current) for a in axes}
         records: dict[str, Any] = {}
@@ -223,6 +242,11 @@ class ArduCopterVehicle(CascadeVehicle):
             records[axis] = fly(axis)
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
+        check = f"{'re-test' if phase == 're-test' else 'test'}: data check"
+        if self.quality is not None:
+            self._mark(check)
+            if self.on_phase is not None:
+                self.on_phase("data check (rate-plant fit)")
         for axis in axes:
             for _ in range(self.quality_retries):
                 if self.quality is None or self.quality(records[axis]):
@@ -230,16 +254,22 @@ class ArduCopterVehicle(CascadeVehicle):
                 self.retested.append(axis)
                 if self.on_phase is not None:
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
+                self._mark(phase)
                 records[axis] = fly(axis)
+                self._mark(check)
         for axis, rec in records.items():
             rec.parts["gains"] = gains[axis]
             if self.recorder is not None:
                 record_axis_test(self.recorder, rec)
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
+        self.tests_by_phase[phase] = self.tests_by_phase.get(phase, 0.0) + spent
         if self.land_between and self.fly and self.flying:
             flight.make_safe()
+            self._mark("land")
             flight.land()
+            self.airtime.disarmed(flight.now())
+            self._mark("landed")
             self.flying = False
             self.event("landed (--land-between)")
         return records
@@ -266,7 +296,10 @@ class ArduCopterVehicle(CascadeVehicle):
             try:
                 flight.make_safe()
                 if self.flying and flight.telemetry.armed:
+                    self._mark("land")
                     flight.land()
+                    self.airtime.disarmed(flight.now())
+                    self._mark("landed")
                     self.event("landed")
                 self.flying = False
             except (FlightError, LinkError, TimeoutError, ParamError) as exc:
@@ -288,7 +321,9 @@ class ArduCopterVehicle(CascadeVehicle):
 
     def summary(self) -> dict[str, Any]:
         """The vehicle's own figures for the session's JSON."""
+        now = None if self.flight is None else self.flight.telemetry.vehicle_time
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
+                "airborne": self.airtime.summary(now), "tests_by_phase": dict(self.tests_by_phase),
                 "retested": list(self.retested),
                 "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
                 "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
