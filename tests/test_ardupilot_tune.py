@@ -84,6 +84,22 @@ def test_tune_end_to_end(tmp_path):
         # (seen: 84 s with a PX4 running beside): the budget is the one that matters to the user, under
         # a fifth of AUTOTUNE's ~440 s (bench/ardupilot.py measures the idle figure)
         assert out["vehicle_test_s"] < 88.0, (out["tests_s"], out["retested"])
+        # where the armed seconds went: the phases add up to the armed time (each mark is one ATTITUDE
+        # stamp, 20 ms at 50 Hz), which is the airborne time plus arming-to-take-off (< 2 s at the
+        # firmware's spool-up); the tests' time is split by the session phase that flew them
+        air = out["airborne"]
+        phases = air["phases"]
+        assert sum(p["armed_s"] for p in phases.values()) == pytest.approx(air["armed_s"], abs=0.05)
+        assert out["flight_s"] - 0.05 <= air["armed_s"] <= out["flight_s"] + 2.0, (air["armed_s"], out["flight_s"])
+        for name in ("take-off", "test", "test: data check", "design", "gate", "re-test", "land"):
+            assert phases[name]["armed_s"] > 0, (name, phases)
+        assert phases["backup"]["armed_s"] == 0.0 and phases["landed"]["armed_s"] == 0.0
+        assert air["compute_armed_s"] == pytest.approx(sum(phases[p]["armed_s"] for p in
+                                                           ("test: data check", "re-test: data check", "identify",
+                                                            "design", "gate") if p in phases))
+        assert sum(out["tests_by_phase"].values()) == pytest.approx(out["vehicle_test_s"])
+        assert set(out["tests_by_phase"]) == {"test", "re-test"}
+        assert "design" in proc.stderr and "data check" in proc.stderr  # every phase has its progress line
 
 
 def test_abort_mid_push_restores_every_parameter(tmp_path):

@@ -67,8 +67,8 @@ class ArduCopterVehicle(CascadeVehicle):
     on_phase : callable or None, optional
         Progress lines.
     land_between : bool, optional
-        Land after each test and take off for the next (it never hovers while mavtune computes).
-        Default False.
+        Land after each test, before its data check, and take off for the next (it never hovers while
+        mavtune computes: at a speed-up of 10 each wall second of compute is 10 s of hover). Default False.
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
@@ -217,14 +217,7 @@ class ArduCopterVehicle(CascadeVehicle):
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
         phase = self._phase
-        if self.fly and not self.flying:
-            self._mark("take-off")
-            flight.arm()
-            self.airtime.armed(flight.now())
-            flight.takeoff(self.altitude_m)
-            self.flying = True
-            self.event(f"airborne at {self.altitude_m:g} m")
-            self._mark(phase)
+        self._take_off(phase)
         axes = list(axes)
         gains = {a: dict(self.current) for a in axes}
         records: dict[str, Any] = {}
@@ -232,6 +225,7 @@ class ArduCopterVehicle(CascadeVehicle):
 
         def fly(axis: str) -> Any:  # one axis's test; its vehicle time counts, the numerics between do not
             nonlocal spent
+            self._take_off(phase)  # --land-between: landed for the data check
             self.event(f"step test on {axis}")
             t0 = flight.now()
             rec = flight.step_test(axis, self.plan)
@@ -240,6 +234,7 @@ class ArduCopterVehicle(CascadeVehicle):
 
         for axis in axes:
             records[axis] = fly(axis)
+        self._land_between()  # before the data check: it is compute too
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
         check = f"{'re-test' if phase == 're-test' else 'test'}: data check"
@@ -256,6 +251,7 @@ class ArduCopterVehicle(CascadeVehicle):
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
                 self._mark(phase)
                 records[axis] = fly(axis)
+                self._land_between()
                 self._mark(check)
         for axis, rec in records.items():
             rec.parts["gains"] = gains[axis]
@@ -264,15 +260,33 @@ class ArduCopterVehicle(CascadeVehicle):
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
         self.tests_by_phase[phase] = self.tests_by_phase.get(phase, 0.0) + spent
-        if self.land_between and self.fly and self.flying:
-            flight.make_safe()
-            self._mark("land")
-            flight.land()
-            self.airtime.disarmed(flight.now())
-            self._mark("landed")
-            self.flying = False
-            self.event("landed (--land-between)")
         return records
+
+    def _take_off(self, phase: str) -> None:
+        """Arm and take off if mavtune flies and is not in the air; marked ``take-off``, then ``phase`` again."""
+        if not self.fly or self.flying:
+            return
+        flight = self._flight()
+        self._mark("take-off")
+        flight.arm()
+        self.airtime.armed(flight.now())
+        flight.takeoff(self.altitude_m)
+        self.flying = True
+        self.event(f"airborne at {self.altitude_m:g} m")
+        self._mark(phase)
+
+    def _land_between(self) -> None:
+        """``land_between``: land now (mavtune computes on the ground); marked ``land``, then ``landed``."""
+        if not (self.land_between and self.fly and self.flying):
+            return
+        flight = self._flight()
+        flight.make_safe()
+        self._mark("land")
+        flight.land()
+        self.airtime.disarmed(flight.now())
+        self._mark("landed")
+        self.flying = False
+        self.event("landed (--land-between)")
 
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
