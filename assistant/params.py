@@ -41,6 +41,8 @@ __all__ = [
 
 _REAL32 = 9  # MAV_PARAM_TYPE_REAL32
 _MAV_AUTOPILOT_PX4 = 12
+#: PARAM_REQUEST_READs in flight at once (ArduPilot queues requests it has not answered yet; a short burst fits)
+_BURST = 8
 _CAP_BYTEWISE = 16  # MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE
 _MAV_CMD_REQUEST_MESSAGE = 512
 _AUTOPILOT_VERSION = 148
@@ -231,8 +233,44 @@ class ParamClient:
         raise ParamTimeoutError(f"parameter {name}: no PARAM_VALUE after {self.retries} requests (unknown name?)")
 
     def get_many(self, names: Iterable[str]) -> dict[str, float]:
-        """Read several parameters by name."""
-        return {name: self.get(name) for name in names}
+        """Read several parameters by name, ``_BURST`` requests in flight at a time.
+
+        One request after the other cost a round trip each: the verify of a two-axis ArduCopter push
+        (24 parameters) took 2.4 s of hover. The requests still unanswered are sent again with the
+        growing waits of :meth:`get`.
+
+        Raises
+        ------
+        ParamTimeoutError
+            Naming every parameter still unanswered after ``retries`` rounds.
+        """
+        names = list(dict.fromkeys(names))
+        raws = {name: self._name_bytes(name) for name in names}
+        wanted = set(names)
+        out: dict[str, float] = {}
+        enc = self.link.encoder
+        with self.link.subscribe("PARAM_VALUE", lambda m: m.param_id in wanted) as sub:
+            for k in range(self.retries):
+                missing = [n for n in names if n not in out]
+                for i in range(0, len(missing), _BURST):
+                    chunk = [n for n in missing[i:i + _BURST] if n not in out]
+                    for name in chunk:
+                        self.link.send(enc.param_request_read_encode(self.link.target_system,
+                                                                     self.link.target_component, raws[name], -1))
+                    deadline = time.monotonic() + self.timeout * min(3.0, 1.5 ** k)
+                    while any(n not in out for n in chunk) and (left := deadline - time.monotonic()) > 0:
+                        try:  # a late answer to an earlier request still counts
+                            msg = sub.get(left)
+                        except LinkTimeoutError:
+                            break
+                        out.setdefault(msg.param_id, self.decode(msg))
+                if len(out) == len(names):
+                    break
+        missing = [n for n in names if n not in out]
+        if missing:
+            raise ParamTimeoutError(f"parameters {', '.join(missing)}: no PARAM_VALUE after {self.retries} requests "
+                                    "(unknown name?)")
+        return {n: out[n] for n in names}
 
     def get_known(self, names: Iterable[str], *, list_timeout: float = 30.0) -> dict[str, float]:
         """Read parameters by name and tell an unknown name at once (a vehicle does not answer one).
