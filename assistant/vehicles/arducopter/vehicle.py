@@ -286,7 +286,7 @@ class ArduCopterVehicle(CascadeVehicle):
         self.airtime.disarmed(flight.now())
         self._mark("landed")
         self.flying = False
-        self.event("landed (--land-between)")
+        self._say("landed (--land-between)")
 
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
@@ -314,7 +314,7 @@ class ArduCopterVehicle(CascadeVehicle):
                     flight.land()
                     self.airtime.disarmed(flight.now())
                     self._mark("landed")
-                    self.event("landed")
+                    self._say("landed")
                 self.flying = False
             except (FlightError, LinkError, TimeoutError, ParamError) as exc:
                 self.close_problems.append(f"close: {exc}")
