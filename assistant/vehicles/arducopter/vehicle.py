@@ -13,10 +13,12 @@ profile's vocabulary), so a ``WritePlan``'s keys are parameter names.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from assistant.airtime import AirTime
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError, RestoreError
 from assistant.recorder import McapRecorder, record_axis_test
@@ -54,7 +56,8 @@ class ArduCopterVehicle(CascadeVehicle):
     fly : bool, optional
         Arm, take off before the first test and land at ``close``. Default True.
     altitude_m : float, optional
-        Take-off altitude, m. Default 10.
+        Take-off altitude, m. Default 4 (LAND descends at 0.5 m/s below 10 m: from 10 m the landing alone
+        was 23 s of the flight, from 4 m it is about 10 s).
     rate_hz : float, optional
         Telemetry rate (vehicle time), Hz. Default 50.
     speed_floor : float, optional
@@ -71,8 +74,8 @@ class ArduCopterVehicle(CascadeVehicle):
     on_phase : callable or None, optional
         Progress lines.
     land_between : bool, optional
-        Land after each test and take off for the next (it never hovers while mavtune computes).
-        Default False.
+        Land after each test, before its data check, and take off for the next (it never hovers while
+        mavtune computes: at a speed-up of 10 each wall second of compute is 10 s of hover). Default False.
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
@@ -90,7 +93,7 @@ class ArduCopterVehicle(CascadeVehicle):
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
-                 altitude_m: float = 10.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 altitude_m: float = 4.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
                  disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False,
@@ -135,6 +138,18 @@ class ArduCopterVehicle(CascadeVehicle):
         self.quality_retries = 1
         self.retested: list[str] = []  # axes whose test was flown again
         self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+        self.airtime = AirTime()  # phase marks and armed spans: where the airborne seconds go
+        self.tests_by_phase: dict[str, float] = {}  # session phase -> vehicle s in its tests
+        self._phase = "test"
+
+    def on_session_phase(self, phase: str) -> None:
+        """The session entered ``phase`` (its name): marked on the vehicle's clock."""
+        self._phase = phase
+        self._mark(phase)
+
+    def _mark(self, phase: str) -> None:
+        self.airtime.mark(phase, None if self.flight is None else self.flight.telemetry.vehicle_time, time.monotonic(),
+                          time.thread_time())
 
     # --- VehicleLike ---------------------------------------------------------------------
     def connect(self) -> None:
@@ -226,11 +241,8 @@ class ArduCopterVehicle(CascadeVehicle):
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
-        if self.fly and not self.flying:
-            flight.arm()
-            flight.takeoff(self.altitude_m)
-            self.flying = True
-            self.event(f"airborne at {self.altitude_m:g} m")
+        phase = self._phase
+        self._take_off(phase)
         axes = list(axes)
         gains = {a: dict(self.current) for a in axes}
         records: dict[str, Any] = {}
@@ -238,6 +250,7 @@ class ArduCopterVehicle(CascadeVehicle):
 
         def fly(axis: str) -> Any:  # one axis's test; its vehicle time counts, the numerics between do not
             nonlocal spent
+            self._take_off(phase)  # --land-between: landed for the data check
             self.event(f"step test on {axis}")
             t0 = flight.now()
             rec = flight.step_test(axis, self.plan)
@@ -249,8 +262,14 @@ class ArduCopterVehicle(CascadeVehicle):
 
         for axis in axes:
             records[axis] = fly(axis)
+        self._land_between()  # before the data check: it is compute too
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
+        check = f"{'re-test' if phase == 're-test' else 'test'}: data check"
+        if self.quality is not None:
+            self._mark(check)
+            if self.on_phase is not None:
+                self.on_phase("data check (rate-plant fit)")
         for axis in axes:
             for _ in range(self.quality_retries):
                 if self.quality is None or self.quality(records[axis]):
@@ -258,19 +277,44 @@ class ArduCopterVehicle(CascadeVehicle):
                 self.retested.append(axis)
                 if self.on_phase is not None:
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
+                self._mark(phase)
                 records[axis] = fly(axis)
+                self._land_between()
+                self._mark(check)
         for axis, rec in records.items():
             rec.parts["gains"] = gains[axis]
             if self.recorder is not None:
                 record_axis_test(self.recorder, rec)
         self.test_vehicle_s += spent
         self.tests_s.append(spent)
-        if self.land_between and self.fly and self.flying:
-            flight.make_safe()
-            flight.land()
-            self.flying = False
-            self.event("landed (--land-between)")
+        self.tests_by_phase[phase] = self.tests_by_phase.get(phase, 0.0) + spent
         return records
+
+    def _take_off(self, phase: str) -> None:
+        """Arm and take off if mavtune flies and is not in the air; marked ``take-off``, then ``phase`` again."""
+        if not self.fly or self.flying:
+            return
+        flight = self._flight()
+        self._mark("take-off")
+        flight.arm()
+        self.airtime.armed(flight.now())
+        flight.takeoff(self.altitude_m)
+        self.flying = True
+        self.event(f"airborne at {self.altitude_m:g} m")
+        self._mark(phase)
+
+    def _land_between(self) -> None:
+        """``land_between``: land now (mavtune computes on the ground); marked ``land``, then ``landed``."""
+        if not (self.land_between and self.fly and self.flying):
+            return
+        flight = self._flight()
+        flight.make_safe()
+        self._mark("land")
+        flight.land()
+        self.airtime.disarmed(flight.now())
+        self._mark("landed")
+        self.flying = False
+        self._say("landed (--land-between)")
 
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
@@ -294,8 +338,11 @@ class ArduCopterVehicle(CascadeVehicle):
             try:
                 flight.make_safe()
                 if self.flying and flight.telemetry.armed:
+                    self._mark("land")
                     flight.land()
-                    self.event("landed")
+                    self.airtime.disarmed(flight.now())
+                    self._mark("landed")
+                    self._say("landed")
                 self.flying = False
             except (FlightError, LinkError, TimeoutError, ParamError) as exc:
                 self.close_problems.append(f"close: {exc}")
@@ -316,7 +363,9 @@ class ArduCopterVehicle(CascadeVehicle):
 
     def summary(self) -> dict[str, Any]:
         """The vehicle's own figures for the session's JSON."""
+        now = None if self.flight is None else self.flight.telemetry.vehicle_time
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
+                "airborne": self.airtime.summary(now), "tests_by_phase": dict(self.tests_by_phase),
                 "retested": list(self.retested),
                 "disturbance_test": {"method": "sysid" if self.sysid_plan is not None
                                      else "engine" if self.plan.disturbance else "none",
