@@ -55,44 +55,61 @@ class CliRun:
     stderr: str
     wall_s: float
     maxrss_mb: float  # peak resident set of the child process
+    stops: int = 0  # times it was stopped (SIGSTOP) by ``starve``
 
     @property
     def hung(self) -> bool:
         return self.returncode is None
 
 
-def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, nice: int = 0, cpus: set[int] | None = None) -> CliRun:
+def _starve(pid: int, run_s: float, stop_s: float, done: threading.Event, stops: list) -> None:
+    """Let ``pid`` run ``run_s`` of every ``run_s + stop_s`` wall seconds (SIGSTOP/SIGCONT) until ``done``."""
+    import signal
+
+    while not done.wait(run_s):
+        os.kill(pid, signal.SIGSTOP)  # the caller reaps only after ``done``: the pid is still this child's
+        stops.append(time.monotonic())
+        done.wait(stop_s)
+        os.kill(pid, signal.SIGCONT)
+
+
+def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, starve: tuple[float, float] | None = None) -> CliRun:
     """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child).
 
-    ``nice`` lowers its priority; ``cpus`` pins it (and its threads) to those CPUs.
+    ``starve=(run_s, stop_s)`` starves it of CPU without burning any: stopped (SIGSTOP) ``stop_s`` of every
+    ``run_s + stop_s`` wall seconds, whatever else the machine runs.
     """
     cmd = [sys.executable, "-m", "cli", *map(str, args)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     start = time.monotonic()
 
-    def lower() -> None:
-        if nice:
-            os.nice(nice)
-        if cpus:
-            os.sched_setaffinity(0, cpus)
-
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                            cwd=cwd or ROOT, env=env, preexec_fn=lower if (nice or cpus) else None)
+                            cwd=cwd or ROOT, env=env)
+    stop_starving = threading.Event()
+    starver, stops = None, []
+    if starve is not None:
+        starver = threading.Thread(target=_starve, args=(proc.pid, *starve, stop_starving, stops), daemon=True)
+        starver.start()
     chunks = {"out": [], "err": []}
     readers = [threading.Thread(target=lambda s=s, k=k: chunks[k].append(s.read()), daemon=True)
                for s, k in ((proc.stdout, "out"), (proc.stderr, "err"))]
     for r in readers:
         r.start()
     deadline = start + timeout
-    status = rusage = None
+    exited = False
     while time.monotonic() < deadline:
-        pid, status, rusage = os.wait4(proc.pid, os.WNOHANG)
-        if pid:
+        # exited, not yet reaped (WNOWAIT): the pid cannot be reused while the starver may still signal it
+        if os.waitid(os.P_PID, proc.pid, os.WEXITED | os.WNOHANG | os.WNOWAIT) is not None:
+            exited = True
             break
         time.sleep(0.01)
-    else:
+    stop_starving.set()
+    if starver is not None:
+        starver.join()
+    if not exited:
         proc.kill()
-        _, _, rusage = os.wait4(proc.pid, 0)
+    _, status, rusage = os.wait4(proc.pid, 0)
+    if not exited:
         status = None
     proc.returncode = -9 if status is None else os.waitstatus_to_exitcode(status)  # reaped here, not by Popen
     for r in readers:
@@ -102,7 +119,7 @@ def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, nice: int = 0, cpus: set[i
     return CliRun(list(map(str, args)), None if status is None else proc.returncode,
                   b"".join(chunks["out"]).decode("utf-8", "replace"),
                   b"".join(chunks["err"]).decode("utf-8", "replace"),
-                  time.monotonic() - start, rusage.ru_maxrss / 1024.0)
+                  time.monotonic() - start, rusage.ru_maxrss / 1024.0, len(stops))
 
 
 # One child process runs many invocations of ``cli.main.main`` (imports paid

@@ -55,9 +55,9 @@ def read_vehicle(port: int) -> dict:
     return values
 
 
-def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0, nice: int = 0, cpus: set[int] | None = None):
+def tune(url: str, log_dir: Path, *extra, timeout: float = 240.0, starve: tuple[float, float] | None = None):
     run = run_cli(["tune", "--connect", url, "--yes", "--json", "--no-report", "--log-dir", log_dir,
-                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir, nice=nice, cpus=cpus)
+                   "--connect-timeout", "5", *extra], timeout=timeout, cwd=log_dir, starve=starve)
     out = json.loads(run.stdout) if run.stdout.strip() else None
     return run, out
 

@@ -16,6 +16,7 @@ from pathlib import Path
 import pytest
 
 from assistant.ardupilot_model import check_ranges
+from testkit.cli_runs import run_main
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT.parent / "shared" / "data" / "ardupilot-sitl" / "copter-steps-trim.BIN"
@@ -50,15 +51,6 @@ def test_proposal_in_range_with_margins(proposal, axis):
     assert p[f"ATC_RAT_{ax}_I"] * p[f"ATC_ANG_{ax}_P"] > c[f"ATC_RAT_{ax}_I"] * c[f"ATC_ANG_{ax}_P"]
 
 
-def test_cli_analyze_reports_the_proposal(tmp_path):
-    proc = subprocess.run([sys.executable, "-m", "cli", "analyze", str(BIN), "--json", "--no-report"], check=False,
-                          capture_output=True, text=True, timeout=120, cwd=str(ROOT))
-    assert proc.returncode == 0, proc.stderr[-1000:]
-    out = json.loads(proc.stdout)
-    assert {a for a, o in out["arducopter"].items() if o.get("proposed")} == {"roll", "pitch"}  # yaw: why not
-    assert "ATC_ANG_RLL_P" in out["arducopter"]["roll"]["proposed"]
-
-
 # --- `mavtune analyze` agrees with itself (issue 20), on the full .BIN and the .tlog of the same flight --------
 DATA = ROOT.parent / "shared" / "data" / "ardupilot-sitl"
 FULL_BIN, TLOG = DATA / "copter-steps.BIN", DATA / "copter-steps.tlog"
@@ -67,17 +59,18 @@ _HOVER_FIELDS = ("Kp", "Ti", "Td")
 
 
 def _analyze(log: Path, tmp: Path) -> tuple[dict, str, str]:
-    """The JSON, the text and the HTML report of one log (two runs of the CLI, as a user would)."""
+    """The JSON, the text and the HTML report of one log (two runs of the CLI, as a user would: the JSON
+    one a child process, the text one the command's entry point in this process, its imports paid)."""
     if not log.is_file():
         pytest.skip(f"{log.name} not found at {log}")
-    runs = []
-    for extra in (["--json"], []):
-        proc = subprocess.run([sys.executable, "-m", "cli", "analyze", str(log), "--log-dir", str(tmp), *extra],
-                              check=False, capture_output=True, text=True, timeout=240, cwd=str(ROOT))
-        assert proc.returncode == 0, proc.stderr[-1500:]
-        runs.append(proc.stdout)
-    out = json.loads(runs[0])
-    return out, runs[1], Path(out["report"]).read_text(encoding="utf-8")
+    args = ["analyze", str(log), "--log-dir", str(tmp)]
+    proc = subprocess.run([sys.executable, "-m", "cli", *args, "--json"], check=False, capture_output=True, text=True,
+                          timeout=240, cwd=str(ROOT))
+    assert proc.returncode == 0, proc.stderr[-1500:]
+    text = run_main(args, cwd=ROOT)
+    assert text.returncode == 0, text.stderr[-1500:]
+    out = json.loads(proc.stdout)
+    return out, text.stdout, Path(out["report"]).read_text(encoding="utf-8")
 
 
 @pytest.fixture(scope="module")

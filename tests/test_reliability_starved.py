@@ -14,29 +14,17 @@ from testkit.fault_sessions import FAST, mix_problems, prefix_problems, read_veh
 pytestmark = pytest.mark.timeout(300)
 
 
+STARVE = (0.025, 0.075)  # run 25 ms of every 100 ms of wall clock: a quarter of a CPU at the very most
+
+
 @pytest.fixture(scope="module")
 def starved_session(tmp_path_factory):
-    """A roll tune whose client runs at a lower priority (nice 5: a third of a burner's CPU weight), pinned
-    to one CPU with a burner pinned there too (bounded to 150 s, stopped by pid): the client gets about a
-    quarter of that CPU, whatever else runs, while the rest of the machine is left to the suite."""
-    import os
-    import subprocess
-    import sys
-
+    """A roll tune whose client is starved of CPU: stopped (SIGSTOP) three quarters of the wall clock, in
+    75 ms pieces, whatever else runs. Unlike a burner beside it, this takes no CPU from the rest of the suite."""
     log_dir = tmp_path_factory.mktemp("starved")
-    burn = "import time\nend = time.monotonic() + 150\nwhile time.monotonic() < end:\n    pass\n"
-    burners = []
     with SitlProcess(["--speed", "2", "--no-log"]) as sim:
         original = read_vehicle(sim.port)
-        try:
-            cpu = {min(os.sched_getaffinity(0))}
-            burners = [subprocess.Popen([sys.executable, "-c", burn], preexec_fn=lambda: os.sched_setaffinity(0, cpu))]
-            run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260, nice=5, cpus=cpu)
-        finally:
-            for b in burners:
-                b.kill()
-            for b in burners:
-                b.wait(10)
+        run, out = tune(f"udpout:127.0.0.1:{sim.port}", log_dir, *FAST, timeout=260, starve=STARVE)
         yield {"sim": sim, "run": run, "out": out, "original": original, "log_dir": log_dir,
                "now": read_vehicle(sim.port)}
 
@@ -44,6 +32,7 @@ def starved_session(tmp_path_factory):
 def test_a_starved_client_never_leaves_a_mix(starved_session):
     s = starved_session
     assert not s["run"].hung and "Traceback" not in s["run"].stderr, s["run"].stderr[-2000:]
+    assert s["run"].stops >= 0.5 * s["run"].wall_s / sum(STARVE), s["run"].stops  # starved all along (1 per 0.1 s)
     problems = mix_problems(s["out"], s["run"].stderr, s["original"], s["now"])
     assert not problems, (problems, s["run"].stderr[-1500:])
     assert not prefix_problems(s["out"]), prefix_problems(s["out"])
