@@ -140,6 +140,8 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="one 3-axis tune at the fast speed and one at max (smoke test)")
     parser.add_argument("--repeat", type=int, default=3, help="3-axis tunes per speed (default 3)")
+    parser.add_argument("--axes", default="roll,pitch,yaw",
+                        help="the axes of the per-speed tunes (default roll,pitch,yaw; the test suite's smoke run: roll)")
     parser.add_argument("--fast", default="10", help="the fast speed the per-axis runs use (default 10: see README)")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/tune_time.json)")
     args = parser.parse_args(argv)
@@ -156,8 +158,9 @@ def main(argv=None) -> int:
 
     repeat = 1 if args.quick else args.repeat
     fast = args.fast
-    full_fast = [run(f"3 axes, --speed {fast} #{i + 1}", speed=fast, seed=i) for i in range(repeat)]
-    full_max = [run(f"3 axes, --speed max #{i + 1}", speed="max", seed=i) for i in range(repeat)]
+    which = "3 axes" if args.axes == "roll,pitch,yaw" else args.axes
+    full_fast = [run(f"{which}, --speed {fast} #{i + 1}", speed=fast, seed=i, axes=args.axes) for i in range(repeat)]
+    full_max = [run(f"{which}, --speed max #{i + 1}", speed="max", seed=i, axes=args.axes) for i in range(repeat)]
     if not args.quick:
         run(f"3 axes, --speed {fast}, telemetry (--no-log)", speed=fast, onboard_log=False)
         run(f"3 axes, --speed {fast}, no relay", speed=fast, relay=False)

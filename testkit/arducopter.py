@@ -11,10 +11,9 @@ SITL start script scales ``COM_DL_LOSS_T``: 5 s of wall clock, as on a real vehi
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 from typing import Any
+from testkit.zygote import run as cli_run
 
 __all__ = ["LAND", "GCS_TIMEOUT_WALL_S", "TUNED_ROLL", "set_gcs_failsafe", "sysid_vs_engine"]
 
@@ -29,9 +28,8 @@ def set_gcs_failsafe(url: str, speedup: float, value: int = LAND, timeout: float
     Returns the ``FS_GCS_TIMEOUT`` set (vehicle s); AssertionError if the command fails.
     """
     gcs_timeout = min(120.0, GCS_TIMEOUT_WALL_S * float(speedup))  # the parameter's documented maximum
-    proc = subprocess.run([sys.executable, "-m", "cli", "params", "set", f"FS_GCS_ENABLE={value}",
-                           f"FS_GCS_TIMEOUT={gcs_timeout:g}", "--connect", url, "--json"],
-                          check=False, capture_output=True, text=True, timeout=timeout, cwd=str(ROOT))
+    proc = cli_run(["params", "set", f"FS_GCS_ENABLE={value}",
+                           f"FS_GCS_TIMEOUT={gcs_timeout:g}", "--connect", url, "--json"], timeout=timeout, cwd=str(ROOT))
     assert proc.returncode == 0, proc.stderr[-1000:]
     out = json.loads(proc.stdout)
     assert out["params"]["FS_GCS_ENABLE"] == value and out["params"]["FS_GCS_TIMEOUT"] == gcs_timeout, out

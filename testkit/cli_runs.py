@@ -14,6 +14,8 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from testkit.zygote import CliProcess
+
 ROOT = Path(__file__).resolve().parents[1]
 CLI_TIMEOUT_S = 60.0  # a bad file must fail fast; this only bounds a hang
 
@@ -74,14 +76,34 @@ def _starve(pid: int, run_s: float, stop_s: float, done: threading.Event, stops:
 
 
 def run_cli(args, *, timeout=CLI_TIMEOUT_S, cwd=None, starve: tuple[float, float] | None = None) -> CliRun:
-    """Run ``python -m cli *args`` and measure it (peak RSS via wait4, so per child).
+    """Run ``mavtune *args`` as a child process and measure it (peak RSS via wait4, so per child).
 
-    ``starve=(run_s, stop_s)`` starves it of CPU without burning any: stopped (SIGSTOP) ``stop_s`` of every
-    ``run_s + stop_s`` wall seconds, whatever else the machine runs.
+    The child is forked by :mod:`testkit.zygote` (its imports paid once per test process; its peak RSS
+    then includes the zygote's pages). ``starve=(run_s, stop_s)`` starves it of CPU without burning any:
+    stopped (SIGSTOP) ``stop_s`` of every ``run_s + stop_s`` wall seconds, whatever else the machine
+    runs; that child is a fresh ``python -m cli``, reaped here, so no reused pid is ever signalled.
     """
-    cmd = [sys.executable, "-m", "cli", *map(str, args)]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     start = time.monotonic()
+    if starve is None:
+        with CliProcess(args, cwd=cwd or ROOT, env=env) as child:
+            got = {"out": [], "err": []}
+            readers = [threading.Thread(target=lambda s=s, k=k: got[k].append(s.read()), daemon=True)
+                       for s, k in ((child.stdout, "out"), (child.stderr, "err"))]
+            for r in readers:
+                r.start()
+            try:
+                child.wait(timeout)
+                hung = False
+            except subprocess.TimeoutExpired:  # a hang: killed, what it printed kept
+                child.kill()
+                child.wait(30.0)
+                hung = True
+            for r in readers:
+                r.join(10.0)
+        return CliRun(child.args, None if hung else child.returncode, "".join(got["out"]), "".join(got["err"]),
+                      time.monotonic() - start, child.maxrss_mb)
+    cmd = [sys.executable, "-m", "cli", *map(str, args)]
 
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
                             cwd=cwd or ROOT, env=env)

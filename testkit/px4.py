@@ -13,6 +13,7 @@ from assistant.vehicles.px4.flight import Px4Flight, Px4FlightError, Px4Plan, Px
 from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.peer import Px4Peer
 from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
+from testkit.zygote import run as cli_run
 
 
 @dataclass
@@ -105,12 +106,9 @@ def set_datalink_failsafe(peer: Px4Peer, value: int = 3, timeout: float = 60.0) 
     (``udpin:127.0.0.1:14540+N``). AssertionError if the command fails.
     """
     import json
-    import subprocess
-    import sys
 
     root = Path(__file__).resolve().parents[1]
-    proc = subprocess.run([sys.executable, "-m", "cli", "params", "set", f"NAV_DLL_ACT={value}", "--connect",
-                           f"udpin:127.0.0.1:{API_PORT_BASE + peer.instance}", "--json"],
-                          check=False, capture_output=True, text=True, timeout=timeout, cwd=str(root))
+    proc = cli_run(["params", "set", f"NAV_DLL_ACT={value}", "--connect",
+                           f"udpin:127.0.0.1:{API_PORT_BASE + peer.instance}", "--json"], timeout=timeout, cwd=str(root))
     assert proc.returncode == 0, proc.stderr[-1000:]
     assert json.loads(proc.stdout)["params"]["NAV_DLL_ACT"] == value, proc.stdout

@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import json
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
 
 from assistant.ardupilot_model import check_ranges
 from testkit.cli_runs import run_main
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = ROOT.parent / "shared" / "data" / "ardupilot-sitl" / "copter-steps-trim.BIN"
@@ -64,7 +63,7 @@ def _analyze(log: Path, tmp: Path) -> tuple[dict, str, str]:
     if not log.is_file():
         pytest.skip(f"{log.name} not found at {log}")
     args = ["analyze", str(log), "--log-dir", str(tmp)]
-    proc = subprocess.run([sys.executable, "-m", "cli", *args, "--json"], check=False, capture_output=True, text=True,
+    proc = cli_run([*args, "--json"],
                           timeout=240, cwd=str(ROOT))
     assert proc.returncode == 0, proc.stderr[-1500:]
     text = run_main(args, cwd=ROOT)

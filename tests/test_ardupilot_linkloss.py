@@ -14,7 +14,6 @@ from __future__ import annotations
 import json
 import math
 import subprocess
-import sys
 import threading
 import time
 from pathlib import Path
@@ -27,6 +26,8 @@ from assistant.vehicles.arducopter.flight import COPTER_MODES
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from testkit.arducopter import set_gcs_failsafe
 from testkit.faultproxy import FaultProxy
+from testkit.zygote import CliProcess
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -88,9 +89,8 @@ def _tune_with_cut(tmp_path: Path, cut_s: float | None, *extra: str):
     sitl = ArduCopterSitl(SPEEDUP, extra_args=["--serial1", f"udpclient:127.0.0.1:{proxy.vehicle_port}"]).__enter__()
     observer = Observer(sitl.connect_url)  # SERIAL0: boots the firmware
     set_gcs_failsafe(proxy.client_url, SPEEDUP)
-    proc = subprocess.Popen([sys.executable, "-m", "cli", "tune", "--connect", proxy.client_url, "--yes", "--json",
-                             "--no-report", "--axes", "roll", "--log-dir", str(tmp_path), *extra],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))
+    proc = CliProcess(["tune", "--connect", proxy.client_url, "--yes", "--json", "--no-report", "--axes", "roll",
+                       "--log-dir", str(tmp_path), *extra], cwd=str(ROOT))
     cut = {}
     lines: list[str] = []
 
@@ -189,8 +189,8 @@ def test_cut_for_good_lands_reports_and_the_command_restores(tmp_path):
         run["proxy"].restore()
         argv = command.split()
         assert argv[:3] == ["mavtune", "params", "restore"], argv
-        proc = subprocess.run([sys.executable, "-m", "cli", *argv[1:]], capture_output=True, text=True, timeout=120,
-                              cwd=str(ROOT), check=False)
+        proc = cli_run([*argv[1:]], timeout=120,
+                              cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-1500:]
         now = run["observer"].params(sorted(backup))
         wrong = {n: (now[n], backup[n]) for n in backup if not _same(now[n], backup[n])}
@@ -206,8 +206,8 @@ def test_refuses_to_fly_without_a_gcs_failsafe_unless_a_pilot_is_on_the_sticks(t
 
     with ArduCopterSitl(SPEEDUP) as sitl:
         url = sitl.connect_url
-        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", url, "--yes", "--json", "--log-dir",
-                               str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=str(ROOT), check=False)
+        proc = cli_run(["tune", "--connect", url, "--yes", "--json", "--log-dir",
+                               str(tmp_path)], timeout=120, cwd=str(ROOT))
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode != 0 and proc.stdout == "" and len(lines) == 1, (proc.returncode, proc.stderr[-1500:])
         assert "FS_GCS_ENABLE is 0" in lines[0] and f"`mavtune params set FS_GCS_ENABLE=5 --connect {url}`" in lines[0], lines

@@ -17,7 +17,6 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import threading
 from pathlib import Path
 
@@ -29,6 +28,7 @@ from assistant.params import ParamClient, read_backup
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
 from testkit.arducopter import set_gcs_failsafe
+from testkit.zygote import CliProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -75,11 +75,10 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
           nth: int = 1) -> tuple[int, dict, str]:
     """``mavtune tune --axes roll --yes --json`` as a child; ``interrupt_on``: Ctrl-C (SIGINT) at the
     ``nth`` stderr line containing it."""
-    cmd = [sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--axes", "roll", "--yes", "--json",
-           "--no-report", "--log-dir", str(log_dir), *extra]
+    cmd = ["tune", "--connect", sitl.connect_url, "--axes", "roll", "--yes", "--json", "--no-report", "--log-dir",
+           str(log_dir), *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
-    proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL, text=True,
-                            cwd=str(ROOT), env=env)
+    proc = CliProcess(cmd, cwd=str(ROOT), env=env)
     err: list[str] = []
     sent = threading.Event()
 

@@ -26,6 +26,7 @@ import pytest
 
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
 from testkit.arducopter import TUNED_ROLL, set_gcs_failsafe, sysid_vs_engine
+from testkit.zygote import run as cli_run
 
 try:
     PEER = find_arducopter()
@@ -93,8 +94,6 @@ def test_no_fly_tune_uses_the_sysid_test(tmp_path):
     hover; mavtune, on SERIAL1, flies only the tests, and its keep decision has the SYSID test's IAE_d
     before and after, with SIM_ENGINE_* never written."""
     import json
-    import subprocess
-    import sys
     from pathlib import Path
 
     from assistant.link import Link
@@ -109,9 +108,9 @@ def test_no_fly_tune_uses_the_sysid_test(tmp_path):
             flight.request_streams(10.0)
             flight.arm()
             flight.takeoff(10.0)
-            proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", f"tcp:127.0.0.1:{sitl.port + 2}",
+            proc = cli_run(["tune", "--connect", f"tcp:127.0.0.1:{sitl.port + 2}",
                                    "--axes", "roll", "--no-fly", "--yes", "--json", "--no-report", "--log-dir",
-                                   str(tmp_path)], check=False, capture_output=True, text=True, timeout=240, cwd=str(root))
+                                   str(tmp_path)], timeout=240, cwd=str(root))
             assert proc.returncode == 0, proc.stderr[-2000:]
             out = json.loads(proc.stdout)
             assert flight.telemetry.armed  # the pilot's vehicle is still flying: mavtune did not land it

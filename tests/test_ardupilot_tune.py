@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -22,6 +20,7 @@ from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, fin
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
 from testkit.arducopter import set_gcs_failsafe
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -49,8 +48,8 @@ def _read(sitl: ArduCopterSitl, names: list[str]) -> tuple[dict[str, float], boo
 def test_tune_end_to_end(tmp_path):
     with ArduCopterSitl(SPEEDUP) as sitl:
         set_gcs_failsafe(sitl.connect_url, SPEEDUP)  # the peer boots with FS_GCS_ENABLE 0, which mavtune refuses to fly
-        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", sitl.connect_url, "--yes",
-                               "--json", "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=400,
+        proc = cli_run(["tune", "--connect", sitl.connect_url, "--yes",
+                               "--json", "--log-dir", str(tmp_path)], timeout=400,
                               cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-2000:]
         out = json.loads(proc.stdout)

@@ -174,8 +174,9 @@ def test_step_test_records_vehicle_time_and_stamps_pid_tuning(tmp_path):
         # durations in vehicle time: waits end on the first ATTITUDE past the target, so within 2 samples
         # + the next command's round trip: up to 1 s of wall clock on a loaded machine, still half of
         # a phase (a phase of twice its plan fails)
-        assert plan.hold - 0.02 <= r.t_dist - r.t_step <= plan.hold + 1.0
-        assert plan.disturb - 0.02 <= r.t_off - r.t_dist <= plan.disturb + 1.0
+        two_samples = 0.02 + 1e-9  # 2 x 10 ms, and the float rounding of a difference of sample times
+        assert plan.hold - two_samples <= r.t_dist - r.t_step <= plan.hold + 1.0
+        assert plan.disturb - two_samples <= r.t_off - r.t_dist <= plan.disturb + 1.0
         assert np.all(r.d[r.t < r.t_dist] == 0.0) and np.all(r.d[(r.t >= r.t_dist) & (r.t < r.t_off)] == -2.0)
         # the set-point in force is the commanded amplitude between step and off
         inside = (r.t >= r.t_step) & (r.t < r.t_off)

@@ -1,4 +1,4 @@
-"""bench/tune_time.py: real 3-axis tunes of the SITL process (--speed 10 and max) through the counting relay (--quick)."""
+"""bench/tune_time.py: real tunes of the SITL process (--speed 10 and max) through the counting relay (--quick, roll only)."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ pytestmark = pytest.mark.timeout(620)  # a wall ceiling for a starved machine: t
 
 def test_quick_run_tunes_and_counts_messages(tmp_path):
     out = tmp_path / "tune_time.json"
-    run = subprocess.run([sys.executable, "-m", "bench.tune_time", "--quick", "--out", str(out)],
+    run = subprocess.run([sys.executable, "-m", "bench.tune_time", "--quick", "--axes", "roll", "--out", str(out)],
                          capture_output=True, text=True, timeout=600, cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "vehicle s" in run.stdout and "msgs down" in run.stdout

@@ -6,8 +6,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +14,7 @@ from assistant.link import Link
 from assistant.params import ParamClient
 from contract import hover_param_name
 from sitl.process import SitlProcess
+from testkit.zygote import run as cli_run
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,8 +31,8 @@ def test_soft_original_gains_keep_a_design_whose_noise_is_as_predicted(tmp_path)
         with Link(url) as link:
             link.wait_vehicle(5.0)
             ParamClient(link).set_many({hover_param_name(a, k): v for a in AXES for k, v in SOFT.items()})
-        run = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", url, "--axes", ",".join(AXES), "--yes",
-                              "--json", "--no-report", "--log-dir", str(tmp_path)], capture_output=True, text=True,
+        run = cli_run(["tune", "--connect", url, "--axes", ",".join(AXES), "--yes",
+                              "--json", "--no-report", "--log-dir", str(tmp_path)],
                              timeout=200, env=dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg"), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout)

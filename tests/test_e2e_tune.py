@@ -12,8 +12,6 @@ import json
 import os
 import selectors
 import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -24,6 +22,8 @@ from assistant.params import ParamClient
 from assistant.vehicles.hover import HoverProfile
 from contract import AXES, hover_param_names
 from sitl.process import SitlProcess
+from testkit.zygote import CliProcess
+from testkit.zygote import run as cli_run
 
 pytestmark = pytest.mark.timeout(240)
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,7 +34,7 @@ DEFAULTS = {  # sitl/param_table.py DEFAULT_GAINS, as PID2DOF fields
 
 
 def _cli(*args):
-    return [sys.executable, "-m", "cli", *map(str, args)]
+    return [str(a) for a in args]
 
 
 def _env():
@@ -82,8 +82,7 @@ def _check_tune_json(out, log_dir):
 # The tunes run against a logging SITL: their test data come from its downloaded log, which a loaded
 # machine cannot lose (from 100 Hz telemetry a busy CI lost samples and the axes were skipped).
 def _tune(port, log_dir, *extra, timeout=200):
-    run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--json", "--log-dir", log_dir, *extra),
-                         capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
+    run = cli_run(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--json", "--log-dir", log_dir, *extra), timeout=timeout, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     assert "Traceback" not in run.stderr
     return run, json.loads(run.stdout)  # exactly one JSON object on stdout
@@ -150,16 +149,10 @@ def test_dry_run_changes_nothing(dry_run):
 
 
 def _start_tune(port, log_dir, *extra, report=False):
-    # A background job of a non-interactive shell (`bash -c 'pytest &'`, a CI runner) inherits SIGINT
-    # ignored, and so would the tune: Python then installs no Ctrl-C handler. With a handler in this
-    # process for the moment of the fork, the child starts with the default, as from a terminal.
-    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
-    try:
-        return subprocess.Popen(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
-                                     *(() if report else ("--no-report",)), "--log-dir", log_dir, *extra),
-                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=_env(), cwd=ROOT)
-    finally:
-        signal.signal(signal.SIGINT, previous)
+    # The zygote's child gets Python's Ctrl-C handler whatever this process inherited (a background job
+    # of a non-interactive shell, `bash -c 'pytest &'`, starts with SIGINT ignored), as from a terminal.
+    return CliProcess(_cli("tune", "--connect", f"udpout:127.0.0.1:{port}", "--yes", "--json",
+                           *(() if report else ("--no-report",)), "--log-dir", log_dir, *extra), env=_env(), cwd=ROOT)
 
 
 def _wait_for_phase(proc, phase, timeout=120.0):
@@ -231,7 +224,7 @@ def test_sitl_killed_mid_tune_gives_a_clean_error(tmp_path):
 
 def test_demo_tunes_the_three_axes(tmp_path):
     # the default (robust) design is under test in two_tunes; here the command is
-    run = subprocess.run(_cli("demo", "--json", "--no-robust", "--log-dir", tmp_path), capture_output=True, text=True,
+    run = cli_run(_cli("demo", "--json", "--no-robust", "--log-dir", tmp_path),
                          timeout=200, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout)
@@ -243,7 +236,7 @@ def test_demo_tunes_the_three_axes(tmp_path):
 def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
     example = ROOT / "logs" / "example-hover.mcap"
     assert example.is_file(), "logs/example-hover.mcap is committed (python -m sitl.example writes it)"
-    run = subprocess.run(_cli("analyze", example, "--json", "--no-robust", "--log-dir", tmp_path), capture_output=True, text=True,
+    run = cli_run(_cli("analyze", example, "--json", "--no-robust", "--log-dir", tmp_path),
                          timeout=120, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-3000:]
     out = json.loads(run.stdout)
@@ -261,7 +254,7 @@ def test_analyze_the_example_log_needs_no_vehicle(tmp_path):
 
 
 def _run_json(*args, timeout=120):
-    run = subprocess.run(_cli(*args, "--json"), capture_output=True, text=True, timeout=timeout, env=_env(), cwd=ROOT)
+    run = cli_run(_cli(*args, "--json"), timeout=timeout, env=_env(), cwd=ROOT)
     assert run.returncode == 0, run.stderr[-2000:]
     return json.loads(run.stdout)
 
@@ -274,8 +267,7 @@ def test_params_cli_backup_set_restore(tmp_path):
         assert len(saved) == 24 and Path(backup).is_file()
         assert _run_json("params", "set", "HOV_RLL_KP=55", "HOV_YAW_TI=3", "--connect", url)["params"] == {
             "HOV_RLL_KP": 55.0, "HOV_YAW_TI": 3.0}
-        refused = subprocess.run(_cli("params", "set", "HOV_RLL_KP=5000", "--connect", url), capture_output=True,
-                                 text=True, timeout=60, env=_env(), cwd=ROOT)
+        refused = cli_run(_cli("params", "set", "HOV_RLL_KP=5000", "--connect", url), timeout=60, env=_env(), cwd=ROOT)
         assert refused.returncode == 2 and "HOV_RLL_KP" in refused.stderr and not refused.stdout
         _run_json("params", "restore", "--file", backup, "--connect", url)
         assert _read_gains(sim.port) == saved
@@ -347,9 +339,9 @@ def test_sigint_while_the_report_is_written_says_which_gains_are_on(tmp_path):
 def test_without_a_terminal_nothing_is_pushed_and_the_summary_says_why(tmp_path):
     with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
         before = _read_gains(sim.port)
-        run = subprocess.run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--json", "--axes", "roll",
-                                  "--no-robust", "--no-report", "--log-dir", tmp_path), capture_output=True, text=True,
-                             timeout=200, env=_env(), cwd=ROOT, stdin=subprocess.DEVNULL)
+        run = cli_run(_cli("tune", "--connect", f"udpout:127.0.0.1:{sim.port}", "--json", "--axes", "roll",
+                                  "--no-robust", "--no-report", "--log-dir", tmp_path),
+                             timeout=200, env=_env(), cwd=ROOT)
         assert run.returncode == 0, run.stderr[-3000:]
         out = json.loads(run.stdout)
         assert _read_gains(sim.port) == before

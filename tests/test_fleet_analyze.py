@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from identification import StepData
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 ULG = ROOT / ".." / "shared" / "data" / "px4" / "px4-flight-auav-x21.ulg"
@@ -20,8 +19,7 @@ needs_ulg = pytest.mark.skipif(not ULG.is_file(), reason=f"PX4 ULog not found at
 
 
 def _analyze(*args, cwd=ROOT):
-    return subprocess.run([sys.executable, "-m", "cli", "analyze", *map(str, args)], cwd=cwd, capture_output=True,
-                          text=True, timeout=300)
+    return cli_run(["analyze", *map(str, args)], cwd=cwd, timeout=300)
 
 
 @needs_ulg

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pandas as pd
 import pytest
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DASK = Path(sys.executable).parent / "dask"
@@ -32,8 +33,8 @@ def corpus(tmp_path_factory):
 
 
 def _fleet(corpus_dir, log_dir, *extra):
-    run = subprocess.run([sys.executable, "-m", "cli", "fleet", str(corpus_dir), "--json", "--no-report",
-                          "--log-dir", str(log_dir), *map(str, extra)], cwd=ROOT, capture_output=True, text=True, timeout=900)
+    run = cli_run(["fleet", str(corpus_dir), "--json", "--no-report",
+                          "--log-dir", str(log_dir), *map(str, extra)], cwd=ROOT, timeout=900)
     assert run.returncode == 0, run.stderr[-2000:]
     assert "Traceback" not in run.stderr
     return json.loads(run.stdout)
@@ -108,7 +109,7 @@ def test_bad_fleet_input_is_one_line(tmp_path):
                          ([str(tmp_path / "notes.txt"), "--scheduler", "localhost"], "not a scheduler address"),
                          ([str(tmp_path / "notes.txt"), "--scheduler", "tcp://127.0.0.1:1", "--workers", "2"], "--workers"),
                          ([str(tmp_path / "notes.txt"), "--vehicle-pattern", "(x"], "not a regular expression")):
-        run = subprocess.run([sys.executable, "-m", "cli", "fleet", *args, "--json"], cwd=ROOT, capture_output=True, text=True,
+        run = cli_run(["fleet", *args, "--json"], cwd=ROOT,
                              timeout=120)
         assert run.returncode == 2 and run.stdout == "", (args, run.stdout)
         lines = run.stderr.strip().splitlines()

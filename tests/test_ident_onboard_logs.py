@@ -8,14 +8,13 @@ intervals or says clearly, per axis, why the data cannot identify them -- never 
 from __future__ import annotations
 
 import json
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from identification import read_log
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT / ".." / "shared" / "data"
@@ -27,8 +26,8 @@ needs_bin = pytest.mark.skipif(not BIN.is_file(), reason=f"ArduCopter DataFlash 
 
 
 def _analyze(path, tmp_path):
-    return subprocess.run([sys.executable, "-m", "cli", "analyze", str(path), "--json", "--log-dir", str(tmp_path)],
-                          cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return cli_run(["analyze", str(path), "--json", "--log-dir", str(tmp_path)],
+                          cwd=ROOT, timeout=300)
 
 
 @needs_ulg

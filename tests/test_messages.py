@@ -8,8 +8,6 @@ cases run against the SITL process over UDP on loopback.
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 import time
 
 import pytest
@@ -18,6 +16,7 @@ from assistant.evaluation import KeepCriteria, Measured, decide, ms_advice
 from sitl.process import SitlProcess
 from testkit.cli_runs import one_line_error_problems, run_cli, run_cli_batch
 from testkit.faultproxy import free_udp_port
+from testkit.zygote import run as cli_run
 
 MODEL = ["--num", "0.1", "--den", "1", "0", "0", "--delay", "0.12"]  # paper Section VI hover axis
 
@@ -138,7 +137,7 @@ def sitl():
 
 def _timed(args):
     t0 = time.monotonic()
-    run = subprocess.run([sys.executable, "-m", "cli", *args], capture_output=True, text=True, timeout=120)
+    run = cli_run([*args], timeout=120)
     return run, time.monotonic() - t0
 
 

@@ -7,8 +7,6 @@ passes. Skipped without the peer (``$MAVTUNE_PX4`` or ``<repo>/../shared/peers/p
 
 from __future__ import annotations
 
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -16,6 +14,7 @@ import pytest
 from assistant.link import Link
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 from testkit.px4 import API_PORT_BASE, set_datalink_failsafe
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -32,8 +31,8 @@ def test_refuses_until_nav_dll_act_lands(tmp_path):
 
     with Px4Peer(5.0, run_dir=tmp_path / "px4") as peer:
         url = peer.connect_url
-        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", url, "--yes", "--json", "--log-dir",
-                               str(tmp_path)], capture_output=True, text=True, timeout=120, cwd=str(ROOT), check=False)
+        proc = cli_run(["tune", "--connect", url, "--yes", "--json", "--log-dir",
+                               str(tmp_path)], timeout=120, cwd=str(ROOT))
         lines = proc.stderr.strip().splitlines()
         assert proc.returncode != 0 and proc.stdout == "" and len(lines) == 1, (proc.returncode, proc.stderr[-1500:])
         assert "NAV_DLL_ACT is 0" in lines[0] and f"`mavtune params set NAV_DLL_ACT=3 --connect {url}`" in lines[0], lines

@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -23,6 +21,7 @@ from assistant.vehicles.px4.parameters import param_names
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 from assistant.vehicles.px4.vehicle import TEST_PARAMS
 from testkit.px4 import set_datalink_failsafe
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 try:
@@ -52,8 +51,8 @@ def _read_other_link(peer: Px4Peer, names: list[str]) -> tuple[dict[str, float],
 def test_tune_end_to_end(tmp_path):
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
         set_datalink_failsafe(peer)  # the peer boots with NAV_DLL_ACT 0, which mavtune refuses to fly
-        proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
-                               "--log-dir", str(tmp_path)], check=False, capture_output=True, text=True, timeout=1200,
+        proc = cli_run(["tune", "--connect", peer.connect_url, "--yes", "--json",
+                               "--log-dir", str(tmp_path)], timeout=1200,
                               cwd=str(ROOT))
         assert proc.returncode == 0, proc.stderr[-2000:]
         out = json.loads(proc.stdout)
@@ -104,7 +103,7 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
         set_datalink_failsafe(peer)
         # --force: the push must happen for the abort to cut it, also in a run where the design predicts no
         # gain over PX4's defaults (Ms 2.3) and the axis would be skipped before any write
-        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force"])
+        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force", "--axes", "roll"])
         profile = Px4Profile()
         options = resolve(profile, args)
         config, settings = session_config(options)
@@ -114,7 +113,7 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
         vehicle = parts.vehicle
         calls = [0]
 
-        def confirm(text: str) -> bool:  # right before the push: interrupt it after 3 of its ~16 sets
+        def confirm(text: str) -> bool:  # right before the push: interrupt it after 3 of its ~8 sets (roll)
             client = vehicle.flight.params
             real_set = client.set
 

@@ -8,8 +8,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
@@ -17,6 +15,7 @@ import pytest
 from assistant.vehicles.px4.flight import Px4Test
 from assistant.vehicles.px4.ident import SIH, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.ulog import read_records
+from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
 ULG = ROOT.parent / "shared" / "data" / "px4-sih" / "px4-sih-steps.ulg"
@@ -24,8 +23,7 @@ pytestmark = pytest.mark.skipif(not ULG.is_file(), reason=f"the PX4 SIH step-tes
 
 
 def test_analyze_gives_a_rate_model_per_axis_with_intervals(tmp_path):
-    run = subprocess.run([sys.executable, "-m", "cli", "analyze", str(ULG), "--json", "--no-report"], cwd=str(ROOT),
-                         capture_output=True, text=True, timeout=240, check=False)
+    run = cli_run(["analyze", str(ULG), "--json", "--no-report"], cwd=str(ROOT), timeout=240)
     assert run.returncode == 0, run.stderr[-1500:]
     axes = json.loads(run.stdout)["axes"]
     for axis in ("roll", "pitch", "yaw"):

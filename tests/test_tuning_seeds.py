@@ -3,8 +3,6 @@ problem object, and the unmodelled-dynamics bound (issue 21)."""
 
 import json
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
@@ -16,6 +14,7 @@ from tuning import (DesignProblem, PID2DOF, ReferenceModel, Seeds, SpecError, Un
 from tuning.classic import classic_tunings
 from tuning.optimize import controller_response
 from tuning.unmodelled import perturbed, worst_case
+from testkit.zygote import run as cli_run
 
 Q_RAD = math.radians(0.04)
 
@@ -158,16 +157,15 @@ def test_pipeline_passes_one_problem():
 
 
 def test_cli_unmodelled_lag_json():
-    out = subprocess.run([sys.executable, "-m", "cli", "design", "--num", "1", "--den", "1", "1", "--delay", "1",
-                          "--settling", "10", "--unmodelled-lag", "0.5", "--json"], capture_output=True, text=True,
+    out = cli_run(["design", "--num", "1", "--den", "1", "1", "--delay", "1",
+                          "--settling", "10", "--unmodelled-lag", "0.5", "--json"],
                          timeout=120)
     assert out.returncode == 0, out.stderr
     d = json.loads(out.stdout)
     assert d["optimization"]["unmodelled"]["lag_s"] == 0.5 and "nominal+lag" in d["optimization"]["corners"]
     assert d["optimization"]["corners"]["nominal+lag"]["Ms"] <= 1.4 * 1.002
     assert d["seed"] in {e["name"] for e in d["optimization"]["seeds"]}
-    bad = subprocess.run([sys.executable, "-m", "cli", "design", "--num", "1", "--den", "1", "1", "--delay", "1",
-                          "--settling", "10", "--unmodelled-lag", "0.5", "--method", "paper", "--json"],
-                         capture_output=True, text=True, timeout=120)
+    bad = cli_run(["design", "--num", "1", "--den", "1", "1", "--delay", "1",
+                          "--settling", "10", "--unmodelled-lag", "0.5", "--method", "paper", "--json"], timeout=120)
     assert bad.returncode != 0 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
     assert "ude-opt" in bad.stderr
