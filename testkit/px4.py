@@ -7,13 +7,26 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import pytest
+
 from assistant.link import Link
 from assistant.params import ParamClient
 from assistant.vehicles.px4.flight import Px4Flight, Px4FlightError, Px4Plan, Px4Record, Px4Test
 from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate, torque_step_equivalent
-from assistant.vehicles.px4.peer import Px4Peer
+from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
 from testkit.zygote import run as cli_run
+
+
+def _find() -> tuple[Path | None, str]:
+    try:
+        return find_px4(), ""
+    except Px4NotFound as exc:
+        return None, str(exc)
+
+
+PEER, PEER_MISSING = _find()  # the firmware, or why it is not found
+requires_px4 = pytest.mark.skipif(PEER is None, reason=PEER_MISSING or "-")
 
 
 @dataclass

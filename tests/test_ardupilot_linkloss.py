@@ -23,19 +23,14 @@ import pytest
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
 from assistant.vehicles.arducopter.flight import COPTER_MODES
-from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
-from testkit.arducopter import set_gcs_failsafe
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl
+from testkit.arducopter import requires_arducopter, set_gcs_failsafe
 from testkit.faultproxy import FaultProxy
 from testkit.zygote import CliProcess
 from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    PEER = find_arducopter()
-except SitlNotFound as exc:
-    PEER = None
-    REASON = str(exc)
-pytestmark = [pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else ""), pytest.mark.timeout(400)]
+pytestmark = [requires_arducopter, pytest.mark.timeout(400)]
 SPEEDUP = 5.0
 OBSERVER_SYSID = 254  # not MAV_GCS_SYSID: this connection must not keep the GCS failsafe from firing
 # 10 m down at LAND_SPEED 0.5 m/s after FS_GCS_TIMEOUT 25 s, and the landing detector's ~2 s: ~30 s of
@@ -218,7 +213,7 @@ def test_refuses_to_fly_without_a_gcs_failsafe_unless_a_pilot_is_on_the_sticks(t
                                     pilot_on_sticks=True, on_phase=said.append)
         try:
             vehicle.connect()  # the same check passes, and says why
-            assert vehicle.failsafe is not None and vehicle.failsafe.enable == 0 and not vehicle.failsafe.lands
+            assert vehicle.failsafe is not None and vehicle.failsafe.value == 0 and not vehicle.failsafe.lands
             assert any("--pilot-on-sticks" in s for s in said), said
             assert vehicle.summary()["failsafe"]["pilot_on_sticks"] is True
         finally:

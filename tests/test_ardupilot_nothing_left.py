@@ -25,18 +25,13 @@ import pytest
 from assistant.ardupilot_model import param_names
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
-from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
-from testkit.arducopter import set_gcs_failsafe
+from testkit.arducopter import requires_arducopter, set_gcs_failsafe
 from testkit.zygote import CliProcess
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    PEER = find_arducopter()
-except SitlNotFound as exc:
-    PEER = None
-    REASON = str(exc)
-pytestmark = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
+pytestmark = requires_arducopter
 SPEEDUP = 5.0
 SID = ("SID_AXIS", "SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT")
 WATCHED = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)} | set(TEST_PARAMS)

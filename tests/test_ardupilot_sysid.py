@@ -24,21 +24,15 @@ from __future__ import annotations
 
 import pytest
 
-from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
-from testkit.arducopter import TUNED_ROLL, set_gcs_failsafe, sysid_vs_engine
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl
+from testkit.arducopter import TUNED_ROLL, requires_arducopter, set_gcs_failsafe, sysid_vs_engine
 from testkit.zygote import run as cli_run
 
-try:
-    PEER = find_arducopter()
-except SitlNotFound as exc:
-    PEER = None
-    REASON = str(exc)
-needs_peer = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
 SPEEDUP = 10.0
 TOLERANCE = 0.20  # relative, see the module doc
 
 
-@needs_peer
+@requires_arducopter
 @pytest.mark.timeout(240)
 def test_sysid_iae_d_agrees_with_the_torque_step(tmp_path):
     with ArduCopterSitl(SPEEDUP) as sitl:
@@ -87,7 +81,7 @@ def test_sysid_plan_checks_its_arguments():
     assert list(SysidPlan().params("roll"))[0] == "SID_AXIS"  # written first: it enables the others
 
 
-@needs_peer
+@requires_arducopter
 @pytest.mark.timeout(300)
 def test_no_fly_tune_uses_the_sysid_test(tmp_path):
     """``--no-fly``, as on a real vehicle: the "pilot" (this test, on SERIAL0) holds the copter in a GUIDED

@@ -16,19 +16,14 @@ from pathlib import Path
 import pytest
 
 from assistant.ardupilot_model import param_names
-from assistant.vehicles.arducopter.sitl import ArduCopterSitl, SitlNotFound, find_arducopter
+from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
-from testkit.arducopter import set_gcs_failsafe
+from testkit.arducopter import requires_arducopter, set_gcs_failsafe
 from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    PEER = find_arducopter()
-except SitlNotFound as exc:
-    PEER = None
-    REASON = str(exc)
-pytestmark = pytest.mark.skipif(PEER is None, reason=REASON if PEER is None else "")
+pytestmark = requires_arducopter
 SPEEDUP = 5.0
 ALL_ATC = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)})
 

@@ -12,17 +12,12 @@ from pathlib import Path
 import pytest
 
 from assistant.link import Link
-from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
-from testkit.px4 import API_PORT_BASE, set_datalink_failsafe
+from assistant.vehicles.px4.peer import Px4Peer
+from testkit.px4 import API_PORT_BASE, requires_px4, set_datalink_failsafe
 from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    find_px4()
-    REASON = ""
-except Px4NotFound as exc:
-    REASON = str(exc)
-pytestmark = [pytest.mark.skipif(bool(REASON), reason=REASON), pytest.mark.timeout(300)]
+pytestmark = [requires_px4, pytest.mark.timeout(300)]
 
 
 def test_refuses_until_nav_dll_act_lands(tmp_path):
@@ -43,6 +38,6 @@ def test_refuses_until_nav_dll_act_lands(tmp_path):
                              tmp_path / "backup.json", profile=Px4Profile())
         try:
             vehicle.connect()
-            assert vehicle.failsafe is not None and vehicle.failsafe.action_value == 3 and vehicle.failsafe.lands
+            assert vehicle.failsafe is not None and vehicle.failsafe.value == 3 and vehicle.failsafe.lands
         finally:
             vehicle.close()

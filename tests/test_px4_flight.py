@@ -14,15 +14,9 @@ import pytest
 
 from assistant.vehicles.px4.flight import Px4EnvelopeError, Px4Plan
 from assistant.vehicles.px4.ident import SIH
-from assistant.vehicles.px4.peer import Px4NotFound, find_px4
-from testkit.px4 import fly
+from testkit.px4 import fly, requires_px4
 
-try:
-    find_px4()
-    REASON = ""
-except Px4NotFound as exc:
-    REASON = str(exc)
-pytestmark = pytest.mark.skipif(bool(REASON), reason=REASON)
+pytestmark = requires_px4
 
 
 def test_roll_test_flown_downloaded_identified(tmp_path):

@@ -18,14 +18,8 @@ from assistant.link import Link
 from assistant.params import ParamClient, ParamError, decode_value, encode_value
 from assistant.vehicles.px4.parameters import PARAMS, is_px4_multirotor, param_names
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
+from testkit.px4 import PEER, requires_px4
 
-try:
-    PEER = find_px4()
-    REASON = ""
-except Px4NotFound as exc:
-    PEER = None
-    REASON = str(exc)
-needs_peer = pytest.mark.skipif(PEER is None, reason=REASON)
 _INT32 = 6
 
 
@@ -61,7 +55,7 @@ def test_tuned_names_per_axis():
     assert param_names("yaw")[-2:] == ("MC_YR_INT_LIM", "MC_YAWRATE_MAX")
 
 
-@needs_peer
+@requires_px4
 def test_table_is_pxs_metadata():
     assert PEER is not None
     doc = json.loads(lzma.open(PEER / "etc" / "extras" / "parameters.json.xz").read())
@@ -74,7 +68,7 @@ def test_table_is_pxs_metadata():
         assert p.kind == ("int32" if m["type"] == "Int32" else "float"), name
 
 
-@needs_peer
+@requires_px4
 def test_read_and_write_on_px4(tmp_path):
     with Px4Peer(1.0, run_dir=tmp_path) as peer, Link(peer.connect_url) as link:
         link.wait_vehicle(15.0)
@@ -94,7 +88,7 @@ def test_read_and_write_on_px4(tmp_path):
             client.set("SDLOG_PROFILE", 2.5)
 
 
-@needs_peer
+@requires_px4
 def test_two_peers_get_their_own_instances(tmp_path):
     # instances are machine-global (/tmp/px4_lock-N): the second start must pick another free one
     with Px4Peer(1.0, run_dir=tmp_path / "a") as a, Px4Peer(1.0, run_dir=tmp_path / "b") as b:

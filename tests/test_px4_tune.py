@@ -18,18 +18,13 @@ import pytest
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
 from assistant.vehicles.px4.parameters import param_names
-from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
+from assistant.vehicles.px4.peer import Px4Peer
 from assistant.vehicles.px4.vehicle import TEST_PARAMS
-from testkit.px4 import set_datalink_failsafe
+from testkit.px4 import requires_px4, set_datalink_failsafe
 from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
-try:
-    find_px4()
-    REASON = ""
-except Px4NotFound as exc:
-    REASON = str(exc)
-pytestmark = pytest.mark.skipif(bool(REASON), reason=REASON)
+pytestmark = requires_px4
 SPEED = 5.0
 API_PORT_BASE = 14540  # where PX4 instance N's API/offboard link sends (the peer README's port table)
 ALL_MC = sorted({n for a in ("roll", "pitch", "yaw") for n in param_names(a)})

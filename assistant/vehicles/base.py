@@ -27,7 +27,7 @@ from typing import Any, Callable, Iterable, Mapping
 from assistant.vehicles.tune_options import GENERIC_DEFAULTS, OptionRefused, option
 from contract import AXES, check_axis
 
-__all__ = ["ProfileError", "FailsafeRefused", "VehicleProfile", "SessionParts", "OptionRefused"]
+__all__ = ["ProfileError", "FailsafeRefused", "LinkFailsafe", "VehicleProfile", "SessionParts", "OptionRefused"]
 
 
 class ProfileError(ValueError):
@@ -39,6 +39,66 @@ class FailsafeRefused(RuntimeError):
 
     The message names the parameter, its value and the command that sets it.
     """
+
+
+@dataclass(frozen=True)
+class LinkFailsafe:
+    """A vehicle's own reaction to a lost GCS link, as its parameters set it.
+
+    Attributes
+    ----------
+    action_param : str
+        The parameter that chooses the reaction (ArduPilot ``FS_GCS_ENABLE``, PX4 ``NAV_DLL_ACT``).
+    value : int
+        Its value.
+    timeout_param : str
+        The parameter of the delay (``FS_GCS_TIMEOUT``, ``COM_DL_LOSS_T``).
+    timeout_s : float
+        Its value: s of vehicle time without the link before the vehicle acts.
+    action : str
+        What the vehicle does then, in words.
+    lands : bool
+        True when that lands or returns the vehicle.
+    """
+
+    action_param: str
+    value: int
+    timeout_param: str
+    timeout_s: float
+    action: str
+    lands: bool
+
+    @classmethod
+    def from_params(cls, params: Mapping[str, float], action_param: str, timeout_param: str,
+                    actions: Mapping[int, tuple[str, bool]]) -> "LinkFailsafe":
+        """Read it from ``params``; ``actions`` maps each value to (what it does, whether it lands or returns)."""
+        value = int(params[action_param])
+        action, lands = actions.get(value, (f"unknown value {value}", False))
+        return cls(action_param, value, timeout_param, float(params[timeout_param]), action, lands)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {self.action_param: self.value, self.timeout_param: self.timeout_s, "action": self.action,
+                "lands": self.lands}
+
+    def check(self, *, pilot_on_sticks: bool, say: Callable[[str], None], url: str, advice: str) -> None:
+        """Say what the vehicle will do on a lost link, or refuse to fly (:class:`FailsafeRefused`).
+
+        ``pilot_on_sticks`` flies anyway, and says so; ``advice`` is the value to set with its meaning
+        (e.g. ``"5 land, 1 RTL"``: the first number goes into the printed command).
+        """
+        name = f"{self.action_param} {self.value}"
+        if self.lands:
+            say(f"link-loss failsafe: {self.action} after {self.timeout_s:g} s without the link "
+                f"({name}, {self.timeout_param} {self.timeout_s:g})")
+        elif pilot_on_sticks:
+            say(f"link-loss failsafe does not land ({name}): flying because a pilot is on the sticks "
+                "(--pilot-on-sticks)")
+        else:
+            raise FailsafeRefused(
+                f"not flying: {self.action_param} is {self.value} ({self.action}), so a lost link would not land or "
+                f"return the vehicle; set it with `mavtune params set {self.action_param}={advice.split()[0]} "
+                f"--connect {url}` ({advice}; {self.timeout_param} {self.timeout_s:g} s), or give --pilot-on-sticks "
+                "if a pilot is on the sticks")
 
 
 @dataclass

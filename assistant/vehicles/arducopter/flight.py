@@ -32,6 +32,7 @@ import numpy as np
 
 from assistant.link import CommandRejectedError, Link, LinkTimeoutError
 from assistant.params import ParamClient
+from assistant.vehicles.base import LinkFailsafe
 from contract import quaternion_from_euler
 
 __all__ = [
@@ -44,7 +45,6 @@ __all__ = [
     "FlightError",
     "GCS_FAILSAFE_ACTIONS",
     "SAFE_MODES",
-    "GcsFailsafe",
     "StepPlan",
     "SysidPlan",
     "SysidRecord",
@@ -87,38 +87,6 @@ class FlightError(RuntimeError):
 
 class EnvelopeError(FlightError):
     """The attitude left the envelope during a test."""
-
-
-@dataclass(frozen=True)
-class GcsFailsafe:
-    """The vehicle's own reaction to a lost GCS link (``FS_GCS_ENABLE``, ``FS_GCS_TIMEOUT``).
-
-    Attributes
-    ----------
-    enable : int
-        ``FS_GCS_ENABLE``.
-    timeout_s : float
-        ``FS_GCS_TIMEOUT``, s of vehicle time without a GCS heartbeat before it acts.
-    action : str
-        What it does then, in words.
-    lands : bool
-        True when that lands or returns the vehicle.
-    """
-
-    enable: int
-    timeout_s: float
-    action: str
-    lands: bool
-
-    @classmethod
-    def from_params(cls, params: dict[str, float]) -> "GcsFailsafe":
-        enable = int(params["FS_GCS_ENABLE"])
-        action, lands = GCS_FAILSAFE_ACTIONS.get(enable, (f"unknown value {enable}", False))
-        return cls(enable, float(params["FS_GCS_TIMEOUT"]), action, lands)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"FS_GCS_ENABLE": self.enable, "FS_GCS_TIMEOUT": self.timeout_s, "action": self.action,
-                "lands": self.lands}
 
 
 class CopterTelemetry:
@@ -418,9 +386,10 @@ class CopterFlight:
             self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [msg_id, 1e6 / rate_hz], timeout=0.5)
         self.link.command_long(_MAV_CMD_SET_MESSAGE_INTERVAL, [33, 1e5], timeout=0.5)
 
-    def gcs_failsafe(self) -> GcsFailsafe:
+    def gcs_failsafe(self) -> LinkFailsafe:
         """The vehicle's GCS failsafe, read (``FS_GCS_ENABLE``, ``FS_GCS_TIMEOUT``)."""
-        return GcsFailsafe.from_params(self.params.get_many(["FS_GCS_ENABLE", "FS_GCS_TIMEOUT"]))
+        return LinkFailsafe.from_params(self.params.get_many(["FS_GCS_ENABLE", "FS_GCS_TIMEOUT"]), "FS_GCS_ENABLE",
+                                        "FS_GCS_TIMEOUT", GCS_FAILSAFE_ACTIONS)
 
     def mode_name(self) -> str:
         """The flight mode the last HEARTBEAT showed, by name (``"mode N"`` for one not in :data:`COPTER_MODES`)."""

@@ -22,10 +22,10 @@ from assistant.airtime import AirTime
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError, RestoreError
 from assistant.recorder import McapRecorder, record_axis_test
-from assistant.vehicles.base import FailsafeRefused
+from assistant.vehicles.base import LinkFailsafe
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
 from assistant.vehicles.arducopter.flight import (COPTER_MODES, SAFE_MODES, CopterFlight, CopterRecord, FlightError,
-                                                  GcsFailsafe, StepPlan, SysidPlan)
+                                                  StepPlan, SysidPlan)
 from assistant.vehicles.tune_options import OptionRefused
 
 __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
@@ -120,7 +120,7 @@ class ArduCopterVehicle(CascadeVehicle):
         self.sysid_plan: SysidPlan | None = (SysidPlan(magnitude=self.sysid_magnitude)
                                              if disturbance_test == "sysid" and self.sysid_magnitude > 0 else None)
         self.sysid_results: list[dict[str, Any]] = []  # per SYSID run: axis, gains label, the estimate (the pipeline's)
-        self.failsafe: GcsFailsafe | None = None  # read at connect when mavtune flies
+        self.failsafe: LinkFailsafe | None = None  # read at connect when mavtune flies
         self.link_report: dict[str, Any] = {}
         self.flight: CopterFlight | None = None
         self.gains: GainSets | None = None
@@ -181,26 +181,14 @@ class ArduCopterVehicle(CascadeVehicle):
                    + ("SYSID mixer chirp" if self.sysid_plan is not None
                       else "SIM_ENGINE_MUL torque step" if self.plan.disturbance else "none"))
 
-    def check_failsafe(self) -> GcsFailsafe:
+    def check_failsafe(self) -> LinkFailsafe:
         """Read the GCS failsafe; refuse (:class:`FailsafeRefused`) if it would not land or return the vehicle.
 
         ``pilot_on_sticks`` flies anyway, and says so.
         """
         fs = self.failsafe = self._flight().gcs_failsafe()
-        if fs.lands:
-            if self.on_phase is not None:
-                self.on_phase(f"GCS failsafe: {fs.action} after {fs.timeout_s:g} s without the link "
-                              f"(FS_GCS_ENABLE {fs.enable}, FS_GCS_TIMEOUT {fs.timeout_s:g})")
-        elif self.pilot_on_sticks:
-            if self.on_phase is not None:
-                self.on_phase(f"GCS failsafe off (FS_GCS_ENABLE {fs.enable}): flying because a pilot is on the "
-                              "sticks (--pilot-on-sticks)")
-        else:
-            raise FailsafeRefused(
-                f"not flying: FS_GCS_ENABLE is {fs.enable} ({fs.action}), so a lost link would not land or return "
-                f"the vehicle; set it with `mavtune params set FS_GCS_ENABLE=5 --connect {self.link.url}` "
-                f"(5 land, 1 RTL; FS_GCS_TIMEOUT {fs.timeout_s:g} s), or give --pilot-on-sticks if a pilot is on "
-                "the sticks")
+        fs.check(pilot_on_sticks=self.pilot_on_sticks, say=self.on_phase or (lambda text: None), url=self.link.url,
+                 advice="5 land, 1 RTL")
         return fs
 
     def safe_state(self, heartbeat: Any) -> tuple[bool, str]:

@@ -32,6 +32,7 @@ import numpy as np
 
 from assistant.link import CommandRejectedError, Link, LinkTimeoutError
 from assistant.params import ParamClient, ParamError, ParamTimeoutError
+from assistant.vehicles.base import LinkFailsafe
 from contract import quaternion_from_euler
 
 __all__ = [
@@ -45,7 +46,6 @@ __all__ = [
     "Px4EnvelopeError",
     "custom_mode",
     "DLL_ACTIONS",
-    "DatalinkFailsafe",
 ]
 
 AXES = ("roll", "pitch", "yaw")
@@ -79,26 +79,6 @@ DLL_ACTIONS: dict[int, tuple[str, bool]] = {
     0: ("disabled: the vehicle keeps flying where mavtune left it", False), 1: ("Hold: it loiters in place", False),
     2: ("Return", True), 3: ("Land", True), 5: ("Terminate: it falls", False), 6: ("Disarm: it falls", False),
 }
-
-
-@dataclass(frozen=True)
-class DatalinkFailsafe:
-    """PX4's own reaction to a lost data link (``NAV_DLL_ACT`` after ``COM_DL_LOSS_T`` s of vehicle time)."""
-
-    action_value: int
-    timeout_s: float
-    action: str
-    lands: bool
-
-    @classmethod
-    def from_params(cls, params: Mapping[str, float]) -> "DatalinkFailsafe":
-        value = int(params["NAV_DLL_ACT"])
-        action, lands = DLL_ACTIONS.get(value, (f"unknown value {value}", False))
-        return cls(value, float(params["COM_DL_LOSS_T"]), action, lands)
-
-    def to_dict(self) -> dict[str, Any]:
-        return {"NAV_DLL_ACT": self.action_value, "COM_DL_LOSS_T": self.timeout_s, "action": self.action,
-                "lands": self.lands}
 
 
 class Px4FlightError(RuntimeError):
@@ -383,9 +363,10 @@ class Px4Flight:
             self.telemetry.wait_until(self.now() + step_s, self.wall(step_s))
         return self.now()
 
-    def datalink_failsafe(self) -> DatalinkFailsafe:
+    def datalink_failsafe(self) -> LinkFailsafe:
         """The vehicle's data-link failsafe, read (``NAV_DLL_ACT``, ``COM_DL_LOSS_T``)."""
-        return DatalinkFailsafe.from_params(self.params.get_many(["NAV_DLL_ACT", "COM_DL_LOSS_T"]))
+        return LinkFailsafe.from_params(self.params.get_many(["NAV_DLL_ACT", "COM_DL_LOSS_T"]), "NAV_DLL_ACT",
+                                        "COM_DL_LOSS_T", DLL_ACTIONS)
 
     def set_mode(self, main: int, sub: int = 0, timeout_s: float = 3.0) -> None:
         """MAV_CMD_DO_SET_MODE (custom) and wait for the HEARTBEAT to show it."""

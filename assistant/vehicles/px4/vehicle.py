@@ -22,9 +22,9 @@ from typing import Any
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
-from assistant.vehicles.base import FailsafeRefused
+from assistant.vehicles.base import LinkFailsafe
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
-from assistant.vehicles.px4.flight import DISTURB_ROTORS, DatalinkFailsafe, Px4Flight, Px4FlightError, Px4Plan
+from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Flight, Px4FlightError, Px4Plan
 from assistant.vehicles.px4.parameters import CONTEXT
 from assistant.vehicles.px4.ulog import Px4LogError, download_latest, read_records
 
@@ -92,7 +92,7 @@ class Px4Vehicle(CascadeVehicle):
         self.land_between = land_between
         self.on_phase = on_phase
         self.pilot_on_sticks = pilot_on_sticks
-        self.failsafe: DatalinkFailsafe | None = None
+        self.failsafe: LinkFailsafe | None = None
         self.link_report: dict[str, Any] = {}
         self.flight: Px4Flight | None = None
         self.gains: GainSets | None = None
@@ -119,22 +119,11 @@ class Px4Vehicle(CascadeVehicle):
             self.recorder = McapRecorder(self.log_path).__enter__()
         self.event(f"connected: {self.profile.description}")
 
-    def check_failsafe(self) -> DatalinkFailsafe:
+    def check_failsafe(self) -> LinkFailsafe:
         """Read ``NAV_DLL_ACT``; refuse (:class:`FailsafeRefused`) if it would not land or return the vehicle."""
         fs = self.failsafe = self._flight().datalink_failsafe()
-        say = self.on_phase or (lambda text: None)
-        if fs.lands:
-            say(f"data-link failsafe: {fs.action} after {fs.timeout_s:g} s without the link "
-                f"(NAV_DLL_ACT {fs.action_value}, COM_DL_LOSS_T {fs.timeout_s:g})")
-        elif self.pilot_on_sticks:
-            say(f"data-link failsafe does not land (NAV_DLL_ACT {fs.action_value}): flying because a pilot is on "
-                "the sticks (--pilot-on-sticks)")
-        else:
-            raise FailsafeRefused(
-                f"not flying: NAV_DLL_ACT is {fs.action_value} ({fs.action}), so a lost link would not land or "
-                f"return the vehicle; set it with `mavtune params set NAV_DLL_ACT=3 --connect {self.link.url}` "
-                f"(3 Land, 2 Return; COM_DL_LOSS_T {fs.timeout_s:g} s), or give --pilot-on-sticks if a pilot is on "
-                "the sticks")
+        fs.check(pilot_on_sticks=self.pilot_on_sticks, say=self.on_phase or (lambda text: None), url=self.link.url,
+                 advice="3 Land, 2 Return")
         return fs
 
     @property
