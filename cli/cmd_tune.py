@@ -46,9 +46,15 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
         add_vehicle_option(p)
         p.add_argument("--no-fly", action="store_true", default=None,
                        help="the pilot flies (a multirotor); mavtune only commands the tests")
-        p.add_argument("--land-between", action="store_true", default=None,
-                       help="a multirotor lands after each test and takes off for the next, so it never hovers "
-                            "while mavtune computes (default: it holds in the air)")
+        between = p.add_mutually_exclusive_group()
+        between.add_argument("--land-between", action="store_true", default=None,
+                             help="a multirotor lands after each test and takes off for the next, so it never hovers "
+                                  "while mavtune computes (default on ArduCopter: it lands when the design, timed on "
+                                  "the ground, would cost more armed time than a landing and a take-off; elsewhere "
+                                  "it holds in the air)")
+        between.add_argument("--hover-between", action="store_false", dest="land_between", default=None,
+                             help="a multirotor holds in the air while mavtune computes (overrides ArduCopter's "
+                                  "automatic decision)")
         p.add_argument("--pilot-on-sticks", action="store_true", default=None,
                        help="a pilot is on the sticks and takes over after a lost link: fly even when the vehicle's "
                             "own GCS failsafe (ArduPilot FS_GCS_ENABLE, PX4 NAV_DLL_ACT) would not land or return it "

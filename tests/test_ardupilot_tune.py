@@ -100,8 +100,15 @@ def test_tune_end_to_end(tmp_path):
         phases = air["phases"]
         assert sum(p["armed_s"] for p in phases.values()) == pytest.approx(air["armed_s"], abs=0.05)
         assert out["flight_s"] - 0.05 <= air["armed_s"] <= out["flight_s"] + 2.0, (air["armed_s"], out["flight_s"])
-        for name in ("take-off", "test", "test: data check", "design", "gate", "re-test", "land"):
+        for name in ("take-off", "test", "re-test", "land"):
             assert phases[name]["armed_s"] > 0, (name, phases)
+        # land between (auto, the default): after the test it lands iff the design timed on the ground costs
+        # more armed s at the measured speed than a landing and a take-off; then the compute is on the ground
+        first, last = out["land_between"]["decisions"]
+        assert out["land_between"]["mode"] == "auto" and first["phase"] == "test" and last["land"], out["land_between"]
+        assert first["land"] == (first["compute_armed_s"] > first["land_takeoff_s"]), first
+        for name in ("test: data check", "design", "gate"):
+            assert (phases[name]["armed_s"] == 0) == first["land"], (name, first, phases)
         assert phases["backup"]["armed_s"] == 0.0 and phases["landed"]["armed_s"] == 0.0
         assert air["compute_armed_s"] == pytest.approx(sum(phases[p]["armed_s"] for p in
                                                            ("test: data check", "re-test: data check", "identify",

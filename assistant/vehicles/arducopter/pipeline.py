@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import math
 import struct
+import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from types import SimpleNamespace
@@ -95,8 +96,27 @@ class ArduCopterPipeline:
 
     def __post_init__(self) -> None:
         self.vehicle.quality = self.usable
+        self.vehicle.compute_probe = self.time_design
         for name in NUMERICS_MODULES:  # on the ground: see NUMERICS_MODULES
             importlib.import_module(name)
+
+    def time_design(self) -> float | None:
+        """Wall s of one axis's design (:func:`assistant.pipeline.design_for`, this pipeline's settings) on the
+        nominal rate plant of the peer's fit (b0 311 /s², a0 2.1 /s, L 16 ms with the telemetry hold), timed
+        now, on the ground, under whatever loads the machine (the second of two: the first pays the one-time
+        set-up, on the ground, for the in-air design too): the auto ``land_between``'s compute estimate.
+        ``None`` if that design fails (robust settings need an identified box: no estimate, it hovers)."""
+        from identification import PlantModel
+        from tuning import TuningError
+
+        model = PlantModel.from_tf([311.0], [1.0, 2.1, 0.0], 0.016)
+        try:  # twice: the first call carries a one-time set-up (0.7 of its 1.5 CPU s, measured), the second is the in-air cost
+            design_for(model, self.settings, None, None, finalists=self.finalists)
+            t0 = time.monotonic()
+            design_for(model, self.settings, None, None, finalists=self.finalists)
+        except (TuningError, ValueError):
+            return None
+        return time.monotonic() - t0
 
     def usable(self, rec: CopterRecord) -> bool:
         """Whether the rate plant fits ``rec``'s step with R² >= 0.98 (clean SITL tests give > 0.997; the bad

@@ -79,10 +79,11 @@ class ArduCopterProfile(VehicleProfile):
                                     restore_budget_s=float(options["restore_budget"]), log_path=log_path,
                                     on_phase=on_phase,
                                     disturbance_given=test == "engine" and ("disturbance" in given or "disturbance_test" in given),
-                                    land_between=bool(options["land_between"]),
+                                    land_between=bool(options["land_between"]) if "land_between" in given else None,
                                     pilot_on_sticks=bool(options["pilot_on_sticks"]),
                                     disturbance_test=test,
                                     sysid_magnitude=SysidPlan().magnitude if test == "sysid" and float(options["disturbance"]) > 0 else 0.0)
+        vehicle.one_group = bool(config.concurrent)
         pipeline = ArduCopterPipeline(vehicle, settings=settings, force=bool(options["force"]),
                                       yaw_settling=None if "settling" in given else 0.5)
         gate = gate_constraints(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})

@@ -73,9 +73,12 @@ class ArduCopterVehicle(CascadeVehicle):
         The session's MCAP log (events, parameters, the tests' samples); ``None``: none. Default None.
     on_phase : callable or None, optional
         Progress lines.
-    land_between : bool, optional
-        Land after each test, before its data check, and take off for the next (it never hovers while
-        mavtune computes: at a speed-up of 10 each wall second of compute is 10 s of hover). Default False.
+    land_between : bool or None, optional
+        True: land after each test, before its data check, and take off for the next (it never hovers
+        while mavtune computes: at a speed-up of 10 each wall second of compute is 10 s of hover).
+        False: hover while it computes. ``None`` (auto): after the first test, land when the compute
+        that follows would cost more armed time than a landing and a take-off (:meth:`land_decision`:
+        the design timed on the ground, the vehicle's speed measured over the test). Default False.
     disturbance_given : bool, optional
         The torque step was asked for by the user: on a vehicle that cannot fly it (not SITL),
         ``connect`` refuses instead of leaving it out. Default False.
@@ -96,7 +99,7 @@ class ArduCopterVehicle(CascadeVehicle):
                  altitude_m: float = 4.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
-                 disturbance_given: bool = False, land_between: bool = False, pilot_on_sticks: bool = False,
+                 disturbance_given: bool = False, land_between: bool | None = False, pilot_on_sticks: bool = False,
                  disturbance_test: str = "engine", sysid_magnitude: float = 0.05) -> None:
         if disturbance_test not in ("sysid", "engine"):
             raise ValueError(f"disturbance_test must be 'sysid' or 'engine', got {disturbance_test!r}")
@@ -114,6 +117,18 @@ class ArduCopterVehicle(CascadeVehicle):
         self.on_phase = on_phase
         self.disturbance_given = disturbance_given
         self.land_between = land_between
+        # auto land_between: the pipeline's design timed on the ground (wall s per axis), and the decisions
+        self.compute_probe: Callable[[], float | None] | None = None
+        self.design_wall_s: float | None = None
+        self.land_speed_ms = 0.5  # LAND's descent below 10 m (LAND_SPEED, read at backup)
+        self.land_decisions: list[dict[str, Any]] = []
+        self._takeoff_s: float | None = None
+        self._landing_s: float | None = None
+        self._speed_mark: tuple[float, float] | None = None  # (vehicle s, wall s) after the take-off
+        self._auto_land = False  # auto land_between: this test's decision
+        # the session tests all axes as one group (its config's ``concurrent``): after the re-test only a
+        # re-fly of bad data is flown, so landing before its data check costs no extra landing
+        self.one_group = True
         self.pilot_on_sticks = pilot_on_sticks
         self.disturbance_test = disturbance_test
         self.sysid_magnitude = float(sysid_magnitude)
@@ -235,6 +250,8 @@ class ArduCopterVehicle(CascadeVehicle):
         self.original = dict(params)
         self._log_params(params, None)
         self.event(f"backup of {len(params)} parameters to {self.backup_path}")
+        if self.land_between is None and self.fly:
+            self._probe_compute()
         if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
             self._log_params(self.gains.set_extra({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)}), params)
         return {a: self.gains.get("original", a) for a in axes}
@@ -242,6 +259,7 @@ class ArduCopterVehicle(CascadeVehicle):
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
         phase = self._phase
+        self._auto_land = False
         self._take_off(phase)
         axes = list(axes)
         gains = {a: dict(self.current) for a in axes}
@@ -262,6 +280,8 @@ class ArduCopterVehicle(CascadeVehicle):
 
         for axis in axes:
             records[axis] = fly(axis)
+        if self.land_between is None and self.fly and self.flying:
+            self.land_decision(phase, len(axes))  # auto: decided from measured figures
         self._land_between()  # before the data check: it is compute too
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
@@ -300,21 +320,73 @@ class ArduCopterVehicle(CascadeVehicle):
         self.airtime.armed(flight.now())
         flight.takeoff(self.altitude_m)
         self.flying = True
+        self._takeoff_s = flight.now() - self.airtime.spans[-1][0]  # type: ignore[operator]
+        self._speed_mark = (flight.now(), time.monotonic())
         self.event(f"airborne at {self.altitude_m:g} m")
         self._mark(phase)
 
     def _land_between(self) -> None:
         """``land_between``: land now (mavtune computes on the ground); marked ``land``, then ``landed``."""
-        if not (self.land_between and self.fly and self.flying):
+        auto = self.land_between is None and self._auto_land
+        if not ((self.land_between or auto) and self.fly and self.flying):
             return
         flight = self._flight()
         flight.make_safe()
         self._mark("land")
+        t0 = flight.now()
         flight.land()
+        self._landing_s = flight.now() - t0
         self.airtime.disarmed(flight.now())
         self._mark("landed")
         self.flying = False
-        self._say("landed (--land-between)")
+        self._say("landed (land between: auto)" if auto else "landed (--land-between)")
+
+    def _probe_compute(self) -> None:
+        """Auto ``land_between``, on the ground: time the pipeline's design once, read ``LAND_SPEED``."""
+        if self.compute_probe is not None:
+            self.design_wall_s = self.compute_probe()
+        try:
+            self.land_speed_ms = float(self._flight().params.get("LAND_SPEED")) / 100.0
+        except TimeoutError:
+            self._say("LAND_SPEED not read: assuming LAND descends at 0.5 m/s")
+
+    def land_decision(self, phase: str, n_axes: int) -> bool:
+        """Auto ``land_between`` after the flights of ``phase`` (``n_axes`` tested): land or hover for the compute.
+
+        After a re-test (no design follows) it lands when ``one_group`` (nothing else is flown after it,
+        but a re-fly of bad data: the landing at the end comes anyway, now instead of after the data check
+        and the decision). After the first test it lands when
+        ``speed x n_axes x design_wall_s`` (the armed s the design would cost; ``speed`` the vehicle s per
+        wall s measured since the take-off, ``design_wall_s`` timed on the ground; the fit and gate, about
+        a fifth more, are not counted: the decision errs on hovering) exceeds the armed s a landing and a
+        take-off cost (the take-off measured in this session; the landing measured, or the altitude at
+        ``LAND_SPEED`` plus 3.5 s to touch down and disarm, measured on the SITL). The figures go to the
+        JSON (``land_decisions``) and to the progress lines.
+        """
+        flight = self._flight()
+        now_v, now_w = flight.now(), time.monotonic()
+        speed = None
+        if self._speed_mark is not None and now_w - self._speed_mark[1] > 0:
+            speed = (now_v - self._speed_mark[0]) / (now_w - self._speed_mark[1])
+        landing_s = self._landing_s if self._landing_s is not None else self.altitude_m / self.land_speed_ms + 3.5
+        cost_s = landing_s + (self._takeoff_s or 0.0)
+        compute_s = None if (speed is None or self.design_wall_s is None or phase != "test") else \
+            speed * n_axes * self.design_wall_s
+        last = phase == "re-test" and self.one_group
+        land = last or (compute_s is not None and compute_s > cost_s)
+        entry: dict[str, Any] = {"phase": phase, "speed": speed, "design_wall_s": self.design_wall_s,
+                                 "compute_armed_s": compute_s, "land_takeoff_s": cost_s, "land": land}
+        self.land_decisions.append(entry)
+        self._auto_land = land
+        if last:
+            self._say("land between: land (the last test: the landing comes anyway)")
+        elif compute_s is None:
+            why = "no design follows" if phase != "test" else "no design timing or speed"
+            self._say(f"land between: hover ({why})")
+        else:
+            self._say(f"land between: {'land' if land else 'hover'} (the design ~{compute_s:.1f} s armed at "
+                      f"x{speed:.1f} vs {cost_s:.1f} s to land and take off)")
+        return land
 
     # --- extras -------------------------------------------------------------------------------
     def restore_test_params(self) -> None:
@@ -367,6 +439,8 @@ class ArduCopterVehicle(CascadeVehicle):
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
                 "airborne": self.airtime.summary(now), "tests_by_phase": dict(self.tests_by_phase),
                 "retested": list(self.retested),
+                "land_between": {"mode": "auto" if self.land_between is None else bool(self.land_between),
+                                 "decisions": list(self.land_decisions)},
                 "disturbance_test": {"method": "sysid" if self.sysid_plan is not None
                                      else "engine" if self.plan.disturbance else "none",
                                      "sysid_plan": self.sysid_plan.__dict__ if self.sysid_plan is not None else None,
