@@ -195,6 +195,7 @@ def main() -> int:
               "mavtune": {"tests_s": out["vehicle_test_s"], "flight_s": out["flight_s"], "gains": mt["gains"],
                           "airborne": air, "tests_by_phase": out.get("tests_by_phase"),
                           "retested": out.get("retested", []),
+                          "land_between": out.get("land_between"),
                           "decisions": {a: o["decision"] for a, o in out["axes"].items()}},
               "compare": rows, "disturbance_eq": cmp_["disturbance_eq"], "test_time_ratio": ratio,
               "load_avg_1min": [load0[0], load1[0]], "wall_s": time.monotonic() - wall0}
