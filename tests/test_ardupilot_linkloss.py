@@ -89,7 +89,8 @@ def _tune_with_cut(tmp_path: Path, cut_s: float | None, *extra: str):
     observer = Observer(sitl.connect_url)  # SERIAL0: boots the firmware
     set_gcs_failsafe(proxy.client_url, SPEEDUP)
     proc = subprocess.Popen([sys.executable, "-m", "cli", "tune", "--connect", proxy.client_url, "--yes", "--json",
-                             "--no-report", "--axes", "roll", "--log-dir", str(tmp_path), *extra],
+                             "--no-report", "--axes", "roll", "--log-dir", str(tmp_path),
+                             "--hover-between", *extra],  # the cut is mid-flight: never landed for the compute
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=str(ROOT))
     cut = {}
     lines: list[str] = []
