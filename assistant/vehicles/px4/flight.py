@@ -33,7 +33,7 @@ import numpy as np
 from assistant.link import CommandRejectedError, Link, LinkTimeoutError
 from assistant.params import ParamClient, ParamError, ParamTimeoutError
 from assistant.vehicles.base import LinkFailsafe
-from contract import quaternion_from_euler
+from contract import euler_from_quaternion, quaternion_from_euler
 
 __all__ = [
     "DISTURB_ROTORS",
@@ -63,6 +63,7 @@ _MAV_FRAME_LOCAL_NED = 1
 # msg id -> rate multiplier of the requested rate: ATTITUDE, ATTITUDE_TARGET at it; position slower
 _STREAMS = {30: 1.0, 83: 1.0, 32: 0.4, 33: 0.2, 245: 0.1}
 _SETPOINT_S = 0.02  # set-points every 20 ms of vehicle time (50 Hz)
+_FOLLOWED_RAD = math.radians(1.0)  # a set-point counts as followed when ATTITUDE_TARGET is this close to it
 
 
 def custom_mode(main: int, sub: int = 0) -> int:
@@ -103,6 +104,7 @@ class Px4Telemetry:
         self.t: float | None = None
         self.att: list[tuple[float, ...]] = []
         self.thrust: list[tuple[float, float]] = []
+        self.target: tuple[float, float, float, float] | None = None  # the last ATTITUDE_TARGET: t, roll, pitch, yaw
         self.z = math.nan
         self.vz = math.nan
         self.rel_alt = math.nan
@@ -135,7 +137,11 @@ class Px4Telemetry:
                     self.att.append((t, msg.roll, msg.pitch, msg.yaw, msg.rollspeed, msg.pitchspeed, msg.yawspeed))
                 self._cond.notify_all()
         elif kind == "ATTITUDE_TARGET":
-            self.thrust.append((msg.time_boot_ms / 1000.0, float(msg.thrust)))
+            t = msg.time_boot_ms / 1000.0
+            self.thrust.append((t, float(msg.thrust)))
+            roll, pitch, yaw = euler_from_quaternion(msg.q)
+            with self._cond:
+                self.target = (t, roll, pitch, yaw)
         elif kind == "HEARTBEAT":
             with self._cond:
                 self.mode = int(msg.custom_mode)
@@ -500,7 +506,26 @@ class Px4Flight:
             self.setpoint = (roll, pitch, self.level_yaw + value)
         t = self.now()
         self.send_setpoint()
-        return t
+        return self.followed(t)
+
+    def followed(self, since: float, timeout_s: float = 5.0) -> float:
+        """Stream the set-point until the vehicle's ATTITUDE_TARGET shows it (half-way, after ``since``); its time.
+
+        On a loaded host PX4 may apply a set-point seconds of vehicle time after it was sent, and then a backlog
+        at once: a phase timed from the sending would be flown short, or not in OFFBOARD at all.
+        """
+        roll, pitch, _ = self.setpoint
+        t_end = self.now() + timeout_s
+        while True:
+            target = self.telemetry.target
+            if target is not None and target[0] >= since and abs(target[1] - roll) < _FOLLOWED_RAD \
+                    and abs(target[2] - pitch) < _FOLLOWED_RAD:
+                return target[0]
+            if self.now() > t_end:
+                shown = "none" if target is None else f"roll {math.degrees(target[1]):.1f}, pitch {math.degrees(target[2]):.1f} deg"
+                raise Px4FlightError(f"the vehicle did not follow the attitude set-point (roll {math.degrees(roll):.1f}, "
+                                     f"pitch {math.degrees(pitch):.1f} deg) within {timeout_s:g} s: its target is {shown}")
+            self.stream(_SETPOINT_S)
 
     def offboard(self, lead_s: float = 0.5) -> None:
         """Stream a position hold for ``lead_s``, then switch to OFFBOARD (PX4 wants set-points first)."""
@@ -607,7 +632,7 @@ class Px4Flight:
             self.phase(f"{axis}: step")
             self.level()
             yaw0 = self.level_yaw
-            t0 = self.now()
+            t0 = self.followed(self.now())  # in OFFBOARD on our attitude set-points, whatever the host's load
             self.stream(plan.settle, plan.envelope)
             t_step = self.command(axis, plan.amplitude)
             self.stream(plan.hold, plan.envelope)
