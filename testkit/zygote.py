@@ -138,6 +138,7 @@ class Zygote:
         self._started: dict[int, dict] = {}
         self._exited: dict[int, dict] = {}
         self._cond = threading.Condition(self._lock)
+        self.children_cpu_s = 0.0  # CPU time of every child reaped so far (for the suite's CPU account)
         self._reader = threading.Thread(target=self._read, name="zygote-reader", daemon=True)
         self._reader.start()
 
@@ -158,6 +159,7 @@ class Zygote:
                     self._exited.pop(m["pid"], None)  # an unwaited earlier child's, under a reused pid
                 else:
                     self._exited[m["pid"]] = m
+                    self.children_cpu_s += m["cpu_s"]
                 self._cond.notify_all()
 
     def _wait_for(self, table: dict, key: int, timeout: float | None) -> dict | None:
@@ -200,6 +202,11 @@ class Zygote:
 
 _ZYGOTE: list[Zygote] = []  # one per test process, started on first use
 _ZYGOTE_LOCK = threading.Lock()
+
+
+def children_cpu_s() -> float:
+    """CPU time of the zygote's reaped children in this process (0 when none was started)."""
+    return _ZYGOTE[0].children_cpu_s if _ZYGOTE else 0.0
 
 
 def zygote() -> Zygote:

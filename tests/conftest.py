@@ -14,28 +14,30 @@ ROOT = Path(__file__).resolve().parents[1]
 
 # Wall time per module on the 2-core machine, longest first (MAVTUNE_CPU_PROFILE=/tmp/p python -m pytest: wall and CPU).
 LONGEST_FIRST = (
-    "test_e2e_tune",
-    "test_reliability_session",
-    "test_reliability_late",
-    "test_ardupilot_nothing_left",
-    "test_cli_design",
-    "test_ardupilot_linkloss",
-    "test_fleet_distributed",
     "test_px4_tune",
+    "test_reliability_session",
+    "test_e2e_tune",
+    "test_ardupilot_nothing_left",
     "test_ardupilot_tune",
-    "test_ardupilot_analyze",
-    "test_ident_cli",
-    "test_reliability_starved",
-    "test_ident_onboard_logs",
-    "test_reliability_cut",
+    "test_reliability_late",
     "test_bench_quality",
-    "test_ident_mismatch",
-    "test_bench_tune_time",
-    "test_bench_speed",
-    "test_tuning_seeds",
-    "test_ident_fit",
-    "test_tuning_udeopt",
     "test_px4_flight",
+    "test_ardupilot_linkloss",
+    "test_ardupilot_analyze",
+    "test_fleet_distributed",
+    "test_tuning_seeds",
+    "test_fleet_table",
+    "test_tuning_udeopt",
+    "test_bench_speed",
+    "test_reliability_starved",
+    "test_bench_tune_time",
+    "test_ident_mismatch",
+    "test_px4_ulog_offline",
+    "test_ident_fit",
+    "test_reliability_cut",
+    "test_ardupilot_sysid",
+    "test_e2e_keep_noise",
+    "test_assistant_mavlink",
     "test_reliability_reorder",
 )
 _RANK = {name: k for k, name in enumerate(LONGEST_FIRST)}
@@ -70,8 +72,10 @@ _CPU: dict[str, list[float]] = {}
 
 
 def _cpu_s() -> float:
+    from testkit.zygote import children_cpu_s  # the mavtune runs are the zygote's children, not ours
+
     own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
-    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime + children_cpu_s()
 
 
 @pytest.hookimpl(hookwrapper=True)
