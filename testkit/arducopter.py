@@ -14,21 +14,14 @@ import json
 from pathlib import Path
 from typing import Any
 
-import pytest
 
 from assistant.vehicles.arducopter.sitl import SitlNotFound, find_arducopter
+from testkit.peers import find_peer, requires
 from testkit.zygote import run as cli_run
 
 
-def _find() -> tuple[Path | None, str]:
-    try:
-        return find_arducopter(), ""
-    except SitlNotFound as exc:
-        return None, str(exc)
-
-
-PEER, PEER_MISSING = _find()  # the firmware, or why it is not found
-requires_arducopter = pytest.mark.skipif(PEER is None, reason=PEER_MISSING or "-")
+PEER, PEER_MISSING = find_peer(find_arducopter, SitlNotFound)  # the firmware, or why it is not found
+requires_arducopter = requires(PEER, PEER_MISSING)
 
 __all__ = ["LAND", "GCS_TIMEOUT_WALL_S", "TUNED_ROLL", "set_gcs_failsafe", "sysid_vs_engine"]
 

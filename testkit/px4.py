@@ -7,7 +7,6 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import pytest
 
 from assistant.link import Link
 from assistant.params import ParamClient
@@ -15,18 +14,12 @@ from assistant.vehicles.px4.flight import Px4Flight, Px4FlightError, Px4Plan, Px
 from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
 from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
+from testkit.peers import find_peer, requires
 from testkit.zygote import run as cli_run
 
 
-def _find() -> tuple[Path | None, str]:
-    try:
-        return find_px4(), ""
-    except Px4NotFound as exc:
-        return None, str(exc)
-
-
-PEER, PEER_MISSING = _find()  # the firmware, or why it is not found
-requires_px4 = pytest.mark.skipif(PEER is None, reason=PEER_MISSING or "-")
+PEER, PEER_MISSING = find_peer(find_px4, Px4NotFound)  # the firmware, or why it is not found
+requires_px4 = requires(PEER, PEER_MISSING)
 
 
 @dataclass
