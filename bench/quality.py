@@ -49,6 +49,9 @@ MATCH_TRIES = 6
 #: The issue's targets, printed with the figures of the run.
 TARGETS = {"win_share_vs_simc": 0.95, "win_share_vs_amigo": 0.95, "worst_loss": 1.1, "ms_true_max": 1.44,
            "median_ratio_to_limit": 1.05, "infeasible": 0}
+#: The whole path's targets (issue 21, ``--from-data``): step test -> identify -> design beats SIMC and AMIGO at
+#: equal Ms and noise gain on the true process on at least 90 % of the pairs, no loss worse than 1.2x.
+FROM_DATA_TARGETS = {**TARGETS, "win_share_vs_simc": 0.90, "win_share_vs_amigo": 0.90, "worst_loss": 1.2}
 #: A win needs the true process's Ms and noise gain within this factor of the bound the design was given (issue 21).
 TRUE_BOUND_TOL = 1.03
 
@@ -133,27 +136,32 @@ def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
 
 
 def fitted_model(proc: TrueProcess, order: int):
-    """``(model, unmodelled, info)`` a user gets from a step test: ``identification.fit_axis`` FOPTD/SOPTD.
+    """``(model, unmodelled, info)`` a user gets from a step test: ``identification.fit_axis`` with the structure
+    chosen by the data (``auto``, as ``mavtune identify --structure auto``), the delay searched up to 1/8 of the
+    record.
 
-    The unmodelled bound is the gap to the other structure's fit of the same record (FOPTD <-> SOPTD),
-    unless the identification reports one (``extra["unmodelled"]``).
+    The unmodelled bound is the one the identification reports (``extra["unmodelled"]``), else the gap to the
+    other rational structure's fit of the same record. ``order`` (the half rule's) is recorded, not imposed: a
+    forced SOPTD of a higher-order step test can fit it as well (R^2) with an underdamped pair and a fraction of
+    the delay, a model whose phase at a PID's crossover is far from the process's.
     """
     from identification import fit_axis
     from tuning import Unmodelled
 
     data = step_test(proc)
     span = float(data.t[-1])
-    fits = {}
-    for structure in ("foptd", "soptd"):
-        fits[structure] = fit_axis(data, structure, delay_bounds=(0.0, span / 8.0), u_limit=None)
-    main = fits["foptd" if order == 1 else "soptd"]
-    other = fits["soptd" if order == 1 else "foptd"]
-    info = {"fit_r2": main.fit_r2, "model": main.model.describe(), "other_fit_r2": other.fit_r2,
-            "warnings": list(main.warnings)[:3]}
-    reported = main.extra.get("unmodelled") if isinstance(main.extra, dict) else None
+    opts = dict(delay_bounds=(0.0, span / 8.0), u_limit=None)
+    main = fit_axis(data, "auto", **opts)
+    structure = main.extra.get("structure_choice", "?")
+    info = {"structure": structure, "half_rule_order": order, "reason": main.extra.get("reason"),
+            "fit_r2": main.fit_r2, "model": main.model.describe(), "warnings": list(main.warnings)[:3]}
+    reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
         um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification")
+        info["unmodelled_tau"] = reported.get("tau")
     else:
+        other = fit_axis(data, "soptd" if structure == "foptd" else "foptd", **opts)
+        info["other_fit_r2"] = other.fit_r2
         um = gap_weight(main.model, other.model, "gap to the other structure's fit")
     return main.model, um, info
 
@@ -661,8 +669,10 @@ def by_family(results: list[dict]) -> list[dict]:
     return rows
 
 
-def ude_report(results: list[dict]) -> dict:
-    """ude-opt against the rules at equal Ms and no higher noise gain, ratios to the limit row, the targets."""
+def ude_report(results: list[dict], targets: dict | None = None) -> dict:
+    """ude-opt against the rules at equal Ms and no higher noise gain, ratios to the limit row, the targets
+    (``targets``: :data:`TARGETS` by default, :data:`FROM_DATA_TARGETS` for ``--from-data``)."""
+    TARGETS = globals()["TARGETS"] if targets is None else targets  # noqa: N806 (the module's table, or the run's)
     out = {"by_rule": {}, "pairs": [], "default": []}
     for r in results:
         for p in r["pairs"]:
@@ -876,8 +886,11 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="three processes only (smoke test)")
     parser.add_argument("--from-data", action="store_true",
-                        help="design on what identification.fit_axis fits from a simulated open-loop step test of the "
-                             "true process (noise 0.5 %%) instead of the half-rule reduction (unstable processes left out)")
+                        help="design on what identification.fit_axis (structure auto) fits from a simulated open-loop step test "
+                             "of the true process (noise 0.5 %%) instead of the half-rule reduction (unstable processes and "
+                             "double integrators left out)")
+    parser.add_argument("--only", default=None, metavar="NAMES",
+                        help="comma-separated process names (as printed, e.g. 'ex2 1/(s+1)^4,foptd T=1'): only these")
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
@@ -886,9 +899,18 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     results = []
     skipped: dict[str, str] = {}
+    only = None if args.only is None else {n.strip() for n in args.only.split(",") if n.strip()}
+    known = {p[0].name for p in processes()}
+    if only is not None and not only <= known:
+        parser.error(f"--only: unknown process(es) {sorted(only - known)}; known: {sorted(known)}")
     for proc, order, delta, paper_b in processes(args.quick):
-        if args.from_data and proc.unstable:
-            skipped[proc.name] = "left out: an unstable process has no open-loop step test"
+        if only is not None and proc.name not in only:
+            continue
+        if args.from_data and (proc.unstable or proc.integrators >= 2):
+            skipped[proc.name] = ("left out: an unstable process has no open-loop step test" if proc.unstable else
+                                  "left out: a double integrator's open-loop step test runs away (its output a parabola: "
+                                  "0.5 % noise of the end value hides the start of the response, the input bias is "
+                                  "not told from the step); it is identified closed loop")
             print(f"  {proc.name}: {skipped[proc.name]}", file=sys.stderr)
             continue
         t1 = time.perf_counter()
@@ -901,7 +923,7 @@ def main(argv=None) -> int:
         print(f"  {proc.name}: {time.perf_counter() - t1:.1f} s", file=sys.stderr)
     summ = summary(results)
     print_report(results, summ)
-    rep = ude_report(results)
+    rep = ude_report(results, FROM_DATA_TARGETS if args.from_data else TARGETS)
     print_ude_report(rep)
     elapsed = time.perf_counter() - t0
     if skipped:
