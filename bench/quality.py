@@ -99,7 +99,8 @@ def _response(plant, w):
 
 
 def gap_weight(model, other, source: str):
-    """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale.
+    """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale,
+    with ``gain_max`` the largest ``|other/model|`` there (at least 1).
 
     With the half rule, ``other`` is the process reduced (what a user who reduced it has); from data, the
     higher-order fit of the same record.
@@ -110,8 +111,11 @@ def gap_weight(model, other, source: str):
     from tuning.design import time_scale
 
     w = np.logspace(-3, 3, 600) / time_scale(model)
-    gap = np.abs(_response(other, w) / _response(model, w) - 1.0)
-    return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source)
+    ratio = _response(other, w) / _response(model, w)
+    gap = np.abs(ratio - 1.0)
+    # and the largest |other/model| (1 where the reduction dropped lags only): the design's lens, not the whole disk
+    return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source,
+                      gain_max=max(1.0, float(np.max(np.abs(ratio)))))
 
 
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):

@@ -144,4 +144,19 @@ def test_step_test_and_gap_weight():
     assert abs(float(np.mean(data.y[late])) - 2.0) < 0.01  # the static gain, noise averaged out
     assert float(np.std(data.y[late])) == pytest.approx(0.005 * 2.0, rel=0.2)
     w = gap_weight(half_rule(proc, 1), proc, "test")
-    assert max(w.weight_table[1]) < 1e-9
+    assert max(w.weight_table[1]) < 1e-9 and w.gain_max == 1.0
+    # 1/(s+1)^4 to SOPTD: |P_true/P_model| = sqrt(1 + 2.25 w^2)/(1 + w^2)^1.5 <= 1 (lags dropped): gain_max 1
+    ex2 = TrueProcess("ex2", "paper", 1.0, (1.0,) * 4, 0.0)
+    assert gap_weight(half_rule(ex2, 2), ex2, "test").gain_max == 1.0
+
+
+def test_from_data_identifies_as_a_user_does():
+    # --from-data fits with structure auto: the step test of e^-s/(s+1) gives its FOPTD (static gain 1 within 2 %,
+    # the 0.5 % noise; the delay within a tenth of the lag) and the identification's unmodelled bound.
+    from bench.quality import fitted_model
+
+    proc = TrueProcess("foptd T=1", "balanced", 1.0, (1.0,), 1.0)
+    model, um, info = fitted_model(proc, 1)
+    assert info["structure"] == "foptd" and "lowest BIC" in info["reason"]
+    assert model.b0 / model.a0 == pytest.approx(1.0, rel=0.02) and model.L == pytest.approx(1.0, abs=0.1)
+    assert um.source == "identification" and "unmodelled_tau" in info

@@ -146,6 +146,44 @@ def test_unmodelled_weight_holds_the_worst_case_ms():
         Unmodelled(lag_s=-1.0)
 
 
+def test_worst_return_over_the_lens_is_the_brute_force_minimum():
+    """``min |1 + L z|`` over ``|z - 1| <= W, |z| <= g`` against a dense sampling of that set (polar grid of the
+    disk, points outside ``|z| <= g`` dropped): equal within the grid's resolution (radius W/400, angle 2pi/1440,
+    so within 0.01 W |L|); without ``gain_max`` it is ``|1 + L| - W |L|``; the lens is never above the disk."""
+    from tuning.unmodelled import worst_return
+
+    rng = np.random.default_rng(3)
+    Ls = (rng.uniform(-2.0, 1.0, 40) + 1j * rng.uniform(-2.0, 1.0, 40))
+    Ws = rng.uniform(0.05, 1.5, 40)
+    r = np.linspace(0.0, 1.0, 401)[:, None]
+    th = np.linspace(0.0, 2 * np.pi, 1441)[None, :]
+    for g in (1.0, 1.2):
+        got = worst_return(Ls, Ws, g)
+        disk = worst_return(Ls, Ws)
+        np.testing.assert_allclose(disk, np.maximum(np.abs(1 + Ls) - Ws * np.abs(Ls), 0.0), rtol=1e-12)
+        assert np.all(got >= disk - 1e-12)
+        for L, W, v in zip(Ls, Ws, got):
+            z = (1.0 + W * r * np.exp(1j * th)).ravel()
+            z = z[np.abs(z) <= g]
+            assert z.size, (L, W, g)
+            brute = float(np.min(np.abs(1.0 + L * z)))
+            assert brute - 0.01 * W * abs(L) <= v <= brute + 1e-9, (L, W, g, v, brute)
+
+
+def test_gain_max_cuts_the_worst_case_and_is_checked():
+    # model/(0.5 s + 1) is in the lens with gain_max 1 (a lag only attenuates): the lens's worst case still holds it
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    disk = Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]))
+    lens = Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]), gain_max=1.0)
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), unmodelled=lens)
+    assert d.optimization["feasible"] and d.optimization["unmodelled"]["gain_max"] == 1.0
+    assert worst_case(model, d.pid, lens)["Ms_wc"] <= 1.4 * 1.002
+    assert worst_case(model, d.pid, lens)["Ms_wc"] <= worst_case(model, d.pid, disk)["Ms_wc"]
+    assert dense(perturbed(model, 0.5), d.pid)["Ms"] <= 1.4 * 1.002
+    with pytest.raises(SpecError, match="gain_max"):
+        Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]), gain_max=0.0)
+
+
 def test_pipeline_passes_one_problem():
     from assistant.pipeline import DefaultPipeline, DesignSettings
     from tuning import Constraints

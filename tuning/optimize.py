@@ -156,6 +156,7 @@ class _CornerSet:
 
     logw: list = field(default_factory=list)
     W: np.ndarray | None = None  # |W(jw)| of a multiplicative unmodelled-dynamics weight on the grid, or None
+    gain_max: float | None = None  # with W: |P_true/P| <= gain_max (the lens of tuning.unmodelled), or None
     dc_noise: np.ndarray = field(default_factory=lambda: np.zeros(1))  # per corner 1/|P(0)|: |C S(w -> 0)| with integral action
 
     @classmethod
@@ -166,7 +167,8 @@ class _CornerSet:
         W = None if unmodelled is None else unmodelled.weight_mag(w)
         dc = np.array([abs(float(c.model.den[-1]) / float(c.model.num[-1])) if c.model.num[-1] != 0 else 0.0
                        for c in corners])
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, dc)
+        g = None if unmodelled is None or W is None else unmodelled.gain_max
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, dc)
 
 
 _REFINE = 16
@@ -329,10 +331,22 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     band = cs.band
     nc = Lj.shape[0]
     # A multiplicative weight W: the worst case over |Delta| <= |W| is |S|/(1 - |W T|) (and |C S| likewise).
-    wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S))[:, band]
-    parts = [1.0 - aS[:, band] / lim.ms_max - wt]
+    if cs.W is not None and cs.gain_max is not None:
+        # the lens: 1 - |S| (1/Ms + ...) - ... with |1 + L| - |W L| replaced by the worst return difference D,
+        # i.e. |S| (D - 1/Ms) >= 0 (the disk's form exactly when D = |1 + L| - |W L|)
+        from tuning.unmodelled import worst_return
+
+        aSb = aS[:, band]
+        D = worst_return(Lj[:, band], cs.W[band], cs.gain_max)
+        parts = [aSb * D - aSb / lim.ms_max]
+        if math.isfinite(lim.noise_max_V):
+            parts.append(aSb * D - aCS[:, band] * lim.q_rad / lim.noise_max_V)
+    else:
+        wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S))[:, band]
+        parts = [1.0 - aS[:, band] / lim.ms_max - wt]
+        if math.isfinite(lim.noise_max_V):
+            parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V - wt)
     if math.isfinite(lim.noise_max_V):
-        parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V - wt)
         parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
         dc = 1.0 - cs.dc_noise * lim.q_rad / lim.noise_max_V
         if np.any(dc < -_SLACK * 0.1):

@@ -10,7 +10,10 @@ user can give (``mavtune design --unmodelled-lag TAU``):
 - ``weight``: a multiplicative uncertainty ``P_true = P (1 + Delta)``, ``|Delta(jw)| <= |W(jw)|``
   with ``W = num/den``; the design holds the worst case ``|S| / (1 - |W T|) <= Ms_max``
   and ``|C S| / (1 - |W T|)`` within the noise bound at every frequency (robust stability:
-  ``|W T| < 1``).
+  ``|W T| < 1``). With ``gain_max`` as well (``|P_true / P| <= gain_max`` at every frequency: what the model
+  leaves out never amplifies by more than that, e.g. 1 for lags it dropped), the set is the lens
+  ``{z = 1 + Delta: |z - 1| <= |W|, |z| <= gain_max}`` and the worst case is ``1 / min |1 + L z|`` over it
+  (:func:`worst_return`), at most the disk's.
 """
 
 from __future__ import annotations
@@ -23,7 +26,7 @@ import numpy as np
 
 from tuning.errors import SpecError
 
-__all__ = ["Unmodelled", "LaggedPlant", "perturbed", "worst_case"]
+__all__ = ["Unmodelled", "LaggedPlant", "perturbed", "worst_case", "worst_return"]
 
 
 @dataclass(frozen=True)
@@ -47,6 +50,10 @@ class Unmodelled:
         The lag is part of the model's delay (a reduction moved it there: Skogestad's half rule,
         an FOPTD fit of a higher-order step response): the perturbed process is
         ``model e^{lag s} / (lag s + 1)``, the delay less ``lag``. Default False (the lag comes on top).
+    gain_max : float or None, optional
+        With a weight: ``|P_true(jw) / P(jw)| <= gain_max`` at every frequency (> 0; 1 when what the model
+        leaves out are lags, which only attenuate). The weight's disk is then cut to the lens of module doc.
+        Default ``None``: no such bound (the whole disk).
     """
 
     lag_s: float | None = None
@@ -54,8 +61,14 @@ class Unmodelled:
     source: str = "user"
     lag_in_delay: bool = False
     weight_table: tuple | None = None
+    gain_max: float | None = None
 
     def __post_init__(self) -> None:
+        if self.gain_max is not None:
+            g = self.gain_max
+            if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g <= 0:
+                raise SpecError(f"gain_max (the bound of |P_true/P|) must be a number > 0, got {g!r}")
+            object.__setattr__(self, "gain_max", float(g))
         if self.lag_s is not None:
             v = self.lag_s
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v <= 0:
@@ -115,7 +128,7 @@ class Unmodelled:
         return {"lag_s": self.lag_s, "weight": None if self.weight is None else [list(self.weight[0]), list(self.weight[1])],
                 "weight_table": None if self.weight_table is None else [list(self.weight_table[0]),
                                                                         list(self.weight_table[1])],
-                "lag_in_delay": self.lag_in_delay, "source": self.source}
+                "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max, "source": self.source}
 
 
 @dataclass(frozen=True)
@@ -138,6 +151,53 @@ def perturbed(model: Any, lag_s: float, name: str = "", *, lag_in_delay: bool = 
     return LaggedPlant(tuple(float(c) for c in model.num), tuple(float(c) for c in den), L, name)
 
 
+def worst_return(Lj: np.ndarray, W: np.ndarray, gain_max: float | None = None) -> np.ndarray:
+    """``min |1 + L z|`` over the uncertainty set at each frequency: the worst return difference.
+
+    ``z = P_true / P`` lies in the disk ``|z - 1| <= W`` and, with ``gain_max``, in ``|z| <= gain_max`` too.
+    ``|1 + L z| = |L| |z - p|`` with ``p = -1/L``: the distance from ``p`` to the set (a disk, or the lens of
+    two disks: the projection onto either disk when it lies in the other, else the nearer corner of the
+    lens), 0 where ``p`` is inside. Without ``gain_max`` it is ``|1 + L| - W |L|`` (clipped at 0).
+
+    Parameters
+    ----------
+    Lj : ndarray of complex
+        The nominal loop ``L(jw)``.
+    W : ndarray
+        ``|W(jw)|`` on the same frequencies.
+    gain_max : float or None, optional
+        Bound of ``|z|``; None: the disk alone.
+
+    Returns
+    -------
+    ndarray
+        ``min |1 + L z|`` per frequency (>= 0).
+    """
+    Lj = np.asarray(Lj, dtype=complex)
+    W = np.broadcast_to(np.asarray(W, dtype=float), Lj.shape)
+    aL = np.abs(Lj)
+    if gain_max is None:
+        return np.maximum(np.abs(1.0 + Lj) - W * aL, 0.0)
+    g = float(gain_max)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = np.where(aL > 0, -1.0 / np.where(aL > 0, Lj, 1.0), -np.inf + 0j)
+    a, b = np.abs(p - 1.0), np.abs(p)
+    in_a, in_b = a <= W, b <= g
+    proj_a = np.where(in_a, p, 1.0 + W * (p - 1.0) / np.where(a > 0, a, 1.0))
+    proj_b = np.where(in_b, p, g * p / np.where(b > 0, b, 1.0))
+    d_a = np.where(np.abs(proj_a) <= g * (1.0 + 1e-12), np.abs(p - proj_a), np.inf)
+    d_b = np.where(np.abs(proj_b - 1.0) <= W * (1.0 + 1e-12), np.abs(p - proj_b), np.inf)
+    x = (1.0 + g * g - W * W) / 2.0  # the circles' crossings x +- jh (centres 0 and 1)
+    h2 = g * g - x * x
+    h = np.sqrt(np.maximum(h2, 0.0))
+    d_c = np.where(h2 >= 0.0, np.minimum(np.abs(p - (x + 1j * h)), np.abs(p - (x - 1j * h))), np.inf)
+    d = np.minimum(np.minimum(d_a, d_b), d_c)
+    if np.any(~np.isfinite(d) & ~(in_a & in_b)):  # disjoint disks (g + W < 1) or one inside the other
+        d = np.where(np.isfinite(d), d, np.maximum(a - W, b - g))
+    d = np.where(in_a & in_b, 0.0, d)
+    return np.where(np.isfinite(aL), aL * d, np.inf)
+
+
 def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 5000) -> dict[str, float]:
     """Worst case of Ms and the noise gain over the weight's set ``P (1 + Delta)``, ``|Delta| <= |W|``.
 
@@ -156,6 +216,11 @@ def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 50
     W = unmodelled.weight_mag(omega)
     wt = np.zeros_like(omega) if W is None else W * np.abs(Lj * S)
     wt_max = float(np.max(wt))
+    if W is not None and unmodelled.gain_max is not None:
+        D = worst_return(Lj, W, unmodelled.gain_max)
+        if not np.all(D > 0.0):
+            return {"Ms_wc": math.inf, "noise_gain_wc": math.inf, "WT_max": wt_max}
+        return {"Ms_wc": float(np.max(1.0 / D)), "noise_gain_wc": float(np.max(np.abs(Lj / P) / D)), "WT_max": wt_max}
     if wt_max >= 1.0:
         return {"Ms_wc": math.inf, "noise_gain_wc": math.inf, "WT_max": wt_max}
     return {"Ms_wc": float(np.max(np.abs(S) / (1.0 - wt))), "noise_gain_wc": float(np.max(np.abs(Lj / P * S) / (1.0 - wt))),
