@@ -161,7 +161,8 @@ def fitted_model(proc: TrueProcess, order: int):
             "fit_r2": main.fit_r2, "model": main.model.describe(), "warnings": list(main.warnings)[:3]}
     reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
-        um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification")
+        um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification",
+                        gain_max=reported.get("gain_max") if reported.get("weight") is not None else None)
         info["unmodelled_tau"] = reported.get("tau")
     else:
         other = fit_axis(data, "soptd" if structure == "foptd" else "foptd", **opts)

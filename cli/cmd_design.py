@@ -157,7 +157,8 @@ def _unmodelled_of(data):
     if not isinstance(u, dict) or not ({"lag_s", "weight"} & set(u)):
         raise CliError("--model-file: 'unmodelled' must be an object with lag_s (s) and/or weight ([num, den])")
     try:
-        return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), source="model file")
+        gain_max = u.get("gain_max") if u.get("weight") is not None else None
+        return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), gain_max=gain_max, source="model file")
     except SpecError as exc:
         raise CliError(f"--model-file: unmodelled: {exc}") from None
 

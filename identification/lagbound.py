@@ -131,7 +131,8 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         ``gain_ratio`` (``k``), ``band`` ([w_min, w_max] rad/s), ``max_rel_error`` (the largest
         ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is better by BIC, with its residual's
         effective sample size), and the reference: ``reference_lag`` (s, its ``tau``), ``reference_lags``
-        (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by output error).
+        (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by output error);
+        ``gain_max`` with the weight ``max(1, k)``, the bound of ``|G_ref/G|`` (its lags only attenuate), else None.
     """
     oe = _OutputError(held, spans, t, y, dt, steps)
     den = np.asarray(model.den, dtype=float)
@@ -175,7 +176,7 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
     w = _band(model, dt, t_scale)
     # lag_s / weight: the bound in tuning.Unmodelled's terms (what `mavtune design --model-file` reads)
-    out: dict[str, Any] = {"lag_s": None, "weight": None, "source": "identification",
+    out: dict[str, Any] = {"lag_s": None, "weight": None, "gain_max": None, "source": "identification",
                            "kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
                            "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
                            "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
@@ -193,4 +194,6 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         # the multiplicative weight W = tau_u s/(tau_u s + 1) itself: it covers the gap (a lag_s corner would be
         # one plant of its set, model/(tau_u s + 1), whose gap to the model is |W| exactly)
         out["weight"] = [[tau_u, 0.0], [tau_u, 1.0]]
+        # |G_ref/G| = k/|tau jw + 1|^m <= k: the lags only attenuate (tuning.Unmodelled's lens, not the whole disk)
+        out["gain_max"] = max(1.0, k)
     return out
