@@ -100,7 +100,8 @@ def _response(plant, w):
 
 def gap_weight(model, other, source: str):
     """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale,
-    with ``gain_max`` the largest ``|other/model|`` there (at least 1).
+    with ``gain_max`` the largest ``|other/model|`` there (at least 1) and ``phase_lag_max`` the most phase lag
+    of ``other`` beyond ``model`` there (at least 0; none from 1.5 rad).
 
     With the half rule, ``other`` is the process reduced (what a user who reduced it has); from data, the
     higher-order fit of the same record.
@@ -113,9 +114,12 @@ def gap_weight(model, other, source: str):
     w = np.logspace(-3, 3, 600) / time_scale(model)
     ratio = _response(other, w) / _response(model, w)
     gap = np.abs(ratio - 1.0)
-    # and the largest |other/model| (1 where the reduction dropped lags only): the design's lens, not the whole disk
+    # and the largest |other/model| (1 where the reduction dropped lags only) and the most phase lag of other
+    # beyond model (0 where the delay took the lags: e^{-tau s} lags more than 1/(tau s + 1)): the design holds
+    # that part of the disk, not the whole
+    lag = max(0.0, -float(np.min(np.unwrap(np.angle(ratio)))))
     return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source,
-                      gain_max=max(1.0, float(np.max(np.abs(ratio)))))
+                      gain_max=max(1.0, float(np.max(np.abs(ratio)))), phase_lag_max=lag if lag < 1.5 else None)
 
 
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
@@ -162,7 +166,8 @@ def fitted_model(proc: TrueProcess, order: int):
     reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
         um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification",
-                        gain_max=reported.get("gain_max") if reported.get("weight") is not None else None)
+                        gain_max=reported.get("gain_max") if reported.get("weight") is not None else None,
+                        phase_lag_max=reported.get("phase_lag_max") if reported.get("weight") is not None else None)
         info["unmodelled_tau"] = reported.get("tau")
     else:
         other = fit_axis(data, "soptd" if structure == "foptd" else "foptd", **opts)

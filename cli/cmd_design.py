@@ -157,8 +157,9 @@ def _unmodelled_of(data):
     if not isinstance(u, dict) or not ({"lag_s", "weight"} & set(u)):
         raise CliError("--model-file: 'unmodelled' must be an object with lag_s (s) and/or weight ([num, den])")
     try:
-        gain_max = u.get("gain_max") if u.get("weight") is not None else None
-        return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), gain_max=gain_max, source="model file")
+        w = u.get("weight") is not None
+        return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), gain_max=u.get("gain_max") if w else None,
+                          phase_lag_max=u.get("phase_lag_max") if w else None, source="model file")
     except SpecError as exc:
         raise CliError(f"--model-file: unmodelled: {exc}") from None
 

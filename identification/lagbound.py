@@ -132,7 +132,9 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         ``|G_ref/(k G) - 1|`` in the band), ``significant`` (the richer fit is better by BIC, with its residual's
         effective sample size), and the reference: ``reference_lag`` (s, its ``tau``), ``reference_lags``
         (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by output error);
-        ``gain_max`` with the weight ``max(1, k)``, the bound of ``|G_ref/G|`` (its lags only attenuate), else None.
+        ``gain_max`` with the weight ``max(1, k)``, the bound of ``|G_ref/G|`` (its lags only attenuate), else None;
+        ``phase_lag_max`` with the weight the most phase lag of ``G_ref`` beyond ``G`` over all frequencies (rad; None
+        without the weight, when the richer fit's delay is the longer or from 1.5 rad).
     """
     oe = _OutputError(held, spans, t, y, dt, steps)
     den = np.asarray(model.den, dtype=float)
@@ -176,7 +178,7 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
     w = _band(model, dt, t_scale)
     # lag_s / weight: the bound in tuning.Unmodelled's terms (what `mavtune design --model-file` reads)
-    out: dict[str, Any] = {"lag_s": None, "weight": None, "gain_max": None, "source": "identification",
+    out: dict[str, Any] = {"lag_s": None, "weight": None, "gain_max": None, "phase_lag_max": None, "source": "identification",
                            "kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
                            "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
                            "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
@@ -196,4 +198,10 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         out["weight"] = [[tau_u, 0.0], [tau_u, 1.0]]
         # |G_ref/G| = k/|tau jw + 1|^m <= k: the lags only attenuate (tuning.Unmodelled's lens, not the whole disk)
         out["gain_max"] = max(1.0, k)
+        # and arg(G_ref/G) = (L - L_ref) w - m atan(tau w) >= -phase_lag_max at every frequency (none when the
+        # richer fit's delay is the longer: its lag then grows without bound)
+        if L_ref <= model.L + 1e-12:
+            w_all = np.geomspace(float(w[0]), float(w[-1]) * 1e3, 2000)
+            lag = max(0.0, -float(np.min((model.L - L_ref) * w_all - m * np.arctan(tau * w_all))))
+            out["phase_lag_max"] = lag if lag < 1.5 else None
     return out

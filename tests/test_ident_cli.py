@@ -140,3 +140,4 @@ def test_identify_open_loop_step_of_example2(tmp_path):
     assert held["weight"] == [[tau_u, 0.0], [tau_u, 1.0]] and held["source"] == "model file", held
     # the lens: |G_ref/G| <= max(1, k) (the richer fit's lags only attenuate), held by the design as given
     assert roll["unmodelled"]["gain_max"] == max(1.0, roll["unmodelled"]["gain_ratio"]) == held["gain_max"], held
+    assert held["phase_lag_max"] == roll["unmodelled"]["phase_lag_max"], held

@@ -147,9 +147,9 @@ def test_unmodelled_weight_holds_the_worst_case_ms():
 
 
 def test_worst_return_over_the_lens_is_the_brute_force_minimum():
-    """``min |1 + L z|`` over ``|z - 1| <= W, |z| <= g`` against a dense sampling of that set (polar grid of the
-    disk, points outside ``|z| <= g`` dropped): equal within the grid's resolution (radius W/400, angle 2pi/1440,
-    so within 0.01 W |L|); without ``gain_max`` it is ``|1 + L| - W |L|``; the lens is never above the disk."""
+    """``min |1 + L z|`` over ``|z - 1| <= W, |z| <= g, arg z >= -phi`` against a dense sampling of that set (polar
+    grid of the disk, points outside the other two dropped): equal within the grid's resolution (radius W/400,
+    angle 2pi/1440, so within 0.01 W |L|); without the bounds it is ``|1 + L| - W |L|``; never above the disk."""
     from tuning.unmodelled import worst_return
 
     rng = np.random.default_rng(3)
@@ -157,14 +157,14 @@ def test_worst_return_over_the_lens_is_the_brute_force_minimum():
     Ws = rng.uniform(0.05, 1.5, 40)
     r = np.linspace(0.0, 1.0, 401)[:, None]
     th = np.linspace(0.0, 2 * np.pi, 1441)[None, :]
-    for g in (1.0, 1.2):
-        got = worst_return(Ls, Ws, g)
+    for g, ph in ((1.0, None), (1.2, None), (None, 0.1), (1.0, 0.0), (1.1, 0.3)):
+        got = worst_return(Ls, Ws, g, ph)
         disk = worst_return(Ls, Ws)
         np.testing.assert_allclose(disk, np.maximum(np.abs(1 + Ls) - Ws * np.abs(Ls), 0.0), rtol=1e-12)
         assert np.all(got >= disk - 1e-12)
         for L, W, v in zip(Ls, Ws, got):
             z = (1.0 + W * r * np.exp(1j * th)).ravel()
-            z = z[np.abs(z) <= g]
+            z = z[(np.abs(z) <= (g or np.inf)) & ((z * np.exp(1j * (ph or 0.0))).imag >= (-np.inf if ph is None else 0.0))]
             assert z.size, (L, W, g)
             brute = float(np.min(np.abs(1.0 + L * z)))
             assert brute - 0.01 * W * abs(L) <= v <= brute + 1e-9, (L, W, g, v, brute)
@@ -182,6 +182,8 @@ def test_gain_max_cuts_the_worst_case_and_is_checked():
     assert dense(perturbed(model, 0.5), d.pid)["Ms"] <= 1.4 * 1.002
     with pytest.raises(SpecError, match="gain_max"):
         Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]), gain_max=0.0)
+    with pytest.raises(SpecError, match="phase_lag_max"):
+        Unmodelled(weight=([0.5, 0.0], [0.5, 1.0]), phase_lag_max=-0.1)
 
 
 def test_pipeline_passes_one_problem():

@@ -157,6 +157,7 @@ class _CornerSet:
     logw: list = field(default_factory=list)
     W: np.ndarray | None = None  # |W(jw)| of a multiplicative unmodelled-dynamics weight on the grid, or None
     gain_max: float | None = None  # with W: |P_true/P| <= gain_max (the lens of tuning.unmodelled), or None
+    phase_lag_max: float | None = None  # with W: arg(P_true/P) >= -phase_lag_max, or None
     dc_noise: np.ndarray = field(default_factory=lambda: np.zeros(1))  # per corner 1/|P(0)|: |C S(w -> 0)| with integral action
 
     @classmethod
@@ -168,7 +169,8 @@ class _CornerSet:
         dc = np.array([abs(float(c.model.den[-1]) / float(c.model.num[-1])) if c.model.num[-1] != 0 else 0.0
                        for c in corners])
         g = None if unmodelled is None or W is None else unmodelled.gain_max
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, dc)
+        ph = None if unmodelled is None or W is None else unmodelled.phase_lag_max
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, ph, dc)
 
 
 _REFINE = 16
@@ -331,13 +333,13 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     band = cs.band
     nc = Lj.shape[0]
     # A multiplicative weight W: the worst case over |Delta| <= |W| is |S|/(1 - |W T|) (and |C S| likewise).
-    if cs.W is not None and cs.gain_max is not None:
+    if cs.W is not None and (cs.gain_max is not None or cs.phase_lag_max is not None):
         # the lens: 1 - |S| (1/Ms + ...) - ... with |1 + L| - |W L| replaced by the worst return difference D,
         # i.e. |S| (D - 1/Ms) >= 0 (the disk's form exactly when D = |1 + L| - |W L|)
         from tuning.unmodelled import worst_return
 
         aSb = aS[:, band]
-        D = worst_return(Lj[:, band], cs.W[band], cs.gain_max)
+        D = worst_return(Lj[:, band], cs.W[band], cs.gain_max, cs.phase_lag_max)
         parts = [aSb * D - aSb / lim.ms_max]
         if math.isfinite(lim.noise_max_V):
             parts.append(aSb * D - aCS[:, band] * lim.q_rad / lim.noise_max_V)

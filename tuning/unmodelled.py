@@ -54,6 +54,11 @@ class Unmodelled:
         With a weight: ``|P_true(jw) / P(jw)| <= gain_max`` at every frequency (> 0; 1 when what the model
         leaves out are lags, which only attenuate). The weight's disk is then cut to the lens of module doc.
         Default ``None``: no such bound (the whole disk).
+    phase_lag_max : float or None, optional
+        With a weight: ``arg(P_true/P) >= -phase_lag_max`` (rad, in [0, pi/2)) at every frequency: the
+        process has at most that much more phase lag than the model (0 where a reduction moved lags into the
+        delay: ``e^{-tau s}`` lags more than ``1/(tau s + 1)``). Cuts the set by the half-plane
+        ``Im(z e^{j phase_lag_max}) >= 0``. Default ``None``: no such bound.
     """
 
     lag_s: float | None = None
@@ -62,8 +67,14 @@ class Unmodelled:
     lag_in_delay: bool = False
     weight_table: tuple | None = None
     gain_max: float | None = None
+    phase_lag_max: float | None = None
 
     def __post_init__(self) -> None:
+        if self.phase_lag_max is not None:
+            ph = self.phase_lag_max
+            if isinstance(ph, bool) or not isinstance(ph, (int, float)) or not 0.0 <= ph < math.pi / 2:
+                raise SpecError(f"phase_lag_max (rad, the most phase lag P_true has beyond P) must be in [0, pi/2), got {ph!r}")
+            object.__setattr__(self, "phase_lag_max", float(ph))
         if self.gain_max is not None:
             g = self.gain_max
             if isinstance(g, bool) or not isinstance(g, (int, float)) or not math.isfinite(g) or g <= 0:
@@ -128,7 +139,8 @@ class Unmodelled:
         return {"lag_s": self.lag_s, "weight": None if self.weight is None else [list(self.weight[0]), list(self.weight[1])],
                 "weight_table": None if self.weight_table is None else [list(self.weight_table[0]),
                                                                         list(self.weight_table[1])],
-                "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max, "source": self.source}
+                "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max,
+                "phase_lag_max": self.phase_lag_max, "source": self.source}
 
 
 @dataclass(frozen=True)
@@ -151,13 +163,16 @@ def perturbed(model: Any, lag_s: float, name: str = "", *, lag_in_delay: bool = 
     return LaggedPlant(tuple(float(c) for c in model.num), tuple(float(c) for c in den), L, name)
 
 
-def worst_return(Lj: np.ndarray, W: np.ndarray, gain_max: float | None = None) -> np.ndarray:
+def worst_return(Lj: np.ndarray, W: np.ndarray, gain_max: float | None = None,
+                 phase_lag_max: float | None = None) -> np.ndarray:
     """``min |1 + L z|`` over the uncertainty set at each frequency: the worst return difference.
 
-    ``z = P_true / P`` lies in the disk ``|z - 1| <= W`` and, with ``gain_max``, in ``|z| <= gain_max`` too.
-    ``|1 + L z| = |L| |z - p|`` with ``p = -1/L``: the distance from ``p`` to the set (a disk, or the lens of
-    two disks: the projection onto either disk when it lies in the other, else the nearer corner of the
-    lens), 0 where ``p`` is inside. Without ``gain_max`` it is ``|1 + L| - W |L|`` (clipped at 0).
+    ``z = P_true / P`` lies in the disk ``|z - 1| <= W``; with ``gain_max`` also in ``|z| <= gain_max``, with
+    ``phase_lag_max`` (``phi``) also in the half-plane ``Im(z e^{j phi}) >= 0`` (``arg z >= -phi``).
+    ``|1 + L z| = |L| |z - p|`` with ``p = -1/L``: the distance from ``p`` to the set, a convex intersection, so
+    the nearest point is ``p`` itself (inside: 0), its projection onto one of the sets lying in the others, or a
+    corner where two boundaries cross lying in the third. Without either bound it is ``|1 + L| - W |L|``
+    (clipped at 0).
 
     Parameters
     ----------
@@ -166,7 +181,9 @@ def worst_return(Lj: np.ndarray, W: np.ndarray, gain_max: float | None = None) -
     W : ndarray
         ``|W(jw)|`` on the same frequencies.
     gain_max : float or None, optional
-        Bound of ``|z|``; None: the disk alone.
+        Bound of ``|z|``; None: none.
+    phase_lag_max : float or None, optional
+        Bound of ``-arg z`` (rad); None: none.
 
     Returns
     -------
@@ -176,26 +193,58 @@ def worst_return(Lj: np.ndarray, W: np.ndarray, gain_max: float | None = None) -
     Lj = np.asarray(Lj, dtype=complex)
     W = np.broadcast_to(np.asarray(W, dtype=float), Lj.shape)
     aL = np.abs(Lj)
-    if gain_max is None:
+    if gain_max is None and phase_lag_max is None:
         return np.maximum(np.abs(1.0 + Lj) - W * aL, 0.0)
-    g = float(gain_max)
+    g = math.inf if gain_max is None else float(gain_max)
+    rot = None if phase_lag_max is None else complex(math.cos(phase_lag_max), math.sin(phase_lag_max))
+    tol = 1e-9
     with np.errstate(divide="ignore", invalid="ignore"):
-        p = np.where(aL > 0, -1.0 / np.where(aL > 0, Lj, 1.0), -np.inf + 0j)
-    a, b = np.abs(p - 1.0), np.abs(p)
-    in_a, in_b = a <= W, b <= g
-    proj_a = np.where(in_a, p, 1.0 + W * (p - 1.0) / np.where(a > 0, a, 1.0))
-    proj_b = np.where(in_b, p, g * p / np.where(b > 0, b, 1.0))
-    d_a = np.where(np.abs(proj_a) <= g * (1.0 + 1e-12), np.abs(p - proj_a), np.inf)
-    d_b = np.where(np.abs(proj_b - 1.0) <= W * (1.0 + 1e-12), np.abs(p - proj_b), np.inf)
-    x = (1.0 + g * g - W * W) / 2.0  # the circles' crossings x +- jh (centres 0 and 1)
-    h2 = g * g - x * x
-    h = np.sqrt(np.maximum(h2, 0.0))
-    d_c = np.where(h2 >= 0.0, np.minimum(np.abs(p - (x + 1j * h)), np.abs(p - (x - 1j * h))), np.inf)
-    d = np.minimum(np.minimum(d_a, d_b), d_c)
-    if np.any(~np.isfinite(d) & ~(in_a & in_b)):  # disjoint disks (g + W < 1) or one inside the other
-        d = np.where(np.isfinite(d), d, np.maximum(a - W, b - g))
-    d = np.where(in_a & in_b, 0.0, d)
-    return np.where(np.isfinite(aL), aL * d, np.inf)
+        p = -1.0 / np.where(aL > 0, Lj, 1e-300)
+
+    def in_a(z):
+        return np.abs(z - 1.0) <= W * (1.0 + tol) + tol
+
+    def in_b(z):
+        return np.abs(z) <= g * (1.0 + tol) + tol
+
+    def in_h(z):
+        return np.ones(z.shape, dtype=bool) if rot is None else (z * rot).imag >= -tol * np.maximum(1.0, np.abs(z))
+
+    def cand(z, ok):
+        return np.where(ok, np.abs(p - z), np.inf)
+
+    a_d = np.abs(p - 1.0)
+    proj_a = np.where(a_d <= W, p, 1.0 + W * (p - 1.0) / np.where(a_d > 0, a_d, 1.0))
+    best = cand(proj_a, in_b(proj_a) & in_h(proj_a))
+    if math.isfinite(g):
+        b_d = np.abs(p)
+        proj_b = np.where(b_d <= g, p, g * p / np.where(b_d > 0, b_d, 1.0))
+        best = np.minimum(best, cand(proj_b, in_a(proj_b) & in_h(proj_b)))
+        x = (1.0 + g * g - W * W) / 2.0  # the circles' crossings x +- jh (centres 0 and 1)
+        h2 = g * g - x * x
+        h = np.sqrt(np.maximum(h2, 0.0))
+        for c in (x + 1j * h, x - 1j * h):
+            best = np.minimum(best, cand(c, (h2 >= 0.0) & in_h(c)))
+    if rot is not None:
+        u = np.conj(rot)  # the boundary line: z = t u, t real (u = e^{-j phi})
+        t_p = (p * np.conj(u)).real
+        proj_h = np.where((p * rot).imag >= 0.0, p, t_p * u)
+        best = np.minimum(best, cand(proj_h, in_a(proj_h) & in_b(proj_h)))
+        # the line crosses circle A (|t u - 1| = W): t^2 - 2 t Re(u) + 1 - W^2 = 0
+        disc = u.real ** 2 - (1.0 - W * W)
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        for t in (u.real + sq, u.real - sq):
+            c = t * u
+            best = np.minimum(best, cand(c, (disc >= 0.0) & in_b(c)))
+        if math.isfinite(g):
+            for t in (g, -g):
+                c = np.full(p.shape, t * u)
+                best = np.minimum(best, cand(c, in_a(c)))
+    inside = in_a(p) & in_b(p) & in_h(p)
+    best = np.where(inside, 0.0, best)
+    if np.any(~np.isfinite(best)):  # an empty intersection (bounds that contradict each other): the disk alone
+        best = np.where(np.isfinite(best), best, np.maximum(a_d - W, 0.0))
+    return np.where(np.isfinite(aL), aL * best, np.inf)
 
 
 def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 5000) -> dict[str, float]:
@@ -216,8 +265,8 @@ def worst_case(model: Any, pid: Any, unmodelled: Unmodelled, *, points: int = 50
     W = unmodelled.weight_mag(omega)
     wt = np.zeros_like(omega) if W is None else W * np.abs(Lj * S)
     wt_max = float(np.max(wt))
-    if W is not None and unmodelled.gain_max is not None:
-        D = worst_return(Lj, W, unmodelled.gain_max)
+    if W is not None and (unmodelled.gain_max is not None or unmodelled.phase_lag_max is not None):
+        D = worst_return(Lj, W, unmodelled.gain_max, unmodelled.phase_lag_max)
         if not np.all(D > 0.0):
             return {"Ms_wc": math.inf, "noise_gain_wc": math.inf, "WT_max": wt_max}
         return {"Ms_wc": float(np.max(1.0 / D)), "noise_gain_wc": float(np.max(np.abs(Lj / P) / D)), "WT_max": wt_max}
