@@ -244,7 +244,18 @@ def gate(gains: Mapping[str, float], margins: Any, constraints: Constraints, axi
         return problems + ["margins could not be computed on the identified model"]
     if not margins.stable:
         return problems + ["closed loop unstable on the identified model with its true delay"]
-    return problems + [f"{f} on the identified model" for f in constraints.margin_failures(margins, rtol=GATE_RTOL)]
+    return problems + [f"{f} on the identified model{_option_of(f)}"
+                       for f in constraints.margin_failures(margins, rtol=GATE_RTOL)]
+
+
+#: The tune option that sets each gate bound (named in a refusal, so the user knows what to change).
+_GATE_OPTIONS = (("PM ", "--pm-min"), ("DM ", "--dm-min"), ("GM_", "--gm-min"), ("Ms ", "--ms-max"),
+                 ("noise ", "--noise-max"), ("effort_noise ", "--noise-max"))
+
+
+def _option_of(failure: str) -> str:
+    """`` (bound: --option)`` for a margin failure of :meth:`tuning.search.Constraints.margin_failures`."""
+    return next((f" (bound: {opt})" for prefix, opt in _GATE_OPTIONS if failure.startswith(prefix)), "")
 
 
 def relaxed(constraints: Constraints, *endpoints: Any) -> Constraints:

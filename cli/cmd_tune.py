@@ -12,6 +12,7 @@ import sys
 import time
 from contextlib import contextmanager
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any, Iterator
 
 from cli.common import CliError, add_json_flag, emit_json, first_line, status
@@ -185,6 +186,26 @@ def check_options(options: dict[str, Any], *, cross: bool = True) -> None:
                        "leave --robust out or use --method ude-opt")
 
 
+def margin_floors(options: Mapping[str, Any]) -> tuple[float, float]:
+    """The PM (deg) and GM floors of a session: ``--pm-min``/``--gm-min``, or those an ``--ms-max`` implies.
+
+    A given ``--ms-max`` without ``--pm-min`` (``--gm-min``) lowers the default floor to the margin
+    every loop within that Ms has (``tuning.search.margins_of_ms``), so the default 30 deg does not
+    silently override the user's robustness bound; a floor the user gave is kept as given.
+    """
+    from tuning.search import margins_of_ms
+
+    given = options.get("given", frozenset())
+    pm_min, gm_min = float(options["pm_min"]), float(options["gm_min"])
+    if "ms_max" in given:
+        pm_ms, gm_ms = margins_of_ms(float(options["ms_max"]))
+        if "pm_min" not in given:
+            pm_min = min(pm_min, pm_ms)
+        if "gm_min" not in given:
+            gm_min = max(1.0, min(gm_min, gm_ms))
+    return pm_min, gm_min
+
+
 def session_config(options: dict[str, Any]) -> Any:
     """The generic session config and design settings of resolved tune ``options`` (a vehicle may adapt them)."""
     from assistant.evaluation import KeepCriteria
@@ -198,8 +219,9 @@ def session_config(options: dict[str, Any]) -> Any:
     try:
         settings = design_settings(options)
         # ONE rule set: the automatic design searches under it and the gate checks it.
-        constraints = Constraints(pm_min_deg=float(options["pm_min"]), dm_min_s=float(options["dm_min"] or 0.0),
-                                  gm_min=float(options["gm_min"]), ms_max=float(options["ms_max"]),
+        pm_min, gm_min = margin_floors(options)
+        constraints = Constraints(pm_min_deg=pm_min, dm_min_s=float(options["dm_min"] or 0.0),
+                                  gm_min=gm_min, ms_max=float(options["ms_max"]),
                                   noise_max_V=noise_max, effort_noise_max_V=noise_max)
         extra: dict[str, Any] = {} if options["timeout"] is None else {"timeout_s": float(options["timeout"])}
         config = SessionConfig(axes=axes, concurrent=not options["sequential"], dry_run=bool(options["dry_run"]),

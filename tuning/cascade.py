@@ -33,7 +33,7 @@ import math
 from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass, field, replace
 from functools import lru_cache
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -49,6 +49,9 @@ __all__ = [
     "CascadeMargins",
     "CascadeResponse",
     "LoopDivergedError",
+    "RefineLimits",
+    "Refined",
+    "TestShape",
     "RatePlant",
     "controller_response",
     "discrete_loop_response",
@@ -58,6 +61,8 @@ __all__ = [
     "lowpass1",
     "map_design",
     "margins",
+    "noise_gain",
+    "refine",
     "settles",
     "simulate",
 ]
@@ -763,3 +768,265 @@ def map_design(pid: Mapping[str, float], current: CascadeGains, form: CascadeFor
     if err > 0.05:
         notes.append(f"the cascade matches C_y only within {err:.0%} over {w[0]:.3g}-{w[-1]:.3g} rad/s")
     return CascadeMapping(gains=gains, fit_error=err, band=(float(w[0]), float(w[-1])), notes=notes)
+
+
+# --- refining mapped gains on the firmware's own loop ----------------------------------------------------
+@dataclass(frozen=True)
+class RefineLimits:
+    """The bounds :func:`refine` holds on the firmware's loop (discrete, at the loop rate).
+
+    Parameters
+    ----------
+    ms_max : float
+        Largest ``max|S|`` (> 1).
+    pm_min_deg : float
+        Smallest phase margin, deg.
+    gm_min : float
+        Smallest (upper) gain margin factor (>= 1).
+    dm_min_s : float
+        Smallest delay margin, s.
+    noise_max : float or None
+        Largest noise gain (:func:`noise_gain`, output per rad/s of gyro noise); ``None``: none.
+    iae_max : float or None
+        Largest set-point IAE of the simulated test (rad·s per rad); ``None``: none.
+    """
+
+    ms_max: float
+    pm_min_deg: float
+    gm_min: float = 1.0
+    dm_min_s: float = 0.0
+    noise_max: float | None = None
+    iae_max: float | None = None
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.ms_max) and self.ms_max > 1):
+            raise SpecError(f"ms_max must be a finite number > 1, got {self.ms_max!r}")
+        if not (math.isfinite(self.pm_min_deg) and 0 <= self.pm_min_deg < 90):
+            raise SpecError(f"pm_min_deg must be in [0, 90) deg, got {self.pm_min_deg!r}")
+        if not (math.isfinite(self.gm_min) and self.gm_min >= 1):
+            raise SpecError(f"gm_min must be a factor >= 1, got {self.gm_min!r}")
+        if not (math.isfinite(self.dm_min_s) and self.dm_min_s >= 0):
+            raise SpecError(f"dm_min_s must be >= 0 s, got {self.dm_min_s!r}")
+
+
+@dataclass(frozen=True)
+class TestShape:
+    """The test :func:`refine` scores: a set-point step of ``amplitude`` rad held ``hold`` s, level ``back`` s, then
+    a torque step of ``dist`` (output units) held ``disturb`` s; starts after ``lead`` s."""
+
+    amplitude: float = math.radians(10.0)
+    hold: float = 1.5
+    back: float = 1.5
+    dist: float = 0.05
+    disturb: float = 2.5
+    lead: float = 0.1
+
+    def run(self, p: RatePlant, g: CascadeGains, form: CascadeForm) -> tuple[float, float, float]:
+        """``(IAE, IAE_d, overshoot %)`` of the test on ``p``, as ``assistant.evaluation.measure`` defines them.
+
+        IAE of ``r - y`` per rad of ``amplitude`` from the step to the torque step (up and back), IAE_d
+        per output unit of ``dist`` from the torque step to its end, overshoot over the step part.
+        """
+        from tuning.performance import window_indices
+
+        t_back = self.lead + self.hold
+        t_dist = t_back + self.back
+        t_off = t_dist + self.disturb
+        sim = simulate(p, g, form, t_end=t_off, amplitude=self.amplitude, t_step=self.lead, t_back=t_back,
+                       dist=self.dist, t_dist=t_dist, t_off=t_off)
+        e = sim.r - sim.y
+        sp = (sim.t >= self.lead) & (sim.t < t_dist)
+        dd = (sim.t >= t_dist) & (sim.t < t_off)
+        iae = window_indices(sim.t[sp], e[sp], sim.u[sp], t0=self.lead, scale=abs(self.amplitude)).IAE
+        iae_d = window_indices(sim.t[dd], e[dd], sim.u[dd], t0=t_dist, scale=self.dist).IAE
+        a = abs(self.amplitude)
+        over = max(0.0, float(np.max(math.copysign(1.0, self.amplitude) * (sim.y[sp] - self.amplitude))) / a * 100.0)
+        return float(iae), float(iae_d), over
+
+
+def noise_gain(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, form: CascadeForm,
+               omega: np.ndarray | None = None) -> float:
+    """``max|C_ω S|``: the output per rad/s of gyro noise at its worst frequency (closed loop).
+
+    ``C_ω`` is the controller from the measured rate to ``-u`` (rate P, I, the D term with its
+    filter, the angle loop's share), ``S`` the sensitivity of :func:`discrete_loop_response`.
+    On ``omega`` (rad/s; default a 600-point grid to the Nyquist rate).
+    """
+    p = RatePlant.of(rate_plant)
+    w = _quick_grid(form) if omega is None else np.asarray(omega, dtype=float)
+    s = 1j * w
+    c = _rate_return(g, form, s)
+    ell = discrete_loop_response(p, g, form, w)
+    return float(np.max(np.abs(c / (1.0 + ell))))
+
+
+@lru_cache(maxsize=8)
+def _quick_grid_cached(loop_hz: float) -> np.ndarray:
+    w = np.logspace(math.log10(0.3), math.log10(math.pi * loop_hz * 0.999), 600)
+    w.setflags(write=False)
+    return w
+
+
+def _quick_grid(form: CascadeForm) -> np.ndarray:
+    return _quick_grid_cached(float(form.loop_hz))
+
+
+def _quick_margins(p: RatePlant, g: CascadeGains, form: CascadeForm) -> tuple[float, float, float, float]:
+    """``(Ms, PM deg, GM, DM s)`` of the discrete loop on the 600-point grid, crossings interpolated (for search)."""
+    w = _quick_grid(form)
+    ell = discrete_loop_response(p, g, form, w)
+    ms = float(np.max(1.0 / np.abs(1.0 + ell)))
+    mag = np.abs(ell)
+    pm = dm = math.inf
+    cross = np.nonzero(np.diff(np.sign(mag - 1.0)))[0]
+    for i in cross:
+        f = (1.0 - mag[i]) / (mag[i + 1] - mag[i])
+        z = ell[i] + f * (ell[i + 1] - ell[i])
+        wc = w[i] + f * (w[i + 1] - w[i])
+        pmi = float(np.remainder(np.angle(z, deg=True), 360.0) - 180.0)
+        if abs(pmi) < abs(pm):
+            pm, dm = pmi, math.radians(pmi) / wc
+    gm = math.inf
+    ph = np.angle(-ell)
+    for i in np.nonzero(np.diff(np.sign(ph)))[0]:
+        if np.real(ell[i]) > 0 or abs(ph[i] - ph[i + 1]) > math.pi:
+            continue
+        f = ph[i] / (ph[i] - ph[i + 1])
+        gmi = 1.0 / abs(ell[i] + f * (ell[i + 1] - ell[i]))
+        if abs(math.log(gmi)) < abs(math.log(gm)) if math.isfinite(gm) else True:
+            gm = gmi
+    return ms, pm, gm, dm
+
+
+@dataclass
+class Refined:
+    """:func:`refine`'s result: the gains, their test figures on the nominal plant and the worst margins."""
+
+    gains: CascadeGains
+    IAE: float
+    IAE_d: float
+    overshoot_pct: float
+    Ms: float
+    PM_deg: float
+    GM: float
+    noise: float
+    feasible: bool
+    start: str
+    evaluations: int
+
+    def to_dict(self) -> dict[str, Any]:
+        d = {k: getattr(self, k) for k in ("IAE", "IAE_d", "overshoot_pct", "Ms", "PM_deg", "GM", "noise",
+                                          "feasible", "start", "evaluations")}
+        d["gains"] = self.gains.to_dict()
+        return d
+
+
+def refine(rate_plant: RatePlant | Mapping[str, float], starts: Mapping[str, CascadeGains], form: CascadeForm, *,
+           limits: RefineLimits, bounds: Mapping[str, tuple[float, float]], test: TestShape = TestShape(),
+           plants: tuple[RatePlant | Mapping[str, float], ...] = (), reference: tuple[float, float] | None = None,
+           max_evals: int = 300) -> Refined:
+    """The angle P and rate P/I/D that do the firmware's own test best within ``limits``, from ``starts``.
+
+    The design's controller is mapped onto the cascade only approximately (no set-point weights, a
+    fit of ``C_y`` within some percent), so its predicted figures are not the cascade's. This
+    searches the cascade itself: minimise ``IAE_d/IAE_d0 + IAE/IAE0`` of the simulated test
+    (:class:`TestShape`, ``reference`` = ``(IAE0, IAE_d0)``, default the first start's) with Ms,
+    PM, GM, DM and the noise gain held on the nominal plant and every one of ``plants`` (e.g. the
+    corners of the identified box), and the set-point IAE at most ``limits.iae_max``. Nelder-Mead
+    in the logarithms of ``(ang_p, P, I, D)`` inside ``bounds`` with a penalty, from each start;
+    ``K``, filters and limits are the starts'.
+
+    Parameters
+    ----------
+    rate_plant : RatePlant or mapping
+        The identified rate plant.
+    starts : mapping
+        Name -> gains to start from (e.g. "mapped", "current").
+    form : CascadeForm
+    limits : RefineLimits
+    bounds : mapping
+        ``(lo, hi)`` of ``ang_p``, ``P``, ``I``, ``D``; a bound of 0 below is taken as 1e-6 (logs).
+    test : TestShape, optional
+    plants : tuple, optional
+        Further rate plants the margins must hold on. Default ().
+    reference : (float, float) or None, optional
+        ``(IAE0, IAE_d0)`` the objective is normalised by. Default the first start's figures.
+    max_evals : int, optional
+        Function evaluations per start. Default 300.
+
+    Returns
+    -------
+    Refined
+        The best feasible point found (``feasible`` False: none met the limits; the least violating).
+        Its Ms/PM/GM are :func:`margins` (the full grid) at the worst plant.
+    """
+    from scipy.optimize import minimize
+
+    if not starts:
+        raise SpecError("starts must name at least one gain set")
+    missing = [k for k in ("ang_p", "P", "I", "D") if k not in bounds]
+    if missing:
+        raise SpecError(f"bounds lack {missing}")
+    if max_evals < 1:
+        raise SpecError(f"max_evals must be >= 1, got {max_evals!r}")
+    p0 = RatePlant.of(rate_plant)
+    every = (p0, *(RatePlant.of(q) for q in plants))
+    keys = ("ang_p", "P", "I", "D")
+    lo = np.log([max(bounds[k][0], 1e-6) for k in keys])
+    hi = np.log([max(bounds[k][1], 1e-6) if math.isfinite(bounds[k][1]) else 1e6 for k in keys])
+    first = next(iter(starts.values()))
+    if reference is None:
+        iae0, iaed0, _ = test.run(p0, first, form)
+    else:
+        iae0, iaed0 = reference
+    evals = 0
+
+    def gains_of(x: np.ndarray, base: CascadeGains) -> CascadeGains:
+        v = np.exp(np.clip(x, lo, hi))
+        return replace(base, ang_p=float(v[0]), P=float(v[1]), I=float(v[2]), D=float(v[3]))
+
+    def score(g: CascadeGains) -> tuple[float, float, tuple[float, float, float]]:
+        """(objective, violation, (IAE, IAE_d, overshoot))."""
+        nonlocal evals
+        evals += 1
+        viol = 0.0
+        for q in every:
+            ms, pm, gm, dm = _quick_margins(q, g, form)
+            if not (math.isfinite(ms) and pm > 0 and gm > 1):
+                return math.inf, math.inf, (math.inf, math.inf, math.inf)
+            viol += max(0.0, ms / limits.ms_max - 1.0) + max(0.0, (limits.pm_min_deg - pm) / 90.0)
+            viol += max(0.0, 1.0 - gm / limits.gm_min) + max(0.0, (limits.dm_min_s - dm) / max(limits.dm_min_s, 1e-3))
+        if limits.noise_max is not None:
+            viol += max(0.0, noise_gain(p0, g, form, _quick_grid(form)) / limits.noise_max - 1.0)
+        try:
+            figs = test.run(p0, g, form)
+        except LoopDivergedError:
+            return math.inf, math.inf, (math.inf, math.inf, math.inf)
+        if limits.iae_max is not None:
+            viol += max(0.0, figs[0] / limits.iae_max - 1.0)
+        return figs[1] / iaed0 + figs[0] / iae0, viol, figs
+
+    best: tuple[float, float, CascadeGains, str, tuple[float, float, float]] | None = None
+    for name, base in starts.items():
+        x0 = np.clip(np.log([max(getattr(base, k), 1e-6) for k in keys]), lo, hi)
+
+        def f(x: np.ndarray, base: CascadeGains = base) -> float:
+            obj, viol, _ = score(gains_of(x, base))
+            return obj + 100.0 * viol if math.isfinite(obj) else 1e9
+
+        res = minimize(f, x0, method="Nelder-Mead",
+                       options={"maxfev": max_evals, "xatol": 1e-3, "fatol": 1e-4, "initial_simplex": None})
+        for x in (res.x, x0):
+            g = gains_of(np.asarray(x), base)
+            obj, viol, figs = score(g)
+            cand = (viol, obj, g, name, figs)
+            if best is None or (cand[0], cand[1]) < (best[0], best[1]):
+                best = cand
+    assert best is not None
+    viol, _obj, g, name, figs = best
+    worst = max((margins(q, g, form, discrete=True) for q in every), key=lambda m: m.Ms)
+    pm = min(margins(q, g, form, discrete=True).PM_deg for q in every)
+    gm = min(margins(q, g, form, discrete=True).GM for q in every)
+    return Refined(gains=g, IAE=figs[0], IAE_d=figs[1], overshoot_pct=figs[2], Ms=float(worst.Ms), PM_deg=float(pm),
+                   GM=float(gm), noise=noise_gain(p0, g, form), feasible=bool(viol <= 1e-9), start=name,
+                   evaluations=evals)

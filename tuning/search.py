@@ -23,7 +23,7 @@ from tuning.lmi import Uncertainty, mu_bar
 from tuning.margins import Margins, loop_margins
 from tuning.pid import PID2DOF
 
-__all__ = ["Constraints", "SearchResult", "search_T", "DEFAULT_PM_MIN_DEG", "DEFAULT_GM_MIN", "DEFAULT_DM_MIN_FRACTION",
+__all__ = ["Constraints", "SearchResult", "search_T", "margins_of_ms", "DEFAULT_PM_MIN_DEG", "DEFAULT_GM_MIN", "DEFAULT_DM_MIN_FRACTION",
            "DEFAULT_MS_MAX"]
 
 DEFAULT_PM_MIN_DEG = 30.0
@@ -122,6 +122,18 @@ class Constraints:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+def margins_of_ms(ms_max: float) -> tuple[float, float]:
+    """The phase margin (deg) and gain margin factor every loop with ``max|S| <= ms_max`` has.
+
+    The Nyquist curve stays outside the circle of radius ``1/Ms`` about -1, so
+    ``PM >= 2 asin(1/(2 Ms))`` and ``GM >= Ms/(Ms - 1)`` (Åström & Murray, *Feedback Systems*, §12.2):
+    Ms 1.4 gives 41.8 deg and 3.5, Ms 2 gives 29.0 deg and 2.
+    """
+    if not (math.isfinite(ms_max) and ms_max > 1):
+        raise SpecError(f"ms_max must be a finite number > 1, got {ms_max!r}")
+    return math.degrees(2.0 * math.asin(1.0 / (2.0 * ms_max))), ms_max / (ms_max - 1.0)
 
 
 def _below(value: float, limit: float) -> str:

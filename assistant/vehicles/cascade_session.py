@@ -91,6 +91,8 @@ class CascadePipeline:
         Yaw's own settling time, s; ``None``: ``settings.settling``. Default None.
     retest_r2 : float or None, optional
         A test whose rate fit has R² below this is flown again once (``None``: never). Default None.
+    refine : bool, optional
+        Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
     """
 
     vehicle: Any
@@ -100,6 +102,7 @@ class CascadePipeline:
     min_fit_r2: float = 0.95
     yaw_settling: float | None = None
     retest_r2: float | None = None
+    refine: bool = True
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -228,6 +231,16 @@ class CascadePipeline:
         envelope = abs(self.vehicle.plan.amplitude) * 0.5
         mapping = cascade.map_design(pid, self.firmware.to_gains(axis, current), form, wc=result.margins.wc,
                                      bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
+        refined = self._refine(axis, mapping, model, form, constraints, identified) if self.refine else None
+        if refined is not None and refined.feasible:
+            mapping.gains = refined.gains
+            mapping.notes.append(
+                f"refined on {self.firmware.name}'s own loop (start: {refined.start}): predicted test IAE "
+                f"{refined.IAE:.4g}, IAE_d {refined.IAE_d:.4g}, Ms {refined.Ms:.3g}, PM {refined.PM_deg:.1f} deg, "
+                f"GM {refined.GM:.3g} at the worst plant of the box")
+        elif refined is not None:
+            mapping.notes.append(f"no {self.firmware.name} gains meet the bounds on its own loop with the set-point "
+                                 "tracking of the gains in force; the mapped design is judged as it is")
         params = self.firmware.to_params(axis, mapping.gains)
         problems = self.firmware.check(params)
         if problems and not self.force:
@@ -239,9 +252,47 @@ class CascadePipeline:
         info = result.to_dict()
         info[self.firmware.name] = {"params": dict(params), "notes": notes, "problems": problems,
                                     "fit_error": mapping.fit_error,
+                                    "refined": None if refined is None else refined.to_dict(),
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
+
+    def _refine(self, axis: str, mapping: Any, model: Any, form: Any, constraints: Any, identified: Any) -> Any:
+        """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
+
+        Held on the identified rate plant and, for a robust design, the corners of its 95 % (b0, L)
+        box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than the gains in
+        force, and a predicted set-point IAE no higher than theirs (the cascade applies the
+        set-point through its feedback path: the design's set-point weights are lost in the mapping).
+        """
+        from tuning import cascade
+        from tuning.search import Constraints
+
+        c = constraints if constraints is not None else Constraints()
+        rate = self.rate_models[axis]
+        current = self.firmware.to_gains(axis, self.vehicle.current)
+        plants: tuple[dict[str, float], ...] = ()
+        if self.settings.robust and identified is not None:
+            from assistant.pipeline import identified_box
+
+            (b_lo, b_hi), (l_lo, l_hi) = identified_box(model, identified)
+            plants = tuple({"b0": b, "a0": rate["a0"], "L": L} for b in (b_lo, b_hi) for L in (l_lo, l_hi))
+        plan = self.vehicle.plan
+        test = cascade.TestShape(amplitude=float(plan.amplitude), hold=float(getattr(plan, "hold", 1.5)),
+                                 back=float(getattr(plan, "back", 1.5)), disturb=float(getattr(plan, "disturb", 2.5)),
+                                 dist=abs(self.disturbance_eq.get(axis, 0.05)) or 0.05)
+        p = cascade.RatePlant.of(rate)
+        try:
+            iae0, iaed0, _ = test.run(p, current, form)
+        except cascade.LoopDivergedError:
+            return None  # the gains in force diverge on the model: nothing to hold the new ones to
+        limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
+                                      pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
+                                      dm_min_s=float(c.dm_min_s), noise_max=cascade.noise_gain(p, current, form),
+                                      iae_max=iae0)
+        return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
+                              bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,
+                              reference=(iae0, iaed0))
 
     def _gains(self, axis: str, gains: Mapping[str, float]) -> tuple[dict[str, float], Any, Any]:
         """The axis's full values for ``gains`` (missing ones: the vehicle's current), its cascade gains and form."""
