@@ -115,13 +115,28 @@ def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]
 
 
 def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str, float]) -> dict[str, float]:
-    """Ms, PM, GM of PX4's cascade with ``values`` on the identified rate plant of ``axis`` (discrete, loop rate)."""
+    """Ms, PM, GM and the noise gain of PX4's cascade with ``values`` on the identified rate plant of ``axis``
+    (with its motor lag when identified; discrete, loop rate). ``noise``: ``tuning.cascade.noise_gain``,
+    torque set-point per rad/s of gyro noise at its worst frequency."""
     from assistant.vehicles.px4.firmware import PX4_FIRMWARE
     from tuning import cascade
 
     g = PX4_FIRMWARE.to_gains(axis, values)
-    m = cascade.margins(models[axis], g, PX4_FIRMWARE.form(axis, values), discrete=True)
-    return {"Ms": float(m.Ms), "PM_deg": float(m.PM_deg), "GM": float(m.GM)}
+    form = PX4_FIRMWARE.form(axis, values)
+    m = cascade.margins(models[axis], g, form, discrete=True)
+    return {"Ms": float(m.Ms), "PM_deg": float(m.PM_deg), "GM": float(m.GM),
+            "noise": cascade.noise_gain(models[axis], g, form)}
+
+
+def rate_plants(out: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """The rate plant mavtune's cascade numerics used per axis (with the lag), else the FOPTD of its model."""
+    models = {}
+    for a in AXES:
+        o = out["axes"][a]
+        plant = ((o.get("design") or {}).get("px4") or {}).get("rate_plant")
+        models[a] = ({k: float(plant[k]) for k in ("b0", "a0", "L", "lag") if k in plant} if plant else
+                     {k: float(o["model"][k]) for k in ("b0", "a0", "L")})
+    return models
 
 
 def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, Any]:
@@ -179,26 +194,27 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--speed", type=float, default=5.0, help="SIH speed factor of every run (default 5)")
     ap.add_argument("--reuse", action="store_true",
-                    help="take the autotune and mavtune runs from an incomplete bench/results/px4.json, fly the comparison")
+                    help="take the autotune and mavtune runs from an incomplete bench/results/px4.json, or only the "
+                         "autotune run from a complete one (mavtune flown again), then fly the comparison")
     args = ap.parse_args()
     wall0 = time.monotonic()
     saved = json.loads((ROOT / "bench" / "results" / "px4.json").read_text()) if args.reuse else None
     if saved is not None and saved.get("complete") is not False:
-        print("--reuse: bench/results/px4.json holds no incomplete run", file=sys.stderr)
-        return 2
+        # a complete result: reuse its autotune run only (the gains it wrote, its airborne time), fly mavtune again
+        saved = {"autotune": saved["autotune"], "reused_autotune_only": True}
     at = saved["autotune"] if saved is not None else run_autotune(args.speed)
     print(f"PX4 autotune: {at['tune_s']:.1f} s from the command to 'waiting for disarm', airborne {at['airborne_s']:.1f} s,"
           f" gains written: {at['applied']}", flush=True)
     with tempfile.TemporaryDirectory() as tmp:
-        mt = saved["mavtune"] if saved is not None else run_mavtune(args.speed, Path(tmp), [])
+        mt = saved["mavtune"] if saved is not None and "mavtune" in saved else run_mavtune(args.speed, Path(tmp), [])
         out = mt["out"]
-        models = {a: {k: float(out["axes"][a]["model"][k]) for k in ("b0", "a0", "L")} for a in AXES}
-        defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at["context"]}
+        models = rate_plants(out)
+        defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
         ms_at = min(margins_on(models, a, at_values)["Ms"] for a in AXES)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s, tests {out['vehicle_test_s']:.1f} s; "
               f"autotune's Ms {ms_at:.3f}", flush=True)
-        mt_ms = saved["mavtune_ms"] if saved is not None else run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
+        mt_ms = saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
     out_ms = mt_ms["out"]
     print(f"mavtune --ms-max {ms_at:.3f}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s", flush=True)
     at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
@@ -215,11 +231,11 @@ def main() -> int:
             rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
                          "IAE_d": s["IAE_d"], **m, "airborne_s": airborne[name]})
     print(f"\n{'axis':6} {'gains':17} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'PM deg':>7} "
-          f"{'GM':>6} {'airborne s':>10}")
+          f"{'GM':>6} {'noise':>6} {'airborne s':>10}")
     for r in rows:
         a = "-" if r["airborne_s"] is None else f"{r['airborne_s']:.1f}"
         print(f"{r['axis']:6} {r['gains']:17} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
-              f"{r['Ms']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {a:>10}")
+              f"{r['Ms']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {r['noise']:6.3f} {a:>10}")
     losses = []
     for axis in AXES:
         ref = next(r for r in rows if r["axis"] == axis and r["gains"] == "autotune")
@@ -238,13 +254,14 @@ def main() -> int:
                      + str((o.get("decision") or {}).get("reason", r.get("abort_reason"))) for a, o in r["axes"].items()
                      if a in AXES} for n, r in (("mavtune", out), ("mavtune_ms", out_ms))}
     result = {"speed": args.speed, "altitude_m": ALTITUDE_M,
-              "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline")},
+              "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline", "context") if k in at},
               "mavtune": {"airborne_s": out["flight_s"], "tests_s": out["vehicle_test_s"], "gains": mt["gains"],
                           "wall_s": mt.get("wall_s"), "decisions": decisions["mavtune"]},
               "mavtune_ms": {"ms_max": ms_at, "airborne_s": out_ms["flight_s"], "tests_s": out_ms["vehicle_test_s"],
                              "gains": mt_ms["gains"], "wall_s": mt_ms.get("wall_s"), "decisions": decisions["mavtune_ms"]},
               "models": models, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
-              "compare_airborne_s": cmp_["airborne_s"], "reused_runs": saved is not None, "losses": losses, "wall_s": time.monotonic() - wall0}
+              "compare_airborne_s": cmp_["airborne_s"], "reused_runs": saved is not None,
+              "reused_autotune_only": bool(saved is not None and saved.get("reused_autotune_only")), "losses": losses, "wall_s": time.monotonic() - wall0}
     for k, v in decisions.items():
         print(f"{k}: " + "; ".join(f"{a} {d}" for a, d in v.items()))
     print(f"wrote {_save(result)} ({result['wall_s']:.0f} s wall)")

@@ -12,7 +12,8 @@ rate (:class:`CascadeForm`); the firmware's settings in generic units (:class:`C
 ``D`` acts on the error (ArduPilot AC_PID) or on the measurement (PX4 rate_control: no
 set-point kick); ``K`` multiplies P, I and D, not FF (PX4; ArduPilot has none: K = 1). The
 derivative is a backward difference at the loop rate: half a period of delay on the D term.
-The rate plant is ``b0/(s + a0) e^{-Ls}`` (rad/s² per unit output), the angle its integral.
+The rate plant is ``b0/((s + a0)(lag s + 1)) e^{-Ls}`` (rad/s² per unit output; ``lag`` the
+motor's time constant, 0 for the FOPTD ``b0/(s + a0) e^{-Ls}``), the angle its integral.
 
 - :func:`controller_response`: angle to ``-u`` (linear region), :func:`loop_response`: the loop
   broken at the plant input (continuous filters, the derivative's half period);
@@ -195,24 +196,30 @@ class CascadeGains:
 
 @dataclass(frozen=True)
 class RatePlant:
-    """The rate plant ``b0/(s + a0) e^{-Ls}``: ``b0`` rad/s² per unit output, ``a0`` 1/s, ``L`` s."""
+    """The rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}``: ``b0`` rad/s² per unit output, ``a0`` 1/s, ``L`` s,
+    ``lag`` the actuator's (motor's) first-order time constant, s (0: none, the FOPTD ``b0/(s + a0) e^{-Ls}``)."""
 
     b0: float
     a0: float
     L: float
+    lag: float = 0.0
 
     @classmethod
     def of(cls, plant: "RatePlant | Mapping[str, float]") -> "RatePlant":
-        """From a mapping with ``b0``, ``a0``, ``L`` (or a RatePlant)."""
+        """From a mapping with ``b0``, ``a0``, ``L`` and optionally ``lag`` (or a RatePlant)."""
         if isinstance(plant, RatePlant):
             return plant
         try:
-            out = cls(float(plant["b0"]), float(plant["a0"]), float(plant["L"]))
-        except (KeyError, TypeError, ValueError):
-            raise SpecError(f"rate_plant must give b0, a0, L as numbers, got {plant!r}") from None
-        if not all(math.isfinite(v) for v in (out.b0, out.a0, out.L)) or out.L < 0:
-            raise SpecError(f"rate_plant needs finite b0, a0 and L >= 0, got {plant!r}")
+            out = cls(float(plant["b0"]), float(plant["a0"]), float(plant["L"]), float(plant.get("lag", 0.0)))
+        except (KeyError, TypeError, ValueError, AttributeError):
+            raise SpecError(f"rate_plant must give b0, a0, L (and lag) as numbers, got {plant!r}") from None
+        if not all(math.isfinite(v) for v in (out.b0, out.a0, out.L, out.lag)) or out.L < 0 or out.lag < 0:
+            raise SpecError(f"rate_plant needs finite b0, a0, L >= 0 and lag >= 0, got {plant!r}")
         return out
+
+    def lag_alpha(self, dt: float) -> float:
+        """The lag as the loop's sampled filter ``x += α (u - x)``: ``α = 1 - e^{-dt/lag}`` (1: no lag)."""
+        return 1.0 - math.exp(-dt / self.lag) if self.lag > 0 else 1.0
 
 
 # --- frequency responses ---------------------------------------------------------------------------
@@ -275,7 +282,7 @@ def loop_response(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, 
     """
     p = RatePlant.of(rate_plant)
     s = 1j * np.asarray(omega, dtype=float)
-    G = p.b0 / (s + p.a0) * np.exp(-s * p.L)
+    G = p.b0 / (s + p.a0) * np.exp(-s * p.L) / (p.lag * s + 1.0)
     return _rate_return(g, form, s, angle=angle) * G
 
 
@@ -303,8 +310,8 @@ def discrete_loop_response(rate_plant: RatePlant | Mapping[str, float], g: Casca
                            omega: np.ndarray, *, angle: bool = True) -> np.ndarray:
     """``L(e^{jωT})`` of the loop :func:`simulate` runs (linear region), broken at the plant input.
 
-    Every sample counts: the plant held and discretised (ZOH), ``round(L/T) + 1`` periods of
-    output delay, the measurement of the previous period, the filters and the backward
+    Every sample counts: the plant held and discretised (ZOH; its lag as the sampled filter of
+    :meth:`RatePlant.lag_alpha`), ``round(L/T) + 1`` periods of output delay, the measurement of the previous period, the filters and the backward
     difference as the loop computes them. Parameters as :func:`loop_response`; ``omega`` below
     the Nyquist rate ``π loop_hz``.
     """
@@ -316,7 +323,8 @@ def discrete_loop_response(rate_plant: RatePlant | Mapping[str, float], g: Casca
     ad = math.exp(-p.a0 * dt)
     bd = p.b0 * (1 - ad) / p.a0 if p.a0 != 0 else p.b0 * dt
     # ω seen by the controller (the previous period's) per unit output: delay, ZOH plant, one period
-    om = bd * zi ** (nd + 1) / (1.0 - ad * zi) * zi
+    al = p.lag_alpha(dt)
+    om = bd * zi ** (nd + 1) / (1.0 - ad * zi) * zi * (al / (1.0 - (1.0 - al) * zi))
     th = om * dt / (1.0 - zi)  # θ_k = θ_{k-1} + ω_k dt, seen one period later like ω
     ft = _discrete_lpf1(g.filt_target_hz, dt, zi)
     fe = _discrete_lpf1(g.filt_error_hz, dt, zi)
@@ -578,7 +586,8 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
         dmask[(t >= t_dist) & ((t < t_off) if t_off is not None else True)] = dist
     y, u, w = np.zeros(n), np.zeros(n), np.zeros(n)
     queue = [0.0] * (nd + 1)
-    theta = omega = 0.0
+    theta = omega = u_lag = 0.0
+    al = p.lag_alpha(dt)
     ftgt = err = deriv = integ = 0.0
     om_f = om_f_last = x1 = x2 = 0.0  # filtered gyro, its last value, the biquad's two states (DF2T)
     # K multiplies P, I and D (1.0 * x is exact: ArduPilot's sums are unchanged); D on the measurement is -D
@@ -615,8 +624,8 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
                 integ = max(min(integ + KI * weight * err * dt, imax), -imax)
         u[k] = out
         queue.append(out + dist_l[k])
-        u_del = queue.pop(0)
-        omega = ad * omega + bd * u_del
+        u_lag += al * (queue.pop(0) - u_lag)
+        omega = ad * omega + bd * u_lag
         theta += omega * dt
         y[k] = theta
         w[k] = omega

@@ -93,6 +93,8 @@ class CascadePipeline:
         A test whose rate fit has R² below this is flown again once (``None``: never). Default None.
     refine : bool, optional
         Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
+    fit_lag : bool, optional
+        Also fit the actuator lag of the rate plant (:meth:`_fit_rate`). Default True.
     """
 
     vehicle: Any
@@ -105,6 +107,10 @@ class CascadePipeline:
     refine: bool = True
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
+    design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
+    fit_lag: bool = True
+    rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
+    lag_boxes: dict[int, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict, repr=False)
     designs: dict[str, Any] = field(default_factory=dict)
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
@@ -145,23 +151,56 @@ class CascadePipeline:
             win = (t >= rec.t_dist + 0.4 * (rec.t_off - rec.t_dist)) & (t < rec.t_off)
             if win.sum() < 5:
                 raise ValueError(f"{rec.axis}: too few samples in the torque step")
-            u_delayed = np.interp(t - rate["L"], t, u)
+            u_delayed = np.interp(t - rate["L"], t, _lagged(t, u, rate.get("lag", 0.0)))
             d = (np.gradient(w, t) + rate["a0"] * w) / rate["b0"] - u_delayed
             self.disturbance_eq[rec.axis] = float(np.mean(d[win]))
         return self.disturbance_eq[rec.axis]
 
     def _fit_rate(self, rec: Any) -> dict[str, float]:
-        """The rate plant of ``rec``'s step part (cached per record)."""
-        from identification import fit_axis
+        """The rate plant of ``rec``'s step part (cached per record), with the actuator lag when the data show one.
+
+        The FOPTD fit ``b0/(s + a0) e^{-Ls}`` (the design's structure) takes a motor's first-order lag
+        as dead time, which is right near the crossover of slow gains and wrong for fast ones (the lag
+        costs gain as well as phase): the rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}`` is fitted too,
+        the lag by a profile over :data:`LAG_GRID_S` (the input filtered by the lag, then the FOPTD
+        fit), and kept when BIC prefers it (one parameter more). The cascade numerics (gate,
+        prediction, refinement) use that plant; the design the FOPTD.
+        """
+        from dataclasses import replace as _replace
+
+        from identification import IdentificationError, fit_axis
 
         key = id(rec)
         if key not in self._fits:
-            ident = fit_axis(rec.to_step_data(), "foptd", u_limit=None)
+            data = rec.to_step_data()
+            ident = fit_axis(data, "foptd", u_limit=None)
             m = ident.model
             # the fitted delay is the one after the held samples: add the hold back (the firmware's
             # output is not held at the log's rate)
-            L = float(m.L + ident.extra.get("hold_delay", 0.0))
-            self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
+            hold = float(ident.extra.get("hold_delay", 0.0))
+            foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + hold}
+            rate = dict(foptd)
+            n = int(np.asarray(data.t).size)
+            best = (n * math.log(max(1.0 - float(ident.fit_r2), 1e-12)), 0.0, None)
+            if self.fit_lag and math.isfinite(ident.fit_r2):
+                for lag in LAG_GRID_S:
+                    try:
+                        f = fit_axis(_replace(data, u=_lagged(np.asarray(data.t), np.asarray(data.u), lag)), "foptd",
+                                     u_limit=None)
+                    except (IdentificationError, ValueError):
+                        continue
+                    bic = n * math.log(max(1.0 - float(f.fit_r2), 1e-12)) + math.log(n)
+                    if math.isfinite(bic) and bic < best[0]:
+                        best = (bic, lag, f)
+            if best[2] is not None:
+                f = best[2]
+                rate = {"b0": float(f.model.b0), "a0": float(f.model.a0),
+                        "L": float(f.model.L) + float(f.extra.get("hold_delay", 0.0)), "lag": float(best[1]),
+                        "fit_r2": float(f.fit_r2)}
+                box = ((float(f.b0_ci[0]) / float(f.model.b0), float(f.b0_ci[1]) / float(f.model.b0)),
+                       (float(f.L_ci[0]) - float(f.model.L), float(f.L_ci[1]) - float(f.model.L)))
+                self.lag_boxes[key] = box
+            self._fits[key] = (rec, ident, rate, foptd)
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: Any) -> Measured:
@@ -207,13 +246,18 @@ class CascadePipeline:
                 raise NotIdentifiableError(f"rate-plant fit: {verdict.reason}")
         self.identified[axis] = ident
         self.rate_models[axis] = rate
+        self.design_models[axis] = self._fits[id(rec)][3]
+        if id(rec) in self.lag_boxes:
+            self.rate_boxes[axis] = self.lag_boxes[id(rec)]
+        else:
+            self.rate_boxes.pop(axis, None)
         return ident
 
     def model(self, axis: str, ident: Any) -> Any:
         """The angle plant ``b0/(s(s+a0)) e^{-Ls}`` of the identified rate plant (``L`` with the hold)."""
         from identification import PlantModel
 
-        rate = self.rate_models[axis]
+        rate = self.design_models.get(axis, self.rate_models[axis])
         return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
 
     def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> "MappedDesign":
@@ -253,6 +297,7 @@ class CascadePipeline:
         info[self.firmware.name] = {"params": dict(params), "notes": notes, "problems": problems,
                                     "fit_error": mapping.fit_error,
                                     "refined": None if refined is None else refined.to_dict(),
+                                    "rate_plant": dict(self.rate_models[axis]),
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
@@ -269,14 +314,17 @@ class CascadePipeline:
         from tuning.search import Constraints
 
         c = constraints if constraints is not None else Constraints()
-        rate = self.rate_models[axis]
+        rate: dict[str, float] = {k: v for k, v in self.rate_models[axis].items() if k in ("b0", "a0", "L", "lag")}
         current = self.firmware.to_gains(axis, self.vehicle.current)
         plants: tuple[dict[str, float], ...] = ()
         if self.settings.robust and identified is not None:
             from assistant.pipeline import identified_box
 
             (b_lo, b_hi), (l_lo, l_hi) = identified_box(model, identified)
-            plants = tuple({"b0": b, "a0": rate["a0"], "L": L} for b in (b_lo, b_hi) for L in (l_lo, l_hi))
+            # the lag model's own 95 % intervals (relative b0, shift of L), else the design model's
+            b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
+                                                     (l_lo - float(model.L), l_hi - float(model.L))))
+            plants = tuple({**rate, "b0": rate["b0"] * b, "L": max(0.0, rate["L"] + dl)} for b in b_rel for dl in l_sh)
         plan = self.vehicle.plan
         test = cascade.TestShape(amplitude=float(plan.amplitude), hold=float(getattr(plan, "hold", 1.5)),
                                  back=float(getattr(plan, "back", 1.5)), disturb=float(getattr(plan, "disturb", 2.5)),
@@ -351,6 +399,23 @@ class CascadePipeline:
                         amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
         shift = rec.t_step - t0  # the report plots from the set-point step
         return Prediction(measured=m, response=SimpleNamespace(t=sim.t - shift, r=sim.r, y=sim.y, u=sim.u))
+
+
+#: The actuator lags the rate-plant fit profiles, s (a multirotor's motors: 10-80 ms).
+LAG_GRID_S = (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08)
+
+
+def _lagged(t: np.ndarray, u: np.ndarray, lag: float) -> np.ndarray:
+    """``u`` through the first-order lag ``1/(lag s + 1)``, sampled at ``t`` (held between samples); ``lag`` 0: ``u``."""
+    u = np.asarray(u, dtype=float)
+    if lag <= 0 or u.size == 0:
+        return u
+    from scipy.signal import lfilter
+
+    dt = float(np.median(np.diff(t))) if u.size > 1 else 1.0
+    a = 1.0 - math.exp(-dt / lag)
+    out, _ = lfilter([a], [1.0, a - 1.0], u, zi=[u[0] * (1.0 - a)])
+    return np.asarray(out, dtype=float)
 
 
 @dataclass(frozen=True)
