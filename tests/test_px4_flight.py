@@ -25,7 +25,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     # the flight: landed and disarmed, the disturbance's CT values back (read from the vehicle)
     assert not run.armed_after and not run.problems
     assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
-    assert [p for p, _ in run.phases][:3] == ["arm", "take-off", "offboard"] and run.phases[-1][0] == "land"
+    assert [p for p, _ in run.phases][:3] == ["arm", "take-off", "offboard"] and [p for p, _ in run.phases][-2:] == ["land", "disarmed"]
     assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off < test.t_end  # type: ignore[operator]
     # a log is served while it is still written (armed, in Hold), bytes of a ULog
     assert run.armed_read["ulog_magic"] and run.armed_read["bytes"] == 64 * 1024
@@ -77,4 +77,4 @@ def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
     assert not run.problems, run.problems
     # make_safe put the allocator's coefficients back (read back from the vehicle), then PX4 landed and disarmed
     assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
-    assert not run.armed_after and run.phases[-1][0] == "land"
+    assert not run.armed_after and [p for p, _ in run.phases][-2:] == ["land", "disarmed"]

@@ -439,6 +439,7 @@ class Px4Flight:
         self.link.command_long(_MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan], timeout=0.5)
         t = self._wait_for("disarm after the landing", lambda: not self.telemetry.armed, timeout_s, 0.2)
         self.t_disarmed = t
+        self.phases.append(("disarmed", t))  # the end of the flight's last phase (not a phase to announce)
         if self._t_takeoff is not None:
             self.flight_s += t - self._t_takeoff
             self._t_takeoff = None

@@ -15,6 +15,8 @@ read back at the end.
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
@@ -250,8 +252,29 @@ class Px4Vehicle(CascadeVehicle):
             return True, f"disarmed ({name})"
         return (main, sub) in {(4, 5), (4, 6), (4, 9)}, f"armed in {name}"
 
+    def airborne_phases(self) -> dict[str, float]:
+        """Vehicle seconds airborne per flight phase, summed over the flights (take-off command to disarm).
+
+        From the flight's phase stamps: each phase lasts until the next one starts, ``land`` until the
+        disarm (:meth:`Px4Flight.land` stamps it); the axis is dropped from a test phase's name (``roll: step`` counts as ``step``).
+        """
+        if self.flight is None:
+            return {}
+        out: dict[str, float] = {}
+        stamps = list(self.flight.phases)
+        up = False
+        for i, (name, t) in enumerate(stamps):
+            up = (up or name == "take-off") and name != "disarmed"
+            end = stamps[i + 1][1] if i + 1 < len(stamps) else self.flight.telemetry.t
+            if not up or end is None or not (math.isfinite(t) and math.isfinite(end)) or end < t:
+                continue
+            key = name.split(": ", 1)[-1]
+            out[key] = out.get(key, 0.0) + float(end - t)
+        return {k: round(v, 3) for k, v in out.items()}
+
     def summary(self) -> dict[str, Any]:
-        return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
+        return {"flight_s": self.flight_s, "airborne_phases": self.airborne_phases(),
+                "land_between": self.land_between, "tests_s": list(self.tests_s),
                 "ulogs": list(self.downloads), "close_problems": list(self.close_problems),
                 "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
                 "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
