@@ -103,6 +103,7 @@ class Px4Vehicle(CascadeVehicle):
         self.test_vehicle_s = 0.0
         self.tests_s: list[float] = []
         self.airborne = False
+        self.hover_measured = False
         self.downloads: list[dict[str, Any]] = []
         self.close_problems: list[str] = []
         self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
@@ -166,7 +167,9 @@ class Px4Vehicle(CascadeVehicle):
                 self.airborne = True
                 flight.takeoff(self.altitude_m)
                 self.event(f"airborne at {self.altitude_m:g} m")
-                flight.measure_hover()
+                if not self.hover_measured:  # the same vehicle and load on every flight: measured once
+                    flight.measure_hover()
+                    self.hover_measured = True
             flight.offboard()
             tests = {a: flight.step_test(a, self.plan) for a in axes}
             flight.hold_mode()
