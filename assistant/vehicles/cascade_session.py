@@ -283,8 +283,19 @@ class CascadePipeline:
                 f"{refined.IAE:.4g}, IAE_d {refined.IAE_d:.4g}, Ms {refined.Ms:.3g}, PM {refined.PM_deg:.1f} deg, "
                 f"GM {refined.GM:.3g} at the worst plant of the box")
         elif refined is not None:
-            mapping.notes.append(f"no {self.firmware.name} gains meet the bounds on its own loop with the set-point "
-                                 "tracking of the gains in force; the mapped design is judged as it is")
+            # nothing within the bounds tracks the set-point as well as the gains in force: a re-test of the
+            # mapped design would be reverted on its tracking (the flight is not worth its airborne time)
+            from tuning import cascade
+
+            cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
+                                  discrete=True)
+            c = constraints
+            raise ProfileError(
+                f"no {self.firmware.name} gains within the bounds (Ms <= {refined_limit(c, 'ms_max', 1.4):.3g}, "
+                f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
+                f"improve on the gains in force without tracking the set-point worse (best: IAE {refined.IAE:.4g}, "
+                f"IAE_d {refined.IAE_d:.4g} predicted); the gains in force have Ms {cur.Ms:.3g} on this model "
+                f"(--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness)")
         params = self.firmware.to_params(axis, mapping.gains)
         problems = self.firmware.check(params)
         if problems and not self.force:
@@ -399,6 +410,12 @@ class CascadePipeline:
                         amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
         shift = rec.t_step - t0  # the report plots from the set-point step
         return Prediction(measured=m, response=SimpleNamespace(t=sim.t - shift, r=sim.r, y=sim.y, u=sim.u))
+
+
+def refined_limit(constraints: Any, name: str, default: float) -> float:
+    """``constraints.<name>`` as a number (``default`` when there are none or it is unset)."""
+    value = getattr(constraints, name, None) if constraints is not None else None
+    return float(default if value is None else value)
 
 
 #: The actuator lags the rate-plant fit profiles, s (a multirotor's motors: 10-80 ms).
