@@ -53,7 +53,6 @@ DISTURB_ROTORS: dict[str, tuple[int, ...]] = {"roll": (0, 3), "pitch": (0, 2), "
 _MAIN_AUTO, _MAIN_OFFBOARD = 4, 6
 _SUB_TAKEOFF, _SUB_LOITER, _SUB_LAND = 2, 3, 6
 _MAV_CMD_ARM = 400
-_LANDED_ON_GROUND = 1  # MAV_LANDED_STATE_ON_GROUND
 _MAV_CMD_NAV_TAKEOFF = 22
 _MAV_CMD_NAV_LAND = 21
 _MAV_CMD_DO_SET_MODE = 176
@@ -320,7 +319,6 @@ class Px4Flight:
         self.hold_z: float | None = None  # None: attitude set-points; else the held NED z (m)
         self.hold_z_ref: float | None = None  # the NED z (m) held from entering OFFBOARD
         self.problems: list[str] = []  # what make_safe or an abort's landing could not do
-        self.disarm_refused: str | None = None  # why the last landing waited for PX4's own disarm, if it did
         self.level_yaw = 0.0
         self.flight_s = 0.0
         self.phases: list[tuple[str, float]] = []
@@ -439,23 +437,7 @@ class Px4Flight:
         """MAV_CMD_NAV_LAND and wait for PX4 to disarm by itself; returns the vehicle time of the disarm."""
         self.phase("land")
         self.link.command_long(_MAV_CMD_NAV_LAND, [0, 0, 0, math.nan, math.nan, math.nan, math.nan], timeout=0.5)
-        asked = [False]
-
-        def disarmed() -> bool:
-            # PX4 disarms by itself COM_DISARM_LAND (2 s) after its land detector says landed; the disarm is
-            # asked for as soon as EXTENDED_SYS_STATE shows it (MAV_LANDED_STATE_ON_GROUND), which PX4 accepts
-            # when landed (refused or unanswered: PX4's own disarm follows)
-            if not self.telemetry.armed:
-                return True
-            if self.telemetry.landed_state == _LANDED_ON_GROUND and not asked[0]:
-                asked[0] = True
-                try:
-                    self.link.command_long(_MAV_CMD_ARM, [0.0], timeout=0.5)
-                except (CommandRejectedError, LinkTimeoutError) as exc:
-                    self.disarm_refused = f"disarm on the ground not accepted ({exc}); PX4 disarmed by itself"
-            return False
-
-        t = self._wait_for("disarm after the landing", disarmed, timeout_s, 0.2)
+        t = self._wait_for("disarm after the landing", lambda: not self.telemetry.armed, timeout_s, 0.2)
         self.t_disarmed = t
         self.phases.append(("disarmed", t))  # the end of the flight's last phase (not a phase to announce)
         if self._t_takeoff is not None:
