@@ -178,7 +178,9 @@ def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px
         k = _AXIS_INDEX[axis]
         sel = (t_u >= test.t0) & (t_u <= test.t_end)
         if sel.sum() < 50:
-            raise Px4LogError(f"{path}: the log does not cover the {axis} test ({test.t0:.2f}..{test.t_end:.2f} s)")
+            raise Px4LogError(f"{path}: the log does not cover the {axis} test ({test.t0:.2f}..{test.t_end:.2f} s; "
+                              f"it holds {t_u[0]:.2f}..{t_u[-1]:.2f} s)" if t_u.size else
+                              f"{path}: the log does not cover the {axis} test (it holds no torque set-point)")
         t = t_u[sel]
         u = np.asarray(torque[f"xyz[{k}]"], dtype=float)[sel]
         rate = np.interp(t, t_w, np.asarray(gyro[f"xyz[{k}]"], dtype=float))

@@ -21,6 +21,7 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from assistant.log_download import LogClient
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
@@ -203,6 +204,9 @@ class Px4Vehicle(CascadeVehicle):
                 # of ~20): wait and fetch the bytes written since (a log is only appended to)
                 if attempt == 3:
                     raise
+                # LOG_REQUEST_END before listing again: PX4 builds its log list when its log handler is idle,
+                # and a listing that still shows the previous flight's log as the newest gives this error too
+                LogClient(self.link).end_transfer()
                 flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
