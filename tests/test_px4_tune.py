@@ -60,11 +60,15 @@ def test_tune_end_to_end(tmp_path):
             decision = o["decision"]
             # either way with a reason (SIH's noise decides some runs: the integrator measured roll kept and
             # pitch reverted on set-point IAE at load 20), or skipped before any push because the design at the
-            # default Ms 1.4 predicts no gain over PX4's defaults (which run at Ms ~2.3); never left half-done
-            assert decision["decision"] in ("kept", "reverted") or (
-                decision["decision"] == "skipped" and "predicts no improvement" in decision["reason"]), decision
+            # default Ms 1.4 predicts no gain over PX4's defaults (which run at Ms ~1.5-2.6), or no gains within
+            # Ms 1.4 keep the defaults' set-point tracking (the reason names the --ms-max of the defaults)
+            skipped = decision["decision"] == "skipped" and (
+                "predicts no improvement" in decision["reason"]
+                or ("no px4 gains within the bounds" in decision["reason"] and "--ms-max" in decision["reason"]))
+            assert decision["decision"] in ("kept", "reverted") or skipped, decision
             assert decision["reason"], decision
-            assert o["design"]["px4"]["problems"] == [], o["design"]["px4"]  # inside PX4's documented ranges
+            if o.get("design"):
+                assert o["design"]["px4"]["problems"] == [], o["design"]["px4"]  # inside PX4's documented ranges
             if decision["decision"] == "kept":
                 assert o["after"]["IAE_d"] < o["before"]["IAE_d"], decision
                 kept.update(o["design"]["px4"]["params"])
