@@ -290,12 +290,15 @@ class CascadePipeline:
             cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
                                   discrete=True)
             c = constraints
+            ms_max = refined_limit(c, "ms_max", 1.4)
+            advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
+                      else "they are within it: only a larger --ms-max trades robustness for performance")
             raise ProfileError(
-                f"no {self.firmware.name} gains within the bounds (Ms <= {refined_limit(c, 'ms_max', 1.4):.3g}, "
+                f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
                 f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
-                f"improve on the gains in force without tracking the set-point worse (best: IAE {refined.IAE:.4g}, "
-                f"IAE_d {refined.IAE_d:.4g} predicted); the gains in force have Ms {cur.Ms:.3g} on this model "
-                f"(--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness)")
+                f"improve on the gains in force without tracking the set-point worse (searched from the mapped "
+                f"design and the gains in force); the gains in force have Ms {cur.Ms:.3g} on this model "
+                f"({advice})")
         params = self.firmware.to_params(axis, mapping.gains)
         problems = self.firmware.check(params)
         if problems and not self.force:
