@@ -188,7 +188,8 @@ class Px4Plan:
         Relative rise of the two rotors' ``CA_ROTORn_CT`` (0.25: x1.25, a torque of 11 % of hover
         thrust times the arm); 0 = no torque step. Default 0.25.
     disturb, recover : float, optional
-        Torque step held and level after it, s. Defaults 2.5, 1.5.
+        Torque step held and level after it, s. Defaults 2.5, 0.5 (after it the position hold, or Hold,
+        and the next test's own level phase; nothing is measured there).
     envelope : float, optional
         Abort when |roll| or |pitch| exceeds this, rad. Default 0.52 (30 deg).
     """
@@ -199,7 +200,7 @@ class Px4Plan:
     back: float = 1.5
     disturbance: float = 0.25
     disturb: float = 2.5
-    recover: float = 1.5
+    recover: float = 0.5
     envelope: float = math.radians(30.0)
 
     def __post_init__(self) -> None:
@@ -625,8 +626,11 @@ class Px4Flight:
         return problems
 
     # --- the test ---------------------------------------------------------------------------
-    def step_test(self, axis: str, plan: Px4Plan) -> Px4Test:
-        """One axis in OFFBOARD: level, step +A, level, torque step (when planned), level, position hold."""
+    def step_test(self, axis: str, plan: Px4Plan, *, last: bool = False) -> Px4Test:
+        """One axis in OFFBOARD: level, step +A, level, torque step (when planned), level, position hold.
+
+        ``last``: the flight's last test, which Hold follows: no position hold of its own (1 s less airborne).
+        """
         if axis not in AXES:
             raise ValueError(f"axis must be one of {', '.join(AXES)}, got {axis!r}")
         try:
@@ -647,8 +651,9 @@ class Px4Flight:
                 self.stream(plan.disturb, plan.envelope)
                 t_off = self.disturbance(None)
                 t_end = self.stream(plan.recover, plan.envelope)
-            self.position_hold()
-            self.stream(1.0, plan.envelope)
+            if not last:
+                self.position_hold()
+                self.stream(1.0, plan.envelope)
         except BaseException:
             self.problems += self.make_safe()
             raise
@@ -677,7 +682,7 @@ class Px4Flight:
             self.measure_hover()
             self.offboard()
             for a in axes:
-                out[a] = self.step_test(a, (plans or {}).get(a, plan))
+                out[a] = self.step_test(a, (plans or {}).get(a, plan), last=a == axes[-1])
             self.hold_mode()
             self.land()
         except BaseException:

@@ -172,7 +172,7 @@ class Px4Vehicle(CascadeVehicle):
                     flight.measure_hover()
                     self.hover_measured = True
             flight.offboard()
-            tests = {a: flight.step_test(a, self.plan) for a in axes}
+            tests = {a: flight.step_test(a, self.plan, last=a == axes[-1]) for a in axes}
             flight.hold_mode()
             if self.land_between:
                 flight.land()
