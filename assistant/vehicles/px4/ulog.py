@@ -51,7 +51,7 @@ class LogDownload:
 
 def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.0, timeout: float = 300.0,
                     poll_s: float = 0.3, settle: bool = True, previous: str | Path | None = None) -> LogDownload:
-    """Download the vehicle's newest log to ``path`` once its size has stopped growing.
+    """Download the vehicle's newest log (by ``LOG_ENTRY.time_utc``) to ``path`` once its size has stopped growing.
 
     PX4 keeps writing its buffer for a moment after the disarm: the size ``LOG_ENTRY`` gives
     right after it is short (measured: 34 kB short of 3.4 MB). The size is polled until two
@@ -89,7 +89,9 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
     entries = client.list_logs()
     if not entries:
         raise Px4LogError("the vehicle lists no log (LOG_ENTRY num_logs 0)")
-    entry = max(entries, key=lambda e: e.id)
+    # the newest by its time, not by id: PX4 numbers its logs in directory order, which is not the order they
+    # were written in (measured: after three flights ids 0, 1, 2 held the 1st, the 3rd and the 2nd log)
+    entry = max(entries, key=lambda e: (e.time_utc, e.id))
     while settle and time.monotonic() < deadline:
         next_poll = time.monotonic() + poll_s
         while time.monotonic() < next_poll:  # a listing costs a round trip: poll, do not spin
