@@ -78,3 +78,38 @@ def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
     # make_safe put the allocator's coefficients back (read back from the vehicle), then PX4 landed and disarmed
     assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
     assert not run.armed_after and [p for p, _ in run.phases][-2:] == ["land", "disarmed"]
+
+
+def test_download_takes_the_newest_log_not_the_highest_id(tmp_path):
+    # PX4 numbers LOG_ENTRY in directory order (after three logs, ids 0, 1, 2 were the 1st, 3rd and 2nd):
+    # the log downloaded after three arm-disarm cycles must start after the third arming, whatever its id
+    import time
+
+    from pyulog import ULog
+
+    from assistant.link import Link
+    from assistant.log_download import LogClient
+    from assistant.params import ParamClient
+    from assistant.vehicles.px4.flight import Px4Flight
+    from assistant.vehicles.px4.peer import Px4Peer
+    from assistant.vehicles.px4.ulog import download_latest
+
+    with Px4Peer(5.0, run_dir=tmp_path / "px4") as peer, Link(peer.connect_url, lost_after=10.0) as link:
+        link.wait_vehicle(15.0)
+        flight = Px4Flight(link, speed_floor=0.5, params=ParamClient(link, timeout=1.0, retries=6))
+        flight.request_streams(50.0)
+        flight.wait_ready()
+        armed_at = []
+        for _ in range(3):
+            armed_at.append(flight.arm())
+            flight.sleep(1.5)
+            link.command_long(400, [0.0], timeout=0.5)  # disarm on the ground
+            flight.sleep(1.0)
+            time.sleep(1.1)  # PX4 names a log by the host clock's second: one file each
+        entries = LogClient(link).list_logs()
+        got = download_latest(link, tmp_path / "latest.ulg")
+    assert len(entries) == 3
+    newest = max(entries, key=lambda e: e.time_utc)
+    assert got.entry.id == newest.id
+    first = ULog(str(tmp_path / "latest.ulg"), ["vehicle_attitude"]).get_dataset("vehicle_attitude").data["timestamp"]
+    assert first[0] * 1e-6 > armed_at[2] - 1.0  # the third cycle's log (the others end before it was armed)
