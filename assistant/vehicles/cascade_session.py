@@ -91,6 +91,10 @@ class CascadePipeline:
         Yaw's own settling time, s; ``None``: ``settings.settling``. Default None.
     retest_r2 : float or None, optional
         A test whose rate fit has R² below this is flown again once (``None``: never). Default None.
+    refine : bool, optional
+        Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
+    fit_lag : bool, optional
+        Also fit the actuator lag of the rate plant (:meth:`_fit_rate`). Default True.
     """
 
     vehicle: Any
@@ -100,8 +104,13 @@ class CascadePipeline:
     min_fit_r2: float = 0.95
     yaw_settling: float | None = None
     retest_r2: float | None = None
+    refine: bool = True
     identified: dict[str, Any] = field(default_factory=dict)
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
+    design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
+    fit_lag: bool = True
+    rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
+    lag_boxes: dict[int, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict, repr=False)
     designs: dict[str, Any] = field(default_factory=dict)
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
@@ -142,23 +151,56 @@ class CascadePipeline:
             win = (t >= rec.t_dist + 0.4 * (rec.t_off - rec.t_dist)) & (t < rec.t_off)
             if win.sum() < 5:
                 raise ValueError(f"{rec.axis}: too few samples in the torque step")
-            u_delayed = np.interp(t - rate["L"], t, u)
+            u_delayed = np.interp(t - rate["L"], t, _lagged(t, u, rate.get("lag", 0.0)))
             d = (np.gradient(w, t) + rate["a0"] * w) / rate["b0"] - u_delayed
             self.disturbance_eq[rec.axis] = float(np.mean(d[win]))
         return self.disturbance_eq[rec.axis]
 
     def _fit_rate(self, rec: Any) -> dict[str, float]:
-        """The rate plant of ``rec``'s step part (cached per record)."""
-        from identification import fit_axis
+        """The rate plant of ``rec``'s step part (cached per record), with the actuator lag when the data show one.
+
+        The FOPTD fit ``b0/(s + a0) e^{-Ls}`` (the design's structure) takes a motor's first-order lag
+        as dead time, which is right near the crossover of slow gains and wrong for fast ones (the lag
+        costs gain as well as phase): the rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}`` is fitted too,
+        the lag by a profile over :data:`LAG_GRID_S` (the input filtered by the lag, then the FOPTD
+        fit), and kept when BIC prefers it (one parameter more). The cascade numerics (gate,
+        prediction, refinement) use that plant; the design the FOPTD.
+        """
+        from dataclasses import replace as _replace
+
+        from identification import IdentificationError, fit_axis
 
         key = id(rec)
         if key not in self._fits:
-            ident = fit_axis(rec.to_step_data(), "foptd", u_limit=None)
+            data = rec.to_step_data()
+            ident = fit_axis(data, "foptd", u_limit=None)
             m = ident.model
             # the fitted delay is the one after the held samples: add the hold back (the firmware's
             # output is not held at the log's rate)
-            L = float(m.L + ident.extra.get("hold_delay", 0.0))
-            self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
+            hold = float(ident.extra.get("hold_delay", 0.0))
+            foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + hold}
+            rate = dict(foptd)
+            n = int(np.asarray(data.t).size)
+            best = (n * math.log(max(1.0 - float(ident.fit_r2), 1e-12)), 0.0, None)
+            if self.fit_lag and math.isfinite(ident.fit_r2):
+                for lag in LAG_GRID_S:
+                    try:
+                        f = fit_axis(_replace(data, u=_lagged(np.asarray(data.t), np.asarray(data.u), lag)), "foptd",
+                                     u_limit=None)
+                    except (IdentificationError, ValueError):
+                        continue
+                    bic = n * math.log(max(1.0 - float(f.fit_r2), 1e-12)) + math.log(n)
+                    if math.isfinite(bic) and bic < best[0]:
+                        best = (bic, lag, f)
+            if best[2] is not None:
+                f = best[2]
+                rate = {"b0": float(f.model.b0), "a0": float(f.model.a0),
+                        "L": float(f.model.L) + float(f.extra.get("hold_delay", 0.0)), "lag": float(best[1]),
+                        "fit_r2": float(f.fit_r2)}
+                box = ((float(f.b0_ci[0]) / float(f.model.b0), float(f.b0_ci[1]) / float(f.model.b0)),
+                       (float(f.L_ci[0]) - float(f.model.L), float(f.L_ci[1]) - float(f.model.L)))
+                self.lag_boxes[key] = box
+            self._fits[key] = (rec, ident, rate, foptd)
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: Any) -> Measured:
@@ -204,13 +246,18 @@ class CascadePipeline:
                 raise NotIdentifiableError(f"rate-plant fit: {verdict.reason}")
         self.identified[axis] = ident
         self.rate_models[axis] = rate
+        self.design_models[axis] = self._fits[id(rec)][3]
+        if id(rec) in self.lag_boxes:
+            self.rate_boxes[axis] = self.lag_boxes[id(rec)]
+        else:
+            self.rate_boxes.pop(axis, None)
         return ident
 
     def model(self, axis: str, ident: Any) -> Any:
         """The angle plant ``b0/(s(s+a0)) e^{-Ls}`` of the identified rate plant (``L`` with the hold)."""
         from identification import PlantModel
 
-        rate = self.rate_models[axis]
+        rate = self.design_models.get(axis, self.rate_models[axis])
         return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
 
     def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> "MappedDesign":
@@ -228,6 +275,30 @@ class CascadePipeline:
         envelope = abs(self.vehicle.plan.amplitude) * 0.5
         mapping = cascade.map_design(pid, self.firmware.to_gains(axis, current), form, wc=result.margins.wc,
                                      bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
+        refined = self._refine(axis, mapping, model, form, constraints, identified) if self.refine else None
+        if refined is not None and refined.feasible:
+            mapping.gains = refined.gains
+            mapping.notes.append(
+                f"refined on {self.firmware.name}'s own loop (start: {refined.start}): predicted test IAE "
+                f"{refined.IAE:.4g}, IAE_d {refined.IAE_d:.4g}, Ms {refined.Ms:.3g}, PM {refined.PM_deg:.1f} deg, "
+                f"GM {refined.GM:.3g} at the worst plant of the box")
+        elif refined is not None:
+            # nothing within the bounds tracks the set-point as well as the gains in force: a re-test of the
+            # mapped design would be reverted on its tracking (the flight is not worth its airborne time)
+            from tuning import cascade
+
+            cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
+                                  discrete=True)
+            c = constraints
+            ms_max = refined_limit(c, "ms_max", 1.4)
+            advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
+                      else "they are within it: only a larger --ms-max trades robustness for performance")
+            raise ProfileError(
+                f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
+                f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
+                f"improve on the gains in force without tracking the set-point worse (searched from the mapped "
+                f"design and the gains in force); the gains in force have Ms {cur.Ms:.3g} on this model "
+                f"({advice})")
         params = self.firmware.to_params(axis, mapping.gains)
         problems = self.firmware.check(params)
         if problems and not self.force:
@@ -239,9 +310,51 @@ class CascadePipeline:
         info = result.to_dict()
         info[self.firmware.name] = {"params": dict(params), "notes": notes, "problems": problems,
                                     "fit_error": mapping.fit_error,
+                                    "refined": None if refined is None else refined.to_dict(),
+                                    "rate_plant": dict(self.rate_models[axis]),
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
+
+    def _refine(self, axis: str, mapping: Any, model: Any, form: Any, constraints: Any, identified: Any) -> Any:
+        """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
+
+        Held on the identified rate plant and, for a robust design, the corners of its 95 % (b0, L)
+        box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than the gains in
+        force, and a predicted set-point IAE no higher than theirs (the cascade applies the
+        set-point through its feedback path: the design's set-point weights are lost in the mapping).
+        """
+        from tuning import cascade
+        from tuning.search import Constraints
+
+        c = constraints if constraints is not None else Constraints()
+        rate: dict[str, float] = {k: v for k, v in self.rate_models[axis].items() if k in ("b0", "a0", "L", "lag")}
+        current = self.firmware.to_gains(axis, self.vehicle.current)
+        plants: tuple[dict[str, float], ...] = ()
+        if self.settings.robust and identified is not None:
+            from assistant.pipeline import identified_box
+
+            (b_lo, b_hi), (l_lo, l_hi) = identified_box(model, identified)
+            # the lag model's own 95 % intervals (relative b0, shift of L), else the design model's
+            b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
+                                                     (l_lo - float(model.L), l_hi - float(model.L))))
+            plants = tuple({**rate, "b0": rate["b0"] * b, "L": max(0.0, rate["L"] + dl)} for b in b_rel for dl in l_sh)
+        plan = self.vehicle.plan
+        test = cascade.TestShape(amplitude=float(plan.amplitude), hold=float(getattr(plan, "hold", 1.5)),
+                                 back=float(getattr(plan, "back", 1.5)), disturb=float(getattr(plan, "disturb", 2.5)),
+                                 dist=abs(self.disturbance_eq.get(axis, 0.05)) or 0.05)
+        p = cascade.RatePlant.of(rate)
+        try:
+            iae0, iaed0, _ = test.run(p, current, form)
+        except cascade.LoopDivergedError:
+            return None  # the gains in force diverge on the model: nothing to hold the new ones to
+        limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
+                                      pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
+                                      dm_min_s=float(c.dm_min_s), noise_max=cascade.noise_gain(p, current, form),
+                                      iae_max=iae0)
+        return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
+                              bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,
+                              reference=(iae0, iaed0))
 
     def _gains(self, axis: str, gains: Mapping[str, float]) -> tuple[dict[str, float], Any, Any]:
         """The axis's full values for ``gains`` (missing ones: the vehicle's current), its cascade gains and form."""
@@ -300,6 +413,29 @@ class CascadePipeline:
                         amplitude=rec.amplitude, t_dist=rec.t_dist - t0, volts=self._d_eq(rec))
         shift = rec.t_step - t0  # the report plots from the set-point step
         return Prediction(measured=m, response=SimpleNamespace(t=sim.t - shift, r=sim.r, y=sim.y, u=sim.u))
+
+
+def refined_limit(constraints: Any, name: str, default: float) -> float:
+    """``constraints.<name>`` as a number (``default`` when there are none or it is unset)."""
+    value = getattr(constraints, name, None) if constraints is not None else None
+    return float(default if value is None else value)
+
+
+#: The actuator lags the rate-plant fit profiles, s (a multirotor's motors: 10-80 ms).
+LAG_GRID_S = (0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.08)
+
+
+def _lagged(t: np.ndarray, u: np.ndarray, lag: float) -> np.ndarray:
+    """``u`` through the first-order lag ``1/(lag s + 1)``, sampled at ``t`` (held between samples); ``lag`` 0: ``u``."""
+    u = np.asarray(u, dtype=float)
+    if lag <= 0 or u.size == 0:
+        return u
+    from scipy.signal import lfilter
+
+    dt = float(np.median(np.diff(t))) if u.size > 1 else 1.0
+    a = 1.0 - math.exp(-dt / lag)
+    out, _ = lfilter([a], [1.0, a - 1.0], u, zi=[u[0] * (1.0 - a)])
+    return np.asarray(out, dtype=float)
 
 
 @dataclass(frozen=True)

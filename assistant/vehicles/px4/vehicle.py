@@ -15,10 +15,13 @@ read back at the end.
 
 from __future__ import annotations
 
+import math
+
 from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
+from assistant.log_download import LogClient
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
@@ -101,6 +104,7 @@ class Px4Vehicle(CascadeVehicle):
         self.test_vehicle_s = 0.0
         self.tests_s: list[float] = []
         self.airborne = False
+        self.hover_measured = False
         self.downloads: list[dict[str, Any]] = []
         self.close_problems: list[str] = []
         self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
@@ -164,9 +168,11 @@ class Px4Vehicle(CascadeVehicle):
                 self.airborne = True
                 flight.takeoff(self.altitude_m)
                 self.event(f"airborne at {self.altitude_m:g} m")
-                flight.measure_hover()
+                if not self.hover_measured:  # the same vehicle and load on every flight: measured once
+                    flight.measure_hover()
+                    self.hover_measured = True
             flight.offboard()
-            tests = {a: flight.step_test(a, self.plan) for a in axes}
+            tests = {a: flight.step_test(a, self.plan, last=a == axes[-1]) for a in axes}
             flight.hold_mode()
             if self.land_between:
                 flight.land()
@@ -198,6 +204,9 @@ class Px4Vehicle(CascadeVehicle):
                 # of ~20): wait and fetch the bytes written since (a log is only appended to)
                 if attempt == 3:
                     raise
+                # LOG_REQUEST_END before listing again: PX4 builds its log list when its log handler is idle,
+                # and a listing that still shows the previous flight's log as the newest gives this error too
+                LogClient(self.link).end_transfer()
                 flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
@@ -250,8 +259,29 @@ class Px4Vehicle(CascadeVehicle):
             return True, f"disarmed ({name})"
         return (main, sub) in {(4, 5), (4, 6), (4, 9)}, f"armed in {name}"
 
+    def airborne_phases(self) -> dict[str, float]:
+        """Vehicle seconds airborne per flight phase, summed over the flights (take-off command to disarm).
+
+        From the flight's phase stamps: each phase lasts until the next one starts, ``land`` until the
+        disarm (:meth:`Px4Flight.land` stamps it); the axis is dropped from a test phase's name (``roll: step`` counts as ``step``).
+        """
+        if self.flight is None:
+            return {}
+        out: dict[str, float] = {}
+        stamps = list(self.flight.phases)
+        up = False
+        for i, (name, t) in enumerate(stamps):
+            up = (up or name == "take-off") and name != "disarmed"
+            end = stamps[i + 1][1] if i + 1 < len(stamps) else self.flight.telemetry.t
+            if not up or end is None or not (math.isfinite(t) and math.isfinite(end)) or end < t:
+                continue
+            key = name.split(": ", 1)[-1]
+            out[key] = out.get(key, 0.0) + float(end - t)
+        return {k: round(v, 3) for k, v in out.items()}
+
     def summary(self) -> dict[str, Any]:
-        return {"flight_s": self.flight_s, "land_between": self.land_between, "tests_s": list(self.tests_s),
+        return {"flight_s": self.flight_s, "airborne_phases": self.airborne_phases(),
+                "land_between": self.land_between, "tests_s": list(self.tests_s),
                 "ulogs": list(self.downloads), "close_problems": list(self.close_problems),
                 "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
                 "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
