@@ -77,6 +77,7 @@ STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
 #: ``SID_AXIS`` of the mixer input of each axis (ArduCopter's SYSID mode).
 SID_MIXER_AXIS = {"roll": 10, "pitch": 11, "yaw": 12}
 SYSID_DELAY_S = 1.0  # the mode waits this long after it starts before the chirp begins (firmware constant)
+_STABILIZE_S = 0.1  # in STABILIZE on centred sticks before SYSID, when entered from a step's return
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
 
@@ -370,6 +371,7 @@ class CopterFlight:
         self.disturbing: str | None = None
         self.sticks = False  # RC override of sticks 1-4 active
         self.throttle_trim = 0.0  # µs added to mid throttle while the sticks are ours
+        self._sid_written: dict[str, float] = {}  # SID_* values this flight wrote (echo verified)
 
     # --- basics -------------------------------------------------------------------
     def now(self) -> float:
@@ -545,46 +547,66 @@ class CopterFlight:
                                     f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s in SYSID")
         return t
 
+    def write_sysid(self, axis: str, plan: SysidPlan) -> None:
+        """Write the ``SID_*`` values of ``plan`` for ``axis`` (``SID_AXIS`` first: it enables the others),
+        each verified by its echo; a value this flight already wrote and had echoed is not written again
+        (between two axes only ``SID_AXIS`` changes). The caller backs them up and restores them."""
+        for name, value in plan.params(axis).items():
+            if self._sid_written.get(name) != value:
+                self._sid_written.pop(name, None)
+                self.params.set(name, value)
+                self._sid_written[name] = value
+
+    def forget_sysid(self) -> None:
+        """Someone else wrote the ``SID_*`` values (a restore): :meth:`write_sysid` writes them all again."""
+        self._sid_written.clear()
+
+    def _enter_sysid(self, stabilize_s: float, envelope: float) -> tuple[float, int]:
+        """Sticks centred, STABILIZE (the mode accepts attitude axes only from a manual-throttle mode),
+        then SYSTEMID; returns the vehicle time of its "SystemID Starting" text and the text count before."""
+        n_texts = len(self.telemetry.texts)
+        self.rc_override(True)
+        self.set_mode("STABILIZE")
+        self.hold_sticks(stabilize_s, envelope)
+        try:
+            self.set_mode("SYSTEMID")
+        except CommandRejectedError as exc:
+            texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
+            raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
+        starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
+        if not starts:
+            raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
+        return starts[0], n_texts
+
+    def _sysid_record(self, axis: str, plan: SysidPlan, t_start: float, t_end: float, n_texts: int) -> SysidRecord:
+        stops = [text for _, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Stopped")]
+        w = self.telemetry.window(axis, t_start, t_end)
+        return SysidRecord(axis=axis, t=w["t"], angle=w["angle"], rate=w["rate"], u=w["u"], t_start=t_start,
+                           plan=plan, stopped=stops[0] if stops else None)
+
     def sysid_test(self, axis: str, plan: SysidPlan, envelope: float = math.radians(30.0)) -> SysidRecord:
         """The SYSID mode's chirp at the mixer input of ``axis``, from a level hover in GUIDED and back to it.
 
-        The ``SID_*`` values are written first (``SID_AXIS`` before the ones it enables); the caller
-        backs them up and restores them. SYSID is entered from STABILIZE (the firmware accepts its
-        attitude axes only from a manual-throttle mode), the sticks centred by RC override (throttle
-        mid is the learned hover throttle), and left for GUIDED, the sticks released, which holds the
-        position again.
+        The ``SID_*`` values are written first (:meth:`write_sysid`). SYSID is entered from STABILIZE
+        (the firmware accepts its attitude axes only from a manual-throttle mode), the sticks centred by
+        RC override (throttle mid is the learned hover throttle), and left for GUIDED, the sticks
+        released, which holds the position again. :meth:`step_test` with ``sysid`` flies the same chirp
+        from the return of an attitude step, without the level hover before it.
         """
         if axis not in SID_MIXER_AXIS:
             raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
         self.on_phase(f"{axis}: SYSID mixer chirp {plan.magnitude:g} from {plan.f_start_hz:g} to {plan.f_stop_hz:g} Hz")
-        for name, value in plan.params(axis).items():
-            self.params.set(name, value)
-        n_texts = len(self.telemetry.texts)
+        self.write_sysid(axis, plan)
         try:
             self.level()
             self.hold(0.3, envelope)
-            self.rc_override(True)
-            # the mode accepts attitude axes only from a manual-throttle mode: STABILIZE on centred sticks
-            self.set_mode("STABILIZE")
-            self.hold_sticks(0.3, envelope)
-            try:
-                self.set_mode("SYSTEMID")
-            except CommandRejectedError as exc:
-                texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
-                raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
-            starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
-            if not starts:
-                raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
-            t_start = starts[0]
+            t_start, n_texts = self._enter_sysid(0.3, envelope)
             t_end = self.hold_sticks(t_start + plan.duration - self.now(), envelope)
         except BaseException:
             self.make_safe()
             raise
-        stops = [text for _, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Stopped")]
         self.make_safe()
-        w = self.telemetry.window(axis, t_start, t_end)
-        return SysidRecord(axis=axis, t=w["t"], angle=w["angle"], rate=w["rate"], u=w["u"], t_start=t_start,
-                           plan=plan, stopped=stops[0] if stops else None)
+        return self._sysid_record(axis, plan, t_start, t_end, n_texts)
 
     def make_safe(self) -> list[str]:
         """Torque step off, back to GUIDED with the sticks released, level set-point (best effort); returns
@@ -612,26 +634,50 @@ class CopterFlight:
         return problems
 
     # --- the test --------------------------------------------------------------------------
-    def step_test(self, axis: str, plan: StepPlan) -> CopterRecord:
-        """One axis: level, step, level, torque step (roll/pitch, when planned), level."""
+    def step_test(self, axis: str, plan: StepPlan, sysid: SysidPlan | None = None) -> CopterRecord:
+        """One axis: level, step, level, torque step (roll/pitch, when planned), level.
+
+        ``sysid`` (roll and pitch): the SYSID mixer chirp of that plan is flown from the step's return
+        instead of the torque step (the record's ``sysid``). At the return the vehicle goes to STABILIZE on
+        centred sticks and on to SYSID, whose firmware wait of :data:`SYSID_DELAY_S` before the chirp holds
+        it level on the same attitude controller: the step's ``back`` is recorded in that wait (cut at the
+        chirp's start), so the chirp needs no level hover of its own. The ``SID_*`` values are written
+        before the step (:meth:`write_sysid`).
+        """
         if axis not in _AXIS_NUM:
             raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
+        if sysid is not None and axis not in ("roll", "pitch"):
+            raise ValueError(f"sysid: the chirp is flown from the step's return on roll or pitch only, not {axis!r} "
+                             "(STABILIZE holds the heading where it is: a yaw step would not return)")
+        sysid_rec = None
         try:
+            if sysid is not None:
+                self.write_sysid(axis, sysid)
             self.on_phase(f"{axis}: step")
             self.level()
             t0 = self.hold(plan.settle, plan.envelope)
             t_step = self.command(axis, plan.amplitude)
             self.hold(plan.hold, plan.envelope)
             t_back = self.command(axis, 0.0)
-            t_end = self.hold(plan.back, plan.envelope)
             t_dist = None
-            t_off = t_end
-            if plan.disturbance and axis in DISTURB_MOTORS:
-                self.on_phase(f"{axis}: torque step")
-                t_dist = self.disturbance(axis, plan.disturbance)
-                self.hold(plan.disturb, plan.envelope)
-                t_off = self.disturbance(None)
-                t_end = self.hold(plan.recover, plan.envelope)
+            if sysid is not None:
+                self.on_phase(f"{axis}: SYSID mixer chirp {sysid.magnitude:g} from {sysid.f_start_hz:g} to "
+                              f"{sysid.f_stop_hz:g} Hz from the step's return")
+                t_start, n_texts = self._enter_sysid(_STABILIZE_S, plan.envelope)
+                t_sysid_end = self.hold_sticks(t_start + sysid.duration - self.now(), plan.envelope)
+                t_end = min(t_back + plan.back, t_start + SYSID_DELAY_S)
+                t_off = t_end
+                sysid_rec = self._sysid_record(axis, sysid, t_start, t_sysid_end, n_texts)
+                self.make_safe()
+            else:
+                t_end = self.hold(plan.back, plan.envelope)
+                t_off = t_end
+                if plan.disturbance and axis in DISTURB_MOTORS:
+                    self.on_phase(f"{axis}: torque step")
+                    t_dist = self.disturbance(axis, plan.disturbance)
+                    self.hold(plan.disturb, plan.envelope)
+                    t_off = self.disturbance(None)
+                    t_end = self.hold(plan.recover, plan.envelope)
         except BaseException:
             self.make_safe()
             raise
@@ -644,7 +690,7 @@ class CopterFlight:
         return CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
                             t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
                             amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
-                            parts=parts)
+                            parts=parts, sysid=sysid_rec)
 
     def run_tests(self, axes: Iterable[str], plan: StepPlan, yaw_plan: StepPlan | None = None) -> dict[str, CopterRecord]:
         out = {}

@@ -35,8 +35,16 @@ __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
 SIM_PARAMS = ("SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
 SID_PARAMS = ("SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT",
               "SID_AXIS")
-TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS)
+#: Set on the ground before mavtune flies, restored at ``close`` (documented ranges in brackets): LAND descends at
+#: ``WPNAV_SPEED_DN`` (1.5 m/s) to ``LAND_ALT_LOW`` 1 m [1-100 m] and at ``LAND_SPEED`` (0.5 m/s) only for the last
+#: metre (default from 10 m: the whole landing from 4 m at 0.5 m/s); the take-off slews its throttle to lift-off in
+#: ``TKOFF_SLEW_TIME`` 0.5 s [0.25-5 s] (default 2 s) and climbs at up to ``WPNAV_SPEED_UP`` 4 m/s [0.1-10 m/s]
+#: with ``WPNAV_ACCEL_Z`` 2.5 m/s² [0.5-5 m/s²] (defaults 2.5 m/s, 1 m/s²). Measured on the SITL at 4 m: take-off
+#: 6.4 -> 4.4 s, landing to disarmed 10.5 -> 7.9 s. The touch-down speed (``LAND_SPEED``) is the vehicle's own.
+FLIGHT_PARAMS = {"LAND_ALT_LOW": 100.0, "TKOFF_SLEW_TIME": 0.5, "WPNAV_SPEED_UP": 400.0, "WPNAV_ACCEL_Z": 250.0}
+TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS, *FLIGHT_PARAMS)
 SYSID_AXES = ("roll", "pitch", "yaw")  # the mixer chirp flown after their step
+FROM_STEP_AXES = ("roll", "pitch")  # ... from the step's return (yaw: after it, from a level hover)
 _AXES = ("roll", "pitch", "yaw")
 
 
@@ -56,8 +64,8 @@ class ArduCopterVehicle(CascadeVehicle):
     fly : bool, optional
         Arm, take off before the first test and land at ``close``. Default True.
     altitude_m : float, optional
-        Take-off altitude, m. Default 4 (LAND descends at 0.5 m/s below 10 m: from 10 m the landing alone
-        was 23 s of the flight, from 4 m it is about 10 s).
+        Take-off altitude, m. Default 4 (from 10 m the landing alone was 23 s of the flight at the default
+        ``LAND_ALT_LOW``; from 4 m, with :data:`FLIGHT_PARAMS`, it is about 8 s).
     rate_hz : float, optional
         Telemetry rate (vehicle time), Hz. Default 50.
     speed_floor : float, optional
@@ -120,7 +128,9 @@ class ArduCopterVehicle(CascadeVehicle):
         # auto land_between: the pipeline's design timed on the ground (wall s per axis), and the decisions
         self.compute_probe: Callable[[], float | None] | None = None
         self.design_wall_s: float | None = None
-        self.land_speed_ms = 0.5  # LAND's descent below 10 m (LAND_SPEED, read at backup)
+        self.land_speed_ms = 0.5  # LAND's descent below LAND_ALT_LOW (LAND_SPEED, read at backup)
+        self.land_speed_high_ms = 0.5  # ... above it (WPNAV_SPEED_DN, read at backup)
+        self.land_alt_low_m = 10.0  # LAND_ALT_LOW as flown
         self.land_decisions: list[dict[str, Any]] = []
         self._takeoff_s: float | None = None
         self._landing_s: float | None = None
@@ -231,8 +241,9 @@ class ArduCopterVehicle(CascadeVehicle):
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         """Back up every ``ATC_*`` parameter of every axis and the test's own; returns the tuned axes' gains."""
         axes = tuple(axes)
+        flight_params = self._flight_params() if self.fly else {}
         extra = [n for n in TEST_PARAMS if n == "GCS_PID_MASK" or (self.sitl and n in SIM_PARAMS)
-                 or ((self.sitl or self.sysid_plan is not None) and n in SID_PARAMS)]
+                 or ((self.sitl or self.sysid_plan is not None) and n in SID_PARAMS) or n in flight_params]
         self.gains = GainSets(self._flight().params, _AXES, self.backup_path, profile=self.profile, extra=extra)
         params = self.gains.snapshot()
         self.original = dict(params)
@@ -242,6 +253,10 @@ class ArduCopterVehicle(CascadeVehicle):
             self._probe_compute()
         if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
             self._log_params(self.gains.set_extra({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)}), params)
+        change = {n: v for n, v in flight_params.items() if abs(params[n] - v) > 1e-6 * max(1.0, abs(v))}
+        if change:  # the faster take-off and landing (FLIGHT_PARAMS), on the ground, restored at close
+            self._log_params(self.gains.set_extra(change), params)
+            self.event("take-off and landing: " + ", ".join(f"{n} {params[n]:g} -> {v:g}" for n, v in change.items()))
         return {a: self.gains.get("original", a) for a in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
@@ -259,10 +274,14 @@ class ArduCopterVehicle(CascadeVehicle):
             self._take_off(phase)  # --land-between: landed for the data check
             self.event(f"step test on {axis}")
             t0 = flight.now()
-            rec = flight.step_test(axis, self.plan)
-            if self.sysid_plan is not None and axis in SYSID_AXES:
-                self.event(f"SYSID mixer chirp on {axis}")
-                rec.sysid = flight.sysid_test(axis, self.sysid_plan, self.plan.envelope)
+            if self.sysid_plan is not None and axis in FROM_STEP_AXES:
+                self.event(f"SYSID mixer chirp on {axis}, from the step's return")
+                rec = flight.step_test(axis, self.plan, self.sysid_plan)
+            else:
+                rec = flight.step_test(axis, self.plan)
+                if self.sysid_plan is not None and axis in SYSID_AXES:
+                    self.event(f"SYSID mixer chirp on {axis}")
+                    rec.sysid = flight.sysid_test(axis, self.sysid_plan, self.plan.envelope)
             spent += flight.now() - t0
             return rec
 
@@ -329,14 +348,34 @@ class ArduCopterVehicle(CascadeVehicle):
         self.flying = False
         self._say("landed (land between: auto)" if auto else "landed (--land-between)")
 
+    def _flight_params(self) -> dict[str, float]:
+        """The :data:`FLIGHT_PARAMS` this firmware has (an older one may lack one: its own value is flown)."""
+        client = self._flight().params
+        try:
+            client.get_many(list(FLIGHT_PARAMS))
+            return dict(FLIGHT_PARAMS)
+        except TimeoutError:
+            pass
+        have = {}
+        for name, value in FLIGHT_PARAMS.items():
+            try:
+                client.get(name)
+                have[name] = value
+            except TimeoutError:
+                self._say(f"{name} not on this firmware: the take-off and landing fly without it")
+        return have
+
     def _probe_compute(self) -> None:
         """Auto ``land_between``, on the ground: time the pipeline's design once, read ``LAND_SPEED``."""
         if self.compute_probe is not None:
             self.design_wall_s = self.compute_probe()
         try:
-            self.land_speed_ms = float(self._flight().params.get("LAND_SPEED")) / 100.0
+            got = self._flight().params.get_many(["LAND_SPEED", "LAND_ALT_LOW", "WPNAV_SPEED_DN"])
+            self.land_speed_ms = float(got["LAND_SPEED"]) / 100.0
+            self.land_speed_high_ms = float(got["WPNAV_SPEED_DN"]) / 100.0
+            self.land_alt_low_m = float(FLIGHT_PARAMS["LAND_ALT_LOW"] if self.fly else got["LAND_ALT_LOW"]) / 100.0
         except TimeoutError:
-            self._say("LAND_SPEED not read: assuming LAND descends at 0.5 m/s")
+            self._say("LAND_SPEED, LAND_ALT_LOW or WPNAV_SPEED_DN not read: assuming LAND descends at 0.5 m/s")
 
     def land_decision(self, phase: str, n_axes: int) -> bool:
         """Auto ``land_between`` after the flights of ``phase`` (``n_axes`` tested): land or hover for the compute.
@@ -348,7 +387,8 @@ class ArduCopterVehicle(CascadeVehicle):
         wall s measured since the take-off, ``design_wall_s`` timed on the ground; the fit and gate, about
         a fifth more, are not counted: the decision errs on hovering) exceeds the armed s a landing and a
         take-off cost (the take-off measured in this session; the landing measured, or the altitude at
-        ``LAND_SPEED`` plus 3.5 s to touch down and disarm, measured on the SITL). The figures go to the
+        ``WPNAV_SPEED_DN`` down to ``LAND_ALT_LOW``, the rest at ``LAND_SPEED``, plus 3.5 s to touch down and
+        disarm, measured on the SITL). The figures go to the
         JSON (``land_decisions``) and to the progress lines.
         """
         flight = self._flight()
@@ -356,7 +396,9 @@ class ArduCopterVehicle(CascadeVehicle):
         speed = None
         if self._speed_mark is not None and now_w - self._speed_mark[1] > 0:
             speed = (now_v - self._speed_mark[0]) / (now_w - self._speed_mark[1])
-        landing_s = self._landing_s if self._landing_s is not None else self.altitude_m / self.land_speed_ms + 3.5
+        low = min(self.altitude_m, self.land_alt_low_m)
+        landing_s = self._landing_s if self._landing_s is not None else \
+            (self.altitude_m - low) / self.land_speed_high_ms + low / self.land_speed_ms + 3.5
         cost_s = landing_s + (self._takeoff_s or 0.0)
         compute_s = None if (speed is None or self.design_wall_s is None or phase != "test") else \
             speed * n_axes * self.design_wall_s
@@ -383,6 +425,7 @@ class ArduCopterVehicle(CascadeVehicle):
             # the torque step writes SIM_ENGINE_* through the flight's client: those count as changed too
             self.gains.extra_changed |= {n for n in self.gains.extra_original if n in self._flight().params.touched}
             self._log_params(self.gains.restore_extra(), None)
+            self._flight().forget_sysid()
 
     def close(self) -> None:
         """Land (if we flew) and put back the test's own parameters; problems are collected, not raised."""
