@@ -57,9 +57,11 @@ TUNED_ROLL = {"ATC_ANG_RLL_P": 11.4, "ATC_RAT_RLL_P": 0.0926, "ATC_RAT_RLL_I": 1
 
 
 def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Path) -> dict[str, tuple[float, Any]]:
-    """Fly roll's step with the SIM_ENGINE_MUL torque step, then the SYSID mixer chirp, for each gain set.
+    """Fly roll's step with the SIM_ENGINE_MUL torque step, then the step with the SYSID mixer chirp from its
+    return (as a tune flies it: ``CopterFlight.step_test`` with ``sysid``), for each gain set.
 
-    One flight (arm, take off, the sets in order, land) on the SITL at ``url``, the GCS failsafe set.
+    The SYSID estimate takes the rate plant of its own record's step, as the tune's pipeline does. One flight
+    (arm, take off, the sets in order, land) on the SITL at ``url``, the GCS failsafe set.
     Returns per set ``(IAE_d of the torque step as the pipeline measures it, SysidResult)``, both per
     unit of rate-controller output over the torque step's 1.5 s.
     """
@@ -87,11 +89,13 @@ def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Pat
             params = flight.params.get_many(param_names("roll"))
             rec = flight.step_test("roll", StepPlan())
             rec.parts["gains"] = params  # type: ignore[assignment]
-            sysid = flight.sysid_test("roll", SysidPlan())
+            chirped = flight.step_test("roll", StepPlan(), sysid=SysidPlan())
+            flight.finish_sysid()
+            assert chirped.sysid is not None
             pipeline.disturbance_eq.clear()  # each set's own torque-step size
             engine = pipeline.measure("roll", rec).IAE_d
             assert engine is not None and rec.t_dist is not None
-            out[name] = (engine, estimate(sysid, pipeline._fit_rate(rec), pipeline._atc("roll", params)[1],
+            out[name] = (engine, estimate(chirped.sysid, pipeline._fit_rate(chirped), pipeline._atc("roll", params)[1],
                                           duration=rec.t_off - rec.t_dist))
         flight.land()
     return out

@@ -77,7 +77,11 @@ STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
 #: ``SID_AXIS`` of the mixer input of each axis (ArduCopter's SYSID mode).
 SID_MIXER_AXIS = {"roll": 10, "pitch": 11, "yaw": 12}
 SYSID_DELAY_S = 1.0  # the mode waits this long after it starts before the chirp begins (firmware constant)
+SYSID_TAIL_S = 0.5  # recorded after the sweep: the response's end
 _STABILIZE_S = 0.1  # in STABILIZE on centred sticks before SYSID, when entered from a step's return
+_SETTLE_MIN_S = 0.1  # the shortest level hold before a step, and the span it must be level and still
+_LEVEL_RAD = math.radians(1.0)  # level: roll and pitch within this of the set-point
+_STILL_RAD_S = math.radians(3.0)  # still: roll and pitch rates within this
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
 
@@ -193,7 +197,9 @@ class StepPlan:
     amplitude : float, optional
         Attitude step in rad (roll/pitch) or yaw-rate step in rad/s (yaw). Default 0.1745 (10 deg).
     settle, hold, back : float, optional
-        Level before the step, step held, level after it, s. Defaults 0.5, 1.5, 1.0.
+        Level before the step (at most: the step starts as soon as the vehicle is level and still,
+        after ``0.1`` s at least; see :meth:`CopterFlight.settle`), step held, level after it, s.
+        Defaults 0.5, 1.5, 1.0.
     disturbance : float, optional
         Fraction of one motor's thrust removed for the torque step (``1 - SIM_ENGINE_MUL``);
         0 = no torque step. Default 0.1.
@@ -275,8 +281,8 @@ class SysidPlan:
 
     @property
     def duration(self) -> float:
-        """Vehicle s in SYSID mode: the firmware's delay, the sweep, 0.5 s to see the response end."""
-        return SYSID_DELAY_S + self.t_rec + 0.5
+        """Vehicle s of the record: the firmware's delay, the sweep, :data:`SYSID_TAIL_S` to see the response end."""
+        return SYSID_DELAY_S + self.t_rec + SYSID_TAIL_S
 
 
 @dataclass
@@ -372,6 +378,9 @@ class CopterFlight:
         self.sticks = False  # RC override of sticks 1-4 active
         self.throttle_trim = 0.0  # µs added to mid throttle while the sticks are ours
         self._sid_written: dict[str, float] = {}  # SID_* values this flight wrote (echo verified)
+        # SYSID records whose tail (after the sweep) is still being recorded, level in GUIDED:
+        # (step record, plan, t_start, record until, text count before)
+        self._pending: list[tuple[CopterRecord, SysidPlan, float, float, int]] = []
 
     # --- basics -------------------------------------------------------------------
     def now(self) -> float:
@@ -488,6 +497,45 @@ class CopterFlight:
                 raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
                                     f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
         return t
+
+    def settle(self, max_s: float, envelope: float = math.radians(30.0)) -> float:
+        """Hold the current set-point until the vehicle is level and still, at most ``max_s``; returns the time.
+
+        At least :data:`_SETTLE_MIN_S`; then done once, over the last :data:`_SETTLE_MIN_S` of ``ATTITUDE``,
+        roll and pitch stayed within :data:`_LEVEL_RAD` of the set-point and their rates within
+        :data:`_STILL_RAD_S` (a fixed wait of ``max_s`` before: after a take-off or a previous test the
+        vehicle is level well before it).
+        """
+        t = self.now()
+        t_min, t_end = t + min(_SETTLE_MIN_S, max_s), t + max_s
+        while t < t_end:
+            self.send_setpoint()
+            t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
+            att = self.telemetry.attitude()
+            if max(abs(att[1]), abs(att[2])) > envelope:
+                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
+                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
+            if t >= t_min and self._level_and_still(t - _SETTLE_MIN_S):
+                break
+        return t
+
+    def _level_and_still(self, since: float) -> bool:
+        with self.telemetry._cond:
+            rows = [r for r in self.telemetry.att[-40:] if r[0] >= since]
+        if len(rows) < 3:
+            return False
+        roll_sp, pitch_sp = self.setpoint[0], self.setpoint[1]
+        return all(abs(r[1] - roll_sp) < _LEVEL_RAD and abs(r[2] - pitch_sp) < _LEVEL_RAD
+                   and abs(r[4]) < _STILL_RAD_S and abs(r[5]) < _STILL_RAD_S for r in rows)
+
+    def finish_sysid(self, envelope: float = math.radians(30.0)) -> None:
+        """Hold level until every pending SYSID record's tail is recorded, and fill in those records' ``sysid``."""
+        while self._pending:
+            rec, plan, t_start, t_until, n_texts = self._pending[0]
+            if self.now() < t_until:
+                self.hold(t_until - self.now(), envelope)
+            rec.sysid = self._sysid_record(rec.axis, plan, t_start, t_until, n_texts)
+            self._pending.pop(0)
 
     def level(self) -> None:
         """Angle control, level, at the current heading."""
@@ -642,20 +690,25 @@ class CopterFlight:
         centred sticks and on to SYSID, whose firmware wait of :data:`SYSID_DELAY_S` before the chirp holds
         it level on the same attitude controller: the step's ``back`` is recorded in that wait (cut at the
         chirp's start), so the chirp needs no level hover of its own. The ``SID_*`` values are written
-        before the step (:meth:`write_sysid`).
+        before the step (:meth:`write_sysid`). After the sweep the vehicle is back in GUIDED, level, and
+        the chirp's record goes on for :data:`SYSID_TAIL_S` there: the record's ``sysid`` is filled in by
+        :meth:`finish_sysid`, which the next step's level hold calls (the tail is recorded during it);
+        call it after the last test.
         """
         if axis not in _AXIS_NUM:
             raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
         if sysid is not None and axis not in ("roll", "pitch"):
             raise ValueError(f"sysid: the chirp is flown from the step's return on roll or pitch only, not {axis!r} "
                              "(STABILIZE holds the heading where it is: a yaw step would not return)")
-        sysid_rec = None
+        pending: tuple[float, float, int] | None = None
         try:
             if sysid is not None:
                 self.write_sysid(axis, sysid)
             self.on_phase(f"{axis}: step")
             self.level()
-            t0 = self.hold(plan.settle, plan.envelope)
+            self.settle(plan.settle, plan.envelope)
+            self.finish_sysid(plan.envelope)  # the previous axis's chirp tail: recorded in this level hold
+            t0 = self.now()
             t_step = self.command(axis, plan.amplitude)
             self.hold(plan.hold, plan.envelope)
             t_back = self.command(axis, 0.0)
@@ -664,11 +717,11 @@ class CopterFlight:
                 self.on_phase(f"{axis}: SYSID mixer chirp {sysid.magnitude:g} from {sysid.f_start_hz:g} to "
                               f"{sysid.f_stop_hz:g} Hz from the step's return")
                 t_start, n_texts = self._enter_sysid(_STABILIZE_S, plan.envelope)
-                t_sysid_end = self.hold_sticks(t_start + sysid.duration - self.now(), plan.envelope)
+                self.hold_sticks(t_start + sysid.duration - SYSID_TAIL_S - self.now(), plan.envelope)
                 t_end = min(t_back + plan.back, t_start + SYSID_DELAY_S)
                 t_off = t_end
-                sysid_rec = self._sysid_record(axis, sysid, t_start, t_sysid_end, n_texts)
-                self.make_safe()
+                self.make_safe()  # GUIDED, level: the tail is recorded there (pending, see finish_sysid)
+                pending = (t_start, t_start + sysid.duration, n_texts)
             else:
                 t_end = self.hold(plan.back, plan.envelope)
                 t_off = t_end
@@ -687,10 +740,13 @@ class CopterFlight:
             y = (y - self.level_yaw + math.pi) % (2 * math.pi) - math.pi
         r = np.where((w["t"] >= t_step) & (w["t"] < t_back), plan.amplitude, 0.0)
         parts = {k: w[k] for k in ("P", "I", "D", "FF")}
-        return CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
-                            t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
-                            amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
-                            parts=parts, sysid=sysid_rec)
+        rec = CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
+                           t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
+                           amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
+                           parts=parts)
+        if sysid is not None and pending is not None:
+            self._pending.append((rec, sysid, *pending))
+        return rec
 
     def run_tests(self, axes: Iterable[str], plan: StepPlan, yaw_plan: StepPlan | None = None) -> dict[str, CopterRecord]:
         out = {}

@@ -287,6 +287,7 @@ class ArduCopterVehicle(CascadeVehicle):
 
         for axis in axes:
             records[axis] = fly(axis)
+        flight.finish_sysid(self.plan.envelope)  # the last chirp's tail, level in GUIDED
         if self.land_between is None and self.fly and self.flying:
             self.land_decision(phase, len(axes))  # auto: decided from measured figures
         self._land_between()  # before the data check: it is compute too
@@ -306,6 +307,7 @@ class ArduCopterVehicle(CascadeVehicle):
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
                 self._mark(phase)
                 records[axis] = fly(axis)
+                flight.finish_sysid(self.plan.envelope)
                 self._land_between()
                 self._mark(check)
         for axis, rec in records.items():
