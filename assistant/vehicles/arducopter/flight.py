@@ -381,6 +381,9 @@ class CopterFlight:
         # SYSID records whose tail (after the sweep) is still being recorded, level in GUIDED:
         # (step record, plan, t_start, record until, text count before)
         self._pending: list[tuple[CopterRecord, SysidPlan, float, float, int]] = []
+        # called with each step's record as soon as its step part is recorded (before a SYSID chirp flown
+        # from its return ends): the session's early design
+        self.on_step: Callable[[CopterRecord], None] | None = None
 
     # --- basics -------------------------------------------------------------------
     def now(self) -> float:
@@ -700,7 +703,7 @@ class CopterFlight:
         if sysid is not None and axis not in ("roll", "pitch"):
             raise ValueError(f"sysid: the chirp is flown from the step's return on roll or pitch only, not {axis!r} "
                              "(STABILIZE holds the heading where it is: a yaw step would not return)")
-        pending: tuple[float, float, int] | None = None
+        rec: CopterRecord | None = None
         try:
             if sysid is not None:
                 self.write_sysid(axis, sysid)
@@ -712,41 +715,48 @@ class CopterFlight:
             t_step = self.command(axis, plan.amplitude)
             self.hold(plan.hold, plan.envelope)
             t_back = self.command(axis, 0.0)
-            t_dist = None
             if sysid is not None:
                 self.on_phase(f"{axis}: SYSID mixer chirp {sysid.magnitude:g} from {sysid.f_start_hz:g} to "
                               f"{sysid.f_stop_hz:g} Hz from the step's return")
                 t_start, n_texts = self._enter_sysid(_STABILIZE_S, plan.envelope)
-                self.hold_sticks(t_start + sysid.duration - SYSID_TAIL_S - self.now(), plan.envelope)
                 t_end = min(t_back + plan.back, t_start + SYSID_DELAY_S)
-                t_off = t_end
+                self.hold_sticks(t_end - self.now(), plan.envelope)  # the step's back, in the firmware's wait
+                rec = self._step_record(axis, plan, t0, t_step, t_back, None, t_end, t_end)
+                if self.on_step is not None:
+                    self.on_step(rec)
+                self.hold_sticks(t_start + sysid.duration - SYSID_TAIL_S - self.now(), plan.envelope)
                 self.make_safe()  # GUIDED, level: the tail is recorded there (pending, see finish_sysid)
-                pending = (t_start, t_start + sysid.duration, n_texts)
-            else:
-                t_end = self.hold(plan.back, plan.envelope)
-                t_off = t_end
-                if plan.disturbance and axis in DISTURB_MOTORS:
-                    self.on_phase(f"{axis}: torque step")
-                    t_dist = self.disturbance(axis, plan.disturbance)
-                    self.hold(plan.disturb, plan.envelope)
-                    t_off = self.disturbance(None)
-                    t_end = self.hold(plan.recover, plan.envelope)
+                self._pending.append((rec, sysid, t_start, t_start + sysid.duration, n_texts))
+                return rec
+            t_dist = None
+            t_end = self.hold(plan.back, plan.envelope)
+            t_off = t_end
+            if plan.disturbance and axis in DISTURB_MOTORS:
+                self.on_phase(f"{axis}: torque step")
+                t_dist = self.disturbance(axis, plan.disturbance)
+                self.hold(plan.disturb, plan.envelope)
+                t_off = self.disturbance(None)
+                t_end = self.hold(plan.recover, plan.envelope)
         except BaseException:
             self.make_safe()
             raise
+        rec = self._step_record(axis, plan, t0, t_step, t_back, t_dist, t_off, t_end)
+        if self.on_step is not None:
+            self.on_step(rec)
+        return rec
+
+    def _step_record(self, axis: str, plan: StepPlan, t0: float, t_step: float, t_back: float, t_dist: float | None,
+                     t_off: float, t_end: float) -> CopterRecord:
         w = self.telemetry.window(axis, t0, t_end)
         y = w["angle"]
         if axis == "yaw":  # from the heading held at the start, wrapped to ±pi
             y = (y - self.level_yaw + math.pi) % (2 * math.pi) - math.pi
         r = np.where((w["t"] >= t_step) & (w["t"] < t_back), plan.amplitude, 0.0)
         parts = {k: w[k] for k in ("P", "I", "D", "FF")}
-        rec = CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
-                           t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
-                           amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
-                           parts=parts)
-        if sysid is not None and pending is not None:
-            self._pending.append((rec, sysid, *pending))
-        return rec
+        return CopterRecord(axis=axis, t=w["t"], r=r, y=y, u=w["u"], rate=w["rate"], rate_target=w["rate_target"],
+                            t_step=t_step, t_back=t_back, t_dist=t_dist, t_off=t_off, t_end=t_end,
+                            amplitude=plan.amplitude, disturbance=plan.disturbance if t_dist is not None else 0.0,
+                            parts=parts)
 
     def run_tests(self, axes: Iterable[str], plan: StepPlan, yaw_plan: StepPlan | None = None) -> dict[str, CopterRecord]:
         out = {}

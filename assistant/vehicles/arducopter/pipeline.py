@@ -14,6 +14,7 @@ from __future__ import annotations
 import importlib
 import math
 import struct
+import threading
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -77,6 +78,20 @@ class ArduCopterPipeline:
         Screened starts ``ude-opt`` runs to convergence (``tuning.Seeds.finalists``). Default 1: on
         ArduCopter's rate plants the second finalist never gave a better design (IAE_d equal to 1e-5,
         tests/test_ardupilot_airtime.py) and cost a third of the design's time, which is spent hovering.
+    constraints : tuning.search.Constraints or None, optional
+        The session's design constraints (its config's), with ``dm_min_fraction``: what the session will
+        pass to :meth:`design`, so that the first test's designs run early (:meth:`speculate`). ``None``:
+        no early design. Default None.
+    dm_min_fraction : float or None, optional
+        The session's delay-margin floor as a fraction of the plant's delay (its config's). Default None.
+
+    Notes
+    -----
+    **Early designs.** During the first test, as soon as an axis's step is recorded (before its SYSID
+    chirp, while the other axes fly), :meth:`speculate` fits its rate plant and designs on it in a
+    background thread, with the constraints the session will give. :meth:`design` takes that result when
+    it was computed for the very arguments it is called with (the same plant and constraints; a robust
+    design, which needs the identified box, is never run early) and designs afresh otherwise.
     """
 
     vehicle: ArduCopterVehicle
@@ -93,10 +108,18 @@ class ArduCopterPipeline:
     predictions: dict[str, Any] = field(default_factory=dict)
     _axis_of_model: dict[int, str] = field(default_factory=dict, repr=False)
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant)
+    constraints: Any = None
+    dm_min_fraction: float | None = None
+    early: dict[str, dict[str, Any]] = field(default_factory=dict)  # axis -> early design: thread, key, result/error
+    _fit_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+    _design_lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
     def __post_init__(self) -> None:
         self.vehicle.quality = self.usable
         self.vehicle.compute_probe = self.time_design
+        if self.constraints is not None and not self.settings.robust:
+            self.vehicle.speculate = self.speculate
+            self.vehicle.designs_ready = lambda: sum(1 for e in self.early.values() if e["key"] is not None)
         for name in NUMERICS_MODULES:  # on the ground: see NUMERICS_MODULES
             importlib.import_module(name)
 
@@ -167,15 +190,16 @@ class ArduCopterPipeline:
         from identification import fit_axis
 
         key = id(rec)
-        if key not in self._fits:
-            data = rec.to_step_data()
-            ident = fit_axis(data, "foptd")
-            m = ident.model
-            # the fitted delay is the one after the held telemetry samples: add the hold back (the
-            # firmware's output is not held at the telemetry rate)
-            L = float(m.L + ident.extra.get("hold_delay", 0.0))
-            self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
-        return self._fits[key][2]
+        with self._fit_lock:  # an early design's thread may be fitting the same record
+            if key not in self._fits:
+                data = rec.to_step_data()
+                ident = fit_axis(data, "foptd")
+                m = ident.model
+                # the fitted delay is the one after the held telemetry samples: add the hold back (the
+                # firmware's output is not held at the telemetry rate)
+                L = float(m.L + ident.extra.get("hold_delay", 0.0))
+                self._fits[key] = (rec, ident, {"b0": float(m.b0), "a0": float(m.a0), "L": L})
+            return self._fits[key][2]
 
     def measure(self, axis: str, rec: CopterRecord) -> Measured:
         """The hover's indices: IAE etc. over the step (up and back), IAE_d per unit output over the torque
@@ -229,6 +253,64 @@ class ArduCopterPipeline:
         rate = self.rate_models[axis]
         return PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
 
+    def _design_args(self, axis: str, model: Any, constraints: Any) -> tuple[Any, ...]:
+        """What a design depends on (robust designs aside): the plant, the constraints, the settling, the finalists."""
+        settling = self.yaw_settling if (axis == "yaw" and self.yaw_settling is not None) else self.settings.settling
+        return (tuple(float(v) for v in model.num), tuple(float(v) for v in model.den), float(model.L), constraints,
+                settling, self.finalists, self.settings)
+
+    def speculate(self, rec: CopterRecord) -> None:
+        """Start the early design of ``rec``'s axis in a background thread (see the class notes).
+
+        The rate fit is :meth:`usable`'s (cached per record); a record it rejects is not designed on.
+        """
+        from dataclasses import replace as _replace
+
+        from identification import PlantModel
+
+        axis = rec.axis
+        entry: dict[str, Any] = {"key": None, "result": None, "error": None}
+
+        def work() -> None:
+            try:
+                if not self.usable(rec):
+                    entry["error"] = "the rate fit rejects the record"
+                    return
+                rate = self._fits[id(rec)][2]
+                model = PlantModel.from_tf([rate["b0"]], [1.0, rate["a0"], 0.0], rate["L"])
+                c = self.constraints
+                if self.dm_min_fraction is not None:  # as the session's own constraints for this plant
+                    c = _replace(c, dm_min_s=max(c.dm_min_s, self.dm_min_fraction * float(model.L)))
+                key = self._design_args(axis, model, c)
+                with self._design_lock:
+                    entry["result"] = design_for(model, self.settings, c, None, settling=key[4],
+                                                 finalists=self.finalists)
+                entry["key"] = key
+            except Exception as exc:  # noqa: BLE001 - any failure: design() designs afresh and says why
+                entry["error"] = f"{type(exc).__name__}: {exc}"
+
+        entry["thread"] = threading.Thread(target=work, name=f"early design {axis}", daemon=True)
+        self.early[axis] = entry
+        entry["thread"].start()
+
+    def _early_result(self, axis: str, model: Any, constraints: Any, identified: Any) -> Any:
+        """The early design of ``axis`` if it was made for these arguments (waits for it), else ``None``."""
+        entry = self.early.pop(axis, None)
+        if entry is None:
+            return None
+        entry["thread"].join()
+        if entry["error"] is not None:
+            self._say(f"{axis}: early design not used ({entry['error']}): designing now")
+            return None
+        if self.settings.robust or entry["key"] != self._design_args(axis, model, constraints):
+            self._say(f"{axis}: early design made for other arguments: designing now")
+            return None
+        return entry["result"]
+
+    def _say(self, text: str) -> None:
+        if self.vehicle.on_phase is not None:
+            self.vehicle.on_phase(text)
+
     def design(self, axis: str, model: Any, constraints: Any = None, identified: Any = None) -> "MappedDesign":
         """The design on the angle plant (:func:`assistant.pipeline.design_for`), mapped onto the axis's ``ATC_*`` values.
 
@@ -237,7 +319,11 @@ class ArduCopterPipeline:
         a robust design (``settings.robust``).
         """
         settling = self.yaw_settling if (axis == "yaw" and self.yaw_settling is not None) else self.settings.settling
-        result = design_for(model, self.settings, constraints, identified, settling=settling, finalists=self.finalists)
+        result = self._early_result(axis, model, constraints, identified)
+        if result is None:
+            with self._design_lock:
+                result = design_for(model, self.settings, constraints, identified, settling=settling,
+                                    finalists=self.finalists)
         pid = result.pid.to_dict()
         current = axis_from_params(axis, self.vehicle.current)
         ref_tc = self.settings.settling / 5.83 * 2.0  # critically damped reference: 2 % settling = 5.83/wm; TC ~ 2/wm (shared)

@@ -85,7 +85,8 @@ class ArduCopterProfile(VehicleProfile):
                                     sysid_magnitude=SysidPlan().magnitude if test == "sysid" and float(options["disturbance"]) > 0 else 0.0)
         vehicle.one_group = bool(config.concurrent)
         pipeline = ArduCopterPipeline(vehicle, settings=settings, force=bool(options["force"]),
-                                      yaw_settling=None if "settling" in given else 0.5)
+                                      yaw_settling=None if "settling" in given else 0.5,
+                                      constraints=config.constraints, dm_min_fraction=config.dm_min_fraction)
         gate = gate_constraints(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         return SessionParts(vehicle=vehicle, pipeline=pipeline.as_pipeline(), config=replace(config, gate_constraints=gate),
                             summary=vehicle.summary)

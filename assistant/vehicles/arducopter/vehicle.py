@@ -163,6 +163,9 @@ class ArduCopterVehicle(CascadeVehicle):
         self.quality_retries = 1
         self.retested: list[str] = []  # axes whose test was flown again
         self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+        # speculate(record): the pipeline's early design, started on each first-test step (set by the pipeline)
+        self.speculate: Callable[[CopterRecord], None] | None = None
+        self.designs_ready: Callable[[], int] | None = None  # how many early designs are done (the pipeline's)
         self.airtime = AirTime()  # phase marks and armed spans: where the airborne seconds go
         self.tests_by_phase: dict[str, float] = {}  # session phase -> vehicle s in its tests
         self._phase = "test"
@@ -181,6 +184,7 @@ class ArduCopterVehicle(CascadeVehicle):
         self.link.open()
         self.link.wait_vehicle(self.connect_timeout)
         self.flight = CopterFlight(self.link, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        self.flight.on_step = self._on_step
         self.flight.request_streams(self.rate_hz)
         self.flight.now()
         if self.sitl is None:
@@ -319,6 +323,11 @@ class ArduCopterVehicle(CascadeVehicle):
         self.tests_by_phase[phase] = self.tests_by_phase.get(phase, 0.0) + spent
         return records
 
+    def _on_step(self, rec: CopterRecord) -> None:
+        """A step is recorded: in the first test, the pipeline's early design of its axis starts (a thread)."""
+        if self._phase == "test" and self.speculate is not None:
+            self.speculate(rec)
+
     def _take_off(self, phase: str) -> None:
         """Arm and take off if mavtune flies and is not in the air; marked ``take-off``, then ``phase`` again."""
         if not self.fly or self.flying:
@@ -385,7 +394,8 @@ class ArduCopterVehicle(CascadeVehicle):
         After a re-test (no design follows) it lands when ``one_group`` (nothing else is flown after it,
         but a re-fly of bad data: the landing at the end comes anyway, now instead of after the data check
         and the decision). After the first test it lands when
-        ``speed x n_axes x design_wall_s`` (the armed s the design would cost; ``speed`` the vehicle s per
+        ``speed x n x design_wall_s`` (the armed s the design would cost; ``n`` the axes whose early design,
+        started in the air, is not done yet; ``speed`` the vehicle s per
         wall s measured since the take-off, ``design_wall_s`` timed on the ground; the fit and gate, about
         a fifth more, are not counted: the decision errs on hovering) exceeds the armed s a landing and a
         take-off cost (the take-off measured in this session; the landing measured, or the altitude at
@@ -402,11 +412,12 @@ class ArduCopterVehicle(CascadeVehicle):
         landing_s = self._landing_s if self._landing_s is not None else \
             (self.altitude_m - low) / self.land_speed_high_ms + low / self.land_speed_ms + 3.5
         cost_s = landing_s + (self._takeoff_s or 0.0)
+        ready = 0 if self.designs_ready is None else min(n_axes, self.designs_ready())  # early designs done
         compute_s = None if (speed is None or self.design_wall_s is None or phase != "test") else \
-            speed * n_axes * self.design_wall_s
+            speed * (n_axes - ready) * self.design_wall_s
         last = phase == "re-test" and self.one_group
         land = last or (compute_s is not None and compute_s > cost_s)
-        entry: dict[str, Any] = {"phase": phase, "speed": speed, "design_wall_s": self.design_wall_s,
+        entry: dict[str, Any] = {"phase": phase, "speed": speed, "design_wall_s": self.design_wall_s, "early_designs_done": ready,
                                  "compute_armed_s": compute_s, "land_takeoff_s": cost_s, "land": land}
         self.land_decisions.append(entry)
         self._auto_land = land
