@@ -64,8 +64,10 @@ class ArduCopterVehicle(CascadeVehicle):
     fly : bool, optional
         Arm, take off before the first test and land at ``close``. Default True.
     altitude_m : float, optional
-        Take-off altitude, m. Default 4 (from 10 m the landing alone was 23 s of the flight at the default
-        ``LAND_ALT_LOW``; from 4 m, with :data:`FLIGHT_PARAMS`, it is about 8 s).
+        Take-off altitude, m. Default 3 (from 10 m the landing alone was 23 s of the flight at the default
+        ``LAND_ALT_LOW``; from 4 m, with :data:`FLIGHT_PARAMS`, it is about 8 s). The tests lose little
+        height: from 3 m, roll and pitch's steps and chirps went down to 2.87 m at the lowest (default
+        gains; the SYSID mode's stick throttle then climbed to 3.8 m).
     rate_hz : float, optional
         Telemetry rate (vehicle time), Hz. Default 50.
     speed_floor : float, optional
@@ -104,7 +106,7 @@ class ArduCopterVehicle(CascadeVehicle):
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
-                 altitude_m: float = 4.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 altitude_m: float = 3.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
                  disturbance_given: bool = False, land_between: bool | None = False, pilot_on_sticks: bool = False,
