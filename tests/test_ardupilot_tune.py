@@ -76,6 +76,14 @@ def test_tune_end_to_end(tmp_path):
         assert {out["axes"][r["axis"]]["before"]["IAE_d"] for r in runs} | {out["axes"][r["axis"]]["after"]["IAE_d"] for r in runs} \
             == {r["IAE_d"] for r in runs}  # the keep decision's IAE_d is the SYSID test's
         assert out["parameters"]["SIM_ENGINE_MUL"]["state"] == "original"
+        # the designs were made in the air while the other axes flew, for the session's own arguments
+        assert set(out["early_designs"]["used"]) >= {"roll", "pitch"}, out["early_designs"]
+        # the take-off's and landing's parameters were set for the flight and are back at the firmware's defaults
+        flight_params = {"LAND_ALT_LOW": 1000.0, "TKOFF_SLEW_TIME": 2.0, "WPNAV_SPEED_UP": 250.0, "WPNAV_ACCEL_Z": 100.0}
+        assert all(out["parameters"][n]["state"] == "original" for n in flight_params), \
+            {n: out["parameters"][n] for n in flight_params}
+        back, _ = _read(sitl, sorted(flight_params))
+        assert all(_f32_equal(back[n], v) for n, v in flight_params.items()), back
         values, armed = _read(sitl, sorted(pushed) + ["GCS_PID_MASK", "SIM_ENGINE_FAIL"])
         assert not armed  # landed and disarmed by itself
         for name, want in pushed.items():

@@ -82,6 +82,7 @@ _STABILIZE_S = 0.1  # in STABILIZE on centred sticks before SYSID, when entered 
 _SETTLE_MIN_S = 0.1  # the shortest level hold before a step, and the span it must be level and still
 _LEVEL_RAD = math.radians(1.0)  # level: roll and pitch within this of the set-point
 _STILL_RAD_S = math.radians(3.0)  # still: roll and pitch rates within this
+_STILL_CLIMB_MS = 0.2  # ... and the climb rate within this, m/s
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
 
@@ -506,8 +507,9 @@ class CopterFlight:
 
         At least :data:`_SETTLE_MIN_S`; then done once, over the last :data:`_SETTLE_MIN_S` of ``ATTITUDE``,
         roll and pitch stayed within :data:`_LEVEL_RAD` of the set-point and their rates within
-        :data:`_STILL_RAD_S` (a fixed wait of ``max_s`` before: after a take-off or a previous test the
-        vehicle is level well before it).
+        :data:`_STILL_RAD_S`, and the climb rate is within :data:`_STILL_CLIMB_MS` (the take-off ends at 95 %
+        of the altitude, still climbing: the thrust is still changing). Before, a fixed wait of ``max_s``:
+        after a previous test the vehicle is level and still well before it.
         """
         t = self.now()
         t_min, t_end = t + min(_SETTLE_MIN_S, max_s), t + max_s
@@ -525,7 +527,7 @@ class CopterFlight:
     def _level_and_still(self, since: float) -> bool:
         with self.telemetry._cond:
             rows = [r for r in self.telemetry.att[-40:] if r[0] >= since]
-        if len(rows) < 3:
+        if len(rows) < 3 or not abs(self.telemetry.climb) < _STILL_CLIMB_MS:
             return False
         roll_sp, pitch_sp = self.setpoint[0], self.setpoint[1]
         return all(abs(r[1] - roll_sp) < _LEVEL_RAD and abs(r[2] - pitch_sp) < _LEVEL_RAD

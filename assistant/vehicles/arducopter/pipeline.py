@@ -300,12 +300,15 @@ class ArduCopterPipeline:
             return None
         entry["thread"].join()
         if entry["error"] is not None:
-            self._say(f"{axis}: early design not used ({entry['error']}): designing now")
-            return None
-        if self.settings.robust or entry["key"] != self._design_args(axis, model, constraints):
-            self._say(f"{axis}: early design made for other arguments: designing now")
-            return None
-        return entry["result"]
+            why = entry["error"]
+        elif self.settings.robust or entry["key"] != self._design_args(axis, model, constraints):
+            why = "made for other arguments"
+        else:
+            self.vehicle.early_designs["used"].append(axis)
+            return entry["result"]
+        self.vehicle.early_designs["not_used"][axis] = why
+        self._say(f"{axis}: early design not used ({why}): designing now")
+        return None
 
     def _say(self, text: str) -> None:
         if self.vehicle.on_phase is not None:

@@ -168,6 +168,7 @@ class ArduCopterVehicle(CascadeVehicle):
         # speculate(record): the pipeline's early design, started on each first-test step (set by the pipeline)
         self.speculate: Callable[[CopterRecord], None] | None = None
         self.designs_ready: Callable[[], int] | None = None  # how many early designs are done (the pipeline's)
+        self.early_designs: dict[str, Any] = {"used": [], "not_used": {}}  # the pipeline's, per axis (JSON)
         self.airtime = AirTime()  # phase marks and armed spans: where the airborne seconds go
         self.tests_by_phase: dict[str, float] = {}  # session phase -> vehicle s in its tests
         self._phase = "test"
@@ -484,7 +485,8 @@ class ArduCopterVehicle(CascadeVehicle):
         now = None if self.flight is None else self.flight.telemetry.vehicle_time
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
                 "airborne": self.airtime.summary(now), "tests_by_phase": dict(self.tests_by_phase),
-                "retested": list(self.retested),
+                "retested": list(self.retested), "early_designs": {"used": list(self.early_designs["used"]),
+                                                                   "not_used": dict(self.early_designs["not_used"])},
                 "land_between": {"mode": "auto" if self.land_between is None else bool(self.land_between),
                                  "decisions": list(self.land_decisions)},
                 "disturbance_test": {"method": "sysid" if self.sysid_plan is not None
