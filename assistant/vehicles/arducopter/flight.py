@@ -465,10 +465,15 @@ class CopterFlight:
         return self.now()
 
     def land(self, timeout_s: float = 60.0) -> None:
-        """LAND and wait for the firmware to disarm by itself."""
+        """LAND and wait for the firmware to disarm by itself.
+
+        A SYSID record's tail still pending (:meth:`finish_sysid`) is recorded in LAND's first moments, level
+        on the same attitude controller as it descends.
+        """
         self.on_phase("land")
         self.set_mode("LAND")
         t_end = self.now() + timeout_s
+        self.finish_sysid(level=False)
         while self.telemetry.armed:
             if self.now() > t_end:
                 raise FlightError(f"still armed {timeout_s:g} s after LAND")
@@ -533,12 +538,19 @@ class CopterFlight:
         return all(abs(r[1] - roll_sp) < _LEVEL_RAD and abs(r[2] - pitch_sp) < _LEVEL_RAD
                    and abs(r[4]) < _STILL_RAD_S and abs(r[5]) < _STILL_RAD_S for r in rows)
 
-    def finish_sysid(self, envelope: float = math.radians(30.0)) -> None:
-        """Hold level until every pending SYSID record's tail is recorded, and fill in those records' ``sysid``."""
+    def finish_sysid(self, envelope: float = math.radians(30.0), *, level: bool = True) -> None:
+        """Wait until every pending SYSID record's tail is recorded, and fill in those records' ``sysid``.
+
+        ``level``: hold the level set-point in GUIDED meanwhile (watching ``envelope``); ``False``: only wait
+        (in LAND, which holds the vehicle level itself: :meth:`land`).
+        """
         while self._pending:
             rec, plan, t_start, t_until, n_texts = self._pending[0]
             if self.now() < t_until:
-                self.hold(t_until - self.now(), envelope)
+                if level:
+                    self.hold(t_until - self.now(), envelope)
+                else:
+                    self.telemetry.wait_until(t_until, self.wall(t_until - self.now()))
             rec.sysid = self._sysid_record(rec.axis, plan, t_start, t_until, n_texts)
             self._pending.pop(0)
 

@@ -294,10 +294,10 @@ class ArduCopterVehicle(CascadeVehicle):
 
         for axis in axes:
             records[axis] = fly(axis)
-        flight.finish_sysid(self.plan.envelope)  # the last chirp's tail, level in GUIDED
         if self.land_between is None and self.fly and self.flying:
             self.land_decision(phase, len(axes))  # auto: decided from measured figures
-        self._land_between()  # before the data check: it is compute too
+        self._land_between()  # before the data check: it is compute too (the last chirp's tail: in LAND)
+        flight.finish_sysid(self.plan.envelope)  # hovering: the last chirp's tail, level in GUIDED
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
         check = f"{'re-test' if phase == 're-test' else 'test'}: data check"
@@ -314,8 +314,8 @@ class ArduCopterVehicle(CascadeVehicle):
                     self.on_phase(f"{axis}: test data not consistent (rate-plant fit), flying it again")
                 self._mark(phase)
                 records[axis] = fly(axis)
-                flight.finish_sysid(self.plan.envelope)
                 self._land_between()
+                flight.finish_sysid(self.plan.envelope)
                 self._mark(check)
         for axis, rec in records.items():
             rec.parts["gains"] = gains[axis]
