@@ -3,7 +3,8 @@
 may touch reads back, over a second connection, equal to what it read before the run and to the backup file.
 
 The set read back: every ``ATC_*`` of the three axes (gains, filters, shared ``ATC_INPUT_TC``), the test's
-own (``GCS_PID_MASK``, ``SIM_ENGINE_FAIL``, ``SIM_ENGINE_MUL``), the log bits (``LOG_BITMASK``) and the
+own (``GCS_PID_MASK``, ``SIM_ENGINE_FAIL``, ``SIM_ENGINE_MUL``, the take-off's and landing's ``LAND_ALT_LOW``,
+``TKOFF_SLEW_TIME``, ``WPNAV_SPEED_UP``, ``WPNAV_ACCEL_Z``: ``TEST_PARAMS``), the log bits (``LOG_BITMASK``) and the
 system-identification mode's ``SID_*`` (the default disturbance test writes them; the reverted run flies
 the SITL's ``SIM_ENGINE_*`` torque step instead); then the whole parameter list, whose only changes may be the values
 the firmware writes itself. One SITL serves the four runs (module fixture, SPEEDUP 5 as in
