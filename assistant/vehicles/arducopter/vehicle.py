@@ -40,7 +40,7 @@ SID_PARAMS = ("SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN
 #: metre (default from 10 m: the whole landing from 4 m at 0.5 m/s); the take-off slews its throttle to lift-off in
 #: ``TKOFF_SLEW_TIME`` 0.5 s [0.25-5 s] (default 2 s) and climbs at up to ``WPNAV_SPEED_UP`` 4 m/s [0.1-10 m/s]
 #: with ``WPNAV_ACCEL_Z`` 2.5 m/s² [0.5-5 m/s²] (defaults 2.5 m/s, 1 m/s²). Measured on the SITL at 4 m: take-off
-#: 6.4 -> 4.4 s, landing to disarmed 10.5 -> 7.9 s. The touch-down speed (``LAND_SPEED``) is the vehicle's own.
+#: 6.4 -> 5.0 s, landing to disarmed 10.5 -> 7.9 s. The touch-down speed (``LAND_SPEED``) is the vehicle's own.
 FLIGHT_PARAMS = {"LAND_ALT_LOW": 100.0, "TKOFF_SLEW_TIME": 0.5, "WPNAV_SPEED_UP": 400.0, "WPNAV_ACCEL_Z": 250.0}
 TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS, *FLIGHT_PARAMS)
 SYSID_AXES = ("roll", "pitch", "yaw")  # the mixer chirp flown after their step
