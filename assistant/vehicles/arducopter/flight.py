@@ -77,6 +77,12 @@ STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
 #: ``SID_AXIS`` of the mixer input of each axis (ArduCopter's SYSID mode).
 SID_MIXER_AXIS = {"roll": 10, "pitch": 11, "yaw": 12}
 SYSID_DELAY_S = 1.0  # the mode waits this long after it starts before the chirp begins (firmware constant)
+SYSID_TAIL_S = 0.5  # recorded after the sweep: the response's end
+_STABILIZE_S = 0.1  # in STABILIZE on centred sticks before SYSID, when entered from a step's return
+_SETTLE_MIN_S = 0.1  # the shortest level hold before a step, and the span it must be level and still
+_LEVEL_RAD = math.radians(1.0)  # level: roll and pitch within this of the set-point
+_STILL_RAD_S = math.radians(3.0)  # still: roll and pitch rates within this
+_STILL_CLIMB_MS = 0.2  # ... and the climb rate within this, m/s
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
 
@@ -192,7 +198,9 @@ class StepPlan:
     amplitude : float, optional
         Attitude step in rad (roll/pitch) or yaw-rate step in rad/s (yaw). Default 0.1745 (10 deg).
     settle, hold, back : float, optional
-        Level before the step, step held, level after it, s. Defaults 0.5, 1.5, 1.0.
+        Level before the step (at most: the step starts as soon as the vehicle is level and still,
+        after ``0.1`` s at least; see :meth:`CopterFlight.settle`), step held, level after it, s.
+        Defaults 0.5, 1.5, 1.0.
     disturbance : float, optional
         Fraction of one motor's thrust removed for the torque step (``1 - SIM_ENGINE_MUL``);
         0 = no torque step. Default 0.1.
@@ -274,8 +282,8 @@ class SysidPlan:
 
     @property
     def duration(self) -> float:
-        """Vehicle s in SYSID mode: the firmware's delay, the sweep, 0.5 s to see the response end."""
-        return SYSID_DELAY_S + self.t_rec + 0.5
+        """Vehicle s of the record: the firmware's delay, the sweep, :data:`SYSID_TAIL_S` to see the response end."""
+        return SYSID_DELAY_S + self.t_rec + SYSID_TAIL_S
 
 
 @dataclass
@@ -370,6 +378,13 @@ class CopterFlight:
         self.disturbing: str | None = None
         self.sticks = False  # RC override of sticks 1-4 active
         self.throttle_trim = 0.0  # µs added to mid throttle while the sticks are ours
+        self._sid_written: dict[str, float] = {}  # SID_* values this flight wrote (echo verified)
+        # SYSID records whose tail (after the sweep) is still being recorded, level in GUIDED:
+        # (step record, plan, t_start, record until, text count before)
+        self._pending: list[tuple[CopterRecord, SysidPlan, float, float, int]] = []
+        # called with each step's record as soon as its step part is recorded (before a SYSID chirp flown
+        # from its return ends): the session's early design
+        self.on_step: Callable[[CopterRecord], None] | None = None
 
     # --- basics -------------------------------------------------------------------
     def now(self) -> float:
@@ -450,10 +465,15 @@ class CopterFlight:
         return self.now()
 
     def land(self, timeout_s: float = 60.0) -> None:
-        """LAND and wait for the firmware to disarm by itself."""
+        """LAND and wait for the firmware to disarm by itself.
+
+        A SYSID record's tail still pending (:meth:`finish_sysid`) is recorded in LAND's first moments, level
+        on the same attitude controller as it descends.
+        """
         self.on_phase("land")
         self.set_mode("LAND")
         t_end = self.now() + timeout_s
+        self.finish_sysid(level=False)
         while self.telemetry.armed:
             if self.now() > t_end:
                 raise FlightError(f"still armed {timeout_s:g} s after LAND")
@@ -486,6 +506,53 @@ class CopterFlight:
                 raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
                                     f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
         return t
+
+    def settle(self, max_s: float, envelope: float = math.radians(30.0)) -> float:
+        """Hold the current set-point until the vehicle is level and still, at most ``max_s``; returns the time.
+
+        At least :data:`_SETTLE_MIN_S`; then done once, over the last :data:`_SETTLE_MIN_S` of ``ATTITUDE``,
+        roll and pitch stayed within :data:`_LEVEL_RAD` of the set-point and their rates within
+        :data:`_STILL_RAD_S`, and the climb rate is within :data:`_STILL_CLIMB_MS` (the take-off ends at 95 %
+        of the altitude, still climbing: the thrust is still changing). Before, a fixed wait of ``max_s``:
+        after a previous test the vehicle is level and still well before it.
+        """
+        t = self.now()
+        t_min, t_end = t + min(_SETTLE_MIN_S, max_s), t + max_s
+        while t < t_end:
+            self.send_setpoint()
+            t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
+            att = self.telemetry.attitude()
+            if max(abs(att[1]), abs(att[2])) > envelope:
+                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
+                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
+            if t >= t_min and self._level_and_still(t - _SETTLE_MIN_S):
+                break
+        return t
+
+    def _level_and_still(self, since: float) -> bool:
+        with self.telemetry._cond:
+            rows = [r for r in self.telemetry.att[-40:] if r[0] >= since]
+        if len(rows) < 3 or not abs(self.telemetry.climb) < _STILL_CLIMB_MS:
+            return False
+        roll_sp, pitch_sp = self.setpoint[0], self.setpoint[1]
+        return all(abs(r[1] - roll_sp) < _LEVEL_RAD and abs(r[2] - pitch_sp) < _LEVEL_RAD
+                   and abs(r[4]) < _STILL_RAD_S and abs(r[5]) < _STILL_RAD_S for r in rows)
+
+    def finish_sysid(self, envelope: float = math.radians(30.0), *, level: bool = True) -> None:
+        """Wait until every pending SYSID record's tail is recorded, and fill in those records' ``sysid``.
+
+        ``level``: hold the level set-point in GUIDED meanwhile (watching ``envelope``); ``False``: only wait
+        (in LAND, which holds the vehicle level itself: :meth:`land`).
+        """
+        while self._pending:
+            rec, plan, t_start, t_until, n_texts = self._pending[0]
+            if self.now() < t_until:
+                if level:
+                    self.hold(t_until - self.now(), envelope)
+                else:
+                    self.telemetry.wait_until(t_until, self.wall(t_until - self.now()))
+            rec.sysid = self._sysid_record(rec.axis, plan, t_start, t_until, n_texts)
+            self._pending.pop(0)
 
     def level(self) -> None:
         """Angle control, level, at the current heading."""
@@ -545,46 +612,66 @@ class CopterFlight:
                                     f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s in SYSID")
         return t
 
+    def write_sysid(self, axis: str, plan: SysidPlan) -> None:
+        """Write the ``SID_*`` values of ``plan`` for ``axis`` (``SID_AXIS`` first: it enables the others),
+        each verified by its echo; a value this flight already wrote and had echoed is not written again
+        (between two axes only ``SID_AXIS`` changes). The caller backs them up and restores them."""
+        for name, value in plan.params(axis).items():
+            if self._sid_written.get(name) != value:
+                self._sid_written.pop(name, None)
+                self.params.set(name, value)
+                self._sid_written[name] = value
+
+    def forget_sysid(self) -> None:
+        """Someone else wrote the ``SID_*`` values (a restore): :meth:`write_sysid` writes them all again."""
+        self._sid_written.clear()
+
+    def _enter_sysid(self, stabilize_s: float, envelope: float) -> tuple[float, int]:
+        """Sticks centred, STABILIZE (the mode accepts attitude axes only from a manual-throttle mode),
+        then SYSTEMID; returns the vehicle time of its "SystemID Starting" text and the text count before."""
+        n_texts = len(self.telemetry.texts)
+        self.rc_override(True)
+        self.set_mode("STABILIZE")
+        self.hold_sticks(stabilize_s, envelope)
+        try:
+            self.set_mode("SYSTEMID")
+        except CommandRejectedError as exc:
+            texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
+            raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
+        starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
+        if not starts:
+            raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
+        return starts[0], n_texts
+
+    def _sysid_record(self, axis: str, plan: SysidPlan, t_start: float, t_end: float, n_texts: int) -> SysidRecord:
+        stops = [text for _, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Stopped")]
+        w = self.telemetry.window(axis, t_start, t_end)
+        return SysidRecord(axis=axis, t=w["t"], angle=w["angle"], rate=w["rate"], u=w["u"], t_start=t_start,
+                           plan=plan, stopped=stops[0] if stops else None)
+
     def sysid_test(self, axis: str, plan: SysidPlan, envelope: float = math.radians(30.0)) -> SysidRecord:
         """The SYSID mode's chirp at the mixer input of ``axis``, from a level hover in GUIDED and back to it.
 
-        The ``SID_*`` values are written first (``SID_AXIS`` before the ones it enables); the caller
-        backs them up and restores them. SYSID is entered from STABILIZE (the firmware accepts its
-        attitude axes only from a manual-throttle mode), the sticks centred by RC override (throttle
-        mid is the learned hover throttle), and left for GUIDED, the sticks released, which holds the
-        position again.
+        The ``SID_*`` values are written first (:meth:`write_sysid`). SYSID is entered from STABILIZE
+        (the firmware accepts its attitude axes only from a manual-throttle mode), the sticks centred by
+        RC override (throttle mid is the learned hover throttle), and left for GUIDED, the sticks
+        released, which holds the position again. :meth:`step_test` with ``sysid`` flies the same chirp
+        from the return of an attitude step, without the level hover before it.
         """
         if axis not in SID_MIXER_AXIS:
             raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
         self.on_phase(f"{axis}: SYSID mixer chirp {plan.magnitude:g} from {plan.f_start_hz:g} to {plan.f_stop_hz:g} Hz")
-        for name, value in plan.params(axis).items():
-            self.params.set(name, value)
-        n_texts = len(self.telemetry.texts)
+        self.write_sysid(axis, plan)
         try:
             self.level()
             self.hold(0.3, envelope)
-            self.rc_override(True)
-            # the mode accepts attitude axes only from a manual-throttle mode: STABILIZE on centred sticks
-            self.set_mode("STABILIZE")
-            self.hold_sticks(0.3, envelope)
-            try:
-                self.set_mode("SYSTEMID")
-            except CommandRejectedError as exc:
-                texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
-                raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
-            starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
-            if not starts:
-                raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
-            t_start = starts[0]
+            t_start, n_texts = self._enter_sysid(0.3, envelope)
             t_end = self.hold_sticks(t_start + plan.duration - self.now(), envelope)
         except BaseException:
             self.make_safe()
             raise
-        stops = [text for _, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Stopped")]
         self.make_safe()
-        w = self.telemetry.window(axis, t_start, t_end)
-        return SysidRecord(axis=axis, t=w["t"], angle=w["angle"], rate=w["rate"], u=w["u"], t_start=t_start,
-                           plan=plan, stopped=stops[0] if stops else None)
+        return self._sysid_record(axis, plan, t_start, t_end, n_texts)
 
     def make_safe(self) -> list[str]:
         """Torque step off, back to GUIDED with the sticks released, level set-point (best effort); returns
@@ -612,19 +699,51 @@ class CopterFlight:
         return problems
 
     # --- the test --------------------------------------------------------------------------
-    def step_test(self, axis: str, plan: StepPlan) -> CopterRecord:
-        """One axis: level, step, level, torque step (roll/pitch, when planned), level."""
+    def step_test(self, axis: str, plan: StepPlan, sysid: SysidPlan | None = None) -> CopterRecord:
+        """One axis: level, step, level, torque step (roll/pitch, when planned), level.
+
+        ``sysid`` (roll and pitch): the SYSID mixer chirp of that plan is flown from the step's return
+        instead of the torque step (the record's ``sysid``). At the return the vehicle goes to STABILIZE on
+        centred sticks and on to SYSID, whose firmware wait of :data:`SYSID_DELAY_S` before the chirp holds
+        it level on the same attitude controller: the step's ``back`` is recorded in that wait (cut at the
+        chirp's start), so the chirp needs no level hover of its own. The ``SID_*`` values are written
+        before the step (:meth:`write_sysid`). After the sweep the vehicle is back in GUIDED, level, and
+        the chirp's record goes on for :data:`SYSID_TAIL_S` there: the record's ``sysid`` is filled in by
+        :meth:`finish_sysid`, which the next step's level hold calls (the tail is recorded during it);
+        call it after the last test.
+        """
         if axis not in _AXIS_NUM:
             raise ValueError(f"axis must be one of roll, pitch, yaw, got {axis!r}")
+        if sysid is not None and axis not in ("roll", "pitch"):
+            raise ValueError(f"sysid: the chirp is flown from the step's return on roll or pitch only, not {axis!r} "
+                             "(STABILIZE holds the heading where it is: a yaw step would not return)")
+        rec: CopterRecord | None = None
         try:
+            if sysid is not None:
+                self.write_sysid(axis, sysid)
             self.on_phase(f"{axis}: step")
             self.level()
-            t0 = self.hold(plan.settle, plan.envelope)
+            self.settle(plan.settle, plan.envelope)
+            self.finish_sysid(plan.envelope)  # the previous axis's chirp tail: recorded in this level hold
+            t0 = self.now()
             t_step = self.command(axis, plan.amplitude)
             self.hold(plan.hold, plan.envelope)
             t_back = self.command(axis, 0.0)
-            t_end = self.hold(plan.back, plan.envelope)
+            if sysid is not None:
+                self.on_phase(f"{axis}: SYSID mixer chirp {sysid.magnitude:g} from {sysid.f_start_hz:g} to "
+                              f"{sysid.f_stop_hz:g} Hz from the step's return")
+                t_start, n_texts = self._enter_sysid(_STABILIZE_S, plan.envelope)
+                t_end = min(t_back + plan.back, t_start + SYSID_DELAY_S)
+                self.hold_sticks(t_end - self.now(), plan.envelope)  # the step's back, in the firmware's wait
+                rec = self._step_record(axis, plan, t0, t_step, t_back, None, t_end, t_end)
+                if self.on_step is not None:
+                    self.on_step(rec)
+                self.hold_sticks(t_start + sysid.duration - SYSID_TAIL_S - self.now(), plan.envelope)
+                self.make_safe()  # GUIDED, level: the tail is recorded there (pending, see finish_sysid)
+                self._pending.append((rec, sysid, t_start, t_start + sysid.duration, n_texts))
+                return rec
             t_dist = None
+            t_end = self.hold(plan.back, plan.envelope)
             t_off = t_end
             if plan.disturbance and axis in DISTURB_MOTORS:
                 self.on_phase(f"{axis}: torque step")
@@ -635,6 +754,13 @@ class CopterFlight:
         except BaseException:
             self.make_safe()
             raise
+        rec = self._step_record(axis, plan, t0, t_step, t_back, t_dist, t_off, t_end)
+        if self.on_step is not None:
+            self.on_step(rec)
+        return rec
+
+    def _step_record(self, axis: str, plan: StepPlan, t0: float, t_step: float, t_back: float, t_dist: float | None,
+                     t_off: float, t_end: float) -> CopterRecord:
         w = self.telemetry.window(axis, t0, t_end)
         y = w["angle"]
         if axis == "yaw":  # from the heading held at the start, wrapped to ±pi

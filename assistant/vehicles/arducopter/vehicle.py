@@ -35,8 +35,16 @@ __all__ = ["TEST_PARAMS", "ArduCopterVehicle"]
 SIM_PARAMS = ("SIM_ENGINE_FAIL", "SIM_ENGINE_MUL")
 SID_PARAMS = ("SID_MAGNITUDE", "SID_F_START_HZ", "SID_F_STOP_HZ", "SID_T_FADE_IN", "SID_T_REC", "SID_T_FADE_OUT",
               "SID_AXIS")
-TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS)
+#: Set on the ground before mavtune flies, restored at ``close`` (documented ranges in brackets): LAND descends at
+#: ``WPNAV_SPEED_DN`` (1.5 m/s) to ``LAND_ALT_LOW`` 1 m [1-100 m] and at ``LAND_SPEED`` (0.5 m/s) only for the last
+#: metre (default from 10 m: the whole landing from 4 m at 0.5 m/s); the take-off slews its throttle to lift-off in
+#: ``TKOFF_SLEW_TIME`` 0.5 s [0.25-5 s] (default 2 s) and climbs at up to ``WPNAV_SPEED_UP`` 4 m/s [0.1-10 m/s]
+#: with ``WPNAV_ACCEL_Z`` 2.5 m/s² [0.5-5 m/s²] (defaults 2.5 m/s, 1 m/s²). Measured on the SITL at 4 m: take-off
+#: 6.4 -> 5.0 s, landing to disarmed 10.5 -> 7.9 s. The touch-down speed (``LAND_SPEED``) is the vehicle's own.
+FLIGHT_PARAMS = {"LAND_ALT_LOW": 100.0, "TKOFF_SLEW_TIME": 0.5, "WPNAV_SPEED_UP": 400.0, "WPNAV_ACCEL_Z": 250.0}
+TEST_PARAMS = ("GCS_PID_MASK", *SIM_PARAMS, *SID_PARAMS, *FLIGHT_PARAMS)
 SYSID_AXES = ("roll", "pitch", "yaw")  # the mixer chirp flown after their step
+FROM_STEP_AXES = ("roll", "pitch")  # ... from the step's return (yaw: after it, from a level hover)
 _AXES = ("roll", "pitch", "yaw")
 
 
@@ -56,8 +64,10 @@ class ArduCopterVehicle(CascadeVehicle):
     fly : bool, optional
         Arm, take off before the first test and land at ``close``. Default True.
     altitude_m : float, optional
-        Take-off altitude, m. Default 4 (LAND descends at 0.5 m/s below 10 m: from 10 m the landing alone
-        was 23 s of the flight, from 4 m it is about 10 s).
+        Take-off altitude, m. Default 3 (from 10 m the landing alone was 23 s of the flight at the default
+        ``LAND_ALT_LOW``; from 4 m, with :data:`FLIGHT_PARAMS`, it is about 8 s). The tests lose little
+        height: from 3 m, roll and pitch's steps and chirps went down to 2.87 m at the lowest (default
+        gains; the SYSID mode's stick throttle then climbed to 3.8 m).
     rate_hz : float, optional
         Telemetry rate (vehicle time), Hz. Default 50.
     speed_floor : float, optional
@@ -96,7 +106,7 @@ class ArduCopterVehicle(CascadeVehicle):
     """
 
     def __init__(self, link: Link, backup_path: str | Path, *, profile: Any, plan: StepPlan | None = None, fly: bool = True,
-                 altitude_m: float = 4.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
+                 altitude_m: float = 3.0, rate_hz: float = 50.0, speed_floor: float = 0.5,
                  sitl: bool | None = None, connect_timeout: float = 10.0, restore_budget_s: float = 40.0,
                  log_path: str | Path | None = None, on_phase: Callable[[str], None] | None = None,
                  disturbance_given: bool = False, land_between: bool | None = False, pilot_on_sticks: bool = False,
@@ -120,7 +130,9 @@ class ArduCopterVehicle(CascadeVehicle):
         # auto land_between: the pipeline's design timed on the ground (wall s per axis), and the decisions
         self.compute_probe: Callable[[], float | None] | None = None
         self.design_wall_s: float | None = None
-        self.land_speed_ms = 0.5  # LAND's descent below 10 m (LAND_SPEED, read at backup)
+        self.land_speed_ms = 0.5  # LAND's descent below LAND_ALT_LOW (LAND_SPEED, read at backup)
+        self.land_speed_high_ms = 0.5  # ... above it (WPNAV_SPEED_DN, read at backup)
+        self.land_alt_low_m = 10.0  # LAND_ALT_LOW as flown
         self.land_decisions: list[dict[str, Any]] = []
         self._takeoff_s: float | None = None
         self._landing_s: float | None = None
@@ -153,6 +165,10 @@ class ArduCopterVehicle(CascadeVehicle):
         self.quality_retries = 1
         self.retested: list[str] = []  # axes whose test was flown again
         self.on_tick: Callable[[], None] | None = None  # the session's abort check (set by the session)
+        # speculate(record): the pipeline's early design, started on each first-test step (set by the pipeline)
+        self.speculate: Callable[[CopterRecord], None] | None = None
+        self.designs_ready: Callable[[], int] | None = None  # how many early designs are done (the pipeline's)
+        self.early_designs: dict[str, Any] = {"used": [], "not_used": {}}  # the pipeline's, per axis (JSON)
         self.airtime = AirTime()  # phase marks and armed spans: where the airborne seconds go
         self.tests_by_phase: dict[str, float] = {}  # session phase -> vehicle s in its tests
         self._phase = "test"
@@ -171,6 +187,7 @@ class ArduCopterVehicle(CascadeVehicle):
         self.link.open()
         self.link.wait_vehicle(self.connect_timeout)
         self.flight = CopterFlight(self.link, speed_floor=self.speed_floor, on_phase=self.on_phase)
+        self.flight.on_step = self._on_step
         self.flight.request_streams(self.rate_hz)
         self.flight.now()
         if self.sitl is None:
@@ -231,8 +248,9 @@ class ArduCopterVehicle(CascadeVehicle):
     def backup(self, axes: Iterable[str]) -> dict[str, dict[str, float]]:
         """Back up every ``ATC_*`` parameter of every axis and the test's own; returns the tuned axes' gains."""
         axes = tuple(axes)
+        flight_params = self._flight_params() if self.fly else {}
         extra = [n for n in TEST_PARAMS if n == "GCS_PID_MASK" or (self.sitl and n in SIM_PARAMS)
-                 or ((self.sitl or self.sysid_plan is not None) and n in SID_PARAMS)]
+                 or ((self.sitl or self.sysid_plan is not None) and n in SID_PARAMS) or n in flight_params]
         self.gains = GainSets(self._flight().params, _AXES, self.backup_path, profile=self.profile, extra=extra)
         params = self.gains.snapshot()
         self.original = dict(params)
@@ -242,6 +260,10 @@ class ArduCopterVehicle(CascadeVehicle):
             self._probe_compute()
         if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
             self._log_params(self.gains.set_extra({"GCS_PID_MASK": float(int(params["GCS_PID_MASK"]) | 7)}), params)
+        change = {n: v for n, v in flight_params.items() if abs(params[n] - v) > 1e-6 * max(1.0, abs(v))}
+        if change:  # the faster take-off and landing (FLIGHT_PARAMS), on the ground, restored at close
+            self._log_params(self.gains.set_extra(change), params)
+            self.event("take-off and landing: " + ", ".join(f"{n} {params[n]:g} -> {v:g}" for n, v in change.items()))
         return {a: self.gains.get("original", a) for a in axes}
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
@@ -259,10 +281,14 @@ class ArduCopterVehicle(CascadeVehicle):
             self._take_off(phase)  # --land-between: landed for the data check
             self.event(f"step test on {axis}")
             t0 = flight.now()
-            rec = flight.step_test(axis, self.plan)
-            if self.sysid_plan is not None and axis in SYSID_AXES:
-                self.event(f"SYSID mixer chirp on {axis}")
-                rec.sysid = flight.sysid_test(axis, self.sysid_plan, self.plan.envelope)
+            if self.sysid_plan is not None and axis in FROM_STEP_AXES:
+                self.event(f"SYSID mixer chirp on {axis}, from the step's return")
+                rec = flight.step_test(axis, self.plan, self.sysid_plan)
+            else:
+                rec = flight.step_test(axis, self.plan)
+                if self.sysid_plan is not None and axis in SYSID_AXES:
+                    self.event(f"SYSID mixer chirp on {axis}")
+                    rec.sysid = flight.sysid_test(axis, self.sysid_plan, self.plan.envelope)
             spent += flight.now() - t0
             return rec
 
@@ -270,7 +296,8 @@ class ArduCopterVehicle(CascadeVehicle):
             records[axis] = fly(axis)
         if self.land_between is None and self.fly and self.flying:
             self.land_decision(phase, len(axes))  # auto: decided from measured figures
-        self._land_between()  # before the data check: it is compute too
+        self._land_between()  # before the data check: it is compute too (the last chirp's tail: in LAND)
+        flight.finish_sysid(self.plan.envelope)  # hovering: the last chirp's tail, level in GUIDED
         # data a rate fit cannot explain: that axis flown again once, after the others (the fit does
         # not keep the vehicle hovering between two tests)
         check = f"{'re-test' if phase == 're-test' else 'test'}: data check"
@@ -288,6 +315,7 @@ class ArduCopterVehicle(CascadeVehicle):
                 self._mark(phase)
                 records[axis] = fly(axis)
                 self._land_between()
+                flight.finish_sysid(self.plan.envelope)
                 self._mark(check)
         for axis, rec in records.items():
             rec.parts["gains"] = gains[axis]
@@ -297,6 +325,11 @@ class ArduCopterVehicle(CascadeVehicle):
         self.tests_s.append(spent)
         self.tests_by_phase[phase] = self.tests_by_phase.get(phase, 0.0) + spent
         return records
+
+    def _on_step(self, rec: CopterRecord) -> None:
+        """A step is recorded: in the first test, the pipeline's early design of its axis starts (a thread)."""
+        if self._phase == "test" and self.speculate is not None:
+            self.speculate(rec)
 
     def _take_off(self, phase: str) -> None:
         """Arm and take off if mavtune flies and is not in the air; marked ``take-off``, then ``phase`` again."""
@@ -329,14 +362,34 @@ class ArduCopterVehicle(CascadeVehicle):
         self.flying = False
         self._say("landed (land between: auto)" if auto else "landed (--land-between)")
 
+    def _flight_params(self) -> dict[str, float]:
+        """The :data:`FLIGHT_PARAMS` this firmware has (an older one may lack one: its own value is flown)."""
+        client = self._flight().params
+        try:
+            client.get_many(list(FLIGHT_PARAMS))
+            return dict(FLIGHT_PARAMS)
+        except TimeoutError:
+            pass
+        have = {}
+        for name, value in FLIGHT_PARAMS.items():
+            try:
+                client.get(name)
+                have[name] = value
+            except TimeoutError:
+                self._say(f"{name} not on this firmware: the take-off and landing fly without it")
+        return have
+
     def _probe_compute(self) -> None:
         """Auto ``land_between``, on the ground: time the pipeline's design once, read ``LAND_SPEED``."""
         if self.compute_probe is not None:
             self.design_wall_s = self.compute_probe()
         try:
-            self.land_speed_ms = float(self._flight().params.get("LAND_SPEED")) / 100.0
+            got = self._flight().params.get_many(["LAND_SPEED", "LAND_ALT_LOW", "WPNAV_SPEED_DN"])
+            self.land_speed_ms = float(got["LAND_SPEED"]) / 100.0
+            self.land_speed_high_ms = float(got["WPNAV_SPEED_DN"]) / 100.0
+            self.land_alt_low_m = float(FLIGHT_PARAMS["LAND_ALT_LOW"] if self.fly else got["LAND_ALT_LOW"]) / 100.0
         except TimeoutError:
-            self._say("LAND_SPEED not read: assuming LAND descends at 0.5 m/s")
+            self._say("LAND_SPEED, LAND_ALT_LOW or WPNAV_SPEED_DN not read: assuming LAND descends at 0.5 m/s")
 
     def land_decision(self, phase: str, n_axes: int) -> bool:
         """Auto ``land_between`` after the flights of ``phase`` (``n_axes`` tested): land or hover for the compute.
@@ -344,11 +397,13 @@ class ArduCopterVehicle(CascadeVehicle):
         After a re-test (no design follows) it lands when ``one_group`` (nothing else is flown after it,
         but a re-fly of bad data: the landing at the end comes anyway, now instead of after the data check
         and the decision). After the first test it lands when
-        ``speed x n_axes x design_wall_s`` (the armed s the design would cost; ``speed`` the vehicle s per
+        ``speed x n x design_wall_s`` (the armed s the design would cost; ``n`` the axes whose early design,
+        started in the air, is not done yet; ``speed`` the vehicle s per
         wall s measured since the take-off, ``design_wall_s`` timed on the ground; the fit and gate, about
         a fifth more, are not counted: the decision errs on hovering) exceeds the armed s a landing and a
         take-off cost (the take-off measured in this session; the landing measured, or the altitude at
-        ``LAND_SPEED`` plus 3.5 s to touch down and disarm, measured on the SITL). The figures go to the
+        ``WPNAV_SPEED_DN`` down to ``LAND_ALT_LOW``, the rest at ``LAND_SPEED``, plus 3.5 s to touch down and
+        disarm, measured on the SITL). The figures go to the
         JSON (``land_decisions``) and to the progress lines.
         """
         flight = self._flight()
@@ -356,13 +411,16 @@ class ArduCopterVehicle(CascadeVehicle):
         speed = None
         if self._speed_mark is not None and now_w - self._speed_mark[1] > 0:
             speed = (now_v - self._speed_mark[0]) / (now_w - self._speed_mark[1])
-        landing_s = self._landing_s if self._landing_s is not None else self.altitude_m / self.land_speed_ms + 3.5
+        low = min(self.altitude_m, self.land_alt_low_m)
+        landing_s = self._landing_s if self._landing_s is not None else \
+            (self.altitude_m - low) / self.land_speed_high_ms + low / self.land_speed_ms + 3.5
         cost_s = landing_s + (self._takeoff_s or 0.0)
+        ready = 0 if self.designs_ready is None else min(n_axes, self.designs_ready())  # early designs done
         compute_s = None if (speed is None or self.design_wall_s is None or phase != "test") else \
-            speed * n_axes * self.design_wall_s
+            speed * (n_axes - ready) * self.design_wall_s
         last = phase == "re-test" and self.one_group
         land = last or (compute_s is not None and compute_s > cost_s)
-        entry: dict[str, Any] = {"phase": phase, "speed": speed, "design_wall_s": self.design_wall_s,
+        entry: dict[str, Any] = {"phase": phase, "speed": speed, "design_wall_s": self.design_wall_s, "early_designs_done": ready,
                                  "compute_armed_s": compute_s, "land_takeoff_s": cost_s, "land": land}
         self.land_decisions.append(entry)
         self._auto_land = land
@@ -383,6 +441,7 @@ class ArduCopterVehicle(CascadeVehicle):
             # the torque step writes SIM_ENGINE_* through the flight's client: those count as changed too
             self.gains.extra_changed |= {n for n in self.gains.extra_original if n in self._flight().params.touched}
             self._log_params(self.gains.restore_extra(), None)
+            self._flight().forget_sysid()
 
     def close(self) -> None:
         """Land (if we flew) and put back the test's own parameters; problems are collected, not raised."""
@@ -426,7 +485,8 @@ class ArduCopterVehicle(CascadeVehicle):
         now = None if self.flight is None else self.flight.telemetry.vehicle_time
         return {"flight_s": self.flight_s, "tests_s": list(self.tests_s), "close_problems": list(self.close_problems),
                 "airborne": self.airtime.summary(now), "tests_by_phase": dict(self.tests_by_phase),
-                "retested": list(self.retested),
+                "retested": list(self.retested), "early_designs": {"used": list(self.early_designs["used"]),
+                                                                   "not_used": dict(self.early_designs["not_used"])},
                 "land_between": {"mode": "auto" if self.land_between is None else bool(self.land_between),
                                  "decisions": list(self.land_decisions)},
                 "disturbance_test": {"method": "sysid" if self.sysid_plan is not None
