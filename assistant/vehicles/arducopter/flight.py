@@ -393,6 +393,13 @@ class CopterFlight:
     def wall(self, vehicle_s: float) -> float:
         return vehicle_s / self.speed_floor + 2.0
 
+    def _check_envelope(self, envelope: float, t: float, where: str = "") -> None:
+        """Raise :class:`EnvelopeError` when the last attitude's roll or pitch is beyond ``envelope`` (rad)."""
+        att = self.telemetry.attitude()
+        if max(abs(att[1]), abs(att[2])) > envelope:
+            raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
+                                f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s{where}")
+
     def request_streams(self, rate_hz: float = 50.0) -> None:
         """ATTITUDE, PID_TUNING, ATTITUDE_TARGET at ``rate_hz``; GLOBAL_POSITION_INT at 10 Hz."""
         if not 0 < rate_hz <= 400:
@@ -501,10 +508,7 @@ class CopterFlight:
         while t < t_end:
             self.send_setpoint()
             t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
-            att = self.telemetry.attitude()
-            if max(abs(att[1]), abs(att[2])) > envelope:
-                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
-                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
+            self._check_envelope(envelope, t)
         return t
 
     def settle(self, max_s: float, envelope: float = math.radians(30.0)) -> float:
@@ -521,10 +525,7 @@ class CopterFlight:
         while t < t_end:
             self.send_setpoint()
             t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
-            att = self.telemetry.attitude()
-            if max(abs(att[1]), abs(att[2])) > envelope:
-                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
-                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s")
+            self._check_envelope(envelope, t)
             if t >= t_min and self._level_and_still(t - _SETTLE_MIN_S):
                 break
         return t
@@ -606,10 +607,7 @@ class CopterFlight:
             self.throttle_trim = min(150.0, max(-150.0, self.throttle_trim - 40.0 * climb * 0.04))
             self.rc_override(True, min(1700.0, max(1300.0, 1500.0 + self.throttle_trim - 80.0 * climb)))
             t = self.telemetry.wait_until(min(t_end, t + 0.04), self.wall(0.04))
-            att = self.telemetry.attitude()
-            if max(abs(att[1]), abs(att[2])) > envelope:
-                raise EnvelopeError(f"attitude roll {math.degrees(att[1]):.1f} deg, pitch {math.degrees(att[2]):.1f} deg "
-                                    f"left the envelope of ±{math.degrees(envelope):.0f} deg at t={t:.2f} s in SYSID")
+            self._check_envelope(envelope, t, " in SYSID")
         return t
 
     def write_sysid(self, axis: str, plan: SysidPlan) -> None:
