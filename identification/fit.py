@@ -1217,6 +1217,13 @@ def _fmt_rms(resid: np.ndarray, data: StepData) -> str:
     return f"rms {math.degrees(rms):.3g} deg" if data.loop == "angle" else f"rms {math.degrees(rms):.3g} deg/s"
 
 
+def _simulated_residual(data: StepData, ident: IdentifiedAxis, u_limit) -> np.ndarray:
+    """Output less the model simulated from the input (:func:`model_response`) over the fitted windows."""
+    with np.errstate(all="ignore"):
+        t, y_model = model_response(data, ident, u_limit=u_limit)
+        return np.interp(t, data.t, data.y) - y_model
+
+
 def _simulation_r2(data: StepData, ident: IdentifiedAxis, u_limit) -> float:
     """R^2 of the model simulated from the input (at least -1: a diverging simulation is just a poor fit)."""
     with np.errstate(all="ignore"):
@@ -1330,19 +1337,28 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
             failed[kind] = str(exc)
     if not fits:
         raise NotIdentifiableError("; ".join(f"{k}: {m}" for k, m in failed.items()))
-    # One effective sample size for all candidates, else the criteria don't compare: that of the best-fitting
-    # model's residuals (a wrong model's residuals are correlated by the misfit, not by the noise).
-    n = next(iter(fits.values())).n_samples
-    n_eff = min(fits.values(), key=lambda f: f.extra["ssr"]).extra["n_eff"]
+    # Ranked by the output error, the model simulated from the input (what a design relies on): the rational
+    # structures' integral-form residuals lean on the measured output's integrals and favour the FOPTD (the SOPTD of
+    # a step test of 1/(s+1)^3 simulates it better, R^2 0.99923 for 0.99836, and its integral-form BIC was worse).
+    # The double integrator's integral form is its simulation. One effective sample size for all candidates, else
+    # the criteria don't compare: that of the best-simulating model's residuals (a wrong model's residuals are
+    # correlated by the misfit, not by the noise).
+    sim = {kind: _simulated_residual(data, f, opts["u_limit"]) for kind, f in fits.items()}
+    mse = {kind: float(r @ r) / r.size if r.size and np.all(np.isfinite(r)) else math.inf for kind, r in sim.items()}
+    best_sim = min(fits, key=lambda kind: mse[kind])
+    r_best = sim[best_sim]
+    n_eff = effective_samples(r_best) if r_best.size > 8 and np.isfinite(mse[best_sim]) else float(r_best.size)
+    n = r_best.size
     criteria = {}
     for kind, f in fits.items():
-        log_like = n_eff * np.log(max(f.extra["ssr"] / n, 1e-300))
+        log_like = n_eff * np.log(max(mse[kind], 1e-300)) if np.isfinite(mse[kind]) else math.inf
         k = f.extra["n_params"]
         criteria[kind] = {
             "aic": float(log_like + 2 * k),
             "bic": float(log_like + k * np.log(max(n_eff, 2.0))),
             "fit_r2": f.fit_r2,
             "n_params": k,
+            "ssr_simulated": float(mse[kind] * sim[kind].size),
         }
     ranked = sorted(fits, key=lambda kind: criteria[kind]["bic"])
     # A process that settles is not an integrator, whatever the criterion says of the misfits: a rational fit whose
@@ -1358,7 +1374,7 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
                   f"ruled out: the process settles, {settles[0]} has a0 > 0 beyond its interval")
         runner = None
     reason += f"; next {runner} {criteria[runner]['bic']:.1f}" if runner else ""
-    reason += f"; n_eff = {n_eff:.0f} of {n} samples)"
+    reason += f"; by the simulated output error, n_eff = {n_eff:.0f} of {n} samples)"
     chosen = fits[best]
     for kind, msg in failed.items():
         chosen.warnings.append(f"auto: {kind} not fitted ({msg})")
