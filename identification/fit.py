@@ -1217,11 +1217,13 @@ def _fmt_rms(resid: np.ndarray, data: StepData) -> str:
     return f"rms {math.degrees(rms):.3g} deg" if data.loop == "angle" else f"rms {math.degrees(rms):.3g} deg/s"
 
 
-def _simulated_residual(data: StepData, ident: IdentifiedAxis, u_limit) -> np.ndarray:
-    """Output less the model simulated from the input (:func:`model_response`) over the fitted windows."""
+def _simulated_residual(data: StepData, ident: IdentifiedAxis, u_limit, skip: float) -> np.ndarray:
+    """Output less the model simulated from the input (:func:`model_response`) over the fitted windows, from
+    ``skip`` s after the log's start (where the response no longer depends on the input before the log)."""
     with np.errstate(all="ignore"):
         t, y_model = model_response(data, ident, u_limit=u_limit)
-        return np.interp(t, data.t, data.y) - y_model
+        r = np.interp(t, data.t, data.y) - y_model
+    return r[t >= data.t[0] + skip]
 
 
 def _simulation_r2(data: StepData, ident: IdentifiedAxis, u_limit) -> float:
@@ -1343,7 +1345,11 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     # The double integrator's integral form is its simulation. One effective sample size for all candidates, else
     # the criteria don't compare: that of the best-simulating model's residuals (a wrong model's residuals are
     # correlated by the misfit, not by the noise).
-    sim = {kind: _simulated_residual(data, f, opts["u_limit"]) for kind, f in fits.items()}
+    # Compared from where no candidate's response depends on the input before the log: after the seconds the fits
+    # left out of their cost (_history) and the longest fitted delay (a log that starts with the input moving: a
+    # held input before it, the assumption, would misfit every model there by as much as the step).
+    skip = max([_history(data, _input(data, opts["u_limit"])[0], opts["delay_bounds"][1])] + [f.model.L for f in fits.values()])
+    sim = {kind: _simulated_residual(data, f, opts["u_limit"], skip) for kind, f in fits.items()}
     mse = {kind: float(r @ r) / r.size if r.size and np.all(np.isfinite(r)) else math.inf for kind, r in sim.items()}
     best_sim = min(fits, key=lambda kind: mse[kind])
     r_best = sim[best_sim]
