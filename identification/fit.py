@@ -1217,6 +1217,68 @@ def _fmt_rms(resid: np.ndarray, data: StepData) -> str:
     return f"rms {math.degrees(rms):.3g} deg" if data.loop == "angle" else f"rms {math.degrees(rms):.3g} deg/s"
 
 
+def _refine_output_error(data: StepData, fit: IdentifiedAxis, opts, skip: float) -> None:
+    """Refine ``fit``'s denominator and delay by output error (its simulation from the input; the linear parts,
+    ``b0``, each window's free response, bias and step sizes, projected out), in place, where that simulates the
+    data better by BIC (one log(n_eff) per parameter moved is not asked: the parameters are the same, only their
+    estimate changes; a gain smaller than 1 % of the misfit is left alone). The integral form's estimate is
+    consistent but leans on the measured output's integrals: in a step test of 1/(s+1)^3 its SOPTD took a delay
+    of 0.03 s for the least-squares fit's 0.39 s at a lower simulated R^2. The intervals are recentred on the
+    refined values with the integral form's standard errors; ``extra["output_error_refinement"]`` has both."""
+    m = fit.model
+    u_in, _ = _input(data, opts["u_limit"])
+    held = HeldInput.bridging_gaps(data.t, u_in, data.dt)
+    spans = [tuple(w) for w in fit.extra.get("windows") or [list(fit.window)]]
+    steps = [d.t for d in fit.disturbances]
+    oe = _OutputError(held, spans, data.t, data.y, data.dt, steps)
+    lo, hi = opts["delay_bounds"]
+    keep = np.concatenate([g >= data.t[0] + skip for g in oe.grids])
+    den0 = np.asarray(m.den, dtype=float)[1:]  # monic: the a's, highest power first
+
+    def resid(theta: np.ndarray) -> np.ndarray:
+        den = np.concatenate([[1.0], np.exp(theta[:-1])])
+        with np.errstate(all="ignore"):
+            r = oe.residual(oe.prepare(den), float(np.clip(theta[-1], lo, hi)))[1][keep]
+        return r if np.all(np.isfinite(r)) else np.full(r.size, 1e6)
+
+    if np.any(den0 <= 0.0) or not (lo <= m.L <= hi):
+        return
+    theta0 = np.concatenate([np.log(den0), [m.L]])
+    r0 = resid(theta0)
+    ssr0 = float(r0 @ r0)
+    try:
+        res = optimize.least_squares(resid, theta0, bounds=(np.concatenate([np.full(den0.size, -np.inf), [lo]]),
+                                                            np.concatenate([np.full(den0.size, np.inf), [hi]])),
+                                     x_scale=np.concatenate([np.ones(den0.size), [max(m.L, data.dt * 10)]]),
+                                     max_nfev=60 * theta0.size)
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        fit.warnings.append(f"auto: output-error refinement not done ({exc})")
+        return
+    ssr1 = 2.0 * float(res.cost)
+    if not ssr1 < 0.99 * ssr0:
+        return
+    den = np.concatenate([[1.0], np.exp(res.x[:-1])])
+    L = float(np.clip(res.x[-1], lo, hi))
+    b0 = oe.residual(oe.prepare(den), L)[2]
+    if not b0 > 0.0:
+        return
+    before = {"model": m.describe(), "fit_r2": fit.fit_r2}
+    new = PlantModel(b0=b0, a0=float(den[-1]), L=L) if den.size == 2 else \
+        PlantModel(b0=b0, a0=float(den[2]), a1=float(den[1]), b1=0.0, L=L)
+    shift_b, shift_L = b0 - m.b0, L - m.L
+    fit.model = new
+    fit.b0_ci = (fit.b0_ci[0] + shift_b, fit.b0_ci[1] + shift_b)
+    fit.L_ci = (max(0.0, fit.L_ci[0] + shift_L), fit.L_ci[1] + shift_L)
+    fit.fit_r2 = _simulation_r2(data, fit, opts["u_limit"])
+    try:
+        fit.unmodelled = unmodelled_lag(held, spans, data.t, data.y, data.dt, new, steps, (lo, hi))
+        fit.extra["unmodelled"] = fit.unmodelled
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        fit.warnings.append(f"unmodelled dynamics not estimated after the output-error refinement ({exc})")
+    fit.extra["output_error_refinement"] = {"before": before, "after": {"model": new.describe(), "fit_r2": fit.fit_r2},
+                                            "ssr_ratio": ssr1 / ssr0}
+
+
 def _simulated_residual(data: StepData, ident: IdentifiedAxis, u_limit, skip: float) -> np.ndarray:
     """Output less the model simulated from the input (:func:`model_response`) over the fitted windows, from
     ``skip`` s after the log's start (where the response no longer depends on the input before the log)."""
@@ -1346,9 +1408,12 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     # the criteria don't compare: that of the best-simulating model's residuals (a wrong model's residuals are
     # correlated by the misfit, not by the noise).
     # Compared from where no candidate's response depends on the input before the log: after the seconds the fits
-    # left out of their cost (_history) and the longest fitted delay (a log that starts with the input moving: a
-    # held input before it, the assumption, would misfit every model there by as much as the step).
-    skip = max([_history(data, _input(data, opts["u_limit"])[0], opts["delay_bounds"][1])] + [f.model.L for f in fits.values()])
+    # left out of their cost (_history) and the longest fitted delay, up to the input's first change (a log that
+    # starts with the input at a new level: a held input before it, the assumption, misfits every model there).
+    u_in = _input(data, opts["u_limit"])[0]
+    moved = np.flatnonzero(np.abs(u_in - u_in[0]) > _QUIET_TOL * float(np.ptp(u_in)))
+    first_change = float(data.t[moved[0]] - data.t[0]) if moved.size else 0.0
+    skip = max(_history(data, u_in, opts["delay_bounds"][1]), min(max(f.model.L for f in fits.values()), first_change))
     sim = {kind: _simulated_residual(data, f, opts["u_limit"], skip) for kind, f in fits.items()}
     mse = {kind: float(r @ r) / r.size if r.size and np.all(np.isfinite(r)) else math.inf for kind, r in sim.items()}
     best_sim = min(fits, key=lambda kind: mse[kind])
@@ -1382,6 +1447,8 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     reason += f"; next {runner} {criteria[runner]['bic']:.1f}" if runner else ""
     reason += f"; by the simulated output error, n_eff = {n_eff:.0f} of {n} samples)"
     chosen = fits[best]
+    if best != "di":
+        _refine_output_error(data, chosen, opts, skip)
     for kind, msg in failed.items():
         chosen.warnings.append(f"auto: {kind} not fitted ({msg})")
     chosen.extra["criteria"] = criteria
