@@ -176,6 +176,15 @@ def fitted_model(proc: TrueProcess, order: int):
     return main.model, um, info
 
 
+def fitted_foptd(proc: TrueProcess):
+    """The FOPTD (``identification.fit_axis(..., "foptd")``) of the same step test as :func:`fitted_model`: what
+    a user of an FOPTD tuning rule fits."""
+    from identification import fit_axis
+
+    data = step_test(proc)
+    return fit_axis(data, "foptd", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None).model
+
+
 # --- scoring on the true process --------------------------------------------------------------
 
 def _sim_step(L: float, t_end: float, pid) -> float:
@@ -532,6 +541,13 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
         reduced = half_rule(proc, order)
         unmodelled = gap_weight(reduced, proc, "half-rule gap")
     classics = classic_tunings(reduced)
+    if from_data and any(not c.applicable for c in classics):
+        # The rules are FOPTD rules: a model outside their class (an underdamped SOPTD fit) gets none, and dropping
+        # the comparison would flatter ours. Their user fits the FOPTD of the same record and applies them to it.
+        rule_model = fitted_foptd(proc)
+        on_foptd = {c.method: c for c in classic_tunings(rule_model)}
+        classics = [c if c.applicable else on_foptd.get(c.method, c) for c in classics]
+        ident["rules_on"] = rule_model.describe()
     baselines = [(c.method.upper(), c.pid) for c in classics if c.applicable]
     not_applicable = {c.method.upper(): c.reason for c in classics if not c.applicable}
     baselines += paper_baselines

@@ -1217,7 +1217,7 @@ def _fmt_rms(resid: np.ndarray, data: StepData) -> str:
     return f"rms {math.degrees(rms):.3g} deg" if data.loop == "angle" else f"rms {math.degrees(rms):.3g} deg/s"
 
 
-def _refine_output_error(data: StepData, fit: IdentifiedAxis, opts, skip: float) -> None:
+def _refine_output_error(data: StepData, fit: IdentifiedAxis, opts: dict, skip: float) -> None:
     """Refine ``fit``'s denominator and delay by output error (its simulation from the input; the linear parts,
     ``b0``, each window's free response, bias and step sizes, projected out), in place, where that simulates the
     data better by BIC (one log(n_eff) per parameter moved is not asked: the parameters are the same, only their
