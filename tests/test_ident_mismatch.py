@@ -113,3 +113,25 @@ def test_a_real_load_is_still_found(structure):
     # a step's time is where the output shows it: the model's delay after the change of the input
     assert abs(d.t - fit.model.L - t_load) < 0.3 and abs(d.size - 0.3) < 0.03, (d, fit.model)
     assert fit.model.b0 > 0
+
+
+@pytest.mark.parametrize("name", ["1/(s+1)^3", "ex2 1/(s+1)^4"])
+def test_auto_ranks_by_the_simulated_error_and_refines(name):
+    """``bench.quality --from-data``'s step test (2000 samples, 0.5 % noise, the delay searched up to 1/8 of the
+    record): the direct least-squares SOPTD simulates it better than the FOPTD, so ``auto`` picks the SOPTD (its
+    integral-form BIC picked the FOPTD), and the output-error refinement reaches at least the least-squares fit's
+    R^2: that fit's model (two equal real poles) is one of the refined SOPTD's, on the same simulated cost
+    (1e-5: the optimizers' tolerance). Unrefined, the SOPTD of 1/(s+1)^3 stopped at 0.99923 (delay 0.03 s)."""
+    from bench.quality import step_test as from_data_step_test
+    from testkit.openloop import ls_reference
+
+    data = from_data_step_test(PROCS[name])
+    delay_max = float(data.t[-1]) / 8.0
+    ref_f = ls_reference(data, "foptd", delay_max=delay_max)
+    ref_s = ls_reference(data, "soptd", delay_max=delay_max, start=ref_f)
+    assert ref_s["r2"] > ref_f["r2"]  # the premise
+    fit = fit_axis(data, "auto", delay_bounds=(0.0, delay_max), u_limit=None)
+    assert fit.extra["structure_choice"] == "soptd", fit.extra["reason"]
+    assert "output_error_refinement" in fit.extra
+    assert fit.fit_r2 >= ref_s["r2"] - 1e-5, (fit.fit_r2, ref_s["r2"], fit.extra["output_error_refinement"])
+    assert fit.model.b0 > 0 and fit.model.a0 > 0 and not fit.disturbances
