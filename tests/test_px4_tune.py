@@ -100,9 +100,11 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
 
     with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
         set_datalink_failsafe(peer)
-        # --force: the push must happen for the abort to cut it, also in a run where the design predicts no
-        # gain over PX4's defaults (Ms 2.3) and the axis would be skipped before any write
-        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force", "--axes", "roll"])
+        # the push must happen for the abort to cut it: at the default --ms-max 1.4 no gains track as well as
+        # PX4's defaults (Ms 1.5-2.1) and the axis is skipped before any write; at Ms 3 the refinement finds
+        # some (bench/px4.py: at the autotune's Ms ~3 both axes are kept); --force maps outside the ranges too
+        args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force", "--axes", "roll",
+                                          "--ms-max", "3"])
         profile = Px4Profile()
         options = resolve(profile, args)
         config, settings = session_config(options)

@@ -95,6 +95,10 @@ class CascadePipeline:
         Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
     fit_lag : bool, optional
         Also fit the actuator lag of the rate plant (:meth:`_fit_rate`). Default True.
+    must_improve : bool, optional
+        When no refined gains track the set-point as well as the gains in force, refuse the axis
+        (True: a re-test would be reverted, not worth its airborne time) or propose the mapped design
+        with a note saying so (False: an offline proposal). Default True.
     """
 
     vehicle: Any
@@ -109,6 +113,7 @@ class CascadePipeline:
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
     fit_lag: bool = True
+    must_improve: bool = True
     rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
     lag_boxes: dict[int, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict, repr=False)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -293,12 +298,14 @@ class CascadePipeline:
             ms_max = refined_limit(c, "ms_max", 1.4)
             advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
                       else "they are within it: only a larger --ms-max trades robustness for performance")
-            raise ProfileError(
-                f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
-                f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
-                f"improve on the gains in force without tracking the set-point worse (searched from the mapped "
-                f"design and the gains in force); the gains in force have Ms {cur.Ms:.3g} on this model "
-                f"({advice})")
+            why = (f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
+                   f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
+                   f"improve on the gains in force without tracking the set-point worse (searched from the mapped "
+                   f"design and the gains in force); the gains in force have Ms {cur.Ms:.3g} on this model "
+                   f"({advice})")
+            if self.must_improve:
+                raise ProfileError(why)
+            mapping.notes.append(f"the mapped design, not refined: {why}")
         params = self.firmware.to_params(axis, mapping.gains)
         problems = self.firmware.check(params)
         if problems and not self.force:
@@ -526,7 +533,8 @@ def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[s
             continue
         vehicle = SimpleNamespace(current=dict(params), mapped={}, plan=SimpleNamespace(amplitude=amplitude_rad),
                                   quality=None)
-        pipe = CascadePipeline(vehicle, firmware, settings=settings or DesignSettings(settling=0.3))
+        pipe = CascadePipeline(vehicle, firmware, settings=settings or DesignSettings(settling=0.3),
+                               must_improve=False)  # offline: propose, and say what it costs
         m = ident.model
         plant = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L + ident.extra.get("hold_delay", 0.0))}
         pipe.rate_models[axis] = plant
