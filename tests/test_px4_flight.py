@@ -112,4 +112,6 @@ def test_download_takes_the_newest_log_not_the_highest_id(tmp_path):
     newest = max(entries, key=lambda e: e.time_utc)
     assert got.entry.id == newest.id
     first = ULog(str(tmp_path / "latest.ulg"), ["vehicle_attitude"]).get_dataset("vehicle_attitude").data["timestamp"]
-    assert first[0] * 1e-6 > armed_at[2] - 1.0  # the third cycle's log (the others end before it was armed)
+    # the third cycle's log: it starts after the second cycle's disarm (sent 1.5 s after that arm). Not "within
+    # 1 s before the third arm": armed_at is when the ACK was read, late on a loaded host (23.19 s for 24.21 seen)
+    assert first[0] * 1e-6 > armed_at[1] + 1.5
