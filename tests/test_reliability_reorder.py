@@ -34,7 +34,9 @@ def test_reordered_telemetry_identifies_as_a_clean_link(tmp_path):
     (tmp_path / "reorder").mkdir()
     clean = _identified_roll({}, tmp_path / "clean")
     reordered = _identified_roll({"reorder": 0.2, "reorder_delay": 0.05}, tmp_path / "reorder")
-    assert abs(reordered["L"] - clean["L"]) < 0.002, (clean, reordered)  # s
+    # 3 ms: the bug shifted L by 4.3-26 ms; two runs of the SITL differ by up to 2.01 ms beside two CPU burners
+    # (the seeds fix the noise, not the host's scheduling of the real-time link)
+    assert abs(reordered["L"] - clean["L"]) < 0.003, (clean, reordered)  # s
     assert abs(reordered["b0"] / clean["b0"] - 1) < 0.01, (clean, reordered)
 
 
