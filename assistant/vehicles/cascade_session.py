@@ -115,11 +115,10 @@ class CascadePipeline:
     fit_lag: bool = True
     must_improve: bool = True
     rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
-    lag_boxes: dict[int, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict, repr=False)
     designs: dict[str, Any] = field(default_factory=dict)
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
-    _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant)
+    _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant, FOPTD, lag fit's box or None)
 
     def __post_init__(self) -> None:
         if self.retest_r2 is not None:
@@ -182,9 +181,8 @@ class CascadePipeline:
             m = ident.model
             # the fitted delay is the one after the held samples: add the hold back (the firmware's
             # output is not held at the log's rate)
-            hold = float(ident.extra.get("hold_delay", 0.0))
-            foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + hold}
-            rate = dict(foptd)
+            foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + float(ident.extra.get("hold_delay", 0.0))}
+            rate, box = dict(foptd), None
             n = int(np.asarray(data.t).size)
             best = (n * math.log(max(1.0 - float(ident.fit_r2), 1e-12)), 0.0, None)
             if self.fit_lag and math.isfinite(ident.fit_r2):
@@ -204,8 +202,7 @@ class CascadePipeline:
                         "fit_r2": float(f.fit_r2)}
                 box = ((float(f.b0_ci[0]) / float(f.model.b0), float(f.b0_ci[1]) / float(f.model.b0)),
                        (float(f.L_ci[0]) - float(f.model.L), float(f.L_ci[1]) - float(f.model.L)))
-                self.lag_boxes[key] = box
-            self._fits[key] = (rec, ident, rate, foptd)
+            self._fits[key] = (rec, ident, rate, foptd, box)
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: Any) -> Measured:
@@ -252,8 +249,9 @@ class CascadePipeline:
         self.identified[axis] = ident
         self.rate_models[axis] = rate
         self.design_models[axis] = self._fits[id(rec)][3]
-        if id(rec) in self.lag_boxes:
-            self.rate_boxes[axis] = self.lag_boxes[id(rec)]
+        box = self._fits[id(rec)][4]
+        if box is not None:
+            self.rate_boxes[axis] = box
         else:
             self.rate_boxes.pop(axis, None)
         return ident
@@ -290,8 +288,6 @@ class CascadePipeline:
         elif refined is not None:
             # nothing within the bounds tracks the set-point as well as the gains in force: a re-test of the
             # mapped design would be reverted on its tracking (the flight is not worth its airborne time)
-            from tuning import cascade
-
             cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
                                   discrete=True)
             c = constraints
