@@ -173,6 +173,26 @@ def axis_from_params(axis: str, params: Mapping[str, float]) -> AtcAxis:
                    accel_max=float(params[_ACCEL[axis]]), input_tc=float(params["ATC_INPUT_TC"]), yaw=axis == "yaw")
 
 
+def gyro_filter_delay(f_hz: float) -> float:
+    """Low-frequency delay of the 2nd-order Butterworth gyro low-pass at ``f_hz``, s: ``√2/(2π f)`` (0: off)."""
+    return math.sqrt(2.0) / (2 * math.pi * f_hz) if f_hz > 0 else 0.0
+
+
+def with_gyro_filter(rate_plant: Mapping[str, float], f_hz: float) -> dict[str, float]:
+    """The rate plant with the gyro low-pass ``INS_GYRO_FILTER`` = ``f_hz`` modelled instead of folded into ``L``.
+
+    A step fit of the telemetry's (filtered) body rate takes the filter as dead time in ``L``: right
+    below its cutoff, pessimistic above it (a delay does not attenuate), where the default ``D`` sets
+    the gain margin. The plant keeps ``b0`` and ``a0``, gets the filter (``filter_hz``, see
+    :class:`tuning.cascade.RatePlant`) and ``L`` less its delay (:func:`gyro_filter_delay`). When the
+    fitted ``L`` is below that delay (the data do not show the filter) it is returned unchanged.
+    """
+    tau = gyro_filter_delay(f_hz)
+    if not f_hz > 0 or float(rate_plant["L"]) < tau:
+        return dict(rate_plant)
+    return {**rate_plant, "L": float(rate_plant["L"]) - tau, "filter_hz": float(f_hz)}
+
+
 def axis_to_params(axis: str, gains: AtcAxis) -> dict[str, float]:
     p = AXIS_PREFIX[axis]
     out = {f"ATC_ANG_{p}_P": gains.ang_p}

@@ -72,6 +72,7 @@ def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Pat
         flight = CopterFlight(link, speed_floor=1.0)
         flight.request_streams(50.0)
         flight.params.set("GCS_PID_MASK", 7)
+        gyro_filter_hz = flight.params.get_many(["INS_GYRO_FILTER"])["INS_GYRO_FILTER"]
         # the pipeline's own measurement of the torque step (plant-equation size, IAE_d per unit)
         pipeline = ArduCopterPipeline(ArduCopterVehicle(link, backup_dir / "b.json", profile=ArduCopterProfile()))
         flight.arm()
@@ -89,6 +90,6 @@ def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Pat
             engine = pipeline.measure("roll", rec).IAE_d
             assert engine is not None and rec.t_dist is not None
             out[name] = (engine, estimate(chirped.sysid, pipeline._fit_rate(chirped), pipeline._atc("roll", params)[1],
-                                          duration=rec.t_off - rec.t_dist))
+                                          duration=rec.t_off - rec.t_dist, gyro_filter_hz=gyro_filter_hz))
         flight.land()
     return out

@@ -112,3 +112,42 @@ def test_profile_recognised_from_the_heartbeat(autopilot, vehicle_type, name):
         profile = detect(autopilot, vehicle_type)
         assert profile.bounds("ATC_ANG_PIT_P") == (3.0, 12.0) and profile.bounds("ATC_RAT_YAW_P") == (0.1, 2.5)
         assert set(profile.param_names("yaw")) == set(param_names("yaw"))
+
+
+def test_gyro_filter_modelled_matches_the_folded_delay_below_its_cutoff():
+    """The step fit folds INS_GYRO_FILTER into L; modelled instead, the loop is the same below the cutoff
+    (the Butterworth's phase is its low-frequency delay √2/(2π f) to within 1 deg and its gain within 1 %
+    at a quarter of the cutoff) and has the filter's attenuation above it, so a larger gain margin, in the
+    frequency response and in the 400 Hz loop alike; an L shorter than the filter's delay is left alone."""
+    import math
+
+    import numpy as np
+    from numpy.testing import assert_allclose
+
+    from assistant.ardupilot_model import (AtcAxis, ap_loop_response, ap_margins, gyro_filter_delay, simulate_ap,
+                                           with_gyro_filter)
+    from tuning import cascade
+
+    assert gyro_filter_delay(20.0) == pytest.approx(math.sqrt(2) / (2 * math.pi * 20.0), rel=1e-12)
+    assert gyro_filter_delay(0.0) == 0.0
+    folded = {"b0": 300.0, "a0": 2.0, "L": 0.0137}
+    g = AtcAxis(ang_p=4.5, P=0.135, I=0.135, D=0.0036)
+    plant = with_gyro_filter(folded, 20.0)
+    assert plant["L"] == pytest.approx(0.0137 - gyro_filter_delay(20.0), rel=1e-12) and plant["filter_hz"] == 20.0
+    w = 2 * math.pi * np.array([0.5, 1.0, 2.0, 5.0])  # up to a quarter of the cutoff
+    a, b = ap_loop_response(folded, g, w), ap_loop_response(plant, g, w)
+    assert_allclose(np.abs(b), np.abs(a), rtol=0.01)
+    assert_allclose(np.angle(b / a), 0.0, atol=math.radians(1.0))
+    # the 400 Hz loop runs the filter as its frequency response says: the discrete response alike
+    da = cascade.discrete_loop_response(folded, g.cascade, g.form, w)
+    db = cascade.discrete_loop_response(plant, g.cascade, g.form, w)
+    assert_allclose(np.abs(db), np.abs(da), rtol=0.01)
+    assert ap_margins(plant, g)["GM"] > 1.2 * ap_margins(folded, g)["GM"]
+    # the shaped step's response is the folded loop's to 4 % of the step (the folded loop, GM 1.05 and PM
+    # 12 deg, rings 2-3 % of it; seen 3.0 %), and it rings less with the filter
+    sa = simulate_ap(folded, g, t_end=1.0, amplitude=0.05, t_step=0.05)
+    sb = simulate_ap(plant, g, t_end=1.0, amplitude=0.05, t_step=0.05)
+    assert np.max(np.abs(sb["y"] - sa["y"])) < 0.04 * 0.05
+    late = sa["t"] > 0.6
+    assert np.ptp(sb["y"][late]) < np.ptp(sa["y"][late])
+    assert with_gyro_filter({**folded, "L": 0.005}, 20.0) == {**folded, "L": 0.005}

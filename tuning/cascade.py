@@ -196,13 +196,16 @@ class CascadeGains:
 
 @dataclass(frozen=True)
 class RatePlant:
-    """The rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}``: ``b0`` rad/s² per unit output, ``a0`` 1/s, ``L`` s,
-    ``lag`` the actuator's (motor's) first-order time constant, s (0: none, the FOPTD ``b0/(s + a0) e^{-Ls}``)."""
+    """The rate plant ``b0/((s + a0)(lag s + 1)) F(s) e^{-Ls}``: ``b0`` rad/s² per unit output, ``a0`` 1/s, ``L`` s,
+    ``lag`` the actuator's (motor's) first-order time constant, s (0: none, the FOPTD ``b0/(s + a0) e^{-Ls}``),
+    ``filter_hz`` a 2nd-order Butterworth low-pass ``F`` in the measured rate (and the angle integrated from
+    it), Hz: a known gyro filter that a step fit would take as dead time (0: none)."""
 
     b0: float
     a0: float
     L: float
     lag: float = 0.0
+    filter_hz: float = 0.0
 
     @classmethod
     def of(cls, plant: "RatePlant | Mapping[str, float]") -> "RatePlant":
@@ -210,11 +213,13 @@ class RatePlant:
         if isinstance(plant, RatePlant):
             return plant
         try:
-            out = cls(float(plant["b0"]), float(plant["a0"]), float(plant["L"]), float(plant.get("lag", 0.0)))
+            out = cls(float(plant["b0"]), float(plant["a0"]), float(plant["L"]), float(plant.get("lag", 0.0)),
+                      float(plant.get("filter_hz", 0.0)))
         except (KeyError, TypeError, ValueError, AttributeError):
             raise SpecError(f"rate_plant must give b0, a0, L (and lag) as numbers, got {plant!r}") from None
-        if not all(math.isfinite(v) for v in (out.b0, out.a0, out.L, out.lag)) or out.L < 0 or out.lag < 0:
-            raise SpecError(f"rate_plant needs finite b0, a0, L >= 0 and lag >= 0, got {plant!r}")
+        if (not all(math.isfinite(v) for v in (out.b0, out.a0, out.L, out.lag, out.filter_hz)) or out.L < 0
+                or out.lag < 0 or out.filter_hz < 0):
+            raise SpecError(f"rate_plant needs finite b0, a0, L >= 0, lag >= 0 and filter_hz >= 0, got {plant!r}")
         return out
 
     def lag_alpha(self, dt: float) -> float:
@@ -282,7 +287,7 @@ def loop_response(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, 
     """
     p = RatePlant.of(rate_plant)
     s = 1j * np.asarray(omega, dtype=float)
-    G = p.b0 / (s + p.a0) * np.exp(-s * p.L) / (p.lag * s + 1.0)
+    G = p.b0 / (s + p.a0) * np.exp(-s * p.L) / (p.lag * s + 1.0) * gyro_filter(p.filter_hz, s)
     return _rate_return(g, form, s, angle=angle) * G
 
 
@@ -294,16 +299,22 @@ def _discrete_lpf1(f_hz: float, dt: float, zi: np.ndarray) -> np.ndarray | float
     return a / (1.0 - (1.0 - a) * zi)
 
 
-def _biquad(f_hz: float, loop_hz: float) -> tuple[np.ndarray, np.ndarray] | None:
+def _biquad(f_hz: float, loop_hz: float, name: str = "filt_gyro_hz") -> tuple[np.ndarray, np.ndarray] | None:
     """The gyro filter as the loop runs it: 2nd-order Butterworth by the bilinear transform (PX4 LowPassFilter2p)."""
     from scipy.signal import butter
 
     if f_hz <= 0:
         return None
     if f_hz >= loop_hz / 2:
-        raise SpecError(f"filt_gyro_hz {f_hz:g} Hz must be below the Nyquist rate {loop_hz / 2:g} Hz")
+        raise SpecError(f"{name} {f_hz:g} Hz must be below the Nyquist rate {loop_hz / 2:g} Hz")
     b, a = butter(2, f_hz, fs=loop_hz)
     return np.asarray(b, dtype=float), np.asarray(a, dtype=float)
+
+
+def _biquad_at(f_hz: float, loop_hz: float, zi: np.ndarray, name: str = "filt_gyro_hz") -> np.ndarray | float:
+    """:func:`_biquad`'s response at ``z^-1 = zi`` (1 when ``f_hz`` is 0: off)."""
+    bq = _biquad(f_hz, loop_hz, name)
+    return 1.0 if bq is None else (bq[0][0] + bq[0][1] * zi + bq[0][2] * zi**2) / (1.0 + bq[1][1] * zi + bq[1][2] * zi**2)
 
 
 def discrete_loop_response(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, form: CascadeForm,
@@ -324,13 +335,12 @@ def discrete_loop_response(rate_plant: RatePlant | Mapping[str, float], g: Casca
     bd = p.b0 * (1 - ad) / p.a0 if p.a0 != 0 else p.b0 * dt
     # ω seen by the controller (the previous period's) per unit output: delay, ZOH plant, one period
     al = p.lag_alpha(dt)
-    om = bd * zi ** (nd + 1) / (1.0 - ad * zi) * zi * (al / (1.0 - (1.0 - al) * zi))
+    om = bd * zi ** (nd + 1) / (1.0 - ad * zi) * zi * (al / (1.0 - (1.0 - al) * zi)) * _biquad_at(p.filter_hz, form.loop_hz, zi, "filter_hz")
     th = om * dt / (1.0 - zi)  # θ_k = θ_{k-1} + ω_k dt, seen one period later like ω
     ft = _discrete_lpf1(g.filt_target_hz, dt, zi)
     fe = _discrete_lpf1(g.filt_error_hz, dt, zi)
     fd = _discrete_lpf1(g.filt_d_hz, dt, zi)
-    bq = _biquad(g.filt_gyro_hz, form.loop_hz)
-    fg = 1.0 if bq is None else (bq[0][0] + bq[0][1] * zi + bq[0][2] * zi**2) / (1.0 + bq[1][1] * zi + bq[1][2] * zi**2)
+    fg = _biquad_at(g.filt_gyro_hz, form.loop_hz, zi)
     diff = (1.0 - zi) / dt
     integ = g.I * dt / (1.0 - zi) * (1.0 if form.integrate_first else zi)
     target = (g.ang_p * th if angle else 0.0) * ft  # -ω_tf per unit output
@@ -588,6 +598,9 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
     queue = [0.0] * (nd + 1)
     theta = omega = u_lag = 0.0
     al = p.lag_alpha(dt)
+    pq = _biquad(p.filter_hz, form.loop_hz, "filter_hz")  # the plant's measured-rate filter, on its input (LTI: same)
+    p_0, p_1, p_2, q_1, q_2 = (pq[0][0], pq[0][1], pq[0][2], pq[1][1], pq[1][2]) if pq else (1.0, 0.0, 0.0, 0.0, 0.0)
+    v = y1 = y2 = 0.0
     ftgt = err = deriv = integ = 0.0
     om_f = om_f_last = x1 = x2 = 0.0  # filtered gyro, its last value, the biquad's two states (DF2T)
     # K multiplies P, I and D (1.0 * x is exact: ArduPilot's sums are unchanged); D on the measurement is -D
@@ -625,7 +638,13 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
         u[k] = out
         queue.append(out + dist_l[k])
         u_lag += al * (queue.pop(0) - u_lag)
-        omega = ad * omega + bd * u_lag
+        if pq is not None:
+            v = p_0 * u_lag + y1
+            y1 = p_1 * u_lag - q_1 * v + y2
+            y2 = p_2 * u_lag - q_2 * v
+        else:
+            v = u_lag
+        omega = ad * omega + bd * v
         theta += omega * dt
         y[k] = theta
         w[k] = omega

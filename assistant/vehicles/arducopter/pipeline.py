@@ -220,7 +220,8 @@ class ArduCopterPipeline:
         assert rec.sysid is not None
         gains: Mapping[str, float] = rec.parts.get("gains") or self.vehicle.current  # type: ignore[assignment]
         try:
-            result = estimate(rec.sysid, self._fit_rate(rec), self._atc(axis, gains)[1], duration=self.vehicle.plan.disturb)
+            result = estimate(rec.sysid, self._fit_rate(rec), self._atc(axis, gains)[1], duration=self.vehicle.plan.disturb,
+                              gyro_filter_hz=self.vehicle.gyro_filter_hz)
         except SysidError as exc:
             self.vehicle.sysid_results.append({"axis": axis, "error": str(exc)})
             return m

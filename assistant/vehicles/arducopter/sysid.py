@@ -16,7 +16,10 @@ same normalized units as the ``SIM_ENGINE_MUL`` step's equivalent ``d``. From th
    ``b0`` and the telemetry's timing shift ``τ`` (the start text's stamp, within a telemetry period)
    are fitted to the measured complex ``T_d`` (``scipy.optimize.least_squares`` on its log); ``a0``
    and ``L`` are the step's (``a0`` acts below the sweep; ``L`` and ``τ`` are one phase slope).
-   Gain alone leaves ``b0`` loose (fitted with ``L``, the two traded 2x). The IAE_d of a unit torque step held ``duration`` s is then
+   Gain alone leaves ``b0`` loose (fitted with ``L``, the two traded 2x). The gyro low-pass
+   (``INS_GYRO_FILTER``) is modelled rather than left in the step's ``L``
+   (:func:`~assistant.ardupilot_model.with_gyro_filter`): as a pure delay it made the loop of the
+   default gains ring in the model 10 % of ``b0`` above the step's, which the firmware does not. The IAE_d of a unit torque step held ``duration`` s is then
    the 400 Hz simulation of that loop (:func:`~assistant.ardupilot_model.simulate_ap`), per unit
    of output: rad·s per unit, the same index as the torque step's. A step's IAE_d is mostly
    set below the sweep (the integral's slow return), where the measurement cannot reach; the
@@ -37,7 +40,8 @@ from typing import Any
 import numpy as np
 from scipy import optimize, signal
 
-from assistant.ardupilot_model import AtcAxis, ap_loop_response, simulate_ap
+from assistant.ardupilot_model import AtcAxis, ap_loop_response, simulate_ap, with_gyro_filter
+from tuning.cascade import gyro_filter
 from assistant.vehicles.arducopter.flight import SYSID_DELAY_S, SysidPlan, SysidRecord
 from tuning.performance import window_indices
 
@@ -91,6 +95,8 @@ class SysidResult:
         The angle plant fitted to the disturbance response (rad/s² per unit, 1/s, s).
     b0_step, L_step : float
         The step test's rate plant, for comparison.
+    gyro_filter_hz : float
+        The gyro low-pass modelled, Hz (0: folded into ``L``; else ``L`` excludes its delay).
     tau_s : float
         Fitted timing shift of the response against the chirp timed by the mode's start text, s.
     magnitude_ratio : float
@@ -110,6 +116,7 @@ class SysidResult:
     L: float
     b0_step: float
     L_step: float
+    gyro_filter_hz: float
     tau_s: float
     magnitude_ratio: float
     band_hz: tuple[float, float]
@@ -138,7 +145,8 @@ def iae_d_of(rate_plant: Mapping[str, float], g: AtcAxis, duration: float = 1.5)
     return float(window_indices(sim["t"][sel], -sim["y"][sel], sim["u"][sel], t0=t_dist, scale=dist).IAE)
 
 
-def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, duration: float = 1.5) -> SysidResult:
+def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, duration: float = 1.5,
+             gyro_filter_hz: float = 0.0) -> SysidResult:
     """The disturbance response and IAE_d of ``rec`` (see module doc).
 
     Parameters
@@ -151,6 +159,9 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
         The firmware's controller with the gains flown.
     duration : float, optional
         Length of the unit torque step whose IAE_d is given, s. Default 1.5 (the torque step's).
+    gyro_filter_hz : float, optional
+        The vehicle's ``INS_GYRO_FILTER``, Hz, modelled in the plant (the step's ``L`` less its delay).
+        Default 0: folded into ``L``, pessimistic above the filter's cutoff.
 
     Raises
     ------
@@ -164,11 +175,13 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
     plan = rec.plan
     if rec.t.size < 10 or rec.t[-1] - rec.t_start < SYSID_DELAY_S + plan.t_rec or rec.max_gap > 0.2:
         raise SysidError(f"{rec.axis}: SYSID record too short or with gaps (max gap {rec.max_gap:.3f} s)")
-    b0, a0, L = float(rate_plant["b0"]), float(rate_plant["a0"]), float(rate_plant["L"])
+    b0, a0, L_step = float(rate_plant["b0"]), float(rate_plant["a0"]), float(rate_plant["L"])
+    plant_f = with_gyro_filter(rate_plant, gyro_filter_hz)
+    L, f_hz = float(plant_f["L"]), float(plant_f.get("filter_hz", 0.0))
     t, angle, rate, u = _uniform(rec)
     d = chirp(t - rec.t_start - SYSID_DELAY_S, plan)
     # the plant equation's view of the injection: its amplitude checks b0 (the torque step's d comes from it)
-    d_est = (np.gradient(rate, t) + a0 * rate) / b0 - np.interp(t - L, t, u)
+    d_est = (np.gradient(rate, t) + a0 * rate) / b0 - np.interp(t - L_step, t, u)
     on = np.abs(d) > 0.5 * plan.magnitude
     ratio = float(np.sqrt(np.mean(d_est[on] ** 2) / np.mean(d[on] ** 2)))
     nperseg = int(_FS * 2.0 / plan.f_start_hz)  # two cycles of the lowest frequency per segment
@@ -181,9 +194,9 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
     w, h = 2 * math.pi * f[sel], pdy[sel] / pdd[sel]
 
     def model(p: np.ndarray) -> np.ndarray:  # p: log b0 scale, timing shift tau (s)
-        plant = {"b0": b0 * math.exp(p[0]), "a0": a0, "L": L}
+        plant = {"b0": b0 * math.exp(p[0]), "a0": a0, "L": L, "filter_hz": f_hz}
         s = 1j * w
-        p_ang = plant["b0"] * np.exp(-s * L) / (s * (s + a0))
+        p_ang = plant["b0"] * np.exp(-s * L) / (s * (s + a0)) * gyro_filter(f_hz, s)
         return p_ang / (1.0 + ap_loop_response(plant, g, w)) * np.exp(-s * p[1])
 
     def residual(p: np.ndarray) -> np.ndarray:  # complex log: gain and phase alike
@@ -191,11 +204,12 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
         return np.concatenate([r.real, np.angle(model(p) / h)])
 
     fit = optimize.least_squares(residual, x0=[0.0, 0.0], bounds=([-0.7, -0.1], [0.7, 0.1]))
-    fitted = {"b0": b0 * math.exp(fit.x[0]), "a0": a0, "L": L}
+    fitted = {"b0": b0 * math.exp(fit.x[0]), "a0": a0, "L": L, "filter_hz": f_hz}
     rms = float(np.sqrt(np.mean(fit.fun ** 2)))
     if rms > _MAX_FIT_RMS:
         raise SysidError(f"{rec.axis}: the cascade's model does not explain the measured disturbance response "
                          f"(fit rms {rms:.2f} > {_MAX_FIT_RMS:g}): no IAE_d from this run")
     return SysidResult(IAE_d=iae_d_of(fitted, g, duration), duration_s=float(duration), b0=fitted["b0"], a0=a0,
-                       L=L, b0_step=b0, L_step=L, tau_s=float(fit.x[1]), magnitude_ratio=ratio,
+                       L=L, b0_step=b0, L_step=L_step, gyro_filter_hz=f_hz, tau_s=float(fit.x[1]),
+                       magnitude_ratio=ratio,
                        band_hz=(float(f[sel][0]), float(f[sel][-1])), fit_rms=rms, points=int(sel.sum()))

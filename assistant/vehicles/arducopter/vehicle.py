@@ -20,7 +20,7 @@ from typing import Any
 
 from assistant.airtime import AirTime
 from assistant.link import Link, LinkError
-from assistant.params import GainSets, ParamError, RestoreError
+from assistant.params import GainSets, ParamError, ParamTimeoutError, RestoreError
 from assistant.recorder import McapRecorder, record_axis_test
 from assistant.vehicles.base import LinkFailsafe
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
@@ -147,6 +147,7 @@ class ArduCopterVehicle(CascadeVehicle):
         self.sysid_plan: SysidPlan | None = (SysidPlan(magnitude=self.sysid_magnitude)
                                              if disturbance_test == "sysid" and self.sysid_magnitude > 0 else None)
         self.sysid_results: list[dict[str, Any]] = []  # per SYSID run: axis, gains label, the estimate (the pipeline's)
+        self.gyro_filter_hz = 0.0  # INS_GYRO_FILTER, read at backup for the SYSID estimate (0: folded into L)
         self.failsafe: LinkFailsafe | None = None  # read at connect when mavtune flies
         self.link_report: dict[str, Any] = {}
         self.flight: CopterFlight | None = None
@@ -256,6 +257,8 @@ class ArduCopterVehicle(CascadeVehicle):
         self.original = dict(params)
         self._log_params(params, None)
         self.event(f"backup of {len(params)} parameters to {self.backup_path}")
+        if self.sysid_plan is not None:
+            self.gyro_filter_hz = self._read_gyro_filter()
         if self.land_between is None and self.fly:
             self._probe_compute()
         if int(params.get("GCS_PID_MASK", 0)) & 7 != 7:  # PID_TUNING of roll, pitch and yaw
@@ -265,6 +268,14 @@ class ArduCopterVehicle(CascadeVehicle):
             self._log_params(self.gains.set_extra(change), params)
             self.event("take-off and landing: " + ", ".join(f"{n} {params[n]:g} -> {v:g}" for n, v in change.items()))
         return {a: self.gains.get("original", a) for a in axes}
+
+    def _read_gyro_filter(self) -> float:
+        """``INS_GYRO_FILTER`` (Hz), which the SYSID estimate models; 0 with an event when it cannot be read."""
+        try:
+            return float(self._flight().params.get_many(["INS_GYRO_FILTER"])["INS_GYRO_FILTER"])
+        except (ParamError, ParamTimeoutError) as exc:
+            self.event(f"INS_GYRO_FILTER not read ({exc}): the SYSID estimate folds the gyro filter into the delay")
+            return 0.0
 
     def test(self, axes: Iterable[str], plan: Any = None) -> dict[str, Any]:
         flight = self._flight()
