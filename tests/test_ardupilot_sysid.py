@@ -7,10 +7,10 @@ mixer chirp (``SID_AXIS`` 10, 0.05, 1-8 Hz). Both give IAE_d of a unit torque st
 rad·s per unit of rate-controller output, and they must agree within 20 %:
 
 - the SYSID value is a model's: the 400 Hz simulation of the cascade on the plant gain ``b0`` fitted
-  to the measured disturbance response (fit rms 0.05-0.12, ``b0`` within ~25 % of the step's), with the
+  to the measured disturbance response (fit rms 0.05-0.13, ``b0`` within ~15 % of the step's), with the
   gyro filter ``INS_GYRO_FILTER`` modelled. That simulation has a threshold in ``b0`` above which the
-  loop rings (high-frequency pessimism, docs/ardupilot.md): ~385 for the default gains (sweep fits
-  318-377 beside two burners), far above for the tuned ones. With the filter left in the delay it was
+  loop rings (high-frequency pessimism, docs/ardupilot.md): ~400 for the default gains (sweep fits
+  269-305 beside two burners), far above for the tuned ones. With the filter left in the delay it was
   ~325, and two of eight loaded runs read 1.42-1.44;
 - the torque step's size is steady (the plant-equation estimate over the step's thirds: 0.086-0.088).
 
