@@ -77,6 +77,7 @@ STREAMS_HZ = {30: "ATTITUDE", 194: "PID_TUNING", 83: "ATTITUDE_TARGET"}
 #: ``SID_AXIS`` of the mixer input of each axis (ArduCopter's SYSID mode).
 SID_MIXER_AXIS = {"roll": 10, "pitch": 11, "yaw": 12}
 SYSID_DELAY_S = 1.0  # the mode waits this long after it starts before the chirp begins (firmware constant)
+_SYSID_TEXT_WAIT_S = 0.5  # s of vehicle time the mode's start text may lag the heartbeat showing the mode
 SYSID_TAIL_S = 0.5  # recorded after the sweep: the response's end
 _STABILIZE_S = 0.1  # in STABILIZE on centred sticks before SYSID, when entered from a step's return
 _SETTLE_MIN_S = 0.1  # the shortest level hold before a step, and the span it must be level and still
@@ -636,9 +637,17 @@ class CopterFlight:
         except CommandRejectedError as exc:
             texts = "; ".join(t for _, t in self.telemetry.texts[n_texts:])
             raise FlightError(f"SYSID mode refused ({exc}; {texts})") from None
-        starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
+        # the firmware queues the text at the mode's entry and may send it after the heartbeat that shows
+        # the mode: wait for it (sticks held) well inside the mode's 1 s before the chirp
+        t_give_up = self.now() + _SYSID_TEXT_WAIT_S
+        while True:
+            starts = [t for t, text in self.telemetry.texts[n_texts:] if text.startswith("SystemID Starting")]
+            if starts or self.now() >= t_give_up:
+                break
+            self.hold_sticks(0.04, envelope)
         if not starts:
-            raise FlightError("SYSID mode shown without its 'SystemID Starting' text")
+            raise FlightError(f"SYSID mode shown without its 'SystemID Starting' text within {_SYSID_TEXT_WAIT_S:g} s "
+                              "of vehicle time")
         return starts[0], n_texts
 
     def _sysid_record(self, axis: str, plan: SysidPlan, t_start: float, t_end: float, n_texts: int) -> SysidRecord:
