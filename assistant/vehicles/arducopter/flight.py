@@ -448,6 +448,10 @@ class CopterFlight:
                 if self.telemetry.armed:
                     break
                 last = str(exc)
+            internal = [t for _, t in self.telemetry.texts[-3:] if "Internal errors" in t]
+            if internal:  # latched by the firmware until it reboots: waiting for the deadline cannot help
+                raise FlightError(f"not armed: the firmware reports {internal[-1]!r}, which it clears only when "
+                                  f"rebooted ({last})")
             if self.now() > t_end:
                 texts = "; ".join(t for _, t in self.telemetry.texts[-3:])
                 raise FlightError(f"not armed within {ready_timeout_s:g} s of vehicle time ({last}; {texts})")
