@@ -86,6 +86,7 @@ class _VerifyFirstParser(mavlink.MAVLink):
 # Frames are batched into datagrams up to this size: below a 1500-byte Ethernet
 # MTU, so the batching is also safe off loopback.
 MAX_DATAGRAM = 1400
+_STALE_WINDOW_MS = 1000  # ms: how much older than the set-point in force a stamped set-point is taken as reordered
 
 
 class _Capture:
@@ -125,6 +126,7 @@ class MavlinkServer:
         self.signing_key = signing_key
         self._stream_timestamps: dict[tuple[int, int, int], int] = {}
         self.log = log
+        self._setpoint_stamp = 0  # ms: the sender's stamp of the set-point in force (0: none or unstamped)
         self.links: list[Any] = []  # duck-typed transports (write/recv)
         self._sink = _Capture()
         self.out = mavlink.MAVLink(self._sink, srcSystem=sysid, srcComponent=mavlink.MAV_COMP_ID_AUTOPILOT1)
@@ -403,12 +405,21 @@ class MavlinkServer:
     def _on_set_attitude_target(self, msg) -> None:
         if msg.type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE:
             return
+        # A datagram overtaken by a newer set-point (its sender's stamp up to _STALE_WINDOW_MS older than the one
+        # in force) is dropped; a larger step back is a restarted sender, and a 0 stamp is never compared.
+        if msg.time_boot_ms and 0 < self._setpoint_stamp - msg.time_boot_ms <= _STALE_WINDOW_MS:
+            if self.log is not None:
+                self.log.event(self.vehicle.time, "sitl", f"stale set-point dropped (stamp {msg.time_boot_ms} ms "
+                                                          f"< {self._setpoint_stamp} ms)")
+            return
         try:
             roll, pitch, yaw = euler_from_quaternion(msg.q)
             previous = list(self.vehicle.setpoint)
             self.vehicle.set_setpoint(roll, pitch, yaw)
         except ValueError:
             return  # a degenerate or non-finite quaternion is refused; the old set-point holds
+        if msg.time_boot_ms:
+            self._setpoint_stamp = int(msg.time_boot_ms)
         if self.log is not None and self.vehicle.setpoint != previous:  # a streamed, unchanged set-point is not news
             self.log.event(self.vehicle.time, "sitl", f"setpoint roll={roll:.4f} pitch={pitch:.4f} yaw={yaw:.4f}")
 

@@ -172,3 +172,34 @@ def test_clock_paces_vehicle_time(speed, duration):
     assert summary["vehicle_time_s"] == duration
     # Paced by the monotonic clock: 5 % covers the scheduler on a busy machine.
     assert summary["real_time_factor"] == pytest.approx(float(speed), rel=0.05)
+
+
+def test_a_set_point_overtaken_by_a_newer_one_is_dropped(sim):
+    """A stamped SET_ATTITUDE_TARGET up to 1 s older than the one in force is a reordered datagram and is dropped
+    (the hover's retried level set-point once arrived 50 ms after the step sent behind it); an unstamped one (0) or
+    one from a restarted sender (more than 1 s older) is applied."""
+    conn = connect(sim.port)
+    ack = command(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 20000)
+    assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+
+    def send(stamp_ms: int, roll: float) -> None:
+        conn.mav.set_attitude_target_send(stamp_ms, 1, 1, 0b00000111, [math.cos(roll / 2), math.sin(roll / 2), 0, 0],
+                                          0, 0, 0, 0.5)
+
+    def roll_target():  # the set-point in force, from a target stamped after a round trip of more frames
+        marker = wait(conn, "ATTITUDE_TARGET")
+        assert marker is not None
+        m = wait(conn, "ATTITUDE_TARGET", cond=lambda m: m.time_boot_ms >= marker.time_boot_ms + 100)
+        assert m is not None
+        return 2 * math.atan2(m.q[1], m.q[0])
+
+    send(50_000, 0.1)
+    assert roll_target() == pytest.approx(0.1, abs=1e-6)
+    send(49_990, 0.0)  # overtaken: dropped
+    assert roll_target() == pytest.approx(0.1, abs=1e-6)
+    send(50_010, 0.05)  # newer: applied
+    assert roll_target() == pytest.approx(0.05, abs=1e-6)
+    send(1_000, 0.02)  # a restarted sender
+    assert roll_target() == pytest.approx(0.02, abs=1e-6)
+    send(0, 0.0)  # unstamped
+    assert roll_target() == pytest.approx(0.0, abs=1e-6)

@@ -319,6 +319,7 @@ class StepTester:
         self.source: str | None = None  # "log" or "telemetry", chosen at the first prepare()
         self.source_reason = ""
         self._latencies: list[float] = []  # vehicle s from sending a set-point change to its effect
+        self._last_stamp = -1  # ms: set-point stamps strictly increase, so the vehicle can drop a reordered one
         self.download_vehicle_s = 0.0  # vehicle time the last run spent downloading its log window
 
     def prepare(self, rate_hz: float) -> str:
@@ -381,7 +382,10 @@ class StepTester:
         sent_at = self.telemetry.vehicle_time
         with self.link.subscribe(confirm, matches) as sub:
             for attempt in range(retries):
-                stamp = int((self.telemetry.vehicle_time or 0.0) * 1000) & 0xFFFFFFFF
+                # a retry sent just before the next command can be delivered after it (link jitter): strictly
+                # increasing stamps let the vehicle tell the older one (sitl.server drops it)
+                stamp = max(int((self.telemetry.vehicle_time or 0.0) * 1000), self._last_stamp + 1) & 0xFFFFFFFF
+                self._last_stamp = stamp
                 self.link.send(enc.set_attitude_target_encode(stamp, self.link.target_system,
                                                               self.link.target_component, _ATTITUDE_ONLY, q,
                                                               0.0, 0.0, 0.0, 0.0))
