@@ -539,8 +539,7 @@ class StepTester:
         from_log = log_start is not None
         try:
             self.on_phase("settle")
-            t_level = self.command_setpoint(dict(base))  # this test's level set-point in force
-            t_start = min(t0, t_level)
+            t_start = min(t0, self.command_setpoint(dict(base)))
             self._wait(t_start + plan.settle, axes, plan.envelope, base)
             self.on_phase("set-point step")
             t_step = self.command_setpoint({a: base[a] + plan.amplitude for a in axes})
@@ -580,9 +579,7 @@ class StepTester:
         for axis in axes:
             w = _relative(windows[axis], t_step)
             # The vehicle applied each change at the first sample showing it (not when we saw the echo).
-            # after this test's level set-point: a window that reaches back into the previous test's step
-            # (a late confirm on a slow link) would otherwise find that step's last sample
-            step_at = _first_time(w["t"], (w["t"] >= t_level) & (np.abs(w["r"] - plan.amplitude) < 1e-4), t_step)
+            step_at = _first_time(w["t"], np.abs(w["r"] - plan.amplitude) < 1e-4, t_step)
             off_at = _first_time(w["t"], (w["t"] > step_at) & (np.abs(w["r"]) < 1e-4), t_off)
             dist_at = None if t_dist is None else t_dist[axis]
             if from_log and t_dist is not None:  # the log has the disturbance of every step: no ACK timing
