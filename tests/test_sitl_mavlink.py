@@ -186,10 +186,11 @@ def test_a_set_point_overtaken_by_a_newer_one_is_dropped(sim):
         conn.mav.set_attitude_target_send(stamp_ms, 1, 1, 0b00000111, [math.cos(roll / 2), math.sin(roll / 2), 0, 0],
                                           0, 0, 0, 0.5)
 
-    def roll_target():  # the set-point in force, from a target stamped after a round trip of more frames
-        marker = wait(conn, "ATTITUDE_TARGET")
-        assert marker is not None
-        m = wait(conn, "ATTITUDE_TARGET", cond=lambda m: m.time_boot_ms >= marker.time_boot_ms + 100)
+    def roll_target():  # the set-point in force after the last one sent: a command's ACK is the barrier (the
+        # SITL handles datagrams and sends frames in order; frames still queued from before it are skipped)
+        ack = command(conn, mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, mavlink.MAVLINK_MSG_ID_ATTITUDE_TARGET, 20000)
+        assert ack is not None and ack.result == mavlink.MAV_RESULT_ACCEPTED
+        m = wait(conn, "ATTITUDE_TARGET")
         assert m is not None
         return 2 * math.atan2(m.q[1], m.q[0])
 
