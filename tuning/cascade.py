@@ -222,6 +222,10 @@ class RatePlant:
             raise SpecError(f"rate_plant needs finite b0, a0, L >= 0, lag >= 0 and filter_hz >= 0, got {plant!r}")
         return out
 
+    def response(self, s: np.ndarray) -> np.ndarray:
+        """The body rate per unit output at ``s`` (complex, 1/s): ``b0/((s + a0)(lag s + 1)) F(s) e^{-Ls}``."""
+        return self.b0 / (s + self.a0) * np.exp(-s * self.L) / (self.lag * s + 1.0) * gyro_filter(self.filter_hz, s)
+
     def lag_alpha(self, dt: float) -> float:
         """The lag as the loop's sampled filter ``x += α (u - x)``: ``α = 1 - e^{-dt/lag}`` (1: no lag)."""
         return 1.0 - math.exp(-dt / self.lag) if self.lag > 0 else 1.0
@@ -287,8 +291,7 @@ def loop_response(rate_plant: RatePlant | Mapping[str, float], g: CascadeGains, 
     """
     p = RatePlant.of(rate_plant)
     s = 1j * np.asarray(omega, dtype=float)
-    G = p.b0 / (s + p.a0) * np.exp(-s * p.L) / (p.lag * s + 1.0) * gyro_filter(p.filter_hz, s)
-    return _rate_return(g, form, s, angle=angle) * G
+    return _rate_return(g, form, s, angle=angle) * p.response(s)
 
 
 def _discrete_lpf1(f_hz: float, dt: float, zi: np.ndarray) -> np.ndarray | float:
@@ -848,6 +851,15 @@ class TestShape:
     dist: float = 0.05
     disturb: float = 2.5
     lead: float = 0.1
+
+    @classmethod
+    def of_plan(cls, plan: Any, dist: float | None = None) -> TestShape:
+        """The shape of a vehicle's step plan: its ``amplitude``, ``hold``, ``back`` and ``disturb`` where it has
+        them (else the defaults above), and ``|dist|`` when given and nonzero (else the default)."""
+        shape = {k: float(getattr(plan, k)) for k in ("amplitude", "hold", "back", "disturb") if hasattr(plan, k)}
+        if dist:
+            shape["dist"] = abs(float(dist))
+        return cls(**shape)
 
     def run(self, p: RatePlant, g: CascadeGains, form: CascadeForm) -> tuple[float, float, float]:
         """``(IAE, IAE_d, overshoot %)`` of the test on ``p``, as ``assistant.evaluation.measure`` defines them.

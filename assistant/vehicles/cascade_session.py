@@ -342,10 +342,7 @@ class CascadePipeline:
             b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
                                                      (l_lo - float(model.L), l_hi - float(model.L))))
             plants = tuple({**rate, "b0": rate["b0"] * b, "L": max(0.0, rate["L"] + dl)} for b in b_rel for dl in l_sh)
-        plan = self.vehicle.plan
-        test = cascade.TestShape(amplitude=float(plan.amplitude), hold=float(getattr(plan, "hold", 1.5)),
-                                 back=float(getattr(plan, "back", 1.5)), disturb=float(getattr(plan, "disturb", 2.5)),
-                                 dist=abs(self.disturbance_eq.get(axis, 0.05)) or 0.05)
+        test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
         try:
             iae0, iaed0, _ = test.run(p, current, form)

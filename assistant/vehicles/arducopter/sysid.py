@@ -41,8 +41,8 @@ import numpy as np
 from scipy import optimize, signal
 
 from assistant.ardupilot_model import AtcAxis, ap_loop_response, simulate_ap, with_gyro_filter
-from tuning.cascade import gyro_filter
 from assistant.vehicles.arducopter.flight import SYSID_DELAY_S, SysidPlan, SysidRecord
+from tuning.cascade import RatePlant
 from tuning.performance import window_indices
 
 __all__ = ["SysidError", "SysidResult", "chirp", "estimate", "iae_d_of"]
@@ -196,7 +196,7 @@ def estimate(rec: SysidRecord, rate_plant: Mapping[str, float], g: AtcAxis, *, d
     def model(p: np.ndarray) -> np.ndarray:  # p: log b0 scale, timing shift tau (s)
         plant = {"b0": b0 * math.exp(p[0]), "a0": a0, "L": L, "filter_hz": f_hz}
         s = 1j * w
-        p_ang = plant["b0"] * np.exp(-s * L) / (s * (s + a0)) * gyro_filter(f_hz, s)
+        p_ang = RatePlant.of(plant).response(s) / s
         return p_ang / (1.0 + ap_loop_response(plant, g, w)) * np.exp(-s * p[1])
 
     def residual(p: np.ndarray) -> np.ndarray:  # complex log: gain and phase alike
