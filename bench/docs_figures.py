@@ -63,6 +63,21 @@ def demo_table() -> str:
     return "\n".join(lines)
 
 
+def sysid_table() -> str:
+    """docs/ardupilot.md's SYSID agreement table: per gain set, over every sweep length in bench/results/."""
+    lines = ["| `SID_T_REC` | flights | gains | IAE_d torque step | IAE_d SYSID | ratio SYSID / step | fit rms |",
+             "| ---: | ---: | --- | ---: | ---: | ---: | ---: |"]
+    runs = [_load(p.stem) for p in sorted(RESULTS.glob("ardupilot_sysid*.json"))]
+    for run in sorted(runs, key=lambda r: -r["t_rec_s"]):
+        flights = len({r["flight"] for r in run["rows"]})
+        for gains in ("default", "soft", "medium", "tuned"):
+            rows = [r for r in run["rows"] if r["gains"] == gains]
+            lines.append(f"| {run['t_rec_s']:g} s | {flights} | {gains} | {_span([r['IAE_d_engine'] for r in rows], '.3f')} "
+                         f"| {_span([r['IAE_d_sysid'] for r in rows], '.3f')} | {_span([r['ratio'] for r in rows])} "
+                         f"| {_span([r['sysid']['fit_rms'] for r in rows])} |")
+    return "\n".join(lines)
+
+
 @dataclass(frozen=True)
 class Figure:
     doc: str  # path from the repository root
@@ -89,6 +104,8 @@ FIGURES = [
            "TV_hold ratio to the paper design, bench/results/demo_designs.json"),
     Figure("docs/assistant.md", r"<!-- demo-table: bench/docs_figures.py -->\n(.*?)\n<!-- /demo-table -->",
            demo_table, "the demo table, bench/results/demo_designs.json"),
+    Figure("docs/ardupilot.md", r"<!-- sysid-table: bench/docs_figures.py -->\n(.*?)\n<!-- /sysid-table -->",
+           sysid_table, "the SYSID agreement table, bench/results/ardupilot_sysid*.json"),
 ]
 
 

@@ -49,14 +49,16 @@ TUNED_ROLL = {"ATC_ANG_RLL_P": 11.4, "ATC_RAT_RLL_P": 0.0926, "ATC_RAT_RLL_I": 1
               "ATC_RAT_RLL_FLTD": 100.0, "ATC_ACCEL_R_MAX": 129960.0, "ATC_INPUT_TC": 0.103}
 
 
-def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Path) -> dict[str, tuple[float, Any]]:
+def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Path,
+                    t_rec: float | None = None) -> dict[str, tuple[float, Any]]:
     """Fly roll's step with the SIM_ENGINE_MUL torque step, then the step with the SYSID mixer chirp from its
     return (as a tune flies it: ``CopterFlight.step_test`` with ``sysid``), for each gain set.
 
     The SYSID estimate takes the rate plant of its own record's step, as the tune's pipeline does. One flight
     (arm, take off, the sets in order, land) on the SITL at ``url``, the GCS failsafe set.
     Returns per set ``(IAE_d of the torque step as the pipeline measures it, SysidResult)``, both per
-    unit of rate-controller output over the torque step's 1.5 s.
+    unit of rate-controller output over the torque step's 1.5 s. ``t_rec`` (s) is the sweep's length
+    (``SysidPlan``'s default when None).
     """
     from assistant.ardupilot_model import param_names
     from assistant.link import Link
@@ -83,7 +85,7 @@ def sysid_vs_engine(url: str, sets: dict[str, dict[str, float]], backup_dir: Pat
             params = flight.params.get_many(param_names("roll"))
             rec = flight.step_test("roll", StepPlan())
             rec.parts["gains"] = params  # type: ignore[assignment]
-            chirped = flight.step_test("roll", StepPlan(), sysid=SysidPlan())
+            chirped = flight.step_test("roll", StepPlan(), sysid=SysidPlan() if t_rec is None else SysidPlan(t_rec=t_rec))
             flight.finish_sysid()
             assert chirped.sysid is not None
             pipeline.disturbance_eq.clear()  # each set's own torque-step size

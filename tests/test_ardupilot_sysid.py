@@ -14,9 +14,9 @@ rad·s per unit of rate-controller output, and they must agree within 20 %:
   ~325, and two of eight loaded runs read 1.42-1.44;
 - the torque step's size is steady (the plant-equation estimate over the step's thirds: 0.086-0.088).
 
-Measured (bench/ardupilot_sysid.py, ten flights; docs/ardupilot.md): ratio 1.01-1.12 with the default
-gains (1.01-1.03 with the 5 s sweep), 0.95-1.01 with the tuned ones; a set at the edge of ringing in
-the 400 Hz model read up to 2x high.
+Measured (bench/ardupilot_sysid.py, seven flights of the default 4 s sweep; docs/ardupilot.md): ratio
+0.99-1.03 with the default gains, 0.96-1.01 with the tuned ones (fit rms 0.16-0.20); shorter sweeps
+(3.5 s, 3 s) read up to 4.4x high once in three flights.
 The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it the
 test skips.
 """

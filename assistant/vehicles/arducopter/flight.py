@@ -48,6 +48,7 @@ __all__ = [
     "StepPlan",
     "SysidPlan",
     "SysidRecord",
+    "taken_up_at",
 ]
 
 COPTER_MODES = {"STABILIZE": 0, "ALT_HOLD": 2, "AUTO": 3, "GUIDED": 4, "LOITER": 5, "RTL": 6, "LAND": 9,
@@ -86,6 +87,8 @@ _STILL_RAD_S = math.radians(3.0)  # still: roll and pitch rates within this
 _STILL_CLIMB_MS = 0.2  # ... and the climb rate within this, m/s
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
+_TAKEN_UP_FRACTION = 0.2  # the rate target has taken up a set-point change once it moved this much of its largest move
+_TAKEN_UP_LATE_S = 0.05  # later than this after the send, the step is timed from the firmware's uptake (normal: 0.02 s)
 
 
 class FlightError(RuntimeError):
@@ -248,8 +251,9 @@ class SysidPlan:
         ``SID_F_START_HZ``, ``SID_F_STOP_HZ``: sweep from, to, Hz. Defaults 1.0, 8.0 (around the
         angle loop's crossover, below the 25 Hz of 50 Hz telemetry).
     t_rec : float, optional
-        ``SID_T_REC``: the sweep's length (with its 2 cycles at ``f_start_hz`` first), s. Default 5
-        (8 s gave the same IAE_d within a few %, for 3 s more hover per axis and test).
+        ``SID_T_REC``: the sweep's length (with its 2 cycles at ``f_start_hz`` first), s. Default 4:
+        the shortest whose IAE_d agrees with the torque step's (5 and 8 s gave the same within a few %,
+        for 1 and 4 s more hover per axis and test; 3.5 and 3 s read up to 2.7x and 4.4x; docs/ardupilot.md).
     t_fade_in, t_fade_out : float, optional
         ``SID_T_FADE_IN``, ``SID_T_FADE_OUT``, s. Defaults 0.5, 0.5.
     """
@@ -257,7 +261,7 @@ class SysidPlan:
     magnitude: float = 0.05
     f_start_hz: float = 1.0
     f_stop_hz: float = 8.0
-    t_rec: float = 5.0
+    t_rec: float = 4.0
     t_fade_in: float = 0.5
     t_fade_out: float = 0.5
 
@@ -285,6 +289,31 @@ class SysidPlan:
     def duration(self) -> float:
         """Vehicle s of the record: the firmware's delay, the sweep, :data:`SYSID_TAIL_S` to see the response end."""
         return SYSID_DELAY_S + self.t_rec + SYSID_TAIL_S
+
+
+def taken_up_at(t: np.ndarray, rate_target: np.ndarray, t_sent: float, change: float, t_limit: float) -> float:
+    """When the firmware took up a set-point change sent at ``t_sent`` (vehicle s).
+
+    The telemetry sample before the rate controller's target (``PID_TUNING.desired``, rad/s) first moved,
+    in the sign of ``change`` (the set-point's change: rad, or rad/s for a yaw-rate step), by
+    :data:`_TAKEN_UP_FRACTION` of its largest move before ``t_limit``. It is normally one 50 Hz sample after
+    the send; ``t_sent`` is returned unless the uptake is later than :data:`_TAKEN_UP_LATE_S`, or the target
+    never moved by half of ``|change|`` per s (a hover's noise is not an uptake). Why: the real firmware at speed-up 10 under load
+    took up the first step after a SYSID chirp 0.2-0.46 s late (never at speed-up 1: a wall-clock stall,
+    not the gains), which the step's IAE would charge to the gains.
+    """
+    sel = (t >= t_sent) & (t < t_limit)
+    if int(sel.sum()) < 3 or change == 0:
+        return t_sent
+    before = rate_target[t < t_sent]
+    base = float(before[-1]) if before.size else float(rate_target[sel][0])
+    move = math.copysign(1.0, change) * (rate_target[sel] - base)
+    peak = float(np.max(move))
+    if not peak > 0.5 * abs(change):
+        return t_sent
+    i = int(np.argmax(move >= _TAKEN_UP_FRACTION * peak))
+    t_up = float(t[sel][i - 1]) if i > 0 else t_sent
+    return t_up if t_up - t_sent > _TAKEN_UP_LATE_S else t_sent
 
 
 @dataclass
@@ -773,6 +802,13 @@ class CopterFlight:
     def _step_record(self, axis: str, plan: StepPlan, t0: float, t_step: float, t_back: float, t_dist: float | None,
                      t_off: float, t_end: float) -> CopterRecord:
         w = self.telemetry.window(axis, t0, t_end)
+        sent = (t_step, t_back)
+        t_step = taken_up_at(w["t"], w["rate_target"], t_step, plan.amplitude, t_back)
+        t_back = taken_up_at(w["t"], w["rate_target"], t_back, -plan.amplitude, t_dist if t_dist is not None else t_end)
+        for what, t_sent, t_up in (("step", sent[0], t_step), ("return", sent[1], t_back)):
+            if t_up != t_sent:
+                self.on_phase(f"{axis}: the firmware took up the {what} {t_up - t_sent:.2f} s after it was sent; "
+                              "measured from then")
         y = w["angle"]
         if axis == "yaw":  # from the heading held at the start, wrapped to ±pi
             y = (y - self.level_yaw + math.pi) % (2 * math.pi) - math.pi
