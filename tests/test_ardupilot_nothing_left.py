@@ -8,7 +8,9 @@ own (``GCS_PID_MASK``, ``SIM_ENGINE_FAIL``, ``SIM_ENGINE_MUL``, the take-off's a
 system-identification mode's ``SID_*`` (the default disturbance test writes them; the reverted run flies
 the SITL's ``SIM_ENGINE_*`` torque step instead); then the whole parameter list, whose only changes may be the values
 the firmware writes itself. One SITL serves the four runs (module fixture, SPEEDUP 5 as in
-tests/test_ardupilot_tune.py), roll only to keep the CPU down. The firmware is found at
+tests/test_ardupilot_tune.py), roll only to keep the CPU down; a run the firmware refuses to arm for an internal
+error it latched (it clears it only when rebooted; seen beside two CPU burners) is flown again, once, on a fresh
+firmware process, with a warning. The firmware is found at
 $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it these tests skip.
 """
 
@@ -19,6 +21,7 @@ import os
 import signal
 import subprocess
 import threading
+import warnings
 from pathlib import Path
 
 import pytest
@@ -44,11 +47,43 @@ FIRMWARE_WRITES = ("INS_", "BARO", "COMPASS_DEC", "MOT_THST_HOVER", "STAT_", "MI
 RUN_TIMEOUT_S = 240.0  # wall ceiling of one run (~30 s idle at SPEEDUP 5)
 
 
+# The firmware's own latch: seen twice in a run of the suite beside two CPU burners (at the last outcome's
+# arming, after three flights). It refuses every arming until the firmware reboots, whatever the parameters.
+LATCHED = "which it clears only when rebooted"
+
+
+class Firmware:
+    """The module's ArduCopter SITL, started again (a fresh firmware process, its default parameters) only
+    by :meth:`restart`, for a latched internal error."""
+
+    def __init__(self) -> None:
+        self.sitl: ArduCopterSitl | None = None
+        self.restarts: list[str] = []
+
+    def start(self) -> ArduCopterSitl:
+        self.sitl = ArduCopterSitl(SPEEDUP).__enter__()
+        set_gcs_failsafe(self.sitl.connect_url, SPEEDUP)  # as a user must before mavtune flies (the peer's default is off)
+        return self.sitl
+
+    def stop(self) -> None:
+        if self.sitl is not None:
+            self.sitl.__exit__(None, None, None)
+            self.sitl = None
+
+    def restart(self, why: str) -> ArduCopterSitl:
+        self.restarts.append(why)
+        self.stop()
+        return self.start()
+
+
 @pytest.fixture(scope="module")
-def sitl():
-    with ArduCopterSitl(SPEEDUP) as s:
-        set_gcs_failsafe(s.connect_url, SPEEDUP)  # as a user must before mavtune flies (the peer's default is off)
-        yield s
+def firmware():
+    fw = Firmware()
+    fw.start()
+    try:
+        yield fw
+    finally:
+        fw.stop()
 
 
 def _connect(sitl: ArduCopterSitl) -> Link:
@@ -103,9 +138,9 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
     for r in readers:
         r.join(10.0)
     out = "".join(chunks)
-    if interrupt_on:
-        assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {''.join(err)[-1500:]}"
     stderr = "".join(err)
+    if interrupt_on and LATCHED not in stderr:
+        assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {stderr[-1500:]}"
     assert out.strip(), f"no JSON (rc {proc.returncode}): {stderr[-1500:]}"
     return proc.returncode, json.loads(out), stderr
 
@@ -132,35 +167,56 @@ def _kept_design(out: dict) -> dict[str, float]:
     return dict(out["axes"]["roll"]["design"]["arducopter"]["params"])
 
 
-def test_four_outcomes_leave_nothing_behind(sitl, tmp_path):
+def _outcome(fw: Firmware, log_dir: Path, *extra: str, before: tuple[dict, dict], interrupt_on: str | None = None,
+             nth: int = 1) -> tuple[int, dict, str, tuple[dict, dict]]:
+    """One outcome's tune; when the firmware has latched an internal error (it cannot arm), once more on a
+    fresh firmware process, whose parameters are read again as the outcome's before (the same defaults)."""
+    assert fw.sitl is not None
+    rc, out, err = _tune(fw.sitl, log_dir, *extra, interrupt_on=interrupt_on, nth=nth)
+    if rc != 0 and LATCHED in err and not fw.restarts:
+        line = next(ln for ln in err.splitlines() if LATCHED in ln)
+        warnings.warn(f"the firmware latched an internal error; this outcome flown again on a fresh firmware: {line}",
+                      stacklevel=2)
+        sitl = fw.restart(line)
+        b, f, _ = _read(sitl, full=True)
+        before = (b, f)
+        rc, out, err = _tune(sitl, log_dir.with_name(log_dir.name + "-again"), *extra, interrupt_on=interrupt_on, nth=nth)
+    return rc, out, err, before
+
+
+def test_four_outcomes_leave_nothing_behind(firmware, tmp_path):
+    assert firmware.sitl is not None
+    b, f, _ = _read(firmware.sitl, full=True)
+    assert b["SIM_ENGINE_FAIL"] == 0
+    base = (b, f)
     # 1. --dry-run: flies both tests' parts (the SYSID disturbance test included), pushes nothing
-    before, full, _ = _read(sitl, full=True)
-    assert before["SIM_ENGINE_FAIL"] == 0
-    rc, out, err = _tune(sitl, tmp_path / "dry", "--dry-run")
+    rc, out, err, base = _outcome(firmware, tmp_path / "dry", "--dry-run", before=base)
     assert rc == 0 and out["axes"]["roll"]["decision"]["decision"] == "dry-run", (out.get("abort_reason"), err[-1500:])
     assert "SYSID mixer chirp" in err  # the SID_* test was flown
-    _check_nothing_left(sitl, before, full, out)
+    _check_nothing_left(firmware.sitl, *base, out)
 
     # 2. reverted: a keep tolerance no re-test can meet (the measured IAE_d within 1e-9 of the prediction),
     # with the SITL's SIM_ENGINE_* torque step as the disturbance test
-    rc, out, err = _tune(sitl, tmp_path / "revert", "--max-prediction-error", "1e-9", "--disturbance-test", "engine")
+    rc, out, err, base = _outcome(firmware, tmp_path / "revert", "--max-prediction-error", "1e-9",
+                                  "--disturbance-test", "engine", before=base)
     o = out["axes"]["roll"]
     assert rc == 0 and o["decision"]["decision"] == "reverted", (o["decision"], err[-1500:])
     assert "torque step" in err  # the SIM_ENGINE_* step was flown
     assert o.get("after"), o  # it was pushed and re-tested
-    _check_nothing_left(sitl, before, full, out)
+    _check_nothing_left(firmware.sitl, *base, out)
 
     # 3. abort: Ctrl-C as the re-test's step begins (the second step line: the designed gains on, in the air)
-    rc, out, err = _tune(sitl, tmp_path / "abort", interrupt_on=": step", nth=2)
+    rc, out, err, base = _outcome(firmware, tmp_path / "abort", interrupt_on=": step", nth=2, before=base)
     assert out["axes"]["roll"].get("design"), out["axes"]["roll"]  # it was designed and pushed before the Ctrl-C
     assert rc != 0 and out["state"] == "aborted", (rc, out.get("abort_reason"), err[-1500:])
-    _check_nothing_left(sitl, before, full, out)
+    _check_nothing_left(firmware.sitl, *base, out)
 
     # 4. kept: the designed ATC_* stay; everything else reads as before
-    rc, out, err = _tune(sitl, tmp_path / "kept")
+    rc, out, err, base = _outcome(firmware, tmp_path / "kept", before=base)
+    before, full = base
     assert rc == 0 and out["axes"]["roll"]["decision"]["decision"] == "kept", (out["axes"]["roll"]["decision"], err[-1500:])
     design = _kept_design(out)
-    after, full_after, armed = _read(sitl, full=True)
+    after, full_after, armed = _read(firmware.sitl, full=True)
     assert not armed
     for name, want in design.items():
         assert after[name] == pytest.approx(want, rel=1e-6, abs=1e-9), (name, after[name], want)
