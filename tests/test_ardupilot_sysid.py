@@ -14,9 +14,11 @@ rad·s per unit of rate-controller output, and they must agree within 20 %:
   ~325, and two of eight loaded runs read 1.42-1.44;
 - the torque step's size is steady (the plant-equation estimate over the step's thirds: 0.086-0.088).
 
-Measured (bench/ardupilot_sysid.py, seven flights of the default 4 s sweep; docs/ardupilot.md): ratio
-0.99-1.03 with the default gains, 0.96-1.01 with the tuned ones (fit rms 0.16-0.20); shorter sweeps
-(3.5 s, 3 s) read up to 4.4x high once in three flights.
+Measured (bench/ardupilot_sysid.py, the default 4 s sweep, four flights beside two CPU burners;
+docs/ardupilot.md): ratio 1.02-1.03 with the default gains, 0.95-0.97 with the tuned ones (fit rms
+0.15-0.18); shorter sweeps (3.5 s, 3 s) read up to 4.4x high once in three flights. The torque step is
+timed from its send: timed from the parameter's echo (up to 0.18 s later beside two burners) the tuned
+gains' torque step lost 20 % of its IAE_d, and this test failed on it (ratio 1.21).
 The firmware is found at $MAVTUNE_ARDUCOPTER or <repo>/../shared/peers/arducopter; without it the
 test skips.
 """

@@ -298,9 +298,9 @@ def taken_up_at(t: np.ndarray, rate_target: np.ndarray, t_sent: float, change: f
     in the sign of ``change`` (the set-point's change: rad, or rad/s for a yaw-rate step), by
     :data:`_TAKEN_UP_FRACTION` of its largest move before ``t_limit``. It is normally one 50 Hz sample after
     the send; ``t_sent`` is returned unless the uptake is later than :data:`_TAKEN_UP_LATE_S`, or the target
-    never moved by half of ``|change|`` per s (a hover's noise is not an uptake). Why: the real firmware at speed-up 10 under load
-    took up the first step after a SYSID chirp 0.2-0.46 s late (never at speed-up 1: a wall-clock stall,
-    not the gains), which the step's IAE would charge to the gains.
+    never moved by half of ``|change|`` per s (a hover's noise is not an uptake). Why: the real firmware at
+    speed-up 10 under load took up the first step after a SYSID chirp 0.2-0.6 s late (never at speed-up 1:
+    a wall-clock stall, not the gains), which the step's IAE would charge to the gains.
     """
     sel = (t >= t_sent) & (t < t_limit)
     if int(sel.sum()) < 3 or change == 0:
@@ -610,15 +610,23 @@ class CopterFlight:
 
     # --- disturbance ---------------------------------------------------------------------
     def disturbance(self, axis: str | None, fraction: float = 0.0) -> float:
-        """Torque step: ``fraction`` of the thrust of the axis's motor removed (``None``: off); returns its time."""
+        """Torque step: ``fraction`` of the thrust of the axis's motor removed (``None``: off); returns the vehicle
+        time ``SIM_ENGINE_FAIL`` was sent.
+
+        The firmware applies a parameter when it receives it: the body rate moved 0.04 s after the send, while
+        the echo the set waits for came up to 0.18 s after it (×10, two CPU burners beside it). Timed from the
+        echo, the torque step's IAE_d lost its first 0.18 s: 20 % of a tuned loop's (0.067 against 0.083).
+        """
         if axis is None:
+            t_sent = self.now()
             self.params.set("SIM_ENGINE_FAIL", 0)
             self.disturbing = None
-            return self.now()
+            return t_sent
         self.params.set("SIM_ENGINE_MUL", 1.0 - fraction)
         self.disturbing = axis
+        t_sent = self.now()
         self.params.set("SIM_ENGINE_FAIL", sum(1 << (m - 1) for m in DISTURB_MOTORS[axis]))
-        return self.now()
+        return t_sent
 
     def rc_override(self, centred: bool, throttle: float = 1500.0) -> None:
         """Sticks 1-4 centred (roll, pitch, yaw; throttle ``throttle`` µs) or released; the others untouched
