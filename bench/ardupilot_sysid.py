@@ -40,8 +40,9 @@ def main() -> None:
                 print(f"flight {i} {name:8s} IAE_d engine {engine:.3f}  sysid {est.IAE_d:.3f}  ratio "
                       f"{est.IAE_d / engine:.2f}  (b0 {est.b0:.0f} vs step {est.b0_step:.0f}, fit rms {est.fit_rms:.3f}, "
                       f"injection seen x{est.magnitude_ratio:.2f})", flush=True)
-    t_rec = SysidPlan().t_rec if args.t_rec is None else args.t_rec
-    out = OUT if t_rec == SysidPlan().t_rec else OUT.with_name(f"ardupilot_sysid-trec{t_rec:g}.json")
+    default_t_rec = SysidPlan().t_rec
+    t_rec = default_t_rec if args.t_rec is None else args.t_rec
+    out = OUT if t_rec == default_t_rec else OUT.with_name(f"ardupilot_sysid-trec{t_rec:g}.json")
     out.parent.mkdir(exist_ok=True)
     out.write_text(json.dumps({"t_rec_s": t_rec, "rows": rows, "wall_s": time.monotonic() - t0}, indent=1))
     print(f"stored {out}")

@@ -29,6 +29,7 @@ import pytest
 from assistant.ardupilot_model import param_names
 from assistant.link import Link
 from assistant.params import ParamClient, read_backup
+from assistant.vehicles.arducopter.flight import LATCHED_ERROR
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
 from testkit.arducopter import requires_arducopter, set_gcs_failsafe
@@ -47,9 +48,8 @@ FIRMWARE_WRITES = ("INS_", "BARO", "COMPASS_DEC", "MOT_THST_HOVER", "STAT_", "MI
 RUN_TIMEOUT_S = 240.0  # wall ceiling of one run (~30 s idle at SPEEDUP 5)
 
 
-# The firmware's own latch: seen twice in a run of the suite beside two CPU burners (at the last outcome's
-# arming, after three flights). It refuses every arming until the firmware reboots, whatever the parameters.
-LATCHED = "which it clears only when rebooted"
+# LATCHED_ERROR, the firmware's own latch: seen in runs of the suite beside two CPU burners (at the third or last
+# outcome's arming). It refuses every arming until the firmware reboots, whatever the parameters.
 
 
 class Firmware:
@@ -67,7 +67,7 @@ class Firmware:
 
     def stop(self) -> None:
         if self.sitl is not None:
-            self.sitl.__exit__(None, None, None)
+            self.sitl.stop()
             self.sitl = None
 
     def restart(self, why: str) -> ArduCopterSitl:
@@ -139,7 +139,7 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
         r.join(10.0)
     out = "".join(chunks)
     stderr = "".join(err)
-    if interrupt_on and LATCHED not in stderr:
+    if interrupt_on and LATCHED_ERROR not in stderr:
         assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {stderr[-1500:]}"
     assert out.strip(), f"no JSON (rc {proc.returncode}): {stderr[-1500:]}"
     return proc.returncode, json.loads(out), stderr
@@ -173,8 +173,8 @@ def _outcome(fw: Firmware, log_dir: Path, *extra: str, before: tuple[dict, dict]
     fresh firmware process, whose parameters are read again as the outcome's before (the same defaults)."""
     assert fw.sitl is not None
     rc, out, err = _tune(fw.sitl, log_dir, *extra, interrupt_on=interrupt_on, nth=nth)
-    if rc != 0 and LATCHED in err and not fw.restarts:
-        line = next(ln for ln in err.splitlines() if LATCHED in ln)
+    if rc != 0 and LATCHED_ERROR in err and not fw.restarts:
+        line = next(ln for ln in err.splitlines() if LATCHED_ERROR in ln)
         warnings.warn(f"the firmware latched an internal error; this outcome flown again on a fresh firmware: {line}",
                       stacklevel=2)
         sitl = fw.restart(line)

@@ -44,6 +44,7 @@ __all__ = [
     "EnvelopeError",
     "FlightError",
     "GCS_FAILSAFE_ACTIONS",
+    "LATCHED_ERROR",
     "SAFE_MODES",
     "StepPlan",
     "SysidPlan",
@@ -87,6 +88,8 @@ _STILL_RAD_S = math.radians(3.0)  # still: roll and pitch rates within this
 _STILL_CLIMB_MS = 0.2  # ... and the climb rate within this, m/s
 _RC_RELEASE = 0
 _RC_IGNORE = 65535
+#: How the arming refusal names an internal error the firmware latched (it clears it only at a reboot).
+LATCHED_ERROR = "which it clears only when rebooted"
 _TAKEN_UP_FRACTION = 0.2  # the rate target has taken up a set-point change once it moved this much of its largest move
 _TAKEN_UP_LATE_S = 0.05  # later than this after the send, the step is timed from the firmware's uptake (normal: 0.02 s)
 
@@ -479,8 +482,7 @@ class CopterFlight:
                 last = str(exc)
             internal = [t for _, t in self.telemetry.texts[-3:] if "Internal errors" in t]
             if internal:  # latched by the firmware until it reboots: waiting for the deadline cannot help
-                raise FlightError(f"not armed: the firmware reports {internal[-1]!r}, which it clears only when "
-                                  f"rebooted ({last})")
+                raise FlightError(f"not armed: the firmware reports {internal[-1]!r}, {LATCHED_ERROR} ({last})")
             if self.now() > t_end:
                 texts = "; ".join(t for _, t in self.telemetry.texts[-3:])
                 raise FlightError(f"not armed within {ready_timeout_s:g} s of vehicle time ({last}; {texts})")
