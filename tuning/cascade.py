@@ -38,6 +38,8 @@ from typing import Any, Literal
 
 import numpy as np
 
+from tuning.cascade_loop import sqrt_controller as _sqrt_controller
+from tuning.cascade_loop import step_loop
 from tuning.errors import SpecError, TuningError
 
 __all__ = [
@@ -491,20 +493,6 @@ class CascadeResponse:
         return {"t": self.t, "r": self.r, "y": self.y, "u": self.u, "rate": self.rate}
 
 
-def _sqrt_controller(error: float, p: float, accel: float, dt: float) -> float:
-    """ArduPilot's sqrt_controller (AP_Math/control.cpp), as documented: linear, then sqrt."""
-    if accel <= 0:
-        out = error * p
-    elif p == 0:
-        out = math.copysign(math.sqrt(2 * accel * abs(error)), error)
-    else:
-        linear = accel / p**2
-        out = error * p if abs(error) <= linear else math.copysign(math.sqrt(2 * accel * (abs(error) - linear / 2)), error)
-    if dt > 0:  # never overshoot the error in one step
-        out = max(min(out, abs(error) / dt), -abs(error) / dt)
-    return out
-
-
 @lru_cache(maxsize=64)
 def _shaped_command(n: int, dt: float, amplitude: float, t_step: float, t_back: float | None, input_tc: float,
                     accel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -598,61 +586,21 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
     if t_dist is not None and dist:
         dmask[(t >= t_dist) & ((t < t_off) if t_off is not None else True)] = dist
     y, u, w = np.zeros(n), np.zeros(n), np.zeros(n)
-    queue = [0.0] * (nd + 1)
-    theta = omega = u_lag = 0.0
     al = p.lag_alpha(dt)
     pq = _biquad(p.filter_hz, form.loop_hz, "filter_hz")  # the plant's measured-rate filter, on its input (LTI: same)
-    p_0, p_1, p_2, q_1, q_2 = (pq[0][0], pq[0][1], pq[0][2], pq[1][1], pq[1][2]) if pq else (1.0, 0.0, 0.0, 0.0, 0.0)
-    v = y1 = y2 = 0.0
-    ftgt = err = deriv = integ = 0.0
-    om_f = om_f_last = x1 = x2 = 0.0  # filtered gyro, its last value, the biquad's two states (DF2T)
+    gyro = np.array([b_0, b_1, b_2, a_1, a_2])
+    plant_filter = np.array([pq[0][0], pq[0][1], pq[0][2], pq[1][1], pq[1][2]] if pq else [1.0, 0.0, 0.0, 0.0, 0.0])
     # K multiplies P, I and D (1.0 * x is exact: ArduPilot's sums are unchanged); D on the measurement is -D
-    KP, KI, KD = g.K * g.P, g.K * g.I, (-1.0 if form.d_on_measurement else 1.0) * g.K * g.D
-    FF, imax, rate_max, ang_p = g.FF, g.imax, g.rate_max, g.ang_p
-    d_meas, first, scale = form.d_on_measurement, form.integrate_first, form.integral_rate_scale
-    tgt_l, tgt_rate_l, dist_l = tgt_a.tolist(), tgt_rate_a.tolist(), dmask.tolist()
-    for k in range(n):
-        if bq is not None:
-            om_f = b_0 * omega + x1
-            x1 = b_1 * omega - a_1 * om_f + x2
-            x2 = b_2 * omega - a_2 * om_f
-        else:
-            om_f = omega
-        if sqrt_loop:
-            rate_t = _sqrt_controller(tgt_l[k] - theta, ang_p, sq_accel, dt) + tgt_rate_l[k]
-        else:
-            rate_t = max(min(ang_p * (tgt_l[k] - theta), rate_max), -rate_max)
-        ftgt += at * (rate_t - ftgt)
-        err_last = err
-        err += ae * ((ftgt - om_f) - err)
-        if d_meas:
-            deriv += adf * ((om_f - om_f_last) / dt - deriv)
-            om_f_last = om_f
-        else:
-            deriv += adf * ((err - err_last) / dt - deriv)
-        if first:  # before the output (AC_PID)
-            integ = max(min(integ + KI * err * dt, imax), -imax)
-        raw = KP * err + integ + KD * deriv + FF * ftgt
-        out = max(min(raw, 1.0), -1.0)
-        if not first:  # after the output (PX4), weighted, frozen while the output saturates that way
-            weight = max(0.0, 1.0 - (err / scale) ** 2) if math.isfinite(scale) else 1.0
-            if raw == out or err * raw <= 0:
-                integ = max(min(integ + KI * weight * err * dt, imax), -imax)
-        u[k] = out
-        queue.append(out + dist_l[k])
-        u_lag += al * (queue.pop(0) - u_lag)
-        if pq is not None:
-            v = p_0 * u_lag + y1
-            y1 = p_1 * u_lag - q_1 * v + y2
-            y2 = p_2 * u_lag - q_2 * v
-        else:
-            v = u_lag
-        omega = ad * omega + bd * v
-        theta += omega * dt
-        y[k] = theta
-        w[k] = omega
-        if not math.isfinite(theta) or abs(theta) > 10:
-            raise LoopDivergedError("the loop diverges (unstable with these settings)")
+    kd = (-1.0 if form.d_on_measurement else 1.0) * g.K * g.D
+    # writable copies: the shaper's cached arrays are read-only, and numba compiles one signature
+    diverged = step_loop(int(n), float(dt), int(nd), float(ad), float(bd), bool(sqrt_loop), float(sq_accel),
+                         np.array(tgt_a, dtype=float), np.array(tgt_rate_a, dtype=float), dmask, float(at), float(ae),
+                         float(adf), gyro, bq is not None, plant_filter, pq is not None, float(al), float(g.K * g.P),
+                         float(g.K * g.I), float(kd), float(g.FF), float(g.imax), float(g.rate_max), float(g.ang_p),
+                         bool(form.d_on_measurement), bool(form.integrate_first), float(form.integral_rate_scale),
+                         y, u, w)
+    if diverged >= 0:
+        raise LoopDivergedError("the loop diverges (unstable with these settings)")
     return CascadeResponse(t=t, r=np.array(r), y=y, u=u, rate=w)
 
 

@@ -121,8 +121,11 @@ class CascadePipeline:
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant, FOPTD, lag fit's box or None)
 
     def __post_init__(self) -> None:
+        from tuning.cascade_loop import warm_up
+
         if self.retest_r2 is not None:
             self.vehicle.quality = self.usable
+        warm_up()  # the compiled loop loaded (or compiled once) now, on the ground, not while the vehicle hovers
 
     def usable(self, rec: Any) -> bool:
         """Whether the rate plant fits ``rec``'s step with R² >= ``retest_r2``."""

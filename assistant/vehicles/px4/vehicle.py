@@ -109,8 +109,13 @@ class Px4Vehicle(CascadeVehicle):
         self.close_problems: list[str] = []
         self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
         self.on_tick: Callable[[], None] | None = None
+        self.session_phase = "test"  # the session's phase (on_session_phase): after the re-test it lands first
 
     # --- VehicleLike ---------------------------------------------------------------------
+    def on_session_phase(self, phase: str) -> None:
+        """The session entered ``phase`` (its value: "test", "re-test", ...)."""
+        self.session_phase = phase
+
     def connect(self) -> None:
         self.link.open()
         self.link.wait_vehicle(self.connect_timeout)
@@ -153,7 +158,8 @@ class Px4Vehicle(CascadeVehicle):
 
         In the air the vehicle waits in Hold while the log so far is downloaded (PX4 serves a log it
         is still writing) and mavtune computes; with ``land_between`` it lands after each test and
-        takes off again for the next (the log of a landed flight is whole).
+        takes off again for the next (the log of a landed flight is whole). After the session's
+        re-test it lands before the download in any case (nothing is flown after it).
         """
         flight = self._flight()
         axes = list(axes)
@@ -174,7 +180,9 @@ class Px4Vehicle(CascadeVehicle):
             flight.offboard()
             tests = {a: flight.step_test(a, self.plan, last=a == axes[-1]) for a in axes}
             flight.hold_mode()
-            if self.land_between:
+            # after the re-test no design follows, only the keep-or-revert push, which PX4 takes on the
+            # ground: the landing that comes anyway comes before the download (5 s of hover at 1x saved)
+            if self.land_between or self.session_phase == "re-test":
                 flight.land()
                 self.airborne = False
                 self.event("landed")
