@@ -1,16 +1,18 @@
 """mavtune vs PX4's own autotune (``mc_autotune_attitude_control``) on the real PX4 SIH: airborne time and each result.
 
-Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same speed factor:
+Every run boots a fresh PX4 SIH (the defaults of airframe 10040) at the same speed factor, by default 1 (what a
+user lives through: mavtune's compute in the air costs its wall seconds, at speed 5 five times as many):
 
 1. PX4's autotune as PX4 documents it: take-off to the altitude mavtune uses (2.5 m), Hold,
    MAV_CMD_DO_AUTOTUNE_ENABLE (212, param1 1) repeated every second (its COMMAND_ACK carries the
    progress: 20 roll, 40 pitch, 60 yaw, 80 verification, 95 waiting for disarm), land, disarm; the
    gains it writes after the disarm are read back. Airborne = take-off command to disarm (vehicle s).
-2. ``mavtune tune --connect ... --yes --land-between`` (a process, as a user runs it; it lands after
-   each test, so it is not airborne while it downloads and computes). Airborne = the sum of its
-   flights, take-off command to disarm.
-3. The same as 2 with ``--ms-max`` = the autotune result's Ms on mavtune's identified rate plants
-   (the smaller of roll's and pitch's): the comparison at equal robustness.
+2. ``mavtune tune --connect ... --yes`` (a process, as a user runs it: one flight, in Hold while it downloads
+   the ULog and computes, landed before the re-test's download; ``--land-between``: it lands after each
+   test). Airborne = the sum of its flights, take-off command to disarm, with its phases.
+3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on mavtune's
+   identified rate plants (the smaller of roll's and pitch's each): the comparison at equal robustness and
+   equal noise gain.
 4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
    CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
    each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one
@@ -92,12 +94,12 @@ def run_autotune(speed: float, limit_s: float = 200.0) -> dict[str, Any]:
 
 
 def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]:
-    """``mavtune tune --land-between`` on a fresh SIH; the kept axes' values and the JSON summary."""
+    """``mavtune tune`` (with ``extra``) on a fresh SIH; the kept axes' values and the JSON summary."""
     with Px4Peer(speed) as peer:
         set_datalink_failsafe(peer)  # the peer boots with NAV_DLL_ACT 0, which mavtune refuses to fly
         w0 = time.monotonic()
         proc = subprocess.run([sys.executable, "-m", "cli", "tune", "--connect", peer.connect_url, "--yes", "--json",
-                               "--land-between", "--log-dir", str(log_dir), *extra], check=False, capture_output=True,
+                               "--log-dir", str(log_dir), *extra], check=False, capture_output=True,
                               text=True, timeout=1800, cwd=str(ROOT))
         wall = time.monotonic() - w0
     try:
@@ -192,7 +194,9 @@ def _save(result: dict[str, Any]) -> Path:
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--speed", type=float, default=5.0, help="SIH speed factor of every run (default 5)")
+    ap.add_argument("--speed", type=float, default=1.0, help="SIH speed factor of every run (default 1)")
+    ap.add_argument("--land-between", action="store_true",
+                    help="mavtune lands after each test (default: it waits in Hold while it computes)")
     ap.add_argument("--reuse", action="store_true",
                     help="take the autotune and mavtune runs from an incomplete bench/results/px4.json, or only the "
                          "autotune run from a complete one (mavtune flown again), then fly the comparison")
@@ -205,24 +209,30 @@ def main() -> int:
     at = saved["autotune"] if saved is not None else run_autotune(args.speed)
     print(f"PX4 autotune: {at['tune_s']:.1f} s from the command to 'waiting for disarm', airborne {at['airborne_s']:.1f} s,"
           f" gains written: {at['applied']}", flush=True)
+    flags = ["--land-between"] if args.land_between else []
     with tempfile.TemporaryDirectory() as tmp:
-        mt = saved["mavtune"] if saved is not None and "mavtune" in saved else run_mavtune(args.speed, Path(tmp), [])
+        mt = saved["mavtune"] if saved is not None and "mavtune" in saved else run_mavtune(args.speed, Path(tmp), flags)
         out = mt["out"]
         models = rate_plants(out)
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
         ms_at = min(margins_on(models, a, at_values)["Ms"] for a in AXES)
-        print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s, tests {out['vehicle_test_s']:.1f} s; "
-              f"autotune's Ms {ms_at:.3f}", flush=True)
-        mt_ms = saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else run_mavtune(args.speed, Path(tmp), ["--ms-max", f"{ms_at:.4f}"])
+        noise_at = min(margins_on(models, a, at_values)["noise"] for a in AXES)
+        print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s {out.get('airborne_phases')}, tests "
+              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms {ms_at:.3f}, noise gain {noise_at:.3f}", flush=True)
+        matched = ["--ms-max", f"{ms_at:.4f}", "--noise-max", f"{noise_at:.4f}"]
+        mt_ms = (saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else
+                 run_mavtune(args.speed, Path(tmp), flags + matched))
     out_ms = mt_ms["out"]
-    print(f"mavtune --ms-max {ms_at:.3f}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s", flush=True)
+    print(f"mavtune {' '.join(matched)}: {out_ms['state']}, airborne {out_ms['flight_s']:.1f} s "
+          f"{out_ms.get('airborne_phases')}", flush=True)
     at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
     _save({"complete": False, "autotune": at, "mavtune": mt, "mavtune_ms": mt_ms})
-    sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], f"mavtune Ms<={ms_at:.2f}": mt_ms["gains"]}
+    matched_name = f"mavtune Ms<={ms_at:.2f} n<={noise_at:.2f}"
+    sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], matched_name: mt_ms["gains"]}
     cmp_ = run_compare(args.speed, sets)
     airborne = {"default": None, "autotune": at["airborne_s"], "mavtune": out["flight_s"],
-                f"mavtune Ms<={ms_at:.2f}": out_ms["flight_s"]}
+                matched_name: out_ms["flight_s"]}
     rows = []
     for axis in AXES:
         for name, values in sets.items():
@@ -230,11 +240,11 @@ def main() -> int:
             m = margins_on(models, axis, {**defaults, **values})
             rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
                          "IAE_d": s["IAE_d"], **m, "airborne_s": airborne[name]})
-    print(f"\n{'axis':6} {'gains':17} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'PM deg':>7} "
+    print(f"\n{'axis':6} {'gains':26} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'PM deg':>7} "
           f"{'GM':>6} {'noise':>6} {'airborne s':>10}")
     for r in rows:
         a = "-" if r["airborne_s"] is None else f"{r['airborne_s']:.1f}"
-        print(f"{r['axis']:6} {r['gains']:17} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
+        print(f"{r['axis']:6} {r['gains']:26} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
               f"{r['Ms']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {r['noise']:6.3f} {a:>10}")
     losses = []
     for axis in AXES:
@@ -242,22 +252,25 @@ def main() -> int:
         for r in rows:
             if r["axis"] != axis or not r["gains"].startswith("mavtune"):
                 continue
-            for key, label in (("IAE", "step IAE"), ("IAE_d", "disturbance IAE_d")):
-                if r[key] > ref[key]:
+            for key, label in (("IAE", "step IAE"), ("IAE_d", "disturbance IAE_d"), ("overshoot_pct", "overshoot %"),
+                               ("noise", "noise gain"), ("Ms", "Ms")):
+                if r[key] > ref[key] * (1.03 if key in ("noise", "Ms") else 1.0):  # the bounds' 3 %
                     losses.append(f"{axis} {r['gains']}: {label} {r[key]:.4g} vs the autotune's {ref[key]:.4g} "
                                   f"(+{100 * (r[key] / ref[key] - 1):.0f} %)")
-    for name in ("mavtune", f"mavtune Ms<={ms_at:.2f}"):
+    for name in ("mavtune", matched_name):
         if airborne[name] > at["airborne_s"]:
             losses.append(f"{name}: airborne {airborne[name]:.1f} s vs the autotune's {at['airborne_s']:.1f} s")
     print("\nlosses against PX4's autotune:" + ("".join(f"\n  {x}" for x in losses) if losses else " none"))
     decisions = {n: {a: (o.get("decision") or {}).get("decision", r["state"]) + ": "
                      + str((o.get("decision") or {}).get("reason", r.get("abort_reason"))) for a, o in r["axes"].items()
                      if a in AXES} for n, r in (("mavtune", out), ("mavtune_ms", out_ms))}
-    result = {"speed": args.speed, "altitude_m": ALTITUDE_M,
+    result = {"speed": args.speed, "altitude_m": ALTITUDE_M, "land_between": args.land_between,
               "autotune": {k: at[k] for k in ("airborne_s", "tune_s", "gains", "applied", "timeline", "context") if k in at},
-              "mavtune": {"airborne_s": out["flight_s"], "tests_s": out["vehicle_test_s"], "gains": mt["gains"],
+              "mavtune": {"airborne_s": out["flight_s"], "airborne_phases": out.get("airborne_phases"),
+                          "tests_s": out["vehicle_test_s"], "gains": mt["gains"],
                           "wall_s": mt.get("wall_s"), "decisions": decisions["mavtune"]},
-              "mavtune_ms": {"ms_max": ms_at, "airborne_s": out_ms["flight_s"], "tests_s": out_ms["vehicle_test_s"],
+              "mavtune_ms": {"ms_max": ms_at, "noise_max": noise_at, "airborne_s": out_ms["flight_s"],
+                             "airborne_phases": out_ms.get("airborne_phases"), "tests_s": out_ms["vehicle_test_s"],
                              "gains": mt_ms["gains"], "wall_s": mt_ms.get("wall_s"), "decisions": decisions["mavtune_ms"]},
               "models": models, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
               "compare_airborne_s": cmp_["airborne_s"], "reused_runs": saved is not None,

@@ -86,7 +86,8 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
                    help="largest maximum sensitivity Ms, of the design and the gate (default 1.4)")
     p.add_argument("--noise-max", type=float, default=None, metavar="U",
                    help="effort noise allowed per sensor step, in the vehicle's effort unit (V on an on-board 2-DOF PID), of the design "
-                        "and the gate (default 1): max|C S| x the sensor step")
+                        "and the gate (default 1): max|C S| x the sensor step; on PX4 the refined loop's max|C_w S|, torque "
+                        "set-point per rad/s of gyro noise (default: that of the gains in force)")
     p.add_argument("--max-prediction-error", type=float, default=None,
                    help="keep only if the measured IAE_d is within this fraction of the prediction (default 0.25)")
     p.add_argument("--prefer", default=None, choices=("balanced", "disturbance", "tracking"),

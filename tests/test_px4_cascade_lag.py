@@ -97,3 +97,30 @@ def test_refine_meets_its_limits_and_beats_the_start():
     assert cascade.noise_gain(PLANT, r.gains, FORM) <= noise0 * 1.005
     # a loop with integral action holds IAE_d >= 1/(K I ang_p) per unit torque (equal when it does not overshoot)
     assert r.IAE_d >= 0.9 / (r.gains.K * r.gains.I * r.gains.ang_p)
+
+
+@pytest.mark.parametrize("share", [None, 0.8])
+def test_pipeline_refines_under_the_users_noise_max(share):
+    """``--noise-max`` on PX4 is the refined loop's ``max|C_w S|`` (the pipeline's ``noise_max``); without it, the
+    gains in force's noise gain bounds the refinement. 0.5 % for the search's coarser frequency grid."""
+    from types import SimpleNamespace
+
+    from assistant.vehicles.cascade_session import CascadePipeline
+    from assistant.vehicles.px4.firmware import PX4_FIRMWARE
+    from assistant.vehicles.px4.flight import Px4Plan
+    from assistant.vehicles.px4.parameters import firmware_defaults
+    from tuning.search import Constraints
+
+    current = {**firmware_defaults(), "IMU_GYRO_CUTOFF": 0.0, "IMU_DGYRO_CUTOFF": 20.0, "IMU_INTEG_RATE": 250.0}
+    vehicle = SimpleNamespace(current=current, mapped={}, plan=Px4Plan(), quality=None)
+    form = PX4_FIRMWARE.form("roll", current)
+    gains = PX4_FIRMWARE.to_gains("roll", current)
+    noise0 = cascade.noise_gain(PLANT, gains, form)
+    cap = None if share is None else share * noise0
+    pipe = CascadePipeline(vehicle, PX4_FIRMWARE, noise_max=cap)
+    pipe.rate_models["roll"] = dict(PLANT)
+    pipe.disturbance_eq["roll"] = 0.08
+    c = Constraints(ms_max=2.5, pm_min_deg=margins_of_ms(2.5)[0], gm_min=1.5, dm_min_s=0.005)
+    r = pipe._refine("roll", SimpleNamespace(gains=gains), None, form, c, None)
+    assert r is not None and r.feasible
+    assert r.noise <= (noise0 if cap is None else cap) * 1.005

@@ -47,7 +47,7 @@ def _fingerprint(parts: Any) -> str:
     vehicle = {k: v for k, v in vars(parts.vehicle).items()
                if isinstance(v, (int, float, str, bool, tuple)) or k in ("plan",)}
     pipeline = getattr(parts.pipeline.design, "__self__", None)
-    settings = {k: v for k, v in vars(pipeline).items() if k in ("settings", "force", "yaw_settling")} if pipeline else {}
+    settings = {k: v for k, v in vars(pipeline).items() if k in ("settings", "force", "yaw_settling", "noise_max")} if pipeline else {}
     return repr((parts.config, sorted(vehicle.items(), key=lambda kv: kv[0]), settings))
 
 

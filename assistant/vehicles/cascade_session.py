@@ -95,6 +95,10 @@ class CascadePipeline:
         Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
     fit_lag : bool, optional
         Also fit the actuator lag of the rate plant (:meth:`_fit_rate`). Default True.
+    noise_max : float or None, optional
+        Largest noise gain of the refined loop (``tuning.cascade.noise_gain``: ``max|C_ω S|``, output
+        per rad/s of gyro noise; the user's ``--noise-max`` on a cascade firmware). ``None``: that of
+        the gains in force. Default None.
     must_improve : bool, optional
         When no refined gains track the set-point as well as the gains in force, refuse the axis
         (True: a re-test would be reverted, not worth its airborne time) or propose the mapped design
@@ -113,6 +117,7 @@ class CascadePipeline:
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
     fit_lag: bool = True
+    noise_max: float | None = None
     must_improve: bool = True
     rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -297,8 +302,10 @@ class CascadePipeline:
             ms_max = refined_limit(c, "ms_max", 1.4)
             advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
                       else "they are within it: only a larger --ms-max trades robustness for performance")
+            noise = (f", noise gain <= {self.noise_max:.3g}" if self.noise_max is not None else
+                     ", noise gain <= the gains in force's")
             why = (f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
-                   f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}) "
+                   f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}{noise}) "
                    f"improve on the gains in force without tracking the set-point worse (searched from the mapped "
                    f"design and the gains in force); the gains in force have Ms {cur.Ms:.3g} on this model "
                    f"({advice})")
@@ -326,8 +333,8 @@ class CascadePipeline:
         """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
 
         Held on the identified rate plant and, for a robust design, the corners of its 95 % (b0, L)
-        box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than the gains in
-        force, and a predicted set-point IAE no higher than theirs (the cascade applies the
+        box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
+        the gains in force's), and a predicted set-point IAE no higher than theirs (the cascade applies the
         set-point through its feedback path: the design's set-point weights are lost in the mapping).
         """
         from tuning import cascade
@@ -353,7 +360,9 @@ class CascadePipeline:
             return None  # the gains in force diverge on the model: nothing to hold the new ones to
         limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
                                       pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
-                                      dm_min_s=float(c.dm_min_s), noise_max=cascade.noise_gain(p, current, form),
+                                      dm_min_s=float(c.dm_min_s),
+                                      noise_max=self.noise_max if self.noise_max is not None else
+                                      cascade.noise_gain(p, current, form),
                                       iae_max=iae0)
         return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
                               bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,

@@ -129,10 +129,21 @@ class Px4Profile(VehicleProfile):
                              restore_budget_s=float(options["restore_budget"]), log_path=log_path,
                              land_between=bool(options["land_between"]), on_phase=on_phase,
                              pilot_on_sticks=bool(options["pilot_on_sticks"]))
-        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]))
+        # --noise-max bounds the flown loop, PX4's cascade refined on its own loop: max|C_w S|, torque set-point per
+        # rad/s of gyro noise (docs/px4.md); the design on the angle plant, only the refinement's start, keeps its
+        # own default noise bound (a figure per 0.04 deg angle step, not the gyro's)
+        noise_max = float(options["noise_max"]) if "noise_max" in given and options["noise_max"] is not None else None
+        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
+                                   noise_max=noise_max)
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
-        config = replace(config, gate_constraints=gate, phase_timeouts=timeouts)
+        constraints = config.constraints
+        if noise_max is not None:
+            from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
+
+            constraints = replace(constraints, noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V,
+                                  effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+        config = replace(config, constraints=constraints, gate_constraints=gate, phase_timeouts=timeouts)
         return SessionParts(vehicle=vehicle, pipeline=pipeline.as_pipeline(), config=config,
                             summary=lambda: {**vehicle.summary(), "not_tuned": {"yaw": YAW_REASON}})
 
