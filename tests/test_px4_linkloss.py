@@ -1,0 +1,129 @@
+"""A lost link cannot strand the real PX4: its data-link failsafe lands it, mavtune restores every parameter.
+
+The firmware (SIH at speed factor 5; found as in ``tests/test_px4_tune.py``, skipped without it) talks to
+``mavtune tune`` through the fault proxy (``testkit.faultproxy``: the proxy is the GCS link's first sender,
+so PX4 answers it), and this test watches PX4's heartbeats on the API link (PX4 sends to 14540+N; the
+test only listens there, sending no heartbeat of its own, so that only mavtune is a ground station the
+failsafe can miss). ``NAV_DLL_ACT`` 3 (land) is set first with ``mavtune params set``, as a user would;
+``COM_DL_LOSS_T`` is the firmware's 10 s, which PX4's startup script multiplies by the speed factor (the peer
+README): 10 s of wall clock. The cut starts at a vehicle event, the ``re-test`` phase line mavtune prints after
+pushing the roll gains, and lasts 16 s of wall clock: past the failsafe and the landing from 2.5 m (~9 s of
+vehicle time, under 2 s of wall clock), within mavtune's default 40 s restore budget.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import threading
+import time
+from pathlib import Path
+
+import pytest
+from pymavlink import mavutil
+
+from assistant.params import read_backup
+from assistant.vehicles.px4.parameters import param_names
+from assistant.vehicles.px4.peer import Px4Peer
+from assistant.vehicles.px4.vehicle import TEST_PARAMS
+from testkit.faultproxy import FaultProxy
+from testkit.px4 import requires_px4, set_datalink_failsafe
+from testkit.zygote import CliProcess
+
+ROOT = Path(__file__).resolve().parents[1]
+pytestmark = [requires_px4, pytest.mark.timeout(900)]
+SPEED = 5.0
+GCS_PORT_BASE = 18570  # PX4 instance N's GCS link (the peer README's port table)
+API_PORT_BASE = 14540  # where its API link sends
+CUT_WALL_S = 16.0
+AUTO, LAND = 4, 6  # PX4 custom_mode main mode and its AUTO sub mode
+
+
+class Watcher:
+    """PX4's heartbeats on the API link, received only: ``(monotonic s, main mode, sub mode, armed)``."""
+
+    def __init__(self, port: int, lifetime_s: float) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=253)
+        self.beats: list[tuple[float, int, int, bool]] = []
+        self._stop = threading.Event()
+        self._end = time.monotonic() + lifetime_s
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set() and time.monotonic() < self._end:
+            msg = self.conn.recv_match(type="HEARTBEAT", blocking=True, timeout=0.5)
+            if msg is not None and msg.get_srcComponent() == 1:
+                mode = int(msg.custom_mode)
+                self.beats.append((time.monotonic(), (mode >> 16) & 0xFF, (mode >> 24) & 0xFF,
+                                   bool(msg.base_mode & 128)))
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(5.0)
+        self.conn.close()
+
+
+def _same(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
+
+
+def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
+    from tests.test_px4_tune import ALL_MC, _read_other_link
+
+    with Px4Peer(SPEED, run_dir=tmp_path / "px4") as peer:
+        set_datalink_failsafe(peer)
+        watcher = Watcher(API_PORT_BASE + peer.instance, lifetime_s=800.0)
+        proxy = FaultProxy(vehicle=("127.0.0.1", GCS_PORT_BASE + peer.instance), lifetime=800.0)
+        cut: dict[str, float] = {}
+        lines: list[str] = []
+        chunks: list[str] = []
+        try:
+            # --ms-max 3: at the default 1.4 nothing beats PX4's defaults and no gains would be pushed (docs/px4.md)
+            proc = CliProcess(["tune", "--connect", f"udpout:127.0.0.1:{proxy.client_port}", "--yes", "--json",
+                               "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path)],
+                              cwd=str(ROOT))
+
+            def watch() -> None:  # the cut starts on mavtune's own phase line: the new gains are on the vehicle
+                assert proc.stderr is not None
+                for line in proc.stderr:
+                    lines.append(line)
+                    if not cut and line.rstrip().endswith(": re-test"):
+                        proxy.cut(CUT_WALL_S)
+                        cut["wall"] = time.monotonic()
+
+            def read_stdout() -> None:
+                assert proc.stdout is not None
+                chunks.append(proc.stdout.read())
+
+            readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
+            for r in readers:  # one reader per pipe
+                r.start()
+            rc = proc.wait(timeout=780)
+            for r in readers:
+                r.join(10)
+        finally:
+            proxy.close()
+            watcher.close()
+        err = "".join(lines)
+        assert cut, f"the session never reached its re-test: {err[-2000:]}"
+        assert "Traceback" not in err, err[-2000:]
+        out = json.loads("".join(chunks))
+        assert out["state"] == "aborted" and rc != 0, (out["state"], err[-1500:])
+        # PX4's own failsafe landed it: AUTO.LAND while the link was cut (nobody but the firmware could command it)
+        during = [(main, sub, armed) for wall, main, sub, armed in watcher.beats if cut["wall"] < wall < cut["wall"] + CUT_WALL_S]
+        assert (AUTO, LAND, True) in during, during[:40]
+        # mavtune waited for the link, found the vehicle landing or landed, and restored everything
+        assert out["restored"] is True, (out["abort_reason"], err[-1500:])
+        assert out["link"]["lost"] and out["link"]["back"], out["link"]
+        assert out["failsafe"]["NAV_DLL_ACT"] == 3, out["failsafe"]
+        backup = read_backup(out["backup"])
+        pushed = out["axes"]["roll"]["design"]["px4"]["params"]
+        assert any(not _same(pushed[n], backup[n]) for n in pushed), "the push changed nothing: no restore tested"
+        names = sorted(set(ALL_MC) | set(TEST_PARAMS))
+        values, armed = _read_other_link(peer, names)
+    assert not armed, "still armed after the session"
+    wrong = {n: (values[n], backup[n]) for n in names if not _same(values[n], backup[n])}
+    assert not wrong, wrong
+    assert all(s["state"] == "original" for s in out["parameters"].values()), out["parameters"]
+    assert set(param_names("roll")) <= set(out["parameters"]), sorted(out["parameters"])
