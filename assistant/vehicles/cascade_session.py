@@ -131,6 +131,10 @@ class CascadePipeline:
         if self.retest_r2 is not None:
             self.vehicle.quality = self.usable
         warm_up()  # the compiled loop loaded (or compiled once) now, on the ground, not while the vehicle hovers
+        # and the numerics' modules (imported lazily elsewhere, for a quick CLI): ~1 s of imports not spent in Hold
+        import identification.fit  # noqa: F401
+        import tuning.design  # noqa: F401
+        import tuning.udeopt  # noqa: F401
 
     def usable(self, rec: Any) -> bool:
         """Whether the rate plant fits ``rec``'s step with R² >= ``retest_r2``."""
