@@ -768,6 +768,8 @@ class RefineLimits:
         Largest noise gain (:func:`noise_gain`, output per rad/s of gyro noise); ``None``: none.
     iae_max : float or None
         Largest set-point IAE of the simulated test (rad·s per rad); ``None``: none.
+    overshoot_max : float or None
+        Largest overshoot of the simulated test's step, percent of the step; ``None``: none.
     """
 
     ms_max: float
@@ -776,6 +778,7 @@ class RefineLimits:
     dm_min_s: float = 0.0
     noise_max: float | None = None
     iae_max: float | None = None
+    overshoot_max: float | None = None
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.ms_max) and self.ms_max > 1):
@@ -992,6 +995,8 @@ def refine(rate_plant: RatePlant | Mapping[str, float], starts: Mapping[str, Cas
             return math.inf, math.inf, (math.inf, math.inf, math.inf)
         if limits.iae_max is not None:
             viol += max(0.0, figs[0] / limits.iae_max - 1.0)
+        if limits.overshoot_max is not None:
+            viol += max(0.0, figs[2] - limits.overshoot_max) / 100.0
         return figs[1] / iaed0 + figs[0] / iae0, viol, figs
 
     best: tuple[float, float, CascadeGains, str, tuple[float, float, float]] | None = None

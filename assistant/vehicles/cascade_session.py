@@ -24,7 +24,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from assistant.evaluation import Measured, measure
+from assistant.evaluation import KeepCriteria, Measured, measure
 from assistant.pipeline import DesignSettings, design_for
 from assistant.session import Pipeline, Prediction
 from assistant.vehicles.base import ProfileError
@@ -338,8 +338,10 @@ class CascadePipeline:
 
         Held on the identified rate plant and, for a robust design, the corners of its 95 % (b0, L)
         box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
-        the gains in force's), and a predicted set-point IAE no higher than theirs (the cascade applies the
-        set-point through its feedback path: the design's set-point weights are lost in the mapping).
+        the gains in force's), an overshoot of the simulated step at most the gains in force's plus the
+        keep decision's tolerance (``KeepCriteria.overshoot_tolerance_pct``, 5 points), and a predicted
+        set-point IAE no higher than theirs (the cascade applies the set-point through its feedback path:
+        the design's set-point weights are lost in the mapping).
         """
         from tuning import cascade
         from tuning.search import Constraints
@@ -359,7 +361,7 @@ class CascadePipeline:
         test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
         try:
-            iae0, iaed0, _ = test.run(p, current, form)
+            iae0, iaed0, os0 = test.run(p, current, form)
         except cascade.LoopDivergedError:
             return None  # the gains in force diverge on the model: nothing to hold the new ones to
         limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
@@ -367,7 +369,7 @@ class CascadePipeline:
                                       dm_min_s=float(c.dm_min_s),
                                       noise_max=self.noise_max if self.noise_max is not None else
                                       cascade.noise_gain(p, current, form),
-                                      iae_max=iae0)
+                                      iae_max=iae0, overshoot_max=os0 + KeepCriteria.overshoot_tolerance_pct)
         return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
                               bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,
                               reference=(iae0, iaed0))
