@@ -966,7 +966,7 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
     # round (two close steps can each be insignificant and together not); every round drops one, so it ends by
     # the break with the estimates of the steps kept.
     for _ in range(len(sol.steps) + 1):
-        beta, resid, se, bandwidth = _estimate(model, sol)
+        beta, resid, se, bandwidth, gain_se = _estimate(model, sol)
         s0 = model.n_lin_fixed
         n_a = model.n_a
         sizes = beta[s0:] / beta[0] if beta[0] != 0 else np.zeros(len(sol.steps))
@@ -1000,9 +1000,9 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         alt = _Fit(L_r, rest, ssr_r, sol.path, sol.criteria)
         if _richer_explains(data, model, win, dt, delay_bounds, sol, beta, alt, _estimate(model, alt)[0]):
             sol = alt
-            beta, resid, se, bandwidth = _estimate(model, sol)
+            beta, resid, se, bandwidth, gain_se = _estimate(model, sol)
     return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit,
-                   search)
+                   search, gain_se)
 
 
 def _plant(model: _Integral, beta: np.ndarray, L: float) -> PlantModel:
@@ -1040,7 +1040,8 @@ def _richer_explains(data, model: _Integral, win, dt: float, delay_bounds, sol: 
 
 
 def _estimate(model: _Integral, sol: _Fit):
-    """Linear parameters, residual and Newey-West standard errors of ``[b0, a..., L, step sizes, step times]``."""
+    """Linear parameters, residual and Newey-West standard errors of ``[b0, a..., L, step sizes, step times]``, and
+    the standard error of the static gain (:func:`_static_gain_se`)."""
     design = model.design(sol.L, sol.steps)
     beta = _linear_solve(design, model.y)
     resid = model.y - design @ beta
@@ -1059,7 +1060,26 @@ def _estimate(model: _Integral, sol: _Fit):
     jac = np.column_stack([design, d_L] + d_steps)
     rows = [0] + list(range(1, 1 + model.n_a)) + [n_lin] + list(range(s0, n_lin)) + list(range(n_lin + 1, n_lin + 1 + len(sol.steps)))
     cov, bandwidth = hac_covariance(jac, resid, rows=rows)
-    return beta, resid, np.sqrt(np.maximum(np.diag(cov), 0.0)), bandwidth
+    return beta, resid, np.sqrt(np.maximum(np.diag(cov), 0.0)), bandwidth, _static_gain_se(beta, cov, model.n_a)
+
+
+def _static_gain_se(beta: np.ndarray, cov: np.ndarray, n_a: int) -> float:
+    """Standard error of the static gain ``b0/a0`` (delta method on the covariance of ``[b0, a_{k-1}, ..., a0]``,
+    the first ``1 + n_a`` rows of ``cov``); of ``b0`` for the double integrator (``n_a = 0``); infinite where ``a0``
+    is 0 (no finite static gain).
+
+    In an SOPTD ``b0`` is the high-frequency coefficient: a step test of a process with more lags than two, or with
+    an inverse response, fixes ``b0/a0`` (the level the output settles at) well and ``b0`` and ``a0`` together (the
+    time scale) poorly; their errors are correlated, the gain's is smaller than either.
+    """
+    if n_a == 0:
+        return float(math.sqrt(max(float(cov[0, 0]), 0.0)))
+    b0, a0 = float(beta[0]), float(beta[n_a])
+    if a0 == 0.0:
+        return math.inf
+    grad = np.array([1.0 / a0, -b0 / a0**2])
+    sub = cov[np.ix_([0, n_a], [0, n_a])]
+    return float(math.sqrt(max(float(grad @ sub @ grad), 0.0)))
 
 
 def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
@@ -1073,29 +1093,45 @@ def _likely_cause(model: _Integral, sol: _Fit, bounds, dt: float) -> str:
     return f"; the misfit is best explained by an unmodelled input change near t = {where} s"
 
 
-def _check_gain(b0: float, se_b0: float, cause) -> None:
+class _NonPositiveGain(NotIdentifiableError):
+    """The refusal of a fit whose gain ``b0`` is not positive (:func:`_check_gain`)."""
+
+
+def _check_gain(b0: float, se_b0: float, cause, gain: float | None = None, gain_se: float | None = None) -> None:
+    """Refuse a model whose gain is not positive or not determined (standard error over 50 %).
+
+    ``gain``, ``gain_se``: the static gain ``b0/a0`` and its standard error, given for the SOPTD, whose ``b0`` is the
+    high-frequency coefficient: there a ``b0`` over 50 % uncertain with a settling model (``a0 > 0``) whose static
+    gain is determined is not refused (the time scale is what the data leave open; :func:`_report` warns of it and
+    its interval stays wide, so a robust design on the ``(b0, L)`` box refuses it if it reaches 0).
+    """
     if not b0 > 0.0:
-        raise NotIdentifiableError(
+        raise _NonPositiveGain(
             f"implausible model: the fitted gain b0 = {b0:.4g} rad/s^2 per input unit is not positive (the output "
             "moves against the effort): the data hold no response this model explains, or the input and output "
             f"fields do not belong together (sign, axis or units){cause()}"
         )
     if se_b0 > 0.5 * b0:
+        if gain is not None and gain_se is not None and gain > 0.0 and gain_se <= 0.5 * gain:
+            return
         raise NotIdentifiableError(
             f"not identifiable: b0 = {b0:.4g} with a standard error of {100 * se_b0 / b0:.0f} % (the data do not "
             f"determine the gain: too little excitation of the input for the output's disturbances){cause()}"
         )
 
 
-def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit, search):
+def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit, search,
+            gain_se: float):
     z = float(stats.norm.ppf(0.5 + confidence / 2.0))
     b0, L = float(beta[0]), float(sol.L)
     n_a = model.n_a
+    a0_fit = float(beta[n_a]) if n_a else 0.0
+    gain = b0 / a0_fit if structure == "soptd" and a0_fit > 0.0 else None
     se_b0, se_a, se_L = float(se[0]), [float(v) for v in se[1 : 1 + n_a]], float(se[1 + n_a])
     n_bias = model.nuisance.shape[1]
     se_steps = se[2 + n_a : 2 + n_a + len(sol.steps)]
     se_times = se[2 + n_a + len(sol.steps) :]
-    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, search, dt))
+    _check_gain(b0, se_b0, lambda: _likely_cause(model, sol, search, dt), gain, gain_se if gain is not None else None)
     ssr = float(resid @ resid)
     centred = np.concatenate([model.y[r] - model.y[r].mean() for r in model.rows])
     sst = float(centred @ centred)
@@ -1114,7 +1150,15 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
         DisturbanceStep(t=float(ts), size=float(beta[s0 + j] / b0), size_se=float(se_steps[j] / abs(b0)), t_se=float(se_times[j]))
         for j, (ts, _) in enumerate(sol.steps)
     ]
-    if abs(se_b0) > 0.1 * abs(b0):
+    if gain is not None and abs(se_b0) > 0.1 * abs(b0) and gain_se < 0.5 * abs(se_b0 / b0) * gain:
+        # an SOPTD whose static gain the data fix far better than b0: the time scale (b0 and a0 together) is open
+        reach = "; its 95 % interval reaches 0: no robust design on the (b0, L) box" if b0 - z * se_b0 <= 0.0 else ""
+        warnings.append(f"poorly determined: b0 (the SOPTD's high-frequency gain) has a standard error of "
+                        f"{100 * se_b0 / b0:.0f} % of b0 and a0 of {100 * se_a[1] / max(abs(a0_fit), 1e-300):.0f} %, "
+                        f"the static gain b0/a0 = {gain:.4g} one of {100 * gain_se / gain:.2g} %: b0 and a0 trade off, the "
+                        f"time scale is what the data leave open (the structure misses part of the response{reach}); "
+                        "compare the FOPTD")
+    elif abs(se_b0) > 0.1 * abs(b0):
         cause = "; the largest unrecorded input change is " + max(steps, key=lambda s: abs(s.size)).describe(u_unit) if steps else ""
         warnings.append(f"poorly determined: b0 has a standard error of {100 * se_b0 / abs(b0):.0f} % of b0 (little "
                         f"excitation for the disturbances in the data{cause})")
@@ -1163,6 +1207,8 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
             "bic": [float(c) for c in sol.criteria],
         },
     }
+    if gain is not None:
+        extra["static_gain"], extra["static_gain_se"] = gain, gain_se
     nuis = beta[1 + n_a : 1 + n_a + n_bias].reshape(-1, model.k + 1)
     extra["bias"] = [float(c / b0) for c in nuis[:, -1]]  # input units: c = b0 d0
     a = [float(v) for v in beta[1 : 1 + n_a]]  # a_{k-1} first (the columns are -I^i y)
@@ -1383,7 +1429,9 @@ def fit_axis(
     opts = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence, disturbances=disturbances)
     # Tall, thin matrices (n x 10-30): BLAS threads only contend (measured 5 ms vs 90 ms a QR on a busy 2-core machine).
     with threadpool_limits(1, user_api="blas"):
-        if kind != "auto":
+        if kind == "soptd":
+            result = _fit_soptd(data, spans, opts)
+        elif kind != "auto":
             result = _fit_structure(data, kind, spans, **opts)
         else:
             result = _fit_auto(data, spans, opts)
@@ -1393,10 +1441,12 @@ def fit_axis(
 
 
 def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
-    fits, failed = {}, {}
+    fits: dict[str, IdentifiedAxis] = {}
+    failed: dict[str, str] = {}
     for kind in ("di", "foptd", "soptd"):
         try:
-            fits[kind] = _fit_structure(data, kind, spans, **opts)
+            fits[kind] = _fit_soptd(data, spans, opts, fits.get("foptd")) if kind == "soptd" else \
+                _fit_structure(data, kind, spans, **opts)
         except NotIdentifiableError as exc:
             failed[kind] = str(exc)
     if not fits:
@@ -1455,6 +1505,160 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
     chosen.extra["reason"] = reason
     chosen.extra["structure_choice"] = best
     return chosen
+
+
+def _fit_soptd(data: StepData, spans, opts: dict, foptd: IdentifiedAxis | None = None) -> IdentifiedAxis:
+    """The SOPTD fit: the integral form's (:func:`_fit_structure`), or, where that fails (a gain that is not positive,
+    a model that does not settle or simulates the data poorly), the SOPTD limit of the FOPTD refined by output error
+    (:func:`_soptd_from_foptd`) if it simulates the data better. ``foptd``: the FOPTD fit if done already.
+
+    A first-order process leaves the SOPTD's second pole free: the integral form, whose equation holds ``y`` with
+    coefficient 1, has no exact solution there, and its sum of squares can be lowest at a delay where the output's
+    own integrals do the fitting (the paper's Example 1 tank, ``3.6215/(330.46 s + 1) e^{-11.7 s}``: ``a1 < 0``,
+    ``b0 < 0`` at L = 85 s for 11.7), while the FOPTD with a fast real second pole fits as least squares does.
+    """
+    refused: NotIdentifiableError | None = None
+    fit: IdentifiedAxis | None = None
+    try:
+        fit = _fit_structure(data, "soptd", spans, **opts)
+    except _NonPositiveGain as exc:
+        refused = exc
+    if fit is not None and (fit.model.a1 or 0.0) > 0.0 and fit.model.a0 > 0.0 and fit.fit_r2 >= 0.5:
+        return fit
+    if foptd is None:
+        try:
+            foptd = _fit_structure(data, "foptd", spans, **opts)
+        except NotIdentifiableError as exc:
+            if fit is not None:
+                fit.warnings.append(f"soptd: the FOPTD to start from was not fitted ({exc})")
+                return fit
+            raise NotIdentifiableError(f"{refused}; the FOPTD to start from was not fitted either ({exc})") from exc
+    if fit is None:
+        why = f"its gain is not positive: {refused}"
+    else:
+        why = f"{fit.model.describe()} does not settle or simulates the data poorly (R^2 {fit.fit_r2:.4f})"
+    try:
+        limit = _soptd_from_foptd(data, foptd, opts, why)
+    except NotIdentifiableError as exc:
+        if fit is None:
+            raise NotIdentifiableError(f"{refused}; the FOPTD's SOPTD limit is refused too ({exc})") from exc
+        return fit
+    if limit is not None and (fit is None or limit.fit_r2 > fit.fit_r2):
+        return limit
+    if fit is None:
+        assert refused is not None
+        raise refused
+    return fit
+
+
+def _soptd_from_foptd(data: StepData, fo: IdentifiedAxis, opts: dict, why: str) -> IdentifiedAxis | None:
+    """The SOPTD ``K/((T1 s + 1)(T2 s + 1)) e^{-Ls}`` from the FOPTD ``K/(T s + 1) e^{-L_f s}``: ``T1 = T`` and a fast
+    second pole (``T2`` a tenth of ``T`` or half of ``L_f``, the smaller; ``L = L_f - T2``), then ``T1``, ``T2`` (log,
+    so the poles stay real and stable) and ``L`` by output error (``scipy.optimize.least_squares``; ``b0``, each
+    window's free response, bias and the FOPTD's unrecorded steps projected out). Intervals from the output error's
+    Jacobian (Newey-West, :func:`identification.uncertainty.hac_covariance`). ``None`` if the FOPTD does not settle
+    with a positive gain or the refinement fails; refused (:func:`_check_gain`) like an SOPTD fit."""
+    m = fo.model
+    if not (m.b0 > 0.0 and m.a0 > 0.0):
+        return None
+    u_in, _ = _input(data, opts["u_limit"])
+    dt = data.dt
+    held = HeldInput.bridging_gaps(data.t, u_in, dt)
+    spans = [tuple(w) for w in fo.extra.get("windows") or [list(fo.window)]]
+    steps = [d.t for d in fo.disturbances]
+    oe = _OutputError(held, spans, data.t, data.y, dt, steps)
+    lo, hi = opts["delay_bounds"]
+    skip = _history(data, u_in, hi)
+    keep = np.concatenate([g >= data.t[0] + skip for g in oe.grids])
+
+    def den_of(theta: np.ndarray) -> np.ndarray:
+        t1, t2 = math.exp(float(theta[0])), math.exp(float(theta[1]))
+        return np.array([1.0, 1.0 / t1 + 1.0 / t2, 1.0 / (t1 * t2)])
+
+    def run(theta: np.ndarray) -> tuple[float, np.ndarray, float]:
+        with np.errstate(all="ignore"):
+            ssr, r, b0 = oe.residual(oe.prepare(den_of(theta)), float(np.clip(theta[2], lo, hi)))
+        return ssr, r, b0
+
+    def resid(theta: np.ndarray) -> np.ndarray:
+        r = run(theta)[1][keep]
+        return r if np.all(np.isfinite(r)) else np.full(r.size, 1e6)
+
+    T = 1.0 / m.a0
+    t2 = max(min(0.1 * T, 0.5 * m.L), dt / 4.0)
+    theta0 = np.array([math.log(T), math.log(t2), float(np.clip(m.L - t2, lo, hi))])
+    try:
+        res = optimize.least_squares(resid, theta0, bounds=([-np.inf, -np.inf, lo], [np.inf, np.inf, max(hi, lo + 1e-9)]),
+                                     x_scale=np.array([1.0, 1.0, max(m.L, dt * 10)]), max_nfev=200)
+    except (np.linalg.LinAlgError, ValueError):
+        return None
+    theta = res.x if 2.0 * float(res.cost) <= float(np.sum(resid(theta0) ** 2)) else theta0
+    den, L = den_of(theta), float(np.clip(theta[2], lo, hi))
+    _, r_all, b0 = run(theta)
+    if not (b0 > 0.0 and np.all(np.isfinite(r_all))):
+        return None
+    # Jacobian of the output (b0 times the projected forced response) in [b0, a1, a0, L], by central differences
+    params = np.array([den[1], den[2], L])
+
+    def forced(p: np.ndarray) -> np.ndarray:
+        return _projected_forced(oe, np.array([1.0, p[0], p[1]]), float(p[2]))
+
+    cols = [_projected_forced(oe, den, L)]
+    for j in range(3):
+        h = 1e-4 * max(abs(params[j]), dt)
+        up, down = params.copy(), params.copy()
+        up[j] += h
+        down[j] = max(down[j] - h, 0.0) if j == 2 else down[j] - h
+        cols.append(b0 * (forced(up) - forced(down)) / (up[j] - down[j]))
+    jac = np.column_stack(cols)[keep]
+    if not np.all(np.isfinite(jac)):
+        return None
+    cov, _ = hac_covariance(jac, r_all[keep])
+    se = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    gain = b0 / float(den[2])
+    gain_se = _static_gain_se(np.array([b0, den[1], den[2]]), cov, 2)
+    _check_gain(b0, float(se[0]), lambda: "", gain, gain_se)
+    z = float(stats.norm.ppf(0.5 + float(fo.extra.get("confidence", 0.95)) / 2.0))
+    new = PlantModel(b0=b0, a0=float(den[2]), a1=float(den[1]), b1=0.0, L=L)
+    t1, t2 = sorted((math.exp(float(theta[0])), math.exp(float(theta[1]))), reverse=True)
+    extra = {k: v for k, v in fo.extra.items() if k not in ("fit_r2_integral_form", "unmodelled", "aic", "bic", "ssr")}
+    extra.update(structure="soptd", b0_se=float(se[0]), L_se=float(se[3]), n_params=int(fo.extra["n_params"]) + 1,
+                 a1_ci=[float(den[1] - z * se[1]), float(den[1] + z * se[1])],
+                 a0_ci=[float(den[2] - z * se[2]), float(den[2] + z * se[2])], static_gain=gain, static_gain_se=gain_se,
+                 soptd_from_foptd={"foptd": m.describe(), "foptd_fit_r2": fo.fit_r2, "T1": t1, "T2": t2,
+                                   "integral_form": why})
+    warnings = [w for w in fo.warnings if not w.startswith("poorly determined")]
+    warnings.append(f"soptd: the integral form's fit failed ({why.split(' (')[0]}); this is the FOPTD {m.describe()} with a "
+                    f"second real pole T2 = {t2:.3g} s (T1 = {t1:.3g} s) refined by output error: the data show "
+                    "little of a second lag, prefer the FOPTD")
+    if se[0] > 0.1 * b0:
+        reach = "; its 95 % interval reaches 0: no robust design on the (b0, L) box" if b0 - z * float(se[0]) <= 0.0 else ""
+        warnings.append(f"poorly determined: b0 (the SOPTD's high-frequency gain) has a standard error of "
+                        f"{100 * se[0] / b0:.0f} % of b0, the static gain b0/a0 = {gain:.4g} one of {100 * gain_se / gain:.2g} % "
+                        f"(the second pole is what the data leave open{reach})")
+    out = IdentifiedAxis(model=new, b0_ci=(b0 - z * float(se[0]), b0 + z * float(se[0])),
+                         L_ci=(max(0.0, L - z * float(se[3])), L + z * float(se[3])), fit_r2=fo.fit_r2, axis=fo.axis,
+                         window=fo.window, residual_std=float(np.std(r_all[keep])), n_samples=fo.n_samples,
+                         warnings=warnings, extra=extra, disturbances=list(fo.disturbances), loop=fo.loop, units=fo.units)
+    out.fit_r2 = _simulation_r2(data, out, opts["u_limit"])
+    try:
+        out.unmodelled = unmodelled_lag(held, spans, data.t, data.y, dt, new, steps, (lo, hi))
+        extra["unmodelled"] = out.unmodelled
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        warnings.append(f"unmodelled dynamics not estimated ({exc})")
+    return out
+
+
+def _projected_forced(oe: _OutputError, den: np.ndarray, L: float) -> np.ndarray:
+    """The forced response of ``1/den(s) e^{-Ls}`` to the input on ``oe``'s grids, each window's free response, bias
+    and steps projected out (the column ``b0`` multiplies in :meth:`_OutputError.residual`)."""
+    sg, qs = oe.prepare(den)
+    xs = []
+    with np.errstate(all="ignore"):
+        for tg, q in zip(oe.grids, qs):
+            f = filter_first_integral(sg, oe.held.first(tg - L))
+            xs.append(f - q @ (q.T @ f))
+    return np.concatenate(xs)
 
 
 class _Simulation:

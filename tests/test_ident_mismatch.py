@@ -27,12 +27,12 @@ EX2 = np.poly([-1.0] * 4)  # the paper's Example 2, 1/(s+1)^4
 
 
 #: Cases that do not pass yet (bench/identification_mismatch.py measured them; docs/identification.md, Limits):
-#: strict, so a fix shows. SOPTD of the first-order Example 1 (an over-parameterized pole: a negative gain), SOPTD
-#: of the inverse response (1-2s)/(s+1)^3 (b0's standard error over 50 %: refused).
-_OVERPARAMETERIZED = "SOPTD of a first-order process: the second pole is over-parameterized and the gain comes out negative"
-_INVERSE_RESPONSE = "SOPTD of the inverse response (1-2s)/(s+1)^3: b0's standard error is over 50 %, so the fit is refused"
-KNOWN = {("ex1 tank", "open", "soptd"): _OVERPARAMETERIZED, ("ex1 tank", "closed", "soptd"): _OVERPARAMETERIZED,
-         ("nmp a=2", "open", "soptd"): _INVERSE_RESPONSE, ("nmp a=2", "closed", "soptd"): _INVERSE_RESPONSE}
+#: strict xfails with the reason, so a fix shows. None today: the SOPTD of the first-order Example 1 (its integral form
+#: came out with a negative gain) is the FOPTD's SOPTD limit refined by output error, and the SOPTD of the inverse
+#: response (1-2s)/(s+1)^3, whose b0 has a standard error over 50 % while its static gain has one of 5-7 %, is
+#: reported with its interval and a warning (test_first_order_soptd_is_the_foptd_limit,
+#: test_inverse_response_soptd_is_reported_with_its_wide_b0).
+KNOWN: dict[tuple[str, str, str], str] = {}
 CASES = [pytest.param(name, mode, structure, marks=pytest.mark.xfail(strict=True, reason=KNOWN[(name, mode, structure)]))
          if (name, mode, structure) in KNOWN else (name, mode, structure)
          for name in sorted(SUITE) for mode in ("open", "closed") for structure in ("foptd", "soptd")]
@@ -135,3 +135,46 @@ def test_auto_ranks_by_the_simulated_error_and_refines(name):
     assert "output_error_refinement" in fit.extra
     assert fit.fit_r2 >= ref_s["r2"] - 1e-5, (fit.fit_r2, ref_s["r2"], fit.extra["output_error_refinement"])
     assert fit.model.b0 > 0 and fit.model.a0 > 0 and not fit.disturbances
+
+
+@pytest.mark.parametrize("mode", ["open", "closed"])
+def test_first_order_soptd_is_the_foptd_limit(mode):
+    """The SOPTD of the paper's Example 1 tank ``3.6215/(330.46 s + 1) e^{-11.7 s}``: its integral form comes out with
+    a negative gain (the second pole is free; refused before), so the fit is the FOPTD with a fast real second pole,
+    refined by output error. The slow pole and the static gain are the tank's within 1 % (the record's 0.5 % noise and
+    a sample of 1.7 s: the FOPTD fits 331 s and 3.622), the fast pole and the delay trade off (their sum is the
+    tank's delay within a sample, 1.71 s), and the warning says the data show little of a second lag."""
+    data, delay_max = record(PROCS["ex1 tank"], mode)
+    fit = fit_axis(data, "soptd", delay_bounds=(0.0, delay_max), u_limit=None)
+    m = fit.model
+    poles = np.roots(m.den)
+    assert np.all(np.isreal(poles)) and np.all(poles.real < 0), m.describe()
+    t1, t2 = sorted(-1.0 / poles.real, reverse=True)
+    assert abs(t1 / 330.46 - 1.0) < 0.01 and abs(m.b0 / m.a0 / 3.6215 - 1.0) < 0.01, m.describe()
+    assert t2 < 0.1 * t1 and abs(m.L + t2 - 11.7) < data.dt, (m.describe(), t2)
+    assert m.b0 > 0 and fit.b0_ci[1] > m.b0 and not fit.disturbances
+    assert "soptd_from_foptd" in fit.extra and any(w.startswith("soptd: the integral form's fit failed") for w in fit.warnings)
+
+
+@pytest.mark.parametrize("mode", ["open", "closed"])
+def test_inverse_response_soptd_is_reported_with_its_wide_b0(mode):
+    """The SOPTD of ``(1 - 2s)/(s+1)^3``: ``b0`` (the high-frequency coefficient, which no SOPTD of an inverse response
+    can match) has a standard error over 50 %, its static gain ``b0/a0`` one of under 10 % (the delta method on the
+    Newey-West covariance: b0 and a0 trade off). It is reported, not refused: the wide interval and the warning are
+    where the user sees them, and a robust design on the (b0, L) box refuses an interval that reaches 0."""
+    from assistant.pipeline import identified_box
+    from identification import NotIdentifiableError
+
+    data, delay_max = record(PROCS["nmp a=2"], mode)
+    fit = fit_axis(data, "soptd", delay_bounds=(0.0, delay_max), u_limit=None)
+    m = fit.model
+    assert m.b0 > 0 and m.a0 > 0 and m.a1 > 0
+    assert fit.extra["b0_se"] > 0.5 * m.b0
+    gain, gain_se = fit.extra["static_gain"], fit.extra["static_gain_se"]
+    assert gain == pytest.approx(m.b0 / m.a0) and gain_se < 0.1 * gain
+    warning = [w for w in fit.warnings if w.startswith("poorly determined: b0 (the SOPTD's high-frequency gain)")]
+    assert len(warning) == 1, fit.warnings
+    if fit.b0_ci[0] <= 0.0:
+        assert "interval reaches 0" in warning[0]
+        with pytest.raises(NotIdentifiableError, match="does not exclude 0"):
+            identified_box(m, fit)
