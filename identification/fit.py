@@ -1597,19 +1597,23 @@ def _soptd_from_foptd(data: StepData, fo: IdentifiedAxis, opts: dict, why: str) 
     _, r_all, b0 = run(theta)
     if not (b0 > 0.0 and np.all(np.isfinite(r_all))):
         return None
-    # Jacobian of the output (b0 times the projected forced response) in [b0, a1, a0, L], by central differences
+    # Jacobian of the residual in [b0, a1, a0, L] by central differences at fixed b0: the projection of each window's
+    # free response and bias moves with the denominator too (a second pole's free response takes up what the delay
+    # gives up: on Example 1 the output's projection moved as much as the model's, and the model's derivative alone
+    # gave b0 a 0.2 % standard error where any T2 in 0.05-2.5 s fits to a tenth of the noise's variance)
     params = np.array([den[1], den[2], L])
 
-    def forced(p: np.ndarray) -> np.ndarray:
-        return _projected_forced(oe, np.array([1.0, p[0], p[1]]), float(p[2]))
+    def resid_at(p: np.ndarray) -> np.ndarray:
+        y_perp, x_perp = _projected(oe, np.array([1.0, p[0], p[1]]), float(p[2]))
+        return y_perp - b0 * x_perp
 
-    cols = [_projected_forced(oe, den, L)]
+    cols = [-_projected(oe, den, L)[1]]
     for j in range(3):
-        h = 1e-4 * max(abs(params[j]), dt)
+        h = 1e-4 * (max(params[j], dt) if j == 2 else params[j])  # relative (a1, a0 > 0); L: at least 1e-4 sample
         up, down = params.copy(), params.copy()
         up[j] += h
         down[j] = max(down[j] - h, 0.0) if j == 2 else down[j] - h
-        cols.append(b0 * (forced(up) - forced(down)) / (up[j] - down[j]))
+        cols.append((resid_at(up) - resid_at(down)) / (up[j] - down[j]))
     jac = np.column_stack(cols)[keep]
     if not np.all(np.isfinite(jac)):
         return None
@@ -1649,16 +1653,17 @@ def _soptd_from_foptd(data: StepData, fo: IdentifiedAxis, opts: dict, why: str) 
     return out
 
 
-def _projected_forced(oe: _OutputError, den: np.ndarray, L: float) -> np.ndarray:
-    """The forced response of ``1/den(s) e^{-Ls}`` to the input on ``oe``'s grids, each window's free response, bias
-    and steps projected out (the column ``b0`` multiplies in :meth:`_OutputError.residual`)."""
+def _projected(oe: _OutputError, den: np.ndarray, L: float) -> tuple[np.ndarray, np.ndarray]:
+    """The output and the forced response of ``1/den(s) e^{-Ls}`` to the input on ``oe``'s grids, each window's free
+    response, bias and steps projected out: the residual of :meth:`_OutputError.residual` is ``y - b0 x``."""
     sg, qs = oe.prepare(den)
-    xs = []
+    ys, xs = [], []
     with np.errstate(all="ignore"):
-        for tg, q in zip(oe.grids, qs):
+        for tg, y, q in zip(oe.grids, oe.ys, qs):
             f = filter_first_integral(sg, oe.held.first(tg - L))
             xs.append(f - q @ (q.T @ f))
-    return np.concatenate(xs)
+            ys.append(y - q @ (q.T @ y))
+    return np.concatenate(ys), np.concatenate(xs)
 
 
 class _Simulation:

@@ -4,6 +4,11 @@ Closed-loop residuals are not white (quantization of a slowly moving angle,
 unmodelled dynamics), so the textbook ``s² (JᵀJ)⁻¹`` is too optimistic. The
 Newey-West (Bartlett-kernel HAC) sandwich estimate stays honest: its lag
 window follows the measured residual autocorrelation.
+
+Under a structural misfit (a step test of a process the structure misses) the residual is not noise at all, and the
+sandwich measures how the misfit could move the estimate rather than the noise: the SOPTD of the inverse response
+``(1 - 2s)/(s+1)^3`` has ``b0`` 51 % uncertain by it while over six noise seeds ``b0`` stays within 0.44-0.47. It is kept: such a
+``b0`` is what the structure cannot pin down (docs/identification.md, Limits).
 """
 
 from __future__ import annotations
@@ -70,7 +75,13 @@ def hac_covariance(
     if bandwidth is None:
         rule = int(np.floor(4.0 * (n / 100.0) ** (2.0 / 9.0)))
         bandwidth = min(max(rule, 2 * residual_correlation_length(resid)), max(1, n // 5))
-    bread = np.linalg.pinv(jac.T @ jac)[rows]  # (q, p)
+    # (J^T J)^-1 with the columns scaled to unit norm first: unscaled, pinv's cut (1e-15 of the largest eigenvalue)
+    # drops a direction the data leave open whenever the columns' units differ enough (an SOPTD's b0, a0 and delay
+    # in seconds of a 330 s process: cond(J) 3e7), and reports its parameters as determined (b0 0.1 % for 2400 %)
+    scale = np.linalg.norm(jac, axis=0)
+    scale[scale == 0.0] = 1.0
+    js = jac / scale
+    bread = (np.linalg.pinv(js.T @ js) / scale[:, None] / scale[None, :])[rows]  # (q, p)
     # Sandwich restricted to `rows`: project the scores first, then a lag-weighted sum of their covariances.
     h = (jac * resid[:, None]) @ bread.T  # (n, q)
     if bandwidth <= 64:  # a few lags: products of the shifted scores (BLAS) beat q^2 FFTs of the whole series

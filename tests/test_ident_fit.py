@@ -256,3 +256,26 @@ def test_lost_samples_are_bridged_not_held(seed):
     fit = fit_axis(lossy)
     np.testing.assert_allclose(fit.model.b0, RIG_B0, rtol=0.005)  # lossless: < 0.03 %
     np.testing.assert_allclose(fit.model.L, RIG_L, atol=0.001)  # s; lossless: < 0.1 ms
+
+
+def test_hac_covariance_does_not_drop_a_weak_direction_of_badly_scaled_columns():
+    """The covariance is equivariant under column scaling, ``cov(J D) = D^-1 cov(J) D^-1``: a Jacobian whose columns
+    differ by 1e8 in scale (an SOPTD's b0 and a0 beside a delay in s) and that has a weakly determined direction
+    (two columns equal but for 1e-5 of one) gives that direction's large variance, not the 1e-15 cut of an unscaled
+    pseudo-inverse (which reported an undetermined b0 as 0.2 % uncertain)."""
+    from identification.uncertainty import hac_covariance
+
+    rng = np.random.default_rng(0)
+    n = 2000
+    a, b, c = rng.standard_normal(n), rng.standard_normal(n), rng.standard_normal(n)
+    jac = np.column_stack([a, a + 1e-5 * c, b])
+    resid = 0.01 * rng.standard_normal(n)
+    d = np.array([1e-4, 1e-4, 1e4])
+    cov, bw = hac_covariance(jac, resid)
+    cov_s, _ = hac_covariance(jac * d, resid, bandwidth=bw)
+    np.testing.assert_allclose(cov_s, cov / d[:, None] / d[None, :], rtol=1e-4)  # cond(J) 1e5: digits lost
+    # the weak direction: the first two coefficients' difference is known to 0.01 / (1e-5 sqrt(n)) = 22, each of them
+    # to about as much (within 30 %: the noise's sample)
+    assert 0.7 * 22.4 < np.sqrt(cov[0, 0]) < 1.3 * 22.4, cov
+    # unscaled, pinv's cut drops it on the scaled Jacobian (the cut the fit had)
+    assert np.sqrt(np.linalg.pinv((jac * d).T @ (jac * d))[0, 0]) * 0.01 * d[0] < 1.0

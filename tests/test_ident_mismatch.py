@@ -143,7 +143,9 @@ def test_first_order_soptd_is_the_foptd_limit(mode):
     a negative gain (the second pole is free; refused before), so the fit is the FOPTD with a fast real second pole,
     refined by output error. The slow pole and the static gain are the tank's within 1 % (the record's 0.5 % noise and
     a sample of 1.7 s: the FOPTD fits 331 s and 3.622), the fast pole and the delay trade off (their sum is the
-    tank's delay within a sample, 1.71 s), and the warning says the data show little of a second lag."""
+    tank's delay within a sample, 1.71 s), and the warning says the data show little of a second lag. ``b0`` (which
+    goes as 1/T2) is not determined: any T2 from 0.05 to 2.5 s fits the open-loop record within a tenth of the noise's
+    variance (the delay taking up the rest), so its standard error is over 50 %, while the static gain's is under 1 %."""
     data, delay_max = record(PROCS["ex1 tank"], mode)
     fit = fit_axis(data, "soptd", delay_bounds=(0.0, delay_max), u_limit=None)
     m = fit.model
@@ -154,6 +156,7 @@ def test_first_order_soptd_is_the_foptd_limit(mode):
     assert t2 < 0.1 * t1 and abs(m.L + t2 - 11.7) < data.dt, (m.describe(), t2)
     assert m.b0 > 0 and fit.b0_ci[1] > m.b0 and not fit.disturbances
     assert "soptd_from_foptd" in fit.extra and any(w.startswith("soptd: the integral form's fit failed") for w in fit.warnings)
+    assert fit.extra["b0_se"] > 0.5 * m.b0 and fit.extra["static_gain_se"] < 0.01 * fit.extra["static_gain"], fit.extra
 
 
 @pytest.mark.parametrize("mode", ["open", "closed"])
