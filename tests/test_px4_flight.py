@@ -115,3 +115,40 @@ def test_download_takes_the_newest_log_not_the_highest_id(tmp_path):
     # the third cycle's log: it starts after the second cycle's disarm (sent 1.5 s after that arm). Not "within
     # 1 s before the third arm": armed_at is when the ACK was read, late on a loaded host (23.19 s for 24.21 seen)
     assert first[0] * 1e-6 > armed_at[1] + 1.5
+
+
+def test_an_axis_whose_data_check_fails_is_flown_again_in_the_air(tmp_path):
+    """The pipeline's data check (here one that refuses roll's first record) flies that axis once more before
+    landing: a second test of it, a second download, the record cut from the second test; one take-off."""
+    from assistant.link import Link
+    from assistant.vehicles.px4.peer import Px4Peer
+    from assistant.vehicles.px4.profile import Px4Profile
+    from assistant.vehicles.px4.vehicle import Px4Vehicle
+    from testkit.px4 import set_datalink_failsafe
+
+    seen: list[float] = []
+
+    def refuse_the_first(rec) -> bool:
+        seen.append(rec.t_step)
+        return len(seen) > 1
+
+    with Px4Peer(5.0, run_dir=tmp_path / "px4") as peer:
+        set_datalink_failsafe(peer)
+        vehicle = Px4Vehicle(Link(peer.connect_url, lost_after=10.0), tmp_path / "backup.json", profile=Px4Profile(),
+                             speed_floor=0.5)
+        vehicle.connect()
+        try:
+            vehicle.backup(("roll",))
+            vehicle.quality = refuse_the_first
+            records = vehicle.test(("roll",))
+            assert vehicle.airborne  # still in Hold: the second test needed no take-off
+        finally:
+            vehicle.close()
+        phases = [p for p, _ in vehicle.flight.phases]
+    assert vehicle.retested == ["roll"] and len(seen) == 1, (vehicle.retested, seen)  # flown twice, checked once
+    assert phases.count("take-off") == 1 and phases.count("roll: step") == 2, phases
+    assert len(vehicle.downloads) == 2 and all(d["airborne"] for d in vehicle.downloads), vehicle.downloads
+    # the record is the second test's: its step after the first's (first: settle 1 s after the offboard switch)
+    t_first, t_second = [t for p, t in vehicle.flight.phases if p == "roll: step"]
+    assert records["roll"].t_step >= t_second > t_first, (records["roll"].t_step, t_first, t_second)
+    assert not vehicle.flight.telemetry.armed  # landed at close

@@ -133,8 +133,10 @@ class Px4Profile(VehicleProfile):
         # rad/s of gyro noise (docs/px4.md); the design on the angle plant, only the refinement's start, keeps its
         # own default noise bound (a figure per 0.04 deg angle step, not the gyro's)
         noise_max = float(options["noise_max"]) if "noise_max" in given and options["noise_max"] is not None else None
+        # retest_r2 0: an axis whose rate fit fails outright (e.g. a negative gain) is flown again in the air; a low
+        # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
-                                   noise_max=noise_max)
+                                   noise_max=noise_max, retest_r2=0.0)
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
         constraints = config.constraints

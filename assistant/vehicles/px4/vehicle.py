@@ -107,7 +107,8 @@ class Px4Vehicle(CascadeVehicle):
         self.hover_measured = False
         self.downloads: list[dict[str, Any]] = []
         self.close_problems: list[str] = []
-        self.quality: Any = None  # the pipeline's "fly it again" check (not used: a flight tests every axis)
+        self.quality: Any = None  # the pipeline's "fly it again" check: an axis whose rate fit fails is flown again
+        self.retested: list[str] = []  # axes flown again for that
         self.on_tick: Callable[[], None] | None = None
         self.session_phase = "test"  # the session's phase (on_session_phase): after the re-test it lands first
 
@@ -189,6 +190,36 @@ class Px4Vehicle(CascadeVehicle):
         except BaseException:
             self.close_problems += flight.make_safe()
             raise
+        records = self._download(tests)
+        spent = sum(t.t_end - t.t0 for t in tests.values())
+        # data the rate fit cannot explain (the pipeline's check; e.g. a fit with a negative gain): that axis
+        # is flown once more while still in the air, then the log is fetched again (no extra take-off)
+        bad = [a for a in axes if self.quality is not None and self.airborne and not self.quality(records[a])]
+        if bad:
+            if self.on_phase is not None:
+                self.on_phase(f"{','.join(bad)}: test data not consistent (rate-plant fit), flying it again")
+            try:
+                flight.offboard()
+                for axis in bad:
+                    tests[axis] = flight.step_test(axis, self.plan, last=axis == bad[-1])
+                    spent += tests[axis].t_end - tests[axis].t0
+                    self.retested.append(axis)
+                flight.hold_mode()
+            except BaseException:
+                self.close_problems += flight.make_safe()
+                raise
+            records = self._download(tests)
+        self.test_vehicle_s += spent
+        self.tests_s.append(spent)
+        for rec in records.values():
+            rec.parts["gains"] = dict(self.current)
+            if self.recorder is not None:
+                record_axis_test(self.recorder, rec)
+        return records
+
+    def _download(self, tests: dict[str, Any]) -> dict[str, Any]:
+        """Download the ULog so far (the whole log) and cut each test's record from it (retried while it lags)."""
+        flight = self._flight()
         if self.on_phase is not None:
             self.on_phase("log download" + (" (in Hold)" if self.airborne else ""))
         path = self.log_dir / f"{self.backup_path.stem}-px4-{len(self.downloads) + 1}.ulg"
@@ -218,13 +249,6 @@ class Px4Vehicle(CascadeVehicle):
                 flight.sleep(2.0)
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
-        spent = sum(t.t_end - t.t0 for t in tests.values())
-        self.test_vehicle_s += spent
-        self.tests_s.append(spent)
-        for rec in records.values():
-            rec.parts["gains"] = dict(self.current)  # type: ignore[assignment]
-            if self.recorder is not None:
-                record_axis_test(self.recorder, rec)
         return records
 
     # --- extras -------------------------------------------------------------------------------
@@ -290,7 +314,7 @@ class Px4Vehicle(CascadeVehicle):
     def summary(self) -> dict[str, Any]:
         return {"flight_s": self.flight_s, "airborne_phases": self.airborne_phases(),
                 "land_between": self.land_between, "tests_s": list(self.tests_s),
-                "ulogs": list(self.downloads), "close_problems": list(self.close_problems),
+                "ulogs": list(self.downloads), "retested": list(self.retested), "close_problems": list(self.close_problems),
                 "failsafe": {**self.failsafe.to_dict(), "pilot_on_sticks": self.pilot_on_sticks} if self.failsafe else None,
                 "link": {"lost": False, **self.link_report, "recoveries": self.link.recoveries},
                 "parameters": self.parameter_state()}
