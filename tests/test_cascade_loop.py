@@ -15,7 +15,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from tuning import cascade
+from tuning import cascade, cascade_loop
 from tuning.cascade_loop import step_loop
 
 PX4_GAINS = cascade.CascadeGains(ang_p=6.5, P=0.15, I=0.2, D=0.003, FF=0.0, K=1.0, filt_gyro_hz=40.0, filt_d_hz=30.0,
@@ -40,15 +40,15 @@ def _args(form, g, rate, amplitude):
         captured["args"] = args
         return step_loop(*args)
 
-    orig = cascade.step_loop
-    cascade.step_loop = spy
+    orig = cascade_loop.step_loop
+    cascade_loop.step_loop = spy  # simulate imports it from the module at each call
     try:
         cascade.simulate(rate, g, form, t_end=5.6, amplitude=amplitude, t_step=0.1, t_back=1.6, dist=0.3,
                          t_dist=3.1, t_off=5.6)
     except cascade.LoopDivergedError:
         pass
     finally:
-        cascade.step_loop = orig
+        cascade_loop.step_loop = orig
     return captured["args"]
 
 

@@ -38,8 +38,6 @@ from typing import Any, Literal
 
 import numpy as np
 
-from tuning.cascade_loop import sqrt_controller as _sqrt_controller
-from tuning.cascade_loop import step_loop
 from tuning.errors import SpecError, TuningError
 
 __all__ = [
@@ -497,6 +495,8 @@ class CascadeResponse:
 def _shaped_command(n: int, dt: float, amplitude: float, t_step: float, t_back: float | None, input_tc: float,
                     accel: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """ArduPilot's input shaper (open loop: the same for every gain set): command, target, target rate."""
+    from tuning.cascade_loop import sqrt_controller  # numba: imported where a loop is run, not with the CLI
+
     r, tgt_a, rate_a = np.zeros(n), np.zeros(n), np.zeros(n)
     tgt = tgt_rate = 0.0
     for k in range(n):
@@ -504,7 +504,7 @@ def _shaped_command(n: int, dt: float, amplitude: float, t_step: float, t_back: 
         cmd = amplitude if (amplitude and tk >= t_step and (t_back is None or tk < t_back)) else 0.0
         r[k] = cmd
         if input_tc > 0:  # desired rate toward the command with time constant input_tc, accel-limited
-            want = _sqrt_controller(cmd - tgt, 1.0 / input_tc, accel, dt)
+            want = sqrt_controller(cmd - tgt, 1.0 / input_tc, accel, dt)
             step = accel * dt
             tgt_rate = min(max(want, tgt_rate - step), tgt_rate + step)
             tgt += tgt_rate * dt
@@ -563,6 +563,8 @@ def _simulate_loop(p: RatePlant, g: CascadeGains, form: CascadeForm, t_end: floa
                    t_step: float, t_back: float | None, dist: float, t_dist: float | None,
                    t_off: float | None) -> CascadeResponse:
     """:func:`simulate` step by step (every nonlinearity of the firmware's loop)."""
+    from tuning.cascade_loop import step_loop  # numba: imported where a loop is run, not with the CLI
+
     dt = form.dt
     n = round(t_end / dt) + 1
     nd = max(0, round(p.L / dt))
