@@ -1,6 +1,6 @@
 """Tuning quality: the paper's design against ZN, AMIGO, SIMC and IMC, simulated on the TRUE process.
 
-    python -m bench.quality [--quick] [--no-plot] [--out bench/results/quality.json]
+    python -m bench.quality [--quick] [--from-data] [--only NAMES] [--user-bounds {model,true}] [--no-plot] [--out ...]
 
 Processes: the paper's Examples 1-3 and the hover rig (with the paper's own baselines) and a
 batch after Astrom & Hagglund's test processes for PID rules (FOPTD from delay- to
@@ -20,6 +20,10 @@ set-point settling time on the true process (the paper's protocol):
       compare IAE_d and set-point IAE;
   (c) as (b), with our filters (lead ratio alpha/tau, then N) limited so that the noise gain
       max|C_y S| is at most the baseline's: the honest comparison of docs/architecture.md.
+ude-opt as a user runs it (issue 21): one design on the model with the rule's Ms, noise gain and margins as the
+bounds, read where a user has them, on the MODEL (``--user-bounds model``, default; ``true``: on the true process,
+as before issue 21's fix), the rule as a seed; a win needs the TRUE process's Ms and noise gain within
+TRUE_BOUND_TOL of the rule's TRUE figures and an IAE_d lower by more than the 2 % tie, whichever bounds were passed.
 Also the automatic design (T="auto", the product's default constraints) at the median
 settling time of the baselines. Nothing is tuned to the batch: the rules and constraints
 are the package defaults. Where ours loses, the verdict column says so.
@@ -417,34 +421,58 @@ def _margin_floor(base: dict, reduced) -> dict:
             "gm_min": max(1.0, min(2.0, base["GM_upper"] / 1.02, (1.0 / (1.02 * gl)) if gl > 0 else 2.0))}
 
 
-def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled) -> dict:
-    """ude-opt as a user runs it: one design on the model, the rule's Ms and noise gain (on the true process) as
-    bounds, the unmodelled-dynamics bound on, the rule as a seed; scored on the true process.
+def rule_on_model(reduced, base_pid) -> dict:
+    """The rule's figures on the MODEL (what a user can compute from the model file and the rule's gains):
+    ``Ms``, ``noise_gain``, ``PM_deg``, ``DM_s``, ``GM_lower``, ``GM_upper`` (``tuning.loop_margins``)."""
+    from tuning import loop_margins
+
+    m = loop_margins(reduced, base_pid.realised(0.01))
+    return {"stable": m.stable, "Ms": m.ms if m.stable else math.inf, "noise_gain": m.noise_gain, "PM_deg": m.pm_deg,
+            "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper}
+
+
+#: Where the simulated user reads the rule's Ms, noise gain and margins that become the design's bounds (issue 21):
+#: ``"model"`` (default; what a user has: the rule's gains evaluated on the identified or reduced model) or
+#: ``"true"`` (the rule's figures on the TRUE process, a figure no user has; the bench before issue 21's fix).
+USER_BOUNDS = ("model", "true")
+
+
+def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled, *,
+                bounds_on: str = "model") -> dict:
+    """ude-opt as a user runs it: one design on the model, the rule's Ms and noise gain as bounds (``bounds_on``:
+    the rule's figures on the model, as a user computes them, or on the true process), the unmodelled-dynamics
+    bound on, the rule as a seed; scored on the true process.
 
     ``matched`` (a comparison at equal Ms and noise gain) needs the design feasible on the model without
-    relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the bounds.
+    relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the RULE'S TRUE Ms and
+    noise gain (either way of ``bounds_on``).
     """
     from tuning import SpecError, design
 
+    if bounds_on not in USER_BOUNDS:
+        raise ValueError(f"bounds_on must be one of {USER_BOUNDS}, got {bounds_on!r}")
     q = math.radians(0.04)
     ref = reference_for(ts, reduced)
-    floor = _margin_floor(base, reduced)
+    bounds = base if bounds_on == "true" else rule_on_model(reduced, base_pid)
+    floor = _margin_floor(bounds, reduced)
     try:
-        d = design(reduced, ref, delta=delta, ms_max=max(base["Ms"], 1.02), noise_max_V=base["noise_gain"] * q,
+        d = design(reduced, ref, delta=delta, ms_max=max(bounds["Ms"], 1.02), noise_max_V=bounds["noise_gain"] * q,
                    relax=False, seeds=[("rule", base_pid)] if base_pid is not None else None, unmodelled=unmodelled,
                    **floor)
     except SpecError as exc:
-        return {"matched": False, "why": str(exc)[:120]}
+        return {"matched": False, "why": str(exc)[:120], "bounds_on": bounds_on}
     s = score(proc, reduced, d.pid, delta, ts, lmi=False)
     o = d.optimization
     ms_ok = s["stable"] and s["Ms"] <= base["Ms"] * TRUE_BOUND_TOL
     nz_ok = s["noise_gain"] <= base["noise_gain"] * TRUE_BOUND_TOL
     out = {**s, "feasible_reduced": o["feasible"], "relaxed": o["relaxed"], "structure": o["structure"], "seed": d.seed,
-           "Ms_reduced": d.margins.ms, "matched": bool(o["feasible"] and not o["relaxed"] and ms_ok and nz_ok)}
+           "Ms_reduced": d.margins.ms, "bounds_on": bounds_on, "Ms_bound": bounds["Ms"],
+           "noise_gain_bound": bounds["noise_gain"], "seed_infeasible": o.get("seed_infeasible"),
+           "matched": bool(o["feasible"] and not o["relaxed"] and ms_ok and nz_ok)}
     if not out["matched"]:
         out["why"] = ("infeasible on the model" if not o["feasible"] else
-                      f"true-process Ms {s['Ms']:.3g} (bound {base['Ms']:.3g}), noise gain {s['noise_gain']:.3g} "
-                      f"(bound {base['noise_gain']:.3g})")
+                      f"true-process Ms {s['Ms']:.3g} (rule's {base['Ms']:.3g}), noise gain {s['noise_gain']:.3g} "
+                      f"(rule's {base['noise_gain']:.3g})")
     return out
 
 
@@ -530,7 +558,7 @@ def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> s
 
 
 def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list, *,
-                    from_data: bool = False) -> dict:
+                    from_data: bool = False, user_bounds: str = "model") -> dict:
     from tuning import NoFeasibleTError, Scenario, SpecError, design
     from tuning.classic import classic_tunings
 
@@ -584,7 +612,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled)
+            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled, bounds_on=user_bounds)
             floor = _margin_floor(base, reduced)
 
             seeds = [pid]
@@ -917,6 +945,10 @@ def main(argv=None) -> int:
                              "double integrators left out)")
     parser.add_argument("--only", default=None, metavar="NAMES",
                         help="comma-separated process names (as printed, e.g. 'ex2 1/(s+1)^4,foptd T=1'): only these")
+    parser.add_argument("--user-bounds", choices=USER_BOUNDS, default="model",
+                        help="where the simulated user reads the rule's Ms, noise gain and margins that bound ude-opt: "
+                             "'model' (default: the rule's gains on the model, what a user has) or 'true' (on the true "
+                             "process, no user has it; before issue 21). The win check is on the true process either way")
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
@@ -941,7 +973,8 @@ def main(argv=None) -> int:
             continue
         t1 = time.perf_counter()
         try:
-            results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data))
+            results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data,
+                                           user_bounds=args.user_bounds))
         except IdentificationError as exc:  # --from-data: the fit is the thing measured; its failure is a result
             skipped[proc.name] = f"identification failed: {exc}"
             print(f"  {proc.name}: {skipped[proc.name][:160]}", file=sys.stderr)
@@ -954,7 +987,7 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     if skipped:
         print(f"\n{len(skipped)} process(es) not designed: " + "; ".join(f"{k}: {v[:100]}" for k, v in skipped.items()))
-    data = {"processes": results, "from_data": args.from_data, "skipped": skipped, "summary": summ, "ude": rep,
+    data = {"processes": results, "from_data": args.from_data, "user_bounds": args.user_bounds, "skipped": skipped, "summary": summ, "ude": rep,
             "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick, "tie_tolerance": TIE,
             "match_tolerance": MATCH_TOL}
     out = write_json("quality-from-data" if args.from_data else "quality", data, args.out)

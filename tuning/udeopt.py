@@ -139,11 +139,14 @@ def design_ude_opt(problem: DesignProblem):
         box = _check_box(model, box)
     q_rad = math.radians(quantization_deg)
     extra = []
+    unstable_given: list[str] = []  # given seeds whose loop on the model is unstable (not started from)
     for i, sd in enumerate(problem.seeds.extra):
         name, p = sd if isinstance(sd, tuple) else (f"given{i + 1}" if len(problem.seeds.extra) > 1 else "given", sd)
         p = p.realised(0.01)
         if loop_stability(model, p)[0]:
             extra.append((name, p))
+        else:
+            unstable_given.append(name)
     seeds = _seeds(model, ref, q_rad, noise_max_V, ms_max) + extra
     families = {k: f for k, f in rule_families(model).items() if k in problem.seeds.rules}
     if not seeds:
@@ -251,6 +254,18 @@ def design_ude_opt(problem: DesignProblem):
     slack = {name: m.ms / user_ms for name, m in checks.items()}
     binding_corner = max(slack, key=slack.__getitem__)
     binding = _binding(checks[binding_corner], reported)
+    # A given seed (e.g. a rule's gains) that does not meet the bounds over the model's uncertainty (the box,
+    # the unmodelled bound) is no yardstick: "never worse than the best feasible seed" does not cover it. Say so.
+    seeds_infeasible = [{"name": name, "failures": {"nominal": ["unstable"]}} for name in unstable_given]
+    notes += [f"the given seed {name} is unstable on the model: not started from" for name in unstable_given]
+    for name, p in extra:
+        p_checks = _checks(corners, p, quantization_deg, unmodelled)
+        p_fails = {k: v for k, v in ((k, reported.margin_failures(m, rtol=_REPORT_RTOL)) for k, m in p_checks.items()) if v}
+        if p_fails:
+            seeds_infeasible.append({"name": name, "failures": p_fails})
+            notes.append(f"the given seed {name} does not meet the bounds on the model itself ("
+                         + "; ".join(f"{k}: {', '.join(v)}" for k, v in p_fails.items())
+                         + "): the design is not compared with it")
     if res.relaxed:
         notes.append("relaxed to find a design: " + "; ".join(res.relaxed))
     if not feasible:
@@ -267,7 +282,7 @@ def design_ude_opt(problem: DesignProblem):
         "corners": {name: _margin_dict(m) for name, m in checks.items()},
         "failures": {k: v for k, v in failures.items() if v},
         "Mt": checks["nominal"].mt, "iae_d_sampled": res.iae_d_surrogate,
-        "seed": res.seed, "seeds": res.seeds,
+        "seed": res.seed, "seeds": res.seeds, "seeds_infeasible": seeds_infeasible,
         "unmodelled": None if unmodelled is None else unmodelled.to_dict(),
         "table1_iae_d_sampled": res.table1_iae_d, "free_iae_d_sampled": res.free_iae_d,
         "setpoint_fit": sp, "u_max": u_max, "r_step": r_step, "evaluations": res.evaluations, "tries": tries,
