@@ -20,10 +20,12 @@ set-point settling time on the true process (the paper's protocol):
       compare IAE_d and set-point IAE;
   (c) as (b), with our filters (lead ratio alpha/tau, then N) limited so that the noise gain
       max|C_y S| is at most the baseline's: the honest comparison of docs/architecture.md.
-ude-opt as a user runs it (issue 21): one design on the model with the rule's Ms, noise gain and margins as the
-bounds, read where a user has them, on the MODEL (``--user-bounds model``, default; ``true``: on the true process,
-as before issue 21's fix), the rule as a seed; a win needs the TRUE process's Ms and noise gain within
-TRUE_BOUND_TOL of the rule's TRUE figures and an IAE_d lower by more than the 2 % tie, whichever bounds were passed.
+ude-opt as a user runs it (issue 21): one design on the model bounded by the rule as its user can
+(``--user-bounds``, USER_BOUNDS: from data, as robust as the rule's gains at every corner of the model's uncertainty,
+``match``, or the rule's Ms and noise gain on the model, ``model``; on the half-rule table, whose user has the
+process they reduced, the rule's figures on it, ``true``), the rule as a seed; a win needs the TRUE process's Ms
+and noise gain within TRUE_BOUND_TOL of the rule's TRUE figures and an IAE_d lower by more than the 2 % tie,
+whichever bounds were passed.
 Also the automatic design (T="auto", the product's default constraints) at the median
 settling time of the baselines. Nothing is tuned to the batch: the rules and constraints
 are the package defaults. Where ours loses, the verdict column says so.
@@ -147,7 +149,7 @@ def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
     return StepData(t=t, u=u, y=y, r=None, axis="roll", source=f"simulated step test of {proc.name}")
 
 
-def fitted_model(proc: TrueProcess, order: int):
+def fitted_model(proc: TrueProcess, order: int, *, reference: bool = True):
     """``(model, unmodelled, info)`` a user gets from a step test: ``identification.fit_axis`` with the structure
     chosen by the data (``auto``, as ``mavtune identify --structure auto``), the delay searched up to 1/8 of the
     record.
@@ -169,10 +171,11 @@ def fitted_model(proc: TrueProcess, order: int):
             "fit_r2": main.fit_r2, "model": main.model.describe(), "warnings": list(main.warnings)[:3]}
     reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
-        um = Unmodelled(lag_s=reported.get("lag_s"), weight=reported.get("weight"), source="identification",
-                        gain_max=reported.get("gain_max") if reported.get("weight") is not None else None,
-                        phase_lag_max=reported.get("phase_lag_max") if reported.get("weight") is not None else None)
+        # what `mavtune design --model-file` reads: the weight, and the richer fit itself where it is significant
+        um = Unmodelled.from_identification(reported, main.model, reference=reference)
         info["unmodelled_tau"] = reported.get("tau")
+        info["reference"] = None if um.reference is None else [list(um.reference[0]), list(um.reference[1]),
+                                                                um.reference[2]]
     else:
         other = fit_axis(data, "soptd" if structure == "foptd" else "foptd", **opts)
         info["other_fit_r2"] = other.fit_r2
@@ -431,21 +434,27 @@ def rule_on_model(reduced, base_pid) -> dict:
             "DM_s": m.dm_s, "GM_lower": m.gm_lower, "GM_upper": m.gm_upper}
 
 
-#: Where the simulated user reads the rule's Ms, noise gain and margins that become the design's bounds (issue 21):
-#: ``"model"`` (default; what a user has: the rule's gains evaluated on the identified or reduced model) or
-#: ``"true"`` (the rule's figures on the TRUE process, a figure no user has; the bench before issue 21's fix).
-USER_BOUNDS = ("model", "true")
+#: How the simulated user bounds ude-opt by the rule (issue 21): ``"match"`` (``design(..., as_robust_as=rule)``,
+#: ``mavtune design --as-robust-as GAINS``: the rule's own Ms and noise gain on the model, over its unmodelled bound,
+#: and at each other corner, the identification's richer fit among them, bound the design's there; the default with
+#: ``--from-data``, whose user has the record, the model and the rule's gains), ``"model"`` (``--ms-max``/``--noise-max``
+#: = the rule's figures on the model, what ``mavtune evaluate`` gives) or ``"true"`` (the rule's figures on the TRUE
+#: process: the default of the half-rule table, whose user reduced the higher-order process they have; from data no
+#: user has them, and that was the bench before issue 21's fix).
+USER_BOUNDS = ("model", "true", "match")
 
 
 def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled, *,
-                bounds_on: str = "model") -> dict:
-    """ude-opt as a user runs it: one design on the model, the rule's Ms and noise gain as bounds (``bounds_on``:
-    the rule's figures on the model, as a user computes them, or on the true process), the unmodelled-dynamics
-    bound on, the rule as a seed; scored on the true process.
+                bounds_on: str = "match") -> dict:
+    """ude-opt as a user runs it: one design on the model bounded by the rule (``bounds_on``, :data:`USER_BOUNDS`:
+    as robust as the rule at every corner of the model's uncertainty, or the rule's Ms and noise gain on the model,
+    or on the true process), the unmodelled-dynamics bound on, the rule as a seed; scored on the true process.
+    The PM/DM/GM floors are the product's defaults lowered to the rule's own (on the true process with
+    ``"true"``, else on the model).
 
     ``matched`` (a comparison at equal Ms and noise gain) needs the design feasible on the model without
     relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the RULE'S TRUE Ms and
-    noise gain (either way of ``bounds_on``).
+    noise gain (whichever ``bounds_on``).
     """
     from tuning import SpecError, design
 
@@ -458,7 +467,7 @@ def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, un
     try:
         d = design(reduced, ref, delta=delta, ms_max=max(bounds["Ms"], 1.02), noise_max_V=bounds["noise_gain"] * q,
                    relax=False, seeds=[("rule", base_pid)] if base_pid is not None else None, unmodelled=unmodelled,
-                   **floor)
+                   as_robust_as=base_pid if bounds_on == "match" else None, **floor)
     except SpecError as exc:
         return {"matched": False, "why": str(exc)[:120], "bounds_on": bounds_on}
     s = score(proc, reduced, d.pid, delta, ts, lmi=False)
@@ -558,7 +567,7 @@ def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> s
 
 
 def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list, *,
-                    from_data: bool = False, user_bounds: str = "model") -> dict:
+                    from_data: bool = False, user_bounds: str | None = None) -> dict:
     from tuning import NoFeasibleTError, Scenario, SpecError, design
     from tuning.classic import classic_tunings
 
@@ -612,7 +621,8 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled, bounds_on=user_bounds)
+            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled,
+                            bounds_on=user_bounds or ("match" if from_data else "true"))
             floor = _margin_floor(base, reduced)
 
             seeds = [pid]
@@ -945,15 +955,18 @@ def main(argv=None) -> int:
                              "double integrators left out)")
     parser.add_argument("--only", default=None, metavar="NAMES",
                         help="comma-separated process names (as printed, e.g. 'ex2 1/(s+1)^4,foptd T=1'): only these")
-    parser.add_argument("--user-bounds", choices=USER_BOUNDS, default="model",
-                        help="where the simulated user reads the rule's Ms, noise gain and margins that bound ude-opt: "
-                             "'model' (default: the rule's gains on the model, what a user has) or 'true' (on the true "
-                             "process, no user has it; before issue 21). The win check is on the true process either way")
+    parser.add_argument("--user-bounds", choices=USER_BOUNDS, default=None,
+                        help="how the simulated user bounds ude-opt by the rule: 'match' (default with --from-data: "
+                             "design --as-robust-as the rule's gains, its own Ms and noise gain at every corner of the "
+                             "model's uncertainty), 'model' (--ms-max/--noise-max = the rule's on the model) or 'true' "
+                             "(default for the half-rule table, whose user reduced the process they have: the rule's "
+                             "figures on it; from data no user has them). The win check is on the true process in every mode")
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
     from identification import IdentificationError
 
+    user_bounds = args.user_bounds or ("match" if args.from_data else "true")
     t0 = time.perf_counter()
     results = []
     skipped: dict[str, str] = {}
@@ -974,7 +987,7 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         try:
             results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data,
-                                           user_bounds=args.user_bounds))
+                                           user_bounds=user_bounds))
         except IdentificationError as exc:  # --from-data: the fit is the thing measured; its failure is a result
             skipped[proc.name] = f"identification failed: {exc}"
             print(f"  {proc.name}: {skipped[proc.name][:160]}", file=sys.stderr)
@@ -987,7 +1000,7 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     if skipped:
         print(f"\n{len(skipped)} process(es) not designed: " + "; ".join(f"{k}: {v[:100]}" for k, v in skipped.items()))
-    data = {"processes": results, "from_data": args.from_data, "user_bounds": args.user_bounds, "skipped": skipped, "summary": summ, "ude": rep,
+    data = {"processes": results, "from_data": args.from_data, "user_bounds": user_bounds, "skipped": skipped, "summary": summ, "ude": rep,
             "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick, "tie_tolerance": TIE,
             "match_tolerance": MATCH_TOL}
     out = write_json("quality-from-data" if args.from_data else "quality", data, args.out)

@@ -6,6 +6,7 @@ import argparse
 import json
 import math
 import sys
+from dataclasses import replace
 from typing import Any
 
 from cli.common import CliError, add_json_flag, emit_json, status, to_float_list
@@ -44,6 +45,11 @@ def register(subparsers) -> None:
     g.add_argument("--unmodelled-lag", type=float, metavar="TAU",
                    help="ude-opt: the model is a reduction; the true process is at worst model/(TAU s + 1): "
                         "Ms, noise and margins hold on both (default: a model file's 'unmodelled' bound, else none)")
+    g.add_argument("--as-robust-as", metavar="Kp=..,Ti=..,...",
+                   help="ude-opt: gains (as --pid of evaluate, e.g. a rule's) the design must be at least as robust as: "
+                        "their own Ms and noise gain on the model (over its unmodelled bound) replace --ms-max and "
+                        "--noise-max, and at each corner (--robust's box, the model file's richer fit) theirs there bound "
+                        "the design's")
     g.add_argument("--u-max", type=float, metavar="V",
                    help="ude-opt: actuator limit for the peak effort of the commanded --step (default: reported only)")
     g.add_argument("--step", type=float, default=1.0, metavar="R",
@@ -117,7 +123,10 @@ def _load_model(args):
             model = model.with_delay(model.L + shift)
             status(f"delay: identified {model.L - hold:.4g} s + sample hold {hold:.4g} s")
         args._box = _box_of(data, shift)
-        args._unmodelled = _unmodelled_of(data)
+        args._unmodelled = _unmodelled_of(data, PlantModel.from_dict(data))
+        if shift and args._unmodelled is not None and args._unmodelled.reference is not None:
+            num, den, L_ref = args._unmodelled.reference  # the richer fit sees the same sample hold
+            args._unmodelled = replace(args._unmodelled, reference=(num, den, L_ref + shift))
         return model
     if not args.num or not args.den:
         raise CliError("give the plant as --num ... --den ... [--delay L] or --model-file FILE")
@@ -147,8 +156,13 @@ def _check_scale(model) -> None:
                            f"designs for: rescale the time unit")
 
 
-def _unmodelled_of(data):
-    """The model file's unmodelled-dynamics bound (``{"unmodelled": {"lag_s": T}}`` or a ``weight``), or None."""
+def _unmodelled_of(data, model=None):
+    """The model file's unmodelled-dynamics bound (``{"unmodelled": {"lag_s": T}}`` or a ``weight``), or None.
+
+    With the identified ``model`` (as fitted, before the hold shift), the richer fit the identification reports
+    with the bound (``reference_lag``, ``reference_lags``, ``reference_L``, ``gain_ratio``, when ``significant``)
+    becomes a plant the design holds its constraints on too (``tuning.Unmodelled.from_identification``).
+    """
     from tuning import SpecError, Unmodelled
 
     u = data.get("unmodelled") if isinstance(data, dict) else None
@@ -157,6 +171,8 @@ def _unmodelled_of(data):
     if not isinstance(u, dict) or not ({"lag_s", "weight"} & set(u)):
         raise CliError("--model-file: 'unmodelled' must be an object with lag_s (s) and/or weight ([num, den])")
     try:
+        if model is not None:
+            return Unmodelled.from_identification(u, model, source="model file")
         w = u.get("weight") is not None
         return Unmodelled(lag_s=u.get("lag_s"), weight=u.get("weight"), gain_max=u.get("gain_max") if w else None,
                           phase_lag_max=u.get("phase_lag_max") if w else None, source="model file")
@@ -202,7 +218,7 @@ def _reference(args, order: int):
     return ReferenceModel.from_settling(args.settling, args.zeta, order=order)
 
 
-def _parse_pid(text: str):
+def _parse_pid(text: str, option: str = "--pid"):
     from tuning import PID2DOF
 
     by_lower_name = {f.lower(): f for f in _PID_FIELDS}
@@ -211,15 +227,15 @@ def _parse_pid(text: str):
         if not part.strip():
             continue
         if "=" not in part:
-            raise CliError(f"--pid: {part.strip()!r} is not name=value")
+            raise CliError(f"{option}: {part.strip()!r} is not name=value")
         name, val = (s.strip() for s in part.split("=", 1))
         match = by_lower_name.get(name.lower())
         if match is None:
-            raise CliError(f"--pid: unknown gain {name!r} (known: {', '.join(_PID_FIELDS)})")
-        values[match] = to_float_list(f"--pid {match}", [val])[0]
+            raise CliError(f"{option}: unknown gain {name!r} (known: {', '.join(_PID_FIELDS)})")
+        values[match] = to_float_list(f"{option} {match}", [val])[0]
     for need in ("Kp", "Ti"):
         if need not in values:
-            raise CliError(f"--pid: {need} is required")
+            raise CliError(f"{option}: {need} is required")
     return PID2DOF(**values)
 
 
@@ -330,13 +346,19 @@ def _run_design(args) -> int:
         raise CliError("an unmodelled-dynamics bound (--unmodelled-lag or the model file's) needs --method ude-opt")
     if unmodelled is not None and unmodelled.source == "model file":
         status(f"unmodelled dynamics from the model file: {unmodelled.to_dict()}")
+    as_robust_as = None
+    if args.as_robust_as is not None:
+        if method != "ude-opt":
+            raise CliError("--as-robust-as needs --method ude-opt")
+        as_robust_as = _parse_pid(args.as_robust_as, "--as-robust-as")
     from tuning import design, evaluate
 
     status(f"designing for {model.describe()} ({method}) ...")
     des = design(model, ref, method=method, T=T, iae_d=args.iae_d, delta=args.delta, mu_min=args.mu_min,
                  pm_min_deg=args.pm_min, dm_min_s=args.dm_min, gm_min=args.gm_min, N=args.N, tau=args.tau,
                  quantization_deg=args.quantization_deg, effort_noise_max_V=args.noise_max, noise_max_V=args.noise_max,
-                 ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max, unmodelled=unmodelled)
+                 ms_max=args.ms_max, box=box, r_step=args.step, u_max=args.u_max, unmodelled=unmodelled,
+                 as_robust_as=as_robust_as)
     out = des.to_dict()
     compare: list[dict[str, Any]] = []
     if args.compare:

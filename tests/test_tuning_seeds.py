@@ -209,3 +209,65 @@ def test_cli_unmodelled_lag_json():
                           "--settling", "10", "--unmodelled-lag", "0.5", "--method", "paper", "--json"], timeout=120)
     assert bad.returncode != 0 and bad.stdout == "" and len(bad.stderr.strip().splitlines()) == 1
     assert "ude-opt" in bad.stderr
+
+
+def test_reference_fit_is_a_corner_the_constraints_hold_on():
+    # The FOPTD e^{-s}/(s + 1) with a richer fit that has one more lag of 0.4 s and 0.3 s less delay.
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    bound = {"lag_s": None, "weight": [[0.5, 0.0], [0.5, 1.0]], "gain_max": 1.0, "phase_lag_max": None,
+             "significant": True, "reference_lag": 0.4, "reference_lags": 1, "reference_L": 0.7, "gain_ratio": 1.0}
+    u = Unmodelled.from_identification(bound, model)
+    num, den, L = u.reference
+    assert np.allclose(np.polymul(model.den, [0.4, 1.0]), den) and L == 0.7 and np.allclose(num, model.num)
+    assert Unmodelled.from_identification({**bound, "significant": False}, model).reference is None
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), unmodelled=u)
+    o = d.optimization
+    assert o["feasible"] and "reference" in o["corners"] and o["unmodelled"]["reference"][2] == 0.7
+    plant = u.reference_plant()
+    assert dense(plant, d.pid)["Ms"] <= 1.4 * 1.002
+    with pytest.raises(SpecError, match="reference"):
+        Unmodelled(reference=([1.0], [1.0, 1.0], -0.1))
+    with pytest.raises(SpecError, match="reference"):
+        Unmodelled(reference=([1.0], [1.0, 1.0]))
+
+
+def test_as_robust_as_a_rule_on_every_corner():
+    # A rule's gains bound the design at each corner of the box by their own figures there: the rule is a
+    # feasible point, and the design is no less robust than it on any corner, at a lower IAE_d on the model.
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    box = ((0.9, 1.1), (0.9, 1.2))
+    rule = next(c for c in classic_tunings(model) if c.method == "amigo").pid.realised(0.01)
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), box=box, as_robust_as=rule, seeds=[("rule", rule)])
+    o = d.optimization
+    assert o["feasible"] and not o["seeds_infeasible"], o["failures"]
+    bounds = o["as_robust_as"]["bounds"]
+    for b0 in box[0]:
+        for L in box[1]:
+            corner = PlantModel(b0=b0, a0=1.0, L=L)
+            mine, its = dense(corner, d.pid), dense(corner, rule)
+            assert mine["Ms"] <= its["Ms"] * 1.003, (b0, L)
+            assert mine["noise_gain"] <= its["noise_gain"] * 1.003, (b0, L)
+    assert set(bounds) == set(o["corners"])
+    assert d.evaluation.sim.IAE_d <= evaluate(model, rule).sim.IAE_d
+    with pytest.raises(SpecError, match="as_robust_as"):
+        DesignProblem(model, ReferenceModel.from_settling(10.0, order=1), as_robust_as="Kp=1")
+
+
+def test_a_given_seed_outside_the_bounds_is_named():
+    model = PlantModel(b0=1.0, a0=1.0, L=1.0)
+    wild = PID2DOF(Kp=1.5, Ti=1.0)  # Ms well above 1.4 on the model
+    d = design(model, ReferenceModel.from_settling(10.0, order=1), seeds=[("wild", wild)])
+    bad = {e["name"] for e in d.optimization["seeds_infeasible"]}
+    assert "wild" in bad and any("wild" in n for n in d.notes)
+
+
+def test_cli_as_robust_as_json():
+    out = cli_run(["design", "--num", "1", "--den", "1", "1", "--delay", "1", "--settling", "10",
+                   "--as-robust-as", "Kp=0.41,Ti=1.6", "--json"], timeout=120)
+    assert out.returncode == 0, out.stderr
+    o = json.loads(out.stdout)["optimization"]
+    assert o["as_robust_as"]["gains"]["Kp"] == 0.41 and o["feasible"]
+    assert o["corners"]["nominal"]["Ms"] <= o["as_robust_as"]["bounds"]["nominal"]["Ms"] * 1.002
+    bad = cli_run(["design", "--num", "1", "--den", "1", "1", "--delay", "1", "--settling", "10",
+                   "--as-robust-as", "Kp=0.41", "--json"], timeout=120)
+    assert bad.returncode != 0 and "--as-robust-as: Ti is required" in bad.stderr

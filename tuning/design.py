@@ -88,6 +88,7 @@ def design(
     relax: bool = True,
     seeds=None,
     unmodelled: Unmodelled | None = None,
+    as_robust_as: PID2DOF | None = None,
 ) -> Design:
     """The UDE-based 2-DOF PID: optimized (``ude-opt``, default) or the paper's Table 1 with T given/auto.
 
@@ -148,6 +149,10 @@ def design(
     unmodelled : Unmodelled or None, optional
         ``ude-opt``: the dynamics the model leaves out (e.g. ``Unmodelled(lag_s=0.5)``: the process
         is at worst ``model/(0.5 s + 1)``); the constraints hold over it too. Default ``None``.
+    as_robust_as : PID2DOF or None, optional
+        ``ude-opt``: a controller (e.g. a rule's) the design must be at least as robust as at every corner of
+        the model's uncertainty; its own Ms and noise gain replace ``ms_max`` and ``noise_max_V``
+        (:class:`tuning.DesignProblem`). Default ``None``.
 
     Notes
     -----
@@ -175,7 +180,7 @@ def design(
         objective=Objective(r_step=r_step, u_max=u_max, delta=delta),
         seeds=Seeds(extra=tuple(seeds or ())), method=method, T=T, iae_d=iae_d, N=N, tau=tau,
         quantization_deg=quantization_deg, scenario=scenario, relax=relax, T_range=T_range, max_iter=max_iter,
-        tradeoff_points=tradeoff_points)
+        tradeoff_points=tradeoff_points, as_robust_as=as_robust_as)
     return solve(problem)
 
 

@@ -74,7 +74,8 @@ def box_corners(model: PlantModel, box, unmodelled=None) -> list[tuple[str, Any]
     """The nominal model and the four corners of a ``((b0_lo, b0_hi), (L_lo, L_hi))`` box.
 
     With an :class:`tuning.unmodelled.Unmodelled` bound that has a lag, each of them also divided
-    by ``(lag s + 1)`` (named ``"<corner>+lag"``): the worst process the bound admits there.
+    by ``(lag s + 1)`` (named ``"<corner>+lag"``): the worst process the bound admits there. With its
+    ``reference`` (a richer fit), that plant too (``"reference"``).
     """
     out: list[tuple[str, Any]] = [("nominal", model)]
     if box is not None:
@@ -87,6 +88,8 @@ def box_corners(model: PlantModel, box, unmodelled=None) -> list[tuple[str, Any]
 
         out += [(f"{name}+lag", perturbed(m, unmodelled.lag_s, f"{name}+lag", lag_in_delay=unmodelled.lag_in_delay))
                 for name, m in list(out)]
+    if unmodelled is not None and unmodelled.reference is not None:
+        out.append(("reference", unmodelled.reference_plant()))
     return out
 
 
@@ -159,9 +162,12 @@ class _CornerSet:
     gain_max: float | None = None  # with W: |P_true/P| <= gain_max (the lens of tuning.unmodelled), or None
     phase_lag_max: float | None = None  # with W: arg(P_true/P) >= -phase_lag_max, or None
     dc_noise: np.ndarray = field(default_factory=lambda: np.zeros(1))  # per corner 1/|P(0)|: |C S(w -> 0)| with integral action
+    # per corner (column vectors, shape (corners, 1)): its Ms and noise bounds over the nominal's (1: the same bound)
+    ms_scale: np.ndarray = field(default_factory=lambda: np.ones((1, 1)))
+    noise_scale: np.ndarray = field(default_factory=lambda: np.ones((1, 1)))
 
     @classmethod
-    def of(cls, corners: list, unmodelled=None) -> "_CornerSet":
+    def of(cls, corners: list, unmodelled=None, scales: dict | None = None) -> "_CornerSet":
         w, band = corners[0].w, corners[0].band
         if np.array_equal(band, np.arange(len(w))):
             band = slice(None)  # the whole grid: views, not fancy-index copies
@@ -170,7 +176,10 @@ class _CornerSet:
                        for c in corners])
         g = None if unmodelled is None or W is None else unmodelled.gain_max
         ph = None if unmodelled is None or W is None else unmodelled.phase_lag_max
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, ph, dc)
+        sc = scales or {}
+        ms_scale = np.array([[sc.get(c.name, (1.0, 1.0))[0]] for c in corners], dtype=float)
+        noise_scale = np.array([[sc.get(c.name, (1.0, 1.0))[1]] for c in corners], dtype=float)
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, ph, dc, ms_scale, noise_scale)
 
 
 _REFINE = 16
@@ -332,6 +341,8 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     lm = np.log(np.abs(Lj))
     band = cs.band
     nc = Lj.shape[0]
+    ms_lim = lim.ms_max * cs.ms_scale  # (corners, 1): each corner's bounds
+    noise_lim = lim.noise_max_V * cs.noise_scale
     # A multiplicative weight W: the worst case over |Delta| <= |W| is |S|/(1 - |W T|) (and |C S| likewise).
     if cs.W is not None and (cs.gain_max is not None or cs.phase_lag_max is not None):
         # the lens: 1 - |S| (1/Ms + ...) - ... with |1 + L| - |W L| replaced by the worst return difference D,
@@ -340,17 +351,17 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
 
         aSb = aS[:, band]
         D = worst_return(Lj[:, band], cs.W[band], cs.gain_max, cs.phase_lag_max)
-        parts = [aSb * D - aSb / lim.ms_max]
+        parts = [aSb * D - aSb / ms_lim]
         if math.isfinite(lim.noise_max_V):
-            parts.append(aSb * D - aCS[:, band] * lim.q_rad / lim.noise_max_V)
+            parts.append(aSb * D - aCS[:, band] * lim.q_rad / noise_lim)
     else:
         wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S))[:, band]
-        parts = [1.0 - aS[:, band] / lim.ms_max - wt]
+        parts = [1.0 - aS[:, band] / ms_lim - wt]
         if math.isfinite(lim.noise_max_V):
-            parts.append(1.0 - aCS[:, band] * lim.q_rad / lim.noise_max_V - wt)
+            parts.append(1.0 - aCS[:, band] * lim.q_rad / noise_lim - wt)
     if math.isfinite(lim.noise_max_V):
-        parts.append(np.full((nc, 1), 1.0 - hf * lim.q_rad / lim.noise_max_V))
-        dc = 1.0 - cs.dc_noise * lim.q_rad / lim.noise_max_V
+        parts.append(1.0 - hf * lim.q_rad / noise_lim)
+        dc = 1.0 - cs.dc_noise * lim.q_rad / noise_lim[:, 0]
         if np.any(dc < -_SLACK * 0.1):
             # Below the grid: the integral action's |C S(0)| = 1/|P(0)| exceeds the cap whatever the gains
             # (a loop slowed under the grid would hide it); within the tolerance it is met, not a row.
@@ -367,10 +378,43 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     # refines them): a narrow |S| or |C S| peak then does not slip between the sampled bounds.
     peaks = np.empty((nc, 2))
     for j in range(nc):
-        peaks[j, 0] = 1.0 - _peak(cs.w, aS[j]) / lim.ms_max
-        peaks[j, 1] = 1.0 - _peak(cs.w, aCS[j]) * lim.q_rad / lim.noise_max_V if math.isfinite(lim.noise_max_V) else 1.0
+        peaks[j, 0] = 1.0 - _peak(cs.w, aS[j]) / ms_lim[j, 0]
+        peaks[j, 1] = 1.0 - _peak(cs.w, aCS[j]) * lim.q_rad / noise_lim[j, 0] if math.isfinite(lim.noise_max_V) else 1.0
     parts.append(peaks)
     return np.concatenate(parts, axis=1).ravel(), Lj
+
+
+def corner_peaks(p: PID2DOF, cs: "_CornerSet") -> tuple[np.ndarray, np.ndarray]:
+    """Per corner, ``p``'s Ms and noise gain as the solver's constraints measure them: the worst case over the
+    unmodelled weight's set where there is one (``1/D``, ``|C|/D`` with ``D`` the worst return difference, or
+    ``|S|/(1 - |W T|)``), on the band of the shared grid, and at least the nominal peak (refined between grid points).
+
+    Returns
+    -------
+    (ndarray, ndarray)
+        Ms and the noise gain ``max|C S|`` per corner (``inf`` where the worst case reaches -1).
+    """
+    C = controller_response(p, cs.w)
+    Lj = C * cs.P
+    S = 1.0 / (1.0 + Lj)
+    aS, aCS = np.abs(S), np.abs(C * S)
+    band = cs.band
+    with np.errstate(divide="ignore", invalid="ignore"):
+        if cs.W is not None and (cs.gain_max is not None or cs.phase_lag_max is not None):
+            from tuning.unmodelled import worst_return
+
+            D = worst_return(Lj[:, band], cs.W[band], cs.gain_max, cs.phase_lag_max)
+            ms_wc = np.where(D > 0, 1.0 / D, np.inf)
+            ng_wc = np.where(D > 0, np.abs(C[band]) / D, np.inf)
+        elif cs.W is not None:
+            wt = (cs.W * np.abs(Lj * S))[:, band]
+            ms_wc = np.where(wt < 1, aS[:, band] / (1.0 - wt), np.inf)
+            ng_wc = np.where(wt < 1, aCS[:, band] / (1.0 - wt), np.inf)
+        else:
+            ms_wc, ng_wc = aS[:, band], aCS[:, band]
+    ms = np.array([max(float(np.max(ms_wc[j])), _peak(cs.w, aS[j])) for j in range(Lj.shape[0])])
+    ng = np.array([max(float(np.max(ng_wc[j])), _peak(cs.w, aCS[j]), _hf(p)) for j in range(Lj.shape[0])])
+    return ms, ng
 
 
 def _hf(p: PID2DOF) -> float:
@@ -608,6 +652,7 @@ def optimize_feedback(
     families=None,
     global_stage: bool = True,
     finalists: int = _FINALISTS,
+    as_robust_as: PID2DOF | None = None,
 ) -> OptimizeResult:
     """Minimize the IAE_d of ``model``'s loop with the true delay under the constraints (module doc).
 
@@ -651,6 +696,11 @@ def optimize_feedback(
         Add the global stage's seeds (:func:`tuning.seeds.grid_seeds`). Default True.
     finalists : int, optional
         How many of the screened starts run to convergence (the best by the screening). Default 2.
+    as_robust_as : PID2DOF or None, optional
+        A controller (e.g. a rule's) whose own growth of Ms and noise gain from the nominal model to each
+        corner (:func:`corner_peaks`) bounds the design's: corner ``j`` is held to ``ms_max K_j / K_nominal``
+        (and the noise likewise), so that with ``ms_max`` and ``noise_max_V`` at its nominal figures the
+        design is at least as robust as it on every corner. Default ``None``: the same bounds at every corner.
 
     Returns
     -------
@@ -676,6 +726,13 @@ def optimize_feedback(
         band = np.nonzero((w >= 1e-2 / scale) & (w <= 1e2 / scale))[0]
         corners.append(_Corner(name, m, w, P, tf, band))
     cset = _CornerSet.of(corners, unmodelled)
+    if as_robust_as is not None:
+        k_ms, k_ng = corner_peaks(as_robust_as, cset)
+        if not (np.all(np.isfinite(k_ms)) and np.all(np.isfinite(k_ng)) and k_ng[0] > 0):
+            raise SpecError("as_robust_as: the controller has no finite Ms or noise gain at every corner "
+                            f"({', '.join(c.name for c in corners)})")
+        cset = _CornerSet.of(corners, unmodelled, {c.name: (float(k_ms[j] / k_ms[0]), float(k_ng[j] / k_ng[0]))
+                                                   for j, c in enumerate(corners)})
     q_rad = math.radians(quantization_deg)
     evals = 0
     # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design.

@@ -165,6 +165,12 @@ class DesignProblem:
         ``paper``, automatic T: bisection steps. Default 10.
     tradeoff_points : int, optional
         ``paper``, automatic T: points of the trade-off curve. Default 5.
+    as_robust_as : PID2DOF or None, optional
+        ``ude-opt``: a controller (e.g. a rule's) the design must be at least as robust as on every plant of the
+        model's uncertainty: its own Ms and noise gain on the model (the worst case over the unmodelled weight)
+        replace ``ms_max`` and ``noise_max_V``, and at each other corner (the box's, the unmodelled lag's, the
+        richer fit's ``"reference"``) its own figures there bound the design's. ``relax`` scales them all alike.
+        Default ``None``.
     """
 
     model: PlantModel
@@ -184,8 +190,11 @@ class DesignProblem:
     T_range: tuple | None = None
     max_iter: int = 10
     tradeoff_points: int = 5
+    as_robust_as: PID2DOF | None = None
 
     def __post_init__(self) -> None:
+        if self.as_robust_as is not None and not isinstance(self.as_robust_as, PID2DOF):
+            raise SpecError(f"as_robust_as must be a PID2DOF, got {type(self.as_robust_as).__name__}")
         if not isinstance(self.model, PlantModel):
             raise SpecError(f"model must be a PlantModel, got {type(self.model).__name__}")
         if not isinstance(self.ref, ReferenceModel):

@@ -138,6 +138,11 @@ def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: 
         shape = 1.0 + 1.0 / (TI[:, None] * s[None, :]) + np.where(
             TD[:, None] > 0, TD[:, None] * s[None, :] / (NN[:, None] * TD[:, None] * s[None, :] + 1.0), 0.0)
     hf_shape = np.where(TD > 0, 1.0 + 1.0 / NN, 1.0)
+    ms_scale, noise_scale = np.ravel(cset.ms_scale), np.ravel(cset.noise_scale)  # each corner's bounds over the nominal's
+    if ms_scale.size != P.shape[0]:
+        ms_scale = np.broadcast_to(ms_scale, P.shape[0])
+    if noise_scale.size != P.shape[0]:
+        noise_scale = np.broadcast_to(noise_scale, P.shape[0])
     noise_on = math.isfinite(lim.noise_max_V)
 
     def ok(kp: np.ndarray) -> np.ndarray:
@@ -147,15 +152,15 @@ def grid_seeds(cset, lim, scale: float, sign: float, kp_ref: float, full_check: 
         for j in range(P.shape[0]):
             Lj = C * P[j][None, :]
             S = 1.0 / (1.0 + Lj)
-            good &= np.max(np.abs(S), axis=1) <= lim.ms_max
+            good &= np.max(np.abs(S), axis=1) <= lim.ms_max * ms_scale[j]
             if noise_on:
-                good &= np.max(np.abs(C * S), axis=1) * lim.q_rad <= lim.noise_max_V
+                good &= np.max(np.abs(C * S), axis=1) * lim.q_rad <= lim.noise_max_V * noise_scale[j]
             lo, hi = -lim.gm_min, -1.0 / lim.gm_min
             x, y = Lj.real, Lj.imag
             dx = np.where(x < lo, lo - x, np.where(x > hi, x - hi, 0.0))
             good &= np.min(np.hypot(dx, y), axis=1) >= lim.gm_margin
         if noise_on:
-            good &= kp * hf_shape * lim.q_rad <= lim.noise_max_V
+            good &= kp * hf_shape * lim.q_rad <= lim.noise_max_V * float(np.min(noise_scale))
         return good
 
     kps = kp_ref * np.geomspace(1e-3, 1e2, n_kp)

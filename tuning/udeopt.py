@@ -138,6 +138,24 @@ def design_ude_opt(problem: DesignProblem):
     if box is not None:
         box = _check_box(model, box)
     q_rad = math.radians(quantization_deg)
+    corners = box_corners(model, box, unmodelled)
+    notes: list[str] = []
+    match = None if problem.as_robust_as is None else problem.as_robust_as.realised(0.01)
+    factors: dict = {}  # corner -> (Ms, noise) bound over the nominal's (as_robust_as), else 1
+    if match is not None:
+        if not loop_stability(model, match)[0]:
+            raise SpecError("as_robust_as: the controller's loop on the model is unstable")
+        k_checks = _checks(corners, match, quantization_deg, unmodelled)
+        k0 = k_checks["nominal+weight" if "nominal+weight" in k_checks else "nominal"]
+        if not (math.isfinite(k0.ms) and k0.noise_gain > 0 and all(math.isfinite(m.ms) for m in k_checks.values())):
+            raise SpecError("as_robust_as: the controller has no finite Ms at every corner of the model's uncertainty")
+        ms_max, noise_max_V = float(k0.ms), float(k0.noise_gain * q_rad)
+        factors = {name: (m.ms / k0.ms, m.noise_gain / k0.noise_gain) for name, m in k_checks.items()}
+        base = replace(base, ms_max=ms_max, noise_max_V=noise_max_V)
+        notes.append(f"as robust as the given controller: Ms <= {ms_max:.4g}, noise <= {noise_max_V:.4g} V per sensor "
+                     "step on the model, and at each other corner its own figures there ("
+                     + ", ".join(f"{k} Ms {m.ms:.4g}" for k, m in k_checks.items() if k not in ("nominal", "nominal+weight"))
+                     + ")")
     extra = []
     unstable_given: list[str] = []  # given seeds whose loop on the model is unstable (not started from)
     for i, sd in enumerate(problem.seeds.extra):
@@ -154,24 +172,23 @@ def design_ude_opt(problem: DesignProblem):
         seeds = [(k, f(1.0).realised(0.01)) for k, f in families.items() if loop_stability(model, f(1.0).realised(0.01))[0]]
     if not seeds:
         raise SpecError(f"no stabilizing starting controller for {model.describe()} (Table 1 over T and the classic rules)")
-    notes: list[str] = []
     target_ms, target_noise = ms_max, noise_max_V
     target_pm, target_dm, gm_margin = pm_min_deg, dm_min_s, 0.01
-    corners = box_corners(model, box, unmodelled)
     tries: list[dict] = []
     passing: list[tuple] = []  # tries within the reported tolerance of every bound
     for _attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
                                 relax=relax, gm_margin=gm_margin, unmodelled=unmodelled, families=families,
-                                global_stage=problem.seeds.global_stage, finalists=problem.seeds.finalists)
+                                global_stage=problem.seeds.global_stage, finalists=problem.seeds.finalists,
+                                as_robust_as=match)
         res_targets = (target_ms, target_noise)  # what this solve was given (the loop may tighten them below)
         # The independent check against the user's bounds (or their relaxed levels), not the solver's
         # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.
         user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
         lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, ms_max=user_ms,
                           noise_max_V=user_noise)
-        checks = _checks(corners, res.pid, quantization_deg, unmodelled)
+        checks = _checks(corners, res.pid, quantization_deg, unmodelled, factors)
         fails = {name: lim.margin_failures(m, rtol=5e-4) for name, m in checks.items()}
         tries.append({"ms_target": target_ms, "noise_target": target_noise, "iae_d": res.iae_d_surrogate,
                       "failures": {k: v for k, v in fails.items() if v}})
@@ -229,7 +246,7 @@ def design_ude_opt(problem: DesignProblem):
     for e in sorted((e for e in res.seeds if e["feasible"] and e["iae_d_sampled"] is not None
                      and e["iae_d_sampled"] < res.iae_d_surrogate * (1 - 1e-6)), key=lambda e: e["iae_d_sampled"]):
         cand = PID2DOF(**e["gains"])
-        cand_checks = _checks(corners, cand, quantization_deg, unmodelled)
+        cand_checks = _checks(corners, cand, quantization_deg, unmodelled, factors)
         if not any(lim.margin_failures(m, rtol=5e-4) for m in cand_checks.values()):
             notes.append(f"the seed {e['name']} (IAE_d {e['iae_d_sampled']:.4g}, sampled) beat the optimum from "
                          f"{res.seed} ({res.iae_d_surrogate:.4g}): kept as it is")
@@ -243,7 +260,7 @@ def design_ude_opt(problem: DesignProblem):
                      "beta = gamma = 0 (the integral alone): command a smaller step or accept saturation")
     # The set-point weights leave the loop (PID_y F) unchanged: the last check's margins are the design's.
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg,
-                  uncertainty=uncertainty, margins=checks["nominal"])
+                  uncertainty=uncertainty, margins=_unscaled(checks, factors)["nominal"])
     user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
     reported = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
                            ms_max=user_ms, noise_max_V=user_noise)
@@ -259,7 +276,7 @@ def design_ude_opt(problem: DesignProblem):
     seeds_infeasible = [{"name": name, "failures": {"nominal": ["unstable"]}} for name in unstable_given]
     notes += [f"the given seed {name} is unstable on the model: not started from" for name in unstable_given]
     for name, p in extra:
-        p_checks = _checks(corners, p, quantization_deg, unmodelled)
+        p_checks = _checks(corners, p, quantization_deg, unmodelled, factors)
         p_fails = {k: v for k, v in ((k, reported.margin_failures(m, rtol=_REPORT_RTOL)) for k, m in p_checks.items()) if v}
         if p_fails:
             seeds_infeasible.append({"name": name, "failures": p_fails})
@@ -279,7 +296,10 @@ def design_ude_opt(problem: DesignProblem):
         "constraints": base.to_dict(), "met": reported.to_dict(), "binding": binding,
         "binding_corner": binding_corner, "robust": box is not None,
         "box": None if box is None else {"b0": list(box[0]), "L": list(box[1])},
-        "corners": {name: _margin_dict(m) for name, m in checks.items()},
+        "corners": {name: _margin_dict(m) for name, m in _unscaled(checks, factors).items()},
+        "as_robust_as": None if match is None else {
+            "gains": match.to_dict(), "bounds": {name: {"Ms": user_ms * f[0], "noise_V": (user_noise or math.inf) * f[1]}
+                                                 for name, f in factors.items()}},
         "failures": {k: v for k, v in failures.items() if v},
         "Mt": checks["nominal"].mt, "iae_d_sampled": res.iae_d_surrogate,
         "seed": res.seed, "seeds": res.seeds, "seeds_infeasible": seeds_infeasible,
@@ -291,11 +311,14 @@ def design_ude_opt(problem: DesignProblem):
     return ev, float(T_eq), notes + res.notes + ev.warnings, optimization
 
 
-def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled) -> dict:
+def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled, factors: dict | None = None) -> dict:
     """The independent check: python-control margins at every corner (5000-point grid, Nyquist count).
 
     With a multiplicative weight, ``"nominal+weight"`` carries the nominal margins with the worst
     case of Ms and the noise gain over the weight's set (:func:`tuning.unmodelled.worst_case`).
+    With ``factors`` (corner -> (Ms, noise) bound over the nominal's, from ``as_robust_as``), each corner's Ms
+    and noise gain are divided by its factors: the nominal bounds then judge every corner
+    (:func:`_unscaled` gives the figures back).
     """
     out = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
     if unmodelled is not None and unmodelled.has_weight:
@@ -303,6 +326,18 @@ def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled) -> dict:
 
         wc = worst_case(corners[0][1], pid, unmodelled)
         out["nominal+weight"] = replace(out["nominal"], ms=wc["Ms_wc"], noise_gain=wc["noise_gain_wc"])
+    for name, (f_ms, f_ng) in (factors or {}).items():
+        if name in out:
+            out[name] = replace(out[name], ms=out[name].ms / f_ms, noise_gain=out[name].noise_gain / f_ng)
+    return out
+
+
+def _unscaled(checks: dict, factors: dict) -> dict:
+    """The margins of :func:`_checks` with each corner's Ms and noise gain as computed (its factors undone)."""
+    out = dict(checks)
+    for name, (f_ms, f_ng) in factors.items():
+        if name in out:
+            out[name] = replace(out[name], ms=out[name].ms * f_ms, noise_gain=out[name].noise_gain * f_ng)
     return out
 
 

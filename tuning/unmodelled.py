@@ -59,6 +59,11 @@ class Unmodelled:
         process has at most that much more phase lag than the model (0 where a reduction moved lags into the
         delay: ``e^{-tau s}`` lags more than ``1/(tau s + 1)``). Cuts the set by the half-plane
         ``Im(z e^{j phase_lag_max}) >= 0``. Default ``None``: no such bound.
+    reference : ((float, ...), (float, ...), float) or None, optional
+        A richer fit of the same data, ``(num, den, L)`` (highest power first; delay in s >= 0), e.g. the
+        identification's reference of the bound (the model with one or two more lags, ``extra["unmodelled"]``):
+        the design holds every constraint on it as well (one more corner, ``"reference"``: a multi-model
+        constraint, not only the disk around the model). Default ``None``.
     """
 
     lag_s: float | None = None
@@ -68,8 +73,22 @@ class Unmodelled:
     weight_table: tuple | None = None
     gain_max: float | None = None
     phase_lag_max: float | None = None
+    reference: tuple | None = None
 
     def __post_init__(self) -> None:
+        if self.reference is not None:
+            try:
+                num, den, L = self.reference
+                num = tuple(float(c) for c in num)
+                den = tuple(float(c) for c in den)
+                L = float(L)
+            except (TypeError, ValueError):
+                raise SpecError(f"reference must be (num, den, L) of a richer fit, got {self.reference!r}") from None
+            if (not num or not den or not all(math.isfinite(c) for c in num + den) or all(c == 0 for c in den)
+                    or not math.isfinite(L) or L < 0):
+                raise SpecError(f"reference must have finite coefficients, a non-zero denominator and a delay >= 0 s, "
+                                f"got {self.reference!r}")
+            object.__setattr__(self, "reference", (num, den, L))
         if self.phase_lag_max is not None:
             ph = self.phase_lag_max
             if isinstance(ph, bool) or not isinstance(ph, (int, float)) or not 0.0 <= ph < math.pi / 2:
@@ -115,7 +134,53 @@ class Unmodelled:
 
     @property
     def active(self) -> bool:
-        return self.lag_s is not None or self.weight is not None or self.weight_table is not None
+        return (self.lag_s is not None or self.weight is not None or self.weight_table is not None
+                or self.reference is not None)
+
+    def reference_plant(self) -> "LaggedPlant | None":
+        """The richer fit as a plant the margins and the solver read, or None."""
+        if self.reference is None:
+            return None
+        num, den, L = self.reference
+        return LaggedPlant(num, den, L, "reference")
+
+    @classmethod
+    def from_identification(cls, bound: dict, model: Any, *, source: str = "identification",
+                            reference: bool = True) -> "Unmodelled":
+        """The bound an identified axis reports (``extra["unmodelled"]``, identification/lagbound.py) for ``model``.
+
+        The weight (with ``gain_max`` and ``phase_lag_max``) or the lag as reported; with ``reference`` (default),
+        the richer fit itself as well when it is significant: ``k model e^{-(L_ref - L) s} / (tau s + 1)^m`` from
+        ``gain_ratio``, ``reference_lag``, ``reference_lags`` and ``reference_L``.
+
+        Parameters
+        ----------
+        bound : dict
+            The identification's ``unmodelled`` field.
+        model : PlantModel
+            The fitted model the bound belongs to.
+        source : str, optional
+            Reported. Default ``"identification"``.
+        reference : bool, optional
+            Hold the constraints on the richer fit too. Default True.
+
+        Returns
+        -------
+        Unmodelled
+        """
+        if not isinstance(bound, dict):
+            raise SpecError(f"bound must be the identification's unmodelled dict, got {type(bound).__name__}")
+        w = bound.get("weight") is not None
+        ref = None
+        tau, lags, L_ref = bound.get("reference_lag"), bound.get("reference_lags"), bound.get("reference_L")
+        if reference and bound.get("significant") and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                           for v in (tau, lags, L_ref)) and tau > 0 and lags >= 1:
+            k = float(bound.get("gain_ratio") or 1.0)
+            den = np.polymul(np.asarray(model.den, dtype=float), np.poly(np.full(int(lags), -1.0 / tau)) * tau ** int(lags))
+            ref = (tuple(k * float(c) for c in model.num), tuple(float(c) for c in den), max(float(L_ref), 0.0))
+        return cls(lag_s=bound.get("lag_s"), weight=bound.get("weight"), source=source,
+                   gain_max=bound.get("gain_max") if w else None, phase_lag_max=bound.get("phase_lag_max") if w else None,
+                   reference=ref)
 
     @property
     def has_weight(self) -> bool:
@@ -140,7 +205,9 @@ class Unmodelled:
                 "weight_table": None if self.weight_table is None else [list(self.weight_table[0]),
                                                                         list(self.weight_table[1])],
                 "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max,
-                "phase_lag_max": self.phase_lag_max, "source": self.source}
+                "phase_lag_max": self.phase_lag_max, "source": self.source,
+                "reference": None if self.reference is None else [list(self.reference[0]), list(self.reference[1]),
+                                                                  self.reference[2]]}
 
 
 @dataclass(frozen=True)
