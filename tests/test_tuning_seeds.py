@@ -248,6 +248,10 @@ def test_as_robust_as_a_rule_on_every_corner():
             assert mine["Ms"] <= its["Ms"] * 1.003, (b0, L)
             assert mine["noise_gain"] <= its["noise_gain"] * 1.003, (b0, L)
     assert set(bounds) == set(o["corners"])
+    bc = o["binding_corner"]
+    for text in o["binding"]:  # the binding corner's own figures against its own bounds
+        if text.startswith("Ms ("):
+            assert f"{o['corners'][bc]['Ms']:.4g}" in text and f"{bounds[bc]['Ms']:g}" in text, (bc, text)
     assert d.evaluation.sim.IAE_d <= evaluate(model, rule).sim.IAE_d
     with pytest.raises(SpecError, match="as_robust_as"):
         DesignProblem(model, ReferenceModel.from_settling(10.0, order=1), as_robust_as="Kp=1")

@@ -270,7 +270,9 @@ def design_ude_opt(problem: DesignProblem):
     feasible = res.feasible and not any(failures.values())
     slack = {name: m.ms / user_ms for name, m in checks.items()}
     binding_corner = max(slack, key=slack.__getitem__)
-    binding = _binding(checks[binding_corner], reported)
+    f_ms, f_ng = factors.get(binding_corner, (1.0, 1.0))  # as_robust_as: that corner's own figures and bounds
+    binding = _binding(_unscaled(checks, factors)[binding_corner],
+                       replace(reported, ms_max=user_ms * f_ms, noise_max_V=None if user_noise is None else user_noise * f_ng))
     # A given seed (e.g. a rule's gains) that does not meet the bounds over the model's uncertainty (the box,
     # the unmodelled bound) is no yardstick: "never worse than the best feasible seed" does not cover it. Say so.
     seeds_infeasible = [{"name": name, "failures": {"nominal": ["unstable"]}} for name in unstable_given]
