@@ -13,7 +13,7 @@ from assistant.params import ParamClient
 from assistant.vehicles.px4.flight import Px4Flight, Px4FlightError, Px4Plan, Px4Record, Px4Test
 from assistant.vehicles.px4.ident import RateFit, expected_fit, fit_rate, torque_step_equivalent
 from assistant.vehicles.px4.peer import Px4NotFound, Px4Peer, find_px4
-from assistant.vehicles.px4.ulog import LogDownload, download_latest, read_records
+from assistant.vehicles.px4.ulog import LogDownload, download_records
 from testkit.peers import find_peer, requires
 from testkit.zygote import run as cli_run
 
@@ -85,14 +85,14 @@ def fly(tmp: Path, axes: tuple[str, ...] = ("roll",), *, speed: float = 5.0, pla
         wall = time.monotonic() - w0
         ct_after = client.get_many(sorted(flight.ct_original))
         armed = link.wait("HEARTBEAT", timeout=5.0).base_mode & 128
-        dl = download_latest(link, tmp / "flight.ulg") if error is None else None
+        dl, records = download_records(link, tmp / "flight.ulg", tests, sleep=flight.sleep) if error is None else (None, {})
         run = FlightRun(speed=speed, instance=peer.instance, tests=tests, phases=list(flight.phases),
                         airborne_s=flight.flight_s, flight_wall_s=wall, hover_thrust=flight.hover_thrust, download=dl,
                         armed_read=armed_read, ct_original=dict(flight.ct_original), ct_after=ct_after,
                         armed_after=bool(armed), problems=list(flight.problems), error=error)
     if dl is None:
         return run
-    run.records = read_records(dl.path, tests)
+    run.records = records
     for axis, rec in run.records.items():
         run.fits[axis] = fit_rate(rec)
         run.expected[axis] = expected_fit(rec)

@@ -64,6 +64,18 @@ class Watcher:
         self.conn.close()
 
 
+def _claim(proxy: FaultProxy) -> None:
+    """One HEARTBEAT through the proxy at once: PX4's GCS link answers the first address that sends to it for the
+    rest of its life (the peer README), so the proxy's vehicle side takes it before anything else can."""
+    import socket
+
+    mav = mavutil.mavlink.MAVLink(None, srcSystem=255)
+    packet = mav.heartbeat_encode(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                  mavutil.mavlink.MAV_STATE_ACTIVE).pack(mav)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(packet, ("127.0.0.1", proxy.client_port))
+
+
 def _same(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
 
@@ -75,13 +87,15 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
         set_datalink_failsafe(peer)
         watcher = Watcher(API_PORT_BASE + peer.instance, lifetime_s=800.0)
         proxy = FaultProxy(vehicle=("127.0.0.1", GCS_PORT_BASE + peer.instance), lifetime=800.0)
+        _claim(proxy)
         cut: dict[str, float] = {}
         lines: list[str] = []
         chunks: list[str] = []
         try:
             # --ms-max 3: at the default 1.4 nothing beats PX4's defaults and no gains would be pushed (docs/px4.md)
             proc = CliProcess(["tune", "--connect", f"udpout:127.0.0.1:{proxy.client_port}", "--yes", "--json",
-                               "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path)],
+                               "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path),
+                               "--connect-timeout", "30"],
                               cwd=str(ROOT))
 
             def watch() -> None:  # the cut starts on mavtune's own phase line: the new gains are on the vehicle
@@ -106,7 +120,7 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
             proxy.close()
             watcher.close()
         err = "".join(lines)
-        assert cut, f"the session never reached its re-test: {err[-2000:]}"
+        assert cut, f"the session never reached its re-test (proxy {proxy.counters()}): {err[-2000:]}"
         assert "Traceback" not in err, err[-2000:]
         out = json.loads("".join(chunks))
         assert out["state"] == "aborted" and rc != 0, (out["state"], err[-1500:])

@@ -172,9 +172,10 @@ class Unmodelled:
             raise SpecError(f"bound must be the identification's unmodelled dict, got {type(bound).__name__}")
         w = bound.get("weight") is not None
         ref = None
-        tau, lags, L_ref = bound.get("reference_lag"), bound.get("reference_lags"), bound.get("reference_L")
-        if reference and bound.get("significant") and all(isinstance(v, (int, float)) and not isinstance(v, bool)
-                                                           for v in (tau, lags, L_ref)) and tau > 0 and lags >= 1:
+        raw = [bound.get(k) for k in ("reference_lag", "reference_lags", "reference_L")]
+        nums = [float(v) for v in raw if isinstance(v, (int, float)) and not isinstance(v, bool)]
+        if reference and bound.get("significant") and len(nums) == 3 and nums[0] > 0 and nums[1] >= 1:
+            tau, lags, L_ref = nums
             k = float(bound.get("gain_ratio") or 1.0)
             den = np.polymul(np.asarray(model.den, dtype=float), np.poly(np.full(int(lags), -1.0 / tau)) * tau ** int(lags))
             ref = (tuple(k * float(c) for c in model.num), tuple(float(c) for c in den), max(float(L_ref), 0.0))

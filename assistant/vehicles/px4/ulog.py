@@ -13,7 +13,7 @@ client-side ones.
 from __future__ import annotations
 
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -24,7 +24,7 @@ from assistant.link import Link
 from assistant.log_download import LogClient, LogEntry, TransferStats
 from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Record, Px4Test
 
-__all__ = ["LogDownload", "download_latest", "read_records", "Px4LogError", "TOPICS"]
+__all__ = ["LogDownload", "download_latest", "download_records", "read_records", "Px4LogError", "TOPICS"]
 
 TOPICS = ("vehicle_torque_setpoint", "vehicle_angular_velocity", "vehicle_rates_setpoint", "vehicle_attitude",
           "vehicle_attitude_setpoint", "actuator_motors")
@@ -137,6 +137,43 @@ def _first_after(t: np.ndarray, mask: np.ndarray, t_from: float, t_to: float) ->
     return float(t[sel[0]]) if sel.size else None
 
 
+#: How far before the end of a test's measured part (its torque step, else its step's return) the log's torque
+#: set-points may end, s: a few samples at 250 Hz.
+_COVER_TOL_S = 0.05
+
+
+def download_records(link: Link, path: str | Path, tests: Mapping[str, Px4Test], *, settle: bool = True,
+                     attempts: int = 4, wait_s: float = 2.0,
+                     sleep: Callable[[float], object] | None = None) -> tuple[LogDownload, dict[str, Px4Record]]:
+    """Download the newest log and cut each test's record from it, fetching again while it does not cover them.
+
+    PX4's logger writes from a buffer: on a loaded host the last test may not be in the file yet, armed or just
+    landed (a stalled logger passes the size-settled check; seen at a load average of ~20). Between tries
+    ``LOG_REQUEST_END`` is sent (PX4 builds its log list when its log handler is idle, and a listing that still
+    shows an older log as the newest fails the same way) and ``wait_s`` passes (``sleep``: the caller's, in
+    vehicle time; default wall clock).
+
+    Raises
+    ------
+    Px4LogError
+        The last try's error (no log, a missing topic, a test not covered).
+    TimeoutError
+        A transfer did not finish.
+    """
+    if attempts < 1:
+        raise ValueError(f"attempts must be >= 1, got {attempts!r}")
+    for attempt in range(attempts):
+        got = download_latest(link, path, settle=settle)
+        try:
+            return got, read_records(path, tests)
+        except Px4LogError:
+            if attempt == attempts - 1:
+                raise
+            LogClient(link).end_transfer()
+            (sleep or time.sleep)(wait_s)
+    raise AssertionError("unreachable")
+
+
 def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px4Record]:
     """Each flown test's record from the ULog at ``path``, at the rate-controller output's rate.
 
@@ -179,6 +216,12 @@ def read_records(path: str | Path, tests: Mapping[str, Px4Test]) -> dict[str, Px
     for axis, test in tests.items():
         k = _AXIS_INDEX[axis]
         sel = (t_u >= test.t0) & (t_u <= test.t_end)
+        used_end = test.t_off  # the torque step's end (else the return's): the recovery after it is not measured
+        if t_u.size and (t_u[0] > test.t0 or t_u[-1] < used_end - _COVER_TOL_S) and sel.sum() >= 50:
+            # a log that ends inside the measured test (the logger's buffer not yet in the file): a record cut
+            # from it is a fragment whose fit can come out with any gain (negative ones seen); fetched again instead
+            raise Px4LogError(f"{path}: the log covers the {axis} test only in part ({test.t0:.2f}..{test.t_end:.2f} s; "
+                              f"it holds {t_u[0]:.2f}..{t_u[-1]:.2f} s)")
         if sel.sum() < 50:
             raise Px4LogError(f"{path}: the log does not cover the {axis} test ({test.t0:.2f}..{test.t_end:.2f} s; "
                               f"it holds {t_u[0]:.2f}..{t_u[-1]:.2f} s)" if t_u.size else

@@ -21,7 +21,6 @@ from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import Any
 
-from assistant.log_download import LogClient
 from assistant.link import Link, LinkError
 from assistant.params import GainSets, ParamError
 from assistant.recorder import McapRecorder, record_axis_test
@@ -29,7 +28,7 @@ from assistant.vehicles.base import LinkFailsafe
 from assistant.vehicles.cascade_vehicle import CascadeVehicle
 from assistant.vehicles.px4.flight import DISTURB_ROTORS, Px4Flight, Px4FlightError, Px4Plan
 from assistant.vehicles.px4.parameters import CONTEXT
-from assistant.vehicles.px4.ulog import Px4LogError, download_latest, read_records
+from assistant.vehicles.px4.ulog import Px4LogError, download_records
 
 __all__ = ["Px4Vehicle", "TEST_PARAMS"]
 
@@ -228,25 +227,10 @@ class Px4Vehicle(CascadeVehicle):
         # Retried on an idle machine with two short tries (LOG_REQUEST_END and a fresh listing between): in a
         # tune the request at an offset went unanswered in 2 runs of 2, though a scripted arm-hold-step
         # sequence was served; the whole log (13-17 MB) then came in 14-24 s.
-        previous: str | Path | None = None
-        for attempt in range(4):
-            try:
-                got = download_latest(self.link, path, settle=not self.airborne, previous=previous)
-            except (Px4LogError, TimeoutError) as exc:
-                raise Px4FlightError(f"the flight's ULog could not be downloaded: {exc}") from exc
-            try:
-                records = read_records(path, tests)
-                break
-            except Px4LogError:
-                # PX4's logger writes from a buffer: on a loaded host the last test may not be in the file yet,
-                # armed or just landed (a stalled logger passes the size-settled check; seen at a load average
-                # of ~20): wait and fetch the bytes written since (a log is only appended to)
-                if attempt == 3:
-                    raise
-                # LOG_REQUEST_END before listing again: PX4 builds its log list when its log handler is idle,
-                # and a listing that still shows the previous flight's log as the newest gives this error too
-                LogClient(self.link).end_transfer()
-                flight.sleep(2.0)
+        try:
+            got, records = download_records(self.link, path, tests, settle=not self.airborne, sleep=flight.sleep)
+        except (Px4LogError, TimeoutError) as exc:
+            raise Px4FlightError(f"the flight's ULog could not be downloaded and read: {exc}") from exc
         self.downloads.append({"path": str(path), "bytes": got.entry.size, "wall_s": got.stats.wall_s,
                                "airborne": self.airborne})
         return records
