@@ -159,7 +159,9 @@ class Px4Vehicle(CascadeVehicle):
         In the air the vehicle waits in Hold while the log so far is downloaded (PX4 serves a log it
         is still writing) and mavtune computes; with ``land_between`` it lands after each test and
         takes off again for the next (the log of a landed flight is whole). After the session's
-        re-test it lands before the download in any case (nothing is flown after it).
+        re-test it lands before the download in any case (nothing is flown after it; with ``--sequential`` the
+        next axis's test takes off again). An axis whose first-test data fail the pipeline's check
+        (``quality``) is flown once more before the landing.
         """
         flight = self._flight()
         axes = list(axes)
