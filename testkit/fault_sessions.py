@@ -20,12 +20,16 @@ from __future__ import annotations
 
 import json
 import struct
+import subprocess
+import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 
 from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
 from testkit.cli_runs import run_cli
 from testkit.fuzz import HOV_NAMES, RawGcs
+from testkit.zygote import CliProcess
 
 PARAM_SET_ID = 23
 # The design is not what these sessions test (test_e2e_tune and the tuning tests cover it): the
@@ -134,3 +138,52 @@ def restore_from_backup(port: int, out, log_dir: Path, original: dict) -> None:
                   timeout=60, cwd=log_dir)
     assert run.returncode == 0, run.stderr[-1500:]
     assert read_vehicle(port) == original
+
+
+@dataclass
+class CutRun:
+    """A ``mavtune tune`` child whose link was cut at its re-test: exit code, its output, when the cut began."""
+
+    rc: int | None
+    stdout: str
+    stderr: str
+    cut: dict[str, float] = field(default_factory=dict)  # {"wall": monotonic s of the cut}; empty: never cut
+
+
+def tune_cut_at_retest(args: list[str], proxy, cut_s: float | None, *, cwd: str, timeout: float) -> CutRun:
+    """Run ``mavtune <args>`` (a tune through ``proxy``) and cut the link for ``cut_s`` s (``None``: for good) when it
+    prints its ``re-test`` phase line: a vehicle event (the new gains are on the vehicle), not a wall-clock guess.
+
+    Each pipe has its own reader thread (``communicate()`` would race the watcher for stderr); a child still
+    running after ``timeout`` wall s is killed.
+    """
+    proc = CliProcess(args, cwd=cwd)
+    out = CutRun(rc=None, stdout="", stderr="")
+    lines: list[str] = []
+    chunks: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            if not out.cut and line.rstrip().endswith(": re-test"):
+                proxy.cut(cut_s)
+                out.cut["wall"] = time.monotonic()
+
+    def read_stdout() -> None:
+        assert proc.stdout is not None
+        chunks.append(proc.stdout.read())
+
+    readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
+    for r in readers:
+        r.start()
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait()
+    for r in readers:
+        r.join(10)
+    out.rc, out.stdout, out.stderr = proc.returncode, "".join(chunks), "".join(lines)
+    return out
+

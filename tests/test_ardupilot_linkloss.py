@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import threading
 import time
 from pathlib import Path
 
@@ -26,7 +24,7 @@ from assistant.vehicles.arducopter.flight import COPTER_MODES
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from testkit.arducopter import requires_arducopter, set_gcs_failsafe
 from testkit.faultproxy import FaultProxy
-from testkit.zygote import CliProcess
+from testkit.fault_sessions import tune_cut_at_retest
 from testkit.zygote import run as cli_run
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -84,39 +82,11 @@ def _tune_with_cut(tmp_path: Path, cut_s: float | None, *extra: str):
     sitl = ArduCopterSitl(SPEEDUP, extra_args=["--serial1", f"udpclient:127.0.0.1:{proxy.vehicle_port}"]).__enter__()
     observer = Observer(sitl.connect_url)  # SERIAL0: boots the firmware
     set_gcs_failsafe(proxy.client_url, SPEEDUP)
-    proc = CliProcess(["tune", "--connect", proxy.client_url, "--yes", "--json", "--no-report", "--axes", "roll",
-                       "--log-dir", str(tmp_path), "--hover-between", *extra],  # the cut is mid-flight: never landed
-                      cwd=str(ROOT))
-    cut = {}
-    lines: list[str] = []
-
-    def watch() -> None:  # the cut starts on mavtune's own phase line: the new gains are on the vehicle
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            lines.append(line)
-            if not cut and line.rstrip().endswith(": re-test"):
-                proxy.cut(cut_s)
-                cut["wall"] = time.monotonic()
-
-    chunks: list[str] = []
-
-    def read_stdout() -> None:
-        assert proc.stdout is not None
-        chunks.append(proc.stdout.read())
-
-    readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
-    for r in readers:  # each pipe has one reader (communicate() would race the watcher for stderr)
-        r.start()
-    try:
-        proc.wait(timeout=300)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    for r in readers:
-        r.join(10)
-    stdout = "".join(chunks)
-    return {"proxy": proxy, "sitl": sitl, "observer": observer, "rc": proc.returncode, "stdout": stdout,
-            "stderr": "".join(lines), "cut": cut}
+    run = tune_cut_at_retest(["tune", "--connect", proxy.client_url, "--yes", "--json", "--no-report", "--axes", "roll",
+                              "--log-dir", str(tmp_path), "--hover-between", *extra],  # the cut is mid-flight: never landed
+                             proxy, cut_s, cwd=str(ROOT), timeout=300)
+    return {"proxy": proxy, "sitl": sitl, "observer": observer, "rc": run.rc, "stdout": run.stdout,
+            "stderr": run.stderr, "cut": run.cut}
 
 
 def _close(run) -> None:

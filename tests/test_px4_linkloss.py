@@ -28,7 +28,7 @@ from assistant.vehicles.px4.peer import Px4Peer
 from assistant.vehicles.px4.vehicle import TEST_PARAMS
 from testkit.faultproxy import FaultProxy
 from testkit.px4 import requires_px4, set_datalink_failsafe
-from testkit.zygote import CliProcess
+from testkit.fault_sessions import tune_cut_at_retest
 
 ROOT = Path(__file__).resolve().parents[1]
 pytestmark = [requires_px4, pytest.mark.timeout(900)]
@@ -88,41 +88,18 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
         watcher = Watcher(API_PORT_BASE + peer.instance, lifetime_s=800.0)
         proxy = FaultProxy(vehicle=("127.0.0.1", GCS_PORT_BASE + peer.instance), lifetime=800.0)
         _claim(proxy)
-        cut: dict[str, float] = {}
-        lines: list[str] = []
-        chunks: list[str] = []
         try:
             # --ms-max 3: at the default 1.4 nothing beats PX4's defaults and no gains would be pushed (docs/px4.md)
-            proc = CliProcess(["tune", "--connect", f"udpout:127.0.0.1:{proxy.client_port}", "--yes", "--json",
-                               "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path),
-                               "--connect-timeout", "30"],
-                              cwd=str(ROOT))
-
-            def watch() -> None:  # the cut starts on mavtune's own phase line: the new gains are on the vehicle
-                assert proc.stderr is not None
-                for line in proc.stderr:
-                    lines.append(line)
-                    if not cut and line.rstrip().endswith(": re-test"):
-                        proxy.cut(CUT_WALL_S)
-                        cut["wall"] = time.monotonic()
-
-            def read_stdout() -> None:
-                assert proc.stdout is not None
-                chunks.append(proc.stdout.read())
-
-            readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
-            for r in readers:  # one reader per pipe
-                r.start()
-            rc = proc.wait(timeout=780)
-            for r in readers:
-                r.join(10)
+            run = tune_cut_at_retest(["tune", "--connect", f"udpout:127.0.0.1:{proxy.client_port}", "--yes", "--json",
+                                      "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path),
+                                      "--connect-timeout", "30"], proxy, CUT_WALL_S, cwd=str(ROOT), timeout=780)
         finally:
             proxy.close()
             watcher.close()
-        err = "".join(lines)
+        cut, rc, err = run.cut, run.rc, run.stderr
         assert cut, f"the session never reached its re-test (proxy {proxy.counters()}): {err[-2000:]}"
         assert "Traceback" not in err, err[-2000:]
-        out = json.loads("".join(chunks))
+        out = json.loads(run.stdout)
         assert out["state"] == "aborted" and rc != 0, (out["state"], err[-1500:])
         # PX4's own failsafe landed it: AUTO.LAND while the link was cut (nobody but the firmware could command it)
         during = [(main, sub, armed) for wall, main, sub, armed in watcher.beats if cut["wall"] < wall < cut["wall"] + CUT_WALL_S]
