@@ -216,8 +216,9 @@ def main() -> int:
         models = rate_plants(out)
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
-        ms_at = min(margins_on(models, a, at_values)["Ms"] for a in AXES)
-        noise_at = min(margins_on(models, a, at_values)["noise"] for a in AXES)
+        at_margins = [margins_on(models, a, at_values) for a in AXES]
+        ms_at = min(m["Ms"] for m in at_margins)
+        noise_at = min(m["noise"] for m in at_margins)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s {out.get('airborne_phases')}, tests "
               f"{out['vehicle_test_s']:.1f} s; the autotune's Ms {ms_at:.3f}, noise gain {noise_at:.3f}", flush=True)
         matched = ["--ms-max", f"{ms_at:.4f}", "--noise-max", f"{noise_at:.4f}"]

@@ -39,6 +39,13 @@ def sqrt_controller(error: float, p: float, accel: float, dt: float) -> float:
 
 
 @njit(cache=True)
+def _biquad_step(x: float, c: np.ndarray, s1: float, s2: float) -> tuple[float, float, float]:
+    """One sample of the biquad ``c = (b0, b1, b2, a1, a2)``, direct form II transposed: ``(y, s1, s2)``."""
+    y = c[0] * x + s1
+    return y, c[1] * x - c[3] * y + s2, c[2] * x - c[4] * y
+
+
+@njit(cache=True)
 def step_loop(n: int, dt: float, nd: int, ad: float, bd: float, sqrt_loop: bool, sq_accel: float,
               tgt_a: np.ndarray, tgt_rate_a: np.ndarray, dmask: np.ndarray, at: float, ae: float, adf: float,
               gyro: np.ndarray, has_gyro: bool, plant_filter: np.ndarray, has_plant_filter: bool, al: float,
@@ -53,8 +60,6 @@ def step_loop(n: int, dt: float, nd: int, ad: float, bd: float, sqrt_loop: bool,
     Returns -1, or the sample at which the angle left ±10 rad or stopped being finite (the caller
     raises; the arrays are not complete then).
     """
-    b_0, b_1, b_2, a_1, a_2 = gyro[0], gyro[1], gyro[2], gyro[3], gyro[4]
-    p_0, p_1, p_2, q_1, q_2 = plant_filter[0], plant_filter[1], plant_filter[2], plant_filter[3], plant_filter[4]
     queue = np.zeros(nd + 1)  # a ring: the output of nd + 1 samples ago comes out
     head = 0
     theta = omega = u_lag = 0.0
@@ -64,9 +69,7 @@ def step_loop(n: int, dt: float, nd: int, ad: float, bd: float, sqrt_loop: bool,
     finite_scale = math.isfinite(scale)
     for k in range(n):
         if has_gyro:
-            om_f = b_0 * omega + x1
-            x1 = b_1 * omega - a_1 * om_f + x2
-            x2 = b_2 * omega - a_2 * om_f
+            om_f, x1, x2 = _biquad_step(omega, gyro, x1, x2)
         else:
             om_f = omega
         if sqrt_loop:
@@ -95,9 +98,7 @@ def step_loop(n: int, dt: float, nd: int, ad: float, bd: float, sqrt_loop: bool,
         head = head + 1 if head < nd else 0
         u_lag += al * (delayed - u_lag)
         if has_plant_filter:
-            v = p_0 * u_lag + y1
-            y1 = p_1 * u_lag - q_1 * v + y2
-            y2 = p_2 * u_lag - q_2 * v
+            v, y1, y2 = _biquad_step(u_lag, plant_filter, y1, y2)
         else:
             v = u_lag
         omega = ad * omega + bd * v
@@ -113,6 +114,6 @@ def warm_up() -> None:
     """Compile (or load from numba's cache) the loop now, e.g. on the ground before a flight, not in it."""
     z = np.zeros(2)
     coef = np.array([1.0, 0.0, 0.0, 0.0, 0.0])
-    for sqrt_loop, d_meas, first in ((True, False, True), (False, True, False)):
-        step_loop(2, 0.0025, 1, 1.0, 0.0, sqrt_loop, 1.0, z, z, z, 1.0, 1.0, 1.0, coef, True, coef, False, 1.0,
-                  0.1, 0.1, 0.0, 0.0, 0.5, 10.0, 4.5, d_meas, first, math.inf, np.zeros(2), np.zeros(2), np.zeros(2))
+    # one call compiles the one signature (the flags are run-time values, not types)
+    step_loop(2, 0.0025, 1, 1.0, 0.0, True, 1.0, z, z, z, 1.0, 1.0, 1.0, coef, True, coef, False, 1.0,
+              0.1, 0.1, 0.0, 0.0, 0.5, 10.0, 4.5, False, True, math.inf, np.zeros(2), np.zeros(2), np.zeros(2))
