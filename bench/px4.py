@@ -11,8 +11,9 @@ user lives through: mavtune's compute in the air costs its wall seconds, at spee
    the ULog and computes, landed before the re-test's download; ``--land-between``: it lands after each
    test). Airborne = the sum of its flights, take-off command to disarm, with its phases.
 3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on mavtune's
-   identified rate plants (the smaller of roll's and pitch's each): the comparison at equal robustness and
-   equal noise gain.
+   identified rate plants (the smaller of roll's and pitch's each), measured as mavtune holds them: the Ms
+   over the identified box its refinement holds the margins on (``rate_box``), the noise gain on the plant;
+   the comparison at equal robustness and equal noise gain.
 4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
    CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
    each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one
@@ -116,17 +117,24 @@ def run_mavtune(speed: float, log_dir: Path, extra: list[str]) -> dict[str, Any]
     return {"out": out, "gains": gains, "wall_s": wall}
 
 
-def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str, float]) -> dict[str, float]:
+def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str, float],
+               boxes: dict[str, Any] | None = None) -> dict[str, float]:
     """Ms, PM, GM and the noise gain of PX4's cascade with ``values`` on the identified rate plant of ``axis``
     (with its motor lag when identified; discrete, loop rate). ``noise``: ``tuning.cascade.noise_gain``,
-    torque set-point per rad/s of gyro noise at its worst frequency."""
+    torque set-point per rad/s of gyro noise at its worst frequency. ``Ms_box``: the largest Ms over the plant and
+    the corners of ``boxes[axis]`` (the identified box mavtune's refinement held its Ms on; the plant's Ms without one).
+    """
+    from assistant.vehicles.cascade_session import box_plants
     from assistant.vehicles.px4.firmware import PX4_FIRMWARE
     from tuning import cascade
 
     g = PX4_FIRMWARE.to_gains(axis, values)
     form = PX4_FIRMWARE.form(axis, values)
     m = cascade.margins(models[axis], g, form, discrete=True)
-    return {"Ms": float(m.Ms), "PM_deg": float(m.PM_deg), "GM": float(m.GM),
+    box = (boxes or {}).get(axis)
+    corners = box_plants(models[axis], box) if box is not None else ()
+    ms_box = max([float(m.Ms), *(float(cascade.margins(q, g, form, discrete=True).Ms) for q in corners)])
+    return {"Ms": float(m.Ms), "Ms_box": ms_box, "PM_deg": float(m.PM_deg), "GM": float(m.GM),
             "noise": cascade.noise_gain(models[axis], g, form)}
 
 
@@ -139,6 +147,16 @@ def rate_plants(out: dict[str, Any]) -> dict[str, dict[str, float]]:
         models[a] = ({k: float(plant[k]) for k in ("b0", "a0", "L", "lag") if k in plant} if plant else
                      {k: float(o["model"][k]) for k in ("b0", "a0", "L")})
     return models
+
+
+def rate_boxes(out: dict[str, Any]) -> dict[str, Any]:
+    """The identified box per axis that mavtune's refinement held its margins on (``rate_box``), where it had one."""
+    boxes = {}
+    for a in AXES:
+        box = (((out["axes"][a].get("design") or {}).get("px4") or {}).get("rate_box"))
+        if box is not None:
+            boxes[a] = (tuple(box[0]), tuple(box[1]))
+    return boxes
 
 
 def run_compare(speed: float, sets: dict[str, dict[str, float]]) -> dict[str, Any]:
@@ -216,11 +234,14 @@ def main() -> int:
         models = rate_plants(out)
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
-        at_margins = [margins_on(models, a, at_values) for a in AXES]
-        ms_at = min(m["Ms"] for m in at_margins)
+        # the autotune's robustness as mavtune holds it (--ms-max over the identified box, --noise-max on the plant),
+        # so the matched run is not more robust than the gains it is compared with (nominal Ms 2.12 for 2.52 before)
+        at_margins = [margins_on(models, a, at_values, rate_boxes(out)) for a in AXES]
+        ms_at = min(m["Ms_box"] for m in at_margins)
         noise_at = min(m["noise"] for m in at_margins)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s {out.get('airborne_phases')}, tests "
-              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms {ms_at:.3f}, noise gain {noise_at:.3f}", flush=True)
+              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms {ms_at:.3f} over the identified box (nominal "
+              f"{min(m['Ms'] for m in at_margins):.3f}), noise gain {noise_at:.3f}", flush=True)
         matched = ["--ms-max", f"{ms_at:.4f}", "--noise-max", f"{noise_at:.4f}"]
         mt_ms = (saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else
                  run_mavtune(args.speed, Path(tmp), flags + matched))
@@ -238,15 +259,15 @@ def main() -> int:
     for axis in AXES:
         for name, values in sets.items():
             s = cmp_["scores"][name][axis]
-            m = margins_on(models, axis, {**defaults, **values})
+            m = margins_on(models, axis, {**defaults, **values}, rate_boxes(out))
             rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
                          "IAE_d": s["IAE_d"], **m, "airborne_s": airborne[name]})
-    print(f"\n{'axis':6} {'gains':26} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'PM deg':>7} "
+    print(f"\n{'axis':6} {'gains':26} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'Ms box':>6} {'PM deg':>7} "
           f"{'GM':>6} {'noise':>6} {'airborne s':>10}")
     for r in rows:
         a = "-" if r["airborne_s"] is None else f"{r['airborne_s']:.1f}"
         print(f"{r['axis']:6} {r['gains']:26} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
-              f"{r['Ms']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {r['noise']:6.3f} {a:>10}")
+              f"{r['Ms']:6.3f} {r['Ms_box']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {r['noise']:6.3f} {a:>10}")
     losses = []
     for axis in AXES:
         ref = next(r for r in rows if r["axis"] == axis and r["gains"] == "autotune")
@@ -254,7 +275,7 @@ def main() -> int:
             if r["axis"] != axis or not r["gains"].startswith("mavtune"):
                 continue
             for key, label in (("IAE", "step IAE"), ("IAE_d", "disturbance IAE_d"), ("overshoot_pct", "overshoot %"),
-                               ("noise", "noise gain"), ("Ms", "Ms")):
+                               ("noise", "noise gain"), ("Ms_box", "Ms over the box")):
                 if r[key] > ref[key] * (1.03 if key in ("noise", "Ms") else 1.0):  # the bounds' 3 %
                     losses.append(f"{axis} {r['gains']}: {label} {r[key]:.4g} vs the autotune's {ref[key]:.4g} "
                                   f"(+{100 * (r[key] / ref[key] - 1):.0f} %)")

@@ -123,6 +123,7 @@ class CascadePipeline:
     designs: dict[str, Any] = field(default_factory=dict)
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
+    held_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)  # the box the refinement held
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant, FOPTD, lag fit's box or None)
 
     def __post_init__(self) -> None:
@@ -329,6 +330,8 @@ class CascadePipeline:
                                     "fit_error": mapping.fit_error,
                                     "refined": None if refined is None else refined.to_dict(),
                                     "rate_plant": dict(self.rate_models[axis]),
+                                    "rate_box": ([list(v) for v in self.held_boxes[axis]] if axis in self.held_boxes
+                                                 else None),
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
@@ -357,7 +360,8 @@ class CascadePipeline:
             # the lag model's own 95 % intervals (relative b0, shift of L), else the design model's
             b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
                                                      (l_lo - float(model.L), l_hi - float(model.L))))
-            plants = tuple({**rate, "b0": rate["b0"] * b, "L": max(0.0, rate["L"] + dl)} for b in b_rel for dl in l_sh)
+            self.held_boxes[axis] = (tuple(b_rel), tuple(l_sh))
+            plants = box_plants(rate, (b_rel, l_sh))
         test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
         try:
@@ -489,6 +493,17 @@ def cascade_gate(design: Any, given: Mapping[str, Any] | None = None, *, dm_floo
     return Constraints(pm_min_deg=pm, dm_min_s=dm_floor_s if dm is None else float(dm),
                        gm_min=float(given["gm_min"]) if given.get("gm_min") is not None else 1.0,
                        ms_max=float(given["ms_max"]) if given.get("ms_max") is not None else None)
+
+
+def box_plants(rate: Mapping[str, float], box: Any) -> tuple[dict[str, float], ...]:
+    """The corners of a rate plant's uncertainty box: ``box`` = ``((b0 ratio lo, hi), (L shift lo, hi))``.
+
+    The plants the refinement holds the margins on (b0 scaled, the delay shifted, never below 0 s);
+    ``rate_box`` in a design's JSON is the box it held.
+    """
+    (b_lo, b_hi), (l_lo, l_hi) = box
+    return tuple({**rate, "b0": float(rate["b0"]) * b, "L": max(0.0, float(rate["L"]) + dl)}
+                 for b in (b_lo, b_hi) for dl in (l_lo, l_hi))
 
 
 def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[str, Any], angles: Mapping[str, Any],

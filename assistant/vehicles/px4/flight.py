@@ -376,8 +376,17 @@ class Px4Flight:
                                         "COM_DL_LOSS_T", DLL_ACTIONS)
 
     def set_mode(self, main: int, sub: int = 0, timeout_s: float = 3.0) -> None:
-        """MAV_CMD_DO_SET_MODE (custom) and wait for the HEARTBEAT to show it."""
-        self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(main), float(sub)], timeout=0.5)
+        """MAV_CMD_DO_SET_MODE (custom); done when PX4 accepts it, else when the HEARTBEAT shows the mode.
+
+        PX4's commander answers ACCEPTED only for a transition it made (a refused one is
+        TEMPORARILY_REJECTED), and its HEARTBEAT comes at a fixed 1 Hz (SET_MESSAGE_INTERVAL
+        for it is refused): waiting for the HEARTBEAT cost 0.5 s per switch on average.
+        """
+        try:
+            self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(main), float(sub)], timeout=0.5)
+            return
+        except LinkTimeoutError:  # the ACK lost on a loaded link: the HEARTBEAT tells
+            pass
         want = custom_mode(main, sub)
         self._wait_for(f"mode {main}.{sub}", lambda: self.telemetry.mode == want, timeout_s)
 
@@ -419,7 +428,7 @@ class Px4Flight:
                               lambda: self.telemetry.mode == HOLD_MODE and self.telemetry.rel_alt >= 0.9 * altitude_m,
                               timeout_s)
 
-    def measure_hover(self, duration_s: float = 2.0) -> float:
+    def measure_hover(self, duration_s: float = 1.0) -> float:
         """Mean ATTITUDE_TARGET thrust over ``duration_s`` in Hold (normalized); stored as ``hover_thrust``."""
         t0 = self.now()
         self.sleep(duration_s)
@@ -534,7 +543,11 @@ class Px4Flight:
         self.phase("offboard")
         self.position_hold()
         self.stream(lead_s)
-        self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(_MAIN_OFFBOARD), 0.0], timeout=0.5)
+        try:  # ACCEPTED: PX4 is in OFFBOARD (see set_mode); each test checks that its set-points are followed
+            self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(_MAIN_OFFBOARD), 0.0], timeout=0.5)
+            return
+        except LinkTimeoutError:
+            pass
         t_end = self.now() + 3.0
         while self.telemetry.mode != OFFBOARD_MODE:
             if self.now() > t_end:
