@@ -80,9 +80,16 @@ class LogClient:
         ``LOG_REQUEST_LIST`` sends before giving up. Default 5.
     depth : int, optional
         Hole requests sent at once per round. Default 16.
+    window : int or None, optional
+        Most bytes one request asks for (a hole is asked for in pieces of this size); a round ends
+        as soon as its pieces have come. ``None``: a hole in one request. Default None. PX4 serves
+        one request at a time and, asked for a whole log at once, sends faster than it can keep
+        up: its holes cost re-request rounds (measured in Hold: 2.6 MB in 3.5 s in one request,
+        in 1.4-2.2 s in pieces of 360 kB, one at a time).
     """
 
-    def __init__(self, link: Link, *, reply_timeout: float = 1.0, retries: int = 5, depth: int = 16) -> None:
+    def __init__(self, link: Link, *, reply_timeout: float = 1.0, retries: int = 5, depth: int = 16,
+                 window: int | None = None) -> None:
         if not reply_timeout > 0:
             raise ValueError(f"reply_timeout must be > 0 s, got {reply_timeout!r}")
         if int(retries) != retries or retries < 1:
@@ -92,7 +99,10 @@ class LogClient:
         self.link = link
         self.reply_timeout = float(reply_timeout)
         self.retries = int(retries)
+        if window is not None and (int(window) != window or window < DATA_LEN):
+            raise ValueError(f"window must be an integer >= {DATA_LEN} bytes or None, got {window!r}")
         self.depth = int(depth)
+        self.window = None if window is None else int(window) // DATA_LEN * DATA_LEN
         self.rtt_s: float | None = None  # request -> first LOG_DATA, smoothed
 
     # --- listing ---------------------------------------------------------------
@@ -176,23 +186,26 @@ class LogClient:
                                            f"after {timeout:g} s ({stats.rounds} rounds)")
                 stats.rounds += 1
                 sent = time.monotonic()
-                for a, b in holes[: self.depth]:
+                pieces = _pieces(holes, self.window)[: self.depth]
+                for a, b in pieces:
                     self.link.send(enc.log_request_data_encode(self.link.target_system, self.link.target_component,
                                                                log_id, a, b - a))
                     stats.requests += 1
-                end = self._receive(sub, blocks, ofs, end, sent, deadline, stats)
+                end = self._receive(sub, blocks, ofs, end, sent, deadline, stats, pieces)
         data = b"".join(blocks[k] for k in sorted(blocks) if ofs <= k < end)
         stats.wall_s = time.monotonic() - t0
         return data[: end - ofs], stats
 
     def _receive(self, sub: Any, blocks: dict[int, bytes], ofs: int, end: int, sent: float, deadline: float,
-                 stats: TransferStats) -> int:
-        """Collect LOG_DATA until the range is whole or the transfer goes idle; returns the (maybe shortened) end."""
+                 stats: TransferStats, pieces: list[tuple[int, int]]) -> int:
+        """Collect LOG_DATA until the requested ``pieces`` are whole or the transfer goes idle; returns the
+        (maybe shortened) end of the range."""
         first = True
         idle = self.reply_timeout if self.rtt_s is None else max(self.reply_timeout / 2, 3 * self.rtt_s)
         last = time.monotonic()
-        # blocks still missing, counted (recomputing the holes for every LOG_DATA is quadratic)
-        missing = sum(1 for k in range(ofs, end, DATA_LEN) if k not in blocks)
+        # blocks of the pieces still missing, counted (recomputing the holes for every LOG_DATA is quadratic)
+        wanted = {k for a, b in pieces for k in range(a, b, DATA_LEN) if k not in blocks}
+        missing = len(wanted)
         while missing > 0:
             wait = min(deadline, last + (self.reply_timeout * 2 if first else idle)) - time.monotonic()
             if wait <= 0:
@@ -211,7 +224,9 @@ class LogClient:
             stats.received += 1
             if msg.count == 0 or msg.count < DATA_LEN and msg.ofs + msg.count < end:
                 new_end = min(end, msg.ofs + msg.count)  # the log ends here
-                missing -= sum(1 for k in range(_ceil_block(new_end, ofs), end, DATA_LEN) if k not in blocks)
+                gone = {k for k in wanted if k >= _ceil_block(new_end, ofs)}
+                wanted -= gone
+                missing -= len(gone)
                 end = new_end
                 if msg.count == 0:
                     continue
@@ -219,7 +234,8 @@ class LogClient:
                 stats.duplicates += 1
                 continue
             blocks[msg.ofs] = bytes(msg.data[: msg.count])
-            if ofs <= msg.ofs < end and (msg.ofs - ofs) % DATA_LEN == 0:
+            if msg.ofs in wanted:
+                wanted.discard(msg.ofs)
                 missing -= 1
         return end
 
@@ -239,6 +255,13 @@ class LogClient:
 def _ceil_block(x: int, ofs: int) -> int:
     """The first block start at or after ``x`` on the grid ``ofs + k * DATA_LEN``."""
     return ofs + -(-(x - ofs) // DATA_LEN) * DATA_LEN
+
+
+def _pieces(holes: list[tuple[int, int]], window: int | None) -> list[tuple[int, int]]:
+    """``holes`` cut into requests of at most ``window`` bytes (``None``: as they are)."""
+    if window is None:
+        return list(holes)
+    return [(a, min(b, a + window)) for a0, b in holes for a in range(a0, b, window)]
 
 
 def _holes(blocks: dict[int, bytes], ofs: int, end: int) -> list[tuple[int, int]]:

@@ -209,6 +209,12 @@ class Pipeline:
         ``loop_response(axis, model, gains, omega) -> L(jω)``: the loop the vehicle runs with
         ``gains``, broken at the plant input, with the delay (the report's Bode plot). ``None``: the
         2-DOF PID of the gains on the model. Default None.
+    design_many : callable or None
+        ``design_many({axis: (model, constraints, identified)}) -> {axis: design or error}``: the
+        group's designs at once (side by side while the vehicle hovers); an error is one of the
+        axis errors ``design`` raises. ``None``: ``design`` axis by axis. Default None.
+    close : callable or None
+        ``close()`` when the session ends, whatever the outcome (e.g. stop worker processes). Default None.
     """
 
     identify: Callable[[str, Any], Any]
@@ -219,6 +225,8 @@ class Pipeline:
     measure: Callable[[str, Any], Measured]
     use_profile: Callable[[VehicleProfile], None] | None = None
     loop_response: Callable[[str, Any, Mapping[str, float], Any], Any] | None = None
+    design_many: Callable[[Mapping[str, tuple[Any, Any, Any]]], Mapping[str, Any]] | None = None
+    close: Callable[[], None] | None = None
 
 
 #: Relative tolerance of the gate on each bound: the design's own (``tuning.udeopt`` reports a design
@@ -585,6 +593,9 @@ class TuneSession:
             self._enter(Phase.DONE, self.config.axes)
         except (KeyboardInterrupt, Exception) as exc:  # noqa: BLE001 - safety: any failure restores the gains
             raise self._abort(exc) from exc
+        finally:
+            if self.pipeline.close is not None:
+                self.pipeline.close()
         self.result.elapsed_s = self.clock.now() - self._t0
         self._note_on_vehicle()
         return self.result
@@ -619,12 +630,22 @@ class TuneSession:
             self.tick()
 
         self._enter(Phase.DESIGN, self._active(group))
-        for axis in self._active(group):
+        designing = self._active(group)
+        bounds = {a: self._constraints_for(out[a].plant) for a in designing}
+        for axis in designing:
+            out[axis].constraints = bounds[axis]
+            out[axis].gate_constraints = self.config.gate_constraints
+        many = (self.pipeline.design_many({a: (out[a].plant, bounds[a], out[a].identified) for a in designing})
+                if self.pipeline.design_many is not None else None)
+        for axis in designing:
             o = out[axis]
-            o.constraints = self._constraints_for(o.plant)
-            o.gate_constraints = self.config.gate_constraints
             try:
-                o.design = self.pipeline.design(axis, o.plant, o.constraints, o.identified)
+                if many is None:
+                    o.design = self.pipeline.design(axis, o.plant, bounds[axis], o.identified)
+                elif isinstance(many[axis], BaseException):
+                    raise many[axis]
+                else:
+                    o.design = many[axis]
                 o.gains = self.vehicle.profile.gains_from_design(axis, o.design)
             except _AXIS_ERRORS as exc:
                 o.skip(f"no design: {exc}")

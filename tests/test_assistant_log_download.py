@@ -56,17 +56,19 @@ def _stream_attitude(link: Link, period_s: float) -> None:
     link.command_long(m.MAV_CMD_SET_MESSAGE_INTERVAL, [m.MAVLINK_MSG_ID_ATTITUDE, period_s * 1e6], timeout=1.0)
 
 
-@pytest.mark.parametrize("faults, seed", [
-    ({}, 1),
-    ({"loss": 0.2, "delay": 0.05, "jitter": 0.02}, 2),
-    ({"loss": 0.2, "duplicate": 0.2, "reorder": 0.2, "reorder_delay": 0.03}, 3),
+@pytest.mark.parametrize("faults, seed, window", [
+    ({}, 1, None),
+    ({"loss": 0.2, "delay": 0.05, "jitter": 0.02}, 2, None),
+    ({"loss": 0.2, "duplicate": 0.2, "reorder": 0.2, "reorder_delay": 0.03}, 3, None),
+    ({}, 4, 4500),  # in pieces of 50 LOG_DATA, one at a time (as PX4 is asked)
+    ({"loss": 0.2, "delay": 0.05, "jitter": 0.02}, 5, 4500),
 ])
-def test_download_is_the_vehicle_file_byte_for_byte(tmp_path, faults, seed):
+def test_download_is_the_vehicle_file_byte_for_byte(tmp_path, faults, seed, window):
     with SitlProcess(["--speed", "10", "--log-dir", str(tmp_path / "sitl")]) as sim:
         with FaultProxy(("127.0.0.1", sim.port), seed=seed, lifetime=150, **faults) as proxy:
             link = _link(proxy.client_url)
             try:
-                client = LogClient(link)
+                client = LogClient(link) if window is None else LogClient(link, depth=1, window=window)
                 deadline = time.monotonic() + 60.0
                 while True:  # ~10 vehicle seconds of log (disarmed: ~25 kB), however slow the machine
                     (entry,) = client.list_logs()
@@ -79,10 +81,11 @@ def test_download_is_the_vehicle_file_byte_for_byte(tmp_path, faults, seed):
     data = (tmp_path / "dl.mcap").read_bytes()
     assert len(data) == entry.size > 10_000  # over 100 LOG_DATA blocks
     assert Path(sim.log).read_bytes()[: entry.size] == data
+    pieces = 1 if window is None else -(-entry.size // window)
     if faults.get("loss"):
-        assert counters["down"]["dropped_loss"] > 0 and stats.rounds > 1  # holes were asked for again
+        assert counters["down"]["dropped_loss"] > 0 and stats.rounds > pieces  # holes were asked for again
     else:
-        assert stats.rounds == 1
+        assert stats.rounds == pieces  # a round per piece: each ends when its piece is whole, not on a timeout
 
 
 def test_a_window_of_the_growing_log_reads_as_mcap_with_every_control_step(tmp_path):

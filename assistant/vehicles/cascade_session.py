@@ -103,6 +103,10 @@ class CascadePipeline:
         When no refined gains track the set-point as well as the gains in force, refuse the axis
         (True: a re-test would be reverted, not worth its airborne time) or propose the mapped design
         with a note saying so (False: an offline proposal). Default True.
+    workers : int, optional
+        Worker processes that fit and design the axes side by side (:meth:`prefit`,
+        :meth:`design_many`) while the vehicle hovers; started here, on the ground, and stopped by
+        :meth:`close`. 0: everything in this process. Default 0.
     """
 
     vehicle: Any
@@ -124,18 +128,56 @@ class CascadePipeline:
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
     held_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)  # the box the refinement held
+    workers: int = 0
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant, FOPTD, lag fit's box or None)
+    _fit_errors: dict[int, Exception] = field(default_factory=dict, repr=False)  # id(record) -> why a worker's fit failed
+    _pool: Any = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        from tuning.cascade_loop import warm_up
-
+        if not isinstance(self.workers, int) or self.workers < 0:
+            raise ValueError(f"workers must be an integer >= 0, got {self.workers!r}")
         if self.retest_r2 is not None:
             self.vehicle.quality = self.usable
-        warm_up()  # the compiled loop loaded (or compiled once) now, on the ground, not while the vehicle hovers
-        # and the numerics' modules (imported lazily elsewhere, for a quick CLI): ~1 s of imports not spent in Hold
-        import identification.fit  # noqa: F401
-        import tuning.design  # noqa: F401
-        import tuning.udeopt  # noqa: F401
+        _warm()  # the compiled loop and the numerics' modules loaded now, on the ground, not while the vehicle hovers
+        if self.workers:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor
+
+            # spawn, not fork: this process already runs the link's threads
+            self._pool = ProcessPoolExecutor(max_workers=self.workers, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_warm)
+            for _ in range(self.workers):  # each submit with no idle worker starts one: all start now
+                self._pool.submit(int)
+            self.vehicle.prefit = self.prefit
+
+    def close(self) -> None:
+        """Stop the worker processes (nothing to do without them)."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
+            self._pool = None
+
+    def prefit(self, records: Mapping[str, Any]) -> None:
+        """Fit the rate plants of several axes' ``records`` side by side in the workers (cached, as :meth:`_fit_rate`).
+
+        A fit that fails is raised again, with its own message, where :meth:`_fit_rate` is asked for it.
+        """
+        from concurrent.futures.process import BrokenProcessPool
+
+        from identification import IdentificationError
+
+        todo = {a: r for a, r in records.items() if id(r) not in self._fits and id(r) not in self._fit_errors}
+        if self._pool is None or len(todo) < 2:
+            return
+        futures = {a: self._pool.submit(fit_rate_plant, r.to_step_data(), self.fit_lag) for a, r in todo.items()}
+        for axis, fut in futures.items():
+            rec = todo[axis]
+            try:
+                self._fits[id(rec)] = (rec, *fut.result())
+            except (IdentificationError, ValueError) as exc:
+                self._fit_errors[id(rec)] = exc
+            except BrokenProcessPool:
+                self.close()  # a worker died (e.g. out of memory): this process fits what is left
+                return
 
     def usable(self, rec: Any) -> bool:
         """Whether the rate plant fits ``rec``'s step with R² >= ``retest_r2``."""
@@ -149,7 +191,8 @@ class CascadePipeline:
 
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
-                        predict=self.predict, measure=self.measure, loop_response=self.loop_response)
+                        predict=self.predict, measure=self.measure, loop_response=self.loop_response,
+                        design_many=self.design_many if self.workers else None, close=self.close)
 
     # --- measuring -------------------------------------------------------------------------
     def _d_eq(self, rec: Any) -> float:
@@ -174,48 +217,12 @@ class CascadePipeline:
         return self.disturbance_eq[rec.axis]
 
     def _fit_rate(self, rec: Any) -> dict[str, float]:
-        """The rate plant of ``rec``'s step part (cached per record), with the actuator lag when the data show one.
-
-        The FOPTD fit ``b0/(s + a0) e^{-Ls}`` (the design's structure) takes a motor's first-order lag
-        as dead time, which is right near the crossover of slow gains and wrong for fast ones (the lag
-        costs gain as well as phase): the rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}`` is fitted too,
-        the lag by a profile over :data:`LAG_GRID_S` (the input filtered by the lag, then the FOPTD
-        fit), and kept when BIC prefers it (one parameter more). The cascade numerics (gate,
-        prediction, refinement) use that plant; the design the FOPTD.
-        """
-        from dataclasses import replace as _replace
-
-        from identification import IdentificationError, fit_axis
-
+        """The rate plant of ``rec``'s step part (:func:`fit_rate_plant`, cached per record)."""
         key = id(rec)
+        if key in self._fit_errors:
+            raise self._fit_errors[key]
         if key not in self._fits:
-            data = rec.to_step_data()
-            ident = fit_axis(data, "foptd", u_limit=None)
-            m = ident.model
-            # the fitted delay is the one after the held samples: add the hold back (the firmware's
-            # output is not held at the log's rate)
-            foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + float(ident.extra.get("hold_delay", 0.0))}
-            rate, box = dict(foptd), None
-            n = int(np.asarray(data.t).size)
-            best = (n * math.log(max(1.0 - float(ident.fit_r2), 1e-12)), 0.0, None)
-            if self.fit_lag and math.isfinite(ident.fit_r2):
-                for lag in LAG_GRID_S:
-                    try:
-                        f = fit_axis(_replace(data, u=_lagged(np.asarray(data.t), np.asarray(data.u), lag)), "foptd",
-                                     u_limit=None)
-                    except (IdentificationError, ValueError):
-                        continue
-                    bic = n * math.log(max(1.0 - float(f.fit_r2), 1e-12)) + math.log(n)
-                    if math.isfinite(bic) and bic < best[0]:
-                        best = (bic, lag, f)
-            if best[2] is not None:
-                f = best[2]
-                rate = {"b0": float(f.model.b0), "a0": float(f.model.a0),
-                        "L": float(f.model.L) + float(f.extra.get("hold_delay", 0.0)), "lag": float(best[1]),
-                        "fit_r2": float(f.fit_r2)}
-                box = ((float(f.b0_ci[0]) / float(f.model.b0), float(f.b0_ci[1]) / float(f.model.b0)),
-                       (float(f.L_ci[0]) - float(f.model.L), float(f.L_ci[1]) - float(f.model.L)))
-            self._fits[key] = (rec, ident, rate, foptd, box)
+            self._fits[key] = (rec, *fit_rate_plant(rec.to_step_data(), self.fit_lag))
         return self._fits[key][2]
 
     def measure(self, axis: str, rec: Any) -> Measured:
@@ -336,6 +343,62 @@ class CascadePipeline:
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
 
+    def design_many(self, jobs: Mapping[str, tuple[Any, Any, Any]]) -> dict[str, Any]:
+        """Each axis's :meth:`design`, side by side in the workers when there are several.
+
+        Parameters
+        ----------
+        jobs : mapping
+            Axis -> ``(model, constraints, identified)``, the arguments of :meth:`design`.
+
+        Returns
+        -------
+        dict
+            Axis -> its ``MappedDesign``, or the error (``TuningError``, ``ProfileError``,
+            ``IdentificationError``) that says why it has none; any other error is raised.
+        """
+        from concurrent.futures.process import BrokenProcessPool
+
+        from identification import IdentificationError
+        from tuning import TuningError
+
+        errors = (TuningError, ProfileError, IdentificationError)
+        out: dict[str, Any] = {}
+        if self._pool is not None and len(jobs) > 1:
+            lite = self._portable()
+            futures = {a: self._pool.submit(_design_job, lite, a, *job) for a, job in jobs.items()}
+            for axis, fut in futures.items():
+                try:
+                    md, result, mapping, mapped, box = fut.result()
+                except errors as exc:
+                    out[axis] = exc
+                    continue
+                except BrokenProcessPool:
+                    self.close()  # a worker died: the axes left are designed here
+                    break
+                self.designs[axis], self.mappings[axis], self.vehicle.mapped[axis] = result, mapping, mapped
+                if box is not None:
+                    self.held_boxes[axis] = box
+                out[axis] = md
+        for axis, (model, constraints, identified) in jobs.items():
+            if axis not in out:
+                try:
+                    out[axis] = self.design(axis, model, constraints, identified)
+                except errors as exc:
+                    out[axis] = exc
+        return out
+
+    def _portable(self) -> "CascadePipeline":
+        """A copy that a worker process can take: the vehicle reduced to what :meth:`design` reads, no pool, no caches."""
+        from copy import copy
+
+        lite = copy(self)
+        lite.vehicle = SimpleNamespace(current=dict(self.vehicle.current), plan=self.vehicle.plan, mapped={},
+                                       quality=None)
+        lite._pool, lite._fits, lite._fit_errors = None, {}, {}
+        lite.designs, lite.mappings, lite.held_boxes = {}, {}, {}
+        return lite
+
     def _refine(self, axis: str, mapping: Any, model: Any, form: Any, constraints: Any, identified: Any) -> Any:
         """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
 
@@ -360,7 +423,7 @@ class CascadePipeline:
             # the lag model's own 95 % intervals (relative b0, shift of L), else the design model's
             b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
                                                      (l_lo - float(model.L), l_hi - float(model.L))))
-            self.held_boxes[axis] = (tuple(b_rel), tuple(l_sh))
+            self.held_boxes[axis] = ((float(b_rel[0]), float(b_rel[1])), (float(l_sh[0]), float(l_sh[1])))
             plants = box_plants(rate, (b_rel, l_sh))
         test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
@@ -493,6 +556,76 @@ def cascade_gate(design: Any, given: Mapping[str, Any] | None = None, *, dm_floo
     return Constraints(pm_min_deg=pm, dm_min_s=dm_floor_s if dm is None else float(dm),
                        gm_min=float(given["gm_min"]) if given.get("gm_min") is not None else 1.0,
                        ms_max=float(given["ms_max"]) if given.get("ms_max") is not None else None)
+
+
+def fit_rate_plant(data: Any, fit_lag: bool = True) -> tuple[Any, dict[str, float], dict[str, float], Any]:
+    """The rate plant of a test's step data, with the actuator lag when the data show one.
+
+    The FOPTD fit ``b0/(s + a0) e^{-Ls}`` (the design's structure) takes a motor's first-order lag
+    as dead time, which is right near the crossover of slow gains and wrong for fast ones (the lag
+    costs gain as well as phase): the rate plant ``b0/((s + a0)(lag s + 1)) e^{-Ls}`` is fitted too
+    (with ``fit_lag``), the lag by a profile over :data:`LAG_GRID_S` (the input filtered by the lag,
+    then the FOPTD fit), and kept when BIC prefers it (one parameter more). The cascade numerics
+    (gate, prediction, refinement) use that plant; the design the FOPTD.
+
+    Returns
+    -------
+    tuple
+        ``(fit, rate plant, FOPTD, box)``: the FOPTD's ``IdentifiedAxis``, the rate plant
+        (``b0, a0, L`` and ``lag``, ``fit_r2`` when the lag is kept), the FOPTD's ``b0, a0, L``, and
+        the lag fit's 95 % box (relative b0, shift of L) or ``None``. ``L`` includes the log's hold.
+    """
+    from dataclasses import replace as _replace
+
+    from identification import IdentificationError, fit_axis
+
+    ident = fit_axis(data, "foptd", u_limit=None)
+    m = ident.model
+    # the fitted delay is the one after the held samples: add the hold back (the firmware's
+    # output is not held at the log's rate)
+    foptd = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L) + float(ident.extra.get("hold_delay", 0.0))}
+    rate, box = dict(foptd), None
+    n = int(np.asarray(data.t).size)
+    best = (n * math.log(max(1.0 - float(ident.fit_r2), 1e-12)), 0.0, None)
+    if fit_lag and math.isfinite(ident.fit_r2):
+        for lag in LAG_GRID_S:
+            try:
+                f = fit_axis(_replace(data, u=_lagged(np.asarray(data.t), np.asarray(data.u), lag)), "foptd",
+                             u_limit=None)
+            except (IdentificationError, ValueError):
+                continue
+            bic = n * math.log(max(1.0 - float(f.fit_r2), 1e-12)) + math.log(n)
+            if math.isfinite(bic) and bic < best[0]:
+                best = (bic, lag, f)
+    if best[2] is not None:
+        f = best[2]
+        rate = {"b0": float(f.model.b0), "a0": float(f.model.a0),
+                "L": float(f.model.L) + float(f.extra.get("hold_delay", 0.0)), "lag": float(best[1]),
+                "fit_r2": float(f.fit_r2)}
+        box = ((float(f.b0_ci[0]) / float(f.model.b0), float(f.b0_ci[1]) / float(f.model.b0)),
+               (float(f.L_ci[0]) - float(f.model.L), float(f.L_ci[1]) - float(f.model.L)))
+    return ident, rate, foptd, box
+
+
+def _warm() -> None:
+    """Load the compiled loop (compiled once, then cached) and the numerics' modules (imported lazily elsewhere,
+    for a quick CLI): ~1 s not spent while the vehicle hovers. Also each worker's initializer."""
+    from tuning.cascade_loop import warm_up
+
+    warm_up()
+    import control  # noqa: F401
+    import cvxpy  # noqa: F401
+
+    import identification.fit  # noqa: F401
+    import tuning.cascade  # noqa: F401
+    import tuning.design  # noqa: F401
+    import tuning.udeopt  # noqa: F401
+
+
+def _design_job(pipe: "CascadePipeline", axis: str, model: Any, constraints: Any, identified: Any) -> tuple[Any, ...]:
+    """A worker's :meth:`CascadePipeline.design` of one axis, with the state it leaves (merged by the caller)."""
+    md = pipe.design(axis, model, constraints, identified)
+    return md, pipe.designs[axis], pipe.mappings[axis], pipe.vehicle.mapped[axis], pipe.held_boxes.get(axis)
 
 
 def box_plants(rate: Mapping[str, float], box: Any) -> tuple[dict[str, float], ...]:

@@ -10,6 +10,7 @@ can list it.
 from __future__ import annotations
 
 import math
+import os
 from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
@@ -135,8 +136,11 @@ class Px4Profile(VehicleProfile):
         noise_max = float(options["noise_max"]) if "noise_max" in given and options["noise_max"] is not None else None
         # retest_r2 0: an axis whose rate fit fails outright (e.g. a negative gain) is flown again in the air; a low
         # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
+        # the axes of one pass are fitted and designed side by side while the vehicle hovers in Hold
+        side_by_side = len(config.axes) if config.concurrent and len(config.axes) > 1 else 0
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
-                                   noise_max=noise_max, retest_r2=0.0)
+                                   noise_max=noise_max, retest_r2=0.0,
+                                   workers=min(side_by_side, os.cpu_count() or 1) if side_by_side else 0)
         gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
         constraints = config.constraints

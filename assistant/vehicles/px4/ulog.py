@@ -49,6 +49,11 @@ class LogDownload:
         return self.entry.size / 1e6 / self.stats.wall_s if self.stats.wall_s > 0 else float("nan")
 
 
+#: Bytes per LOG_REQUEST_DATA (4000 LOG_DATA): PX4 serves one request at a time, and a whole log asked for at once
+#: comes with holes (measured in Hold: 2.6 MB in 3.5 s at once, 1.4-2.2 s in pieces of 360 kB; log_download.LogClient)
+LOG_WINDOW_BYTES = 4000 * 90
+
+
 def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.0, timeout: float = 300.0,
                     poll_s: float = 0.3, settle: bool = True, previous: str | Path | None = None) -> LogDownload:
     """Download the vehicle's newest log (by ``LOG_ENTRY.time_utc``) to ``path`` once its size has stopped growing.
@@ -83,7 +88,7 @@ def download_latest(link: Link, path: str | Path, *, settle_timeout: float = 10.
     """
     if poll_s <= 0 or settle_timeout <= 0 or timeout <= 0:
         raise ValueError("poll_s, settle_timeout and timeout must be > 0 s")
-    client = LogClient(link)
+    client = LogClient(link, depth=1, window=LOG_WINDOW_BYTES)
     t0 = time.monotonic()
     deadline = t0 + settle_timeout
     entries = client.list_logs()

@@ -107,6 +107,7 @@ class Px4Vehicle(CascadeVehicle):
         self.downloads: list[dict[str, Any]] = []
         self.close_problems: list[str] = []
         self.quality: Any = None  # the pipeline's "fly it again" check: an axis whose rate fit fails is flown again
+        self.prefit: Any = None  # the pipeline's fit of several records side by side, before that check
         self.retested: list[str] = []  # axes flown again for that
         self.on_tick: Callable[[], None] | None = None
         self.session_phase = "test"  # the session's phase (on_session_phase): after the re-test it lands first
@@ -195,6 +196,8 @@ class Px4Vehicle(CascadeVehicle):
         spent = sum(t.t_end - t.t0 for t in tests.values())
         # data the rate fit cannot explain (the pipeline's check; e.g. a fit with a negative gain): that axis
         # is flown once more while still in the air, then the log is fetched again (no extra take-off)
+        if self.prefit is not None and self.quality is not None and self.airborne:
+            self.prefit(records)
         bad = [a for a in axes if self.quality is not None and self.airborne and not self.quality(records[a])]
         if bad:
             if self.on_phase is not None:
