@@ -162,9 +162,12 @@ class _CornerSet:
     gain_max: float | None = None  # with W: |P_true/P| <= gain_max (the lens of tuning.unmodelled), or None
     phase_lag_max: float | None = None  # with W: arg(P_true/P) >= -phase_lag_max, or None
     dc_noise: np.ndarray = field(default_factory=lambda: np.zeros(1))  # per corner 1/|P(0)|: |C S(w -> 0)| with integral action
-    # per corner (column vectors, shape (corners, 1)): its Ms and noise bounds over the nominal's (1: the same bound)
+    # per corner (column vectors, shape (corners, 1)): its Ms and noise bounds over the nominal's (1: the same bound;
+    # inf: none, the corners other than the process when the reference is the process)
     ms_scale: np.ndarray = field(default_factory=lambda: np.ones((1, 1)))
     noise_scale: np.ndarray = field(default_factory=lambda: np.ones((1, 1)))
+    # per corner (shape (corners, 1)): the weight's set is taken about it (False: the reference that is the process)
+    weighted: np.ndarray = field(default_factory=lambda: np.ones((1, 1), dtype=bool))
 
     @classmethod
     def of(cls, corners: list, unmodelled=None, scales: dict | None = None) -> "_CornerSet":
@@ -179,7 +182,40 @@ class _CornerSet:
         sc = scales or {}
         ms_scale = np.array([[sc.get(c.name, (1.0, 1.0))[0]] for c in corners], dtype=float)
         noise_scale = np.array([[sc.get(c.name, (1.0, 1.0))[1]] for c in corners], dtype=float)
-        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, ph, dc, ms_scale, noise_scale)
+        weighted = np.ones((len(corners), 1), dtype=bool)
+        if process_index(corners, unmodelled):
+            # The reference is the process: the Ms and noise bounds are on it alone (module doc of
+            # tuning.unmodelled), and the weight's set is about the model, not the process.
+            others = np.array([[c.name != "reference"] for c in corners])
+            ms_scale = np.where(others, np.inf, ms_scale)
+            noise_scale = np.where(others, np.inf, noise_scale)
+            weighted = others
+        return cls(w, np.stack([c.P for c in corners]), band, [math.log(v) for v in w], W, g, ph, dc, ms_scale,
+                   noise_scale, weighted)
+
+    def return_difference(self, Lj: np.ndarray) -> np.ndarray:
+        """The worst ``|1 + L z|`` over the weight's lens per corner on the band (``|1 + L|`` at an unweighted
+        corner; needs ``W`` and ``gain_max`` or ``phase_lag_max``)."""
+        from tuning.unmodelled import worst_return
+
+        Lb = Lj[:, self.band]
+        D = worst_return(Lb, self.W[self.band], self.gain_max, self.phase_lag_max)
+        return D if self.weighted.all() else np.where(self.weighted, D, np.abs(1.0 + Lb))
+
+
+#: The Ms (and worst case over the weight's set) a corner without an Ms bound of its own is held below: its
+#: stability with a guard band (``|1 + L z| >= 0.01``) that the sampled grid and the solver's steps keep.
+STABILITY_MS = 100.0
+
+
+def process_index(corners: list, unmodelled) -> int:
+    """Index in ``corners`` (``(name, plant)`` pairs or :class:`_Corner`) of the plant the Ms and noise bounds and
+    the objective are on: the ``"reference"`` when the unmodelled bound declares it the process
+    (``Unmodelled.reference_is_process``), else 0 (the model)."""
+    if unmodelled is None or not getattr(unmodelled, "reference_is_process", False):
+        return 0
+    names = [c.name if isinstance(c, _Corner) else c[0] for c in corners]
+    return names.index("reference")
 
 
 _REFINE = 16
@@ -341,21 +377,19 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     lm = np.log(np.abs(Lj))
     band = cs.band
     nc = Lj.shape[0]
-    ms_lim = lim.ms_max * cs.ms_scale  # (corners, 1): each corner's bounds
+    ms_lim = np.minimum(lim.ms_max * cs.ms_scale, STABILITY_MS)  # (corners, 1): each corner's bounds
     noise_lim = lim.noise_max_V * cs.noise_scale
     # A multiplicative weight W: the worst case over |Delta| <= |W| is |S|/(1 - |W T|) (and |C S| likewise).
     if cs.W is not None and (cs.gain_max is not None or cs.phase_lag_max is not None):
         # the lens: 1 - |S| (1/Ms + ...) - ... with |1 + L| - |W L| replaced by the worst return difference D,
         # i.e. |S| (D - 1/Ms) >= 0 (the disk's form exactly when D = |1 + L| - |W L|)
-        from tuning.unmodelled import worst_return
-
         aSb = aS[:, band]
-        D = worst_return(Lj[:, band], cs.W[band], cs.gain_max, cs.phase_lag_max)
+        D = cs.return_difference(Lj)
         parts = [aSb * D - aSb / ms_lim]
         if math.isfinite(lim.noise_max_V):
             parts.append(aSb * D - aCS[:, band] * lim.q_rad / noise_lim)
     else:
-        wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S))[:, band]
+        wt = 0.0 if cs.W is None else (cs.W * np.abs(Lj * S) * cs.weighted)[:, band]
         parts = [1.0 - aS[:, band] / ms_lim - wt]
         if math.isfinite(lim.noise_max_V):
             parts.append(1.0 - aCS[:, band] * lim.q_rad / noise_lim - wt)
@@ -401,13 +435,11 @@ def corner_peaks(p: PID2DOF, cs: "_CornerSet") -> tuple[np.ndarray, np.ndarray]:
     band = cs.band
     with np.errstate(divide="ignore", invalid="ignore"):
         if cs.W is not None and (cs.gain_max is not None or cs.phase_lag_max is not None):
-            from tuning.unmodelled import worst_return
-
-            D = worst_return(Lj[:, band], cs.W[band], cs.gain_max, cs.phase_lag_max)
+            D = cs.return_difference(Lj)
             ms_wc = np.where(D > 0, 1.0 / D, np.inf)
             ng_wc = np.where(D > 0, np.abs(C[band]) / D, np.inf)
         elif cs.W is not None:
-            wt = (cs.W * np.abs(Lj * S))[:, band]
+            wt = (cs.W * np.abs(Lj * S) * cs.weighted)[:, band]
             ms_wc = np.where(wt < 1, aS[:, band] / (1.0 - wt), np.inf)
             ng_wc = np.where(wt < 1, aCS[:, band] / (1.0 - wt), np.inf)
         else:
@@ -726,22 +758,25 @@ def optimize_feedback(
         band = np.nonzero((w >= 1e-2 / scale) & (w <= 1e2 / scale))[0]
         corners.append(_Corner(name, m, w, P, tf, band))
     cset = _CornerSet.of(corners, unmodelled)
+    iproc = process_index(corners, unmodelled)
     if as_robust_as is not None:
         k_ms, k_ng = corner_peaks(as_robust_as, cset)
-        if not (np.all(np.isfinite(k_ms)) and np.all(np.isfinite(k_ng)) and k_ng[0] > 0):
+        if not (np.all(np.isfinite(k_ms)) and np.all(np.isfinite(k_ng)) and k_ng[iproc] > 0):
             raise SpecError("as_robust_as: the controller has no finite Ms or noise gain at every corner "
                             f"({', '.join(c.name for c in corners)})")
-        cset = _CornerSet.of(corners, unmodelled, {c.name: (float(k_ms[j] / k_ms[0]), float(k_ng[j] / k_ng[0]))
+        cset = _CornerSet.of(corners, unmodelled, {c.name: (float(k_ms[j] / k_ms[iproc]), float(k_ng[j] / k_ng[iproc]))
                                                    for j, c in enumerate(corners)})
     q_rad = math.radians(quantization_deg)
     evals = 0
-    # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design.
+    # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design; on the process when
+    # the unmodelled bound's reference is the process (Unmodelled.reference_is_process), else on the model.
+    plant = corners[iproc].model
     dt = scale / 8.0 if model.L > 0 else scale / 4.0
     t_end = max(12.0 * start.Ti, 60.0 * scale)
     dt = max(dt, t_end / 6000.0)
-    if model.L > 0:
-        dt = model.L / math.ceil(model.L / dt - 1e-9)
-    sim = _DisturbanceSim(model, dt, t_end)
+    if plant.L > 0:
+        dt = plant.L / math.ceil(plant.L / dt - 1e-9)
+    sim = _DisturbanceSim(plant, dt, t_end)
 
     def run(param: _Param, x0: np.ndarray, lim: Limits, iters: int | None = None):
         iters = max_iter if iters is None else iters

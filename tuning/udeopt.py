@@ -15,7 +15,7 @@ from tuning.assessment import evaluate
 from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
 from tuning.margins import Margins, loop_margins, loop_ms, loop_stability
-from tuning.optimize import box_corners, fit_setpoint, optimize_feedback, single_threaded_blas
+from tuning.optimize import STABILITY_MS, box_corners, fit_setpoint, optimize_feedback, process_index, single_threaded_blas
 from tuning.pid import PID2DOF
 from tuning.problem import DesignProblem
 from tuning.reference import ReferenceModel
@@ -145,8 +145,9 @@ def design_ude_opt(problem: DesignProblem):
     if match is not None:
         if not loop_stability(model, match)[0]:
             raise SpecError("as_robust_as: the controller's loop on the model is unstable")
-        k_checks = _checks(corners, match, quantization_deg, unmodelled)
-        k0 = k_checks["nominal+weight" if "nominal+weight" in k_checks else "nominal"]
+        k_checks = _checks(corners, match, quantization_deg, unmodelled, judge=False)
+        k0 = k_checks[corners[process_index(corners, unmodelled)][0] if process_index(corners, unmodelled) else
+                      "nominal+weight" if "nominal+weight" in k_checks else "nominal"]
         if not (math.isfinite(k0.ms) and k0.noise_gain > 0 and all(math.isfinite(m.ms) for m in k_checks.values())):
             raise SpecError("as_robust_as: the controller has no finite Ms at every corner of the model's uncertainty")
         ms_max, noise_max_V = float(k0.ms), float(k0.noise_gain * q_rad)
@@ -259,8 +260,10 @@ def design_ude_opt(problem: DesignProblem):
         notes.append(f"peak effort {sp['u_peak']:.3g} for the {r_step:g} step exceeds u_max {u_max:g} even with "
                      "beta = gamma = 0 (the integral alone): command a smaller step or accept saturation")
     # The set-point weights leave the loop (PID_y F) unchanged: the last check's margins are the design's.
+    raw = (_checks(corners, res.pid, quantization_deg, unmodelled, judge=False) if process_index(corners, unmodelled)
+           else _unscaled(checks, factors))  # the figures as computed (the judged ones zero a stable corner's Ms)
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg,
-                  uncertainty=uncertainty, margins=_unscaled(checks, factors)["nominal"])
+                  uncertainty=uncertainty, margins=raw["nominal"])
     user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
     reported = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, mu_min=mu_min,
                            ms_max=user_ms, noise_max_V=user_noise)
@@ -271,7 +274,7 @@ def design_ude_opt(problem: DesignProblem):
     slack = {name: m.ms / user_ms for name, m in checks.items()}
     binding_corner = max(slack, key=slack.__getitem__)
     f_ms, f_ng = factors.get(binding_corner, (1.0, 1.0))  # as_robust_as: that corner's own figures and bounds
-    binding = _binding(_unscaled(checks, factors)[binding_corner],
+    binding = _binding(raw[binding_corner],
                        replace(reported, ms_max=user_ms * f_ms, noise_max_V=None if user_noise is None else user_noise * f_ng))
     # A given seed (e.g. a rule's gains) that does not meet the bounds over the model's uncertainty (the box,
     # the unmodelled bound) is no yardstick: "never worse than the best feasible seed" does not cover it. Say so.
@@ -298,7 +301,7 @@ def design_ude_opt(problem: DesignProblem):
         "constraints": base.to_dict(), "met": reported.to_dict(), "binding": binding,
         "binding_corner": binding_corner, "robust": box is not None,
         "box": None if box is None else {"b0": list(box[0]), "L": list(box[1])},
-        "corners": {name: _margin_dict(m) for name, m in _unscaled(checks, factors).items()},
+        "corners": {name: _margin_dict(m) for name, m in raw.items()},
         "as_robust_as": None if match is None else {
             "gains": match.to_dict(), "bounds": {name: {"Ms": user_ms * f[0], "noise_V": (user_noise or math.inf) * f[1]}
                                                  for name, f in factors.items()}},
@@ -313,14 +316,18 @@ def design_ude_opt(problem: DesignProblem):
     return ev, float(T_eq), notes + res.notes + ev.warnings, optimization
 
 
-def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled, factors: dict | None = None) -> dict:
+def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled, factors: dict | None = None, *,
+            judge: bool = True) -> dict:
     """The independent check: python-control margins at every corner (5000-point grid, Nyquist count).
 
     With a multiplicative weight, ``"nominal+weight"`` carries the nominal margins with the worst
     case of Ms and the noise gain over the weight's set (:func:`tuning.unmodelled.worst_case`).
     With ``factors`` (corner -> (Ms, noise) bound over the nominal's, from ``as_robust_as``), each corner's Ms
     and noise gain are divided by its factors: the nominal bounds then judge every corner
-    (:func:`_unscaled` gives the figures back).
+    (:func:`_unscaled` gives the figures back). When the unmodelled bound's reference is the process
+    (``Unmodelled.reference_is_process``), every other corner is judged on its stability alone: its Ms and noise
+    gain read 0 below :data:`tuning.optimize.STABILITY_MS` (its worst case over the set, ``inf`` beyond robust
+    stability, reads as is). ``judge=False``: the figures as computed (neither).
     """
     out = {name: loop_margins(m, pid, quantization_deg=quantization_deg) for name, m in corners}
     if unmodelled is not None and unmodelled.has_weight:
@@ -328,9 +335,15 @@ def _checks(corners, pid: PID2DOF, quantization_deg: float, unmodelled, factors:
 
         wc = worst_case(corners[0][1], pid, unmodelled)
         out["nominal+weight"] = replace(out["nominal"], ms=wc["Ms_wc"], noise_gain=wc["noise_gain_wc"])
+    if not judge:
+        return out
     for name, (f_ms, f_ng) in (factors or {}).items():
         if name in out:
             out[name] = replace(out[name], ms=out[name].ms / f_ms, noise_gain=out[name].noise_gain / f_ng)
+    if process_index(corners, unmodelled):
+        for name, m in out.items():
+            if name != "reference" and m.ms < STABILITY_MS:
+                out[name] = replace(m, ms=0.0, noise_gain=0.0)
     return out
 
 

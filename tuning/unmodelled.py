@@ -64,6 +64,15 @@ class Unmodelled:
         identification's reference of the bound (the model with one or two more lags, ``extra["unmodelled"]``):
         the design holds every constraint on it as well (one more corner, ``"reference"``: a multi-model
         constraint, not only the disk around the model). Default ``None``.
+    reference_is_process : bool, optional
+        The ``reference`` is the process itself, not one more estimate of it (e.g. the higher-order process a
+        model was reduced from: the model only gives the design its Table 1 structure and seeds). The user's Ms
+        and noise bounds and the objective (the simulated IAE_d) are then taken on the reference, where the
+        loop will run; on the model, the box's corners, the lag's and over the weight's set (about the model:
+        the reference is not widened by it) the design holds stability (the worst return difference
+        ``min |1 + L z| > 0`` over the set) and the PM/DM/GM floors, not the Ms and noise bounds: those hold
+        the model to bounds meant for the process, and the set, with the process one point of it, to them at
+        its every point. Needs ``reference``. Default False (the bounds hold everywhere; the objective on the model).
     """
 
     lag_s: float | None = None
@@ -74,8 +83,13 @@ class Unmodelled:
     gain_max: float | None = None
     phase_lag_max: float | None = None
     reference: tuple | None = None
+    reference_is_process: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.reference_is_process, bool):
+            raise SpecError(f"reference_is_process must be True or False, got {self.reference_is_process!r}")
+        if self.reference_is_process and self.reference is None:
+            raise SpecError("reference_is_process needs the reference (num, den, L) it declares the process")
         if self.reference is not None:
             try:
                 num, den, L = self.reference
@@ -208,7 +222,8 @@ class Unmodelled:
                 "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max,
                 "phase_lag_max": self.phase_lag_max, "source": self.source,
                 "reference": None if self.reference is None else [list(self.reference[0]), list(self.reference[1]),
-                                                                  self.reference[2]]}
+                                                                  self.reference[2]],
+                "reference_is_process": self.reference_is_process}
 
 
 @dataclass(frozen=True)
