@@ -104,13 +104,15 @@ def _response(plant, w):
     return np.polyval(plant.num, s) / np.polyval(plant.den, s) * np.exp(-s * plant.L)
 
 
-def gap_weight(model, other, source: str):
+def gap_weight(model, other, source: str, *, process: bool = False):
     """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale,
     with ``gain_max`` the largest ``|other/model|`` there (at least 1) and ``phase_lag_max`` the most phase lag
     of ``other`` beyond ``model`` there (at least 0; none from 1.5 rad).
 
-    With the half rule, ``other`` is the process reduced (what a user who reduced it has); from data, the
-    higher-order fit of the same record.
+    With the half rule, ``other`` is the process reduced (what a user who reduced it has), and ``process=True``
+    gives it as the bound's reference declared the process (``tuning.Unmodelled(reference=...,
+    reference_is_process=True)``: the Ms and noise bounds, the rule's figures on it, are held on it); from data,
+    the higher-order fit of the same record, one more estimate (``process=False``: the weight alone).
     """
     import numpy as np
 
@@ -124,8 +126,10 @@ def gap_weight(model, other, source: str):
     # beyond model (0 where the delay took the lags: e^{-tau s} lags more than 1/(tau s + 1)): the design holds
     # that part of the disk, not the whole
     lag = max(0.0, -float(np.min(np.unwrap(np.angle(ratio)))))
+    ref = (tuple(float(c) for c in other.num), tuple(float(c) for c in other.den), float(other.L)) if process else None
     return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source,
-                      gain_max=max(1.0, float(np.max(np.abs(ratio)))), phase_lag_max=lag if lag < 1.5 else None)
+                      gain_max=max(1.0, float(np.max(np.abs(ratio)))), phase_lag_max=lag if lag < 1.5 else None,
+                      reference=ref, reference_is_process=process)
 
 
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
@@ -576,7 +580,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
         reduced, unmodelled, ident = fitted_model(proc, order)
     else:
         reduced = half_rule(proc, order)
-        unmodelled = gap_weight(reduced, proc, "half-rule gap")
+        unmodelled = gap_weight(reduced, proc, "half-rule gap", process=True)
     classics = classic_tunings(reduced)
     if from_data and any(not c.applicable for c in classics):
         # The rules are FOPTD rules: a model outside their class (an underdamped SOPTD fit) gets none, and dropping

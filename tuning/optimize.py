@@ -768,15 +768,13 @@ def optimize_feedback(
                                                    for j, c in enumerate(corners)})
     q_rad = math.radians(quantization_deg)
     evals = 0
-    # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design; on the process when
-    # the unmodelled bound's reference is the process (Unmodelled.reference_is_process), else on the model.
-    plant = corners[iproc].model
+    # The sampled loop for IAE_d: a step dividing L, the horizon from the starting design.
     dt = scale / 8.0 if model.L > 0 else scale / 4.0
     t_end = max(12.0 * start.Ti, 60.0 * scale)
     dt = max(dt, t_end / 6000.0)
-    if plant.L > 0:
-        dt = plant.L / math.ceil(plant.L / dt - 1e-9)
-    sim = _DisturbanceSim(plant, dt, t_end)
+    if model.L > 0:
+        dt = model.L / math.ceil(model.L / dt - 1e-9)
+    sim = _DisturbanceSim(model, dt, t_end)
 
     def run(param: _Param, x0: np.ndarray, lim: Limits, iters: int | None = None):
         iters = max_iter if iters is None else iters

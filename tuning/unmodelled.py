@@ -66,13 +66,13 @@ class Unmodelled:
         constraint, not only the disk around the model). Default ``None``.
     reference_is_process : bool, optional
         The ``reference`` is the process itself, not one more estimate of it (e.g. the higher-order process a
-        model was reduced from: the model only gives the design its Table 1 structure and seeds). The user's Ms
-        and noise bounds and the objective (the simulated IAE_d) are then taken on the reference, where the
-        loop will run; on the model, the box's corners, the lag's and over the weight's set (about the model:
-        the reference is not widened by it) the design holds stability (the worst return difference
-        ``min |1 + L z| > 0`` over the set) and the PM/DM/GM floors, not the Ms and noise bounds: those hold
-        the model to bounds meant for the process, and the set, with the process one point of it, to them at
-        its every point. Needs ``reference``. Default False (the bounds hold everywhere; the objective on the model).
+        model was reduced from, whose figures the user's bounds are). The Ms and noise bounds are then held on
+        the reference alone, where the loop will run; on the model, the box's corners, the lag's and over the
+        weight's set (taken about the model: the reference is not widened by it) the design holds stability
+        (their Ms, over the set its worst case ``1 / min |1 + L z|``, below ``tuning.optimize.STABILITY_MS``)
+        and the PM/DM/GM floors, not those bounds: they would hold the model to a bound meant for the process,
+        and every point of the set to it where the process is one point. The objective stays the IAE_d on the
+        model. Needs ``reference``. Default False (the bounds hold at every corner and over the whole set).
     """
 
     lag_s: float | None = None
