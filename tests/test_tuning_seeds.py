@@ -13,7 +13,7 @@ from tuning import (DesignProblem, PID2DOF, ReferenceModel, Seeds, SpecError, Un
                     evaluate, loop_margins, solve)
 from tuning.classic import classic_tunings
 from tuning.optimize import controller_response
-from tuning.unmodelled import perturbed, worst_case
+from tuning.unmodelled import LaggedPlant, perturbed, worst_case
 from testkit.zygote import run as cli_run
 
 Q_RAD = math.radians(0.04)
@@ -275,3 +275,49 @@ def test_cli_as_robust_as_json():
     bad = cli_run(["design", "--num", "1", "--den", "1", "1", "--delay", "1", "--settling", "10",
                    "--as-robust-as", "Kp=0.41", "--json"], timeout=120)
     assert bad.returncode != 0 and "--as-robust-as: Ti is required" in bad.stderr
+
+
+def _gap(model: PlantModel, proc: LaggedPlant, *, process: bool) -> Unmodelled:
+    """The multiplicative weight of the exact gap ``|P/model - 1|`` (600 samples over six decades) with
+    ``gain_max = max |P/model|``, and ``proc`` as its reference (declared the process with ``process``)."""
+    w = np.logspace(-3, 3, 600) / model.L
+    s = 1j * w
+    ratio = (np.polyval(proc.num, s) / np.polyval(proc.den, s) * np.exp(-s * proc.L)
+             / (np.polyval(model.num, s) / np.polyval(model.den, s) * np.exp(-s * model.L)))
+    return Unmodelled(weight_table=(tuple(w), tuple(np.abs(ratio - 1.0))), gain_max=max(1.0, float(np.max(np.abs(ratio)))),
+                      reference=(proc.num, proc.den, proc.L), reference_is_process=process)
+
+
+@pytest.mark.parametrize("lags, zero, theta", [
+    # Skogestad's half rule by hand: the two largest lags kept, the second plus half the third, the delay the
+    # other half, the smaller lags and the inverse-response time (1/(s+1)^3: 1, 1.5, e^{-0.5 s})
+    (3, 0.0, 0.5), (8, 0.0, 5.5), (3, 2.0, 2.5)])
+def test_reference_declared_the_process_holds_the_bounds_on_it(lags, zero, theta):
+    """``Unmodelled(reference_is_process=True)``: Ms <= 1.4 is held on the process itself (dense numpy check, the
+    design's reported tolerance 0.2 %), not on the model nor over the weight's set, of which the process is one
+    point. The design that holds it at every corner and over the set meets the process-only bounds too (a subset
+    of them), so the process-only optimum of the objective (IAE_d on the model) is no worse, within the local
+    solver's 1 %; the set's stability still holds (its worst-case Ms finite)."""
+    proc = LaggedPlant(tuple(np.polymul([1.0], [-zero, 1.0]) if zero else [1.0]),
+                       tuple(np.poly(np.full(lags, -1.0))), 0.0, "process")
+    model = PlantModel.from_tf([1.0], np.polymul([1.0, 1.0], [1.5, 1.0]), theta)
+    ref = ReferenceModel.from_settling(10.0 * theta, order=2)
+    held, everywhere = (design(model, ref, noise_max_V=None, unmodelled=_gap(model, proc, process=p))
+                        for p in (True, False))
+    o = held.optimization
+    assert o["feasible"] and everywhere.optimization["feasible"] and o["unmodelled"]["reference_is_process"]
+    on_proc = dense(proc, held.pid)["Ms"]
+    assert on_proc <= 1.4 * 1.002
+    assert o["corners"]["reference"]["Ms"] == pytest.approx(on_proc, rel=5e-3)
+    assert dense(proc, everywhere.pid)["Ms"] <= 1.4 * 1.002
+    assert o["iae_d_sampled"] <= everywhere.optimization["iae_d_sampled"] * 1.01
+    assert math.isfinite(worst_case(model, held.pid, _gap(model, proc, process=True))["Ms_wc"])
+
+
+def test_reference_is_process_needs_a_reference():
+    with pytest.raises(SpecError, match="reference_is_process needs"):
+        Unmodelled(lag_s=0.5, reference_is_process=True)
+    with pytest.raises(SpecError, match="True or False"):
+        Unmodelled(reference=([1.0], [1.0, 1.0], 0.0), reference_is_process=1)
+    u = Unmodelled(reference=([1.0], [1.0, 1.0], 0.0), reference_is_process=True)
+    assert u.to_dict()["reference_is_process"] is True and Unmodelled().to_dict()["reference_is_process"] is False

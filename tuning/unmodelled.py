@@ -14,6 +14,11 @@ user can give (``mavtune design --unmodelled-lag TAU``):
   leaves out never amplifies by more than that, e.g. 1 for lags it dropped), the set is the lens
   ``{z = 1 + Delta: |z - 1| <= |W|, |z| <= gain_max}`` and the worst case is ``1 / min |1 + L z|`` over it
   (:func:`worst_return`), at most the disk's.
+
+With ``reference`` (a richer fit, or the process itself) the constraints hold on that plant as well; with
+``reference_is_process`` the reference *is* the process, and the Ms and noise bounds are held on it alone (the
+model and the weight's set keep stability and the margin floors): a bound held over a set holds every point of
+it, and the process is one of them.
 """
 
 from __future__ import annotations
