@@ -6,7 +6,8 @@ Processes: the paper's Examples 1-3 and the hover rig (with the paper's own base
 batch after Astrom & Hagglund's test processes for PID rules (FOPTD from delay- to
 lag-dominant, SOPTD, 1/(s+1)^n, four different lags, non-minimum phase, integrating,
 unstable). Higher-order processes are reduced by Skogestad's half rule (bench/_common.py);
-every rule and our design see only the reduced model. Every controller is then scored on
+every rule and the paper's design see only the reduced model (ude-opt as a user runs it, below, also the
+process reduced, as its unmodelled bound). Every controller is then scored on
 the true process: margins with the exact delay (tuning.loop_margins: Ms, noise gain
 max|C_y S|, PM, DM, GM), a set-point step then a unit disturbance step simulated with a
 delay buffer (tuning.simulate_closed_loop on the true higher-order transfer function), and
@@ -23,7 +24,8 @@ set-point settling time on the true process (the paper's protocol):
 ude-opt as a user runs it (issue 21): one design on the model bounded by the rule as its user can
 (``--user-bounds``, USER_BOUNDS: from data, as robust as the rule's gains at every corner of the model's uncertainty,
 ``match``, or the rule's Ms and noise gain on the model, ``model``; on the half-rule table, whose user has the
-process they reduced, the rule's figures on it, ``true``), the rule as a seed; a win needs the TRUE process's Ms
+process they reduced, the rule's figures on it, ``true``, held on that process: it is the unmodelled bound's
+reference, declared the process, gap_weight), the rule as a seed; a win needs the TRUE process's Ms
 and noise gain within TRUE_BOUND_TOL of the rule's TRUE figures and an IAE_d lower by more than the 2 % tie,
 whichever bounds were passed.
 Also the automatic design (T="auto", the product's default constraints) at the median

@@ -148,6 +148,11 @@ def test_step_test_and_gap_weight():
     # 1/(s+1)^4 to SOPTD: |P_true/P_model| = sqrt(1 + 2.25 w^2)/(1 + w^2)^1.5 <= 1 (lags dropped): gain_max 1
     ex2 = TrueProcess("ex2", "paper", 1.0, (1.0,) * 4, 0.0)
     assert gap_weight(half_rule(ex2, 2), ex2, "test").gain_max == 1.0
+    # process=True (the half-rule table: its user has the process reduced): the process is the bound's reference,
+    # declared the process; by default (from data: the other fit, one more estimate) there is none
+    u = gap_weight(half_rule(ex2, 2), ex2, "test", process=True)
+    assert u.reference == (tuple(ex2.num), tuple(ex2.den), ex2.L) and u.reference_is_process
+    assert gap_weight(half_rule(ex2, 2), ex2, "test").reference is None
 
 
 def test_from_data_identifies_as_a_user_does():
