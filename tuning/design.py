@@ -148,7 +148,8 @@ def design(
         row, the classic rules at their constraint-matched member and the global stage. Default none.
     unmodelled : Unmodelled or None, optional
         ``ude-opt``: the dynamics the model leaves out (e.g. ``Unmodelled(lag_s=0.5)``: the process
-        is at worst ``model/(0.5 s + 1)``); the constraints hold over it too. Default ``None``.
+        is at worst ``model/(0.5 s + 1)``); the constraints hold over it too (with ``reference_is_process``, the Ms
+        and noise bounds on its reference, the process, alone). Default ``None``.
     as_robust_as : PID2DOF or None, optional
         ``ude-opt``: a controller (e.g. a rule's) the design must be at least as robust as at every corner of
         the model's uncertainty; its own Ms and noise gain replace ``ms_max`` and ``noise_max_V``

@@ -140,14 +140,18 @@ def design_ude_opt(problem: DesignProblem):
     q_rad = math.radians(quantization_deg)
     corners = box_corners(model, box, unmodelled)
     notes: list[str] = []
+    on_process = process_index(corners, unmodelled) > 0
+    if on_process:
+        notes.append("the unmodelled bound's reference is the process: the Ms and noise bounds are held on it; the "
+                     "model, the other corners and the weight's set keep stability and the PM/DM/GM floors")
     match = None if problem.as_robust_as is None else problem.as_robust_as.realised(0.01)
     factors: dict = {}  # corner -> (Ms, noise) bound over the nominal's (as_robust_as), else 1
     if match is not None:
         if not loop_stability(model, match)[0]:
             raise SpecError("as_robust_as: the controller's loop on the model is unstable")
         k_checks = _checks(corners, match, quantization_deg, unmodelled, judge=False)
-        k0 = k_checks[corners[process_index(corners, unmodelled)][0] if process_index(corners, unmodelled) else
-                      "nominal+weight" if "nominal+weight" in k_checks else "nominal"]
+        # its figures where the bounds are: on the process (reference_is_process), else the model's worst case
+        k0 = k_checks["reference" if on_process else "nominal+weight" if "nominal+weight" in k_checks else "nominal"]
         if not (math.isfinite(k0.ms) and k0.noise_gain > 0 and all(math.isfinite(m.ms) for m in k_checks.values())):
             raise SpecError("as_robust_as: the controller has no finite Ms at every corner of the model's uncertainty")
         ms_max, noise_max_V = float(k0.ms), float(k0.noise_gain * q_rad)
@@ -260,7 +264,7 @@ def design_ude_opt(problem: DesignProblem):
         notes.append(f"peak effort {sp['u_peak']:.3g} for the {r_step:g} step exceeds u_max {u_max:g} even with "
                      "beta = gamma = 0 (the integral alone): command a smaller step or accept saturation")
     # The set-point weights leave the loop (PID_y F) unchanged: the last check's margins are the design's.
-    raw = (_checks(corners, res.pid, quantization_deg, unmodelled, judge=False) if process_index(corners, unmodelled)
+    raw = (_checks(corners, res.pid, quantization_deg, unmodelled, judge=False) if on_process
            else _unscaled(checks, factors))  # the figures as computed (the judged ones zero a stable corner's Ms)
     ev = evaluate(model, pid, delta=delta, scenario=scenario, quantization_deg=quantization_deg,
                   uncertainty=uncertainty, margins=raw["nominal"])
