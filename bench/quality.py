@@ -6,7 +6,8 @@ Processes: the paper's Examples 1-3 and the hover rig (with the paper's own base
 batch after Astrom & Hagglund's test processes for PID rules (FOPTD from delay- to
 lag-dominant, SOPTD, 1/(s+1)^n, four different lags, non-minimum phase, integrating,
 unstable). Higher-order processes are reduced by Skogestad's half rule (bench/_common.py);
-every rule and our design see only the reduced model. Every controller is then scored on
+every rule and the paper's design see only the reduced model (ude-opt as a user runs it, below, also the
+process reduced, as its unmodelled bound). Every controller is then scored on
 the true process: margins with the exact delay (tuning.loop_margins: Ms, noise gain
 max|C_y S|, PM, DM, GM), a set-point step then a unit disturbance step simulated with a
 delay buffer (tuning.simulate_closed_loop on the true higher-order transfer function), and
@@ -23,7 +24,8 @@ set-point settling time on the true process (the paper's protocol):
 ude-opt as a user runs it (issue 21): one design on the model bounded by the rule as its user can
 (``--user-bounds``, USER_BOUNDS: from data, as robust as the rule's gains at every corner of the model's uncertainty,
 ``match``, or the rule's Ms and noise gain on the model, ``model``; on the half-rule table, whose user has the
-process they reduced, the rule's figures on it, ``true``), the rule as a seed; a win needs the TRUE process's Ms
+process they reduced, the rule's figures on it, ``true``, held on that process: it is the unmodelled bound's
+reference, declared the process, gap_weight), the rule as a seed; a win needs the TRUE process's Ms
 and noise gain within TRUE_BOUND_TOL of the rule's TRUE figures and an IAE_d lower by more than the 2 % tie,
 whichever bounds were passed.
 Also the automatic design (T="auto", the product's default constraints) at the median
@@ -104,13 +106,15 @@ def _response(plant, w):
     return np.polyval(plant.num, s) / np.polyval(plant.den, s) * np.exp(-s * plant.L)
 
 
-def gap_weight(model, other, source: str):
+def gap_weight(model, other, source: str, *, process: bool = False):
     """The multiplicative weight ``|other/model - 1|`` on 600 frequencies over six decades about the model's scale,
     with ``gain_max`` the largest ``|other/model|`` there (at least 1) and ``phase_lag_max`` the most phase lag
     of ``other`` beyond ``model`` there (at least 0; none from 1.5 rad).
 
-    With the half rule, ``other`` is the process reduced (what a user who reduced it has); from data, the
-    higher-order fit of the same record.
+    With the half rule, ``other`` is the process reduced (what a user who reduced it has), and ``process=True``
+    gives it as the bound's reference declared the process (``tuning.Unmodelled(reference=...,
+    reference_is_process=True)``: the Ms and noise bounds, the rule's figures on it, are held on it); from data,
+    the higher-order fit of the same record, one more estimate (``process=False``: the weight alone).
     """
     import numpy as np
 
@@ -124,8 +128,10 @@ def gap_weight(model, other, source: str):
     # beyond model (0 where the delay took the lags: e^{-tau s} lags more than 1/(tau s + 1)): the design holds
     # that part of the disk, not the whole
     lag = max(0.0, -float(np.min(np.unwrap(np.angle(ratio)))))
+    ref = (tuple(float(c) for c in other.num), tuple(float(c) for c in other.den), float(other.L)) if process else None
     return Unmodelled(weight_table=(tuple(float(v) for v in w), tuple(float(v) for v in gap)), source=source,
-                      gain_max=max(1.0, float(np.max(np.abs(ratio)))), phase_lag_max=lag if lag < 1.5 else None)
+                      gain_max=max(1.0, float(np.max(np.abs(ratio)))), phase_lag_max=lag if lag < 1.5 else None,
+                      reference=ref, reference_is_process=process)
 
 
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
@@ -576,7 +582,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
         reduced, unmodelled, ident = fitted_model(proc, order)
     else:
         reduced = half_rule(proc, order)
-        unmodelled = gap_weight(reduced, proc, "half-rule gap")
+        unmodelled = gap_weight(reduced, proc, "half-rule gap", process=True)
     classics = classic_tunings(reduced)
     if from_data and any(not c.applicable for c in classics):
         # The rules are FOPTD rules: a model outside their class (an underdamped SOPTD fit) gets none, and dropping

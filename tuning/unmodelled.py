@@ -14,6 +14,11 @@ user can give (``mavtune design --unmodelled-lag TAU``):
   leaves out never amplifies by more than that, e.g. 1 for lags it dropped), the set is the lens
   ``{z = 1 + Delta: |z - 1| <= |W|, |z| <= gain_max}`` and the worst case is ``1 / min |1 + L z|`` over it
   (:func:`worst_return`), at most the disk's.
+
+With ``reference`` (a richer fit, or the process itself) the constraints hold on that plant as well; with
+``reference_is_process`` the reference *is* the process, and the Ms and noise bounds are held on it alone (the
+model and the weight's set keep stability and the margin floors): a bound held over a set holds every point of
+it, and the process is one of them.
 """
 
 from __future__ import annotations
@@ -64,6 +69,15 @@ class Unmodelled:
         identification's reference of the bound (the model with one or two more lags, ``extra["unmodelled"]``):
         the design holds every constraint on it as well (one more corner, ``"reference"``: a multi-model
         constraint, not only the disk around the model). Default ``None``.
+    reference_is_process : bool, optional
+        The ``reference`` is the process itself, not one more estimate of it (e.g. the higher-order process a
+        model was reduced from, whose figures the user's bounds are). The Ms and noise bounds are then held on
+        the reference alone, where the loop will run; on the model, the box's corners, the lag's and over the
+        weight's set (taken about the model: the reference is not widened by it) the design holds stability
+        (their Ms, over the set its worst case ``1 / min |1 + L z|``, below ``tuning.optimize.STABILITY_MS``)
+        and the PM/DM/GM floors, not those bounds: they would hold the model to a bound meant for the process,
+        and every point of the set to it where the process is one point. The objective stays the IAE_d on the
+        model. Needs ``reference``. Default False (the bounds hold at every corner and over the whole set).
     """
 
     lag_s: float | None = None
@@ -74,8 +88,13 @@ class Unmodelled:
     gain_max: float | None = None
     phase_lag_max: float | None = None
     reference: tuple | None = None
+    reference_is_process: bool = False
 
     def __post_init__(self) -> None:
+        if not isinstance(self.reference_is_process, bool):
+            raise SpecError(f"reference_is_process must be True or False, got {self.reference_is_process!r}")
+        if self.reference_is_process and self.reference is None:
+            raise SpecError("reference_is_process needs the reference (num, den, L) it declares the process")
         if self.reference is not None:
             try:
                 num, den, L = self.reference
@@ -208,7 +227,8 @@ class Unmodelled:
                 "lag_in_delay": self.lag_in_delay, "gain_max": self.gain_max,
                 "phase_lag_max": self.phase_lag_max, "source": self.source,
                 "reference": None if self.reference is None else [list(self.reference[0]), list(self.reference[1]),
-                                                                  self.reference[2]]}
+                                                                  self.reference[2]],
+                "reference_is_process": self.reference_is_process}
 
 
 @dataclass(frozen=True)
