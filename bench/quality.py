@@ -573,7 +573,7 @@ def _verdict(ours: float | None, base: float | None, lower_is_better: bool) -> s
 
 
 def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines: list, *,
-                    from_data: bool = False, user_bounds: str | None = None) -> dict:
+                    from_data: bool = False, user_bounds: str | None = None, bound: str = "weight") -> dict:
     from tuning import NoFeasibleTError, Scenario, SpecError, design
     from tuning.classic import classic_tunings
 
@@ -582,7 +582,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
         reduced, unmodelled, ident = fitted_model(proc, order)
     else:
         reduced = half_rule(proc, order)
-        unmodelled = gap_weight(reduced, proc, "half-rule gap", process=True)
+        unmodelled = gap_weight(reduced, proc, "half-rule gap", process=bound == "process")
     classics = classic_tunings(reduced)
     if from_data and any(not c.applicable for c in classics):
         # The rules are FOPTD rules: a model outside their class (an underdamped SOPTD fit) gets none, and dropping
@@ -967,9 +967,17 @@ def main(argv=None) -> int:
                              "model's uncertainty), 'model' (--ms-max/--noise-max = the rule's on the model) or 'true' "
                              "(default for the half-rule table, whose user reduced the process they have: the rule's "
                              "figures on it; from data no user has them). The win check is on the true process in every mode")
+    parser.add_argument("--bound", choices=("weight", "process"), default="weight",
+                        help="the half-rule table's unmodelled bound: 'weight' (default: the gap |process/model - 1| as a "
+                             "multiplicative weight, the Ms and noise bounds held over it and on the model: the design "
+                             "sees the reduction and a bound, as the issue's protocol has it) or 'process' (the process "
+                             "reduced as the bound's reference, declared the process: the bounds held on it alone; "
+                             "writes quality-process.json)")
     parser.add_argument("--no-plot", action="store_true", help="skip bench/results/quality.png")
     parser.add_argument("--out", type=Path, default=None, help="JSON output (default bench/results/quality.json)")
     args = parser.parse_args(argv)
+    if args.from_data and args.bound != "weight":
+        parser.error("--bound: the half-rule table's option; from data the bound is the identification's")
     from identification import IdentificationError
 
     user_bounds = args.user_bounds or ("match" if args.from_data else "true")
@@ -993,7 +1001,7 @@ def main(argv=None) -> int:
         t1 = time.perf_counter()
         try:
             results.append(compare_process(proc, order, delta, paper_b, from_data=args.from_data,
-                                           user_bounds=user_bounds))
+                                           user_bounds=user_bounds, bound=args.bound))
         except IdentificationError as exc:  # --from-data: the fit is the thing measured; its failure is a result
             skipped[proc.name] = f"identification failed: {exc}"
             print(f"  {proc.name}: {skipped[proc.name][:160]}", file=sys.stderr)
@@ -1006,13 +1014,17 @@ def main(argv=None) -> int:
     elapsed = time.perf_counter() - t0
     if skipped:
         print(f"\n{len(skipped)} process(es) not designed: " + "; ".join(f"{k}: {v[:100]}" for k, v in skipped.items()))
-    data = {"processes": results, "from_data": args.from_data, "user_bounds": user_bounds, "skipped": skipped, "summary": summ, "ude": rep,
+    data = {"processes": results, "from_data": args.from_data, "user_bounds": user_bounds, "bound": args.bound,
+            "skipped": skipped, "summary": summ, "ude": rep,
             "by_family": by_family(results), "elapsed_s": elapsed, "quick": args.quick, "tie_tolerance": TIE,
             "match_tolerance": MATCH_TOL}
-    out = write_json("quality-from-data" if args.from_data else "quality", data, args.out)
+    out = write_json("quality-from-data" if args.from_data else ("quality" if args.bound == "weight" else "quality-process"),
+                     data, args.out)
     print(f"written {out}  ({elapsed:.0f} s)")
     if not args.no_plot:
-        png = (args.out.with_suffix(".png") if args.out else RESULTS / ("quality-from-data.png" if args.from_data else "quality.png"))
+        png = (args.out.with_suffix(".png") if args.out else RESULTS / ("quality-from-data.png" if args.from_data else
+                                                                           "quality.png" if args.bound == "weight" else
+                                                                           "quality-process.png"))
         plot_plane(results, png)
         print(f"written {png}")
     return 0

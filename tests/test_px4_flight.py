@@ -148,7 +148,7 @@ def test_an_axis_whose_data_check_fails_is_flown_again_in_the_air(tmp_path):
     assert vehicle.retested == ["roll"] and len(seen) == 1, (vehicle.retested, seen)  # flown twice, checked once
     assert phases.count("take-off") == 1 and phases.count("roll: step") == 2, phases
     assert len(vehicle.downloads) == 2 and all(d["airborne"] for d in vehicle.downloads), vehicle.downloads
-    # the record is the second test's: its step after the first's (first: settle 1 s after the offboard switch)
+    # the record is the second test's: its step after the first's (first: settle 0.5 s after the offboard switch)
     t_first, t_second = [t for p, t in vehicle.flight.phases if p == "roll: step"]
     assert records["roll"].t_step >= t_second > t_first, (records["roll"].t_step, t_first, t_second)
     assert not vehicle.flight.telemetry.armed  # landed at close

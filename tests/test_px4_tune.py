@@ -91,10 +91,10 @@ def test_tune_end_to_end(tmp_path):
     for name in reverted + list(param_names("yaw")) + list(TEST_PARAMS):  # the rest: the originals
         assert _f32_equal(values[name], backup[name]), (name, values[name], backup[name])
     assert all(values[n] == pytest.approx(6.5) for n in TEST_PARAMS)  # the allocator's CT: airframe 10040's
-    # flight budget: two tests of (1 + 1.5 + 1.5 + 2.5 + 1.5 + 1) s per axis, two axes: 36 s of vehicle time,
+    # flight budget: two tests of (0.5 + 1 + 1 + 2.5 + 0.5 + 1) s per axis, two axes: 26 s of vehicle time,
     # plus each of the ~24 phase commands' round trip at speed factor 5 (0.5 s of wall clock on a loaded
-    # machine is 2.5 s of vehicle time per test): 50 s
-    assert out["vehicle_test_s"] < 50.0, out["tests_s"]
+    # machine is 2.5 s of vehicle time per test): 40 s
+    assert out["vehicle_test_s"] < 40.0, out["tests_s"]
 
 
 @pytest.mark.timeout(900)

@@ -183,7 +183,10 @@ class Px4Plan:
     amplitude : float, optional
         Attitude step, rad. Default 0.1745 (10 deg; yaw the same).
     settle, hold, back : float, optional
-        Level before the step, step held, level after it, s. Defaults 1.0, 1.5, 1.5.
+        Level before the step, step held, level after it, s. Defaults 0.5, 1.0, 1.0: PX4's angle
+        loop settles within 5 % in 0.3-0.7 s of either edge at its defaults and at mavtune's gains
+        (measured on SIH: 1.0 s of the hold holds 97 % of 1.5 s's IAE). 1.5 s each until this
+        version: 6 s more airborne per tune of two axes.
     disturbance : float, optional
         Relative rise of the two rotors' ``CA_ROTORn_CT`` (0.25: x1.25, a torque of 11 % of hover
         thrust times the arm); 0 = no torque step. Default 0.25.
@@ -195,9 +198,9 @@ class Px4Plan:
     """
 
     amplitude: float = math.radians(10.0)
-    settle: float = 1.0
-    hold: float = 1.5
-    back: float = 1.5
+    settle: float = 0.5
+    hold: float = 1.0
+    back: float = 1.0
     disturbance: float = 0.25
     disturb: float = 2.5
     recover: float = 0.5
