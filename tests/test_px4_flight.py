@@ -20,7 +20,9 @@ pytestmark = requires_px4
 
 
 def test_roll_test_flown_downloaded_identified(tmp_path):
-    run = fly(tmp_path, ("roll",), speed=5.0)
+    # 1.5 s phases (the plan's defaults are 1 s): the timing checks below bound the link's latency by half a
+    # phase, and at speed 5 half of 1 s of vehicle time is 0.1 s of wall clock, less than a loaded host's 0.15 s
+    run = fly(tmp_path, ("roll",), speed=5.0, plan=Px4Plan(settle=1.0, hold=1.5, back=1.5))
     test = run.tests["roll"]
     # the flight: landed and disarmed, the disturbance's CT values back (read from the vehicle)
     assert not run.armed_after and not run.problems
