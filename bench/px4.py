@@ -153,7 +153,9 @@ def rate_boxes(out: dict[str, Any]) -> dict[str, Any]:
     """The identified box per axis that mavtune's refinement held its margins on (``rate_box``), where it had one."""
     boxes = {}
     for a in AXES:
-        box = (((out["axes"][a].get("design") or {}).get("px4") or {}).get("rate_box"))
+        o = out["axes"][a]
+        box = (((o.get("design") or {}).get("px4") or {}).get("rate_box")
+               or ((o.get("model") or {}).get("extra") or {}).get("rate_box"))  # the identification's, when no design
         if box is not None:
             boxes[a] = (tuple(box[0]), tuple(box[1]))
     return boxes

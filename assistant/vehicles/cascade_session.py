@@ -274,7 +274,26 @@ class CascadePipeline:
             self.rate_boxes[axis] = box
         else:
             self.rate_boxes.pop(axis, None)
+        try:  # in the JSON with the model, whether or not a design follows (bench.px4 matches robustness on it)
+            ident.extra["rate_box"] = [list(v) for v in self.rate_box(axis, self.model(axis, ident), ident)]
+        except NotIdentifiableError:
+            ident.extra["rate_box"] = None  # b0's interval reaches 0: the robust design refuses it and says why
         return ident
+
+    def rate_box(self, axis: str, model: Any, identified: Any) -> tuple[tuple[float, float], tuple[float, float]]:
+        """The box a robust refinement holds the margins on: ``((b0 ratio lo, hi), (L shift lo, hi))``.
+
+        The lag model's own 95 % intervals when the lag was kept, else the design model's
+        (:func:`assistant.pipeline.identified_box`, which refuses an interval of b0 that reaches 0).
+        """
+        from assistant.pipeline import identified_box
+
+        if axis in self.rate_boxes:
+            (b_lo, b_hi), (l_lo, l_hi) = self.rate_boxes[axis]
+            return (float(b_lo), float(b_hi)), (float(l_lo), float(l_hi))
+        (b_lo, b_hi), (l_lo, l_hi) = identified_box(model, identified)
+        b0, L = float(model.b0), float(model.L)
+        return (b_lo / b0, b_hi / b0), (l_lo - L, l_hi - L)
 
     def model(self, axis: str, ident: Any) -> Any:
         """The angle plant ``b0/(s(s+a0)) e^{-Ls}`` of the identified rate plant (``L`` with the hold)."""
@@ -417,14 +436,8 @@ class CascadePipeline:
         current = self.firmware.to_gains(axis, self.vehicle.current)
         plants: tuple[dict[str, float], ...] = ()
         if self.settings.robust and identified is not None:
-            from assistant.pipeline import identified_box
-
-            (b_lo, b_hi), (l_lo, l_hi) = identified_box(model, identified)
-            # the lag model's own 95 % intervals (relative b0, shift of L), else the design model's
-            b_rel, l_sh = self.rate_boxes.get(axis, ((b_lo / float(model.b0), b_hi / float(model.b0)),
-                                                     (l_lo - float(model.L), l_hi - float(model.L))))
-            self.held_boxes[axis] = ((float(b_rel[0]), float(b_rel[1])), (float(l_sh[0]), float(l_sh[1])))
-            plants = box_plants(rate, (b_rel, l_sh))
+            self.held_boxes[axis] = self.rate_box(axis, model, identified)
+            plants = box_plants(rate, self.held_boxes[axis])
         test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
         try:
