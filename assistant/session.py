@@ -213,6 +213,9 @@ class Pipeline:
         ``design_many({axis: (model, constraints, identified)}) -> {axis: design or error}``: the
         group's designs at once (side by side while the vehicle hovers); an error is one of the
         axis errors ``design`` raises. ``None``: ``design`` axis by axis. Default None.
+    start : callable or None
+        ``start()`` when the session starts, before it connects (e.g. start worker processes on the
+        ground). Default None.
     close : callable or None
         ``close()`` when the session ends, whatever the outcome (e.g. stop worker processes). Default None.
     """
@@ -226,6 +229,7 @@ class Pipeline:
     use_profile: Callable[[VehicleProfile], None] | None = None
     loop_response: Callable[[str, Any, Mapping[str, float], Any], Any] | None = None
     design_many: Callable[[Mapping[str, tuple[Any, Any, Any]]], Mapping[str, Any]] | None = None
+    start: Callable[[], None] | None = None
     close: Callable[[], None] | None = None
 
 
@@ -321,6 +325,9 @@ class SessionConfig:
         The gate's own rule set, for a vehicle whose firmware runs a loop other than the design's
         (a cascade the design is mapped onto: its profile documents it); ``None``: the gate checks
         ``constraints``, the design's. Default None.
+    axis_constraints, axis_gate_constraints : mapping, optional
+        Axis -> its own rule set of the design (``--ms-max roll=2.2,...``) and of the gate, in place
+        of ``constraints`` and ``gate_constraints`` for that axis. Default: none.
     keep : KeepCriteria, optional
     timeout_s : float, optional
         Budget of the whole session (clock s). Default 180.
@@ -340,6 +347,8 @@ class SessionConfig:
                                            noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
     dm_min_fraction: float | None = 0.5
     gate_constraints: Constraints | None = None
+    axis_constraints: Mapping[str, Constraints] = field(default_factory=dict)
+    axis_gate_constraints: Mapping[str, Constraints] = field(default_factory=dict)
     keep: KeepCriteria = KeepCriteria()
     timeout_s: float = 180.0
     phase_timeouts: Mapping[str, float] = field(default_factory=lambda: dict(DEFAULT_PHASE_TIMEOUTS))
@@ -578,6 +587,8 @@ class TuneSession:
         """
         self._t0 = self.clock.now()
         try:
+            if self.pipeline.start is not None:
+                self.pipeline.start()
             self._enter(Phase.CONNECT, self.config.axes)
             self.vehicle.connect()
             if self.pipeline.use_profile is not None:
@@ -631,10 +642,10 @@ class TuneSession:
 
         self._enter(Phase.DESIGN, self._active(group))
         designing = self._active(group)
-        bounds = {a: self._constraints_for(out[a].plant) for a in designing}
+        bounds = {a: self._constraints_for(out[a].plant, a) for a in designing}
         for axis in designing:
             out[axis].constraints = bounds[axis]
-            out[axis].gate_constraints = self.config.gate_constraints
+            out[axis].gate_constraints = self.config.axis_gate_constraints.get(axis, self.config.gate_constraints)
         many = (self.pipeline.design_many({a: (out[a].plant, bounds[a], out[a].identified) for a in designing})
                 if self.pipeline.design_many is not None else None)
         for axis in designing:
@@ -737,8 +748,8 @@ class TuneSession:
             self.vehicle.push(back, label="original")
 
     # --- gate, safe order, prompt ----------------------------------------------------------
-    def _constraints_for(self, plant: Any) -> Constraints:
-        c = self.config.constraints
+    def _constraints_for(self, plant: Any, axis: str | None = None) -> Constraints:
+        c = self.config.axis_constraints.get(axis, self.config.constraints) if axis else self.config.constraints
         if self.config.dm_min_fraction is not None and plant is not None:
             c = replace(c, dm_min_s=max(c.dm_min_s, self.config.dm_min_fraction * float(plant.L)))
         return c
@@ -793,7 +804,8 @@ class TuneSession:
             return PrefixCheck(True, {"unchecked": "no identified model for this axis"})
         problems = self.vehicle.profile.check_gains(axis, gains)
         m = self._assess(axis, gains)
-        floor = relaxed(o.gate_constraints or o.constraints or self._constraints_for(o.plant), o.original_margins, o.margins)
+        floor = relaxed(o.gate_constraints or o.constraints or self._constraints_for(o.plant, axis), o.original_margins,
+                        o.margins)
         if m is None:
             problems.append("margins not computable (the controller cannot run these gains)")
         else:

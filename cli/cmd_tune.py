@@ -17,7 +17,9 @@ from typing import Any, Iterator
 
 from cli.common import CliError, add_json_flag, emit_json, first_line, status
 from cli.options import (
+    AxisValues,
     add_design_options,
+    axis_values,
     add_vehicle_option,
     design_settings,
     make_link,
@@ -27,7 +29,7 @@ from cli.options import (
     utc_stamp,
 )
 
-__all__ = ["register", "add_tune_options", "run_tune", "session_config", "fmt"]
+__all__ = ["register", "add_tune_options", "run_tune", "session_config", "axis_options", "PER_AXIS", "fmt"]
 
 
 def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -82,12 +84,13 @@ def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
                    help="minimum delay margin, s, of the design and the gate (default: half the model delay)")
     p.add_argument("--gm-min", type=float, default=None,
                    help=f"minimum gain margin factor both ways, of the design and the gate (default {d('gm_min')})")
-    p.add_argument("--ms-max", type=float, default=None,
-                   help="largest maximum sensitivity Ms, of the design and the gate (default 1.4)")
-    p.add_argument("--noise-max", type=float, default=None, metavar="U",
+    p.add_argument("--ms-max", type=axis_values("--ms-max"), default=None, metavar="MS|AXIS=MS,...",
+                   help="largest maximum sensitivity Ms, of the design and the gate (default 1.4); per axis as "
+                        "roll=2.2,pitch=2.5 (a bare number among them: the other axes'), where the vehicle allows it")
+    p.add_argument("--noise-max", type=axis_values("--noise-max"), default=None, metavar="U|AXIS=U,...",
                    help="effort noise allowed per sensor step, in the vehicle's effort unit (V on an on-board 2-DOF PID), of the design "
                         "and the gate (default 1): max|C S| x the sensor step; on PX4 the refined loop's max|C_w S|, torque "
-                        "set-point per rad/s of gyro noise (default: that of the gains in force)")
+                        "set-point per rad/s of gyro noise (default: that of the gains in force); per axis as for --ms-max")
     p.add_argument("--max-prediction-error", type=float, default=None,
                    help="keep only if the measured IAE_d is within this fraction of the prediction (default 0.25)")
     p.add_argument("--prefer", default=None, choices=("balanced", "disturbance", "tracking"),
@@ -132,7 +135,16 @@ def given_options(args: argparse.Namespace) -> dict[str, Any]:
     """``dest -> value`` of every tune option on ``args`` (``None``: not given)."""
     from assistant.vehicles import TUNE_OPTIONS
 
-    return {o.dest: getattr(args, o.dest, None) for o in TUNE_OPTIONS}
+    given = {o.dest: getattr(args, o.dest, None) for o in TUNE_OPTIONS}
+    for dest in PER_AXIS:  # a bound given per axis: its bare value (or none) and the axes' own
+        value = given[dest]
+        if isinstance(value, AxisValues):
+            given[dest], given[dest + "_axes"] = value.default, dict(value.axes)
+    return given
+
+
+#: The bounds that may be given per axis (``--ms-max roll=2.2,pitch=2.5``): ``options[dest + "_axes"]``.
+PER_AXIS = ("ms_max", "noise_max")
 
 
 def check_given(args: argparse.Namespace) -> None:
@@ -169,11 +181,18 @@ def check_options(options: dict[str, Any], *, cross: bool = True) -> None:
     if options["gm_min"] < 1:
         raise CliError(f"--gm-min: must be a factor >= 1, got {options['gm_min']}")
     positive("--max-prediction-error", options["max_prediction_error"])
-    if not (math.isfinite(options["ms_max"]) and options["ms_max"] > 1):
-        raise CliError(f"--ms-max: must be a finite number > 1, got {options['ms_max']}")
-    noise = options["noise_max"]
-    if noise is not None and not (math.isfinite(noise) and 0 < noise <= 1e6):
-        raise CliError(f"--noise-max: must be in (0, 1e6] per sensor step, got {noise}")
+    axes = parse_axes(str(options["axes"]))
+    for dest in PER_AXIS:
+        flag = "--" + dest.replace("_", "-")
+        per = options.get(dest + "_axes") or {}
+        for axis in per:
+            if axis not in axes:
+                raise CliError(f"{flag}: {axis} is not among --axes {','.join(axes)}")
+        for where, value in [("", options[dest]), *((f" ({axis})", v) for axis, v in per.items())]:
+            if dest == "ms_max" and not (math.isfinite(value) and value > 1):
+                raise CliError(f"{flag}{where}: must be a finite number > 1, got {value}")
+            if dest == "noise_max" and value is not None and not (math.isfinite(value) and 0 < value <= 1e6):
+                raise CliError(f"{flag}{where}: must be in (0, 1e6] per sensor step, got {value}")
     if not math.isfinite(options["disturbance"]):
         raise CliError(f"--disturbance: must be a finite number, got {options['disturbance']}")
     if cross and options["amplitude_deg"] >= options["envelope_deg"]:
@@ -207,6 +226,19 @@ def margin_floors(options: Mapping[str, Any]) -> tuple[float, float]:
     return pm_min, gm_min
 
 
+def axis_options(options: Mapping[str, Any], axis: str) -> dict[str, Any]:
+    """``options`` as ``axis`` runs with them: its own ``--ms-max``/``--noise-max`` where given per axis (then given)."""
+    out = dict(options)
+    given = set(options.get("given", ()))
+    for dest in PER_AXIS:
+        per = options.get(dest + "_axes") or {}
+        if axis in per:
+            out[dest] = float(per[axis])
+            given.add(dest)
+    out["given"] = frozenset(given)
+    return out
+
+
 def session_config(options: dict[str, Any]) -> Any:
     """The generic session config and design settings of resolved tune ``options`` (a vehicle may adapt them)."""
     from assistant.evaluation import KeepCriteria
@@ -216,17 +248,23 @@ def session_config(options: dict[str, Any]) -> Any:
 
     check_options(options)
     axes = parse_axes(str(options["axes"]))
-    noise_max = DEFAULT_EFFORT_NOISE_MAX_V if options["noise_max"] is None else float(options["noise_max"])
+
+    def rules(opts: Mapping[str, Any]) -> Any:
+        noise_max = DEFAULT_EFFORT_NOISE_MAX_V if opts["noise_max"] is None else float(opts["noise_max"])
+        pm_min, gm_min = margin_floors(opts)
+        return Constraints(pm_min_deg=pm_min, dm_min_s=float(opts["dm_min"] or 0.0), gm_min=gm_min,
+                           ms_max=float(opts["ms_max"]), noise_max_V=noise_max, effort_noise_max_V=noise_max)
+
     try:
         settings = design_settings(options)
         # ONE rule set: the automatic design searches under it and the gate checks it.
-        pm_min, gm_min = margin_floors(options)
-        constraints = Constraints(pm_min_deg=pm_min, dm_min_s=float(options["dm_min"] or 0.0),
-                                  gm_min=gm_min, ms_max=float(options["ms_max"]),
-                                  noise_max_V=noise_max, effort_noise_max_V=noise_max)
+        constraints = rules(options)
+        # an axis with a bound of its own: the same rule set with its value (the floors its Ms implies too)
+        axis_constraints = {axis: rules(axis_options(options, axis)) for axis in axes
+                            if any(axis in (options.get(d + "_axes") or {}) for d in PER_AXIS)}
         extra: dict[str, Any] = {} if options["timeout"] is None else {"timeout_s": float(options["timeout"])}
         config = SessionConfig(axes=axes, concurrent=not options["sequential"], dry_run=bool(options["dry_run"]),
-                               force=bool(options["force"]), constraints=constraints,
+                               force=bool(options["force"]), constraints=constraints, axis_constraints=axis_constraints,
                                dm_min_fraction=0.5 if options["dm_min"] is None else None,
                                keep=KeepCriteria(max_prediction_error=float(options["max_prediction_error"]),
                                                  prefer=str(options["prefer"])),

@@ -6,6 +6,8 @@ import argparse
 import math
 import os
 import re
+from collections.abc import Callable
+from dataclasses import dataclass
 from datetime import datetime, timezone
 from typing import Any
 
@@ -13,7 +15,7 @@ from cli.common import CliError
 from contract import AXES
 
 __all__ = ["parse_connect_url", "parse_axes", "positive", "parse_T", "utc_stamp", "add_design_options",
-           "design_settings", "make_link", "add_vehicle_option"]
+           "design_settings", "make_link", "add_vehicle_option", "AxisValues", "axis_values"]
 
 _URL_RE = re.compile(r"^(udpin|udpout|udp|tcp|tcpin):([^:]+):([^:]+)$")
 
@@ -57,6 +59,52 @@ def parse_axes(text: str) -> tuple[str, ...]:
     if len(set(axes)) != len(axes):
         raise CliError(f"--axes: repeated axis in {text!r}")
     return axes
+
+
+@dataclass(frozen=True)
+class AxisValues:
+    """A bound given per axis: ``--ms-max roll=2.2,pitch=4.5`` (``default``: a bare number among them, the other axes')."""
+
+    default: float | None
+    axes: dict[str, float]
+
+
+def axis_values(flag: str) -> Callable[[str], "float | AxisValues"]:
+    """The argparse type of a bound that may be given per axis: ``1.6``, ``roll=2.2,pitch=4.5`` or ``1.6,pitch=4.5``.
+
+    A bare number alone is returned as a float; with ``AXIS=VALUE`` items an :class:`AxisValues`.
+    """
+
+    def parse(text: str) -> "float | AxisValues":
+        default: float | None = None
+        per: dict[str, float] = {}
+        for item in (part.strip() for part in text.split(",")):
+            if not item:
+                continue
+            name, sep, value = item.partition("=")
+            try:
+                number = float(value if sep else name)
+            except ValueError:
+                raise argparse.ArgumentTypeError(f"{value if sep else name!r} is not a number (give VALUE or "
+                                                 f"AXIS=VALUE,...; e.g. {flag} roll=2.2,pitch=4.5)") from None
+            if not sep:
+                if default is not None:
+                    raise argparse.ArgumentTypeError(f"two values for the other axes in {text!r}")
+                default = number
+                continue
+            axis = name.strip().lower()
+            if axis not in AXES:
+                raise argparse.ArgumentTypeError(f"{axis!r} is not one of {', '.join(AXES)} in {text!r}")
+            if axis in per:
+                raise argparse.ArgumentTypeError(f"{axis} given twice in {text!r}")
+            per[axis] = number
+        if not per:
+            if default is None:
+                raise argparse.ArgumentTypeError(f"no value in {text!r}")
+            return default
+        return AxisValues(default=default, axes=per)
+
+    return parse
 
 
 def positive(name: str, value: float, *, allow_zero: bool = False) -> float:

@@ -58,6 +58,8 @@ def test_side_by_side_is_what_one_process_gives():
     one = _pipeline(0)
     expected = _designs(one, records, side_by_side=False)
     two = _pipeline(2)
+    assert two._pool is None and two.vehicle.prefit is None  # built, not started: no process yet
+    two.start()
     try:
         assert two.vehicle.prefit == two.prefit  # the vehicle fits its records side by side before its data check
         got = _designs(two, records, side_by_side=True)
@@ -80,6 +82,7 @@ def test_a_fit_that_fails_in_a_worker_says_why_where_it_is_used():
     records = _records()
     flat = replace(records["pitch"], u=records["pitch"].u * 0.0)  # no input step: nothing to identify
     pipe = _pipeline(2)
+    pipe.start()
     try:
         pipe.prefit({"roll": records["roll"], "pitch": flat})
         assert id(records["roll"]) in pipe._fits  # the other axis's fit is kept

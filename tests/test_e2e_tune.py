@@ -131,11 +131,13 @@ def test_tune_against_a_sitl_started_by_hand(two_tunes):
 
 @pytest.fixture(scope="module")
 def dry_run(tmp_path_factory):
-    """One dry run of roll and pitch (design not under test: --no-robust); its log is analyzed below."""
+    """One dry run of roll and pitch (design not under test: --no-robust; pitch with an Ms bound of its own); its log
+    is analyzed below."""
     log_dir = tmp_path_factory.mktemp("dry")
     with SitlProcess(["--speed", "10", "--log-dir", str(log_dir / "sitl")]) as sim:
         before = _read_gains(sim.port)
-        run, out = _tune(sim.port, log_dir, "--dry-run", "--axes", "roll,pitch", "--no-report", "--no-robust")
+        run, out = _tune(sim.port, log_dir, "--dry-run", "--axes", "roll,pitch", "--no-report", "--no-robust",
+                         "--ms-max", "pitch=1.6")
         after = _read_gains(sim.port)
     return {"log_dir": log_dir, "before": before, "after": after, "out": out}
 
@@ -146,6 +148,22 @@ def test_dry_run_changes_nothing(dry_run):
         assert out["axes"][axis]["decision"]["decision"] == "dry-run"
         assert out["axes"][axis]["design"]["Kp"] > 0
     assert dry_run["after"] == dry_run["before"]
+
+
+def test_an_axis_bound_of_its_own_is_its_design_and_gate_rule(dry_run):
+    from tuning.search import margins_of_ms
+
+    axes = dry_run["out"]["axes"]
+    roll, pitch = axes["roll"]["constraints"], axes["pitch"]["constraints"]
+    assert roll["ms_max"] == 1.4 and pitch["ms_max"] == 1.6  # the default for roll, pitch's own
+    # the floors the Ms implies come with it (the hover's PM 30 deg and GM 2 lowered to Ms 1.6's; roll's kept)
+    pm, gm = margins_of_ms(1.6)
+    assert pitch["pm_min_deg"] == pytest.approx(min(30.0, pm)) and pitch["gm_min"] == pytest.approx(min(2.0, gm))
+    assert roll["pm_min_deg"] == 30.0 and roll["gm_min"] == 2.0
+    # each design keeps its own bound (the design's own tolerance, 2e-3) and the gate checked that one
+    assert axes["roll"]["design"]["Ms"] <= 1.4 * 1.002 and axes["pitch"]["design"]["Ms"] <= 1.6 * 1.002
+    assert axes["pitch"]["design"]["Ms"] > 1.4 * 1.002  # it used the room: the bound reached the design
+    assert not axes["pitch"]["gate"], axes["pitch"]["gate"]
 
 
 def _start_tune(port, log_dir, *extra, report=False):

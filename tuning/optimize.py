@@ -198,6 +198,8 @@ class _CornerSet:
         corner; needs ``W`` and ``gain_max`` or ``phase_lag_max``)."""
         from tuning.unmodelled import worst_return
 
+        if self.W is None:
+            raise ValueError("return_difference needs the weight W")
         Lb = Lj[:, self.band]
         D = worst_return(Lb, self.W[self.band], self.gain_max, self.phase_lag_max)
         return D if self.weighted.all() else np.where(self.weighted, D, np.abs(1.0 + Lb))

@@ -160,6 +160,9 @@ class VehicleProfile(ABC):
     refused_options: Mapping[str, str] = {}
     #: What ``--disturbance`` means on this vehicle (its unit), for the help and messages.
     disturbance_unit: str = "V"
+    #: Why this vehicle cannot take ``--ms-max``/``--noise-max`` per axis (``AXIS=VALUE``; ``options[dest + "_axes"]``),
+    #: or ``None`` when it honours them (``config.axis_constraints``, and its gate's per axis).
+    per_axis_refused: str | None = "its session holds one rule set for every axis"
 
     # --- the one factory of a tune session ---------------------------------------------------
     def resolve_options(self, given: Mapping[str, Any]) -> dict[str, Any]:
@@ -185,6 +188,10 @@ class VehicleProfile(ABC):
         for dest, value in given.items():
             if value is not None and dest in self.refused_options:
                 raise OptionRefused(f"{option(dest).flag}: not available on {self.name} ({self.refused_options[dest]})")
+            if value and dest.endswith("_axes") and self.per_axis_refused is not None:
+                flag = option(dest[: -len("_axes")]).flag
+                raise OptionRefused(f"{flag} AXIS=VALUE: not available on {self.name} ({self.per_axis_refused}); "
+                                    f"give one {flag} for every axis")
         out = {**GENERIC_DEFAULTS, **self.tune_defaults}
         out.update({k: v for k, v in given.items() if v is not None})
         return out

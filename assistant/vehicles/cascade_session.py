@@ -95,18 +95,18 @@ class CascadePipeline:
         Refine the mapped gains on the firmware's own loop (:meth:`_refine`). Default True.
     fit_lag : bool, optional
         Also fit the actuator lag of the rate plant (:meth:`_fit_rate`). Default True.
-    noise_max : float or None, optional
+    noise_max : float, mapping or None, optional
         Largest noise gain of the refined loop (``tuning.cascade.noise_gain``: ``max|C_ω S|``, output
-        per rad/s of gyro noise; the user's ``--noise-max`` on a cascade firmware). ``None``: that of
-        the gains in force. Default None.
+        per rad/s of gyro noise; the user's ``--noise-max`` on a cascade firmware), or axis -> its own
+        (``--noise-max roll=...``). ``None`` (for an axis): that of the gains in force. Default None.
     must_improve : bool, optional
         When no refined gains track the set-point as well as the gains in force, refuse the axis
         (True: a re-test would be reverted, not worth its airborne time) or propose the mapped design
         with a note saying so (False: an offline proposal). Default True.
     workers : int, optional
         Worker processes that fit and design the axes side by side (:meth:`prefit`,
-        :meth:`design_many`) while the vehicle hovers; started here, on the ground, and stopped by
-        :meth:`close`. 0: everything in this process. Default 0.
+        :meth:`design_many`) while the vehicle hovers; started by :meth:`start` (the session's start,
+        on the ground) and stopped by :meth:`close`. 0: everything in this process. Default 0.
     """
 
     vehicle: Any
@@ -121,7 +121,7 @@ class CascadePipeline:
     rate_models: dict[str, dict[str, float]] = field(default_factory=dict)
     design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
     fit_lag: bool = True
-    noise_max: float | None = None
+    noise_max: float | Mapping[str, float | None] | None = None
     must_improve: bool = True
     rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -139,7 +139,10 @@ class CascadePipeline:
         if self.retest_r2 is not None:
             self.vehicle.quality = self.usable
         _warm()  # the compiled loop and the numerics' modules loaded now, on the ground, not while the vehicle hovers
-        if self.workers:
+
+    def start(self) -> None:
+        """Start the ``workers`` processes (the session calls it when it starts, on the ground; again: nothing)."""
+        if self.workers and self._pool is None:
             import multiprocessing
             from concurrent.futures import ProcessPoolExecutor
 
@@ -192,7 +195,8 @@ class CascadePipeline:
     def as_pipeline(self) -> Pipeline:
         return Pipeline(identify=self.identify, model=self.model, design=self.design, assess=self.assess,
                         predict=self.predict, measure=self.measure, loop_response=self.loop_response,
-                        design_many=self.design_many if self.workers else None, close=self.close)
+                        design_many=self.design_many if self.workers else None,
+                        start=self.start if self.workers else None, close=self.close)
 
     # --- measuring -------------------------------------------------------------------------
     def _d_eq(self, rec: Any) -> float:
@@ -280,6 +284,14 @@ class CascadePipeline:
             ident.extra["rate_box"] = None  # b0's interval reaches 0: the robust design refuses it and says why
         return ident
 
+    def noise_cap(self, axis: str) -> float | None:
+        """The refined loop's noise-gain bound on ``axis`` (``noise_max``, per axis when a mapping), or ``None``:
+        that of the gains in force."""
+        if isinstance(self.noise_max, Mapping):
+            value = self.noise_max.get(axis)
+            return None if value is None else float(value)
+        return None if self.noise_max is None else float(self.noise_max)
+
     def rate_box(self, axis: str, model: Any, identified: Any) -> tuple[tuple[float, float], tuple[float, float]]:
         """The box a robust refinement holds the margins on: ``((b0 ratio lo, hi), (L shift lo, hi))``.
 
@@ -333,7 +345,8 @@ class CascadePipeline:
             ms_max = refined_limit(c, "ms_max", 1.4)
             advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
                       else "they are within it: only a larger --ms-max trades robustness for performance")
-            noise = (f", noise gain <= {self.noise_max:.3g}" if self.noise_max is not None else
+            cap = self.noise_cap(axis)
+            noise = (f", noise gain <= {cap:.3g}" if cap is not None else
                      ", noise gain <= the gains in force's")
             why = (f"no {self.firmware.name} gains within the bounds (Ms <= {ms_max:.3g}, "
                    f"PM >= {refined_limit(c, 'pm_min_deg', 30.0):.3g} deg, GM >= {refined_limit(c, 'gm_min', 1.0):.3g}{noise}) "
@@ -447,7 +460,7 @@ class CascadePipeline:
         limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
                                       pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
                                       dm_min_s=float(c.dm_min_s),
-                                      noise_max=self.noise_max if self.noise_max is not None else
+                                      noise_max=self.noise_cap(axis) if self.noise_cap(axis) is not None else
                                       cascade.noise_gain(p, current, form),
                                       iae_max=iae0, overshoot_max=os0 + KeepCriteria.overshoot_tolerance_pct)
         return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,

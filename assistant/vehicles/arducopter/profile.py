@@ -43,6 +43,8 @@ class ArduCopterProfile(VehicleProfile):
     disturbance_injection = False
     disturbance_unit = ("fraction of one motor's thrust removed by the SITL's SIM_ENGINE_MUL (--disturbance-test engine); "
                         "0 turns the disturbance test off (also the SYSID one)")
+    per_axis_refused = ("its pipeline designs and maps every axis under one rule set, and ATC_INPUT_TC, which the "
+                        "mapping sets, is one parameter for roll and pitch")
     # The angle loop settles in ~0.3 s, not the hover's 3 s; 10 deg steps stand out of the
     # EKF's attitude noise; GM 1.6 on the design model leaves the mapped loop GM ~1.9 (the
     # hover's 2 costs ~40 % of the disturbance rejection, docs/ardupilot.md); PID_TUNING at

@@ -32,6 +32,7 @@ class HoverProfile(VehicleProfile):
     structure = "di"
     concurrent_tests = True
     disturbance_injection = True
+    per_axis_refused = None  # the generic session: each axis's rule set is its design's and its gate's
     refused_options = {"no_fly": "the hover rig stands on its pivot and never flies: there is no flight to leave to a pilot",
                        "land_between": "the hover rig stands on its pivot and never flies: there is nothing to land",
                        "pilot_on_sticks": "the hover rig stands on its pivot and never flies: no failsafe to override",

@@ -55,6 +55,7 @@ class Px4Profile(VehicleProfile):
     tune_defaults = {"axes": "roll,pitch", "settling": 0.3, "amplitude_deg": 10.0, "envelope_deg": 30.0,
                      "gm_min": 1.6, "rate": 50.0, "disturbance": 0.25, "timeout": 900.0}
     phase_timeouts = {"test": 300.0, "re-test": 300.0}
+    per_axis_refused = None  # each axis's design rule set, gate rule set and refinement noise bound (session_parts)
     refused_options = {
         "disturbance_test": "PX4 has one disturbance test here, its peer README's method; sysid and engine are "
                             "ArduCopter's",
@@ -134,22 +135,34 @@ class Px4Profile(VehicleProfile):
         # rad/s of gyro noise (docs/px4.md); the design on the angle plant, only the refinement's start, keeps its
         # own default noise bound (a figure per 0.04 deg angle step, not the gyro's)
         noise_max = float(options["noise_max"]) if "noise_max" in given and options["noise_max"] is not None else None
+        noise_axes = {a: float(v) for a, v in (options.get("noise_max_axes") or {}).items()}
         # retest_r2 0: an axis whose rate fit fails outright (e.g. a negative gain) is flown again in the air; a low
         # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
         # the axes of one pass are fitted and designed side by side while the vehicle hovers in Hold
         side_by_side = len(config.axes) if config.concurrent and len(config.axes) > 1 else 0
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
-                                   noise_max=noise_max, retest_r2=0.0,
+                                   noise_max={a: noise_axes.get(a, noise_max) for a in config.axes} if noise_axes
+                                   else noise_max, retest_r2=0.0,
                                    workers=min(side_by_side, os.cpu_count() or 1) if side_by_side else 0)
-        gate = cascade_gate(config.constraints, {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given})
-        timeouts = {**config.phase_timeouts, **self.phase_timeouts}
-        constraints = config.constraints
-        if noise_max is not None:
+        ms_axes = options.get("ms_max_axes") or {}
+
+        def gate_given(axis: str | None) -> dict[str, Any]:
+            out = {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given}
+            return {**out, "ms_max": float(ms_axes[axis])} if axis in ms_axes else out
+
+        def design_rules(c: Any, axis: str | None) -> Any:
+            if noise_max is None and axis not in noise_axes:
+                return c
             from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
 
-            constraints = replace(constraints, noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V,
-                                  effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
-        config = replace(config, constraints=constraints, gate_constraints=gate, phase_timeouts=timeouts)
+            return replace(c, noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V, effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
+
+        timeouts = {**config.phase_timeouts, **self.phase_timeouts}
+        config = replace(config, constraints=design_rules(config.constraints, None),
+                         gate_constraints=cascade_gate(config.constraints, gate_given(None)),
+                         axis_constraints={a: design_rules(c, a) for a, c in config.axis_constraints.items()},
+                         axis_gate_constraints={a: cascade_gate(c, gate_given(a)) for a, c in config.axis_constraints.items()},
+                         phase_timeouts=timeouts)
         return SessionParts(vehicle=vehicle, pipeline=pipeline.as_pipeline(), config=config,
                             summary=lambda: {**vehicle.summary(), "not_tuned": {"yaw": YAW_REASON}})
 
