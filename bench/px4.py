@@ -11,9 +11,9 @@ user lives through: mavtune's compute in the air costs its wall seconds, at spee
    the ULog and computes, landed before the re-test's download; ``--land-between``: it lands after each
    test). Airborne = the sum of its flights, take-off command to disarm, with its phases.
 3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on mavtune's
-   identified rate plants (the smaller of roll's and pitch's each), measured as mavtune holds them: the Ms
-   over the identified box its refinement holds the margins on (``rate_box``), the noise gain on the plant;
-   the comparison at equal robustness and equal noise gain.
+   identified rate plants, per axis (``roll=...,pitch=...``), measured as mavtune holds them: the Ms over the
+   identified box its refinement holds the margins on (``rate_box``), the noise gain on the plant; the
+   comparison at equal robustness and equal noise gain.
 4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
    CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
    each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one
@@ -237,14 +237,18 @@ def main() -> int:
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
         # the autotune's robustness as mavtune holds it (--ms-max over the identified box, --noise-max on the plant),
-        # so the matched run is not more robust than the gains it is compared with (nominal Ms 2.12 for 2.52 before)
-        at_margins = [margins_on(models, a, at_values, rate_boxes(out)) for a in AXES]
-        ms_at = min(m["Ms_box"] for m in at_margins)
-        noise_at = min(m["noise"] for m in at_margins)
+        # each axis its own (the autotune's pitch ran at Ms 4.91 where its roll ran at 2.05: one bound for both held
+        # mavtune's pitch to roll's); matched on nominal Ms, the matched run was more robust than the gains it met
+        at_margins = {a: margins_on(models, a, at_values, rate_boxes(out)) for a in AXES}
+        ms_at = {a: m["Ms_box"] for a, m in at_margins.items()}
+        noise_at = {a: m["noise"] for a, m in at_margins.items()}
+        ms_text = ", ".join(f"{a} {ms_at[a]:.3f} (nominal {at_margins[a]['Ms']:.3f})" for a in AXES)
+        noise_text = ", ".join(f"{a} {noise_at[a]:.3f}" for a in AXES)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s {out.get('airborne_phases')}, tests "
-              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms {ms_at:.3f} over the identified box (nominal "
-              f"{min(m['Ms'] for m in at_margins):.3f}), noise gain {noise_at:.3f}", flush=True)
-        matched = ["--ms-max", f"{ms_at:.4f}", "--noise-max", f"{noise_at:.4f}"]
+              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms over the identified box {ms_text}, noise gain "
+              f"{noise_text}", flush=True)
+        matched = ["--ms-max", ",".join(f"{a}={ms_at[a]:.4f}" for a in AXES),
+                   "--noise-max", ",".join(f"{a}={noise_at[a]:.4f}" for a in AXES)]
         mt_ms = (saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else
                  run_mavtune(args.speed, Path(tmp), flags + matched))
     out_ms = mt_ms["out"]
@@ -252,7 +256,7 @@ def main() -> int:
           f"{out_ms.get('airborne_phases')}", flush=True)
     at_set = {k: v for k, v in at["gains"].items() if any(k in param_names(a) for a in AXES)}
     _save({"complete": False, "autotune": at, "mavtune": mt, "mavtune_ms": mt_ms})
-    matched_name = f"mavtune Ms<={ms_at:.2f} n<={noise_at:.2f}"
+    matched_name = "mavtune at autotune's Ms, noise"
     sets = {"default": {}, "autotune": at_set, "mavtune": mt["gains"], matched_name: mt_ms["gains"]}
     cmp_ = run_compare(args.speed, sets)
     airborne = {"default": None, "autotune": at["airborne_s"], "mavtune": out["flight_s"],

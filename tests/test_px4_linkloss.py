@@ -89,9 +89,12 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
         proxy = FaultProxy(vehicle=("127.0.0.1", GCS_PORT_BASE + peer.instance), lifetime=800.0)
         _claim(proxy)
         try:
-            # --ms-max 3: at the default 1.4 nothing beats PX4's defaults and no gains would be pushed (docs/px4.md)
+            # --ms-max 3: at the default 1.4 nothing beats PX4's defaults and no gains would be pushed (docs/px4.md);
+            # --noise-max 0.9, 1.5x the defaults' noise gain (0.59-0.60 on SIH's roll): room for gains that differ
+            # (held to the defaults' noise, the search once ended on the defaults themselves: nothing to push)
             run = tune_cut_at_retest(["tune", "--connect", f"udpout:127.0.0.1:{proxy.client_port}", "--yes", "--json",
-                                      "--no-report", "--axes", "roll", "--ms-max", "3", "--log-dir", str(tmp_path),
+                                      "--no-report", "--axes", "roll", "--ms-max", "3", "--noise-max", "0.9",
+                                      "--log-dir", str(tmp_path),
                                       "--connect-timeout", "30"], proxy, CUT_WALL_S, cwd=str(ROOT), timeout=780)
         finally:
             proxy.close()

@@ -108,9 +108,11 @@ def test_abort_mid_push_restores_every_parameter(tmp_path):
         set_datalink_failsafe(peer)
         # the push must happen for the abort to cut it: at the default --ms-max 1.4 no gains track as well as
         # PX4's defaults (Ms 1.5-2.1) and the axis is skipped before any write; at Ms 3 the refinement finds
-        # some (bench/px4.py: at the autotune's Ms ~3 both axes are kept); --force maps outside the ranges too
+        # some (bench/px4.py: at the autotune's Ms ~3 both axes are kept); --force maps outside the ranges too;
+        # --noise-max 0.9, 1.5x the defaults' noise gain: room for gains that differ from them (a search held to
+        # the defaults' noise once ended on the defaults: nothing to push, the axis skipped)
         args = build_parser().parse_args(["tune", "--connect", peer.connect_url, "--yes", "--force", "--axes", "roll",
-                                          "--ms-max", "3"])
+                                          "--ms-max", "3", "--noise-max", "0.9"])
         profile = Px4Profile()
         options = resolve(profile, args)
         config, settings = session_config(options)

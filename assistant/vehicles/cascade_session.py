@@ -18,7 +18,7 @@ from __future__ import annotations
 import math
 import struct
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import SimpleNamespace
 from typing import Any, Protocol
 
@@ -330,6 +330,10 @@ class CascadePipeline:
         mapping = cascade.map_design(pid, self.firmware.to_gains(axis, current), form, wc=result.margins.wc,
                                      bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
         refined = self._refine(axis, mapping, model, form, constraints, identified) if self.refine else None
+        if refined is not None and refined.feasible and self._unchanged(axis, refined.gains):
+            # the search ended on the gains in force (its start): nothing better within the bounds, and a push of
+            # the same values and a re-test flight would measure nothing new
+            refined = replace(refined, feasible=False)
         if refined is not None and refined.feasible:
             mapping.gains = refined.gains
             mapping.notes.append(
@@ -374,6 +378,11 @@ class CascadePipeline:
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
+
+    def _unchanged(self, axis: str, gains: Any) -> bool:
+        """Whether cascade ``gains`` store as the values in force of ``axis`` (float32, as the firmware keeps them)."""
+        current = self.firmware.to_gains(axis, self.vehicle.current)
+        return all(_f32(getattr(gains, k)) == _f32(getattr(current, k)) for k in ("ang_p", "P", "I", "D", "FF"))
 
     def design_many(self, jobs: Mapping[str, tuple[Any, Any, Any]]) -> dict[str, Any]:
         """Each axis's :meth:`design`, side by side in the workers when there are several.
