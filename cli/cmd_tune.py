@@ -29,7 +29,7 @@ from cli.options import (
     utc_stamp,
 )
 
-__all__ = ["register", "add_tune_options", "run_tune", "session_config", "axis_options", "PER_AXIS", "fmt"]
+__all__ = ["register", "add_tune_options", "run_tune", "session_config", "fmt"]
 
 
 def add_tune_options(p: argparse.ArgumentParser, *, demo: bool = False) -> None:
@@ -134,6 +134,7 @@ def _sigterm_as_interrupt() -> Iterator[None]:
 def given_options(args: argparse.Namespace) -> dict[str, Any]:
     """``dest -> value`` of every tune option on ``args`` (``None``: not given)."""
     from assistant.vehicles import TUNE_OPTIONS
+    from assistant.vehicles.tune_options import PER_AXIS
 
     given = {o.dest: getattr(args, o.dest, None) for o in TUNE_OPTIONS}
     for dest in PER_AXIS:  # a bound given per axis: its bare value (or none) and the axes' own
@@ -142,9 +143,6 @@ def given_options(args: argparse.Namespace) -> dict[str, Any]:
             given[dest], given[dest + "_axes"] = value.default, dict(value.axes)
     return given
 
-
-#: The bounds that may be given per axis (``--ms-max roll=2.2,pitch=2.5``): ``options[dest + "_axes"]``.
-PER_AXIS = ("ms_max", "noise_max")
 
 
 def check_given(args: argparse.Namespace) -> None:
@@ -169,6 +167,8 @@ def check_given(args: argparse.Namespace) -> None:
 
 def check_options(options: dict[str, Any], *, cross: bool = True) -> None:
     """Checks that hold on every vehicle (ranges, combinations); CliError naming the option."""
+    from assistant.vehicles.tune_options import PER_AXIS
+
     parse_axes(str(options["axes"]))
     for name in ("settling", "delta", "rate", "amplitude_deg", "envelope_deg", "connect_timeout", "restore_budget"):
         positive("--" + name.replace("_", "-"), float(options[name]))
@@ -226,23 +226,11 @@ def margin_floors(options: Mapping[str, Any]) -> tuple[float, float]:
     return pm_min, gm_min
 
 
-def axis_options(options: Mapping[str, Any], axis: str) -> dict[str, Any]:
-    """``options`` as ``axis`` runs with them: its own ``--ms-max``/``--noise-max`` where given per axis (then given)."""
-    out = dict(options)
-    given = set(options.get("given", ()))
-    for dest in PER_AXIS:
-        per = options.get(dest + "_axes") or {}
-        if axis in per:
-            out[dest] = float(per[axis])
-            given.add(dest)
-    out["given"] = frozenset(given)
-    return out
-
-
 def session_config(options: dict[str, Any]) -> Any:
     """The generic session config and design settings of resolved tune ``options`` (a vehicle may adapt them)."""
     from assistant.evaluation import KeepCriteria
     from assistant.session import SessionConfig
+    from assistant.vehicles.tune_options import PER_AXIS, axis_options
     from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
     from tuning.search import Constraints
 

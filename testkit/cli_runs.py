@@ -22,6 +22,44 @@ CLI_TIMEOUT_S = 60.0  # a bad file must fail fast; this only bounds a hang
 # -- running the CLI -------------------------------------------------------
 
 
+def watch_child(proc, on_line, timeout: float) -> tuple[str, str, bool]:
+    """Read a running child's stderr line by line (``on_line(line)`` for each, as it comes: a test reacts to the phase
+    a tune says it is in) and its stdout whole, each in its own thread (``communicate()`` would race the watcher
+    for stderr); wait up to ``timeout`` wall s, then kill it.
+
+    Returns
+    -------
+    tuple
+        ``(stdout, stderr, timed_out)``.
+    """
+    lines: list[str] = []
+    chunks: list[str] = []
+
+    def watch() -> None:
+        assert proc.stderr is not None
+        for line in proc.stderr:
+            lines.append(line)
+            on_line(line)
+
+    def read_stdout() -> None:
+        assert proc.stdout is not None
+        chunks.append(proc.stdout.read())
+
+    readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
+    for r in readers:
+        r.start()
+    timed_out = False
+    try:
+        proc.wait(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        timed_out = True
+        proc.kill()
+        proc.wait()
+    for r in readers:
+        r.join(10.0)
+    return "".join(chunks), "".join(lines), timed_out
+
+
 def run_main(args, *, stdin: str | None = None, cwd=None) -> subprocess.CompletedProcess:
     """``mavtune *args`` run in this process by ``cli.main.main``, stdout/stderr/stdin captured.
 

@@ -20,14 +20,12 @@ from __future__ import annotations
 
 import json
 import struct
-import subprocess
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 from contract import HOVER_AXIS_PREFIX, HOVER_GAINS
-from testkit.cli_runs import run_cli
+from testkit.cli_runs import run_cli, watch_child
 from testkit.fuzz import HOV_NAMES, RawGcs
 from testkit.zygote import CliProcess
 
@@ -154,36 +152,18 @@ def tune_cut_at_retest(args: list[str], proxy, cut_s: float | None, *, cwd: str,
     """Run ``mavtune <args>`` (a tune through ``proxy``) and cut the link for ``cut_s`` s (``None``: for good) when it
     prints its ``re-test`` phase line: a vehicle event (the new gains are on the vehicle), not a wall-clock guess.
 
-    Each pipe has its own reader thread (``communicate()`` would race the watcher for stderr); a child still
-    running after ``timeout`` wall s is killed.
+    Its pipes are read by :func:`testkit.cli_runs.watch_child`; a child still running after ``timeout`` wall s is
+    killed.
     """
     proc = CliProcess(args, cwd=cwd)
     out = CutRun(rc=None, stdout="", stderr="")
-    lines: list[str] = []
-    chunks: list[str] = []
 
-    def watch() -> None:
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            lines.append(line)
-            if not out.cut and line.rstrip().endswith(": re-test"):
-                proxy.cut(cut_s)
-                out.cut["wall"] = time.monotonic()
+    def on_line(line: str) -> None:
+        if not out.cut and line.rstrip().endswith(": re-test"):
+            proxy.cut(cut_s)
+            out.cut["wall"] = time.monotonic()
 
-    def read_stdout() -> None:
-        assert proc.stdout is not None
-        chunks.append(proc.stdout.read())
-
-    readers = [threading.Thread(target=watch, daemon=True), threading.Thread(target=read_stdout, daemon=True)]
-    for r in readers:
-        r.start()
-    try:
-        proc.wait(timeout=timeout)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-    for r in readers:
-        r.join(10)
-    out.rc, out.stdout, out.stderr = proc.returncode, "".join(chunks), "".join(lines)
+    out.stdout, out.stderr, _ = watch_child(proc, on_line, timeout)
+    out.rc = proc.returncode
     return out
 

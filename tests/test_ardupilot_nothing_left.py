@@ -19,7 +19,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import subprocess
 import threading
 import warnings
 from pathlib import Path
@@ -33,6 +32,7 @@ from assistant.vehicles.arducopter.flight import LATCHED_ERROR
 from assistant.vehicles.arducopter.sitl import ArduCopterSitl
 from assistant.vehicles.arducopter.vehicle import TEST_PARAMS
 from testkit.arducopter import requires_arducopter, set_gcs_failsafe
+from testkit.cli_runs import watch_child
 from testkit.zygote import CliProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -110,35 +110,18 @@ def _tune(sitl: ArduCopterSitl, log_dir: Path, *extra: str, interrupt_on: str | 
            str(log_dir), *extra]
     env = dict(os.environ, PYTHONUNBUFFERED="1", MPLBACKEND="Agg")
     proc = CliProcess(cmd, cwd=str(ROOT), env=env)
-    err: list[str] = []
     sent = threading.Event()
+    seen = [0]
 
-    def watch() -> None:  # the phase lines: the abort is triggered by what the tune says it does
-        seen = 0
-        assert proc.stderr is not None
-        for line in proc.stderr:
-            err.append(line)
-            seen += bool(interrupt_on) and interrupt_on in line
-            if interrupt_on and seen == nth and not sent.is_set():
-                proc.send_signal(signal.SIGINT)
-                sent.set()
+    def on_line(line: str) -> None:  # the phase lines: the abort is triggered by what the tune says it does
+        seen[0] += bool(interrupt_on) and interrupt_on in line
+        if interrupt_on and seen[0] == nth and not sent.is_set():
+            proc.send_signal(signal.SIGINT)
+            sent.set()
 
-    chunks: list[str] = []
-    assert proc.stdout is not None
-    readers = [threading.Thread(target=watch, daemon=True),
-               threading.Thread(target=lambda: chunks.append(proc.stdout.read()), daemon=True)]  # type: ignore[union-attr]
-    for r in readers:
-        r.start()
-    try:
-        proc.wait(timeout=RUN_TIMEOUT_S)
-    except subprocess.TimeoutExpired:
-        proc.kill()
-        proc.wait()
-        pytest.fail(f"tune {' '.join(extra)} did not end within {RUN_TIMEOUT_S:g} s: {''.join(err)[-1500:]}")
-    for r in readers:
-        r.join(10.0)
-    out = "".join(chunks)
-    stderr = "".join(err)
+    out, stderr, timed_out = watch_child(proc, on_line, RUN_TIMEOUT_S)
+    if timed_out:
+        pytest.fail(f"tune {' '.join(extra)} did not end within {RUN_TIMEOUT_S:g} s: {stderr[-1500:]}")
     if interrupt_on and LATCHED_ERROR not in stderr:
         assert sent.is_set(), f"no {interrupt_on!r} line #{nth}: {stderr[-1500:]}"
     assert out.strip(), f"no JSON (rc {proc.returncode}): {stderr[-1500:]}"

@@ -71,7 +71,7 @@ def test_side_by_side_is_what_one_process_gives():
         assert got[axis].params == expected[axis].params, axis
         assert two.rate_models[axis] == one.rate_models[axis]
         assert two.mappings[axis][1] == one.mappings[axis][1] and two.vehicle.mapped[axis] == one.vehicle.mapped[axis]
-        assert two.held_boxes[axis] == one.held_boxes[axis]
+        assert got[axis].info["px4"]["rate_box"] == expected[axis].info["px4"]["rate_box"] is not None  # the box held
 
 
 def test_a_fit_that_fails_in_a_worker_says_why_where_it_is_used():

@@ -127,7 +127,6 @@ class CascadePipeline:
     designs: dict[str, Any] = field(default_factory=dict)
     mappings: dict[str, Any] = field(default_factory=dict)
     disturbance_eq: dict[str, float] = field(default_factory=dict)
-    held_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)  # the box the refinement held
     workers: int = 0
     _fits: dict[int, Any] = field(default_factory=dict, repr=False)  # id(record) -> (record, fit, rate plant, FOPTD, lag fit's box or None)
     _fit_errors: dict[int, Exception] = field(default_factory=dict, repr=False)  # id(record) -> why a worker's fit failed
@@ -329,7 +328,9 @@ class CascadePipeline:
         envelope = abs(self.vehicle.plan.amplitude) * 0.5
         mapping = cascade.map_design(pid, self.firmware.to_gains(axis, current), form, wc=result.margins.wc,
                                      bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
-        refined = self._refine(axis, mapping, model, form, constraints, identified) if self.refine else None
+        # the box a robust refinement holds its margins on (also in the JSON: bench.px4 matches robustness on it)
+        box = self.rate_box(axis, model, identified) if self.refine and self.settings.robust and identified is not None else None
+        refined = self._refine(axis, mapping, form, constraints, box) if self.refine else None
         if refined is not None and refined.feasible and self._unchanged(axis, refined.gains):
             # the search ended on the gains in force (its start): nothing better within the bounds, and a push of
             # the same values and a re-test flight would measure nothing new
@@ -373,8 +374,7 @@ class CascadePipeline:
                                     "fit_error": mapping.fit_error,
                                     "refined": None if refined is None else refined.to_dict(),
                                     "rate_plant": dict(self.rate_models[axis]),
-                                    "rate_box": ([list(v) for v in self.held_boxes[axis]] if axis in self.held_boxes
-                                                 else None),
+                                    "rate_box": None if box is None else [list(v) for v in box],
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
@@ -410,7 +410,7 @@ class CascadePipeline:
             futures = {a: self._pool.submit(_design_job, lite, a, *job) for a, job in jobs.items()}
             for axis, fut in futures.items():
                 try:
-                    md, result, mapping, mapped, box = fut.result()
+                    md, result, mapping, mapped = fut.result()
                 except errors as exc:
                     out[axis] = exc
                     continue
@@ -418,8 +418,6 @@ class CascadePipeline:
                     self.close()  # a worker died: the axes left are designed here
                     break
                 self.designs[axis], self.mappings[axis], self.vehicle.mapped[axis] = result, mapping, mapped
-                if box is not None:
-                    self.held_boxes[axis] = box
                 out[axis] = md
         for axis, (model, constraints, identified) in jobs.items():
             if axis not in out:
@@ -437,14 +435,14 @@ class CascadePipeline:
         lite.vehicle = SimpleNamespace(current=dict(self.vehicle.current), plan=self.vehicle.plan, mapped={},
                                        quality=None)
         lite._pool, lite._fits, lite._fit_errors = None, {}, {}
-        lite.designs, lite.mappings, lite.held_boxes = {}, {}, {}
+        lite.designs, lite.mappings = {}, {}
         return lite
 
-    def _refine(self, axis: str, mapping: Any, model: Any, form: Any, constraints: Any, identified: Any) -> Any:
+    def _refine(self, axis: str, mapping: Any, form: Any, constraints: Any, box: Any) -> Any:
         """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
 
-        Held on the identified rate plant and, for a robust design, the corners of its 95 % (b0, L)
-        box: the design's Ms, PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
+        Held on the identified rate plant and, for a robust design, the corners of ``box`` (:meth:`rate_box`,
+        ``None``: none): the design's Ms, PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
         the gains in force's), an overshoot of the simulated step at most the gains in force's plus the
         keep decision's tolerance (``KeepCriteria.overshoot_tolerance_pct``, 5 points), and a predicted
         set-point IAE no higher than theirs (the cascade applies the set-point through its feedback path:
@@ -456,21 +454,18 @@ class CascadePipeline:
         c = constraints if constraints is not None else Constraints()
         rate: dict[str, float] = {k: v for k, v in self.rate_models[axis].items() if k in ("b0", "a0", "L", "lag")}
         current = self.firmware.to_gains(axis, self.vehicle.current)
-        plants: tuple[dict[str, float], ...] = ()
-        if self.settings.robust and identified is not None:
-            self.held_boxes[axis] = self.rate_box(axis, model, identified)
-            plants = box_plants(rate, self.held_boxes[axis])
+        plants = box_plants(rate, box) if box is not None else ()
         test = cascade.TestShape.of_plan(self.vehicle.plan, self.disturbance_eq.get(axis))
         p = cascade.RatePlant.of(rate)
         try:
             iae0, iaed0, os0 = test.run(p, current, form)
         except cascade.LoopDivergedError:
             return None  # the gains in force diverge on the model: nothing to hold the new ones to
+        cap = self.noise_cap(axis)
         limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
                                       pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
                                       dm_min_s=float(c.dm_min_s),
-                                      noise_max=self.noise_cap(axis) if self.noise_cap(axis) is not None else
-                                      cascade.noise_gain(p, current, form),
+                                      noise_max=cap if cap is not None else cascade.noise_gain(p, current, form),
                                       iae_max=iae0, overshoot_max=os0 + KeepCriteria.overshoot_tolerance_pct)
         return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
                               bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,
@@ -660,7 +655,7 @@ def _warm() -> None:
 def _design_job(pipe: "CascadePipeline", axis: str, model: Any, constraints: Any, identified: Any) -> tuple[Any, ...]:
     """A worker's :meth:`CascadePipeline.design` of one axis, with the state it leaves (merged by the caller)."""
     md = pipe.design(axis, model, constraints, identified)
-    return md, pipe.designs[axis], pipe.mappings[axis], pipe.vehicle.mapped[axis], pipe.held_boxes.get(axis)
+    return md, pipe.designs[axis], pipe.mappings[axis], pipe.vehicle.mapped[axis]
 
 
 def box_plants(rate: Mapping[str, float], box: Any) -> tuple[dict[str, float], ...]:

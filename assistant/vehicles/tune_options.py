@@ -13,7 +13,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-__all__ = ["TuneOption", "TUNE_OPTIONS", "OptionRefused", "option", "GENERIC_DEFAULTS"]
+__all__ = ["TuneOption", "TUNE_OPTIONS", "OptionRefused", "option", "GENERIC_DEFAULTS", "PER_AXIS", "axis_options"]
 
 
 class OptionRefused(ValueError):
@@ -86,3 +86,20 @@ def option(dest: str) -> TuneOption:
         return _BY_DEST[dest]
     except KeyError:
         raise KeyError(f"no tune option {dest!r}") from None
+
+
+#: The bounds that may be given per axis (``--ms-max roll=2.2,pitch=2.5``): ``options[dest + "_axes"]``.
+PER_AXIS = ("ms_max", "noise_max")
+
+
+def axis_options(options: Mapping[str, Any], axis: str) -> dict[str, Any]:
+    """``options`` as ``axis`` runs with them: its own ``--ms-max``/``--noise-max`` where given per axis (then given)."""
+    out = dict(options)
+    given = set(options.get("given", ()))
+    for dest in PER_AXIS:
+        per = options.get(dest + "_axes") or {}
+        if axis in per:
+            out[dest] = float(per[axis])
+            given.add(dest)
+    out["given"] = frozenset(given)
+    return out

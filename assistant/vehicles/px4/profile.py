@@ -113,6 +113,7 @@ class Px4Profile(VehicleProfile):
         from dataclasses import replace
 
         from assistant.vehicles.cascade_session import CascadePipeline, cascade_gate
+        from assistant.vehicles.tune_options import axis_options
         from assistant.vehicles.px4.firmware import PX4_FIRMWARE
         from assistant.vehicles.px4.flight import Px4Plan
         from assistant.vehicles.px4.vehicle import Px4Vehicle
@@ -134,34 +135,34 @@ class Px4Profile(VehicleProfile):
         # --noise-max bounds the flown loop, PX4's cascade refined on its own loop: max|C_w S|, torque set-point per
         # rad/s of gyro noise (docs/px4.md); the design on the angle plant, only the refinement's start, keeps its
         # own default noise bound (a figure per 0.04 deg angle step, not the gyro's)
-        noise_max = float(options["noise_max"]) if "noise_max" in given and options["noise_max"] is not None else None
-        noise_axes = {a: float(v) for a, v in (options.get("noise_max_axes") or {}).items()}
-        # retest_r2 0: an axis whose rate fit fails outright (e.g. a negative gain) is flown again in the air; a low
-        # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
-        # the axes of one pass are fitted and designed side by side while the vehicle hovers in Hold
-        side_by_side = len(config.axes) if config.concurrent and len(config.axes) > 1 else 0
-        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
-                                   noise_max={a: noise_axes.get(a, noise_max) for a in config.axes} if noise_axes
-                                   else noise_max, retest_r2=0.0,
-                                   workers=min(side_by_side, os.cpu_count() or 1) if side_by_side else 0)
-        ms_axes = options.get("ms_max_axes") or {}
+        def noise_of(opts: Mapping[str, Any]) -> float | None:
+            return float(opts["noise_max"]) if "noise_max" in opts["given"] and opts["noise_max"] is not None else None
 
-        def gate_given(axis: str | None) -> dict[str, Any]:
-            out = {k: options[k] for k in ("dm_min", "gm_min", "ms_max") if k in given}
-            return {**out, "ms_max": float(ms_axes[axis])} if axis in ms_axes else out
+        def gate_given(opts: Mapping[str, Any]) -> dict[str, Any]:
+            return {k: opts[k] for k in ("dm_min", "gm_min", "ms_max") if k in opts["given"]}
 
-        def design_rules(c: Any, axis: str | None) -> Any:
-            if noise_max is None and axis not in noise_axes:
+        def design_rules(c: Any, opts: Mapping[str, Any]) -> Any:
+            if noise_of(opts) is None:
                 return c
             from tuning.filters import DEFAULT_EFFORT_NOISE_MAX_V
 
             return replace(c, noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V, effort_noise_max_V=DEFAULT_EFFORT_NOISE_MAX_V)
 
+        options = {**options, "given": given}
+        per_axis = {a: axis_options(options, a) for a in config.axes}  # each axis's own --ms-max/--noise-max
+        # retest_r2 0: an axis whose rate fit fails outright (e.g. a negative gain) is flown again in the air; a low
+        # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
+        # the axes of one pass are fitted and designed side by side while the vehicle hovers in Hold
+        side_by_side = len(config.axes) if config.concurrent and len(config.axes) > 1 else 0
+        pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
+                                   noise_max={a: noise_of(o) for a, o in per_axis.items()}, retest_r2=0.0,
+                                   workers=min(side_by_side, os.cpu_count() or 1) if side_by_side else 0)
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
-        config = replace(config, constraints=design_rules(config.constraints, None),
-                         gate_constraints=cascade_gate(config.constraints, gate_given(None)),
-                         axis_constraints={a: design_rules(c, a) for a, c in config.axis_constraints.items()},
-                         axis_gate_constraints={a: cascade_gate(c, gate_given(a)) for a, c in config.axis_constraints.items()},
+        config = replace(config, constraints=design_rules(config.constraints, options),
+                         gate_constraints=cascade_gate(config.constraints, gate_given(options)),
+                         axis_constraints={a: design_rules(c, per_axis[a]) for a, c in config.axis_constraints.items()},
+                         axis_gate_constraints={a: cascade_gate(c, gate_given(per_axis[a]))
+                                                for a, c in config.axis_constraints.items()},
                          phase_timeouts=timeouts)
         return SessionParts(vehicle=vehicle, pipeline=pipeline.as_pipeline(), config=config,
                             summary=lambda: {**vehicle.summary(), "not_tuned": {"yaw": YAW_REASON}})
