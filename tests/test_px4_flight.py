@@ -22,13 +22,15 @@ pytestmark = requires_px4
 def test_roll_test_flown_downloaded_identified(tmp_path):
     # 1.5 s phases (the plan's defaults are 1 s): the timing checks below bound the link's latency by half a
     # phase, and at speed 5 half of 1 s of vehicle time is 0.1 s of wall clock, less than a loaded host's 0.15 s
-    run = fly(tmp_path, ("roll",), speed=5.0, plan=Px4Plan(settle=1.0, hold=1.5, back=1.5))
+    plan = Px4Plan(settle=1.0, hold=1.5, back=1.5)
+    run = fly(tmp_path, ("roll",), speed=5.0, plan=plan)
     test = run.tests["roll"]
     # the flight: landed and disarmed, the disturbance's CT values back (read from the vehicle)
     assert not run.armed_after and not run.problems
     assert run.ct_after == run.ct_original and all(v == pytest.approx(6.5) for v in run.ct_after.values())
     assert [p for p, _ in run.phases][:3] == ["arm", "take-off", "offboard"] and [p for p, _ in run.phases][-2:] == ["land", "disarmed"]
-    assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off < test.t_end  # type: ignore[operator]
+    # the flight's last test ends with the torque step: Hold recovers (no recovery phase of its own)
+    assert test.t0 < test.t_step < test.t_back < test.t_dist < test.t_off == test.t_end  # type: ignore[operator]
     # a log is served while it is still written (armed, in Hold), bytes of a ULog
     assert run.armed_read["ulog_magic"] and run.armed_read["bytes"] == 64 * 1024
     assert run.download is not None
@@ -42,7 +44,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     # set-point or a parameter change on arrival): at speed 5 a loaded host's 0.15 s of wall clock is 0.76 s of
     # vehicle time (seen), so the bound is the phase itself: the event lands in the first half of its phase
     for logged, commanded, phase_end in ((rec.t_step, test.t_step, test.t_back), (rec.t_dist, test.t_dist, test.t_off),
-                                         (rec.t_off, test.t_off, test.t_end)):
+                                         (rec.t_off, test.t_off, test.t_off + plan.recover)):
         assert -0.1 < logged - commanded < 0.5 * (phase_end - commanded), (logged, commanded, phase_end)  # type: ignore[operator]
     # the response: the roll angle reached the 10 deg step (SIH's EKF tilt is off by up to 1-2 deg)
     hold = (rec.t > rec.t_step + 0.8) & (rec.t < rec.t_back)

@@ -191,8 +191,11 @@ class Px4Plan:
         Relative rise of the two rotors' ``CA_ROTORn_CT`` (0.25: x1.25, a torque of 11 % of hover
         thrust times the arm); 0 = no torque step. Default 0.25.
     disturb, recover : float, optional
-        Torque step held and level after it, s. Defaults 2.5, 0.5 (after it the position hold, or Hold,
-        and the next test's own level phase; nothing is measured there).
+        Torque step held and level after it, s. Defaults 2.5, 0.5 (after it the position hold and the next
+        test's own level phase; nothing is measured there, and after a flight's last test Hold recovers).
+    reposition : float, optional
+        Position hold between two axes' tests of one flight, s: it stops the drift the tilts left. Default
+        0.5 (1.0 until this version; the next test's level and settle phases follow it).
     envelope : float, optional
         Abort when |roll| or |pitch| exceeds this, rad. Default 0.52 (30 deg).
     """
@@ -204,16 +207,18 @@ class Px4Plan:
     disturbance: float = 0.25
     disturb: float = 2.5
     recover: float = 0.5
+    reposition: float = 0.5
     envelope: float = math.radians(30.0)
 
     def __post_init__(self) -> None:
-        for name in ("amplitude", "settle", "hold", "back", "disturbance", "disturb", "recover", "envelope"):
+        for name in ("amplitude", "settle", "hold", "back", "disturbance", "disturb", "recover", "reposition",
+                     "envelope"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ValueError(f"{name} must be a finite number, got {v!r}")
         if not 0 <= self.disturbance <= 1.0:
             raise ValueError(f"disturbance must be a relative CT rise in [0, 1], got {self.disturbance}")
-        if self.hold <= 0 or min(self.settle, self.back, self.disturb, self.recover) < 0:
+        if self.hold <= 0 or min(self.settle, self.back, self.disturb, self.recover, self.reposition) < 0:
             raise ValueError("durations must be >= 0 s and hold > 0 s")
         if not 0 < abs(self.amplitude) < self.envelope <= math.radians(60.0):
             raise ValueError("need 0 < |amplitude| < envelope <= 60 deg")
@@ -435,9 +440,14 @@ class Px4Flight:
         """Mean ATTITUDE_TARGET thrust over ``duration_s`` in Hold (normalized); stored as ``hover_thrust``."""
         t0 = self.now()
         self.sleep(duration_s)
+        return self._hover_since(t0)
+
+    def _hover_since(self, t0: float) -> float:
+        """The mean ATTITUDE_TARGET thrust since vehicle time ``t0`` (PX4's own, in Hold) as ``hover_thrust``."""
         values = [th for t, th in list(self.telemetry.thrust) if t >= t0]
         if len(values) < 5 or not 0.1 < float(np.mean(values)) < 0.9:
-            raise Px4FlightError(f"hover thrust not measured: {len(values)} ATTITUDE_TARGET samples in {duration_s:g} s")
+            raise Px4FlightError(f"hover thrust not measured: {len(values)} ATTITUDE_TARGET samples in "
+                                 f"{self.now() - t0:.2f} s")
         self.hover_thrust = float(np.mean(values))
         return self.hover_thrust
 
@@ -541,11 +551,18 @@ class Px4Flight:
                                      f"pitch {math.degrees(pitch):.1f} deg) within {timeout_s:g} s: its target is {shown}")
             self.stream(_SETPOINT_S)
 
-    def offboard(self, lead_s: float = 0.5) -> None:
-        """Stream a position hold for ``lead_s``, then switch to OFFBOARD (PX4 wants set-points first)."""
+    def offboard(self, lead_s: float = 0.5, *, measure_hover: bool = False) -> None:
+        """Stream a position hold for ``lead_s``, then switch to OFFBOARD (PX4 wants set-points first).
+
+        ``measure_hover``: the hover thrust is measured over the lead (still Hold: PX4's own thrust), which
+        saves :meth:`measure_hover`'s second of hover before it.
+        """
         self.phase("offboard")
         self.position_hold()
+        t0 = self.now()
         self.stream(lead_s)
+        if measure_hover:
+            self._hover_since(t0)
         try:  # ACCEPTED: PX4 is in OFFBOARD (see set_mode); each test checks that its set-points are followed
             self.link.command_long(_MAV_CMD_DO_SET_MODE, [1.0, float(_MAIN_OFFBOARD), 0.0], timeout=0.5)
             return
@@ -645,7 +662,8 @@ class Px4Flight:
     def step_test(self, axis: str, plan: Px4Plan, *, last: bool = False) -> Px4Test:
         """One axis in OFFBOARD: level, step +A, level, torque step (when planned), level, position hold.
 
-        ``last``: the flight's last test, which Hold follows: no position hold of its own (1 s less airborne).
+        ``last``: the flight's last test, which Hold follows: no recovery after the torque step and no position
+        hold of its own (``plan.recover`` and ``plan.reposition``: 1 s less airborne per flight).
         """
         if axis not in AXES:
             raise ValueError(f"axis must be one of {', '.join(AXES)}, got {axis!r}")
@@ -666,10 +684,11 @@ class Px4Flight:
                 t_dist = self.disturbance(axis, plan.disturbance)
                 self.stream(plan.disturb, plan.envelope)
                 t_off = self.disturbance(None)
-                t_end = self.stream(plan.recover, plan.envelope)
+                # the last test's recovery is Hold's own (nothing is measured there)
+                t_end = t_off if last else self.stream(plan.recover, plan.envelope)
             if not last:
                 self.position_hold()
-                self.stream(1.0, plan.envelope)
+                self.stream(plan.reposition, plan.envelope)
         except BaseException:
             self.problems += self.make_safe()
             raise
@@ -695,8 +714,7 @@ class Px4Flight:
             self.phase("arm")
             self.arm()
             self.takeoff(altitude_m)
-            self.measure_hover()
-            self.offboard()
+            self.offboard(measure_hover=True)
             for a in axes:
                 out[a] = self.step_test(a, (plans or {}).get(a, plan), last=a == axes[-1])
             self.hold_mode()

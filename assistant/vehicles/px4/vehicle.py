@@ -177,10 +177,9 @@ class Px4Vehicle(CascadeVehicle):
                 self.airborne = True
                 flight.takeoff(self.altitude_m)
                 self.event(f"airborne at {self.altitude_m:g} m")
-                if not self.hover_measured:  # the same vehicle and load on every flight: measured once
-                    flight.measure_hover()
-                    self.hover_measured = True
-            flight.offboard()
+            # the same vehicle and load on every flight: the hover thrust measured once, over the first lead
+            flight.offboard(measure_hover=not self.hover_measured)
+            self.hover_measured = True
             tests = {a: flight.step_test(a, self.plan, last=a == axes[-1]) for a in axes}
             flight.hold_mode()
             # after the re-test no design follows, only the keep-or-revert push, which PX4 takes on the
