@@ -10,17 +10,22 @@ user lives through: mavtune's compute in the air costs its wall seconds, at spee
 2. ``mavtune tune --connect ... --yes`` (a process, as a user runs it: one flight, in Hold while it downloads
    the ULog and computes, landed before the re-test's download; ``--land-between``: it lands after each
    test). Airborne = the sum of its flights, take-off command to disarm, with its phases.
-3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on mavtune's
-   identified rate plants, per axis (``roll=...,pitch=...``), measured as mavtune holds them: the Ms over the
-   identified box its refinement holds the margins on (``rate_box``), the noise gain on the plant; the
-   comparison at equal robustness and equal noise gain.
+3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on the TRUE
+   rate plant, per axis (``roll=...,pitch=...``): SIH's physics from the peer's README
+   (``assistant.vehicles.px4.ident.SIH``: ``b0``, ``a0``, the motor lag ``SIH_T_TAU``, and one loop period of
+   delay: a torque computed from a gyro sample acts from SIH's next step). mavtune holds them on what it
+   identifies (the Ms over its box, the noise gain on its plant); it is not given the true plant. Until this
+   version the bounds were the autotune's figures on the plants of mavtune's first run, which differ from run
+   to run in structure (a delay of 0.04 s, or 0.006 s and the 0.05 s lag): the autotune's pitch noise gain
+   read 0.57 on one, 0.445 on the physics, and the "matched" design was 28 % noisier on the physics.
 4. The same test (``Px4Plan()``: 10 deg attitude step and back, then the allocator's torque step,
    CT x1.25 on two rotors) flown with the default gains, the autotune's and each mavtune result,
    each in its own fresh-SIH flight (the set pushed and verified on the ground), measured with one
    measure: ``CascadePipeline.measure`` with one torque-step equivalent (taken from the default-gains test).
 
-Ms/PM/GM of each result are ``tuning.cascade.margins`` of PX4's cascade at its loop rate on the
-rate plant mavtune identified. Prints a table and the losses; writes bench/results/px4.json.
+Ms/PM/GM and the noise gain of each result are ``tuning.cascade.margins`` / ``noise_gain`` of PX4's cascade at its
+loop rate on the true rate plant (the losses are judged there: Ms and noise beyond 3 %), and Ms over the box on
+the rate plant mavtune identified. Prints a table and the losses; writes bench/results/px4.json.
 """
 
 from __future__ import annotations
@@ -138,6 +143,14 @@ def margins_on(models: dict[str, dict[str, float]], axis: str, values: dict[str,
             "noise": cascade.noise_gain(models[axis], g, form)}
 
 
+def true_plants(context: dict[str, float]) -> dict[str, dict[str, float]]:
+    """SIH's rate plant per axis from its physics (``SIH``): ``b0``, ``a0``, the motor lag, one loop period of delay."""
+    from assistant.vehicles.px4.ident import SIH
+
+    loop_hz = float(context.get("IMU_INTEG_RATE", 250.0))
+    return {a: {"b0": SIH.b0(a), "a0": SIH.a0(a), "L": 1.0 / loop_hz, "lag": SIH.t_tau} for a in AXES}
+
+
 def rate_plants(out: dict[str, Any]) -> dict[str, dict[str, float]]:
     """The rate plant mavtune's cascade numerics used per axis (with the lag), else the FOPTD of its model."""
     models = {}
@@ -236,16 +249,16 @@ def main() -> int:
         models = rate_plants(out)
         defaults = {**out["axes"]["roll"]["original"], **out["axes"]["pitch"]["original"], **at.get("context", {})}
         at_values = {**defaults, **at["gains"]}
-        # the autotune's robustness as mavtune holds it (--ms-max over the identified box, --noise-max on the plant),
-        # each axis its own (the autotune's pitch ran at Ms 4.91 where its roll ran at 2.05: one bound for both held
-        # mavtune's pitch to roll's); matched on nominal Ms, the matched run was more robust than the gains it met
-        at_margins = {a: margins_on(models, a, at_values, rate_boxes(out)) for a in AXES}
-        ms_at = {a: m["Ms_box"] for a, m in at_margins.items()}
+        truth = true_plants({**defaults, **at.get("context", {})})
+        # the autotune's robustness on the true plant, each axis its own (its pitch and roll differ); mavtune holds
+        # the figures on what it identifies
+        at_margins = {a: margins_on(truth, a, at_values) for a in AXES}
+        ms_at = {a: m["Ms"] for a, m in at_margins.items()}
         noise_at = {a: m["noise"] for a, m in at_margins.items()}
-        ms_text = ", ".join(f"{a} {ms_at[a]:.3f} (nominal {at_margins[a]['Ms']:.3f})" for a in AXES)
+        ms_text = ", ".join(f"{a} {ms_at[a]:.3f}" for a in AXES)
         noise_text = ", ".join(f"{a} {noise_at[a]:.3f}" for a in AXES)
         print(f"mavtune: {out['state']}, airborne {out['flight_s']:.1f} s {out.get('airborne_phases')}, tests "
-              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms over the identified box {ms_text}, noise gain "
+              f"{out['vehicle_test_s']:.1f} s; the autotune's Ms on the true plant {ms_text}, noise gain "
               f"{noise_text}", flush=True)
         matched = ["--ms-max", ",".join(f"{a}={ms_at[a]:.4f}" for a in AXES),
                    "--noise-max", ",".join(f"{a}={noise_at[a]:.4f}" for a in AXES)]
@@ -265,15 +278,22 @@ def main() -> int:
     for axis in AXES:
         for name, values in sets.items():
             s = cmp_["scores"][name][axis]
-            m = margins_on(models, axis, {**defaults, **values}, rate_boxes(out))
+            m = margins_on(truth, axis, {**defaults, **values})  # on the true plant: the losses are judged there
+            ident = margins_on(models, axis, {**defaults, **values}, rate_boxes(out))  # as mavtune's model sees it
             rows.append({"axis": axis, "gains": name, "IAE": s["IAE"], "overshoot_pct": s["overshoot_pct"],
-                         "IAE_d": s["IAE_d"], **m, "airborne_s": airborne[name]})
+                         "IAE_d": s["IAE_d"], **{k: v for k, v in m.items() if k != "Ms_box"},
+                         "Ms_box": ident["Ms_box"], "noise_model": ident["noise"], "airborne_s": airborne[name]})
     print(f"\n{'axis':6} {'gains':26} {'IAE step':>9} {'overshoot %':>11} {'IAE_d':>7} {'Ms':>6} {'Ms box':>6} {'PM deg':>7} "
-          f"{'GM':>6} {'noise':>6} {'airborne s':>10}")
+          f"{'GM':>6} {'noise':>6} {'airborne s':>10}   (Ms, PM, GM, noise: the true plant; Ms box: the identified)")
+    def cell(v: Any, spec: str) -> str:
+        """``v`` formatted by ``spec``; '-' (right-aligned) where there is no figure (e.g. no phase crossing: GM None)."""
+        width = "".join(c for c in spec.split(".")[0] if c.isdigit())
+        return f"{v:{spec}}" if v is not None else f"{'-':>{width or 1}}"
+
     for r in rows:
-        a = "-" if r["airborne_s"] is None else f"{r['airborne_s']:.1f}"
-        print(f"{r['axis']:6} {r['gains']:26} {r['IAE']:9.4g} {r['overshoot_pct']:11.2f} {r['IAE_d']:7.4g} "
-              f"{r['Ms']:6.3f} {r['Ms_box']:6.3f} {r['PM_deg']:7.1f} {r['GM']:6.2f} {r['noise']:6.3f} {a:>10}")
+        print(f"{r['axis']:6} {r['gains']:26} {cell(r['IAE'], '9.4g')} {cell(r['overshoot_pct'], '11.2f')} "
+              f"{cell(r['IAE_d'], '7.4g')} {cell(r['Ms'], '6.3f')} {cell(r['Ms_box'], '6.3f')} {cell(r['PM_deg'], '7.1f')} "
+              f"{cell(r['GM'], '6.2f')} {cell(r['noise'], '6.3f')} {cell(r['airborne_s'], '10.1f')}")
     losses = []
     for axis in AXES:
         ref = next(r for r in rows if r["axis"] == axis and r["gains"] == "autotune")
@@ -281,7 +301,9 @@ def main() -> int:
             if r["axis"] != axis or not r["gains"].startswith("mavtune"):
                 continue
             for key, label in (("IAE", "step IAE"), ("IAE_d", "disturbance IAE_d"), ("overshoot_pct", "overshoot %"),
-                               ("noise", "noise gain"), ("Ms_box", "Ms over the box")):
+                               ("noise", "noise gain"), ("Ms", "Ms")):
+                if r[key] is None or ref[key] is None:
+                    continue  # no figure to compare (printed '-')
                 if r[key] > ref[key] * (1.03 if key in ("noise", "Ms") else 1.0):  # the bounds' 3 %
                     losses.append(f"{axis} {r['gains']}: {label} {r[key]:.4g} vs the autotune's {ref[key]:.4g} "
                                   f"(+{100 * (r[key] / ref[key] - 1):.0f} %)")
@@ -300,7 +322,7 @@ def main() -> int:
               "mavtune_ms": {"ms_max": ms_at, "noise_max": noise_at, "airborne_s": out_ms["flight_s"],
                              "airborne_phases": out_ms.get("airborne_phases"), "tests_s": out_ms["vehicle_test_s"],
                              "gains": mt_ms["gains"], "wall_s": mt_ms.get("wall_s"), "decisions": decisions["mavtune_ms"]},
-              "models": models, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
+              "models": models, "matched_models": rate_plants(out_ms), "true_plants": truth, "compare": rows, "disturbance_eq": cmp_["disturbance_eq"],
               "compare_airborne_s": cmp_["airborne_s"], "reused_runs": saved is not None,
               "reused_autotune_only": bool(saved is not None and saved.get("reused_autotune_only")), "losses": losses, "wall_s": time.monotonic() - wall0}
     for k, v in decisions.items():
