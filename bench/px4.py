@@ -13,8 +13,10 @@ user lives through: mavtune's compute in the air costs its wall seconds, at spee
 3. The same as 2 with ``--ms-max`` and ``--noise-max`` = the autotune result's Ms and noise gain on the TRUE
    rate plant, per axis (``roll=...,pitch=...``): SIH's physics from the peer's README
    (``assistant.vehicles.px4.ident.SIH``: ``b0``, ``a0``, the motor lag ``SIH_T_TAU``, and one loop period of
-   delay: a torque computed from a gyro sample acts from SIH's next step). mavtune holds them on what it
-   identifies (the Ms over its box, the noise gain on its plant); it is not given the true plant. Until this
+   delay: a torque computed from a gyro sample acts from SIH's next step). mavtune holds them on the rate plant it
+   identifies (``--no-robust``: on the plant, as the figures are; held over its 95 % box instead, run 7 came out
+   1.3-1.5x more robust than the autotune on the physics, Ms 1.84/2.01 against 2.73/2.66); it is not given the
+   true plant. Until this
    version the bounds were the autotune's figures on the plants of mavtune's first run, which differ from run
    to run in structure (a delay of 0.04 s, or 0.006 s and the 0.05 s lag): the autotune's pitch noise gain
    read 0.57 on one, 0.445 on the physics, and the "matched" design was 28 % noisier on the physics.
@@ -261,7 +263,7 @@ def main() -> int:
               f"{out['vehicle_test_s']:.1f} s; the autotune's Ms on the true plant {ms_text}, noise gain "
               f"{noise_text}", flush=True)
         matched = ["--ms-max", ",".join(f"{a}={ms_at[a]:.4f}" for a in AXES),
-                   "--noise-max", ",".join(f"{a}={noise_at[a]:.4f}" for a in AXES)]
+                   "--noise-max", ",".join(f"{a}={noise_at[a]:.4f}" for a in AXES), "--no-robust"]
         mt_ms = (saved["mavtune_ms"] if saved is not None and "mavtune_ms" in saved else
                  run_mavtune(args.speed, Path(tmp), flags + matched))
     out_ms = mt_ms["out"]
