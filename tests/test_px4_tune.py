@@ -59,22 +59,23 @@ def test_tune_end_to_end(tmp_path):
         for axis in ("roll", "pitch"):
             o = out["axes"][axis]
             decision = o["decision"]
-            # either way with a reason (SIH's noise decides some runs: the integrator measured roll kept and
-            # pitch reverted on set-point IAE at load 20), or skipped before any push because the design at the
-            # default Ms 1.4 predicts no gain over PX4's defaults (which run at Ms ~1.5-2.6), or no gains within
-            # Ms 1.4 keep the defaults' set-point tracking (the reason names the --ms-max of the defaults)
-            # One axis may be refused by identification, before any push, with the fit's reason: a SIH step
-            # whose rate fit came out with a negative b0 was seen once in eight suite runs (left open, issue 19)
+            # tuned: designed, pushed, re-tested, and kept or reverted with a reason (SIH's noise decides some
+            # runs: the integrator measured roll kept and pitch reverted on set-point IAE at load 20). Without
+            # --ms-max an axis is held no less robust than the gains in force (PX4's defaults run at Ms 1.5-1.8 on
+            # the identified plant and its box, above the generic 1.4 under which nothing improved on them and
+            # both axes were skipped). One axis may be refused by identification, before any push, with the fit's
+            # reason: a SIH step whose rate fit came out with a negative b0 was seen once in eight suite runs
             refused = decision["decision"] == "skipped" and decision["reason"].startswith("not identified: rate-plant fit")
             unidentified += refused
-            skipped = decision["decision"] == "skipped" and (
-                refused or "predicts no improvement" in decision["reason"]
-                or ("no px4 gains within the bounds" in decision["reason"] and "--ms-max" in decision["reason"]))
-            assert decision["decision"] in ("kept", "reverted") or skipped, decision
+            assert decision["decision"] in ("kept", "reverted") or refused, decision
             assert unidentified <= 1, out["axes"]  # both refused: identification is broken
             assert decision["reason"], decision
             if o.get("design"):
                 assert o["design"]["px4"]["problems"] == [], o["design"]["px4"]  # inside PX4's documented ranges
+                px4 = o["design"]["px4"]
+                # the bound held: the refined loop's Ms over the box at most the larger of 1.4 and the gains in
+                # force's there; 2 % for the full frequency grid of the reported Ms against the search's coarser one
+                assert px4["ms_bound"] >= 1.4 and px4["refined"]["Ms"] <= 1.02 * px4["ms_bound"], px4
             if decision["decision"] == "kept":
                 assert o["after"]["IAE_d"] < o["before"]["IAE_d"], decision
                 kept.update(o["design"]["px4"]["params"])

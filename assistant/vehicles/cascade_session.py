@@ -99,6 +99,11 @@ class CascadePipeline:
         Largest noise gain of the refined loop (``tuning.cascade.noise_gain``: ``max|C_ω S|``, output
         per rad/s of gyro noise; the user's ``--noise-max`` on a cascade firmware), or axis -> its own
         (``--noise-max roll=...``). ``None`` (for an axis): that of the gains in force. Default None.
+    ms_in_force : bool, iterable of str, optional
+        The axes (True: every axis) whose refinement's Ms bound is at least the gains in force's, over the same
+        plants (nominal and box): the user gave no ``--ms-max`` for them, and a design no less robust than what
+        flies is the default (PX4's defaults run at Ms 1.5-1.6 on the identified plant, above the generic 1.4,
+        under which nothing improves on them). Default False: the design's Ms bound alone.
     must_improve : bool, optional
         When no refined gains track the set-point as well as the gains in force, refuse the axis
         (True: a re-test would be reverted, not worth its airborne time) or propose the mapped design
@@ -122,6 +127,7 @@ class CascadePipeline:
     design_models: dict[str, dict[str, float]] = field(default_factory=dict)  # the FOPTD the design uses
     fit_lag: bool = True
     noise_max: float | Mapping[str, float | None] | None = None
+    ms_in_force: bool | frozenset[str] = False
     must_improve: bool = True
     rate_boxes: dict[str, tuple[tuple[float, float], tuple[float, float]]] = field(default_factory=dict)
     designs: dict[str, Any] = field(default_factory=dict)
@@ -331,6 +337,10 @@ class CascadePipeline:
         # the box a robust refinement holds its margins on (also in the JSON: bench.px4 matches robustness on it)
         box = self.rate_box(axis, model, identified) if self.refine and self.settings.robust and identified is not None else None
         refined = self._refine(axis, mapping, form, constraints, box) if self.refine else None
+        ms_held = self.refine_ms_max(axis, constraints, box) if self.refine else None
+        if ms_held is not None and ms_held > refined_limit(constraints, "ms_max", 1.4):
+            mapping.notes.append(f"Ms bound {ms_held:.3g}: the gains in force's (no --ms-max for this axis: no less "
+                                 f"robust than what flies)")
         if refined is not None and refined.feasible and self._unchanged(axis, refined.gains):
             # the search ended on the gains in force (its start): nothing better within the bounds, and a push of
             # the same values and a re-test flight would measure nothing new
@@ -347,7 +357,7 @@ class CascadePipeline:
             cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
                                   discrete=True)
             c = constraints
-            ms_max = refined_limit(c, "ms_max", 1.4)
+            ms_max = self.refine_ms_max(axis, c, box)
             advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
                       else "they are within it: only a larger --ms-max trades robustness for performance")
             cap = self.noise_cap(axis)
@@ -375,6 +385,7 @@ class CascadePipeline:
                                     "refined": None if refined is None else refined.to_dict(),
                                     "rate_plant": dict(self.rate_models[axis]),
                                     "rate_box": None if box is None else [list(v) for v in box],
+                                    "ms_bound": ms_held,  # the Ms the refinement held over the box
                                     "design_margins": {"PM_deg": result.margins.pm_deg, "DM_s": result.margins.dm_s,
                                                        "GM_upper": result.margins.gm_upper, "wc": result.margins.wc}}
         return MappedDesign(result=result, params=dict(params), info=info)
@@ -462,7 +473,7 @@ class CascadePipeline:
         except cascade.LoopDivergedError:
             return None  # the gains in force diverge on the model: nothing to hold the new ones to
         cap = self.noise_cap(axis)
-        limits = cascade.RefineLimits(ms_max=float(c.ms_max) if c.ms_max is not None else 1.4,
+        limits = cascade.RefineLimits(ms_max=self.refine_ms_max(axis, c, box),
                                       pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
                                       dm_min_s=float(c.dm_min_s),
                                       noise_max=cap if cap is not None else cascade.noise_gain(p, current, form),
@@ -470,6 +481,21 @@ class CascadePipeline:
         return cascade.refine(p, {"mapped": mapping.gains, "current": current}, form, limits=limits,
                               bounds=self.firmware.map_bounds(axis, self.force), test=test, plants=plants,
                               reference=(iae0, iaed0))
+
+    def refine_ms_max(self, axis: str, constraints: Any, box: Any) -> float:
+        """The Ms bound the refinement holds on ``axis``: the design's (``constraints.ms_max``, default 1.4), or, for
+        an axis of ``ms_in_force``, the larger of it and the gains in force's worst Ms over the identified rate plant
+        and the corners of ``box`` (``None``: the plant alone)."""
+        from tuning import cascade
+
+        ms_max = refined_limit(constraints, "ms_max", 1.4)
+        if not (self.ms_in_force is True or (self.ms_in_force and axis in self.ms_in_force)):
+            return ms_max
+        rate = {k: v for k, v in self.rate_models[axis].items() if k in ("b0", "a0", "L", "lag")}
+        current = self.firmware.to_gains(axis, self.vehicle.current)
+        form = self.firmware.form(axis, self.vehicle.current)
+        plants = (rate, *(box_plants(rate, box) if box is not None else ()))
+        return max(ms_max, *(float(cascade.margins(q, current, form, discrete=True).Ms) for q in plants))
 
     def _gains(self, axis: str, gains: Mapping[str, float]) -> tuple[dict[str, float], Any, Any]:
         """The axis's full values for ``gains`` (missing ones: the vehicle's current), its cascade gains and form."""

@@ -154,8 +154,11 @@ class Px4Profile(VehicleProfile):
         # R² alone is SIH's gyro noise, judged against the data's own noise later (identify)
         # the axes of one pass are fitted and designed side by side while the vehicle hovers in Hold
         side_by_side = len(config.axes) if config.concurrent and len(config.axes) > 1 else 0
+        # an axis without its --ms-max is held no less robust than the gains in force (PX4's defaults run at Ms
+        # 1.5-1.6 on the identified plant, above the generic 1.4 under which nothing improves on them)
         pipeline = CascadePipeline(vehicle, PX4_FIRMWARE, settings=settings, force=bool(options["force"]),
                                    noise_max={a: noise_of(o) for a, o in per_axis.items()}, retest_r2=0.0,
+                                   ms_in_force=frozenset(a for a, o in per_axis.items() if "ms_max" not in o["given"]),
                                    workers=min(side_by_side, os.cpu_count() or 1) if side_by_side else 0)
         timeouts = {**config.phase_timeouts, **self.phase_timeouts}
         config = replace(config, constraints=design_rules(config.constraints, options),
