@@ -57,3 +57,7 @@ def test_proposal_from_the_attitude_steps():
         assert 0.02 < m["L"] < 0.08, (axis, m)
         p = entry["proposed"][f"MC_{axis.upper()}_P"]
         assert math.isfinite(p) and p > 0, entry["proposed"]
+        # refined on PX4's own loop, held no less robust than the log's gains (PX4's defaults: Ms ~2 on this
+        # plant, above the generic 1.4 under which nothing improves on them and the mapped design went unrefined)
+        assert any(n.startswith("Ms bound ") for n in entry["notes"]), entry["notes"]
+        assert any(n.startswith("refined on px4's own loop") for n in entry["notes"]), entry["notes"]

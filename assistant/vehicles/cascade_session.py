@@ -697,7 +697,7 @@ def box_plants(rate: Mapping[str, float], box: Any) -> tuple[dict[str, float], .
 
 def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[str, Any], angles: Mapping[str, Any],
                     axes: tuple[str, ...], *, settings: DesignSettings | None = None, constraints: Any = None,
-                    amplitude_rad: float = math.radians(10.0)) -> dict[str, Any]:
+                    amplitude_rad: float = math.radians(10.0), ms_in_force: bool = False) -> dict[str, Any]:
     """Offline proposals of a cascade firmware's log: per axis the rate plant, the values in force and the design's.
 
     Parameters
@@ -713,6 +713,9 @@ def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[s
         The design's (default: 0.3 s settling, the design's own bounds).
     amplitude_rad : float, optional
         The angle step the mapping keeps the angle loop linear for (half of it). Default 10 deg.
+    ms_in_force : bool, optional
+        Hold the refinement no less robust than the log's gains (:class:`CascadePipeline`'s ``ms_in_force``), as
+        a tune without ``--ms-max`` does on that firmware. Default False.
 
     Returns
     -------
@@ -749,7 +752,7 @@ def propose_offline(firmware: Any, params: Mapping[str, float], rates: Mapping[s
         vehicle = SimpleNamespace(current=dict(params), mapped={}, plan=SimpleNamespace(amplitude=amplitude_rad),
                                   quality=None)
         pipe = CascadePipeline(vehicle, firmware, settings=settings or DesignSettings(settling=0.3),
-                               must_improve=False)  # offline: propose, and say what it costs
+                               must_improve=False, ms_in_force=ms_in_force)  # offline: propose, and say what it costs
         m = ident.model
         plant = {"b0": float(m.b0), "a0": float(m.a0), "L": float(m.L + ident.extra.get("hold_delay", 0.0))}
         pipe.rate_models[axis] = plant

@@ -36,7 +36,8 @@ def propose_mc(path: str | Path, axes: tuple[str, ...] = ("roll", "pitch")) -> d
     params = read_params(path)
     rates = read_log(path, loop="rate")
     angles = _with_setpoint(path, read_log(path, loop="angle"))
-    return propose_offline(PX4_FIRMWARE, params, rates, angles, axes)
+    # as a tune without --ms-max on PX4: no less robust than the log's gains (PX4's defaults run above Ms 1.4)
+    return propose_offline(PX4_FIRMWARE, params, rates, angles, axes, ms_in_force=True)
 
 
 def _with_setpoint(path: str | Path, angles: dict[str, Any]) -> dict[str, Any]:
