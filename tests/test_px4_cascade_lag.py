@@ -121,6 +121,7 @@ def test_pipeline_refines_under_the_users_noise_max(share):
     pipe.rate_models["roll"] = dict(PLANT)
     pipe.disturbance_eq["roll"] = 0.08
     c = Constraints(ms_max=2.5, pm_min_deg=margins_of_ms(2.5)[0], gm_min=1.5, dm_min_s=0.005)
-    r = pipe._refine("roll", SimpleNamespace(gains=gains), form, c, None)  # no box: the nominal plant only
+    r = pipe._refine("roll", SimpleNamespace(gains=gains), form, c, None,  # no box: the nominal plant only
+                     pipe.refine_ms_max("roll", c, None))
     assert r is not None and r.feasible
     assert r.noise <= (noise0 if cap is None else cap) * 1.005

@@ -336,8 +336,8 @@ class CascadePipeline:
                                      bounds=self.firmware.map_bounds(axis, self.force), envelope_rad=envelope)
         # the box a robust refinement holds its margins on (also in the JSON: bench.px4 matches robustness on it)
         box = self.rate_box(axis, model, identified) if self.refine and self.settings.robust and identified is not None else None
-        refined = self._refine(axis, mapping, form, constraints, box) if self.refine else None
         ms_held = self.refine_ms_max(axis, constraints, box) if self.refine else None
+        refined = self._refine(axis, mapping, form, constraints, box, ms_held) if ms_held is not None else None
         if ms_held is not None and ms_held > refined_limit(constraints, "ms_max", 1.4):
             mapping.notes.append(f"Ms bound {ms_held:.3g}: the gains in force's (no --ms-max for this axis: no less "
                                  f"robust than what flies)")
@@ -357,7 +357,8 @@ class CascadePipeline:
             cur = cascade.margins(self.rate_models[axis], self.firmware.to_gains(axis, self.vehicle.current), form,
                                   discrete=True)
             c = constraints
-            ms_max = self.refine_ms_max(axis, c, box)
+            assert ms_held is not None  # a refinement ran, under this bound
+            ms_max = ms_held
             advice = (f"--ms-max {math.ceil(cur.Ms * 100) / 100:.2f} designs at their robustness" if cur.Ms > ms_max
                       else "they are within it: only a larger --ms-max trades robustness for performance")
             cap = self.noise_cap(axis)
@@ -449,11 +450,11 @@ class CascadePipeline:
         lite.designs, lite.mappings = {}, {}
         return lite
 
-    def _refine(self, axis: str, mapping: Any, form: Any, constraints: Any, box: Any) -> Any:
+    def _refine(self, axis: str, mapping: Any, form: Any, constraints: Any, box: Any, ms_max: float) -> Any:
         """The mapped gains refined on the firmware's own loop (``tuning.cascade.refine``), or ``None``.
 
         Held on the identified rate plant and, for a robust design, the corners of ``box`` (:meth:`rate_box`,
-        ``None``: none): the design's Ms, PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
+        ``None``: none): Ms at most ``ms_max`` (:meth:`refine_ms_max`), the design's PM, GM and DM bounds, a noise gain no higher than ``noise_max`` (default:
         the gains in force's), an overshoot of the simulated step at most the gains in force's plus the
         keep decision's tolerance (``KeepCriteria.overshoot_tolerance_pct``, 5 points), and a predicted
         set-point IAE no higher than theirs (the cascade applies the set-point through its feedback path:
@@ -473,7 +474,7 @@ class CascadePipeline:
         except cascade.LoopDivergedError:
             return None  # the gains in force diverge on the model: nothing to hold the new ones to
         cap = self.noise_cap(axis)
-        limits = cascade.RefineLimits(ms_max=self.refine_ms_max(axis, c, box),
+        limits = cascade.RefineLimits(ms_max=float(ms_max),
                                       pm_min_deg=float(c.pm_min_deg), gm_min=float(c.gm_min),
                                       dm_min_s=float(c.dm_min_s),
                                       noise_max=cap if cap is not None else cascade.noise_gain(p, current, form),

@@ -307,7 +307,7 @@ class Px4Flight:
     Attributes
     ----------
     hover_thrust : float
-        Normalized collective thrust in Hold (measured by :meth:`measure_hover`). Default 0.5.
+        Normalized collective thrust in Hold (measured over :meth:`offboard`'s lead with ``measure_hover``). Default 0.5.
     flight_s : float
         Vehicle seconds from the take-off command to the disarm.
     phases : list of (str, float)
@@ -436,12 +436,6 @@ class Px4Flight:
                               lambda: self.telemetry.mode == HOLD_MODE and self.telemetry.rel_alt >= 0.9 * altitude_m,
                               timeout_s)
 
-    def measure_hover(self, duration_s: float = 1.0) -> float:
-        """Mean ATTITUDE_TARGET thrust over ``duration_s`` in Hold (normalized); stored as ``hover_thrust``."""
-        t0 = self.now()
-        self.sleep(duration_s)
-        return self._hover_since(t0)
-
     def _hover_since(self, t0: float) -> float:
         """The mean ATTITUDE_TARGET thrust since vehicle time ``t0`` (PX4's own, in Hold) as ``hover_thrust``."""
         values = [th for t, th in list(self.telemetry.thrust) if t >= t0]
@@ -555,7 +549,7 @@ class Px4Flight:
         """Stream a position hold for ``lead_s``, then switch to OFFBOARD (PX4 wants set-points first).
 
         ``measure_hover``: the hover thrust is measured over the lead (still Hold: PX4's own thrust), which
-        saves :meth:`measure_hover`'s second of hover before it.
+        saves the second of hover that measured it before.
         """
         self.phase("offboard")
         self.position_hold()
