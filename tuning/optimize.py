@@ -118,15 +118,35 @@ def controller_response(p: PID2DOF, w: np.ndarray) -> np.ndarray:
     return c
 
 
-def _peak(w: np.ndarray, mag: np.ndarray) -> float:
-    """Grid maximum of ``mag`` refined by the parabola through the peak and its neighbours (uniform log w)."""
+def _peak_at(mag: np.ndarray) -> tuple[int, float]:
+    """``(k, peak)``: the largest of ``mag``'s grid maxima refined, and the grid index it is at (uniform log w).
+
+    Every local maximum is refined, not only the largest grid value: past a delay's first crossover ``|S|`` and
+    ``|C S|`` have narrow peaks (``|1 + L|`` passing close to 0) that the grid can straddle below a broad one.
+    The parabola is fitted to ``1/mag^2`` (``|1 + L|^2``, smooth at its minimum), which is exact to 0.1 % where
+    one through ``mag`` itself misses a narrow peak by several %.
+    """
     k = int(np.argmax(mag))
-    if 0 < k < len(mag) - 1:
-        y0, y1, y2 = mag[k - 1], mag[k], mag[k + 1]
-        curv = y2 - 2.0 * y1 + y0
-        if curv < 0:
-            return float(y1 - (y2 - y0) ** 2 / (8.0 * curv))
-    return float(mag[k])
+    best = float(mag[k])
+    if mag.size < 3:
+        return k, best
+    y = 1.0 / np.maximum(mag, 1e-150) ** 2
+    y0, y1, y2 = y[:-2], y[1:-1], y[2:]
+    curv = y2 - 2.0 * y1 + y0
+    loc = np.nonzero((mag[1:-1] >= mag[:-2]) & (mag[1:-1] >= mag[2:]) & (curv > 0))[0]
+    if loc.size:
+        v = y1[loc] - (y2[loc] - y0[loc]) ** 2 / (8.0 * curv[loc])
+        v = np.maximum(v, 1e-12 * y1[loc])  # the parabola through 0: |1 + L| ~ 0 between grid points
+        j = int(np.argmin(v))
+        refined = 1.0 / math.sqrt(float(v[j]))
+        if refined > best:
+            return int(loc[j]) + 1, refined
+    return k, best
+
+
+def _peak(w: np.ndarray, mag: np.ndarray) -> float:
+    """Grid maximum of ``mag`` refined at every local maximum (:func:`_peak_at`)."""
+    return _peak_at(mag)[1]
 
 
 @dataclass
@@ -285,14 +305,14 @@ def _nyquist_rows(p: PID2DOF, corners: list, Lj: np.ndarray) -> list:
 
 def _refined_peak(p: PID2DOF, c: _Corner, mag: np.ndarray, kind: str) -> float:
     """Peak of |S| (``"S"``) or |C S| (``"CS"``) refined on a fine grid between the grid neighbours."""
-    k = int(np.argmax(mag))
+    k, est = _peak_at(mag)
     if not 0 < k < len(mag) - 1:
-        return float(mag[k])
+        return est
     w = np.geomspace(c.w[k - 1], c.w[k + 1], _REFINE)
     C = controller_response(p, w)
     S = 1.0 / (1.0 + C * c.response(w))
     fine = np.abs(S) if kind == "S" else np.abs(C * S)
-    return float(max(mag[k], _peak(w, fine)))
+    return float(max(mag[k], _peak(w, fine)))  # (the fine grid's own parabola refines it further)
 
 
 @dataclass(frozen=True)
@@ -595,6 +615,16 @@ def _free_param(model: PlantModel, scale: float, sign: float, kp_ref: float, lea
     return _Param("free", tuple(names), make, b)
 
 
+def _pi_param(kp_ref: float, scale: float, sign: float) -> _Param:
+    """Free PI gains (``Td = 0``): a rule's PI is a point of this family, not of the free PID's (``Td > 0``, where
+    a derivative however small lifts the noise gain above the PI's at high frequency)."""
+    def make(x):
+        return PID2DOF(Kp=sign * math.exp(x[0]), Ti=math.exp(x[1]), Td=0.0, beta=1.0, gamma=0.0)
+
+    b = [(math.log(kp_ref * 1e-3), math.log(kp_ref * 1e3)), (math.log(scale * 1e-2), math.log(scale * 1e3))]
+    return _Param("pi", ("Kp", "Ti"), make, b)
+
+
 def _x_of_free(p: PID2DOF, param: _Param) -> np.ndarray:
     td = p.Td if p.Td > 0 else math.exp(param.bounds[2][0]) * 10
     x = [abs(p.Kp), p.Ti, td, p.N]
@@ -614,7 +644,8 @@ class OptimizeResult:
     pid : PID2DOF
         Feedback part (beta = 1, gamma = 0 until :func:`fit_setpoint`).
     structure : str
-        ``"table1"`` (the row's own parameters) or ``"free"`` (free feedback gains).
+        ``"table1"`` (the row's own parameters), ``"free"`` (free feedback gains), ``"pi"`` (free PI gains, from a
+        PI seed) or ``"seed"`` (a feasible seed as given, where nothing optimized beat it).
     params : dict
         The optimized parameters of the kept parameterization.
     iae_d_surrogate : float
@@ -855,6 +886,22 @@ def optimize_feedback(
                 if pid is not None and gmin >= -_SLACK:
                     candidates.append(("free", param2, x, pid, obj, name))
                     structure_iae["free"] = min(structure_iae["free"], math.exp(obj))
+            # A PI seed (a rule's PI) is optimized as a PI too: the free PID cannot reach Td = 0.
+            for e in pool:
+                if e["feasible"] and e["pid"].Td == 0.0 and e["pid"].Kp != 0.0 and not lead:
+                    param_pi = _pi_param(abs(start.Kp), scale, sign)
+                    x0 = np.clip(np.log([abs(e["pid"].Kp), e["pid"].Ti]), *zip(*param_pi.bounds))
+                    x, pid, obj, gmin = run(param_pi, x0, lim)
+                    if pid is not None and gmin >= -_SLACK:
+                        candidates.append(("pi", param_pi, x, pid, obj, e["name"]))
+                        structure_iae["free"] = min(structure_iae["free"], math.exp(obj))
+        # Never worse than a feasible seed: each one as given is a candidate (a rule tuned onto a bound sits on it,
+        # where a parameterization that cannot express it exactly may find nothing feasible).
+        for e in pool:
+            if e["feasible"] and e["iae_d_sampled"] is not None and math.isfinite(e["iae_d_sampled"]) \
+                    and e["iae_d_sampled"] > 0:
+                candidates.append(("seed", None, None, replace(e["pid"], beta=1.0, gamma=0.0),
+                                   math.log(e["iae_d_sampled"]), e["name"]))
         row_seeds = sorted((c for c in candidates), key=lambda c: c[4])[:1]
         for seed, seed_name in ([(c[3], c[5]) for c in row_seeds] + ([] if row_seeds else [(start, named_in[0][0])])) \
                 if table1 else []:
@@ -868,7 +915,8 @@ def optimize_feedback(
                 structure_iae["table1"] = min(structure_iae["table1"], math.exp(obj))
         if candidates:
             # Free gains are kept only when they beat the row by more than the 1 % surrogate accuracy.
-            candidates.sort(key=lambda c: c[4] + (math.log(1.01) if c[0] == "free" else 0.0))
+            # A seed as given ranks with them, after any optimum of equal IAE_d (the sort is stable).
+            candidates.sort(key=lambda c: c[4] + (math.log(1.01) if c[0] != "table1" else 0.0))
             best = (candidates[0], lim)
             break
         relaxed_now = []
@@ -900,7 +948,7 @@ def optimize_feedback(
     figs = {c.name: _figures(pid, c, lim) for c in corners}
     slack = {name: _slack(f, lim) for name, f in figs.items()}
     binding = min(slack, key=slack.__getitem__)
-    params = {n: float(math.exp(v)) for n, v in zip(param.names, x)}
+    params = {} if param is None else {n: float(math.exp(v)) for n, v in zip(param.names, x)}
     return OptimizeResult(pid=pid, structure=structure, params=params, iae_d_surrogate=math.exp(obj),
                           table1_iae_d=structure_iae["table1"], free_iae_d=structure_iae["free"], limits=lim,
                           relaxed=relaxed, feasible=True, corners=figs, binding_corner=binding, evaluations=evals,

@@ -181,6 +181,7 @@ def design_ude_opt(problem: DesignProblem):
     target_pm, target_dm, gm_margin = pm_min_deg, dm_min_s, 0.01
     tries: list[dict] = []
     passing: list[tuple] = []  # tries within the reported tolerance of every bound
+    seen_seeds: list[dict] = []  # the seeds feasible at some try's targets (a tightened try can exclude a seed on its bound)
     for _attempt in range(_RECHECKS + 1 + (4 if mu_min is not None else 0)):
         res = optimize_feedback(model, seeds, ms_max=target_ms, noise_max_V=target_noise, pm_min_deg=target_pm,
                                 dm_min_s=target_dm, gm_min=gm_min, quantization_deg=quantization_deg, box=box,
@@ -188,6 +189,7 @@ def design_ude_opt(problem: DesignProblem):
                                 global_stage=problem.seeds.global_stage, finalists=problem.seeds.finalists,
                                 as_robust_as=match)
         res_targets = (target_ms, target_noise)  # what this solve was given (the loop may tighten them below)
+        seen_seeds += [e for e in res.seeds if e["feasible"] and e["iae_d_sampled"] is not None]
         # The independent check against the user's bounds (or their relaxed levels), not the solver's
         # tightened targets: python-control margins on the 5000-point grid, Nyquist stability.
         user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
@@ -246,15 +248,22 @@ def design_ude_opt(problem: DesignProblem):
             res, checks, target_ms, target_noise = best_res, best_checks, best_ms, best_noise
     # Never worse than a starting point: a seed the solver left better than its optimum (the independent
     # check tightened the targets away from it) is the design when it meets the bounds the design reports.
-    user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
+    if res.feasible:
+        user_ms, user_noise = _user_bounds(res.limits, target_ms, target_noise, ms_max, noise_max_V)
+    else:
+        # (an infeasible result's limits are the last resort's: a seed is judged on the user's own bounds)
+        user_ms, user_noise = ms_max, noise_max_V
     lim = Constraints(pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, ms_max=user_ms, noise_max_V=user_noise)
-    for e in sorted((e for e in res.seeds if e["feasible"] and e["iae_d_sampled"] is not None
-                     and e["iae_d_sampled"] < res.iae_d_surrogate * (1 - 1e-6)), key=lambda e: e["iae_d_sampled"]):
+    for e in sorted((e for e in seen_seeds if not res.feasible or e["iae_d_sampled"] < res.iae_d_surrogate * (1 - 1e-6)),
+                    key=lambda e: e["iae_d_sampled"]):
         cand = PID2DOF(**e["gains"])
         cand_checks = _checks(corners, cand, quantization_deg, unmodelled, factors)
         if not any(lim.margin_failures(m, rtol=5e-4) for m in cand_checks.values()):
             notes.append(f"the seed {e['name']} (IAE_d {e['iae_d_sampled']:.4g}, sampled) beat the optimum from "
                          f"{res.seed} ({res.iae_d_surrogate:.4g}): kept as it is")
+            if not res.feasible:
+                res = replace(res, relaxed=[], notes=[], limits=replace(
+                    res.limits, ms_max=ms_max, noise_max_V=math.inf if noise_max_V is None else noise_max_V))
             res = replace(res, pid=cand, structure="seed", params={}, iae_d_surrogate=e["iae_d_sampled"],
                           seed=e["name"], feasible=True)
             checks = cand_checks
