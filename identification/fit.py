@@ -39,7 +39,11 @@ __all__ = ["fit_axis", "model_response", "default_structure", "DEFAULT_DELAY_BOU
 DEFAULT_DELAY_BOUNDS = (0.0, 0.5)  #: s, search range of L
 DEFAULT_U_LIMIT = 10.0  #: V, actuator limit of the rig
 _MIN_SAMPLES = 20
-_ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2)}  # integration order k, number of denominator terms
+# The rate loop's FOPTD with a0 held at its physical bound 0, b0/s e^{-Ls} (_fit_structure): internal, not a structure
+# of fit_axis
+_A0_AT_BOUND = "foptd, a0 = 0"
+# integration order k, number of denominator terms
+_ORDER = {"di": (2, 0), "foptd": (1, 1), "soptd": (2, 2), _A0_AT_BOUND: (1, 0)}
 _QUIET_LEAD = 20  # samples: an input still this long from the log start was still before it (a test from rest)
 _QUIET_TOL = 0.03  # "still": within this fraction of the input's range of its first value
 _STEP_EDGE = 0.3  # s: no disturbance step this close to a window's ends (it would be a bias or nothing)
@@ -788,7 +792,7 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
         if any(abs(L - c) < dt for c in tried):
             continue
         tried.append(L)
-        den = np.concatenate([[1.0], _shared_coef(pm, L)[1 : 1 + model.n_a]])
+        den = np.concatenate([[1.0], _shared_coef(pm, L)[1 : 1 + model.n_a], np.zeros(model.k - model.n_a)])
         with np.errstate(all="ignore"):
             ssr_oe = oe.residual(oe.prepare(den), L)[0]
         # an unstable candidate's free responses fit any piece: a stable one first (an unstable plant is still
@@ -938,12 +942,14 @@ def _history(data: StepData, u_in: np.ndarray, delay_max: float) -> float:
     return 0.0 if lead >= _QUIET_LEAD else delay_max
 
 
-def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto"):
+def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_limit, confidence, disturbances="auto",
+                   a0_at_bound: bool = False):
+    """``a0_at_bound``: the rate loop's FOPTD with ``a0`` held at 0 (``b0/s e^{-Ls}``), see the end."""
     u_in, saturated = _input(data, u_limit)
     dt = data.dt  # a median over the log: computed once
     held = HeldInput.bridging_gaps(data.t, u_in, dt)
     win = _select(data, spans, saturated, history=_history(data, u_in, delay_bounds[1]))
-    model = _Integral(held, win, structure)
+    model = _Integral(held, win, _A0_AT_BOUND if a0_at_bound else structure)
     model.changes = _recorded_changes(data, u_in)
     n_kept = model.y.size
     n_params = model.n_lin_fixed + 1
@@ -1001,12 +1007,32 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         if _richer_explains(data, model, win, dt, delay_bounds, sol, beta, alt, _estimate(model, alt)[0]):
             sol = alt
             beta, resid, se, bandwidth, gain_se = _estimate(model, sol)
+    z = float(stats.norm.ppf(0.5 + confidence / 2.0))
+    if data.loop == "rate" and structure == "foptd" and model.n_a == 1 and beta[1] < 0.0 <= beta[1] + z * se[1]:
+        # A body rate's a0 is its aerodynamic damping over the inertia, >= 0 (_report refuses an a0 < 0 beyond its
+        # interval). The least-squares fit under that one bound, where the fit without it is past it, lies on it:
+        # refitted with a0 = 0 (delay and unrecorded steps again: a0 traded off against L; a PX4 SIH flight's
+        # a0 = -0.20 /s, 95 % up to 0.11, came with L = 0.014 s for the 0.046 s of its other flights)
+        bound = _fit_structure(data, structure, spans, delay_bounds=delay_bounds, u_limit=u_limit,
+                               confidence=confidence, disturbances=disturbances, a0_at_bound=True)
+        a0, hi = float(beta[1]), float(beta[1] + z * se[1])
+        bound.extra["a0_ci"] = [0.0, hi]  # the unconstrained interval within the bound
+        bound.extra["a0_at_bound"] = {"a0": a0, "a0_ci": [float(beta[1] - z * se[1]), hi], "b0": float(beta[0]),
+                                      "L": float(sol.L)}
+        bound.warnings.append(
+            f"a0 held at its physical bound 0: the fit without the bound gave a0 = {a0:.3g} /s (95 % up to {hi:.3g}) "
+            f"with L = {sol.L:.4g} s, b0 = {beta[0]:.4g}; a body rate's a0 (damping over inertia) is not negative, and "
+            f"the least-squares fit within a0 >= 0 is the integrator b0/s e^{{-Ls}}: b0 = {bound.model.b0:.4g}, "
+            f"L = {bound.model.L:.4g} s (their intervals with a0 = 0 given)")
+        return bound
     return _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_bounds, dt, confidence, u_limit,
                    search, gain_se)
 
 
 def _plant(model: _Integral, beta: np.ndarray, L: float) -> PlantModel:
     a = beta[1 : 1 + model.n_a]
+    if model.n_a == 0:  # (only the rational structures come here: the FOPTD at a0 = 0)
+        return PlantModel(b0=float(beta[0]), a0=0.0, L=L)
     if model.n_a == 1:
         return PlantModel(b0=float(beta[0]), a0=float(a[0]), L=L)
     return PlantModel(b0=float(beta[0]), a0=float(a[1]), a1=float(a[0]), b1=0.0, L=L)
@@ -1212,7 +1238,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     nuis = beta[1 + n_a : 1 + n_a + n_bias].reshape(-1, model.k + 1)
     extra["bias"] = [float(c / b0) for c in nuis[:, -1]]  # input units: c = b0 d0
     a = [float(v) for v in beta[1 : 1 + n_a]]  # a_{k-1} first (the columns are -I^i y)
-    if data.loop == "rate" and structure == "foptd" and a[0] + z * se_a[0] < 0.0:
+    if data.loop == "rate" and structure == "foptd" and n_a and a[0] + z * se_a[0] < 0.0:
         raise NotIdentifiableError(
             f"implausible model: a0 = {a[0]:.3g} /s (95 % up to {a[0] + z * se_a[0]:.3g}) makes the rate loop unstable "
             "on its own; a multirotor's body rate responds to its controller output as a lag or an integrator. "
@@ -1220,9 +1246,9 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
         )
     if structure == "di":
         model_obj = PlantModel.double_integrator(b0, L)
-    elif structure == "foptd":
-        extra["a0_ci"] = [a[0] - z * se_a[0], a[0] + z * se_a[0]]
-        model_obj = PlantModel(b0=b0, a0=a[0], L=L)
+    elif structure == "foptd":  # (n_a 0: a0 held at 0, _fit_structure)
+        extra["a0_ci"] = [a[0] - z * se_a[0], a[0] + z * se_a[0]] if n_a else [0.0, 0.0]
+        model_obj = PlantModel(b0=b0, a0=a[0] if n_a else 0.0, L=L)
     else:
         extra["a1_ci"] = [a[0] - z * se_a[0], a[0] + z * se_a[0]]
         extra["a0_ci"] = [a[1] - z * se_a[1], a[1] + z * se_a[1]]
