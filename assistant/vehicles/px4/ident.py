@@ -52,7 +52,10 @@ def _step_part(rec: Px4Record) -> np.ndarray:
 
 
 def fit_rate(rec: Px4Record) -> RateFit:
-    """FOPTD fit of the record's step part, torque set-point -> body rate.
+    """FOPTD fit of the record's step part, torque set-point -> body rate, without unrecorded input steps.
+
+    ``a0`` is held at its physical bound 0 where the fit without the bound is past it within its interval
+    (:func:`identification.fit_axis`; the fit's warnings say so, ``a0_ci`` is then ``[0, upper limit]``).
 
     Raises
     ------
@@ -64,7 +67,11 @@ def fit_rate(rec: Px4Record) -> RateFit:
     sel = _step_part(rec)
     data = StepData(t=rec.t[sel], u=rec.u[sel], y=rec.rate[sel], r=rec.rate_target[sel], d=np.zeros(int(sel.sum())),
                     axis=rec.axis, source="px4 ULog vehicle_torque_setpoint -> vehicle_angular_velocity", loop="rate")
-    ident = fit_axis(data, "foptd", u_limit=None)
+    # No unrecorded input steps (disturbances=0): the step part ends before the flight's torque step, and SIH has
+    # no other load (no wind; the motors follow the torque set-point to 1e-8, unsaturated). Free steps trade off
+    # against a0 and L on SIH's gyro noise: one flight's fit took a +0.0022 step in the hold with a0 = -0.20 /s and
+    # L = 0.014 s (a0 held at 0: L 0.014 s still), where without it the same record gave b0 99.6, a0 0.81, L 0.042 s
+    ident = fit_axis(data, "foptd", u_limit=None, disturbances=0)
     m = ident.model
     lo, hi = ident.extra.get("a0_ci", (math.nan, math.nan))
     return RateFit(axis=rec.axis, b0=float(m.b0), a0=float(m.a0), L=float(m.L),
