@@ -1,7 +1,8 @@
 """One roll test flown on the real PX4 firmware (SIH, a process on UDP loopback; nothing mocked), its ULog
-downloaded over LOG_REQUEST, its rate plant identified and checked against SIH's physics.
+downloaded over LOG_REQUEST, its rate plant identified and checked against SIH's physics; and, offline, the
+rate-plant fit's physical bound a0 >= 0 on a synthetic closed-loop record.
 
-The firmware is found at $MAVTUNE_PX4 or <repo>/../shared/peers/px4; without it the test skips.
+The firmware is found at $MAVTUNE_PX4 or <repo>/../shared/peers/px4; without it the flight tests skip.
 Speed factor 5 (measured 4.6x on a loaded 2-core machine): ~35 s of vehicle time in ~8 s of wall
 clock; every wait is in vehicle time with wall ceilings for a machine at a third of that speed.
 """
@@ -10,15 +11,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
 import pytest
 
-from assistant.vehicles.px4.flight import Px4EnvelopeError, Px4Plan
-from assistant.vehicles.px4.ident import SIH
+from assistant.vehicles.px4.flight import Px4EnvelopeError, Px4Plan, Px4Record
+from assistant.vehicles.px4.ident import SIH, fit_rate
 from testkit.px4 import fly, requires_px4
 
-pytestmark = requires_px4
 
-
+@requires_px4
 def test_roll_test_flown_downloaded_identified(tmp_path):
     # 1.5 s phases (the plan's defaults are 1 s): the timing checks below bound the link's latency by half a
     # phase, and at speed 5 half of 1 s of vehicle time is 0.1 s of wall clock, less than a loaded host's 0.15 s
@@ -71,6 +72,7 @@ def test_roll_test_flown_downloaded_identified(tmp_path):
     assert run.d_eq["roll"] == pytest.approx(SIH.torque_step("roll", 0.25), rel=0.10)
 
 
+@requires_px4
 def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
     # CT x2 on the right pair: the allocator commands those rotors a third less, a torque step ~4x the
     # default's (5 deg peak); the envelope of 8 deg is left during it, the 5 deg step stays inside (overshoot < 4 %)
@@ -84,6 +86,7 @@ def test_envelope_abort_restores_the_allocator_and_lands(tmp_path):
     assert not run.armed_after and [p for p, _ in run.phases][-2:] == ["land", "disarmed"]
 
 
+@requires_px4
 def test_download_takes_the_newest_log_not_the_highest_id(tmp_path):
     # PX4 numbers LOG_ENTRY in directory order (after three logs, ids 0, 1, 2 were the 1st, 3rd and 2nd):
     # the log downloaded after three arm-disarm cycles must start after the third arming, whatever its id
@@ -121,6 +124,7 @@ def test_download_takes_the_newest_log_not_the_highest_id(tmp_path):
     assert first[0] * 1e-6 > armed_at[1] + 1.5
 
 
+@requires_px4
 def test_an_axis_whose_data_check_fails_is_flown_again_in_the_air(tmp_path):
     """The pipeline's data check (here one that refuses roll's first record) flies that axis once more before
     landing: a second test of it, a second download, the record cut from the second test; one take-off."""
@@ -156,3 +160,44 @@ def test_an_axis_whose_data_check_fails_is_flown_again_in_the_air(tmp_path):
     t_first, t_second = [t for p, t in vehicle.flight.phases if p == "roll: step"]
     assert records["roll"].t_step >= t_second > t_first, (records["roll"].t_step, t_first, t_second)
     assert not vehicle.flight.telemetry.armed  # landed at close
+
+
+def _rate_loop(seed: int, a0: float, b0: float = 100.0, L: float = 0.04, dt: float = 0.004) -> Px4Record:
+    """A rate loop closed by a P controller (0.1 per rad/s, crossover 10 rad/s) on ``b0/(s + a0) e^{-Ls}``, exact
+    discrete time (input held, the delay 10 samples), gyro noise 3 deg/s rms fed back; rate set-point 1 rad/s for
+    1.5 s of 4 s (the step part of a PX4 record: no torque step)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(int(round(4.0 / dt))) * dt
+    r = np.where((t >= 1.0) & (t < 2.5), 1.0, 0.0)
+    pole = math.exp(-a0 * dt)
+    gain = b0 * (1.0 - pole) / a0 if a0 > 0 else b0 * dt
+    lag = int(round(L / dt))
+    w, u, y = 0.0, np.zeros(t.size), np.zeros(t.size)
+    for k in range(t.size):
+        y[k] = w + math.radians(3.0) * rng.standard_normal()
+        u[k] = 0.1 * (r[k] - y[k])
+        w = pole * w + gain * (u[k - lag] if k >= lag else 0.0)
+    return Px4Record(axis="roll", t=t, r=r, y=np.cumsum(y) * dt, u=u, rate=y, rate_target=r, t_step=1.0, t_back=2.5,
+                     t_dist=None, t_off=float(t[-1]), t_end=float(t[-1]), amplitude=1.0, disturbance=0.0)
+
+
+def test_rate_fit_holds_a0_at_its_physical_bound():
+    # An integrator, b0/s e^{-0.04 s} (a0 = 0, no damping): with this noise (seed 0) the fit without the bound gives
+    # a0 = -0.013 /s (95 % up to +0.005), which no multirotor's body rate has (a0 = damping/inertia >= 0). The
+    # least-squares fit within a0 >= 0 lies on the bound: a0 = 0 exactly, b0 and L refitted with it. Tolerances:
+    # b0 ±2 % and L ±3 ms (the fit's own 95 % intervals here are ±0.8 % and ±1.7 ms), each interval holding the truth
+    fit = fit_rate(_rate_loop(0, a0=0.0))
+    unbounded = fit.ident.extra["a0_at_bound"]
+    assert unbounded["a0"] < 0.0 <= unbounded["a0_ci"][1], unbounded
+    assert fit.a0 == 0.0 and fit.a0_ci[0] == 0.0 and fit.a0_ci[1] == pytest.approx(unbounded["a0_ci"][1])
+    assert any(w.startswith("a0 held at its physical bound 0") for w in fit.ident.warnings), fit.ident.warnings
+    assert fit.b0 == pytest.approx(100.0, rel=0.02) and fit.b0_ci[0] < 100.0 < fit.b0_ci[1], fit.to_dict()
+    assert fit.L == pytest.approx(0.04, abs=0.003) and fit.L_ci[0] < 0.04 < fit.L_ci[1], fit.to_dict()
+
+
+def test_rate_fit_of_a_damped_plant_is_not_bounded():
+    # SIH's a0 = KDW/I = 1 /s: the fit is free (no bound, no warning of it) and finds it within its interval
+    fit = fit_rate(_rate_loop(0, a0=1.0))
+    assert "a0_at_bound" not in fit.ident.extra and not any("a0 held" in w for w in fit.ident.warnings)
+    assert fit.a0_ci[0] < 1.0 < fit.a0_ci[1] and fit.b0 == pytest.approx(100.0, rel=0.02), fit.to_dict()
+    assert fit.L == pytest.approx(0.04, abs=0.003), fit.to_dict()
