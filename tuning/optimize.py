@@ -149,6 +149,20 @@ def _peak(w: np.ndarray, mag: np.ndarray) -> float:
     return _peak_at(mag)[1]
 
 
+def _peaks(mag: np.ndarray) -> np.ndarray:
+    """:func:`_peak` of each row of ``mag`` (corners, grid) at once (the solver's hot path)."""
+    best = mag.max(axis=1)
+    if mag.shape[1] < 3:
+        return best
+    y = 1.0 / np.maximum(mag, 1e-150) ** 2
+    y0, y1, y2 = y[:, :-2], y[:, 1:-1], y[:, 2:]
+    curv = y2 - 2.0 * y1 + y0
+    loc = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:]) & (curv > 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        v = np.where(loc, np.maximum(y1 - (y2 - y0) ** 2 / (8.0 * curv), 1e-12 * y1), np.inf)
+    return np.maximum(best, 1.0 / np.sqrt(v.min(axis=1)))
+
+
 @dataclass
 class _Corner:
     name: str
@@ -433,9 +447,8 @@ def _constraints(p: PID2DOF, cs: "_CornerSet", lim: Limits) -> tuple[np.ndarray,
     # The peaks between grid points (a parabola through the maximum and its neighbours, as _figures
     # refines them): a narrow |S| or |C S| peak then does not slip between the sampled bounds.
     peaks = np.empty((nc, 2))
-    for j in range(nc):
-        peaks[j, 0] = 1.0 - _peak(cs.w, aS[j]) / ms_lim[j, 0]
-        peaks[j, 1] = 1.0 - _peak(cs.w, aCS[j]) * lim.q_rad / noise_lim[j, 0] if math.isfinite(lim.noise_max_V) else 1.0
+    peaks[:, 0] = 1.0 - _peaks(aS) / ms_lim[:, 0]
+    peaks[:, 1] = 1.0 - _peaks(aCS) * lim.q_rad / noise_lim[:, 0] if math.isfinite(lim.noise_max_V) else 1.0
     parts.append(peaks)
     return np.concatenate(parts, axis=1).ravel(), Lj
 
@@ -466,8 +479,8 @@ def corner_peaks(p: PID2DOF, cs: "_CornerSet") -> tuple[np.ndarray, np.ndarray]:
             ng_wc = np.where(wt < 1, aCS[:, band] / (1.0 - wt), np.inf)
         else:
             ms_wc, ng_wc = aS[:, band], aCS[:, band]
-    ms = np.array([max(float(np.max(ms_wc[j])), _peak(cs.w, aS[j])) for j in range(Lj.shape[0])])
-    ng = np.array([max(float(np.max(ng_wc[j])), _peak(cs.w, aCS[j]), _hf(p)) for j in range(Lj.shape[0])])
+    ms = np.maximum(np.max(ms_wc, axis=1), _peaks(aS))
+    ng = np.maximum(np.maximum(np.max(ng_wc, axis=1), _peaks(aCS)), _hf(p))
     return ms, ng
 
 
