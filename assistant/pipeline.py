@@ -66,7 +66,8 @@ class DesignSettings:
 
 
 def identified_box(model: Any, identified: Any) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The (b0, L) box of a robust design: ``identified``'s 95 % intervals about ``model``.
+    """The (b0, L) box of a robust design: ``identified``'s 95 % intervals about ``model``
+    (``identification.box_b0_interval``: an SOPTD's b0 by its static gain's where b0 and a0 trade off).
 
     ``L`` is shifted by the same hold delay as ``model``'s; each interval is widened to
     contain the model's value (the fit's interval is about its own estimate).
@@ -77,9 +78,9 @@ def identified_box(model: Any, identified: Any) -> tuple[tuple[float, float], tu
         When the b0 interval reaches zero: the sign of the gain is not known, and
         no design is robust to that.
     """
-    from identification import NotIdentifiableError
+    from identification import NotIdentifiableError, box_b0_interval
 
-    b_lo, b_hi = (float(v) for v in identified.b0_ci)
+    b_lo, b_hi = box_b0_interval(float(identified.model.b0), identified.b0_ci, identified.extra)
     hold = float(model.L) - float(identified.model.L)
     l_lo, l_hi = (float(v) + hold for v in identified.L_ci)
     b0, L = float(model.b0), float(model.L)

@@ -5,7 +5,7 @@ Imports nothing else of the project but ``contract`` (see docs/architecture.md).
 
 from identification.data import StepData
 from identification.exceptions import IdentificationError, LogReadError, ModelError, NotIdentifiableError
-from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
+from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure, box_b0_interval
 
 # The fitting and reading functions pull in scipy.stats and the log readers (seconds of import):
 # loaded on first use, so that importing the model types (``mavtune design``) stays cheap.
@@ -32,6 +32,7 @@ __all__ = [
     "PlantModel",
     "Structure",
     "StepData",
+    "box_b0_interval",
     "default_structure",
     "fit_axis",
     "model_response",
