@@ -137,19 +137,44 @@ def gap_weight(model, other, source: str, *, process: bool = False):
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
     """A simulated open-loop unit step test of ``proc`` (noise ``noise`` of the final value on y), as StepData.
 
-    The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it, at 2000 samples.
+    The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it. It has 2000 samples,
+    more where that is needed for a sample period of a tenth of the delay or less (at most 8000): a user logs a
+    process at a fraction of its delay (the Example 1 tank's 11.7 s delay at 2000 samples would be 1.7 samples
+    of 6.85 s), and a record sampled slower than the delay cannot show it. The step is applied at the first
+    sample at or after 5 % of the record, where the logged ``u`` changes (the input is held between samples), and
+    ``y`` is the process's exact step response at ``t - t_step - L`` (0 before), from the matrix exponential of its
+    state-space model: the data have the process's true delay at any sample period (a delayed step on the sample
+    grid and ``scipy.signal.lsim``'s linear interpolation between samples had shortened the tank's 11.7 s to about
+    10.3 s). White noise of ``noise`` times ``|y|`` at the record's end, from ``numpy.random.default_rng(seed)``.
     """
     import numpy as np
-    from scipy.signal import lsim
+    from scipy import linalg, signal
 
     from identification import StepData
 
     span = 40.0 * (sum(proc.lags) + proc.L + sum(proc.rhp_zeros) + (1.0 if proc.integrators else 0.0))
-    t = np.linspace(0.0, span, 2000)
-    t_step = 0.05 * span
-    u = np.where(t >= t_step, 1.0, 0.0)
-    ud = np.where(t >= t_step + proc.L, 1.0, 0.0)
-    _, y, _ = lsim((proc.num, proc.den), ud, t)
+    n = 2000
+    if proc.L > 0.0:  # a sample period of at most a tenth of the delay, at most 8000 samples
+        n = int(min(8000, max(n, math.ceil(span / (proc.L / 10.0)) + 1)))
+    t = np.linspace(0.0, span, n)
+    k_step = int(np.searchsorted(t, 0.05 * span))
+    t_step = float(t[k_step])
+    u = np.where(np.arange(n) >= k_step, 1.0, 0.0)
+    # the step response x(tau) = int_0^tau e^{As} B ds, y = C x + D, as exp([[A, B], [0, 0]] tau) applied to [0, 1]:
+    # at the first sample after the delay, then propagated exactly sample by sample (the input is constant)
+    a, b, c, d = signal.tf2ss(np.asarray(proc.num, dtype=float), np.asarray(proc.den, dtype=float))
+    m = a.shape[0]
+    aug = np.zeros((m + 1, m + 1))
+    aug[:m, :m], aug[:m, m:] = a, b
+    tau = t - t_step - proc.L
+    y = np.zeros(n)
+    after = np.flatnonzero(tau >= 0.0)
+    if after.size:
+        z = linalg.expm(aug * float(tau[after[0]]))[:, m]
+        step = linalg.expm(aug * float(t[1] - t[0]))
+        for i in after:
+            y[i] = float(c[0] @ z[:m] + d[0, 0])
+            z = step @ z
     scale = max(abs(float(y[-1])), 1e-9)
     y = y + np.random.default_rng(seed).normal(0.0, noise * scale, len(t))
     return StepData(t=t, u=u, y=y, r=None, axis="roll", source=f"simulated step test of {proc.name}")
