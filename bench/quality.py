@@ -137,15 +137,19 @@ def gap_weight(model, other, source: str, *, process: bool = False):
 def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
     """A simulated open-loop unit step test of ``proc`` (noise ``noise`` of the final value on y), as StepData.
 
-    The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it. It has 2000 samples,
-    more where that is needed for a sample period of a tenth of the delay or less (at most 8000): a user logs a
-    process at a fraction of its delay (the Example 1 tank's 11.7 s delay at 2000 samples would be 1.7 samples
-    of 6.85 s), and a record sampled slower than the delay cannot show it. The step is applied at the first
-    sample at or after 5 % of the record, where the logged ``u`` changes (the input is held between samples), and
-    ``y`` is the process's exact step response at ``t - t_step - L`` (0 before), from the matrix exponential of its
-    state-space model: the data have the process's true delay at any sample period (a delayed step on the sample
-    grid and ``scipy.signal.lsim``'s linear interpolation between samples had shortened the tank's 11.7 s to about
-    10.3 s). White noise of ``noise`` times ``|y|`` at the record's end, from ``numpy.random.default_rng(seed)``.
+    The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it, at 2000 samples. The
+    step is applied at the first sample at or after 5 % of the record, where the logged ``u`` changes (the input is
+    held between samples), and ``y`` is the process's exact step response at ``t - t_step - L`` (0 before), from the
+    matrix exponential of its state-space model: the data have the process's true delay at any sample period (a
+    delayed step on the sample grid and ``scipy.signal.lsim``'s linear interpolation between samples had shortened
+    the Example 1 tank's 11.7 s to about 10.3 s at its 6.85 s sample). White noise of ``noise`` times ``|y|`` at the
+    record's end, from ``numpy.random.default_rng(seed)`` (the draws as before).
+
+    The sample period is not bounded by the delay (the tank's 11.7 s is 1.7 samples): the identification models the
+    held input exactly, so a slow sample does not bias the delay (the tank's noise-free record gives 11.685 s), and a
+    sample period of a tenth of the delay (8000 samples for the tank, 4800 for ``e^-s/(s(10s+1))``) changed the
+    records and their noise draws: the rule on ``e^-s/(s(10s+1))``'s FOPTD (a pole at +2.6e-5 rad/s) then needed a
+    closed-loop simulation of 1.3e7 s and the bench stopped.
     """
     import numpy as np
     from scipy import linalg, signal
@@ -154,8 +158,6 @@ def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
 
     span = 40.0 * (sum(proc.lags) + proc.L + sum(proc.rhp_zeros) + (1.0 if proc.integrators else 0.0))
     n = 2000
-    if proc.L > 0.0:  # a sample period of at most a tenth of the delay, at most 8000 samples
-        n = int(min(8000, max(n, math.ceil(span / (proc.L / 10.0)) + 1)))
     t = np.linspace(0.0, span, n)
     k_step = int(np.searchsorted(t, 0.05 * span))
     t_step = float(t[k_step])
