@@ -772,9 +772,12 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
     pm = _in_pieces(model, lambda t0, t1: int(np.clip((t1 - t0) // (2.0 * hi), 1, 8))) or model
     grid = pm.delay_grid(bounds, dt)[0]
     cands = [L_best]
+    whole_costs = None
     for m in (model, pm):
         perp = m.projector([])
         costs = _ssr_of_delays(m, perp, perp(m.y), grid, m.blocked_grid(bounds, dt))
+        if m is model:
+            whole_costs = costs
         inner = np.flatnonzero((costs[1:-1] <= costs[:-2]) & (costs[1:-1] <= costs[2:])) + 1
         ends = [i for i in (0, grid.size - 1) if grid.size > 1 and costs[i] <= costs[1 if i == 0 else i - 1]]
         minima = sorted(list(inner) + ends, key=lambda i: costs[i])[:count]
@@ -800,7 +803,19 @@ def _arbitrate_delay(model: _Integral, bounds, dt: float, L_best: float, count: 
     if abs(L - L_best) < dt:  # the equation error's own minimum: its search range as it was
         return L_best, _ssr(model, L_best, [])[0], bounds
     width = max(0.1 * (hi - lo), 10.0 * dt)
-    return L, _ssr(model, L, [])[0], (max(lo, L - width), min(hi, L + width))
+    # and no further than the chosen delay's basin of the equation error the rest of the fit minimises: up to its
+    # local maxima on either side. Beyond one, the search slides back into a minimum the simulation rejected (the
+    # step test of 1/((s+1)(0.2s+1)(0.04s+1)(0.008s+1)): the simulation chose L = 0, the equation error rises to
+    # L = 0.22 s and falls to its own minimum at 0.69 s, a1 < 0; searched over L +- 0.62 s it came back to 0.62 s
+    # and a negative gain)
+    a, b = max(lo, L - width), min(hi, L + width)
+    if whole_costs is not None and grid.size > 2:
+        c = whole_costs
+        peak = np.flatnonzero((c[1:-1] >= c[:-2]) & (c[1:-1] >= c[2:])) + 1
+        left, right = grid[peak][grid[peak] < L - dt / 2.0], grid[peak][grid[peak] > L + dt / 2.0]
+        a = max(a, float(left.max())) if left.size else a
+        b = min(b, float(right.min())) if right.size else b
+    return L, _ssr(model, L, [])[0], (a, b)
 
 
 def _zone_check(model: _Integral, L: float, steps: list, ssr: float, bounds, dt: float, L0: float, ssr0: float):
@@ -1509,8 +1524,9 @@ def _fit_auto(data: StepData, spans, opts) -> IdentifiedAxis:
 
 def _fit_soptd(data: StepData, spans, opts: dict, foptd: IdentifiedAxis | None = None) -> IdentifiedAxis:
     """The SOPTD fit: the integral form's (:func:`_fit_structure`), or, where that fails (a gain that is not positive,
-    a model that does not settle or simulates the data poorly), the SOPTD limit of the FOPTD refined by output error
-    (:func:`_soptd_from_foptd`) if it simulates the data better. ``foptd``: the FOPTD fit if done already.
+    a model that does not settle or simulates the data poorly, or, with ``foptd`` given, worse than that FOPTD), the
+    SOPTD limit of the FOPTD refined by output error (:func:`_soptd_from_foptd`) if it simulates the data better.
+    ``foptd``: the FOPTD fit if done already (else it is fitted: the comparison costs one FOPTD fit).
 
     A first-order process leaves the SOPTD's second pole free: the integral form, whose equation holds ``y`` with
     coefficient 1, has no exact solution there, and its sum of squares can be lowest at a delay where the output's
@@ -1523,7 +1539,16 @@ def _fit_soptd(data: StepData, spans, opts: dict, foptd: IdentifiedAxis | None =
         fit = _fit_structure(data, "soptd", spans, **opts)
     except _NonPositiveGain as exc:
         refused = exc
-    if fit is not None and (fit.model.a1 or 0.0) > 0.0 and fit.model.a0 > 0.0 and fit.fit_r2 >= 0.5:
+    # an SOPTD that simulates the data worse than the FOPTD it nests (the FOPTD is its limit of a fast second pole) is
+    # not the least-squares SOPTD: its FOPTD limit refined by output error is tried too, and the better kept (the step
+    # test of 1/((s+1)(0.2s+1)(0.04s+1)(0.008s+1)): the integral form at L = 0, R^2 0.99940 for the FOPTD's 0.99946)
+    if foptd is None and fit is not None:
+        try:
+            foptd = _fit_structure(data, "foptd", spans, **opts)
+        except NotIdentifiableError as exc:
+            fit.warnings.append(f"soptd: the FOPTD to compare with was not fitted ({exc})")
+    worse = foptd is not None and fit is not None and fit.fit_r2 < foptd.fit_r2
+    if fit is not None and (fit.model.a1 or 0.0) > 0.0 and fit.model.a0 > 0.0 and fit.fit_r2 >= 0.5 and not worse:
         return fit
     if foptd is None:
         try:
@@ -1535,6 +1560,8 @@ def _fit_soptd(data: StepData, spans, opts: dict, foptd: IdentifiedAxis | None =
             raise NotIdentifiableError(f"{refused}; the FOPTD to start from was not fitted either ({exc})") from exc
     if fit is None:
         why = f"its gain is not positive: {refused}"
+    elif worse and (fit.model.a1 or 0.0) > 0.0 and fit.model.a0 > 0.0:
+        why = f"{fit.model.describe()} simulates the data worse than the FOPTD (R^2 {fit.fit_r2:.5f} < {foptd.fit_r2:.5f})"
     else:
         why = f"{fit.model.describe()} does not settle or simulates the data poorly (R^2 {fit.fit_r2:.4f})"
     try:

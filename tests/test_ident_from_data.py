@@ -36,6 +36,40 @@ def test_noise_free_tank_gives_its_foptd_exactly():
     data = step_test(TANK, noise=0.0)
     for structure in ("foptd", "auto"):
         m = fit_axis(data, structure, delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None).model
-        assert m.order == 1, m.describe()
-        assert m.L == pytest.approx(TANK.L, abs=0.05) and m.b0 / m.a0 == pytest.approx(TANK.K, rel=1e-4)
-        assert 1.0 / m.a0 == pytest.approx(TANK.lags[0], rel=1e-4)
+        # auto may keep the SOPTD limit of the FOPTD (a second pole far faster than the sample, the same response):
+        # the slow lag, the static gain and the delay plus the fast lag are the tank's
+        lags = sorted(-1.0 / np.roots(m.den).real, reverse=True)
+        assert lags[0] == pytest.approx(TANK.lags[0], rel=1e-4) and m.b0 / m.a0 == pytest.approx(TANK.K, rel=1e-4)
+        assert m.L + sum(lags[1:]) == pytest.approx(TANK.L, abs=0.05) and sum(lags[1:]) < 0.01 * data.dt, m.describe()
+
+
+def test_four_lags_soptd_is_not_pulled_into_the_rejected_delay():
+    # 1/((s+1)(0.2s+1)(0.04s+1)(0.008s+1)): its integral-form SOPTD has a minimum at L = 0.69 s with a1 < 0 that
+    # the simulation rejects for L = 0; the delay is then searched only in L = 0's basin (the equation error peaks
+    # at 0.22 s between the two), so the integral form's fit has a positive gain and real stable poles (the
+    # search window of L +- 0.62 s it had came back to 0.62 s and a gain b0 = -2); its static gain is 1 within 3 %
+    # (at the delay's bound it misfits: R^2 0.99940 simulated, 2.3 % low). Structure auto compares it with the FOPTD
+    # and its limit: the static gain within 2 % (the 0.5 % noise and the lags left out), and reports the unmodelled bound.
+    from bench.quality import step_test
+    from tuning import Unmodelled
+
+    proc = TrueProcess("4 lags a=0.2", "higher-order", 1.0, (1.0, 0.2, 0.04, 0.008))
+    data = step_test(proc)
+    bounds = (0.0, float(data.t[-1]) / 8.0)
+    fit = fit_axis(data, "soptd", delay_bounds=bounds, u_limit=None)
+    m = fit.model
+    assert m.b0 > 0 and m.a1 > 0 and m.a0 > 0, m.describe()
+    assert m.b0 / m.a0 == pytest.approx(1.0, rel=0.03), m.describe()
+    assert m.L < 0.2, m.describe()  # the lags it leaves out sum to 0.048 s, the next one is 0.2 s
+    auto = fit_axis(data, "auto", delay_bounds=bounds, u_limit=None)
+    # auto's SOPTD simulates the record at least as well as its FOPTD, the SOPTD's limit (a fast second pole)
+    crit = auto.extra["criteria"]
+    assert crit["soptd"]["fit_r2"] >= crit["foptd"]["fit_r2"] - 1e-9, crit
+    assert auto.model.b0 / auto.model.a0 == pytest.approx(1.0, rel=0.02), auto.model.describe()
+    # the unmodelled bound is reported on the fit auto keeps, the fallback's as the integral form's (on this record
+    # the lags left out, 0.048 s in all against a delay of about 0.05 s, are not resolved: no richer fit is
+    # significant, and the bound says so)
+    bound = auto.extra.get("unmodelled")
+    assert isinstance(bound, dict) and {"tau", "significant", "reference_lag", "ssr_ratio"} <= set(bound), bound
+    um = Unmodelled.from_identification(bound, auto.model)
+    assert (um.reference is not None) == bool(bound["significant"])
