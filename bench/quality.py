@@ -203,7 +203,7 @@ def fitted_model(proc: TrueProcess, order: int, *, reference: bool = True):
     info = {"structure": structure, "half_rule_order": order, "reason": main.extra.get("reason"),
             "fit_r2": main.fit_r2, "model": main.model.describe(), "warnings": list(main.warnings)[:3],
             "box": [list(box_b0_interval(float(main.model.b0), main.b0_ci, main.extra)),
-                    [max(0.0, float(main.L_ci[0])), float(main.L_ci[1])]]}
+                    [max(0.0, float(main.L_ci[0])), float(main.L_ci[1])]]}  # (reported: the design is not held over it)
     reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
         # what `mavtune design --model-file` reads: the weight, and the richer fit itself where it is significant
@@ -480,16 +480,12 @@ USER_BOUNDS = ("model", "true", "match")
 
 
 def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled, *,
-                bounds_on: str = "match", box=None) -> dict:
+                bounds_on: str = "match") -> dict:
     """ude-opt as a user runs it: one design on the model bounded by the rule (``bounds_on``, :data:`USER_BOUNDS`:
     as robust as the rule at every corner of the model's uncertainty, or the rule's Ms and noise gain on the model,
     or on the true process), the unmodelled-dynamics bound on, the rule as a seed; scored on the true process.
     The PM/DM/GM floors are the product's defaults lowered to the rule's own (on the true process with
     ``"true"``, else on the model).
-
-    ``box``: the identification's 95 % ``((b0_lo, b0_hi), (L_lo, L_hi))`` from data (``mavtune design --model-file
-    --robust``, as ``mavtune tune`` designs by default), the bounds held at its corners too; None on the half-rule
-    table (a reduction has no intervals).
 
     ``matched`` (a comparison at equal Ms and noise gain) needs the design feasible on the model without
     relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the RULE'S TRUE Ms and
@@ -506,7 +502,7 @@ def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, un
     try:
         d = design(reduced, ref, delta=delta, ms_max=max(bounds["Ms"], 1.02), noise_max_V=bounds["noise_gain"] * q,
                    relax=False, seeds=[("rule", base_pid)] if base_pid is not None else None, unmodelled=unmodelled,
-                   as_robust_as=base_pid if bounds_on == "match" else None, box=box, **floor)
+                   as_robust_as=base_pid if bounds_on == "match" else None, **floor)
     except SpecError as exc:
         return {"matched": False, "why": str(exc)[:120], "bounds_on": bounds_on}
     s = score(proc, reduced, d.pid, delta, ts, lmi=False)
@@ -660,7 +656,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled, box=None if ident is None else ident["box"],
+            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled,
                             bounds_on=user_bounds or ("match" if from_data else "true"))
             floor = _margin_floor(base, reduced)
 

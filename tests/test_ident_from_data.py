@@ -73,3 +73,25 @@ def test_four_lags_soptd_is_not_pulled_into_the_rejected_delay():
     assert isinstance(bound, dict) and {"tau", "significant", "reference_lag", "ssr_ratio"} <= set(bound), bound
     um = Unmodelled.from_identification(bound, auto.model)
     assert (um.reference is not None) == bool(bound["significant"])
+
+
+def test_robust_box_of_an_soptd_holds_its_static_gain():
+    # 1/(s+1)^3's step test fitted as an SOPTD: b0 and a0 trade off (b0's own 95 % interval is wide), the static
+    # gain b0/a0 is fixed to a few %. A (b0, L) box corner holds a0: its b0 interval is the static gain's as a fraction
+    # of b0, so every corner's static gain is inside the static gain's 95 % interval (z = 1.96, to 1e-9)
+    from bench.quality import step_test
+    from identification import box_b0_interval
+
+    data = step_test(TrueProcess("1/(s+1)^3", "higher-order", 1.0, (1.0, 1.0, 1.0), 0.0))
+    fit = fit_axis(data, "soptd", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    m, ex = fit.model, fit.extra
+    gain, se = ex["static_gain"], ex["static_gain_se"]
+    lo, hi = box_b0_interval(m.b0, fit.b0_ci, ex)
+    assert fit.b0_ci[0] <= lo < m.b0 < hi <= fit.b0_ci[1]
+    assert hi - lo < 0.5 * (fit.b0_ci[1] - fit.b0_ci[0])  # (b0's own interval: the time scale's uncertainty)
+    for b in (lo, hi):
+        assert abs(b / m.a0 - gain) <= 1.959964 * se * (1 + 1e-9)
+    # an FOPTD (no a1) keeps its own interval, and so does a model whose static gain is the less certain
+    fo = fit_axis(data, "foptd", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    assert box_b0_interval(fo.model.b0, fo.b0_ci, fo.extra) == tuple(float(v) for v in fo.b0_ci)
+    assert box_b0_interval(1.0, (0.99, 1.01), {"a1_ci": [0, 1], "static_gain": 1.0, "static_gain_se": 0.5}) == (0.99, 1.01)
