@@ -10,6 +10,8 @@ checked against the true process, and real loads in the same records must still 
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from scipy import signal
@@ -164,7 +166,8 @@ def test_inverse_response_soptd_is_reported_with_its_wide_b0(mode):
     """The SOPTD of ``(1 - 2s)/(s+1)^3``: ``b0`` (the high-frequency coefficient, which no SOPTD of an inverse response
     can match) has a standard error over 50 %, its static gain ``b0/a0`` one of under 10 % (the delta method on the
     Newey-West covariance: b0 and a0 trade off). It is reported, not refused: the wide interval and the warning are
-    where the user sees them, and a robust design on the (b0, L) box refuses an interval that reaches 0."""
+    where the user sees them, and a robust design's (b0, L) box takes b0's interval from the static gain's (identification.box_b0_interval), and
+    refuses a b0 interval that reaches 0 with no such gain."""
     from assistant.pipeline import identified_box
     from identification import NotIdentifiableError
 
@@ -179,5 +182,11 @@ def test_inverse_response_soptd_is_reported_with_its_wide_b0(mode):
     assert len(warning) == 1, fit.warnings
     if fit.b0_ci[0] <= 0.0:
         assert "interval reaches 0" in warning[0]
-        with pytest.raises(NotIdentifiableError, match="does not exclude 0"):
-            identified_box(m, fit)
+    # The robust box holds a0 and a1: its b0 interval is the static gain's as a fraction of b0 (the sign of the
+    # gain is known, to 10 %), which excludes 0 where b0's own may not; a box on b0's own would be refused
+    (b_lo, b_hi), _ = identified_box(m, fit)
+    rel = 1.959964 * gain_se / gain
+    assert (b_lo, b_hi) == (pytest.approx(max(fit.b0_ci[0], m.b0 * (1 - rel))), pytest.approx(min(fit.b0_ci[1], m.b0 * (1 + rel))))
+    assert b_lo > 0.0
+    with pytest.raises(NotIdentifiableError, match="does not exclude 0"):
+        identified_box(m, replace(fit, b0_ci=(-0.1 * m.b0, 2 * m.b0), extra={}))
