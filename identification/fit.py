@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 from scipy import integrate, optimize, stats
@@ -1022,17 +1022,17 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
         if _richer_explains(data, model, win, dt, delay_bounds, sol, beta, alt, _estimate(model, alt)[0]):
             sol = alt
             beta, resid, se, bandwidth, gain_se = _estimate(model, sol)
-    z = float(stats.norm.ppf(0.5 + confidence / 2.0))
-    if data.loop == "rate" and structure == "foptd" and model.n_a == 1 and beta[1] < 0.0 <= beta[1] + z * se[1]:
+    z_ci = float(stats.norm.ppf(0.5 + confidence / 2.0))
+    if data.loop == "rate" and structure == "foptd" and model.n_a == 1 and beta[1] < 0.0 <= beta[1] + z_ci * se[1]:
         # A body rate's a0 is its aerodynamic damping over the inertia, >= 0 (_report refuses an a0 < 0 beyond its
         # interval). The least-squares fit under that one bound, where the fit without it is past it, lies on it:
         # refitted with a0 = 0 (delay and unrecorded steps again: a0 traded off against L; a PX4 SIH flight's
         # a0 = -0.20 /s, 95 % up to 0.11, came with L = 0.014 s for the 0.046 s of its other flights)
         bound = _fit_structure(data, structure, spans, delay_bounds=delay_bounds, u_limit=u_limit,
                                confidence=confidence, disturbances=disturbances, a0_at_bound=True)
-        a0, hi = float(beta[1]), float(beta[1] + z * se[1])
+        a0, hi = float(beta[1]), float(beta[1] + z_ci * se[1])
         bound.extra["a0_ci"] = [0.0, hi]  # the unconstrained interval within the bound
-        bound.extra["a0_at_bound"] = {"a0": a0, "a0_ci": [float(beta[1] - z * se[1]), hi], "b0": float(beta[0]),
+        bound.extra["a0_at_bound"] = {"a0": a0, "a0_ci": [float(beta[1] - z_ci * se[1]), hi], "b0": float(beta[0]),
                                       "L": float(sol.L)}
         bound.warnings.append(
             f"a0 held at its physical bound 0: the fit without the bound gave a0 = {a0:.3g} /s (95 % up to {hi:.3g}) "
@@ -1467,7 +1467,7 @@ def fit_axis(
     if disturbances != "auto":
         _max_steps(_Windows([], [], [], [(0.0, 0.0)]), disturbances)  # checks the argument
     spans = _parse_windows(data, window)
-    opts = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence, disturbances=disturbances)
+    opts: dict[str, Any] = dict(delay_bounds=(lo, hi), u_limit=u_limit, confidence=confidence, disturbances=disturbances)
     # Tall, thin matrices (n x 10-30): BLAS threads only contend (measured 5 ms vs 90 ms a QR on a busy 2-core machine).
     with threadpool_limits(1, user_api="blas"):
         if kind == "soptd":

@@ -57,10 +57,9 @@ def box_b0_interval(b0: float, b0_ci: Any, extra: Any = None) -> tuple[float, fl
     if not isinstance(extra, dict) or "a1_ci" not in extra:
         return lo, hi
     gain, se = extra.get("static_gain"), extra.get("static_gain_se")
-    try:
-        rel = 1.959964 * float(se) / abs(float(gain))
-    except (TypeError, ValueError, ZeroDivisionError):
+    if not isinstance(gain, (int, float)) or not isinstance(se, (int, float)) or gain == 0:
         return lo, hi
+    rel = 1.959964 * float(se) / abs(float(gain))
     if not (math.isfinite(rel) and 0.0 < rel and 2.0 * rel * abs(b0) < hi - lo):
         return lo, hi
     return max(lo, b0 * (1.0 - rel)), min(hi, b0 * (1.0 + rel))

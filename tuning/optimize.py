@@ -878,7 +878,7 @@ def optimize_feedback(
     for noise_factor, ms_relaxed in (RELAXATION_ORDER if relax else RELAXATION_ORDER[:1]):
         lim = Limits(ms_max=max(ms_max, ms_relaxed or ms_max), noise_max_V=base_noise * noise_factor,
                      pm_min_deg=pm_min_deg, dm_min_s=dm_min_s, gm_min=gm_min, q_rad=q_rad, gm_margin=gm_margin)
-        candidates = []
+        candidates: list[tuple] = []  # (structure, param or None for a seed as given, x, pid, log IAE_d, seed name)
         sign = math.copysign(1.0, start.Kp)
         if lead is None:
             lead = model.structure.table1_row == 4
@@ -903,7 +903,8 @@ def optimize_feedback(
             for e in pool:
                 if e["feasible"] and e["pid"].Td == 0.0 and e["pid"].Kp != 0.0 and not lead:
                     param_pi = _pi_param(abs(start.Kp), scale, sign)
-                    x0 = np.clip(np.log([abs(e["pid"].Kp), e["pid"].Ti]), *zip(*param_pi.bounds))
+                    x0 = np.clip(np.log([abs(e["pid"].Kp), e["pid"].Ti]), [b[0] for b in param_pi.bounds],
+                                 [b[1] for b in param_pi.bounds])
                     x, pid, obj, gmin = run(param_pi, x0, lim)
                     if pid is not None and gmin >= -_SLACK:
                         candidates.append(("pi", param_pi, x, pid, obj, e["name"]))
