@@ -100,7 +100,8 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
             proxy.close()
             watcher.close()
         cut, rc, err = run.cut, run.rc, run.stderr
-        assert cut, f"the session never reached its re-test (proxy {proxy.counters()}): {err[-2000:]}"
+        assert cut, (f"the session never reached its re-test (proxy {proxy.counters()}): {err[-2000:]}\n"
+                     f"its JSON (why no push): {(run.stdout or '')[-3000:]}")
         assert "Traceback" not in err, err[-2000:]
         out = json.loads(run.stdout)
         assert out["state"] == "aborted" and rc != 0, (out["state"], err[-1500:])
