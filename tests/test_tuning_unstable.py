@@ -18,7 +18,7 @@ import pytest
 from identification.models import PlantModel
 from tuning import ReferenceModel, design
 from tuning.margins import loop_margins
-from tuning.optimize import _GRID, _Corner, _crossover_scale, nyquist_stable
+from tuning.optimize import _GRID, _Corner, crossover_scale, nyquist_stable
 from tuning.pid import PID2DOF
 
 PLANTS = {
@@ -31,7 +31,7 @@ PLANTS = {
 
 
 def _corner(model: PlantModel) -> _Corner:
-    scale = _crossover_scale(model)
+    scale = crossover_scale(model)
     w = np.logspace(math.log10(1e-2 / scale), math.log10(1e2 / scale), _GRID)
     tf = control.tf(model.num, model.den)
     return _Corner("nominal", model, w, np.asarray(tf(1j * w)).ravel() * np.exp(-1j * w * model.L), tf, None)
@@ -43,7 +43,7 @@ def test_grid_count_agrees_with_the_dense_nyquist_contour(name):
     # exactly with loop_margins' count (its own 12000-point contour); at least half decided.
     model = PLANTS[name]
     corner = _corner(model)
-    scale = _crossover_scale(model)
+    scale = crossover_scale(model)
     rng = np.random.default_rng(7)
     decided = 0
     for _ in range(80):

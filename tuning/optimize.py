@@ -118,49 +118,44 @@ def controller_response(p: PID2DOF, w: np.ndarray) -> np.ndarray:
     return c
 
 
-def _peak_at(mag: np.ndarray) -> tuple[int, float]:
-    """``(k, peak)``: the largest of ``mag``'s grid maxima refined, and the grid index it is at (uniform log w).
+def refined_peaks(mag: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per row of ``mag`` (rows, grid; uniform log w): the grid maximum refined, and the grid index it is at.
 
     Every local maximum is refined, not only the largest grid value: past a delay's first crossover ``|S|`` and
     ``|C S|`` have narrow peaks (``|1 + L|`` passing close to 0) that the grid can straddle below a broad one.
-    The parabola is fitted to ``1/mag^2`` (``|1 + L|^2``, smooth at its minimum), which is exact to 0.1 % where
-    one through ``mag`` itself misses a narrow peak by several %.
+    The parabola through a maximum and its neighbours is fitted to ``1/mag^2`` (``|1 + L|^2``, smooth at its
+    minimum), which is exact to 0.1 % where one through ``mag`` itself misses a narrow peak by several %.
     """
-    k = int(np.argmax(mag))
-    best = float(mag[k])
-    if mag.size < 3:
-        return k, best
-    y = 1.0 / np.maximum(mag, 1e-150) ** 2
-    y0, y1, y2 = y[:-2], y[1:-1], y[2:]
-    curv = y2 - 2.0 * y1 + y0
-    loc = np.nonzero((mag[1:-1] >= mag[:-2]) & (mag[1:-1] >= mag[2:]) & (curv > 0))[0]
-    if loc.size:
-        v = y1[loc] - (y2[loc] - y0[loc]) ** 2 / (8.0 * curv[loc])
-        v = np.maximum(v, 1e-12 * y1[loc])  # the parabola through 0: |1 + L| ~ 0 between grid points
-        j = int(np.argmin(v))
-        refined = 1.0 / math.sqrt(float(v[j]))
-        if refined > best:
-            return int(loc[j]) + 1, refined
-    return k, best
-
-
-def _peak(w: np.ndarray, mag: np.ndarray) -> float:
-    """Grid maximum of ``mag`` refined at every local maximum (:func:`_peak_at`)."""
-    return _peak_at(mag)[1]
-
-
-def _peaks(mag: np.ndarray) -> np.ndarray:
-    """:func:`_peak` of each row of ``mag`` (corners, grid) at once (the solver's hot path)."""
-    best = mag.max(axis=1)
+    best, k = mag.max(axis=1), np.argmax(mag, axis=1)
     if mag.shape[1] < 3:
-        return best
+        return k, best
     y = 1.0 / np.maximum(mag, 1e-150) ** 2
     y0, y1, y2 = y[:, :-2], y[:, 1:-1], y[:, 2:]
     curv = y2 - 2.0 * y1 + y0
     loc = (mag[:, 1:-1] >= mag[:, :-2]) & (mag[:, 1:-1] >= mag[:, 2:]) & (curv > 0)
     with np.errstate(divide="ignore", invalid="ignore"):
+        # (floored: the parabola through 0 is |1 + L| ~ 0 between grid points)
         v = np.where(loc, np.maximum(y1 - (y2 - y0) ** 2 / (8.0 * curv), 1e-12 * y1), np.inf)
-    return np.maximum(best, 1.0 / np.sqrt(v.min(axis=1)))
+    j = np.argmin(v, axis=1)
+    refined = 1.0 / np.sqrt(v[np.arange(v.shape[0]), j])
+    better = refined > best
+    return np.where(better, j + 1, k), np.where(better, refined, best)
+
+
+def _peak_at(mag: np.ndarray) -> tuple[int, float]:
+    """:func:`refined_peaks` of one response: ``(grid index, peak)``."""
+    k, v = refined_peaks(mag[None, :])
+    return int(k[0]), float(v[0])
+
+
+def _peak(w: np.ndarray, mag: np.ndarray) -> float:
+    """Grid maximum of ``mag`` refined at every local maximum (:func:`refined_peaks`)."""
+    return _peak_at(mag)[1]
+
+
+def _peaks(mag: np.ndarray) -> np.ndarray:
+    """The refined peak of each row of ``mag`` (corners, grid) at once (the solver's hot path)."""
+    return refined_peaks(mag)[1]
 
 
 @dataclass
@@ -699,7 +694,7 @@ class OptimizeResult:
     seeds: list = field(default_factory=list)
 
 
-def _crossover_scale(model: PlantModel) -> float:
+def crossover_scale(model: PlantModel) -> float:
     """A time scale of the loop (s): the delay, or the plant's own, for the grid and the bounds."""
     if model.L > 0:
         return model.L
@@ -795,7 +790,7 @@ def optimize_feedback(
     if not named_in:
         raise SpecError("optimize_feedback needs at least one starting controller")
     start = named_in[0][1]
-    scale = _crossover_scale(model)
+    scale = crossover_scale(model)
     corners = []
     for name, m in box_corners(model, box, unmodelled):
         w = np.logspace(math.log10(1e-2 / scale), math.log10(1e2 / scale), _GRID)

@@ -15,8 +15,8 @@ from tuning.assessment import evaluate
 from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
 from tuning.margins import Margins, loop_margins, loop_stability
-from tuning.optimize import (STABILITY_MS, _crossover_scale, _peaks, box_corners, controller_response, fit_setpoint,
-                             optimize_feedback, process_index, single_threaded_blas)
+from tuning.optimize import (STABILITY_MS, box_corners, controller_response, crossover_scale, fit_setpoint,
+                             optimize_feedback, process_index, refined_peaks, single_threaded_blas)
 from tuning.pid import PID2DOF
 from tuning.problem import DesignProblem
 from tuning.reference import ReferenceModel
@@ -47,7 +47,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     others: list = []
     # Ms on the solver's kind of grid (refined peaks), not python-control's dense one: it only ranks the seeds
     # (up to 45 of them), and stability is still counted by Nyquist (_first_stable)
-    scale = _crossover_scale(model)
+    scale = crossover_scale(model)
     w = np.logspace(math.log10(1e-3 / scale), math.log10(1e2 / scale), 400)
     s = 1j * w
     P = np.polyval(model.num, s) / np.polyval(model.den, s) * np.exp(-s * model.L)
@@ -62,7 +62,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
             except SpecError:
                 continue
             with np.errstate(divide="ignore", invalid="ignore"):
-                ms = float(_peaks(np.abs(1.0 / (1.0 + controller_response(pid, w) * P))[None, :])[0])
+                ms = float(refined_peaks(np.abs(1.0 / (1.0 + controller_response(pid, w) * P))[None, :])[1][0])
             if not math.isfinite(ms) and not loop_stability(model, pid)[0]:
                 continue  # (an unstable loop's nan/inf must not enter the sort below)
             near = ms <= 1.0 + 1.3 * (ms_max - 1.0)  # phase 1 of the solver pulls these in
