@@ -192,18 +192,20 @@ def fitted_model(proc: TrueProcess, order: int, *, reference: bool = True):
     forced SOPTD of a higher-order step test can fit it as well (R^2) with an underdamped pair and a fraction of
     the delay, a model whose phase at a PID's crossover is far from the process's.
     """
-    from identification import box_b0_interval, fit_axis
+    from identification import fit_axis
+    from identification.box import conditional_box
     from tuning import Unmodelled
 
     data = step_test(proc)
     span = float(data.t[-1])
     opts = dict(delay_bounds=(0.0, span / 8.0), u_limit=None)
     main = fit_axis(data, "auto", **opts)
+    box = conditional_box(data, main)  # what `mavtune identify` writes as box_ci and `design --robust` holds
     structure = main.extra.get("structure_choice", "?")
     info = {"structure": structure, "half_rule_order": order, "reason": main.extra.get("reason"),
             "fit_r2": main.fit_r2, "model": main.model.describe(), "warnings": list(main.warnings)[:3],
-            "box": [list(box_b0_interval(float(main.model.b0), main.b0_ci, main.extra)),
-                    [max(0.0, float(main.L_ci[0])), float(main.L_ci[1])]]}  # (reported: the design is not held over it)
+            "box": None if box is None else [list(box[0]), list(box[1])],
+            "box_marginal": [list(main.b0_ci), [max(0.0, float(main.L_ci[0])), float(main.L_ci[1])]]}
     reported = main.extra.get("unmodelled")
     if isinstance(reported, dict):
         # what `mavtune design --model-file` reads: the weight, and the richer fit itself where it is significant
@@ -480,12 +482,16 @@ USER_BOUNDS = ("model", "true", "match")
 
 
 def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, unmodelled, *,
-                bounds_on: str = "match") -> dict:
+                bounds_on: str = "match", box=None) -> dict:
     """ude-opt as a user runs it: one design on the model bounded by the rule (``bounds_on``, :data:`USER_BOUNDS`:
     as robust as the rule at every corner of the model's uncertainty, or the rule's Ms and noise gain on the model,
     or on the true process), the unmodelled-dynamics bound on, the rule as a seed; scored on the true process.
     The PM/DM/GM floors are the product's defaults lowered to the rule's own (on the true process with
     ``"true"``, else on the model).
+
+    ``box``: from data, the identification's 95 % ``((b0_lo, b0_hi), (L_lo, L_hi))`` with the other parameters held
+    (``identification.box.conditional_box``: ``mavtune identify``'s ``box_ci``, which ``mavtune design --model-file
+    --robust`` holds), the bounds and the margin floors held at its corners too; None on the half-rule table.
 
     ``matched`` (a comparison at equal Ms and noise gain) needs the design feasible on the model without
     relaxation, and its Ms and noise gain on the TRUE process within TRUE_BOUND_TOL of the RULE'S TRUE Ms and
@@ -499,10 +505,19 @@ def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, un
     ref = reference_for(ts, reduced)
     bounds = base if bounds_on == "true" else rule_on_model(reduced, base_pid)
     floor = _margin_floor(bounds, reduced)
+    if box is not None and bounds_on == "match":
+        # the floors, held at every corner, lowered to the rule's own worst over them (the rule is feasible)
+        from dataclasses import replace
+
+        at = [rule_on_model(replace(reduced, b0=b, L=L), base_pid) for b in box[0] for L in box[1]] + [bounds]
+        worst = {"PM_deg": max(0.0, min(m["PM_deg"] for m in at)), "DM_s": max(0.0, min(m["DM_s"] for m in at)),
+                 "GM_upper": min(m["GM_upper"] for m in at), "GM_lower": max(m["GM_lower"] for m in at)}
+        floor = _margin_floor(worst, reduced)
     try:
         d = design(reduced, ref, delta=delta, ms_max=max(bounds["Ms"], 1.02), noise_max_V=bounds["noise_gain"] * q,
                    relax=False, seeds=[("rule", base_pid)] if base_pid is not None else None, unmodelled=unmodelled,
-                   as_robust_as=base_pid if bounds_on == "match" else None, **floor)
+                   as_robust_as=base_pid if bounds_on == "match" else None,
+                   box=box if bounds_on == "match" else None, **floor)
     except SpecError as exc:
         return {"matched": False, "why": str(exc)[:120], "bounds_on": bounds_on}
     s = score(proc, reduced, d.pid, delta, ts, lmi=False)
@@ -656,7 +671,7 @@ def compare_process(proc: TrueProcess, order: int, delta: float, paper_baselines
                 "c_IAE": vc(c.get("IAE"), base["IAE"], True),
             }
             row["unreached"] = [v for v, o in (("a", a), ("b", b), ("c", c)) if not o.get("matched")]
-            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled,
+            u = ude_as_user(proc, reduced, base, delta, ts, pid, unmodelled, box=None if ident is None else ident["box"],
                             bounds_on=user_bounds or ("match" if from_data else "true"))
             floor = _margin_floor(base, reduced)
 

@@ -181,8 +181,10 @@ def _unmodelled_of(data, model=None):
 
 
 def _box_of(data, shift: float):
-    """The 95 % (b0, L) box of an identified-model JSON (``b0_ci``, ``L_ci``; an SOPTD's b0 by its static gain's
-    interval where b0 and a0 trade off, ``identification.box_b0_interval``), L shifted by the hold; None if absent."""
+    """The 95 % (b0, L) box of an identified-model JSON, L shifted by the hold; None if absent: ``extra["box_ci"]``
+    (``mavtune identify``'s, each with the model's other parameters held, ``identification.box``), else ``b0_ci`` and
+    ``L_ci`` (an SOPTD's b0 by its static gain's interval where b0 and a0 trade off,
+    ``identification.box_b0_interval``)."""
     if not isinstance(data, dict):
         return None
     b: Any = data.get("b0_ci")  # None or a non-pair raises TypeError/ValueError below
@@ -194,6 +196,12 @@ def _box_of(data, shift: float):
     if not all(math.isfinite(v) for v in (b_lo, b_hi, l_lo, l_hi)):
         return None
     from identification import box_b0_interval
+    from identification.box import box_of
+
+    held = box_of(data)  # mavtune identify's: each interval with the model's other parameters held
+    if held is not None:
+        (b_lo, b_hi), (l_lo, l_hi) = held
+        return (b_lo, b_hi), (max(l_lo, 0.0) + shift, l_hi + shift)
 
     try:
         b_lo, b_hi = box_b0_interval(float(data.get("b0", math.nan)), (b_lo, b_hi), data.get("extra"))

@@ -64,6 +64,7 @@ def register(subparsers) -> None:
 
 def _run(args) -> int:
     from identification import IdentificationError, NotIdentifiableError, fit_axis, read_log
+    from identification.box import conditional_box
     from identification.segment import find_steps
 
     if args.plot and not args.plot.lower().endswith(".png"):
@@ -90,6 +91,11 @@ def _run(args) -> int:
         try:
             fits[name] = fit_axis(axis_data, args.structure, windows, delay_bounds=(0.0, args.delay_max), u_limit=u_limit,
                                   strict=args.strict, disturbances=disturbances)
+            # the box `mavtune design --robust` holds: b0 and L each with the other parameters held
+            box = conditional_box(axis_data, fits[name], u_limit=u_limit)
+            if box is not None:
+                fits[name].extra["box_ci"] = {"b0": list(box[0]), "L": list(box[1]),
+                                              "how": "95 %, each with the model's other parameters held"}
         except NotIdentifiableError as exc:
             if args.strict:
                 raise

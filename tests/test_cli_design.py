@@ -92,6 +92,12 @@ def test_design_robust_needs_intervals_and_uses_them(tmp_path):
     assert set(o["corners"]) == {"nominal", "b0_lo,L_lo", "b0_lo,L_hi", "b0_hi,L_lo", "b0_hi,L_hi"}
     assert o["binding_corner"] in o["corners"]
     assert max(c["Ms"] for c in o["corners"].values()) <= 1.4 * 1.001
+    # mavtune identify's box (each interval with the model's other parameters held) is the one held where present
+    f.write_text(json.dumps({"b0": 0.1, "L": 0.12, "b0_ci": [0.09, 0.11], "L_ci": [0.11, 0.13],
+                             "extra": {"box_ci": {"b0": [0.095, 0.105], "L": [0.115, 0.125]}}}))
+    p = run("design", "--model-file", str(f), "--settling", "3", "--robust", "--json")
+    assert p.returncode == 0, p.stderr
+    assert json.loads(p.stdout)["optimization"]["box"] == {"b0": [0.095, 0.105], "L": [0.115, 0.125]}
     f.write_text(json.dumps({"b0": 0.1, "L": 0.12}))
     p = run("design", "--model-file", str(f), "--settling", "3", "--robust")
     assert p.returncode != 0 and "b0_ci" in p.stderr

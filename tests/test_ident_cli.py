@@ -126,6 +126,10 @@ def test_identify_open_loop_step_of_example2(tmp_path):
     assert roll["disturbances"] == []
     assert roll["fit_r2"] >= 0.998 - 0.005
     assert roll["unmodelled"]["kind"] == "lag" and roll["unmodelled"]["tau"] is not None
+    # the box `design --robust` holds: each interval with the other parameters held, about the fit, within its own
+    box = roll["extra"]["box_ci"]
+    assert box["b0"][0] < roll["b0"] < box["b0"][1] and box["L"][0] <= roll["L"] < box["L"][1]
+    assert box["b0"][1] - box["b0"][0] <= 1.01 * (roll["b0_ci"][1] - roll["b0_ci"][0])
     code, out, err = _run("identify", str(path), "--structure", "foptd", "--disturbances", "0", *common, timeout=600)
     assert code == 0, err
     roll = json.loads(out)["axes"]["roll"]

@@ -95,3 +95,30 @@ def test_robust_box_of_an_soptd_holds_its_static_gain():
     fo = fit_axis(data, "foptd", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
     assert box_b0_interval(fo.model.b0, fo.b0_ci, fo.extra) == tuple(float(v) for v in fo.b0_ci)
     assert box_b0_interval(1.0, (0.99, 1.01), {"a1_ci": [0, 1], "static_gain": 1.0, "static_gain_se": 0.5}) == (0.99, 1.01)
+
+
+def test_conditional_box_holds_the_other_parameters():
+    # e^{-s}/(10 s + 1)^2's step test fitted by structure auto (an SOPTD, as the bench's user has it): its delay trades off against the lags, and the marginal
+    # interval (the lags re-fitted) reaches 4.3 s for 1.0; with the lags held it is a few % of the delay: the box a
+    # corner of which moves L alone. The FOPTD of e^{-s}/(s + 1):
+    # and the held intervals are no wider than the marginal ones (to 1 %); they are about the fit, not the truth
+    # (a slice of the joint region through the estimate)
+    from bench.quality import step_test
+    from identification.box import conditional_box
+
+    slow = TrueProcess("soptd T=10", "lag-dominant", 1.0, (10.0, 10.0), 1.0)
+    data = step_test(slow)
+    fit = fit_axis(data, "auto", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    assert fit.model.a1 is not None and fit.L_ci[1] > 3.0
+    (b_lo, b_hi), (l_lo, l_hi) = conditional_box(data, fit)
+    assert l_lo < fit.model.L < l_hi and l_hi - l_lo < 0.1 * (fit.L_ci[1] - fit.L_ci[0])
+    assert b_lo < fit.model.b0 < b_hi
+    fo = TrueProcess("foptd T=1", "balanced", 1.0, (1.0,), 1.0)
+    data = step_test(fo)
+    fit = fit_axis(data, "foptd", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    (b_lo, b_hi), (l_lo, l_hi) = conditional_box(data, fit)
+    m = fit.model
+    assert b_lo < m.b0 < b_hi and l_lo < m.L < l_hi
+    # with a0 held, b0 is the static gain's (b0/a0) measure: its interval is the static gain's scale, not b0's
+    assert b_hi - b_lo < 0.5 * (fit.b0_ci[1] - fit.b0_ci[0])
+    assert l_hi - l_lo <= 1.01 * (fit.L_ci[1] - fit.L_ci[0]) and b_hi - b_lo <= 1.01 * (fit.b0_ci[1] - fit.b0_ci[0])
