@@ -1286,7 +1286,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     )
     try:
         out.unmodelled = unmodelled_lag(model.held, win.spans, data.t, data.y, dt, model_obj, [ts for ts, _ in sol.steps],
-                                        delay_bounds)
+                                        delay_bounds, zero=model_obj.structure is not Structure.DI)
         extra["unmodelled"] = out.unmodelled  # where bench/quality.py's from-data designs read it
     except (np.linalg.LinAlgError, ValueError) as exc:
         warnings.append(f"unmodelled dynamics not estimated ({exc})")
@@ -1358,7 +1358,7 @@ def _refine_output_error(data: StepData, fit: IdentifiedAxis, opts: dict, skip: 
     fit.L_ci = (max(0.0, fit.L_ci[0] + shift_L), fit.L_ci[1] + shift_L)
     fit.fit_r2 = _simulation_r2(data, fit, opts["u_limit"])
     try:
-        fit.unmodelled = unmodelled_lag(held, spans, data.t, data.y, data.dt, new, steps, (lo, hi))
+        fit.unmodelled = unmodelled_lag(held, spans, data.t, data.y, data.dt, new, steps, (lo, hi), zero=True)
         fit.extra["unmodelled"] = fit.unmodelled
     except (np.linalg.LinAlgError, ValueError) as exc:
         fit.warnings.append(f"unmodelled dynamics not estimated after the output-error refinement ({exc})")
@@ -1699,7 +1699,7 @@ def _soptd_from_foptd(data: StepData, fo: IdentifiedAxis, opts: dict, why: str) 
                          warnings=warnings, extra=extra, disturbances=list(fo.disturbances), loop=fo.loop, units=fo.units)
     out.fit_r2 = _simulation_r2(data, out, opts["u_limit"])
     try:
-        out.unmodelled = unmodelled_lag(held, spans, data.t, data.y, dt, new, steps, (lo, hi))
+        out.unmodelled = unmodelled_lag(held, spans, data.t, data.y, dt, new, steps, (lo, hi), zero=True)
         extra["unmodelled"] = out.unmodelled
     except (np.linalg.LinAlgError, ValueError) as exc:
         warnings.append(f"unmodelled dynamics not estimated ({exc})")

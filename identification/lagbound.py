@@ -61,12 +61,15 @@ class _OutputError:
             qs.append(q[:, np.abs(np.diag(r)) > 1e-10 * max(1.0, float(np.abs(np.diag(r)).max()))])
         return sg, qs
 
-    def residual(self, prepared, L: float) -> tuple[float, np.ndarray, float]:
-        """``(ssr, residual, b0)`` at delay ``L``."""
+    def residual(self, prepared, L: float, zero: float = 0.0) -> tuple[float, np.ndarray, float]:
+        """``(ssr, residual, b0)`` at delay ``L``; ``zero`` ``beta`` (s): the numerator ``1 - beta s`` (an inverse
+        response), its forced response ``x - beta x'``."""
         sg, qs = prepared
         xs, ys = [], []
         for tg, y, q in zip(self.grids, self.ys, qs):
             f = filter_first_integral(sg, self.held.first(tg - L))
+            if zero:
+                f = f - zero * np.gradient(f, self.dt)
             xs.append(f - q @ (q.T @ f))
             ys.append(y - q @ (q.T @ y))
         x, yv = np.concatenate(xs), np.concatenate(ys)
@@ -101,7 +104,8 @@ def _band(model: PlantModel, dt: float, t_scale: float) -> np.ndarray:
 
 
 def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.ndarray, y: np.ndarray, dt: float,
-                   model: PlantModel, steps: Sequence[float], delay_bounds: tuple[float, float]) -> dict[str, Any]:
+                   model: PlantModel, steps: Sequence[float], delay_bounds: tuple[float, float], *,
+                   zero: bool = False) -> dict[str, Any]:
     """The ``unmodelled`` field of an identified axis: the lag bound of the richer fit.
 
     Parameters
@@ -120,6 +124,10 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         Times (s) of the fit's unrecorded input steps.
     delay_bounds : (float, float)
         The fit's delay search range, s.
+    zero : bool, optional
+        Also try the richer fit with a right-half-plane zero, ``k G (1 - beta s) e^{-(L' - L)s}/(tau s + 1)``
+        (an inverse response, which no lag holds), kept where it is the better by BIC (two parameters more than the
+        model). Default False (the phantom-step check's richer fit: lags only).
 
     Returns
     -------
@@ -134,7 +142,9 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
         (``m``), ``reference_L`` (s), ``ssr_ratio`` (its sum of squares over the model's, both by output error);
         ``gain_max`` with the weight ``max(1, k)``, the bound of ``|G_ref/G|`` (its lags only attenuate), else None;
         ``phase_lag_max`` with the weight the most phase lag of ``G_ref`` beyond ``G`` over all frequencies (rad; None
-        without the weight, when the richer fit's delay is the longer or from 1.5 rad).
+        without the weight, when the richer fit's delay is the longer or from 1.5 rad); ``reference_zero`` (s, the
+        reference's ``beta``; 0 without a zero: with one there is no weight, only the reference, a lag weight's lens
+        does not hold an inverse response).
     """
     oe = _OutputError(held, spans, t, y, dt, steps)
     den = np.asarray(model.den, dtype=float)
@@ -176,13 +186,34 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
     n_eff = effective_samples(resid) if resid.size > 8 else 1.0
     # one more parameter (the lag): BIC's price
     significant = bool(tau > 0 and n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) > math.log(max(n_eff, 2.0)))
+    beta = 0.0
+    if zero:
+        z = _fit_zero(oe, den, model.L, t_scale, dt, lo)
+        if z is not None:
+            beta_z, tau_z, L_z, ssr_z, r_z = z
+            n_z = effective_samples(r_z) if r_z.size > 8 else 1.0
+            # two parameters more than the model (the zero and its lag), one more than the lag alone
+            gain_z = n_z * math.log(max(ssr0, 1e-300) / max(ssr_z, 1e-300)) - 2.0 * math.log(max(n_z, 2.0))
+            gain_l = (n_eff * math.log(max(ssr0, 1e-300) / max(ssr, 1e-300)) - math.log(max(n_eff, 2.0))) if tau > 0 else 0.0
+            # and only where the data show the inverse response itself: the zero's undershoot, beyond 3 sigma of the
+            # misfit (on a lag-only process a zero only stands in for a delay: 1 - beta s ~ e^{-beta s})
+            if gain_z > 0.0 and gain_z > gain_l and _undershoot_seen(oe, den, tau_z, beta_z, r_z):
+                beta, tau, m, L_ref, ssr, resid, significant = beta_z, tau_z, 1, L_z, ssr_z, r_z, True
     w = _band(model, dt, t_scale)
     # lag_s / weight: the bound in tuning.Unmodelled's terms (what `mavtune design --model-file` reads)
     out: dict[str, Any] = {"lag_s": None, "weight": None, "gain_max": None, "phase_lag_max": None, "source": "identification",
                            "kind": "lag", "tau": 0.0, "gain_ratio": 1.0, "band": [float(w[0]), float(w[-1])],
                            "max_rel_error": 0.0, "significant": significant, "reference_lag": tau,
-                           "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0}
+                           "reference_lags": m, "reference_L": L_ref, "ssr_ratio": float(ssr / ssr0) if ssr0 > 0 else 1.0,
+                           "reference_zero": beta}
     if tau <= 0.0:  # no lag fits better than none
+        return out
+    if beta > 0.0:
+        # the reference with its zero: k from its b0; no lag weight (|1 - beta jw| grows: no lens of lags holds it)
+        k = float(oe.residual(oe.prepare(np.polymul(den, [tau, 1.0])), L_ref, beta)[2] / model.b0)
+        w_r = 1j * w
+        delta = np.abs((1.0 - beta * w_r) * np.exp(-w_r * (L_ref - model.L)) / (tau * w_r + 1.0) - 1.0)
+        out.update(tau=None, gain_ratio=k, max_rel_error=float(delta.max()))
         return out
     s = 1j * w
     ratio = np.exp(-s * (L_ref - model.L)) / (tau * s + 1.0) ** m  # G_ref / (k G), k = G_ref(0)/G(0)
@@ -205,3 +236,50 @@ def unmodelled_lag(held: HeldInput, spans: Sequence[tuple[float, float]], t: np.
             lag = max(0.0, -float(np.min((model.L - L_ref) * w_all - m * np.arctan(tau * w_all))))
             out["phase_lag_max"] = lag if lag < 1.5 else None
     return out
+
+
+def _fit_zero(oe: _OutputError, den: np.ndarray, L0: float, t_scale: float, dt: float, lo: float):
+    """The model times ``(1 - beta s)/(tau s + 1)`` with its delay shortened by ``beta + tau`` (what the zero and the
+    lag add at low frequency), fitted by output error from a grid of ``(beta, tau)``: ``(beta, tau, L, ssr,
+    residual)``, or None where no point keeps a delay >= ``lo`` and a positive gain."""
+    best = None
+
+    def at(lb: float, lt: float):
+        b, tau = math.exp(lb), math.exp(lt)
+        L = L0 - b - tau
+        if L < lo:
+            return None
+        ssr, r, b0 = oe.residual(oe.prepare(np.polymul(den, [tau, 1.0])), L, b)
+        return None if b0 <= 0.0 else (ssr, r, L)
+
+    grid = np.log(np.geomspace(max(dt, 0.02 * t_scale), 0.6 * max(L0, dt), 5))
+    for lb in grid:
+        for lt in grid:
+            got = at(float(lb), float(lt))
+            if got is not None and (best is None or got[0] < best[0]):
+                best = (got[0], float(lb), float(lt), got[2], got[1])
+    if best is None:
+        return None
+    with np.errstate(all="ignore"):
+        res = optimize.minimize(lambda x: (at(float(x[0]), float(x[1])) or (np.inf,))[0], [best[1], best[2]],
+                                method="Nelder-Mead", options={"xatol": 0.02, "fatol": 1e-9 * best[0], "maxiter": 80})
+    if res.success or res.fun < best[0]:
+        got = at(float(res.x[0]), float(res.x[1]))
+        if got is not None and got[0] < best[0]:
+            best = (got[0], float(res.x[0]), float(res.x[1]), got[2], got[1])
+    ssr, lb, lt, L, r = best
+    return math.exp(lb), math.exp(lt), L, ssr, r
+
+
+def _undershoot_seen(oe: _OutputError, den: np.ndarray, tau: float, beta: float, resid: np.ndarray) -> bool:
+    """Whether the richer fit's inverse response (its unit step response's undershoot, times the record's output
+    range) exceeds three standard deviations of its misfit: what the data show, not what a zero can fit."""
+    t_end = 20.0 * max(beta, tau, sum(abs(1.0 / r) for r in np.roots(den) if abs(r) > 1e-9) or 1.0)
+    _, y = signal.step((np.polymul([1.0], [-beta, 1.0]), np.polymul(den, [tau, 1.0])), N=2000,
+                       T=np.linspace(0.0, t_end, 2000))
+    final = float(y[-1])
+    if final == 0.0 or not np.isfinite(final):
+        return False
+    dip = max(0.0, -float(np.min(y)) / abs(final) if final > 0 else float(np.max(y)) / abs(final))
+    span = max(float(np.ptp(g)) for g in oe.ys) if oe.ys else 0.0
+    return dip * span > 3.0 * float(np.std(resid))

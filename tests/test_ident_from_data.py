@@ -122,3 +122,27 @@ def test_conditional_box_holds_the_other_parameters():
     # with a0 held, b0 is the static gain's (b0/a0) measure: its interval is the static gain's scale, not b0's
     assert b_hi - b_lo < 0.5 * (fit.b0_ci[1] - fit.b0_ci[0])
     assert l_hi - l_lo <= 1.01 * (fit.L_ci[1] - fit.L_ci[0]) and b_hi - b_lo <= 1.01 * (fit.b0_ci[1] - fit.b0_ci[0])
+
+
+def test_inverse_response_gets_a_reference_with_its_zero():
+    # (1 - 2s)/(s+1)^3's step test: no FOPTD or SOPTD holds the right-half-plane zero, and a richer fit of lags only
+    # did not either (no significant reference). The richer fit with a zero 1 - beta s does, and the data show its
+    # undershoot: the reference carries a zero in the right half plane, of the order of the true one (0.5 rad/s,
+    # within a factor 2: the fit lumps the lags), and the design reads it as a plant. A lag-only process
+    # (1/(s+1)^4) gets no zero: there a zero only stands in for a delay, and the data show no undershoot.
+    from bench.quality import step_test
+    from tuning import Unmodelled
+
+    nmp = TrueProcess("nmp a=2", "non-minimum-phase", 1.0, (1.0, 1.0, 1.0), 0.0, rhp_zeros=(2.0,))
+    data = step_test(nmp)
+    fit = fit_axis(data, "auto", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    um = fit.extra["unmodelled"]
+    assert um["significant"] and um["reference_zero"] > 0 and um["weight"] is None, um
+    assert 0.25 < 1.0 / um["reference_zero"] < 1.0
+    ref = Unmodelled.from_identification(um, fit.model).reference
+    assert ref is not None and len(ref[0]) == len(fit.model.num) + 1
+    assert np.all(np.real(np.roots(ref[0])) > 0)  # the zero in the right half plane
+    lag_only = TrueProcess("ex2 1/(s+1)^4", "paper", 1.0, (1.0, 1.0, 1.0, 1.0), 0.0)
+    data = step_test(lag_only)
+    fit = fit_axis(data, "auto", delay_bounds=(0.0, float(data.t[-1]) / 8.0), u_limit=None)
+    assert fit.extra["unmodelled"]["reference_zero"] == 0.0

@@ -170,7 +170,8 @@ class Unmodelled:
 
         The weight (with ``gain_max`` and ``phase_lag_max``) or the lag as reported; with ``reference`` (default),
         the richer fit itself as well when it is significant: ``k model e^{-(L_ref - L) s} / (tau s + 1)^m`` from
-        ``gain_ratio``, ``reference_lag``, ``reference_lags`` and ``reference_L``.
+        ``gain_ratio``, ``reference_lag``, ``reference_lags`` and ``reference_L`` (times ``1 - beta s`` with
+        ``reference_zero`` ``beta`` > 0, an inverse response's richer fit).
 
         Parameters
         ----------
@@ -197,7 +198,11 @@ class Unmodelled:
             tau, lags, L_ref = nums
             k = float(bound.get("gain_ratio") or 1.0)
             den = np.polymul(np.asarray(model.den, dtype=float), np.poly(np.full(int(lags), -1.0 / tau)) * tau ** int(lags))
-            ref = (tuple(k * float(c) for c in model.num), tuple(float(c) for c in den), max(float(L_ref), 0.0))
+            beta = bound.get("reference_zero")
+            num = np.asarray(model.num, dtype=float)
+            if isinstance(beta, (int, float)) and not isinstance(beta, bool) and beta > 0:
+                num = np.polymul(num, [-float(beta), 1.0])  # the richer fit's right-half-plane zero, 1 - beta s
+            ref = (tuple(k * float(c) for c in num), tuple(float(c) for c in den), max(float(L_ref), 0.0))
         return cls(lag_s=bound.get("lag_s"), weight=bound.get("weight"), source=source,
                    gain_max=bound.get("gain_max") if w else None, phase_lag_max=bound.get("phase_lag_max") if w else None,
                    reference=ref)
