@@ -1044,6 +1044,13 @@ def _fit_structure(data: StepData, structure: str, spans, *, delay_bounds, u_lim
                    search, gain_se)
 
 
+def _open_loop(data: StepData) -> bool:
+    """No set-point logged: an open-loop step test, where an inverse response shows as the output's undershoot (the
+    unmodelled bound's richer fit then tries a zero, identification.lagbound); a closed loop's controller hides it,
+    and a vehicle's rate and angle loops have none to find (the zero's fit would cost 0.1 s of a PX4 tune's Hold)."""
+    return data.r is None or not np.any(np.isfinite(np.asarray(data.r, dtype=float)))
+
+
 def _plant(model: _Integral, beta: np.ndarray, L: float) -> PlantModel:
     a = beta[1 : 1 + model.n_a]
     if model.n_a == 0:  # (only the rational structures come here: the FOPTD at a0 = 0)
@@ -1286,7 +1293,7 @@ def _report(data, structure, win, model, sol, beta, resid, se, bandwidth, delay_
     )
     try:
         out.unmodelled = unmodelled_lag(model.held, win.spans, data.t, data.y, dt, model_obj, [ts for ts, _ in sol.steps],
-                                        delay_bounds, zero=model_obj.structure is not Structure.DI)
+                                        delay_bounds, zero=model_obj.structure is not Structure.DI and _open_loop(data))
         extra["unmodelled"] = out.unmodelled  # where bench/quality.py's from-data designs read it
     except (np.linalg.LinAlgError, ValueError) as exc:
         warnings.append(f"unmodelled dynamics not estimated ({exc})")
@@ -1358,7 +1365,7 @@ def _refine_output_error(data: StepData, fit: IdentifiedAxis, opts: dict, skip: 
     fit.L_ci = (max(0.0, fit.L_ci[0] + shift_L), fit.L_ci[1] + shift_L)
     fit.fit_r2 = _simulation_r2(data, fit, opts["u_limit"])
     try:
-        fit.unmodelled = unmodelled_lag(held, spans, data.t, data.y, data.dt, new, steps, (lo, hi), zero=True)
+        fit.unmodelled = unmodelled_lag(held, spans, data.t, data.y, data.dt, new, steps, (lo, hi), zero=_open_loop(data))
         fit.extra["unmodelled"] = fit.unmodelled
     except (np.linalg.LinAlgError, ValueError) as exc:
         fit.warnings.append(f"unmodelled dynamics not estimated after the output-error refinement ({exc})")
@@ -1699,7 +1706,7 @@ def _soptd_from_foptd(data: StepData, fo: IdentifiedAxis, opts: dict, why: str) 
                          warnings=warnings, extra=extra, disturbances=list(fo.disturbances), loop=fo.loop, units=fo.units)
     out.fit_r2 = _simulation_r2(data, out, opts["u_limit"])
     try:
-        out.unmodelled = unmodelled_lag(held, spans, data.t, data.y, dt, new, steps, (lo, hi), zero=True)
+        out.unmodelled = unmodelled_lag(held, spans, data.t, data.y, dt, new, steps, (lo, hi), zero=_open_loop(data))
         extra["unmodelled"] = out.unmodelled
     except (np.linalg.LinAlgError, ValueError) as exc:
         warnings.append(f"unmodelled dynamics not estimated ({exc})")
