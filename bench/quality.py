@@ -139,8 +139,8 @@ def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
 
     The record is 40 times the process's time scale (lags, delay) after a step at 5 % of it, at 2000 samples. The
     step is applied at the first sample at or after 5 % of the record, where the logged ``u`` changes (the input is
-    held between samples), and ``y`` is the process's exact step response at ``t - t_step - L`` (0 before), from the
-    matrix exponential of its state-space model: the data have the process's true delay at any sample period (a
+    held between samples), and ``y`` is the process's exact step response at ``t - t_step - L`` (0 before,
+    ``testkit.openloop.simulate_input``): the data have the process's true delay at any sample period (a
     delayed step on the sample grid and ``scipy.signal.lsim``'s linear interpolation between samples had shortened
     the Example 1 tank's 11.7 s to about 10.3 s at its 6.85 s sample). White noise of ``noise`` times ``|y|`` at the
     record's end, from ``numpy.random.default_rng(seed)`` (the draws as before).
@@ -152,31 +152,15 @@ def step_test(proc: TrueProcess, *, noise: float = 0.005, seed: int = 0):
     closed-loop simulation of 1.3e7 s and the bench stopped.
     """
     import numpy as np
-    from scipy import linalg, signal
 
     from identification import StepData
+    from testkit.openloop import simulate_input
 
     span = 40.0 * (sum(proc.lags) + proc.L + sum(proc.rhp_zeros) + (1.0 if proc.integrators else 0.0))
     n = 2000
     t = np.linspace(0.0, span, n)
-    k_step = int(np.searchsorted(t, 0.05 * span))
-    t_step = float(t[k_step])
-    u = np.where(np.arange(n) >= k_step, 1.0, 0.0)
-    # the step response x(tau) = int_0^tau e^{As} B ds, y = C x + D, as exp([[A, B], [0, 0]] tau) applied to [0, 1]:
-    # at the first sample after the delay, then propagated exactly sample by sample (the input is constant)
-    a, b, c, d = signal.tf2ss(np.asarray(proc.num, dtype=float), np.asarray(proc.den, dtype=float))
-    m = a.shape[0]
-    aug = np.zeros((m + 1, m + 1))
-    aug[:m, :m], aug[:m, m:] = a, b
-    tau = t - t_step - proc.L
-    y = np.zeros(n)
-    after = np.flatnonzero(tau >= 0.0)
-    if after.size:
-        z = linalg.expm(aug * float(tau[after[0]]))[:, m]
-        step = linalg.expm(aug * float(t[1] - t[0]))
-        for i in after:
-            y[i] = float(c[0] @ z[:m] + d[0, 0])
-            z = step @ z
+    u = np.where(np.arange(n) >= int(np.searchsorted(t, 0.05 * span)), 1.0, 0.0)
+    y = simulate_input(proc.num, proc.den, proc.L, t, u)  # exact for the held input, the delay at any sample
     scale = max(abs(float(y[-1])), 1e-9)
     y = y + np.random.default_rng(seed).normal(0.0, noise * scale, len(t))
     return StepData(t=t, u=u, y=y, r=None, axis="roll", source=f"simulated step test of {proc.name}")
@@ -507,9 +491,9 @@ def ude_as_user(proc, reduced, base: dict, delta: float, ts: float, base_pid, un
     floor = _margin_floor(bounds, reduced)
     if box is not None and bounds_on == "match":
         # the floors, held at every corner, lowered to the rule's own worst over them (the rule is feasible)
-        from dataclasses import replace
+        from tuning.optimize import box_corners
 
-        at = [rule_on_model(replace(reduced, b0=b, L=L), base_pid) for b in box[0] for L in box[1]] + [bounds]
+        at = [rule_on_model(m, base_pid) for _, m in box_corners(reduced, box)[1:]] + [bounds]
         worst = {"PM_deg": max(0.0, min(m["PM_deg"] for m in at)), "DM_s": max(0.0, min(m["DM_s"] for m in at)),
                  "GM_upper": min(m["GM_upper"] for m in at), "GM_lower": max(m["GM_lower"] for m in at)}
         floor = _margin_floor(worst, reduced)

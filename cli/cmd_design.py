@@ -195,18 +195,13 @@ def _box_of(data, shift: float):
         return None
     if not all(math.isfinite(v) for v in (b_lo, b_hi, l_lo, l_hi)):
         return None
-    from identification import box_b0_interval
-    from identification.box import box_of
+    from identification.box import box_b0_interval, box_of
 
     held = box_of(data)  # mavtune identify's: each interval with the model's other parameters held
     if held is not None:
         (b_lo, b_hi), (l_lo, l_hi) = held
-        return (b_lo, b_hi), (max(l_lo, 0.0) + shift, l_hi + shift)
-
-    try:
-        b_lo, b_hi = box_b0_interval(float(data.get("b0", math.nan)), (b_lo, b_hi), data.get("extra"))
-    except (TypeError, ValueError):
-        pass  # (no b0 to scale: the file's own interval, checked above)
+    elif isinstance(data.get("b0"), (int, float)) and not isinstance(data.get("b0"), bool):
+        b_lo, b_hi = box_b0_interval(float(data["b0"]), (b_lo, b_hi), data.get("extra"))
     return (b_lo, b_hi), (max(l_lo, 0.0) + shift, l_hi + shift)
 
 

@@ -5,7 +5,8 @@ Imports nothing else of the project but ``contract`` (see docs/architecture.md).
 
 from identification.data import StepData
 from identification.exceptions import IdentificationError, LogReadError, ModelError, NotIdentifiableError
-from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure, box_b0_interval
+from identification.box import box_b0_interval
+from identification.models import DisturbanceStep, IdentifiedAxis, PlantModel, Structure
 
 # The fitting and reading functions pull in scipy.stats and the log readers (seconds of import):
 # loaded on first use, so that importing the model types (``mavtune design``) stays cheap.

@@ -275,7 +275,7 @@ def _undershoot_seen(oe: _OutputError, den: np.ndarray, tau: float, beta: float,
     """Whether the richer fit's inverse response (its unit step response's undershoot, times the record's output
     range) exceeds three standard deviations of its misfit: what the data show, not what a zero can fit."""
     t_end = 20.0 * max(beta, tau, sum(abs(1.0 / r) for r in np.roots(den) if abs(r) > 1e-9) or 1.0)
-    _, y = signal.step((np.polymul([1.0], [-beta, 1.0]), np.polymul(den, [tau, 1.0])), N=2000,
+    _, y = signal.step((np.polymul([1.0], [-beta, 1.0]), np.polymul(den, [tau, 1.0])),
                        T=np.linspace(0.0, t_end, 2000))
     final = float(y[-1])
     if final == 0.0 or not np.isfinite(final):

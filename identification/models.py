@@ -21,7 +21,7 @@ from typing import Any, Mapping, Sequence
 
 from identification.exceptions import ModelError
 
-__all__ = ["Structure", "PlantModel", "IdentifiedAxis", "DisturbanceStep", "box_b0_interval"]
+__all__ = ["Structure", "PlantModel", "IdentifiedAxis", "DisturbanceStep"]
 
 
 class Structure(str, Enum):
@@ -42,27 +42,6 @@ class Structure(str, Enum):
     def order(self) -> int:
         """Order n of the rational part."""
         return 1 if self in (Structure.FIRST, Structure.FOPTD) else 2
-
-
-def box_b0_interval(b0: float, b0_ci: Any, extra: Any = None) -> tuple[float, float]:
-    """The ``b0`` interval of a robust design's (b0, L) box: ``b0_ci``, or for an SOPTD whose static gain the data
-    fix better than ``b0`` (``extra`` ``static_gain``, ``static_gain_se``, ``a1_ci``), the static gain's 95 %
-    interval as a fraction of ``b0``.
-
-    The box varies ``b0`` with ``a0`` and ``a1`` held: where ``b0`` and ``a0`` trade off (the time scale is what the
-    data leave open, the fit's "poorly determined" warning), ``b0``'s own interval (often +-25 %) is the time scale's
-    uncertainty, and a box corner at its end is a gain the data exclude (the static gain, to +-2 %).
-    """
-    lo, hi = (float(v) for v in b0_ci)
-    if not isinstance(extra, dict) or "a1_ci" not in extra:
-        return lo, hi
-    gain, se = extra.get("static_gain"), extra.get("static_gain_se")
-    if not isinstance(gain, (int, float)) or not isinstance(se, (int, float)) or gain == 0:
-        return lo, hi
-    rel = 1.959964 * float(se) / abs(float(gain))
-    if not (math.isfinite(rel) and 0.0 < rel and 2.0 * rel * abs(b0) < hi - lo):
-        return lo, hi
-    return max(lo, b0 * (1.0 - rel)), min(hi, b0 * (1.0 + rel))
 
 
 def _finite(name: str, value: Any) -> float:

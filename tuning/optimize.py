@@ -158,6 +158,13 @@ def _peaks(mag: np.ndarray) -> np.ndarray:
     return refined_peaks(mag)[1]
 
 
+def plant_response(model: PlantModel, w: np.ndarray) -> np.ndarray:
+    """``P(jw) e^{-jwL}`` of ``model`` on ``w`` (rad/s): Horner on the coefficients (a python-control TF call costs
+    ~150 us each time)."""
+    s = 1j * np.asarray(w, dtype=float)
+    return np.polyval(model.num, s) / np.polyval(model.den, s) * np.exp(-s * model.L)
+
+
 @dataclass
 class _Corner:
     name: str
@@ -173,9 +180,8 @@ class _Corner:
         return _nyquist_constants(self.model)
 
     def response(self, w: np.ndarray) -> np.ndarray:
-        """P(jw) e^{-jwL} off the grid (Horner on the coefficients: the TF call costs ~150 us each time)."""
-        s = 1j * w
-        return np.polyval(self.model.num, s) / np.polyval(self.model.den, s) * np.exp(-s * self.model.L)
+        """P(jw) e^{-jwL} off the grid (:func:`plant_response`)."""
+        return plant_response(self.model, w)
 
 
 @dataclass

@@ -16,7 +16,7 @@ from tuning.errors import SpecError
 from tuning.filters import noise_limited_filters
 from tuning.margins import Margins, loop_margins, loop_stability
 from tuning.optimize import (STABILITY_MS, box_corners, controller_response, crossover_scale, fit_setpoint,
-                             optimize_feedback, process_index, refined_peaks, single_threaded_blas)
+                             optimize_feedback, plant_response, process_index, refined_peaks, single_threaded_blas)
 from tuning.pid import PID2DOF
 from tuning.problem import DesignProblem
 from tuning.reference import ReferenceModel
@@ -49,8 +49,7 @@ def _seeds(model: PlantModel, ref: ReferenceModel, q_rad: float, noise_max_V: fl
     # (up to 45 of them), and stability is still counted by Nyquist (_first_stable)
     scale = crossover_scale(model)
     w = np.logspace(math.log10(1e-3 / scale), math.log10(1e2 / scale), 400)
-    s = 1j * w
-    P = np.polyval(model.num, s) / np.polyval(model.den, s) * np.exp(-s * model.L)
+    P = plant_response(model, w)
     for k in (1.0, 0.5, 2.0, 0.25, 4.0):
         r = ref if k == 1.0 else ReferenceModel(a0m=ref.a0m * k, a1m=None if ref.a1m is None else ref.a1m * math.sqrt(k))
         ts = r.settling_estimate_s
