@@ -76,6 +76,19 @@ def _claim(proxy: FaultProxy) -> None:
         s.sendto(packet, ("127.0.0.1", proxy.client_port))
 
 
+def _why_no_push(stdout: str) -> str:
+    """The session JSON's per-axis outcome (its decision, gate and design notes), for a failure message."""
+    try:
+        axes = json.loads(stdout).get("axes", {})
+    except ValueError:
+        return (stdout or "")[-2000:]
+    def outcome(o: dict) -> dict:
+        design = o.get("design") if isinstance(o.get("design"), dict) else {}
+        return {"decision": o.get("decision"), "gate": o.get("gate"), "design_notes": design.get("notes")}
+
+    return json.dumps({a: outcome(o or {}) for a, o in axes.items()}, default=str)[:4000]
+
+
 def _same(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=1e-6, abs_tol=1e-9)
 
@@ -101,7 +114,7 @@ def test_cut_at_the_retest_lands_by_failsafe_and_restores(tmp_path):
             watcher.close()
         cut, rc, err = run.cut, run.rc, run.stderr
         assert cut, (f"the session never reached its re-test (proxy {proxy.counters()}): {err[-2000:]}\n"
-                     f"its JSON (why no push): {(run.stdout or '')[-3000:]}")
+                     f"why no push, per axis: {_why_no_push(run.stdout)}")
         assert "Traceback" not in err, err[-2000:]
         out = json.loads(run.stdout)
         assert out["state"] == "aborted" and rc != 0, (out["state"], err[-1500:])
